@@ -1,0 +1,24 @@
+# Two commands on a fresh machine with Python 3.11: `make demo` and `make test`.
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV := .venv
+STAMP := $(VENV)/.installed-stamp
+
+.PHONY: demo test table1 bench clean
+
+$(STAMP): setup.py package.xml
+	$(PYTHON) -m venv $(VENV)
+	$(VENV)/bin/pip install -q --upgrade pip
+	$(VENV)/bin/pip install -q -e ".[ros,test,plot]"
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(VENV)/bin/cst-ros table1 --experiment all --seeds 10 --json runs/table1.json --plot runs/table1.png
+
+test: $(STAMP)
+	$(VENV)/bin/python -m pytest -q test
+
+bench: $(STAMP)
+	for b in bench/bench_*.py; do $(VENV)/bin/python $$b || exit 1; done
+
+clean:
+	rm -rf $(VENV) runs build *.egg-info

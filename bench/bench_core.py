@@ -1,0 +1,107 @@
+"""Core-library benchmarks; every ratio is against a baseline measured in this run.
+
+    python bench/bench_core.py [--quick]
+
+1. Algorithm 2 matching: KD-tree vs naive all-pairs distances, 10^4 x 10^4 (same result).
+2. chi from 10^5 x 10^5 transitions (target <= 5 s).
+3. LWR batched predict vs one query at a time.
+4. The full Table 1 grid: 2 experiments x 3 sample counts x 2 arms x 10 seeds plus the
+   source policies (target <= 60 s on 2 cores).
+"""
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+from scipy.spatial.distance import cdist
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+from cst_ros.core.config import EXPERIMENTS  # noqa: E402
+from cst_ros.core.experiment import run_grid  # noqa: E402
+from cst_ros.core.inter_state_mapping import InterStateMapping, project_patterns  # noqa: E402
+from cst_ros.core.lwr import LocallyWeightedRegression  # noqa: E402
+from cst_ros.core.systems import DoubleMass, SingleMass  # noqa: E402
+
+
+def timed(fn, *a, **k):
+    t = time.perf_counter()
+    out = fn(*a, **k)
+    return out, time.perf_counter() - t
+
+
+def transitions(n, seed=0):
+    rng = np.random.default_rng(seed)
+    src, tgt = SingleMass(), DoubleMass()
+    S1, _, S1n = src.sample_transitions(rng, n)
+    S2, _, S2n = tgt.sample_transitions(rng, n)
+    return src, tgt, S1, S1n, S2, S2n
+
+
+def naive_match(P1, P2, chunk=1000):
+    """All-pairs reference: the n2 x n1 distances, block by block."""
+    idx, dist = np.empty(len(P2), int), np.empty(len(P2))
+    for i in range(0, len(P2), chunk):
+        D = cdist(P2[i:i + chunk], P1)
+        idx[i:i + chunk] = D.argmin(axis=1)
+        dist[i:i + chunk] = D[np.arange(len(D)), idx[i:i + chunk]]
+    return idx, dist
+
+
+def bench_matching(n):
+    src, tgt, S1, S1n, S2, S2n = transitions(n)
+    sp1, sp2 = src.space(["x1", "v1"]), tgt.space(["x1", "v1"])
+    chi, t_kd = timed(InterStateMapping(sp1, sp2).fit, S1, S1n, S2, S2n)
+    (idx, dist), t_naive = timed(naive_match, project_patterns(sp1, S1, S1n),
+                                 project_patterns(sp2, S2, S2n))
+    same = np.array_equal(idx, chi.match_index_) and np.allclose(dist, chi.distances_)
+    print(f"[matching {n}x{n}] KD-tree chi.fit {t_kd:.3f} s (incl. LWR build), naive all-pairs "
+          f"match only {t_naive:.3f} s, ratio naive/kd = {t_naive / t_kd:.1f}x, same result: {same}")
+    return same
+
+
+def bench_chi(n):
+    src, tgt, S1, S1n, S2, S2n = transitions(n, seed=1)
+    chi, t = timed(InterStateMapping(src.space(["x1", "v1"]), tgt.space(["x1", "v1"])).fit,
+                   S1, S1n, S2, S2n)
+    _, tp = timed(chi.predict, S2[:10000])
+    print(f"[chi {n}x{n}] fit {t:.3f} s (target <= 5 s: {'ok' if t <= 5 else 'MISSED'}, "
+          f"{5 / t:.1f}x margin), matched {chi.matched_fraction_:.3f}; predict 10^4 states {tp:.3f} s")
+    return t <= 5
+
+
+def bench_lwr():
+    rng = np.random.default_rng(2)
+    X = rng.normal(size=(20000, 4))
+    m = LocallyWeightedRegression().fit(X, X @ [1.0, 2.0, 3.0, 4.0])
+    Q = rng.normal(size=(500, 4))
+    batched, tb = timed(m.predict, Q)
+    loop, tl = timed(lambda: np.concatenate([m.predict(q[None]) for q in Q]))
+    print(f"[LWR 500 queries] batched {tb * 1e3:.1f} ms, one at a time {tl * 1e3:.1f} ms, "
+          f"ratio {tl / tb:.1f}x, same: {np.allclose(batched, loop)}")
+
+
+def bench_grid(seeds):
+    t0 = time.perf_counter()
+    rows = run_grid(list(EXPERIMENTS), range(seeds), [1000, 5000, 10000])
+    wall = time.perf_counter() - t0
+    print(f"[grid] {len(rows)} runs ({seeds} seeds x 2 experiments x 3 counts x 2 arms, plus "
+          f"{2 * seeds} source policies) on {os.cpu_count()} cores: {wall:.1f} s "
+          f"(target <= 60 s: {'ok' if wall <= 60 else 'MISSED'}, ratio {60 / wall:.2f}x); the "
+          f"paper reports ~6 h for one seed: {6 * 3600 * seeds / wall:.0f}x")
+    return wall <= 60
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="smaller sizes, 2 seeds")
+    a = ap.parse_args()
+    ok = bench_matching(2000 if a.quick else 10000)
+    ok &= bench_chi(10000 if a.quick else 100000)
+    bench_lwr()
+    ok &= bench_grid(2 if a.quick else 10)
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,55 @@
+# Experiment 2 of the paper (Section 6.2): inverted pendulum -> cart-pole swing-up.
+# ROS 2 parameter file, read by the nodes and by `cst-ros table1`.  Units next to values.
+/**:
+  ros__parameters:
+    experiment: pendulum_cartpole
+    gamma: 0.8
+    source:
+      system:
+        kind: inverted_pendulum
+        mass: 2.25                # kg; with length 2/3 m: m l^2 = 1 kg m^2, m g l = 14.7 N m
+        length: 0.6666666666666666  # m; g/l matches the cart-pole's 3g/(4 l_half)
+        damping: 0.0              # N m s
+        gravity: 9.8              # m/s^2
+        reward_scale: 1.0         # R = cos(theta)
+        actions: [-15.0, -1.0, 0.0, 1.0, 15.0]    # N m
+        dt: 0.1                   # s
+        substeps: 5
+        state_low: [-3.141592653589793, -6.0]     # rad, rad/s
+        state_high: [3.141592653589793, 6.0]
+      subspace: [theta, omega]
+      features: quadratic         # paper: (theta^2, theta, omega^2, omega, 1)
+      fvi_samples: 5000
+    target:
+      system:
+        kind: cartpole
+        cart_mass: 1.0            # kg
+        pole_mass: 0.1            # kg
+        pole_half_length: 0.5     # m
+        gravity: 9.8              # m/s^2
+        x_limit: 2.5              # m, the track ends (paper: -2.5 <= x <= 2.5)
+        reward_scale: 10.0        # R = 10 cos(theta)
+        actions: [-10.0, 10.0]    # N
+        dt: 0.1
+        substeps: 5
+        state_low: [-3.141592653589793, -6.0, -2.4, -3.0]   # rad, rad/s, m, m/s
+        state_high: [3.141592653589793, 6.0, 2.4, 3.0]
+      subspace: [theta, omega]
+      features: quadratic
+    mapping:
+      beta1: 0.9                  # rad, rad/s
+      scale_subspace: false
+      use_successors: true
+      n_neighbors: 16
+    transfer:
+      beta2: 1.5
+      n_neighbors: 16
+    fvi:
+      tol: 1.0e-4
+      max_iter: 200                # backups per fit (inner loop)
+      outer_tol: 2.0e-2           # Algorithm 4: re-sampling stops when Psi moves less
+      max_outer: 30               # Algorithm 4: cap on re-sampling rounds
+      rollout_length: 20
+    evaluation:
+      n_starts: 1000
+      horizon: 100                # 10 s

@@ -1,0 +1,41 @@
+"""Evaluating a policy: rewards of roll-outs from random start states, CIs over seeds.
+
+Two metrics are reported (see README, "Metrics"):
+
+``final_reward``  R(s_H), the reward of the state reached after H control steps,
+                  averaged over the start states — what Table 1's near-maximal values
+                  suggest the paper reports (paper notes, item 1).
+``mean_reward``   the per-step reward averaged over the H steps s_1..s_H and the starts.
+"""
+import numpy as np
+from scipy import stats
+
+from ._validation import as_batch, positive_int
+from .policies import rollout
+
+
+def evaluate_policy(system, policy, starts, horizon):
+    """Roll ``policy`` out from ``starts`` (n, d) for ``horizon`` steps.
+
+    Returns a dict with ``final_reward`` and ``mean_reward`` (floats) and the
+    per-start arrays ``final_rewards`` (n,) and ``mean_rewards`` (n,).
+    """
+    starts = as_batch("starts", starts, system.state_dim)
+    horizon = positive_int("horizon", horizon)
+    states, _ = rollout(system, policy, starts, horizon)
+    r = system.reward(states[1:].reshape(-1, system.state_dim)).reshape(horizon, -1)
+    return {"final_reward": float(r[-1].mean()), "mean_reward": float(r.mean()),
+            "final_rewards": r[-1], "mean_rewards": r.mean(axis=0)}
+
+
+def confidence_interval(values, level=0.95):
+    """Mean and half-width of the Student-t confidence interval of ``values`` (k,)."""
+    v = np.asarray(values, dtype=np.float64).ravel()
+    if v.size == 0:
+        raise ValueError("values: empty; at least one value is needed")
+    if not np.all(np.isfinite(v)):
+        raise ValueError("values: contains NaN/inf")
+    if v.size == 1:
+        return float(v[0]), float("nan")
+    half = stats.t.ppf(0.5 + level / 2, v.size - 1) * v.std(ddof=1) / np.sqrt(v.size)
+    return float(v.mean()), float(half)

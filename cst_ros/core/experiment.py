@@ -1,0 +1,216 @@
+"""The paper's experiments end to end (Section 6, Table 1), on the core library only.
+
+For one experiment, seed and target sample count n:
+
+1. pi1*: Algorithm 4 with a random prior on the source task (paper, Section 6.1.2).
+2. chi: Algorithm 2 on n1 = n2 = n random transitions of each task.
+3. pi_tr: Algorithm 3 on n random target states.
+4. Both arms from the same start states: prior pi_tr (transfer) or a uniformly random
+   policy (no transfer) samples f = n states;
+   - "fixed": Algorithm 1 on those samples (the paper's Figure 3/4 reward);
+   - "alg4": Algorithm 4 from them, re-sampling greedily (the Table 1 time).
+5. Every greedy policy is evaluated from the same 1000 random start states.
+
+Every random draw comes from ``numpy.random.SeedSequence([seed, n, stage])``, so a seed
+gives the same numbers in any process and in any order of runs.
+"""
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+
+from ._validation import positive_int
+from .config import load_parameters
+from .evaluation import confidence_interval, evaluate_policy
+from .fitted_value_iteration import FittedValueIteration, FittedValueIterationTransfer
+from .inter_state_mapping import InterStateMapping
+from .policies import RandomPolicy, sample_by_policy
+from .systems import make_system
+from .transferred_policy import TransferredPolicy
+
+# Stage ids of the random streams (never reorder: results depend on them).
+_SOURCE, _CHI_SRC, _CHI_TGT, _PI_TR, _STARTS, _EVAL, _RANDOM_PRIOR, _SOURCE_PRIOR = range(8)
+
+
+def stream(seed, n, stage):
+    """The Generator of one stage of one run."""
+    return np.random.default_rng(np.random.SeedSequence([int(seed), int(n), int(stage)]))
+
+
+@dataclass
+class Setup:
+    """Everything an experiment needs, built from its parameter dict."""
+
+    name: str
+    params: dict
+    source: object
+    target: object
+    source_space: object
+    target_space: object
+
+    @classmethod
+    def from_params(cls, params):
+        src, tgt = params["source"], params["target"]
+        source = make_system(**src["system"])
+        target = make_system(**tgt["system"])
+        return cls(params.get("experiment", "experiment"), params, source, target,
+                   source.space(src["subspace"]), target.space(tgt["subspace"]))
+
+    @classmethod
+    def load(cls, name_or_path):
+        return cls.from_params(load_parameters(name_or_path))
+
+    def fvi_kwargs(self, task):
+        f = self.params["fvi"]
+        return dict(gamma=self.params["gamma"], features=self.params[task]["features"],
+                    tol=f["tol"], max_iter=f["max_iter"])
+
+    def alg4(self, task):
+        f = self.params["fvi"]
+        return FittedValueIterationTransfer(rollout_length=f["rollout_length"],
+                                            outer_tol=f["outer_tol"], max_outer=f["max_outer"],
+                                            **self.fvi_kwargs(task))
+
+    def mapping(self):
+        m = self.params["mapping"]
+        return InterStateMapping(self.source_space, self.target_space, beta1=m["beta1"],
+                                 scale_subspace=m["scale_subspace"],
+                                 use_successors=m["use_successors"], n_neighbors=m["n_neighbors"])
+
+    def transferred_policy(self):
+        t = self.params["transfer"]
+        return TransferredPolicy(beta2=t["beta2"], n_neighbors=t["n_neighbors"])
+
+    def evaluation_starts(self, seed):
+        e = self.params["evaluation"]
+        return self.target.sample_states(stream(seed, 0, _EVAL), e["n_starts"])
+
+    def evaluate(self, system, policy, starts):
+        return evaluate_policy(system, policy, starts, self.params["evaluation"]["horizon"])
+
+
+def learn_source_policy(setup, seed):
+    """pi1*: Algorithm 4 from a random prior on the source task; returns the fitted FVI."""
+    fvi = setup.alg4("source")
+    prior = RandomPolicy(setup.source.actions, seed=stream(seed, 0, _SOURCE_PRIOR).integers(2**63))
+    return fvi.fit(setup.source, prior, setup.params["source"]["fvi_samples"],
+                   rng=stream(seed, 0, _SOURCE))
+
+
+def learn_chi(setup, n, seed):
+    """chi from n random transitions of each task (Algorithm 2)."""
+    S1, _, S1n = setup.source.sample_transitions(stream(seed, n, _CHI_SRC), n)
+    S2, _, S2n = setup.target.sample_transitions(stream(seed, n, _CHI_TGT), n)
+    return setup.mapping().fit(S1, S1n, S2, S2n)
+
+
+def learn_pi_tr(setup, chi, source_policy, n, seed):
+    """pi_tr from n random target states (Algorithm 3)."""
+    states = setup.target.sample_states(stream(seed, n, _PI_TR), n)
+    return setup.transferred_policy().fit(chi, source_policy, setup.source, setup.target, states)
+
+
+def run_arm(setup, prior, n, seed, eval_starts):
+    """Algorithm 1 on the prior's n samples and Algorithm 4 from them; evaluated."""
+    L = setup.params["fvi"]["rollout_length"]
+    starts = setup.target.sample_states(stream(seed, n, _STARTS), -(-n // L))
+    alg4 = setup.alg4("target")
+    alg4.fit(setup.target, prior, n, starts=starts)
+    alg1 = FittedValueIteration(**setup.fvi_kwargs("target")).fit(setup.target, alg4.prior_samples_)
+    e1 = setup.evaluate(setup.target, alg1.policy_, eval_starts)
+    e4 = setup.evaluate(setup.target, alg4.policy_, eval_starts)
+    return {
+        "fixed_final_reward": e1["final_reward"], "fixed_mean_reward": e1["mean_reward"],
+        "fixed_iterations": alg1.n_iter_, "fixed_seconds": alg1.fit_seconds_,
+        "alg4_final_reward": e4["final_reward"], "alg4_mean_reward": e4["mean_reward"],
+        "alg4_iterations": alg4.n_outer_, "alg4_backups": alg4.n_iter_,
+        "alg4_seconds": alg4.fit_seconds_,
+        "alg4_converged": alg4.converged_, "psi_fixed": alg1.psi_.tolist(),
+        "psi_alg4": alg4.psi_.tolist(),
+    }
+
+
+def run_seed(params, seed, sample_counts):
+    """All sample counts and both arms of one experiment and seed: a list of row dicts."""
+    setup = Setup.from_params(params)
+    t0 = time.perf_counter()
+    src = learn_source_policy(setup, seed)
+    src_eval = setup.evaluate(setup.source, src.policy_, setup.source.sample_states(
+        stream(seed, 0, _EVAL), setup.params["evaluation"]["n_starts"]))
+    source_info = {"source_final_reward": src_eval["final_reward"],
+                   "source_mean_reward": src_eval["mean_reward"],
+                   "source_iterations": src.n_iter_, "source_seconds": time.perf_counter() - t0}
+    eval_starts = setup.evaluation_starts(seed)
+    rows = []
+    for n in sample_counts:
+        chi = learn_chi(setup, n, seed)
+        pi_tr = learn_pi_tr(setup, chi, src.policy_, n, seed)
+        pi_tr_eval = setup.evaluate(setup.target, pi_tr, eval_starts)
+        common = {"experiment": setup.name, "seed": int(seed), "samples": int(n), **source_info,
+                  "chi_matched_fraction": chi.matched_fraction_,
+                  "chi_matched_distance_mean": chi.diagnostics()["matched_distance_mean"],
+                  "pi_tr_accepted_fraction": pi_tr.accepted_fraction_,
+                  "pi_tr_final_reward": pi_tr_eval["final_reward"],
+                  "pi_tr_mean_reward": pi_tr_eval["mean_reward"]}
+        priors = {"transfer": pi_tr,
+                  "no_transfer": RandomPolicy(setup.target.actions,
+                                              seed=stream(seed, n, _RANDOM_PRIOR).integers(2**63))}
+        for arm, prior in priors.items():
+            rows.append({**common, "arm": arm, **run_arm(setup, prior, n, seed, eval_starts)})
+    return rows
+
+
+def _run_job(job):
+    return run_seed(*job)
+
+
+def run_grid(experiments, seeds, sample_counts, workers=None, progress=None):
+    """Run ``run_seed`` for every experiment and seed, in ``workers`` processes.
+
+    experiments : names or paths of parameter files.   seeds : iterable of ints.
+    progress : optional callable(done, total, label) called as jobs finish.
+    Returns the list of all rows, ordered by experiment, seed, samples, arm.
+    """
+    sample_counts = [positive_int("samples", n) for n in sample_counts]
+    jobs = [(load_parameters(e), int(s), sample_counts) for e in experiments for s in seeds]
+    if not jobs:
+        raise ValueError("seeds: at least one seed and one experiment are needed")
+    workers = workers or min(len(jobs), os.cpu_count() or 1)
+    rows, done = [], 0
+    if workers <= 1:
+        results = map(_run_job, jobs)
+    else:
+        pool = ProcessPoolExecutor(max_workers=workers)
+        results = pool.map(_run_job, jobs)
+    try:
+        for job, res in zip(jobs, results):
+            rows.extend(res)
+            done += 1
+            if progress:
+                progress(done, len(jobs), f"{job[0]['experiment']} seed {job[1]}")
+    finally:
+        if workers > 1:
+            pool.shutdown()
+    return rows
+
+
+METRICS = ("fixed_final_reward", "fixed_mean_reward", "alg4_final_reward", "alg4_mean_reward",
+           "alg4_iterations", "alg4_seconds", "pi_tr_final_reward", "chi_matched_fraction",
+           "pi_tr_accepted_fraction")
+
+
+def summarize(rows):
+    """Mean and 95% CI half-width over seeds of every metric, per experiment/samples/arm."""
+    groups = {}
+    for r in rows:
+        groups.setdefault((r["experiment"], r["samples"], r["arm"]), []).append(r)
+    out = []
+    for (exp, n, arm), rs in groups.items():
+        entry = {"experiment": exp, "samples": n, "arm": arm, "seeds": len(rs)}
+        for m in METRICS:
+            mean, half = confidence_interval([r[m] for r in rs])
+            entry[m] = {"mean": mean, "ci95": half}
+        out.append(entry)
+    return out

@@ -1,0 +1,198 @@
+"""Fitted value iteration for deterministic MDPs: Algorithm 1 and Algorithm 4.
+
+Both fit V(s) = Psi^T Phi(s) by repeating the backup
+    y_i = R(s_i) + gamma * max_a V(P(s_i, a))
+    Psi = argmin_Psi sum_i (y_i - Psi^T Phi(s_i))^2      (tiny ridge for conditioning)
+from Psi = 0 until max|dPsi| <= tol * max(1, max|Psi|) or ``max_iter`` backups.
+
+``FittedValueIteration`` (Algorithm 1) keeps its sample states fixed.
+``FittedValueIterationTransfer`` (Algorithm 4) starts from f states sampled by a prior
+policy (pi_tr, or a random policy for the no-transfer baseline) and re-samples f states
+by following the greedy policy of the fitted Psi.  The start states are drawn once, so
+the samples change only where the greedy policy changes.
+"""
+import time
+
+import numpy as np
+
+from ._validation import as_batch, check_fitted, in_unit_interval, positive, positive_int
+from .features import Features
+from .policies import GreedyPolicy, sample_by_policy
+
+
+class FittedValueIteration:
+    """Algorithm 1: FVI on a fixed set of sample states.
+
+    Parameters
+    ----------
+    gamma : float in [0, 1), discount (paper: 0.8).
+    features : str, a feature set name (see ``cst_ros.core.features``), or a feature map
+        object with ``__call__(states) -> (..., p)`` and ``n_features``.
+    tol : float, convergence threshold on the change of Psi.
+    max_iter : int, cap on the number of backups.
+    ridge : float, Tikhonov term of the least-squares fit (relative to the sample count).
+
+    Attributes (after ``fit``)
+    --------------------------
+    psi_ : (p,) fitted parameters.   n_iter_ : backups done.   converged_ : bool.
+    fit_seconds_ : wall time of the iterations [s].   delta_history_ : (n_iter_,) changes.
+    """
+
+    def __init__(self, gamma=0.8, features="quadratic", tol=1e-4, max_iter=200, ridge=1e-8):
+        self.gamma = in_unit_interval("gamma", gamma)
+        if isinstance(features, str):
+            Features(features, ("s",))  # validates the name early
+        elif not (callable(features) and hasattr(features, "n_features")):
+            raise ValueError("features: expected a feature set name or a feature map object")
+        self.features = features
+        self.tol = positive("tol", tol)
+        self.max_iter = positive_int("max_iter", max_iter)
+        self.ridge = positive("ridge", ridge, allow_zero=True)
+        self.psi_ = None
+
+    def _phi(self, system):
+        if isinstance(self.features, str):
+            return Features.for_system(self.features, system)
+        return self.features
+
+    def _solver(self, Phi):
+        """Matrix M with Psi = M y for the ridge least-squares fit on features Phi (m, p)."""
+        G = Phi.T @ Phi
+        G[np.diag_indices_from(G)] += self.ridge * Phi.shape[0]
+        try:
+            return np.linalg.solve(G, Phi.T)
+        except np.linalg.LinAlgError:
+            return np.linalg.pinv(Phi)
+
+    def _backup(self, psi, R, Phi_next, M):
+        return M @ (R + self.gamma * np.max(Phi_next @ psi, axis=0))
+
+    def _converged(self, new, old):
+        delta = float(np.max(np.abs(new - old)))
+        return delta, delta <= self.tol * max(1.0, float(np.max(np.abs(new))))
+
+    def fit(self, system, states):
+        """Run Algorithm 1 on ``states`` (m, d) of ``system``; returns self."""
+        S = as_batch("states", states, system.state_dim)
+        phi = self._phi(system)
+        Phi, Phi_next = phi(S), phi(system.successors(S))
+        R, M = system.reward(S), self._solver(Phi)
+        psi = np.zeros(phi.n_features)
+        deltas, converged = [], False
+        t0 = time.perf_counter()
+        for _ in range(self.max_iter):
+            new = self._backup(psi, R, Phi_next, M)
+            delta, converged = self._converged(new, psi)
+            psi = new
+            deltas.append(delta)
+            if converged:
+                break
+        self._finish(system, phi, psi, deltas, converged, time.perf_counter() - t0, S)
+        return self
+
+    def _finish(self, system, phi, psi, deltas, converged, seconds, samples):
+        self.system_, self.phi_, self.psi_ = system, phi, psi
+        self.n_iter_, self.converged_ = len(deltas), bool(converged)
+        self.delta_history_ = np.array(deltas)
+        self.fit_seconds_ = seconds
+        self.samples_ = samples
+
+    @property
+    def policy_(self):
+        """The greedy policy pi = argmax_a Psi^T Phi(P(s, a)) of the fitted Psi."""
+        check_fitted(self, "psi_", type(self).__name__)
+        return GreedyPolicy(self.system_, self.phi_, self.psi_)
+
+    def value(self, states):
+        """V(s) = Psi^T Phi(s) for states (n, d): (n,)."""
+        check_fitted(self, "psi_", type(self).__name__)
+        return self.phi_(as_batch("states", states, self.system_.state_dim)) @ self.psi_
+
+
+class FittedValueIterationTransfer(FittedValueIteration):
+    """Algorithm 4: FVI from a prior policy's samples, re-sampled greedily until Psi settles.
+
+    Each outer iteration fits Psi on the current f samples (the backups of Algorithm 1,
+    warm-started from the previous Psi, until ``tol`` or ``max_iter``), then re-samples f
+    states by following the greedy policy of that Psi from the same start states
+    (line 10).  It stops when an outer iteration changes Psi by at most
+    ``outer_tol * max(1, max|Psi|)`` or the samples repeat, or after ``max_outer``.
+    One backup per re-sample, the literal reading, makes Psi cycle with the samples on
+    these tasks instead of converging (measured; see README).
+
+    Parameters are those of ``FittedValueIteration`` plus
+    rollout_length : int, L states per roll-out when sampling by a policy.
+    outer_tol : float, convergence threshold of the outer (re-sampling) loop.
+    max_outer : int, cap on re-sampling rounds.
+
+    Attributes add ``n_outer_`` (re-sampling rounds) to those of the base class, where
+    ``n_iter_`` counts all backups.
+    """
+
+    def __init__(self, gamma=0.8, features="quadratic", tol=1e-4, max_iter=200, ridge=1e-8,
+                 rollout_length=20, outer_tol=1e-3, max_outer=30):
+        super().__init__(gamma, features, tol, max_iter, ridge)
+        self.rollout_length = positive_int("rollout_length", rollout_length)
+        self.outer_tol = positive("outer_tol", outer_tol)
+        self.max_outer = positive_int("max_outer", max_outer)
+
+    def fit(self, system, prior_policy, n_samples, rng=None, starts=None):
+        """Run Algorithm 4 on ``system`` starting from ``prior_policy``; returns self.
+
+        ``rng`` (numpy Generator) draws the start states unless ``starts`` is given.
+        """
+        if not hasattr(prior_policy, "predict"):
+            raise ValueError("prior_policy: expected an object with predict(states)")
+        if starts is None and rng is None:
+            raise ValueError("rng: a numpy Generator is needed to draw start states")
+        phi = self._phi(system)
+        t0 = time.perf_counter()
+        S, starts = sample_by_policy(system, prior_policy, n_samples, self.rollout_length,
+                                     rng=rng, starts=starts)
+        succ = system.successors(S)
+        self.prior_samples_ = S
+        psi = np.zeros(phi.n_features)
+        deltas, outer_deltas, outer, converged = [], [], 0, False
+        while True:
+            outer += 1
+            R, Phi_next, M = system.reward(S), phi(succ), self._solver(phi(S))
+            before = psi
+            for _ in range(self.max_iter):
+                new = self._backup(psi, R, Phi_next, M)
+                delta, done = self._converged(new, psi)
+                psi = new
+                deltas.append(delta)
+                if done:
+                    break
+            outer_delta, converged = self._outer_converged(psi, before)
+            outer_deltas.append(outer_delta)
+            if converged or outer >= self.max_outer:
+                break
+            S_new, succ = self._greedy_samples(system, phi, psi, starts, S.shape[0])
+            if np.array_equal(S_new, S):
+                converged = True
+                break
+            S = S_new
+        self.n_outer_ = outer
+        self.outer_delta_history_ = np.array(outer_deltas)
+        self._finish(system, phi, psi, deltas, converged, time.perf_counter() - t0, S)
+        return self
+
+    def _outer_converged(self, new, old):
+        delta = float(np.max(np.abs(new - old)))
+        return delta, delta <= self.outer_tol * max(1.0, float(np.max(np.abs(new))))
+
+    def _greedy_samples(self, system, phi, psi, starts, f):
+        """f states (and all their successors) visited by the greedy policy of psi."""
+        pol = GreedyPolicy(system, phi, psi)
+        L, n, d = self.rollout_length, starts.shape[0], system.state_dim
+        S = np.empty((L, n, d))
+        succ = np.empty((L, system.n_actions, n, d))
+        S[0] = starts
+        for t in range(L):
+            _, nxt, succ[t] = pol.step(S[t])
+            if t + 1 < L:
+                S[t + 1] = nxt
+        S = S.transpose(1, 0, 2).reshape(-1, d)[:f]
+        succ = succ.transpose(1, 2, 0, 3).reshape(system.n_actions, -1, d)[:, :f]
+        return S, succ

@@ -1,0 +1,87 @@
+"""Policies (states -> action values) and roll-outs that sample states by following one.
+
+A policy is any object with ``predict(states (n, d)) -> actions (n,)`` returning values
+from the system's action set.  ``GreedyPolicy`` is pi(s) = argmax_a Psi^T Phi(P(s, a))
+(Algorithm 4, lines 10 and 12).
+"""
+import numpy as np
+
+from ._validation import as_batch, positive_int
+
+
+class RandomPolicy:
+    """Uniformly random actions: the no-transfer prior of Algorithm 4."""
+
+    def __init__(self, actions, seed=0):
+        self.actions = np.asarray(actions, dtype=np.float64)
+        self.rng = np.random.default_rng(seed)
+
+    def predict(self, states):
+        s = as_batch("states", states)
+        return self.actions[self.rng.integers(self.actions.size, size=s.shape[0])]
+
+
+class GreedyPolicy:
+    """pi(s) = argmax_a V(P(s, a)) with V(s) = psi^T Phi(s), ties to the first action."""
+
+    def __init__(self, system, features, psi):
+        self.system = system
+        self.features = features
+        self.psi = np.asarray(psi, dtype=np.float64)
+        if self.psi.shape != (features.n_features,):
+            raise ValueError(f"psi: expected shape ({features.n_features},), got {self.psi.shape}")
+
+    def value(self, states):
+        return self.features(states) @ self.psi
+
+    def step(self, states):
+        """Greedy action, its successor and all successors: ((n,), (n, d), (A, n, d))."""
+        succ = self.system.successors(states)
+        best = np.argmax(self.features(succ) @ self.psi, axis=0)
+        nxt = succ[best, np.arange(succ.shape[1])]
+        return self.system.actions[best], nxt, succ
+
+    def predict(self, states):
+        return self.step(states)[0]
+
+
+def rollout(system, policy, starts, steps):
+    """Follow ``policy`` from ``starts`` (n, d) for ``steps`` steps.
+
+    Returns
+    -------
+    states : (steps + 1, n, d) array, states[0] = starts.
+    actions : (steps, n) array.
+    """
+    s = as_batch("starts", starts, system.state_dim)
+    steps = positive_int("steps", steps, minimum=0)
+    states = np.empty((steps + 1,) + s.shape)
+    actions = np.empty((steps, s.shape[0]))
+    states[0] = s
+    greedy = hasattr(policy, "step")
+    for t in range(steps):
+        if greedy:
+            actions[t], states[t + 1], _ = policy.step(states[t])
+        else:
+            actions[t] = policy.predict(states[t])
+            states[t + 1] = system.step(states[t], actions[t])
+    return states, actions
+
+
+def sample_by_policy(system, policy, n_samples, rollout_length, rng=None, starts=None):
+    """f = ``n_samples`` states visited by ``policy`` from random start states.
+
+    ceil(f / L) start states are drawn uniformly from the system's box (or given as
+    ``starts``) and each is followed for L = ``rollout_length`` states (start included).
+
+    Returns
+    -------
+    samples : (f, d) array.
+    starts : (ceil(f / L), d) array, the start states used.
+    """
+    f = positive_int("n_samples", n_samples)
+    L = positive_int("rollout_length", rollout_length)
+    if starts is None:
+        starts = system.sample_states(rng, -(-f // L))
+    states, _ = rollout(system, policy, starts, L - 1)
+    return states.transpose(1, 0, 2).reshape(-1, system.state_dim)[:f], starts

@@ -1,0 +1,429 @@
+"""The paper's four control tasks as deterministic, batched MDP models (Section 6).
+
+Every system maps a batch of states (n, d) and forces (n,) to successors with a fixed
+control step ``dt`` [s]: the linear mass systems exactly (zero-order-hold matrix
+exponential), the pendulum and cart-pole by classical RK4 on ``substeps`` sub-steps.  The
+reward R(s) depends on the state only, as in the paper (Section 3.1).  Physical
+parameters come from ``config/*.yaml``; the defaults here are the documented choices
+(see README, "Systems").
+
+State layouts (units):
+
+=================  ==========================================  ============  ==========
+system             state                                       action        A
+=================  ==========================================  ============  ==========
+single_mass        x1 [m], v1 [m/s]                            force [N]     {-15,0,15}
+double_mass        x1 [m], v1 [m/s], x2 [m], v2 [m/s]          force [N]     {-15,-10,0,10,15}
+inverted_pendulum  theta [rad], omega [rad/s]                  torque [N m]  {-15,-1,0,1,15}
+cartpole           theta [rad], omega [rad/s], x [m], xdot [m/s]  force [N]   {-10,10}
+=================  ==========================================  ============  ==========
+
+Angles are wrapped to [-pi, pi) with theta = 0 upright.
+"""
+import numpy as np
+from scipy.linalg import expm
+
+from ._validation import as_batch, as_vector, positive, positive_int
+from .inter_state_mapping import StateSpace
+
+
+class System:
+    """Base class: RK4 stepping, successors for every action, sampling, description.
+
+    Subclasses set ``kind``, ``state_names``, ``state_units``, ``action_name``,
+    ``action_unit`` and implement ``_derivatives(s, u)`` and ``reward(s)``.
+    """
+
+    kind = "system"
+    state_names = ()
+    state_units = ()
+    angle_names = ()
+    action_name = "force"
+    action_unit = "N"
+    reward_text = ""
+
+    def __init__(self, actions, dt, substeps, state_low, state_high):
+        self.actions = np.sort(as_vector("actions", actions))
+        if np.unique(self.actions).size != self.actions.size:
+            raise ValueError(f"actions: values must be distinct, got {self.actions.tolist()}")
+        self.dt = positive("dt", dt)
+        self.substeps = positive_int("substeps", substeps)
+        d = len(self.state_names)
+        self.state_low = as_vector("state_low", state_low, d)
+        self.state_high = as_vector("state_high", state_high, d)
+        if np.any(self.state_high <= self.state_low):
+            raise ValueError("state_high: every entry must exceed state_low")
+        self._angles = np.array([self.state_names.index(n) for n in self.angle_names], dtype=int)
+
+    @property
+    def state_dim(self):
+        return len(self.state_names)
+
+    @property
+    def n_actions(self):
+        return self.actions.size
+
+    def space(self, subspace=()):
+        """The StateSpace of this system with the given common-subspace variables."""
+        return StateSpace(self.state_names, self.angle_names, tuple(subspace))
+
+    def index_of(self, names):
+        """Indices of the named state variables; ValueError for an unknown name."""
+        out = []
+        for n in names:
+            if n not in self.state_names:
+                raise ValueError(
+                    f"subspace variable {n!r} is not a state of {self.kind}; "
+                    f"expected one of {list(self.state_names)}")
+            out.append(self.state_names.index(n))
+        return np.array(out, dtype=int)
+
+    # -- dynamics -----------------------------------------------------------------
+    def _derivatives(self, s, u):
+        raise NotImplementedError
+
+    def _constrain(self, s):
+        """Hook for hard limits (the cart's track); applied after every sub-step."""
+        return s
+
+    def _wrap(self, s):
+        if self._angles.size:
+            s[:, self._angles] = (s[:, self._angles] + np.pi) % (2 * np.pi) - np.pi
+        return s
+
+    def step(self, states, actions):
+        """Successor states P(s, a).
+
+        Parameters
+        ----------
+        states : (n, d) array
+        actions : (n,) array or scalar, forces/torques in the system's unit.
+            Any finite value is integrated; policies only emit values of ``actions``.
+
+        Returns
+        -------
+        (n, d) array
+        """
+        s = as_batch("states", states, self.state_dim).copy()
+        u = np.broadcast_to(np.asarray(actions, dtype=np.float64), (s.shape[0],))
+        if not np.all(np.isfinite(u)):
+            raise ValueError("actions: contains NaN/inf")
+        return self._integrate(s, u)
+
+    def _integrate(self, s, u):
+        return self.rk4(s, u)
+
+    def rk4(self, s, u):
+        """Classical RK4 over ``substeps`` sub-steps of one control step (in place on s)."""
+        h = self.dt / self.substeps
+        f = self._derivatives
+        for _ in range(self.substeps):
+            k1 = f(s, u)
+            k2 = f(s + 0.5 * h * k1, u)
+            k3 = f(s + 0.5 * h * k2, u)
+            k4 = f(s + h * k3, u)
+            s = self._constrain(s + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4))
+        return self._wrap(s)
+
+    def successors(self, states):
+        """Successors for every action: (n_actions, n, d), row a uses ``actions[a]``."""
+        s = as_batch("states", states, self.state_dim)
+        n = s.shape[0]
+        tiled = np.tile(s, (self.n_actions, 1))
+        u = np.repeat(self.actions, n)
+        return self._integrate(tiled, u).reshape(self.n_actions, n, self.state_dim)
+
+    # -- sampling and description -------------------------------------------------
+    def sample_states(self, rng, n):
+        """``n`` states uniform in the box [state_low, state_high]: (n, d)."""
+        n = positive_int("n", n)
+        return rng.uniform(self.state_low, self.state_high, size=(n, self.state_dim))
+
+    def sample_transitions(self, rng, n):
+        """``n`` random transitions <s, a, s'> with a uniform over ``actions``."""
+        s = self.sample_states(rng, n)
+        a = self.actions[rng.integers(self.n_actions, size=s.shape[0])]
+        return s, a, self._integrate(s.copy(), a)
+
+    def reward(self, states):
+        raise NotImplementedError
+
+    def energy(self, states):
+        raise NotImplementedError
+
+    def params(self):
+        """Physical parameters as a plain dict (for task descriptions and bags)."""
+        return {}
+
+    def describe(self):
+        """A JSON-able task description (what the simulator node publishes latched)."""
+        return {
+            "kind": self.kind,
+            "state_names": list(self.state_names),
+            "state_units": list(self.state_units),
+            "action_name": self.action_name,
+            "action_unit": self.action_unit,
+            "actions": self.actions.tolist(),
+            "dt": self.dt,
+            "substeps": self.substeps,
+            "state_low": self.state_low.tolist(),
+            "state_high": self.state_high.tolist(),
+            "reward": self.reward_text,
+            "params": self.params(),
+        }
+
+
+class LinearSystem(System):
+    """A system with s' = A s + B u: stepped exactly by the zero-order-hold discretisation.
+
+    ``expm([[A, B], [0, 0]] dt)`` gives (Ad, Bd) once; a step is then one matrix product,
+    exact for a force held over the control step.  ``_derivatives`` stays the reference.
+    """
+
+    def _matrices(self):
+        raise NotImplementedError
+
+    def _discretise(self):
+        A, B = self._matrices()
+        d = A.shape[0]
+        M = np.zeros((d + 1, d + 1))
+        M[:d, :d], M[:d, d] = A, B
+        E = expm(M * self.dt)
+        self._Ad_T, self._Bd = E[:d, :d].T.copy(), E[:d, d].copy()
+
+    def _derivatives(self, s, u):
+        A, B = self._matrices()
+        return s @ A.T + u[:, None] * B
+
+    def _integrate(self, s, u):
+        return s @ self._Ad_T + u[:, None] * self._Bd
+
+
+class _MassGoal:
+    """Sparse goal reward shared by the two mass systems (paper, Section 6.1)."""
+
+    def _goal_reward(self, states, goal_value, miss_value, use_velocity):
+        s = as_batch("states", states, self.state_dim)
+        ok = np.abs(s[:, 0] - self.goal_position) <= self.position_tolerance
+        if use_velocity:
+            ok &= np.abs(s[:, 1]) <= self.velocity_tolerance
+        return np.where(ok, goal_value, miss_value)
+
+
+class SingleMass(LinearSystem, _MassGoal):
+    """m x'' = F - k x - c x' (source task of experiment 1)."""
+
+    kind = "single_mass"
+    state_names = ("x1", "v1")
+    state_units = ("m", "m/s")
+
+    def __init__(self, mass=1.0, stiffness=15.0, damping=1.0, goal_position=1.0,
+                 position_tolerance=0.1, velocity_tolerance=0.2, goal_reward=1.0,
+                 actions=(-15.0, 0.0, 15.0), dt=0.2, substeps=4,
+                 state_low=(-1.0, -3.0), state_high=(3.0, 3.0)):
+        super().__init__(actions, dt, substeps, state_low, state_high)
+        self.mass = positive("mass", mass)
+        self.stiffness = positive("stiffness", stiffness)
+        self.damping = positive("damping", damping, allow_zero=True)
+        self.goal_position = float(goal_position)
+        self.position_tolerance = positive("position_tolerance", position_tolerance)
+        self.velocity_tolerance = positive("velocity_tolerance", velocity_tolerance)
+        self.goal_reward = positive("goal_reward", goal_reward)
+        self.reward_text = (f"+{self.goal_reward:g} if |x1-{self.goal_position:g}| <= "
+                            f"{self.position_tolerance:g} m else -{self.goal_reward:g}")
+        self._discretise()
+
+    def _matrices(self):
+        m, k, c = self.mass, self.stiffness, self.damping
+        return np.array([[0.0, 1.0], [-k / m, -c / m]]), np.array([0.0, 1.0 / m])
+
+    def reward(self, states):
+        return self._goal_reward(states, self.goal_reward, -self.goal_reward, False)
+
+    def energy(self, states):
+        s = as_batch("states", states, 2)
+        return 0.5 * self.mass * s[:, 1] ** 2 + 0.5 * self.stiffness * s[:, 0] ** 2
+
+    def params(self):
+        return {"mass": self.mass, "stiffness": self.stiffness, "damping": self.damping,
+                "goal_position": self.goal_position,
+                "position_tolerance": self.position_tolerance}
+
+
+class DoubleMass(LinearSystem, _MassGoal):
+    """Two masses in a chain wall-k1-m1-k2-m2, the force acting on m1 (target of exp. 1).
+
+    m1 x1'' = F - k1 x1 - c1 x1' + k2 (x2 - x1) + c2 (x2' - x1')
+    m2 x2'' = -k2 (x2 - x1) - c2 (x2' - x1')
+    """
+
+    kind = "double_mass"
+    state_names = ("x1", "v1", "x2", "v2")
+    state_units = ("m", "m/s", "m", "m/s")
+
+    def __init__(self, mass1=1.0, mass2=1.0, stiffness1=15.0, stiffness2=15.0,
+                 damping1=1.0, damping2=1.0, goal_position=1.0, position_tolerance=0.1,
+                 velocity_tolerance=0.2, goal_reward=10.0,
+                 actions=(-15.0, -10.0, 0.0, 10.0, 15.0), dt=0.2, substeps=4,
+                 state_low=(-1.0, -3.0, -1.0, -3.0), state_high=(3.0, 3.0, 3.0, 3.0)):
+        super().__init__(actions, dt, substeps, state_low, state_high)
+        self.mass1 = positive("mass1", mass1)
+        self.mass2 = positive("mass2", mass2)
+        self.stiffness1 = positive("stiffness1", stiffness1)
+        self.stiffness2 = positive("stiffness2", stiffness2)
+        self.damping1 = positive("damping1", damping1, allow_zero=True)
+        self.damping2 = positive("damping2", damping2, allow_zero=True)
+        self.goal_position = float(goal_position)
+        self.position_tolerance = positive("position_tolerance", position_tolerance)
+        self.velocity_tolerance = positive("velocity_tolerance", velocity_tolerance)
+        self.goal_reward = positive("goal_reward", goal_reward)
+        self.reward_text = (f"+{self.goal_reward:g} if |x1-{self.goal_position:g}| <= "
+                            f"{self.position_tolerance:g} m and |v1| <= "
+                            f"{self.velocity_tolerance:g} m/s else -{self.goal_reward:g}")
+        self._discretise()
+
+    def _matrices(self):
+        m1, m2 = self.mass1, self.mass2
+        k1, k2, c1, c2 = self.stiffness1, self.stiffness2, self.damping1, self.damping2
+        A = np.array([[0.0, 1.0, 0.0, 0.0],
+                      [-(k1 + k2) / m1, -(c1 + c2) / m1, k2 / m1, c2 / m1],
+                      [0.0, 0.0, 0.0, 1.0],
+                      [k2 / m2, c2 / m2, -k2 / m2, -c2 / m2]])
+        return A, np.array([0.0, 1.0 / m1, 0.0, 0.0])
+
+    def reward(self, states):
+        return self._goal_reward(states, self.goal_reward, -self.goal_reward, True)
+
+    def energy(self, states):
+        s = as_batch("states", states, 4)
+        x1, v1, x2, v2 = s.T
+        return (0.5 * self.mass1 * v1 ** 2 + 0.5 * self.mass2 * v2 ** 2
+                + 0.5 * self.stiffness1 * x1 ** 2 + 0.5 * self.stiffness2 * (x2 - x1) ** 2)
+
+    def params(self):
+        return {"mass1": self.mass1, "mass2": self.mass2, "stiffness1": self.stiffness1,
+                "stiffness2": self.stiffness2, "damping1": self.damping1,
+                "damping2": self.damping2, "goal_position": self.goal_position,
+                "position_tolerance": self.position_tolerance,
+                "velocity_tolerance": self.velocity_tolerance}
+
+
+class InvertedPendulum(System):
+    """m l^2 theta'' = u - b theta' + m g l sin(theta), theta = 0 upright (source of exp. 2)."""
+
+    kind = "inverted_pendulum"
+    state_names = ("theta", "omega")
+    state_units = ("rad", "rad/s")
+    angle_names = ("theta",)
+    action_name = "torque"
+    action_unit = "N m"
+
+    def __init__(self, mass=2.25, length=2.0 / 3.0, damping=0.0, gravity=9.8,
+                 reward_scale=1.0, actions=(-15.0, -1.0, 0.0, 1.0, 15.0), dt=0.1,
+                 substeps=5, state_low=(-np.pi, -6.0), state_high=(np.pi, 6.0)):
+        super().__init__(actions, dt, substeps, state_low, state_high)
+        self.mass = positive("mass", mass)
+        self.length = positive("length", length)
+        self.damping = positive("damping", damping, allow_zero=True)
+        self.gravity = positive("gravity", gravity)
+        self.reward_scale = positive("reward_scale", reward_scale)
+        self.reward_text = f"{self.reward_scale:g} cos(theta)"
+
+    def _derivatives(self, s, u):
+        ml2 = self.mass * self.length ** 2
+        out = np.empty_like(s)
+        out[:, 0] = s[:, 1]
+        out[:, 1] = (u - self.damping * s[:, 1]
+                     + self.mass * self.gravity * self.length * np.sin(s[:, 0])) / ml2
+        return out
+
+    def reward(self, states):
+        s = as_batch("states", states, 2)
+        return self.reward_scale * np.cos(s[:, 0])
+
+    def energy(self, states):
+        s = as_batch("states", states, 2)
+        return (0.5 * self.mass * self.length ** 2 * s[:, 1] ** 2
+                + self.mass * self.gravity * self.length * np.cos(s[:, 0]))
+
+    def params(self):
+        return {"mass": self.mass, "length": self.length, "damping": self.damping,
+                "gravity": self.gravity}
+
+
+class CartPole(System):
+    """Barto/gymnasium cart-pole, theta = 0 upright, cart on a track |x| <= x_limit.
+
+    ``pole_half_length`` is l, half the pole length.  At the track ends the cart stops
+    (inelastic wall): x is clipped and an outward velocity is zeroed.
+    """
+
+    kind = "cartpole"
+    state_names = ("theta", "omega", "x", "xdot")
+    state_units = ("rad", "rad/s", "m", "m/s")
+    angle_names = ("theta",)
+
+    def __init__(self, cart_mass=1.0, pole_mass=0.1, pole_half_length=0.5, gravity=9.8,
+                 x_limit=2.5, reward_scale=10.0, actions=(-10.0, 10.0), dt=0.1,
+                 substeps=5, state_low=(-np.pi, -6.0, -2.4, -3.0),
+                 state_high=(np.pi, 6.0, 2.4, 3.0)):
+        super().__init__(actions, dt, substeps, state_low, state_high)
+        self.cart_mass = positive("cart_mass", cart_mass)
+        self.pole_mass = positive("pole_mass", pole_mass)
+        self.pole_half_length = positive("pole_half_length", pole_half_length)
+        self.gravity = positive("gravity", gravity)
+        self.x_limit = positive("x_limit", x_limit)
+        self.reward_scale = positive("reward_scale", reward_scale)
+        self.reward_text = f"{self.reward_scale:g} cos(theta)"
+
+    def _derivatives(self, s, u):
+        om = s[:, 1]
+        mt = self.cart_mass + self.pole_mass
+        l, mp = self.pole_half_length, self.pole_mass
+        sin, cos = np.sin(s[:, 0]), np.cos(s[:, 0])
+        temp = (u + (mp * l) * om * om * sin) / mt
+        th_acc = (self.gravity * sin - cos * temp) / (l * (4.0 / 3.0) - (l * mp / mt) * cos * cos)
+        out = np.empty_like(s)
+        out[:, 0] = om
+        out[:, 1] = th_acc
+        out[:, 2] = s[:, 3]
+        out[:, 3] = temp - (mp * l / mt) * th_acc * cos
+        return out
+
+    def _constrain(self, s):
+        lim = self.x_limit
+        out = np.abs(s[:, 2]) > lim
+        if out.any():
+            x, v = s[out, 2], s[out, 3]
+            s[out, 2] = np.clip(x, -lim, lim)
+            s[out, 3] = np.where(x * v > 0, 0.0, v)  # moving further out: stopped
+        return s
+
+    def reward(self, states):
+        s = as_batch("states", states, 4)
+        return self.reward_scale * np.cos(s[:, 0])
+
+    def energy(self, states):
+        s = as_batch("states", states, 4)
+        th, om, _, xd = s.T
+        mt, mp, l = self.cart_mass + self.pole_mass, self.pole_mass, self.pole_half_length
+        return (0.5 * mt * xd ** 2 + mp * l * np.cos(th) * xd * om
+                + (2.0 / 3.0) * mp * l ** 2 * om ** 2 + mp * self.gravity * l * np.cos(th))
+
+    def params(self):
+        return {"cart_mass": self.cart_mass, "pole_mass": self.pole_mass,
+                "pole_half_length": self.pole_half_length, "gravity": self.gravity,
+                "x_limit": self.x_limit}
+
+
+SYSTEMS = {cls.kind: cls for cls in (SingleMass, DoubleMass, InvertedPendulum, CartPole)}
+
+
+def make_system(kind, **params):
+    """Build a system by its ``kind`` name with keyword parameters (from config)."""
+    if kind not in SYSTEMS:
+        raise ValueError(f"kind: unknown system {kind!r}; expected one of {sorted(SYSTEMS)}")
+    try:
+        return SYSTEMS[kind](**params)
+    except TypeError as exc:
+        raise ValueError(f"parameters of {kind}: {exc}") from exc

@@ -1,0 +1,94 @@
+"""The transferred policy pi_tr (Algorithm 3, Section 5.1).
+
+For each of m random target states s2: s1 = chi(s2), a1 = pi1*(s1), s1' = P1(s1, a1);
+for every a2 in A2 the target successor s2' = P2(s2, a2) is mapped back, chi(s2'), and
+the a2 whose mapped successor is closest to s1' is kept if that distance is <= beta2.
+pi_tr is an LWR fitted on the kept (s2, a2) pairs whose output is snapped to the
+nearest action of A2 (the paper fits pi_tr by LWR; snapping makes it a valid policy).
+Distances are in source-state units with angles wrapped.
+"""
+import numpy as np
+
+from ._validation import as_batch, check_fitted, positive, positive_int
+from .lwr import LocallyWeightedRegression
+
+
+class TransferredPolicy:
+    """pi_tr: S2 -> A2, an estimator.
+
+    Parameters
+    ----------
+    beta2 : float > 0, largest accepted successor distance (paper: 1.5).
+    n_neighbors, bandwidth, ridge : hyper-parameters of the LWR representing pi_tr.
+
+    Attributes (after ``fit``)
+    --------------------------
+    states_, actions_ : the collected training pairs (k, d2), (k,).
+    accepted_fraction_ : share of the m states kept.
+    distances_ : (m,) best successor distance of every state.
+    """
+
+    def __init__(self, beta2=1.5, n_neighbors=16, bandwidth=None, ridge=1e-6):
+        self.beta2 = positive("beta2", beta2)
+        self.n_neighbors = positive_int("n_neighbors", n_neighbors)
+        self.bandwidth, self.ridge = bandwidth, ridge
+        LocallyWeightedRegression(n_neighbors, bandwidth, ridge)  # validates early
+        self.lwr_ = None
+
+    def collect(self, chi, source_policy, source_system, target_system, states):
+        """Lines 2-15 of Algorithm 3: the (s2, a2) pairs, distances and the accept mask."""
+        S2 = as_batch("states", states, target_system.state_dim)
+        S1 = chi.predict(S2)
+        S1_next = source_system.step(S1, source_policy.predict(S1))
+        succ2 = target_system.successors(S2)                       # (A2, m, d2)
+        A2, m = succ2.shape[0], S2.shape[0]
+        mapped = chi.predict(succ2.reshape(A2 * m, -1)).reshape(A2, m, -1)
+        diff = source_system.space().difference(mapped, S1_next[None])
+        dist = np.linalg.norm(diff, axis=2)                         # (A2, m)
+        best = np.argmin(dist, axis=0)
+        d_best = dist[best, np.arange(m)]
+        return S2, target_system.actions[best], d_best, d_best <= self.beta2
+
+    def fit(self, chi, source_policy, source_system, target_system, states):
+        """Run Algorithm 3 on m target ``states`` (m, d2) and fit pi_tr; returns self.
+
+        chi : fitted InterStateMapping (or any object with predict(S2) -> S1).
+        source_policy : pi1*, an object with predict(S1) -> A1 values.
+        source_system, target_system : the models P1 and P2.
+        """
+        S2, a2, d_best, keep = self.collect(chi, source_policy, source_system, target_system, states)
+        self.distances_ = d_best
+        self.accepted_fraction_ = float(keep.mean())
+        if not keep.any():
+            raise ValueError(
+                f"beta2: no target state has a successor within beta2={self.beta2:g} of the "
+                f"source policy's successor (closest {d_best.min():.3g}); raise beta2")
+        self.fit_pairs(S2[keep], a2[keep], target_system.actions)
+        return self
+
+    def fit_pairs(self, states, actions, action_set):
+        """Fit pi_tr directly from collected (s2, a2) pairs (e.g. received over ROS)."""
+        S = as_batch("states", states)
+        a = np.asarray(actions, dtype=np.float64).ravel()
+        if a.shape[0] != S.shape[0]:
+            raise ValueError(f"actions: expected {S.shape[0]} values to match states, got {a.shape[0]}")
+        self.action_set_ = np.sort(np.asarray(action_set, dtype=np.float64))
+        if not np.all(np.isin(a, self.action_set_)):
+            raise ValueError(f"actions: every value must be in the action set {self.action_set_.tolist()}")
+        self.states_, self.actions_ = S, a
+        self.lwr_ = LocallyWeightedRegression(self.n_neighbors, self.bandwidth, self.ridge).fit(S, a)
+        return self
+
+    def predict(self, states):
+        """Actions in A2 for target states (n, d2): (n,)."""
+        check_fitted(self, "lwr_", "TransferredPolicy")
+        S = as_batch("states", states, self.states_.shape[1], allow_empty=True)
+        if S.shape[0] == 0:
+            return np.empty(0)
+        raw = self.lwr_.predict(S)
+        A = self.action_set_
+        # A is sorted, so the nearest action is one of the two around searchsorted's slot
+        hi = np.clip(np.searchsorted(A, raw), 1, A.size - 1) if A.size > 1 else np.zeros(raw.shape, int)
+        lo = np.maximum(hi - 1, 0)
+        pick = np.where(np.abs(raw - A[lo]) <= np.abs(A[hi] - raw), lo, hi)
+        return A[pick]

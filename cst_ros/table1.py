@@ -1,0 +1,157 @@
+"""`cst-ros table1`: the paper's Table 1 reproduced offline with the core library."""
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+from .core.config import EXPERIMENTS, load_parameters
+from .core.experiment import run_grid, summarize
+
+# Table 1 of the paper: reward and time [min] to converge, without and with transfer.
+PAPER_TABLE1 = {
+    "mass_spring": {1000: (1.7, 6.5, 3.9, 4.5), 5000: (8.7, 27, 9.1, 9.5),
+                    10000: (9.9, 43, 9.9, 11.8)},
+    "pendulum_cartpole": {1000: (1.4, 10, 3.1, 7), 5000: (6.09, 32, 8.4, 15),
+                          10000: (9.9, 160, 9.9, 27)},
+}
+SCHEMA_VERSION = 1
+
+
+def parse_args(argv):
+    p = argparse.ArgumentParser(
+        prog="cst-ros table1",
+        description="Reproduce Table 1 of the paper offline: both experiments, with and "
+                    "without transfer, several seeds, printed next to the paper's figures.")
+    p.add_argument("--experiment", default="all",
+                   help="mass_spring, pendulum_cartpole, all, or a parameter file path (default all)")
+    p.add_argument("--seeds", type=int, default=10, help="number of seeds 0..N-1 (default 10)")
+    p.add_argument("--first-seed", type=int, default=0, help="first seed (default 0)")
+    p.add_argument("--samples", default="1000,5000,10000",
+                   help="comma-separated target sample counts (default 1000,5000,10000)")
+    p.add_argument("--workers", type=int, default=0,
+                   help="worker processes (default: one per core)")
+    p.add_argument("--json", metavar="PATH", help="write all rows and the summary as JSON")
+    p.add_argument("--plot", metavar="PATH.png", help="write reward vs samples (needs matplotlib)")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    args = p.parse_args(argv)
+    if args.seeds < 1:
+        p.error("--seeds must be >= 1")
+    try:
+        args.samples = [int(s) for s in args.samples.split(",") if s.strip()]
+    except ValueError:
+        p.error(f"--samples: expected comma-separated integers, got {args.samples!r}")
+    if not args.samples or min(args.samples) < 1:
+        p.error("--samples: every count must be >= 1")
+    args.experiments = list(EXPERIMENTS) if args.experiment == "all" else [args.experiment]
+    return args
+
+
+def _cell(entry, key, fmt="{:.2f}"):
+    m = entry[key]
+    ci = "" if m["ci95"] != m["ci95"] else f"±{fmt.format(m['ci95'])}"
+    return f"{fmt.format(m['mean'])}{ci}"
+
+
+def format_table(summary, experiments_order):
+    """The summary as text, one block per experiment, paper figures alongside."""
+    lines = []
+    by = {(e["experiment"], e["samples"], e["arm"]): e for e in summary}
+    for exp in experiments_order:
+        counts = sorted({e["samples"] for e in summary if e["experiment"] == exp})
+        if not counts:
+            continue
+        seeds = by[(exp, counts[0], "transfer")]["seeds"]
+        lines.append(f"\n{exp}  ({seeds} seeds, mean ± 95% CI; reward = final-state reward "
+                     f"averaged over the evaluation start states)")
+        head = (f"{'samples':>7} | {'arm':<11} | {'reward A1':>12} | {'reward A4':>12} | "
+                f"{'per-step A1':>12} | {'A4 iter':>9} | {'A4 s':>10} | {'pi_tr':>12} | "
+                f"{'paper reward':>12} | {'paper min':>9}")
+        lines.append(head)
+        lines.append("-" * len(head))
+        for n in counts:
+            paper = PAPER_TABLE1.get(exp, {}).get(n)
+            for arm, off in (("no_transfer", 0), ("transfer", 2)):
+                e = by[(exp, n, arm)]
+                pr = f"{paper[off]:>12g} | {paper[off + 1]:>9g}" if paper else f"{'-':>12} | {'-':>9}"
+                pi_tr = _cell(e, "pi_tr_final_reward") if arm == "transfer" else "-"
+                lines.append(
+                    f"{n:>7} | {arm:<11} | {_cell(e, 'fixed_final_reward'):>12} | "
+                    f"{_cell(e, 'alg4_final_reward'):>12} | {_cell(e, 'fixed_mean_reward'):>12} | "
+                    f"{_cell(e, 'alg4_iterations', '{:.1f}'):>9} | "
+                    f"{_cell(e, 'alg4_seconds', '{:.3f}'):>10} | {pi_tr:>12} | {pr}")
+    lines.append("\nA1 = Algorithm 1 on the prior's samples (the paper's Figures 3-4); "
+                 "A4 = Algorithm 4 from them with greedy re-sampling (Table 1's time). "
+                 "Paper minutes are on a 2.2 GHz core, ours are seconds.")
+    return "\n".join(lines)
+
+
+def plot(summary, path):
+    """Reward vs samples, both arms, one panel per experiment."""
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        raise SystemExit("--plot needs matplotlib: pip install 'cst_ros[plot]'")
+    exps = sorted({e["experiment"] for e in summary})
+    fig, axes = plt.subplots(1, len(exps), figsize=(6 * len(exps), 4.2), squeeze=False)
+    for ax, exp in zip(axes[0], exps):
+        for arm, style in (("transfer", "o-"), ("no_transfer", "s--")):
+            es = sorted((e for e in summary if e["experiment"] == exp and e["arm"] == arm),
+                        key=lambda e: e["samples"])
+            for key, alpha, tag in (("fixed_final_reward", 1.0, "A1"), ("alg4_final_reward", 0.5, "A4")):
+                ax.errorbar([e["samples"] for e in es], [e[key]["mean"] for e in es],
+                            yerr=[0 if e[key]["ci95"] != e[key]["ci95"] else e[key]["ci95"] for e in es],
+                            fmt=style, alpha=alpha, capsize=3, label=f"{arm} ({tag})")
+        ax.set_title(exp)
+        ax.set_xlabel("target samples")
+        ax.set_ylabel("final-state reward")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fig.savefig(path, dpi=110)
+
+
+def main(argv=None):
+    args = parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        for e in args.experiments:
+            load_parameters(e)  # fail early on a bad name or file
+    except (ValueError, OSError) as exc:
+        print(f"cst-ros table1: error: {exc}", file=sys.stderr)
+        return 2
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    t0 = time.perf_counter()
+
+    def progress(done, total, label):
+        if not args.quiet:
+            print(f"[{done}/{total}] {label} done ({time.perf_counter() - t0:.1f} s)",
+                  file=sys.stderr, flush=True)
+
+    rows = run_grid(args.experiments, seeds, args.samples, workers=args.workers or None,
+                    progress=progress)
+    wall = time.perf_counter() - t0
+    summary = summarize(rows)
+    names = [r["experiment"] for r in rows]
+    print(format_table(summary, list(dict.fromkeys(names))))
+    print(f"\ngrid wall time: {wall:.1f} s ({len(rows)} runs)")
+    if args.json:
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+        doc = {"schema_version": SCHEMA_VERSION, "command": "table1",
+               "experiments": {e: load_parameters(e) for e in args.experiments},
+               "seeds": list(seeds), "samples": args.samples, "wall_seconds": wall,
+               "machine": {"python": platform.python_version(), "cpus": os.cpu_count()},
+               "paper_table1": {e: {str(n): dict(zip(("no_tl_reward", "no_tl_minutes",
+                                                       "tl_reward", "tl_minutes"), v))
+                                    for n, v in t.items()} for e, t in PAPER_TABLE1.items()},
+               "summary": summary, "rows": rows}
+        with open(args.json, "w") as f:
+            json.dump(doc, f, indent=1)
+        print(f"wrote {args.json}")
+    if args.plot:
+        plot(summary, args.plot)
+        print(f"wrote {args.plot}")
+    return 0

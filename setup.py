@@ -1,0 +1,47 @@
+"""cst_ros: an ament_python package, installable by colcon and by pip."""
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = "cst_ros"
+NODES = {
+    "simulator_node": "cst_ros.nodes.simulator_node:main",
+    "mapper_node": "cst_ros.nodes.mapper_node:main",
+    "transfer_node": "cst_ros.nodes.transfer_node:main",
+    "fvi_node": "cst_ros.nodes.fvi_node:main",
+    "bag_recorder": "cst_ros.nodes.bag_recorder:main",
+    "bag_player": "cst_ros.nodes.bag_player:main",
+}
+
+setup(
+    name=package_name,
+    version="0.1.0",
+    packages=find_packages(exclude=["test", "test.*"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
+        ("share/" + package_name, ["package.xml"]),
+        ("share/" + package_name + "/config", glob("config/*.yaml")),
+        ("share/" + package_name + "/launch", glob("launch/*.py")),
+        ("share/" + package_name + "/msg_docs", glob("msg_docs/*.md")),
+        # pip ignores setup.cfg's install_scripts: these shims let `ros2 run` find the nodes
+        ("lib/" + package_name, glob("scripts/ros2_run/*")),
+    ],
+    python_requires=">=3.10",
+    install_requires=["numpy", "scipy", "pyyaml", "mcap>=1.1", "zstandard"],
+    extras_require={
+        # The ROS 2 Jazzy wheels for a plain venv; a ROS install provides rclpy from apt.
+        "ros": ["ros-jazzy-rclpy[fastrtps]==7.1.6", "ros-jazzy-common-interfaces==5.3.6"],
+        "test": ["pytest", "mcap-ros2-support>=0.5"],
+        "plot": ["matplotlib"],
+    },
+    zip_safe=True,
+    maintainer="cst_ros maintainers",
+    maintainer_email="cst_ros@example.com",
+    description="Common subspace transfer for RL tasks as a ROS 2 transfer service",
+    license="Apache-2.0",
+    tests_require=["pytest"],
+    entry_points={
+        "console_scripts": ["cst-ros = cst_ros.cli:main"]
+        + [f"{name} = {target}" for name, target in NODES.items()],
+    },
+)

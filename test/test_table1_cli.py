@@ -1,0 +1,63 @@
+"""`cst-ros table1` end to end on a tiny grid: table, JSON schema, plot, bad arguments."""
+import json
+import subprocess
+import sys
+
+import pytest
+import yaml
+
+from cst_ros import table1
+from cst_ros.core.config import load_parameters
+
+
+@pytest.fixture()
+def tiny_config(tmp_path):
+    p = load_parameters("mass_spring")
+    p["source"]["fvi_samples"] = 300
+    p["evaluation"]["n_starts"] = 40
+    p["fvi"]["max_outer"] = 3
+    path = tmp_path / "tiny.yaml"
+    path.write_text(yaml.safe_dump({"/**": {"ros__parameters": p}}))
+    return str(path)
+
+
+def test_table1_prints_the_table_and_writes_json_and_png(tiny_config, tmp_path, capsys):
+    out_json, out_png = tmp_path / "t.json", tmp_path / "t.png"
+    assert table1.main(["--experiment", tiny_config, "--seeds", "2", "--samples", "200,300",
+                        "--workers", "1", "--json", str(out_json), "--plot", str(out_png),
+                        "--quiet"]) == 0
+    text = capsys.readouterr().out
+    assert "no_transfer" in text and "paper reward" in text
+    doc = json.loads(out_json.read_text())
+    assert doc["schema_version"] == table1.SCHEMA_VERSION
+    assert doc["seeds"] == [0, 1] and doc["samples"] == [200, 300]
+    assert len(doc["rows"]) == 2 * 2 * 2               # seeds x samples x arms
+    entry = doc["summary"][0]
+    assert set(entry) >= {"experiment", "samples", "arm", "seeds", "fixed_final_reward",
+                          "alg4_iterations", "alg4_seconds"}
+    assert set(entry["fixed_final_reward"]) == {"mean", "ci95"}
+    assert out_png.stat().st_size > 1000
+
+
+def test_table1_is_deterministic_across_worker_counts(tiny_config, tmp_path):
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    for workers, path in ((1, a), (2, b)):
+        table1.main(["--experiment", tiny_config, "--seeds", "2", "--samples", "200",
+                     "--workers", str(workers), "--json", str(path), "--quiet"])
+    ra, rb = (json.loads(p.read_text())["rows"] for p in (a, b))
+    strip = lambda rows: [{k: v for k, v in r.items() if "seconds" not in k} for r in rows]  # noqa: E731
+    assert strip(ra) == strip(rb)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--seeds", "0"], "--seeds"),
+    (["--samples", "ten"], "--samples"),
+    (["--samples", "0"], "--samples"),
+    (["--experiment", "triple_mass"], "triple_mass"),
+])
+def test_table1_rejects_bad_arguments(args, message):
+    proc = subprocess.run([sys.executable, "-m", "cst_ros.cli", "table1", *args],
+                          capture_output=True, text=True)
+    assert proc.returncode != 0
+    assert message in proc.stderr
+    assert "Traceback" not in proc.stderr
