@@ -5,6 +5,8 @@
 /**:
   ros__parameters:
     experiment: mass_spring
+    seed: 0                       # node graph: seed of every random stream of the run
+    samples: 1000                 # node graph: n target samples (cst-ros table1 sets its own)
     gamma: 0.8                    # discount of Algorithms 1 and 4 (paper: 0.8)
     source:
       system:

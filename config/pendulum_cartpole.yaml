@@ -3,6 +3,8 @@
 /**:
   ros__parameters:
     experiment: pendulum_cartpole
+    seed: 0                       # node graph: seed of every random stream of the run
+    samples: 1000                 # node graph: n target samples (cst-ros table1 sets its own)
     gamma: 0.8
     source:
       system:

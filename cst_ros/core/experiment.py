@@ -91,12 +91,23 @@ class Setup:
         return evaluate_policy(system, policy, starts, self.params["evaluation"]["horizon"])
 
 
-def learn_source_policy(setup, seed):
+def learn_source_policy(setup, seed, callback=None):
     """pi1*: Algorithm 4 from a random prior on the source task; returns the fitted FVI."""
     fvi = setup.alg4("source")
     prior = RandomPolicy(setup.source.actions, seed=stream(seed, 0, _SOURCE_PRIOR).integers(2**63))
     return fvi.fit(setup.source, prior, setup.params["source"]["fvi_samples"],
-                   rng=stream(seed, 0, _SOURCE))
+                   rng=stream(seed, 0, _SOURCE), callback=callback)
+
+
+def evaluate_source(setup, fvi, seed):
+    """pi1* evaluated on the source task from the run's evaluation start states."""
+    starts = setup.source.sample_states(stream(seed, 0, _EVAL), setup.params["evaluation"]["n_starts"])
+    return setup.evaluate(setup.source, fvi.policy_, starts)
+
+
+def random_prior(setup, n, seed):
+    """The no-transfer prior of Algorithm 4: uniformly random target actions."""
+    return RandomPolicy(setup.target.actions, seed=stream(seed, n, _RANDOM_PRIOR).integers(2**63))
 
 
 def learn_chi(setup, n, seed):
@@ -112,12 +123,12 @@ def learn_pi_tr(setup, chi, source_policy, n, seed):
     return setup.transferred_policy().fit(chi, source_policy, setup.source, setup.target, states)
 
 
-def run_arm(setup, prior, n, seed, eval_starts):
+def run_arm(setup, prior, n, seed, eval_starts, callback=None):
     """Algorithm 1 on the prior's n samples and Algorithm 4 from them; evaluated."""
     L = setup.params["fvi"]["rollout_length"]
     starts = setup.target.sample_states(stream(seed, n, _STARTS), -(-n // L))
     alg4 = setup.alg4("target")
-    alg4.fit(setup.target, prior, n, starts=starts)
+    alg4.fit(setup.target, prior, n, starts=starts, callback=callback)
     alg1 = FittedValueIteration(**setup.fvi_kwargs("target")).fit(setup.target, alg4.prior_samples_)
     e1 = setup.evaluate(setup.target, alg1.policy_, eval_starts)
     e4 = setup.evaluate(setup.target, alg4.policy_, eval_starts)
@@ -137,8 +148,7 @@ def run_seed(params, seed, sample_counts):
     setup = Setup.from_params(params)
     t0 = time.perf_counter()
     src = learn_source_policy(setup, seed)
-    src_eval = setup.evaluate(setup.source, src.policy_, setup.source.sample_states(
-        stream(seed, 0, _EVAL), setup.params["evaluation"]["n_starts"]))
+    src_eval = evaluate_source(setup, src, seed)
     source_info = {"source_final_reward": src_eval["final_reward"],
                    "source_mean_reward": src_eval["mean_reward"],
                    "source_iterations": src.n_iter_, "source_seconds": time.perf_counter() - t0}
@@ -154,9 +164,7 @@ def run_seed(params, seed, sample_counts):
                   "pi_tr_accepted_fraction": pi_tr.accepted_fraction_,
                   "pi_tr_final_reward": pi_tr_eval["final_reward"],
                   "pi_tr_mean_reward": pi_tr_eval["mean_reward"]}
-        priors = {"transfer": pi_tr,
-                  "no_transfer": RandomPolicy(setup.target.actions,
-                                              seed=stream(seed, n, _RANDOM_PRIOR).integers(2**63))}
+        priors = {"transfer": pi_tr, "no_transfer": random_prior(setup, n, seed)}
         for arm, prior in priors.items():
             rows.append({**common, "arm": arm, **run_arm(setup, prior, n, seed, eval_starts)})
     return rows

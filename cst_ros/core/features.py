@@ -12,11 +12,21 @@ parameter:
                      repeat a column).  Degree 4 contains the square of the pole energy,
                      (E - E_top)^2, whose shape gives an energy-pumping greedy policy
                      (see /work/scratch/cartpole_report.md for why the cart-pole needs it).
+``squashed3``/``squashed4`` as ``angle3``/``angle4``, but every non-angle variable v enters
+                     as tanh(v / scale_v).  The features are then bounded, so the greedy
+                     look-ahead cannot chase the growth of a polynomial outside the sampled
+                     region (unbounded features make the cart-pole FVI fixed point spin the
+                     pole at ever higher |omega|), and the columns are O(1) (Gram matrix
+                     condition ~1e3 instead of ~1e10).  ``for_system`` sets scale_v to the
+                     half-width max(|low_v|, |high_v|) of the system's sampling box; built
+                     directly, the scales default to 1 (pass ``scales`` to match).
 """
 import numpy as np
 
-FEATURE_SETS = ("quadratic", "quadratic_cross", "angle", "angle3", "angle4")
-_POLY_DEGREE = {"angle3": 3, "angle4": 4}
+FEATURE_SETS = ("quadratic", "quadratic_cross", "angle", "angle3", "angle4",
+                "squashed3", "squashed4")
+_POLY_DEGREE = {"angle3": 3, "angle4": 4, "squashed3": 3, "squashed4": 4}
+_SQUASHED = ("squashed3", "squashed4")
 
 
 class Features:
@@ -24,16 +34,23 @@ class Features:
 
     Parameters
     ----------
-    kind : {'quadratic', 'quadratic_cross', 'angle', 'angle3', 'angle4'}
+    kind : {'quadratic', 'quadratic_cross', 'angle', 'angle3', 'angle4', 'squashed3', 'squashed4'}
     state_names : sequence of str, the state variables in order.
-    angle_names : sequence of str, the variables that are angles (used by 'angle').
+    angle_names : sequence of str, the variables that are angles (used by all but
+        'quadratic' and 'quadratic_cross').
+    scales : optional sequence of positive floats, one per state variable: the scale_v of
+        the 'squashed*' sets (ignored by the others).  Default 1.
     """
 
-    def __init__(self, kind, state_names, angle_names=()):
+    def __init__(self, kind, state_names, angle_names=(), scales=None):
         if kind not in FEATURE_SETS:
             raise ValueError(f"features: unknown feature set {kind!r}; expected one of {FEATURE_SETS}")
         self.kind = kind
         self.state_names = tuple(state_names)
+        sc = np.ones(len(self.state_names)) if scales is None else np.asarray(scales, dtype=np.float64)
+        if sc.shape != (len(self.state_names),) or not np.all(np.isfinite(sc)) or np.any(sc <= 0):
+            raise ValueError(f"scales: expected {len(self.state_names)} positive finite values, got {scales!r}")
+        self.scales = sc
         self.angle_idx = [self.state_names.index(a) for a in angle_names if a in self.state_names]
         if kind == "quadratic":
             names = []
@@ -47,7 +64,7 @@ class Features:
                 base += [f"cos({n})", f"sin({n})"]
                 is_sin += [False, True]
             else:
-                base.append(n)
+                base.append(f"tanh({n}/{sc[i]:g})" if kind in _SQUASHED else n)
                 is_sin.append(False)
         if kind in _POLY_DEGREE:
             self._monomials = _monomials(len(base), _POLY_DEGREE[kind], np.array(is_sin))
@@ -63,17 +80,21 @@ class Features:
 
     @classmethod
     def for_system(cls, kind, system):
-        return cls(kind, system.state_names, system.angle_names)
+        scales = None
+        if kind in _SQUASHED:
+            scales = np.maximum(np.abs(system.state_low), np.abs(system.state_high))
+        return cls(kind, system.state_names, system.angle_names, scales)
 
     def _base(self, s):
-        if self.kind == "quadratic_cross" or not self.angle_idx:
+        squash = self.kind in _SQUASHED
+        if not squash and (self.kind == "quadratic_cross" or not self.angle_idx):
             return s
         cols = []
         for i in range(s.shape[1]):
             if i in self.angle_idx:
                 cols += [np.cos(s[:, i]), np.sin(s[:, i])]
             else:
-                cols.append(s[:, i])
+                cols.append(np.tanh(s[:, i] / self.scales[i]) if squash else s[:, i])
         return np.stack(cols, axis=1)
 
     def __call__(self, states):

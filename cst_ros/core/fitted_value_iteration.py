@@ -136,10 +136,12 @@ class FittedValueIterationTransfer(FittedValueIteration):
         self.outer_tol = positive("outer_tol", outer_tol)
         self.max_outer = positive_int("max_outer", max_outer)
 
-    def fit(self, system, prior_policy, n_samples, rng=None, starts=None):
+    def fit(self, system, prior_policy, n_samples, rng=None, starts=None, callback=None):
         """Run Algorithm 4 on ``system`` starting from ``prior_policy``; returns self.
 
         ``rng`` (numpy Generator) draws the start states unless ``starts`` is given.
+        ``callback(outer, backups, delta, psi)``, if given, is called after every outer
+        iteration (progress reports); ``delta`` is that iteration's max|dPsi|.
         """
         if not hasattr(prior_policy, "predict"):
             raise ValueError("prior_policy: expected an object with predict(states)")
@@ -166,6 +168,8 @@ class FittedValueIterationTransfer(FittedValueIteration):
                     break
             outer_delta, converged = self._outer_converged(psi, before)
             outer_deltas.append(outer_delta)
+            if callback is not None:
+                callback(outer, len(deltas), outer_delta, psi)
             if converged or outer >= self.max_outer:
                 break
             S_new, succ = self._greedy_samples(system, phi, psi, starts, S.shape[0])

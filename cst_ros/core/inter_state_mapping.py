@@ -166,7 +166,19 @@ class InterStateMapping:
         if self.use_successors:
             X.append(self.target_space.embed(S2_next[tgt]))
             Y.append(self.source_space.embed(S1_next[src]))
-        X, Y = np.concatenate(X), np.concatenate(Y)
+        return self.set_training_set(np.concatenate(X), np.concatenate(Y))
+
+    def training_set(self):
+        """The pairs chi was fitted on, in embedded coordinates: X (k, d2'), Y (k, d1')."""
+        check_fitted(self, "chi_", "InterStateMapping")
+        return self.chi_.X_, self.chi_.Y_
+
+    def set_training_set(self, X, Y):
+        """Rebuild chi from pairs published by another process (what ``training_set`` gave)."""
+        X = as_batch("X", X, self.target_space.embed(np.zeros((1, self.target_space.dim))).shape[1])
+        Y = as_batch("Y", Y, self.source_space.embed(np.zeros((1, self.source_space.dim))).shape[1])
+        if X.shape[0] != Y.shape[0]:
+            raise ValueError(f"Y: expected {X.shape[0]} rows to match X, got {Y.shape[0]}")
         self.n_pairs_ = X.shape[0]
         self.chi_ = LocallyWeightedRegression(self.n_neighbors, self.bandwidth, self.ridge).fit(X, Y)
         return self

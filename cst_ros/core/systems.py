@@ -41,6 +41,9 @@ class System:
     action_name = "force"
     action_unit = "N"
     reward_text = ""
+    # sensor_msgs/JointState view: (joint name, position variable, velocity variable)
+    joints = ()
+    actuated_joint = ""
 
     def __init__(self, actions, dt, substeps, state_low, state_high):
         self.actions = np.sort(as_vector("actions", actions))
@@ -161,6 +164,9 @@ class System:
             "kind": self.kind,
             "state_names": list(self.state_names),
             "state_units": list(self.state_units),
+            "angle_names": list(self.angle_names),
+            "joints": [list(j) for j in self.joints],
+            "actuated_joint": self.actuated_joint,
             "action_name": self.action_name,
             "action_unit": self.action_unit,
             "actions": self.actions.tolist(),
@@ -196,7 +202,13 @@ class LinearSystem(System):
         return s @ A.T + u[:, None] * B
 
     def _integrate(self, s, u):
-        return s @ self._Ad_T + u[:, None] * self._Bd
+        # column by column rather than a BLAS product: each row's result is then
+        # independent of the batch size, so a batch answered by the simulator node is
+        # bit-identical to the same rows stepped in-process
+        out = u[:, None] * self._Bd
+        for j in range(s.shape[1]):
+            out += s[:, j:j + 1] * self._Ad_T[j]
+        return out
 
 
 class _MassGoal:
@@ -216,6 +228,8 @@ class SingleMass(LinearSystem, _MassGoal):
     kind = "single_mass"
     state_names = ("x1", "v1")
     state_units = ("m", "m/s")
+    joints = (("mass1", "x1", "v1"),)
+    actuated_joint = "mass1"
 
     def __init__(self, mass=1.0, stiffness=15.0, damping=1.0, goal_position=1.0,
                  position_tolerance=0.1, velocity_tolerance=0.2, goal_reward=1.0,
@@ -260,6 +274,8 @@ class DoubleMass(LinearSystem, _MassGoal):
     kind = "double_mass"
     state_names = ("x1", "v1", "x2", "v2")
     state_units = ("m", "m/s", "m", "m/s")
+    joints = (("mass1", "x1", "v1"), ("mass2", "x2", "v2"))
+    actuated_joint = "mass1"
 
     def __init__(self, mass1=1.0, mass2=1.0, stiffness1=15.0, stiffness2=15.0,
                  damping1=1.0, damping2=1.0, goal_position=1.0, position_tolerance=0.1,
@@ -315,6 +331,8 @@ class InvertedPendulum(System):
     state_names = ("theta", "omega")
     state_units = ("rad", "rad/s")
     angle_names = ("theta",)
+    joints = (("pole", "theta", "omega"),)
+    actuated_joint = "pole"
     action_name = "torque"
     action_unit = "N m"
 
@@ -362,6 +380,8 @@ class CartPole(System):
     state_names = ("theta", "omega", "x", "xdot")
     state_units = ("rad", "rad/s", "m", "m/s")
     angle_names = ("theta",)
+    joints = (("pole", "theta", "omega"), ("cart", "x", "xdot"))
+    actuated_joint = "cart"
 
     def __init__(self, cart_mass=1.0, pole_mass=0.1, pole_half_length=0.5, gravity=9.8,
                  x_limit=2.5, reward_scale=10.0, actions=(-10.0, 10.0), dt=0.1,

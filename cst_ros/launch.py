@@ -1,0 +1,200 @@
+"""`cst-ros launch`: the whole transfer pipeline as separate node processes.
+
+Starts, on an isolated ROS domain (discovery limited to this host):
+  /source/simulator   /source/fvi (mode source: pi1*)
+  /target/simulator   /target/fvi_transfer   /target/fvi_no_transfer
+  /mapper             /transfer
+then waits for source FVI -> chi -> pi_tr -> target FVI with and without transfer, prints
+the result table and stops every process (also on Ctrl-C).
+"""
+import argparse
+import json
+import os
+import sys
+import threading
+import time
+
+from cst_ros.core.config import EXPERIMENTS, config_path
+
+# (process name, module, namespace, node name, extra parameters)
+GRAPH = [
+    ("source_simulator", "simulator_node", "/source", "simulator", {"role": "source"}),
+    ("target_simulator", "simulator_node", "/target", "simulator", {"role": "target"}),
+    ("mapper", "mapper_node", "/", "mapper", {}),
+    ("source_fvi", "fvi_node", "/source", "fvi", {"mode": "source"}),
+    ("transfer", "transfer_node", "/", "transfer", {}),
+    ("fvi_transfer", "fvi_node", "/target", "fvi_transfer", {"mode": "transfer"}),
+    ("fvi_no_transfer", "fvi_node", "/target", "fvi_no_transfer", {"mode": "no_transfer"}),
+]
+RESULTS = {"source": "/source/fvi/result", "transfer": "/target/fvi_transfer/result",
+           "no_transfer": "/target/fvi_no_transfer/result"}
+DIAGNOSTICS = {"chi": "/chi/diagnostics", "pi_tr": "/pi_tr/diagnostics"}
+
+
+def node_command(module, namespace, name, params_file, params):
+    """The command line of one node: what `ros2 run cst_ros <module> --ros-args ...` runs."""
+    cmd = [sys.executable, "-m", f"cst_ros.nodes.{module}", "--ros-args",
+           "-r", f"__ns:={namespace}", "-r", f"__node:={name}", "--params-file", params_file]
+    for k, v in params.items():
+        cmd += ["-p", f"{k}:={v}"]
+    return cmd
+
+
+def parse_args(argv):
+    p = argparse.ArgumentParser(prog="cst-ros launch", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("experiment", nargs="?", default="mass_spring",
+                   help=f"one of {', '.join(EXPERIMENTS)} or a parameter file (default mass_spring)")
+    p.add_argument("--samples", type=int, help="n target samples (default: the file's 'samples')")
+    p.add_argument("--seed", type=int, help="seed (default: the file's 'seed')")
+    p.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID (default: a free random one)")
+    p.add_argument("--timeout", type=float, default=300.0, help="give up after this many seconds")
+    p.add_argument("--json", metavar="PATH", help="write the results as JSON")
+    p.add_argument("--quiet", action="store_true", help="do not echo the nodes' log lines")
+    a = p.parse_args(argv)
+    if a.samples is not None and a.samples < 1:
+        p.error("--samples must be >= 1")
+    if a.seed is not None and not 0 <= a.seed < 2**31:
+        p.error("--seed must be in [0, 2^31)")
+    if a.domain_id is not None and not 0 <= a.domain_id <= 232:
+        p.error("--domain-id must be in [0, 232]")
+    try:
+        a.params_file = os.path.abspath(config_path(a.experiment))
+    except ValueError as exc:
+        p.error(str(exc))
+    return a
+
+
+class _Monitor:
+    """Collects the latched results and diagnostics of the run in this process."""
+
+    def __init__(self):
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from rclpy.executors import SingleThreadedExecutor
+        from std_msgs.msg import String
+
+        from cst_ros.nodes.common import latched_qos
+
+        self.rclpy = rclpy
+        self.context = rclpy.Context()
+        rclpy.init(args=[], context=self.context)
+        self.node = rclpy.create_node("_cst_launch_monitor", context=self.context,
+                                      start_parameter_services=False)
+        self.results, self.diagnostics = {}, {}
+        self.changed = threading.Event()
+        for key, topic in RESULTS.items():
+            self.node.create_subscription(String, topic, lambda m, k=key: self._on_result(k, m),
+                                          latched_qos())
+        for key, topic in DIAGNOSTICS.items():
+            self.node.create_subscription(DiagnosticArray, topic,
+                                          lambda m, k=key: self._on_diag(k, m), latched_qos())
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.thread = threading.Thread(target=self._spin, daemon=True)
+        self.thread.start()
+
+    def _spin(self):
+        try:
+            while self.context.ok():
+                self.executor.spin_once(timeout_sec=0.2)
+        except Exception:  # noqa: BLE001 - context shut down while spinning
+            pass
+
+    def _on_result(self, key, msg):
+        self.results[key] = json.loads(msg.data)
+        self.changed.set()
+
+    def _on_diag(self, key, msg):
+        if msg.status:
+            self.diagnostics[key] = {kv.key: kv.value for kv in msg.status[0].values}
+        self.changed.set()
+
+    def close(self):
+        self.context.try_shutdown()
+        self.thread.join(timeout=2)
+
+
+def format_results(results, diagnostics, experiment, n, seed):
+    src = results.get("source", {})
+    lines = [f"\n{experiment}: seed {seed}, n = {n} target samples",
+             f"pi1* (source FVI): final-state reward {src.get('source_final_reward', float('nan')):.3f}, "
+             f"{src.get('source_iterations', '-')} outer iterations, "
+             f"{src.get('source_seconds', float('nan')):.2f} s",
+             f"chi: matched fraction {diagnostics.get('chi', {}).get('matched_fraction', '-')}; "
+             f"pi_tr: accepted fraction {diagnostics.get('pi_tr', {}).get('accepted_fraction', '-')}",
+             f"{'arm':<12} | {'reward A1':>10} | {'reward A4':>10} | {'per-step A1':>11} | "
+             f"{'A4 iter':>7} | {'A4 s':>7}"]
+    for arm in ("no_transfer", "transfer"):
+        r = results.get(arm, {})
+        if "error" in r:
+            lines.append(f"{arm:<12} | failed: {r['error']}")
+            continue
+        lines.append(f"{arm:<12} | {r.get('fixed_final_reward', float('nan')):>10.3f} | "
+                     f"{r.get('alg4_final_reward', float('nan')):>10.3f} | "
+                     f"{r.get('fixed_mean_reward', float('nan')):>11.3f} | "
+                     f"{r.get('alg4_iterations', '-'):>7} | {r.get('alg4_seconds', float('nan')):>7.2f}")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    args = parse_args(sys.argv[1:] if argv is None else argv)
+    from cst_ros.core.config import load_parameters
+    from cst_ros.ros.launcher import Launcher
+
+    file_params = load_parameters(args.params_file)
+    n = args.samples or file_params.get("samples", 1000)
+    seed = file_params.get("seed", 0) if args.seed is None else args.seed
+    out = open(os.devnull, "w") if args.quiet else sys.stdout
+    launcher = Launcher(domain_id=args.domain_id, output=out)
+    # this process's monitor node must join the same isolated domain
+    os.environ.update({k: v for k, v in launcher.env.items() if k.startswith("ROS_")})
+    print(f"cst-ros launch {args.experiment}: ROS_DOMAIN_ID={launcher.domain_id}, "
+          f"discovery {launcher.env.get('ROS_AUTOMATIC_DISCOVERY_RANGE')}, n={n}, seed={seed}",
+          flush=True)
+    t0 = time.perf_counter()
+    monitor = None
+    code = 1
+    try:
+        for name, module, ns, node, extra in GRAPH:
+            launcher.start(name, node_command(module, ns, node, args.params_file,
+                                              {**extra, "samples": n, "seed": seed}))
+        monitor = _Monitor()
+        stop = threading.Event()
+        import signal
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: (stop.set(), monitor.changed.set()))
+        deadline = time.monotonic() + args.timeout
+        while not stop.is_set():
+            if all(k in monitor.results for k in ("transfer", "no_transfer")):
+                code = 0
+                break
+            dead = {k: c for k, c in launcher.returncodes().items() if c is not None}
+            if dead:
+                print(f"cst-ros launch: node process(es) exited early: {dead}", file=sys.stderr)
+                break
+            if time.monotonic() > deadline:
+                print(f"cst-ros launch: timed out after {args.timeout:g} s; have results "
+                      f"{sorted(monitor.results)}", file=sys.stderr)
+                break
+            monitor.changed.wait(0.5)
+            monitor.changed.clear()
+        if stop.is_set():
+            print("cst-ros launch: interrupted, stopping the nodes", file=sys.stderr)
+            code = 130
+    finally:
+        launcher.stop()
+        launcher.close()
+        if monitor is not None:
+            monitor.close()
+    if monitor is not None and code == 0:
+        print(format_results(monitor.results, monitor.diagnostics, args.experiment, n, seed))
+        print(f"\npipeline wall time: {time.perf_counter() - t0:.1f} s "
+              f"({len(GRAPH)} node processes, all stopped)")
+        if args.json:
+            os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+            with open(args.json, "w") as f:
+                json.dump({"experiment": args.experiment, "samples": n, "seed": seed,
+                           "results": monitor.results, "diagnostics": monitor.diagnostics}, f,
+                          indent=1)
+    return code

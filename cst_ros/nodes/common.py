@@ -1,0 +1,164 @@
+"""What the cst_ros nodes share: QoS, topic names, parameter specs, remote models.
+
+The nodes hold no physics of their own except the simulator: every other node sees a
+task through ``RemoteSystem``, a core ``System`` whose one-step integration and reward
+are answered by the simulator's model RPC.  The core algorithms therefore run
+unchanged inside the nodes, and a node pipeline reproduces the core library's numbers
+for the same seed and parameters.
+"""
+import json
+
+import numpy as np
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from cst_ros.core.config import unflatten
+from cst_ros.core.experiment import Setup
+from cst_ros.core.features import FEATURE_SETS
+from cst_ros.core.systems import System
+from cst_ros.ros.params import Param
+
+# Topic names, relative so that namespaces and remaps apply (see msg_docs/).
+TASK_DESCRIPTION = "task_description"      # std_msgs/String, latched, JSON
+TRANSITIONS = "transitions"                # std_msgs/Float64MultiArray rows [s, a, s']
+MODEL_REQUEST, MODEL_REPLY = "model/request", "model/reply"      # rows [s, a] -> [s', R(s)]
+CHI = "chi"                                # Float64MultiArray, latched: chi's training set
+CHI_REQUEST, CHI_REPLY = "chi/request", "chi/reply"              # s2 -> chi(s2)
+PI_TR = "pi_tr"                            # Float64MultiArray, latched: pairs [s2, a2]
+PI_TR_REQUEST, PI_TR_REPLY = "pi_tr/request", "pi_tr/reply"      # s2 -> pi_tr(s2)
+PSI = "psi"                                # Float64MultiArray, latched: the fitted Psi
+PROGRESS = "progress"                      # std_msgs/String, JSON per outer iteration
+RESULT = "result"                          # std_msgs/String, latched, JSON
+
+RPC_TIMEOUT = 30.0  # s; a batch of 10^5 model steps stays far below it
+
+
+def latched_qos(depth=1):
+    """Reliable + transient local: late subscribers get the last ``depth`` messages."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def reliable_qos(depth=100):
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
+# -- parameters of the experiment (same names as in config/*.yaml) ----------------------
+_POS = (1e-12, 1e12)
+EXPERIMENT_PARAMS = [
+    Param("experiment", "mass_spring", "experiment name (label only)"),
+    Param("seed", 0, "seed of every random stream of the run", range=(0, 2**31 - 1)),
+    Param("samples", 1000, "n: target samples (n1 = n2 = m = f = n, Table 1)",
+          range=(1, 10_000_000)),
+    Param("gamma", 0.8, "discount of Algorithms 1 and 4", range=(0.0, 0.999999)),
+]
+MAPPING_PARAMS = [
+    Param("mapping.beta1", 0.9, "Algorithm 2 pattern distance threshold [subspace units]",
+          range=_POS),
+    Param("mapping.scale_subspace", False, "divide patterns by their std before matching"),
+    Param("mapping.use_successors", True, "train chi on matched successor pairs too"),
+    Param("mapping.n_neighbors", 16, "LWR neighbours of chi", range=(1, 10_000)),
+]
+TRANSFER_PARAMS = [
+    Param("transfer.beta2", 1.5, "Algorithm 3 successor distance threshold [source units]",
+          range=_POS),
+    Param("transfer.n_neighbors", 16, "LWR neighbours of pi_tr", range=(1, 10_000)),
+]
+FVI_PARAMS = [
+    Param("fvi.tol", 1e-4, "backup convergence: max|dPsi| <= tol max(1, max|Psi|)", range=_POS),
+    Param("fvi.max_iter", 200, "backups per fit", range=(1, 1_000_000)),
+    Param("fvi.rollout_length", 20, "states per roll-out when sampling by a policy",
+          range=(1, 100_000)),
+    Param("fvi.outer_tol", 2e-2, "Algorithm 4 re-sampling convergence", range=_POS),
+    Param("fvi.max_outer", 30, "Algorithm 4 cap on re-sampling rounds", range=(1, 100_000)),
+    Param("evaluation.n_starts", 1000, "evaluation start states", range=(1, 10_000_000)),
+    Param("evaluation.horizon", 50, "evaluation horizon [control steps]", range=(1, 1_000_000)),
+    Param("source.fvi_samples", 5000, "f of the source-task FVI", range=(1, 10_000_000)),
+]
+
+
+def role_params(role):
+    """Subspace and feature parameters of one task ('source' or 'target')."""
+    return [
+        Param(f"{role}.subspace", ["x1", "v1"], "common-subspace variables of this task"),
+        Param(f"{role}.features", "quadratic", "feature set of V = Psi^T Phi(s)",
+              choices=FEATURE_SETS),
+    ]
+
+
+def make_setup(values, source=None, target=None, source_space=None, target_space=None):
+    """A core ``Setup`` from flat parameter values and (remote) systems or spaces."""
+    params = unflatten(values)
+    if source is not None:
+        source_space = source.space(values.get("source.subspace", ()))
+    if target is not None:
+        target_space = target.space(values.get("target.subspace", ()))
+    return Setup(values.get("experiment", "experiment"), params, source, target,
+                 source_space, target_space)
+
+
+# -- task descriptions and remote models ---------------------------------------------
+def parse_description(text):
+    """The JSON task description published by a simulator, validated."""
+    try:
+        d = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"task description: not JSON ({exc})") from None
+    missing = [k for k in ("role", "kind", "state_names", "angle_names", "actions", "dt",
+                           "state_low", "state_high", "subspace", "features") if k not in d]
+    if missing:
+        raise ValueError(f"task description: missing keys {missing}")
+    return d
+
+
+class RemoteSystem(System):
+    """A core System whose dynamics and reward are the simulator node's model RPC.
+
+    ``client`` is a ``cst_ros.ros.rpc.ArrayRpcClient`` on the simulator's
+    ``model/request`` -> ``model/reply``: rows [s, a] -> [s', R(s)].
+    """
+
+    def __init__(self, description, client, timeout=RPC_TIMEOUT):
+        self.kind = description["kind"]
+        self.state_names = tuple(description["state_names"])
+        self.state_units = tuple(description.get("state_units", ()))
+        self.angle_names = tuple(description["angle_names"])
+        self.description = description
+        super().__init__(description["actions"], description["dt"], description.get("substeps", 1),
+                         description["state_low"], description["state_high"])
+        self.client, self.timeout = client, timeout
+
+    def _model(self, s, u):
+        out = self.client.query(np.concatenate([s, u[:, None]], axis=1), timeout=self.timeout)
+        return out[:, :-1], out[:, -1]
+
+    def _integrate(self, s, u):
+        return self._wrap(np.array(self._model(s, u)[0]))
+
+    def reward(self, states):
+        s = np.asarray(states, dtype=np.float64)
+        return np.array(self._model(s, np.zeros(s.shape[0]))[1])
+
+    def describe(self):
+        return dict(self.description)
+
+
+class RemotePolicy:
+    """A policy answered by the transfer node: states (n, d) -> actions (n,)."""
+
+    def __init__(self, client, timeout=RPC_TIMEOUT):
+        self.client, self.timeout = client, timeout
+
+    def predict(self, states):
+        return self.client.query(np.asarray(states, dtype=np.float64), timeout=self.timeout)[:, 0]
+
+
+def tag_value(tags, key, default=None):
+    """The value of the first ``key:value`` tag, or ``default``."""
+    prefix = key + ":"
+    for t in tags:
+        if t.startswith(prefix):
+            return t[len(prefix):]
+    return default

@@ -1,0 +1,173 @@
+"""fvi_node: fitted value iteration for one task (Algorithms 1 and 4).
+
+mode=source       pi1*: Algorithm 4 from a random prior on the source task
+mode=transfer     Algorithm 4 on the target task from pi_tr's samples (queried from
+                  transfer_node), plus Algorithm 1 on those samples
+mode=no_transfer  the same from a uniformly random prior (the baseline)
+Run it in the task's namespace (/source or /target): it uses that simulator's
+task_description and model RPC.
+Publishes:
+  ~/psi       Float64MultiArray, latched: Psi (1 x p), tags features:<kind>, mode:<mode>
+  ~/progress  std_msgs/String: JSON per outer iteration {outer, backups, delta, seconds}
+  ~/result    std_msgs/String, latched: JSON with the evaluation, iterations and seconds
+Serves:
+  ~/run       std_srvs/Trigger: start (again); with autostart the run starts when ready
+"""
+import json
+import sys
+import threading
+import time
+
+import numpy as np
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.node import Node
+from std_msgs.msg import Float64MultiArray, String
+from std_srvs.srv import Trigger
+
+from cst_ros.core import experiment
+from cst_ros.nodes.common import (EXPERIMENT_PARAMS, FVI_PARAMS, MODEL_REPLY, MODEL_REQUEST,
+                                  PI_TR, PI_TR_REPLY, PI_TR_REQUEST, PROGRESS, PSI, RESULT,
+                                  TASK_DESCRIPTION, RemotePolicy, RemoteSystem, latched_qos,
+                                  make_setup, parse_description, reliable_qos, role_params)
+from cst_ros.ros.arrays import batch_to_msg
+from cst_ros.ros.params import Param, declare_params
+from cst_ros.ros.rpc import ArrayRpcClient
+from cst_ros.ros.runner import run_node
+
+MODES = ("source", "transfer", "no_transfer")
+
+
+class FviNode(Node):
+    def __init__(self):
+        super().__init__("fvi")
+        self.mode = declare_params(self, [Param("mode", "source", "what to learn",
+                                                choices=MODES, read_only=True)])["mode"]
+        self.role = "source" if self.mode == "source" else "target"
+        self.values = declare_params(self, EXPERIMENT_PARAMS + FVI_PARAMS + role_params(self.role) + [
+            Param("autostart", True, "start as soon as the inputs are there"),
+            Param("pi_tr_prefix", "/" + PI_TR, "transfer_node's pi_tr topic prefix",
+                  read_only=True),
+        ])
+        self.desc = None
+        self.pi_tr_ready = False
+        self.thread = None
+        self.lock = threading.Lock()
+        group = MutuallyExclusiveCallbackGroup()
+        self.create_subscription(String, TASK_DESCRIPTION, self._on_desc, latched_qos(),
+                                 callback_group=group)
+        self.model = ArrayRpcClient(MODEL_REQUEST, MODEL_REPLY, node=self)
+        self.policy_client = None
+        if self.mode == "transfer":
+            prefix = self.values["pi_tr_prefix"]
+            self.create_subscription(Float64MultiArray, prefix, self._on_pi_tr, latched_qos(),
+                                     callback_group=group)
+            self.policy_client = ArrayRpcClient(prefix + "/request", prefix + "/reply", node=self)
+        self.psi_pub = self.create_publisher(Float64MultiArray, "~/" + PSI, latched_qos())
+        self.progress_pub = self.create_publisher(String, "~/" + PROGRESS, reliable_qos(100))
+        self.result_pub = self.create_publisher(String, "~/" + RESULT, latched_qos())
+        self.create_service(Trigger, "~/run", self._run_srv,
+                            callback_group=MutuallyExclusiveCallbackGroup())
+        waiting = "task description" + (" and pi_tr" if self.mode == "transfer" else "")
+        self.get_logger().info(f"mode {self.mode}: waiting for the {waiting}")
+
+    def _on_desc(self, msg):
+        try:
+            self.desc = parse_description(msg.data)
+        except ValueError as exc:
+            self.get_logger().error(f"{TASK_DESCRIPTION}: {exc}")
+            return
+        self._maybe_start()
+
+    def _on_pi_tr(self, _msg):
+        self.pi_tr_ready = True
+        self._maybe_start()
+
+    def _ready(self):
+        missing = []
+        if self.desc is None:
+            missing.append("task description")
+        if self.mode == "transfer" and not self.pi_tr_ready:
+            missing.append("pi_tr")
+        return missing
+
+    def _maybe_start(self):
+        if self.values["autostart"] and not self._ready():
+            self.start()
+
+    def start(self):
+        """Start a run in a worker thread; False if one is running."""
+        with self.lock:
+            if self.thread is not None and self.thread.is_alive():
+                return False
+            self.thread = threading.Thread(target=self._run_logged, daemon=True, name="fvi-run")
+            self.thread.start()
+            return True
+
+    def _run_srv(self, _req, resp):
+        missing = self._ready()
+        if missing:
+            resp.success, resp.message = False, f"not ready: waiting for {missing}"
+        elif not self.start():
+            resp.success, resp.message = False, "a run is in progress"
+        else:
+            resp.success, resp.message = True, f"{self.mode} run started"
+        return resp
+
+    # -- the run ------------------------------------------------------------------------
+    def _run_logged(self):
+        try:
+            self._run()
+        except Exception as exc:  # noqa: BLE001 - reported on ~/result; the node keeps serving
+            self.get_logger().error(f"{self.mode} run failed: {exc}")
+            self.result_pub.publish(String(data=json.dumps({"mode": self.mode, "error": str(exc)})))
+
+    def _progress(self, t0):
+        def cb(outer, backups, delta, psi):
+            self.progress_pub.publish(String(data=json.dumps({
+                "mode": self.mode, "outer": outer, "backups": backups, "delta": delta,
+                "seconds": time.perf_counter() - t0})))
+            self.get_logger().info(f"outer iteration {outer}: {backups} backups, "
+                                   f"max|dPsi| {delta:.3g}")
+        return cb
+
+    def _run(self):
+        system = RemoteSystem(self.desc, self.model)
+        seed, n = self.values["seed"], self.values["samples"]
+        t0 = time.perf_counter()
+        if self.mode == "source":
+            setup = make_setup(self.values, source=system)
+            fvi = experiment.learn_source_policy(setup, seed, callback=self._progress(t0))
+            ev = experiment.evaluate_source(setup, fvi, seed)
+            psi = fvi.psi_
+            result = {"source_final_reward": ev["final_reward"],
+                      "source_mean_reward": ev["mean_reward"], "source_iterations": fvi.n_outer_,
+                      "source_backups": fvi.n_iter_, "source_converged": fvi.converged_,
+                      "source_seconds": fvi.fit_seconds_}
+        else:
+            setup = make_setup(self.values, target=system)
+            prior = (RemotePolicy(self.policy_client) if self.mode == "transfer"
+                     else experiment.random_prior(setup, n, seed))
+            result = experiment.run_arm(setup, prior, n, seed, setup.evaluation_starts(seed),
+                                        callback=self._progress(t0))
+            psi = np.array(result["psi_alg4"])
+        self.psi_pub.publish(batch_to_msg(psi[None, :], tags=[
+            f"features:{self.values[self.role + '.features']}", f"mode:{self.mode}"]))
+        result.update(mode=self.mode, seed=seed, samples=n, wall_seconds=time.perf_counter() - t0)
+        self.result_pub.publish(String(data=json.dumps(result)))
+        key = "source_final_reward" if self.mode == "source" else "alg4_final_reward"
+        self.get_logger().info(f"{self.mode} done in {result['wall_seconds']:.2f} s: final-state "
+                               f"reward {result[key]:.3f}")
+
+    def destroy_node(self):
+        for c in (self.model, self.policy_client):
+            if c is not None:
+                c.close()
+        return super().destroy_node()
+
+
+def main(argv=None):
+    return run_node(FviNode, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,185 @@
+"""mapper_node: learns the inter-state mapping chi (Algorithm 2) from both tasks' transitions.
+
+Subscribes:
+  source/task_description, target/task_description   std_msgs/String (latched JSON)
+  source/transitions, target/transitions             std_msgs/Float64MultiArray
+Publishes:
+  chi              std_msgs/Float64MultiArray, latched: chi's training set, rows
+                   [x (embedded s2), y (embedded s1)], tags give the split and spaces
+  chi/diagnostics  diagnostic_msgs/DiagnosticArray, latched (also on /diagnostics)
+Serves:
+  chi/request -> chi/reply   target states (n, d2) -> chi(s2) (n, d1)
+  ~/learn                    std_srvs/Trigger: learn now from what has arrived
+chi is learned automatically once n1 and n2 transitions have arrived.
+"""
+import json
+import sys
+import threading
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.node import Node
+from std_msgs.msg import Float64MultiArray, String
+from std_srvs.srv import Trigger
+
+from cst_ros.nodes.common import (CHI, CHI_REPLY, CHI_REQUEST, EXPERIMENT_PARAMS,
+                                  MAPPING_PARAMS, TASK_DESCRIPTION, TRANSITIONS, latched_qos,
+                                  make_setup, parse_description, reliable_qos, tag_value)
+from cst_ros.core.inter_state_mapping import StateSpace
+from cst_ros.ros.arrays import batch_to_msg, msg_tags, msg_to_batch
+from cst_ros.ros.params import Param, declare_params
+from cst_ros.ros.rpc import ArrayRpcServer
+from cst_ros.ros.runner import run_node
+
+ROLES = ("source", "target")
+
+
+_UNTAGGED = 1 << 62  # keys of batches without a first_row tag: after all tagged ones
+
+
+def _contiguous_rows(batches):
+    """Rows usable in the sender's order: tagged ones from row 0 up to a gap, plus untagged."""
+    n = 0
+    for first in sorted(k for k in batches if k < _UNTAGGED):
+        if first != n:
+            break
+        n += batches[first].shape[0]
+    return n + sum(b.shape[0] for k, b in batches.items() if k >= _UNTAGGED)
+
+
+def space_of(desc):
+    return StateSpace(desc["state_names"], desc["angle_names"], desc["subspace"])
+
+
+def chi_msg(chi, source_desc, target_desc):
+    """chi as a latched message: its training set plus what is needed to rebuild it."""
+    X, Y = chi.training_set()
+    tags = [f"x_dim:{X.shape[1]}", f"y_dim:{Y.shape[1]}",
+            "lwr:" + json.dumps({"n_neighbors": chi.n_neighbors, "bandwidth": chi.bandwidth,
+                                 "ridge": chi.ridge}),
+            "source_space:" + json.dumps(space_dict(space_of(source_desc))),
+            "target_space:" + json.dumps(space_dict(space_of(target_desc)))]
+    return batch_to_msg(np.concatenate([X, Y], axis=1), tags=tags)
+
+
+def space_dict(sp):
+    return {"state_names": list(sp.state_names), "angle_names": list(sp.angle_names),
+            "subspace": list(sp.subspace)}
+
+
+class MapperNode(Node):
+    def __init__(self):
+        super().__init__("mapper")
+        self.values = declare_params(self, EXPERIMENT_PARAMS + MAPPING_PARAMS + [
+            Param("n_source", 0, "n1: source transitions to use (0: 'samples')", range=(0, 10**8)),
+            Param("n_target", 0, "n2: target transitions to use (0: 'samples')", range=(0, 10**8)),
+        ])
+        self.need = {"source": self.values["n_source"] or self.values["samples"],
+                     "target": self.values["n_target"] or self.values["samples"]}
+        self.lock = threading.Lock()
+        self.desc = {r: None for r in ROLES}
+        self.batches = {r: {} for r in ROLES}   # first_row -> rows, so order is the sender's
+        self.early = {r: [] for r in ROLES}
+        self.count = {r: 0 for r in ROLES}
+        self.chi = None
+        for r in ROLES:
+            self.create_subscription(String, f"{r}/{TASK_DESCRIPTION}",
+                                     lambda m, r=r: self._on_desc(r, m), latched_qos())
+            self.create_subscription(Float64MultiArray, f"{r}/{TRANSITIONS}",
+                                     lambda m, r=r: self._on_transitions(r, m), latched_qos(1000))
+        self.chi_pub = self.create_publisher(Float64MultiArray, CHI, latched_qos())
+        self.diag_pub = self.create_publisher(DiagnosticArray, "chi/diagnostics", latched_qos())
+        self.diag_all = self.create_publisher(DiagnosticArray, "/diagnostics", reliable_qos(10))
+        self.server = ArrayRpcServer(self, CHI_REQUEST, CHI_REPLY, self._query)
+        self.create_service(Trigger, "~/learn", self._learn_srv)
+        self.get_logger().info(f"waiting for {self.need['source']} source and "
+                               f"{self.need['target']} target transitions")
+
+    def _on_desc(self, role, msg):
+        try:
+            desc = parse_description(msg.data)
+        except ValueError as exc:
+            self.get_logger().error(f"{role}/{TASK_DESCRIPTION}: {exc}")
+            return
+        with self.lock:
+            self.desc[role] = desc
+            early, self.early[role] = self.early[role], []
+        for m in early:  # batches that overtook the description on another topic
+            self._on_transitions(role, m)
+
+    def _on_transitions(self, role, msg):
+        with self.lock:
+            d = self.desc[role]
+            if d is None:
+                self.early[role].append(msg)
+                return
+        dim = 2 * len(d["state_names"]) + 1
+        try:
+            rows = msg_to_batch(msg, dim=dim)
+            first = int(tag_value(msg_tags(msg), "first_row", "-1"))
+        except ValueError as exc:
+            self.get_logger().error(f"{role}/{TRANSITIONS}: rejected a batch: {exc}")
+            return
+        with self.lock:
+            if first < 0:  # a batch from some other publisher: append in arrival order
+                first = _UNTAGGED + len(self.batches[role])
+            self.batches[role].setdefault(first, np.array(rows))
+            self.count[role] = _contiguous_rows(self.batches[role])
+            ready = all(self.count[r] >= self.need[r] for r in ROLES) and self.chi is None
+        if ready:
+            self._learn()
+
+    def _learn(self):
+        with self.lock:
+            if any(self.desc[r] is None or not self.batches[r] for r in ROLES):
+                raise ValueError("no transitions of both tasks yet: "
+                                 + ", ".join(f"{r} {self.count[r]}/{self.need[r]}" for r in ROLES))
+            data = {r: np.concatenate([self.batches[r][k] for k in sorted(self.batches[r])])
+                    [:self.need[r]] for r in ROLES}
+            desc = dict(self.desc)
+        setup = make_setup(self.values, source_space=space_of(desc["source"]),
+                           target_space=space_of(desc["target"]))
+        d1, d2 = (len(desc[r]["state_names"]) for r in ROLES)
+        src, tgt = data["source"], data["target"]
+        chi = setup.mapping().fit(src[:, :d1], src[:, d1 + 1:], tgt[:, :d2], tgt[:, d2 + 1:])
+        self.chi = chi
+        self.chi_pub.publish(chi_msg(chi, desc["source"], desc["target"]))
+        diag = chi.diagnostics()
+        status = DiagnosticStatus(level=DiagnosticStatus.OK, name="cst_ros/mapper/chi",
+                                  message=f"chi learned from n1={src.shape[0]}, n2={tgt.shape[0]}",
+                                  hardware_id="cst_ros",
+                                  values=[KeyValue(key=k, value=str(v)) for k, v in diag.items()])
+        arr = DiagnosticArray(status=[status])
+        arr.header.stamp = self.get_clock().now().to_msg()
+        self.diag_pub.publish(arr)
+        self.diag_all.publish(arr)
+        self.get_logger().info(
+            f"chi learned: n1={src.shape[0]}, n2={tgt.shape[0]}, matched "
+            f"{diag['matched_fraction']:.3f} within beta1={diag['beta1']:g} (median distance "
+            f"{diag['distance_median']:.3g}), {diag['n_pairs']} training pairs")
+        return diag
+
+    def _learn_srv(self, _req, resp):
+        try:
+            diag = self._learn()
+            resp.success = True
+            resp.message = json.dumps(diag)
+        except ValueError as exc:
+            self.get_logger().warning(f"learn: {exc}")
+            resp.success, resp.message = False, str(exc)
+        return resp
+
+    def _query(self, states):
+        chi = self.chi
+        if chi is None:
+            raise ValueError("chi is not learned yet: waiting for transitions ("
+                             + ", ".join(f"{r} {self.count[r]}/{self.need[r]}" for r in ROLES) + ")")
+        return chi.predict(states)
+
+
+def main(argv=None):
+    return run_node(MapperNode, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,181 @@
+"""simulator_node: hosts one task (source or target) of an experiment.
+
+Publishes (relative names, so run it in a namespace such as /source or /target):
+  task_description  std_msgs/String, latched: JSON of the task (names, units, actions...)
+  transitions       std_msgs/Float64MultiArray, latched (all batches): n random
+                    transitions, rows [s (d), a (1), s' (d)], ``batch_size`` rows a message
+  joint_states      sensor_msgs/JointState at 1/dt Hz while ``live`` (ros2_control style)
+Subscribes:
+  commands          std_msgs/Float64MultiArray, data = [force]: the live system's input
+Serves:
+  model/request -> model/reply   rows [s, a] -> [s', R(s)] (cst_ros.ros.rpc layout)
+  ~/reset                        std_srvs/Trigger: new random live state
+  ~/publish_transitions          std_srvs/Trigger: publish the transition set again
+"""
+import inspect
+import json
+import sys
+
+import numpy as np
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, String
+from std_srvs.srv import Trigger
+
+from cst_ros.core import experiment
+from cst_ros.core.systems import SYSTEMS, make_system
+from cst_ros.nodes.common import (EXPERIMENT_PARAMS, MODEL_REPLY, MODEL_REQUEST,
+                                  TASK_DESCRIPTION, TRANSITIONS, latched_qos, reliable_qos,
+                                  role_params)
+from cst_ros.ros.arrays import as_batch, batch_to_msg, joint_state_msg
+from cst_ros.ros.params import Param, declare_params
+from cst_ros.ros.rpc import ArrayRpcServer
+from cst_ros.ros.runner import run_node
+
+_MAX_BATCHES = 1000  # transient-local history: every batch of a run reaches late joiners
+
+
+def system_params(role, kind):
+    """Read-only parameter specs ``<role>.system.*`` from the system's constructor."""
+    specs = [Param(f"{role}.system.kind", kind, "system kind", choices=tuple(SYSTEMS),
+                   read_only=True)]
+    for name, p in inspect.signature(SYSTEMS[kind].__init__).parameters.items():
+        if name == "self":
+            continue
+        default = p.default
+        if isinstance(default, tuple):
+            default = [float(v) for v in default]
+        elif isinstance(default, bool):
+            pass
+        elif isinstance(default, int) and name != "substeps":
+            default = float(default)
+        specs.append(Param(f"{role}.system.{name}", default, f"{kind} parameter {name}",
+                           read_only=True))
+    return specs
+
+
+class SimulatorNode(Node):
+    def __init__(self):
+        super().__init__("simulator")
+        role = declare_params(self, [Param("role", "source", "which task of the experiment",
+                                           choices=("source", "target"), read_only=True)])["role"]
+        self.role = role
+        default_kind = "single_mass" if role == "source" else "double_mass"
+        kind = declare_params(self, [Param(f"{role}.system.kind", default_kind, "system kind",
+                                           choices=tuple(SYSTEMS), read_only=True)])[
+            f"{role}.system.kind"]
+        sys_vals = declare_params(self, system_params(role, kind)[1:])
+        self.values = declare_params(self, EXPERIMENT_PARAMS + role_params(role) + [
+            Param("n_transitions", 0, "transitions to publish (0: the 'samples' parameter)",
+                  range=(0, 100_000_000)),
+            Param("batch_size", 500, "transition rows per message", range=(1, 1_000_000)),
+            Param("publish_rate", 50.0, "transition messages per second [Hz]",
+                  range=(0.01, 10_000.0)),
+            Param("live", True, "step a live system at 1/dt Hz and publish joint_states"),
+        ])
+        prefix = f"{role}.system."
+        self.system = make_system(kind, **{k[len(prefix):]: v for k, v in sys_vals.items()})
+        self.space = self.system.space(self.values[f"{role}.subspace"])  # validates names
+
+        self.desc_pub = self.create_publisher(String, TASK_DESCRIPTION, latched_qos())
+        self.desc_pub.publish(String(data=json.dumps(self.description())))
+
+        n = self.values["n_transitions"] or self.values["samples"]
+        stage = experiment._CHI_SRC if role == "source" else experiment._CHI_TGT
+        S, A, Sn = self.system.sample_transitions(
+            experiment.stream(self.values["seed"], self.values["samples"], stage), n)
+        self.transitions = np.concatenate([S, A[:, None], Sn], axis=1)
+        bs = self.values["batch_size"]
+        depth = min(_MAX_BATCHES, -(-n // bs))
+        self.trans_pub = self.create_publisher(Float64MultiArray, TRANSITIONS, latched_qos(depth))
+        self._next_row = 0
+        self.trans_timer = self.create_timer(1.0 / self.values["publish_rate"], self._publish_batch)
+
+        self.model = ArrayRpcServer(self, MODEL_REQUEST, MODEL_REPLY, self._model)
+        self.create_service(Trigger, "~/reset", self._reset)
+        self.create_service(Trigger, "~/publish_transitions", self._republish)
+
+        self.state = self.system.sample_states(np.random.default_rng(self.values["seed"]), 1)
+        self.command = 0.0
+        self.js_pub = self.create_publisher(JointState, "joint_states", reliable_qos(10))
+        self.create_subscription(Float64MultiArray, "commands", self._on_command, reliable_qos(10))
+        if self.values["live"]:
+            self.create_timer(self.system.dt, self._live_step)
+        self.get_logger().info(
+            f"{role} task {kind}: d={self.system.state_dim}, A={self.system.actions.tolist()}, "
+            f"dt={self.system.dt:g} s; publishing {n} transitions in batches of {bs} "
+            f"on {self.trans_pub.topic_name}; model RPC on {self.model.request_topic}")
+
+    def description(self):
+        d = self.system.describe()
+        d.update(role=self.role, subspace=list(self.space.subspace),
+                 features=self.values[f"{self.role}.features"], seed=self.values["seed"],
+                 samples=self.values["samples"], transitions=int(self.values["n_transitions"]
+                                                                  or self.values["samples"]),
+                 transition_layout="rows [s (d), a (1), s' (d)]")
+        return d
+
+    # -- transitions ------------------------------------------------------------------
+    def _publish_batch(self):
+        if self._next_row >= self.transitions.shape[0]:
+            self.trans_timer.cancel()
+            self.get_logger().info(f"published all {self.transitions.shape[0]} transitions")
+            return
+        rows = self.transitions[self._next_row:self._next_row + self.values["batch_size"]]
+        self.trans_pub.publish(batch_to_msg(rows, tags=[f"first_row:{self._next_row}",
+                                                        f"total:{self.transitions.shape[0]}"]))
+        self._next_row += rows.shape[0]
+
+    def _republish(self, _req, resp):
+        self._next_row = 0
+        self.trans_timer.reset()
+        resp.success, resp.message = True, f"publishing {self.transitions.shape[0]} transitions again"
+        return resp
+
+    # -- model RPC --------------------------------------------------------------------
+    def _model(self, batch):
+        d = self.system.state_dim
+        if batch.shape[1] != d + 1:
+            raise ValueError(f"model query: expected rows [s ({d}), a (1)] = {d + 1} columns, "
+                             f"got {batch.shape[1]}")
+        s, a = batch[:, :d], batch[:, d]
+        return np.concatenate([self.system.step(s, a), self.system.reward(s)[:, None]], axis=1)
+
+    # -- live system (ros2_control conventions) ------------------------------------------
+    def _on_command(self, msg):
+        if len(msg.data) != 1 or not np.isfinite(msg.data[0]):
+            self.get_logger().warning(
+                f"commands: expected data = [force] with 1 finite value, got {list(msg.data)[:4]}; "
+                f"command ignored")
+            return
+        if not np.any(np.isclose(self.system.actions, msg.data[0])):
+            self.get_logger().warning(
+                f"commands: {msg.data[0]:g} is not in the action set "
+                f"{self.system.actions.tolist()}; command ignored")
+            return
+        self.command = float(msg.data[0])
+
+    def _live_step(self):
+        self.state = self.system.step(self.state, self.command)
+        sysm = self.system
+        names = [j[0] for j in sysm.joints]
+        pos = [self.state[0, sysm.state_names.index(j[1])] for j in sysm.joints]
+        vel = [self.state[0, sysm.state_names.index(j[2])] for j in sysm.joints]
+        eff = [self.command if j[0] == sysm.actuated_joint else 0.0 for j in sysm.joints]
+        msg = joint_state_msg(names, pos, vel, eff)
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self.js_pub.publish(msg)
+
+    def _reset(self, _req, resp):
+        self.state = self.system.sample_states(np.random.default_rng(), 1)
+        self.command = 0.0
+        resp.success, resp.message = True, f"state reset to {as_batch(self.state).ravel().tolist()}"
+        return resp
+
+
+def main(argv=None):
+    return run_node(SimulatorNode, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,189 @@
+"""transfer_node: builds the transferred policy pi_tr (Algorithm 3) and answers action queries.
+
+Subscribes:
+  chi                                     Float64MultiArray, latched (mapper_node)
+  source/fvi/psi                          Float64MultiArray, latched: pi1*'s Psi (fvi_node)
+  source/task_description, target/task_description
+Uses the simulators' model RPCs (source/model/*, target/model/*) for P1 and P2.
+Publishes:
+  pi_tr              Float64MultiArray, latched: the collected pairs, rows [s2 (d2), a2 (1)]
+  pi_tr/diagnostics  diagnostic_msgs/DiagnosticArray, latched (also on /diagnostics)
+Serves:
+  pi_tr/request -> pi_tr/reply   target states (n, d2) -> actions (n, 1) in A2
+  ~/rebuild                      std_srvs/Trigger: build pi_tr again from the latest inputs
+"""
+import json
+import sys
+import threading
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.node import Node
+from std_msgs.msg import Float64MultiArray, String
+from std_srvs.srv import Trigger
+
+from cst_ros.core.experiment import learn_pi_tr
+from cst_ros.core.features import Features
+from cst_ros.core.inter_state_mapping import InterStateMapping, StateSpace
+from cst_ros.core.policies import GreedyPolicy
+from cst_ros.nodes.common import (CHI, EXPERIMENT_PARAMS, MODEL_REPLY, MODEL_REQUEST, PI_TR,
+                                  PI_TR_REPLY, PI_TR_REQUEST, TASK_DESCRIPTION, TRANSFER_PARAMS,
+                                  MAPPING_PARAMS, RemoteSystem, latched_qos, make_setup,
+                                  parse_description, reliable_qos, tag_value)
+from cst_ros.ros.arrays import batch_to_msg, msg_tags, msg_to_batch
+from cst_ros.ros.params import Param, declare_params
+from cst_ros.ros.rpc import ArrayRpcClient, ArrayRpcServer
+from cst_ros.ros.runner import run_node
+
+ROLES = ("source", "target")
+
+
+def chi_from_msg(msg, values):
+    """Rebuild chi (an InterStateMapping) from the mapper's latched message."""
+    tags = msg_tags(msg)
+    x_dim = int(tag_value(tags, "x_dim", "0"))
+    spaces = [tag_value(tags, k) for k in ("source_space", "target_space")]
+    lwr = tag_value(tags, "lwr")
+    if not x_dim or None in spaces or lwr is None:
+        raise ValueError("chi message: expected tags x_dim, lwr, source_space, target_space")
+    rows = msg_to_batch(msg)
+    src, tgt = (StateSpace(**json.loads(s)) for s in spaces)
+    lwr = json.loads(lwr)
+    chi = InterStateMapping(src, tgt, beta1=values["mapping.beta1"],
+                            n_neighbors=lwr["n_neighbors"], bandwidth=lwr["bandwidth"],
+                            ridge=lwr["ridge"])
+    return chi.set_training_set(rows[:, :x_dim], rows[:, x_dim:])
+
+
+class TransferNode(Node):
+    def __init__(self):
+        super().__init__("transfer")
+        self.values = declare_params(self, EXPERIMENT_PARAMS + TRANSFER_PARAMS + MAPPING_PARAMS + [
+            Param("source_psi_topic", "source/fvi/psi", "where pi1*'s Psi is published",
+                  read_only=True),
+        ])
+        self.lock = threading.Lock()
+        self.inputs = {"source": None, "target": None, "chi": None, "psi": None}
+        self.pi_tr = None
+        self.building = False
+        group = MutuallyExclusiveCallbackGroup()  # inputs and rebuilds, one at a time
+        for r in ROLES:
+            self.create_subscription(String, f"{r}/{TASK_DESCRIPTION}",
+                                     lambda m, r=r: self._on_desc(r, m), latched_qos(),
+                                     callback_group=group)
+        self.create_subscription(Float64MultiArray, CHI, self._on_chi, latched_qos(),
+                                 callback_group=group)
+        self.create_subscription(Float64MultiArray, self.values["source_psi_topic"],
+                                 self._on_psi, latched_qos(), callback_group=group)
+        self.models = {r: ArrayRpcClient(f"{r}/{MODEL_REQUEST}", f"{r}/{MODEL_REPLY}", node=self)
+                       for r in ROLES}
+        self.pi_pub = self.create_publisher(Float64MultiArray, PI_TR, latched_qos())
+        self.diag_pub = self.create_publisher(DiagnosticArray, "pi_tr/diagnostics", latched_qos())
+        self.diag_all = self.create_publisher(DiagnosticArray, "/diagnostics", reliable_qos(10))
+        # queries are answered on their own thread while a rebuild may be running
+        self.server = ArrayRpcServer(self, PI_TR_REQUEST, PI_TR_REPLY, self._query,
+                                     callback_group=MutuallyExclusiveCallbackGroup())
+        self.create_service(Trigger, "~/rebuild", self._rebuild_srv,
+                            callback_group=MutuallyExclusiveCallbackGroup())
+        self.get_logger().info("waiting for chi, pi1* (Psi on "
+                               f"{self.values['source_psi_topic']}) and both task descriptions")
+
+    # -- inputs -----------------------------------------------------------------------
+    def _on_desc(self, role, msg):
+        try:
+            self._set_input(role, parse_description(msg.data))
+        except ValueError as exc:
+            self.get_logger().error(f"{role}/{TASK_DESCRIPTION}: {exc}")
+
+    def _on_chi(self, msg):
+        try:
+            self._set_input("chi", chi_from_msg(msg, self.values))
+        except ValueError as exc:
+            self.get_logger().error(f"{CHI}: rejected: {exc}")
+
+    def _on_psi(self, msg):
+        try:
+            psi = msg_to_batch(msg, rows=1)[0].copy()
+            features = tag_value(msg_tags(msg), "features")
+            if features is None:
+                raise ValueError("expected a 'features:<kind>' tag")
+            self._set_input("psi", (features, psi))
+        except ValueError as exc:
+            self.get_logger().error(f"{self.values['source_psi_topic']}: rejected: {exc}")
+
+    def _set_input(self, key, value):
+        with self.lock:
+            self.inputs[key] = value
+            ready = all(v is not None for v in self.inputs.values())
+        if ready:
+            self._build()
+
+    # -- Algorithm 3 ----------------------------------------------------------------------
+    def _build(self):
+        with self.lock:
+            inputs = dict(self.inputs)
+        missing = [k for k, v in inputs.items() if v is None]
+        if missing:
+            raise ValueError(f"cannot build pi_tr yet: waiting for {missing}")
+        source = RemoteSystem(inputs["source"], self.models["source"])
+        target = RemoteSystem(inputs["target"], self.models["target"])
+        features, psi = inputs["psi"]
+        pi1 = GreedyPolicy(source, Features.for_system(features, source), psi)
+        setup = make_setup(self.values, source=source, target=target)
+        self.building = True
+        self.get_logger().info(f"building pi_tr from m={self.values['samples']} target states "
+                               f"(seed {self.values['seed']}, beta2={self.values['transfer.beta2']:g})")
+        try:
+            pi_tr = learn_pi_tr(setup, inputs["chi"], pi1, self.values["samples"], self.values["seed"])
+        finally:
+            self.building = False
+        self.pi_tr = pi_tr
+        rows = np.concatenate([pi_tr.states_, pi_tr.actions_[:, None]], axis=1)
+        self.pi_pub.publish(batch_to_msg(rows, tags=[
+            "action_set:" + json.dumps(pi_tr.action_set_.tolist()),
+            f"accepted_fraction:{pi_tr.accepted_fraction_:.6f}"]))
+        diag = {"m": int(pi_tr.distances_.size), "accepted": int(pi_tr.states_.shape[0]),
+                "accepted_fraction": pi_tr.accepted_fraction_, "beta2": pi_tr.beta2,
+                "distance_median": float(np.median(pi_tr.distances_))}
+        status = DiagnosticStatus(level=DiagnosticStatus.OK, name="cst_ros/transfer/pi_tr",
+                                  message="pi_tr built", hardware_id="cst_ros",
+                                  values=[KeyValue(key=k, value=str(v)) for k, v in diag.items()])
+        arr = DiagnosticArray(status=[status])
+        arr.header.stamp = self.get_clock().now().to_msg()
+        self.diag_pub.publish(arr)
+        self.diag_all.publish(arr)
+        self.get_logger().info(f"pi_tr ready: kept {diag['accepted']}/{diag['m']} "
+                               f"({diag['accepted_fraction']:.3f}) within beta2; answering on "
+                               f"{self.server.request_topic}")
+        return diag
+
+    def _rebuild_srv(self, _req, resp):
+        try:
+            resp.message = json.dumps(self._build())
+            resp.success = True
+        except Exception as exc:  # noqa: BLE001 - a failed rebuild is a reply, not a crash
+            self.get_logger().warning(f"rebuild: {exc}")
+            resp.success, resp.message = False, str(exc)
+        return resp
+
+    def _query(self, states):
+        pi_tr = self.pi_tr
+        if pi_tr is None:
+            missing = [k for k, v in self.inputs.items() if v is None]
+            raise ValueError("pi_tr is not built yet: " + (
+                "building now" if self.building else f"waiting for {missing}"))
+        return pi_tr.predict(states)[:, None]
+
+    def destroy_node(self):
+        for c in self.models.values():
+            c.close()
+        return super().destroy_node()
+
+
+def main(argv=None):
+    return run_node(TransferNode, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
