@@ -24,13 +24,17 @@ class LocallyWeightedRegression:
     ridge : float, Tikhonov term on the slope, relative to the summed weights.
     standardize : bool, scale inputs by the training standard deviation before
         measuring distances (inputs in mixed units such as m and m/s).
+    n_jobs : int, KD-tree query threads (-1: all cores); results do not depend on it.
     """
 
-    def __init__(self, n_neighbors=16, bandwidth=None, ridge=1e-6, standardize=True):
+    def __init__(self, n_neighbors=16, bandwidth=None, ridge=1e-6, standardize=True, n_jobs=1):
         self.n_neighbors = positive_int("n_neighbors", n_neighbors)
         self.bandwidth = None if bandwidth is None else positive("bandwidth", bandwidth)
         self.ridge = positive("ridge", ridge, allow_zero=True)
         self.standardize = bool(standardize)
+        if n_jobs != -1:
+            positive_int("n_jobs", n_jobs)
+        self.n_jobs = int(n_jobs)
         self.tree_ = None
 
     def fit(self, X, Y):
@@ -64,21 +68,26 @@ class LocallyWeightedRegression:
     def _predict_chunk(self, Q):
         k = min(self.n_neighbors, self.X_.shape[0])
         Qs = Q / self.scale_
-        dist, idx = self.tree_.query(Qs, k=k)
+        dist, idx = self.tree_.query(Qs, k=k, workers=self.n_jobs)
         if k == 1:
             return self.Y_[idx]
         h = self.bandwidth if self.bandwidth is not None else np.maximum(dist[:, -1:], 1e-12)
         w = np.exp(-0.5 * (dist / h) ** 2)                      # (m, k)
         w = np.maximum(w, 1e-300)  # far neighbours still count a little: avoids 0/0
-        dx = self.X_.shape[1]
-        Z = np.empty((Q.shape[0], k, dx + 1))
-        Z[:, :, 0] = 1.0
-        Z[:, :, 1:] = self.tree_.data[idx] - Qs[:, None, :]     # centred at the query
-        ZwT = (Z * w[:, :, None]).transpose(0, 2, 1)             # (m, d+1, k)
-        A = ZwT @ Z
-        reg = self.ridge * w.sum(axis=1)
-        A[:, np.arange(1, dx + 1), np.arange(1, dx + 1)] += reg[:, None]
-        b = ZwT @ self.Y_[idx]
+        D = self.tree_.data[idx] - Qs[:, None, :]               # (m, k, dx), centred at q
+        Y = self.Y_[idx]                                         # (m, k, dy)
+        DwT = (D * w[:, :, None]).transpose(0, 2, 1)             # (m, dx, k)
+        dx = D.shape[2]
+        # normal equations of the affine model [1, D] assembled block-wise, which
+        # avoids building the (m, k, dx + 1) design matrix
+        A = np.empty((Q.shape[0], dx + 1, dx + 1))
+        A[:, 0, 0] = w.sum(axis=1)
+        A[:, 1:, 0] = A[:, 0, 1:] = DwT.sum(axis=2)
+        A[:, 1:, 1:] = DwT @ D
+        A[:, np.arange(1, dx + 1), np.arange(1, dx + 1)] += (self.ridge * A[:, 0, 0])[:, None]
+        b = np.empty((Q.shape[0], dx + 1, Y.shape[2]))
+        b[:, 0] = np.einsum("mk,mko->mo", w, Y)
+        b[:, 1:] = DwT @ Y
         try:
             coef = np.linalg.solve(A, b)
         except np.linalg.LinAlgError:

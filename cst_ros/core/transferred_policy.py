@@ -20,6 +20,7 @@ class TransferredPolicy:
     ----------
     beta2 : float > 0, largest accepted successor distance (paper: 1.5).
     n_neighbors, bandwidth, ridge : hyper-parameters of the LWR representing pi_tr.
+    n_jobs : KD-tree query threads of ``predict`` (-1: all cores); no effect on results.
 
     Attributes (after ``fit``)
     --------------------------
@@ -28,11 +29,11 @@ class TransferredPolicy:
     distances_ : (m,) best successor distance of every state.
     """
 
-    def __init__(self, beta2=1.5, n_neighbors=16, bandwidth=None, ridge=1e-6):
+    def __init__(self, beta2=1.5, n_neighbors=16, bandwidth=None, ridge=1e-6, n_jobs=1):
         self.beta2 = positive("beta2", beta2)
         self.n_neighbors = positive_int("n_neighbors", n_neighbors)
-        self.bandwidth, self.ridge = bandwidth, ridge
-        LocallyWeightedRegression(n_neighbors, bandwidth, ridge)  # validates early
+        self.bandwidth, self.ridge, self.n_jobs = bandwidth, ridge, n_jobs
+        LocallyWeightedRegression(n_neighbors, bandwidth, ridge, n_jobs=n_jobs)  # validates early
         self.lwr_ = None
 
     def collect(self, chi, source_policy, source_system, target_system, states):
@@ -76,7 +77,8 @@ class TransferredPolicy:
         if not np.all(np.isin(a, self.action_set_)):
             raise ValueError(f"actions: every value must be in the action set {self.action_set_.tolist()}")
         self.states_, self.actions_ = S, a
-        self.lwr_ = LocallyWeightedRegression(self.n_neighbors, self.bandwidth, self.ridge).fit(S, a)
+        self.lwr_ = LocallyWeightedRegression(self.n_neighbors, self.bandwidth, self.ridge,
+                                              n_jobs=self.n_jobs).fit(S, a)
         return self
 
     def predict(self, states):

@@ -62,6 +62,8 @@ class TransferNode(Node):
         self.values = declare_params(self, EXPERIMENT_PARAMS + TRANSFER_PARAMS + MAPPING_PARAMS + [
             Param("source_psi_topic", "source/fvi/psi", "where pi1*'s Psi is published",
                   read_only=True),
+            Param("query_threads", -1, "KD-tree threads per action query (-1: all cores, 0 or 1: one)",
+                  range=(-1, 256)),
         ])
         self.lock = threading.Lock()
         self.inputs = {"source": None, "target": None, "chi": None, "psi": None}
@@ -138,6 +140,8 @@ class TransferNode(Node):
             pi_tr = learn_pi_tr(setup, inputs["chi"], pi1, self.values["samples"], self.values["seed"])
         finally:
             self.building = False
+        if self.values["query_threads"]:
+            pi_tr.lwr_.n_jobs = self.values["query_threads"]
         self.pi_tr = pi_tr
         rows = np.concatenate([pi_tr.states_, pi_tr.actions_[:, None]], axis=1)
         self.pi_pub.publish(batch_to_msg(rows, tags=[
@@ -182,7 +186,9 @@ class TransferNode(Node):
 
 
 def main(argv=None):
-    return run_node(TransferNode, argv)
+    # single-threaded: rclpy's multi-threaded executor adds 10-20 ms tails to query
+    # replies (measured, bench/bench_nodes.py); a rebuild then delays queries instead
+    return run_node(TransferNode, argv, multi_threaded=False)
 
 
 if __name__ == "__main__":

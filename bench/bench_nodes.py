@@ -1,0 +1,121 @@
+"""Node-graph benchmarks; ratios are against in-process baselines measured in this run.
+
+    python bench/bench_nodes.py [--queries 1000]
+
+1. pi_tr action query round trip over DDS: single state p50/p99 (target p99 < 5 ms) and a
+   10^4-state batch (target < 50 ms), against pi_tr.predict in this process.
+2. `cst-ros launch mass_spring` end to end (target < 60 s), against the core library
+   computing the same seed and sample count in this process.
+"""
+import argparse
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+from cst_ros.core.config import config_path, load_parameters  # noqa: E402
+from cst_ros.core.experiment import Setup, learn_chi, learn_pi_tr, learn_source_policy, run_seed  # noqa: E402
+from cst_ros.launch import GRAPH, node_command  # noqa: E402
+from cst_ros.ros.launcher import Launcher  # noqa: E402
+
+
+def percentile_ms(t, q):
+    return 1e3 * float(np.percentile(t, q))
+
+
+def bench_queries(n_queries):
+    params = load_parameters("mass_spring")
+    seed, n = params["seed"], params["samples"]
+    setup = Setup.from_params(params)
+    src = learn_source_policy(setup, seed)
+    pi_tr = learn_pi_tr(setup, learn_chi(setup, n, seed), src.policy_, n, seed)
+    rng = np.random.default_rng(0)
+    one = setup.target.sample_states(rng, 1)
+    batch = setup.target.sample_states(rng, 10_000)
+    local_one = [time.perf_counter()]
+    for _ in range(200):
+        pi_tr.predict(one)
+        local_one.append(time.perf_counter())
+    t_local_one = np.median(np.diff(local_one))
+    t0 = time.perf_counter()
+    pi_tr.predict(batch)
+    t_local_batch = time.perf_counter() - t0
+
+    from cst_ros.ros.rpc import ArrayRpcClient
+    launcher = Launcher(output=open(os.devnull, "w"))
+    path = os.path.abspath(config_path("mass_spring"))
+    try:
+        for name, module, ns, node, extra in GRAPH:
+            if name in ("fvi_transfer", "fvi_no_transfer"):
+                continue  # no competing load while we measure
+            launcher.start(name, node_command(module, ns, node, path, extra))
+        with ArrayRpcClient("/pi_tr/request", "/pi_tr/reply", domain_id=launcher.domain_id) as c:
+            deadline = time.monotonic() + 120
+            while True:  # until pi_tr is built: 'not built yet' error replies before that
+                try:
+                    c.query(one, timeout=10)
+                    break
+                except Exception:  # noqa: BLE001 - RpcError while building
+                    if time.monotonic() > deadline:
+                        raise
+                    time.sleep(0.2)
+            for _ in range(50):
+                c.query(one)
+            t = []
+            for _ in range(n_queries):
+                t0 = time.perf_counter()
+                c.query(one)
+                t.append(time.perf_counter() - t0)
+            tb = []
+            for _ in range(20):
+                t0 = time.perf_counter()
+                out = c.query(batch, timeout=10)
+                tb.append(time.perf_counter() - t0)
+            assert out.shape == (10_000, 1)
+            same = np.array_equal(c.query(batch)[:, 0], pi_tr.predict(batch))
+    finally:
+        launcher.stop()
+        launcher.close()
+    p50, p99 = percentile_ms(t, 50), percentile_ms(t, 99)
+    b50 = percentile_ms(tb, 50)
+    print(f"[pi_tr query, 1 state] p50 {p50:.2f} ms, p99 {p99:.2f} ms over {n_queries} queries "
+          f"(target p99 < 5 ms: {'ok' if p99 < 5 else 'MISSED'}); in-process predict "
+          f"{t_local_one * 1e3:.3f} ms -> DDS round trip costs {p50 / (t_local_one * 1e3):.1f}x")
+    print(f"[pi_tr query, 10^4 states] p50 {b50:.1f} ms, max {max(tb) * 1e3:.1f} ms (target < 50 ms: "
+          f"{'ok' if b50 < 50 else 'MISSED'}); in-process predict {t_local_batch * 1e3:.1f} ms "
+          f"-> ratio {b50 / (t_local_batch * 1e3):.2f}x; same actions as in-process: {same}")
+    return p99 < 5 and b50 < 50
+
+
+def bench_launch():
+    params = load_parameters("mass_spring")
+    t0 = time.perf_counter()
+    run_seed(params, params["seed"], [params["samples"]])
+    t_core = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "cst_ros.cli", "launch", "mass_spring", "--quiet"],
+                          capture_output=True, text=True, timeout=300)
+    t = time.perf_counter() - t0
+    ok = proc.returncode == 0
+    print(f"[cst-ros launch mass_spring] {t:.1f} s end to end, exit {proc.returncode} (target < 60 s: "
+          f"{'ok' if ok and t < 60 else 'MISSED'}); the same seed in-process with the core library "
+          f"{t_core:.1f} s -> the node graph costs {t / t_core:.1f}x")
+    if not ok:
+        print(proc.stdout[-2000:], proc.stderr[-2000:])
+    return ok and t < 60
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--queries", type=int, default=1000, help="single-state queries timed")
+    a = ap.parse_args()
+    ok = bench_queries(a.queries)
+    ok &= bench_launch()
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
