@@ -20,6 +20,8 @@ cartpole           theta [rad], omega [rad/s], x [m], xdot [m/s]  force [N]   {-
 
 Angles are wrapped to [-pi, pi) with theta = 0 upright.
 """
+import inspect
+
 import numpy as np
 from scipy.linalg import expm
 
@@ -155,8 +157,14 @@ class System:
         raise NotImplementedError
 
     def params(self):
-        """Physical parameters as a plain dict (for task descriptions and bags)."""
-        return {}
+        """Every constructor argument as a plain dict: ``make_system(kind, **params())``
+        rebuilds the same system (task descriptions and bags carry it)."""
+        out = {}
+        for name in inspect.signature(type(self).__init__).parameters:
+            if name != "self":
+                v = getattr(self, name)
+                out[name] = v.tolist() if isinstance(v, np.ndarray) else v
+        return out
 
     def describe(self):
         """A JSON-able task description (what the simulator node publishes latched)."""
@@ -258,10 +266,6 @@ class SingleMass(LinearSystem, _MassGoal):
         s = as_batch("states", states, 2)
         return 0.5 * self.mass * s[:, 1] ** 2 + 0.5 * self.stiffness * s[:, 0] ** 2
 
-    def params(self):
-        return {"mass": self.mass, "stiffness": self.stiffness, "damping": self.damping,
-                "goal_position": self.goal_position,
-                "position_tolerance": self.position_tolerance}
 
 
 class DoubleMass(LinearSystem, _MassGoal):
@@ -316,12 +320,6 @@ class DoubleMass(LinearSystem, _MassGoal):
         return (0.5 * self.mass1 * v1 ** 2 + 0.5 * self.mass2 * v2 ** 2
                 + 0.5 * self.stiffness1 * x1 ** 2 + 0.5 * self.stiffness2 * (x2 - x1) ** 2)
 
-    def params(self):
-        return {"mass1": self.mass1, "mass2": self.mass2, "stiffness1": self.stiffness1,
-                "stiffness2": self.stiffness2, "damping1": self.damping1,
-                "damping2": self.damping2, "goal_position": self.goal_position,
-                "position_tolerance": self.position_tolerance,
-                "velocity_tolerance": self.velocity_tolerance}
 
 
 class InvertedPendulum(System):
@@ -364,9 +362,6 @@ class InvertedPendulum(System):
         return (0.5 * self.mass * self.length ** 2 * s[:, 1] ** 2
                 + self.mass * self.gravity * self.length * np.cos(s[:, 0]))
 
-    def params(self):
-        return {"mass": self.mass, "length": self.length, "damping": self.damping,
-                "gravity": self.gravity}
 
 
 class CartPole(System):
@@ -430,10 +425,6 @@ class CartPole(System):
         return (0.5 * mt * xd ** 2 + mp * l * np.cos(th) * xd * om
                 + (2.0 / 3.0) * mp * l ** 2 * om ** 2 + mp * self.gravity * l * np.cos(th))
 
-    def params(self):
-        return {"cart_mass": self.cart_mass, "pole_mass": self.pole_mass,
-                "pole_half_length": self.pole_half_length, "gravity": self.gravity,
-                "x_limit": self.x_limit}
 
 
 SYSTEMS = {cls.kind: cls for cls in (SingleMass, DoubleMass, InvertedPendulum, CartPole)}

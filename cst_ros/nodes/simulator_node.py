@@ -72,6 +72,8 @@ class SimulatorNode(Node):
             Param("publish_rate", 50.0, "transition messages per second [Hz]",
                   range=(0.01, 10_000.0)),
             Param("live", True, "step a live system at 1/dt Hz and publish joint_states"),
+            Param("publish_transitions", True, "publish the transition set (off when a bag "
+                  "replay provides it)", read_only=True),
         ])
         prefix = f"{role}.system."
         self.system = make_system(kind, **{k[len(prefix):]: v for k, v in sys_vals.items()})
@@ -88,9 +90,10 @@ class SimulatorNode(Node):
         bs = self.values["batch_size"]
         depth = min(_MAX_BATCHES, -(-n // bs))
         self.trans_pub = self.create_publisher(Float64MultiArray, TRANSITIONS, latched_qos(depth))
-        self._next_row = 0
+        self._next_row = 0 if self.values["publish_transitions"] else n
         self.trans_timer = self.create_timer(1.0 / self.values["publish_rate"], self._publish_batch)
 
+        self.add_post_set_parameters_callback(self._on_params_set)
         self.model = ArrayRpcServer(self, MODEL_REQUEST, MODEL_REPLY, self._model)
         self.create_service(Trigger, "~/reset", self._reset)
         self.create_service(Trigger, "~/publish_transitions", self._republish)
@@ -119,12 +122,22 @@ class SimulatorNode(Node):
     def _publish_batch(self):
         if self._next_row >= self.transitions.shape[0]:
             self.trans_timer.cancel()
-            self.get_logger().info(f"published all {self.transitions.shape[0]} transitions")
+            if self.values["publish_transitions"]:
+                self.get_logger().info(f"published all {self.transitions.shape[0]} transitions")
             return
         rows = self.transitions[self._next_row:self._next_row + self.values["batch_size"]]
         self.trans_pub.publish(batch_to_msg(rows, tags=[f"first_row:{self._next_row}",
                                                         f"total:{self.transitions.shape[0]}"]))
         self._next_row += rows.shape[0]
+
+    def _on_params_set(self, params):
+        # declare_params validated these already; only apply what can change at run time
+        for p in params:
+            if p.name in ("publish_rate", "batch_size"):
+                self.values[p.name] = p.value
+                if p.name == "publish_rate":
+                    self.trans_timer.timer_period_ns = int(1e9 / p.value)
+                self.get_logger().info(f"{p.name} set to {p.value}")
 
     def _republish(self, _req, resp):
         self._next_row = 0
