@@ -116,7 +116,9 @@ class FittedValueIterationTransfer(FittedValueIteration):
     warm-started from the previous Psi, until ``tol`` or ``max_iter``), then re-samples f
     states by following the greedy policy of that Psi from the same start states
     (line 10).  It stops when an outer iteration changes Psi by at most
-    ``outer_tol * max(1, max|Psi|)`` or the samples repeat, or after ``max_outer``.
+    ``outer_tol * max(1, max|Psi|)``, when the greedy samples are those of the round
+    before (a fixed point: converged) or of an older round (a cycle: not converged,
+    ``cycle_length_`` says how long), or after ``max_outer`` rounds.
     One backup per re-sample, the literal reading, makes Psi cycle with the samples on
     these tasks instead of converging (measured; see README).
 
@@ -125,8 +127,8 @@ class FittedValueIterationTransfer(FittedValueIteration):
     outer_tol : float, convergence threshold of the outer (re-sampling) loop.
     max_outer : int, cap on re-sampling rounds.
 
-    Attributes add ``n_outer_`` (re-sampling rounds) to those of the base class, where
-    ``n_iter_`` counts all backups.
+    Attributes add ``n_outer_`` (re-sampling rounds) and ``cycle_length_`` (0 unless the
+    samples cycled) to those of the base class, where ``n_iter_`` counts all backups.
     """
 
     def __init__(self, gamma=0.8, features="quadratic", tol=1e-4, max_iter=200, ridge=1e-8,
@@ -155,6 +157,7 @@ class FittedValueIterationTransfer(FittedValueIteration):
         self.prior_samples_ = S
         psi = np.zeros(phi.n_features)
         deltas, outer_deltas, outer, converged = [], [], 0, False
+        seen, cycle = {hash(S.tobytes()): (1, S)}, 0  # sample set -> (round that used it, S)
         while True:
             outer += 1
             R, Phi_next, M = system.reward(S), phi(succ), self._solver(phi(S))
@@ -172,12 +175,18 @@ class FittedValueIterationTransfer(FittedValueIteration):
                 callback(outer, len(deltas), outer_delta, psi)
             if converged or outer >= self.max_outer:
                 break
-            S_new, succ = self._greedy_samples(system, phi, psi, starts, S.shape[0])
-            if np.array_equal(S_new, S):
-                converged = True
+            S_next, succ = self._greedy_samples(system, phi, psi, starts, S.shape[0])
+            key = hash(S_next.tobytes())
+            if key in seen and np.array_equal(seen[key][1], S_next):
+                # the samples of an earlier round again: the last one is a fixed point,
+                # an older one a cycle that more rounds would only repeat
+                cycle = outer + 1 - seen[key][0]
+                converged = cycle == 1
                 break
-            S = S_new
+            S = S_next
+            seen[key] = (outer + 1, S)
         self.n_outer_ = outer
+        self.cycle_length_ = cycle
         self.outer_delta_history_ = np.array(outer_deltas)
         self._finish(system, phi, psi, deltas, converged, time.perf_counter() - t0, S)
         return self
