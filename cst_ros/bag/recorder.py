@@ -1,0 +1,444 @@
+"""``bag_recorder``: record every topic of the ROS graph into one MCAP bag.
+
+The node polls the graph and subscribes, as raw CDR, to every topic that has
+a publisher and passes the include/exclude filters -- also to topics that
+appear later, to ``/rosout``, diagnostics and to service introspection topics
+(``<service>/_service_event``).  Like ``ros2 bag record`` it requests the QoS
+that all current publishers offer (reliable only if all are reliable,
+transient-local only if all are, so latched messages are received too) and
+stores the publishers' QoS in the channel metadata for playback.
+
+Receive time (``log_time``) is the middleware's reception timestamp and send
+time (``publish_time``) the publisher's source timestamp, both from the
+message info rclpy hands to two-argument callbacks -- the same values rosbag2
+Jazzy records.
+
+Callbacks only enqueue; a writer thread owns the :class:`BagWriter` (chunk
+compression releases the GIL), so the executor keeps taking messages while
+chunks are compressed and written.  SIGINT/SIGTERM stop recording, take what
+the middleware already delivered, and finish the file (summary + metadata).
+
+Parameters (``--ros-args -p name:=value``)
+------------------------------------------
+output : str
+    Bag file; default ``runs/<bag_name>/<bag_name>.mcap``.
+bag_name : str
+    Default ``rosbag2_YYYY_MM_DD-HH_MM_SS`` (the rosbag2 naming).
+include, exclude : str
+    Regular expressions (``re.search``) on topic names; empty = no filter.
+services : bool
+    Record ``/_service_event`` topics (default True).
+depth : int
+    Subscription history: 0 (default) = KEEP_ALL, so a burst the writer has
+    not taken yet is held back by reliable flow control instead of dropped;
+    ``n > 0`` = KEEP_LAST(n).
+poll_period : float
+    Graph poll period in seconds (default 0.1).
+chunk_size, compression, flush_interval
+    Passed to :class:`~cst_ros.bag.writer.BagWriter`.
+"""
+
+from __future__ import annotations
+
+import importlib
+import queue
+import re
+import signal
+import sys
+import threading
+import time
+from datetime import datetime
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence
+
+import rclpy
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.event_handler import SubscriptionEventCallbacks, UnsupportedEventTypeError
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+
+from .schema import type_hash as installed_type_hash
+from .writer import DEFAULT_CHUNK_SIZE, BagError, BagWriter
+
+__all__ = ['BagRecorder', 'default_output', 'main', 'message_class', 'subscription_qos']
+
+_SERVICE_EVENT_SUFFIX = '/_service_event'
+_STOP = object()
+_DRAIN_BATCH = 1000  # most messages taken per callback, so one busy topic cannot starve others
+_BACKLOG_WARNING = 20000
+
+
+def default_output(bag_name: str = '') -> Path:
+    """Return ``runs/<name>/<name>.mcap`` (name defaults to rosbag2's timestamp name)."""
+    name = bag_name or datetime.now().strftime('rosbag2_%Y_%m_%d-%H_%M_%S')
+    return Path('runs') / name / f'{name}.mcap'
+
+
+def message_class(type_name: str):
+    """Import the Python class of ``pkg/msg/Type`` (also ``srv``/``action`` derived types).
+
+    Raises
+    ------
+    ImportError
+        If the interface package is not installed for Python.
+    """
+    parts = type_name.split('/')
+    if len(parts) != 3:
+        raise ImportError(f'type name {type_name!r} is not pkg/namespace/Type')
+    package, namespace, name = parts
+    module = importlib.import_module(f'{package}.{namespace}')
+    try:
+        return getattr(module, name)
+    except AttributeError:
+        raise ImportError(f'{package}.{namespace} has no type {name}') from None
+
+
+def subscription_qos(publisher_profiles: Sequence[QoSProfile], depth: int = 0) -> QoSProfile:
+    """Return the QoS to request from these publishers (rosbag2's adapt_request_to_offers).
+
+    Reliable only if every publisher is reliable and transient-local only if
+    every publisher is, so the subscription matches all of them and still gets
+    latched messages when it can.
+    """
+    reliable = bool(publisher_profiles) and all(
+        p.reliability == ReliabilityPolicy.RELIABLE for p in publisher_profiles)
+    latched = bool(publisher_profiles) and all(
+        p.durability == DurabilityPolicy.TRANSIENT_LOCAL for p in publisher_profiles)
+    if depth > 0:
+        history = dict(history=HistoryPolicy.KEEP_LAST, depth=depth)
+    else:
+        history = dict(history=HistoryPolicy.KEEP_ALL, depth=1)
+    return QoSProfile(
+        **history,
+        reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
+
+
+def _compatible(sub: QoSProfile, pub: QoSProfile) -> bool:
+    if sub.reliability == ReliabilityPolicy.RELIABLE and \
+            pub.reliability != ReliabilityPolicy.RELIABLE:
+        return False
+    if sub.durability == DurabilityPolicy.TRANSIENT_LOCAL and \
+            pub.durability != DurabilityPolicy.TRANSIENT_LOCAL:
+        return False
+    return True
+
+
+class _Register:
+    """Writer-thread command: create the channel of a topic."""
+
+    __slots__ = ('topic', 'type_name', 'qos', 'hash')
+
+    def __init__(self, topic, type_name, qos, hash_):
+        self.topic, self.type_name, self.qos, self.hash = topic, type_name, qos, hash_
+
+
+class BagRecorder(Node):
+    """Record all (selected) topics of the graph to an MCAP bag.
+
+    Parameters
+    ----------
+    params : mapping, optional
+        Values for the ROS parameters listed in the module docstring
+        (``output``, ``include``, ``exclude``, ...).  They are applied as
+        typed overrides, so a regex is never re-parsed as YAML the way a
+        ``-p name:=value`` argument is.
+    **node_kwargs
+        Passed to :class:`rclpy.node.Node`.
+    """
+
+    def __init__(self, params: Optional[Dict[str, Any]] = None, **node_kwargs):
+        overrides = list(node_kwargs.pop('parameter_overrides', []))
+        for key, value in (params or {}).items():
+            if value is not None:
+                overrides.append(Parameter(key, value=value))
+        super().__init__('bag_recorder', parameter_overrides=overrides, **node_kwargs)
+        p = self.declare_parameter
+        # Numbers accept int or float (`-p flush_interval:=1` must not be a type error).
+        number = ParameterDescriptor(dynamic_typing=True)
+        out = p('output', '').value
+        name = p('bag_name', '').value
+        include_re = p('include', '').value
+        exclude_re = p('exclude', '').value
+        self._record_services = p('services', True).value
+        self._depth = int(p('depth', 0, number).value)
+        poll = float(p('poll_period', 0.1, number).value)
+        chunk_size = int(p('chunk_size', DEFAULT_CHUNK_SIZE, number).value)
+        compression = p('compression', 'zstd').value
+        flush_interval = float(p('flush_interval', 1.0, number).value)
+        try:
+            self._include = re.compile(include_re) if include_re else None
+            self._exclude = re.compile(exclude_re) if exclude_re else None
+        except re.error as err:
+            raise BagError(f'bad topic regex: {err}') from None
+
+        self.path = Path(out) if out else default_output(name)
+        self._bag = BagWriter(self.path, chunk_size=chunk_size, compression=compression,
+                              flush_interval=flush_interval)
+        self._queue: 'queue.SimpleQueue[Any]' = queue.SimpleQueue()
+        self._subs: Dict[str, Any] = {}
+        self._sub_qos: Dict[str, QoSProfile] = {}
+        self._pub_counts: Dict[str, int] = {}
+        self._types: Dict[str, str] = {}
+        self._ignored: set = set()
+        self._received = 0
+        self._lost = 0
+        self._write_error: Optional[str] = None
+        self._closed = False
+        self._writer = threading.Thread(target=self._write_loop, name='bag_writer', daemon=True)
+        self._writer.start()
+        filters = ', '.join(
+            f'{k} {v!r}' for k, v in (('include', include_re), ('exclude', exclude_re)) if v)
+        self.get_logger().info(f'Recording to {self.path}'
+                               + (f' ({filters})' if filters else ' (all topics)'))
+        self._poll_graph()
+        self._timer = self.create_timer(poll, self._poll_graph)
+
+    # -- graph ---------------------------------------------------------------------------
+
+    def _selected(self, topic: str) -> bool:
+        if topic.endswith(_SERVICE_EVENT_SUFFIX) and not self._record_services:
+            return False
+        if self._include is not None and not self._include.search(topic):
+            return False
+        if self._exclude is not None and self._exclude.search(topic):
+            return False
+        return True
+
+    def _poll_graph(self) -> None:
+        if self._closed:
+            return
+        for topic, types in self.get_topic_names_and_types():
+            if topic in self._ignored:
+                continue
+            if topic in self._subs:
+                self._check_publishers(topic)
+                continue
+            if not self._selected(topic):
+                self._ignored.add(topic)
+                continue
+            infos = self.get_publishers_info_by_topic(topic)
+            if not infos:
+                continue  # wait for a publisher: its QoS decides what to request
+            self._subscribe(topic, types, infos)
+
+    def _subscribe(self, topic: str, types: List[str], infos) -> None:
+        type_name = types[0]
+        if len(types) > 1:
+            self.get_logger().warning(
+                f'{topic} is published with several types {types}; recording {type_name}')
+        try:
+            cls = message_class(type_name)
+        except ImportError as err:
+            self._ignored.add(topic)
+            self.get_logger().warning(f'Not recording {topic}: type {type_name} is not '
+                                      f'installed here ({err})')
+            return
+        profiles = [info.qos_profile for info in infos]
+        qos = subscription_qos(profiles, self._depth)
+        hashes = {str(info.topic_type_hash) for info in infos} - {'INVALID'}
+        graph_hash = sorted(hashes)[0] if hashes else ''
+        local_hash = installed_type_hash(type_name)
+        if graph_hash and local_hash and graph_hash != local_hash:
+            self.get_logger().warning(
+                f'{topic}: publishers use {type_name} {graph_hash} but the installed definition '
+                f'is {local_hash}; the stored schema may not match the data')
+        sub = self._create_sub(topic, type_name, cls, qos)
+        self._subs[topic] = sub
+        self._sub_qos[topic] = qos
+        self._pub_counts[topic] = len(infos)
+        self._types[topic] = type_name
+        self._queue.put(_Register(topic, type_name, profiles, graph_hash or local_hash))
+        self.get_logger().info(
+            f'Subscribed to {topic} [{type_name}] '
+            f'({qos.reliability.name.lower()}, {qos.durability.name.lower()}, '
+            f'{len(infos)} publisher(s))')
+
+    def _create_sub(self, topic: str, type_name: str, cls, qos: QoSProfile):
+        put = self._queue.put
+        holder: List[Any] = []
+
+        def on_message(data, info, _topic=topic, _type=type_name):
+            received = info['received_timestamp'] or time.time_ns()
+            put((_topic, _type, data, received, info['source_timestamp'] or received))
+            taken = 1
+            # The executor hands over one message per wait (~0.4 ms of Python each); take
+            # the rest of the backlog here directly, which is ~30x cheaper per message.
+            handle = holder[0].handle
+            with handle:
+                for _ in range(_DRAIN_BATCH):
+                    more = handle.take_message(cls, True)
+                    if more is None:
+                        break
+                    data, info = more
+                    received = info['received_timestamp'] or time.time_ns()
+                    put((_topic, _type, data, received, info['source_timestamp'] or received))
+                    taken += 1
+            self._received += taken
+
+        def on_lost(event, _topic=topic):
+            self._lost += event.total_count_change
+            self.get_logger().warning(
+                f'{_topic}: the middleware lost {event.total_count_change} message(s) '
+                f'({event.total_count} so far)')
+
+        def on_incompatible(event, _topic=topic):
+            self.get_logger().warning(
+                f'{_topic}: a publisher offers incompatible QoS ({event.last_policy_kind})')
+
+        events = SubscriptionEventCallbacks(message_lost=on_lost, incompatible_qos=on_incompatible)
+        try:
+            sub = self.create_subscription(cls, topic, on_message, qos, raw=True,
+                                           event_callbacks=events)
+        except UnsupportedEventTypeError:  # an rmw without the message-lost event
+            sub = self.create_subscription(cls, topic, on_message, qos, raw=True)
+        holder.append(sub)
+        return sub
+
+    def _check_publishers(self, topic: str) -> None:
+        # Only when the set of publishers changed: a new one may not match our request.
+        count = self.count_publishers(topic)
+        if count == self._pub_counts.get(topic):
+            return
+        self._pub_counts[topic] = count
+        infos = self.get_publishers_info_by_topic(topic)
+        current = self._sub_qos[topic]
+        if all(_compatible(current, info.qos_profile) for info in infos):
+            return
+        qos = subscription_qos([info.qos_profile for info in infos], self._depth)
+        self.get_logger().warning(
+            f'{topic}: a new publisher does not match {current.reliability.name.lower()}/'
+            f'{current.durability.name.lower()}; re-subscribing as '
+            f'{qos.reliability.name.lower()}/{qos.durability.name.lower()}')
+        self.destroy_subscription(self._subs[topic])
+        cls = message_class(self._types[topic])
+        self._subs[topic] = self._create_sub(topic, self._types[topic], cls, qos)
+        self._sub_qos[topic] = qos
+
+    # -- writing -------------------------------------------------------------------------
+
+    def _write_loop(self) -> None:
+        bag = self._bag
+        get = self._queue.get
+        next_check = time.monotonic() + 1.0
+        while True:
+            try:
+                item = get(timeout=0.1)
+            except queue.Empty:
+                bag.flush_if_stale()
+                continue
+            if time.monotonic() >= next_check:
+                # A growing backlog means the disk (or compression) is slower than the data.
+                next_check = time.monotonic() + 5.0
+                backlog = self._queue.qsize()
+                if backlog > _BACKLOG_WARNING:
+                    self.get_logger().warning(
+                        f'{backlog} messages waiting to be written to {self.path}')
+            if item is _STOP:
+                return
+            if self._write_error is not None:
+                continue  # keep draining so memory does not grow; the error was logged
+            try:
+                if type(item) is tuple:
+                    bag.write(*item)
+                else:
+                    bag.add_topic(item.topic, item.type_name, item.qos, item.hash)
+            except (OSError, BagError) as err:
+                self._write_error = str(err)
+                self.get_logger().error(f'Writing {self.path} failed, recording stopped: {err}')
+
+    @property
+    def message_count(self) -> int:
+        """Messages received so far (written or queued)."""
+        return self._received
+
+    def take_pending(self, executor, timeout: float = 1.0) -> int:
+        """Spin until the middleware has nothing more to deliver (or ``timeout``).
+
+        Returns the number of messages taken.
+        """
+        start_count = self._received
+        deadline = time.monotonic() + timeout
+        idle_rounds = 0
+        while time.monotonic() < deadline and idle_rounds < 3:
+            before = self._received
+            executor.spin_once(timeout_sec=0.02)
+            idle_rounds = idle_rounds + 1 if self._received == before else 0
+        return self._received - start_count
+
+    def close(self) -> None:
+        """Stop subscribing, write what is queued, and finish the bag file."""
+        if self._closed:
+            return
+        self._closed = True
+        self._timer.cancel()
+        for sub in self._subs.values():
+            self.destroy_subscription(sub)
+        self._subs.clear()
+        self._queue.put(_STOP)
+        self._writer.join()
+        try:
+            self._bag.close()
+        except OSError as err:
+            self.get_logger().error(f'Could not finish {self.path}: {err}')
+            return
+        counts = self._bag.topic_counts
+        size = self.path.stat().st_size if self.path.exists() else 0
+        lost = f', {self._lost} reported lost by the middleware' if self._lost else ''
+        if self._write_error is not None:
+            lost += f'; writing stopped early: {self._write_error}'
+        self.get_logger().info(
+            f'Stopped: {self._bag.message_count} messages on {len(counts)} topics written to '
+            f'{self.path} ({size / 1e6:.2f} MB){lost}')
+
+
+def main(argv: Optional[Sequence[str]] = None,
+         params: Optional[Dict[str, Any]] = None) -> int:
+    """Run ``bag_recorder`` until SIGINT/SIGTERM; return the exit code.
+
+    Parameters
+    ----------
+    argv : sequence of str, optional
+        Command line incl. ROS arguments (default ``sys.argv``).
+    params : mapping, optional
+        Parameter values for :class:`BagRecorder` (``output``, ``include``, ...).
+    """
+    args = list(sys.argv if argv is None else argv)
+    # Our own handlers: the first signal ends the spin loop and the file is finished in
+    # `finally`; rclpy's default handler would shut the context down under our feet.
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop = threading.Event()
+
+    def on_signal(signum, _frame):
+        stop.set()
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    node = None
+    try:
+        try:
+            node = BagRecorder(params)
+        except BagError as err:
+            print(f'bag_recorder: {err}', file=sys.stderr)
+            return 1
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        while not stop.is_set() and rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
+        node.get_logger().info('Stop requested; taking the messages already delivered')
+        node.take_pending(executor)
+        node.close()
+        return 0
+    finally:
+        if node is not None:
+            node.close()
+            node.destroy_node()
+        rclpy.try_shutdown()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,232 @@
+"""numpy <-> ROS message conversion for state batches and joint states.
+
+Wire layout of a batch in ``std_msgs/msg/Float64MultiArray``
+------------------------------------------------------------
+A ``(n, d)`` float64 array ``x`` is sent as::
+
+    layout.dim[0] = {label: 'batch', size: n, stride: n*d}
+    layout.dim[1] = {label: 'dim',   size: d, stride: d}
+    layout.dim[2:] = tags: {label: <text>, size: 1, stride: 1}   (optional)
+    layout.data_offset = 0
+    data = x.ravel(order='C')            (row-major, n*d values)
+
+Tags carry metadata (e.g. the RPC request id) without changing the data
+shape: a trailing dimension of size 1 and stride 1 keeps the layout valid in
+the sense of ``MultiArrayLayout`` (``dim[i].stride`` is the product of the
+sizes from ``i`` on), so generic tools still read an ``(n, d)`` array.
+
+Conversion copies the data once (numpy buffer -> ``array.array('d')``); the
+generated message setters take ``array.array`` without the per-element checks
+they run on lists, and reading back is a zero-copy ``np.frombuffer``.
+"""
+
+from __future__ import annotations
+
+import array
+from typing import Iterable, Optional, Sequence
+
+import numpy as np
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+
+BATCH_LABEL = 'batch'
+DIM_LABEL = 'dim'
+
+
+def _describe_bad_values(x: np.ndarray) -> str:
+    bad_rows = np.flatnonzero(~np.isfinite(x).all(axis=1))
+    shown = ', '.join(str(i) for i in bad_rows[:5])
+    more = f' (+{bad_rows.size - 5} more)' if bad_rows.size > 5 else ''
+    return f'{bad_rows.size} row(s) contain NaN/inf (rows {shown}{more})'
+
+
+def as_batch(states, *, dim: Optional[int] = None, rows: Optional[int] = None,
+             name: str = 'states', allow_empty: bool = False,
+             check_finite: bool = True) -> np.ndarray:
+    """Validate and return ``states`` as a C-contiguous float64 ``(n, d)`` array.
+
+    Parameters
+    ----------
+    states : array_like, shape (n, d)
+    dim : int, optional
+        Required number of columns ``d``.
+    rows : int, optional
+        Required number of rows ``n``.
+    name : str
+        Used in error messages.
+    allow_empty : bool
+        Accept ``n == 0``.
+    check_finite : bool
+        Reject NaN and inf.
+
+    Raises
+    ------
+    ValueError
+        With a message naming the expected and the actual shape or values.
+    """
+    try:
+        x = np.ascontiguousarray(states, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f'{name}: expected a numeric (n, d) array ({exc})') from None
+    want = f'({"n" if rows is None else rows}, {"d" if dim is None else dim})'
+    if x.ndim != 2:
+        hint = ' (use x[None, :] for a single state)' if x.ndim == 1 else ''
+        raise ValueError(f'{name}: expected shape {want}, got {x.shape}{hint}')
+    if dim is not None and x.shape[1] != dim:
+        raise ValueError(f'{name}: expected shape {want}, got {x.shape}')
+    if rows is not None and x.shape[0] != rows:
+        raise ValueError(f'{name}: expected shape {want}, got {x.shape}')
+    if not allow_empty and x.shape[0] == 0:
+        raise ValueError(f'{name}: empty batch, expected shape {want} with n >= 1')
+    if check_finite and not np.isfinite(x).all():
+        raise ValueError(f'{name}: {_describe_bad_values(x)}, expected finite values')
+    return x
+
+
+def _to_double_array(values: np.ndarray) -> array.array:
+    # One memcpy through the buffer protocol; the setter accepts array.array
+    # as is, whereas a list would be checked element by element in Python.
+    out = array.array('d')
+    flat = np.ascontiguousarray(values, dtype=np.float64).reshape(-1)
+    if flat.size:
+        out.frombytes(memoryview(flat).cast('B'))
+    return out
+
+
+def batch_to_msg(states, *, tags: Iterable[str] = (), dim: Optional[int] = None,
+                 allow_empty: bool = False, check_finite: bool = True,
+                 msg: Optional[Float64MultiArray] = None) -> Float64MultiArray:
+    """Pack a ``(n, d)`` batch into a ``Float64MultiArray`` (layout: module docstring).
+
+    Parameters
+    ----------
+    states : array_like, shape (n, d)
+    tags : iterable of str
+        Labels of extra size-1 dimensions appended after ``batch`` and ``dim``.
+    dim, allow_empty, check_finite
+        As in :func:`as_batch`.
+    msg : Float64MultiArray, optional
+        Message to fill in place (saves an allocation in publish loops).
+    """
+    x = as_batch(states, dim=dim, allow_empty=allow_empty, check_finite=check_finite)
+    n, d = x.shape
+    msg = Float64MultiArray() if msg is None else msg
+    msg.layout.data_offset = 0
+    msg.layout.dim = [
+        MultiArrayDimension(label=BATCH_LABEL, size=n, stride=n * d),
+        MultiArrayDimension(label=DIM_LABEL, size=d, stride=d),
+    ] + [MultiArrayDimension(label=str(tag), size=1, stride=1) for tag in tags]
+    msg.data = _to_double_array(x)
+    return msg
+
+
+def msg_tags(msg: Float64MultiArray) -> list:
+    """Labels of the tag dimensions (``layout.dim[2:]``) of a batch message."""
+    return [d.label for d in msg.layout.dim[2:]]
+
+
+def msg_to_batch(msg: Float64MultiArray, *, dim: Optional[int] = None,
+                 rows: Optional[int] = None, allow_empty: bool = False,
+                 check_finite: bool = True) -> np.ndarray:
+    """Unpack a batch message into a float64 ``(n, d)`` array.
+
+    The layout must be the one in the module docstring; anything else raises
+    ``ValueError`` naming the expected layout. The result is a view of the
+    message buffer (no copy); it stays valid after the message is dropped.
+    """
+    dims = msg.layout.dim
+    if len(dims) < 2 or dims[0].label != BATCH_LABEL or dims[1].label != DIM_LABEL:
+        got = [d.label for d in dims[:2]]
+        raise ValueError(f"batch layout: expected dim labels ['{BATCH_LABEL}', "
+                         f"'{DIM_LABEL}', tags...], got {got}")
+    n, d = dims[0].size, dims[1].size
+    if msg.layout.data_offset != 0:
+        raise ValueError(f'batch layout: expected data_offset 0, got {msg.layout.data_offset}')
+    if dims[0].stride != n * d or dims[1].stride != d:
+        raise ValueError(f'batch layout: expected strides ({n * d}, {d}) for shape ({n}, {d}), '
+                         f'got ({dims[0].stride}, {dims[1].stride})')
+    for tag in dims[2:]:
+        if tag.size != 1 or tag.stride != 1:
+            raise ValueError(f"batch layout: tag '{tag.label}' must have size 1 and stride 1, "
+                             f'got size {tag.size}, stride {tag.stride}')
+    if len(msg.data) != n * d:
+        raise ValueError(f'batch layout: shape ({n}, {d}) needs {n * d} values, '
+                         f'got {len(msg.data)}')
+    x = np.frombuffer(msg.data, dtype=np.float64).reshape(n, d) if n * d else \
+        np.empty((n, d))
+    return as_batch(x, dim=dim, rows=rows, allow_empty=allow_empty, check_finite=check_finite)
+
+
+def joint_state_msg(names: Sequence[str], position, velocity=None, effort=None,
+                    stamp=None) -> JointState:
+    """Build a ``sensor_msgs/JointState`` for one state (ros2_control style).
+
+    Parameters
+    ----------
+    names : sequence of str, length J
+    position : array_like, shape (J,)
+        m or rad.
+    velocity, effort : array_like, shape (J,), optional
+        m/s or rad/s; N or Nm. Omitted fields are left empty, as allowed by
+        the message definition.
+    stamp : builtin_interfaces/Time, optional
+    """
+    names = list(names)
+    msg = JointState(name=names)
+    if stamp is not None:
+        msg.header.stamp = stamp
+    for field, values in (('position', position), ('velocity', velocity), ('effort', effort)):
+        if values is None:
+            continue
+        v = np.asarray(values, dtype=np.float64)
+        if v.shape != (len(names),):
+            raise ValueError(f'joint state {field}: expected shape ({len(names)},) for joints '
+                             f'{names}, got {v.shape}')
+        if not np.isfinite(v).all():
+            raise ValueError(f'joint state {field}: expected finite values, got {v.tolist()}')
+        setattr(msg, field, _to_double_array(v))
+    return msg
+
+
+def joint_state_arrays(msg: JointState, names: Optional[Sequence[str]] = None,
+                       *, require_velocity: bool = True):
+    """Positions and velocities of a ``JointState``, optionally reordered.
+
+    Parameters
+    ----------
+    msg : JointState
+    names : sequence of str, optional
+        Joint order wanted; the message may list the joints in any order (as
+        ros2_control's joint_state_broadcaster does) but must contain them all.
+    require_velocity : bool
+        If False, a message without velocities yields ``velocity = None``.
+
+    Returns
+    -------
+    position, velocity : ndarray, shape (J,)
+    """
+    have = list(msg.name)
+    if names is None:
+        index = np.arange(len(have))
+        names = have
+    else:
+        missing = [n for n in names if n not in have]
+        if missing:
+            raise ValueError(f'joint state: expected joints {list(names)}, missing {missing} '
+                             f'(message has {have})')
+        index = np.array([have.index(n) for n in names], dtype=np.intp)
+    out = []
+    for field in ('position', 'velocity'):
+        values = np.frombuffer(getattr(msg, field), dtype=np.float64) \
+            if len(getattr(msg, field)) else np.empty(0)
+        if field == 'velocity' and values.size == 0 and not require_velocity:
+            out.append(None)
+            continue
+        if values.size != len(have):
+            raise ValueError(f'joint state {field}: expected {len(have)} values for joints '
+                             f'{have}, got {values.size}')
+        v = values[index]
+        if not np.isfinite(v).all():
+            raise ValueError(f'joint state {field}: expected finite values, got {v.tolist()}')
+        out.append(v)
+    return out[0], out[1]

@@ -1,0 +1,442 @@
+"""A small process manager for ``cst-ros launch`` (no ros2 launch here).
+
+Each node command runs as its own OS process in its own session (so its
+own process group): Ctrl-C in the terminal reaches only the launcher, which
+then stops the nodes in order, and a node's whole process tree can be
+signalled through its group. The venv's ``python`` re-executes itself once
+at start-up (to set ``LD_LIBRARY_PATH``) with ``os.execve``: the PID, session
+and process group stay the same, so signalling by PID/group is reliable from
+the first moment.
+
+Stopping escalates per group: SIGINT (rclpy shuts down cleanly), then
+SIGTERM, then SIGKILL, each after a timeout; leftover members of a group
+are killed too, so nothing is orphaned.
+
+Importing this module does not import rclpy (only :func:`wait_for_graph`
+does, lazily), so the CLI and tests can pick a domain id first.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import random
+import select
+import signal
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from typing import Callable, Dict, Iterable, List, Mapping, Optional, Sequence, TextIO
+
+# ROS 2 documents 0..101 as safe on every OS (higher ids collide with the
+# ephemeral port range on some); 0 is everybody's default, so skip it.
+DOMAIN_ID_RANGE = (1, 101)
+DEFAULT_DISCOVERY_RANGE = 'LOCALHOST'
+_GRAPH_RECHECK_S = 0.1
+
+
+def _domain_in_use(domain_id: int, participants: int = 4) -> bool:
+    # Fast DDS (RTPS port mapping) binds unicast discovery port
+    # 7400 + 250*domain + 10 + 2*participant without SO_REUSEADDR: if we
+    # cannot bind it, a participant of that domain runs on this host.
+    import socket
+    for participant in range(participants):
+        port = 7410 + 250 * domain_id + 2 * participant
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            try:
+                sock.bind(('0.0.0.0', port))
+            except OSError:
+                return True
+    return False
+
+
+def pick_domain_id(rng: Optional[random.Random] = None) -> int:
+    """A random ROS_DOMAIN_ID in :data:`DOMAIN_ID_RANGE` with no local participant."""
+    rng = rng or random.SystemRandom()
+    candidates = list(range(DOMAIN_ID_RANGE[0], DOMAIN_ID_RANGE[1] + 1))
+    rng.shuffle(candidates)
+    for domain_id in candidates:
+        if not _domain_in_use(domain_id):
+            return domain_id
+    raise RuntimeError(f'every ROS_DOMAIN_ID in {DOMAIN_ID_RANGE} is in use on this host')
+
+
+def ros_env(base: Optional[Mapping[str, str]] = None, *, domain_id: Optional[int] = None,
+            discovery_range: Optional[str] = DEFAULT_DISCOVERY_RANGE) -> Dict[str, str]:
+    """Environment for node processes: ``base`` (default ``os.environ``) plus ROS settings.
+
+    ``domain_id`` None keeps ``ROS_DOMAIN_ID`` of ``base`` or picks a free one;
+    ``discovery_range`` None keeps ``base``'s ``ROS_AUTOMATIC_DISCOVERY_RANGE``.
+    """
+    env = dict(os.environ if base is None else base)
+    if domain_id is not None:
+        env['ROS_DOMAIN_ID'] = str(domain_id)
+    elif not env.get('ROS_DOMAIN_ID'):
+        env['ROS_DOMAIN_ID'] = str(pick_domain_id())
+    if discovery_range is not None:
+        env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = discovery_range
+    # Output goes to a pipe: without this Python block-buffers print().
+    env['PYTHONUNBUFFERED'] = '1'
+    return env
+
+
+@contextlib.contextmanager
+def _ros_environ(env: Optional[Mapping[str, str]]):
+    # rcl reads discovery settings from the process environment at init; make
+    # the helper node see the same ROS_* settings as the launched nodes.
+    if env is None:
+        yield
+        return
+    saved = {k: v for k, v in os.environ.items() if k.startswith('ROS_')}
+    try:
+        for k in saved:
+            if k not in env:
+                del os.environ[k]
+        os.environ.update({k: v for k, v in env.items() if k.startswith('ROS_')})
+        yield
+    finally:
+        for k in [k for k in os.environ if k.startswith('ROS_')]:
+            del os.environ[k]
+        os.environ.update(saved)
+
+
+def _absolute(name: str) -> str:
+    return name if name.startswith('/') else '/' + name
+
+
+def wait_for_graph(*, nodes: Iterable[str] = (), topics: Iterable[str] = (),
+                   services: Iterable[str] = (), timeout: float = 10.0,
+                   env: Optional[Mapping[str, str]] = None,
+                   abort: Optional[Callable[[], Optional[str]]] = None) -> None:
+    """Block until all given nodes, topics and services are in the ROS graph.
+
+    Names are absolute (a relative name is taken under ``/``). A private
+    helper node (own rclpy context, configured from ``env``'s ``ROS_*``
+    variables or the process environment) re-queries the graph whenever it
+    wakes: on a matched event of its ``/rosout`` and ``/parameter_events``
+    subscriptions (every new node publishes on both) and at the latest every
+    0.1 s, because rclpy exposes no graph guard condition to wait on.
+
+    ``abort()``, if given, is called on every wake-up; a message returned
+    by it ends the wait with ``RuntimeError`` (e.g. a node process died).
+
+    Raises
+    ------
+    TimeoutError
+        After ``timeout`` seconds, listing what is still missing.
+    RuntimeError
+        ``abort`` returned a message.
+    """
+    import rclpy
+    from rcl_interfaces.msg import Log, ParameterEvent
+    from rclpy.context import Context
+    from rclpy.event_handler import SubscriptionEventCallbacks
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from rclpy.qos import qos_profile_sensor_data
+
+    want = {'nodes': {_absolute(n) for n in nodes}, 'topics': {_absolute(t) for t in topics},
+            'services': {_absolute(s) for s in services}}
+    deadline = time.monotonic() + timeout
+    context = Context()
+    with _ros_environ(env):
+        domain = (env or os.environ).get('ROS_DOMAIN_ID')
+        rclpy.init(args=[], context=context, domain_id=int(domain) if domain else None)
+        try:
+            node = Node(f'_cst_graph_wait_{uuid.uuid4().hex[:12]}', context=context,
+                        use_global_arguments=False, start_parameter_services=False,
+                        enable_rosout=False)
+        except Exception:
+            context.try_shutdown()
+            raise
+    executor = SingleThreadedExecutor(context=context)
+    try:
+        events = SubscriptionEventCallbacks(matched=lambda _status: None)
+        # Best effort + volatile matches any publisher; raw skips decoding.
+        for msg_type, topic in ((Log, '/rosout'), (ParameterEvent, '/parameter_events')):
+            node.create_subscription(msg_type, topic, lambda _msg: None, qos_profile_sensor_data,
+                                     event_callbacks=events, raw=True)
+        executor.add_node(node)
+        while True:
+            have = {
+                'nodes': {_absolute(f"{ns.rstrip('/')}/{name}")
+                          for name, ns in node.get_node_names_and_namespaces()},
+                'topics': {t for t, _ in node.get_topic_names_and_types()},
+                'services': {s for s, _ in node.get_service_names_and_types()},
+            }
+            missing = {kind: sorted(want[kind] - have[kind]) for kind in want}
+            if not any(missing.values()):
+                return
+            reason = abort() if abort is not None else None
+            if reason:
+                raise RuntimeError(reason)
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                what = '; '.join(f'{k}: {", ".join(v)}' for k, v in missing.items() if v)
+                raise TimeoutError(f'not in the ROS graph after {timeout:g} s: {what}')
+            executor.spin_once(timeout_sec=min(remaining, _GRAPH_RECHECK_S))
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        context.try_shutdown()
+
+
+def _group_members(pgid: int) -> Optional[List[int]]:
+    """Live (non-zombie) processes of group ``pgid``; None where /proc is missing."""
+    if not os.path.isdir('/proc'):
+        return None
+    members = []
+    for entry in os.listdir('/proc'):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f'/proc/{entry}/stat') as f:
+                state, _ppid, pgrp = f.read().rsplit(')', 1)[1].split()[:3]
+        except (OSError, ValueError):
+            continue  # exited meanwhile
+        if int(pgrp) == pgid and state != 'Z':
+            members.append(int(entry))
+    return members
+
+
+def _wait_gone(pids: Iterable[int], timeout: float) -> None:
+    # pidfds become readable when a process exits, also for non-children.
+    fds = []
+    for pid in pids:
+        try:
+            fds.append(os.pidfd_open(pid))
+        except (ProcessLookupError, AttributeError, OSError):
+            pass  # already gone, or no pidfd support: nothing to wait on
+    deadline = time.monotonic() + timeout
+    try:
+        pending = list(fds)
+        while pending and (remaining := deadline - time.monotonic()) > 0:
+            ready, _, _ = select.select(pending, [], [], remaining)
+            pending = [fd for fd in pending if fd not in ready]
+    finally:
+        for fd in fds:
+            os.close(fd)
+
+
+class _Proc:
+    __slots__ = ('name', 'popen', 'threads')
+
+    def __init__(self, name: str, popen: subprocess.Popen):
+        self.name = name
+        self.popen = popen
+        self.threads: List[threading.Thread] = []
+
+
+class Launcher:
+    """Start node processes, prefix their output, stop them all.
+
+    Parameters
+    ----------
+    domain_id : int, optional
+        Default: ``ROS_DOMAIN_ID`` from the environment, else a free random one.
+    discovery_range : str or None
+        ``ROS_AUTOMATIC_DISCOVERY_RANGE`` for the nodes (None: inherit).
+    env : mapping, optional
+        Base environment (default ``os.environ``).
+    output : text stream, optional
+        Where prefixed lines go (default ``sys.stdout``).
+    sigint_timeout, sigterm_timeout : float
+        Seconds to wait after SIGINT, then after SIGTERM, before escalating.
+
+    Examples
+    --------
+    >>> with Launcher() as launch:                               # doctest: +SKIP
+    ...     launch.start('mapper', [sys.executable, '-m', 'cst_ros.nodes.mapper',
+    ...                             '--ros-args', '-r', '__ns:=/target'])
+    ...     launch.wait_for_graph(nodes=['/target/mapper'])
+    ...     code = launch.run()       # until a node exits or SIGINT/SIGTERM
+    """
+
+    def __init__(self, *, domain_id: Optional[int] = None,
+                 discovery_range: Optional[str] = DEFAULT_DISCOVERY_RANGE,
+                 env: Optional[Mapping[str, str]] = None, output: Optional[TextIO] = None,
+                 sigint_timeout: float = 5.0, sigterm_timeout: float = 3.0):
+        self.env = ros_env(env, domain_id=domain_id, discovery_range=discovery_range)
+        self.domain_id = int(self.env['ROS_DOMAIN_ID'])
+        self.sigint_timeout = sigint_timeout
+        self.sigterm_timeout = sigterm_timeout
+        self._output = output or sys.stdout
+        self._out_lock = threading.Lock()
+        self._procs: Dict[str, _Proc] = {}
+        self._stop_requested = False
+        # Self-pipe: written by reaper threads and signal handlers (a write is
+        # async-signal-safe and takes no lock), read by wait()'s select.
+        self._wake_r, self._wake_w = os.pipe()
+        os.set_blocking(self._wake_w, False)
+
+    # -- starting ------------------------------------------------------------
+    def start(self, name: str, cmd: Sequence[str], *, env: Optional[Mapping[str, str]] = None,
+              cwd: Optional[str] = None) -> subprocess.Popen:
+        """Start ``cmd`` as node process ``name`` (its own session/process group).
+
+        ``env`` entries are added to the launcher's environment. Call it from
+        a thread that lives as long as the node: Linux sends the parent-death
+        signal when the creating thread ends.
+        """
+        if name in self._procs:
+            raise ValueError(f"a process named '{name}' was already started")
+        # The launcher pid lets run_node() nodes exit if the launcher dies
+        # without stopping them (Linux parent-death signal, see runner.py).
+        child_env = {**self.env, **(env or {}), 'CST_ROS_LAUNCHER_PID': str(os.getpid())}
+        popen = subprocess.Popen(
+            list(cmd), env=child_env, cwd=cwd, stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+        proc = _Proc(name, popen)
+        self._procs[name] = proc
+        for target in (self._pump, self._reap):
+            thread = threading.Thread(target=target, args=(proc,), daemon=True,
+                                      name=f'launch-{name}-{target.__name__[1:]}')
+            thread.start()
+            proc.threads.append(thread)
+        self._print(name, f'started pid {popen.pid}: {" ".join(cmd)}')
+        return popen
+
+    def _print(self, name: str, line: str) -> None:
+        with self._out_lock:
+            self._output.write(f'[{name}] {line}\n')
+            self._output.flush()
+
+    def _pump(self, proc: _Proc) -> None:
+        for raw in proc.popen.stdout:
+            self._print(proc.name, raw.decode('utf-8', 'replace').rstrip('\r\n'))
+        proc.popen.stdout.close()
+
+    def _reap(self, proc: _Proc) -> None:
+        code = proc.popen.wait()
+        self._print(proc.name, f'exited with code {code}')
+        self._wake()
+
+    def _wake(self) -> None:
+        try:
+            os.write(self._wake_w, b'\0')
+        except (BlockingIOError, OSError):
+            pass  # pipe full (already woken) or closed
+
+    # -- querying ------------------------------------------------------------
+    @property
+    def processes(self) -> Dict[str, subprocess.Popen]:
+        """Started processes by name."""
+        return {name: p.popen for name, p in self._procs.items()}
+
+    def returncodes(self) -> Dict[str, Optional[int]]:
+        """Exit code per process, None while running."""
+        return {name: p.popen.poll() for name, p in self._procs.items()}
+
+    def wait_for_graph(self, *, nodes: Iterable[str] = (), topics: Iterable[str] = (),
+                       services: Iterable[str] = (), timeout: float = 10.0) -> None:
+        """:func:`wait_for_graph` in the nodes' domain; RuntimeError if a node dies."""
+        def dead() -> Optional[str]:
+            codes = {n: c for n, c in self.returncodes().items() if c is not None}
+            return f'node process(es) exited while waiting for the graph: {codes}' \
+                if codes else None
+
+        wait_for_graph(nodes=nodes, topics=topics, services=services, timeout=timeout,
+                       env=self.env, abort=dead)
+
+    # -- waiting and stopping -----------------------------------------------
+    def request_stop(self, *_signal_args) -> None:
+        """Make :meth:`run` return; safe to call from a signal handler or thread."""
+        self._stop_requested = True
+        self._wake()
+
+    def wait(self, timeout: Optional[float] = None) -> Optional[str]:
+        """Block until a process exits (return its name), a stop request or timeout (None)."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            for name, code in self.returncodes().items():
+                if code is not None:
+                    return name
+            if self._stop_requested:
+                return None
+            remaining = None if deadline is None else deadline - time.monotonic()
+            if remaining is not None and remaining <= 0:
+                return None
+            ready, _, _ = select.select([self._wake_r], [], [], remaining)
+            if ready:
+                os.read(self._wake_r, 4096)
+
+    def run(self) -> int:
+        """Wait until a node exits or SIGINT/SIGTERM arrives, then stop all nodes.
+
+        Returns 0 after a signal or if the first node to end exited with 0,
+        otherwise that node's exit code (negative signal numbers become 128+n).
+        """
+        in_main = threading.current_thread() is threading.main_thread()
+        previous = {}
+        if in_main:
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                previous[sig] = signal.signal(sig, self.request_stop)
+        try:
+            first = self.wait()
+            code = 0 if first is None else self._procs[first].popen.returncode
+            if first is not None:
+                self._print(first, 'ended: stopping all nodes')
+        finally:
+            self.stop()
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+        return 128 - code if code < 0 else code
+
+    def _signal_groups(self, procs: Iterable[_Proc], sig: int) -> None:
+        for proc in procs:
+            try:
+                os.killpg(proc.popen.pid, sig)  # pgid == pid: own session
+            except (ProcessLookupError, PermissionError):
+                pass  # group already empty
+
+    def _wait_all(self, procs: List[_Proc], timeout: float) -> List[_Proc]:
+        deadline = time.monotonic() + timeout
+        for proc in procs:
+            try:
+                proc.popen.wait(max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+        return [p for p in procs if p.popen.poll() is None]
+
+    def stop(self) -> Dict[str, int]:
+        """Stop every process: SIGINT, then SIGTERM, then SIGKILL; returns exit codes."""
+        alive = [p for p in self._procs.values() if p.popen.poll() is None]
+        for sig, timeout in ((signal.SIGINT, self.sigint_timeout),
+                             (signal.SIGTERM, self.sigterm_timeout),
+                             (signal.SIGKILL, 5.0)):
+            if not alive:
+                break
+            if sig != signal.SIGINT:
+                names = ', '.join(p.name for p in alive)
+                self._print('launch', f'{names} still running: sending {signal.Signals(sig).name}')
+            self._signal_groups(alive, sig)
+            alive = self._wait_all(alive, timeout)
+        # Children a node left behind keep its group alive after it exited
+        # (so the group id cannot have been reused): kill them too.
+        for proc in self._procs.values():
+            members = _group_members(proc.popen.pid)
+            if members is None or members:
+                if members:
+                    self._print(proc.name, f'killing leftover processes {members}')
+                self._signal_groups([proc], signal.SIGKILL)
+                _wait_gone(members or [], timeout=2.0)
+        for proc in self._procs.values():
+            for thread in proc.threads:
+                thread.join(timeout=2.0)
+        return {name: p.popen.returncode for name, p in self._procs.items()}
+
+    def close(self) -> None:
+        """Stop all processes and release the wake-up pipe."""
+        self.stop()
+        for fd in (self._wake_r, self._wake_w):
+            with contextlib.suppress(OSError):
+                os.close(fd)
+        self._wake_r = self._wake_w = -1
+
+    def __enter__(self) -> 'Launcher':
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

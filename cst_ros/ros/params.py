@@ -1,0 +1,311 @@
+"""Declarative ROS parameters and a reader for ``ros__parameters`` YAML files.
+
+Declaring::
+
+    SPECS = [
+        Param('rate_hz', 50.0, 'publish rate [Hz]', range=(1.0, 1000.0)),
+        Param('horizon', 100, 'steps per episode', range=(1, 10_000)),
+        Param('task', 'cartpole', 'task name', choices=('cartpole', 'pendulum'),
+              read_only=True),
+    ]
+    values = declare_params(node, SPECS)      # {'rate_hz': 50.0, ...}
+
+Ranges go into the ``ParameterDescriptor`` (so ``ros2 param describe`` shows
+them) and are checked again, with choices and finiteness, on every later
+change; a rejected change returns ``SetParametersResult(successful=False,
+reason=...)`` and logs a warning.
+
+:func:`load_param_file` needs only PyYAML, not rclpy, so non-ROS code can read
+the same config files.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Dict, Iterable, List, Optional, Sequence, Tuple, Union
+
+import yaml
+
+_SCALARS = (bool, int, float, str)
+
+
+@dataclass(frozen=True)
+class Param:
+    """One parameter: ``name`` may be dotted (``'model.gamma'``).
+
+    Parameters
+    ----------
+    name : str
+    default : bool, int, float, str or non-empty list of one of them
+        Fixes the parameter type (ROS parameters are statically typed: a YAML
+        ``1`` for a float parameter is an error, write ``1.0``).
+    description : str
+    range : (low, high), optional
+        Inclusive bounds for int/float values (each element of a list).
+    read_only : bool
+        Settable only at start-up (command line, params file).
+    choices : sequence of str, optional
+        Allowed values of a string parameter.
+    """
+
+    name: str
+    default: Any
+    description: str = ''
+    range: Optional[Tuple[float, float]] = None
+    read_only: bool = False
+    choices: Optional[Sequence[str]] = None
+
+    def __post_init__(self):
+        kind = self.kind
+        if self.range is not None:
+            if kind not in (int, float):
+                raise ValueError(f"parameter '{self.name}': range needs an int or float "
+                                 f'default, got {self.default!r}')
+            low, high = self.range
+            if not low <= high:
+                raise ValueError(f"parameter '{self.name}': range {self.range} is empty")
+        if self.choices is not None and kind is not str:
+            raise ValueError(f"parameter '{self.name}': choices need a str default, "
+                             f'got {self.default!r}')
+        problem = self.check(self.default)
+        if problem:
+            raise ValueError(f'default: {problem}')
+
+    @property
+    def kind(self) -> type:
+        """Element type: bool, int, float or str."""
+        value = self.default
+        if isinstance(value, (list, tuple)):
+            if not value:
+                raise ValueError(f"parameter '{self.name}': an empty list default has no type")
+            value = value[0]
+        for t in _SCALARS:  # bool first: bool is a subclass of int
+            if type(value) is t:
+                return t
+        raise ValueError(f"parameter '{self.name}': unsupported default {self.default!r}")
+
+    def check(self, value) -> Optional[str]:
+        """Why ``value`` is not acceptable, or None if it is."""
+        is_list = isinstance(self.default, (list, tuple))
+        items = value if is_list and isinstance(value, (list, tuple)) else [value]
+        if is_list != isinstance(value, (list, tuple)):
+            return f"parameter '{self.name}': expected {'a list' if is_list else 'a scalar'}, " \
+                   f'got {value!r}'
+        for item in items:
+            if type(item) is not self.kind:
+                return f"parameter '{self.name}': expected {self.kind.__name__}, got {item!r}"
+            if self.kind is float and not math.isfinite(item):
+                return f"parameter '{self.name}': expected a finite value, got {item!r}"
+            if self.range is not None and not self.range[0] <= item <= self.range[1]:
+                return (f"parameter '{self.name}': {item!r} out of range "
+                        f'[{self.range[0]}, {self.range[1]}]')
+            if self.choices is not None and item not in self.choices:
+                return f"parameter '{self.name}': {item!r} not one of {list(self.choices)}"
+        return None
+
+
+def _descriptor(spec: Param):
+    from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+
+    description = spec.description
+    if spec.choices is not None:
+        description = f"{description} (one of: {', '.join(spec.choices)})".lstrip()
+    descriptor = ParameterDescriptor(name=spec.name, description=description,
+                                     read_only=spec.read_only)
+    # Descriptor ranges only apply to scalars in ROS; list elements are
+    # checked by the set-parameters callback alone.
+    if spec.range is not None and not isinstance(spec.default, (list, tuple)):
+        low, high = spec.range
+        if spec.kind is float:
+            descriptor.floating_point_range = [
+                FloatingPointRange(from_value=float(low), to_value=float(high), step=0.0)]
+        else:
+            descriptor.integer_range = [IntegerRange(from_value=int(low), to_value=int(high),
+                                                     step=1)]
+    return descriptor
+
+
+def declare_params(node, specs: Iterable[Param]) -> Dict[str, Any]:
+    """Declare ``specs`` on ``node`` and guard later changes.
+
+    Start-up values (params file, ``-p name:=value``) are validated too.
+
+    Returns
+    -------
+    dict
+        Parameter name -> current value (lists as Python lists).
+
+    Raises
+    ------
+    ValueError
+        A start-up value is invalid (message names the parameter and why).
+    """
+    from rcl_interfaces.msg import SetParametersResult
+    from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
+
+    specs = {s.name: s for s in specs}
+    values = {}
+    for spec in specs.values():
+        default = list(spec.default) if isinstance(spec.default, tuple) else spec.default
+        try:
+            param = node.declare_parameter(spec.name, default, _descriptor(spec))
+        except (InvalidParameterTypeException, InvalidParameterValueException) as exc:
+            raise ValueError(f"parameter '{spec.name}': invalid start-up value: {exc}") from None
+        value = _plain(param.value)
+        problem = spec.check(value)
+        if problem:
+            raise ValueError(f'invalid start-up value: {problem}')
+        values[spec.name] = value
+    log = node.get_logger()
+
+    def problems(parameters) -> List[str]:
+        return [p for p in (specs[q.name].check(_plain(q.value))
+                            for q in parameters if q.name in specs) if p]
+
+    def pre_set(parameters):
+        # rclpy applies the descriptor (range, read-only, type) before the
+        # on-set callbacks and does not log its refusals; logging here covers
+        # every refused change with one line.
+        for q in parameters:
+            spec = specs.get(q.name)
+            if spec is None:
+                continue
+            problem = spec.check(_plain(q.value))
+            if spec.read_only:
+                problem = f"parameter '{q.name}' is read-only"
+            if problem:
+                log.warning(f'rejected parameter change: {problem}')
+        return parameters
+
+    def on_set(parameters):
+        found = problems(parameters)
+        if found:
+            return SetParametersResult(successful=False, reason='; '.join(found))
+        return SetParametersResult(successful=True)
+
+    node.add_pre_set_parameters_callback(pre_set)
+    node.add_on_set_parameters_callback(on_set)
+    return values
+
+
+def _plain(value):
+    # rclpy returns array parameters as array.array / numpy arrays.
+    if isinstance(value, (str, bytes)) or not hasattr(value, '__len__'):
+        return value
+    return [v.item() if hasattr(v, 'item') else v for v in value]
+
+
+# -- YAML files ---------------------------------------------------------------
+
+class _RosYamlLoader(yaml.SafeLoader):
+    """SafeLoader that, like rcl's parser, reads ``1e-3`` as a float.
+
+    PyYAML follows YAML 1.1, where a float needs a dot (``1.0e-3``) and
+    ``1e-3`` is a string; rcl converts it to a double.
+    """
+
+
+_RosYamlLoader.add_implicit_resolver(
+    'tag:yaml.org,2002:float',
+    re.compile(r'''^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+                   |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
+                   |\.[0-9_]+(?:[eE][-+]?[0-9]+)?
+                   |[-+]?\.(?:inf|Inf|INF)
+                   |\.(?:nan|NaN|NAN))$''', re.X),
+    list('-+0123456789.'))
+
+def _node_pattern(key: str) -> re.Pattern:
+    # rcl's wildcards: '**' matches any number of name tokens, '*' exactly one.
+    tokens = [t for t in key.strip('/').split('/') if t]
+    parts = []
+    for token in tokens:
+        if token == '**':
+            parts.append(r'(/[^/]+)*')
+        elif token == '*':
+            parts.append(r'/[^/]+')
+        else:
+            parts.append('/' + re.escape(token))
+    return re.compile(''.join(parts) + r'\Z')
+
+
+def _flatten(tree: dict, prefix: str, out: dict) -> None:
+    for key, value in tree.items():
+        name = f'{prefix}{key}'
+        if isinstance(value, dict):
+            _flatten(value, name + '.', out)
+        else:
+            out[name] = value
+
+
+def _node_entries(tree: dict, prefix: str, where: str, out: list) -> None:
+    for key, value in tree.items():
+        if not isinstance(value, dict):
+            raise ValueError(f"{where}: '{prefix}/{key}' should map to 'ros__parameters:' "
+                             f'or to nested node names, got {value!r}')
+        name = f"{prefix}/{str(key).strip('/')}"
+        if 'ros__parameters' in value:
+            params = value['ros__parameters']
+            if not isinstance(params, dict):
+                raise ValueError(f"{where}: '{name}/ros__parameters' should be a mapping, "
+                                 f'got {params!r}')
+            flat: dict = {}
+            _flatten(params, '', flat)
+            out.append((name, flat))
+            rest = {k: v for k, v in value.items() if k != 'ros__parameters'}
+            if rest:
+                raise ValueError(f"{where}: unexpected keys {sorted(rest)} next to "
+                                 f"'{name}/ros__parameters'")
+        else:
+            _node_entries(value, name, where, out)
+
+
+def load_param_file(path: Union[str, Path], node: Optional[str] = None) -> Dict[str, Any]:
+    """Read a ROS ``ros__parameters`` YAML file into a flat ``{name: value}`` dict.
+
+    Nested mappings below ``ros__parameters`` become dotted names, as in ROS
+    (``model: {gamma: 0.9}`` -> ``'model.gamma'``).
+
+    Parameters
+    ----------
+    path : str or Path
+    node : str, optional
+        Fully qualified node name (``'/target/mapper'``; a plain ``'mapper'``
+        means the root namespace). Entries whose key matches it (``/**``,
+        ``/*/mapper``, ``/**/mapper``, ``target: {mapper: ...}``, ...) are
+        merged in file order, later ones winning, as rcl does. Without it
+        all entries are merged, and a name given two different values is an
+        error.
+
+    Raises
+    ------
+    ValueError
+        File structure not in the ROS format (message says where).
+    """
+    where = str(path)
+    with open(path, encoding='utf-8') as f:
+        tree = yaml.load(f, Loader=_RosYamlLoader)
+    if tree is None:
+        return {}
+    if not isinstance(tree, dict):
+        raise ValueError(f"{where}: expected a mapping of node names to 'ros__parameters:'")
+    entries: list = []
+    _node_entries(tree, '', where, entries)
+    result: Dict[str, Any] = {}
+    if node is not None:
+        fqn = node if node.startswith('/') else '/' + node
+        for key, flat in entries:
+            if _node_pattern(key).match(fqn):
+                result.update(flat)
+        return result
+    origin: Dict[str, str] = {}
+    for key, flat in entries:
+        for name, value in flat.items():
+            if name in result and result[name] != value:
+                raise ValueError(f"{where}: '{name}' is {result[name]!r} for '{origin[name]}' "
+                                 f"but {value!r} for '{key}'; pass node= to choose")
+            result[name] = value
+            origin[name] = key
+    return result

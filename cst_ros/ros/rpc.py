@@ -1,0 +1,421 @@
+"""Request/response of float64 batches over two topics.
+
+common_interfaces has no service type with float arrays, and custom .srv
+files cannot be built here, so a call is a pair of topics, both
+``std_msgs/msg/Float64MultiArray`` with the batch layout of
+:mod:`cst_ros.ros.arrays`, QoS reliable / volatile / keep-last ``depth``.
+
+Wire protocol (tags are ``layout.dim[2:]``: size 1, stride 1)
+-------------------------------------------------------------
+request   shape (n, d), data row-major; tags ``['request_id:<uuid>:<seq>']``
+reply     shape (n, k), data row-major; tags ``['request_id:<uuid>:<seq>']``
+error     shape (0, 0), no data;  tags ``['request_id:<uuid>:<seq>', 'error:<reason>']``
+ping      shape (0, 0), no data;  tags ``['request_id:<uuid>:<seq>', 'ping']``
+pong      shape (0, 0), no data;  tags ``['request_id:<uuid>:<seq>', 'pong']``
+
+``<uuid>`` is 32 hex digits chosen by each client, ``<seq>`` a decimal
+counter. The server copies the request id tag verbatim into its reply. Every
+client receives all replies and keeps only those carrying its uuid, so any
+number of clients (threads or processes) can share one server. With several
+servers on the same topics each request gets several replies; the first one
+wins, the rest are dropped.
+"""
+
+from __future__ import annotations
+
+import atexit
+import itertools
+import threading
+import time
+import traceback
+import uuid
+import weakref
+from typing import Callable, Optional
+
+import numpy as np
+import rclpy
+from rclpy.context import Context
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
+from rclpy.executors import ExternalShutdownException, ShutdownException, \
+    SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import Float64MultiArray
+
+from cst_ros.ros.arrays import as_batch, batch_to_msg, msg_tags, msg_to_batch
+
+REQUEST_ID_PREFIX = 'request_id:'
+ERROR_PREFIX = 'error:'
+PING_TAG = 'ping'
+PONG_TAG = 'pong'
+# Each blocking query() keeps one request in flight, so this covers 64
+# concurrent callers (threads, processes) before keep-last drops anything.
+DEFAULT_DEPTH = 64
+_MAX_REASON = 1000
+# While matched but not yet answered, a ping is repeated this often: a reader
+# can see the server's writer before that writer has matched it, so the
+# first ping may be lost on a volatile topic.
+_PING_RESEND_S = 0.1
+# Safety net for middlewares without matched events: re-check the matched
+# counts at least this often while waiting. Fast DDS sends the events, so
+# normally the wait ends as soon as discovery completes.
+_RECHECK_S = 0.25
+
+
+def rpc_qos(depth: int = DEFAULT_DEPTH) -> QoSProfile:
+    """QoS of both RPC topics: reliable, volatile, keep last ``depth``."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
+class RpcError(RuntimeError):
+    """The server answered with an error reply; ``reason`` is its text."""
+
+    def __init__(self, reason: str):
+        super().__init__(reason)
+        self.reason = reason
+
+
+def _status_msg(request_id: str, status: str) -> Float64MultiArray:
+    return batch_to_msg(np.empty((0, 0)), tags=[request_id, status], allow_empty=True)
+
+
+def _find_request_id(msg: Float64MultiArray) -> Optional[str]:
+    # Searched in all dims, not only the tags, so that even a request with a
+    # broken layout gets its error reply.
+    for d in msg.layout.dim:
+        if d.label.startswith(REQUEST_ID_PREFIX):
+            return d.label
+    return None
+
+
+class ArrayRpcServer:
+    """Serve ``handler`` on ``request_topic``, answering on ``reply_topic``.
+
+    Parameters
+    ----------
+    node : rclpy.node.Node
+    request_topic, reply_topic : str
+        Resolved by ``node`` (namespace and remaps apply).
+    handler : callable
+        ``handler(states: ndarray (n, d)) -> ndarray (n, k)``. ``states`` is
+        finite with ``n >= 1``; the handler checks ``d`` itself and raises
+        ``ValueError`` with a reason for bad input. Any exception becomes an
+        error reply and a log line; the server keeps serving.
+    callback_group : CallbackGroup, optional
+        Default: the node's (mutually exclusive, so calls are serialized). With
+        a ``ReentrantCallbackGroup`` the handler must be thread-safe.
+    depth : int
+        Queue depth of both topics (bursts from many clients).
+    """
+
+    def __init__(self, node: Node, request_topic: str, reply_topic: str,
+                 handler: Callable[[np.ndarray], np.ndarray], callback_group=None,
+                 *, depth: int = DEFAULT_DEPTH):
+        self._node = node
+        self._handler = handler
+        self._log = node.get_logger()
+        self._publisher = node.create_publisher(Float64MultiArray, reply_topic, rpc_qos(depth),
+                                                callback_group=callback_group)
+        self._subscription = node.create_subscription(
+            Float64MultiArray, request_topic, self._on_request, rpc_qos(depth),
+            callback_group=callback_group)
+        self.request_topic = self._subscription.topic_name
+        self.reply_topic = self._publisher.topic_name
+        self.served = 0
+        self.rejected = 0
+
+    def _on_request(self, msg: Float64MultiArray) -> None:
+        request_id = _find_request_id(msg)
+        if request_id is None:
+            self.rejected += 1
+            self._log.warning(f'{self.request_topic}: dropped a request without a '
+                              f"'{REQUEST_ID_PREFIX}<uuid>:<seq>' tag (nobody to answer)")
+            return
+        if PING_TAG in msg_tags(msg):
+            self._publisher.publish(_status_msg(request_id, PONG_TAG))
+            return
+        try:
+            states = msg_to_batch(msg)
+        except ValueError as exc:
+            return self._reject(request_id, f'bad request: {exc}')
+        try:
+            result = self._handler(states)
+        except ValueError as exc:
+            return self._reject(request_id, str(exc))
+        except Exception as exc:  # a handler bug must not kill the node
+            self._log.error(f'{self.request_topic}: handler failed on request {request_id}:\n'
+                            f'{traceback.format_exc().rstrip()}')
+            return self._reject(request_id, f'internal error: {type(exc).__name__}: {exc}',
+                                log=False)
+        try:
+            reply = batch_to_msg(as_batch(result, rows=states.shape[0], name='handler result'),
+                                 tags=[request_id])
+        except ValueError as exc:
+            self._log.error(f'{self.request_topic}: handler returned a bad result for '
+                            f'{states.shape} states: {exc}')
+            return self._reject(request_id, f'internal error: {exc}', log=False)
+        self._publisher.publish(reply)
+        self.served += 1
+
+    def _reject(self, request_id: str, reason: str, log: bool = True) -> None:
+        reason = reason[:_MAX_REASON]
+        self.rejected += 1
+        if log:
+            self._log.warning(f'{self.request_topic}: rejected request {request_id}: {reason}')
+        self._publisher.publish(_status_msg(request_id, ERROR_PREFIX + reason))
+
+    def destroy(self) -> None:
+        """Remove the server's publisher and subscription from the node."""
+        self._node.destroy_subscription(self._subscription)
+        self._node.destroy_publisher(self._publisher)
+
+
+# Standalone clients of one process share one private context, i.e. one DDS
+# participant: a new participant can take up to one Fast DDS announcement
+# period (3 s) to discover the others, an extra node in a known one does not.
+_contexts_lock = threading.Lock()
+_contexts: dict = {}  # domain_id -> [Context, number of clients]
+_live_clients: 'weakref.WeakSet[ArrayRpcClient]' = weakref.WeakSet()
+
+
+def _acquire_context(domain_id: Optional[int]) -> Context:
+    with _contexts_lock:
+        entry = _contexts.get(domain_id)
+        if entry is None or not entry[0].ok():
+            context = Context()
+            rclpy.init(args=[], context=context, domain_id=domain_id)
+            entry = _contexts[domain_id] = [context, 0]
+        entry[1] += 1
+        return entry[0]
+
+
+def _release_context(context: Context) -> None:
+    with _contexts_lock:
+        for key, entry in list(_contexts.items()):
+            if entry[0] is context:
+                entry[1] -= 1
+                if entry[1] > 0:
+                    return
+                del _contexts[key]
+        context.try_shutdown()
+
+
+@atexit.register
+def _close_live_clients() -> None:
+    # A client thread still inside rcl's wait when the interpreter finalizes
+    # aborts the process ("terminate called without an active exception").
+    for client in list(_live_clients):
+        client.close()
+
+
+class _Pending:
+    __slots__ = ('event', 'reply')
+
+    def __init__(self):
+        self.event = threading.Event()
+        self.reply: Optional[Float64MultiArray] = None
+
+
+class ArrayRpcClient:
+    """Blocking client of an :class:`ArrayRpcServer`; thread-safe.
+
+    The client always spins its own small hidden node in its own executor
+    thread, so its replies are processed whatever the caller does:
+
+    * standalone (``node=None``): the node lives in a private rclpy context
+      (shared by the standalone clients of the process, apart from the
+      default context), usable from a plain Python program without
+      ``rclpy.init``; clients still open at exit are closed then;
+    * inside a node (``node=...``): the helper node shares ``node``'s context
+      (and DDS participant), and the topic names are resolved by ``node``
+      (its namespace and remaps). ``query`` may then be called from any
+      callback of any executor spinning ``node``, single- or multi-threaded,
+      without deadlock: it waits on a ``threading.Event`` that the client's
+      own thread sets, never on the caller's executor. It does block the
+      calling callback (and its callback group) for up to ``timeout``.
+
+    Parameters
+    ----------
+    request_topic, reply_topic : str
+    node : rclpy.node.Node, optional
+    depth : int
+        Queue depth of both topics.
+    domain_id : int, optional
+        Standalone only; default ``ROS_DOMAIN_ID``.
+    """
+
+    def __init__(self, request_topic: str, reply_topic: str, *, node: Optional[Node] = None,
+                 depth: int = DEFAULT_DEPTH, domain_id: Optional[int] = None):
+        self._uuid = uuid.uuid4().hex
+        self._prefix = f'{REQUEST_ID_PREFIX}{self._uuid}:'
+        self._seq = itertools.count()
+        self._lock = threading.Lock()
+        self._changed = threading.Condition(self._lock)  # matched counts or pong
+        self._pending: dict = {}
+        self._connected = False
+        self._closed = False
+        if node is None:
+            self._shared_context = _acquire_context(domain_id)
+            context = self._shared_context
+        else:
+            self._shared_context = None
+            context = node.context
+            request_topic = node.resolve_topic_name(request_topic)
+            reply_topic = node.resolve_topic_name(reply_topic)
+        try:
+            # use_global_arguments=False: names are already resolved, command
+            # line remaps must not be applied a second time.
+            self._node = Node(f'_cst_rpc_client_{self._uuid[:12]}', context=context,
+                              use_global_arguments=False, start_parameter_services=False)
+            self._publisher = self._node.create_publisher(
+                Float64MultiArray, request_topic, rpc_qos(depth),
+                event_callbacks=PublisherEventCallbacks(matched=self._on_matched))
+            self._subscription = self._node.create_subscription(
+                Float64MultiArray, reply_topic, self._on_reply, rpc_qos(depth),
+                event_callbacks=SubscriptionEventCallbacks(matched=self._on_matched))
+            self.request_topic = self._publisher.topic_name
+            self.reply_topic = self._subscription.topic_name
+            self._wake = self._node.create_guard_condition(lambda: None)
+            self._executor = SingleThreadedExecutor(context=context)
+            self._executor.add_node(self._node)
+        except Exception:
+            if self._shared_context is not None:
+                _release_context(self._shared_context)
+            raise
+        self._thread = threading.Thread(target=self._spin, daemon=True,
+                                        name=f'rpc-client-{self._uuid[:8]}')
+        self._thread.start()
+        _live_clients.add(self)
+
+    # -- executor thread ---------------------------------------------------
+    def _spin(self) -> None:
+        try:
+            while not self._closed and self._node.context.ok():
+                self._executor.spin_once()
+        except (ExternalShutdownException, ShutdownException):
+            pass  # context shut down (e.g. Ctrl-C): queries time out or see close()
+
+    def _on_matched(self, _status) -> None:
+        with self._lock:
+            if not self._is_matched():
+                self._connected = False  # server gone: ping again before the next query
+            self._changed.notify_all()
+
+    def _on_reply(self, msg: Float64MultiArray) -> None:
+        request_id = _find_request_id(msg)
+        if request_id is None or not request_id.startswith(self._prefix):
+            return  # another client's reply
+        try:
+            seq = int(request_id[len(self._prefix):])
+        except ValueError:
+            return
+        with self._lock:
+            self._connected = True
+            pending = self._pending.pop(seq, None)
+            self._changed.notify_all()
+        if pending is not None:
+            pending.reply = msg
+            pending.event.set()
+
+    # -- caller side -------------------------------------------------------
+    def _is_matched(self) -> bool:
+        return (self._publisher.get_subscription_count() > 0
+                and self._subscription.get_publisher_count() > 0)
+
+    def _request_id(self) -> tuple:
+        seq = next(self._seq)
+        return seq, f'{self._prefix}{seq}'
+
+    def wait_for_server(self, timeout: float = 5.0) -> bool:
+        """Wait until a server answers a ping; False after ``timeout`` seconds.
+
+        Waits on matched events of both topics, then pings until the pong
+        arrives (which proves the reply path has matched too).
+        """
+        deadline = time.monotonic() + timeout
+        last_ping = -float('inf')
+        with self._lock:
+            while not self._connected:
+                if self._closed:
+                    return False
+                now = time.monotonic()
+                if now >= deadline:
+                    return False
+                wait = _RECHECK_S
+                if self._is_matched():
+                    if now - last_ping >= _PING_RESEND_S:
+                        _, request_id = self._request_id()
+                        self._publisher.publish(_status_msg(request_id, PING_TAG))
+                        last_ping = now
+                    wait = _PING_RESEND_S - (now - last_ping)
+                self._changed.wait(min(wait, deadline - now))
+            return True
+
+    def query(self, states, timeout: float = 5.0) -> np.ndarray:
+        """Send ``states`` (n, d) and return the server's result (n, k).
+
+        Waits for the server first if it has not answered yet. ``timeout``
+        (seconds) covers both.
+
+        Raises
+        ------
+        ValueError
+            ``states`` is not 2-D (contents are validated by the server).
+        RpcError
+            The server's error reply (reason in ``.reason``) or client closed.
+        TimeoutError
+            No server, or no reply within ``timeout``.
+        """
+        x = as_batch(states, allow_empty=True, check_finite=False)
+        deadline = time.monotonic() + timeout
+        if not self._connected and not self.wait_for_server(timeout):
+            raise TimeoutError(f'no ArrayRpcServer answered on {self.request_topic} -> '
+                               f'{self.reply_topic} within {timeout:g} s')
+        seq, request_id = self._request_id()
+        pending = _Pending()
+        with self._lock:
+            if self._closed:
+                raise RpcError('client closed')
+            self._pending[seq] = pending
+        self._publisher.publish(batch_to_msg(x, tags=[request_id], allow_empty=True,
+                                             check_finite=False))
+        if not pending.event.wait(max(0.0, deadline - time.monotonic())):
+            with self._lock:
+                self._pending.pop(seq, None)
+            raise TimeoutError(f'no reply to {x.shape} request {seq} on {self.request_topic} '
+                               f'within {timeout:g} s')
+        if pending.reply is None:
+            raise RpcError('client closed')
+        for tag in msg_tags(pending.reply):
+            if tag.startswith(ERROR_PREFIX):
+                raise RpcError(tag[len(ERROR_PREFIX):])
+        return msg_to_batch(pending.reply, rows=x.shape[0])
+
+    def close(self) -> None:
+        """Stop the client thread and release its node (and the private context)."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            pending, self._pending = self._pending, {}
+            self._changed.notify_all()
+        for p in pending.values():
+            p.event.set()  # reply None -> RpcError('client closed')
+        try:
+            self._wake.trigger()
+        except Exception:
+            pass  # context already shut down: the thread is leaving anyway
+        self._thread.join()
+        self._executor.shutdown()
+        self._node.destroy_node()
+        if self._shared_context is not None:
+            _release_context(self._shared_context)
+        _live_clients.discard(self)
+
+    def __enter__(self) -> 'ArrayRpcClient':
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

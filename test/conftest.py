@@ -1,0 +1,25 @@
+"""Test-run setup shared by all tests.
+
+Every pytest run gets its own free ROS_DOMAIN_ID with discovery limited to
+this host, set before any test creates a ROS context, so parallel runs and
+other ROS processes on the machine cannot cross-talk. Subprocesses started by
+tests inherit it.
+"""
+
+import os
+import sys
+
+
+def pytest_configure(config):
+    try:
+        from cst_ros.ros.launcher import pick_domain_id  # no rclpy import
+    except ImportError:  # plain `pytest` puts test/ on sys.path, not the repo
+        sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+        from cst_ros.ros.launcher import pick_domain_id
+    os.environ['ROS_DOMAIN_ID'] = str(pick_domain_id())
+    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+
+
+def pytest_report_header(config):
+    return (f"ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID')} "
+            f"ROS_AUTOMATIC_DISCOVERY_RANGE={os.environ.get('ROS_AUTOMATIC_DISCOVERY_RANGE')}")

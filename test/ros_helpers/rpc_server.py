@@ -1,0 +1,49 @@
+"""RPC server node for the tests, run as its own process through run_node.
+
+Reply per row: ``[gain * x..., sum(x)]``, shape (n, dim + 1). Sentinel
+inputs exercise the failure paths: ``x[0, 0] == -999`` makes the handler
+raise RuntimeError, ``x[0, 0] == -777`` makes it return NaN.
+"""
+
+import sys
+
+import numpy as np
+from rclpy.node import Node
+
+from cst_ros.ros.arrays import as_batch
+from cst_ros.ros.params import Param, declare_params
+from cst_ros.ros.rpc import ArrayRpcServer
+from cst_ros.ros.runner import run_node
+
+SPECS = [
+    Param('dim', 4, 'state dimension', range=(1, 64)),
+    Param('gain', 2.0, 'output gain', range=(0.0, 10.0)),
+    Param('mode', 'normal', 'test mode', choices=('normal', 'strict')),
+    Param('label', 'fixed', 'cannot change at run time', read_only=True),
+]
+
+
+class RpcTestServer(Node):
+    def __init__(self):
+        super().__init__('rpc_test_server')
+        declare_params(self, SPECS)
+        self.server = ArrayRpcServer(self, 'query', 'reply', self.on_states)
+        self.get_logger().info(f'serving {self.server.request_topic} -> {self.server.reply_topic}')
+
+    def on_states(self, states: np.ndarray) -> np.ndarray:
+        x = as_batch(states, dim=self.get_parameter('dim').value)
+        if x[0, 0] == -999:
+            raise RuntimeError('simulated handler bug')
+        if x[0, 0] == -777:
+            return np.full((x.shape[0], x.shape[1] + 1), np.nan)
+        gain = self.get_parameter('gain').value
+        return np.hstack([gain * x, x.sum(axis=1, keepdims=True)])
+
+
+if __name__ == '__main__':
+    # Single-threaded: rclpy 7.1's MultiThreadedExecutor delays requests by up
+    # to ~1 s under concurrent load (ros2/rclpy#1452), which would make the
+    # test slow and timing-sensitive. Pass --multi-threaded to use it anyway.
+    multi = '--multi-threaded' in sys.argv
+    argv = [a for a in sys.argv if a != '--multi-threaded']
+    sys.exit(run_node(RpcTestServer, argv, multi_threaded=multi))
