@@ -20,7 +20,8 @@
         state_low: [-3.141592653589793, -6.0]     # rad, rad/s
         state_high: [3.141592653589793, 6.0]
       subspace: [theta, omega]
-      features: quadratic         # paper: (theta^2, theta, omega^2, omega, 1)
+      features: angle             # quadratic in (cos theta, sin theta, omega); the paper's
+                                  # 'quadratic' cannot hold the pendulum up (final reward < 0)
       fvi_samples: 5000
     target:
       system:
@@ -32,12 +33,13 @@
         x_limit: 2.5              # m, the track ends (paper: -2.5 <= x <= 2.5)
         reward_scale: 10.0        # R = 10 cos(theta)
         actions: [-10.0, 10.0]    # N
-        dt: 0.1
+        dt: 0.1                   # s; at >= 0.2 s even the optimal bang-bang control cannot balance
         substeps: 5
-        state_low: [-3.141592653589793, -6.0, -2.4, -3.0]   # rad, rad/s, m, m/s
-        state_high: [3.141592653589793, 6.0, 2.4, 3.0]
+        state_low: [-3.141592653589793, -6.0, -2.4, -3.0]   # rad, rad/s, m, m/s: start box of
+        state_high: [3.141592653589793, 6.0, 2.4, 3.0]      # sampling and evaluation; also tanh scales
       subspace: [theta, omega]
-      features: quadratic
+      features: squashed4         # degree-4 monomials of (cos th, sin th, tanh(v/scale)); bounded,
+                                  # holds (E - E_top)^2; polynomial sets make FVI spin the pole
     mapping:
       beta1: 0.9                  # rad, rad/s
       scale_subspace: false
@@ -47,11 +49,11 @@
       beta2: 1.5
       n_neighbors: 16
     fvi:
-      tol: 1.0e-4
+      tol: 1.0e-3                 # relative change of Psi that ends a fit (inner loop)
       max_iter: 200                # backups per fit (inner loop)
       outer_tol: 2.0e-2           # Algorithm 4: re-sampling stops when Psi moves less
-      max_outer: 30               # Algorithm 4: cap on re-sampling rounds
-      rollout_length: 20
+      max_outer: 15               # Algorithm 4: cap on re-sampling rounds (at 1000 samples it cycles)
+      rollout_length: 10          # states per roll-out (1 s); with 20 Algorithm 4 did not settle in 30 rounds
     evaluation:
       n_starts: 1000
-      horizon: 100                # 10 s
+      horizon: 50                 # 5 s; the discounted-optimal controller is up within 2 s

@@ -8,6 +8,7 @@ COMMANDS = {
     "table1": ("cst_ros.table1", "reproduce the paper's Table 1 offline (no ROS needed)"),
     "launch": ("cst_ros.launch", "run the whole pipeline as node processes (like ros2 launch)"),
     "run": ("cst_ros.run", "run one node, like `ros2 run cst_ros <node> [--ros-args ...]`"),
+    "bag": ("cst_ros.bag.cli", "info / play / record / recover / evaluate MCAP bags"),
 }
 
 USAGE = "usage: cst-ros <command> [args...]\n\ncommands:\n" + "\n".join(

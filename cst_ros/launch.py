@@ -14,6 +14,7 @@ import sys
 import threading
 import time
 
+from cst_ros.bag_evaluate import experiment_message_data
 from cst_ros.core.config import EXPERIMENTS, config_path
 
 # (process name, module, namespace, node name, extra parameters)
@@ -50,6 +51,9 @@ def parse_args(argv):
     p.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID (default: a free random one)")
     p.add_argument("--timeout", type=float, default=300.0, help="give up after this many seconds")
     p.add_argument("--json", metavar="PATH", help="write the results as JSON")
+    p.add_argument("--name", help="run name: the bag is runs/<name>/<name>.mcap "
+                                  "(default <experiment>_<date>-<time>)")
+    p.add_argument("--no-record", action="store_true", help="do not record a bag")
     p.add_argument("--quiet", action="store_true", help="do not echo the nodes' log lines")
     a = p.parse_args(argv)
     if a.samples is not None and a.samples < 1:
@@ -66,9 +70,10 @@ def parse_args(argv):
 
 
 class _Monitor:
-    """Collects the latched results and diagnostics of the run in this process."""
+    """Collects the latched results and diagnostics of the run in this process and
+    publishes the run's parameters, latched, on /cst_ros/experiment (for bag evaluate)."""
 
-    def __init__(self):
+    def __init__(self, experiment_json):
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.executors import SingleThreadedExecutor
@@ -89,6 +94,9 @@ class _Monitor:
         for key, topic in DIAGNOSTICS.items():
             self.node.create_subscription(DiagnosticArray, topic,
                                           lambda m, k=key: self._on_diag(k, m), latched_qos())
+        self.experiment_pub = self.node.create_publisher(String, "/cst_ros/experiment",
+                                                         latched_qos())
+        self.experiment_pub.publish(String(data=experiment_json))
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self.thread = threading.Thread(target=self._spin, daemon=True)
@@ -147,6 +155,11 @@ def main(argv=None):
     seed = file_params.get("seed", 0) if args.seed is None else args.seed
     out = open(os.devnull, "w") if args.quiet else sys.stdout
     launcher = Launcher(domain_id=args.domain_id, output=out)
+    # the recorder has a launcher of its own so that it is stopped after the nodes
+    recorder = None if args.no_record else Launcher(domain_id=launcher.domain_id, output=out)
+    name = args.name or time.strftime(f"{os.path.splitext(os.path.basename(args.experiment))[0]}"
+                                      f"_%Y_%m_%d-%H_%M_%S")
+    bag = os.path.abspath(os.path.join("runs", name, f"{name}.mcap"))
     # this process's monitor node must join the same isolated domain
     os.environ.update({k: v for k, v in launcher.env.items() if k.startswith("ROS_")})
     print(f"cst-ros launch {args.experiment}: ROS_DOMAIN_ID={launcher.domain_id}, "
@@ -156,10 +169,14 @@ def main(argv=None):
     monitor = None
     code = 1
     try:
-        for name, module, ns, node, extra in GRAPH:
-            launcher.start(name, node_command(module, ns, node, args.params_file,
+        if recorder is not None:
+            recorder.start("bag_recorder", [sys.executable, "-m", "cst_ros.nodes.bag_recorder",
+                                            "--ros-args", "-p", f"output:={bag}"])
+            recorder.wait_for_graph(nodes=["/bag_recorder"], timeout=30)
+        monitor = _Monitor(experiment_message_data(args.params_file, {"samples": n, "seed": seed}))
+        for proc, module, ns, node, extra in GRAPH:
+            launcher.start(proc, node_command(module, ns, node, args.params_file,
                                               {**extra, "samples": n, "seed": seed}))
-        monitor = _Monitor()
         stop = threading.Event()
         import signal
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -187,10 +204,15 @@ def main(argv=None):
         launcher.close()
         if monitor is not None:
             monitor.close()
+        if recorder is not None:
+            recorder.stop()
+            recorder.close()
     if monitor is not None and code == 0:
         print(format_results(monitor.results, monitor.diagnostics, args.experiment, n, seed))
         print(f"\npipeline wall time: {time.perf_counter() - t0:.1f} s "
               f"({len(GRAPH)} node processes, all stopped)")
+        if recorder is not None:
+            print(f"bag: {bag}  (cst-ros bag info / evaluate {os.path.relpath(bag)})")
         if args.json:
             os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
             with open(args.json, "w") as f:

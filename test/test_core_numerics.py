@@ -87,6 +87,20 @@ def test_cart_stays_on_the_track():
     assert s[0, 3] <= 0.0 + 1e-9 or s[0, 2] < cp.x_limit
 
 
+def test_a_cart_pushed_into_the_wall_stays_and_the_pole_pivots():
+    cp = CartPole(substeps=10)
+    s = np.array([[0.3, 0.0, cp.x_limit, 0.0]])
+    theta = np.array([[0.3, 0.0]])
+    # the fixed-pivot pole: (4/3) l theta'' = g sin(theta), a pendulum with m l^2 = 4/3 l, m g l = g
+    pivot = InvertedPendulum(mass=1.0, length=1.0, gravity=cp.gravity / (cp.pole_half_length * 4 / 3),
+                             substeps=10)
+    for _ in range(5):
+        s = cp.step(s, 10.0)
+        theta = pivot.step(theta, 0.0)
+        assert s[0, 2] == cp.x_limit and s[0, 3] == 0.0
+    np.testing.assert_allclose(s[0, :2], theta[0], atol=1e-12)
+
+
 def test_successors_match_step_for_each_action():
     cp = CartPole()
     s = cp.sample_states(np.random.default_rng(3), 7)
@@ -114,6 +128,19 @@ def test_action_sets_are_the_papers():
 
 
 # -- features --------------------------------------------------------------------------
+@pytest.mark.parametrize("kind", ["angle3", "angle4", "squashed3", "squashed4"])
+def test_polynomial_feature_columns_are_products_of_their_factors(kind):
+    from cst_ros.core.features import _monomials
+    cp = CartPole()
+    phi = Features.for_system(kind, cp)
+    s = cp.sample_states(np.random.default_rng(4), 30)
+    z = phi._base(s)
+    mons = _monomials(z.shape[1], int(kind[-1]), np.array([False, True, False, False, False]))
+    want = np.stack([np.prod(z[:, list(m)], axis=1) for m in mons], axis=1)
+    np.testing.assert_allclose(phi(s), want, rtol=0, atol=1e-15)
+    assert np.all(np.abs(phi(s * 100)) <= 1.0 + 1e-12) if kind.startswith("squashed") else True
+
+
 def test_quadratic_features_are_the_papers():
     phi = Features("quadratic", ("x1", "v1"))
     np.testing.assert_array_equal(phi(np.array([[2.0, 3.0]])), [[4.0, 2.0, 9.0, 3.0, 1.0]])

@@ -67,8 +67,9 @@ class Features:
                 base.append(f"tanh({n}/{sc[i]:g})" if kind in _SQUASHED else n)
                 is_sin.append(False)
         if kind in _POLY_DEGREE:
-            self._monomials = _monomials(len(base), _POLY_DEGREE[kind], np.array(is_sin))
-            self.names = [("*".join(base[i] for i in m) if m else "1") for m in self._monomials]
+            monomials = _monomials(len(base), _POLY_DEGREE[kind], np.array(is_sin))
+            self.names = [("*".join(base[i] for i in m) if m else "1") for m in monomials]
+            self._layers = _layers(monomials)
             return
         iu, ju = np.triu_indices(len(base))
         self._pairs = (iu, ju)
@@ -110,7 +111,11 @@ class Features:
             out[:, 1:-1:2] = s
             out[:, -1] = 1.0
         elif self.kind in _POLY_DEGREE:
-            out = _evaluate_monomials(self._base(s), self._monomials)
+            z = self._base(s)
+            out = np.empty((s.shape[0], self.n_features))
+            out[:, 0] = 1.0
+            for cols, parents, factors in self._layers:
+                out[:, cols] = out[:, parents] * z[:, factors]
         else:
             z = self._base(s)
             iu, ju = self._pairs
@@ -134,9 +139,11 @@ def _monomials(n_base, degree, is_sin):
     return out
 
 
-def _evaluate_monomials(z, monomials):
-    """(n, p) values of ``monomials`` on base columns z (n, b), built degree by degree."""
-    cols = {(): np.ones(z.shape[0])}
+def _layers(monomials):
+    """Per degree: (columns, parent columns, base factors) so that each degree's monomials
+    are their degree-1-lower parent times one base column: one product per degree."""
+    index = {m: i for i, m in enumerate(monomials)}
+    layers = {}
     for m in monomials[1:]:
-        cols[m] = cols[m[:-1]] * z[:, m[-1]]
-    return np.stack([cols[m] for m in monomials], axis=1)
+        layers.setdefault(len(m), []).append((index[m], index[m[:-1]], m[-1]))
+    return [tuple(np.array(v) for v in zip(*layers[d])) for d in sorted(layers)]

@@ -14,6 +14,7 @@ the samples change only where the greedy policy changes.
 import time
 
 import numpy as np
+from scipy.linalg import cho_factor, cho_solve
 
 from ._validation import as_batch, check_fitted, in_unit_interval, positive, positive_int
 from .features import Features
@@ -56,16 +57,18 @@ class FittedValueIteration:
         return self.features
 
     def _solver(self, Phi):
-        """Matrix M with Psi = M y for the ridge least-squares fit on features Phi (m, p)."""
+        """y -> Psi, the ridge least-squares fit on features Phi (m, p), by Cholesky."""
         G = Phi.T @ Phi
         G[np.diag_indices_from(G)] += self.ridge * Phi.shape[0]
         try:
-            return np.linalg.solve(G, Phi.T)
-        except np.linalg.LinAlgError:
-            return np.linalg.pinv(Phi)
+            factor = cho_factor(G)
+            return lambda y: cho_solve(factor, Phi.T @ y)
+        except np.linalg.LinAlgError:  # rank-deficient without ridge: minimum-norm fit
+            P = np.linalg.pinv(Phi)
+            return lambda y: P @ y
 
-    def _backup(self, psi, R, Phi_next, M):
-        return M @ (R + self.gamma * np.max(Phi_next @ psi, axis=0))
+    def _backup(self, psi, R, Phi_next, solve):
+        return solve(R + self.gamma * np.max(Phi_next @ psi, axis=0))
 
     def _converged(self, new, old):
         delta = float(np.max(np.abs(new - old)))
@@ -76,12 +79,12 @@ class FittedValueIteration:
         S = as_batch("states", states, system.state_dim)
         phi = self._phi(system)
         Phi, Phi_next = phi(S), phi(system.successors(S))
-        R, M = system.reward(S), self._solver(Phi)
+        R, solve = system.reward(S), self._solver(Phi)
         psi = np.zeros(phi.n_features)
         deltas, converged = [], False
         t0 = time.perf_counter()
         for _ in range(self.max_iter):
-            new = self._backup(psi, R, Phi_next, M)
+            new = self._backup(psi, R, Phi_next, solve)
             delta, converged = self._converged(new, psi)
             psi = new
             deltas.append(delta)
@@ -160,10 +163,10 @@ class FittedValueIterationTransfer(FittedValueIteration):
         seen, cycle = {hash(S.tobytes()): (1, S)}, 0  # sample set -> (round that used it, S)
         while True:
             outer += 1
-            R, Phi_next, M = system.reward(S), phi(succ), self._solver(phi(S))
+            R, Phi_next, solve = system.reward(S), phi(succ), self._solver(phi(S))
             before = psi
             for _ in range(self.max_iter):
-                new = self._backup(psi, R, Phi_next, M)
+                new = self._backup(psi, R, Phi_next, solve)
                 delta, done = self._converged(new, psi)
                 psi = new
                 deltas.append(delta)

@@ -368,7 +368,8 @@ class CartPole(System):
     """Barto/gymnasium cart-pole, theta = 0 upright, cart on a track |x| <= x_limit.
 
     ``pole_half_length`` is l, half the pole length.  At the track ends the cart stops
-    (inelastic wall): x is clipped and an outward velocity is zeroed.
+    (inelastic wall): x is clipped and an outward velocity is zeroed; while the net force
+    pushes it into the wall it stays there and the pole swings about a fixed pivot.
     """
 
     kind = "cartpole"
@@ -403,6 +404,14 @@ class CartPole(System):
         out[:, 1] = th_acc
         out[:, 2] = s[:, 3]
         out[:, 3] = temp - (mp * l / mt) * th_acc * cos
+        # a cart held against a track end: the wall takes the outward force, the cart
+        # stays (x'' = 0) and the pole swings about a fixed pivot, (4/3) l theta'' = g sin
+        side = np.sign(s[:, 2])
+        pinned = (np.abs(s[:, 2]) >= self.x_limit) & (side * out[:, 3] > 0) & (side * s[:, 3] >= 0)
+        if pinned.any():
+            out[pinned, 1] = self.gravity * sin[pinned] / (l * 4.0 / 3.0)
+            out[pinned, 2] = 0.0
+            out[pinned, 3] = 0.0
         return out
 
     def _constrain(self, s):

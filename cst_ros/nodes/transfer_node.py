@@ -186,9 +186,8 @@ class TransferNode(Node):
 
 
 def main(argv=None):
-    # single-threaded: rclpy's multi-threaded executor adds 10-20 ms tails to query
-    # replies (measured, bench/bench_nodes.py); a rebuild then delays queries instead
-    return run_node(TransferNode, argv, multi_threaded=False)
+    # run_node's single-threaded executor: a rebuild delays queries rather than racing them
+    return run_node(TransferNode, argv)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,253 @@
+"""`cst-ros bag evaluate FILE`: a recorded run checked and evaluated offline, no ROS graph.
+
+From the bag's task descriptions, experiment parameters and recorded transitions it
+rebuilds chi, pi1*, pi_tr and both target FVI arms with the core library, compares them
+with the models recorded in the bag (chi's training set, every Psi, pi_tr's pairs),
+evaluates the recorded policies on fresh roll-outs and prints the TL vs no-TL table.
+Exit code 0 if everything matches within ``--tolerance``, 1 on a mismatch, 2 if the
+bag lacks what is needed.
+"""
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+from cst_ros.core.config import flatten, load_parameters, unflatten
+from cst_ros.core.evaluation import evaluate_policy
+from cst_ros.core.experiment import (Setup, evaluate_source, learn_pi_tr, learn_source_policy,
+                                     random_prior, run_arm, stream)
+from cst_ros.core.features import Features
+from cst_ros.core.policies import GreedyPolicy
+from cst_ros.core.systems import make_system
+
+EXPERIMENT = "/cst_ros/experiment"
+DESCRIPTIONS = {"source": "/source/task_description", "target": "/target/task_description"}
+TRANSITIONS = {"source": "/source/transitions", "target": "/target/transitions"}
+PSI = {"source": "/source/fvi/psi", "transfer": "/target/fvi_transfer/psi",
+       "no_transfer": "/target/fvi_no_transfer/psi"}
+CHI, PI_TR = "/chi", "/pi_tr"
+_FRESH_EVAL_STAGE = 1000  # a stream no training stage uses: roll-outs the run never saw
+
+
+class MissingData(Exception):
+    """The bag lacks a topic the evaluation needs."""
+
+
+def _batch(msg):
+    """(rows, tags) of a Float64MultiArray in the cst_ros batch layout, without rclpy helpers."""
+    dims = msg.layout.dim
+    if len(dims) < 2 or dims[0].label != "batch" or dims[1].label != "dim":
+        raise ValueError("not a cst_ros batch (layout dims 'batch', 'dim')")
+    n, d = dims[0].size, dims[1].size
+    rows = np.asarray(msg.data, dtype=np.float64).reshape(n, d)
+    return rows, [x.label for x in dims[2:]]
+
+
+def _tag(tags, key, default=None):
+    for t in tags:
+        if t.startswith(key + ":"):
+            return t[len(key) + 1:]
+    return default
+
+
+def read_run(path):
+    """The messages of a run that the evaluation uses, decoded."""
+    from rclpy.serialization import deserialize_message
+    from std_msgs.msg import Float64MultiArray, String
+
+    from cst_ros.bag.reader import iter_raw
+
+    wanted = {EXPERIMENT: String, CHI: Float64MultiArray, PI_TR: Float64MultiArray,
+              **{t: String for t in DESCRIPTIONS.values()},
+              **{t: Float64MultiArray for t in TRANSITIONS.values()},
+              **{t: Float64MultiArray for t in PSI.values()}}
+    latest, batches = {}, {r: {} for r in TRANSITIONS}
+    for m in iter_raw(path, topics=list(wanted)):
+        msg = deserialize_message(m.data, wanted[m.topic])
+        role = next((r for r, t in TRANSITIONS.items() if t == m.topic), None)
+        if role is None:
+            latest[m.topic] = msg
+            continue
+        rows, tags = _batch(msg)
+        batches[role].setdefault(int(_tag(tags, "first_row", len(batches[role]) << 40)), rows)
+    return latest, batches
+
+
+def build_setup(latest, params_file=None):
+    """Setup with local systems rebuilt from the recorded task descriptions."""
+    if params_file:
+        params = load_parameters(params_file)
+    elif EXPERIMENT in latest:
+        params = unflatten(json.loads(latest[EXPERIMENT].data)["parameters"])
+    else:
+        raise MissingData(f"no {EXPERIMENT} in the bag (record with `cst-ros launch`) and no "
+                          f"--params FILE given")
+    desc = {}
+    for role, topic in DESCRIPTIONS.items():
+        if topic not in latest:
+            raise MissingData(f"no {topic} in the bag")
+        desc[role] = json.loads(latest[topic].data)
+    systems = {r: make_system(d["kind"], **d["params"]) for r, d in desc.items()}
+    for r, d in desc.items():  # the recorded run's own subspace and features win
+        params[r]["subspace"], params[r]["features"] = d["subspace"], d["features"]
+    return Setup(params.get("experiment", "experiment"), params, systems["source"],
+                 systems["target"], systems["source"].space(desc["source"]["subspace"]),
+                 systems["target"].space(desc["target"]["subspace"])), desc
+
+
+def _rows(batches, role, n, dim):
+    if not batches[role]:
+        raise MissingData(f"no {TRANSITIONS[role]} in the bag")
+    rows = np.concatenate([batches[role][k] for k in sorted(batches[role])])
+    if rows.shape[0] < n:
+        raise MissingData(f"{TRANSITIONS[role]}: {rows.shape[0]} transitions recorded, {n} needed")
+    return rows[:n, :dim], rows[:n, dim + 1:]
+
+
+def _diff(a, b):
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    return float("inf") if a.shape != b.shape else float(np.max(np.abs(a - b), initial=0.0))
+
+
+def evaluate(path, params_file=None, tolerance=1e-9, fresh_starts=1000):
+    """Rebuild and compare; returns (report dict, list of mismatch strings)."""
+    t0 = time.perf_counter()
+    latest, batches = read_run(path)
+    setup, desc = build_setup(latest, params_file)
+    seed, n = int(setup.params["seed"]), int(setup.params["samples"])
+    checks, mismatches = {}, []
+
+    def check(name, recorded_topic, rebuilt, recorded_fn):
+        if recorded_topic not in latest:
+            checks[name] = None
+            mismatches.append(f"{name}: {recorded_topic} not in the bag")
+            return
+        d = _diff(rebuilt, recorded_fn(latest[recorded_topic]))
+        checks[name] = d
+        if not d <= tolerance:
+            mismatches.append(f"{name}: rebuilt and recorded differ by {d:.3g} > {tolerance:g}")
+
+    S1, S1n = _rows(batches, "source", n, setup.source.state_dim)
+    S2, S2n = _rows(batches, "target", n, setup.target.state_dim)
+    chi = setup.mapping().fit(S1, S1n, S2, S2n)
+    check("chi training set", CHI, np.concatenate(chi.training_set(), axis=1),
+          lambda m: _batch(m)[0])
+    src = learn_source_policy(setup, seed)
+    check("pi1* Psi", PSI["source"], src.psi_, lambda m: _batch(m)[0][0])
+    # pi_tr from the recorded pi1*, so a pi1* mismatch does not hide a pi_tr check
+    psi_src = _batch(latest[PSI["source"]])[0][0] if PSI["source"] in latest else src.psi_
+    pi1 = GreedyPolicy(setup.source, Features.for_system(desc["source"]["features"], setup.source),
+                       psi_src)
+    pi_tr = learn_pi_tr(setup, chi, pi1, n, seed)
+    check("pi_tr pairs", PI_TR, np.concatenate([pi_tr.states_, pi_tr.actions_[:, None]], axis=1),
+          lambda m: _batch(m)[0])
+    eval_starts = setup.evaluation_starts(seed)
+    arms = {"transfer": run_arm(setup, pi_tr, n, seed, eval_starts),
+            "no_transfer": run_arm(setup, random_prior(setup, n, seed), n, seed, eval_starts)}
+    for arm, row in arms.items():
+        check(f"{arm} Psi", PSI[arm], row["psi_alg4"], lambda m: _batch(m)[0][0])
+
+    # the recorded policies on roll-outs from start states no stage of the run used
+    fresh = setup.target.sample_states(stream(seed, n, _FRESH_EVAL_STAGE), fresh_starts)
+    phi = Features.for_system(desc["target"]["features"], setup.target)
+    horizon = setup.params["evaluation"]["horizon"]
+    table = {}
+    for arm in arms:
+        if PSI[arm] in latest:
+            pol = GreedyPolicy(setup.target, phi, _batch(latest[PSI[arm]])[0][0])
+            ev = evaluate_policy(setup.target, pol, fresh, horizon)
+            table[arm] = {"final_reward": ev["final_reward"], "mean_reward": ev["mean_reward"],
+                          "alg4_iterations": arms[arm]["alg4_iterations"],
+                          "alg4_seconds_rebuilt": arms[arm]["alg4_seconds"]}
+    report = {"bag": str(path), "experiment": setup.name, "seed": seed, "samples": n,
+              "source_final_reward": evaluate_source(setup, src, seed)["final_reward"],
+              "chi_matched_fraction": chi.matched_fraction_,
+              "pi_tr_accepted_fraction": pi_tr.accepted_fraction_,
+              "checks": checks, "fresh_evaluation": table, "fresh_starts": fresh_starts,
+              "seconds": time.perf_counter() - t0}
+    return report, mismatches
+
+
+def format_report(report, mismatches, tolerance):
+    lines = [f"{report['bag']}: {report['experiment']}, seed {report['seed']}, "
+             f"n = {report['samples']}",
+             f"chi matched fraction {report['chi_matched_fraction']:.3f}, pi_tr accepted "
+             f"fraction {report['pi_tr_accepted_fraction']:.3f}, pi1* final-state reward "
+             f"{report['source_final_reward']:.3f}", "",
+             f"{'rebuilt vs recorded':<22} | max |difference|"]
+    for name, d in report["checks"].items():
+        state = "missing" if d is None else f"{d:.3g}  {'ok' if d <= tolerance else 'MISMATCH'}"
+        lines.append(f"{name:<22} | {state}")
+    lines += ["", f"recorded policies on {report['fresh_starts']} fresh start states:",
+              f"{'arm':<12} | {'final reward':>12} | {'per-step':>9} | {'A4 iter':>7}"]
+    for arm, r in report["fresh_evaluation"].items():
+        lines.append(f"{arm:<12} | {r['final_reward']:>12.3f} | {r['mean_reward']:>9.3f} | "
+                     f"{r['alg4_iterations']:>7}")
+    lines.append(f"\n{'OK: every recorded model is reproduced' if not mismatches else 'MISMATCH: ' + '; '.join(mismatches)}"
+                 f" ({report['seconds']:.1f} s)")
+    return "\n".join(lines)
+
+
+def plot(report, path):
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        raise SystemExit("--plot needs matplotlib: pip install 'cst_ros[plot]'")
+    arms = list(report["fresh_evaluation"])
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    ax.bar(arms, [report["fresh_evaluation"][a]["final_reward"] for a in arms],
+           color=["tab:blue", "tab:gray"][:len(arms)])
+    ax.set_ylabel("final-state reward (fresh roll-outs)")
+    ax.set_title(f"{report['experiment']}, n = {report['samples']}, seed {report['seed']}")
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fig.savefig(path, dpi=110)
+
+
+def add_arguments(p):
+    p.add_argument("bag", help="a bag recorded by `cst-ros launch` (runs/<name>/<name>.mcap)")
+    p.add_argument("--params", metavar="FILE", help="experiment parameters if the bag has none")
+    p.add_argument("--tolerance", type=float, default=1e-9,
+                   help="largest accepted |rebuilt - recorded| (default 1e-9)")
+    p.add_argument("--fresh-starts", type=int, default=1000,
+                   help="start states of the fresh evaluation roll-outs (default 1000)")
+    p.add_argument("--json", metavar="PATH", help="write the report as JSON")
+    p.add_argument("--plot", metavar="PATH.png", help="bar chart of the fresh evaluation")
+
+
+def run(args, _ros_args=()):
+    """Evaluate and print; BagError (unreadable file) is left to the bag CLI's handler."""
+    if args.fresh_starts < 1:
+        print("error: --fresh-starts must be >= 1", file=sys.stderr)
+        return 2
+    try:
+        report, mismatches = evaluate(args.bag, args.params, args.tolerance, args.fresh_starts)
+    except (MissingData, ValueError, KeyError) as exc:
+        print(f"error: {args.bag}: cannot evaluate: {exc}", file=sys.stderr)
+        return 2
+    print(format_report(report, mismatches, args.tolerance))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({**report, "mismatches": mismatches}, f, indent=1)
+    if args.plot:
+        plot(report, args.plot)
+    return 1 if mismatches else 0
+
+
+def experiment_message_data(params_file, overrides):
+    """The JSON that `cst-ros launch` publishes latched on /cst_ros/experiment."""
+    flat = flatten(load_parameters(params_file))
+    flat.update(overrides)
+    return json.dumps({"params_file": os.path.abspath(params_file), "parameters": flat})
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="cst-ros bag evaluate", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(p)
+    return run(p.parse_args(sys.argv[1:] if argv is None else argv))
