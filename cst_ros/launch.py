@@ -48,7 +48,8 @@ def parse_args(argv):
                    help=f"one of {', '.join(EXPERIMENTS)} or a parameter file (default mass_spring)")
     p.add_argument("--samples", type=int, help="n target samples (default: the file's 'samples')")
     p.add_argument("--seed", type=int, help="seed (default: the file's 'seed')")
-    p.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID (default: a free random one)")
+    p.add_argument("--domain-id", type=int,
+                   help="ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID if set, else a free random one)")
     p.add_argument("--timeout", type=float, default=300.0, help="give up after this many seconds")
     p.add_argument("--json", metavar="PATH", help="write the results as JSON")
     p.add_argument("--name", help="run name: the bag is runs/<name>/<name>.mcap "

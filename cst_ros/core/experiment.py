@@ -26,7 +26,7 @@ from .config import load_parameters
 from .evaluation import confidence_interval, evaluate_policy
 from .fitted_value_iteration import FittedValueIteration, FittedValueIterationTransfer
 from .inter_state_mapping import InterStateMapping
-from .policies import RandomPolicy, sample_by_policy
+from .policies import RandomPolicy
 from .systems import make_system
 from .transferred_policy import TransferredPolicy
 

@@ -33,7 +33,8 @@ class System:
     """Base class: RK4 stepping, successors for every action, sampling, description.
 
     Subclasses set ``kind``, ``state_names``, ``state_units``, ``action_name``,
-    ``action_unit`` and implement ``_derivatives(s, u)`` and ``reward(s)``.
+    ``action_unit`` and implement ``_derivatives(x, u)`` and ``reward(s)``.  Integration
+    works on the transposed state x (d, n), one contiguous row per variable.
     """
 
     kind = "system"
@@ -84,12 +85,13 @@ class System:
         return np.array(out, dtype=int)
 
     # -- dynamics -----------------------------------------------------------------
-    def _derivatives(self, s, u):
+    def _derivatives(self, x, u):
+        """dx/dt for transposed states x (d, n) and forces u (n,): (d, n)."""
         raise NotImplementedError
 
-    def _constrain(self, s):
-        """Hook for hard limits (the cart's track); applied after every sub-step."""
-        return s
+    def _constrain(self, x):
+        """Hook for hard limits (the cart's track) on x (d, n); after every sub-step."""
+        return x
 
     def _wrap(self, s):
         if self._angles.size:
@@ -119,16 +121,17 @@ class System:
         return self.rk4(s, u)
 
     def rk4(self, s, u):
-        """Classical RK4 over ``substeps`` sub-steps of one control step (in place on s)."""
+        """Classical RK4 over ``substeps`` sub-steps of one control step: (n, d) -> (n, d)."""
         h = self.dt / self.substeps
         f = self._derivatives
+        x = np.ascontiguousarray(s.T)
         for _ in range(self.substeps):
-            k1 = f(s, u)
-            k2 = f(s + 0.5 * h * k1, u)
-            k3 = f(s + 0.5 * h * k2, u)
-            k4 = f(s + h * k3, u)
-            s = self._constrain(s + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4))
-        return self._wrap(s)
+            k1 = f(x, u)
+            k2 = f(x + 0.5 * h * k1, u)
+            k3 = f(x + 0.5 * h * k2, u)
+            k4 = f(x + h * k3, u)
+            x = self._constrain(x + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4))
+        return self._wrap(np.ascontiguousarray(x.T))
 
     def successors(self, states):
         """Successors for every action: (n_actions, n, d), row a uses ``actions[a]``."""
@@ -205,9 +208,9 @@ class LinearSystem(System):
         E = expm(M * self.dt)
         self._Ad_T, self._Bd = E[:d, :d].T.copy(), E[:d, d].copy()
 
-    def _derivatives(self, s, u):
+    def _derivatives(self, x, u):
         A, B = self._matrices()
-        return s @ A.T + u[:, None] * B
+        return A @ x + B[:, None] * u
 
     def _integrate(self, s, u):
         # column by column rather than a BLAS product: each row's result is then
@@ -345,12 +348,11 @@ class InvertedPendulum(System):
         self.reward_scale = positive("reward_scale", reward_scale)
         self.reward_text = f"{self.reward_scale:g} cos(theta)"
 
-    def _derivatives(self, s, u):
+    def _derivatives(self, x, u):
         ml2 = self.mass * self.length ** 2
-        out = np.empty_like(s)
-        out[:, 0] = s[:, 1]
-        out[:, 1] = (u - self.damping * s[:, 1]
-                     + self.mass * self.gravity * self.length * np.sin(s[:, 0])) / ml2
+        out = np.empty_like(x)
+        out[0] = x[1]
+        out[1] = (u - self.damping * x[1] + self.mass * self.gravity * self.length * np.sin(x[0])) / ml2
         return out
 
     def reward(self, states):
@@ -392,36 +394,36 @@ class CartPole(System):
         self.reward_scale = positive("reward_scale", reward_scale)
         self.reward_text = f"{self.reward_scale:g} cos(theta)"
 
-    def _derivatives(self, s, u):
-        om = s[:, 1]
+    def _derivatives(self, x, u):
+        om = x[1]
         mt = self.cart_mass + self.pole_mass
         l, mp = self.pole_half_length, self.pole_mass
-        sin, cos = np.sin(s[:, 0]), np.cos(s[:, 0])
+        sin, cos = np.sin(x[0]), np.cos(x[0])
         temp = (u + (mp * l) * om * om * sin) / mt
         th_acc = (self.gravity * sin - cos * temp) / (l * (4.0 / 3.0) - (l * mp / mt) * cos * cos)
-        out = np.empty_like(s)
-        out[:, 0] = om
-        out[:, 1] = th_acc
-        out[:, 2] = s[:, 3]
-        out[:, 3] = temp - (mp * l / mt) * th_acc * cos
+        out = np.empty_like(x)
+        out[0] = om
+        out[1] = th_acc
+        out[2] = x[3]
+        out[3] = temp - (mp * l / mt) * th_acc * cos
         # a cart held against a track end: the wall takes the outward force, the cart
         # stays (x'' = 0) and the pole swings about a fixed pivot, (4/3) l theta'' = g sin
-        side = np.sign(s[:, 2])
-        pinned = (np.abs(s[:, 2]) >= self.x_limit) & (side * out[:, 3] > 0) & (side * s[:, 3] >= 0)
+        side = np.sign(x[2])
+        pinned = (np.abs(x[2]) >= self.x_limit) & (side * out[3] > 0) & (side * x[3] >= 0)
         if pinned.any():
-            out[pinned, 1] = self.gravity * sin[pinned] / (l * 4.0 / 3.0)
-            out[pinned, 2] = 0.0
-            out[pinned, 3] = 0.0
+            out[1, pinned] = self.gravity * sin[pinned] / (l * 4.0 / 3.0)
+            out[2, pinned] = 0.0
+            out[3, pinned] = 0.0
         return out
 
-    def _constrain(self, s):
+    def _constrain(self, x):
         lim = self.x_limit
-        out = np.abs(s[:, 2]) > lim
+        out = np.abs(x[2]) > lim
         if out.any():
-            x, v = s[out, 2], s[out, 3]
-            s[out, 2] = np.clip(x, -lim, lim)
-            s[out, 3] = np.where(x * v > 0, 0.0, v)  # moving further out: stopped
-        return s
+            pos, vel = x[2, out], x[3, out]
+            x[2, out] = np.clip(pos, -lim, lim)
+            x[3, out] = np.where(pos * vel > 0, 0.0, vel)  # moving further out: stopped
+        return x
 
     def reward(self, states):
         s = as_batch("states", states, 4)

@@ -46,46 +46,64 @@ def reliable_qos(depth=100):
 
 
 # -- parameters of the experiment (same names as in config/*.yaml) ----------------------
+# All are read-only: a run uses one value throughout, so a change would be accepted and
+# silently ignored; rcl rejects set requests on read-only parameters with a reason.
 _POS = (1e-12, 1e12)
+
+
+def fixed(*args, **kwargs):
+    """A read-only Param."""
+    return Param(*args, read_only=True, **kwargs)
+
+
 EXPERIMENT_PARAMS = [
-    Param("experiment", "mass_spring", "experiment name (label only)"),
-    Param("seed", 0, "seed of every random stream of the run", range=(0, 2**31 - 1)),
-    Param("samples", 1000, "n: target samples (n1 = n2 = m = f = n, Table 1)",
+    fixed("experiment", "mass_spring", "experiment name (label only)"),
+    fixed("seed", 0, "seed of every random stream of the run", range=(0, 2**31 - 1)),
+    fixed("samples", 1000, "n: target samples (n1 = n2 = m = f = n, Table 1)",
           range=(1, 10_000_000)),
-    Param("gamma", 0.8, "discount of Algorithms 1 and 4", range=(0.0, 0.999999)),
+    fixed("gamma", 0.8, "discount of Algorithms 1 and 4", range=(0.0, 0.999999)),
 ]
 MAPPING_PARAMS = [
-    Param("mapping.beta1", 0.9, "Algorithm 2 pattern distance threshold [subspace units]",
+    fixed("mapping.beta1", 0.9, "Algorithm 2 pattern distance threshold [subspace units]",
           range=_POS),
-    Param("mapping.scale_subspace", False, "divide patterns by their std before matching"),
-    Param("mapping.use_successors", True, "train chi on matched successor pairs too"),
-    Param("mapping.n_neighbors", 16, "LWR neighbours of chi", range=(1, 10_000)),
+    fixed("mapping.scale_subspace", False, "divide patterns by their std before matching"),
+    fixed("mapping.use_successors", True, "train chi on matched successor pairs too"),
+    fixed("mapping.n_neighbors", 16, "LWR neighbours of chi", range=(1, 10_000)),
 ]
 TRANSFER_PARAMS = [
-    Param("transfer.beta2", 1.5, "Algorithm 3 successor distance threshold [source units]",
+    fixed("transfer.beta2", 1.5, "Algorithm 3 successor distance threshold [source units]",
           range=_POS),
-    Param("transfer.n_neighbors", 16, "LWR neighbours of pi_tr", range=(1, 10_000)),
+    fixed("transfer.n_neighbors", 16, "LWR neighbours of pi_tr", range=(1, 10_000)),
 ]
 FVI_PARAMS = [
-    Param("fvi.tol", 1e-4, "backup convergence: max|dPsi| <= tol max(1, max|Psi|)", range=_POS),
-    Param("fvi.max_iter", 200, "backups per fit", range=(1, 1_000_000)),
-    Param("fvi.rollout_length", 20, "states per roll-out when sampling by a policy",
+    fixed("fvi.tol", 1e-4, "backup convergence: max|dPsi| <= tol max(1, max|Psi|)", range=_POS),
+    fixed("fvi.max_iter", 200, "backups per fit", range=(1, 1_000_000)),
+    fixed("fvi.rollout_length", 20, "states per roll-out when sampling by a policy",
           range=(1, 100_000)),
-    Param("fvi.outer_tol", 2e-2, "Algorithm 4 re-sampling convergence", range=_POS),
-    Param("fvi.max_outer", 30, "Algorithm 4 cap on re-sampling rounds", range=(1, 100_000)),
-    Param("evaluation.n_starts", 1000, "evaluation start states", range=(1, 10_000_000)),
-    Param("evaluation.horizon", 50, "evaluation horizon [control steps]", range=(1, 1_000_000)),
-    Param("source.fvi_samples", 5000, "f of the source-task FVI", range=(1, 10_000_000)),
+    fixed("fvi.outer_tol", 2e-2, "Algorithm 4 re-sampling convergence", range=_POS),
+    fixed("fvi.max_outer", 30, "Algorithm 4 cap on re-sampling rounds", range=(1, 100_000)),
+    fixed("evaluation.n_starts", 1000, "evaluation start states", range=(1, 10_000_000)),
+    fixed("evaluation.horizon", 50, "evaluation horizon [control steps]", range=(1, 1_000_000)),
+    fixed("source.fvi_samples", 5000, "f of the source-task FVI", range=(1, 10_000_000)),
 ]
 
 
 def role_params(role):
     """Subspace and feature parameters of one task ('source' or 'target')."""
     return [
-        Param(f"{role}.subspace", ["x1", "v1"], "common-subspace variables of this task"),
-        Param(f"{role}.features", "quadratic", "feature set of V = Psi^T Phi(s)",
+        fixed(f"{role}.subspace", ["x1", "v1"], "common-subspace variables of this task"),
+        fixed(f"{role}.features", "quadratic", "feature set of V = Psi^T Phi(s)",
               choices=FEATURE_SETS),
     ]
+
+
+def introspect(node, service):
+    """Publish the service's requests and responses on <service>/_service_event, so a bag
+    records service traffic too (rcl service introspection, Jazzy)."""
+    from rclpy.service_introspection import ServiceIntrospectionState
+    service.configure_introspection(node.get_clock(), reliable_qos(100),
+                                    ServiceIntrospectionState.CONTENTS)
+    return service
 
 
 def make_setup(values, source=None, target=None, source_space=None, target_space=None):

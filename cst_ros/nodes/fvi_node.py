@@ -19,15 +19,15 @@ import threading
 import time
 
 import numpy as np
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 
 from cst_ros.core import experiment
 from cst_ros.nodes.common import (EXPERIMENT_PARAMS, FVI_PARAMS, MODEL_REPLY, MODEL_REQUEST,
-                                  PI_TR, PI_TR_REPLY, PI_TR_REQUEST, PROGRESS, PSI, RESULT,
-                                  TASK_DESCRIPTION, RemotePolicy, RemoteSystem, latched_qos,
+                                  PI_TR, PROGRESS, PSI, RESULT,
+                                  TASK_DESCRIPTION, RemotePolicy, RemoteSystem, introspect,
+                                  latched_qos,
                                   make_setup, parse_description, reliable_qos, role_params)
 from cst_ros.ros.arrays import batch_to_msg
 from cst_ros.ros.params import Param, declare_params
@@ -52,21 +52,17 @@ class FviNode(Node):
         self.pi_tr_ready = False
         self.thread = None
         self.lock = threading.Lock()
-        group = MutuallyExclusiveCallbackGroup()
-        self.create_subscription(String, TASK_DESCRIPTION, self._on_desc, latched_qos(),
-                                 callback_group=group)
+        self.create_subscription(String, TASK_DESCRIPTION, self._on_desc, latched_qos())
         self.model = ArrayRpcClient(MODEL_REQUEST, MODEL_REPLY, node=self)
         self.policy_client = None
         if self.mode == "transfer":
             prefix = self.values["pi_tr_prefix"]
-            self.create_subscription(Float64MultiArray, prefix, self._on_pi_tr, latched_qos(),
-                                     callback_group=group)
+            self.create_subscription(Float64MultiArray, prefix, self._on_pi_tr, latched_qos())
             self.policy_client = ArrayRpcClient(prefix + "/request", prefix + "/reply", node=self)
         self.psi_pub = self.create_publisher(Float64MultiArray, "~/" + PSI, latched_qos())
         self.progress_pub = self.create_publisher(String, "~/" + PROGRESS, reliable_qos(100))
         self.result_pub = self.create_publisher(String, "~/" + RESULT, latched_qos())
-        self.create_service(Trigger, "~/run", self._run_srv,
-                            callback_group=MutuallyExclusiveCallbackGroup())
+        introspect(self, self.create_service(Trigger, "~/run", self._run_srv))
         waiting = "task description" + (" and pi_tr" if self.mode == "transfer" else "")
         self.get_logger().info(f"mode {self.mode}: waiting for the {waiting}")
 
@@ -91,7 +87,7 @@ class FviNode(Node):
         return missing
 
     def _maybe_start(self):
-        if self.values["autostart"] and not self._ready():
+        if self.get_parameter("autostart").value and not self._ready():
             self.start()
 
     def start(self):

@@ -24,7 +24,8 @@ from std_srvs.srv import Trigger
 
 from cst_ros.nodes.common import (CHI, CHI_REPLY, CHI_REQUEST, EXPERIMENT_PARAMS,
                                   MAPPING_PARAMS, TASK_DESCRIPTION, TRANSITIONS, latched_qos,
-                                  make_setup, parse_description, reliable_qos, tag_value)
+                                  introspect, make_setup, parse_description, reliable_qos,
+                                  tag_value)
 from cst_ros.core.inter_state_mapping import StateSpace
 from cst_ros.ros.arrays import batch_to_msg, msg_tags, msg_to_batch
 from cst_ros.ros.params import Param, declare_params
@@ -91,7 +92,7 @@ class MapperNode(Node):
         self.diag_pub = self.create_publisher(DiagnosticArray, "chi/diagnostics", latched_qos())
         self.diag_all = self.create_publisher(DiagnosticArray, "/diagnostics", reliable_qos(10))
         self.server = ArrayRpcServer(self, CHI_REQUEST, CHI_REPLY, self._query)
-        self.create_service(Trigger, "~/learn", self._learn_srv)
+        introspect(self, self.create_service(Trigger, "~/learn", self._learn_srv))
         self.get_logger().info(f"waiting for {self.need['source']} source and "
                                f"{self.need['target']} target transitions")
 
@@ -127,7 +128,10 @@ class MapperNode(Node):
             self.count[role] = _contiguous_rows(self.batches[role])
             ready = all(self.count[r] >= self.need[r] for r in ROLES) and self.chi is None
         if ready:
-            self._learn()
+            try:
+                self._learn()
+            except Exception as exc:  # noqa: BLE001 - e.g. beta1 matches nothing: log, keep serving
+                self.get_logger().error(f"learning chi failed: {exc}; call ~/learn to retry")
 
     def _learn(self):
         with self.lock:
@@ -164,7 +168,7 @@ class MapperNode(Node):
             diag = self._learn()
             resp.success = True
             resp.message = json.dumps(diag)
-        except ValueError as exc:
+        except Exception as exc:  # noqa: BLE001 - a failed learn is a reply, not a crash
             self.get_logger().warning(f"learn: {exc}")
             resp.success, resp.message = False, str(exc)
         return resp

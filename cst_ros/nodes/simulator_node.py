@@ -25,8 +25,8 @@ from std_srvs.srv import Trigger
 from cst_ros.core import experiment
 from cst_ros.core.systems import SYSTEMS, make_system
 from cst_ros.nodes.common import (EXPERIMENT_PARAMS, MODEL_REPLY, MODEL_REQUEST,
-                                  TASK_DESCRIPTION, TRANSITIONS, latched_qos, reliable_qos,
-                                  role_params)
+                                  TASK_DESCRIPTION, TRANSITIONS, introspect, latched_qos,
+                                  reliable_qos, role_params)
 from cst_ros.ros.arrays import as_batch, batch_to_msg, joint_state_msg
 from cst_ros.ros.params import Param, declare_params
 from cst_ros.ros.rpc import ArrayRpcServer
@@ -68,7 +68,8 @@ class SimulatorNode(Node):
         self.values = declare_params(self, EXPERIMENT_PARAMS + role_params(role) + [
             Param("n_transitions", 0, "transitions to publish (0: the 'samples' parameter)",
                   range=(0, 100_000_000)),
-            Param("batch_size", 500, "transition rows per message", range=(1, 1_000_000)),
+            Param("batch_size", 500, "transition rows per message", range=(1, 1_000_000),
+                  read_only=True),
             Param("publish_rate", 50.0, "transition messages per second [Hz]",
                   range=(0.01, 10_000.0)),
             Param("live", True, "step a live system at 1/dt Hz and publish joint_states"),
@@ -88,17 +89,23 @@ class SimulatorNode(Node):
             experiment.stream(self.values["seed"], self.values["samples"], stage), n)
         self.transitions = np.concatenate([S, A[:, None], Sn], axis=1)
         bs = self.values["batch_size"]
-        depth = min(_MAX_BATCHES, -(-n // bs))
+        depth = -(-n // bs)
+        if depth > _MAX_BATCHES:
+            self.get_logger().warning(
+                f"{depth} transition batches exceed the latched history of {_MAX_BATCHES}: a "
+                f"subscriber that joins late misses the first ones; raise batch_size")
+            depth = _MAX_BATCHES
         self.trans_pub = self.create_publisher(Float64MultiArray, TRANSITIONS, latched_qos(depth))
         self._next_row = 0 if self.values["publish_transitions"] else n
         self.trans_timer = self.create_timer(1.0 / self.values["publish_rate"], self._publish_batch)
 
         self.add_post_set_parameters_callback(self._on_params_set)
         self.model = ArrayRpcServer(self, MODEL_REQUEST, MODEL_REPLY, self._model)
-        self.create_service(Trigger, "~/reset", self._reset)
-        self.create_service(Trigger, "~/publish_transitions", self._republish)
+        introspect(self, self.create_service(Trigger, "~/reset", self._reset))
+        introspect(self, self.create_service(Trigger, "~/publish_transitions", self._republish))
 
-        self.state = self.system.sample_states(np.random.default_rng(self.values["seed"]), 1)
+        self.live_rng = np.random.default_rng(self.values["seed"])  # resets are reproducible
+        self.state = self.system.sample_states(self.live_rng, 1)
         self.command = 0.0
         self.js_pub = self.create_publisher(JointState, "joint_states", reliable_qos(10))
         self.create_subscription(Float64MultiArray, "commands", self._on_command, reliable_qos(10))
@@ -133,13 +140,15 @@ class SimulatorNode(Node):
     def _on_params_set(self, params):
         # declare_params validated these already; only apply what can change at run time
         for p in params:
-            if p.name in ("publish_rate", "batch_size"):
+            if p.name == "publish_rate":
                 self.values[p.name] = p.value
-                if p.name == "publish_rate":
-                    self.trans_timer.timer_period_ns = int(1e9 / p.value)
-                self.get_logger().info(f"{p.name} set to {p.value}")
+                self.trans_timer.timer_period_ns = int(1e9 / p.value)
+                self.get_logger().info(f"publish_rate set to {p.value} Hz")
 
     def _republish(self, _req, resp):
+        if not self.values["publish_transitions"]:
+            resp.success, resp.message = False, "publish_transitions is false for this simulator"
+            return resp
         self._next_row = 0
         self.trans_timer.reset()
         resp.success, resp.message = True, f"publishing {self.transitions.shape[0]} transitions again"
@@ -180,7 +189,7 @@ class SimulatorNode(Node):
         self.js_pub.publish(msg)
 
     def _reset(self, _req, resp):
-        self.state = self.system.sample_states(np.random.default_rng(), 1)
+        self.state = self.system.sample_states(self.live_rng, 1)
         self.command = 0.0
         resp.success, resp.message = True, f"state reset to {as_batch(self.state).ravel().tolist()}"
         return resp

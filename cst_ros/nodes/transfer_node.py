@@ -18,7 +18,6 @@ import threading
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
@@ -29,7 +28,7 @@ from cst_ros.core.inter_state_mapping import InterStateMapping, StateSpace
 from cst_ros.core.policies import GreedyPolicy
 from cst_ros.nodes.common import (CHI, EXPERIMENT_PARAMS, MODEL_REPLY, MODEL_REQUEST, PI_TR,
                                   PI_TR_REPLY, PI_TR_REQUEST, TASK_DESCRIPTION, TRANSFER_PARAMS,
-                                  MAPPING_PARAMS, RemoteSystem, latched_qos, make_setup,
+                                  MAPPING_PARAMS, RemoteSystem, introspect, latched_qos, make_setup,
                                   parse_description, reliable_qos, tag_value)
 from cst_ros.ros.arrays import batch_to_msg, msg_tags, msg_to_batch
 from cst_ros.ros.params import Param, declare_params
@@ -68,26 +67,20 @@ class TransferNode(Node):
         self.lock = threading.Lock()
         self.inputs = {"source": None, "target": None, "chi": None, "psi": None}
         self.pi_tr = None
-        self.building = False
-        group = MutuallyExclusiveCallbackGroup()  # inputs and rebuilds, one at a time
+        # one executor thread (run_node): a build delays queries instead of racing them
         for r in ROLES:
             self.create_subscription(String, f"{r}/{TASK_DESCRIPTION}",
-                                     lambda m, r=r: self._on_desc(r, m), latched_qos(),
-                                     callback_group=group)
-        self.create_subscription(Float64MultiArray, CHI, self._on_chi, latched_qos(),
-                                 callback_group=group)
+                                     lambda m, r=r: self._on_desc(r, m), latched_qos())
+        self.create_subscription(Float64MultiArray, CHI, self._on_chi, latched_qos())
         self.create_subscription(Float64MultiArray, self.values["source_psi_topic"],
-                                 self._on_psi, latched_qos(), callback_group=group)
+                                 self._on_psi, latched_qos())
         self.models = {r: ArrayRpcClient(f"{r}/{MODEL_REQUEST}", f"{r}/{MODEL_REPLY}", node=self)
                        for r in ROLES}
         self.pi_pub = self.create_publisher(Float64MultiArray, PI_TR, latched_qos())
         self.diag_pub = self.create_publisher(DiagnosticArray, "pi_tr/diagnostics", latched_qos())
         self.diag_all = self.create_publisher(DiagnosticArray, "/diagnostics", reliable_qos(10))
-        # queries are answered on their own thread while a rebuild may be running
-        self.server = ArrayRpcServer(self, PI_TR_REQUEST, PI_TR_REPLY, self._query,
-                                     callback_group=MutuallyExclusiveCallbackGroup())
-        self.create_service(Trigger, "~/rebuild", self._rebuild_srv,
-                            callback_group=MutuallyExclusiveCallbackGroup())
+        self.server = ArrayRpcServer(self, PI_TR_REQUEST, PI_TR_REPLY, self._query)
+        introspect(self, self.create_service(Trigger, "~/rebuild", self._rebuild_srv))
         self.get_logger().info("waiting for chi, pi1* (Psi on "
                                f"{self.values['source_psi_topic']}) and both task descriptions")
 
@@ -119,7 +112,11 @@ class TransferNode(Node):
             self.inputs[key] = value
             ready = all(v is not None for v in self.inputs.values())
         if ready:
-            self._build()
+            try:
+                self._build()
+            except Exception as exc:  # noqa: BLE001 - e.g. beta2 keeps nothing, a model RPC timed out
+                self.get_logger().error(f"building pi_tr failed (new {key} accepted): {exc}; "
+                                        f"call ~/rebuild to retry")
 
     # -- Algorithm 3 ----------------------------------------------------------------------
     def _build(self):
@@ -133,13 +130,9 @@ class TransferNode(Node):
         features, psi = inputs["psi"]
         pi1 = GreedyPolicy(source, Features.for_system(features, source), psi)
         setup = make_setup(self.values, source=source, target=target)
-        self.building = True
         self.get_logger().info(f"building pi_tr from m={self.values['samples']} target states "
                                f"(seed {self.values['seed']}, beta2={self.values['transfer.beta2']:g})")
-        try:
-            pi_tr = learn_pi_tr(setup, inputs["chi"], pi1, self.values["samples"], self.values["seed"])
-        finally:
-            self.building = False
+        pi_tr = learn_pi_tr(setup, inputs["chi"], pi1, self.values["samples"], self.values["seed"])
         if self.values["query_threads"]:
             pi_tr.lwr_.n_jobs = self.values["query_threads"]
         self.pi_tr = pi_tr
@@ -176,7 +169,7 @@ class TransferNode(Node):
         if pi_tr is None:
             missing = [k for k, v in self.inputs.items() if v is None]
             raise ValueError("pi_tr is not built yet: " + (
-                "building now" if self.building else f"waiting for {missing}"))
+                f"waiting for {missing}" if missing else "the last build failed (see the log)"))
         return pi_tr.predict(states)[:, None]
 
     def destroy_node(self):
