@@ -27,6 +27,10 @@ GRAPH = [
     ("fvi_transfer", "fvi_node", "/target", "fvi_transfer", {"mode": "transfer"}),
     ("fvi_no_transfer", "fvi_node", "/target", "fvi_no_transfer", {"mode": "no_transfer"}),
 ]
+# with recording, these wait for the recorder: their ~/publish_transitions or ~/run starts them
+_GATED = {"source_simulator": "/source/simulator/publish_transitions",
+          "target_simulator": "/target/simulator/publish_transitions",
+          "source_fvi": "/source/fvi/run", "fvi_no_transfer": "/target/fvi_no_transfer/run"}
 RESULTS = {"source": "/source/fvi/result", "transfer": "/target/fvi_transfer/result",
            "no_transfer": "/target/fvi_no_transfer/result"}
 DIAGNOSTICS = {"chi": "/chi/diagnostics", "pi_tr": "/pi_tr/diagnostics"}
@@ -110,6 +114,31 @@ class _Monitor:
         except Exception:  # noqa: BLE001 - context shut down while spinning
             pass
 
+    def wait_recorded(self, timeout, recorder="bag_recorder"):
+        """Wait until the recorder subscribes to every published topic; the ones it misses."""
+        deadline = time.monotonic() + timeout
+        while True:
+            missing = [t for t, _ in self.node.get_topic_names_and_types()
+                       if self.node.count_publishers(t) and recorder not in
+                       {i.node_name for i in self.node.get_subscriptions_info_by_topic(t)}]
+            if not missing or time.monotonic() > deadline:
+                return missing
+            time.sleep(0.05)  # rclpy offers no graph-change wait; the recorder polls at 0.1 s
+
+    def start_run(self, timeout=30.0):
+        """Call the gated nodes' start services (std_srvs/Trigger)."""
+        from std_srvs.srv import Trigger
+        for name in _GATED.values():
+            client = self.node.create_client(Trigger, name)
+            if not client.wait_for_service(timeout_sec=timeout):
+                raise RuntimeError(f"service {name} did not appear within {timeout:g} s")
+            done = threading.Event()
+            future = client.call_async(Trigger.Request())
+            future.add_done_callback(lambda _f: done.set())
+            if not done.wait(timeout) or not future.result().success:
+                raise RuntimeError(f"{name} did not start: "
+                                   f"{future.result().message if future.done() else 'no reply'}")
+
     def _on_result(self, key, msg):
         self.results[key] = json.loads(msg.data)
         self.changed.set()
@@ -175,9 +204,23 @@ def main(argv=None):
                                             "--ros-args", "-p", f"output:={bag}"])
             recorder.wait_for_graph(nodes=["/bag_recorder"], timeout=30)
         monitor = _Monitor(experiment_message_data(args.params_file, {"samples": n, "seed": seed}))
+        gated = recorder is not None
         for proc, module, ns, node, extra in GRAPH:
+            if gated and proc in _GATED:
+                extra = {**extra, "autostart": False}
             launcher.start(proc, node_command(module, ns, node, args.params_file,
                                               {**extra, "samples": n, "seed": seed}))
+        if gated:
+            # the recorder discovers topics some time after they appear (DDS discovery,
+            # up to seconds here): start the work only once it subscribed to all of them,
+            # so the bag holds the run's volatile traffic (RPC requests/replies) too
+            launcher.wait_for_graph(nodes=[f"{ns.rstrip('/')}/{node}" for _, _, ns, node, _ in GRAPH],
+                                    timeout=60)
+            missing = monitor.wait_recorded(timeout=30)
+            if missing:
+                print(f"cst-ros launch: the recorder is not subscribed to {missing} yet; "
+                      f"their first messages may be missing from the bag", file=sys.stderr)
+            monitor.start_run()
         stop = threading.Event()
         import signal
         for sig in (signal.SIGINT, signal.SIGTERM):

@@ -17,6 +17,7 @@ gives the same numbers in any process and in any order of runs.
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
 from dataclasses import dataclass
 
 import numpy as np
@@ -170,6 +171,9 @@ def run_seed(params, seed, sample_counts):
     return rows
 
 
+_BLAS_THREADS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
 def _run_job(job):
     return run_seed(*job)
 
@@ -190,8 +194,20 @@ def run_grid(experiments, seeds, sample_counts, workers=None, progress=None):
     if workers <= 1:
         results = map(_run_job, jobs)
     else:
-        pool = ProcessPoolExecutor(max_workers=workers)
-        results = pool.map(_run_job, jobs)
+        # one BLAS thread per worker: with a process per core, OpenBLAS's own threads
+        # only oversubscribe the cores (measured: the grid ran 2x slower).  The variables
+        # must be set before numpy loads, hence fresh (spawned) worker processes.
+        saved = {k: os.environ.get(k) for k in _BLAS_THREADS}
+        os.environ.update({k: "1" for k in _BLAS_THREADS})
+        try:
+            pool = ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"))
+            results = pool.map(_run_job, jobs)
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
     try:
         for job, res in zip(jobs, results):
             rows.extend(res)

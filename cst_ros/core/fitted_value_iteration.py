@@ -156,14 +156,14 @@ class FittedValueIterationTransfer(FittedValueIteration):
         t0 = time.perf_counter()
         S, starts = sample_by_policy(system, prior_policy, n_samples, self.rollout_length,
                                      rng=rng, starts=starts)
-        succ = system.successors(S)
+        Phi_next = phi(system.successors(S))
         self.prior_samples_ = S
         psi = np.zeros(phi.n_features)
         deltas, outer_deltas, outer, converged = [], [], 0, False
         seen, cycle = {hash(S.tobytes()): (1, S)}, 0  # sample set -> (round that used it, S)
         while True:
             outer += 1
-            R, Phi_next, solve = system.reward(S), phi(succ), self._solver(phi(S))
+            R, solve = system.reward(S), self._solver(phi(S))
             before = psi
             for _ in range(self.max_iter):
                 new = self._backup(psi, R, Phi_next, solve)
@@ -178,7 +178,7 @@ class FittedValueIterationTransfer(FittedValueIteration):
                 callback(outer, len(deltas), outer_delta, psi)
             if converged or outer >= self.max_outer:
                 break
-            S_next, succ = self._greedy_samples(system, phi, psi, starts, S.shape[0])
+            S_next, Phi_next = self._greedy_samples(system, phi, psi, starts, S.shape[0])
             key = hash(S_next.tobytes())
             if key in seen and np.array_equal(seen[key][1], S_next):
                 # the samples of an earlier round again: the last one is a fixed point,
@@ -199,16 +199,20 @@ class FittedValueIterationTransfer(FittedValueIteration):
         return delta, delta <= self.outer_tol * max(1.0, float(np.max(np.abs(new))))
 
     def _greedy_samples(self, system, phi, psi, starts, f):
-        """f states (and all their successors) visited by the greedy policy of psi."""
+        """f states visited by the greedy policy of psi, with Phi of all their successors.
+
+        Returns S (f, d) and Phi_next (A, f, p): the roll-out computes the successors'
+        features to act greedily, and they are exactly what the next fit needs.
+        """
         pol = GreedyPolicy(system, phi, psi)
-        L, n, d = self.rollout_length, starts.shape[0], system.state_dim
+        L, n, d, A = self.rollout_length, starts.shape[0], system.state_dim, system.n_actions
         S = np.empty((L, n, d))
-        succ = np.empty((L, system.n_actions, n, d))
+        Phi_next = np.empty((L, A, n, phi.n_features))
         S[0] = starts
         for t in range(L):
-            _, nxt, succ[t] = pol.step(S[t])
+            _, nxt, _ = pol.step(S[t], features_out=Phi_next[t])
             if t + 1 < L:
                 S[t + 1] = nxt
         S = S.transpose(1, 0, 2).reshape(-1, d)[:f]
-        succ = succ.transpose(1, 2, 0, 3).reshape(system.n_actions, -1, d)[:, :f]
-        return S, succ
+        Phi_next = Phi_next.transpose(1, 2, 0, 3).reshape(A, -1, phi.n_features)[:, :f]
+        return S, Phi_next

@@ -34,10 +34,17 @@ class GreedyPolicy:
     def value(self, states):
         return self.features(states) @ self.psi
 
-    def step(self, states):
-        """Greedy action, its successor and all successors: ((n,), (n, d), (A, n, d))."""
+    def step(self, states, features_out=None):
+        """Greedy action, its successor and all successors: ((n,), (n, d), (A, n, d)).
+
+        ``features_out``, an (A, n, p) array, receives Phi of the successors (so that a
+        caller that needs them too does not compute them twice).
+        """
         succ = self.system.successors(states)
-        best = np.argmax(self.features(succ) @ self.psi, axis=0)
+        phi = self.features(succ)
+        if features_out is not None:
+            features_out[...] = phi
+        best = np.argmax(phi @ self.psi, axis=0)
         nxt = succ[best, np.arange(succ.shape[1])]
         return self.system.actions[best], nxt, succ
 

@@ -11,7 +11,8 @@ Publishes:
   ~/progress  std_msgs/String: JSON per outer iteration {outer, backups, delta, seconds}
   ~/result    std_msgs/String, latched: JSON with the evaluation, iterations and seconds
 Serves:
-  ~/run       std_srvs/Trigger: start (again); with autostart the run starts when ready
+  ~/run       std_srvs/Trigger: start (again), or as soon as the inputs are there;
+              with autostart (default) the run starts by itself when they are
 """
 import json
 import sys
@@ -51,6 +52,7 @@ class FviNode(Node):
         self.desc = None
         self.pi_tr_ready = False
         self.thread = None
+        self.armed = False  # ~/run was called before the inputs arrived
         self.lock = threading.Lock()
         self.create_subscription(String, TASK_DESCRIPTION, self._on_desc, latched_qos())
         self.model = ArrayRpcClient(MODEL_REQUEST, MODEL_REPLY, node=self)
@@ -87,7 +89,8 @@ class FviNode(Node):
         return missing
 
     def _maybe_start(self):
-        if self.get_parameter("autostart").value and not self._ready():
+        if (self.armed or self.get_parameter("autostart").value) and not self._ready():
+            self.armed = False
             self.start()
 
     def start(self):
@@ -102,7 +105,8 @@ class FviNode(Node):
     def _run_srv(self, _req, resp):
         missing = self._ready()
         if missing:
-            resp.success, resp.message = False, f"not ready: waiting for {missing}"
+            self.armed = True  # _maybe_start runs it as soon as the inputs are there
+            resp.success, resp.message = True, f"starts when {missing} arrive"
         elif not self.start():
             resp.success, resp.message = False, "a run is in progress"
         else:

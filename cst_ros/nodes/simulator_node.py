@@ -75,6 +75,8 @@ class SimulatorNode(Node):
             Param("live", True, "step a live system at 1/dt Hz and publish joint_states"),
             Param("publish_transitions", True, "publish the transition set (off when a bag "
                   "replay provides it)", read_only=True),
+            Param("autostart", True, "publish the transitions at start-up; if false, on the "
+                  "first ~/publish_transitions call", read_only=True),
         ])
         prefix = f"{role}.system."
         self.system = make_system(kind, **{k[len(prefix):]: v for k, v in sys_vals.items()})
@@ -96,7 +98,8 @@ class SimulatorNode(Node):
                 f"subscriber that joins late misses the first ones; raise batch_size")
             depth = _MAX_BATCHES
         self.trans_pub = self.create_publisher(Float64MultiArray, TRANSITIONS, latched_qos(depth))
-        self._next_row = 0 if self.values["publish_transitions"] else n
+        started = self.values["publish_transitions"] and self.values["autostart"]
+        self._next_row = 0 if started else n
         self.trans_timer = self.create_timer(1.0 / self.values["publish_rate"], self._publish_batch)
 
         self.add_post_set_parameters_callback(self._on_params_set)

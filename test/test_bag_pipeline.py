@@ -1,0 +1,204 @@
+"""A run recorded by `cst-ros launch`, read back and evaluated offline, then replayed.
+
+* every message of every topic decodes with mcap_ros2 (independent of our writer);
+* `cst-ros bag evaluate` rebuilds chi, pi1*, pi_tr and both Psi exactly, and says so;
+  changed parameters are a mismatch (exit 1); bad files a clear error, no traceback;
+* the recorded transitions replayed into fresh nodes (simulators not publishing any)
+  reproduce the recorded chi and every Psi within 1e-9.
+"""
+import json
+import os
+import subprocess
+import sys
+import threading
+
+import numpy as np
+import pytest
+import yaml
+
+rclpy = pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy) is not installed")
+
+from bag_helpers.fixtures import decode_all  # noqa: E402
+from std_msgs.msg import Float64MultiArray  # noqa: E402
+
+from cst_ros import bag_evaluate  # noqa: E402
+from cst_ros.core.config import load_parameters  # noqa: E402
+from cst_ros.launch import GRAPH, node_command  # noqa: E402
+from cst_ros.nodes.common import latched_qos  # noqa: E402
+from cst_ros.ros.launcher import Launcher, pick_domain_id  # noqa: E402
+
+CLI = [sys.executable, "-m", "cst_ros.cli"]
+PSI_TOPICS = list(bag_evaluate.PSI.values())
+
+
+def small_params(**fvi):
+    p = load_parameters("mass_spring")
+    p["source"]["fvi_samples"] = 600
+    p["evaluation"]["n_starts"] = 100
+    p["fvi"]["max_outer"] = 6
+    p["fvi"].update(fvi)
+    p["seed"], p["samples"] = 5, 400
+    return p
+
+
+def write_params(path, params):
+    path.write_text(yaml.safe_dump({"/**": {"ros__parameters": params}}))
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("run")
+    cfg = write_params(d / "small.yaml", small_params())
+    proc = subprocess.run(CLI + ["launch", cfg, "--name", "rec", "--quiet", "--domain-id",
+                                 str(pick_domain_id()), "--json", str(d / "result.json")],
+                          cwd=d, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert (d / "runs" / "rec" / "rec.mcap").is_file()
+    return d
+
+
+def bag_of(run_dir):
+    return str(run_dir / "runs" / "rec" / "rec.mcap")
+
+
+def test_every_message_of_every_topic_decodes_with_mcap_ros2(run_dir):
+    decoded = decode_all(bag_of(run_dir))
+    for topic in ["/cst_ros/experiment", "/chi", "/pi_tr", "/source/transitions",
+                  "/target/transitions", "/source/task_description", "/rosout", "/diagnostics",
+                  "/chi/diagnostics", "/pi_tr/request", "/pi_tr/reply",
+                  "/source/fvi/run/_service_event"] + PSI_TOPICS:
+        assert decoded.get(topic), f"{topic} missing or empty"
+    # the volatile RPC traffic is complete: the launch starts the work only once the
+    # recorder is subscribed, so every request and every reply is in the bag
+    for prefix in ("/source/model", "/target/model", "/pi_tr"):
+        assert len(decoded[prefix + "/request"]) == len(decoded[prefix + "/reply"]) > 0, prefix
+    assert len(decoded["/source/fvi/run/_service_event"]) == 2     # request and response
+    result = json.loads((run_dir / "result.json").read_text())["results"]
+    _, psi = decoded["/target/fvi_transfer/psi"][-1]
+    np.testing.assert_array_equal(np.asarray(psi.data), result["transfer"]["psi_alg4"])
+    # every batch of the latched transition topic, as the simulator published it
+    n = small_params()["samples"]
+    rows = sum(m.layout.dim[0].size for _, m in decoded["/target/transitions"])
+    assert rows == n
+
+
+def test_bag_evaluate_reproduces_every_recorded_model(run_dir, tmp_path):
+    out = tmp_path / "eval.json"
+    proc = subprocess.run(CLI + ["bag", "evaluate", bag_of(run_dir), "--json", str(out),
+                                 "--fresh-starts", "200"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    report = json.loads(out.read_text())
+    assert report["mismatches"] == []
+    assert set(report["checks"]) == {"chi training set", "pi1* Psi", "pi_tr pairs",
+                                     "transfer Psi", "no_transfer Psi"}
+    assert all(d is not None and d <= 1e-9 for d in report["checks"].values())
+    assert set(report["fresh_evaluation"]) == {"transfer", "no_transfer"}
+    assert "OK: every recorded model is reproduced" in proc.stdout
+
+
+def test_bag_evaluate_reports_a_mismatch_when_the_parameters_differ(run_dir, tmp_path):
+    other = small_params()
+    other["mapping"]["beta1"] = 0.3          # another chi than the one recorded
+    cfg = write_params(tmp_path / "other.yaml", other)
+    proc = subprocess.run(CLI + ["bag", "evaluate", bag_of(run_dir), "--params", cfg,
+                                 "--fresh-starts", "50"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1
+    assert "MISMATCH" in proc.stdout and "chi training set" in proc.stdout
+
+
+@pytest.mark.parametrize("content, message", [
+    (b"", "empty"),
+    (b"this is not an mcap file at all" * 10, "MCAP"),
+])
+def test_bag_evaluate_and_info_explain_bad_files(tmp_path, content, message):
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(content)
+    for cmd in (["bag", "evaluate", str(bad)], ["bag", "info", str(bad)]):
+        proc = subprocess.run(CLI + cmd, capture_output=True, text=True, timeout=60)
+        assert proc.returncode != 0
+        assert message.lower() in proc.stderr.lower() and "Traceback" not in proc.stderr
+
+
+def test_bag_evaluate_explains_a_truncated_bag(run_dir, tmp_path):
+    data = open(bag_of(run_dir), "rb").read()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    proc = subprocess.run(CLI + ["bag", "evaluate", str(cut)], capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr
+    assert "truncated" in proc.stderr.lower() and "recover" in proc.stderr.lower()
+
+
+def test_a_bag_without_the_run_parameters_needs_them(tmp_path):
+    from cst_ros.bag.writer import BagWriter
+    path = tmp_path / "plain.mcap"
+    with BagWriter(path):
+        pass
+    proc = subprocess.run(CLI + ["bag", "evaluate", str(path)], capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 2 and "/cst_ros/experiment" in proc.stderr
+
+
+class _Latest:
+    """Latched Float64MultiArray topics of a domain, last message each."""
+
+    def __init__(self, domain_id, topics):
+        self.context = rclpy.Context()
+        rclpy.init(args=[], context=self.context, domain_id=domain_id)
+        self.node = rclpy.create_node("_test_replay_probe", context=self.context)
+        self.msgs, self.cv = {}, threading.Condition()
+        for t in topics:
+            self.node.create_subscription(Float64MultiArray, t,
+                                          lambda m, t=t: self._on(t, m), latched_qos())
+        self.executor = rclpy.executors.SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.thread = threading.Thread(target=self._spin, daemon=True)
+        self.thread.start()
+
+    def _on(self, topic, msg):
+        with self.cv:
+            self.msgs[topic] = msg
+            self.cv.notify_all()
+
+    def _spin(self):
+        try:
+            while self.context.ok():
+                self.executor.spin_once(timeout_sec=0.1)
+        except Exception:  # noqa: BLE001 - context shut down under the spin
+            pass
+
+    def wait_all(self, topics, timeout):
+        with self.cv:
+            return self.cv.wait_for(lambda: all(t in self.msgs for t in topics), timeout)
+
+    def close(self):
+        self.context.try_shutdown()
+        self.thread.join(timeout=2)
+
+
+def test_replaying_the_transitions_into_fresh_nodes_reproduces_chi_and_psi(run_dir):
+    recorded, _ = bag_evaluate.read_run(bag_of(run_dir))
+    cfg = write_params(run_dir / "replay.yaml", small_params())
+    launcher = Launcher(domain_id=pick_domain_id(), output=open(os.devnull, "w"))
+    probe = _Latest(launcher.domain_id, ["/chi"] + PSI_TOPICS)
+    try:
+        for name, module, ns, node, extra in GRAPH:
+            if module == "simulator_node":  # models only: the transitions come from the bag
+                extra = {**extra, "publish_transitions": False}
+            launcher.start(name, node_command(module, ns, node, cfg, extra))
+        launcher.start("player", CLI + ["bag", "play", bag_of(run_dir), "--topics",
+                                        "/source/transitions", "/target/transitions",
+                                        "--wait-for-subscribers", "30"])
+        assert probe.wait_all(["/chi"] + PSI_TOPICS, 180), f"have {sorted(probe.msgs)}"
+        for topic in ["/chi"] + PSI_TOPICS:
+            fresh = np.asarray(probe.msgs[topic].data)
+            want = np.asarray(recorded[topic].data)
+            assert fresh.shape == want.shape, topic
+            np.testing.assert_allclose(fresh, want, rtol=0, atol=1e-9, err_msg=topic)
+    finally:
+        probe.close()
+        launcher.stop()
+        launcher.close()
