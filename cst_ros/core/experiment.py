@@ -16,7 +16,7 @@ gives the same numbers in any process and in any order of runs.
 """
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
 from dataclasses import dataclass
 
@@ -25,6 +25,7 @@ import numpy as np
 from ._validation import positive_int
 from .config import load_parameters
 from .evaluation import confidence_interval, evaluate_policy
+from .features import Features
 from .fitted_value_iteration import FittedValueIteration, FittedValueIterationTransfer
 from .inter_state_mapping import InterStateMapping
 from .policies import RandomPolicy
@@ -190,34 +191,45 @@ def run_grid(experiments, seeds, sample_counts, workers=None, progress=None):
     if not jobs:
         raise ValueError("seeds: at least one seed and one experiment are needed")
     workers = workers or min(len(jobs), os.cpu_count() or 1)
-    rows, done = [], 0
+    results = [None] * len(jobs)
+
+    def finished(i, res, done):
+        results[i] = res
+        if progress:
+            progress(done, len(jobs), f"{jobs[i][0]['experiment']} seed {jobs[i][1]}")
+
     if workers <= 1:
-        results = map(_run_job, jobs)
-    else:
-        # one BLAS thread per worker: with a process per core, OpenBLAS's own threads
-        # only oversubscribe the cores (measured: the grid ran 2x slower).  The variables
-        # must be set before numpy loads, hence fresh (spawned) worker processes.
-        saved = {k: os.environ.get(k) for k in _BLAS_THREADS}
-        os.environ.update({k: "1" for k in _BLAS_THREADS})
-        try:
-            pool = ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"))
-            results = pool.map(_run_job, jobs)
-        finally:
-            for k, v in saved.items():
-                if v is None:
-                    os.environ.pop(k, None)
-                else:
-                    os.environ[k] = v
+        for i, job in enumerate(jobs):
+            finished(i, _run_job(job), i + 1)
+        return [row for res in results for row in res]
+    # the costliest experiment's jobs first, so that the cheap ones fill the gaps at the end
+    order = sorted(range(len(jobs)), key=lambda i: -_job_cost(jobs[i][0]))
+    # one BLAS thread per worker: with a process per core, OpenBLAS's own threads only
+    # oversubscribe the cores (measured: the grid ran 2x slower).  The variables must be
+    # set before numpy loads, hence fresh (spawned) worker processes.
+    saved = {k: os.environ.get(k) for k in _BLAS_THREADS}
+    os.environ.update({k: "1" for k in _BLAS_THREADS})
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"))
     try:
-        for job, res in zip(jobs, results):
-            rows.extend(res)
-            done += 1
-            if progress:
-                progress(done, len(jobs), f"{job[0]['experiment']} seed {job[1]}")
+        futures = {pool.submit(_run_job, jobs[i]): i for i in order}
     finally:
-        if workers > 1:
-            pool.shutdown()
-    return rows
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    try:
+        for done, fut in enumerate(as_completed(futures), 1):
+            finished(futures[fut], fut.result(), done)
+    finally:
+        pool.shutdown(cancel_futures=True)
+    return [row for res in results for row in res]
+
+
+def _job_cost(params):
+    """Relative cost of one seed: backups and roll-outs scale with features x actions."""
+    target = make_system(**params["target"]["system"])
+    return Features.for_system(params["target"]["features"], target).n_features * target.n_actions
 
 
 METRICS = ("fixed_final_reward", "fixed_mean_reward", "alg4_final_reward", "alg4_mean_reward",
