@@ -5,6 +5,9 @@ w_i = exp(-|x_i - q|^2 / (2 h^2)) and a weighted least-squares affine model
 y ~ b0 + B (x - q) is solved with a small ridge on B; the prediction is b0.
 All queries of a batch are solved at once with batched ``numpy.linalg.solve``.
 """
+import os
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -24,7 +27,7 @@ class LocallyWeightedRegression:
     ridge : float, Tikhonov term on the slope, relative to the summed weights.
     standardize : bool, scale inputs by the training standard deviation before
         measuring distances (inputs in mixed units such as m and m/s).
-    n_jobs : int, KD-tree query threads (-1: all cores); results do not depend on it.
+    n_jobs : int, threads of ``predict`` (-1: one per core); results do not depend on it.
     """
 
     def __init__(self, n_neighbors=16, bandwidth=None, ridge=1e-6, standardize=True, n_jobs=1):
@@ -61,14 +64,27 @@ class LocallyWeightedRegression:
         check_fitted(self, "tree_", "LocallyWeightedRegression")
         Xq = as_batch("Xq", Xq, self.X_.shape[1], allow_empty=True)
         out = np.empty((Xq.shape[0], self.Y_.shape[1]))
-        for start in range(0, Xq.shape[0], _CHUNK):
-            out[start:start + _CHUNK] = self._predict_chunk(Xq[start:start + _CHUNK])
+        threads = (os.cpu_count() or 1) if self.n_jobs == -1 else self.n_jobs
+        chunk = _CHUNK if threads == 1 else max(256, min(_CHUNK, -(-Xq.shape[0] // threads)))
+        starts = range(0, Xq.shape[0], chunk)
+
+        def work(start):
+            out[start:start + chunk] = self._predict_chunk(Xq[start:start + chunk])
+
+        if threads > 1 and len(starts) > 1:
+            # numpy and the KD-tree release the GIL: chunks run in parallel, and every row's
+            # result is the same as in one thread
+            with ThreadPoolExecutor(threads) as pool:
+                list(pool.map(work, starts))
+        else:
+            for start in starts:
+                work(start)
         return out[:, 0] if self._squeeze else out
 
     def _predict_chunk(self, Q):
         k = min(self.n_neighbors, self.X_.shape[0])
         Qs = Q / self.scale_
-        dist, idx = self.tree_.query(Qs, k=k, workers=self.n_jobs)
+        dist, idx = self.tree_.query(Qs, k=k)
         if k == 1:
             return self.Y_[idx]
         h = self.bandwidth if self.bandwidth is not None else np.maximum(dist[:, -1:], 1e-12)
