@@ -4,13 +4,16 @@
 
 1. pi_tr action query round trip over DDS: single state p50/p99 (target p99 < 5 ms) and a
    10^4-state batch (target < 50 ms), against pi_tr.predict in this process.
-2. `cst-ros launch mass_spring` end to end (target < 60 s), against the core library
-   computing the same seed and sample count in this process.
+2. `cst-ros launch mass_spring` end to end with recording (target < 60 s), and
+   `cst-ros bag evaluate` of its bag (target < 10 s), against the core library computing
+   the same seed and sample count in this process.
 """
 import argparse
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
 import time
 
 import numpy as np
@@ -95,17 +98,29 @@ def bench_launch():
     t0 = time.perf_counter()
     run_seed(params, params["seed"], [params["samples"]])
     t_core = time.perf_counter() - t0
+    work = tempfile.mkdtemp(prefix="bench_nodes_")
     t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "cst_ros.cli", "launch", "mass_spring", "--quiet"],
-                          capture_output=True, text=True, timeout=300)
+    proc = subprocess.run([sys.executable, "-m", "cst_ros.cli", "launch", "mass_spring", "--quiet",
+                           "--name", "bench"], capture_output=True, text=True, timeout=300, cwd=work)
     t = time.perf_counter() - t0
     ok = proc.returncode == 0
-    print(f"[cst-ros launch mass_spring] {t:.1f} s end to end, exit {proc.returncode} (target < 60 s: "
-          f"{'ok' if ok and t < 60 else 'MISSED'}); the same seed in-process with the core library "
-          f"{t_core:.1f} s -> the node graph costs {t / t_core:.1f}x")
+    print(f"[cst-ros launch mass_spring] {t:.1f} s end to end incl. recording, exit "
+          f"{proc.returncode} (target < 60 s: {'ok' if ok and t < 60 else 'MISSED'}); the same "
+          f"seed in-process with the core library {t_core:.1f} s -> the node graph costs "
+          f"{t / t_core:.1f}x")
     if not ok:
         print(proc.stdout[-2000:], proc.stderr[-2000:])
-    return ok and t < 60
+        return False
+    bag = os.path.join(work, "runs", "bench", "bench.mcap")
+    t0 = time.perf_counter()
+    ev = subprocess.run([sys.executable, "-m", "cst_ros.cli", "bag", "evaluate", bag],
+                        capture_output=True, text=True, timeout=300)
+    te = time.perf_counter() - t0
+    print(f"[cst-ros bag evaluate] {te:.1f} s for the default run ({os.path.getsize(bag) / 1e6:.0f} MB "
+          f"bag), exit {ev.returncode} (target < 10 s: {'ok' if ev.returncode == 0 and te < 10 else 'MISSED'}); "
+          f"{te / t_core:.1f}x the in-process computation it repeats")
+    shutil.rmtree(work, ignore_errors=True)
+    return t < 60 and ev.returncode == 0 and te < 10
 
 
 def main():
