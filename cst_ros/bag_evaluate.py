@@ -91,6 +91,9 @@ def build_setup(latest, params_file=None):
             raise MissingData(f"no {topic} in the bag")
         desc[role] = json.loads(latest[topic].data)
     systems = {r: make_system(d["kind"], **d["params"]) for r, d in desc.items()}
+    for key in ("seed", "samples"):  # the run's own values, also with --params
+        if key in desc["target"]:
+            params[key] = desc["target"][key]
     for r, d in desc.items():  # the recorded run's own subspace and features win
         params[r]["subspace"], params[r]["features"] = d["subspace"], d["features"]
     return Setup(params.get("experiment", "experiment"), params, systems["source"],
@@ -225,8 +228,12 @@ def run(args, _ros_args=()):
     if args.fresh_starts < 1:
         print("error: --fresh-starts must be >= 1", file=sys.stderr)
         return 2
+    from cst_ros.bag.reader import BagError
     try:
         report, mismatches = evaluate(args.bag, args.params, args.tolerance, args.fresh_starts)
+    except BagError as exc:  # unreadable, truncated, not a ROS 2 bag: 2 as for missing data
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     except (MissingData, ValueError, KeyError) as exc:
         print(f"error: {args.bag}: cannot evaluate: {exc}", file=sys.stderr)
         return 2

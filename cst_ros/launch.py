@@ -10,6 +10,7 @@ the result table and stops every process (also on Ctrl-C).
 import argparse
 import json
 import os
+import signal
 import sys
 import threading
 import time
@@ -175,6 +176,33 @@ def format_results(results, diagnostics, experiment, n, seed):
     return "\n".join(lines)
 
 
+def _start_graph(args, launcher, recorder, bag, n, seed):
+    """Start the recorder (if any), the monitor and every node; returns the monitor."""
+    if recorder is not None:
+        recorder.start("bag_recorder", [sys.executable, "-m", "cst_ros.nodes.bag_recorder",
+                                        "--ros-args", "-p", f"output:={bag}"])
+        recorder.wait_for_graph(nodes=["/bag_recorder"], timeout=30)
+    monitor = _Monitor(experiment_message_data(args.params_file, {"samples": n, "seed": seed}))
+    gated = recorder is not None
+    for proc, module, ns, node, extra in GRAPH:
+        if gated and proc in _GATED:
+            extra = {**extra, "autostart": False}
+        launcher.start(proc, node_command(module, ns, node, args.params_file,
+                                          {**extra, "samples": n, "seed": seed}))
+    if gated:
+        # the recorder discovers topics some time after they appear (DDS discovery, up to
+        # seconds here): start the work only once it subscribed to all of them, so the
+        # bag holds the run's volatile traffic (RPC requests/replies) too
+        launcher.wait_for_graph(nodes=[f"{ns.rstrip('/')}/{node}" for _, _, ns, node, _ in GRAPH],
+                                timeout=60)
+        missing = monitor.wait_recorded(timeout=30)
+        if missing:
+            print(f"cst-ros launch: the recorder is not subscribed to {missing} yet; "
+                  f"their first messages may be missing from the bag", file=sys.stderr)
+        monitor.start_run()
+    return monitor
+
+
 def main(argv=None):
     args = parse_args(sys.argv[1:] if argv is None else argv)
     from cst_ros.core.config import load_parameters
@@ -198,31 +226,16 @@ def main(argv=None):
     t0 = time.perf_counter()
     monitor = None
     code = 1
+    if recorder is not None and os.path.exists(bag):
+        print(f"cst-ros launch: error: {bag} exists; choose another --name", file=sys.stderr)
+        return 2
     try:
-        if recorder is not None:
-            recorder.start("bag_recorder", [sys.executable, "-m", "cst_ros.nodes.bag_recorder",
-                                            "--ros-args", "-p", f"output:={bag}"])
-            recorder.wait_for_graph(nodes=["/bag_recorder"], timeout=30)
-        monitor = _Monitor(experiment_message_data(args.params_file, {"samples": n, "seed": seed}))
-        gated = recorder is not None
-        for proc, module, ns, node, extra in GRAPH:
-            if gated and proc in _GATED:
-                extra = {**extra, "autostart": False}
-            launcher.start(proc, node_command(module, ns, node, args.params_file,
-                                              {**extra, "samples": n, "seed": seed}))
-        if gated:
-            # the recorder discovers topics some time after they appear (DDS discovery,
-            # up to seconds here): start the work only once it subscribed to all of them,
-            # so the bag holds the run's volatile traffic (RPC requests/replies) too
-            launcher.wait_for_graph(nodes=[f"{ns.rstrip('/')}/{node}" for _, _, ns, node, _ in GRAPH],
-                                    timeout=60)
-            missing = monitor.wait_recorded(timeout=30)
-            if missing:
-                print(f"cst-ros launch: the recorder is not subscribed to {missing} yet; "
-                      f"their first messages may be missing from the bag", file=sys.stderr)
-            monitor.start_run()
+        try:
+            monitor = _start_graph(args, launcher, recorder, bag, n, seed)
+        except (RuntimeError, TimeoutError) as exc:  # a node died, a start failed: one line
+            print(f"cst-ros launch: error: {exc}", file=sys.stderr)
+            return 1
         stop = threading.Event()
-        import signal
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: (stop.set(), monitor.changed.set()))
         deadline = time.monotonic() + args.timeout
@@ -243,6 +256,9 @@ def main(argv=None):
         if stop.is_set():
             print("cst-ros launch: interrupted, stopping the nodes", file=sys.stderr)
             code = 130
+    except KeyboardInterrupt:
+        print("cst-ros launch: interrupted while starting, stopping the nodes", file=sys.stderr)
+        code = 130
     finally:
         launcher.stop()
         launcher.close()

@@ -72,8 +72,10 @@ class MapperNode(Node):
     def __init__(self):
         super().__init__("mapper")
         self.values = declare_params(self, EXPERIMENT_PARAMS + MAPPING_PARAMS + [
-            Param("n_source", 0, "n1: source transitions to use (0: 'samples')", range=(0, 10**8)),
-            Param("n_target", 0, "n2: target transitions to use (0: 'samples')", range=(0, 10**8)),
+            Param("n_source", 0, "n1: source transitions to use (0: 'samples')", range=(0, 10**8),
+                  read_only=True),
+            Param("n_target", 0, "n2: target transitions to use (0: 'samples')", range=(0, 10**8),
+                  read_only=True),
         ])
         self.need = {"source": self.values["n_source"] or self.values["samples"],
                      "target": self.values["n_target"] or self.values["samples"]}
@@ -83,6 +85,7 @@ class MapperNode(Node):
         self.early = {r: [] for r in ROLES}
         self.count = {r: 0 for r in ROLES}
         self.chi = None
+        self.last_error = None
         for r in ROLES:
             self.create_subscription(String, f"{r}/{TASK_DESCRIPTION}",
                                      lambda m, r=r: self._on_desc(r, m), latched_qos())
@@ -131,6 +134,7 @@ class MapperNode(Node):
             try:
                 self._learn()
             except Exception as exc:  # noqa: BLE001 - e.g. beta1 matches nothing: log, keep serving
+                self.last_error = str(exc)
                 self.get_logger().error(f"learning chi failed: {exc}; call ~/learn to retry")
 
     def _learn(self):
@@ -176,6 +180,8 @@ class MapperNode(Node):
     def _query(self, states):
         chi = self.chi
         if chi is None:
+            if self.last_error:
+                raise ValueError(f"chi is not learned: the last attempt failed: {self.last_error}")
             raise ValueError("chi is not learned yet: waiting for transitions ("
                              + ", ".join(f"{r} {self.count[r]}/{self.need[r]}" for r in ROLES) + ")")
         return chi.predict(states)

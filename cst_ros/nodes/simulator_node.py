@@ -67,12 +67,13 @@ class SimulatorNode(Node):
         sys_vals = declare_params(self, system_params(role, kind)[1:])
         self.values = declare_params(self, EXPERIMENT_PARAMS + role_params(role) + [
             Param("n_transitions", 0, "transitions to publish (0: the 'samples' parameter)",
-                  range=(0, 100_000_000)),
+                  range=(0, 100_000_000), read_only=True),
             Param("batch_size", 500, "transition rows per message", range=(1, 1_000_000),
                   read_only=True),
             Param("publish_rate", 50.0, "transition messages per second [Hz]",
                   range=(0.01, 10_000.0)),
-            Param("live", True, "step a live system at 1/dt Hz and publish joint_states"),
+            Param("live", True, "step a live system at 1/dt Hz and publish joint_states",
+                  read_only=True),
             Param("publish_transitions", True, "publish the transition set (off when a bag "
                   "replay provides it)", read_only=True),
             Param("autostart", True, "publish the transitions at start-up; if false, on the "
@@ -100,6 +101,7 @@ class SimulatorNode(Node):
         self.trans_pub = self.create_publisher(Float64MultiArray, TRANSITIONS, latched_qos(depth))
         started = self.values["publish_transitions"] and self.values["autostart"]
         self._next_row = 0 if started else n
+        self._published = started
         self.trans_timer = self.create_timer(1.0 / self.values["publish_rate"], self._publish_batch)
 
         self.add_post_set_parameters_callback(self._on_params_set)
@@ -135,6 +137,7 @@ class SimulatorNode(Node):
             if self.values["publish_transitions"]:
                 self.get_logger().info(f"published all {self.transitions.shape[0]} transitions")
             return
+        self._published = True
         rows = self.transitions[self._next_row:self._next_row + self.values["batch_size"]]
         self.trans_pub.publish(batch_to_msg(rows, tags=[f"first_row:{self._next_row}",
                                                         f"total:{self.transitions.shape[0]}"]))
@@ -152,9 +155,10 @@ class SimulatorNode(Node):
         if not self.values["publish_transitions"]:
             resp.success, resp.message = False, "publish_transitions is false for this simulator"
             return resp
+        again = " again" if self._published else ""
         self._next_row = 0
         self.trans_timer.reset()
-        resp.success, resp.message = True, f"publishing {self.transitions.shape[0]} transitions again"
+        resp.success, resp.message = True, f"publishing {self.transitions.shape[0]} transitions{again}"
         return resp
 
     # -- model RPC --------------------------------------------------------------------

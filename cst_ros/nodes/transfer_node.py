@@ -62,7 +62,7 @@ class TransferNode(Node):
             Param("source_psi_topic", "source/fvi/psi", "where pi1*'s Psi is published",
                   read_only=True),
             Param("query_threads", -1, "KD-tree threads per action query (-1: all cores, 0 or 1: one)",
-                  range=(-1, 256)),
+                  range=(-1, 256), read_only=True),
         ])
         self.lock = threading.Lock()
         self.inputs = {"source": None, "target": None, "chi": None, "psi": None}
