@@ -39,7 +39,6 @@ setup(
     maintainer_email="cst_ros@example.com",
     description="Common subspace transfer for RL tasks as a ROS 2 transfer service",
     license="Apache-2.0",
-    tests_require=["pytest"],
     entry_points={
         "console_scripts": ["cst-ros = cst_ros.cli:main"]
         + [f"{name} = {target}" for name, target in NODES.items()],

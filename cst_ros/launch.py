@@ -80,18 +80,14 @@ class _Monitor:
     publishes the run's parameters, latched, on /cst_ros/experiment (for bag evaluate)."""
 
     def __init__(self, experiment_json):
-        import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
-        from rclpy.executors import SingleThreadedExecutor
         from std_msgs.msg import String
 
         from cst_ros.nodes.common import latched_qos
+        from cst_ros.ros.background import BackgroundNode
 
-        self.rclpy = rclpy
-        self.context = rclpy.Context()
-        rclpy.init(args=[], context=self.context)
-        self.node = rclpy.create_node("_cst_launch_monitor", context=self.context,
-                                      start_parameter_services=False)
+        self.background = BackgroundNode("_cst_launch_monitor")
+        self.node = self.background.node
         self.results, self.diagnostics = {}, {}
         self.changed = threading.Event()
         for key, topic in RESULTS.items():
@@ -103,17 +99,6 @@ class _Monitor:
         self.experiment_pub = self.node.create_publisher(String, "/cst_ros/experiment",
                                                          latched_qos())
         self.experiment_pub.publish(String(data=experiment_json))
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self.thread = threading.Thread(target=self._spin, daemon=True)
-        self.thread.start()
-
-    def _spin(self):
-        try:
-            while self.context.ok():
-                self.executor.spin_once(timeout_sec=0.2)
-        except Exception:  # noqa: BLE001 - context shut down while spinning
-            pass
 
     def wait_recorded(self, timeout, recorder="bag_recorder"):
         """Wait until the recorder subscribes to every published topic; the ones it misses."""
@@ -150,8 +135,7 @@ class _Monitor:
         self.changed.set()
 
     def close(self):
-        self.context.try_shutdown()
-        self.thread.join(timeout=2)
+        self.background.close()
 
 
 def format_results(results, diagnostics, experiment, n, seed):

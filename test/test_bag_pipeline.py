@@ -25,6 +25,7 @@ from cst_ros import bag_evaluate  # noqa: E402
 from cst_ros.core.config import load_parameters  # noqa: E402
 from cst_ros.launch import GRAPH, node_command  # noqa: E402
 from cst_ros.nodes.common import latched_qos  # noqa: E402
+from cst_ros.ros.background import BackgroundNode  # noqa: E402
 from cst_ros.ros.launcher import Launcher, pick_domain_id  # noqa: E402
 
 CLI = [sys.executable, "-m", "cst_ros.cli"]
@@ -146,37 +147,23 @@ class _Latest:
     """Latched Float64MultiArray topics of a domain, last message each."""
 
     def __init__(self, domain_id, topics):
-        self.context = rclpy.Context()
-        rclpy.init(args=[], context=self.context, domain_id=domain_id)
-        self.node = rclpy.create_node("_test_replay_probe", context=self.context)
+        self.background = BackgroundNode("_test_replay_probe", domain_id=domain_id)
         self.msgs, self.cv = {}, threading.Condition()
         for t in topics:
-            self.node.create_subscription(Float64MultiArray, t,
-                                          lambda m, t=t: self._on(t, m), latched_qos())
-        self.executor = rclpy.executors.SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self.thread = threading.Thread(target=self._spin, daemon=True)
-        self.thread.start()
+            self.background.node.create_subscription(
+                Float64MultiArray, t, lambda m, t=t: self._on(t, m), latched_qos())
 
     def _on(self, topic, msg):
         with self.cv:
             self.msgs[topic] = msg
             self.cv.notify_all()
 
-    def _spin(self):
-        try:
-            while self.context.ok():
-                self.executor.spin_once(timeout_sec=0.1)
-        except Exception:  # noqa: BLE001 - context shut down under the spin
-            pass
-
     def wait_all(self, topics, timeout):
         with self.cv:
             return self.cv.wait_for(lambda: all(t in self.msgs for t in topics), timeout)
 
     def close(self):
-        self.context.try_shutdown()
-        self.thread.join(timeout=2)
+        self.background.close()
 
 
 def test_replaying_the_transitions_into_fresh_nodes_reproduces_chi_and_psi(run_dir):

@@ -24,6 +24,7 @@ from cst_ros.core.config import load_parameters  # noqa: E402
 from cst_ros.core.experiment import run_seed  # noqa: E402
 from cst_ros.launch import GRAPH, RESULTS, node_command  # noqa: E402
 from cst_ros.nodes.common import latched_qos  # noqa: E402
+from cst_ros.ros.background import BackgroundNode  # noqa: E402
 from cst_ros.ros.launcher import Launcher, pick_domain_id  # noqa: E402
 from cst_ros.ros.rpc import ArrayRpcClient, RpcError  # noqa: E402
 
@@ -43,21 +44,9 @@ class Probe:
     """A test-side rclpy node in its own context: latched results, services, parameters."""
 
     def __init__(self):
-        self.context = rclpy.Context()
-        rclpy.init(args=[], context=self.context)
-        self.node = rclpy.create_node("_test_probe", context=self.context)
-        self.executor = rclpy.executors.SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
+        self.background = BackgroundNode("_test_probe")
+        self.node = self.background.node
         self.latest, self.cv = {}, threading.Condition()
-        self.thread = threading.Thread(target=self._spin, daemon=True)
-        self.thread.start()
-
-    def _spin(self):
-        try:
-            while self.context.ok():
-                self.executor.spin_once(timeout_sec=0.1)
-        except Exception:  # noqa: BLE001 - context shut down under the spin
-            pass
 
     def latch(self, msg_type, topic):
         def cb(msg):
@@ -81,8 +70,7 @@ class Probe:
         return future.result()
 
     def close(self):
-        self.context.try_shutdown()
-        self.thread.join(timeout=2)
+        self.background.close()
 
 
 @pytest.fixture(scope="module")
