@@ -22,6 +22,7 @@ from cst_ros.core.experiment import (Setup, evaluate_source, learn_pi_tr, learn_
 from cst_ros.core.features import Features
 from cst_ros.core.policies import GreedyPolicy
 from cst_ros.core.systems import make_system
+from cst_ros.plotting import pyplot
 
 EXPERIMENT = "/cst_ros/experiment"
 DESCRIPTIONS = {"source": "/source/task_description", "target": "/target/task_description"}
@@ -195,12 +196,7 @@ def format_report(report, mismatches, tolerance):
 
 
 def plot(report, path):
-    try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        raise SystemExit("--plot needs matplotlib: pip install 'cst_ros[plot]'")
+    plt = pyplot()
     arms = list(report["fresh_evaluation"])
     fig, ax = plt.subplots(figsize=(5, 3.5))
     ax.bar(arms, [report["fresh_evaluation"][a]["final_reward"] for a in arms],

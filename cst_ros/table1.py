@@ -7,6 +7,7 @@ import sys
 import time
 
 from .core.config import EXPERIMENTS, load_parameters
+from .plotting import pyplot
 from .core.experiment import run_grid, summarize
 
 # Table 1 of the paper: reward and time [min] to converge, without and with transfer.
@@ -89,12 +90,7 @@ def format_table(summary, experiments_order):
 
 def plot(summary, path):
     """Reward vs samples, both arms, one panel per experiment."""
-    try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        raise SystemExit("--plot needs matplotlib: pip install 'cst_ros[plot]'")
+    plt = pyplot()
     exps = sorted({e["experiment"] for e in summary})
     fig, axes = plt.subplots(1, len(exps), figsize=(6 * len(exps), 4.2), squeeze=False)
     for ax, exp in zip(axes[0], exps):

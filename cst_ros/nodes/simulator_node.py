@@ -36,21 +36,14 @@ _MAX_BATCHES = 1000  # transient-local history: every batch of a run reaches lat
 
 
 def system_params(role, kind):
-    """Read-only parameter specs ``<role>.system.*`` from the system's constructor."""
-    specs = [Param(f"{role}.system.kind", kind, "system kind", choices=tuple(SYSTEMS),
-                   read_only=True)]
+    """Read-only parameter specs ``<role>.system.<arg>`` from the system's constructor
+    (its defaults fix the types: floats, int substeps, tuples as double arrays)."""
+    specs = []
     for name, p in inspect.signature(SYSTEMS[kind].__init__).parameters.items():
-        if name == "self":
-            continue
-        default = p.default
-        if isinstance(default, tuple):
-            default = [float(v) for v in default]
-        elif isinstance(default, bool):
-            pass
-        elif isinstance(default, int) and name != "substeps":
-            default = float(default)
-        specs.append(Param(f"{role}.system.{name}", default, f"{kind} parameter {name}",
-                           read_only=True))
+        if name != "self":
+            default = list(p.default) if isinstance(p.default, tuple) else p.default
+            specs.append(Param(f"{role}.system.{name}", default, f"{kind} parameter {name}",
+                               read_only=True))
     return specs
 
 
@@ -64,7 +57,7 @@ class SimulatorNode(Node):
         kind = declare_params(self, [Param(f"{role}.system.kind", default_kind, "system kind",
                                            choices=tuple(SYSTEMS), read_only=True)])[
             f"{role}.system.kind"]
-        sys_vals = declare_params(self, system_params(role, kind)[1:])
+        sys_vals = declare_params(self, system_params(role, kind))
         self.values = declare_params(self, EXPERIMENT_PARAMS + role_params(role) + [
             Param("n_transitions", 0, "transitions to publish (0: the 'samples' parameter)",
                   range=(0, 100_000_000), read_only=True),

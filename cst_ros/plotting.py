@@ -1,0 +1,12 @@
+"""matplotlib for the commands' --plot options: optional, headless."""
+
+
+def pyplot():
+    """matplotlib.pyplot with the Agg backend, or a clear exit if matplotlib is missing."""
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        raise SystemExit("--plot needs matplotlib: pip install 'cst_ros[plot]'") from None
+    return plt
