@@ -131,7 +131,8 @@ def run_arm(setup, prior, n, seed, eval_starts, callback=None):
     starts = setup.target.sample_states(stream(seed, n, _STARTS), -(-n // L))
     alg4 = setup.alg4("target")
     alg4.fit(setup.target, prior, n, starts=starts, callback=callback)
-    alg1 = FittedValueIteration(**setup.fvi_kwargs("target")).fit(setup.target, alg4.prior_samples_)
+    alg1 = FittedValueIteration(**setup.fvi_kwargs("target")).fit(
+        setup.target, alg4.prior_samples_, features=alg4.prior_features_)
     e1 = setup.evaluate(setup.target, alg1.policy_, eval_starts)
     e4 = setup.evaluate(setup.target, alg4.policy_, eval_starts)
     return {

@@ -74,11 +74,22 @@ class FittedValueIteration:
         delta = float(np.max(np.abs(new - old)))
         return delta, delta <= self.tol * max(1.0, float(np.max(np.abs(new))))
 
-    def fit(self, system, states):
-        """Run Algorithm 1 on ``states`` (m, d) of ``system``; returns self."""
+    def fit(self, system, states, features=None):
+        """Run Algorithm 1 on ``states`` (m, d) of ``system``; returns self.
+
+        ``features``, optional: (Phi (m, p), Phi_next (A, m, p)) of these states and their
+        successors when the caller has them already (Algorithm 4's first round does).
+        """
         S = as_batch("states", states, system.state_dim)
         phi = self._phi(system)
-        Phi, Phi_next = phi(S), phi(system.successors(S))
+        if features is None:
+            Phi, Phi_next = phi(S), phi(system.successors(S))
+        else:
+            Phi, Phi_next = features
+            if Phi.shape != (S.shape[0], phi.n_features) or \
+                    Phi_next.shape != (system.n_actions,) + Phi.shape:
+                raise ValueError(f"features: expected shapes ({S.shape[0]}, {phi.n_features}) "
+                                 f"and ({system.n_actions}, {S.shape[0]}, {phi.n_features})")
         R, solve = system.reward(S), self._solver(Phi)
         psi = np.zeros(phi.n_features)
         deltas, converged = [], False
@@ -130,8 +141,10 @@ class FittedValueIterationTransfer(FittedValueIteration):
     outer_tol : float, convergence threshold of the outer (re-sampling) loop.
     max_outer : int, cap on re-sampling rounds.
 
-    Attributes add ``n_outer_`` (re-sampling rounds) and ``cycle_length_`` (0 unless the
-    samples cycled) to those of the base class, where ``n_iter_`` counts all backups.
+    Attributes add ``n_outer_`` (re-sampling rounds), ``cycle_length_`` (0 unless the
+    samples cycled), ``prior_samples_`` (the prior's f states) and ``prior_features_``
+    (their Phi and their successors' Phi) to those of the base class, where ``n_iter_``
+    counts all backups.
     """
 
     def __init__(self, gamma=0.8, features="quadratic", tol=1e-4, max_iter=200, ridge=1e-8,
@@ -156,14 +169,14 @@ class FittedValueIterationTransfer(FittedValueIteration):
         t0 = time.perf_counter()
         S, starts = sample_by_policy(system, prior_policy, n_samples, self.rollout_length,
                                      rng=rng, starts=starts)
-        Phi_next = phi(system.successors(S))
-        self.prior_samples_ = S
+        Phi, Phi_next = phi(S), phi(system.successors(S))
+        self.prior_samples_, self.prior_features_ = S, (Phi, Phi_next)
         psi = np.zeros(phi.n_features)
         deltas, outer_deltas, outer, converged = [], [], 0, False
         seen, cycle = {hash(S.tobytes()): (1, S)}, 0  # sample set -> (round that used it, S)
         while True:
             outer += 1
-            R, solve = system.reward(S), self._solver(phi(S))
+            R, solve = system.reward(S), self._solver(Phi)
             before = psi
             for _ in range(self.max_iter):
                 new = self._backup(psi, R, Phi_next, solve)
@@ -178,7 +191,8 @@ class FittedValueIterationTransfer(FittedValueIteration):
                 callback(outer, len(deltas), outer_delta, psi)
             if converged or outer >= self.max_outer:
                 break
-            S_next, Phi_next = self._greedy_samples(system, phi, psi, starts, S.shape[0])
+            S_next, Phi_next_new, Phi_new = self._greedy_samples(system, phi, psi, starts,
+                                                                 S.shape[0])
             key = hash(S_next.tobytes())
             if key in seen and np.array_equal(seen[key][1], S_next):
                 # the samples of an earlier round again: the last one is a fixed point,
@@ -186,7 +200,7 @@ class FittedValueIterationTransfer(FittedValueIteration):
                 cycle = outer + 1 - seen[key][0]
                 converged = cycle == 1
                 break
-            S = S_next
+            S, Phi, Phi_next = S_next, Phi_new, Phi_next_new
             seen[key] = (outer + 1, S)
         self.n_outer_ = outer
         self.cycle_length_ = cycle
@@ -199,20 +213,24 @@ class FittedValueIterationTransfer(FittedValueIteration):
         return delta, delta <= self.outer_tol * max(1.0, float(np.max(np.abs(new))))
 
     def _greedy_samples(self, system, phi, psi, starts, f):
-        """f states visited by the greedy policy of psi, with Phi of all their successors.
+        """f states visited by the greedy policy of psi, with Phi of them and of all their
+        successors: S (f, d), Phi_next (A, f, p), Phi (f, p).
 
-        Returns S (f, d) and Phi_next (A, f, p): the roll-out computes the successors'
-        features to act greedily, and they are exactly what the next fit needs.
+        The roll-out computes the successors' features to act greedily; they are what
+        the next fit needs, and a visited state's features are its chosen successor's.
         """
         pol = GreedyPolicy(system, phi, psi)
         L, n, d, A = self.rollout_length, starts.shape[0], system.state_dim, system.n_actions
-        S = np.empty((L, n, d))
-        Phi_next = np.empty((L, A, n, phi.n_features))
-        S[0] = starts
+        p = phi.n_features
+        S, Phi = np.empty((L, n, d)), np.empty((L, n, p))
+        Phi_next = np.empty((L, A, n, p))
+        S[0], Phi[0] = starts, phi(starts)
         for t in range(L):
-            _, nxt, _ = pol.step(S[t], features_out=Phi_next[t])
+            actions, nxt, _ = pol.step(S[t], features_out=Phi_next[t])
             if t + 1 < L:
                 S[t + 1] = nxt
+                Phi[t + 1] = Phi_next[t, np.searchsorted(system.actions, actions), np.arange(n)]
         S = S.transpose(1, 0, 2).reshape(-1, d)[:f]
-        Phi_next = Phi_next.transpose(1, 2, 0, 3).reshape(A, -1, phi.n_features)[:, :f]
-        return S, Phi_next
+        Phi = Phi.transpose(1, 0, 2).reshape(-1, p)[:f]
+        Phi_next = Phi_next.transpose(1, 2, 0, 3).reshape(A, -1, p)[:, :f]
+        return S, Phi_next, Phi
