@@ -4,7 +4,10 @@ A file holds ``/**:`` (or a node name) -> ``ros__parameters:`` -> nested keys.  
 keys are what ROS turns into dotted parameter names; ``flatten`` gives that view.
 """
 import os
+import re
 import sys
+from pathlib import Path
+from typing import Any, Dict, Optional, Union
 
 import yaml
 
@@ -35,31 +38,14 @@ def config_path(name_or_path):
     raise ValueError(f"experiment: {name_or_path!r} is neither a file nor one of {EXPERIMENTS}")
 
 
-def load_parameters(name_or_path, node_name="/**"):
-    """The nested ``ros__parameters`` dict of a parameter file (``/**`` merged under the node's)."""
+def load_parameters(name_or_path, node_name=None):
+    """The nested ``ros__parameters`` of a parameter file (for ``node_name``, if given,
+    merged as rcl does; otherwise every entry, which must not contradict each other)."""
     path = config_path(name_or_path)
-    with open(path) as f:
-        doc = yaml.safe_load(f)
-    if not isinstance(doc, dict):
-        raise ValueError(f"{path}: expected a mapping of node names to ros__parameters")
-    out = {}
-    for key in ("/**", node_name):
-        section = doc.get(key) or {}
-        params = section.get("ros__parameters") if isinstance(section, dict) else None
-        if params is None and key in doc:
-            raise ValueError(f"{path}: section {key!r} has no ros__parameters")
-        _merge(out, params or {})
-    if not out:
-        raise ValueError(f"{path}: no ros__parameters for '/**' or {node_name!r}")
-    return out
-
-
-def _merge(dst, src):
-    for k, v in src.items():
-        if isinstance(v, dict) and isinstance(dst.get(k), dict):
-            _merge(dst[k], v)
-        else:
-            dst[k] = v
+    params = unflatten(load_param_file(path, node_name))
+    if not params:
+        raise ValueError(f"{path}: no ros__parameters" + (f" for {node_name!r}" if node_name else ""))
+    return params
 
 
 def flatten(params, prefix=""):
@@ -84,3 +70,103 @@ def unflatten(flat):
             node = node.setdefault(h, {})
         node[last] = v
     return out
+
+
+class _RosYamlLoader(yaml.SafeLoader):
+    """SafeLoader that, like rcl's parser, reads ``1e-3`` as a float.
+
+    PyYAML follows YAML 1.1, where a float needs a dot (``1.0e-3``) and
+    ``1e-3`` is a string; rcl converts it to a double.
+    """
+
+
+_RosYamlLoader.add_implicit_resolver(
+    'tag:yaml.org,2002:float',
+    re.compile(r'''^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+                   |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
+                   |\.[0-9_]+(?:[eE][-+]?[0-9]+)?
+                   |[-+]?\.(?:inf|Inf|INF)
+                   |\.(?:nan|NaN|NAN))$''', re.X),
+    list('-+0123456789.'))
+
+def _node_pattern(key: str) -> re.Pattern:
+    # rcl's wildcards: '**' matches any number of name tokens, '*' exactly one.
+    tokens = [t for t in key.strip('/').split('/') if t]
+    parts = []
+    for token in tokens:
+        if token == '**':
+            parts.append(r'(/[^/]+)*')
+        elif token == '*':
+            parts.append(r'/[^/]+')
+        else:
+            parts.append('/' + re.escape(token))
+    return re.compile(''.join(parts) + r'\Z')
+
+
+def _node_entries(tree: dict, prefix: str, where: str, out: list) -> None:
+    for key, value in tree.items():
+        if not isinstance(value, dict):
+            raise ValueError(f"{where}: '{prefix}/{key}' should map to 'ros__parameters:' "
+                             f'or to nested node names, got {value!r}')
+        name = f"{prefix}/{str(key).strip('/')}"
+        if 'ros__parameters' in value:
+            params = value['ros__parameters']
+            if not isinstance(params, dict):
+                raise ValueError(f"{where}: '{name}/ros__parameters' should be a mapping, "
+                                 f'got {params!r}')
+            out.append((name, flatten(params)))
+            rest = {k: v for k, v in value.items() if k != 'ros__parameters'}
+            if rest:
+                raise ValueError(f"{where}: unexpected keys {sorted(rest)} next to "
+                                 f"'{name}/ros__parameters'")
+        else:
+            _node_entries(value, name, where, out)
+
+
+def load_param_file(path: Union[str, Path], node: Optional[str] = None) -> Dict[str, Any]:
+    """Read a ROS ``ros__parameters`` YAML file into a flat ``{name: value}`` dict.
+
+    Nested mappings below ``ros__parameters`` become dotted names, as in ROS
+    (``model: {gamma: 0.9}`` -> ``'model.gamma'``).
+
+    Parameters
+    ----------
+    path : str or Path
+    node : str, optional
+        Fully qualified node name (``'/target/mapper'``; a plain ``'mapper'``
+        means the root namespace). Entries whose key matches it (``/**``,
+        ``/*/mapper``, ``/**/mapper``, ``target: {mapper: ...}``, ...) are
+        merged in file order, later ones winning, as rcl does. Without it
+        all entries are merged, and a name given two different values is an
+        error.
+
+    Raises
+    ------
+    ValueError
+        File structure not in the ROS format (message says where).
+    """
+    where = str(path)
+    with open(path, encoding='utf-8') as f:
+        tree = yaml.load(f, Loader=_RosYamlLoader)
+    if tree is None:
+        return {}
+    if not isinstance(tree, dict):
+        raise ValueError(f"{where}: expected a mapping of node names to 'ros__parameters:'")
+    entries: list = []
+    _node_entries(tree, '', where, entries)
+    result: Dict[str, Any] = {}
+    if node is not None:
+        fqn = node if node.startswith('/') else '/' + node
+        for key, flat in entries:
+            if _node_pattern(key).match(fqn):
+                result.update(flat)
+        return result
+    origin: Dict[str, str] = {}
+    for key, flat in entries:
+        for name, value in flat.items():
+            if name in result and result[name] != value:
+                raise ValueError(f"{where}: '{name}' is {result[name]!r} for '{origin[name]}' "
+                                 f"but {value!r} for '{key}'; pass node= to choose")
+            result[name] = value
+            origin[name] = key
+    return result

@@ -15,19 +15,17 @@ them) and are checked again, with choices and finiteness, on every later
 change; a rejected change returns ``SetParametersResult(successful=False,
 reason=...)`` and logs a warning.
 
-:func:`load_param_file` needs only PyYAML, not rclpy, so non-ROS code can read
-the same config files.
+:func:`load_param_file` (from :mod:`cst_ros.core.config`, re-exported here) needs
+only PyYAML, not rclpy, so non-ROS code reads the same config files.
 """
 
 from __future__ import annotations
 
 import math
-import re
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Any, Dict, Iterable, List, Optional, Sequence, Tuple, Union
+from typing import Any, Dict, Iterable, List, Optional, Sequence, Tuple
 
-import yaml
+from cst_ros.core.config import load_param_file  # noqa: F401 - the one YAML reader, re-exported
 
 _SCALARS = (bool, int, float, str)
 
@@ -197,115 +195,3 @@ def _plain(value):
         return value
     return [v.item() if hasattr(v, 'item') else v for v in value]
 
-
-# -- YAML files ---------------------------------------------------------------
-
-class _RosYamlLoader(yaml.SafeLoader):
-    """SafeLoader that, like rcl's parser, reads ``1e-3`` as a float.
-
-    PyYAML follows YAML 1.1, where a float needs a dot (``1.0e-3``) and
-    ``1e-3`` is a string; rcl converts it to a double.
-    """
-
-
-_RosYamlLoader.add_implicit_resolver(
-    'tag:yaml.org,2002:float',
-    re.compile(r'''^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
-                   |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
-                   |\.[0-9_]+(?:[eE][-+]?[0-9]+)?
-                   |[-+]?\.(?:inf|Inf|INF)
-                   |\.(?:nan|NaN|NAN))$''', re.X),
-    list('-+0123456789.'))
-
-def _node_pattern(key: str) -> re.Pattern:
-    # rcl's wildcards: '**' matches any number of name tokens, '*' exactly one.
-    tokens = [t for t in key.strip('/').split('/') if t]
-    parts = []
-    for token in tokens:
-        if token == '**':
-            parts.append(r'(/[^/]+)*')
-        elif token == '*':
-            parts.append(r'/[^/]+')
-        else:
-            parts.append('/' + re.escape(token))
-    return re.compile(''.join(parts) + r'\Z')
-
-
-def _flatten(tree: dict, prefix: str, out: dict) -> None:
-    for key, value in tree.items():
-        name = f'{prefix}{key}'
-        if isinstance(value, dict):
-            _flatten(value, name + '.', out)
-        else:
-            out[name] = value
-
-
-def _node_entries(tree: dict, prefix: str, where: str, out: list) -> None:
-    for key, value in tree.items():
-        if not isinstance(value, dict):
-            raise ValueError(f"{where}: '{prefix}/{key}' should map to 'ros__parameters:' "
-                             f'or to nested node names, got {value!r}')
-        name = f"{prefix}/{str(key).strip('/')}"
-        if 'ros__parameters' in value:
-            params = value['ros__parameters']
-            if not isinstance(params, dict):
-                raise ValueError(f"{where}: '{name}/ros__parameters' should be a mapping, "
-                                 f'got {params!r}')
-            flat: dict = {}
-            _flatten(params, '', flat)
-            out.append((name, flat))
-            rest = {k: v for k, v in value.items() if k != 'ros__parameters'}
-            if rest:
-                raise ValueError(f"{where}: unexpected keys {sorted(rest)} next to "
-                                 f"'{name}/ros__parameters'")
-        else:
-            _node_entries(value, name, where, out)
-
-
-def load_param_file(path: Union[str, Path], node: Optional[str] = None) -> Dict[str, Any]:
-    """Read a ROS ``ros__parameters`` YAML file into a flat ``{name: value}`` dict.
-
-    Nested mappings below ``ros__parameters`` become dotted names, as in ROS
-    (``model: {gamma: 0.9}`` -> ``'model.gamma'``).
-
-    Parameters
-    ----------
-    path : str or Path
-    node : str, optional
-        Fully qualified node name (``'/target/mapper'``; a plain ``'mapper'``
-        means the root namespace). Entries whose key matches it (``/**``,
-        ``/*/mapper``, ``/**/mapper``, ``target: {mapper: ...}``, ...) are
-        merged in file order, later ones winning, as rcl does. Without it
-        all entries are merged, and a name given two different values is an
-        error.
-
-    Raises
-    ------
-    ValueError
-        File structure not in the ROS format (message says where).
-    """
-    where = str(path)
-    with open(path, encoding='utf-8') as f:
-        tree = yaml.load(f, Loader=_RosYamlLoader)
-    if tree is None:
-        return {}
-    if not isinstance(tree, dict):
-        raise ValueError(f"{where}: expected a mapping of node names to 'ros__parameters:'")
-    entries: list = []
-    _node_entries(tree, '', where, entries)
-    result: Dict[str, Any] = {}
-    if node is not None:
-        fqn = node if node.startswith('/') else '/' + node
-        for key, flat in entries:
-            if _node_pattern(key).match(fqn):
-                result.update(flat)
-        return result
-    origin: Dict[str, str] = {}
-    for key, flat in entries:
-        for name, value in flat.items():
-            if name in result and result[name] != value:
-                raise ValueError(f"{where}: '{name}' is {result[name]!r} for '{origin[name]}' "
-                                 f"but {value!r} for '{key}'; pass node= to choose")
-            result[name] = value
-            origin[name] = key
-    return result
