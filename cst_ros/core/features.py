@@ -114,8 +114,8 @@ class Features:
             z = self._base(s)
             out = np.empty((s.shape[0], self.n_features))
             out[:, 0] = 1.0
-            for cols, parents, factors in self._layers:
-                out[:, cols] = out[:, parents] * z[:, factors]
+            for (c0, c1), parents, factors in self._layers:
+                np.multiply(out[:, parents], z[:, factors], out=out[:, c0:c1])
         else:
             z = self._base(s)
             iu, ju = self._pairs
@@ -140,10 +140,17 @@ def _monomials(n_base, degree, is_sin):
 
 
 def _layers(monomials):
-    """Per degree: (columns, parent columns, base factors) so that each degree's monomials
-    are their degree-1-lower parent times one base column: one product per degree."""
+    """Per degree: ((first, end) column range, parent columns, base factors) so that each
+    degree's monomials are their degree-1-lower parent times one base column: one product
+    per degree."""
     index = {m: i for i, m in enumerate(monomials)}
     layers = {}
     for m in monomials[1:]:
         layers.setdefault(len(m), []).append((index[m], index[m[:-1]], m[-1]))
-    return [tuple(np.array(v) for v in zip(*layers[d])) for d in sorted(layers)]
+    out = []
+    for d in sorted(layers):
+        cols, parents, factors = (np.array(v) for v in zip(*layers[d]))
+        # monomials are listed degree by degree, so a layer's columns are one range
+        assert np.array_equal(cols, np.arange(cols[0], cols[-1] + 1))
+        out.append(((int(cols[0]), int(cols[-1]) + 1), parents, factors))
+    return out

@@ -408,9 +408,10 @@ class CartPole(System):
         out[3] = temp - (mp * l / mt) * th_acc * cos
         # a cart held against a track end: the wall takes the outward force, the cart
         # stays (x'' = 0) and the pole swings about a fixed pivot, (4/3) l theta'' = g sin
-        side = np.sign(x[2])
-        pinned = (np.abs(x[2]) >= self.x_limit) & (side * out[3] > 0) & (side * x[3] >= 0)
-        if pinned.any():
+        at_end = np.abs(x[2]) >= self.x_limit
+        if at_end.any():  # rare: keep the common path to one comparison
+            side = np.sign(x[2])
+            pinned = at_end & (side * out[3] > 0) & (side * x[3] >= 0)
             out[1, pinned] = self.gravity * sin[pinned] / (l * 4.0 / 3.0)
             out[2, pinned] = 0.0
             out[3, pinned] = 0.0
