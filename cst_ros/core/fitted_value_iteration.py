@@ -222,15 +222,15 @@ class FittedValueIterationTransfer(FittedValueIteration):
         pol = GreedyPolicy(system, phi, psi)
         L, n, d, A = self.rollout_length, starts.shape[0], system.state_dim, system.n_actions
         p = phi.n_features
-        S, Phi = np.empty((L, n, d)), np.empty((L, n, p))
-        Phi_next = np.empty((L, A, n, p))
-        S[0], Phi[0] = starts, phi(starts)
+        # sample order is (start, time): buffers laid out that way make the final
+        # reshapes views instead of copies of the (A, f, p) features
+        S, Phi = np.empty((n, L, d)), np.empty((n, L, p))
+        Phi_next = np.empty((A, n, L, p))
+        S[:, 0], Phi[:, 0] = starts, phi(starts)
         for t in range(L):
-            actions, nxt, _ = pol.step(S[t], features_out=Phi_next[t])
+            actions, nxt, _ = pol.step(S[:, t], features_out=Phi_next[:, :, t])
             if t + 1 < L:
-                S[t + 1] = nxt
-                Phi[t + 1] = Phi_next[t, np.searchsorted(system.actions, actions), np.arange(n)]
-        S = S.transpose(1, 0, 2).reshape(-1, d)[:f]
-        Phi = Phi.transpose(1, 0, 2).reshape(-1, p)[:f]
-        Phi_next = Phi_next.transpose(1, 2, 0, 3).reshape(A, -1, p)[:, :f]
-        return S, Phi_next, Phi
+                S[:, t + 1] = nxt
+                Phi[:, t + 1] = Phi_next[np.searchsorted(system.actions, actions), np.arange(n), t]
+        return (S.reshape(-1, d)[:f], Phi_next.reshape(A, -1, p)[:, :f],
+                Phi.reshape(-1, p)[:f])

@@ -399,13 +399,25 @@ class CartPole(System):
         mt = self.cart_mass + self.pole_mass
         l, mp = self.pole_half_length, self.pole_mass
         sin, cos = np.sin(x[0]), np.cos(x[0])
-        temp = (u + (mp * l) * om * om * sin) / mt
-        th_acc = (self.gravity * sin - cos * temp) / (l * (4.0 / 3.0) - (l * mp / mt) * cos * cos)
         out = np.empty_like(x)
         out[0] = om
-        out[1] = th_acc
         out[2] = x[3]
-        out[3] = temp - (mp * l / mt) * th_acc * cos
+        # in-place steps in the same order of operations as the closed form
+        #   temp = (u + (mp l) w^2 sin) / mt,  th'' = (g sin - cos temp) / (4/3 l - (l mp/mt) cos^2),
+        #   x'' = temp - (mp l / mt) th'' cos
+        # so the numbers are bit-identical, with fewer temporaries on this hot path
+        temp = om * (mp * l)
+        temp *= om
+        temp *= sin
+        temp += u
+        temp /= mt
+        th_acc = out[1]
+        np.multiply(cos, temp, out=th_acc)
+        np.subtract(self.gravity * sin, th_acc, out=th_acc)
+        th_acc /= l * (4.0 / 3.0) - (l * mp / mt) * cos * cos
+        np.multiply(th_acc, mp * l / mt, out=out[3])
+        out[3] *= cos
+        np.subtract(temp, out[3], out=out[3])
         # a cart held against a track end: the wall takes the outward force, the cart
         # stays (x'' = 0) and the pole swings about a fixed pivot, (4/3) l theta'' = g sin
         at_end = np.abs(x[2]) >= self.x_limit
