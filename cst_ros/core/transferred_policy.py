@@ -64,11 +64,14 @@ class TransferredPolicy:
             raise ValueError(
                 f"beta2: no target state has a successor within beta2={self.beta2:g} of the "
                 f"source policy's successor (closest {d_best.min():.3g}); raise beta2")
-        self.fit_pairs(S2[keep], a2[keep], target_system.actions)
+        self.fit_pairs(S2[keep], a2[keep], target_system.actions, target_system.space())
         return self
 
-    def fit_pairs(self, states, actions, action_set):
-        """Fit pi_tr directly from collected (s2, a2) pairs (e.g. received over ROS)."""
+    def fit_pairs(self, states, actions, action_set, space=None):
+        """Fit pi_tr directly from collected (s2, a2) pairs (e.g. received over ROS).
+
+        ``space`` (the target's StateSpace), if given, makes the LWR see angles as
+        (cos, sin), so neighbours are found across the +-pi seam."""
         S = as_batch("states", states)
         a = np.asarray(actions, dtype=np.float64).ravel()
         if a.shape[0] != S.shape[0]:
@@ -76,10 +79,13 @@ class TransferredPolicy:
         self.action_set_ = np.sort(np.asarray(action_set, dtype=np.float64))
         if not np.all(np.isin(a, self.action_set_)):
             raise ValueError(f"actions: every value must be in the action set {self.action_set_.tolist()}")
-        self.states_, self.actions_ = S, a
+        self.states_, self.actions_, self.space_ = S, a, space
         self.lwr_ = LocallyWeightedRegression(self.n_neighbors, self.bandwidth, self.ridge,
-                                              n_jobs=self.n_jobs).fit(S, a)
+                                              n_jobs=self.n_jobs).fit(self._inputs(S), a)
         return self
+
+    def _inputs(self, S):
+        return S if self.space_ is None or not self.space_.angle_names else self.space_.embed(S)
 
     def predict(self, states):
         """Actions in A2 for target states (n, d2): (n,)."""
@@ -87,7 +93,7 @@ class TransferredPolicy:
         S = as_batch("states", states, self.states_.shape[1], allow_empty=True)
         if S.shape[0] == 0:
             return np.empty(0)
-        raw = self.lwr_.predict(S)
+        raw = self.lwr_.predict(self._inputs(S))
         A = self.action_set_
         # A is sorted, so the nearest action is one of the two around searchsorted's slot
         hi = np.clip(np.searchsorted(A, raw), 1, A.size - 1) if A.size > 1 else np.zeros(raw.shape, int)
