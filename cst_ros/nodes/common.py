@@ -106,6 +106,39 @@ def introspect(node, service):
     return service
 
 
+class Diagnostics:
+    """One diagnostic status, latched on ``topic`` and also sent on /diagnostics."""
+
+    def __init__(self, node, topic, name):
+        from diagnostic_msgs.msg import DiagnosticArray
+        self.node, self.name = node, name
+        self.latched = node.create_publisher(DiagnosticArray, topic, latched_qos())
+        self.aggregate = node.create_publisher(DiagnosticArray, "/diagnostics", reliable_qos(10))
+
+    def publish(self, message, values):
+        """An OK status with ``values`` (dict) as key/value strings."""
+        from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+        status = DiagnosticStatus(level=DiagnosticStatus.OK, name=self.name, message=message,
+                                  hardware_id="cst_ros",
+                                  values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
+        arr = DiagnosticArray(status=[status])
+        arr.header.stamp = self.node.get_clock().now().to_msg()
+        self.latched.publish(arr)
+        self.aggregate.publish(arr)
+
+
+def trigger_reply(node, what, action, resp):
+    """Fill a std_srvs/Trigger response from ``action()`` (a dict, sent as JSON); a failure
+    is a reply with the reason and a log line, never a crash of the node."""
+    try:
+        resp.message = json.dumps(action())
+        resp.success = True
+    except Exception as exc:  # noqa: BLE001 - any failure becomes the reply's reason
+        node.get_logger().warning(f"{what}: {exc}")
+        resp.success, resp.message = False, str(exc)
+    return resp
+
+
 def make_setup(values, source=None, target=None, source_space=None, target_space=None):
     """A core ``Setup`` from flat parameter values and (remote) systems or spaces."""
     params = unflatten(values)

@@ -17,15 +17,14 @@ import sys
 import threading
 
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 
-from cst_ros.nodes.common import (CHI, CHI_REPLY, CHI_REQUEST, EXPERIMENT_PARAMS,
+from cst_ros.nodes.common import (CHI, CHI_REPLY, CHI_REQUEST, EXPERIMENT_PARAMS, Diagnostics,
                                   MAPPING_PARAMS, TASK_DESCRIPTION, TRANSITIONS, latched_qos,
-                                  introspect, make_setup, parse_description, reliable_qos,
-                                  tag_value)
+                                  introspect, make_setup, parse_description, tag_value,
+                                  trigger_reply)
 from cst_ros.core.inter_state_mapping import StateSpace
 from cst_ros.ros.arrays import batch_to_msg, msg_tags, msg_to_batch
 from cst_ros.ros.params import Param, declare_params
@@ -92,8 +91,7 @@ class MapperNode(Node):
             self.create_subscription(Float64MultiArray, f"{r}/{TRANSITIONS}",
                                      lambda m, r=r: self._on_transitions(r, m), latched_qos(1000))
         self.chi_pub = self.create_publisher(Float64MultiArray, CHI, latched_qos())
-        self.diag_pub = self.create_publisher(DiagnosticArray, "chi/diagnostics", latched_qos())
-        self.diag_all = self.create_publisher(DiagnosticArray, "/diagnostics", reliable_qos(10))
+        self.diagnostics = Diagnostics(self, "chi/diagnostics", "cst_ros/mapper/chi")
         self.server = ArrayRpcServer(self, CHI_REQUEST, CHI_REPLY, self._query)
         introspect(self, self.create_service(Trigger, "~/learn", self._learn_srv))
         self.get_logger().info(f"waiting for {self.need['source']} source and "
@@ -153,14 +151,7 @@ class MapperNode(Node):
         self.chi = chi
         self.chi_pub.publish(chi_msg(chi, desc["source"], desc["target"]))
         diag = chi.diagnostics()
-        status = DiagnosticStatus(level=DiagnosticStatus.OK, name="cst_ros/mapper/chi",
-                                  message=f"chi learned from n1={src.shape[0]}, n2={tgt.shape[0]}",
-                                  hardware_id="cst_ros",
-                                  values=[KeyValue(key=k, value=str(v)) for k, v in diag.items()])
-        arr = DiagnosticArray(status=[status])
-        arr.header.stamp = self.get_clock().now().to_msg()
-        self.diag_pub.publish(arr)
-        self.diag_all.publish(arr)
+        self.diagnostics.publish(f"chi learned from n1={src.shape[0]}, n2={tgt.shape[0]}", diag)
         self.get_logger().info(
             f"chi learned: n1={src.shape[0]}, n2={tgt.shape[0]}, matched "
             f"{diag['matched_fraction']:.3f} within beta1={diag['beta1']:g} (median distance "
@@ -168,14 +159,7 @@ class MapperNode(Node):
         return diag
 
     def _learn_srv(self, _req, resp):
-        try:
-            diag = self._learn()
-            resp.success = True
-            resp.message = json.dumps(diag)
-        except Exception as exc:  # noqa: BLE001 - a failed learn is a reply, not a crash
-            self.get_logger().warning(f"learn: {exc}")
-            resp.success, resp.message = False, str(exc)
-        return resp
+        return trigger_reply(self, "learn", self._learn, resp)
 
     def _query(self, states):
         chi = self.chi

@@ -17,7 +17,6 @@ import sys
 import threading
 
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
@@ -28,8 +27,9 @@ from cst_ros.core.inter_state_mapping import InterStateMapping, StateSpace
 from cst_ros.core.policies import GreedyPolicy
 from cst_ros.nodes.common import (CHI, EXPERIMENT_PARAMS, MODEL_REPLY, MODEL_REQUEST, PI_TR,
                                   PI_TR_REPLY, PI_TR_REQUEST, TASK_DESCRIPTION, TRANSFER_PARAMS,
-                                  MAPPING_PARAMS, RemoteSystem, introspect, latched_qos, make_setup,
-                                  parse_description, reliable_qos, tag_value)
+                                  MAPPING_PARAMS, Diagnostics, RemoteSystem, introspect,
+                                  latched_qos, make_setup, parse_description, tag_value,
+                                  trigger_reply)
 from cst_ros.ros.arrays import batch_to_msg, msg_tags, msg_to_batch
 from cst_ros.ros.params import Param, declare_params
 from cst_ros.ros.rpc import ArrayRpcClient, ArrayRpcServer
@@ -77,8 +77,7 @@ class TransferNode(Node):
         self.models = {r: ArrayRpcClient(f"{r}/{MODEL_REQUEST}", f"{r}/{MODEL_REPLY}", node=self)
                        for r in ROLES}
         self.pi_pub = self.create_publisher(Float64MultiArray, PI_TR, latched_qos())
-        self.diag_pub = self.create_publisher(DiagnosticArray, "pi_tr/diagnostics", latched_qos())
-        self.diag_all = self.create_publisher(DiagnosticArray, "/diagnostics", reliable_qos(10))
+        self.diagnostics = Diagnostics(self, "pi_tr/diagnostics", "cst_ros/transfer/pi_tr")
         self.server = ArrayRpcServer(self, PI_TR_REQUEST, PI_TR_REPLY, self._query)
         introspect(self, self.create_service(Trigger, "~/rebuild", self._rebuild_srv))
         self.get_logger().info("waiting for chi, pi1* (Psi on "
@@ -143,26 +142,14 @@ class TransferNode(Node):
         diag = {"m": int(pi_tr.distances_.size), "accepted": int(pi_tr.states_.shape[0]),
                 "accepted_fraction": pi_tr.accepted_fraction_, "beta2": pi_tr.beta2,
                 "distance_median": float(np.median(pi_tr.distances_))}
-        status = DiagnosticStatus(level=DiagnosticStatus.OK, name="cst_ros/transfer/pi_tr",
-                                  message="pi_tr built", hardware_id="cst_ros",
-                                  values=[KeyValue(key=k, value=str(v)) for k, v in diag.items()])
-        arr = DiagnosticArray(status=[status])
-        arr.header.stamp = self.get_clock().now().to_msg()
-        self.diag_pub.publish(arr)
-        self.diag_all.publish(arr)
+        self.diagnostics.publish("pi_tr built", diag)
         self.get_logger().info(f"pi_tr ready: kept {diag['accepted']}/{diag['m']} "
                                f"({diag['accepted_fraction']:.3f}) within beta2; answering on "
                                f"{self.server.request_topic}")
         return diag
 
     def _rebuild_srv(self, _req, resp):
-        try:
-            resp.message = json.dumps(self._build())
-            resp.success = True
-        except Exception as exc:  # noqa: BLE001 - a failed rebuild is a reply, not a crash
-            self.get_logger().warning(f"rebuild: {exc}")
-            resp.success, resp.message = False, str(exc)
-        return resp
+        return trigger_reply(self, "rebuild", self._build, resp)
 
     def _query(self, states):
         pi_tr = self.pi_tr
