@@ -6,6 +6,7 @@ import sys
 # `cst-ros table1` works without ROS installed.
 COMMANDS = {
     "table1": ("cst_ros.table1", "reproduce the paper's Table 1 offline (no ROS needed)"),
+    "speedup": ("cst_ros.speedup", "the paper's speed-up experiment: time to a near-optimal policy"),
     "launch": ("cst_ros.launch", "run the whole pipeline as node processes (like ros2 launch)"),
     "run": ("cst_ros.run", "run one node, like `ros2 run cst_ros <node> [--ros-args ...]`"),
     "bag": ("cst_ros.bag.cli", "info / play / record / recover / evaluate MCAP bags"),

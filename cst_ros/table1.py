@@ -8,7 +8,7 @@ import time
 
 from .core.config import EXPERIMENTS, load_parameters
 from .plotting import pyplot
-from .core.experiment import run_grid, summarize
+from .core.experiment import ARMS, paired_differences, run_grid, speedups, summarize
 
 # Table 1 of the paper: reward and time [min] to converge, without and with transfer.
 PAPER_TABLE1 = {
@@ -17,7 +17,7 @@ PAPER_TABLE1 = {
     "pendulum_cartpole": {1000: (1.4, 10, 3.1, 7), 5000: (6.09, 32, 8.4, 15),
                           10000: (9.9, 160, 9.9, 27)},
 }
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 
 def parse_args(argv):
@@ -51,52 +51,98 @@ def parse_args(argv):
 
 def _cell(entry, key, fmt="{:.2f}"):
     m = entry[key]
+    if m["mean"] is None:
+        return "-"
     ci = "" if m["ci95"] != m["ci95"] else f"±{fmt.format(m['ci95'])}"
     return f"{fmt.format(m['mean'])}{ci}"
 
 
-def format_table(summary, experiments_order):
-    """The summary as text, one block per experiment, paper figures alongside."""
+def _reasons(entry):
+    return ",".join(f"{k}:{v}" for k, v in entry["stop_reasons"].items())
+
+
+def format_table(summary, experiments_order, paired=(), speedup=()):
+    """The summary as text, one block per experiment, paper figures alongside, then the
+    paired differences transfer - baseline and the speed-ups to a near-optimal policy."""
     lines = []
     by = {(e["experiment"], e["samples"], e["arm"]): e for e in summary}
     for exp in experiments_order:
         counts = sorted({e["samples"] for e in summary if e["experiment"] == exp})
         if not counts:
             continue
-        seeds = by[(exp, counts[0], "transfer")]["seeds"]
+        arms = [a for a in ARMS if (exp, counts[0], a) in by]
+        seeds = by[(exp, counts[0], arms[0])]["seeds"]
         lines.append(f"\n{exp}  ({seeds} seeds, mean ± 95% CI; reward = final-state reward "
                      f"averaged over the evaluation start states)")
         head = (f"{'samples':>7} | {'arm':<11} | {'reward A1':>12} | {'reward A4':>12} | "
-                f"{'per-step A1':>12} | {'A4 iter':>9} | {'A4 s':>10} | {'pi_tr':>12} | "
-                f"{'paper reward':>12} | {'paper min':>9}")
+                f"{'A4 rounds':>9} | {'A4 s':>11} | {'near-opt':>8} | {'rounds→near':>11} | "
+                f"{'s→near':>11} | {'pi_tr':>11} | {'paper':>5} | {'min':>4} | stops")
         lines.append(head)
         lines.append("-" * len(head))
         for n in counts:
             paper = PAPER_TABLE1.get(exp, {}).get(n)
-            for arm, off in (("no_transfer", 0), ("transfer", 2)):
+            for arm in arms:
                 e = by[(exp, n, arm)]
-                pr = f"{paper[off]:>12g} | {paper[off + 1]:>9g}" if paper else f"{'-':>12} | {'-':>9}"
+                off = {"transfer": 2, "no_transfer": 0}.get(arm)
+                pr = (f"{paper[off]:>5g} | {paper[off + 1]:>4g}" if paper and off is not None
+                      else f"{'-':>5} | {'-':>4}")
                 pi_tr = _cell(e, "pi_tr_final_reward") if arm == "transfer" else "-"
                 lines.append(
                     f"{n:>7} | {arm:<11} | {_cell(e, 'fixed_final_reward'):>12} | "
-                    f"{_cell(e, 'alg4_final_reward'):>12} | {_cell(e, 'fixed_mean_reward'):>12} | "
+                    f"{_cell(e, 'alg4_final_reward'):>12} | "
                     f"{_cell(e, 'alg4_iterations', '{:.1f}'):>9} | "
-                    f"{_cell(e, 'alg4_seconds', '{:.3f}'):>10} | {pi_tr:>12} | {pr}")
+                    f"{_cell(e, 'alg4_total_seconds', '{:.3f}'):>11} | "
+                    f"{e['reached']:>3}/{e['seeds']:<4} | "
+                    f"{_cell(e, 'alg4_rounds_to_near_optimal', '{:.1f}'):>11} | "
+                    f"{_cell(e, 'alg4_seconds_to_near_optimal', '{:.3f}'):>11} | "
+                    f"{pi_tr:>11} | {pr} | {_reasons(e)}")
+    if paired:
+        lines.append("\npaired differences transfer - baseline (mean ± 95% CI over seeds)")
+        for d in paired:
+            if d["mean"] is None:
+                continue
+            ci = "" if d["ci95"] != d["ci95"] else f" ± {d['ci95']:.2f}"
+            lines.append(f"  {d['experiment']:<18} n={d['samples']:<6} vs {d['baseline']:<11} "
+                         f"{d['metric']:<20} {d['mean']:+.2f}{ci}")
+    if speedup:
+        lines.append("\nspeed-up to a near-optimal policy, baseline / transfer (paired geometric "
+                     "mean, 95% CI, over seeds where both reached it)")
+        lines += ["  " + format_speedup(s) for s in speedup]
     lines.append("\nA1 = Algorithm 1 on the prior's samples (the paper's Figures 3-4); "
-                 "A4 = Algorithm 4 from them with greedy re-sampling (Table 1's time). "
-                 "Paper minutes are on a 2.2 GHz core, ours are seconds.")
+                 "A4 = Algorithm 4 from them (Table 1's time). A4 s = the arm's seconds "
+                 "(prior sampling + rounds; transfer adds building chi and pi_tr). "
+                 "near-opt = runs whose greedy policy reached 0.95 x the best monitor reward "
+                 "of any arm. Paper minutes are on a 2.2 GHz core, ours are seconds.")
     return "\n".join(lines)
 
 
+def format_speedup(s):
+    """One speed-up entry as a line."""
+    if s["geomean"] is None:
+        value = "n/a"
+    elif s["ci95_low"] is None:
+        value = f"{s['geomean']:.2f}x"
+    else:
+        value = f"{s['geomean']:.2f}x [{s['ci95_low']:.2f}, {s['ci95_high']:.2f}]"
+    return (f"{s['experiment']:<18} n={s['samples']:<6} vs {s['baseline']:<11} "
+            f"{s['metric']:<7} {value:<22} reached: transfer {s['reached_tl']}/{s['seeds']}, "
+            f"{s['baseline']} {s['reached_baseline']}/{s['seeds']}")
+
+
+_STYLES = {"transfer": "o-", "no_transfer": "s--", "uniform": "^:"}
+
+
 def plot(summary, path):
-    """Reward vs samples, both arms, one panel per experiment."""
+    """Reward vs samples, every arm, one panel per experiment."""
     plt = pyplot()
     exps = sorted({e["experiment"] for e in summary})
     fig, axes = plt.subplots(1, len(exps), figsize=(6 * len(exps), 4.2), squeeze=False)
     for ax, exp in zip(axes[0], exps):
-        for arm, style in (("transfer", "o-"), ("no_transfer", "s--")):
+        for arm, style in _STYLES.items():
             es = sorted((e for e in summary if e["experiment"] == exp and e["arm"] == arm),
                         key=lambda e: e["samples"])
+            if not es:
+                continue
             for key, alpha, tag in (("fixed_final_reward", 1.0, "A1"), ("alg4_final_reward", 0.5, "A4")):
                 ax.errorbar([e["samples"] for e in es], [e[key]["mean"] for e in es],
                             yerr=[0 if e[key]["ci95"] != e[key]["ci95"] else e[key]["ci95"] for e in es],
@@ -106,6 +152,10 @@ def plot(summary, path):
         ax.set_ylabel("final-state reward")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
+    save(fig, path)
+
+
+def save(fig, path):
     fig.tight_layout()
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     fig.savefig(path, dpi=110)
@@ -130,9 +180,9 @@ def main(argv=None):
     rows = run_grid(args.experiments, seeds, args.samples, workers=args.workers or None,
                     progress=progress)
     wall = time.perf_counter() - t0
-    summary = summarize(rows)
+    summary, paired, speedup = summarize(rows), paired_differences(rows), speedups(rows)
     names = [r["experiment"] for r in rows]
-    print(format_table(summary, list(dict.fromkeys(names))))
+    print(format_table(summary, list(dict.fromkeys(names)), paired, speedup))
     print(f"\ngrid wall time: {wall:.1f} s ({len(rows)} runs)")
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
@@ -143,7 +193,7 @@ def main(argv=None):
                "paper_table1": {e: {str(n): dict(zip(("no_tl_reward", "no_tl_minutes",
                                                        "tl_reward", "tl_minutes"), v))
                                     for n, v in t.items()} for e, t in PAPER_TABLE1.items()},
-               "summary": summary, "rows": rows}
+               "summary": summary, "paired": paired, "speedup": speedup, "rows": rows}
         with open(args.json, "w") as f:
             json.dump(doc, f, indent=1)
         print(f"wrote {args.json}")

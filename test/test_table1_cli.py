@@ -27,11 +27,18 @@ def test_table1_prints_the_table_and_writes_json_and_png(tiny_config, tmp_path, 
                         "--workers", "1", "--json", str(out_json), "--plot", str(out_png),
                         "--quiet"]) == 0
     text = capsys.readouterr().out
-    assert "no_transfer" in text and "paper reward" in text
+    assert "no_transfer" in text and "uniform" in text and "paper" in text
+    assert "paired differences" in text and "speed-up" in text
     doc = json.loads(out_json.read_text())
     assert doc["schema_version"] == table1.SCHEMA_VERSION
     assert doc["seeds"] == [0, 1] and doc["samples"] == [200, 300]
-    assert len(doc["rows"]) == 2 * 2 * 2               # seeds x samples x arms
+    assert len(doc["rows"]) == 2 * 2 * 3               # seeds x samples x arms
+    assert {r["arm"] for r in doc["rows"]} == {"transfer", "no_transfer", "uniform"}
+    for r in doc["rows"]:
+        assert {"alg4_rounds_to_near_optimal", "alg4_seconds_to_near_optimal",
+                "alg4_stop_reason", "pi_tr_seconds"} <= set(r)
+    assert {d["baseline"] for d in doc["paired"]} == {"no_transfer", "uniform"}
+    assert {s["metric"] for s in doc["speedup"]} == {"rounds", "seconds"}
     entry = doc["summary"][0]
     assert set(entry) >= {"experiment", "samples", "arm", "seeds", "fixed_final_reward",
                           "alg4_iterations", "alg4_seconds"}

@@ -81,6 +81,17 @@ def in_unit_interval(name, value):
     return v
 
 
+def in_closed_unit_interval(name, value):
+    """Return ``value`` as float after checking 0 <= value <= 1 (a share)."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name}: expected a number in [0, 1], got {value!r}") from exc
+    if not (0.0 <= v <= 1.0):
+        raise ValueError(f"{name}: expected a number in [0, 1], got {value!r}")
+    return v
+
+
 def check_fitted(obj, attr, what):
     """Raise a ValueError if ``obj`` has not been fitted yet."""
     if getattr(obj, attr, None) is None:

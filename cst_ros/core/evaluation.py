@@ -39,3 +39,42 @@ def confidence_interval(values, level=0.95):
         return float(v[0]), float("nan")
     half = stats.t.ppf(0.5 + level / 2, v.size - 1) * v.std(ddof=1) / np.sqrt(v.size)
     return float(v.mean()), float(half)
+
+
+class Monitor:
+    """Fixed states on which Algorithm 4 watches its greedy policy after every round.
+
+    ``monitor(policy)`` rolls ``policy`` out from ``states`` (n, d) for ``horizon`` steps
+    and returns (the final-state reward averaged over the states, the actions (n,) taken
+    at the states themselves): the first is the learning curve, the second what the
+    policy test compares between rounds.
+    """
+
+    def __init__(self, system, states, horizon):
+        self.system = system
+        self.states = as_batch("states", states, system.state_dim)
+        self.horizon = positive_int("horizon", horizon)
+
+    def __call__(self, policy):
+        states, actions = rollout(self.system, policy, self.states, self.horizon)
+        return float(self.system.reward(states[-1]).mean()), actions[0]
+
+
+NEAR_OPTIMAL_FRACTION = 0.95
+
+
+def near_optimal_reference(curves):
+    """R*: the best monitor reward in any round of any of ``curves`` (per-round monitor
+    rewards of Algorithm 4 runs of one experiment, seed and sample count: every arm)."""
+    return max(max(c) for c in curves)
+
+
+def time_to_near_optimal(rewards, seconds, reference, fraction=NEAR_OPTIMAL_FRACTION):
+    """(rounds, seconds) of the first round whose monitor reward (``rewards``, one per
+    round) is at least ``fraction * reference``, or (None, None) if none is (or
+    ``reference`` <= 0, where no fraction of it means near-optimal)."""
+    if reference > 0:
+        for k, (r, t) in enumerate(zip(rewards, seconds), 1):
+            if r >= fraction * reference:
+                return k, t
+    return None, None

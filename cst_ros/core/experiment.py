@@ -5,11 +5,15 @@ For one experiment, seed and target sample count n:
 1. pi1*: Algorithm 4 with a random prior on the source task (paper, Section 6.1.2).
 2. chi: Algorithm 2 on n1 = n2 = n random transitions of each task.
 3. pi_tr: Algorithm 3 on n random target states.
-4. Both arms from the same start states: prior pi_tr (transfer) or a uniformly random
-   policy (no transfer) samples f = n states;
+4. Three arms from the same start states, each with f = n initial samples:
+   ``transfer`` (pi_tr roll-outs), ``no_transfer`` (roll-outs of a uniformly random
+   policy) and ``uniform`` (uniform states in the box, Algorithm 1 line 1 literally);
    - "fixed": Algorithm 1 on those samples (the paper's Figure 3/4 reward);
-   - "alg4": Algorithm 4 from them, re-sampling greedily (the Table 1 time).
-5. Every greedy policy is evaluated from the same 1000 random start states.
+   - "alg4": Algorithm 4 from them, re-sampling greedily (the Table 1 time), its greedy
+     policy watched after every round on a fixed monitor set of states.
+5. Every greedy policy is evaluated from the same 1000 random start states; rounds and
+   seconds to a near-optimal policy (``evaluation.time_to_near_optimal``) are measured
+   against the best monitor reward any arm of the seed reaches.
 
 Every random draw comes from ``numpy.random.SeedSequence([seed, n, stage])``, so a seed
 gives the same numbers in any process and in any order of runs.
@@ -24,7 +28,8 @@ import numpy as np
 
 from ._validation import positive_int
 from .config import load_parameters
-from .evaluation import confidence_interval, evaluate_policy
+from .evaluation import (Monitor, confidence_interval, evaluate_policy,
+                         near_optimal_reference, time_to_near_optimal)
 from .features import Features
 from .fitted_value_iteration import FittedValueIteration, FittedValueIterationTransfer
 from .inter_state_mapping import InterStateMapping
@@ -33,7 +38,9 @@ from .systems import make_system
 from .transferred_policy import TransferredPolicy
 
 # Stage ids of the random streams (never reorder: results depend on them).
-_SOURCE, _CHI_SRC, _CHI_TGT, _PI_TR, _STARTS, _EVAL, _RANDOM_PRIOR, _SOURCE_PRIOR = range(8)
+(_SOURCE, _CHI_SRC, _CHI_TGT, _PI_TR, _STARTS, _EVAL, _RANDOM_PRIOR, _SOURCE_PRIOR,
+ _UNIFORM, _MONITOR) = range(10)
+ARMS = ("transfer", "no_transfer", "uniform")
 
 
 def stream(seed, n, stage):
@@ -71,9 +78,21 @@ class Setup:
 
     def alg4(self, task):
         f = self.params["fvi"]
-        return FittedValueIterationTransfer(rollout_length=f["rollout_length"],
-                                            outer_tol=f["outer_tol"], max_outer=f["max_outer"],
-                                            **self.fvi_kwargs(task))
+        policy = f.get("stop", "psi") == "policy"
+        if f.get("stop", "psi") not in ("psi", "policy"):
+            raise ValueError(f"fvi.stop: expected 'psi' or 'policy', got {f['stop']!r}")
+        return FittedValueIterationTransfer(
+            rollout_length=f["rollout_length"], outer_tol=f["outer_tol"],
+            max_outer=f["max_outer"], sample_handling=f.get("sample_handling", "replace"),
+            policy_tol=f["policy_tol"] if policy else None,
+            reward_tol=f["reward_tol"] if policy else None,
+            patience=f.get("patience", 2), **self.fvi_kwargs(task))
+
+    def monitor(self, system, seed):
+        """The fixed monitor states of a run (the same for every arm and round)."""
+        e = self.params["evaluation"]
+        states = system.sample_states(stream(seed, 0, _MONITOR), e.get("monitor_starts", 200))
+        return Monitor(system, states, e["horizon"])
 
     def mapping(self):
         m = self.params["mapping"]
@@ -97,8 +116,10 @@ def learn_source_policy(setup, seed, callback=None):
     """pi1*: Algorithm 4 from a random prior on the source task; returns the fitted FVI."""
     fvi = setup.alg4("source")
     prior = RandomPolicy(setup.source.actions, seed=stream(seed, 0, _SOURCE_PRIOR).integers(2**63))
+    monitor = setup.monitor(setup.source, seed) if fvi.policy_tol is not None or \
+        fvi.reward_tol is not None else None
     return fvi.fit(setup.source, prior, setup.params["source"]["fvi_samples"],
-                   rng=stream(seed, 0, _SOURCE), callback=callback)
+                   rng=stream(seed, 0, _SOURCE), callback=callback, monitor=monitor)
 
 
 def evaluate_source(setup, fvi, seed):
@@ -110,6 +131,12 @@ def evaluate_source(setup, fvi, seed):
 def random_prior(setup, n, seed):
     """The no-transfer prior of Algorithm 4: uniformly random target actions."""
     return RandomPolicy(setup.target.actions, seed=stream(seed, n, _RANDOM_PRIOR).integers(2**63))
+
+
+def uniform_samples(setup, n, seed):
+    """The ``uniform`` arm's f = n initial samples: states uniform in the target's box
+    (Algorithm 1, line 1: "randomly sample m states from the MDP")."""
+    return setup.target.sample_states(stream(seed, n, _UNIFORM), n)
 
 
 def learn_chi(setup, n, seed):
@@ -125,12 +152,19 @@ def learn_pi_tr(setup, chi, source_policy, n, seed):
     return setup.transferred_policy().fit(chi, source_policy, setup.source, setup.target, states)
 
 
-def run_arm(setup, prior, n, seed, eval_starts, callback=None):
-    """Algorithm 1 on the prior's n samples and Algorithm 4 from them; evaluated."""
+def run_arm(setup, prior, n, seed, eval_starts, callback=None, initial_samples=None,
+            monitor=None):
+    """Algorithm 1 on the prior's n samples and Algorithm 4 from them; evaluated.
+
+    ``prior`` is a policy whose roll-outs give the samples, or None with
+    ``initial_samples`` (the ``uniform`` arm).  ``monitor`` defaults to the run's.
+    """
     L = setup.params["fvi"]["rollout_length"]
     starts = setup.target.sample_states(stream(seed, n, _STARTS), -(-n // L))
+    monitor = setup.monitor(setup.target, seed) if monitor is None else monitor
     alg4 = setup.alg4("target")
-    alg4.fit(setup.target, prior, n, starts=starts, callback=callback)
+    alg4.fit(setup.target, prior, n, starts=starts, callback=callback,
+             initial_samples=initial_samples, monitor=monitor)
     alg1 = FittedValueIteration(**setup.fvi_kwargs("target")).fit(
         setup.target, alg4.prior_samples_, features=alg4.prior_features_)
     e1 = setup.evaluate(setup.target, alg1.policy_, eval_starts)
@@ -140,14 +174,40 @@ def run_arm(setup, prior, n, seed, eval_starts, callback=None):
         "fixed_iterations": alg1.n_iter_, "fixed_seconds": alg1.fit_seconds_,
         "alg4_final_reward": e4["final_reward"], "alg4_mean_reward": e4["mean_reward"],
         "alg4_iterations": alg4.n_outer_, "alg4_backups": alg4.n_iter_,
-        "alg4_seconds": alg4.fit_seconds_,
-        "alg4_converged": alg4.converged_, "psi_fixed": alg1.psi_.tolist(),
-        "psi_alg4": alg4.psi_.tolist(),
+        "alg4_seconds": alg4.fit_seconds_, "alg4_prior_seconds": alg4.prior_seconds_,
+        "alg4_converged": alg4.converged_, "alg4_stop_reason": alg4.stop_reason_,
+        "alg4_monitor_rewards": [h["monitor_reward"] for h in alg4.history_],
+        "alg4_round_seconds": [h["seconds"] for h in alg4.history_],
+        "alg4_changed_shares": [h["changed_share"] for h in alg4.history_],
+        "psi_fixed": alg1.psi_.tolist(), "psi_alg4": alg4.psi_.tolist(),
     }
 
 
-def run_seed(params, seed, sample_counts):
-    """All sample counts and both arms of one experiment and seed: a list of row dicts."""
+def add_near_optimal(rows):
+    """Fill ``alg4_rounds_to_near_optimal`` / ``alg4_seconds_to_near_optimal`` (None when
+    never reached) and ``near_optimal_reference`` in the arm rows of one experiment, seed
+    and sample count, against the best monitor reward any of them reached.
+
+    Seconds are the arm's whole cost up to that round: sampling by its prior and the
+    rounds, plus building chi and pi_tr (``pi_tr_seconds``) for the transfer arm.
+    """
+    reference = near_optimal_reference([r["alg4_monitor_rewards"] for r in rows])
+    for r in rows:
+        rounds, seconds = time_to_near_optimal(r["alg4_monitor_rewards"],
+                                               r["alg4_round_seconds"], reference)
+        extra = r.get("pi_tr_seconds", 0.0) if r["arm"] == "transfer" else 0.0
+        r["near_optimal_reference"] = reference
+        r["alg4_rounds_to_near_optimal"] = rounds
+        r["alg4_seconds_to_near_optimal"] = None if seconds is None else seconds + extra
+        r["alg4_total_seconds"] = r["alg4_seconds"] + extra
+    return rows
+
+
+def run_seed(params, seed, sample_counts, arms=ARMS):
+    """All sample counts and arms of one experiment and seed: a list of row dicts."""
+    unknown = [a for a in arms if a not in ARMS]
+    if unknown or not arms:
+        raise ValueError(f"arms: expected a non-empty subset of {ARMS}, got {list(arms)}")
     setup = Setup.from_params(params)
     t0 = time.perf_counter()
     src = learn_source_policy(setup, seed)
@@ -156,20 +216,28 @@ def run_seed(params, seed, sample_counts):
                    "source_mean_reward": src_eval["mean_reward"],
                    "source_iterations": src.n_iter_, "source_seconds": time.perf_counter() - t0}
     eval_starts = setup.evaluation_starts(seed)
+    monitor = setup.monitor(setup.target, seed)
     rows = []
     for n in sample_counts:
+        t1 = time.perf_counter()
         chi = learn_chi(setup, n, seed)
         pi_tr = learn_pi_tr(setup, chi, src.policy_, n, seed)
+        pi_tr_seconds = time.perf_counter() - t1
         pi_tr_eval = setup.evaluate(setup.target, pi_tr, eval_starts)
         common = {"experiment": setup.name, "seed": int(seed), "samples": int(n), **source_info,
                   "chi_matched_fraction": chi.matched_fraction_,
                   "chi_matched_distance_mean": chi.diagnostics()["matched_distance_mean"],
                   "pi_tr_accepted_fraction": pi_tr.accepted_fraction_,
                   "pi_tr_final_reward": pi_tr_eval["final_reward"],
-                  "pi_tr_mean_reward": pi_tr_eval["mean_reward"]}
-        priors = {"transfer": pi_tr, "no_transfer": random_prior(setup, n, seed)}
-        for arm, prior in priors.items():
-            rows.append({**common, "arm": arm, **run_arm(setup, prior, n, seed, eval_starts)})
+                  "pi_tr_mean_reward": pi_tr_eval["mean_reward"],
+                  "pi_tr_seconds": pi_tr_seconds}
+        priors = {"transfer": (pi_tr, None), "no_transfer": (random_prior(setup, n, seed), None),
+                  "uniform": (None, uniform_samples(setup, n, seed))}
+        arm_rows = [{**common, "arm": arm,
+                     **run_arm(setup, priors[arm][0], n, seed, eval_starts,
+                               initial_samples=priors[arm][1], monitor=monitor)}
+                    for arm in arms]
+        rows += add_near_optimal(arm_rows)
     return rows
 
 
@@ -234,12 +302,23 @@ def _job_cost(params):
 
 
 METRICS = ("fixed_final_reward", "fixed_mean_reward", "alg4_final_reward", "alg4_mean_reward",
-           "alg4_iterations", "alg4_seconds", "pi_tr_final_reward", "chi_matched_fraction",
-           "pi_tr_accepted_fraction")
+           "alg4_iterations", "alg4_seconds", "alg4_total_seconds", "pi_tr_final_reward",
+           "chi_matched_fraction", "pi_tr_accepted_fraction", "pi_tr_seconds")
+
+
+NEAR_OPTIMAL_METRICS = ("alg4_rounds_to_near_optimal", "alg4_seconds_to_near_optimal")
+PAIRED_METRICS = ("fixed_final_reward", "alg4_final_reward", "alg4_iterations")
+
+
+def _stat(values):
+    mean, half = confidence_interval(values) if values else (None, None)
+    return {"mean": mean, "ci95": half}
 
 
 def summarize(rows):
-    """Mean and 95% CI half-width over seeds of every metric, per experiment/samples/arm."""
+    """Per experiment/samples/arm: mean and 95% CI half-width over seeds of every metric;
+    for the near-optimal times the same over the runs that reached it, with ``reached``
+    (how many did) and ``stop_reasons`` (counts)."""
     groups = {}
     for r in rows:
         groups.setdefault((r["experiment"], r["samples"], r["arm"]), []).append(r)
@@ -247,7 +326,65 @@ def summarize(rows):
     for (exp, n, arm), rs in groups.items():
         entry = {"experiment": exp, "samples": n, "arm": arm, "seeds": len(rs)}
         for m in METRICS:
-            mean, half = confidence_interval([r[m] for r in rs])
-            entry[m] = {"mean": mean, "ci95": half}
+            entry[m] = _stat([r[m] for r in rs])
+        for m in NEAR_OPTIMAL_METRICS:
+            entry[m] = _stat([r[m] for r in rs if r.get(m) is not None])
+        entry["reached"] = sum(r.get(NEAR_OPTIMAL_METRICS[0]) is not None for r in rs)
+        reasons = [r["alg4_stop_reason"] for r in rs]
+        entry["stop_reasons"] = {k: reasons.count(k) for k in sorted(set(reasons))}
         out.append(entry)
+    return out
+
+
+def paired_differences(rows, arm="transfer", baselines=("no_transfer", "uniform"),
+                       metrics=PAIRED_METRICS):
+    """Per experiment/samples/baseline/metric: mean and 95% CI of ``arm`` - baseline over
+    the seeds both have."""
+    by = {(r["experiment"], r["samples"], r["arm"], r["seed"]): r for r in rows}
+    out = []
+    for exp, n in dict.fromkeys((r["experiment"], r["samples"]) for r in rows):
+        seeds = sorted({r["seed"] for r in rows if (r["experiment"], r["samples"]) == (exp, n)})
+        for base in baselines:
+            pairs = [(by[(exp, n, arm, s)], by[(exp, n, base, s)]) for s in seeds
+                     if (exp, n, arm, s) in by and (exp, n, base, s) in by]
+            if not pairs:
+                continue
+            for m in metrics:
+                out.append({"experiment": exp, "samples": n, "arm": arm, "baseline": base,
+                            "metric": m, "seeds": len(pairs),
+                            **_stat([a[m] - b[m] for a, b in pairs])})
+    return out
+
+
+def speedups(rows, arm="transfer", baselines=("no_transfer", "uniform")):
+    """The paired geometric-mean speed-up baseline time / ``arm`` time to a near-optimal
+    policy, per experiment/samples/baseline, in rounds and in seconds, with its 95% CI
+    (Student-t on the log ratios).  Only seeds where both runs reached a near-optimal
+    policy enter the mean; ``reached_tl`` / ``reached_baseline`` count the seeds each
+    reached it in (a run that never does is not counted as the cap)."""
+    by = {(r["experiment"], r["samples"], r["arm"], r["seed"]): r for r in rows}
+    out = []
+    for exp, n in dict.fromkeys((r["experiment"], r["samples"]) for r in rows):
+        seeds = sorted({r["seed"] for r in rows if (r["experiment"], r["samples"]) == (exp, n)})
+        for base in baselines:
+            pairs = [(by[(exp, n, arm, s)], by[(exp, n, base, s)]) for s in seeds
+                     if (exp, n, arm, s) in by and (exp, n, base, s) in by]
+            if not pairs:
+                continue
+            for metric, key in (("rounds", "alg4_rounds_to_near_optimal"),
+                                ("seconds", "alg4_seconds_to_near_optimal")):
+                logs = [np.log(b[key] / a[key]) for a, b in pairs
+                        if a[key] is not None and b[key] is not None]
+                entry = {"experiment": exp, "samples": n, "baseline": base, "metric": metric,
+                         "seeds": len(pairs), "both_reached": len(logs),
+                         "reached_tl": sum(a[key] is not None for a, _ in pairs),
+                         "reached_baseline": sum(b[key] is not None for _, b in pairs),
+                         "geomean": None, "ci95_low": None, "ci95_high": None}
+                if logs:
+                    mean, half = confidence_interval(logs)
+                    entry["geomean"] = float(np.exp(mean))
+                    if half == half:  # one pair has no interval
+                        entry["ci95_low"] = float(np.exp(mean - half))
+                        entry["ci95_high"] = float(np.exp(mean + half))
+                out.append(entry)
     return out

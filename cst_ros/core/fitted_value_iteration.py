@@ -12,13 +12,20 @@ by following the greedy policy of the fitted Psi.  The start states are drawn on
 the samples change only where the greedy policy changes.
 """
 import time
+from contextlib import contextmanager
 
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve
 
-from ._validation import as_batch, check_fitted, in_unit_interval, positive, positive_int
+from ._validation import (as_batch, check_fitted, in_closed_unit_interval, in_unit_interval,
+                          positive, positive_int)
 from .features import Features
 from .policies import GreedyPolicy, sample_by_policy
+
+
+SAMPLE_HANDLING = ("replace", "accumulate")
+STOP_REASONS = ("psi", "policy", "fixed_point", "cycle", "max_outer")
+CONVERGED_REASONS = ("psi", "policy", "fixed_point")
 
 
 class FittedValueIteration:
@@ -124,60 +131,117 @@ class FittedValueIteration:
 
 
 class FittedValueIterationTransfer(FittedValueIteration):
-    """Algorithm 4: FVI from a prior policy's samples, re-sampled greedily until Psi settles.
+    """Algorithm 4: FVI from a prior's samples, re-sampled greedily until the policy settles.
 
-    Each outer iteration fits Psi on the current f samples (the backups of Algorithm 1,
-    warm-started from the previous Psi, until ``tol`` or ``max_iter``), then re-samples f
-    states by following the greedy policy of that Psi from the same start states
-    (line 10).  It stops when an outer iteration changes Psi by at most
-    ``outer_tol * max(1, max|Psi|)``, when the greedy samples are those of the round
-    before (a fixed point: converged) or of an older round (a cycle: not converged,
-    ``cycle_length_`` says how long), or after ``max_outer`` rounds.
+    Each outer iteration (round) fits Psi on the current samples (the backups of
+    Algorithm 1, warm-started from the previous Psi, until ``tol`` or ``max_iter``), then
+    samples f states by following the greedy policy of that Psi from the same start
+    states (line 10).  ``sample_handling`` says what the next round fits on:
+
+    ``replace``     the new f states only (the paper's literal reading);
+    ``accumulate``  the union of the samples of every round so far (duplicates once).
+
+    A run stops for one of ``STOP_REASONS`` (``stop_reason_``):
+
+    ``psi``          a round changed Psi by at most ``outer_tol * max(1, max|Psi|)``;
+    ``policy``       the policy test: for ``patience`` consecutive rounds the share of
+                     greedy actions that changed on the monitor's states was at most
+                     ``policy_tol`` or the monitor's reward moved by at most
+                     ``reward_tol`` from the round before (needs a ``monitor``; off when
+                     both are None): the policy, or what it achieves, stopped changing;
+    ``fixed_point``  the new samples are those already fitted, and fitted to convergence
+                     (converged);
+    ``cycle``        the samples of an older round came back after a converged fit
+                     (``replace`` only; more rounds would only repeat them;
+                     ``cycle_length_`` says how long);
+    ``max_outer``    the cap on rounds.
+
     One backup per re-sample, the literal reading, makes Psi cycle with the samples on
-    these tasks instead of converging (measured; see README).
+    these tasks instead of converging (measured; see README).  On the cart-pole the greedy
+    policy settles in 2-3 rounds while Psi keeps jittering by a few per cent (a few
+    bang-bang flips move many roll-outs), so the Psi test alone never fires there: the
+    policy test stops on what matters, the policy.
 
     Parameters are those of ``FittedValueIteration`` plus
     rollout_length : int, L states per roll-out when sampling by a policy.
-    outer_tol : float, convergence threshold of the outer (re-sampling) loop.
-    max_outer : int, cap on re-sampling rounds.
+    outer_tol : float, Psi threshold of the outer loop.
+    max_outer : int, cap on rounds.
+    sample_handling : {'replace', 'accumulate'}.
+    policy_tol : float in [0, 1] or None, share of changed greedy actions.
+    reward_tol : float >= 0 or None, reward units of the monitor.
+    patience : int, consecutive settled rounds that stop the run.
 
-    Attributes add ``n_outer_`` (re-sampling rounds), ``cycle_length_`` (0 unless the
-    samples cycled), ``prior_samples_`` (the prior's f states) and ``prior_features_``
-    (their Phi and their successors' Phi) to those of the base class, where ``n_iter_``
-    counts all backups.
+    Attributes add ``n_outer_`` (rounds), ``stop_reason_``, ``cycle_length_``,
+    ``prior_samples_`` (the prior's f states), ``prior_features_`` (their Phi and their
+    successors' Phi), ``prior_seconds_`` (sampling them), ``outer_delta_history_`` and
+    ``history_`` (one dict per round: ``round``, ``seconds`` since the start, sampling
+    by the prior included and monitoring excluded, ``backups``, ``delta``, ``samples``,
+    and with a monitor ``monitor_reward`` and ``changed_share``) to those of the base
+    class, where ``n_iter_`` counts all backups and ``fit_seconds_`` is the whole run
+    without monitoring.
     """
 
     def __init__(self, gamma=0.8, features="quadratic", tol=1e-4, max_iter=200, ridge=1e-8,
-                 rollout_length=20, outer_tol=1e-3, max_outer=30):
+                 rollout_length=20, outer_tol=1e-3, max_outer=30, sample_handling="replace",
+                 policy_tol=None, reward_tol=None, patience=2):
         super().__init__(gamma, features, tol, max_iter, ridge)
         self.rollout_length = positive_int("rollout_length", rollout_length)
         self.outer_tol = positive("outer_tol", outer_tol)
         self.max_outer = positive_int("max_outer", max_outer)
+        if sample_handling not in SAMPLE_HANDLING:
+            raise ValueError(f"sample_handling: expected one of {SAMPLE_HANDLING}, "
+                             f"got {sample_handling!r}")
+        self.sample_handling = sample_handling
+        self.policy_tol = None if policy_tol is None else in_closed_unit_interval(
+            "policy_tol", policy_tol)
+        self.reward_tol = None if reward_tol is None else positive(
+            "reward_tol", reward_tol, allow_zero=True)
+        self.patience = positive_int("patience", patience)
 
-    def fit(self, system, prior_policy, n_samples, rng=None, starts=None, callback=None):
+    def fit(self, system, prior_policy, n_samples, rng=None, starts=None, callback=None,
+            initial_samples=None, monitor=None):
         """Run Algorithm 4 on ``system`` starting from ``prior_policy``; returns self.
 
         ``rng`` (numpy Generator) draws the start states unless ``starts`` is given.
-        ``callback(outer, backups, delta, psi)``, if given, is called after every outer
-        iteration (progress reports); ``delta`` is that iteration's max|dPsi|.
+        ``initial_samples`` (f, d), if given, are the first round's samples instead of the
+        prior's roll-outs (Algorithm 1, line 1: uniform states); ``prior_policy`` is then
+        unused and may be None.
+        ``monitor`` (``cst_ros.core.evaluation.Monitor``) evaluates every round's greedy
+        policy on fixed states (its cost is not counted in the run's seconds).
+        ``callback(outer, backups, delta, psi)``, if given, is called after every round
+        (progress reports); ``delta`` is that round's max|dPsi|.
         """
-        if not hasattr(prior_policy, "predict"):
+        if initial_samples is None and not hasattr(prior_policy, "predict"):
             raise ValueError("prior_policy: expected an object with predict(states)")
         if starts is None and rng is None:
             raise ValueError("rng: a numpy Generator is needed to draw start states")
+        if monitor is None and (self.policy_tol is not None or self.reward_tol is not None):
+            raise ValueError("monitor: the policy test (policy_tol/reward_tol) needs a monitor")
         phi = self._phi(system)
-        t0 = time.perf_counter()
-        S, starts = sample_by_policy(system, prior_policy, n_samples, self.rollout_length,
-                                     rng=rng, starts=starts)
+        f = positive_int("n_samples", n_samples)
+        clock = _Clock()
+        if initial_samples is None:
+            S, starts = sample_by_policy(system, prior_policy, f, self.rollout_length,
+                                         rng=rng, starts=starts)
+        else:
+            S = as_batch("initial_samples", initial_samples, system.state_dim)
+            if starts is None:
+                starts = system.sample_states(rng, -(-S.shape[0] // self.rollout_length))
+            f = S.shape[0]
+        self.prior_seconds_ = clock.elapsed()
         Phi, Phi_next = phi(S), phi(system.successors(S))
+        R = system.reward(S)
         self.prior_samples_, self.prior_features_ = S, (Phi, Phi_next)
         psi = np.zeros(phi.n_features)
-        deltas, outer_deltas, outer, converged = [], [], 0, False
-        seen, cycle = {hash(S.tobytes()): (1, S)}, 0  # sample set -> (round that used it, S)
+        deltas, history, outer = [], [], 0
+        seen, cycle = {_key(S): (1, S)}, 0  # replace: sample set -> (round that used it, S)
+        known = _RowSet(S) if self.sample_handling == "accumulate" else None
+        settled, last_reward, last_actions, reason = 0, None, None, None
         while True:
             outer += 1
-            R, solve = system.reward(S), self._solver(Phi)
+            solve = self._solver(Phi)
             before = psi
+            done = False
             for _ in range(self.max_iter):
                 new = self._backup(psi, R, Phi_next, solve)
                 delta, done = self._converged(new, psi)
@@ -185,27 +249,61 @@ class FittedValueIterationTransfer(FittedValueIteration):
                 deltas.append(delta)
                 if done:
                     break
-            outer_delta, converged = self._outer_converged(psi, before)
-            outer_deltas.append(outer_delta)
+            outer_delta, psi_settled = self._outer_converged(psi, before)
+            entry = {"round": outer, "seconds": clock.elapsed(), "backups": len(deltas),
+                     "delta": outer_delta, "samples": int(S.shape[0])}
+            if monitor is not None:
+                with clock.paused():
+                    reward, actions = monitor(GreedyPolicy(system, phi, psi))
+                changed = 1.0 if last_actions is None else float(np.mean(actions != last_actions))
+                entry.update(monitor_reward=reward, changed_share=changed)
+                quiet = last_actions is not None and (
+                    (self.policy_tol is not None and changed <= self.policy_tol) or
+                    (self.reward_tol is not None and abs(reward - last_reward) <= self.reward_tol))
+                settled = settled + 1 if quiet else 0
+                last_reward, last_actions = reward, actions
+            history.append(entry)
             if callback is not None:
                 callback(outer, len(deltas), outer_delta, psi)
-            if converged or outer >= self.max_outer:
+            if psi_settled:
+                reason = "psi"
+            elif settled >= self.patience and (self.policy_tol is not None or
+                                               self.reward_tol is not None):
+                reason = "policy"
+            elif outer >= self.max_outer:
+                reason = "max_outer"
+            if reason:
                 break
-            S_next, Phi_next_new, Phi_new = self._greedy_samples(system, phi, psi, starts,
-                                                                 S.shape[0])
-            key = hash(S_next.tobytes())
-            if key in seen and np.array_equal(seen[key][1], S_next):
+            S_new, Phi_next_new, Phi_new = self._greedy_samples(system, phi, psi, starts, f)
+            # the same samples again are a fixed point only if this round's fit converged:
+            # otherwise the next round continues the backups on them
+            if known is not None:
+                fresh = known.add(S_new)
+                if not fresh.any():
+                    if done:
+                        reason = "fixed_point"
+                        break
+                    continue
+                S = np.concatenate([S, S_new[fresh]])
+                Phi = np.concatenate([Phi, Phi_new[fresh]])
+                Phi_next = np.concatenate([Phi_next, Phi_next_new[:, fresh]], axis=1)
+                R = np.concatenate([R, system.reward(S_new[fresh])])
+                continue
+            key = _key(S_new)
+            if done and key in seen and np.array_equal(seen[key][1], S_new):
                 # the samples of an earlier round again: the last one is a fixed point,
                 # an older one a cycle that more rounds would only repeat
                 cycle = outer + 1 - seen[key][0]
-                converged = cycle == 1
+                reason = "fixed_point" if cycle == 1 else "cycle"
                 break
-            S, Phi, Phi_next = S_next, Phi_new, Phi_next_new
+            S, Phi, Phi_next, R = S_new, Phi_new, Phi_next_new, system.reward(S_new)
             seen[key] = (outer + 1, S)
         self.n_outer_ = outer
+        self.stop_reason_ = reason
         self.cycle_length_ = cycle
-        self.outer_delta_history_ = np.array(outer_deltas)
-        self._finish(system, phi, psi, deltas, converged, time.perf_counter() - t0, S)
+        self.history_ = history
+        self.outer_delta_history_ = np.array([h["delta"] for h in history])
+        self._finish(system, phi, psi, deltas, reason in CONVERGED_REASONS, clock.elapsed(), S)
         return self
 
     def _outer_converged(self, new, old):
@@ -234,3 +332,48 @@ class FittedValueIterationTransfer(FittedValueIteration):
                 Phi[:, t + 1] = Phi_next[np.searchsorted(system.actions, actions), np.arange(n), t]
         return (S.reshape(-1, d)[:f], Phi_next.reshape(A, -1, p)[:, :f],
                 Phi.reshape(-1, p)[:f])
+
+
+class _Clock:
+    """Wall seconds since creation, less the time spent inside ``paused()``."""
+
+    def __init__(self):
+        self._t0, self._paused = time.perf_counter(), 0.0
+
+    def elapsed(self):
+        return time.perf_counter() - self._t0 - self._paused
+
+    @contextmanager
+    def paused(self):
+        t = time.perf_counter()
+        try:
+            yield
+        finally:
+            self._paused += time.perf_counter() - t
+
+
+def _rows(S):
+    """(n,) byte-string view of the rows of S (n, d): exact row identity, vectorised."""
+    S = np.ascontiguousarray(S)
+    return S.view(np.dtype((np.void, S.dtype.itemsize * S.shape[1]))).ravel()
+
+
+def _key(S):
+    return hash(S.tobytes())
+
+
+class _RowSet:
+    """The distinct sample states seen so far (``accumulate``)."""
+
+    def __init__(self, S):
+        self._rows = np.unique(_rows(S))
+
+    def add(self, S):
+        """Mask (n,) of the rows of S that are new (first occurrence only); adds them."""
+        rows = _rows(S)
+        fresh = ~np.isin(rows, self._rows)
+        first = np.zeros(rows.size, dtype=bool)
+        first[np.unique(rows, return_index=True)[1]] = True
+        fresh &= first
+        self._rows = np.union1d(self._rows, rows[fresh])
+        return fresh

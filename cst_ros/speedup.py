@@ -1,0 +1,158 @@
+"""`cst-ros speedup`: the paper's convergence-time experiment (Sections 6.1.3 and 6.2.3).
+
+Algorithm 4 from 7000 initial points, transfer (pi_tr roll-outs) against each baseline
+(random-policy roll-outs, uniform states), on every seed: rounds and seconds until the
+greedy policy is near-optimal (0.95 x the best monitor reward any arm of the seed
+reaches), and their paired geometric-mean ratio baseline / transfer with a 95 % CI.
+The paper reports 4.5x (double mass) and 6.3x (cart-pole).
+"""
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+import numpy as np
+
+from .core.config import EXPERIMENTS, load_parameters
+from .core.experiment import ARMS, run_grid, speedups
+from .plotting import pyplot
+from .table1 import _STYLES, format_speedup, save
+
+SCHEMA_VERSION = 1
+PAPER_SPEEDUP = {"mass_spring": 4.5, "pendulum_cartpole": 6.3}
+ROW_KEYS = ("experiment", "seed", "samples", "arm", "alg4_final_reward", "fixed_final_reward",
+            "alg4_iterations", "alg4_stop_reason", "alg4_rounds_to_near_optimal",
+            "alg4_seconds_to_near_optimal", "alg4_seconds", "alg4_prior_seconds",
+            "alg4_total_seconds", "pi_tr_seconds", "near_optimal_reference",
+            "alg4_monitor_rewards", "alg4_round_seconds", "alg4_changed_shares")
+
+
+def parse_args(argv):
+    p = argparse.ArgumentParser(
+        prog="cst-ros speedup",
+        description="The paper's speed-up experiment offline: Algorithm 4 from N initial "
+                    "points, transfer vs each baseline, rounds and seconds to a "
+                    "near-optimal policy, paired geometric-mean speed-up with 95%% CI.")
+    p.add_argument("--experiment", default="all",
+                   help="mass_spring, pendulum_cartpole, all, or a parameter file path (default all)")
+    p.add_argument("--seeds", type=int, default=10, help="number of seeds (default 10)")
+    p.add_argument("--first-seed", type=int, default=0, help="first seed (default 0)")
+    p.add_argument("--points", type=int, default=7000,
+                   help="initial points of Algorithm 4 (default 7000, as the paper)")
+    p.add_argument("--workers", type=int, default=0, help="worker processes (default: one per core)")
+    p.add_argument("--json", metavar="PATH", help="write the speed-ups and per-seed rows as JSON")
+    p.add_argument("--plot", metavar="PATH.png",
+                   help="write reward vs seconds and vs rounds (needs matplotlib)")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    a = p.parse_args(argv)
+    if a.seeds < 1:
+        p.error("--seeds must be >= 1")
+    if a.points < 1:
+        p.error("--points must be >= 1")
+    a.experiments = list(EXPERIMENTS) if a.experiment == "all" else [a.experiment]
+    return a
+
+
+def format_rows(rows):
+    lines = [f"{'experiment':<18} | {'seed':>4} | {'arm':<11} | {'A4 reward':>9} | {'rounds':>6} | "
+             f"{'stop':<11} | {'rounds→near':>11} | {'s→near':>8} | {'total s':>8}"]
+    for r in rows:
+        rn, sn = r["alg4_rounds_to_near_optimal"], r["alg4_seconds_to_near_optimal"]
+        lines.append(f"{r['experiment']:<18} | {r['seed']:>4} | {r['arm']:<11} | "
+                     f"{r['alg4_final_reward']:>9.2f} | {r['alg4_iterations']:>6} | "
+                     f"{r['alg4_stop_reason']:<11} | {'-' if rn is None else rn:>11} | "
+                     f"{'-' if sn is None else f'{sn:.3f}':>8} | {r['alg4_total_seconds']:>8.3f}")
+    return "\n".join(lines)
+
+
+def _curve(row):
+    """(seconds (k,), rounds (k,), rewards (k,)) of one run's greedy policy per round; the
+    transfer arm's seconds include building chi and pi_tr, as its time to near-optimal."""
+    t = np.asarray(row["alg4_round_seconds"]) + (row["pi_tr_seconds"] if row["arm"] == "transfer" else 0.0)
+    return t, np.arange(1, t.size + 1), np.asarray(row["alg4_monitor_rewards"])
+
+
+def plot(rows, path):
+    """Per experiment: the greedy policy's monitor reward vs seconds and vs rounds, every
+    arm, median and inter-quartile band over seeds (a run's value is its last round's)."""
+    plt = pyplot()
+    exps = list(dict.fromkeys(r["experiment"] for r in rows))
+    fig, axes = plt.subplots(len(exps), 2, figsize=(11, 3.8 * len(exps)), squeeze=False)
+    for (ax_t, ax_k), exp in zip(axes, exps):
+        runs = [r for r in rows if r["experiment"] == exp]
+        t_max = max(_curve(r)[0][-1] for r in runs)
+        k_max = max(r["alg4_iterations"] for r in runs)
+        grids = {0: np.linspace(0, t_max, 300), 1: np.arange(1, k_max + 1)}
+        for arm, style in _STYLES.items():
+            mine = [r for r in runs if r["arm"] == arm]
+            if not mine:
+                continue
+            for axis, ax in ((0, ax_t), (1, ax_k)):
+                g = grids[axis]
+                vals = np.full((len(mine), g.size), np.nan)
+                for i, r in enumerate(mine):
+                    c = _curve(r)
+                    idx = np.searchsorted(c[axis], g, side="right") - 1
+                    vals[i, idx >= 0] = c[2][idx[idx >= 0]]  # a stopped run keeps its policy
+                # drawn where at least half of the runs have a policy
+                ok = np.sum(~np.isnan(vals), axis=0) >= max(1, len(mine) // 2)
+                if not ok.any():
+                    continue
+                lo, med, hi = np.nanpercentile(vals[:, ok], (25, 50, 75), axis=0)
+                line, = ax.plot(g[ok], med, style, label=arm, drawstyle="steps-post")
+                ax.fill_between(g[ok], lo, hi, alpha=0.2, color=line.get_color(), step="post")
+        ax_t.set_xlabel("wall seconds (transfer: incl. building chi and pi_tr)")
+        ax_k.set_xlabel("Algorithm 4 rounds")
+        for ax in (ax_t, ax_k):
+            ax.set_ylabel("monitor final-state reward")
+            ax.set_title(exp)
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=8)
+    save(fig, path)
+
+
+def main(argv=None):
+    args = parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        for e in args.experiments:
+            load_parameters(e)
+    except (ValueError, OSError) as exc:
+        print(f"cst-ros speedup: error: {exc}", file=sys.stderr)
+        return 2
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    t0 = time.perf_counter()
+
+    def progress(done, total, label):
+        if not args.quiet:
+            print(f"[{done}/{total}] {label} done ({time.perf_counter() - t0:.1f} s)",
+                  file=sys.stderr, flush=True)
+
+    rows = run_grid(args.experiments, seeds, [args.points], workers=args.workers or None,
+                    progress=progress)
+    rows = [{k: r[k] for k in ROW_KEYS} for r in rows]
+    result = speedups(rows)
+    wall = time.perf_counter() - t0
+    print(format_rows(rows))
+    print(f"\nspeed-up to a near-optimal policy at {args.points} initial points, baseline / "
+          f"transfer (paired geometric mean, 95% CI, seeds where both reached it):")
+    for s in result:
+        paper = PAPER_SPEEDUP.get(s["experiment"])
+        print("  " + format_speedup(s) + (f"   (paper: {paper}x)" if paper else ""))
+    print(f"\nwall time: {wall:.1f} s ({len(rows)} runs)")
+    if args.json:
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+        doc = {"schema_version": SCHEMA_VERSION, "command": "speedup",
+               "experiments": {e: load_parameters(e) for e in args.experiments},
+               "seeds": list(seeds), "points": args.points, "arms": list(ARMS),
+               "wall_seconds": wall, "paper_speedup": PAPER_SPEEDUP,
+               "machine": {"python": platform.python_version(), "cpus": os.cpu_count()},
+               "speedup": result, "rows": rows}
+        with open(args.json, "w") as f:
+            json.dump(doc, f, indent=1)
+        print(f"wrote {args.json}")
+    if args.plot:
+        plot(rows, args.plot)
+        print(f"wrote {args.plot}")
+    return 0
