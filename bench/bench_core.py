@@ -5,8 +5,8 @@
 1. Algorithm 2 matching: KD-tree vs naive all-pairs distances, 10^4 x 10^4 (same result).
 2. chi from 10^5 x 10^5 transitions (target <= 5 s).
 3. LWR batched predict vs one query at a time.
-4. The full Table 1 grid: 2 experiments x 3 sample counts x 2 arms x 10 seeds plus the
-   source policies (target <= 60 s on 2 cores).
+4. The full Table 1 grid: 2 experiments x 3 sample counts x 3 arms x 10 seeds plus the
+   source policies (target <= 60 s on 2 cores, goal 30 s), with the per-stage shares.
 """
 import argparse
 import os
@@ -81,14 +81,47 @@ def bench_lwr():
           f"ratio {tl / tb:.1f}x, same: {np.allclose(batched, loop)}")
 
 
+STAGES = (("source policy (Alg. 4) + its evaluation", "source_seconds"),
+          ("chi + pi_tr (Alg. 2, 3)", "pi_tr_seconds"),
+          ("target Alg. 4: prior sampling", "alg4_prior_seconds"),
+          ("target Alg. 4: rounds", "alg4_rounds_seconds"),
+          ("target Alg. 4: monitor roll-outs", "alg4_monitor_seconds"),
+          ("target Alg. 1 on the prior's samples", "fixed_seconds"),
+          ("evaluations (A1 and A4, 1000 starts)", "evaluation_seconds"))
+
+
+def stage_shares(rows):
+    """CPU seconds per stage summed over the grid's rows; per-seed and per-count stages
+    are counted once (they are copied into every row of their seed / count)."""
+    totals = dict.fromkeys(k for _, k in STAGES, 0.0)
+    seen_seed, seen_count = set(), set()
+    for r in rows:
+        if (r["experiment"], r["seed"]) not in seen_seed:
+            seen_seed.add((r["experiment"], r["seed"]))
+            totals["source_seconds"] += r["source_seconds"]
+        if (r["experiment"], r["seed"], r["samples"]) not in seen_count:
+            seen_count.add((r["experiment"], r["seed"], r["samples"]))
+            totals["pi_tr_seconds"] += r["pi_tr_seconds"]
+        for k in ("alg4_prior_seconds", "alg4_monitor_seconds", "fixed_seconds",
+                  "evaluation_seconds"):
+            totals[k] += r[k]
+        totals["alg4_rounds_seconds"] += r["alg4_seconds"] - r["alg4_prior_seconds"]
+    return totals
+
+
 def bench_grid(seeds):
     t0 = time.perf_counter()
     rows = run_grid(list(EXPERIMENTS), range(seeds), [1000, 5000, 10000])
     wall = time.perf_counter() - t0
-    print(f"[grid] {len(rows)} runs ({seeds} seeds x 2 experiments x 3 counts x 2 arms, plus "
+    print(f"[grid] {len(rows)} runs ({seeds} seeds x 2 experiments x 3 counts x 3 arms, plus "
           f"{2 * seeds} source policies) on {os.cpu_count()} cores: {wall:.1f} s "
-          f"(target <= 60 s: {'ok' if wall <= 60 else 'MISSED'}, ratio {60 / wall:.2f}x); the "
-          f"paper reports ~6 h for one seed: {6 * 3600 * seeds / wall:.0f}x")
+          f"(target <= 60 s: {'ok' if wall <= 60 else 'MISSED'}, goal 30 s; ratio "
+          f"{60 / wall:.2f}x); the paper reports ~6 h for one seed: {6 * 3600 * seeds / wall:.0f}x")
+    totals = stage_shares(rows)
+    cpu = sum(totals.values())
+    for label, k in STAGES:
+        print(f"  {label:<40} {totals[k]:7.1f} s  {100 * totals[k] / cpu:5.1f} %")
+    print(f"  {'(sum of the stages, CPU seconds)':<40} {cpu:7.1f} s")
     return wall <= 60
 
 

@@ -54,6 +54,13 @@
       outer_tol: 2.0e-2           # Algorithm 4: re-sampling stops when Psi moves less
       max_outer: 15               # Algorithm 4: cap on re-sampling rounds (at 1000 samples it cycles)
       rollout_length: 10          # states per roll-out (1 s); with 20 Algorithm 4 did not settle in 30 rounds
+      sample_handling: accumulate # Algorithm 4 fits the union of every round's samples (replace:
+                                  # only the newest); chosen on seeds 100-109, docs/protocol.md
+      stop: policy                # Algorithm 4 also stops by the policy test (psi: Psi test only)
+      policy_tol: 0.02            # a round is settled if <= 2 % of the monitor's greedy actions
+      reward_tol: 0.1             # changed, or its monitor reward moved by <= 0.1 (reward units)
+      patience: 2                 # settled rounds in a row that stop Algorithm 4
     evaluation:
       n_starts: 1000
+      monitor_starts: 200         # fixed states watched after every round of Algorithm 4
       horizon: 50                 # 5 s; the discounted-optimal controller is up within 2 s

@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 
-from .core.config import EXPERIMENTS, load_parameters
+from .core.config import EXPERIMENTS, apply_overrides, load_parameters
 from .core.experiment import ARMS, run_grid, speedups
 from .plotting import pyplot
 from .table1 import _STYLES, format_speedup, save
@@ -45,6 +45,9 @@ def parse_args(argv):
     p.add_argument("--json", metavar="PATH", help="write the speed-ups and per-seed rows as JSON")
     p.add_argument("--plot", metavar="PATH.png",
                    help="write reward vs seconds and vs rounds (needs matplotlib)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a parameter of every experiment, e.g. target.features=rbf5 "
+                        "or fvi.sample_handling=replace (repeatable)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     a = p.parse_args(argv)
     if a.seeds < 1:
@@ -116,8 +119,7 @@ def plot(rows, path):
 def main(argv=None):
     args = parse_args(sys.argv[1:] if argv is None else argv)
     try:
-        for e in args.experiments:
-            load_parameters(e)
+        params = [apply_overrides(load_parameters(e), args.set) for e in args.experiments]
     except (ValueError, OSError) as exc:
         print(f"cst-ros speedup: error: {exc}", file=sys.stderr)
         return 2
@@ -129,7 +131,7 @@ def main(argv=None):
             print(f"[{done}/{total}] {label} done ({time.perf_counter() - t0:.1f} s)",
                   file=sys.stderr, flush=True)
 
-    rows = run_grid(args.experiments, seeds, [args.points], workers=args.workers or None,
+    rows = run_grid(params, seeds, [args.points], workers=args.workers or None,
                     progress=progress)
     rows = [{k: r[k] for k in ROW_KEYS} for r in rows]
     result = speedups(rows)
@@ -144,7 +146,7 @@ def main(argv=None):
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
         doc = {"schema_version": SCHEMA_VERSION, "command": "speedup",
-               "experiments": {e: load_parameters(e) for e in args.experiments},
+               "experiments": {p["experiment"]: p for p in params}, "overrides": args.set,
                "seeds": list(seeds), "points": args.points, "arms": list(ARMS),
                "wall_seconds": wall, "paper_speedup": PAPER_SPEEDUP,
                "machine": {"python": platform.python_version(), "cpus": os.cpu_count()},

@@ -6,7 +6,7 @@ import platform
 import sys
 import time
 
-from .core.config import EXPERIMENTS, load_parameters
+from .core.config import EXPERIMENTS, apply_overrides, load_parameters
 from .plotting import pyplot
 from .core.experiment import ARMS, paired_differences, run_grid, speedups, summarize
 
@@ -35,6 +35,9 @@ def parse_args(argv):
                    help="worker processes (default: one per core)")
     p.add_argument("--json", metavar="PATH", help="write all rows and the summary as JSON")
     p.add_argument("--plot", metavar="PATH.png", help="write reward vs samples (needs matplotlib)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a parameter of every experiment, e.g. target.features=rbf5 "
+                        "or fvi.sample_handling=replace (repeatable)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     args = p.parse_args(argv)
     if args.seeds < 1:
@@ -164,8 +167,7 @@ def save(fig, path):
 def main(argv=None):
     args = parse_args(sys.argv[1:] if argv is None else argv)
     try:
-        for e in args.experiments:
-            load_parameters(e)  # fail early on a bad name or file
+        params = [apply_overrides(load_parameters(e), args.set) for e in args.experiments]
     except (ValueError, OSError) as exc:
         print(f"cst-ros table1: error: {exc}", file=sys.stderr)
         return 2
@@ -177,7 +179,7 @@ def main(argv=None):
             print(f"[{done}/{total}] {label} done ({time.perf_counter() - t0:.1f} s)",
                   file=sys.stderr, flush=True)
 
-    rows = run_grid(args.experiments, seeds, args.samples, workers=args.workers or None,
+    rows = run_grid(params, seeds, args.samples, workers=args.workers or None,
                     progress=progress)
     wall = time.perf_counter() - t0
     summary, paired, speedup = summarize(rows), paired_differences(rows), speedups(rows)
@@ -187,7 +189,7 @@ def main(argv=None):
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
         doc = {"schema_version": SCHEMA_VERSION, "command": "table1",
-               "experiments": {e: load_parameters(e) for e in args.experiments},
+               "experiments": {p["experiment"]: p for p in params}, "overrides": args.set,
                "seeds": list(seeds), "samples": args.samples, "wall_seconds": wall,
                "machine": {"python": platform.python_version(), "cpus": os.cpu_count()},
                "paper_table1": {e: {str(n): dict(zip(("no_tl_reward", "no_tl_minutes",

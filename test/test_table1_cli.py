@@ -61,6 +61,8 @@ def test_table1_is_deterministic_across_worker_counts(tiny_config, tmp_path):
     (["--samples", "ten"], "--samples"),
     (["--samples", "0"], "--samples"),
     (["--experiment", "triple_mass"], "triple_mass"),
+    (["--set", "fvi.nope=1"], "fvi.nope"),
+    (["--set", "fvi.sample_handling"], "KEY=VALUE"),
 ])
 def test_table1_rejects_bad_arguments(args, message):
     proc = subprocess.run([sys.executable, "-m", "cst_ros.cli", "table1", *args],
@@ -68,3 +70,14 @@ def test_table1_rejects_bad_arguments(args, message):
     assert proc.returncode != 0
     assert message in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_set_overrides_a_parameter_of_every_experiment(tiny_config, tmp_path):
+    out = tmp_path / "o.json"
+    assert table1.main(["--experiment", tiny_config, "--seeds", "1", "--samples", "200",
+                        "--workers", "1", "--json", str(out), "--quiet",
+                        "--set", "fvi.sample_handling=replace", "--set", "fvi.max_outer=2"]) == 0
+    doc = json.loads(out.read_text())
+    (params,) = doc["experiments"].values()
+    assert params["fvi"]["sample_handling"] == "replace" and params["fvi"]["max_outer"] == 2
+    assert all(r["alg4_iterations"] <= 2 for r in doc["rows"])

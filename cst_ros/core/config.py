@@ -72,6 +72,20 @@ def unflatten(flat):
     return out
 
 
+def apply_overrides(params, assignments):
+    """A copy of the nested ``params`` with ``key.sub=value`` assignments applied (values
+    read as YAML, as ``ros2 param set`` does); a key must already exist."""
+    flat = flatten(params)
+    for a in assignments:
+        name, sep, text = a.partition("=")
+        if not sep or not name:
+            raise ValueError(f"--set: expected KEY=VALUE, got {a!r}")
+        if name not in flat:
+            raise ValueError(f"--set: unknown parameter {name!r}")
+        flat[name] = yaml.load(text, Loader=_RosYamlLoader)
+    return unflatten(flat)
+
+
 class _RosYamlLoader(yaml.SafeLoader):
     """SafeLoader that, like rcl's parser, reads ``1e-3`` as a float.
 

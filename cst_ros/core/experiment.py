@@ -167,14 +167,17 @@ def run_arm(setup, prior, n, seed, eval_starts, callback=None, initial_samples=N
              initial_samples=initial_samples, monitor=monitor)
     alg1 = FittedValueIteration(**setup.fvi_kwargs("target")).fit(
         setup.target, alg4.prior_samples_, features=alg4.prior_features_)
+    t0 = time.perf_counter()
     e1 = setup.evaluate(setup.target, alg1.policy_, eval_starts)
     e4 = setup.evaluate(setup.target, alg4.policy_, eval_starts)
+    evaluation_seconds = time.perf_counter() - t0
     return {
         "fixed_final_reward": e1["final_reward"], "fixed_mean_reward": e1["mean_reward"],
         "fixed_iterations": alg1.n_iter_, "fixed_seconds": alg1.fit_seconds_,
         "alg4_final_reward": e4["final_reward"], "alg4_mean_reward": e4["mean_reward"],
         "alg4_iterations": alg4.n_outer_, "alg4_backups": alg4.n_iter_,
         "alg4_seconds": alg4.fit_seconds_, "alg4_prior_seconds": alg4.prior_seconds_,
+        "alg4_monitor_seconds": alg4.monitor_seconds_, "evaluation_seconds": evaluation_seconds,
         "alg4_converged": alg4.converged_, "alg4_stop_reason": alg4.stop_reason_,
         "alg4_monitor_rewards": [h["monitor_reward"] for h in alg4.history_],
         "alg4_round_seconds": [h["seconds"] for h in alg4.history_],
@@ -251,12 +254,14 @@ def _run_job(job):
 def run_grid(experiments, seeds, sample_counts, workers=None, progress=None):
     """Run ``run_seed`` for every experiment and seed, in ``workers`` processes.
 
-    experiments : names or paths of parameter files.   seeds : iterable of ints.
+    experiments : names or paths of parameter files, or parameter dicts.
+    seeds : iterable of ints.
     progress : optional callable(done, total, label) called as jobs finish.
     Returns the list of all rows, ordered by experiment, seed, samples, arm.
     """
     sample_counts = [positive_int("samples", n) for n in sample_counts]
-    jobs = [(load_parameters(e), int(s), sample_counts) for e in experiments for s in seeds]
+    params = [e if isinstance(e, dict) else load_parameters(e) for e in experiments]
+    jobs = [(p, int(s), sample_counts) for p in params for s in seeds]
     if not jobs:
         raise ValueError("seeds: at least one seed and one experiment are needed")
     workers = workers or min(len(jobs), os.cpu_count() or 1)

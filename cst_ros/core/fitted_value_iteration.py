@@ -178,7 +178,7 @@ class FittedValueIterationTransfer(FittedValueIteration):
     by the prior included and monitoring excluded, ``backups``, ``delta``, ``samples``,
     and with a monitor ``monitor_reward`` and ``changed_share``) to those of the base
     class, where ``n_iter_`` counts all backups and ``fit_seconds_`` is the whole run
-    without monitoring.
+    without monitoring (``monitor_seconds_``).
     """
 
     def __init__(self, gamma=0.8, features="quadratic", tol=1e-4, max_iter=200, ridge=1e-8,
@@ -302,6 +302,7 @@ class FittedValueIterationTransfer(FittedValueIteration):
         self.stop_reason_ = reason
         self.cycle_length_ = cycle
         self.history_ = history
+        self.monitor_seconds_ = clock.paused_seconds
         self.outer_delta_history_ = np.array([h["delta"] for h in history])
         self._finish(system, phi, psi, deltas, reason in CONVERGED_REASONS, clock.elapsed(), S)
         return self
@@ -342,6 +343,10 @@ class _Clock:
 
     def elapsed(self):
         return time.perf_counter() - self._t0 - self._paused
+
+    @property
+    def paused_seconds(self):
+        return self._paused
 
     @contextmanager
     def paused(self):
