@@ -23,6 +23,8 @@
       features: angle             # quadratic in (cos theta, sin theta, omega); the paper's
                                   # 'quadratic' cannot hold the pendulum up (final reward < 0)
       fvi_samples: 5000
+      sample_handling: replace    # pi1*'s Algorithm 4: the newest samples only, Psi test
+      stop: psi                   # (accumulate leaves the pendulum down: docs/protocol.md)
     target:
       system:
         kind: cartpole

@@ -22,23 +22,36 @@ from cst_ros.core.experiment import run_grid, speedups, summarize
 
 PROTOCOLS = {
     "P0": {"sample_handling": "replace", "stop": "psi"},
-    "P1": {"sample_handling": "replace", "stop": "policy", "policy_tol": 0.02,
+    "P1": {"sample_handling": "replace", "stop": "policy_or_reward", "policy_tol": 0.02,
            "reward_tol": 0.1, "patience": 2},
-    "P2": {"sample_handling": "accumulate", "stop": "policy", "policy_tol": 0.02,
-           "reward_tol": 0.1, "patience": 2},
+    "P2": {"sample_handling": "accumulate", "stop": "policy_or_reward",
+           "policy_tol": 0.02, "reward_tol": 0.1, "patience": 2},
     "P3": {"sample_handling": "accumulate", "stop": "psi"},
-    "P4": {"sample_handling": "accumulate", "stop": "policy", "policy_tol": 0.02,
+    "P4": {"sample_handling": "accumulate", "stop": "policy_or_reward", "policy_tol": 0.02,
            "reward_tol": 0.1, "patience": 3},
-    "P5": {"sample_handling": "replace", "stop": "policy", "policy_tol": 0.02,
+    "P5": {"sample_handling": "replace", "stop": "policy_or_reward", "policy_tol": 0.02,
            "reward_tol": 0.1, "patience": 3},
+    # second round, after P2 was found to stop pi1* on the pendulum at a stable failure
+    # (the reward test fires while nothing swings up): the policy test on changed
+    # actions only
+    "Q2": {"sample_handling": "accumulate", "stop": "policy", "policy_tol": 0.02,
+           "patience": 2},
+    "Q3": {"sample_handling": "accumulate", "stop": "policy", "policy_tol": 0.05,
+           "patience": 2},
 }
 SEEDS = range(100, 110)
+SOURCE_FIXED = True
 COUNTS = (1000, 5000, 7000, 10000)
 
 
 def params_for(experiment, protocol, cap):
     p = copy.deepcopy(load_parameters(experiment))
     p["fvi"].update(PROTOCOLS[protocol])
+    if SOURCE_FIXED:  # third round: pi1* always from the protocol that solves the source
+        p["source"].update(sample_handling="replace", stop="psi")
+    else:
+        p["source"].pop("sample_handling", None)
+        p["source"].pop("stop", None)
     p["fvi"]["max_outer"] = cap
     p["fvi"].setdefault("policy_tol", 0.02)
     p["fvi"].setdefault("reward_tol", 0.1)
@@ -52,7 +65,11 @@ def main(argv=None):
     ap.add_argument("--cap", type=int, default=15, help="max_outer of every protocol")
     ap.add_argument("--counts", default=",".join(map(str, COUNTS)))
     ap.add_argument("--json")
+    ap.add_argument("--source-follows", action="store_true",
+                    help="pi1* with the candidate protocol too (the first two rounds)")
     a = ap.parse_args(argv)
+    global SOURCE_FIXED
+    SOURCE_FIXED = not a.source_follows
     exps = EXPERIMENTS if a.experiment == "all" else (a.experiment,)
     counts = [int(c) for c in a.counts.split(",")]
     out = {}
@@ -72,9 +89,11 @@ def main(argv=None):
             sp = speedups(rows)
             capped = np.mean([r["alg4_stop_reason"] == "max_outer" for r in rows])
             mean_a4 = np.mean([r["alg4_final_reward"] for r in rows])
+            src = {r["seed"]: r["source_final_reward"] for r in rows}
             print(f"\n== {exp} {proto} {PROTOCOLS[proto]}: grid {wall:.1f} s; mean A4 reward "
                   f"(all arms, counts) {mean_a4:.3f}; capped {capped:.0%}; mean rounds "
-                  f"{np.mean([r['alg4_iterations'] for r in rows]):.1f}", flush=True)
+                  f"{np.mean([r['alg4_iterations'] for r in rows]):.1f}; pi1* final reward per seed "
+                  f"{np.round(list(src.values()), 2).tolist()}", flush=True)
             for e in sorted(summ, key=lambda e: (e["samples"], e["arm"])):
                 print(f"  n={e['samples']:>5} {e['arm']:<11} A1 {e['fixed_final_reward']['mean']:6.2f}"
                       f" A4 {e['alg4_final_reward']['mean']:6.2f} ±{e['alg4_final_reward']['ci95']:.2f}"

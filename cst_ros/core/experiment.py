@@ -41,6 +41,10 @@ from .transferred_policy import TransferredPolicy
 (_SOURCE, _CHI_SRC, _CHI_TGT, _PI_TR, _STARTS, _EVAL, _RANDOM_PRIOR, _SOURCE_PRIOR,
  _UNIFORM, _MONITOR) = range(10)
 ARMS = ("transfer", "no_transfer", "uniform")
+# fvi.stop: the Psi test only; with the policy test on changed greedy actions; with it
+# or a stable monitor reward (see FittedValueIterationTransfer)
+STOP_TESTS = ("psi", "policy", "policy_or_reward")
+TASK_FVI_KEYS = ("sample_handling", "stop")  # fvi keys a task section may set for itself
 
 
 def stream(seed, n, stage):
@@ -77,15 +81,19 @@ class Setup:
                     tol=f["tol"], max_iter=f["max_iter"])
 
     def alg4(self, task):
-        f = self.params["fvi"]
-        policy = f.get("stop", "psi") == "policy"
-        if f.get("stop", "psi") not in ("psi", "policy"):
-            raise ValueError(f"fvi.stop: expected 'psi' or 'policy', got {f['stop']!r}")
+        """Algorithm 4 for ``task`` ('source' or 'target'): the ``fvi`` parameters, with
+        the task's own ``sample_handling`` and ``stop`` where it sets them (pi1* is
+        learned with the protocol that solves the source task, see docs/protocol.md)."""
+        f = {**self.params["fvi"], **{k: self.params[task][k] for k in TASK_FVI_KEYS
+                                      if k in self.params.get(task, {})}}
+        stop = f.get("stop", "psi")
+        if stop not in STOP_TESTS:
+            raise ValueError(f"fvi.stop: expected one of {STOP_TESTS}, got {stop!r}")
         return FittedValueIterationTransfer(
             rollout_length=f["rollout_length"], outer_tol=f["outer_tol"],
             max_outer=f["max_outer"], sample_handling=f.get("sample_handling", "replace"),
-            policy_tol=f["policy_tol"] if policy else None,
-            reward_tol=f["reward_tol"] if policy else None,
+            policy_tol=f["policy_tol"] if stop != "psi" else None,
+            reward_tol=f["reward_tol"] if stop == "policy_or_reward" else None,
             patience=f.get("patience", 2), **self.fvi_kwargs(task))
 
     def monitor(self, system, seed):

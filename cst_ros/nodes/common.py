@@ -12,7 +12,7 @@ import numpy as np
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from cst_ros.core.config import unflatten
-from cst_ros.core.experiment import Setup
+from cst_ros.core.experiment import STOP_TESTS, Setup
 from cst_ros.core.features import FEATURE_SETS
 from cst_ros.core.fitted_value_iteration import SAMPLE_HANDLING
 from cst_ros.core.systems import System
@@ -85,11 +85,11 @@ FVI_PARAMS = [
     fixed("fvi.max_outer", 30, "Algorithm 4 cap on re-sampling rounds", range=(1, 100_000)),
     fixed("fvi.sample_handling", "accumulate", "Algorithm 4 fits the newest samples (replace) "
           "or the union of every round's (accumulate)", choices=SAMPLE_HANDLING),
-    fixed("fvi.stop", "policy", "Algorithm 4 stop tests: psi, or psi and the policy test",
-          choices=("psi", "policy")),
+    fixed("fvi.stop", "policy", "Algorithm 4 stop tests: psi; policy (also changed actions); "
+          "policy_or_reward (also a stable monitor reward)", choices=STOP_TESTS),
     fixed("fvi.policy_tol", 0.02, "policy test: share of changed greedy actions on the monitor",
           range=(0.0, 1.0)),
-    fixed("fvi.reward_tol", 0.1, "policy test: change of the monitor reward [reward units]",
+    fixed("fvi.reward_tol", 0.1, "policy_or_reward: change of the monitor reward [reward units]",
           range=(0.0, 1e12)),
     fixed("fvi.patience", 2, "policy test: settled rounds in a row that stop Algorithm 4",
           range=(1, 100_000)),
@@ -98,6 +98,9 @@ FVI_PARAMS = [
     fixed("evaluation.n_starts", 1000, "evaluation start states", range=(1, 10_000_000)),
     fixed("evaluation.horizon", 50, "evaluation horizon [control steps]", range=(1, 1_000_000)),
     fixed("source.fvi_samples", 5000, "f of the source-task FVI", range=(1, 10_000_000)),
+    fixed("source.sample_handling", "replace", "pi1*'s Algorithm 4 sample handling",
+          choices=SAMPLE_HANDLING),
+    fixed("source.stop", "psi", "pi1*'s Algorithm 4 stop tests", choices=STOP_TESTS),
 ]
 
 
