@@ -31,7 +31,7 @@ setup(
     extras_require={
         # The ROS 2 Jazzy wheels for a plain venv; a ROS install provides rclpy from apt.
         "ros": ["ros-jazzy-rclpy[fastrtps]==7.1.6", "ros-jazzy-common-interfaces==5.3.6"],
-        "test": ["pytest", "mcap-ros2-support>=0.5"],
+        "test": ["pytest", "mcap-ros2-support>=0.5", "hypothesis"],
         "plot": ["matplotlib"],
     },
     zip_safe=True,

@@ -32,6 +32,18 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 BATCH_LABEL = 'batch'
 DIM_LABEL = 'dim'
 
+# Limits every cst_ros node applies to the batches it receives (msg_docs/README.md,
+# "Limits"). MAX_ABS: states, actions and model inputs are physical quantities of
+# order 1-100 (m, rad, m/s, N); 1e6 keeps squared distances, RK4 stages and LWR
+# kernels far from overflow, which at 1e308 turned into IndexErrors deep in the
+# KD-tree instead of a reason the sender can act on.
+MAX_ABS = 1e6
+# 10^6 rows of 5 columns is a 40 MB message: the largest batch the graph sends is
+# |A| * samples model rows (5 * 10^4 at n = 10^4), so this leaves 20x headroom
+# while refusing sizes that would only exhaust memory.
+MAX_ROWS = 1_000_000
+MAX_COLS = 4096   # Psi of the 105 squashed4 features is the widest row in the graph
+
 
 def _describe_bad_values(x: np.ndarray) -> str:
     bad_rows = np.flatnonzero(~np.isfinite(x).all(axis=1))
@@ -42,7 +54,7 @@ def _describe_bad_values(x: np.ndarray) -> str:
 
 def as_batch(states, *, dim: Optional[int] = None, rows: Optional[int] = None,
              name: str = 'states', allow_empty: bool = False,
-             check_finite: bool = True) -> np.ndarray:
+             check_finite: bool = True, max_abs: Optional[float] = None) -> np.ndarray:
     """Validate and return ``states`` as a C-contiguous float64 ``(n, d)`` array.
 
     Parameters
@@ -58,6 +70,8 @@ def as_batch(states, *, dim: Optional[int] = None, rows: Optional[int] = None,
         Accept ``n == 0``.
     check_finite : bool
         Reject NaN and inf.
+    max_abs : float, optional
+        Reject values with ``|x| > max_abs`` (e.g. :data:`MAX_ABS`).
 
     Raises
     ------
@@ -80,6 +94,10 @@ def as_batch(states, *, dim: Optional[int] = None, rows: Optional[int] = None,
         raise ValueError(f'{name}: empty batch, expected shape {want} with n >= 1')
     if check_finite and not np.isfinite(x).all():
         raise ValueError(f'{name}: {_describe_bad_values(x)}, expected finite values')
+    if max_abs is not None and x.size and np.abs(x).max() > max_abs:
+        big = np.flatnonzero((np.abs(x) > max_abs).any(axis=1))
+        raise ValueError(f'{name}: {big.size} row(s) exceed the magnitude bound |x| <= '
+                         f'{max_abs:g} (first: row {big[0]}, max |x| = {np.abs(x).max():.3g})')
     return x
 
 
@@ -127,10 +145,12 @@ def msg_tags(msg: Float64MultiArray) -> list:
 
 def msg_to_batch(msg: Float64MultiArray, *, dim: Optional[int] = None,
                  rows: Optional[int] = None, allow_empty: bool = False,
-                 check_finite: bool = True) -> np.ndarray:
+                 check_finite: bool = True, max_abs: Optional[float] = None,
+                 max_rows: int = MAX_ROWS, max_cols: int = MAX_COLS) -> np.ndarray:
     """Unpack a batch message into a float64 ``(n, d)`` array.
 
-    The layout must be the one in the module docstring; anything else raises
+    The layout must be the one in the module docstring, with at most
+    ``max_rows`` rows and ``max_cols`` columns; anything else raises
     ``ValueError`` naming the expected layout. The result is a view of the
     message buffer (no copy); it stays valid after the message is dropped.
     """
@@ -140,6 +160,9 @@ def msg_to_batch(msg: Float64MultiArray, *, dim: Optional[int] = None,
         raise ValueError(f"batch layout: expected dim labels ['{BATCH_LABEL}', "
                          f"'{DIM_LABEL}', tags...], got {got}")
     n, d = dims[0].size, dims[1].size
+    if n > max_rows or d > max_cols:
+        raise ValueError(f'batch layout: shape ({n}, {d}) exceeds the limit of {max_rows} rows '
+                         f'and {max_cols} columns')
     if msg.layout.data_offset != 0:
         raise ValueError(f'batch layout: expected data_offset 0, got {msg.layout.data_offset}')
     if dims[0].stride != n * d or dims[1].stride != d:
@@ -154,7 +177,8 @@ def msg_to_batch(msg: Float64MultiArray, *, dim: Optional[int] = None,
                          f'got {len(msg.data)}')
     x = np.frombuffer(msg.data, dtype=np.float64).reshape(n, d) if n * d else \
         np.empty((n, d))
-    return as_batch(x, dim=dim, rows=rows, allow_empty=allow_empty, check_finite=check_finite)
+    return as_batch(x, dim=dim, rows=rows, allow_empty=allow_empty, check_finite=check_finite,
+                    max_abs=max_abs)
 
 
 def joint_state_msg(names: Sequence[str], position, velocity=None, effort=None,

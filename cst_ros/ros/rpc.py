@@ -24,6 +24,7 @@ wins, the rest are dropped.
 from __future__ import annotations
 
 import atexit
+import collections
 import itertools
 import threading
 import time
@@ -42,14 +43,16 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray
 
-from cst_ros.ros.arrays import as_batch, batch_to_msg, msg_tags, msg_to_batch
+from cst_ros.ros.arrays import MAX_ABS, as_batch, batch_to_msg, msg_tags, msg_to_batch
+from cst_ros.ros.throttle import ThrottledLog
 
 REQUEST_ID_PREFIX = 'request_id:'
 ERROR_PREFIX = 'error:'
 PING_TAG = 'ping'
 PONG_TAG = 'pong'
 # Each blocking query() keeps one request in flight, so this covers 64
-# concurrent callers (threads, processes) before keep-last drops anything.
+# concurrent callers (threads, processes); the server answers the 65th
+# waiting request with 'busy: ...' (ArrayRpcServer).
 DEFAULT_DEPTH = 64
 _MAX_REASON = 1000
 # While matched but not yet answered, a ping is repeated this often: a reader
@@ -93,6 +96,16 @@ def _find_request_id(msg: Float64MultiArray) -> Optional[str]:
 class ArrayRpcServer:
     """Serve ``handler`` on ``request_topic``, answering on ``reply_topic``.
 
+    Requests are taken off the wire by a small hidden intake node
+    (``_cst_rpc_server_<hex>``, same context and participant as ``node``) spun
+    on a thread of its own, so they are drained even while ``node``'s executor
+    is busy: up to ``depth`` requests wait in the server's own queue, and a
+    request that finds the queue full is answered at once with the error
+    ``busy: ...`` instead of being dropped silently by DDS's keep-last
+    history. The handler itself runs in ``node``'s executor (a guard
+    condition in ``callback_group``), serialized with the node's other
+    callbacks as before. Pings are answered by the intake thread.
+
     Parameters
     ----------
     node : rclpy.node.Node
@@ -100,44 +113,110 @@ class ArrayRpcServer:
         Resolved by ``node`` (namespace and remaps apply).
     handler : callable
         ``handler(states: ndarray (n, d)) -> ndarray (n, k)``. ``states`` is
-        finite with ``n >= 1``; the handler checks ``d`` itself and raises
-        ``ValueError`` with a reason for bad input. Any exception becomes an
-        error reply and a log line; the server keeps serving.
+        finite with ``1 <= n <= MAX_ROWS`` and ``|x| <= max_abs``; the handler
+        checks ``d`` itself and raises ``ValueError`` with a reason for bad
+        input. Any exception becomes an error reply and a log line; the server
+        keeps serving.
     callback_group : CallbackGroup, optional
         Default: the node's (mutually exclusive, so calls are serialized). With
         a ``ReentrantCallbackGroup`` the handler must be thread-safe.
     depth : int
-        Queue depth of both topics (bursts from many clients).
+        QoS depth of both topics and the number of requests that may wait.
+    max_abs : float or None
+        Magnitude bound of every request value (default
+        :data:`cst_ros.ros.arrays.MAX_ABS`); None: only finiteness.
     """
 
     def __init__(self, node: Node, request_topic: str, reply_topic: str,
                  handler: Callable[[np.ndarray], np.ndarray], callback_group=None,
-                 *, depth: int = DEFAULT_DEPTH):
+                 *, depth: int = DEFAULT_DEPTH, max_abs: Optional[float] = MAX_ABS):
         self._node = node
         self._handler = handler
         self._log = node.get_logger()
-        self._publisher = node.create_publisher(Float64MultiArray, reply_topic, rpc_qos(depth),
-                                                callback_group=callback_group)
-        self._subscription = node.create_subscription(
-            Float64MultiArray, request_topic, self._on_request, rpc_qos(depth),
-            callback_group=callback_group)
-        self.request_topic = self._subscription.topic_name
-        self.reply_topic = self._publisher.topic_name
+        self._throttled = ThrottledLog(self._log)
+        self._depth = depth
+        self._max_abs = max_abs
+        self._queue: collections.deque = collections.deque()
+        self._lock = threading.Lock()
+        self._closed = False
         self.served = 0
         self.rejected = 0
+        self.busy = 0
+        self._publisher = node.create_publisher(Float64MultiArray, reply_topic, rpc_qos(depth),
+                                                callback_group=callback_group)
+        self._work = node.create_guard_condition(self._process, callback_group=callback_group)
+        self.reply_topic = self._publisher.topic_name
+        self.request_topic = node.resolve_topic_name(request_topic)
+        # use_global_arguments=False: the name is resolved already, command-line
+        # remaps must not apply twice.
+        self._intake = Node(f'_cst_rpc_server_{uuid.uuid4().hex[:12]}', context=node.context,
+                            use_global_arguments=False, start_parameter_services=False)
+        self._subscription = self._intake.create_subscription(
+            Float64MultiArray, self.request_topic, self._on_request, rpc_qos(depth))
+        self._wake = self._intake.create_guard_condition(lambda: None)
+        self._executor = SingleThreadedExecutor(context=node.context)
+        self._executor.add_node(self._intake)
+        self._thread = threading.Thread(target=self._spin, daemon=True,
+                                        name=f'rpc-server-{self.request_topic}')
+        self._thread.start()
+        _live_servers.add(self)
+
+    # -- intake thread -----------------------------------------------------
+    def _spin(self) -> None:
+        while not self._closed and self._intake.context.ok():
+            try:
+                self._executor.spin_once()
+            except (ExternalShutdownException, ShutdownException):
+                return
+            except Exception:  # noqa: BLE001 - context torn down under us: leave quietly
+                if self._closed or not self._intake.context.ok():
+                    return
+                self._throttled.error('intake', f'{self.request_topic}: intake failed:\n'
+                                      f'{traceback.format_exc().rstrip()}')
 
     def _on_request(self, msg: Float64MultiArray) -> None:
         request_id = _find_request_id(msg)
         if request_id is None:
             self.rejected += 1
-            self._log.warning(f'{self.request_topic}: dropped a request without a '
-                              f"'{REQUEST_ID_PREFIX}<uuid>:<seq>' tag (nobody to answer)")
+            self._throttled.warning(
+                'no-id', f'{self.request_topic}: dropped a request without a '
+                f"'{REQUEST_ID_PREFIX}<uuid>:<seq>' tag (nobody to answer)")
             return
         if PING_TAG in msg_tags(msg):
-            self._publisher.publish(_status_msg(request_id, PONG_TAG))
+            self._publish(_status_msg(request_id, PONG_TAG))
             return
+        with self._lock:
+            full = len(self._queue) >= self._depth
+            if not full:
+                self._queue.append((request_id, msg))
+        if full:
+            self.busy += 1
+            reason = (f'busy: request queue full ({self._depth} requests waiting); '
+                      f'retry later')
+            self._throttled.warning('busy', f'{self.request_topic}: answered {request_id} '
+                                    f'with {reason}')
+            self._publish(_status_msg(request_id, ERROR_PREFIX + reason))
+            return
+        self._work.trigger()
+
+    # -- node's executor ---------------------------------------------------
+    def _process(self) -> None:
+        with self._lock:
+            if not self._queue:
+                return
+            request_id, msg = self._queue.popleft()
+            more = bool(self._queue)
+        if more:  # one request per wake-up, so the node's other callbacks interleave
+            self._work.trigger()
         try:
-            states = msg_to_batch(msg)
+            self._serve(request_id, msg)
+        except Exception:  # noqa: BLE001 - last line of defence: the node keeps serving
+            self._throttled.error('serve', f'{self.request_topic}: failed to answer '
+                                  f'{request_id}:\n{traceback.format_exc().rstrip()}')
+
+    def _serve(self, request_id: str, msg: Float64MultiArray) -> None:
+        try:
+            states = msg_to_batch(msg, max_abs=self._max_abs)
         except ValueError as exc:
             return self._reject(request_id, f'bad request: {exc}')
         try:
@@ -156,20 +235,54 @@ class ArrayRpcServer:
             self._log.error(f'{self.request_topic}: handler returned a bad result for '
                             f'{states.shape} states: {exc}')
             return self._reject(request_id, f'internal error: {exc}', log=False)
-        self._publisher.publish(reply)
+        self._publish(reply)
         self.served += 1
+
+    def _publish(self, msg: Float64MultiArray) -> None:
+        if not self._closed:
+            self._publisher.publish(msg)
 
     def _reject(self, request_id: str, reason: str, log: bool = True) -> None:
         reason = reason[:_MAX_REASON]
         self.rejected += 1
         if log:
-            self._log.warning(f'{self.request_topic}: rejected request {request_id}: {reason}')
-        self._publisher.publish(_status_msg(request_id, ERROR_PREFIX + reason))
+            # keyed by the reason: a flood of one bad request logs once per period,
+            # a different mistake still gets its own line
+            self._throttled.warning(reason, f'{self.request_topic}: rejected request '
+                                    f'{request_id}: {reason}')
+        self._publish(_status_msg(request_id, ERROR_PREFIX + reason))
 
     def destroy(self) -> None:
-        """Remove the server's publisher and subscription from the node."""
-        self._node.destroy_subscription(self._subscription)
-        self._node.destroy_publisher(self._publisher)
+        """Stop the intake thread and remove the server's entities (idempotent)."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            self._queue.clear()
+        _live_servers.discard(self)
+        try:
+            self._wake.trigger()
+        except Exception:  # noqa: BLE001 - context already shut down: the thread is leaving
+            pass
+        self._thread.join(timeout=5.0)
+        for step in (self._executor.shutdown, self._intake.destroy_node,
+                     lambda: self._node.destroy_guard_condition(self._work),
+                     lambda: self._node.destroy_publisher(self._publisher)):
+            try:
+                step()
+            except Exception:  # noqa: BLE001 - owner node or context already gone
+                pass
+
+
+_live_servers: 'weakref.WeakSet[ArrayRpcServer]' = weakref.WeakSet()
+
+
+@atexit.register
+def _close_live_servers() -> None:
+    # Like the clients: an intake thread inside rcl's wait at interpreter
+    # finalization aborts the process.
+    for server in list(_live_servers):
+        server.destroy()
 
 
 # Standalone clients of one process share one private context, i.e. one DDS
