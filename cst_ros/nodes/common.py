@@ -7,6 +7,8 @@ unchanged inside the nodes, and a node pipeline reproduces the core library's nu
 for the same seed and parameters.
 """
 import json
+import math
+import traceback
 
 import numpy as np
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -14,8 +16,11 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from cst_ros.core.config import unflatten
 from cst_ros.core.experiment import Setup
 from cst_ros.core.features import FEATURE_SETS
-from cst_ros.core.systems import System
+from cst_ros.core.inter_state_mapping import StateSpace
+from cst_ros.core.systems import SYSTEMS, System
+from cst_ros.ros.arrays import MAX_ABS
 from cst_ros.ros.params import Param
+from cst_ros.ros.throttle import ThrottledLog
 
 # Topic names, relative so that namespaces and remaps apply (see msg_docs/).
 TASK_DESCRIPTION = "task_description"      # std_msgs/String, latched, JSON
@@ -150,18 +155,207 @@ def make_setup(values, source=None, target=None, source_space=None, target_space
                  source_space, target_space)
 
 
-# -- task descriptions and remote models ---------------------------------------------
-def parse_description(text):
-    """The JSON task description published by a simulator, validated."""
+# -- validation of everything a node receives ------------------------------------------
+# A callback validates the whole message before it touches state; what fails is logged
+# (throttled per topic) and the node keeps its last good state. Bounds on batches are in
+# cst_ros.ros.arrays (MAX_ABS, MAX_ROWS, MAX_COLS); the ones on task descriptions here.
+MAX_DESCRIPTION_CHARS = 1 << 20   # a real description is ~1 kB
+MAX_STATE_DIM = 16               # the tasks have 2-4; polynomial features grow as d^4
+MAX_ACTIONS = 64
+MAX_NAME_CHARS = 64
+MAX_DT = 3600.0                   # s
+MAX_SUBSTEPS = 10_000
+MAX_FIRST_ROW = 10**8             # the largest n_transitions a simulator accepts
+MAX_EARLY_BATCHES = 1000          # batches held while their task description is missing
+ROLES = ("source", "target")
+
+
+def _json(text, what):
+    if not isinstance(text, str):
+        raise ValueError(f"{what}: expected a JSON string, got {type(text).__name__}")
+    if len(text) > MAX_DESCRIPTION_CHARS:
+        raise ValueError(f"{what}: {len(text)} characters, at most {MAX_DESCRIPTION_CHARS}")
+
+    def no_constants(name):  # NaN / Infinity are not JSON, but Python's json accepts them
+        raise ValueError(f"non-finite number {name}")
     try:
-        d = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"task description: not JSON ({exc})") from None
+        return json.loads(text, parse_constant=no_constants)
+    except (ValueError, RecursionError) as exc:
+        raise ValueError(f"{what}: not valid JSON ({str(exc)[:200]})") from None
+
+
+def _names(d, key, what, *, length=None, allow_empty=False, within=None):
+    v = d.get(key)
+    if not isinstance(v, list) or not all(isinstance(n, str) for n in v):
+        raise ValueError(f"{what}: '{key}' must be a list of strings, got {_short(v)}")
+    if not allow_empty and not v:
+        raise ValueError(f"{what}: '{key}' must not be empty")
+    if len(v) > MAX_STATE_DIM:
+        raise ValueError(f"{what}: '{key}' has {len(v)} entries, at most {MAX_STATE_DIM}")
+    if length is not None and len(v) != length:
+        raise ValueError(f"{what}: '{key}' has {len(v)} entries, expected {length}")
+    if any(not n or len(n) > MAX_NAME_CHARS for n in v):
+        raise ValueError(f"{what}: '{key}' entries must be 1-{MAX_NAME_CHARS} characters")
+    if within is None and len(set(v)) != len(v):
+        raise ValueError(f"{what}: '{key}' has duplicate names {v}")
+    if within is not None:
+        unknown = [n for n in v if n not in within]
+        if unknown or len(set(v)) != len(v):
+            raise ValueError(f"{what}: '{key}' must be distinct names of state_names "
+                             f"{list(within)}, got {v}")
+    return v
+
+
+def _number(v):
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _numbers(d, key, what, *, length=None, bound=MAX_ABS):
+    v = d.get(key)
+    if not isinstance(v, list) or not v or not all(_number(x) for x in v):
+        raise ValueError(f"{what}: '{key}' must be a non-empty list of finite numbers, "
+                         f"got {_short(v)}")
+    if length is not None and len(v) != length:
+        raise ValueError(f"{what}: '{key}' has {len(v)} entries, expected {length}")
+    if any(abs(x) > bound for x in v):
+        raise ValueError(f"{what}: '{key}' exceeds the magnitude bound {bound:g}")
+    return v
+
+
+def _short(v):
+    text = json.dumps(v) if not isinstance(v, str) else repr(v)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+def parse_description(text, role=None):
+    """The JSON task description published by a simulator, validated field by field.
+
+    Every field a node uses is checked for type, length and consistency (names of
+    ``angle_names`` and ``subspace`` among ``state_names``, bounds per state, distinct
+    finite actions within ``MAX_ABS``); ``role``, if given, must match. Raises
+    ``ValueError`` naming the field.
+    """
+    what = "task description"
+    d = _json(text, what)
+    if not isinstance(d, dict):
+        raise ValueError(f"{what}: expected a JSON object, got {type(d).__name__}")
     missing = [k for k in ("role", "kind", "state_names", "angle_names", "actions", "dt",
                            "state_low", "state_high", "subspace", "features") if k not in d]
     if missing:
-        raise ValueError(f"task description: missing keys {missing}")
+        raise ValueError(f"{what}: missing keys {missing}")
+    if d["role"] not in ROLES:
+        raise ValueError(f"{what}: 'role' must be one of {list(ROLES)}, got {_short(d['role'])}")
+    if role is not None and d["role"] != role:
+        raise ValueError(f"{what}: 'role' is {d['role']!r} on the {role} topic")
+    if d["kind"] not in SYSTEMS:
+        raise ValueError(f"{what}: 'kind' must be one of {list(SYSTEMS)}, got {_short(d['kind'])}")
+    names = _names(d, "state_names", what)
+    if "state_units" in d:
+        _units(d, what, len(names))
+    _names(d, "angle_names", what, allow_empty=True, within=names)
+    _names(d, "subspace", what, within=names)
+    actions = _numbers(d, "actions", what)
+    if len(actions) > MAX_ACTIONS or len(set(actions)) != len(actions):
+        raise ValueError(f"{what}: 'actions' must be 1-{MAX_ACTIONS} distinct values, "
+                         f"got {_short(actions)}")
+    if not _number(d["dt"]) or not 0 < d["dt"] <= MAX_DT:
+        raise ValueError(f"{what}: 'dt' must be a number in (0, {MAX_DT:g}] s, "
+                         f"got {_short(d['dt'])}")
+    substeps = d.get("substeps", 1)
+    if not isinstance(substeps, int) or isinstance(substeps, bool) \
+            or not 1 <= substeps <= MAX_SUBSTEPS:
+        raise ValueError(f"{what}: 'substeps' must be an integer in [1, {MAX_SUBSTEPS}], "
+                         f"got {_short(substeps)}")
+    low = _numbers(d, "state_low", what, length=len(names))
+    high = _numbers(d, "state_high", what, length=len(names))
+    if any(h <= lo for lo, h in zip(low, high)):
+        raise ValueError(f"{what}: every 'state_high' entry must exceed 'state_low'")
+    if d["features"] not in FEATURE_SETS:
+        raise ValueError(f"{what}: 'features' must be one of {list(FEATURE_SETS)}, "
+                         f"got {_short(d['features'])}")
+    for key in ("seed", "samples", "transitions"):
+        v = d.get(key, 0)
+        if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+            raise ValueError(f"{what}: '{key}' must be a non-negative integer, got {_short(v)}")
     return d
+
+
+def _units(d, what, length):
+    v = d["state_units"]
+    if not isinstance(v, list) or len(v) != length or not all(isinstance(u, str) for u in v):
+        raise ValueError(f"{what}: 'state_units' must be a list of {length} strings, "
+                         f"got {_short(v)}")
+
+
+def same_task(a, b):
+    """Whether two validated descriptions describe the same task (ignoring key order)."""
+    return json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
+
+
+def space_from_json(text, what):
+    """A StateSpace from the JSON object ``{"state_names", "angle_names", "subspace"}``."""
+    d = _json(text, what)
+    if not isinstance(d, dict) or set(d) != {"state_names", "angle_names", "subspace"}:
+        raise ValueError(f"{what}: expected an object with exactly state_names, angle_names, "
+                         f"subspace, got {_short(d)}")
+    names = _names(d, "state_names", what)
+    _names(d, "angle_names", what, allow_empty=True, within=names)
+    _names(d, "subspace", what, within=names)
+    return StateSpace(d["state_names"], d["angle_names"], d["subspace"])
+
+
+def space_matches(space, desc):
+    """Whether a StateSpace is the one of a task description."""
+    return (list(space.state_names) == desc["state_names"]
+            and list(space.angle_names) == desc["angle_names"]
+            and list(space.subspace) == desc["subspace"])
+
+
+def check_actions(values, actions, what):
+    """``values`` (any shape) must all be members of the action set ``actions``."""
+    actions = np.asarray(actions, dtype=np.float64)
+    ok = np.isclose(np.asarray(values)[..., None], actions, rtol=0.0, atol=1e-9).any(axis=-1)
+    if not ok.all():
+        bad = np.asarray(values)[~ok]
+        raise ValueError(f"{what}: {bad.size} action(s) not in the action set "
+                         f"{actions.tolist()} (first: {bad.ravel()[0]:g})")
+
+
+def tag_int(tags, key, default, low, high):
+    """The integer value of a ``key:value`` tag within [low, high], or ``default``."""
+    raw = tag_value(tags, key)
+    if raw is None:
+        return default
+    try:
+        v = int(raw)
+    except ValueError:
+        raise ValueError(f"tag '{key}:{raw[:40]}' is not an integer") from None
+    if not low <= v <= high:
+        raise ValueError(f"tag '{key}:{v}' out of range [{low}, {high}]")
+    return v
+
+
+def guarded(node, what, callback):
+    """``callback(msg)`` behind the node's last line of defence.
+
+    Callbacks validate explicitly and raise ``ValueError`` with a reason; that becomes
+    one log line per ``what`` and period (cst_ros.ros.throttle). Any other exception is
+    a bug, logged with its traceback the same way: the executor would otherwise stop the
+    node (run_node lets callback exceptions propagate).
+    """
+    log = getattr(node, "_cst_input_log", None)
+    if log is None:
+        log = node._cst_input_log = ThrottledLog(node.get_logger())
+
+    def cb(msg):
+        try:
+            callback(msg)
+        except ValueError as exc:
+            log.error(what, f"{what}: rejected: {exc}")
+        except Exception:  # noqa: BLE001 - last line of defence, see the docstring
+            log.error(what + "#bug", f"{what}: unexpected error, message ignored:\n"
+                      f"{traceback.format_exc().rstrip()}")
+    return cb
 
 
 class RemoteSystem(System):
@@ -190,7 +384,9 @@ class RemoteSystem(System):
 
     def reward(self, states):
         s = np.asarray(states, dtype=np.float64)
-        return np.array(self._model(s, np.zeros(s.shape[0]))[1])
+        # R depends on the state only; the action must still be one of A, which the
+        # model RPC insists on (the cart-pole's A = {-10, 10} has no 0)
+        return np.array(self._model(s, np.full(s.shape[0], self.actions[0]))[1])
 
     def describe(self):
         return dict(self.description)

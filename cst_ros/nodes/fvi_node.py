@@ -27,10 +27,10 @@ from std_srvs.srv import Trigger
 from cst_ros.core import experiment
 from cst_ros.nodes.common import (EXPERIMENT_PARAMS, FVI_PARAMS, MODEL_REPLY, MODEL_REQUEST,
                                   PI_TR, PROGRESS, PSI, RESULT,
-                                  TASK_DESCRIPTION, RemotePolicy, RemoteSystem, introspect,
-                                  latched_qos,
-                                  make_setup, parse_description, reliable_qos, role_params)
-from cst_ros.ros.arrays import batch_to_msg
+                                  TASK_DESCRIPTION, RemotePolicy, RemoteSystem, check_actions,
+                                  guarded, introspect, latched_qos, make_setup,
+                                  parse_description, reliable_qos, role_params, same_task)
+from cst_ros.ros.arrays import MAX_ABS, batch_to_msg, msg_to_batch
 from cst_ros.ros.params import Param, declare_params
 from cst_ros.ros.rpc import ArrayRpcClient
 from cst_ros.ros.runner import run_node
@@ -54,12 +54,14 @@ class FviNode(Node):
         self.thread = None
         self.armed = False  # ~/run was called before the inputs arrived
         self.lock = threading.Lock()
-        self.create_subscription(String, TASK_DESCRIPTION, self._on_desc, latched_qos())
+        self.create_subscription(String, TASK_DESCRIPTION,
+                                 guarded(self, TASK_DESCRIPTION, self._on_desc), latched_qos())
         self.model = ArrayRpcClient(MODEL_REQUEST, MODEL_REPLY, node=self)
         self.policy_client = None
         if self.mode == "transfer":
             prefix = self.values["pi_tr_prefix"]
-            self.create_subscription(Float64MultiArray, prefix, self._on_pi_tr, latched_qos())
+            self.create_subscription(Float64MultiArray, prefix,
+                                     guarded(self, prefix, self._on_pi_tr), latched_qos())
             self.policy_client = ArrayRpcClient(prefix + "/request", prefix + "/reply", node=self)
         self.psi_pub = self.create_publisher(Float64MultiArray, "~/" + PSI, latched_qos())
         self.progress_pub = self.create_publisher(String, "~/" + PROGRESS, reliable_qos(100))
@@ -69,14 +71,31 @@ class FviNode(Node):
         self.get_logger().info(f"mode {self.mode}: waiting for the {waiting}")
 
     def _on_desc(self, msg):
-        try:
-            self.desc = parse_description(msg.data)
-        except ValueError as exc:
-            self.get_logger().error(f"{TASK_DESCRIPTION}: {exc}")
-            return
+        desc = parse_description(msg.data, self.role)
+        for key in ("subspace", "features"):
+            mine = self.values[f"{self.role}.{key}"]
+            if desc[key] != mine:
+                raise ValueError(f"'{key}' is {desc[key]!r}, this node's "
+                                 f"{self.role}.{key} is {mine!r}")
+        if self.desc is not None:
+            if same_task(self.desc, desc):
+                return  # the latched description again: no new run
+            # a run (or its result) belongs to the first task: keep it
+            raise ValueError(f"differs from the task already in use ({self.desc['kind']}); "
+                             f"restart the node to change tasks")
+        self.desc = desc
         self._maybe_start()
 
-    def _on_pi_tr(self, _msg):
+    def _on_pi_tr(self, msg):
+        # Only a signal that pi_tr exists (the run queries it over RPC), but a malformed
+        # one must not start a run that is bound to fail
+        rows = msg_to_batch(msg, max_abs=MAX_ABS)
+        if self.desc is not None:
+            d = len(self.desc["state_names"])
+            if rows.shape[1] != d + 1:
+                raise ValueError(f"expected rows [s2 ({d}), a2 (1)] = {d + 1} columns, "
+                                 f"got {rows.shape[1]}")
+            check_actions(rows[:, d], self.desc["actions"], "column a2")
         self.pi_tr_ready = True
         self._maybe_start()
 

@@ -21,12 +21,13 @@ from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 
-from cst_ros.nodes.common import (CHI, CHI_REPLY, CHI_REQUEST, EXPERIMENT_PARAMS, Diagnostics,
-                                  MAPPING_PARAMS, TASK_DESCRIPTION, TRANSITIONS, latched_qos,
-                                  introspect, make_setup, parse_description, tag_value,
-                                  trigger_reply)
+from cst_ros.nodes.common import (CHI, CHI_REPLY, CHI_REQUEST, EXPERIMENT_PARAMS,
+                                  MAPPING_PARAMS, MAX_EARLY_BATCHES, MAX_FIRST_ROW,
+                                  TASK_DESCRIPTION, TRANSITIONS, Diagnostics, check_actions,
+                                  guarded, introspect, latched_qos, make_setup,
+                                  parse_description, same_task, tag_int, trigger_reply)
 from cst_ros.core.inter_state_mapping import StateSpace
-from cst_ros.ros.arrays import batch_to_msg, msg_tags, msg_to_batch
+from cst_ros.ros.arrays import MAX_ABS, batch_to_msg, msg_tags, msg_to_batch
 from cst_ros.ros.params import Param, declare_params
 from cst_ros.ros.rpc import ArrayRpcServer
 from cst_ros.ros.runner import run_node
@@ -35,6 +36,9 @@ ROLES = ("source", "target")
 
 
 _UNTAGGED = 1 << 62  # keys of batches without a first_row tag: after all tagged ones
+# Rows held beyond 2 n while waiting for a gap to close: stray publishers cannot grow
+# the mapper's memory without bound.
+_SLACK_ROWS = 100_000
 
 
 def _contiguous_rows(batches):
@@ -86,10 +90,12 @@ class MapperNode(Node):
         self.chi = None
         self.last_error = None
         for r in ROLES:
-            self.create_subscription(String, f"{r}/{TASK_DESCRIPTION}",
-                                     lambda m, r=r: self._on_desc(r, m), latched_qos())
-            self.create_subscription(Float64MultiArray, f"{r}/{TRANSITIONS}",
-                                     lambda m, r=r: self._on_transitions(r, m), latched_qos(1000))
+            self.create_subscription(String, f"{r}/{TASK_DESCRIPTION}", guarded(
+                self, f"{r}/{TASK_DESCRIPTION}", lambda m, r=r: self._on_desc(r, m)),
+                latched_qos())
+            self.create_subscription(Float64MultiArray, f"{r}/{TRANSITIONS}", guarded(
+                self, f"{r}/{TRANSITIONS}", lambda m, r=r: self._on_transitions(r, m)),
+                latched_qos(1000))
         self.chi_pub = self.create_publisher(Float64MultiArray, CHI, latched_qos())
         self.diagnostics = Diagnostics(self, "chi/diagnostics", "cst_ros/mapper/chi")
         self.server = ArrayRpcServer(self, CHI_REQUEST, CHI_REPLY, self._query)
@@ -98,31 +104,40 @@ class MapperNode(Node):
                                f"{self.need['target']} target transitions")
 
     def _on_desc(self, role, msg):
-        try:
-            desc = parse_description(msg.data)
-        except ValueError as exc:
-            self.get_logger().error(f"{role}/{TASK_DESCRIPTION}: {exc}")
-            return
+        desc = parse_description(msg.data, role)
         with self.lock:
+            old = self.desc[role]
+            if old is not None:
+                if same_task(old, desc):
+                    return  # the latched description again (e.g. a restarted simulator)
+                # the collected transitions belong to the first task: keep it
+                raise ValueError(f"differs from the {role} task already in use "
+                                 f"({old['kind']}); restart the mapper to change tasks")
             self.desc[role] = desc
             early, self.early[role] = self.early[role], []
         for m in early:  # batches that overtook the description on another topic
-            self._on_transitions(role, m)
+            guarded(self, f"{role}/{TRANSITIONS}", lambda m, r=role: self._on_transitions(r, m))(m)
 
     def _on_transitions(self, role, msg):
         with self.lock:
             d = self.desc[role]
             if d is None:
+                if len(self.early[role]) >= MAX_EARLY_BATCHES:
+                    raise ValueError(f"{MAX_EARLY_BATCHES} batches already wait for the "
+                                     f"{role} task description; batch dropped")
                 self.early[role].append(msg)
                 return
-        dim = 2 * len(d["state_names"]) + 1
-        try:
-            rows = msg_to_batch(msg, dim=dim)
-            first = int(tag_value(msg_tags(msg), "first_row", "-1"))
-        except ValueError as exc:
-            self.get_logger().error(f"{role}/{TRANSITIONS}: rejected a batch: {exc}")
-            return
+        d_s = len(d["state_names"])
+        rows = msg_to_batch(msg, dim=2 * d_s + 1, max_abs=MAX_ABS)
+        check_actions(rows[:, d_s], d["actions"], "column a")
+        first = tag_int(msg_tags(msg), "first_row", -1, 0, MAX_FIRST_ROW)
         with self.lock:
+            if self.count[role] >= self.need[role]:
+                return  # enough rows: later ones are never used, so memory stays bounded
+            held = sum(b.shape[0] for b in self.batches[role].values())
+            if held + rows.shape[0] > 2 * self.need[role] + _SLACK_ROWS:
+                raise ValueError(f"already holding {held} {role} rows for n={self.need[role]} "
+                                 f"without a gap-free sequence from first_row:0; batch dropped")
             if first < 0:  # a batch from some other publisher: append in arrival order
                 first = _UNTAGGED + len(self.batches[role])
             self.batches[role].setdefault(first, np.array(rows))
@@ -169,6 +184,10 @@ class MapperNode(Node):
             raise ValueError("chi is not learned yet: waiting for transitions ("
                              + ", ".join(f"{r} {self.count[r]}/{self.need[r]}" for r in ROLES) + ")")
         return chi.predict(states)
+
+    def destroy_node(self):
+        self.server.destroy()
+        return super().destroy_node()
 
 
 def main(argv=None):

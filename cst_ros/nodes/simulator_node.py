@@ -25,8 +25,8 @@ from std_srvs.srv import Trigger
 from cst_ros.core import experiment
 from cst_ros.core.systems import SYSTEMS, make_system
 from cst_ros.nodes.common import (EXPERIMENT_PARAMS, MODEL_REPLY, MODEL_REQUEST,
-                                  TASK_DESCRIPTION, TRANSITIONS, introspect, latched_qos,
-                                  reliable_qos, role_params)
+                                  TASK_DESCRIPTION, TRANSITIONS, check_actions, guarded,
+                                  introspect, latched_qos, reliable_qos, role_params)
 from cst_ros.ros.arrays import as_batch, batch_to_msg, joint_state_msg
 from cst_ros.ros.params import Param, declare_params
 from cst_ros.ros.rpc import ArrayRpcServer
@@ -106,7 +106,8 @@ class SimulatorNode(Node):
         self.state = self.system.sample_states(self.live_rng, 1)
         self.command = 0.0
         self.js_pub = self.create_publisher(JointState, "joint_states", reliable_qos(10))
-        self.create_subscription(Float64MultiArray, "commands", self._on_command, reliable_qos(10))
+        self.create_subscription(Float64MultiArray, "commands",
+                                 guarded(self, "commands", self._on_command), reliable_qos(10))
         if self.values["live"]:
             self.create_timer(self.system.dt, self._live_step)
         self.get_logger().info(
@@ -127,7 +128,7 @@ class SimulatorNode(Node):
     def _publish_batch(self):
         if self._next_row >= self.transitions.shape[0]:
             self.trans_timer.cancel()
-            if self.values["publish_transitions"]:
+            if self._published:  # with autostart false nothing was sent yet
                 self.get_logger().info(f"published all {self.transitions.shape[0]} transitions")
             return
         self._published = True
@@ -161,20 +162,18 @@ class SimulatorNode(Node):
             raise ValueError(f"model query: expected rows [s ({d}), a (1)] = {d + 1} columns, "
                              f"got {batch.shape[1]}")
         s, a = batch[:, :d], batch[:, d]
+        # the live system (commands) accepts only A; a model answering other forces would
+        # let a caller learn dynamics no controller can use
+        check_actions(a, self.system.actions, "model query: column a")
         return np.concatenate([self.system.step(s, a), self.system.reward(s)[:, None]], axis=1)
 
     # -- live system (ros2_control conventions) ------------------------------------------
     def _on_command(self, msg):
+        # ros2_control's forward controllers read only data; the layout is not checked
         if len(msg.data) != 1 or not np.isfinite(msg.data[0]):
-            self.get_logger().warning(
-                f"commands: expected data = [force] with 1 finite value, got {list(msg.data)[:4]}; "
-                f"command ignored")
-            return
-        if not np.any(np.isclose(self.system.actions, msg.data[0])):
-            self.get_logger().warning(
-                f"commands: {msg.data[0]:g} is not in the action set "
-                f"{self.system.actions.tolist()}; command ignored")
-            return
+            raise ValueError(f"expected data = [force] with 1 finite value, got "
+                             f"{list(msg.data)[:4]}; command ignored")
+        check_actions(np.array(msg.data), self.system.actions, "commands (ignored)")
         self.command = float(msg.data[0])
 
     def _live_step(self):
@@ -193,6 +192,11 @@ class SimulatorNode(Node):
         self.command = 0.0
         resp.success, resp.message = True, f"state reset to {as_batch(self.state).ravel().tolist()}"
         return resp
+
+
+    def destroy_node(self):
+        self.model.destroy()
+        return super().destroy_node()
 
 
 def main(argv=None):

@@ -23,14 +23,17 @@ from std_srvs.srv import Trigger
 
 from cst_ros.core.experiment import learn_pi_tr
 from cst_ros.core.features import Features
-from cst_ros.core.inter_state_mapping import InterStateMapping, StateSpace
+from cst_ros.core.inter_state_mapping import InterStateMapping
 from cst_ros.core.policies import GreedyPolicy
+from cst_ros.core.features import FEATURE_SETS
 from cst_ros.nodes.common import (CHI, EXPERIMENT_PARAMS, MODEL_REPLY, MODEL_REQUEST, PI_TR,
                                   PI_TR_REPLY, PI_TR_REQUEST, TASK_DESCRIPTION, TRANSFER_PARAMS,
-                                  MAPPING_PARAMS, Diagnostics, RemoteSystem, introspect,
-                                  latched_qos, make_setup, parse_description, tag_value,
+                                  MAPPING_PARAMS, Diagnostics, RemoteSystem, guarded, introspect,
+                                  latched_qos, make_setup, parse_description, same_task,
+                                  space_from_json, space_matches, tag_int, tag_value,
                                   trigger_reply)
-from cst_ros.ros.arrays import batch_to_msg, msg_tags, msg_to_batch
+from cst_ros.ros.arrays import (MAX_ABS, MAX_ABS_PSI, MAX_COLS, batch_to_msg, msg_tags,
+                                msg_to_batch)
 from cst_ros.ros.params import Param, declare_params
 from cst_ros.ros.rpc import ArrayRpcClient, ArrayRpcServer
 from cst_ros.ros.runner import run_node
@@ -38,21 +41,73 @@ from cst_ros.ros.runner import run_node
 ROLES = ("source", "target")
 
 
+def _lwr_settings(text):
+    d = json.loads(text) if isinstance(text, str) else None
+    if not isinstance(d, dict) or set(d) != {"n_neighbors", "bandwidth", "ridge"}:
+        raise ValueError("chi message: tag lwr must be a JSON object with n_neighbors, "
+                         "bandwidth, ridge")
+    k, h, r = d["n_neighbors"], d["bandwidth"], d["ridge"]
+    if not isinstance(k, int) or isinstance(k, bool) or not 1 <= k <= 10_000:
+        raise ValueError(f"chi message: lwr n_neighbors must be an integer in [1, 10000], got {k!r}")
+    for name, v, ok in (("bandwidth", h, h is None or _positive(h)),
+                        ("ridge", r, _positive(r) or r == 0)):
+        if not ok:
+            raise ValueError(f"chi message: lwr {name} must be a finite number > 0, got {v!r}")
+    return d
+
+
+def _positive(v):
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and 0 < v < float("inf")
+
+
 def chi_from_msg(msg, values):
-    """Rebuild chi (an InterStateMapping) from the mapper's latched message."""
+    """Rebuild chi (an InterStateMapping) from the mapper's latched message, validated."""
     tags = msg_tags(msg)
-    x_dim = int(tag_value(tags, "x_dim", "0"))
     spaces = [tag_value(tags, k) for k in ("source_space", "target_space")]
     lwr = tag_value(tags, "lwr")
-    if not x_dim or None in spaces or lwr is None:
-        raise ValueError("chi message: expected tags x_dim, lwr, source_space, target_space")
-    rows = msg_to_batch(msg)
-    src, tgt = (StateSpace(**json.loads(s)) for s in spaces)
-    lwr = json.loads(lwr)
+    if None in spaces or lwr is None:
+        raise ValueError("chi message: expected tags x_dim, y_dim, lwr, source_space, "
+                         "target_space")
+    src, tgt = (space_from_json(s, f"chi message: tag {k}")
+                for s, k in zip(spaces, ("source_space", "target_space")))
+    try:
+        lwr = _lwr_settings(lwr)
+    except (json.JSONDecodeError, RecursionError):
+        raise ValueError("chi message: tag lwr is not JSON") from None
+    # the embedding (angles as cos, sin) fixes both widths; the tags must agree
+    x_want, y_want = (sp.dim + len(sp.angle_names) for sp in (tgt, src))
+    x_dim = tag_int(tags, "x_dim", None, 1, MAX_COLS)
+    y_dim = tag_int(tags, "y_dim", y_want, 1, MAX_COLS)
+    if (x_dim, y_dim) != (x_want, y_want):
+        raise ValueError(f"chi message: x_dim/y_dim {x_dim}/{y_dim} do not match the spaces' "
+                         f"embedded widths {x_want}/{y_want}")
+    rows = msg_to_batch(msg, dim=x_dim + y_dim, max_abs=MAX_ABS)
     chi = InterStateMapping(src, tgt, beta1=values["mapping.beta1"],
                             n_neighbors=lwr["n_neighbors"], bandwidth=lwr["bandwidth"],
                             ridge=lwr["ridge"])
     return chi.set_training_set(rows[:, :x_dim], rows[:, x_dim:])
+
+
+def consistency_problem(inputs):
+    """Why the set of inputs cannot belong together, or None.
+
+    Checked whenever an input arrives, so a message that contradicts the accepted ones
+    is refused and the last good set stays.
+    """
+    chi, psi = inputs["chi"], inputs["psi"]
+    for role, space_attr in (("source", "source_space"), ("target", "target_space")):
+        desc = inputs[role]
+        if desc is not None and chi is not None and not space_matches(getattr(chi, space_attr),
+                                                                      desc):
+            return f"chi's {role} space does not match the {role} task description"
+    source = inputs["source"]
+    if source is not None and psi is not None:
+        features, weights = psi
+        want = Features(features, source["state_names"], source["angle_names"]).n_features
+        if weights.size != want:
+            return (f"Psi has {weights.size} weights, the source task's {features} features "
+                    f"are {want}")
+    return None
 
 
 class TransferNode(Node):
@@ -69,11 +124,14 @@ class TransferNode(Node):
         self.pi_tr = None
         # one executor thread (run_node): a build delays queries instead of racing them
         for r in ROLES:
-            self.create_subscription(String, f"{r}/{TASK_DESCRIPTION}",
-                                     lambda m, r=r: self._on_desc(r, m), latched_qos())
-        self.create_subscription(Float64MultiArray, CHI, self._on_chi, latched_qos())
-        self.create_subscription(Float64MultiArray, self.values["source_psi_topic"],
-                                 self._on_psi, latched_qos())
+            self.create_subscription(String, f"{r}/{TASK_DESCRIPTION}", guarded(
+                self, f"{r}/{TASK_DESCRIPTION}", lambda m, r=r: self._on_desc(r, m)),
+                latched_qos())
+        self.create_subscription(Float64MultiArray, CHI, guarded(self, CHI, self._on_chi),
+                                 latched_qos())
+        psi_topic = self.values["source_psi_topic"]
+        self.create_subscription(Float64MultiArray, psi_topic,
+                                 guarded(self, psi_topic, self._on_psi), latched_qos())
         self.models = {r: ArrayRpcClient(f"{r}/{MODEL_REQUEST}", f"{r}/{MODEL_REPLY}", node=self)
                        for r in ROLES}
         self.pi_pub = self.create_publisher(Float64MultiArray, PI_TR, latched_qos())
@@ -85,30 +143,32 @@ class TransferNode(Node):
 
     # -- inputs -----------------------------------------------------------------------
     def _on_desc(self, role, msg):
-        try:
-            self._set_input(role, parse_description(msg.data))
-        except ValueError as exc:
-            self.get_logger().error(f"{role}/{TASK_DESCRIPTION}: {exc}")
+        desc = parse_description(msg.data, role)
+        old = self.inputs[role]
+        if old is not None:
+            if same_task(old, desc):
+                return  # the latched description again: nothing to rebuild
+            raise ValueError(f"differs from the {role} task already in use ({old['kind']}); "
+                             f"restart the transfer node to change tasks")
+        self._set_input(role, desc)
 
     def _on_chi(self, msg):
-        try:
-            self._set_input("chi", chi_from_msg(msg, self.values))
-        except ValueError as exc:
-            self.get_logger().error(f"{CHI}: rejected: {exc}")
+        self._set_input("chi", chi_from_msg(msg, self.values))
 
     def _on_psi(self, msg):
-        try:
-            psi = msg_to_batch(msg, rows=1)[0].copy()
-            features = tag_value(msg_tags(msg), "features")
-            if features is None:
-                raise ValueError("expected a 'features:<kind>' tag")
-            self._set_input("psi", (features, psi))
-        except ValueError as exc:
-            self.get_logger().error(f"{self.values['source_psi_topic']}: rejected: {exc}")
+        features = tag_value(msg_tags(msg), "features")
+        if features not in FEATURE_SETS:
+            raise ValueError(f"expected a 'features:<kind>' tag with kind in {list(FEATURE_SETS)}")
+        psi = msg_to_batch(msg, rows=1, max_abs=MAX_ABS_PSI)[0].copy()
+        self._set_input("psi", (features, psi))
 
     def _set_input(self, key, value):
         with self.lock:
-            self.inputs[key] = value
+            candidate = dict(self.inputs, **{key: value})
+            problem = consistency_problem(candidate)
+            if problem:
+                raise ValueError(f"new {key} refused, the accepted inputs are kept: {problem}")
+            self.inputs = candidate
             ready = all(v is not None for v in self.inputs.values())
         if ready:
             try:
@@ -160,6 +220,7 @@ class TransferNode(Node):
         return pi_tr.predict(states)[:, None]
 
     def destroy_node(self):
+        self.server.destroy()
         for c in self.models.values():
             c.close()
         return super().destroy_node()

@@ -42,6 +42,9 @@ MAX_ABS = 1e6
 # |A| * samples model rows (5 * 10^4 at n = 10^4), so this leaves 20x headroom
 # while refusing sizes that would only exhaust memory.
 MAX_ROWS = 1_000_000
+# Psi weights are no physical quantities and may legitimately be larger than states;
+# a Psi beyond 1e12 comes from a diverged fit or a wrong sender.
+MAX_ABS_PSI = 1e12
 MAX_COLS = 4096   # Psi of the 105 squashed4 features is the widest row in the graph
 
 

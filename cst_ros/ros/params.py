@@ -144,9 +144,16 @@ def declare_params(node, specs: Iterable[Param]) -> Dict[str, Any]:
     from rcl_interfaces.msg import SetParametersResult
     from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 
-    specs = {s.name: s for s in specs}
+    new = {s.name: s for s in specs}
+    # One pair of callbacks per node, however often declare_params is called: rclpy
+    # concatenates what every pre-set callback returns, so a second pair made each
+    # change arrive twice (4 calls: 4 copies in /parameter_events, 4 log lines).
+    specs = getattr(node, '_cst_param_specs', None)
+    first_call = specs is None
+    if first_call:
+        specs = node._cst_param_specs = {}
     values = {}
-    for spec in specs.values():
+    for spec in new.values():
         default = list(spec.default) if isinstance(spec.default, tuple) else spec.default
         try:
             param = node.declare_parameter(spec.name, default, _descriptor(spec))
@@ -157,6 +164,9 @@ def declare_params(node, specs: Iterable[Param]) -> Dict[str, Any]:
         if problem:
             raise ValueError(f'invalid start-up value: {problem}')
         values[spec.name] = value
+        specs[spec.name] = spec
+    if not first_call:
+        return values
     log = node.get_logger()
 
     def problems(parameters) -> List[str]:
