@@ -48,7 +48,12 @@ class ThrottledLog:
             return False
         if held:
             text = f'{text} [{held} similar line(s) suppressed in the last {self._period:g} s]'
-        getattr(self._logger, level)(text)
+        # rclpy remembers the severity of each call site and raises if it changes,
+        # so each severity needs a line of its own
+        if level == 'warning':
+            self._logger.warning(text)
+        else:
+            self._logger.error(text)
         return True
 
     def warning(self, key, text) -> bool:

@@ -1,0 +1,435 @@
+"""Nodes survive any message: regression tests for the crashing inputs of issue 8 and a fuzz
+test that drives every subscribed topic of every node of a running graph.
+
+One module-scoped graph (the 7 node processes, a small configuration, this run's
+ROS_DOMAIN_ID); every test ends by checking that all processes are still running and
+still answer valid queries with valid results, i.e. the last good state was kept.
+"""
+import copy
+import json
+import threading
+
+import numpy as np
+import pytest
+import yaml
+
+rclpy = pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy) is not installed")
+hypothesis = pytest.importorskip("hypothesis", reason="hypothesis is not installed")
+
+from hypothesis import HealthCheck, given, settings, strategies as st  # noqa: E402
+from rcl_interfaces.msg import ParameterEvent  # noqa: E402
+from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue  # noqa: E402
+from rcl_interfaces.srv import GetParameters, SetParameters  # noqa: E402
+from rclpy.qos import qos_profile_parameter_events  # noqa: E402
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String  # noqa: E402
+from std_srvs.srv import Trigger  # noqa: E402
+
+from cst_ros.core.config import load_parameters  # noqa: E402
+from cst_ros.launch import GRAPH, RESULTS, node_command  # noqa: E402
+from cst_ros.nodes.common import latched_qos, reliable_qos  # noqa: E402
+from cst_ros.ros.arrays import batch_to_msg  # noqa: E402
+from cst_ros.ros.background import BackgroundNode  # noqa: E402
+from cst_ros.ros.launcher import Launcher  # noqa: E402
+from cst_ros.ros.rpc import ArrayRpcClient, RpcError, rpc_qos  # noqa: E402
+
+N, SEED = 200, 5
+A1, A2 = [-15.0, 0.0, 15.0], [-15.0, -10.0, 0.0, 10.0, 15.0]
+FUZZ_EXAMPLES = 250
+
+
+def small_params():
+    p = load_parameters("mass_spring")
+    p["source"]["fvi_samples"] = 300
+    p["evaluation"]["n_starts"] = 50
+    p["fvi"]["max_outer"] = 3
+    p["seed"], p["samples"] = SEED, N
+    return p
+
+
+class Lines:
+    """Launcher output sink: all node output, searchable while the graph runs."""
+
+    def __init__(self):
+        self._text, self._cond = [], threading.Condition()
+
+    def write(self, s):
+        with self._cond:
+            self._text.append(s)
+            self._cond.notify_all()
+
+    def flush(self):
+        pass
+
+    def text(self):
+        with self._cond:
+            return "".join(self._text)
+
+    def count(self, needle):
+        return self.text().count(needle)
+
+    def wait_for(self, needle, timeout=20.0, times=1):
+        with self._cond:
+            return self._cond.wait_for(lambda: "".join(self._text).count(needle) >= times,
+                                       timeout)
+
+    def lines(self, process):
+        return [ln for ln in self.text().splitlines() if ln.startswith(f"[{process}] ")]
+
+    def wait_line(self, process, needle, timeout=20.0):
+        with self._cond:
+            return self._cond.wait_for(
+                lambda: any(needle in ln for ln in self.lines(process)), timeout)
+
+
+class Probe:
+    """Test-side node in its own context: latched topics, publishers, service calls."""
+
+    def __init__(self):
+        self.background = BackgroundNode("_test_inputs_probe")
+        self.node = self.background.node
+        self.latest, self.cv = {}, threading.Condition()
+        self.publishers, self.clients = {}, {}
+
+    def latch(self, msg_type, topic, qos=None):
+        def cb(msg):
+            with self.cv:
+                self.latest.setdefault(topic, []).append(msg)
+                self.cv.notify_all()
+        self.node.create_subscription(msg_type, topic, cb, qos or latched_qos())
+
+    def wait(self, topic, timeout=20.0, where=lambda m: True):
+        with self.cv:
+            assert self.cv.wait_for(lambda: any(where(m) for m in self.latest.get(topic, [])),
+                                    timeout), f"no (matching) message on {topic}"
+            return [m for m in self.latest[topic] if where(m)][-1]
+
+    def publish(self, msg_type, topic, qos, msg):
+        key = (topic, msg_type)
+        if key not in self.publishers:
+            self.publishers[key] = self.node.create_publisher(msg_type, topic, qos)
+        self.publishers[key].publish(msg)
+
+    def call(self, srv_type, name, request, timeout=20.0):
+        client = self.clients.get(name)
+        if client is None:
+            client = self.clients[name] = self.node.create_client(srv_type, name)
+            assert client.wait_for_service(timeout_sec=timeout), f"service {name} not available"
+        future = client.call_async(request)
+        done = threading.Event()
+        future.add_done_callback(lambda _f: done.set())
+        assert done.wait(timeout), f"no response from {name}"
+        return future.result()
+
+    def barrier(self, node):
+        """A service round trip through ``node``'s executor: what it received before has
+        been taken (it lists subscriptions before services)."""
+        return self.call(GetParameters, f"{node}/get_parameters",
+                         GetParameters.Request(names=["seed"]))
+
+    def close(self):
+        self.background.close()
+
+
+@pytest.fixture(scope="module")
+def params_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp("cfg") / "small.yaml"
+    path.write_text(yaml.safe_dump({"/**": {"ros__parameters": small_params()}}))
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def graph(params_file):
+    out = Lines()
+    launcher = Launcher(output=out)
+    probe = Probe()
+    for topic in RESULTS.values():
+        probe.latch(String, topic)
+    for topic in ("/chi", "/pi_tr", "/source/fvi/psi"):
+        probe.latch(Float64MultiArray, topic)
+    for topic in ("/source/task_description", "/target/task_description"):
+        probe.latch(String, topic)
+    try:
+        for name, module, ns, node, extra in GRAPH:
+            launcher.start(name, node_command(module, ns, node, params_file, extra))
+        for topic in RESULTS.values():
+            result = json.loads(probe.wait(topic, 180).data)
+            assert "error" not in result, result
+        yield launcher, probe, out
+    finally:
+        probe.close()
+        launcher.stop()
+        launcher.close()
+
+
+def real(probe, topic):
+    """The graph's own message on a latched topic: the first one, not a test's."""
+    probe.wait(topic)
+    with probe.cv:
+        return probe.latest[topic][0]
+
+
+def assert_graph_healthy(graph):
+    """Every process runs and answers a valid query with a valid result; no result
+    was replaced by an error."""
+    launcher, probe, out = graph
+    codes = launcher.returncodes()
+    assert all(c is None for c in codes.values()), (codes, out.text()[-3000:])
+    with ArrayRpcClient("/source/model/request", "/source/model/reply") as c:
+        assert c.query([[0.5, 0.0, 15.0]], timeout=20).shape == (1, 3)
+    with ArrayRpcClient("/target/model/request", "/target/model/reply") as c:
+        try:
+            assert c.query([[0.5, 0.0, 0.2, 0.0, -10.0]], timeout=20).shape == (1, 5)
+        except TimeoutError:
+            open("/tmp/v_graph.log", "w").write(out.text())
+            raise
+    with ArrayRpcClient("/chi/request", "/chi/reply") as c:
+        s1 = c.query([[0.8, 0.5, 0.3, -0.2]], timeout=20)
+        assert s1.shape == (1, 2) and np.isfinite(s1).all()
+    with ArrayRpcClient("/pi_tr/request", "/pi_tr/reply") as c:
+        a = c.query(np.random.default_rng(1).uniform(-1, 2, size=(50, 4)), timeout=20)
+        assert a.shape == (50, 1) and set(a.ravel()) <= set(A2)
+    for node in ("/source/fvi", "/target/fvi_transfer", "/target/fvi_no_transfer"):
+        assert probe.barrier(node).values[0].integer_value == SEED
+    with probe.cv:
+        for topic in RESULTS.values():
+            assert "error" not in json.loads(probe.latest[topic][-1].data), topic
+    for bad in ("Traceback", "unexpected error", "internal error"):
+        assert bad not in out.text(), out.text()[-3000:]
+
+
+# -- the crashing messages of issue 8, one by one ---------------------------------------
+
+def test_chi_with_a_list_as_source_space_is_rejected_and_transfer_keeps_pi_tr(graph):
+    _, probe, out = graph
+    msg = copy.deepcopy(real(probe, "/chi"))
+    for d in msg.layout.dim:
+        if d.label.startswith("source_space:"):
+            d.label = "source_space:" + json.dumps(["x1", "v1"])
+    probe.publish(Float64MultiArray, "/chi", latched_qos(), msg)
+    assert out.wait_line("transfer", "chi: rejected: chi message: tag source_space: expected an object"), \
+        out.text()[-3000:]
+    assert_graph_healthy(graph)
+
+
+def test_description_with_a_number_as_state_names_is_rejected_and_the_good_one_kept(graph):
+    _, probe, out = graph
+    good = json.loads(real(probe, "/source/task_description").data)
+    result_before = probe.wait(RESULTS["source"]).data
+    bad = dict(good, state_names=5)
+    probe.publish(String, "/source/task_description", latched_qos(), String(data=json.dumps(bad)))
+    # a transitions batch right after it made the mapper die
+    rows = np.array([[0.1, 0.2, 15.0, 0.3, 0.4]])
+    probe.publish(Float64MultiArray, "/source/transitions", latched_qos(1000),
+                  batch_to_msg(rows, tags=["first_row:0", "total:1"]))
+    for process in ("mapper", "transfer", "source_fvi"):
+        assert out.wait_line(process, "task_description: rejected: task description: "
+                             "'state_names' must be a list of strings, got 5"), \
+            out.text()[-3000:]
+    probe.barrier("/mapper")
+    # transfer still holds the good description: a rebuild works
+    rebuild = probe.call(Trigger, "/transfer/rebuild", Trigger.Request(), timeout=60)
+    assert rebuild.success, rebuild.message
+    assert probe.wait(RESULTS["source"]).data == result_before  # not replaced by an error
+    assert_graph_healthy(graph)
+
+
+@pytest.mark.parametrize("prefix, width", [("/pi_tr", 4), ("/chi", 4)])
+def test_huge_finite_values_get_a_validation_error(graph, prefix, width):
+    with ArrayRpcClient(f"{prefix}/request", f"{prefix}/reply") as c:
+        with pytest.raises(RpcError, match="magnitude bound") as err:
+            try:
+                c.query(np.full((1, width), 1e308), timeout=20)
+            except TimeoutError:
+                open("/tmp/v_graph.log", "w").write(graph[2].text())
+                raise
+        assert "internal error" not in err.value.reason
+    assert_graph_healthy(graph)
+
+
+@pytest.mark.parametrize("u", [1e6, 7.0, 1e308])
+def test_model_rpc_refuses_actions_outside_the_action_set(graph, u):
+    with ArrayRpcClient("/target/model/request", "/target/model/reply") as c:
+        with pytest.raises(RpcError, match="not in the action set|magnitude bound"):
+            c.query([[0.5, 0.0, 0.2, 0.0, u]], timeout=20)
+        assert c.query([[0.5, 0.0, 0.2, 0.0, 15.0]], timeout=20).shape == (1, 5)
+
+
+def test_one_param_set_gives_one_event_and_one_log_line(graph):
+    _, probe, out = graph
+    events = []
+    got = threading.Event()
+
+    def on_event(msg):
+        if msg.node == "/target/simulator" and msg.changed_parameters:
+            events.append(msg)
+            got.set()
+    probe.node.create_subscription(ParameterEvent, "/parameter_events", on_event,
+                                   qos_profile_parameter_events)
+    probe.barrier("/target/simulator")  # the subscription is matched by now, or soon
+    for rate in (31.0, 32.0):
+        got.clear()
+        req = SetParameters.Request(parameters=[Parameter(
+            name="publish_rate", value=ParameterValue(type=ParameterType.PARAMETER_DOUBLE,
+                                                      double_value=rate))])
+        res = probe.call(SetParameters, "/target/simulator/set_parameters", req)
+        assert res.results[0].successful, res.results[0].reason
+        assert out.wait_for(f"publish_rate set to {rate} Hz")
+    assert got.wait(10)
+    # the second change is logged, so the first one's copies would have been by now
+    assert out.count("publish_rate set to 31.0 Hz") == 1
+    assert out.count("publish_rate set to 32.0 Hz") == 1
+    for msg in events:
+        assert [p.name for p in msg.changed_parameters] == ["publish_rate"]
+
+
+def test_autostart_false_logs_publishing_only_after_publishing(graph, params_file):
+    launcher, probe, out = graph
+    ns = "/autostart_probe"
+    launcher.start("autostart_probe", node_command(
+        "simulator_node", ns, "simulator", params_file,
+        {"role": "source", "autostart": "false", "live": "false", "publish_rate": 200.0}))
+    res = probe.call(Trigger, f"{ns}/simulator/publish_transitions", Trigger.Request())
+    assert res.success and "again" not in res.message, res.message
+    assert out.wait_line("autostart_probe", f"published all {N} transitions")
+    lines = out.lines("autostart_probe")
+    assert sum("published all" in ln for ln in lines) == 1, lines
+    res = probe.call(Trigger, f"{ns}/simulator/publish_transitions", Trigger.Request())
+    assert res.success and "again" in res.message
+
+
+# -- fuzz ---------------------------------------------------------------------------------
+
+# topic -> (type, QoS, the nodes that subscribe to it)
+TOPICS = {
+    "/source/commands": ("f64", reliable_qos(10), ["/source/simulator"]),
+    "/target/commands": ("f64", reliable_qos(10), ["/target/simulator"]),
+    "/source/task_description": ("str", latched_qos(), ["/mapper", "/transfer", "/source/fvi"]),
+    "/target/task_description": ("str", latched_qos(), [
+        "/mapper", "/transfer", "/target/fvi_transfer", "/target/fvi_no_transfer"]),
+    "/source/transitions": ("f64", latched_qos(1000), ["/mapper"]),
+    "/target/transitions": ("f64", latched_qos(1000), ["/mapper"]),
+    "/chi": ("f64", latched_qos(), ["/transfer"]),
+    "/source/fvi/psi": ("f64", latched_qos(), ["/transfer"]),
+    "/pi_tr": ("f64", latched_qos(), ["/target/fvi_transfer"]),
+    "/source/model/request": ("f64", rpc_qos(), ["/source/simulator"]),
+    "/target/model/request": ("f64", rpc_qos(), ["/target/simulator"]),
+    "/chi/request": ("f64", rpc_qos(), ["/mapper"]),
+    "/pi_tr/request": ("f64", rpc_qos(), ["/transfer"]),
+}
+
+floats = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.sampled_from([0.0, 1.0, -1.0, 15.0, -10.0, 1e6, 1e7, 1e308, -1e308, 5e-324]),
+    st.floats(-3.0, 3.0))
+json_values = st.recursive(
+    st.none() | st.booleans() | st.integers(-2**70, 2**70) | st.floats(allow_nan=False)
+    | st.text(max_size=12),
+    lambda kids: st.lists(kids, max_size=5) | st.dictionaries(st.text(max_size=8), kids,
+                                                              max_size=5),
+    max_leaves=12)
+tag_labels = st.one_of(
+    st.sampled_from(["request_id:fuzz:1", "first_row:0", "first_row:-4", "first_row:1e9",
+                     "first_row:99999999999999999999", "total:5", "x_dim:4", "x_dim:0",
+                     "y_dim:2", "y_dim:-1", "features:quadratic", "features:nope", "ping",
+                     "pong", "error:x", "lwr:{}", 'lwr:{"n_neighbors": 0, "bandwidth": null, '
+                     '"ridge": 0}', "source_space:[1]", 'source_space:{"state_names": 5}',
+                     "target_space:null", "source_space:" + "[" * 5000, "mode:source",
+                     "action_set:[1]"]),
+    st.text(max_size=30))
+sizes = st.one_of(st.integers(0, 8), st.sampled_from([2**32 - 1, 2**31, 10**6 + 1, 5000]))
+
+
+@st.composite
+def raw_layouts(draw):
+    """Anything a Float64MultiArray can hold: random labels, sizes, strides, offsets."""
+    msg = Float64MultiArray()
+    labels = ["batch", "dim", "BATCH", ""]
+    msg.layout.dim = [MultiArrayDimension(
+        label=draw(st.one_of(st.sampled_from(labels), tag_labels)), size=draw(sizes),
+        stride=draw(sizes)) for _ in range(draw(st.integers(0, 5)))]
+    msg.layout.data_offset = draw(st.sampled_from([0, 0, 0, 1, 2**32 - 1]))
+    msg.data = draw(st.lists(floats, max_size=40))
+    return msg
+
+
+@st.composite
+def batches(draw, widths=(1, 2, 3, 4, 5, 6, 8, 9)):
+    """A well-formed batch layout with random shape, values and tags: passes the layout
+    check, so the nodes' own validation is exercised."""
+    n = draw(st.integers(0, 6))
+    d = draw(st.sampled_from(widths))
+    values = draw(st.lists(st.one_of(floats, st.sampled_from(A2)), min_size=n * d,
+                           max_size=n * d))
+    tags = draw(st.lists(tag_labels, max_size=4))
+    return batch_to_msg(np.array(values, dtype=float).reshape(n, d), tags=tags,
+                        allow_empty=True, check_finite=False)
+
+
+@st.composite
+def mutated(draw, base):
+    """The graph's own message with its data or one tag replaced."""
+    msg = copy.deepcopy(base)
+    what = draw(st.sampled_from(["value", "tag", "drop_tag", "rows"]))
+    if what == "value" and len(msg.data):
+        data = np.array(msg.data)
+        data[draw(st.integers(0, data.size - 1))] = draw(floats)
+        msg.data = data.tolist()
+    elif what == "tag" and len(msg.layout.dim) > 2:
+        i = draw(st.integers(2, len(msg.layout.dim) - 1))
+        key = msg.layout.dim[i].label.split(":", 1)[0]
+        value = draw(st.one_of(json_values.map(json.dumps), st.text(max_size=20)))
+        msg.layout.dim[i].label = f"{key}:{value}"
+    elif what == "drop_tag" and len(msg.layout.dim) > 2:
+        del msg.layout.dim[draw(st.integers(2, len(msg.layout.dim) - 1))]
+    else:
+        msg.layout.dim[0].size += 1
+    return msg
+
+
+@st.composite
+def descriptions(draw, base):
+    """Random JSON, text, or the graph's description with one field replaced/removed."""
+    kind = draw(st.sampled_from(["field", "field", "field", "drop", "json", "text"]))
+    d = json.loads(base)
+    if kind == "field":
+        d[draw(st.sampled_from(sorted(d)))] = draw(json_values)
+    elif kind == "drop":
+        del d[draw(st.sampled_from(sorted(d)))]
+    elif kind == "json":
+        return json.dumps(draw(json_values))
+    else:
+        return draw(st.one_of(st.text(max_size=50), st.just("[" * 100_000),
+                              st.just('{"a": NaN}')))
+    return json.dumps(d)
+
+
+@settings(max_examples=FUZZ_EXAMPLES, derandomize=True, deadline=None, database=None,
+          suppress_health_check=list(HealthCheck))
+@given(data=st.data())
+def test_fuzz_every_subscribed_topic(graph, data):
+    launcher, probe, out = graph
+    topic = data.draw(st.sampled_from(sorted(TOPICS)), label="topic")
+    kind, qos, nodes = TOPICS[topic]
+    if kind == "str":
+        msg = String(data=data.draw(descriptions(real(probe, topic).data), label="text"))
+        probe.publish(String, topic, qos, msg)
+    else:
+        choices = [raw_layouts(), batches()]
+        if topic in ("/chi", "/source/fvi/psi", "/pi_tr"):
+            choices.append(mutated(real(probe, topic)))
+        msg = data.draw(st.one_of(*choices), label="message")
+        if topic.endswith("/request") and data.draw(st.booleans(), label="with id"):
+            msg.layout.dim.append(MultiArrayDimension(label="request_id:fuzz:7", size=1,
+                                                      stride=1))
+        probe.publish(Float64MultiArray, topic, qos, msg)
+    for node in nodes:
+        probe.barrier(node)
+    codes = launcher.returncodes()
+    assert all(c is None for c in codes.values()), (topic, msg, codes, out.text()[-3000:])
+
+
+def test_graph_is_healthy_after_the_fuzz(graph):
+    import os
+    if os.environ.get("CST_FUZZ_LOG"):
+        open(os.environ["CST_FUZZ_LOG"], "w").write(graph[2].text())
+    assert_graph_healthy(graph)
