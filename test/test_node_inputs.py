@@ -34,7 +34,7 @@ from cst_ros.ros.rpc import ArrayRpcClient, RpcError, rpc_qos  # noqa: E402
 
 N, SEED = 200, 5
 A1, A2 = [-15.0, 0.0, 15.0], [-15.0, -10.0, 0.0, 10.0, 15.0]
-FUZZ_EXAMPLES = 250
+FUZZ_EXAMPLES = 600
 
 
 def small_params():

@@ -243,11 +243,11 @@ def parse_description(text, role=None):
                            "state_low", "state_high", "subspace", "features") if k not in d]
     if missing:
         raise ValueError(f"{what}: missing keys {missing}")
-    if d["role"] not in ROLES:
+    if not isinstance(d["role"], str) or d["role"] not in ROLES:
         raise ValueError(f"{what}: 'role' must be one of {list(ROLES)}, got {_short(d['role'])}")
     if role is not None and d["role"] != role:
         raise ValueError(f"{what}: 'role' is {d['role']!r} on the {role} topic")
-    if d["kind"] not in SYSTEMS:
+    if not isinstance(d["kind"], str) or d["kind"] not in SYSTEMS:
         raise ValueError(f"{what}: 'kind' must be one of {list(SYSTEMS)}, got {_short(d['kind'])}")
     names = _names(d, "state_names", what)
     if "state_units" in d:
@@ -270,7 +270,7 @@ def parse_description(text, role=None):
     high = _numbers(d, "state_high", what, length=len(names))
     if any(h <= lo for lo, h in zip(low, high)):
         raise ValueError(f"{what}: every 'state_high' entry must exceed 'state_low'")
-    if d["features"] not in FEATURE_SETS:
+    if not isinstance(d["features"], str) or d["features"] not in FEATURE_SETS:
         raise ValueError(f"{what}: 'features' must be one of {list(FEATURE_SETS)}, "
                          f"got {_short(d['features'])}")
     for key in ("seed", "samples", "transitions"):
