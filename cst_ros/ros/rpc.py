@@ -54,6 +54,8 @@ PONG_TAG = 'pong'
 # concurrent callers (threads, processes); the server answers the 65th
 # waiting request with 'busy: ...' (ArrayRpcServer).
 DEFAULT_DEPTH = 64
+# History of a server's request subscription (see ArrayRpcServer).
+INTAKE_DEPTH = 1024
 _MAX_REASON = 1000
 # While matched but not yet answered, a ping is repeated this often: a reader
 # can see the server's writer before that writer has matched it, so the
@@ -151,8 +153,13 @@ class ArrayRpcServer:
         # remaps must not apply twice.
         self._intake = Node(f'_cst_rpc_server_{uuid.uuid4().hex[:12]}', context=node.context,
                             use_global_arguments=False, start_parameter_services=False)
+        # A burst from many clients arrives faster than one take per wake-up: the
+        # intake's own history is deeper than the queue, so nothing is lost before the
+        # intake can answer 'busy' (measured: a burst of 101 requests into a 64-deep
+        # intake history lost its oldest requests without any reply).
         self._subscription = self._intake.create_subscription(
-            Float64MultiArray, self.request_topic, self._on_request, rpc_qos(depth))
+            Float64MultiArray, self.request_topic, self._on_request,
+            rpc_qos(max(depth, INTAKE_DEPTH)))
         self._wake = self._intake.create_guard_condition(lambda: None)
         self._executor = SingleThreadedExecutor(context=node.context)
         self._executor.add_node(self._intake)

@@ -2,10 +2,12 @@
 
 Reply per row: ``[gain * x..., sum(x)]``, shape (n, dim + 1). Sentinel
 inputs exercise the failure paths: ``x[0, 0] == -999`` makes the handler
-raise RuntimeError, ``x[0, 0] == -777`` makes it return NaN.
+raise RuntimeError, ``x[0, 0] == -777`` makes it return NaN, ``x[0, 0] == -555``
+makes it sleep ``x[0, 1]`` seconds (a slow handler, to fill the request queue).
 """
 
 import sys
+import time
 
 import numpy as np
 from rclpy.node import Node
@@ -34,6 +36,8 @@ class RpcTestServer(Node):
         x = as_batch(states, dim=self.get_parameter('dim').value)
         if x[0, 0] == -999:
             raise RuntimeError('simulated handler bug')
+        if x[0, 0] == -555:
+            time.sleep(x[0, 1])
         if x[0, 0] == -777:
             return np.full((x.shape[0], x.shape[1] + 1), np.nan)
         gain = self.get_parameter('gain').value

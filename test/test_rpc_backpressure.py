@@ -1,0 +1,147 @@
+"""Back-pressure of ArrayRpcServer: a full queue answers 'busy' at once, nothing is dropped
+silently, and a flood of requests without an id logs one line, not one per message.
+
+The server is test/ros_helpers/rpc_server.py in its own process; the test talks raw
+topics, so it sees every single reply (ArrayRpcClient would hide the ids).
+"""
+import os
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy) is not installed")
+
+from std_msgs.msg import Float64MultiArray  # noqa: E402
+
+from cst_ros.ros.arrays import batch_to_msg, msg_tags  # noqa: E402
+from cst_ros.ros.background import BackgroundNode  # noqa: E402
+from cst_ros.ros.launcher import Launcher  # noqa: E402
+from cst_ros.ros.rpc import DEFAULT_DEPTH, rpc_qos  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+SERVER = REPO / "test" / "ros_helpers" / "rpc_server.py"
+NS = "/backpressure"
+
+
+class Output:
+    def __init__(self):
+        self.text, self.cond = "", threading.Condition()
+
+    def write(self, s):
+        with self.cond:
+            self.text += s
+            self.cond.notify_all()
+
+    def flush(self):
+        pass
+
+    def wait_for(self, needle, timeout=10.0):
+        with self.cond:
+            return self.cond.wait_for(lambda: needle in self.text, timeout)
+
+
+class RawPeer:
+    """Publishes raw requests, records every reply with its arrival time."""
+
+    def __init__(self):
+        self.bg = BackgroundNode("_test_backpressure")
+        # deep enough for the whole burst: the test measures the server, not its own queues
+        self.pub = self.bg.node.create_publisher(Float64MultiArray, f"{NS}/query",
+                                                 rpc_qos(1000))
+        self.replies, self.cond = [], threading.Condition()
+        self.bg.node.create_subscription(Float64MultiArray, f"{NS}/reply", self._on_reply,
+                                         rpc_qos(1000))
+
+    def _on_reply(self, msg):
+        with self.cond:
+            self.replies.append((time.monotonic(), msg_tags(msg)))
+            self.cond.notify_all()
+
+    def send(self, states, request_id=None, extra=()):
+        tags = ([request_id] if request_id else []) + list(extra)
+        self.pub.publish(batch_to_msg(np.asarray(states, dtype=float), tags=tags,
+                                      allow_empty=True))
+
+    def wait_replies(self, ids, timeout=20.0):
+        ids = set(ids)
+        with self.cond:
+            assert self.cond.wait_for(
+                lambda: ids <= {t[0] for _, t in self.replies if t}, timeout), \
+                f"missing replies: {sorted(ids - {t[0] for _, t in self.replies if t})[:5]}"
+            return [(at, tags) for at, tags in self.replies if tags and tags[0] in ids]
+
+    def handshake(self, name, timeout=20.0):
+        """Ping until the pong is back: both topics matched and the intake is through
+        everything sent before (one subscription delivers in order)."""
+        deadline = time.monotonic() + timeout
+        i = 0
+        while time.monotonic() < deadline:
+            rid = f"request_id:{name}:{i}"
+            self.send(np.empty((0, 0)), rid, ["ping"])
+            with self.cond:
+                if self.cond.wait_for(lambda: any(t and t[0] == rid for _, t in self.replies),
+                                      0.2):
+                    return
+            i += 1
+        raise AssertionError("no pong")
+
+    def close(self):
+        self.bg.close()
+
+
+@pytest.fixture(scope="module")
+def server():
+    out = Output()
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [str(REPO)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p])}
+    launcher = Launcher(env=env, output=out)
+    peer = RawPeer()
+    try:
+        launcher.start("echo", [sys.executable, str(SERVER), "--ros-args",
+                                "-r", f"__ns:={NS}", "-r", "__node:=echo"])
+        peer.handshake("hello")
+        yield launcher, peer, out
+    finally:
+        peer.close()
+        launcher.stop()
+        launcher.close()
+
+
+def test_a_full_queue_answers_busy_at_once_and_every_request_gets_one_reply(server):
+    launcher, peer, _ = server
+    peer.send([[-555.0, 2.0, 0.0, 0.0]], "request_id:bp:slow")  # the handler sleeps 2 s
+    quick = [f"request_id:bp:{i}" for i in range(100)]
+    for rid in quick:
+        peer.send([[1.0, 2.0, 3.0, 4.0]], rid)
+    replies = peer.wait_replies(quick + ["request_id:bp:slow"], timeout=30)
+    assert len(replies) == 101  # exactly one reply each
+    busy = [(at, tags) for at, tags in replies if any(t.startswith("error:busy:") for t in tags)]
+    slow_done = next(at for at, tags in replies if tags[0] == "request_id:bp:slow")
+    # at most DEPTH wait while one is being handled; the rest are told at once
+    assert len(busy) >= 101 - (DEFAULT_DEPTH + 1), len(busy)
+    assert all(at < slow_done for at, _ in busy)
+    answered = [tags for _, tags in replies if len(tags) == 1]
+    assert len(answered) + len(busy) == 101  # the others got their results
+    assert launcher.returncodes()["echo"] is None
+
+
+def test_without_overload_nobody_is_busy(server):
+    _, peer, _ = server
+    ids = [f"request_id:calm:{i}" for i in range(20)]
+    for rid in ids:
+        peer.send([[1.0, 0.0, 0.0, 0.0]], rid)
+        peer.wait_replies([rid])
+    assert not [t for _, t in peer.wait_replies(ids) if any(x.startswith("error:") for x in t)]
+
+
+def test_requests_without_an_id_log_one_throttled_line(server):
+    _, peer, out = server
+    for _ in range(300):
+        peer.send([[1.0, 2.0, 3.0, 4.0]])
+    peer.handshake("after-flood")  # the intake has taken all 300 by now
+    assert out.wait_for("dropped a request without")
+    assert out.text.count("dropped a request without") == 1
