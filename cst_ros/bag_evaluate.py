@@ -5,7 +5,7 @@ rebuilds chi, pi1*, pi_tr and both target FVI arms with the core library, compar
 with the models recorded in the bag (chi's training set, every Psi, pi_tr's pairs),
 evaluates the recorded policies on fresh roll-outs and prints the TL vs no-TL table.
 Exit code 0 if everything matches within ``--tolerance``, 1 on a mismatch, 2 if the
-bag lacks what is needed.
+bag lacks what is needed (an input, or a recorded output to compare with).
 """
 import argparse
 import json
@@ -239,6 +239,8 @@ def run(args, _ros_args=()):
             json.dump({**report, "mismatches": mismatches}, f, indent=1)
     if args.plot:
         plot(report, args.plot)
+    if any(d is None for d in report["checks"].values()):
+        return 2  # a recorded output is missing: nothing to compare, not a mismatch
     return 1 if mismatches else 0
 
 
