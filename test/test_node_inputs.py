@@ -433,3 +433,46 @@ def test_graph_is_healthy_after_the_fuzz(graph):
     if os.environ.get("CST_FUZZ_LOG"):
         open(os.environ["CST_FUZZ_LOG"], "w").write(graph[2].text())
     assert_graph_healthy(graph)
+
+
+# -- msg_docs against the running graph --------------------------------------------------
+
+STANDARD_SERVICES = ("describe_parameters", "get_parameter_types", "get_parameters",
+                     "list_parameters", "set_parameters", "set_parameters_atomically",
+                     "get_type_description")
+LAUNCH_ONLY = {"/cst_ros/experiment"}  # published by the `cst-ros launch` monitor
+
+
+def documented_interfaces():
+    """(topics, services) of msg_docs/README.md's index: name -> type."""
+    import re
+    from pathlib import Path
+    text = (Path(__file__).resolve().parents[1] / "msg_docs" / "README.md").read_text()
+    index = text.split("## Index", 1)[1].split("\n\n", 2)[2].split("\n\n", 1)[0]
+    topics, services = {}, {}
+    for row in index.splitlines()[2:]:
+        cells = [c.strip() for c in row.strip("|").split("|")]
+        names = re.findall(r"`(/[^`]*)`", cells[0])
+        (kind,) = re.findall(r"`([\w/]+)`", cells[1])
+        if "<service>" in cells[0]:
+            continue  # expanded below, one per service
+        for name in names:
+            (services if cells[2] == "service" else topics)[name] = kind
+    for name, kind in services.items():
+        topics[f"{name}/_service_event"] = kind + "_Event"
+    return topics, services
+
+
+def test_msg_docs_index_matches_the_running_graph(graph):
+    _, probe, _ = graph
+    topics, services = documented_interfaces()
+    assert len(topics) > 20 and len(services) == 9  # the parser found the table
+
+    def ours(name):
+        return not name.startswith("/autostart_probe") and name not in (
+            "/rosout", "/parameter_events")
+    running = {n: t for n, t in probe.node.get_topic_names_and_types() if ours(n)}
+    assert {n: [t] for n, t in topics.items() if n not in LAUNCH_ONLY} == running
+    running = {n: t for n, t in probe.node.get_service_names_and_types()
+               if ours(n) and n.rsplit("/", 1)[-1] not in STANDARD_SERVICES}
+    assert {n: [t] for n, t in services.items()} == running
