@@ -1,0 +1,117 @@
+"""The package under the real ROS 2 command line: `ros2 run`, `ros2 topic echo`, `ros2 param set`.
+
+Needs the shared ros2cli venv (``/work/ros2venv`` or ``$CST_ROS2CLI_VENV``, made by
+``../shared/tools/ros2cli/install``); skipped otherwise. The package is installed with a
+plain (non-editable) ``pip install`` into a temporary prefix, which is what `ros2 run`
+finds through AMENT_PREFIX_PATH: the ament index entry and the per-node shims in
+``<prefix>/lib/cst_ros/`` (see setup.py). The node runs on this test run's ROS_DOMAIN_ID.
+"""
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+VENV = Path(os.environ.get("CST_ROS2CLI_VENV", "/work/ros2venv"))
+
+pytestmark = pytest.mark.skipif(
+    not (VENV / "env.sh").is_file() or not (VENV / "bin" / "ros2").exists(),
+    reason=f"no ros2cli venv at {VENV} (set CST_ROS2CLI_VENV; ../shared/tools/ros2cli/install)")
+
+
+def ros2_env(prefix, tmp):
+    """The environment of `. env.sh`, with our prefix first and this run's domain."""
+    dump = subprocess.run(["bash", "-c", f". '{VENV}/env.sh' && env -0"], capture_output=True,
+                          check=True, env={"PATH": os.environ["PATH"], "HOME": str(tmp)})
+    env = dict(kv.split("=", 1) for kv in dump.stdout.decode().split("\0") if "=" in kv)
+    env["AMENT_PREFIX_PATH"] = f"{prefix}:{env['AMENT_PREFIX_PATH']}"
+    env["ROS_DOMAIN_ID"] = os.environ["ROS_DOMAIN_ID"]  # conftest: this run's own domain
+    env["ROS_HOME"] = str(tmp / "ros_home")
+    env["ROS_LOG_DIR"] = str(tmp / "ros_home" / "log")
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+def ros2(env, *args, timeout=20):
+    return subprocess.run([str(VENV / "bin" / "ros2"), *args], env=env, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+class Output:
+    def __init__(self, stream):
+        self.text, self.cond = "", threading.Condition()
+        threading.Thread(target=self._pump, args=(stream,), daemon=True).start()
+
+    def _pump(self, stream):
+        for line in stream:
+            with self.cond:
+                self.text += line
+                self.cond.notify_all()
+
+    def wait_for(self, needle, timeout=15.0):
+        with self.cond:
+            return self.cond.wait_for(lambda: needle in self.text, timeout)
+
+
+def test_ros2_run_topic_echo_and_param_set(tmp_path):
+    prefix = tmp_path / "prefix"
+    install = subprocess.run(
+        # --ignore-installed: without it pip uninstalls the venv's own (editable) cst_ros
+        [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--ignore-installed",
+         "--prefix", str(prefix), str(REPO)], capture_output=True, text=True, timeout=120,
+        cwd=tmp_path)
+    assert install.returncode == 0, install.stderr
+    assert (prefix / "lib" / "cst_ros" / "simulator_node").exists()
+    env = ros2_env(prefix, tmp_path)
+    # the console scripts run this interpreter; the installed copy comes first
+    site = prefix / "lib" / f"python{sys.version_info.major}.{sys.version_info.minor}" / \
+        "site-packages"
+    env["PYTHONPATH"] = str(site)
+    assert ros2(env, "pkg", "prefix", "cst_ros").stdout.strip() == str(prefix)
+    config = prefix / "share" / "cst_ros" / "config" / "mass_spring.yaml"
+    # `ros2 run` does not forward signals: the node is stopped through its process group
+    node = subprocess.Popen(
+        [str(VENV / "bin" / "ros2"), "run", "cst_ros", "simulator_node", "--ros-args",
+         "-r", "__ns:=/smoke", "-p", "role:=source", "-p", "samples:=50",
+         "--params-file", str(config)],
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        start_new_session=True)
+    out = Output(node.stdout)
+    try:
+        assert out.wait_for("model RPC on /smoke/model/request", 30), out.text
+        echo = ros2(env, "topic", "echo", "--once", "--field", "data",
+                    "--qos-reliability", "reliable", "--qos-durability", "transient_local",
+                    "/smoke/task_description", "std_msgs/msg/String")
+        assert echo.returncode == 0, echo.stderr
+        assert '"kind": "single_mass"' in echo.stdout and '"role": "source"' in echo.stdout
+
+        deadline = time.monotonic() + 15
+        while True:  # the daemon may not list the node's parameter services yet
+            res = ros2(env, "param", "set", "/smoke/simulator", "publish_rate", "12.5")
+            if "Set parameter successful" in res.stdout or time.monotonic() > deadline:
+                break
+        assert "Set parameter successful" in res.stdout, res.stdout + res.stderr
+        assert out.wait_for("publish_rate set to 12.5 Hz"), out.text
+        refused = ros2(env, "param", "set", "/smoke/simulator", "batch_size", "7")
+        said = refused.stdout + refused.stderr  # ros2param prints the refusal on stderr
+        assert "Setting parameter failed" in said and "read-only" in said, said
+        assert out.wait_for("rejected parameter change: parameter 'batch_size' is read-only")
+        # by now the first change's copies, if any, would have been logged
+        assert out.text.count("publish_rate set to 12.5 Hz") == 1, out.text
+        assert "Traceback" not in out.text
+    finally:
+        if node.poll() is None:
+            os.killpg(node.pid, signal.SIGINT)
+            try:
+                node.wait(10)
+            except subprocess.TimeoutExpired:
+                os.killpg(node.pid, signal.SIGKILL)
+                node.wait()
+        ros2(env, "daemon", "stop")
+    assert node.returncode == 0, out.text
+    assert "Traceback" not in out.text, out.text
