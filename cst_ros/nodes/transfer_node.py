@@ -22,10 +22,9 @@ from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 
 from cst_ros.core.experiment import learn_pi_tr
-from cst_ros.core.features import Features
+from cst_ros.core.features import FEATURE_SETS, Features
 from cst_ros.core.inter_state_mapping import InterStateMapping
 from cst_ros.core.policies import GreedyPolicy
-from cst_ros.core.features import FEATURE_SETS
 from cst_ros.nodes.common import (CHI, EXPERIMENT_PARAMS, MODEL_REPLY, MODEL_REQUEST, PI_TR,
                                   PI_TR_REPLY, PI_TR_REQUEST, TASK_DESCRIPTION, TRANSFER_PARAMS,
                                   MAPPING_PARAMS, Diagnostics, RemoteSystem, guarded, introspect,
