@@ -449,23 +449,26 @@ def documented_interfaces():
     from pathlib import Path
     text = (Path(__file__).resolve().parents[1] / "msg_docs" / "README.md").read_text()
     index = text.split("## Index", 1)[1].split("\n\n", 2)[2].split("\n\n", 1)[0]
-    topics, services = {}, {}
+    topics, services, qos = {}, {}, {}
     for row in index.splitlines()[2:]:
         cells = [c.strip() for c in row.strip("|").split("|")]
         names = re.findall(r"`(/[^`]*)`", cells[0])
         (kind,) = re.findall(r"`([\w/]+)`", cells[1])
         if "<service>" in cells[0]:
+            event_qos = cells[2]
             continue  # expanded below, one per service
         for name in names:
             (services if cells[2] == "service" else topics)[name] = kind
+            qos[name] = cells[2]
     for name, kind in services.items():
         topics[f"{name}/_service_event"] = kind + "_Event"
-    return topics, services
+        qos[f"{name}/_service_event"] = event_qos
+    return topics, services, qos
 
 
 def test_msg_docs_index_matches_the_running_graph(graph):
     _, probe, _ = graph
-    topics, services = documented_interfaces()
+    topics, services, qos = documented_interfaces()
     assert len(topics) > 20 and len(services) == 9  # the parser found the table
 
     def ours(name):
@@ -476,3 +479,20 @@ def test_msg_docs_index_matches_the_running_graph(graph):
     running = {n: t for n, t in probe.node.get_service_names_and_types()
                if ours(n) and n.rsplit("/", 1)[-1] not in STANDARD_SERVICES}
     assert {n: [t] for n, t in services.items()} == running
+
+
+def test_msg_docs_qos_matches_every_publisher_of_the_running_graph(graph):
+    from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
+    _, probe, _ = graph
+    topics, _, qos = documented_interfaces()
+    checked = 0
+    for name in topics:
+        want = DurabilityPolicy.TRANSIENT_LOCAL if qos[name].startswith("latched") \
+            else DurabilityPolicy.VOLATILE
+        for info in probe.node.get_publishers_info_by_topic(name):
+            if info.node_name.startswith("_test"):
+                continue  # this module's own publishers
+            assert info.qos_profile.reliability == ReliabilityPolicy.RELIABLE, (name, info)
+            assert info.qos_profile.durability == want, (name, info.node_name, qos[name])
+            checked += 1
+    assert checked > 30
