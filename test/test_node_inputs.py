@@ -8,6 +8,7 @@ still answer valid queries with valid results, i.e. the last good state was kept
 import copy
 import json
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -20,6 +21,7 @@ from hypothesis import HealthCheck, given, settings, strategies as st  # noqa: E
 from rcl_interfaces.msg import ParameterEvent  # noqa: E402
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue  # noqa: E402
 from rcl_interfaces.srv import GetParameters, SetParameters  # noqa: E402
+from rclpy.event_handler import PublisherEventCallbacks  # noqa: E402
 from rclpy.qos import qos_profile_parameter_events  # noqa: E402
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
@@ -34,7 +36,7 @@ from cst_ros.ros.rpc import ArrayRpcClient, RpcError, rpc_qos  # noqa: E402
 
 N, SEED = 200, 5
 A1, A2 = [-15.0, 0.0, 15.0], [-15.0, -10.0, 0.0, 10.0, 15.0]
-FUZZ_EXAMPLES = 600
+FUZZ_EXAMPLES = 1500
 
 
 def small_params():
@@ -103,22 +105,40 @@ class Probe:
                                     timeout), f"no (matching) message on {topic}"
             return [m for m in self.latest[topic] if where(m)][-1]
 
-    def publish(self, msg_type, topic, qos, msg):
+    def publish(self, msg_type, topic, qos, msg, subscribers=1):
+        """Publish once at least ``subscribers`` subscriptions have matched: a latched
+        writer keeps only its last message, which a late reader would get alone."""
         key = (topic, msg_type)
         if key not in self.publishers:
-            self.publishers[key] = self.node.create_publisher(msg_type, topic, qos)
-        self.publishers[key].publish(msg)
+            self.publishers[key] = self.node.create_publisher(
+                msg_type, topic, qos,
+                event_callbacks=PublisherEventCallbacks(matched=self._on_matched))
+        pub = self.publishers[key]
+        with self.cv:
+            assert self.cv.wait_for(lambda: pub.get_subscription_count() >= subscribers, 20), \
+                f"{topic}: {pub.get_subscription_count()} of {subscribers} subscriptions matched"
+        pub.publish(msg)
+
+    def _on_matched(self, _status):
+        with self.cv:
+            self.cv.notify_all()
 
     def call(self, srv_type, name, request, timeout=20.0):
         client = self.clients.get(name)
         if client is None:
             client = self.clients[name] = self.node.create_client(srv_type, name)
             assert client.wait_for_service(timeout_sec=timeout), f"service {name} not available"
-        future = client.call_async(request)
-        done = threading.Event()
-        future.add_done_callback(lambda _f: done.set())
-        assert done.wait(timeout), f"no response from {name}"
-        return future.result()
+        # A server can see a new client's request before its response writer has
+        # matched the client's reader; that response is lost, so ask again.
+        deadline = time.monotonic() + timeout
+        while True:
+            future = client.call_async(request)
+            done = threading.Event()
+            future.add_done_callback(lambda _f: done.set())
+            if done.wait(min(5.0, max(0.0, deadline - time.monotonic()))):
+                return future.result()
+            client.remove_pending_request(future)
+            assert time.monotonic() < deadline, f"no response from {name}"
 
     def barrier(self, node):
         """A service round trip through ``node``'s executor: what it received before has
@@ -174,6 +194,9 @@ def assert_graph_healthy(graph):
     launcher, probe, out = graph
     codes = launcher.returncodes()
     assert all(c is None for c in codes.values()), (codes, out.text()[-3000:])
+    for node in ("/fresh/mapper", "/fresh/transfer"):
+        if node.split("/")[2] in {n.rsplit("_", 1)[-1] for n in codes if n.startswith("fresh")}:
+            probe.barrier(node)
     with ArrayRpcClient("/source/model/request", "/source/model/reply") as c:
         assert c.query([[0.5, 0.0, 15.0]], timeout=20).shape == (1, 3)
     with ArrayRpcClient("/target/model/request", "/target/model/reply") as c:
@@ -297,25 +320,84 @@ def test_autostart_false_logs_publishing_only_after_publishing(graph, params_fil
     assert res.success and "again" in res.message
 
 
+@pytest.fixture(scope="module")
+def fresh(graph, params_file):
+    """A mapper and a transfer node in /fresh, with no simulator: nothing accepted yet."""
+    launcher, probe, _ = graph
+    for name, module in (("fresh_mapper", "mapper_node"), ("fresh_transfer", "transfer_node")):
+        launcher.start(name, node_command(module, "/fresh", name.split("_")[1], params_file, {}))
+    for node in ("/fresh/mapper", "/fresh/transfer"):
+        probe.barrier(node)  # waits for the node's parameter service
+    return "/fresh"
+
+
+def test_a_fresh_mapper_refuses_the_bad_description_and_takes_the_good_one(graph, fresh):
+    launcher, probe, out = graph
+    good = real(probe, "/source/task_description").data
+    bad = json.dumps(dict(json.loads(good), state_names=5))
+    rows = np.array([[0.1, 0.2, 15.0, 0.3, 0.4], [0.2, 0.1, 0.0, 0.25, 0.05]])
+    probe.publish(String, "/fresh/source/task_description", latched_qos(), String(data=bad),
+                  subscribers=2)
+    probe.publish(Float64MultiArray, "/fresh/source/transitions", latched_qos(1000),
+                  batch_to_msg(rows, tags=["first_row:0", "total:2"]))
+    # the latched writer holds the bad one until it is replaced: wait until it was seen
+    assert out.wait_line("fresh_mapper", "'state_names' must be a list of strings, got 5")
+    probe.publish(String, "/fresh/source/task_description", latched_qos(), String(data=good),
+                  subscribers=2)
+    with ArrayRpcClient("/fresh/chi/request", "/fresh/chi/reply") as c:
+        deadline = time.monotonic() + 20
+        while True:  # the batch that waited for a description counts once the good one is in
+            with pytest.raises(RpcError, match="not learned yet") as err:
+                c.query([[0.0, 0.0, 0.0, 0.0]], timeout=20)
+            if f"source 2/{N}" in err.value.reason or time.monotonic() > deadline:
+                break
+            probe.barrier("/fresh/mapper")
+        assert f"source 2/{N}" in err.value.reason, err.value.reason
+    msg = copy.deepcopy(real(probe, "/chi"))
+    for d in msg.layout.dim:
+        if d.label.startswith("source_space:"):
+            d.label = "source_space:" + json.dumps(["x1", "v1"])
+    probe.publish(Float64MultiArray, "/fresh/chi", latched_qos(), msg)
+    probe.barrier("/fresh/transfer")
+    with ArrayRpcClient("/fresh/pi_tr/request", "/fresh/pi_tr/reply") as c:
+        # the good source description was taken, the bad chi was not
+        with pytest.raises(RpcError, match=r"not built yet: waiting for \['target', 'chi', "
+                                           r"'psi'\]"):
+            c.query([[0.0, 0.0, 0.0, 0.0]], timeout=20)
+    codes = launcher.returncodes()
+    assert codes["fresh_mapper"] is None and codes["fresh_transfer"] is None
+
+
 # -- fuzz ---------------------------------------------------------------------------------
 
-# topic -> (type, QoS, the nodes that subscribe to it)
+# topic -> (type, QoS, the nodes that subscribe to it, the graph's topic whose message
+# mutations start from)
 TOPICS = {
-    "/source/commands": ("f64", reliable_qos(10), ["/source/simulator"]),
-    "/target/commands": ("f64", reliable_qos(10), ["/target/simulator"]),
-    "/source/task_description": ("str", latched_qos(), ["/mapper", "/transfer", "/source/fvi"]),
+    "/source/commands": ("f64", reliable_qos(10), ["/source/simulator"], None),
+    "/target/commands": ("f64", reliable_qos(10), ["/target/simulator"], None),
+    "/source/task_description": ("str", latched_qos(), ["/mapper", "/transfer", "/source/fvi"],
+                                 "/source/task_description"),
     "/target/task_description": ("str", latched_qos(), [
-        "/mapper", "/transfer", "/target/fvi_transfer", "/target/fvi_no_transfer"]),
-    "/source/transitions": ("f64", latched_qos(1000), ["/mapper"]),
-    "/target/transitions": ("f64", latched_qos(1000), ["/mapper"]),
-    "/chi": ("f64", latched_qos(), ["/transfer"]),
-    "/source/fvi/psi": ("f64", latched_qos(), ["/transfer"]),
-    "/pi_tr": ("f64", latched_qos(), ["/target/fvi_transfer"]),
-    "/source/model/request": ("f64", rpc_qos(), ["/source/simulator"]),
-    "/target/model/request": ("f64", rpc_qos(), ["/target/simulator"]),
-    "/chi/request": ("f64", rpc_qos(), ["/mapper"]),
-    "/pi_tr/request": ("f64", rpc_qos(), ["/transfer"]),
+        "/mapper", "/transfer", "/target/fvi_transfer", "/target/fvi_no_transfer"],
+        "/target/task_description"),
+    "/source/transitions": ("f64", latched_qos(1000), ["/mapper"], None),
+    "/target/transitions": ("f64", latched_qos(1000), ["/mapper"], None),
+    "/chi": ("f64", latched_qos(), ["/transfer"], "/chi"),
+    "/source/fvi/psi": ("f64", latched_qos(), ["/transfer"], "/source/fvi/psi"),
+    "/pi_tr": ("f64", latched_qos(), ["/target/fvi_transfer"], "/pi_tr"),
+    "/source/model/request": ("f64", rpc_qos(), ["/source/simulator"], None),
+    "/target/model/request": ("f64", rpc_qos(), ["/target/simulator"], None),
+    "/chi/request": ("f64", rpc_qos(), ["/mapper"], None),
+    "/pi_tr/request": ("f64", rpc_qos(), ["/transfer"], None),
 }
+# The same inputs of a mapper and a transfer node in /fresh that have accepted nothing yet:
+# the first description they see is a fuzzed one. No Psi: with all four inputs valid the
+# fresh transfer would build, and block on model RPCs no simulator answers (30 s timeout).
+for _topic in ("/source/task_description", "/target/task_description", "/source/transitions",
+               "/target/transitions", "/chi", "/chi/request", "/pi_tr/request"):
+    _kind, _qos, _nodes, _base = TOPICS[_topic]
+    TOPICS["/fresh" + _topic] = (_kind, _qos, ["/fresh" + n for n in _nodes
+                                               if n in ("/mapper", "/transfer")], _base)
 
 floats = st.one_of(
     st.floats(allow_nan=True, allow_infinity=True),
@@ -406,22 +488,22 @@ def descriptions(draw, base):
 @settings(max_examples=FUZZ_EXAMPLES, derandomize=True, deadline=None, database=None,
           suppress_health_check=list(HealthCheck))
 @given(data=st.data())
-def test_fuzz_every_subscribed_topic(graph, data):
+def test_fuzz_every_subscribed_topic(graph, fresh, data):
     launcher, probe, out = graph
     topic = data.draw(st.sampled_from(sorted(TOPICS)), label="topic")
-    kind, qos, nodes = TOPICS[topic]
+    kind, qos, nodes, base = TOPICS[topic]
     if kind == "str":
-        msg = String(data=data.draw(descriptions(real(probe, topic).data), label="text"))
-        probe.publish(String, topic, qos, msg)
+        msg = String(data=data.draw(descriptions(real(probe, base).data), label="text"))
+        probe.publish(String, topic, qos, msg, subscribers=len(nodes))
     else:
         choices = [raw_layouts(), batches()]
-        if topic in ("/chi", "/source/fvi/psi", "/pi_tr"):
-            choices.append(mutated(real(probe, topic)))
+        if base is not None:
+            choices.append(mutated(real(probe, base)))
         msg = data.draw(st.one_of(*choices), label="message")
         if topic.endswith("/request") and data.draw(st.booleans(), label="with id"):
             msg.layout.dim.append(MultiArrayDimension(label="request_id:fuzz:7", size=1,
                                                       stride=1))
-        probe.publish(Float64MultiArray, topic, qos, msg)
+        probe.publish(Float64MultiArray, topic, qos, msg, subscribers=len(nodes))
     for node in nodes:
         probe.barrier(node)
     codes = launcher.returncodes()
@@ -471,8 +553,8 @@ def test_msg_docs_index_matches_the_running_graph(graph):
     topics, services, qos = documented_interfaces()
     assert len(topics) > 20 and len(services) == 9  # the parser found the table
 
-    def ours(name):
-        return not name.startswith("/autostart_probe") and name not in (
+    def ours(name):  # the graph's, not this module's extra nodes
+        return not name.startswith(("/autostart_probe", "/fresh")) and name not in (
             "/rosout", "/parameter_events")
     running = {n: t for n, t in probe.node.get_topic_names_and_types() if ours(n)}
     assert {n: [t] for n, t in topics.items() if n not in LAUNCH_ONLY} == running
