@@ -200,11 +200,7 @@ def assert_graph_healthy(graph):
     with ArrayRpcClient("/source/model/request", "/source/model/reply") as c:
         assert c.query([[0.5, 0.0, 15.0]], timeout=20).shape == (1, 3)
     with ArrayRpcClient("/target/model/request", "/target/model/reply") as c:
-        try:
-            assert c.query([[0.5, 0.0, 0.2, 0.0, -10.0]], timeout=20).shape == (1, 5)
-        except TimeoutError:
-            open("/tmp/v_graph.log", "w").write(out.text())
-            raise
+        assert c.query([[0.5, 0.0, 0.2, 0.0, -10.0]], timeout=20).shape == (1, 5)
     with ArrayRpcClient("/chi/request", "/chi/reply") as c:
         s1 = c.query([[0.8, 0.5, 0.3, -0.2]], timeout=20)
         assert s1.shape == (1, 2) and np.isfinite(s1).all()
@@ -260,11 +256,7 @@ def test_description_with_a_number_as_state_names_is_rejected_and_the_good_one_k
 def test_huge_finite_values_get_a_validation_error(graph, prefix, width):
     with ArrayRpcClient(f"{prefix}/request", f"{prefix}/reply") as c:
         with pytest.raises(RpcError, match="magnitude bound") as err:
-            try:
-                c.query(np.full((1, width), 1e308), timeout=20)
-            except TimeoutError:
-                open("/tmp/v_graph.log", "w").write(graph[2].text())
-                raise
+            c.query(np.full((1, width), 1e308), timeout=20)
         assert "internal error" not in err.value.reason
     assert_graph_healthy(graph)
 
@@ -511,9 +503,6 @@ def test_fuzz_every_subscribed_topic(graph, fresh, data):
 
 
 def test_graph_is_healthy_after_the_fuzz(graph):
-    import os
-    if os.environ.get("CST_FUZZ_LOG"):
-        open(os.environ["CST_FUZZ_LOG"], "w").write(graph[2].text())
     assert_graph_healthy(graph)
 
 
