@@ -303,6 +303,58 @@ def run_seed(job):
     return rows
 
 
+def run_projection_seed(job):
+    """Per arm: the least-squares projection of V* onto the features *weighted by that
+    arm's samples* (no Bellman iteration), its greedy policy's final reward, next to
+    Algorithm 1's fixed point on the same samples.  Separates "the weighting of the
+    projection" from "the projected Bellman fixed point" as causes of C1b's failure."""
+    exp, seed, sample_counts, feature_sets = job
+    setup = Setup.load(exp)
+    tgt = setup.target
+    ref = reference(exp, "fine", setup)
+    src = learn_source_policy(setup, seed)
+    eval_starts = setup.evaluation_starts(seed)
+    rows = []
+    for n in sample_counts:
+        chi = learn_chi(setup, n, seed)
+        pi_tr = learn_pi_tr(setup, chi, src.policy_, n, seed)
+        for arm in ARMS:
+            S = samples_for(setup, arm, n, seed, pi_tr)
+            v = ref.value(S)
+            for fs in feature_sets:
+                phi = Features.for_system(fs, tgt)
+                P = phi(S)
+                psi = np.linalg.lstsq(P, v, rcond=None)[0]
+                e = setup.evaluate(tgt, GreedyPolicy(tgt, phi, psi), eval_starts)
+                rows.append({"experiment": exp, "seed": seed, "samples": n, "features": fs,
+                             "arm": arm, "projection_final_reward": e["final_reward"],
+                             "projection_rms_on_samples": float(np.sqrt(np.mean((P @ psi - v) ** 2)))})
+    return rows
+
+
+def cmd_project(args):
+    for s in args.seeds:
+        if 0 <= s <= 9:
+            sys.exit("seeds 0-9 are reserved for the final report; use 100-109")
+    jobs = [(args.experiment, s, args.samples, args.features) for s in args.seeds]
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+    with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
+        rows = [r for res in pool.map(run_projection_seed, jobs) for r in res]
+    print("| experiment | features | n | " + " | ".join(f"proj. V* on {a} samples" for a in ARMS) + " |")
+    print("|---|---|---|---|---|---|")
+    keys = sorted({(r["experiment"], r["features"], r["samples"]) for r in rows})
+    for k in keys:
+        cells = []
+        for arm in ARMS:
+            vals = [r["projection_final_reward"] for r in rows
+                    if (r["experiment"], r["features"], r["samples"]) == k and r["arm"] == arm]
+            m, h = confidence_interval(vals)
+            cells.append(f"{m:.2f} ± {h:.2f}")
+        print(f"| {k[0]} | {k[1]} | {k[2]} | " + " | ".join(cells) + " |")
+    _write(f"project_{args.experiment}.json", {"args": vars(args), "rows": rows})
+
+
 def parse_seeds(text):
     out = []
     for part in text.split(","):
@@ -328,7 +380,7 @@ def summarize(rows):
                           "eval_seconds": float(np.mean([r["eval_seconds"] for r in rs.values()])),
                           "iterations": float(np.mean([r["iterations"] for r in rs.values()])),
                           "converged": int(sum(r["converged"] for r in rs.values())),
-                          "diverged": int(sum(r["max_abs_value"] > 1e3 for r in rs.values()))}
+                          "diverged": int(sum(not r["max_abs_value"] <= 1e3 for r in rs.values()))}
         for a, b in (("transfer", "no_transfer"), ("transfer", "uniform"),
                      ("no_transfer", "uniform")):
             seeds = sorted(set(arms[a]) & set(arms[b]))
@@ -376,6 +428,31 @@ def cmd_fvi(args):
                                                         "summary": summary})
 
 
+def cmd_summary(args):
+    """Re-print the tables of earlier ``fvi`` runs from their JSON files."""
+    rows = []
+    for path in args.files:
+        with open(path) as f:
+            rows += json.load(f)["rows"]
+    summary = summarize(rows)
+    print_summary(summary)
+    print()
+    print("| experiment | features | n | diverged unif/noTL/TL | backups unif/noTL/TL | "
+          "fit s unif/noTL/TL | eval s | agree TL–noTL / TL–unif / noTL–unif |")
+    print("|---|---|---|---|---|---|---|---|")
+    for e in summary:
+        print(f"| {e['experiment']} | {e['features']} | {e['samples']} | "
+              + "/".join(str(e[a]["diverged"]) for a in ARMS) + " | "
+              + "/".join(f"{e[a]['iterations']:.0f}" for a in ARMS) + " | "
+              + "/".join(f"{e[a]['fit_seconds']:.2f}" for a in ARMS) + " | "
+              + f"{np.mean([e[a]['eval_seconds'] for a in ARMS]):.2f} | "
+              + f"{e['transfer-no_transfer']['action_agreement']:.2f} / "
+              + f"{e['transfer-uniform']['action_agreement']:.2f} / "
+              + f"{e['no_transfer-uniform']['action_agreement']:.2f} |")
+    if args.json:
+        _write(args.json, {"files": args.files, "summary": summary})
+
+
 def _write(name, obj):
     os.makedirs(OUT, exist_ok=True)
     with open(os.path.join(OUT, name), "w") as f:
@@ -385,7 +462,7 @@ def _write(name, obj):
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
-    for name in ("reference", "represent", "fvi"):
+    for name in ("reference", "represent", "fvi", "project"):
         q = sub.add_parser(name)
         q.add_argument("--experiment", required=True, choices=sorted(GRIDS))
         q.add_argument("--seeds", type=parse_seeds, default=parse_seeds("100-102"),
@@ -394,12 +471,18 @@ def main(argv=None):
             q.add_argument("--features", nargs="+", required=True)
         if name == "represent":
             q.add_argument("--fit-samples", type=int, default=20000)
-        if name == "fvi":
+        if name in ("fvi", "project"):
             q.add_argument("--samples", type=int, nargs="+", default=[1000, 5000, 10000])
             q.add_argument("--workers", type=int, default=2)
+        if name == "fvi":
             q.add_argument("--tag", default="run")
+    q = sub.add_parser("summary")
+    q.add_argument("files", nargs="+")
+    q.add_argument("--json", default=None, help="file name under runs/feature_study/")
     args = p.parse_args(argv)
-    {"reference": cmd_reference, "represent": cmd_represent, "fvi": cmd_fvi}[args.cmd](args)
+    {"reference": cmd_reference, "represent": cmd_represent, "fvi": cmd_fvi,
+     "project": cmd_project,
+     "summary": cmd_summary}[args.cmd](args)
 
 
 if __name__ == "__main__":
