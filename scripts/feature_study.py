@@ -157,6 +157,14 @@ def reference(exp, res, setup=None):
     return ReferenceValue(setup.target, setup.params["gamma"], grid, W)
 
 
+def target_values(setup, ref, states, kind):
+    """V* targets: the grid's ``ref.value`` or ("return") the discounted return of the grid's
+    greedy policy, a near-optimal policy's exact value (a lower bound of V*)."""
+    if kind == "grid":
+        return ref.value(states)
+    return discounted_return(setup.target, ref, states, setup.params["gamma"])
+
+
 def cmd_reference(args):
     setup = Setup.load(args.experiment)
     out = {"experiment": args.experiment, "resolutions": {}}
@@ -220,7 +228,8 @@ def cmd_represent(args):
     ref = reference(args.experiment, "fine", setup)
     fit_states = tgt.sample_states(np.random.default_rng(_FIT_SEED), args.fit_samples)
     test = tgt.sample_states(np.random.default_rng(_TEST_SEED), 20000)
-    y, y_test = ref.value(fit_states), ref.value(test)
+    y = target_values(setup, ref, fit_states, args.target)
+    y_test = target_values(setup, ref, test, args.target)
     rows = []
     for fs in args.features:
         phi = Features.for_system(fs, tgt)
@@ -242,7 +251,8 @@ def cmd_represent(args):
         print(f"{args.experiment:18s} {fs:14s} p={phi.n_features:5d} cond={cond:9.3g} "
               f"rms={rms:6.3f} (std V* {row['value_std']:.2f}) greedy {m:6.2f} ± {h:.2f}",
               flush=True)
-    _write(f"represent_{args.experiment}.json", {"experiment": args.experiment,
+    _write(f"represent_{args.experiment}_{args.target}.json",
+           {"experiment": args.experiment, "target": args.target,
                                                  "fit_samples": args.fit_samples,
                                                  "eval_seeds": args.seeds, "rows": rows})
 
@@ -308,7 +318,7 @@ def run_projection_seed(job):
     arm's samples* (no Bellman iteration), its greedy policy's final reward, next to
     Algorithm 1's fixed point on the same samples.  Separates "the weighting of the
     projection" from "the projected Bellman fixed point" as causes of C1b's failure."""
-    exp, seed, sample_counts, feature_sets = job
+    exp, seed, sample_counts, feature_sets, target = job
     setup = Setup.load(exp)
     tgt = setup.target
     ref = reference(exp, "fine", setup)
@@ -320,7 +330,7 @@ def run_projection_seed(job):
         pi_tr = learn_pi_tr(setup, chi, src.policy_, n, seed)
         for arm in ARMS:
             S = samples_for(setup, arm, n, seed, pi_tr)
-            v = ref.value(S)
+            v = target_values(setup, ref, S, target)
             for fs in feature_sets:
                 phi = Features.for_system(fs, tgt)
                 P = phi(S)
@@ -336,7 +346,7 @@ def cmd_project(args):
     for s in args.seeds:
         if 0 <= s <= 9:
             sys.exit("seeds 0-9 are reserved for the final report; use 100-109")
-    jobs = [(args.experiment, s, args.samples, args.features) for s in args.seeds]
+    jobs = [(args.experiment, s, args.samples, args.features, args.target) for s in args.seeds]
     from concurrent.futures import ProcessPoolExecutor
     from multiprocessing import get_context
     with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
@@ -352,7 +362,7 @@ def cmd_project(args):
             m, h = confidence_interval(vals)
             cells.append(f"{m:.2f} ± {h:.2f}")
         print(f"| {k[0]} | {k[1]} | {k[2]} | " + " | ".join(cells) + " |")
-    _write(f"project_{args.experiment}.json", {"args": vars(args), "rows": rows})
+    _write(f"project_{args.experiment}_{args.target}.json", {"args": vars(args), "rows": rows})
 
 
 def parse_seeds(text):
@@ -471,6 +481,9 @@ def main(argv=None):
             q.add_argument("--features", nargs="+", required=True)
         if name == "represent":
             q.add_argument("--fit-samples", type=int, default=20000)
+        if name in ("represent", "project"):
+            q.add_argument("--target", choices=("grid", "return"), default="grid",
+                           help="V* targets: the grid's values, or the return of its greedy policy")
         if name in ("fvi", "project"):
             q.add_argument("--samples", type=int, nargs="+", default=[1000, 5000, 10000])
             q.add_argument("--workers", type=int, default=2)
