@@ -65,8 +65,8 @@
       sample_handling: accumulate # Algorithm 4 fits the union of every round's samples (replace:
                                   # only the newest); chosen on seeds 100-109, docs/protocol.md
       stop: policy                # Algorithm 4 also stops by the policy test (psi: Psi test only)
-      policy_tol: 0.02            # a round is settled if <= 2 % of the monitor's greedy actions
-      reward_tol: 0.1             # changed, or its monitor reward moved by <= 0.1 (reward units)
+      policy_tol: 0.02            # a round is settled if <= 2 % of the monitor's greedy actions changed
+      reward_tol: 0.1             # only for stop: policy_or_reward (monitor reward moved <= 0.1); unused
       patience: 2                 # settled rounds in a row that stop Algorithm 4
     evaluation:
       n_starts: 1000              # random start states (paper: 1000)
