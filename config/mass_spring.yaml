@@ -25,9 +25,9 @@
         state_high: [3.0, 3.0]
       subspace: [x1, v1]          # common subspace S_c: mass 1 position and velocity
       features: quadratic         # paper: (x^2, x, v^2, v, 1)
-      fvi_samples: 5000
+      fvi_samples: 5000           # f of the source FVI (paper: 5000)
       sample_handling: replace    # pi1*'s Algorithm 4: the newest samples only, Psi test
-      stop: psi                   # (accumulate leaves the pendulum down: docs/protocol.md)           # f of the source FVI (paper: 5000)
+      stop: psi                   # (accumulate leaves the pendulum down: docs/protocol.md)
     target:
       system:
         kind: double_mass
