@@ -4,6 +4,7 @@ mode=source       pi1*: Algorithm 4 from a random prior on the source task
 mode=transfer     Algorithm 4 on the target task from pi_tr's samples (queried from
                   transfer_node), plus Algorithm 1 on those samples
 mode=no_transfer  the same from a uniformly random prior (the baseline)
+mode=uniform      the same from n states uniform in the box (Algorithm 1, line 1)
 Run it in the task's namespace (/source or /target): it uses that simulator's
 task_description and model RPC.
 Publishes:
@@ -35,7 +36,7 @@ from cst_ros.ros.params import Param, declare_params
 from cst_ros.ros.rpc import ArrayRpcClient
 from cst_ros.ros.runner import run_node
 
-MODES = ("source", "transfer", "no_transfer")
+MODES = ("source", "transfer", "no_transfer", "uniform")
 
 
 class FviNode(Node):
@@ -164,10 +165,15 @@ class FviNode(Node):
                       "source_seconds": fvi.fit_seconds_}
         else:
             setup = make_setup(self.values, target=system)
-            prior = (RemotePolicy(self.policy_client) if self.mode == "transfer"
-                     else experiment.random_prior(setup, n, seed))
+            initial = None
+            if self.mode == "transfer":
+                prior = RemotePolicy(self.policy_client)
+            elif self.mode == "no_transfer":
+                prior = experiment.random_prior(setup, n, seed)
+            else:  # uniform states, no roll-out (Algorithm 1, line 1)
+                prior, initial = None, experiment.uniform_samples(setup, n, seed)
             result = experiment.run_arm(setup, prior, n, seed, setup.evaluation_starts(seed),
-                                        callback=self._progress(t0))
+                                        callback=self._progress(t0), initial_samples=initial)
             psi = np.array(result["psi_alg4"])
         self.psi_pub.publish(batch_to_msg(psi[None, :], tags=[
             f"features:{self.values[self.role + '.features']}", f"mode:{self.mode}"]))

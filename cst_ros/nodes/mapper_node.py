@@ -15,6 +15,7 @@ chi is learned automatically once n1 and n2 transitions have arrived.
 import json
 import sys
 import threading
+import time
 
 import numpy as np
 from rclpy.node import Node
@@ -162,10 +163,12 @@ class MapperNode(Node):
                            target_space=space_of(desc["target"]))
         d1, d2 = (len(desc[r]["state_names"]) for r in ROLES)
         src, tgt = data["source"], data["target"]
+        t0 = time.perf_counter()
         chi = setup.mapping().fit(src[:, :d1], src[:, d1 + 1:], tgt[:, :d2], tgt[:, d2 + 1:])
+        fit_seconds = time.perf_counter() - t0
         self.chi = chi
         self.chi_pub.publish(chi_msg(chi, desc["source"], desc["target"]))
-        diag = chi.diagnostics()
+        diag = {**chi.diagnostics(), "fit_seconds": fit_seconds}
         self.diagnostics.publish(f"chi learned from n1={src.shape[0]}, n2={tgt.shape[0]}", diag)
         self.get_logger().info(
             f"chi learned: n1={src.shape[0]}, n2={tgt.shape[0]}, matched "

@@ -15,6 +15,7 @@ Serves:
 import json
 import sys
 import threading
+import time
 
 import numpy as np
 from rclpy.node import Node
@@ -190,7 +191,9 @@ class TransferNode(Node):
         setup = make_setup(self.values, source=source, target=target)
         self.get_logger().info(f"building pi_tr from m={self.values['samples']} target states "
                                f"(seed {self.values['seed']}, beta2={self.values['transfer.beta2']:g})")
+        t0 = time.perf_counter()
         pi_tr = learn_pi_tr(setup, inputs["chi"], pi1, self.values["samples"], self.values["seed"])
+        fit_seconds = time.perf_counter() - t0
         if self.values["query_threads"]:
             pi_tr.lwr_.n_jobs = self.values["query_threads"]
         self.pi_tr = pi_tr
@@ -200,7 +203,8 @@ class TransferNode(Node):
             f"accepted_fraction:{pi_tr.accepted_fraction_:.6f}"]))
         diag = {"m": int(pi_tr.distances_.size), "accepted": int(pi_tr.states_.shape[0]),
                 "accepted_fraction": pi_tr.accepted_fraction_, "beta2": pi_tr.beta2,
-                "distance_median": float(np.median(pi_tr.distances_))}
+                "distance_median": float(np.median(pi_tr.distances_)),
+                "fit_seconds": fit_seconds}
         self.diagnostics.publish("pi_tr built", diag)
         self.get_logger().info(f"pi_tr ready: kept {diag['accepted']}/{diag['m']} "
                                f"({diag['accepted_fraction']:.3f}) within beta2; answering on "
