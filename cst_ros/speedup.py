@@ -11,14 +11,13 @@ import json
 import os
 import platform
 import sys
-import time
 
 import numpy as np
 
-from .core.config import EXPERIMENTS, apply_overrides, load_parameters
-from .core.experiment import ARMS, run_grid, speedups
+from .core.experiment import ARMS, speedups
 from .plotting import pyplot
-from .table1 import _STYLES, format_speedup, save
+from .table1 import (_STYLES, add_grid_arguments, check_grid_arguments, format_speedup,
+                     run_rows, save)
 
 SCHEMA_VERSION = 1
 PAPER_SPEEDUP = {"mass_spring": 4.5, "pendulum_cartpole": 6.3}
@@ -35,26 +34,14 @@ def parse_args(argv):
         description="The paper's speed-up experiment offline: Algorithm 4 from N initial "
                     "points, transfer vs each baseline, rounds and seconds to a "
                     "near-optimal policy, paired geometric-mean speed-up with 95%% CI.")
-    p.add_argument("--experiment", default="all",
-                   help="mass_spring, pendulum_cartpole, all, or a parameter file path (default all)")
-    p.add_argument("--seeds", type=int, default=10, help="number of seeds (default 10)")
-    p.add_argument("--first-seed", type=int, default=0, help="first seed (default 0)")
+    add_grid_arguments(p, "write the speed-ups and per-seed rows as JSON",
+                       "write reward vs seconds and vs rounds")
     p.add_argument("--points", type=int, default=7000,
                    help="initial points of Algorithm 4 (default 7000, as the paper)")
-    p.add_argument("--workers", type=int, default=0, help="worker processes (default: one per core)")
-    p.add_argument("--json", metavar="PATH", help="write the speed-ups and per-seed rows as JSON")
-    p.add_argument("--plot", metavar="PATH.png",
-                   help="write reward vs seconds and vs rounds (needs matplotlib)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a parameter of every experiment, e.g. target.features=rbf5 "
-                        "or fvi.sample_handling=replace (repeatable)")
-    p.add_argument("--quiet", action="store_true", help="no progress lines")
     a = p.parse_args(argv)
-    if a.seeds < 1:
-        p.error("--seeds must be >= 1")
+    check_grid_arguments(p, a)
     if a.points < 1:
         p.error("--points must be >= 1")
-    a.experiments = list(EXPERIMENTS) if a.experiment == "all" else [a.experiment]
     return a
 
 
@@ -118,24 +105,12 @@ def plot(rows, path):
 
 def main(argv=None):
     args = parse_args(sys.argv[1:] if argv is None else argv)
-    try:
-        params = [apply_overrides(load_parameters(e), args.set) for e in args.experiments]
-    except (ValueError, OSError) as exc:
-        print(f"cst-ros speedup: error: {exc}", file=sys.stderr)
+    run = run_rows(args, "speedup", [args.points])
+    if run is None:
         return 2
-    seeds = range(args.first_seed, args.first_seed + args.seeds)
-    t0 = time.perf_counter()
-
-    def progress(done, total, label):
-        if not args.quiet:
-            print(f"[{done}/{total}] {label} done ({time.perf_counter() - t0:.1f} s)",
-                  file=sys.stderr, flush=True)
-
-    rows = run_grid(params, seeds, [args.points], workers=args.workers or None,
-                    progress=progress)
+    params, seeds, rows, wall = run
     rows = [{k: r[k] for k in ROW_KEYS} for r in rows]
     result = speedups(rows)
-    wall = time.perf_counter() - t0
     print(format_rows(rows))
     print(f"\nspeed-up to a near-optimal policy at {args.points} initial points, baseline / "
           f"transfer (paired geometric mean, 95% CI, seeds where both reached it):")

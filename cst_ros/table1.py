@@ -20,35 +20,70 @@ PAPER_TABLE1 = {
 SCHEMA_VERSION = 2
 
 
-def parse_args(argv):
-    p = argparse.ArgumentParser(
-        prog="cst-ros table1",
-        description="Reproduce Table 1 of the paper offline: both experiments, with and "
-                    "without transfer, several seeds, printed next to the paper's figures.")
+def add_grid_arguments(p, json_help, plot_help):
+    """The options ``table1`` and ``speedup`` share (experiments, seeds, workers, output)."""
     p.add_argument("--experiment", default="all",
                    help="mass_spring, pendulum_cartpole, all, or a parameter file path (default all)")
-    p.add_argument("--seeds", type=int, default=10, help="number of seeds 0..N-1 (default 10)")
+    p.add_argument("--seeds", type=int, default=10, help="number of seeds (default 10)")
     p.add_argument("--first-seed", type=int, default=0, help="first seed (default 0)")
-    p.add_argument("--samples", default="1000,5000,10000",
-                   help="comma-separated target sample counts (default 1000,5000,10000)")
     p.add_argument("--workers", type=int, default=0,
                    help="worker processes (default: one per core)")
-    p.add_argument("--json", metavar="PATH", help="write all rows and the summary as JSON")
-    p.add_argument("--plot", metavar="PATH.png", help="write reward vs samples (needs matplotlib)")
+    p.add_argument("--json", metavar="PATH", help=json_help)
+    p.add_argument("--plot", metavar="PATH.png", help=plot_help + " (needs matplotlib)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a parameter of every experiment, e.g. target.features=rbf5 "
                         "or fvi.sample_handling=replace (repeatable)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
-    args = p.parse_args(argv)
+
+
+def check_grid_arguments(p, args):
     if args.seeds < 1:
         p.error("--seeds must be >= 1")
+    args.experiments = list(EXPERIMENTS) if args.experiment == "all" else [args.experiment]
+
+
+def run_rows(args, prog, sample_counts):
+    """Load the experiments (with ``--set``) and run the grid, printing progress.
+
+    Returns (params list, seeds, rows, wall seconds), or None after printing why the
+    parameters could not be loaded (the command then exits 2).
+    """
+    try:
+        params = [apply_overrides(load_parameters(e), args.set) for e in args.experiments]
+    except (ValueError, OSError) as exc:
+        print(f"cst-ros {prog}: error: {exc}", file=sys.stderr)
+        return None
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    t0 = time.perf_counter()
+
+    def progress(done, total, label):
+        if not args.quiet:
+            print(f"[{done}/{total}] {label} done ({time.perf_counter() - t0:.1f} s)",
+                  file=sys.stderr, flush=True)
+
+    rows = run_grid(params, seeds, sample_counts, workers=args.workers or None,
+                    progress=progress)
+    return params, seeds, rows, time.perf_counter() - t0
+
+
+def parse_args(argv):
+    p = argparse.ArgumentParser(
+        prog="cst-ros table1",
+        description="Reproduce Table 1 of the paper offline: both experiments, every arm "
+                    "(transfer, no_transfer, uniform), several seeds, printed next to the "
+                    "paper's figures.")
+    add_grid_arguments(p, "write all rows, the summary, paired differences and speed-ups "
+                          "as JSON", "write reward vs samples")
+    p.add_argument("--samples", default="1000,5000,10000",
+                   help="comma-separated target sample counts (default 1000,5000,10000)")
+    args = p.parse_args(argv)
+    check_grid_arguments(p, args)
     try:
         args.samples = [int(s) for s in args.samples.split(",") if s.strip()]
     except ValueError:
         p.error(f"--samples: expected comma-separated integers, got {args.samples!r}")
     if not args.samples or min(args.samples) < 1:
         p.error("--samples: every count must be >= 1")
-    args.experiments = list(EXPERIMENTS) if args.experiment == "all" else [args.experiment]
     return args
 
 
@@ -166,22 +201,10 @@ def save(fig, path):
 
 def main(argv=None):
     args = parse_args(sys.argv[1:] if argv is None else argv)
-    try:
-        params = [apply_overrides(load_parameters(e), args.set) for e in args.experiments]
-    except (ValueError, OSError) as exc:
-        print(f"cst-ros table1: error: {exc}", file=sys.stderr)
+    run = run_rows(args, "table1", args.samples)
+    if run is None:
         return 2
-    seeds = range(args.first_seed, args.first_seed + args.seeds)
-    t0 = time.perf_counter()
-
-    def progress(done, total, label):
-        if not args.quiet:
-            print(f"[{done}/{total}] {label} done ({time.perf_counter() - t0:.1f} s)",
-                  file=sys.stderr, flush=True)
-
-    rows = run_grid(params, seeds, args.samples, workers=args.workers or None,
-                    progress=progress)
-    wall = time.perf_counter() - t0
+    params, seeds, rows, wall = run
     summary, paired, speedup = summarize(rows), paired_differences(rows), speedups(rows)
     names = [r["experiment"] for r in rows]
     print(format_table(summary, list(dict.fromkeys(names)), paired, speedup))

@@ -349,23 +349,28 @@ def summarize(rows):
     return out
 
 
-def paired_differences(rows, arm="transfer", baselines=("no_transfer", "uniform"),
-                       metrics=PAIRED_METRICS):
-    """Per experiment/samples/baseline/metric: mean and 95% CI of ``arm`` - baseline over
-    the seeds both have."""
+def _paired_rows(rows, arm, baselines):
+    """(experiment, samples, baseline, [(arm row, baseline row) per seed both have])."""
     by = {(r["experiment"], r["samples"], r["arm"], r["seed"]): r for r in rows}
-    out = []
     for exp, n in dict.fromkeys((r["experiment"], r["samples"]) for r in rows):
         seeds = sorted({r["seed"] for r in rows if (r["experiment"], r["samples"]) == (exp, n)})
         for base in baselines:
             pairs = [(by[(exp, n, arm, s)], by[(exp, n, base, s)]) for s in seeds
                      if (exp, n, arm, s) in by and (exp, n, base, s) in by]
-            if not pairs:
-                continue
-            for m in metrics:
-                out.append({"experiment": exp, "samples": n, "arm": arm, "baseline": base,
-                            "metric": m, "seeds": len(pairs),
-                            **_stat([a[m] - b[m] for a, b in pairs])})
+            if pairs:
+                yield exp, n, base, pairs
+
+
+def paired_differences(rows, arm="transfer", baselines=("no_transfer", "uniform"),
+                       metrics=PAIRED_METRICS):
+    """Per experiment/samples/baseline/metric: mean and 95% CI of ``arm`` - baseline over
+    the seeds both have."""
+    out = []
+    for exp, n, base, pairs in _paired_rows(rows, arm, baselines):
+        for m in metrics:
+            out.append({"experiment": exp, "samples": n, "arm": arm, "baseline": base,
+                        "metric": m, "seeds": len(pairs),
+                        **_stat([a[m] - b[m] for a, b in pairs])})
     return out
 
 
@@ -375,29 +380,22 @@ def speedups(rows, arm="transfer", baselines=("no_transfer", "uniform")):
     (Student-t on the log ratios).  Only seeds where both runs reached a near-optimal
     policy enter the mean; ``reached_tl`` / ``reached_baseline`` count the seeds each
     reached it in (a run that never does is not counted as the cap)."""
-    by = {(r["experiment"], r["samples"], r["arm"], r["seed"]): r for r in rows}
     out = []
-    for exp, n in dict.fromkeys((r["experiment"], r["samples"]) for r in rows):
-        seeds = sorted({r["seed"] for r in rows if (r["experiment"], r["samples"]) == (exp, n)})
-        for base in baselines:
-            pairs = [(by[(exp, n, arm, s)], by[(exp, n, base, s)]) for s in seeds
-                     if (exp, n, arm, s) in by and (exp, n, base, s) in by]
-            if not pairs:
-                continue
-            for metric, key in (("rounds", "alg4_rounds_to_near_optimal"),
-                                ("seconds", "alg4_seconds_to_near_optimal")):
-                logs = [np.log(b[key] / a[key]) for a, b in pairs
-                        if a[key] is not None and b[key] is not None]
-                entry = {"experiment": exp, "samples": n, "baseline": base, "metric": metric,
-                         "seeds": len(pairs), "both_reached": len(logs),
-                         "reached_tl": sum(a[key] is not None for a, _ in pairs),
-                         "reached_baseline": sum(b[key] is not None for _, b in pairs),
-                         "geomean": None, "ci95_low": None, "ci95_high": None}
-                if logs:
-                    mean, half = confidence_interval(logs)
-                    entry["geomean"] = float(np.exp(mean))
-                    if half == half:  # one pair has no interval
-                        entry["ci95_low"] = float(np.exp(mean - half))
-                        entry["ci95_high"] = float(np.exp(mean + half))
-                out.append(entry)
+    for exp, n, base, pairs in _paired_rows(rows, arm, baselines):
+        for metric, key in (("rounds", "alg4_rounds_to_near_optimal"),
+                            ("seconds", "alg4_seconds_to_near_optimal")):
+            logs = [np.log(b[key] / a[key]) for a, b in pairs
+                    if a[key] is not None and b[key] is not None]
+            entry = {"experiment": exp, "samples": n, "baseline": base, "metric": metric,
+                     "seeds": len(pairs), "both_reached": len(logs),
+                     "reached_tl": sum(a[key] is not None for a, _ in pairs),
+                     "reached_baseline": sum(b[key] is not None for _, b in pairs),
+                     "geomean": None, "ci95_low": None, "ci95_high": None}
+            if logs:
+                mean, half = confidence_interval(logs)
+                entry["geomean"] = float(np.exp(mean))
+                if half == half:  # one pair has no interval
+                    entry["ci95_low"] = float(np.exp(mean - half))
+                    entry["ci95_high"] = float(np.exp(mean + half))
+            out.append(entry)
     return out
