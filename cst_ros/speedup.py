@@ -91,7 +91,9 @@ def plot(rows, path):
                 if not ok.any():
                     continue
                 lo, med, hi = np.nanpercentile(vals[:, ok], (25, 50, 75), axis=0)
-                line, = ax.plot(g[ok], med, style, label=arm, drawstyle="steps-post")
+                # markers only per round: on the seconds grid they would hide the bands
+                line, = ax.plot(g[ok], med, style if axis else style[1:], label=arm,
+                                drawstyle="steps-post")
                 ax.fill_between(g[ok], lo, hi, alpha=0.2, color=line.get_color(), step="post")
         ax_t.set_xlabel("wall seconds (transfer: incl. building chi and pi_tr)")
         ax_k.set_xlabel("Algorithm 4 rounds")
