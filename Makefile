@@ -3,7 +3,7 @@ PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: demo test table1 bench clean
+.PHONY: demo test table1 speedup bench clean
 
 $(STAMP): setup.py package.xml
 	$(PYTHON) -m venv $(VENV)
@@ -16,6 +16,9 @@ demo: $(STAMP)
 
 table1: $(STAMP)
 	$(VENV)/bin/cst-ros table1 --experiment all --seeds 10 --json runs/table1.json --plot runs/table1.png
+
+speedup: $(STAMP)
+	$(VENV)/bin/cst-ros speedup --experiment all --seeds 10 --json runs/speedup.json --plot runs/speedup.png
 
 test: $(STAMP)
 	$(VENV)/bin/python -m pytest -q test
