@@ -16,6 +16,7 @@ from __future__ import annotations
 import os
 import signal
 import sys
+import threading
 from typing import Callable, Optional, Sequence
 
 import rclpy
@@ -24,10 +25,14 @@ from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, \
     SingleThreadedExecutor
 from rclpy.logging import get_logger
 from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
+
+from cst_ros.ros import sent
 
 
 #: Set by :class:`cst_ros.ros.launcher.Launcher` in each node's environment.
 LAUNCHER_PID_ENV = 'CST_ROS_LAUNCHER_PID'
+_SPIN_PERIOD_S = 0.2
 
 
 def _exit_with_launcher() -> None:
@@ -70,42 +75,102 @@ def run_node(node_factory: Callable[[], Node], argv: Optional[Sequence[str]] = N
     Returns
     -------
     int
-        Exit code: 0 after SIGINT/SIGTERM or a normal end, 1 if the node
-        could not be created because of a bad parameter or argument (one log
+        Exit code: 0 after SIGINT/SIGTERM or a normal end, 1 if rclpy could
+        not be initialized (e.g. a missing or broken ``--params-file``) or the
+        node could not be created because of a bad parameter or argument (one
         line, no traceback). Other exceptions propagate.
     """
     argv = list(sys.argv if argv is None else argv)
+    name = argv[0].rsplit('/', 1)[-1].removesuffix('.py') if argv else 'node'
     _exit_with_launcher()
-    # rclpy's signal handlers (installed by init for the default context)
-    # shut the context down on SIGINT and SIGTERM; that wakes the executor,
-    # whose spin() then returns or raises ExternalShutdownException.
-    rclpy.init(args=argv)
+    stop = threading.Event()
+    # Our own handlers instead of rclpy's: rclpy's shut the context down at once, under
+    # the feet of RPC-client threads and worker threads still publishing (tracebacks).
+    # Here the first signal only ends the spin loop; the shutdown below is ordered.
+    previous = {sig: signal.signal(sig, lambda *_: stop.set())
+                for sig in (signal.SIGINT, signal.SIGTERM)}
     node = None
     executor = None
+    reporter = None
     try:
+        problem = _params_file_problem(argv)
+        if problem:  # checked first: rcl would log a line of its own before failing
+            print(f'{name}: cannot start: {problem}', file=sys.stderr, flush=True)
+            return 1
+        try:
+            rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+        except Exception as exc:  # noqa: BLE001 - rcl's argument/params-file errors
+            print(f'{name}: cannot start: {_one_line(exc)}', file=sys.stderr, flush=True)
+            return 1
         try:
             node = node_factory()
         except (ValueError, ParameterException) as exc:
-            if not rclpy.ok():
+            if stop.is_set():
                 return 0  # interrupted while starting
-            name = argv[0].rsplit('/', 1)[-1] if argv else 'node'
             get_logger(name).fatal(f'cannot start: {exc}')
             return 1
+        sent.install()
+        reporter = sent.SentReporter(node)
         executor = MultiThreadedExecutor(num_threads=num_threads) if multi_threaded \
             else SingleThreadedExecutor()
         executor.add_node(node)
-        executor.spin()
+        while not stop.is_set() and rclpy.ok():
+            # a bounded wait: the Python signal handler runs only between waits
+            executor.spin_once(timeout_sec=_SPIN_PERIOD_S)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass  # a signal arrived outside spin() or rclpy re-raised it
-    except Exception:
-        if rclpy.ok():
-            raise
-        # Shutdown raced with node start-up (entities on a dead context):
-        # that is an interrupted start, not a crash.
     finally:
-        if executor is not None:
-            executor.shutdown()
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+        _shutdown(node, executor, reporter)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     return 0
+
+
+def _shutdown(node, executor, reporter) -> None:
+    # Order matters: queries still in flight are parked first (a worker thread must not
+    # see "client closed" and report the run as failed), the final counts are handed to
+    # the recorder, then the RPC clients' threads stop (destroy_node) before the context.
+    from cst_ros.ros import rpc
+    rpc.begin_shutdown()
+    threading.excepthook = _quiet_excepthook
+    if reporter is not None and rclpy.ok():
+        try:
+            reporter.final()
+        except Exception as exc:  # noqa: BLE001 - the counts are a report, not the job
+            print(f'could not publish the final sent counts: {_one_line(exc)}',
+                  file=sys.stderr, flush=True)
+    if executor is not None:
+        executor.shutdown()
+    if node is not None:
+        node.destroy_node()
+    rclpy.try_shutdown()
+
+
+def _quiet_excepthook(args) -> None:
+    # After the shutdown began, a worker thread that was between two RPC queries can hit
+    # the closing node (destroyed publisher, invalid context): expected, one line at most.
+    if args.exc_type is SystemExit:
+        return
+    print(f'{args.thread.name if args.thread else "thread"} stopped by the shutdown: '
+          f'{args.exc_type.__name__}', file=sys.stderr, flush=True)
+
+
+def _one_line(exc: BaseException) -> str:
+    text = ' '.join(str(exc).split())
+    return f'{type(exc).__name__}: {text}' if text else type(exc).__name__
+
+
+def _params_file_problem(argv: Sequence[str]) -> Optional[str]:
+    """Why a ``--params-file`` of ``argv`` cannot be read (missing, not YAML), or None."""
+    import yaml
+    for flag, path in zip(argv, argv[1:]):
+        if flag != '--params-file':
+            continue
+        try:
+            with open(path) as f:
+                yaml.safe_load(f)
+        except OSError as exc:
+            return f'--params-file {path}: {exc.strerror or exc}'
+        except yaml.YAMLError as exc:
+            return f'--params-file {path}: not YAML ({" ".join(str(exc).split())})'
+    return None

@@ -1,0 +1,115 @@
+"""Per-topic counts of what this process published, latched on ``/cst_ros/sent``.
+
+A bag can only prove that nothing was lost if it also says what was sent: every
+cst_ros process (the nodes through :func:`cst_ros.ros.runner.run_node`, the
+``cst-ros launch`` monitor) counts, per topic, the messages its rclpy publishers
+sent, and reports the counts as one ``diagnostic_msgs/DiagnosticStatus``:
+
+* ``name``: the node's fully qualified name, ``hardware_id``: ``pid <pid>``;
+* ``message``: ``final`` (sent at a clean stop, after which the process publishes
+  nothing) or ``running`` (sent at most every ``period`` seconds while the counts change);
+* ``values``: ``run_id``, then one ``KeyValue`` per topic: key = topic name, value =
+  ``<count> <first publish time, ns since the epoch>``.
+
+Counted is every ``rclpy.publisher.Publisher.publish`` of the process, i.e. also the
+RPC clients' helper nodes. Not counted: ``/cst_ros/sent`` itself, ``/rosout`` (written
+by rcl, not by a Python publisher), ``/parameter_events`` (per-node bookkeeping sent
+while a node is still being discovered) and service introspection events (rcl).
+"""
+from __future__ import annotations
+
+import os
+import threading
+import time
+from typing import Dict, Optional, Tuple
+
+SENT_TOPIC = "/cst_ros/sent"
+_NOT_COUNTED = frozenset({SENT_TOPIC, "/rosout", "/parameter_events"})
+
+_lock = threading.Lock()
+_counts: Dict[str, list] = {}  # topic -> [count, first publish ns]
+_installed = False
+
+
+def install() -> None:
+    """Count every publish of this process from now on (idempotent)."""
+    global _installed
+    with _lock:
+        if _installed:
+            return
+        from rclpy.publisher import Publisher
+        original = Publisher.publish
+
+        def publish(self, msg):
+            original(self, msg)  # counted only once it was handed to the middleware
+            topic = self.topic_name
+            if topic in _NOT_COUNTED:
+                return
+            with _lock:
+                entry = _counts.get(topic)
+                if entry is None:
+                    _counts[topic] = [1, time.time_ns()]
+                else:
+                    entry[0] += 1
+
+        publish.__doc__ = original.__doc__
+        Publisher.publish = publish
+        _installed = True
+
+
+def counts() -> Dict[str, Tuple[int, int]]:
+    """topic -> (messages sent, first publish time [ns]) so far."""
+    with _lock:
+        return {t: (c, first) for t, (c, first) in _counts.items()}
+
+
+class SentReporter:
+    """Publishes this process's counts on ``/cst_ros/sent`` (latched, one per process)."""
+
+    def __init__(self, node, period: float = 1.0, run_id: Optional[str] = None):
+        from diagnostic_msgs.msg import DiagnosticArray
+        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+        install()
+        self.node = node
+        if run_id is None:
+            run_id = node.get_parameter("run_id").value if node.has_parameter("run_id") else ""
+        self.run_id = str(run_id)
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self._pub = node.create_publisher(DiagnosticArray, SENT_TOPIC, qos)
+        self._last = None
+        self._final = False
+        self._timer = node.create_timer(period, self.publish)
+
+    def message(self, final: bool = False):
+        from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+        values = [KeyValue(key="run_id", value=self.run_id)]
+        values += [KeyValue(key=t, value=f"{c} {first}") for t, (c, first)
+                   in sorted(counts().items())]
+        status = DiagnosticStatus(level=DiagnosticStatus.OK,
+                                  name=self.node.get_fully_qualified_name(),
+                                  hardware_id=f"pid {os.getpid()}",
+                                  message="final" if final else "running", values=values)
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = self.node.get_clock().now().to_msg()
+        return msg
+
+    def publish(self) -> None:
+        """Publish the counts if they changed since the last report."""
+        if self._final:
+            return
+        now = counts()
+        if now == self._last:
+            return
+        self._last = now
+        self._pub.publish(self.message())
+
+    def final(self, timeout: float = 2.0) -> bool:
+        """Publish the final counts and wait until every subscriber (the recorder) has
+        acknowledged them; False if that took longer than ``timeout`` seconds."""
+        from rclpy.duration import Duration
+        self._final = True
+        self._timer.cancel()
+        self._pub.publish(self.message(final=True))
+        return self._pub.wait_for_all_acked(Duration(seconds=timeout))
