@@ -60,6 +60,28 @@ _PING_RESEND_S = 0.1
 # counts at least this often while waiting. Fast DDS sends the events, so
 # normally the wait ends as soon as discovery completes.
 _RECHECK_S = 0.25
+# A request whose reply has not come after this long is sent again with the same request
+# id (then after twice as long, ...): a lost request or reply costs one interval, not the
+# caller's whole timeout. Servers are pure functions of the request, so answering a
+# repeated id again is harmless; the client keeps the first reply and drops the rest.
+DEFAULT_RETRY_S = 2.0
+
+# Set by begin_shutdown(): the process is stopping (see cst_ros.ros.runner).
+_shutting_down = threading.Event()
+
+
+def begin_shutdown() -> None:
+    """The process is shutting down: queries in flight and new ones never return.
+
+    A worker thread waiting for a reply is parked instead of getting ``RpcError('client
+    closed')``, which it would report as a failed run while the process merely stops;
+    daemon threads parked this way end with the process.
+    """
+    _shutting_down.set()
+
+
+def _park() -> None:
+    threading.Event().wait()  # never set: the thread waits for the process to exit
 
 
 def rpc_qos(depth: int = DEFAULT_DEPTH) -> QoSProfile:
@@ -244,10 +266,16 @@ class ArrayRpcClient:
         Queue depth of both topics.
     domain_id : int, optional
         Standalone only; default ``ROS_DOMAIN_ID``.
+    retry : float
+        Seconds after which an unanswered request is sent again, same request id
+        (doubling each time); 0 = never.
     """
 
     def __init__(self, request_topic: str, reply_topic: str, *, node: Optional[Node] = None,
-                 depth: int = DEFAULT_DEPTH, domain_id: Optional[int] = None):
+                 depth: int = DEFAULT_DEPTH, domain_id: Optional[int] = None,
+                 retry: float = DEFAULT_RETRY_S):
+        self.retry = retry
+        self.retries = 0  # requests sent again so far
         self._uuid = uuid.uuid4().hex
         self._prefix = f'{REQUEST_ID_PREFIX}{self._uuid}:'
         self._seq = itertools.count()
@@ -296,6 +324,11 @@ class ArrayRpcClient:
                 self._executor.spin_once()
         except (ExternalShutdownException, ShutdownException):
             pass  # context shut down (e.g. Ctrl-C): queries time out or see close()
+        except Exception:
+            # rcl errors ("failed to initialize wait set", invalid context) are expected
+            # only while the client or its context is going away; anything else is a bug
+            if not self._closed and self._node.context.ok():
+                raise
 
     def _on_matched(self, _status) -> None:
         with self._lock:
@@ -369,6 +402,8 @@ class ArrayRpcClient:
             No server, or no reply within ``timeout``.
         """
         x = as_batch(states, allow_empty=True, check_finite=False)
+        if _shutting_down.is_set():
+            _park()
         deadline = time.monotonic() + timeout
         if not self._connected and not self.wait_for_server(timeout):
             raise TimeoutError(f'no ArrayRpcServer answered on {self.request_topic} -> '
@@ -379,14 +414,30 @@ class ArrayRpcClient:
             if self._closed:
                 raise RpcError('client closed')
             self._pending[seq] = pending
-        self._publisher.publish(batch_to_msg(x, tags=[request_id], allow_empty=True,
-                                             check_finite=False))
-        if not pending.event.wait(max(0.0, deadline - time.monotonic())):
+        msg = batch_to_msg(x, tags=[request_id], allow_empty=True, check_finite=False)
+        self._publisher.publish(msg)
+        interval = self.retry
+        while True:
+            remaining = deadline - time.monotonic()
+            wait = remaining if interval <= 0 else min(remaining, interval)
+            if pending.event.wait(max(0.0, wait)):
+                break
+            if _shutting_down.is_set():
+                _park()
+            if time.monotonic() >= deadline:
+                with self._lock:
+                    self._pending.pop(seq, None)
+                raise TimeoutError(f'no reply to {x.shape} request {seq} on '
+                                   f'{self.request_topic} within {timeout:g} s')
             with self._lock:
-                self._pending.pop(seq, None)
-            raise TimeoutError(f'no reply to {x.shape} request {seq} on {self.request_topic} '
-                               f'within {timeout:g} s')
+                if self._closed:
+                    break
+                self.retries += 1
+            self._publisher.publish(msg)  # the same request id: the first reply wins
+            interval *= 2
         if pending.reply is None:
+            if _shutting_down.is_set():
+                _park()
             raise RpcError('client closed')
         for tag in msg_tags(pending.reply):
             if tag.startswith(ERROR_PREFIX):
@@ -402,7 +453,7 @@ class ArrayRpcClient:
             pending, self._pending = self._pending, {}
             self._changed.notify_all()
         for p in pending.values():
-            p.event.set()  # reply None -> RpcError('client closed')
+            p.event.set()  # reply None -> RpcError('client closed'), or parked at shutdown
         try:
             self._wake.trigger()
         except Exception:
