@@ -35,9 +35,39 @@ def _info_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _info(args: argparse.Namespace, _ros_args: List[str]) -> int:
+    from .counts import recorder_metadata
     info = bag_info(args.bag)
-    print(json.dumps(info, indent=2) if args.json else format_info(info))
+    if args.json:
+        print(json.dumps(info, indent=2))
+        return 0
+    print(format_info(info))
+    rec = recorder_metadata(info)
+    if rec is None:
+        print('Recorder:          no cst_ros_recorder record (recorder killed, or another '
+              'recorder): loss unknown')
+    else:
+        lost = rec.get('lost_by_topic') or {}
+        print(f"Recorder:          {rec.get('messages_received', '?')} received, "
+              f"{rec.get('messages_written', '?')} written, {rec.get('messages_lost', '?')} "
+              f"lost" + (f" ({', '.join(f'{t} {n}' for t, n in sorted(lost.items()))})"
+                         if lost else '')
+              + (f"; writing stopped early: {rec['write_error']}" if rec.get('write_error')
+                 else ''))
     return 0
+
+
+def _check_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument('bag', help='the .mcap file')
+    parser.add_argument('--run-id', help='count only reports of this run (default: the first '
+                                         'run id found)')
+    parser.add_argument('--json', action='store_true', help='print the result as JSON')
+
+
+def _check(args: argparse.Namespace, _ros_args: List[str]) -> int:
+    from .counts import check, format_check
+    result = check(args.bag, run_id=args.run_id)
+    print(json.dumps(result, indent=1) if args.json else format_check(result))
+    return 1 if result['problems'] else 0
 
 
 def _play_arguments(parser: argparse.ArgumentParser) -> None:
@@ -109,6 +139,8 @@ SUBCOMMANDS: Dict[str, Tuple[str, Callable[[argparse.ArgumentParser], None], Han
     'record': ('record all (selected) topics of the graph until Ctrl-C',
                _record_arguments, _record),
     'recover': ('rewrite a truncated bag into a valid one', _recover_arguments, _recover),
+    'check': ('compare the sent counts of every cst_ros publisher with the bag (exit 1 '
+              'unless proven complete)', _check_arguments, _check),
     'evaluate': ('rebuild a recorded run offline, compare its models, evaluate its policies',
                  lambda parser: _evaluate_module().add_arguments(parser),
                  lambda args, ros_args: _evaluate_module().run(args, ros_args)),

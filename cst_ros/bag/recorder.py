@@ -41,6 +41,7 @@ chunk_size, compression, flush_interval
 from __future__ import annotations
 
 import importlib
+import json
 import queue
 import re
 import signal
@@ -66,6 +67,7 @@ from .writer import DEFAULT_CHUNK_SIZE, BagError, BagWriter
 __all__ = ['BagRecorder', 'default_output', 'main', 'message_class', 'subscription_qos']
 
 _SERVICE_EVENT_SUFFIX = '/_service_event'
+RECORDER_METADATA = 'cst_ros_recorder'  # see cst_ros.bag.counts
 _STOP = object()
 _DRAIN_BATCH = 1000  # most messages taken per callback, so one busy topic cannot starve others
 _BACKLOG_WARNING = 20000
@@ -186,6 +188,8 @@ class BagRecorder(Node):
         self._ignored: set = set()
         self._received = 0
         self._lost = 0
+        self._lost_by_topic: Dict[str, int] = {}
+        self._subscribed_ns: Dict[str, int] = {}
         self._write_error: Optional[str] = None
         self._closed = False
         self._writer = threading.Thread(target=self._write_loop, name='bag_writer', daemon=True)
@@ -246,6 +250,8 @@ class BagRecorder(Node):
             self.get_logger().warning(
                 f'{topic}: publishers use {type_name} {graph_hash} but the installed definition '
                 f'is {local_hash}; the stored schema may not match the data')
+        # before the subscription exists: a message sent after this moment must be in the bag
+        self._subscribed_ns.setdefault(topic, time.time_ns())
         sub = self._create_sub(topic, type_name, cls, qos)
         self._subs[topic] = sub
         self._sub_qos[topic] = qos
@@ -281,6 +287,8 @@ class BagRecorder(Node):
 
         def on_lost(event, _topic=topic):
             self._lost += event.total_count_change
+            self._lost_by_topic[_topic] = self._lost_by_topic.get(_topic, 0) + \
+                event.total_count_change
             self.get_logger().warning(
                 f'{_topic}: the middleware lost {event.total_count_change} message(s) '
                 f'({event.total_count} so far)')
@@ -380,6 +388,20 @@ class BagRecorder(Node):
         self._subs.clear()
         self._queue.put(_STOP)
         self._writer.join()
+        try:
+            # one MCAP record, written whole here or (killed recorder) not at all
+            self._bag.add_metadata(RECORDER_METADATA, {
+                'complete': 'true',
+                'messages_received': str(self._received),
+                'messages_written': str(self._bag.message_count),
+                'messages_lost': str(self._lost),
+                'lost_by_topic': json.dumps(self._lost_by_topic, sort_keys=True),
+                'subscribed_ns': json.dumps(self._subscribed_ns, sort_keys=True),
+                'write_error': self._write_error or '',
+            })
+            self._bag.update_metadata(custom_data={'cst_ros.messages_lost': str(self._lost)})
+        except (OSError, BagError) as err:
+            self.get_logger().error(f'Could not write the recording record to {self.path}: {err}')
         try:
             self._bag.close()
         except OSError as err:
