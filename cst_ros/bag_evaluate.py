@@ -242,11 +242,12 @@ def run(args, _ros_args=()):
     return 1 if mismatches else 0
 
 
-def experiment_message_data(params_file, overrides):
+def experiment_message_data(params_file, overrides, run_id=""):
     """The JSON that `cst-ros launch` publishes latched on /cst_ros/experiment."""
     flat = flatten(load_parameters(params_file))
     flat.update(overrides)
-    return json.dumps({"params_file": os.path.abspath(params_file), "parameters": flat})
+    return json.dumps({"params_file": os.path.abspath(params_file), "run_id": run_id,
+                       "parameters": flat})
 
 
 def main(argv=None):

@@ -15,7 +15,8 @@ import sys
 import threading
 import time
 
-from cst_ros.bag_evaluate import experiment_message_data
+# Only the standard library and cst_ros.core.config (PyYAML) at import time: the ros2 launch
+# file imports GRAPH from here in ros2cli's own Python, which has no scipy.
 from cst_ros.core.config import EXPERIMENTS, config_path
 
 # (process name, module, namespace, node name, extra parameters)
@@ -55,11 +56,16 @@ def parse_args(argv):
     p.add_argument("--seed", type=int, help="seed (default: the file's 'seed')")
     p.add_argument("--domain-id", type=int,
                    help="ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID if set, else a free random one)")
+    p.add_argument("--share-domain", action="store_true",
+                   help="run even if the domain already has participants on this host "
+                        "(default: refuse, another run's messages would mix with this one's)")
     p.add_argument("--timeout", type=float, default=300.0, help="give up after this many seconds")
     p.add_argument("--json", metavar="PATH", help="write the results as JSON")
     p.add_argument("--name", help="run name: the bag is runs/<name>/<name>.mcap "
                                   "(default <experiment>_<date>-<time>)")
     p.add_argument("--no-record", action="store_true", help="do not record a bag")
+    p.add_argument("--allow-loss", action="store_true",
+                   help="exit 0 even if the bag is not proven complete (lost messages)")
     p.add_argument("--quiet", action="store_true", help="do not echo the nodes' log lines")
     a = p.parse_args(argv)
     if a.samples is not None and a.samples < 1:
@@ -75,32 +81,42 @@ def parse_args(argv):
     return a
 
 
+class LaunchError(RuntimeError):
+    """Ends the launch with one line on stderr and exit code 1."""
+
+
 class _Monitor:
     """Collects the latched results and diagnostics of the run in this process and
     publishes the run's parameters, latched, on /cst_ros/experiment (for bag evaluate)."""
 
-    def __init__(self, experiment_json):
+    def __init__(self, experiment_json, run_id):
         from diagnostic_msgs.msg import DiagnosticArray
         from std_msgs.msg import String
 
         from cst_ros.nodes.common import latched_qos
         from cst_ros.ros.background import BackgroundNode
+        from cst_ros.ros.sent import SentReporter
 
+        self.run_id = run_id
         self.background = BackgroundNode("_cst_launch_monitor")
         self.node = self.background.node
         self.results, self.diagnostics = {}, {}
+        self.problems = []  # error results, results of other runs: the first one ends the run
         self.changed = threading.Event()
+        self.reporter = SentReporter(self.node, run_id=run_id)
         for key, topic in RESULTS.items():
-            self.node.create_subscription(String, topic, lambda m, k=key: self._on_result(k, m),
+            self.node.create_subscription(String, topic,
+                                          lambda m, k=key, t=topic: self._on_result(k, t, m),
                                           latched_qos())
         for key, topic in DIAGNOSTICS.items():
             self.node.create_subscription(DiagnosticArray, topic,
-                                          lambda m, k=key: self._on_diag(k, m), latched_qos())
+                                          lambda m, k=key, t=topic: self._on_diag(k, t, m),
+                                          latched_qos())
         self.experiment_pub = self.node.create_publisher(String, "/cst_ros/experiment",
                                                          latched_qos())
         self.experiment_pub.publish(String(data=experiment_json))
 
-    def wait_recorded(self, timeout, recorder="bag_recorder"):
+    def wait_recorded(self, timeout, recorder="bag_recorder", abort=None):
         """Wait until the recorder subscribes to every published topic; the ones it misses."""
         deadline = time.monotonic() + timeout
         while True:
@@ -109,6 +125,9 @@ class _Monitor:
                        {i.node_name for i in self.node.get_subscriptions_info_by_topic(t)}]
             if not missing or time.monotonic() > deadline:
                 return missing
+            reason = abort() if abort else None
+            if reason:
+                raise LaunchError(reason)
             time.sleep(0.05)  # rclpy offers no graph-change wait; the recorder polls at 0.1 s
 
     def start_run(self, timeout=30.0):
@@ -117,25 +136,53 @@ class _Monitor:
         for name in _GATED.values():
             client = self.node.create_client(Trigger, name)
             if not client.wait_for_service(timeout_sec=timeout):
-                raise RuntimeError(f"service {name} did not appear within {timeout:g} s")
+                raise LaunchError(f"service {name} did not appear within {timeout:g} s")
             done = threading.Event()
             future = client.call_async(Trigger.Request())
             future.add_done_callback(lambda _f: done.set())
             if not done.wait(timeout) or not future.result().success:
-                raise RuntimeError(f"{name} did not start: "
-                                   f"{future.result().message if future.done() else 'no reply'}")
+                raise LaunchError(f"{name} did not start: "
+                                  f"{future.result().message if future.done() else 'no reply'}")
 
-    def _on_result(self, key, msg):
-        self.results[key] = json.loads(msg.data)
+    def _on_result(self, key, topic, msg):
+        try:
+            result = json.loads(msg.data)
+            if not isinstance(result, dict):
+                raise ValueError("not a JSON object")
+        except ValueError as exc:
+            self.problems.append(f"{topic}: unreadable result ({exc})")
+        else:
+            if result.get("run_id") != self.run_id:
+                self.problems.append(
+                    f"{topic}: a result of run {result.get('run_id')!r}, not of this run "
+                    f"{self.run_id!r}: another launch shares ROS_DOMAIN_ID "
+                    f"{os.environ.get('ROS_DOMAIN_ID')}")
+            elif "error" in result:
+                self.problems.append(f"{topic}: the run failed: {result['error']}")
+            else:
+                self.results[key] = result
         self.changed.set()
 
-    def _on_diag(self, key, msg):
+    def _on_diag(self, key, topic, msg):
         if msg.status:
-            self.diagnostics[key] = {kv.key: kv.value for kv in msg.status[0].values}
+            values = {kv.key: kv.value for kv in msg.status[0].values}
+            if values.get("run_id", self.run_id) != self.run_id:
+                self.problems.append(f"{topic}: diagnostics of run {values.get('run_id')!r}, "
+                                     f"not of this run {self.run_id!r}: another launch shares "
+                                     f"ROS_DOMAIN_ID {os.environ.get('ROS_DOMAIN_ID')}")
+            else:
+                self.diagnostics[key] = values
         self.changed.set()
 
     def close(self):
-        self.background.close()
+        try:
+            if self.context_ok():
+                self.reporter.final()
+        finally:
+            self.background.close()
+
+    def context_ok(self):
+        return self.background.context.ok()
 
 
 def format_results(results, diagnostics, experiment, n, seed):
@@ -160,26 +207,38 @@ def format_results(results, diagnostics, experiment, n, seed):
     return "\n".join(lines)
 
 
-def _start_graph(args, launcher, recorder, bag, n, seed):
-    """Start the recorder (if any), the monitor and every node; returns the monitor."""
+def _dead(*launchers):
+    """One line on the processes that ended, or None while all run."""
+    reasons = [ln.exit_reason(name) for ln in launchers if ln is not None
+               for name, code in ln.returncodes().items() if code is not None]
+    return "; ".join(reasons) or None
+
+
+def _start_graph(args, launcher, recorder, bag, n, seed, run_id, holder):
+    """Start the recorder (if any), the monitor and every node; the monitor goes into
+    ``holder`` as soon as it exists, so that the caller closes it whatever fails after."""
+    from cst_ros.bag_evaluate import experiment_message_data
     if recorder is not None:
         recorder.start("bag_recorder", [sys.executable, "-m", "cst_ros.nodes.bag_recorder",
                                         "--ros-args", "-p", f"output:={bag}"])
         recorder.wait_for_graph(nodes=["/bag_recorder"], timeout=30)
-    monitor = _Monitor(experiment_message_data(args.params_file, {"samples": n, "seed": seed}))
+    monitor = _Monitor(experiment_message_data(args.params_file, {"samples": n, "seed": seed},
+                                               run_id=run_id), run_id)
+    holder.append(monitor)
     gated = recorder is not None
     for proc, module, ns, node, extra in GRAPH:
         if gated and proc in _GATED:
             extra = {**extra, "autostart": False}
         launcher.start(proc, node_command(module, ns, node, args.params_file,
-                                          {**extra, "samples": n, "seed": seed}))
+                                          {**extra, "samples": n, "seed": seed,
+                                           "run_id": run_id}))
     if gated:
         # the recorder discovers topics some time after they appear (DDS discovery, up to
         # seconds here): start the work only once it subscribed to all of them, so the
         # bag holds the run's volatile traffic (RPC requests/replies) too
         launcher.wait_for_graph(nodes=[f"{ns.rstrip('/')}/{node}" for _, _, ns, node, _ in GRAPH],
                                 timeout=60)
-        missing = monitor.wait_recorded(timeout=30)
+        missing = monitor.wait_recorded(timeout=30, abort=lambda: _dead(launcher, recorder))
         if missing:
             print(f"cst-ros launch: the recorder is not subscribed to {missing} yet; "
                   f"their first messages may be missing from the bag", file=sys.stderr)
@@ -187,14 +246,56 @@ def _start_graph(args, launcher, recorder, bag, n, seed):
     return monitor
 
 
+def _check_domain(args, env_domain):
+    """Refuse a domain that already has participants on this host (unless --share-domain)."""
+    from cst_ros.ros.launcher import domain_in_use
+    chosen = args.domain_id if args.domain_id is not None else env_domain
+    if chosen is None or args.share_domain or not domain_in_use(chosen):
+        return None
+    source = "--domain-id" if args.domain_id is not None else "$ROS_DOMAIN_ID"
+    return (f"ROS_DOMAIN_ID {chosen} ({source}) already has participants on this host "
+            f"(another launch or ROS tool?); choose another --domain-id, unset ROS_DOMAIN_ID "
+            f"for a free one, or pass --share-domain")
+
+
+def _check_bag(bag, run_id, allow_loss):
+    """Print what the bag proves; returns False if it is not proven complete."""
+    from cst_ros.bag.counts import check, summary_line
+    from cst_ros.bag.reader import BagError, recover
+    try:
+        result = check(bag, run_id=run_id)
+    except BagError as exc:
+        print(f"cst-ros launch: bag: {exc}", file=sys.stderr)
+        return False
+    if result["truncated"]:
+        fixed = bag[:-len(".mcap")] + ".recovered.mcap"
+        try:
+            report = recover(bag, fixed, overwrite=True)
+            print(f"cst-ros launch: bag {bag} was cut; recovered {report['messages']} messages "
+                  f"into {fixed}", file=sys.stderr)
+        except BagError as exc:
+            print(f"cst-ros launch: bag {bag} was cut and cannot be recovered: {exc}",
+                  file=sys.stderr)
+    line = f"bag check: {summary_line(result)}  (details: cst-ros bag check {os.path.relpath(bag)})"
+    print(line, file=sys.stdout if not result["problems"] else sys.stderr, flush=True)
+    return not result["problems"] or allow_loss
+
+
 def main(argv=None):
     args = parse_args(sys.argv[1:] if argv is None else argv)
+    import uuid
+
     from cst_ros.core.config import load_parameters
     from cst_ros.ros.launcher import Launcher
 
     file_params = load_parameters(args.params_file)
     n = args.samples or file_params.get("samples", 1000)
     seed = file_params.get("seed", 0) if args.seed is None else args.seed
+    env_domain = os.environ.get("ROS_DOMAIN_ID")
+    problem = _check_domain(args, int(env_domain) if env_domain else None)
+    if problem:
+        print(f"cst-ros launch: error: {problem}", file=sys.stderr)
+        return 1
     out = open(os.devnull, "w") if args.quiet else sys.stdout
     launcher = Launcher(domain_id=args.domain_id, output=out)
     # the recorder has a launcher of its own so that it is stopped after the nodes
@@ -202,40 +303,55 @@ def main(argv=None):
     name = args.name or time.strftime(f"{os.path.splitext(os.path.basename(args.experiment))[0]}"
                                       f"_%Y_%m_%d-%H_%M_%S")
     bag = os.path.abspath(os.path.join("runs", name, f"{name}.mcap"))
+    run_id = f"run-{uuid.uuid4().hex[:12]}"  # "run-": a YAML string whatever the digits
     # this process's monitor node must join the same isolated domain
     os.environ.update({k: v for k, v in launcher.env.items() if k.startswith("ROS_")})
     print(f"cst-ros launch {args.experiment}: ROS_DOMAIN_ID={launcher.domain_id}, "
-          f"discovery {launcher.env.get('ROS_AUTOMATIC_DISCOVERY_RANGE')}, n={n}, seed={seed}",
-          flush=True)
+          f"discovery {launcher.env.get('ROS_AUTOMATIC_DISCOVERY_RANGE')}, n={n}, seed={seed}, "
+          f"run id {run_id}", flush=True)
     t0 = time.perf_counter()
-    monitor = None
+    holder = []
     code = 1
     if recorder is not None and os.path.exists(bag):
         print(f"cst-ros launch: error: {bag} exists; choose another --name", file=sys.stderr)
-        return 2
+        return 1
+    stop = threading.Event()
+    started = threading.Event()
+
+    def on_signal(*_):
+        stop.set()
+        if not started.is_set():
+            raise KeyboardInterrupt  # interrupts the start-up wherever it waits
+        if holder:
+            holder[0].changed.set()
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         try:
-            monitor = _start_graph(args, launcher, recorder, bag, n, seed)
-        except (RuntimeError, TimeoutError) as exc:  # a node died, a start failed: one line
-            print(f"cst-ros launch: error: {exc}", file=sys.stderr)
+            monitor = _start_graph(args, launcher, recorder, bag, n, seed, run_id, holder)
+        except KeyboardInterrupt:
+            raise
+        except Exception as exc:  # noqa: BLE001 - a node died, a start failed: one line
+            print(f"cst-ros launch: error: {_one_line(exc)}", file=sys.stderr)
             return 1
-        stop = threading.Event()
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: (stop.set(), monitor.changed.set()))
+        started.set()
         deadline = time.monotonic() + args.timeout
         while not stop.is_set():
+            if monitor.problems:
+                print(f"cst-ros launch: error: {monitor.problems[0]}", file=sys.stderr)
+                break
             if all(k in monitor.results for k in ("transfer", "no_transfer")):
                 code = 0
                 break
-            dead = {k: c for k, c in launcher.returncodes().items() if c is not None}
+            dead = _dead(launcher, recorder)
             if dead:
-                print(f"cst-ros launch: node process(es) exited early: {dead}", file=sys.stderr)
+                print(f"cst-ros launch: error: {dead} during the run", file=sys.stderr)
                 break
             if time.monotonic() > deadline:
-                print(f"cst-ros launch: timed out after {args.timeout:g} s; have results "
+                print(f"cst-ros launch: error: timed out after {args.timeout:g} s; have results "
                       f"{sorted(monitor.results)}", file=sys.stderr)
                 break
-            monitor.changed.wait(0.5)
+            monitor.changed.wait(0.25)
             monitor.changed.clear()
         if stop.is_set():
             print("cst-ros launch: interrupted, stopping the nodes", file=sys.stderr)
@@ -244,13 +360,22 @@ def main(argv=None):
         print("cst-ros launch: interrupted while starting, stopping the nodes", file=sys.stderr)
         code = 130
     finally:
+        started.set()  # a second Ctrl-C while stopping must not raise in the middle of it
         launcher.stop()
         launcher.close()
-        if monitor is not None:
-            monitor.close()
+        if holder:
+            holder[0].close()
         if recorder is not None:
             recorder.stop()
             recorder.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    monitor = holder[0] if holder else None
+    if recorder is not None and os.path.exists(bag):
+        if not _check_bag(bag, run_id, args.allow_loss) and code == 0:
+            print("cst-ros launch: error: the bag is not proven complete (--allow-loss to "
+                  "accept that)", file=sys.stderr)
+            code = 1
     if monitor is not None and code == 0:
         print(format_results(monitor.results, monitor.diagnostics, args.experiment, n, seed))
         print(f"\npipeline wall time: {time.perf_counter() - t0:.1f} s "
@@ -261,6 +386,13 @@ def main(argv=None):
             os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
             with open(args.json, "w") as f:
                 json.dump({"experiment": args.experiment, "samples": n, "seed": seed,
-                           "results": monitor.results, "diagnostics": monitor.diagnostics}, f,
-                          indent=1)
+                           "run_id": run_id, "results": monitor.results,
+                           "diagnostics": monitor.diagnostics}, f, indent=1)
     return code
+
+
+def _one_line(exc):
+    text = " ".join(str(exc).split())
+    if isinstance(exc, (LaunchError, RuntimeError, TimeoutError)) and text:
+        return text
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__

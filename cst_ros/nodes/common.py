@@ -62,6 +62,9 @@ EXPERIMENT_PARAMS = [
     fixed("samples", 1000, "n: target samples (n1 = n2 = m = f = n, Table 1)",
           range=(1, 10_000_000)),
     fixed("gamma", 0.8, "discount of Algorithms 1 and 4", range=(0.0, 0.999999)),
+    # copied into every result and diagnostics message, so `cst-ros launch` can tell its own
+    # run's results from those of another launch sharing the ROS domain
+    fixed("run_id", "", "id of the launch this node belongs to (label only)"),
 ]
 MAPPING_PARAMS = [
     fixed("mapping.beta1", 0.9, "Algorithm 2 pattern distance threshold [subspace units]",
@@ -118,6 +121,8 @@ class Diagnostics:
     def publish(self, message, values):
         """An OK status with ``values`` (dict) as key/value strings."""
         from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+        if self.node.has_parameter("run_id"):
+            values = {**values, "run_id": self.node.get_parameter("run_id").value}
         status = DiagnosticStatus(level=DiagnosticStatus.OK, name=self.name, message=message,
                                   hardware_id="cst_ros",
                                   values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])

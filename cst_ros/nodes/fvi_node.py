@@ -119,7 +119,8 @@ class FviNode(Node):
             self._run()
         except Exception as exc:  # noqa: BLE001 - reported on ~/result; the node keeps serving
             self.get_logger().error(f"{self.mode} run failed: {exc}")
-            self.result_pub.publish(String(data=json.dumps({"mode": self.mode, "error": str(exc)})))
+            self.result_pub.publish(String(data=json.dumps({"mode": self.mode, "error": str(exc),
+                                                            "run_id": self.values["run_id"]})))
 
     def _progress(self, t0):
         def cb(outer, backups, delta, psi):
@@ -152,7 +153,8 @@ class FviNode(Node):
             psi = np.array(result["psi_alg4"])
         self.psi_pub.publish(batch_to_msg(psi[None, :], tags=[
             f"features:{self.values[self.role + '.features']}", f"mode:{self.mode}"]))
-        result.update(mode=self.mode, seed=seed, samples=n, wall_seconds=time.perf_counter() - t0)
+        result.update(mode=self.mode, seed=seed, samples=n, run_id=self.values["run_id"],
+                      wall_seconds=time.perf_counter() - t0)
         self.result_pub.publish(String(data=json.dumps(result)))
         key = "source_final_reward" if self.mode == "source" else "alg4_final_reward"
         self.get_logger().info(f"{self.mode} done in {result['wall_seconds']:.2f} s: final-state "

@@ -18,6 +18,7 @@ does, lazily), so the CLI and tests can pick a domain id first.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import os
 import random
@@ -35,6 +36,11 @@ from typing import Callable, Dict, Iterable, List, Mapping, Optional, Sequence, 
 DOMAIN_ID_RANGE = (1, 101)
 DEFAULT_DISCOVERY_RANGE = 'LOCALHOST'
 _GRAPH_RECHECK_S = 0.1
+
+
+def domain_in_use(domain_id: int, participants: int = 10) -> bool:
+    """True if a DDS participant of ``domain_id`` runs on this host (Fast DDS port check)."""
+    return _domain_in_use(domain_id, participants)
 
 
 def _domain_in_use(domain_id: int, participants: int = 4) -> bool:
@@ -221,12 +227,23 @@ def _wait_gone(pids: Iterable[int], timeout: float) -> None:
 
 
 class _Proc:
-    __slots__ = ('name', 'popen', 'threads')
+    __slots__ = ('name', 'popen', 'threads', 'last_lines')
 
     def __init__(self, name: str, popen: subprocess.Popen):
         self.name = name
         self.popen = popen
         self.threads: List[threading.Thread] = []
+        self.last_lines: 'collections.deque[str]' = collections.deque(maxlen=5)
+
+
+def describe_returncode(code: int) -> str:
+    """'exited with code 1' or 'was killed by SIGKILL'."""
+    if code < 0:
+        try:
+            return f'was killed by {signal.Signals(-code).name}'
+        except ValueError:
+            return f'was killed by signal {-code}'
+    return f'exited with code {code}'
 
 
 class Launcher:
@@ -305,7 +322,10 @@ class Launcher:
 
     def _pump(self, proc: _Proc) -> None:
         for raw in proc.popen.stdout:
-            self._print(proc.name, raw.decode('utf-8', 'replace').rstrip('\r\n'))
+            line = raw.decode('utf-8', 'replace').rstrip('\r\n')
+            if line.strip():
+                proc.last_lines.append(line)
+            self._print(proc.name, line)
         proc.popen.stdout.close()
 
     def _reap(self, proc: _Proc) -> None:
@@ -329,13 +349,27 @@ class Launcher:
         """Exit code per process, None while running."""
         return {name: p.popen.poll() for name, p in self._procs.items()}
 
+    def exit_reason(self, name: str) -> str:
+        """One line on how process ``name`` ended, with its last output line if it exited
+        by itself (that is usually its error message)."""
+        proc = self._procs[name]
+        code = proc.popen.poll()
+        if code is None:
+            return f'{name} (pid {proc.popen.pid}) is running'
+        reason = f'{name} (pid {proc.popen.pid}) {describe_returncode(code)}'
+        if code > 0:
+            proc.threads[0].join(timeout=1.0)  # the pump: the process's last lines
+            if proc.last_lines:
+                reason += f': {proc.last_lines[-1].strip()}'
+        return reason
+
     def wait_for_graph(self, *, nodes: Iterable[str] = (), topics: Iterable[str] = (),
                        services: Iterable[str] = (), timeout: float = 10.0) -> None:
         """:func:`wait_for_graph` in the nodes' domain; RuntimeError if a node dies."""
         def dead() -> Optional[str]:
-            codes = {n: c for n, c in self.returncodes().items() if c is not None}
-            return f'node process(es) exited while waiting for the graph: {codes}' \
-                if codes else None
+            gone = [n for n, c in self.returncodes().items() if c is not None]
+            return '; '.join(self.exit_reason(n) for n in gone) + ' while starting' \
+                if gone else None
 
         wait_for_graph(nodes=nodes, topics=topics, services=services, timeout=timeout,
                        env=self.env, abort=dead)
