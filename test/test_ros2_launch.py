@@ -1,0 +1,142 @@
+"""The shipped launch file under the real `ros2 launch` (ros2cli from ../shared/tools/ros2cli).
+
+The package is built into a wheel and installed (non-editable) into a temporary prefix, as
+ros2-facts describes: `ros2 launch` finds `share/cst_ros/launch/` and the `lib/cst_ros/`
+shims through AMENT_PREFIX_PATH; the shims exec the console scripts, whose interpreter is
+this test's venv (rclpy, numpy, scipy), while the launch file itself runs in ros2cli's Python.
+Both experiments run until both target results are published, then the launch is stopped
+with SIGINT to its process group, as a terminal's Ctrl-C does.
+"""
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy) is not installed")
+
+from cst_ros.ros.launcher import pick_domain_id  # noqa: E402
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+RESULTS = ("/target/fvi_transfer/result", "/target/fvi_no_transfer/result")
+
+
+def _ros2cli_venv():
+    for venv in (os.environ.get("CST_ROS2CLI_VENV"), os.path.join(ROOT, "..", "ros2venv"),
+                 "/work/ros2venv"):
+        if venv and os.path.isfile(os.path.join(venv, "env.sh")) and \
+                os.access(os.path.join(venv, "bin", "ros2"), os.X_OK):
+            return os.path.abspath(venv)
+    pytest.skip("the real ros2 CLI is not installed: run ../shared/tools/ros2cli/install VENV "
+                "and set CST_ROS2CLI_VENV=VENV (looked in $CST_ROS2CLI_VENV, ../ros2venv, "
+                "/work/ros2venv)")
+
+
+def _alive(pid):
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.fixture(scope="module")
+def installed(tmp_path_factory):
+    """(ros2cli venv, install prefix, scratch dir) with cst_ros installed into the prefix."""
+    venv = _ros2cli_venv()
+    work = tmp_path_factory.mktemp("ros2_launch")
+    src = work / "src"
+    files = subprocess.run(["git", "-C", ROOT, "ls-files", "-z"], capture_output=True,
+                           check=True).stdout.decode().split("\0")
+    for rel in filter(None, files):  # the working tree's versions of the tracked files
+        if os.path.isfile(os.path.join(ROOT, rel)):
+            os.makedirs(os.path.dirname(src / rel), exist_ok=True)
+            shutil.copy2(os.path.join(ROOT, rel), src / rel)
+    # ros2cli's pip has `wheel` (bdist_wheel); installing the wheel with this venv's pip
+    # gives console scripts that run this venv's Python
+    subprocess.run([os.path.join(venv, "bin", "pip"), "wheel", "-q", "--no-deps",
+                    "--no-build-isolation", "-w", str(work / "wheel"), str(src)], check=True,
+                   cwd=work)
+    wheel = next((work / "wheel").glob("cst_ros-*.whl"))
+    # --ignore-installed: without it pip uninstalls the editable install of this venv
+    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps",
+                    "--ignore-installed", "--prefix", str(work / "prefix"), str(wheel)],
+                   check=True, cwd=work)
+    return venv, work / "prefix", work
+
+
+class _Results:
+    """Latched results of one domain, seen from this process."""
+
+    def __init__(self, domain_id):
+        from std_msgs.msg import String
+
+        from cst_ros.nodes.common import latched_qos
+        from cst_ros.ros.background import BackgroundNode
+        self.background = BackgroundNode("_test_ros2_launch_probe", domain_id=domain_id)
+        self.results = {}
+        self.done = threading.Event()
+        for topic in RESULTS:
+            self.background.node.create_subscription(
+                String, topic, lambda m, t=topic: self._on(t, m), latched_qos())
+
+    def _on(self, topic, msg):
+        self.results[topic] = json.loads(msg.data)
+        if all(t in self.results for t in RESULTS):
+            self.done.set()
+
+    def close(self):
+        self.background.close()
+
+
+@pytest.mark.parametrize("experiment", ["mass_spring", "pendulum_cartpole"])
+def test_ros2_launch_runs_the_graph_and_stops_cleanly_on_sigint(installed, experiment):
+    venv, prefix, work = installed
+    domain = pick_domain_id()
+    site = prefix / "lib" / f"python{sys.version_info[0]}.{sys.version_info[1]}" / "site-packages"
+    scratch = work / f"tmp_{experiment}"
+    scratch.mkdir()
+    script = (f". {venv}/env.sh && export ROS_DOMAIN_ID={domain} ROS_HOME={scratch} "
+              f"ROS_LOG_DIR={scratch}/log TMPDIR={scratch} && "
+              f"exec ros2 launch cst_ros cst_ros.launch.py experiment:={experiment} "
+              f"samples:=200 run_id:=test-{experiment}")
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("ROS_", "AMENT_"))}
+    env.update(AMENT_PREFIX_PATH=str(prefix), PYTHONPATH=str(site), PYTHONUNBUFFERED="1")
+    probe = _Results(domain)
+    lines = []
+    proc = subprocess.Popen(["bash", "-c", script], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    reader = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)
+    reader.start()
+    try:
+        finished = probe.done.wait(120)
+        running = proc.poll() is None
+        if running:
+            os.killpg(proc.pid, signal.SIGINT)  # the terminal's Ctrl-C: the whole group
+        rc = proc.wait(timeout=30)
+    finally:
+        probe.close()
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+        reader.join(5)
+    out = "".join(lines)
+    assert finished and running, out[-3000:]
+    pids = [int(p) for p in re.findall(r"process started with pid \[(\d+)\]", out)]
+    assert len(pids) == 7, out[-3000:]
+    for topic in RESULTS:
+        r = probe.results[topic]
+        assert "error" not in r and r["samples"] == 200 and r["run_id"] == f"test-{experiment}", r
+    assert rc == 0, out[-3000:]
+    deadline = time.monotonic() + 5
+    while any(_alive(p) for p in pids) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not [p for p in pids if _alive(p)], "node processes left behind"
+    assert "Traceback" not in out, out[-3000:]
+    assert not re.search(r"process has died|exit code -?[1-9]", out), out[-3000:]
