@@ -50,7 +50,7 @@ PING_TAG = 'ping'
 PONG_TAG = 'pong'
 # Each blocking query() keeps one request in flight, so this covers 64
 # concurrent callers (threads, processes) before keep-last drops anything.
-DEFAULT_DEPTH = 64
+DEFAULT_DEPTH = 0
 _MAX_REASON = 1000
 # While matched but not yet answered, a ping is repeated this often: a reader
 # can see the server's writer before that writer has matched it, so the
@@ -85,7 +85,11 @@ def _park() -> None:
 
 
 def rpc_qos(depth: int = DEFAULT_DEPTH) -> QoSProfile:
-    """QoS of both RPC topics: reliable, volatile, keep last ``depth``."""
+    """QoS of both RPC topics: reliable, volatile, keep last ``depth`` (0: keep all)."""
+    if depth == 0:
+        return QoSProfile(history=HistoryPolicy.KEEP_ALL, depth=1,
+                          reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.VOLATILE)
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
                       reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE)

@@ -74,7 +74,9 @@ class SentReporter:
         if run_id is None:
             run_id = node.get_parameter("run_id").value if node.has_parameter("run_id") else ""
         self.run_id = str(run_id)
-        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+        # keep-last 1 would replace a report the recorder has not acknowledged yet, which
+        # the recorder counts as a lost message; 100 covers any backlog it can have here
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
                          reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self._pub = node.create_publisher(DiagnosticArray, SENT_TOPIC, qos)
