@@ -4,8 +4,10 @@ From the bag's task descriptions, experiment parameters and recorded transitions
 rebuilds chi, pi1*, pi_tr and both target FVI arms with the core library, compares them
 with the models recorded in the bag (chi's training set, every Psi, pi_tr's pairs),
 evaluates the recorded policies on fresh roll-outs and prints the TL vs no-TL table.
-Exit code 0 if everything matches within ``--tolerance``, 1 on a mismatch, 2 if the
-bag lacks what is needed.
+It also checks that the recording is complete (``cst-ros bag check``: the recorder's
+loss count, sent == recorded per topic). Exit code 0 if everything matches within
+``--tolerance`` and the recording is proven complete, 1 on a mismatch or an incomplete
+recording (unless ``--allow-loss``), 2 if the bag lacks what is needed.
 """
 import argparse
 import json
@@ -217,6 +219,9 @@ def add_arguments(p):
                    help="start states of the fresh evaluation roll-outs (default 1000)")
     p.add_argument("--json", metavar="PATH", help="write the report as JSON")
     p.add_argument("--plot", metavar="PATH.png", help="bar chart of the fresh evaluation")
+    p.add_argument("--allow-loss", action="store_true",
+                   help="do not fail when the bag is not proven complete (messages lost, "
+                        "recorder killed, sent != recorded; see `cst-ros bag check`)")
 
 
 def run(args, _ros_args=()):
@@ -233,21 +238,29 @@ def run(args, _ros_args=()):
     except (MissingData, ValueError, KeyError) as exc:
         print(f"error: {args.bag}: cannot evaluate: {exc}", file=sys.stderr)
         return 2
+    from cst_ros.bag.counts import check, summary_line
+    completeness = check(args.bag)
+    report["recording"] = {"complete": not completeness["problems"],
+                           "lost": completeness["lost"], "problems": completeness["problems"]}
     print(format_report(report, mismatches, args.tolerance))
+    loss = bool(completeness["problems"])
+    print(f"recording: {summary_line(completeness)}"
+          + ("  (accepted: --allow-loss)" if loss and args.allow_loss else ""))
     if args.json:
         with open(args.json, "w") as f:
             json.dump({**report, "mismatches": mismatches}, f, indent=1)
     if args.plot:
         plot(report, args.plot)
-    return 1 if mismatches else 0
+    return 1 if mismatches or (loss and not args.allow_loss) else 0
 
 
-def experiment_message_data(params_file, overrides, run_id=""):
-    """The JSON that `cst-ros launch` publishes latched on /cst_ros/experiment."""
+def experiment_message_data(params_file, overrides, run_id="", reporters=()):
+    """The JSON that `cst-ros launch` publishes latched on /cst_ros/experiment;
+    ``reporters``: the node names whose /cst_ros/sent counts the bag must hold."""
     flat = flatten(load_parameters(params_file))
     flat.update(overrides)
     return json.dumps({"params_file": os.path.abspath(params_file), "run_id": run_id,
-                       "parameters": flat})
+                       "reporters": list(reporters), "parameters": flat})
 
 
 def main(argv=None):

@@ -112,9 +112,18 @@ class _Monitor:
             self.node.create_subscription(DiagnosticArray, topic,
                                           lambda m, k=key, t=topic: self._on_diag(k, t, m),
                                           latched_qos())
+        self.experiment_json = experiment_json
         self.experiment_pub = self.node.create_publisher(String, "/cst_ros/experiment",
                                                          latched_qos())
         self.experiment_pub.publish(String(data=experiment_json))
+
+    def publish_gate(self, started_ns):
+        """Publish /cst_ros/experiment again with the start gate's time: what a publisher
+        sent before it (a joint_states stream) cannot be expected in the bag in full."""
+        from std_msgs.msg import String
+        data = json.loads(self.experiment_json)
+        data["started_ns"] = started_ns
+        self.experiment_pub.publish(String(data=json.dumps(data)))
 
     def wait_recorded(self, timeout, recorder="bag_recorder", abort=None):
         """Wait until the recorder subscribes to every published topic; the ones it misses."""
@@ -222,8 +231,10 @@ def _start_graph(args, launcher, recorder, bag, n, seed, run_id, holder):
         recorder.start("bag_recorder", [sys.executable, "-m", "cst_ros.nodes.bag_recorder",
                                         "--ros-args", "-p", f"output:={bag}"])
         recorder.wait_for_graph(nodes=["/bag_recorder"], timeout=30)
+    reporters = ["/_cst_launch_monitor"] + [f"{ns.rstrip('/')}/{node}"
+                                            for _, _, ns, node, _ in GRAPH]
     monitor = _Monitor(experiment_message_data(args.params_file, {"samples": n, "seed": seed},
-                                               run_id=run_id), run_id)
+                                               run_id=run_id, reporters=reporters), run_id)
     holder.append(monitor)
     gated = recorder is not None
     for proc, module, ns, node, extra in GRAPH:
@@ -242,7 +253,9 @@ def _start_graph(args, launcher, recorder, bag, n, seed, run_id, holder):
         if missing:
             print(f"cst-ros launch: the recorder is not subscribed to {missing} yet; "
                   f"their first messages may be missing from the bag", file=sys.stderr)
+        started_ns = time.time_ns()
         monitor.start_run()
+        monitor.publish_gate(started_ns)
     return monitor
 
 
@@ -276,7 +289,8 @@ def _check_bag(bag, run_id, allow_loss):
         except BagError as exc:
             print(f"cst-ros launch: bag {bag} was cut and cannot be recovered: {exc}",
                   file=sys.stderr)
-    line = f"bag check: {summary_line(result)}  (details: cst-ros bag check {os.path.relpath(bag)})"
+    line = (f"bag check: {summary_line(result)}  "
+            f"(details: cst-ros bag check {os.path.relpath(bag)})")
     print(line, file=sys.stdout if not result["problems"] else sys.stderr, flush=True)
     return not result["problems"] or allow_loss
 

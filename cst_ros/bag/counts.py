@@ -30,7 +30,7 @@ def recorder_metadata(info: Dict[str, Any]) -> Optional[Dict[str, Any]]:
         return None
     out: Dict[str, Any] = {}
     for key, value in raw.items():
-        if key in ('lost_by_topic', 'subscribed_ns'):
+        if key in ('lost_by_topic', 'subscribed_ns', 'matched_ns'):
             out[key] = json.loads(value)
         elif key.startswith('messages_'):
             out[key] = int(value)
@@ -51,6 +51,24 @@ def _reports(path, allow_truncated):
                          'topics': {t: tuple(int(x) for x in v.split())
                                     for t, v in values.items()}}
     return last
+
+
+def _experiment(path, allow_truncated):
+    """(node names whose counts the bag must hold, start gate time [ns]) from the last
+    /cst_ros/experiment message; None where unknown."""
+    from rclpy.serialization import deserialize_message
+    from std_msgs.msg import String
+    names = started = None
+    for m in iter_raw(path, topics=['/cst_ros/experiment'], allow_truncated=allow_truncated):
+        try:
+            data = json.loads(deserialize_message(m.data, String).data)
+        except ValueError:
+            continue
+        if isinstance(data, dict) and isinstance(data.get('reporters'), list):
+            names = [str(n) for n in data['reporters']]
+        if isinstance(data, dict) and isinstance(data.get('started_ns'), int):
+            started = data['started_ns']
+    return names, started
 
 
 def check(path, run_id: Optional[str] = None) -> Dict[str, Any]:
@@ -90,7 +108,16 @@ def check(path, run_id: Optional[str] = None) -> Dict[str, Any]:
             entry = sent.setdefault(topic, [0, first])
             entry[0] += n
             entry[1] = min(entry[1], first)
-    subscribed = (recorder or {}).get('subscribed_ns', {})
+    # the later of subscription and last publisher match: a volatile publisher sends only
+    # to the readers it has matched
+    # to the readers it has matched; and what went out before the launch's start gate is
+    # not the run's gated traffic (a matched reader is no proof that the writer matched it)
+    expected, started = _experiment(path, truncated)
+    subscribed = dict((recorder or {}).get('subscribed_ns', {}))
+    for topic, ns in (recorder or {}).get('matched_ns', {}).items():
+        subscribed[topic] = max(ns, subscribed.get(topic, 0))
+    if started is not None:
+        subscribed = {t: max(ns, started) for t, ns in subscribed.items()}
     topics, missing, extra = {}, [], []
     for topic, (n, first) in sorted(sent.items()):
         recorded = counts.get(topic, 0)
@@ -120,6 +147,11 @@ def check(path, run_id: Optional[str] = None) -> Dict[str, Any]:
             problems.append(f"writing stopped early: {recorder['write_error']}")
     if not ours:
         problems.append(f'no {SENT_TOPIC} reports in the bag: sent counts unknown')
+    if expected:
+        have = {k.split(' (')[0] for k in ours}
+        silent = [n for n in expected if n not in have]
+        if silent:
+            problems.append(f'no sent counts at all from {", ".join(silent)} (killed early?)')
     not_final = sorted(k for k, r in ours.items() if not r['final'])
     if not_final:
         problems.append(f'{len(not_final)} process(es) did not send final counts '
@@ -149,7 +181,7 @@ def format_check(result: Dict[str, Any]) -> str:
     lines = [f"{result['path']}: {summary_line(result)}",
              f"{'topic':<44} {'sent':>8} {'recorded':>9}"]
     for topic, row in result['topics'].items():
-        note = '  (started before the recorder subscribed)' if row['early'] else ''
+        note = '  (started before the recorder matched it / the start gate)' if row['early'] else ''
         flag = '' if row['sent'] == row['recorded'] or row['early'] and \
             row['recorded'] <= row['sent'] else '  <--'
         lines.append(f"{topic:<44} {row['sent']:>8} {row['recorded']:>9}{flag}{note}")

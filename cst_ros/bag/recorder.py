@@ -190,6 +190,7 @@ class BagRecorder(Node):
         self._lost = 0
         self._lost_by_topic: Dict[str, int] = {}
         self._subscribed_ns: Dict[str, int] = {}
+        self._matched_ns: Dict[str, int] = {}
         self._write_error: Optional[str] = None
         self._closed = False
         self._writer = threading.Thread(target=self._write_loop, name='bag_writer', daemon=True)
@@ -297,7 +298,14 @@ class BagRecorder(Node):
             self.get_logger().warning(
                 f'{_topic}: a publisher offers incompatible QoS ({event.last_policy_kind})')
 
-        events = SubscriptionEventCallbacks(message_lost=on_lost, incompatible_qos=on_incompatible)
+        def on_matched(event, _topic=topic):
+            # a volatile publisher sends only to readers it has matched: what it sent
+            # before the last match of this topic cannot be expected in the bag
+            if event.current_count_change > 0:
+                self._matched_ns[_topic] = time.time_ns()
+
+        events = SubscriptionEventCallbacks(message_lost=on_lost, incompatible_qos=on_incompatible,
+                                            matched=on_matched)
         try:
             sub = self.create_subscription(cls, topic, on_message, qos, raw=True,
                                            event_callbacks=events)
@@ -397,6 +405,7 @@ class BagRecorder(Node):
                 'messages_lost': str(self._lost),
                 'lost_by_topic': json.dumps(self._lost_by_topic, sort_keys=True),
                 'subscribed_ns': json.dumps(self._subscribed_ns, sort_keys=True),
+                'matched_ns': json.dumps(self._matched_ns, sort_keys=True),
                 'write_error': self._write_error or '',
             })
             self._bag.update_metadata(custom_data={'cst_ros.messages_lost': str(self._lost)})
