@@ -1,0 +1,124 @@
+"""kill -9 of one process during `cst-ros launch`, each node and the recorder in turn.
+
+For each process: start a recorded launch, wait until the run is under way (the source
+FVI's first outer iteration is in the output), SIGKILL that process, and measure what the
+launch does: exit code, seconds from the kill to the launch's exit, its last error line,
+whether any process of the run is left, and whether the bag can be read (a recorder
+killed with -9 leaves a cut file: the launch recovers it next to the original).
+
+    python bench/bench_launch_kill.py                      # all 8 processes, mass_spring
+    python bench/bench_launch_kill.py --only mapper bag_recorder
+"""
+import argparse
+import os
+import re
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+PROCESSES = ["source_simulator", "target_simulator", "mapper", "source_fvi", "transfer",
+             "fvi_transfer", "fvi_no_transfer", "bag_recorder"]
+_STARTED = re.compile(r"^\[(\w+)\] started pid (\d+)")
+_UNDER_WAY = re.compile(r"^\[source_fvi\] .*outer iteration 1:")
+
+
+def _alive(pid):
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def kill_run(victim, workdir, experiment="mass_spring", samples=None, timeout=120.0):
+    """One launch with ``victim`` SIGKILLed once the run is under way; a dict of figures."""
+    from cst_ros.bag.counts import check
+    from cst_ros.bag.reader import BagError
+    name = f"kill_{victim}_{time.strftime('%H%M%S')}"
+    cmd = [sys.executable, "-m", "cst_ros.cli", "launch", experiment, "--name", name]
+    if samples:
+        cmd += ["--samples", str(samples)]
+    proc = subprocess.Popen(cmd, cwd=workdir, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True, start_new_session=True)
+    pids, lines, killed_at = {}, [], None
+    under_way = threading.Event()
+
+    def pump():
+        for line in proc.stdout:
+            lines.append(line)
+            m = _STARTED.match(line)
+            if m:
+                pids[m.group(1)] = int(m.group(2))
+            if _UNDER_WAY.match(line):
+                under_way.set()
+
+    reader = threading.Thread(target=pump, daemon=True)
+    reader.start()
+    try:
+        if under_way.wait(timeout) and victim in pids and proc.poll() is None:
+            os.kill(pids[victim], signal.SIGKILL)
+            killed_at = time.monotonic()
+        rc = proc.wait(timeout=timeout)
+        ended_at = time.monotonic()
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+        reader.join(5)
+    errors = [ln.rstrip() for ln in lines if ln.startswith("cst-ros launch: error:")]
+    left = {n: p for n, p in pids.items() if _alive(p)}
+    bag = os.path.join(workdir, "runs", name, f"{name}.mcap")
+    recovered = bag[:-len(".mcap")] + ".recovered.mcap"
+    readable = None
+    try:
+        result = check(recovered if os.path.exists(recovered) else bag)
+        readable = f"{sum(result['counts'].values())} messages"
+    except (BagError, OSError) as exc:
+        readable = f"unreadable: {exc}"
+    return {"victim": victim, "killed": killed_at is not None, "rc": rc,
+            "seconds": None if killed_at is None else ended_at - killed_at,
+            "errors": errors, "left": left, "bag": readable,
+            "recovered": os.path.exists(recovered),
+            "tracebacks": sum("Traceback (most recent call last)" in ln for ln in lines),
+            "output": "".join(lines)}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--only", nargs="+", choices=PROCESSES, default=PROCESSES)
+    p.add_argument("--experiment", default="mass_spring")
+    p.add_argument("--dir", help="where runs/ goes (default: a temporary directory)")
+    a = p.parse_args(argv)
+    workdir = a.dir or tempfile.mkdtemp(prefix="cst_kill_")
+    os.makedirs(workdir, exist_ok=True)
+    print(f"kill -9 during `cst-ros launch {a.experiment}`, in {workdir}")
+    print(f"{'killed':<18} {'rc':>3} {'s to exit':>9} {'left':>5} {'tracebacks':>10}  bag; "
+          f"error line")
+    bad = 0
+    for victim in a.only:
+        r = kill_run(victim, workdir, a.experiment)
+        ok = (r["killed"] and r["rc"] == 1 and r["seconds"] < 10 and not r["left"]
+              and len(r["errors"]) == 1 and not r["bag"].startswith("unreadable")
+              and not r["tracebacks"])
+        bad += not ok
+        secs = "-" if r["seconds"] is None else f"{r['seconds']:.1f}"
+        print(f"{victim:<18} {r['rc']:>3} {secs:>9} {len(r['left']):>5} {r['tracebacks']:>10}  "
+              f"{r['bag']}{' (recovered)' if r['recovered'] else ''}; "
+              f"{r['errors'][0] if r['errors'] else '(no error line)'}"
+              + ("" if ok else "   <-- FAILED"), flush=True)
+        if not ok:
+            print("    " + "\n    ".join(r["output"].splitlines()[-12:]))
+    print(f"\n{len(a.only) - bad}/{len(a.only)} kills ended with rc 1, one error line, < 10 s, "
+          f"nothing left, the bag readable")
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
