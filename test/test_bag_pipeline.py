@@ -8,6 +8,7 @@
 """
 import json
 import os
+import re
 import subprocess
 import sys
 import threading
@@ -97,6 +98,44 @@ def test_bag_evaluate_reproduces_every_recorded_model(run_dir, tmp_path):
     assert all(d is not None and d <= 1e-9 for d in report["checks"].values())
     assert set(report["fresh_evaluation"]) == {"transfer", "no_transfer"}
     assert "OK: every recorded model is reproduced" in proc.stdout
+    assert "recording: complete: 0 lost" in proc.stdout and report["recording"]["complete"]
+
+
+def test_every_sent_message_is_in_the_bag(run_dir):
+    from cst_ros.bag.counts import check
+    result = check(bag_of(run_dir))
+    assert result["problems"] == [] and result["lost"] == 0
+    assert result["reporters"] == result["final_reporters"] == len(GRAPH) + 1  # + the monitor
+    for topic in ("/source/model/request", "/source/model/reply", "/target/model/request",
+                  "/pi_tr/reply", "/source/fvi/progress", "/source/fvi/result", "/chi"):
+        row = result["topics"][topic]
+        assert row["sent"] == row["recorded"] > 0 and not row["early"], (topic, row)
+    assert all(req == rep for req, rep in result["rpc"].values()), result["rpc"]
+    proc = subprocess.run(CLI + ["bag", "check", bag_of(run_dir)], capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == 0 and "complete: 0 lost" in proc.stdout, proc.stdout
+    info = subprocess.run(CLI + ["bag", "info", bag_of(run_dir)], capture_output=True,
+                          text=True, timeout=60)
+    assert re.search(r"^Recorder: +(\d+) received, \1 written, 0 lost$", info.stdout, re.M), \
+        info.stdout[-500:]
+
+
+def test_bag_evaluate_fails_on_an_unproven_recording_unless_allow_loss(run_dir, tmp_path):
+    # a bag cut just before the recorder's closing record, then recovered: every message
+    # is there, but nothing says how many the recorder lost
+    data = open(bag_of(run_dir), "rb").read()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[:data.index(b"cst_ros_recorder") - 13])  # opcode, length, name length
+    fixed = tmp_path / "fixed.mcap"
+    subprocess.run(CLI + ["bag", "recover", str(cut), str(fixed)], check=True,
+                   capture_output=True, timeout=60)
+    base = CLI + ["bag", "evaluate", str(fixed), "--fresh-starts", "20"]
+    strict = subprocess.run(base, capture_output=True, text=True, timeout=120)
+    assert strict.returncode == 1 and "OK: every recorded model" in strict.stdout
+    assert "NOT PROVEN COMPLETE: no cst_ros_recorder metadata" in strict.stdout
+    lenient = subprocess.run(base + ["--allow-loss"], capture_output=True, text=True,
+                             timeout=120)
+    assert lenient.returncode == 0 and "(accepted: --allow-loss)" in lenient.stdout
 
 
 def test_bag_evaluate_reports_a_mismatch_when_the_parameters_differ(run_dir, tmp_path):
