@@ -21,7 +21,9 @@ test: $(STAMP)
 	$(VENV)/bin/python -m pytest -q test
 
 bench: $(STAMP)
-	for b in bench/bench_*.py; do $(VENV)/bin/python $$b || exit 1; done
+	# the launch soak (~7 min) and kill -9 rotation (~2 min) are run by hand
+	for b in bench/bench_*.py; do case $$b in *bench_launch_*) continue;; esac; \
+		$(VENV)/bin/python $$b || exit 1; done
 
 clean:
 	rm -rf $(VENV) runs build *.egg-info

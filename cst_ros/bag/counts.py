@@ -8,9 +8,10 @@ Two records make the proof (see ``msg_docs/bags.md``):
 * the ``/cst_ros/sent`` reports of every cst_ros process (:mod:`cst_ros.ros.sent`):
   per topic, how many messages its publishers sent and when the first one went out.
 
-A topic whose first message was sent after the recorder subscribed must be in the bag
+A topic whose first message was sent after the launch's start gate must be in the bag
 completely; one that started earlier (``joint_states`` streams from a simulator's start)
-can only be checked for "not more than sent".  Decoding the reports needs rclpy.
+can only be checked for "not more than sent" (without a gate: after the recorder
+subscribed and a publisher last matched it).  Decoding the reports needs rclpy.
 """
 from __future__ import annotations
 
@@ -108,16 +109,16 @@ def check(path, run_id: Optional[str] = None) -> Dict[str, Any]:
             entry = sent.setdefault(topic, [0, first])
             entry[0] += n
             entry[1] = min(entry[1], first)
-    # the later of subscription and last publisher match: a volatile publisher sends only
-    # to the readers it has matched
-    # to the readers it has matched; and what went out before the launch's start gate is
-    # not the run's gated traffic (a matched reader is no proof that the writer matched it)
+    # With a start gate (cst-ros launch) only what went out before it is exempt: the
+    # recorder was subscribed to every topic then, and a topic that appears later must be
+    # caught in full too. Without one, the later of subscription and last publisher match:
+    # a volatile publisher sends only to the readers it has matched.
     expected, started = _experiment(path, truncated)
     subscribed = dict((recorder or {}).get('subscribed_ns', {}))
     for topic, ns in (recorder or {}).get('matched_ns', {}).items():
         subscribed[topic] = max(ns, subscribed.get(topic, 0))
     if started is not None:
-        subscribed = {t: max(ns, started) for t, ns in subscribed.items()}
+        subscribed = {t: started for t in sent}
     topics, missing, extra = {}, [], []
     for topic, (n, first) in sorted(sent.items()):
         recorded = counts.get(topic, 0)

@@ -51,7 +51,9 @@ class BackgroundNode:
 
     def close(self):
         """Stop the spin thread first, then the context (the thread never waits on a
-        dead context, which would abort the process)."""
+        dead context, which would abort the process). Idempotent."""
+        if self._closing:
+            return
         self._closing = True
         self.thread.join(timeout=2)
         self.executor.shutdown()
