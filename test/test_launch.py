@@ -54,6 +54,7 @@ def test_ctrl_c_stops_every_node_and_leaves_no_orphans():
             proc.kill()
     assert proc.returncode == 130, rest[-2000:]
     assert "interrupted" in rest
+    assert "Traceback" not in rest and "exited with code 0" in rest, rest[-3000:]
     gone_by = time.monotonic() + 10
     while any(_alive(p) for p in pids.values()) and time.monotonic() < gone_by:
         time.sleep(0.1)
