@@ -116,7 +116,9 @@ class Diagnostics:
         from diagnostic_msgs.msg import DiagnosticArray
         self.node, self.name = node, name
         self.latched = node.create_publisher(DiagnosticArray, topic, latched_qos())
-        self.aggregate = node.create_publisher(DiagnosticArray, "/diagnostics", reliable_qos(10))
+        # depth 100 like every volatile topic the recorder must get in full (see joint_states)
+        self.aggregate = node.create_publisher(DiagnosticArray, "/diagnostics",
+                                               reliable_qos(100))
 
     def publish(self, message, values):
         """An OK status with ``values`` (dict) as key/value strings."""

@@ -105,7 +105,9 @@ class SimulatorNode(Node):
         self.live_rng = np.random.default_rng(self.values["seed"])  # resets are reproducible
         self.state = self.system.sample_states(self.live_rng, 1)
         self.command = 0.0
-        self.js_pub = self.create_publisher(JointState, "joint_states", reliable_qos(10))
+        # 100 (20 s at 5 Hz), not 10: while RPC batches flood the recorder a lost sample is
+        # repaired only after a heartbeat; a keep-last 10 writer had replaced it by then
+        self.js_pub = self.create_publisher(JointState, "joint_states", reliable_qos(100))
         self.create_subscription(Float64MultiArray, "commands", self._on_command, reliable_qos(10))
         if self.values["live"]:
             self.create_timer(self.system.dt, self._live_step)
