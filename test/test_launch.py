@@ -155,8 +155,9 @@ def test_a_start_up_failure_is_one_line_and_rc_1(tmp_path):
                           cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 1, proc.stdout + proc.stderr  # not 134 (SIGABRT)
     errors = [ln for ln in proc.stderr.splitlines() if ln.startswith("cst-ros launch: error:")]
-    assert len(errors) == 1 and "mapper" in errors[0] and "exited with code 1" in errors[0], \
-        proc.stderr
+    # mapper and transfer both declare mapping.beta1: whichever exits first is reported
+    assert len(errors) == 1 and re.search(r"error: (mapper|transfer) \(pid \d+\) exited with "
+                                          r"code 1: .*mapping\.beta1", errors[0]), proc.stderr
     assert "Traceback" not in proc.stdout + proc.stderr
 
 

@@ -87,8 +87,8 @@ def run_node(node_factory: Callable[[], Node], argv: Optional[Sequence[str]] = N
     # Our own handlers instead of rclpy's: rclpy's shut the context down at once, under
     # the feet of RPC-client threads and worker threads still publishing (tracebacks).
     # Here the first signal only ends the spin loop; the shutdown below is ordered.
-    previous = {sig: signal.signal(sig, lambda *_: stop.set())
-                for sig in (signal.SIGINT, signal.SIGTERM)}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
     node = None
     executor = None
     reporter = None
@@ -120,9 +120,17 @@ def run_node(node_factory: Callable[[], Node], argv: Optional[Sequence[str]] = N
     except (KeyboardInterrupt, ExternalShutdownException):
         pass  # a signal arrived outside spin() or rclpy re-raised it
     finally:
+        # The handlers stay: a second signal (`ros2 launch` SIGINTs its nodes itself on top
+        # of the terminal's Ctrl-C to the group) must not raise KeyboardInterrupt in the
+        # middle of the shutdown or the interpreter's exit (measured: exit code -2).
         _shutdown(node, executor, reporter)
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+    if stop.is_set():
+        # Everything is closed; the interpreter's own teardown (module by module, numpy,
+        # scipy) only adds seconds under load, long enough for `ros2 launch` to escalate
+        # to SIGTERM, which then kills the half-finalized process (measured: exit -15).
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)
     return 0
 
 
