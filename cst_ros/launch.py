@@ -139,17 +139,31 @@ class _Monitor:
                 raise LaunchError(reason)
             time.sleep(0.05)  # rclpy offers no graph-change wait; the recorder polls at 0.1 s
 
-    def start_run(self, timeout=30.0):
-        """Call the gated nodes' start services (std_srvs/Trigger)."""
+    def start_run(self, timeout=30.0, abort=None):
+        """Call the gated nodes' start services (std_srvs/Trigger); ``abort()`` (a reason
+        or None) is checked while waiting, so a process that dies ends the wait at once."""
         from std_srvs.srv import Trigger
+
+        def check():
+            reason = abort() if abort else None
+            if reason:
+                raise LaunchError(f"{reason} while starting")
+
         for name in _GATED.values():
             client = self.node.create_client(Trigger, name)
-            if not client.wait_for_service(timeout_sec=timeout):
-                raise LaunchError(f"service {name} did not appear within {timeout:g} s")
+            deadline = time.monotonic() + timeout
+            while not client.wait_for_service(timeout_sec=0.25):
+                check()
+                if time.monotonic() > deadline:
+                    raise LaunchError(f"service {name} did not appear within {timeout:g} s")
             done = threading.Event()
             future = client.call_async(Trigger.Request())
             future.add_done_callback(lambda _f: done.set())
-            if not done.wait(timeout) or not future.result().success:
+            while not done.wait(0.25):
+                check()
+                if time.monotonic() > deadline:
+                    break
+            if not done.is_set() or not future.result().success:
                 raise LaunchError(f"{name} did not start: "
                                   f"{future.result().message if future.done() else 'no reply'}")
 
@@ -254,7 +268,7 @@ def _start_graph(args, launcher, recorder, bag, n, seed, run_id, holder):
             print(f"cst-ros launch: the recorder is not subscribed to {missing} yet; "
                   f"their first messages may be missing from the bag", file=sys.stderr)
         started_ns = time.time_ns()
-        monitor.start_run()
+        monitor.start_run(abort=lambda: _dead(launcher, recorder))
         monitor.publish_gate(started_ns)
     return monitor
 

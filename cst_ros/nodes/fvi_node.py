@@ -29,7 +29,7 @@ from cst_ros.nodes.common import (EXPERIMENT_PARAMS, FVI_PARAMS, MODEL_REPLY, MO
                                   PI_TR, PROGRESS, PSI, RESULT,
                                   TASK_DESCRIPTION, RemotePolicy, RemoteSystem, introspect,
                                   latched_qos,
-                                  make_setup, parse_description, reliable_qos, role_params)
+                                  make_setup, parse_description, role_params)
 from cst_ros.ros.arrays import batch_to_msg
 from cst_ros.ros.params import Param, declare_params
 from cst_ros.ros.rpc import ArrayRpcClient
@@ -62,7 +62,10 @@ class FviNode(Node):
             self.create_subscription(Float64MultiArray, prefix, self._on_pi_tr, latched_qos())
             self.policy_client = ArrayRpcClient(prefix + "/request", prefix + "/reply", node=self)
         self.psi_pub = self.create_publisher(Float64MultiArray, "~/" + PSI, latched_qos())
-        self.progress_pub = self.create_publisher(String, "~/" + PROGRESS, reliable_qos(100))
+        # transient local: a writer can match the recorder's reader later than the launch's
+        # start gate sees that reader (measured: 12 of 17 progress messages missing in 1 of
+        # 20 soak runs, no loss event); its history then still reaches the recorder
+        self.progress_pub = self.create_publisher(String, "~/" + PROGRESS, latched_qos(100))
         self.result_pub = self.create_publisher(String, "~/" + RESULT, latched_qos())
         introspect(self, self.create_service(Trigger, "~/run", self._run_srv))
         waiting = "task description" + (" and pi_tr" if self.mode == "transfer" else "")
