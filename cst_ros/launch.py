@@ -104,6 +104,15 @@ class _Monitor:
         self.problems = []  # error results, results of other runs: the first one ends the run
         self.changed = threading.Event()
         self.reporter = SentReporter(self.node, run_id=run_id)
+        self.matched = {}  # node name -> topic -> subscriptions its publishers matched
+        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+        from cst_ros.ros.sent import SENT_TOPIC
+        self.node.create_subscription(
+            DiagnosticArray, SENT_TOPIC, self._on_sent,
+            QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+                       reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.TRANSIENT_LOCAL))
         for key, topic in RESULTS.items():
             self.node.create_subscription(String, topic,
                                           lambda m, k=key, t=topic: self._on_result(k, t, m),
@@ -138,6 +147,38 @@ class _Monitor:
             if reason:
                 raise LaunchError(reason)
             time.sleep(0.05)  # rclpy offers no graph-change wait; the recorder polls at 0.1 s
+
+    def _on_sent(self, msg):
+        self.changed.set()
+        for status in msg.status:
+            self.matched[status.name] = {kv.key[len("matched "):]: int(kv.value)
+                                         for kv in status.values
+                                         if kv.key.startswith("matched ")}
+
+    def wait_matched(self, nodes, timeout, abort=None):
+        """Wait until every publisher of ``nodes`` has matched every subscription of its
+        topic in the graph (the nodes report it on /cst_ros/sent): a volatile writer sends
+        nothing to a reader it has not matched, even if that reader matched the writer.
+        Returns what is still unmatched after ``timeout``."""
+        deadline = time.monotonic() + timeout
+        while True:
+            pending = []
+            for name in nodes:
+                topics = self.matched.get(name)
+                if topics is None:
+                    pending.append(f"{name}: no report yet")
+                    continue
+                for topic, n in topics.items():
+                    need = self.node.count_subscribers(topic)
+                    if n < need:
+                        pending.append(f"{topic} ({name}: {n} of {need})")
+            if not pending or time.monotonic() > deadline:
+                return pending
+            reason = abort() if abort else None
+            if reason:
+                raise LaunchError(f"{reason} while starting")
+            self.changed.wait(0.05)  # woken by every report; graph changes are polled
+            self.changed.clear()
 
     def start_run(self, timeout=30.0, abort=None):
         """Call the gated nodes' start services (std_srvs/Trigger); ``abort()`` (a reason
@@ -267,6 +308,13 @@ def _start_graph(args, launcher, recorder, bag, n, seed, run_id, holder):
         if missing:
             print(f"cst-ros launch: the recorder is not subscribed to {missing} yet; "
                   f"their first messages may be missing from the bag", file=sys.stderr)
+        # ... and every publisher has matched the recorder (discovery is per direction)
+        unmatched = monitor.wait_matched(reporters[1:], timeout=30,
+                                         abort=lambda: _dead(launcher, recorder))
+        if unmatched:
+            print(f"cst-ros launch: after 30 s these publishers still have not matched every "
+                  f"subscriber: {unmatched[:5]}; their messages may be missing from the bag",
+                  file=sys.stderr)
         started_ns = time.time_ns()
         monitor.start_run(abort=lambda: _dead(launcher, recorder))
         monitor.publish_gate(started_ns)

@@ -47,7 +47,8 @@ def _reports(path, allow_truncated):
     for m in iter_raw(path, topics=[SENT_TOPIC], allow_truncated=allow_truncated):
         for status in deserialize_message(m.data, DiagnosticArray).status:
             key = f'{status.name} ({status.hardware_id})'
-            values = {kv.key: kv.value for kv in status.values}
+            values = {kv.key: kv.value for kv in status.values
+                      if not kv.key.startswith('matched ')}
             last[key] = {'final': status.message == 'final', 'run_id': values.pop('run_id', ''),
                          'topics': {t: tuple(int(x) for x in v.split())
                                     for t, v in values.items()}}

@@ -446,7 +446,10 @@ def main(argv: Optional[Sequence[str]] = None,
     def on_signal(signum, _frame):
         stop.set()
 
+    from cst_ros.ros import early_signals  # imported (handlers installed) before ours
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    if early_signals.received is not None:
+        stop.set()  # asked to stop while the modules were being imported
     node = None
     try:
         try:

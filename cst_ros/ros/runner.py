@@ -27,7 +27,7 @@ from rclpy.logging import get_logger
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
-from cst_ros.ros import sent
+from cst_ros.ros import early_signals, sent  # early_signals: before our handlers
 
 
 #: Set by :class:`cst_ros.ros.launcher.Launcher` in each node's environment.
@@ -89,6 +89,8 @@ def run_node(node_factory: Callable[[], Node], argv: Optional[Sequence[str]] = N
     # Here the first signal only ends the spin loop; the shutdown below is ordered.
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    if early_signals.received is not None:
+        stop.set()  # asked to stop while the modules were being imported
     node = None
     executor = None
     reporter = None
@@ -102,6 +104,9 @@ def run_node(node_factory: Callable[[], Node], argv: Optional[Sequence[str]] = N
         except Exception as exc:  # noqa: BLE001 - rcl's argument/params-file errors
             print(f'{name}: cannot start: {_one_line(exc)}', file=sys.stderr, flush=True)
             return 1
+        sent.install()  # before the node: its publishers are tracked from creation on
+        if stop.is_set():
+            return 0
         try:
             node = node_factory()
         except (ValueError, ParameterException) as exc:
@@ -109,7 +114,6 @@ def run_node(node_factory: Callable[[], Node], argv: Optional[Sequence[str]] = N
                 return 0  # interrupted while starting
             get_logger(name).fatal(f'cannot start: {exc}')
             return 1
-        sent.install()
         reporter = sent.SentReporter(node)
         executor = MultiThreadedExecutor(num_threads=num_threads) if multi_threaded \
             else SingleThreadedExecutor()

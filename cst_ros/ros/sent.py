@@ -9,7 +9,10 @@ sent, and reports the counts as one ``diagnostic_msgs/DiagnosticStatus``:
 * ``message``: ``final`` (sent at a clean stop, after which the process publishes
   nothing) or ``running`` (sent at most every ``period`` seconds while the counts change);
 * ``values``: ``run_id``, then one ``KeyValue`` per topic: key = topic name, value =
-  ``<count> <first publish time, ns since the epoch>``.
+  ``<count> <first publish time, ns since the epoch>``, and per topic of the process's
+  publishers key ``matched <topic>``, value = the fewest subscriptions one of them has
+  matched (the launch's start gate waits until that is every subscription in the graph:
+  a writer that has not matched the recorder's reader sends it nothing).
 
 Counted is every ``rclpy.publisher.Publisher.publish`` of the process, i.e. also the
 RPC clients' helper nodes. Not counted: ``/cst_ros/sent`` itself, ``/rosout`` (written
@@ -21,6 +24,7 @@ from __future__ import annotations
 import os
 import threading
 import time
+import weakref
 from typing import Dict, Optional, Tuple
 
 SENT_TOPIC = "/cst_ros/sent"
@@ -28,17 +32,29 @@ _NOT_COUNTED = frozenset({SENT_TOPIC, "/rosout", "/parameter_events"})
 
 _lock = threading.Lock()
 _counts: Dict[str, list] = {}  # topic -> [count, first publish ns]
+_publishers: 'weakref.WeakSet' = weakref.WeakSet()
 _installed = False
 
 
 def install() -> None:
-    """Count every publish of this process from now on (idempotent)."""
+    """Count every publish of this process from now on, and keep track of the publishers
+    created from now on (idempotent; call it before the nodes are created)."""
     global _installed
     with _lock:
         if _installed:
             return
+        from rclpy.node import Node
         from rclpy.publisher import Publisher
         original = Publisher.publish
+        original_create = Node.create_publisher
+
+        def create_publisher(self, *args, **kwargs):
+            publisher = original_create(self, *args, **kwargs)
+            _publishers.add(publisher)
+            return publisher
+
+        create_publisher.__doc__ = original_create.__doc__
+        Node.create_publisher = create_publisher
 
         def publish(self, msg):
             original(self, msg)  # counted only once it was handed to the middleware
@@ -63,10 +79,23 @@ def counts() -> Dict[str, Tuple[int, int]]:
         return {t: (c, first) for t, (c, first) in _counts.items()}
 
 
+def matched() -> Dict[str, int]:
+    """topic -> the fewest subscriptions matched by one of this process's publishers."""
+    out: Dict[str, int] = {}
+    for publisher in list(_publishers):
+        try:
+            topic, n = publisher.topic_name, publisher.get_subscription_count()
+        except Exception:  # noqa: BLE001 - destroyed meanwhile: no longer ours to report
+            continue
+        if topic not in _NOT_COUNTED:
+            out[topic] = min(n, out.get(topic, n))
+    return out
+
+
 class SentReporter:
     """Publishes this process's counts on ``/cst_ros/sent`` (latched, one per process)."""
 
-    def __init__(self, node, period: float = 1.0, run_id: Optional[str] = None):
+    def __init__(self, node, period: float = 0.25, run_id: Optional[str] = None):
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
         install()
@@ -89,6 +118,7 @@ class SentReporter:
         values = [KeyValue(key="run_id", value=self.run_id)]
         values += [KeyValue(key=t, value=f"{c} {first}") for t, (c, first)
                    in sorted(counts().items())]
+        values += [KeyValue(key=f"matched {t}", value=str(n)) for t, n in sorted(matched().items())]
         status = DiagnosticStatus(level=DiagnosticStatus.OK,
                                   name=self.node.get_fully_qualified_name(),
                                   hardware_id=f"pid {os.getpid()}",
@@ -101,7 +131,7 @@ class SentReporter:
         """Publish the counts if they changed since the last report."""
         if self._final:
             return
-        now = counts()
+        now = (counts(), matched())
         if now == self._last:
             return
         self._last = now
