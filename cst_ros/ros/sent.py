@@ -139,9 +139,22 @@ class SentReporter:
 
     def final(self, timeout: float = 2.0) -> bool:
         """Publish the final counts and wait until every subscriber (the recorder) has
-        acknowledged them; False if that took longer than ``timeout`` seconds."""
+        acknowledged them and everything else this process's publishers sent; False if
+        that took longer than ``timeout`` seconds in all (a dead reader never acks).
+
+        Without the wait, the last messages (an FVI node's last progress report) can
+        still be in the writer's queue when the process exits: measured once, 1 of 2
+        progress messages missing from a bag."""
         from rclpy.duration import Duration
         self._final = True
         self._timer.cancel()
         self._pub.publish(self.message(final=True))
-        return self._pub.wait_for_all_acked(Duration(seconds=timeout))
+        deadline = time.monotonic() + timeout
+        acked = True
+        for publisher in [self._pub] + [p for p in list(_publishers) if p is not self._pub]:
+            left = deadline - time.monotonic()
+            try:
+                acked = publisher.wait_for_all_acked(Duration(seconds=max(0.0, left))) and acked
+            except Exception:  # noqa: BLE001 - destroyed meanwhile: nothing left to deliver
+                continue
+        return acked
