@@ -383,6 +383,21 @@ class BagRecorder(Node):
             before = self._received
             executor.spin_once(timeout_sec=0.02)
             idle_rounds = idle_rounds + 1 if self._received == before else 0
+        # spin_once runs one callback, maybe the graph timer: three idle rounds do not prove
+        # that every subscription is empty (a run's last /target/fvi_transfer/psi, already
+        # acknowledged, was missing from a bag). Take what each one still holds directly.
+        for topic, sub in list(self._subs.items()):
+            cls = message_class(self._types[topic])
+            with sub.handle:
+                while True:
+                    taken = sub.handle.take_message(cls, True)
+                    if taken is None:
+                        break
+                    data, info = taken
+                    received = info['received_timestamp'] or time.time_ns()
+                    self._queue.put((topic, self._types[topic], data, received,
+                                     info['source_timestamp'] or received))
+                    self._received += 1
         return self._received - start_count
 
     def close(self) -> None:
