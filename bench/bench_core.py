@@ -93,7 +93,7 @@ STAGES = (("source policy (Alg. 4) + its evaluation", "source_seconds"),
 def stage_shares(rows):
     """CPU seconds per stage summed over the grid's rows; per-seed and per-count stages
     are counted once (they are copied into every row of their seed / count)."""
-    totals = dict.fromkeys(k for _, k in STAGES, 0.0)
+    totals = dict.fromkeys((k for _, k in STAGES), 0.0)
     seen_seed, seen_count = set(), set()
     for r in rows:
         if (r["experiment"], r["seed"]) not in seen_seed:

@@ -20,7 +20,7 @@ from std_msgs.msg import Float64MultiArray  # noqa: E402
 from cst_ros.ros.arrays import batch_to_msg, msg_tags  # noqa: E402
 from cst_ros.ros.background import BackgroundNode  # noqa: E402
 from cst_ros.ros.launcher import Launcher  # noqa: E402
-from cst_ros.ros.rpc import DEFAULT_DEPTH, rpc_qos  # noqa: E402
+from cst_ros.ros.rpc import QUEUE_LIMIT, rpc_qos  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 SERVER = REPO / "test" / "ros_helpers" / "rpc_server.py"
@@ -122,7 +122,7 @@ def test_a_full_queue_answers_busy_at_once_and_every_request_gets_one_reply(serv
     busy = [(at, tags) for at, tags in replies if any(t.startswith("error:busy:") for t in tags)]
     slow_done = next(at for at, tags in replies if tags[0] == "request_id:bp:slow")
     # at most DEPTH wait while one is being handled; the rest are told at once
-    assert len(busy) >= 101 - (DEFAULT_DEPTH + 1), len(busy)
+    assert len(busy) >= 101 - (QUEUE_LIMIT + 1), len(busy)
     assert all(at < slow_done for at, _ in busy)
     answered = [tags for _, tags in replies if len(tags) == 1]
     assert len(answered) + len(busy) == 101  # the others got their results

@@ -41,6 +41,7 @@ chunk_size, compression, flush_interval
 from __future__ import annotations
 
 import importlib
+import json
 import queue
 import re
 import signal
@@ -66,6 +67,7 @@ from .writer import DEFAULT_CHUNK_SIZE, BagError, BagWriter
 __all__ = ['BagRecorder', 'default_output', 'main', 'message_class', 'subscription_qos']
 
 _SERVICE_EVENT_SUFFIX = '/_service_event'
+RECORDER_METADATA = 'cst_ros_recorder'  # see cst_ros.bag.counts
 _STOP = object()
 _DRAIN_BATCH = 1000  # most messages taken per callback, so one busy topic cannot starve others
 _BACKLOG_WARNING = 20000
@@ -186,6 +188,9 @@ class BagRecorder(Node):
         self._ignored: set = set()
         self._received = 0
         self._lost = 0
+        self._lost_by_topic: Dict[str, int] = {}
+        self._subscribed_ns: Dict[str, int] = {}
+        self._matched_ns: Dict[str, int] = {}
         self._write_error: Optional[str] = None
         self._closed = False
         self._writer = threading.Thread(target=self._write_loop, name='bag_writer', daemon=True)
@@ -246,6 +251,8 @@ class BagRecorder(Node):
             self.get_logger().warning(
                 f'{topic}: publishers use {type_name} {graph_hash} but the installed definition '
                 f'is {local_hash}; the stored schema may not match the data')
+        # before the subscription exists: a message sent after this moment must be in the bag
+        self._subscribed_ns.setdefault(topic, time.time_ns())
         sub = self._create_sub(topic, type_name, cls, qos)
         self._subs[topic] = sub
         self._sub_qos[topic] = qos
@@ -281,6 +288,8 @@ class BagRecorder(Node):
 
         def on_lost(event, _topic=topic):
             self._lost += event.total_count_change
+            self._lost_by_topic[_topic] = self._lost_by_topic.get(_topic, 0) + \
+                event.total_count_change
             self.get_logger().warning(
                 f'{_topic}: the middleware lost {event.total_count_change} message(s) '
                 f'({event.total_count} so far)')
@@ -289,7 +298,14 @@ class BagRecorder(Node):
             self.get_logger().warning(
                 f'{_topic}: a publisher offers incompatible QoS ({event.last_policy_kind})')
 
-        events = SubscriptionEventCallbacks(message_lost=on_lost, incompatible_qos=on_incompatible)
+        def on_matched(event, _topic=topic):
+            # a volatile publisher sends only to readers it has matched: what it sent
+            # before the last match of this topic cannot be expected in the bag
+            if event.current_count_change > 0:
+                self._matched_ns[_topic] = time.time_ns()
+
+        events = SubscriptionEventCallbacks(message_lost=on_lost, incompatible_qos=on_incompatible,
+                                            matched=on_matched)
         try:
             sub = self.create_subscription(cls, topic, on_message, qos, raw=True,
                                            event_callbacks=events)
@@ -367,6 +383,21 @@ class BagRecorder(Node):
             before = self._received
             executor.spin_once(timeout_sec=0.02)
             idle_rounds = idle_rounds + 1 if self._received == before else 0
+        # spin_once runs one callback, maybe the graph timer: three idle rounds do not prove
+        # that every subscription is empty (a run's last /target/fvi_transfer/psi, already
+        # acknowledged, was missing from a bag). Take what each one still holds directly.
+        for topic, sub in list(self._subs.items()):
+            cls = message_class(self._types[topic])
+            with sub.handle:
+                while True:
+                    taken = sub.handle.take_message(cls, True)
+                    if taken is None:
+                        break
+                    data, info = taken
+                    received = info['received_timestamp'] or time.time_ns()
+                    self._queue.put((topic, self._types[topic], data, received,
+                                     info['source_timestamp'] or received))
+                    self._received += 1
         return self._received - start_count
 
     def close(self) -> None:
@@ -380,6 +411,21 @@ class BagRecorder(Node):
         self._subs.clear()
         self._queue.put(_STOP)
         self._writer.join()
+        try:
+            # one MCAP record, written whole here or (killed recorder) not at all
+            self._bag.add_metadata(RECORDER_METADATA, {
+                'complete': 'true',
+                'messages_received': str(self._received),
+                'messages_written': str(self._bag.message_count),
+                'messages_lost': str(self._lost),
+                'lost_by_topic': json.dumps(self._lost_by_topic, sort_keys=True),
+                'subscribed_ns': json.dumps(self._subscribed_ns, sort_keys=True),
+                'matched_ns': json.dumps(self._matched_ns, sort_keys=True),
+                'write_error': self._write_error or '',
+            })
+            self._bag.update_metadata(custom_data={'cst_ros.messages_lost': str(self._lost)})
+        except (OSError, BagError) as err:
+            self.get_logger().error(f'Could not write the recording record to {self.path}: {err}')
         try:
             self._bag.close()
         except OSError as err:
@@ -415,7 +461,10 @@ def main(argv: Optional[Sequence[str]] = None,
     def on_signal(signum, _frame):
         stop.set()
 
+    from cst_ros.ros import early_signals  # imported (handlers installed) before ours
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    if early_signals.received is not None:
+        stop.set()  # asked to stop while the modules were being imported
     node = None
     try:
         try:

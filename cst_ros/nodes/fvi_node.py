@@ -30,7 +30,7 @@ from cst_ros.nodes.common import (EXPERIMENT_PARAMS, FVI_PARAMS, MODEL_REPLY, MO
                                   PI_TR, PROGRESS, PSI, RESULT,
                                   TASK_DESCRIPTION, RemotePolicy, RemoteSystem, check_actions,
                                   guarded, introspect, latched_qos, make_setup,
-                                  parse_description, reliable_qos, role_params, same_task)
+                                  parse_description, role_params, same_task)
 from cst_ros.ros.arrays import MAX_ABS, batch_to_msg, msg_to_batch
 from cst_ros.ros.params import Param, declare_params
 from cst_ros.ros.rpc import ArrayRpcClient
@@ -65,7 +65,10 @@ class FviNode(Node):
                                      guarded(self, prefix, self._on_pi_tr), latched_qos())
             self.policy_client = ArrayRpcClient(prefix + "/request", prefix + "/reply", node=self)
         self.psi_pub = self.create_publisher(Float64MultiArray, "~/" + PSI, latched_qos())
-        self.progress_pub = self.create_publisher(String, "~/" + PROGRESS, reliable_qos(100))
+        # transient local: a writer can match the recorder's reader later than the launch's
+        # start gate sees that reader (measured: 12 of 17 progress messages missing in 1 of
+        # 20 soak runs, no loss event); its history then still reaches the recorder
+        self.progress_pub = self.create_publisher(String, "~/" + PROGRESS, latched_qos(100))
         self.result_pub = self.create_publisher(String, "~/" + RESULT, latched_qos())
         introspect(self, self.create_service(Trigger, "~/run", self._run_srv))
         waiting = "task description" + (" and pi_tr" if self.mode == "transfer" else "")
@@ -139,7 +142,8 @@ class FviNode(Node):
             self._run()
         except Exception as exc:  # noqa: BLE001 - reported on ~/result; the node keeps serving
             self.get_logger().error(f"{self.mode} run failed: {exc}")
-            self.result_pub.publish(String(data=json.dumps({"mode": self.mode, "error": str(exc)})))
+            self.result_pub.publish(String(data=json.dumps({"mode": self.mode, "error": str(exc),
+                                                            "run_id": self.values["run_id"]})))
 
     def _progress(self, t0):
         def cb(outer, backups, delta, psi):
@@ -177,7 +181,8 @@ class FviNode(Node):
             psi = np.array(result["psi_alg4"])
         self.psi_pub.publish(batch_to_msg(psi[None, :], tags=[
             f"features:{self.values[self.role + '.features']}", f"mode:{self.mode}"]))
-        result.update(mode=self.mode, seed=seed, samples=n, wall_seconds=time.perf_counter() - t0)
+        result.update(mode=self.mode, seed=seed, samples=n, run_id=self.values["run_id"],
+                      wall_seconds=time.perf_counter() - t0)
         self.result_pub.publish(String(data=json.dumps(result)))
         key = "source_final_reward" if self.mode == "source" else "alg4_final_reward"
         self.get_logger().info(f"{self.mode} done in {result['wall_seconds']:.2f} s: final-state "

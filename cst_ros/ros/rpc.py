@@ -53,8 +53,13 @@ PONG_TAG = 'pong'
 # Each blocking query() keeps one request in flight, so this covers 64
 # concurrent callers (threads, processes); the server answers the 65th
 # waiting request with 'busy: ...' (ArrayRpcServer).
-DEFAULT_DEPTH = 64
-# History of a server's request subscription (see ArrayRpcServer).
+QUEUE_LIMIT = 64
+# QoS depth of both RPC topics: 0 = keep all, so that a reliable reader that
+# is not the peer (the bag recorder) gets every request and reply (measured:
+# keep-last 64 lost 20-26 messages to the recorder in 2 of 4 launches).
+DEFAULT_DEPTH = 0
+# History of a server's request subscription when a keep-last depth is asked
+# for (see ArrayRpcServer).
 INTAKE_DEPTH = 1024
 _MAX_REASON = 1000
 # While matched but not yet answered, a ping is repeated this often: a reader
@@ -65,10 +70,36 @@ _PING_RESEND_S = 0.1
 # counts at least this often while waiting. Fast DDS sends the events, so
 # normally the wait ends as soon as discovery completes.
 _RECHECK_S = 0.25
+# A request whose reply has not come after this long is sent again with the same request
+# id (then after twice as long, ...): a lost request or reply costs one interval, not the
+# caller's whole timeout. Servers are pure functions of the request, so answering a
+# repeated id again is harmless; the client keeps the first reply and drops the rest.
+DEFAULT_RETRY_S = 2.0
+
+# Set by begin_shutdown(): the process is stopping (see cst_ros.ros.runner).
+_shutting_down = threading.Event()
+
+
+def begin_shutdown() -> None:
+    """The process is shutting down: queries in flight and new ones never return.
+
+    A worker thread waiting for a reply is parked instead of getting ``RpcError('client
+    closed')``, which it would report as a failed run while the process merely stops;
+    daemon threads parked this way end with the process.
+    """
+    _shutting_down.set()
+
+
+def _park() -> None:
+    threading.Event().wait()  # never set: the thread waits for the process to exit
 
 
 def rpc_qos(depth: int = DEFAULT_DEPTH) -> QoSProfile:
-    """QoS of both RPC topics: reliable, volatile, keep last ``depth``."""
+    """QoS of both RPC topics: reliable, volatile, keep last ``depth`` (0: keep all)."""
+    if depth == 0:
+        return QoSProfile(history=HistoryPolicy.KEEP_ALL, depth=1,
+                          reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.VOLATILE)
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
                       reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE)
@@ -101,7 +132,7 @@ class ArrayRpcServer:
     Requests are taken off the wire by a small hidden intake node
     (``_cst_rpc_server_<hex>``, same context and participant as ``node``) spun
     on a thread of its own, so they are drained even while ``node``'s executor
-    is busy: up to ``depth`` requests wait in the server's own queue, and a
+    is busy: up to ``queue_limit`` requests wait in the server's own queue, and a
     request that finds the queue full is answered at once with the error
     ``busy: ...`` instead of being dropped silently by DDS's keep-last
     history. The handler itself runs in ``node``'s executor (a guard
@@ -123,7 +154,9 @@ class ArrayRpcServer:
         Default: the node's (mutually exclusive, so calls are serialized). With
         a ``ReentrantCallbackGroup`` the handler must be thread-safe.
     depth : int
-        QoS depth of both topics and the number of requests that may wait.
+        QoS depth of both topics (0: keep all).
+    queue_limit : int
+        How many requests may wait; one more is answered ``busy``.
     max_abs : float or None
         Magnitude bound of every request value (default
         :data:`cst_ros.ros.arrays.MAX_ABS`); None: only finiteness.
@@ -131,12 +164,13 @@ class ArrayRpcServer:
 
     def __init__(self, node: Node, request_topic: str, reply_topic: str,
                  handler: Callable[[np.ndarray], np.ndarray], callback_group=None,
-                 *, depth: int = DEFAULT_DEPTH, max_abs: Optional[float] = MAX_ABS):
+                 *, depth: int = DEFAULT_DEPTH, queue_limit: int = QUEUE_LIMIT,
+                 max_abs: Optional[float] = MAX_ABS):
         self._node = node
         self._handler = handler
         self._log = node.get_logger()
         self._throttled = ThrottledLog(self._log)
-        self._depth = depth
+        self._queue_limit = queue_limit
         self._max_abs = max_abs
         self._queue: collections.deque = collections.deque()
         self._lock = threading.Lock()
@@ -159,7 +193,7 @@ class ArrayRpcServer:
         # intake history lost its oldest requests without any reply).
         self._subscription = self._intake.create_subscription(
             Float64MultiArray, self.request_topic, self._on_request,
-            rpc_qos(max(depth, INTAKE_DEPTH)))
+            rpc_qos(depth if depth == 0 else max(depth, INTAKE_DEPTH)))
         self._wake = self._intake.create_guard_condition(lambda: None)
         self._executor = SingleThreadedExecutor(context=node.context)
         self._executor.add_node(self._intake)
@@ -193,12 +227,12 @@ class ArrayRpcServer:
             self._publish(_status_msg(request_id, PONG_TAG))
             return
         with self._lock:
-            full = len(self._queue) >= self._depth
+            full = len(self._queue) >= self._queue_limit
             if not full:
                 self._queue.append((request_id, msg))
         if full:
             self.busy += 1
-            reason = (f'busy: request queue full ({self._depth} requests waiting); '
+            reason = (f'busy: request queue full ({self._queue_limit} requests waiting); '
                       f'retry later')
             self._throttled.warning('busy', f'{self.request_topic}: answered {request_id} '
                                     f'with {reason}')
@@ -364,10 +398,16 @@ class ArrayRpcClient:
         Queue depth of both topics.
     domain_id : int, optional
         Standalone only; default ``ROS_DOMAIN_ID``.
+    retry : float
+        Seconds after which an unanswered request is sent again, same request id
+        (doubling each time); 0 = never.
     """
 
     def __init__(self, request_topic: str, reply_topic: str, *, node: Optional[Node] = None,
-                 depth: int = DEFAULT_DEPTH, domain_id: Optional[int] = None):
+                 depth: int = DEFAULT_DEPTH, domain_id: Optional[int] = None,
+                 retry: float = DEFAULT_RETRY_S):
+        self.retry = retry
+        self.retries = 0  # requests sent again so far
         self._uuid = uuid.uuid4().hex
         self._prefix = f'{REQUEST_ID_PREFIX}{self._uuid}:'
         self._seq = itertools.count()
@@ -416,6 +456,11 @@ class ArrayRpcClient:
                 self._executor.spin_once()
         except (ExternalShutdownException, ShutdownException):
             pass  # context shut down (e.g. Ctrl-C): queries time out or see close()
+        except Exception:
+            # rcl errors ("failed to initialize wait set", invalid context) are expected
+            # only while the client or its context is going away; anything else is a bug
+            if not self._closed and self._node.context.ok():
+                raise
 
     def _on_matched(self, _status) -> None:
         with self._lock:
@@ -489,6 +534,8 @@ class ArrayRpcClient:
             No server, or no reply within ``timeout``.
         """
         x = as_batch(states, allow_empty=True, check_finite=False)
+        if _shutting_down.is_set():
+            _park()
         deadline = time.monotonic() + timeout
         if not self._connected and not self.wait_for_server(timeout):
             raise TimeoutError(f'no ArrayRpcServer answered on {self.request_topic} -> '
@@ -499,14 +546,30 @@ class ArrayRpcClient:
             if self._closed:
                 raise RpcError('client closed')
             self._pending[seq] = pending
-        self._publisher.publish(batch_to_msg(x, tags=[request_id], allow_empty=True,
-                                             check_finite=False))
-        if not pending.event.wait(max(0.0, deadline - time.monotonic())):
+        msg = batch_to_msg(x, tags=[request_id], allow_empty=True, check_finite=False)
+        self._publisher.publish(msg)
+        interval = self.retry
+        while True:
+            remaining = deadline - time.monotonic()
+            wait = remaining if interval <= 0 else min(remaining, interval)
+            if pending.event.wait(max(0.0, wait)):
+                break
+            if _shutting_down.is_set():
+                _park()
+            if time.monotonic() >= deadline:
+                with self._lock:
+                    self._pending.pop(seq, None)
+                raise TimeoutError(f'no reply to {x.shape} request {seq} on '
+                                   f'{self.request_topic} within {timeout:g} s')
             with self._lock:
-                self._pending.pop(seq, None)
-            raise TimeoutError(f'no reply to {x.shape} request {seq} on {self.request_topic} '
-                               f'within {timeout:g} s')
+                if self._closed:
+                    break
+                self.retries += 1
+            self._publisher.publish(msg)  # the same request id: the first reply wins
+            interval *= 2
         if pending.reply is None:
+            if _shutting_down.is_set():
+                _park()
             raise RpcError('client closed')
         for tag in msg_tags(pending.reply):
             if tag.startswith(ERROR_PREFIX):
@@ -522,7 +585,7 @@ class ArrayRpcClient:
             pending, self._pending = self._pending, {}
             self._changed.notify_all()
         for p in pending.values():
-            p.event.set()  # reply None -> RpcError('client closed')
+            p.event.set()  # reply None -> RpcError('client closed'), or parked at shutdown
         try:
             self._wake.trigger()
         except Exception:
