@@ -20,8 +20,9 @@ import numpy as np
 
 from cst_ros.core.config import flatten, load_parameters, unflatten
 from cst_ros.core.evaluation import evaluate_policy
-from cst_ros.core.experiment import (Setup, evaluate_source, learn_pi_tr, learn_source_policy,
-                                     random_prior, run_arm, stream)
+from cst_ros.core.experiment import (Setup, add_near_optimal, evaluate_source, learn_pi_tr,
+                                     learn_source_policy, random_prior, run_arm, stream,
+                                     uniform_samples)
 from cst_ros.core.features import Features
 from cst_ros.core.policies import GreedyPolicy
 from cst_ros.core.systems import make_system
@@ -31,7 +32,7 @@ EXPERIMENT = "/cst_ros/experiment"
 DESCRIPTIONS = {"source": "/source/task_description", "target": "/target/task_description"}
 TRANSITIONS = {"source": "/source/transitions", "target": "/target/transitions"}
 PSI = {"source": "/source/fvi/psi", "transfer": "/target/fvi_transfer/psi",
-       "no_transfer": "/target/fvi_no_transfer/psi"}
+       "no_transfer": "/target/fvi_no_transfer/psi", "uniform": "/target/fvi_uniform/psi"}
 CHI, PI_TR = "/chi", "/pi_tr"
 _FRESH_EVAL_STAGE = 1000  # a stream no training stage uses: roll-outs the run never saw
 
@@ -153,7 +154,12 @@ def evaluate(path, params_file=None, tolerance=1e-9, fresh_starts=1000):
           lambda m: _batch(m)[0])
     eval_starts = setup.evaluation_starts(seed)
     arms = {"transfer": run_arm(setup, pi_tr, n, seed, eval_starts),
-            "no_transfer": run_arm(setup, random_prior(setup, n, seed), n, seed, eval_starts)}
+            "no_transfer": run_arm(setup, random_prior(setup, n, seed), n, seed, eval_starts),
+            "uniform": run_arm(setup, None, n, seed, eval_starts,
+                               initial_samples=uniform_samples(setup, n, seed))}
+    for arm, row in arms.items():
+        row["arm"] = arm
+    add_near_optimal(list(arms.values()))  # rounds to near-optimal of the rebuilt runs
     for arm, row in arms.items():
         check(f"{arm} Psi", PSI[arm], row["psi_alg4"], lambda m: _batch(m)[0][0])
 
@@ -168,6 +174,8 @@ def evaluate(path, params_file=None, tolerance=1e-9, fresh_starts=1000):
             ev = evaluate_policy(setup.target, pol, fresh, horizon)
             table[arm] = {"final_reward": ev["final_reward"], "mean_reward": ev["mean_reward"],
                           "alg4_iterations": arms[arm]["alg4_iterations"],
+                          "alg4_stop_reason": arms[arm]["alg4_stop_reason"],
+                          "alg4_rounds_to_near_optimal": arms[arm]["alg4_rounds_to_near_optimal"],
                           "alg4_seconds_rebuilt": arms[arm]["alg4_seconds"]}
     report = {"bag": str(path), "experiment": setup.name, "seed": seed, "samples": n,
               "source_final_reward": evaluate_source(setup, src, seed)["final_reward"],
@@ -189,10 +197,13 @@ def format_report(report, mismatches, tolerance):
         state = "missing" if d is None else f"{d:.3g}  {'ok' if d <= tolerance else 'MISMATCH'}"
         lines.append(f"{name:<22} | {state}")
     lines += ["", f"recorded policies on {report['fresh_starts']} fresh start states:",
-              f"{'arm':<12} | {'final reward':>12} | {'per-step':>9} | {'A4 iter':>7}"]
+              f"{'arm':<12} | {'final reward':>12} | {'per-step':>9} | {'A4 rounds':>9} | "
+              f"{'stop':<11} | rounds to near-optimal (rebuilt)"]
     for arm, r in report["fresh_evaluation"].items():
+        k = r.get("alg4_rounds_to_near_optimal")
         lines.append(f"{arm:<12} | {r['final_reward']:>12.3f} | {r['mean_reward']:>9.3f} | "
-                     f"{r['alg4_iterations']:>7}")
+                     f"{r['alg4_iterations']:>9} | {r.get('alg4_stop_reason', '-'):<11} | "
+                     f"{'not reached' if k is None else k}")
     lines.append(f"\n{'OK: every recorded model is reproduced' if not mismatches else 'MISMATCH: ' + '; '.join(mismatches)}"
                  f" ({report['seconds']:.1f} s)")
     return "\n".join(lines)

@@ -2,10 +2,12 @@
 
 Starts, on an isolated ROS domain (discovery limited to this host):
   /source/simulator   /source/fvi (mode source: pi1*)
-  /target/simulator   /target/fvi_transfer   /target/fvi_no_transfer
+  /target/simulator   /target/fvi_transfer   /target/fvi_no_transfer   /target/fvi_uniform
   /mapper             /transfer
-then waits for source FVI -> chi -> pi_tr -> target FVI with and without transfer, prints
-the result table and stops every process (also on Ctrl-C).
+then waits for source FVI -> chi -> pi_tr -> target FVI of the three arms (transfer,
+random-policy roll-outs, uniform states), prints the result table with the rounds and
+seconds to a near-optimal policy and the speed-ups, and stops every process (also on
+Ctrl-C).
 """
 import argparse
 import json
@@ -28,13 +30,17 @@ GRAPH = [
     ("transfer", "transfer_node", "/", "transfer", {}),
     ("fvi_transfer", "fvi_node", "/target", "fvi_transfer", {"mode": "transfer"}),
     ("fvi_no_transfer", "fvi_node", "/target", "fvi_no_transfer", {"mode": "no_transfer"}),
+    ("fvi_uniform", "fvi_node", "/target", "fvi_uniform", {"mode": "uniform"}),
 ]
 # with recording, these wait for the recorder: their ~/publish_transitions or ~/run starts them
 _GATED = {"source_simulator": "/source/simulator/publish_transitions",
           "target_simulator": "/target/simulator/publish_transitions",
-          "source_fvi": "/source/fvi/run", "fvi_no_transfer": "/target/fvi_no_transfer/run"}
+          "source_fvi": "/source/fvi/run", "fvi_no_transfer": "/target/fvi_no_transfer/run",
+          "fvi_uniform": "/target/fvi_uniform/run"}
 RESULTS = {"source": "/source/fvi/result", "transfer": "/target/fvi_transfer/result",
-           "no_transfer": "/target/fvi_no_transfer/result"}
+           "no_transfer": "/target/fvi_no_transfer/result",
+           "uniform": "/target/fvi_uniform/result"}
+ARMS = ("transfer", "no_transfer", "uniform")  # = cst_ros.core.experiment.ARMS (no scipy here)
 DIAGNOSTICS = {"chi": "/chi/diagnostics", "pi_tr": "/pi_tr/diagnostics"}
 
 
@@ -249,7 +255,20 @@ class _Monitor:
         return self.background.context.ok()
 
 
+def arm_rows(results, diagnostics):
+    """The target arms' results as core-library rows, with the near-optimal fields
+    (``experiment.add_near_optimal``); the transfer arm's ``pi_tr_seconds`` are the
+    mapper's and transfer node's fit seconds, as in ``cst-ros table1``."""
+    from cst_ros.core.experiment import add_near_optimal
+    pi_tr_seconds = sum(float(diagnostics.get(k, {}).get("fit_seconds", 0.0))
+                        for k in ("chi", "pi_tr"))
+    rows = [{**results[arm], "arm": arm, "experiment": "graph", "seed": 0, "samples": 0,
+             "pi_tr_seconds": pi_tr_seconds} for arm in ARMS if arm in results]
+    return add_near_optimal(rows) if len(rows) == len(ARMS) else rows
+
+
 def format_results(results, diagnostics, experiment, n, seed):
+    from cst_ros.core.experiment import speedups
     src = results.get("source", {})
     lines = [f"\n{experiment}: seed {seed}, n = {n} target samples",
              f"pi1* (source FVI): final-state reward {src.get('source_final_reward', float('nan')):.3f}, "
@@ -258,16 +277,28 @@ def format_results(results, diagnostics, experiment, n, seed):
              f"chi: matched fraction {diagnostics.get('chi', {}).get('matched_fraction', '-')}; "
              f"pi_tr: accepted fraction {diagnostics.get('pi_tr', {}).get('accepted_fraction', '-')}",
              f"{'arm':<12} | {'reward A1':>10} | {'reward A4':>10} | {'per-step A1':>11} | "
-             f"{'A4 iter':>7} | {'A4 s':>7}"]
-    for arm in ("no_transfer", "transfer"):
-        r = results.get(arm, {})
-        if "error" in r:
-            lines.append(f"{arm:<12} | failed: {r['error']}")
-            continue
-        lines.append(f"{arm:<12} | {r.get('fixed_final_reward', float('nan')):>10.3f} | "
+             f"{'A4 rounds':>9} | {'stop':<11} | {'A4 s':>7} | {'rounds→near':>11} | {'s→near':>7}"]
+    rows = arm_rows(results, diagnostics)
+
+    def num(r, key, fmt):
+        v = r.get(key)
+        return "-" if v is None else fmt.format(v)
+
+    for r in rows:
+        lines.append(f"{r['arm']:<12} | {r.get('fixed_final_reward', float('nan')):>10.3f} | "
                      f"{r.get('alg4_final_reward', float('nan')):>10.3f} | "
                      f"{r.get('fixed_mean_reward', float('nan')):>11.3f} | "
-                     f"{r.get('alg4_iterations', '-'):>7} | {r.get('alg4_seconds', float('nan')):>7.2f}")
+                     f"{r.get('alg4_iterations', '-'):>9} | {r.get('alg4_stop_reason', '-'):<11} | "
+                     f"{num(r, 'alg4_total_seconds', '{:.2f}'):>7} | "
+                     f"{num(r, 'alg4_rounds_to_near_optimal', '{}'):>11} | "
+                     f"{num(r, 'alg4_seconds_to_near_optimal', '{:.2f}'):>7}")
+    if len(rows) == len(ARMS):
+        lines.append(f"near-optimal: monitor reward >= 0.95 x {rows[0]['near_optimal_reference']:.3f}"
+                     f" (the best any arm reached); transfer seconds include chi and pi_tr")
+        for sp in speedups(rows):
+            value = "not reached by both" if sp["geomean"] is None else f"{sp['geomean']:.2f}x"
+            lines.append(f"speed-up vs {sp['baseline']:<11} in {sp['metric']:<7}: {value} "
+                         f"(one seed; `cst-ros speedup` gives the CI over seeds)")
     return "\n".join(lines)
 
 
@@ -416,7 +447,7 @@ def main(argv=None):
             if monitor.problems:
                 print(f"cst-ros launch: error: {monitor.problems[0]}", file=sys.stderr)
                 break
-            if all(k in monitor.results for k in ("transfer", "no_transfer")):
+            if all(k in monitor.results for k in ARMS):
                 code = 0
                 break
             dead = _dead(launcher, recorder)
@@ -463,6 +494,7 @@ def main(argv=None):
             with open(args.json, "w") as f:
                 json.dump({"experiment": args.experiment, "samples": n, "seed": seed,
                            "run_id": run_id, "results": monitor.results,
+                           "arms": arm_rows(monitor.results, monitor.diagnostics),
                            "diagnostics": monitor.diagnostics}, f, indent=1)
     return code
 

@@ -1,9 +1,10 @@
 """`ros2 launch cst_ros cst_ros.launch.py [experiment:=mass_spring] [samples:=1000] [seed:=0]`
 
 The same graph as `cst-ros launch` (cst_ros.launch.GRAPH): two simulators, the mapper,
-the transfer node and three FVI learners, all reading config/<experiment>.yaml.
+the transfer node and four FVI learners, all reading config/<experiment>.yaml.
 Unlike `cst-ros launch` it does not record, print the result table or stop by itself:
-echo /target/fvi_transfer/result and /target/fvi_no_transfer/result, then Ctrl-C.
+echo /target/fvi_transfer/result, /target/fvi_no_transfer/result and
+/target/fvi_uniform/result, then Ctrl-C.
 """
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument

@@ -12,8 +12,12 @@ def _run(monkeypatch, checks, mismatches):
               "source_final_reward": 1.0, "checks": checks, "fresh_evaluation": {},
               "fresh_starts": 1, "seconds": 0.0}
     monkeypatch.setattr(bag_evaluate, "evaluate", lambda *a: (report, mismatches))
+    # a complete recording: these cases are about the checks (test_bag_pipeline covers loss)
+    from cst_ros.bag import counts
+    monkeypatch.setattr(counts, "check", lambda path: {"problems": [], "lost": 0})
+    monkeypatch.setattr(counts, "summary_line", lambda result: "complete")
     args = argparse.Namespace(bag="x.mcap", params=None, tolerance=1e-9, fresh_starts=1,
-                              json=None, plot=None)
+                              json=None, plot=None, allow_loss=False)
     return bag_evaluate.run(args)
 
 

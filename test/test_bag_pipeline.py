@@ -94,9 +94,11 @@ def test_bag_evaluate_reproduces_every_recorded_model(run_dir, tmp_path):
     report = json.loads(out.read_text())
     assert report["mismatches"] == []
     assert set(report["checks"]) == {"chi training set", "pi1* Psi", "pi_tr pairs",
-                                     "transfer Psi", "no_transfer Psi"}
+                                     "transfer Psi", "no_transfer Psi", "uniform Psi"}
     assert all(d is not None and d <= 1e-9 for d in report["checks"].values())
-    assert set(report["fresh_evaluation"]) == {"transfer", "no_transfer"}
+    assert set(report["fresh_evaluation"]) == {"transfer", "no_transfer", "uniform"}
+    for r in report["fresh_evaluation"].values():
+        assert r["alg4_stop_reason"] in ("psi", "policy", "fixed_point", "cycle", "max_outer")
     assert "OK: every recorded model is reproduced" in proc.stdout
     assert "recording: complete: 0 lost" in proc.stdout and report["recording"]["complete"]
 

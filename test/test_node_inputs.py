@@ -540,7 +540,7 @@ def documented_interfaces():
 def test_msg_docs_index_matches_the_running_graph(graph):
     _, probe, _ = graph
     topics, services, qos = documented_interfaces()
-    assert len(topics) > 20 and len(services) == 9  # the parser found the table
+    assert len(topics) > 20 and len(services) == 10  # the parser found the table
 
     def ours(name):  # the graph's, not this module's extra nodes
         return not name.startswith(("/autostart_probe", "/fresh")) and name not in (

@@ -101,20 +101,29 @@ def graph(params_file):
 def test_pipeline_reproduces_the_core_library(graph):
     _, _, results = graph
     core = {r["arm"]: r for r in run_seed(small_params(), SEED, [N])}
-    for arm in ("transfer", "no_transfer"):
+    for arm in ("transfer", "no_transfer", "uniform"):
         got, want = results[arm], core[arm]
         assert "error" not in got, got
         np.testing.assert_allclose(got["psi_alg4"], want["psi_alg4"], rtol=0, atol=1e-9)
         np.testing.assert_allclose(got["psi_fixed"], want["psi_fixed"], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(got["alg4_monitor_rewards"], want["alg4_monitor_rewards"],
+                                   rtol=0, atol=1e-9)
         for k in ("fixed_final_reward", "alg4_final_reward", "alg4_iterations", "alg4_backups"):
             assert got[k] == pytest.approx(want[k], abs=1e-9), (arm, k)
+        assert got["alg4_stop_reason"] == want["alg4_stop_reason"]
+    # the launch's near-optimal rounds are the library's (seconds are wall times)
+    from cst_ros.launch import arm_rows
+    graph_rows = {r["arm"]: r for r in arm_rows(results, {})}
+    for arm in ("transfer", "no_transfer", "uniform"):
+        assert graph_rows[arm]["alg4_rounds_to_near_optimal"] == \
+            core[arm]["alg4_rounds_to_near_optimal"], arm
     assert results["source"]["source_final_reward"] == pytest.approx(
         core["transfer"]["source_final_reward"], abs=1e-9)
 
 
 def test_fvi_runs_end_with_finite_psi_within_the_caps(graph):
     _, _, results = graph
-    for arm in ("transfer", "no_transfer"):
+    for arm in ("transfer", "no_transfer", "uniform"):
         r = results[arm]
         assert 1 <= r["alg4_iterations"] <= small_params()["fvi"]["max_outer"]
         assert np.all(np.isfinite(r["psi_alg4"]))

@@ -21,10 +21,12 @@ import pytest
 
 pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy) is not installed")
 
+from cst_ros.launch import GRAPH  # noqa: E402
 from cst_ros.ros.launcher import pick_domain_id  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-RESULTS = ("/target/fvi_transfer/result", "/target/fvi_no_transfer/result")
+RESULTS = ("/target/fvi_transfer/result", "/target/fvi_no_transfer/result",
+           "/target/fvi_uniform/result")
 
 
 def _ros2cli_venv():
@@ -129,7 +131,7 @@ def test_ros2_launch_runs_the_graph_and_stops_cleanly_on_sigint(installed, exper
     out = "".join(lines)
     assert finished and running, out[-3000:]
     pids = [int(p) for p in re.findall(r"process started with pid \[(\d+)\]", out)]
-    assert len(pids) == 7, out[-3000:]
+    assert len(pids) == len(GRAPH), out[-3000:]
     for topic in RESULTS:
         r = probe.results[topic]
         assert "error" not in r and r["samples"] == 200 and r["run_id"] == f"test-{experiment}", r
