@@ -22,8 +22,9 @@ import time
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
-PROCESSES = ["source_simulator", "target_simulator", "mapper", "source_fvi", "transfer",
-             "fvi_transfer", "fvi_no_transfer", "bag_recorder"]
+from cst_ros.launch import GRAPH  # noqa: E402  (standard library + PyYAML only)
+
+PROCESSES = [name for name, *_ in GRAPH] + ["bag_recorder"]
 _STARTED = re.compile(r"^\[(\w+)\] started pid (\d+)")
 _UNDER_WAY = re.compile(r"^\[source_fvi\] .*outer iteration 1:")
 
