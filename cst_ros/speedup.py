@@ -7,7 +7,6 @@ reaches), and their paired geometric-mean ratio baseline / transfer with a 95 % 
 The paper reports 4.5x (double mass) and 6.3x (cart-pole).
 """
 import argparse
-import json
 import os
 import platform
 import sys
@@ -17,7 +16,7 @@ import numpy as np
 from .core.experiment import ARMS, speedups
 from .plotting import pyplot
 from .table1 import (_STYLES, add_grid_arguments, check_grid_arguments, format_speedup,
-                     run_rows, save)
+                     run_rows, save, write_outputs)
 
 SCHEMA_VERSION = 1
 PAPER_SPEEDUP = {"mass_spring": 4.5, "pendulum_cartpole": 6.3}
@@ -120,18 +119,11 @@ def main(argv=None):
         paper = PAPER_SPEEDUP.get(s["experiment"])
         print("  " + format_speedup(s) + (f"   (paper: {paper}x)" if paper else ""))
     print(f"\nwall time: {wall:.1f} s ({len(rows)} runs)")
-    if args.json:
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        doc = {"schema_version": SCHEMA_VERSION, "command": "speedup",
-               "experiments": {p["experiment"]: p for p in params}, "overrides": args.set,
-               "seeds": list(seeds), "points": args.points, "arms": list(ARMS),
-               "wall_seconds": wall, "paper_speedup": PAPER_SPEEDUP,
-               "machine": {"python": platform.python_version(), "cpus": os.cpu_count()},
-               "speedup": result, "rows": rows}
-        with open(args.json, "w") as f:
-            json.dump(doc, f, indent=1)
-        print(f"wrote {args.json}")
-    if args.plot:
-        plot(rows, args.plot)
-        print(f"wrote {args.plot}")
+    doc = {"schema_version": SCHEMA_VERSION, "command": "speedup",
+           "experiments": {p["experiment"]: p for p in params}, "overrides": args.set,
+           "seeds": list(seeds), "points": args.points, "arms": list(ARMS),
+           "wall_seconds": wall, "paper_speedup": PAPER_SPEEDUP,
+           "machine": {"python": platform.python_version(), "cpus": os.cpu_count()},
+           "speedup": result, "rows": rows}
+    write_outputs(args, doc, lambda path: plot(rows, path))
     return 0

@@ -209,20 +209,25 @@ def main(argv=None):
     names = [r["experiment"] for r in rows]
     print(format_table(summary, list(dict.fromkeys(names)), paired, speedup))
     print(f"\ngrid wall time: {wall:.1f} s ({len(rows)} runs)")
+    doc = {"schema_version": SCHEMA_VERSION, "command": "table1",
+           "experiments": {p["experiment"]: p for p in params}, "overrides": args.set,
+           "seeds": list(seeds), "samples": args.samples, "wall_seconds": wall,
+           "machine": {"python": platform.python_version(), "cpus": os.cpu_count()},
+           "paper_table1": {e: {str(n): dict(zip(("no_tl_reward", "no_tl_minutes",
+                                                   "tl_reward", "tl_minutes"), v))
+                                for n, v in t.items()} for e, t in PAPER_TABLE1.items()},
+           "summary": summary, "paired": paired, "speedup": speedup, "rows": rows}
+    write_outputs(args, doc, lambda path: plot(summary, path))
+    return 0
+
+
+def write_outputs(args, doc, draw):
+    """``doc`` to ``--json`` and ``draw(path)`` to ``--plot``, where they are given."""
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        doc = {"schema_version": SCHEMA_VERSION, "command": "table1",
-               "experiments": {p["experiment"]: p for p in params}, "overrides": args.set,
-               "seeds": list(seeds), "samples": args.samples, "wall_seconds": wall,
-               "machine": {"python": platform.python_version(), "cpus": os.cpu_count()},
-               "paper_table1": {e: {str(n): dict(zip(("no_tl_reward", "no_tl_minutes",
-                                                       "tl_reward", "tl_minutes"), v))
-                                    for n, v in t.items()} for e, t in PAPER_TABLE1.items()},
-               "summary": summary, "paired": paired, "speedup": speedup, "rows": rows}
         with open(args.json, "w") as f:
             json.dump(doc, f, indent=1)
         print(f"wrote {args.json}")
     if args.plot:
-        plot(summary, args.plot)
+        draw(args.plot)
         print(f"wrote {args.plot}")
-    return 0
