@@ -92,6 +92,10 @@ def matched() -> Dict[str, int]:
     return out
 
 
+# > Fast DDS's default heartbeat period (3 s), < the launcher's SIGINT grace (5 s)
+FINAL_ACK_TIMEOUT = 4.0
+
+
 class SentReporter:
     """Publishes this process's counts on ``/cst_ros/sent`` (latched, one per process)."""
 
@@ -137,14 +141,17 @@ class SentReporter:
         self._last = now
         self._pub.publish(self.message())
 
-    def final(self, timeout: float = 2.0) -> bool:
+    def final(self, timeout: float = FINAL_ACK_TIMEOUT) -> bool:
         """Publish the final counts and wait until every subscriber (the recorder) has
         acknowledged them and everything else this process's publishers sent; False if
         that took longer than ``timeout`` seconds in all (a dead reader never acks).
 
         Without the wait, the last messages (an FVI node's last progress report) can
         still be in the writer's queue when the process exits: measured once, 1 of 2
-        progress messages missing from a bag."""
+        progress messages missing from a bag.  The wait must outlast one repair round:
+        a sample lost on the wire is resent only after the writer's next heartbeat,
+        3 s apart in Fast DDS (with 2 s, 2 of 20 soak runs ended without a simulator's
+        final report although every message was in the bag)."""
         from rclpy.duration import Duration
         self._final = True
         self._timer.cancel()
