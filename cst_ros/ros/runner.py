@@ -33,6 +33,8 @@ from cst_ros.ros import early_signals, sent  # early_signals: before our handler
 #: Set by :class:`cst_ros.ros.launcher.Launcher` in each node's environment.
 LAUNCHER_PID_ENV = 'CST_ROS_LAUNCHER_PID'
 _SPIN_PERIOD_S = 0.2
+# the whole ordered shutdown, final acknowledgements (sent.FINAL_ACK_TIMEOUT) included
+_SHUTDOWN_LIMIT_S = 4.6
 
 
 def _exit_with_launcher() -> None:
@@ -145,6 +147,11 @@ def _shutdown(node, executor, reporter) -> None:
     from cst_ros.ros import rpc
     rpc.begin_shutdown()
     threading.excepthook = _quiet_excepthook
+    # a stop that hangs (seen once in a real `ros2 launch`: a node still there 15 s after
+    # SIGINT, then SIGKILLed) must not outlive the launcher's SIGINT grace (5 s)
+    watchdog = threading.Timer(_SHUTDOWN_LIMIT_S, _leave_stuck_shutdown)
+    watchdog.daemon = True
+    watchdog.start()
     if reporter is not None and rclpy.ok():
         try:
             reporter.final()
@@ -152,10 +159,18 @@ def _shutdown(node, executor, reporter) -> None:
             print(f'could not publish the final sent counts: {_one_line(exc)}',
                   file=sys.stderr, flush=True)
     if executor is not None:
-        executor.shutdown()
+        executor.shutdown(timeout_sec=1.0)
     if node is not None:
         node.destroy_node()
     rclpy.try_shutdown()
+    watchdog.cancel()
+
+
+def _leave_stuck_shutdown() -> None:
+    print(f'shutdown did not finish within {_SHUTDOWN_LIMIT_S:g} s; leaving now',
+          file=sys.stderr, flush=True)
+    sys.stdout.flush()
+    os._exit(0)
 
 
 def _quiet_excepthook(args) -> None:

@@ -93,7 +93,7 @@ def matched() -> Dict[str, int]:
 
 
 # > Fast DDS's default heartbeat period (3 s), < the launcher's SIGINT grace (5 s)
-FINAL_ACK_TIMEOUT = 4.0
+FINAL_ACK_TIMEOUT = 3.5
 
 
 class SentReporter:
