@@ -23,18 +23,11 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 from cst_ros.launch import GRAPH  # noqa: E402  (standard library + PyYAML only)
+from cst_ros.ros.launcher import process_alive  # noqa: E402
 
 PROCESSES = [name for name, *_ in GRAPH] + ["bag_recorder"]
 _STARTED = re.compile(r"^\[(\w+)\] started pid (\d+)")
 _UNDER_WAY = re.compile(r"^\[source_fvi\] .*outer iteration 1:")
-
-
-def _alive(pid):
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:
-        return False
 
 
 def kill_run(victim, workdir, experiment="mass_spring", samples=None, timeout=120.0):
@@ -73,7 +66,7 @@ def kill_run(victim, workdir, experiment="mass_spring", samples=None, timeout=12
             proc.wait()
         reader.join(5)
     errors = [ln.rstrip() for ln in lines if ln.startswith("cst-ros launch: error:")]
-    left = {n: p for n, p in pids.items() if _alive(p)}
+    left = {n: p for n, p in pids.items() if process_alive(p)}
     bag = os.path.join(workdir, "runs", name, f"{name}.mcap")
     recovered = bag[:-len(".mcap")] + ".recovered.mcap"
     readable = None

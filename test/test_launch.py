@@ -14,19 +14,7 @@ import pytest
 pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy) is not installed")
 
 from cst_ros.launch import GRAPH  # noqa: E402
-from cst_ros.ros.launcher import pick_domain_id  # noqa: E402
-
-
-def _alive(pid):
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    # a zombie is gone for our purpose once its parent reaped it; check /proc state
-    try:
-        return open(f"/proc/{pid}/stat").read().split()[2] != "Z"
-    except OSError:
-        return False
+from cst_ros.ros.launcher import pick_domain_id, process_alive  # noqa: E402
 
 
 def test_ctrl_c_stops_every_node_and_leaves_no_orphans():
@@ -56,9 +44,9 @@ def test_ctrl_c_stops_every_node_and_leaves_no_orphans():
     assert "interrupted" in rest
     assert "Traceback" not in rest and "exited with code 0" in rest, rest[-3000:]
     gone_by = time.monotonic() + 10
-    while any(_alive(p) for p in pids.values()) and time.monotonic() < gone_by:
+    while any(process_alive(p) for p in pids.values()) and time.monotonic() < gone_by:
         time.sleep(0.1)
-    assert not [n for n, p in pids.items() if _alive(p)], "node processes left behind"
+    assert not [n for n, p in pids.items() if process_alive(p)], "node processes left behind"
 
 
 CLI = [sys.executable, "-m", "cst_ros.cli"]

@@ -22,7 +22,7 @@ import pytest
 pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy) is not installed")
 
 from cst_ros.launch import GRAPH  # noqa: E402
-from cst_ros.ros.launcher import pick_domain_id  # noqa: E402
+from cst_ros.ros.launcher import pick_domain_id, process_alive  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESULTS = ("/target/fvi_transfer/result", "/target/fvi_no_transfer/result",
@@ -38,14 +38,6 @@ def _ros2cli_venv():
     pytest.skip("the real ros2 CLI is not installed: run ../shared/tools/ros2cli/install VENV "
                 "and set CST_ROS2CLI_VENV=VENV (looked in $CST_ROS2CLI_VENV, ../ros2venv, "
                 "/work/ros2venv)")
-
-
-def _alive(pid):
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:
-        return False
 
 
 @pytest.fixture(scope="module")
@@ -137,8 +129,8 @@ def test_ros2_launch_runs_the_graph_and_stops_cleanly_on_sigint(installed, exper
         assert "error" not in r and r["samples"] == 200 and r["run_id"] == f"test-{experiment}", r
     assert rc == 0, out[-3000:]
     deadline = time.monotonic() + 5
-    while any(_alive(p) for p in pids) and time.monotonic() < deadline:
+    while any(process_alive(p) for p in pids) and time.monotonic() < deadline:
         time.sleep(0.1)
-    assert not [p for p in pids if _alive(p)], "node processes left behind"
+    assert not [p for p in pids if process_alive(p)], "node processes left behind"
     assert "Traceback" not in out, out[-3000:]
     assert not re.search(r"process has died|exit code -?[1-9]", out), out[-3000:]

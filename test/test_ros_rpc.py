@@ -25,7 +25,7 @@ from rclpy.node import Node  # noqa: E402
 
 from cst_ros.ros.arrays import (as_batch, batch_to_msg, joint_state_arrays,  # noqa: E402
                                 joint_state_msg, msg_tags, msg_to_batch)
-from cst_ros.ros.launcher import Launcher  # noqa: E402
+from cst_ros.ros.launcher import Launcher, process_alive  # noqa: E402
 from cst_ros.ros.rpc import ArrayRpcClient, RpcError  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -287,11 +287,7 @@ def test_server_parameters_remote(server, client, ros_node):
 # -- launcher -----------------------------------------------------------------
 
 def _gone(pid):
-    try:
-        with open(f'/proc/{pid}/stat') as f:
-            return f.read().rsplit(')', 1)[1].split()[0] == 'Z'  # zombie: dead, not reaped
-    except FileNotFoundError:
-        return True
+    return not process_alive(pid)  # a zombie (dead, not reaped) counts as gone
 
 
 def test_launcher_escalates_and_leaves_no_orphans():

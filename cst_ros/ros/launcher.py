@@ -189,6 +189,15 @@ def wait_for_graph(*, nodes: Iterable[str] = (), topics: Iterable[str] = (),
         context.try_shutdown()
 
 
+def process_alive(pid: int) -> bool:
+    """Whether process ``pid`` exists and is not a zombie (dead, not yet reaped)."""
+    try:
+        with open(f'/proc/{pid}/stat') as f:
+            return f.read().rsplit(')', 1)[1].split()[0] != 'Z'
+    except (OSError, IndexError):
+        return False
+
+
 def _group_members(pgid: int) -> Optional[List[int]]:
     """Live (non-zombie) processes of group ``pgid``; None where /proc is missing."""
     if not os.path.isdir('/proc'):
