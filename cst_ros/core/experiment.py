@@ -124,8 +124,7 @@ def learn_source_policy(setup, seed, callback=None):
     """pi1*: Algorithm 4 from a random prior on the source task; returns the fitted FVI."""
     fvi = setup.alg4("source")
     prior = RandomPolicy(setup.source.actions, seed=stream(seed, 0, _SOURCE_PRIOR).integers(2**63))
-    monitor = setup.monitor(setup.source, seed) if fvi.policy_tol is not None or \
-        fvi.reward_tol is not None else None
+    monitor = setup.monitor(setup.source, seed) if fvi.policy_test else None
     return fvi.fit(setup.source, prior, setup.params["source"]["fvi_samples"],
                    rng=stream(seed, 0, _SOURCE), callback=callback, monitor=monitor)
 

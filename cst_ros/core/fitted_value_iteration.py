@@ -215,7 +215,7 @@ class FittedValueIterationTransfer(FittedValueIteration):
             raise ValueError("prior_policy: expected an object with predict(states)")
         if starts is None and rng is None:
             raise ValueError("rng: a numpy Generator is needed to draw start states")
-        if monitor is None and (self.policy_tol is not None or self.reward_tol is not None):
+        if monitor is None and self.policy_test:
             raise ValueError("monitor: the policy test (policy_tol/reward_tol) needs a monitor")
         phi = self._phi(system)
         f = positive_int("n_samples", n_samples)
@@ -267,8 +267,7 @@ class FittedValueIterationTransfer(FittedValueIteration):
                 callback(outer, len(deltas), outer_delta, psi)
             if psi_settled:
                 reason = "psi"
-            elif settled >= self.patience and (self.policy_tol is not None or
-                                               self.reward_tol is not None):
+            elif settled >= self.patience:  # counts only while the policy test is on
                 reason = "policy"
             elif outer >= self.max_outer:
                 reason = "max_outer"
@@ -306,6 +305,11 @@ class FittedValueIterationTransfer(FittedValueIteration):
         self.outer_delta_history_ = np.array([h["delta"] for h in history])
         self._finish(system, phi, psi, deltas, reason in CONVERGED_REASONS, clock.elapsed(), S)
         return self
+
+    @property
+    def policy_test(self):
+        """Whether the policy test is on (it needs a monitor)."""
+        return self.policy_tol is not None or self.reward_tol is not None
 
     def _outer_converged(self, new, old):
         delta = float(np.max(np.abs(new - old)))
