@@ -1,4 +1,5 @@
 """cst_ros: an ament_python package, installable by colcon and by pip."""
+
 from glob import glob
 
 from setuptools import find_packages, setup
@@ -9,8 +10,8 @@ NODES = {
     "mapper_node": "cst_ros.nodes.mapper_node:main",
     "transfer_node": "cst_ros.nodes.transfer_node:main",
     "fvi_node": "cst_ros.nodes.fvi_node:main",
-    "bag_recorder": "cst_ros.nodes.bag_recorder:main",
-    "bag_player": "cst_ros.nodes.bag_player:main",
+    "bag_recorder": "cst_ros.bag.recorder:main",
+    "bag_player": "cst_ros.bag.player:main",
 }
 
 setup(
@@ -31,7 +32,7 @@ setup(
     extras_require={
         # The ROS 2 Jazzy wheels for a plain venv; a ROS install provides rclpy from apt.
         "ros": ["ros-jazzy-rclpy[fastrtps]==7.1.6", "ros-jazzy-common-interfaces==5.3.6"],
-        "test": ["pytest", "mcap-ros2-support>=0.5", "hypothesis"],
+        "test": ["pytest", "mcap-ros2-support>=0.5", "hypothesis", "ruff==0.17.7"],
         "plot": ["matplotlib"],
     },
     zip_safe=True,

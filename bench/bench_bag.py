@@ -37,12 +37,13 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-SMALL_TARGET = 2000.0          # msgs/s
-LARGE_TARGET = 50e6            # bytes/s
-LARGE_DOUBLES = 128 * 1024     # 1 MiB of float64 per batch
+SMALL_TARGET = 2000.0  # msgs/s
+LARGE_TARGET = 50e6  # bytes/s
+LARGE_DOUBLES = 128 * 1024  # 1 MiB of float64 per batch
 
 
 # ------------------------------------------------------------------ publisher process
+
 
 def _publisher(args) -> int:
     import numpy as np
@@ -53,15 +54,19 @@ def _publisher(args) -> int:
     from std_msgs.msg import Float64MultiArray, UInt64
 
     rclpy.init()
-    node = Node('bench_publisher')
-    small = node.create_publisher(UInt64, '/bench/small', QoSProfile(
-        depth=5000, reliability=ReliabilityPolicy.RELIABLE))
-    large = node.create_publisher(Float64MultiArray, '/bench/large', QoSProfile(
-        depth=200, reliability=ReliabilityPolicy.RELIABLE))
+    node = Node("bench_publisher")
+    small = node.create_publisher(
+        UInt64, "/bench/small", QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE)
+    )
+    large = node.create_publisher(
+        Float64MultiArray,
+        "/bench/large",
+        QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE),
+    )
     deadline = time.monotonic() + 20
     while small.get_subscription_count() == 0 or large.get_subscription_count() == 0:
         if time.monotonic() > deadline:
-            print('publisher: recorder never subscribed', file=sys.stderr)
+            print("publisher: recorder never subscribed", file=sys.stderr)
             return 2
         rclpy.spin_once(node, timeout_sec=0.02)
     report = {}
@@ -87,7 +92,7 @@ def _publisher(args) -> int:
 
     count, elapsed = paced(SMALL_TARGET * args.offer, args.seconds, send_small)
     small.wait_for_all_acked(rclpy.duration.Duration(seconds=30))
-    report['small'] = {'sent': count, 'seconds': elapsed}
+    report["small"] = {"sent": count, "seconds": elapsed}
 
     # Large: a real controller would fill the array from numpy; serialize it once and
     # stamp the sequence into layout.data_offset (CDR bytes 8..12) so the publisher's
@@ -98,12 +103,12 @@ def _publisher(args) -> int:
     size = len(template)
 
     def send_large(i):
-        struct.pack_into('<I', template, 8, i)
+        struct.pack_into("<I", template, 8, i)
         large.publish(bytes(template))
 
     count, elapsed = paced(LARGE_TARGET * args.offer / size, args.seconds, send_large)
     large.wait_for_all_acked(rclpy.duration.Duration(seconds=30))
-    report['large'] = {'sent': count, 'seconds': elapsed, 'bytes': size}
+    report["large"] = {"sent": count, "seconds": elapsed, "bytes": size}
     print(json.dumps(report), flush=True)
     node.destroy_node()
     rclpy.shutdown()
@@ -111,6 +116,7 @@ def _publisher(args) -> int:
 
 
 # ------------------------------------------------------------------ analysis
+
 
 def _analyse(bag: Path, topic: str, decode_seq):
     sys.path.insert(0, str(ROOT))
@@ -122,85 +128,138 @@ def _analyse(bag: Path, topic: str, decode_seq):
         times.append(message.log_time)
         nbytes += len(message.data)
     unique = set(seqs)
-    span = (max(times) - min(times)) / 1e9 if len(times) > 1 else float('nan')
+    span = (max(times) - min(times)) / 1e9 if len(times) > 1 else float("nan")
     out_of_order = sum(1 for a, b in zip(seqs, seqs[1:]) if b < a)
-    return {'recorded': len(seqs), 'unique': len(unique), 'duplicates': len(seqs) - len(unique),
-            'max_seq': max(seqs) if seqs else -1, 'span_s': span, 'bytes': nbytes,
-            'out_of_order': out_of_order}
+    return {
+        "recorded": len(seqs),
+        "unique": len(unique),
+        "duplicates": len(seqs) - len(unique),
+        "max_seq": max(seqs) if seqs else -1,
+        "span_s": span,
+        "bytes": nbytes,
+        "out_of_order": out_of_order,
+    }
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument('--seconds', type=float, default=4.0, help='length of each phase')
-    parser.add_argument('--offer', type=float, default=1.1,
-                        help='offered load as a multiple of the targets (default 1.1)')
-    parser.add_argument('--keep', type=Path,
-                        help='write the bag into this directory and keep it (default: a '
-                             'temporary directory, removed afterwards)')
-    parser.add_argument('--publisher', action='store_true', help=argparse.SUPPRESS)
+    parser.add_argument("--seconds", type=float, default=4.0, help="length of each phase")
+    parser.add_argument(
+        "--offer",
+        type=float,
+        default=1.1,
+        help="offered load as a multiple of the targets (default 1.1)",
+    )
+    parser.add_argument(
+        "--keep",
+        type=Path,
+        help="write the bag into this directory and keep it (default: a "
+        "temporary directory, removed afterwards)",
+    )
+    parser.add_argument("--publisher", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.publisher:
         return _publisher(args)
 
     python = sys.executable
     env = dict(os.environ)
-    env.update(ROS_DOMAIN_ID=str(random.randint(120, 200)),
-               ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
-               PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), env.get('PYTHONPATH')])))
-    workdir = Path(tempfile.mkdtemp(prefix='bench_bag_')) if args.keep is None else args.keep
+    env.update(
+        ROS_DOMAIN_ID=str(random.randint(120, 200)),
+        ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+        PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH")])),
+    )
+    workdir = Path(tempfile.mkdtemp(prefix="bench_bag_")) if args.keep is None else args.keep
     workdir.mkdir(parents=True, exist_ok=True)
-    bag = workdir / 'bench.mcap'
+    bag = workdir / "bench.mcap"
     if bag.exists():
         bag.unlink()
     recorder = subprocess.Popen(
-        [python, '-m', 'cst_ros.bag.recorder', '--ros-args', '-p', f'output:={bag}',
-         '-p', 'include:=^/bench/', '--log-level', 'warn'],
-        env=env, cwd=ROOT)
+        [
+            python,
+            "-m",
+            "cst_ros.bag.recorder",
+            "--ros-args",
+            "-p",
+            f"output:={bag}",
+            "-p",
+            "include:=^/bench/",
+            "--log-level",
+            "warn",
+        ],
+        env=env,
+        cwd=ROOT,
+    )
     try:
         publisher = subprocess.run(
-            [python, __file__, '--publisher', '--seconds', str(args.seconds),
-             '--offer', str(args.offer)],
-            env=env, cwd=ROOT, stdout=subprocess.PIPE, text=True, timeout=120)
+            [
+                python,
+                __file__,
+                "--publisher",
+                "--seconds",
+                str(args.seconds),
+                "--offer",
+                str(args.offer),
+            ],
+            env=env,
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            text=True,
+            timeout=120,
+        )
         if publisher.returncode != 0:
-            print(f'publisher failed with exit code {publisher.returncode}', file=sys.stderr)
+            print(f"publisher failed with exit code {publisher.returncode}", file=sys.stderr)
             return 1
         sent = json.loads(publisher.stdout.strip().splitlines()[-1])
     finally:
         recorder.send_signal(signal.SIGINT)
         recorder.wait(timeout=60)
     if recorder.returncode != 0:
-        print(f'recorder exited with {recorder.returncode}', file=sys.stderr)
+        print(f"recorder exited with {recorder.returncode}", file=sys.stderr)
         return 1
 
-    small = _analyse(bag, '/bench/small', lambda d: struct.unpack_from('<Q', d, 4)[0])
-    large = _analyse(bag, '/bench/large', lambda d: struct.unpack_from('<I', d, 8)[0])
-    small_rate = small['recorded'] / small['span_s']
-    large_rate = large['bytes'] / large['span_s']
+    small = _analyse(bag, "/bench/small", lambda d: struct.unpack_from("<Q", d, 4)[0])
+    large = _analyse(bag, "/bench/large", lambda d: struct.unpack_from("<I", d, 8)[0])
+    small_rate = small["recorded"] / small["span_s"]
+    large_rate = large["bytes"] / large["span_s"]
     rows = [
-        ('small UInt64', sent['small']['sent'], small, small_rate, SMALL_TARGET, 'msgs/s',
-         sent['small']['sent'] / sent['small']['seconds']),
-        ('large 1 MiB Float64MultiArray', sent['large']['sent'], large, large_rate / 1e6,
-         LARGE_TARGET / 1e6, 'MB/s',
-         sent['large']['sent'] * sent['large']['bytes'] / sent['large']['seconds'] / 1e6),
+        (
+            "small UInt64",
+            sent["small"]["sent"],
+            small,
+            small_rate,
+            SMALL_TARGET,
+            "msgs/s",
+            sent["small"]["sent"] / sent["small"]["seconds"],
+        ),
+        (
+            "large 1 MiB Float64MultiArray",
+            sent["large"]["sent"],
+            large,
+            large_rate / 1e6,
+            LARGE_TARGET / 1e6,
+            "MB/s",
+            sent["large"]["sent"] * sent["large"]["bytes"] / sent["large"]["seconds"] / 1e6,
+        ),
     ]
     ok = True
-    print(f'bag: {bag} ({bag.stat().st_size / 1e6:.1f} MB on disk)')
+    print(f"bag: {bag} ({bag.stat().st_size / 1e6:.1f} MB on disk)")
     for name, count, result, rate, target, unit, offered in rows:
-        drops = count - result['unique']
+        drops = count - result["unique"]
         ratio = rate / target
-        ok &= drops == 0 and result['duplicates'] == 0 and ratio >= 1.0
-        extra = (f", {result['recorded'] / result['span_s']:.1f} msgs/s"
-                 if unit == 'MB/s' else '')
-        print(f'{name:32s} sent {count:6d}  recorded {result["recorded"]:6d}  '
-              f'drops {drops}  duplicates {result["duplicates"]}  '
-              f'out-of-order {result["out_of_order"]}  offered {offered:8.1f} {unit}  '
-              f'recorded {rate:8.1f} {unit}{extra}  target {target:.0f} {unit}  '
-              f'ratio {ratio:.2f}')
-    print('PASS' if ok else 'FAIL')
+        ok &= drops == 0 and result["duplicates"] == 0 and ratio >= 1.0
+        extra = f", {result['recorded'] / result['span_s']:.1f} msgs/s" if unit == "MB/s" else ""
+        print(
+            f"{name:32s} sent {count:6d}  recorded {result['recorded']:6d}  "
+            f"drops {drops}  duplicates {result['duplicates']}  "
+            f"out-of-order {result['out_of_order']}  offered {offered:8.1f} {unit}  "
+            f"recorded {rate:8.1f} {unit}{extra}  target {target:.0f} {unit}  "
+            f"ratio {ratio:.2f}"
+        )
+    print("PASS" if ok else "FAIL")
     if args.keep is None:
         shutil.rmtree(workdir, ignore_errors=True)
     return 0 if ok else 1
 
 
-if __name__ == '__main__':
+if __name__ == "__main__":
     sys.exit(main())

@@ -8,6 +8,7 @@
 4. The full Table 1 grid: 2 experiments x 3 sample counts x 3 arms x 10 seeds plus the
    source policies (target <= 60 s on 2 cores, goal 30 s), with the per-stage shares.
 """
+
 import argparse
 import os
 import sys
@@ -42,9 +43,9 @@ def naive_match(P1, P2, chunk=1000):
     """All-pairs reference: the n2 x n1 distances, block by block."""
     idx, dist = np.empty(len(P2), int), np.empty(len(P2))
     for i in range(0, len(P2), chunk):
-        D = cdist(P2[i:i + chunk], P1)
-        idx[i:i + chunk] = D.argmin(axis=1)
-        dist[i:i + chunk] = D[np.arange(len(D)), idx[i:i + chunk]]
+        D = cdist(P2[i : i + chunk], P1)
+        idx[i : i + chunk] = D.argmin(axis=1)
+        dist[i : i + chunk] = D[np.arange(len(D)), idx[i : i + chunk]]
     return idx, dist
 
 
@@ -52,21 +53,28 @@ def bench_matching(n):
     src, tgt, S1, S1n, S2, S2n = transitions(n)
     sp1, sp2 = src.space(["x1", "v1"]), tgt.space(["x1", "v1"])
     chi, t_kd = timed(InterStateMapping(sp1, sp2).fit, S1, S1n, S2, S2n)
-    (idx, dist), t_naive = timed(naive_match, project_patterns(sp1, S1, S1n),
-                                 project_patterns(sp2, S2, S2n))
+    (idx, dist), t_naive = timed(
+        naive_match, project_patterns(sp1, S1, S1n), project_patterns(sp2, S2, S2n)
+    )
     same = np.array_equal(idx, chi.match_index_) and np.allclose(dist, chi.distances_)
-    print(f"[matching {n}x{n}] KD-tree chi.fit {t_kd:.3f} s (incl. LWR build), naive all-pairs "
-          f"match only {t_naive:.3f} s, ratio naive/kd = {t_naive / t_kd:.1f}x, same result: {same}")
+    print(
+        f"[matching {n}x{n}] KD-tree chi.fit {t_kd:.3f} s (incl. LWR build), naive all-pairs "
+        f"match only {t_naive:.3f} s, ratio naive/kd = {t_naive / t_kd:.1f}x, same result: {same}"
+    )
     return same
 
 
 def bench_chi(n):
     src, tgt, S1, S1n, S2, S2n = transitions(n, seed=1)
-    chi, t = timed(InterStateMapping(src.space(["x1", "v1"]), tgt.space(["x1", "v1"])).fit,
-                   S1, S1n, S2, S2n)
+    chi, t = timed(
+        InterStateMapping(src.space(["x1", "v1"]), tgt.space(["x1", "v1"])).fit, S1, S1n, S2, S2n
+    )
     _, tp = timed(chi.predict, S2[:10000])
-    print(f"[chi {n}x{n}] fit {t:.3f} s (target <= 5 s: {'ok' if t <= 5 else 'MISSED'}, "
-          f"{5 / t:.1f}x margin), matched {chi.matched_fraction_:.3f}; predict 10^4 states {tp:.3f} s")
+    print(
+        f"[chi {n}x{n}] fit {t:.3f} s (target <= 5 s: {'ok' if t <= 5 else 'MISSED'}, "
+        f"{5 / t:.1f}x margin), matched {chi.matched_fraction_:.3f}; "
+        f"predict 10^4 states {tp:.3f} s"
+    )
     return t <= 5
 
 
@@ -77,17 +85,21 @@ def bench_lwr():
     Q = rng.normal(size=(500, 4))
     batched, tb = timed(m.predict, Q)
     loop, tl = timed(lambda: np.concatenate([m.predict(q[None]) for q in Q]))
-    print(f"[LWR 500 queries] batched {tb * 1e3:.1f} ms, one at a time {tl * 1e3:.1f} ms, "
-          f"ratio {tl / tb:.1f}x, same: {np.allclose(batched, loop)}")
+    print(
+        f"[LWR 500 queries] batched {tb * 1e3:.1f} ms, one at a time {tl * 1e3:.1f} ms, "
+        f"ratio {tl / tb:.1f}x, same: {np.allclose(batched, loop)}"
+    )
 
 
-STAGES = (("source policy (Alg. 4) + its evaluation", "source_seconds"),
-          ("chi + pi_tr (Alg. 2, 3)", "pi_tr_seconds"),
-          ("target Alg. 4: prior sampling", "alg4_prior_seconds"),
-          ("target Alg. 4: rounds", "alg4_rounds_seconds"),
-          ("target Alg. 4: monitor roll-outs", "alg4_monitor_seconds"),
-          ("target Alg. 1 on the prior's samples", "fixed_seconds"),
-          ("evaluations (A1 and A4, 1000 starts)", "evaluation_seconds"))
+STAGES = (
+    ("source policy (Alg. 4) + its evaluation", "source_seconds"),
+    ("chi + pi_tr (Alg. 2, 3)", "pi_tr_seconds"),
+    ("target Alg. 4: prior sampling", "alg4_prior_seconds"),
+    ("target Alg. 4: rounds", "alg4_rounds_seconds"),
+    ("target Alg. 4: monitor roll-outs", "alg4_monitor_seconds"),
+    ("target Alg. 1 on the prior's samples", "fixed_seconds"),
+    ("evaluations (A1 and A4, 1000 starts)", "evaluation_seconds"),
+)
 
 
 def stage_shares(rows):
@@ -102,8 +114,12 @@ def stage_shares(rows):
         if (r["experiment"], r["seed"], r["samples"]) not in seen_count:
             seen_count.add((r["experiment"], r["seed"], r["samples"]))
             totals["pi_tr_seconds"] += r["pi_tr_seconds"]
-        for k in ("alg4_prior_seconds", "alg4_monitor_seconds", "fixed_seconds",
-                  "evaluation_seconds"):
+        for k in (
+            "alg4_prior_seconds",
+            "alg4_monitor_seconds",
+            "fixed_seconds",
+            "evaluation_seconds",
+        ):
             totals[k] += r[k]
         totals["alg4_rounds_seconds"] += r["alg4_seconds"] - r["alg4_prior_seconds"]
     return totals
@@ -113,10 +129,12 @@ def bench_grid(seeds):
     t0 = time.perf_counter()
     rows = run_grid(list(EXPERIMENTS), range(seeds), [1000, 5000, 10000])
     wall = time.perf_counter() - t0
-    print(f"[grid] {len(rows)} runs ({seeds} seeds x 2 experiments x 3 counts x 3 arms, plus "
-          f"{2 * seeds} source policies) on {os.cpu_count()} cores: {wall:.1f} s "
-          f"(target <= 60 s: {'ok' if wall <= 60 else 'MISSED'}, goal 30 s; ratio "
-          f"{60 / wall:.2f}x); the paper reports ~6 h for one seed: {6 * 3600 * seeds / wall:.0f}x")
+    print(
+        f"[grid] {len(rows)} runs ({seeds} seeds x 2 experiments x 3 counts x 3 arms, plus "
+        f"{2 * seeds} source policies) on {os.cpu_count()} cores: {wall:.1f} s "
+        f"(target <= 60 s: {'ok' if wall <= 60 else 'MISSED'}, goal 30 s; ratio "
+        f"{60 / wall:.2f}x); the paper reports ~6 h for one seed: {6 * 3600 * seeds / wall:.0f}x"
+    )
     totals = stage_shares(rows)
     cpu = sum(totals.values())
     for label, k in STAGES:
@@ -126,7 +144,9 @@ def bench_grid(seeds):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--quick", action="store_true", help="smaller sizes, 2 seeds")
     a = ap.parse_args()
     ok = bench_matching(2000 if a.quick else 10000)

@@ -9,6 +9,7 @@ killed with -9 leaves a cut file: the launch recovers it next to the original).
     python bench/bench_launch_kill.py                      # all 8 processes, mass_spring
     python bench/bench_launch_kill.py --only mapper bag_recorder
 """
+
 import argparse
 import os
 import re
@@ -34,12 +35,19 @@ def kill_run(victim, workdir, experiment="mass_spring", samples=None, timeout=12
     """One launch with ``victim`` SIGKILLed once the run is under way; a dict of figures."""
     from cst_ros.bag.counts import check
     from cst_ros.bag.reader import BagError
+
     name = f"kill_{victim}_{time.strftime('%H%M%S')}"
     cmd = [sys.executable, "-m", "cst_ros.cli", "launch", experiment, "--name", name]
     if samples:
         cmd += ["--samples", str(samples)]
-    proc = subprocess.Popen(cmd, cwd=workdir, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True, start_new_session=True)
+    proc = subprocess.Popen(
+        cmd,
+        cwd=workdir,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+    )
     pids, lines, killed_at = {}, [], None
     under_way = threading.Event()
 
@@ -68,24 +76,31 @@ def kill_run(victim, workdir, experiment="mass_spring", samples=None, timeout=12
     errors = [ln.rstrip() for ln in lines if ln.startswith("cst-ros launch: error:")]
     left = {n: p for n, p in pids.items() if process_alive(p)}
     bag = os.path.join(workdir, "runs", name, f"{name}.mcap")
-    recovered = bag[:-len(".mcap")] + ".recovered.mcap"
+    recovered = bag[: -len(".mcap")] + ".recovered.mcap"
     readable = None
     try:
         result = check(recovered if os.path.exists(recovered) else bag)
         readable = f"{sum(result['counts'].values())} messages"
     except (BagError, OSError) as exc:
         readable = f"unreadable: {exc}"
-    return {"victim": victim, "killed": killed_at is not None, "rc": rc,
-            "seconds": None if killed_at is None else ended_at - killed_at,
-            "errors": errors, "left": left, "bag": readable,
-            "recovered": os.path.exists(recovered),
-            "tracebacks": sum("Traceback (most recent call last)" in ln for ln in lines),
-            "output": "".join(lines)}
+    return {
+        "victim": victim,
+        "killed": killed_at is not None,
+        "rc": rc,
+        "seconds": None if killed_at is None else ended_at - killed_at,
+        "errors": errors,
+        "left": left,
+        "bag": readable,
+        "recovered": os.path.exists(recovered),
+        "tracebacks": sum("Traceback (most recent call last)" in ln for ln in lines),
+        "output": "".join(lines),
+    }
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--only", nargs="+", choices=PROCESSES, default=PROCESSES)
     p.add_argument("--experiment", default="mass_spring")
     p.add_argument("--dir", help="where runs/ goes (default: a temporary directory)")
@@ -93,24 +108,37 @@ def main(argv=None):
     workdir = a.dir or tempfile.mkdtemp(prefix="cst_kill_")
     os.makedirs(workdir, exist_ok=True)
     print(f"kill -9 during `cst-ros launch {a.experiment}`, in {workdir}")
-    print(f"{'killed':<18} {'rc':>3} {'s to exit':>9} {'left':>5} {'tracebacks':>10}  bag; "
-          f"error line")
+    print(
+        f"{'killed':<18} {'rc':>3} {'s to exit':>9} {'left':>5} {'tracebacks':>10}  bag; "
+        f"error line"
+    )
     bad = 0
     for victim in a.only:
         r = kill_run(victim, workdir, a.experiment)
-        ok = (r["killed"] and r["rc"] == 1 and r["seconds"] < 10 and not r["left"]
-              and len(r["errors"]) == 1 and not r["bag"].startswith("unreadable")
-              and not r["tracebacks"])
+        ok = (
+            r["killed"]
+            and r["rc"] == 1
+            and r["seconds"] < 10
+            and not r["left"]
+            and len(r["errors"]) == 1
+            and not r["bag"].startswith("unreadable")
+            and not r["tracebacks"]
+        )
         bad += not ok
         secs = "-" if r["seconds"] is None else f"{r['seconds']:.1f}"
-        print(f"{victim:<18} {r['rc']:>3} {secs:>9} {len(r['left']):>5} {r['tracebacks']:>10}  "
-              f"{r['bag']}{' (recovered)' if r['recovered'] else ''}; "
-              f"{r['errors'][0] if r['errors'] else '(no error line)'}"
-              + ("" if ok else "   <-- FAILED"), flush=True)
+        print(
+            f"{victim:<18} {r['rc']:>3} {secs:>9} {len(r['left']):>5} {r['tracebacks']:>10}  "
+            f"{r['bag']}{' (recovered)' if r['recovered'] else ''}; "
+            f"{r['errors'][0] if r['errors'] else '(no error line)'}"
+            + ("" if ok else "   <-- FAILED"),
+            flush=True,
+        )
         if not ok:
             print("    " + "\n    ".join(r["output"].splitlines()[-12:]))
-    print(f"\n{len(a.only) - bad}/{len(a.only)} kills ended with rc 1, one error line, < 10 s, "
-          f"nothing left, the bag readable")
+    print(
+        f"\n{len(a.only) - bad}/{len(a.only)} kills ended with rc 1, one error line, < 10 s, "
+        f"nothing left, the bag readable"
+    )
     return 1 if bad else 0
 
 

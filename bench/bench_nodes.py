@@ -8,6 +8,7 @@
    `cst-ros bag evaluate` of its bag (target < 10 s), against the core library computing
    the same seed and sample count in this process.
 """
+
 import argparse
 import os
 import shutil
@@ -48,6 +49,7 @@ def bench_queries(n_queries):
     t_local_batch = time.perf_counter() - t0
 
     from cst_ros.ros.rpc import ArrayRpcClient
+
     launcher = Launcher(output=open(os.devnull, "w"))
     path = os.path.abspath(config_path("mass_spring"))
     try:
@@ -84,12 +86,17 @@ def bench_queries(n_queries):
         launcher.close()
     p50, p99 = percentile_ms(t, 50), percentile_ms(t, 99)
     b50 = percentile_ms(tb, 50)
-    print(f"[pi_tr query, 1 state] p50 {p50:.2f} ms, p99 {p99:.2f} ms over {n_queries} queries "
-          f"(target p99 < 5 ms: {'ok' if p99 < 5 else 'MISSED'}); in-process predict "
-          f"{t_local_one * 1e3:.3f} ms -> DDS round trip costs {p50 / (t_local_one * 1e3):.1f}x")
-    print(f"[pi_tr query, 10^4 states] p50 {b50:.1f} ms, max {max(tb) * 1e3:.1f} ms (target < 50 ms: "
-          f"{'ok' if b50 < 50 else 'MISSED'}); in-process predict {t_local_batch * 1e3:.1f} ms "
-          f"-> ratio {b50 / (t_local_batch * 1e3):.2f}x; same actions as in-process: {same}")
+    print(
+        f"[pi_tr query, 1 state] p50 {p50:.2f} ms, p99 {p99:.2f} ms over {n_queries} queries "
+        f"(target p99 < 5 ms: {'ok' if p99 < 5 else 'MISSED'}); in-process predict "
+        f"{t_local_one * 1e3:.3f} ms -> DDS round trip costs {p50 / (t_local_one * 1e3):.1f}x"
+    )
+    print(
+        f"[pi_tr query, 10^4 states] p50 {b50:.1f} ms, max {max(tb) * 1e3:.1f} ms "
+        f"(target < 50 ms: "
+        f"{'ok' if b50 < 50 else 'MISSED'}); in-process predict {t_local_batch * 1e3:.1f} ms "
+        f"-> ratio {b50 / (t_local_batch * 1e3):.2f}x; same actions as in-process: {same}"
+    )
     return p99 < 5 and b50 < 50
 
 
@@ -100,31 +107,57 @@ def bench_launch():
     t_core = time.perf_counter() - t0
     work = tempfile.mkdtemp(prefix="bench_nodes_")
     t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "cst_ros.cli", "launch", "mass_spring", "--quiet",
-                           "--name", "bench"], capture_output=True, text=True, timeout=300, cwd=work)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "cst_ros.cli",
+            "launch",
+            "mass_spring",
+            "--quiet",
+            "--name",
+            "bench",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=work,
+    )
     t = time.perf_counter() - t0
     ok = proc.returncode == 0
-    print(f"[cst-ros launch mass_spring] {t:.1f} s end to end incl. recording, exit "
-          f"{proc.returncode} (target < 60 s: {'ok' if ok and t < 60 else 'MISSED'}); the same "
-          f"seed in-process with the core library {t_core:.1f} s -> the node graph costs "
-          f"{t / t_core:.1f}x")
+    print(
+        f"[cst-ros launch mass_spring] {t:.1f} s end to end incl. recording, exit "
+        f"{proc.returncode} (target < 60 s: {'ok' if ok and t < 60 else 'MISSED'}); the same "
+        f"seed in-process with the core library {t_core:.1f} s -> the node graph costs "
+        f"{t / t_core:.1f}x"
+    )
     if not ok:
         print(proc.stdout[-2000:], proc.stderr[-2000:])
         return False
     bag = os.path.join(work, "runs", "bench", "bench.mcap")
     t0 = time.perf_counter()
-    ev = subprocess.run([sys.executable, "-m", "cst_ros.cli", "bag", "evaluate", bag],
-                        capture_output=True, text=True, timeout=300)
+    ev = subprocess.run(
+        [sys.executable, "-m", "cst_ros.cli", "bag", "evaluate", bag],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     te = time.perf_counter() - t0
-    print(f"[cst-ros bag evaluate] {te:.1f} s for the default run ({os.path.getsize(bag) / 1e6:.0f} MB "
-          f"bag), exit {ev.returncode} (target < 10 s: {'ok' if ev.returncode == 0 and te < 10 else 'MISSED'}); "
-          f"{te / t_core:.1f}x the in-process computation it repeats")
+    verdict = "ok" if ev.returncode == 0 and te < 10 else "MISSED"
+    print(
+        f"[cst-ros bag evaluate] {te:.1f} s for the default run "
+        f"({os.path.getsize(bag) / 1e6:.0f} MB bag), exit {ev.returncode} "
+        f"(target < 10 s: {verdict}); "
+        f"{te / t_core:.1f}x the in-process computation it repeats"
+    )
     shutil.rmtree(work, ignore_errors=True)
     return t < 60 and ev.returncode == 0 and te < 10
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--queries", type=int, default=1000, help="single-state queries timed")
     a = ap.parse_args()
     ok = bench_queries(a.queries)

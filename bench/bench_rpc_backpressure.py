@@ -11,6 +11,7 @@ Usage::
 
     .venv/bin/python bench/bench_rpc_backpressure.py [--seconds 20]
 """
+
 import argparse
 import os
 import sys
@@ -29,16 +30,29 @@ def main():
     ap.add_argument("--seconds", type=float, default=20.0)
     args = ap.parse_args()
     from cst_ros.ros.launcher import Launcher, pick_domain_id
+
     log = REPO / "runs" / "bench_rpc_backpressure_server.log"
     log.parent.mkdir(exist_ok=True)
     launcher = Launcher(domain_id=pick_domain_id(), output=open(log, "w"))
     os.environ["ROS_DOMAIN_ID"] = str(launcher.domain_id)
     from std_msgs.msg import Float64MultiArray
+
     from cst_ros.ros.arrays import batch_to_msg
     from cst_ros.ros.background import BackgroundNode
     from cst_ros.ros.rpc import ArrayRpcClient, RpcError, rpc_qos
-    launcher.start("echo", [sys.executable, str(REPO / "test" / "ros_helpers" / "rpc_server.py"),
-                            "--ros-args", "-r", "__ns:=/bench", "-r", "__node:=echo"])
+
+    launcher.start(
+        "echo",
+        [
+            sys.executable,
+            str(REPO / "test" / "ros_helpers" / "rpc_server.py"),
+            "--ros-args",
+            "-r",
+            "__ns:=/bench",
+            "-r",
+            "__node:=echo",
+        ],
+    )
     flood_node = BackgroundNode("_bench_flood")
     pub = flood_node.node.create_publisher(Float64MultiArray, "/bench/query", rpc_qos())
     big = np.random.default_rng(0).normal(size=(10_000, 4))
@@ -78,10 +92,14 @@ def main():
         launcher.close()
     lines = sum("busy:" in ln for ln in open(log))
     a, b = np.array(answered or [np.nan]), np.array(busy or [np.nan])
-    print(f"flood: {sent[0]} requests of (10^4, 4) in {args.seconds:g} s, 40 ms each (4x overload)")
-    print(f"real queries: {len(answered)} answered (p50 {np.median(a) * 1e3:.0f} ms, max "
-          f"{np.max(a) * 1e3:.0f} ms), {len(busy)} busy (max {np.max(b) * 1e3:.0f} ms), "
-          f"{timeouts} timed out")
+    print(
+        f"flood: {sent[0]} requests of (10^4, 4) in {args.seconds:g} s, 40 ms each (4x overload)"
+    )
+    print(
+        f"real queries: {len(answered)} answered (p50 {np.median(a) * 1e3:.0f} ms, max "
+        f"{np.max(a) * 1e3:.0f} ms), {len(busy)} busy (max {np.max(b) * 1e3:.0f} ms), "
+        f"{timeouts} timed out"
+    )
     print(f"server log: {lines} 'busy' line(s) for {sent[0]} requests")
     return 1 if timeouts else 0
 

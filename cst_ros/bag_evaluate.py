@@ -10,6 +10,7 @@ loss count, sent == recorded per topic). Exit code 0 if everything matches withi
 recording (unless ``--allow-loss``), 2 if the bag lacks what is needed (an input, or a
 recorded output to compare with).
 """
+
 import argparse
 import json
 import os
@@ -20,9 +21,17 @@ import numpy as np
 
 from cst_ros.core.config import flatten, load_parameters, unflatten
 from cst_ros.core.evaluation import evaluate_policy
-from cst_ros.core.experiment import (Setup, add_near_optimal, evaluate_source, learn_pi_tr,
-                                     learn_source_policy, random_prior, run_arm, stream,
-                                     uniform_samples)
+from cst_ros.core.experiment import (
+    Setup,
+    add_near_optimal,
+    evaluate_source,
+    learn_pi_tr,
+    learn_source_policy,
+    random_prior,
+    run_arm,
+    stream,
+    uniform_samples,
+)
 from cst_ros.core.features import Features
 from cst_ros.core.policies import GreedyPolicy
 from cst_ros.core.systems import make_system
@@ -31,8 +40,12 @@ from cst_ros.plotting import pyplot
 EXPERIMENT = "/cst_ros/experiment"
 DESCRIPTIONS = {"source": "/source/task_description", "target": "/target/task_description"}
 TRANSITIONS = {"source": "/source/transitions", "target": "/target/transitions"}
-PSI = {"source": "/source/fvi/psi", "transfer": "/target/fvi_transfer/psi",
-       "no_transfer": "/target/fvi_no_transfer/psi", "uniform": "/target/fvi_uniform/psi"}
+PSI = {
+    "source": "/source/fvi/psi",
+    "transfer": "/target/fvi_transfer/psi",
+    "no_transfer": "/target/fvi_no_transfer/psi",
+    "uniform": "/target/fvi_uniform/psi",
+}
 CHI, PI_TR = "/chi", "/pi_tr"
 _FRESH_EVAL_STAGE = 1000  # a stream no training stage uses: roll-outs the run never saw
 
@@ -54,7 +67,7 @@ def _batch(msg):
 def _tag(tags, key, default=None):
     for t in tags:
         if t.startswith(key + ":"):
-            return t[len(key) + 1:]
+            return t[len(key) + 1 :]
     return default
 
 
@@ -65,10 +78,14 @@ def read_run(path):
 
     from cst_ros.bag.reader import iter_raw
 
-    wanted = {EXPERIMENT: String, CHI: Float64MultiArray, PI_TR: Float64MultiArray,
-              **{t: String for t in DESCRIPTIONS.values()},
-              **{t: Float64MultiArray for t in TRANSITIONS.values()},
-              **{t: Float64MultiArray for t in PSI.values()}}
+    wanted = {
+        EXPERIMENT: String,
+        CHI: Float64MultiArray,
+        PI_TR: Float64MultiArray,
+        **{t: String for t in DESCRIPTIONS.values()},
+        **{t: Float64MultiArray for t in TRANSITIONS.values()},
+        **{t: Float64MultiArray for t in PSI.values()},
+    }
     latest, batches = {}, {r: {} for r in TRANSITIONS}
     for m in iter_raw(path, topics=list(wanted)):
         msg = deserialize_message(m.data, wanted[m.topic])
@@ -88,8 +105,9 @@ def build_setup(latest, params_file=None):
     elif EXPERIMENT in latest:
         params = unflatten(json.loads(latest[EXPERIMENT].data)["parameters"])
     else:
-        raise MissingData(f"no {EXPERIMENT} in the bag (record with `cst-ros launch`) and no "
-                          f"--params FILE given")
+        raise MissingData(
+            f"no {EXPERIMENT} in the bag (record with `cst-ros launch`) and no --params FILE given"
+        )
     desc = {}
     for role, topic in DESCRIPTIONS.items():
         if topic not in latest:
@@ -101,9 +119,14 @@ def build_setup(latest, params_file=None):
             params[key] = desc["target"][key]
     for r, d in desc.items():  # the recorded run's own subspace and features win
         params[r]["subspace"], params[r]["features"] = d["subspace"], d["features"]
-    return Setup(params.get("experiment", "experiment"), params, systems["source"],
-                 systems["target"], systems["source"].space(desc["source"]["subspace"]),
-                 systems["target"].space(desc["target"]["subspace"])), desc
+    return Setup(
+        params.get("experiment", "experiment"),
+        params,
+        systems["source"],
+        systems["target"],
+        systems["source"].space(desc["source"]["subspace"]),
+        systems["target"].space(desc["target"]["subspace"]),
+    ), desc
 
 
 def _rows(batches, role, n, dim):
@@ -112,7 +135,7 @@ def _rows(batches, role, n, dim):
     rows = np.concatenate([batches[role][k] for k in sorted(batches[role])])
     if rows.shape[0] < n:
         raise MissingData(f"{TRANSITIONS[role]}: {rows.shape[0]} transitions recorded, {n} needed")
-    return rows[:n, :dim], rows[:n, dim + 1:]
+    return rows[:n, :dim], rows[:n, dim + 1 :]
 
 
 def _diff(a, b):
@@ -141,22 +164,31 @@ def evaluate(path, params_file=None, tolerance=1e-9, fresh_starts=1000):
     S1, S1n = _rows(batches, "source", n, setup.source.state_dim)
     S2, S2n = _rows(batches, "target", n, setup.target.state_dim)
     chi = setup.mapping().fit(S1, S1n, S2, S2n)
-    check("chi training set", CHI, np.concatenate(chi.training_set(), axis=1),
-          lambda m: _batch(m)[0])
+    check(
+        "chi training set", CHI, np.concatenate(chi.training_set(), axis=1), lambda m: _batch(m)[0]
+    )
     src = learn_source_policy(setup, seed)
     check("pi1* Psi", PSI["source"], src.psi_, lambda m: _batch(m)[0][0])
     # pi_tr from the recorded pi1*, so a pi1* mismatch does not hide a pi_tr check
     psi_src = _batch(latest[PSI["source"]])[0][0] if PSI["source"] in latest else src.psi_
-    pi1 = GreedyPolicy(setup.source, Features.for_system(desc["source"]["features"], setup.source),
-                       psi_src)
+    pi1 = GreedyPolicy(
+        setup.source, Features.for_system(desc["source"]["features"], setup.source), psi_src
+    )
     pi_tr = learn_pi_tr(setup, chi, pi1, n, seed)
-    check("pi_tr pairs", PI_TR, np.concatenate([pi_tr.states_, pi_tr.actions_[:, None]], axis=1),
-          lambda m: _batch(m)[0])
+    check(
+        "pi_tr pairs",
+        PI_TR,
+        np.concatenate([pi_tr.states_, pi_tr.actions_[:, None]], axis=1),
+        lambda m: _batch(m)[0],
+    )
     eval_starts = setup.evaluation_starts(seed)
-    arms = {"transfer": run_arm(setup, pi_tr, n, seed, eval_starts),
-            "no_transfer": run_arm(setup, random_prior(setup, n, seed), n, seed, eval_starts),
-            "uniform": run_arm(setup, None, n, seed, eval_starts,
-                               initial_samples=uniform_samples(setup, n, seed))}
+    arms = {
+        "transfer": run_arm(setup, pi_tr, n, seed, eval_starts),
+        "no_transfer": run_arm(setup, random_prior(setup, n, seed), n, seed, eval_starts),
+        "uniform": run_arm(
+            setup, None, n, seed, eval_starts, initial_samples=uniform_samples(setup, n, seed)
+        ),
+    }
     for arm, row in arms.items():
         row["arm"] = arm
     add_near_optimal(list(arms.values()))  # rounds to near-optimal of the rebuilt runs
@@ -172,40 +204,61 @@ def evaluate(path, params_file=None, tolerance=1e-9, fresh_starts=1000):
         if PSI[arm] in latest:
             pol = GreedyPolicy(setup.target, phi, _batch(latest[PSI[arm]])[0][0])
             ev = evaluate_policy(setup.target, pol, fresh, horizon)
-            table[arm] = {"final_reward": ev["final_reward"], "mean_reward": ev["mean_reward"],
-                          "alg4_iterations": arms[arm]["alg4_iterations"],
-                          "alg4_stop_reason": arms[arm]["alg4_stop_reason"],
-                          "alg4_rounds_to_near_optimal": arms[arm]["alg4_rounds_to_near_optimal"],
-                          "alg4_seconds_rebuilt": arms[arm]["alg4_seconds"]}
-    report = {"bag": str(path), "experiment": setup.name, "seed": seed, "samples": n,
-              "source_final_reward": evaluate_source(setup, src, seed)["final_reward"],
-              "chi_matched_fraction": chi.matched_fraction_,
-              "pi_tr_accepted_fraction": pi_tr.accepted_fraction_,
-              "checks": checks, "fresh_evaluation": table, "fresh_starts": fresh_starts,
-              "seconds": time.perf_counter() - t0}
+            table[arm] = {
+                "final_reward": ev["final_reward"],
+                "mean_reward": ev["mean_reward"],
+                "alg4_iterations": arms[arm]["alg4_iterations"],
+                "alg4_stop_reason": arms[arm]["alg4_stop_reason"],
+                "alg4_rounds_to_near_optimal": arms[arm]["alg4_rounds_to_near_optimal"],
+                "alg4_seconds_rebuilt": arms[arm]["alg4_seconds"],
+            }
+    report = {
+        "bag": str(path),
+        "experiment": setup.name,
+        "seed": seed,
+        "samples": n,
+        "source_final_reward": evaluate_source(setup, src, seed)["final_reward"],
+        "chi_matched_fraction": chi.matched_fraction_,
+        "pi_tr_accepted_fraction": pi_tr.accepted_fraction_,
+        "checks": checks,
+        "fresh_evaluation": table,
+        "fresh_starts": fresh_starts,
+        "seconds": time.perf_counter() - t0,
+    }
     return report, mismatches
 
 
 def format_report(report, mismatches, tolerance):
-    lines = [f"{report['bag']}: {report['experiment']}, seed {report['seed']}, "
-             f"n = {report['samples']}",
-             f"chi matched fraction {report['chi_matched_fraction']:.3f}, pi_tr accepted "
-             f"fraction {report['pi_tr_accepted_fraction']:.3f}, pi1* final-state reward "
-             f"{report['source_final_reward']:.3f}", "",
-             f"{'rebuilt vs recorded':<22} | max |difference|"]
+    lines = [
+        f"{report['bag']}: {report['experiment']}, seed {report['seed']}, n = {report['samples']}",
+        f"chi matched fraction {report['chi_matched_fraction']:.3f}, pi_tr accepted "
+        f"fraction {report['pi_tr_accepted_fraction']:.3f}, pi1* final-state reward "
+        f"{report['source_final_reward']:.3f}",
+        "",
+        f"{'rebuilt vs recorded':<22} | max |difference|",
+    ]
     for name, d in report["checks"].items():
         state = "missing" if d is None else f"{d:.3g}  {'ok' if d <= tolerance else 'MISMATCH'}"
         lines.append(f"{name:<22} | {state}")
-    lines += ["", f"recorded policies on {report['fresh_starts']} fresh start states:",
-              f"{'arm':<12} | {'final reward':>12} | {'per-step':>9} | {'A4 rounds':>9} | "
-              f"{'stop':<11} | rounds to near-optimal (rebuilt)"]
+    lines += [
+        "",
+        f"recorded policies on {report['fresh_starts']} fresh start states:",
+        f"{'arm':<12} | {'final reward':>12} | {'per-step':>9} | {'A4 rounds':>9} | "
+        f"{'stop':<11} | rounds to near-optimal (rebuilt)",
+    ]
     for arm, r in report["fresh_evaluation"].items():
         k = r.get("alg4_rounds_to_near_optimal")
-        lines.append(f"{arm:<12} | {r['final_reward']:>12.3f} | {r['mean_reward']:>9.3f} | "
-                     f"{r['alg4_iterations']:>9} | {r.get('alg4_stop_reason', '-'):<11} | "
-                     f"{'not reached' if k is None else k}")
-    lines.append(f"\n{'OK: every recorded model is reproduced' if not mismatches else 'MISMATCH: ' + '; '.join(mismatches)}"
-                 f" ({report['seconds']:.1f} s)")
+        lines.append(
+            f"{arm:<12} | {r['final_reward']:>12.3f} | {r['mean_reward']:>9.3f} | "
+            f"{r['alg4_iterations']:>9} | {r.get('alg4_stop_reason', '-'):<11} | "
+            f"{'not reached' if k is None else k}"
+        )
+    verdict = (
+        "OK: every recorded model is reproduced"
+        if not mismatches
+        else "MISMATCH: " + "; ".join(mismatches)
+    )
+    lines.append(f"\n{verdict} ({report['seconds']:.1f} s)")
     return "\n".join(lines)
 
 
@@ -213,8 +266,11 @@ def plot(report, path):
     plt = pyplot()
     arms = list(report["fresh_evaluation"])
     fig, ax = plt.subplots(figsize=(5, 3.5))
-    ax.bar(arms, [report["fresh_evaluation"][a]["final_reward"] for a in arms],
-           color=["tab:blue", "tab:gray"][:len(arms)])
+    ax.bar(
+        arms,
+        [report["fresh_evaluation"][a]["final_reward"] for a in arms],
+        color=["tab:blue", "tab:gray"][: len(arms)],
+    )
     ax.set_ylabel("final-state reward (fresh roll-outs)")
     ax.set_title(f"{report['experiment']}, n = {report['samples']}, seed {report['seed']}")
     fig.tight_layout()
@@ -225,15 +281,26 @@ def plot(report, path):
 def add_arguments(p):
     p.add_argument("bag", help="a bag recorded by `cst-ros launch` (runs/<name>/<name>.mcap)")
     p.add_argument("--params", metavar="FILE", help="experiment parameters if the bag has none")
-    p.add_argument("--tolerance", type=float, default=1e-9,
-                   help="largest accepted |rebuilt - recorded| (default 1e-9)")
-    p.add_argument("--fresh-starts", type=int, default=1000,
-                   help="start states of the fresh evaluation roll-outs (default 1000)")
+    p.add_argument(
+        "--tolerance",
+        type=float,
+        default=1e-9,
+        help="largest accepted |rebuilt - recorded| (default 1e-9)",
+    )
+    p.add_argument(
+        "--fresh-starts",
+        type=int,
+        default=1000,
+        help="start states of the fresh evaluation roll-outs (default 1000)",
+    )
     p.add_argument("--json", metavar="PATH", help="write the report as JSON")
     p.add_argument("--plot", metavar="PATH.png", help="bar chart of the fresh evaluation")
-    p.add_argument("--allow-loss", action="store_true",
-                   help="do not fail when the bag is not proven complete (messages lost, "
-                        "recorder killed, sent != recorded; see `cst-ros bag check`)")
+    p.add_argument(
+        "--allow-loss",
+        action="store_true",
+        help="do not fail when the bag is not proven complete (messages lost, "
+        "recorder killed, sent != recorded; see `cst-ros bag check`)",
+    )
 
 
 def run(args, _ros_args=()):
@@ -242,6 +309,7 @@ def run(args, _ros_args=()):
         print("error: --fresh-starts must be >= 1", file=sys.stderr)
         return 2
     from cst_ros.bag.reader import BagError
+
     try:
         report, mismatches = evaluate(args.bag, args.params, args.tolerance, args.fresh_starts)
     except BagError as exc:  # unreadable, truncated, not a ROS 2 bag: 2 as for missing data
@@ -251,13 +319,19 @@ def run(args, _ros_args=()):
         print(f"error: {args.bag}: cannot evaluate: {exc}", file=sys.stderr)
         return 2
     from cst_ros.bag.counts import check, summary_line
+
     completeness = check(args.bag)
-    report["recording"] = {"complete": not completeness["problems"],
-                           "lost": completeness["lost"], "problems": completeness["problems"]}
+    report["recording"] = {
+        "complete": not completeness["problems"],
+        "lost": completeness["lost"],
+        "problems": completeness["problems"],
+    }
     print(format_report(report, mismatches, args.tolerance))
     loss = bool(completeness["problems"])
-    print(f"recording: {summary_line(completeness)}"
-          + ("  (accepted: --allow-loss)" if loss and args.allow_loss else ""))
+    print(
+        f"recording: {summary_line(completeness)}"
+        + ("  (accepted: --allow-loss)" if loss and args.allow_loss else "")
+    )
     if args.json:
         with open(args.json, "w") as f:
             json.dump({**report, "mismatches": mismatches}, f, indent=1)
@@ -273,12 +347,21 @@ def experiment_message_data(params_file, overrides, run_id="", reporters=()):
     ``reporters``: the node names whose /cst_ros/sent counts the bag must hold."""
     flat = flatten(load_parameters(params_file))
     flat.update(overrides)
-    return json.dumps({"params_file": os.path.abspath(params_file), "run_id": run_id,
-                       "reporters": list(reporters), "parameters": flat})
+    return json.dumps(
+        {
+            "params_file": os.path.abspath(params_file),
+            "run_id": run_id,
+            "reporters": list(reporters),
+            "parameters": flat,
+        }
+    )
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(prog="cst-ros bag evaluate", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="cst-ros bag evaluate",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     add_arguments(p)
     return run(p.parse_args(sys.argv[1:] if argv is None else argv))

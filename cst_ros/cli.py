@@ -1,4 +1,5 @@
 """`cst-ros`: the project's command line (what ros2 run / launch / bag would do here)."""
+
 import importlib
 import sys
 
@@ -6,15 +7,20 @@ import sys
 # `cst-ros table1` works without ROS installed.
 COMMANDS = {
     "table1": ("cst_ros.table1", "reproduce the paper's Table 1 offline (no ROS needed)"),
-    "speedup": ("cst_ros.speedup", "the paper's speed-up experiment: time to a near-optimal policy"),
+    "speedup": (
+        "cst_ros.speedup",
+        "the paper's speed-up experiment: time to a near-optimal policy",
+    ),
     "launch": ("cst_ros.launch", "run the whole pipeline as node processes (like ros2 launch)"),
     "run": ("cst_ros.run", "run one node, like `ros2 run cst_ros <node> [--ros-args ...]`"),
-    "bag": ("cst_ros.bag.cli", "info / play / record / recover / evaluate MCAP bags"),
+    "bag": ("cst_ros.bag_cli", "info / play / record / recover / evaluate MCAP bags"),
 }
 
-USAGE = "usage: cst-ros <command> [args...]\n\ncommands:\n" + "\n".join(
-    f"  {name:<8} {text}" for name, (_, text) in COMMANDS.items()) + \
-    "\n\n`cst-ros <command> --help` describes each command."
+USAGE = (
+    "usage: cst-ros <command> [args...]\n\ncommands:\n"
+    + "\n".join(f"  {name:<8} {text}" for name, (_, text) in COMMANDS.items())
+    + "\n\n`cst-ros <command> --help` describes each command."
+)
 
 
 def main(argv=None):

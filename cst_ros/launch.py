@@ -9,6 +9,7 @@ random-policy roll-outs, uniform states), prints the result table with the round
 seconds to a near-optimal policy and the speed-ups, and stops every process (also on
 Ctrl-C).
 """
+
 import argparse
 import json
 import os
@@ -33,45 +34,79 @@ GRAPH = [
     ("fvi_uniform", "fvi_node", "/target", "fvi_uniform", {"mode": "uniform"}),
 ]
 # with recording, these wait for the recorder: their ~/publish_transitions or ~/run starts them
-_GATED = {"source_simulator": "/source/simulator/publish_transitions",
-          "target_simulator": "/target/simulator/publish_transitions",
-          "source_fvi": "/source/fvi/run", "fvi_no_transfer": "/target/fvi_no_transfer/run",
-          "fvi_uniform": "/target/fvi_uniform/run"}
-RESULTS = {"source": "/source/fvi/result", "transfer": "/target/fvi_transfer/result",
-           "no_transfer": "/target/fvi_no_transfer/result",
-           "uniform": "/target/fvi_uniform/result"}
+_GATED = {
+    "source_simulator": "/source/simulator/publish_transitions",
+    "target_simulator": "/target/simulator/publish_transitions",
+    "source_fvi": "/source/fvi/run",
+    "fvi_no_transfer": "/target/fvi_no_transfer/run",
+    "fvi_uniform": "/target/fvi_uniform/run",
+}
+RESULTS = {
+    "source": "/source/fvi/result",
+    "transfer": "/target/fvi_transfer/result",
+    "no_transfer": "/target/fvi_no_transfer/result",
+    "uniform": "/target/fvi_uniform/result",
+}
 ARMS = ("transfer", "no_transfer", "uniform")  # = cst_ros.core.experiment.ARMS (no scipy here)
 DIAGNOSTICS = {"chi": "/chi/diagnostics", "pi_tr": "/pi_tr/diagnostics"}
 
 
 def node_command(module, namespace, name, params_file, params):
     """The command line of one node: what `ros2 run cst_ros <module> --ros-args ...` runs."""
-    cmd = [sys.executable, "-m", f"cst_ros.nodes.{module}", "--ros-args",
-           "-r", f"__ns:={namespace}", "-r", f"__node:={name}", "--params-file", params_file]
+    cmd = [
+        sys.executable,
+        "-m",
+        f"cst_ros.nodes.{module}",
+        "--ros-args",
+        "-r",
+        f"__ns:={namespace}",
+        "-r",
+        f"__node:={name}",
+        "--params-file",
+        params_file,
+    ]
     for k, v in params.items():
         cmd += ["-p", f"{k}:={v}"]
     return cmd
 
 
 def parse_args(argv):
-    p = argparse.ArgumentParser(prog="cst-ros launch", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("experiment", nargs="?", default="mass_spring",
-                   help=f"one of {', '.join(EXPERIMENTS)} or a parameter file (default mass_spring)")
+    p = argparse.ArgumentParser(
+        prog="cst-ros launch",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "experiment",
+        nargs="?",
+        default="mass_spring",
+        help=f"one of {', '.join(EXPERIMENTS)} or a parameter file (default mass_spring)",
+    )
     p.add_argument("--samples", type=int, help="n target samples (default: the file's 'samples')")
     p.add_argument("--seed", type=int, help="seed (default: the file's 'seed')")
-    p.add_argument("--domain-id", type=int,
-                   help="ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID if set, else a free random one)")
-    p.add_argument("--share-domain", action="store_true",
-                   help="run even if the domain already has participants on this host "
-                        "(default: refuse, another run's messages would mix with this one's)")
+    p.add_argument(
+        "--domain-id",
+        type=int,
+        help="ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID if set, else a free random one)",
+    )
+    p.add_argument(
+        "--share-domain",
+        action="store_true",
+        help="run even if the domain already has participants on this host "
+        "(default: refuse, another run's messages would mix with this one's)",
+    )
     p.add_argument("--timeout", type=float, default=300.0, help="give up after this many seconds")
     p.add_argument("--json", metavar="PATH", help="write the results as JSON")
-    p.add_argument("--name", help="run name: the bag is runs/<name>/<name>.mcap "
-                                  "(default <experiment>_<date>-<time>)")
+    p.add_argument(
+        "--name",
+        help="run name: the bag is runs/<name>/<name>.mcap (default <experiment>_<date>-<time>)",
+    )
     p.add_argument("--no-record", action="store_true", help="do not record a bag")
-    p.add_argument("--allow-loss", action="store_true",
-                   help="exit 0 even if the bag is not proven complete (lost messages)")
+    p.add_argument(
+        "--allow-loss",
+        action="store_true",
+        help="exit 0 even if the bag is not proven complete (lost messages)",
+    )
     p.add_argument("--quiet", action="store_true", help="do not echo the nodes' log lines")
     a = p.parse_args(argv)
     if a.samples is not None and a.samples < 1:
@@ -114,28 +149,40 @@ class _Monitor:
         from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
         from cst_ros.ros.sent import SENT_TOPIC
+
         self.node.create_subscription(
-            DiagnosticArray, SENT_TOPIC, self._on_sent,
-            QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
-                       reliability=ReliabilityPolicy.RELIABLE,
-                       durability=DurabilityPolicy.TRANSIENT_LOCAL))
+            DiagnosticArray,
+            SENT_TOPIC,
+            self._on_sent,
+            QoSProfile(
+                history=HistoryPolicy.KEEP_LAST,
+                depth=100,
+                reliability=ReliabilityPolicy.RELIABLE,
+                durability=DurabilityPolicy.TRANSIENT_LOCAL,
+            ),
+        )
         for key, topic in RESULTS.items():
-            self.node.create_subscription(String, topic,
-                                          lambda m, k=key, t=topic: self._on_result(k, t, m),
-                                          latched_qos())
+            self.node.create_subscription(
+                String, topic, lambda m, k=key, t=topic: self._on_result(k, t, m), latched_qos()
+            )
         for key, topic in DIAGNOSTICS.items():
-            self.node.create_subscription(DiagnosticArray, topic,
-                                          lambda m, k=key, t=topic: self._on_diag(k, t, m),
-                                          latched_qos())
+            self.node.create_subscription(
+                DiagnosticArray,
+                topic,
+                lambda m, k=key, t=topic: self._on_diag(k, t, m),
+                latched_qos(),
+            )
         self.experiment_json = experiment_json
-        self.experiment_pub = self.node.create_publisher(String, "/cst_ros/experiment",
-                                                         latched_qos())
+        self.experiment_pub = self.node.create_publisher(
+            String, "/cst_ros/experiment", latched_qos()
+        )
         self.experiment_pub.publish(String(data=experiment_json))
 
     def publish_gate(self, started_ns):
         """Publish /cst_ros/experiment again with the start gate's time: what a publisher
         sent before it (a joint_states stream) cannot be expected in the bag in full."""
         from std_msgs.msg import String
+
         data = json.loads(self.experiment_json)
         data["started_ns"] = started_ns
         self.experiment_pub.publish(String(data=json.dumps(data)))
@@ -144,9 +191,13 @@ class _Monitor:
         """Wait until the recorder subscribes to every published topic; the ones it misses."""
         deadline = time.monotonic() + timeout
         while True:
-            missing = [t for t, _ in self.node.get_topic_names_and_types()
-                       if self.node.count_publishers(t) and recorder not in
-                       {i.node_name for i in self.node.get_subscriptions_info_by_topic(t)}]
+            missing = [
+                t
+                for t, _ in self.node.get_topic_names_and_types()
+                if self.node.count_publishers(t)
+                and recorder
+                not in {i.node_name for i in self.node.get_subscriptions_info_by_topic(t)}
+            ]
             if not missing or time.monotonic() > deadline:
                 return missing
             reason = abort() if abort else None
@@ -157,9 +208,11 @@ class _Monitor:
     def _on_sent(self, msg):
         self.changed.set()
         for status in msg.status:
-            self.matched[status.name] = {kv.key[len("matched "):]: int(kv.value)
-                                         for kv in status.values
-                                         if kv.key.startswith("matched ")}
+            self.matched[status.name] = {
+                kv.key[len("matched ") :]: int(kv.value)
+                for kv in status.values
+                if kv.key.startswith("matched ")
+            }
 
     def wait_matched(self, nodes, timeout, abort=None):
         """Wait until every publisher of ``nodes`` has matched every subscription of its
@@ -205,14 +258,16 @@ class _Monitor:
                     raise LaunchError(f"service {name} did not appear within {timeout:g} s")
             done = threading.Event()
             future = client.call_async(Trigger.Request())
-            future.add_done_callback(lambda _f: done.set())
+            future.add_done_callback(lambda _f, ev=done: ev.set())
             while not done.wait(0.25):
                 check()
                 if time.monotonic() > deadline:
                     break
             if not done.is_set() or not future.result().success:
-                raise LaunchError(f"{name} did not start: "
-                                  f"{future.result().message if future.done() else 'no reply'}")
+                raise LaunchError(
+                    f"{name} did not start: "
+                    f"{future.result().message if future.done() else 'no reply'}"
+                )
 
     def _on_result(self, key, topic, msg):
         try:
@@ -226,7 +281,8 @@ class _Monitor:
                 self.problems.append(
                     f"{topic}: a result of run {result.get('run_id')!r}, not of this run "
                     f"{self.run_id!r}: another launch shares ROS_DOMAIN_ID "
-                    f"{os.environ.get('ROS_DOMAIN_ID')}")
+                    f"{os.environ.get('ROS_DOMAIN_ID')}"
+                )
             elif "error" in result:
                 self.problems.append(f"{topic}: the run failed: {result['error']}")
             else:
@@ -237,9 +293,11 @@ class _Monitor:
         if msg.status:
             values = {kv.key: kv.value for kv in msg.status[0].values}
             if values.get("run_id", self.run_id) != self.run_id:
-                self.problems.append(f"{topic}: diagnostics of run {values.get('run_id')!r}, "
-                                     f"not of this run {self.run_id!r}: another launch shares "
-                                     f"ROS_DOMAIN_ID {os.environ.get('ROS_DOMAIN_ID')}")
+                self.problems.append(
+                    f"{topic}: diagnostics of run {values.get('run_id')!r}, "
+                    f"not of this run {self.run_id!r}: another launch shares "
+                    f"ROS_DOMAIN_ID {os.environ.get('ROS_DOMAIN_ID')}"
+                )
             else:
                 self.diagnostics[key] = values
         self.changed.set()
@@ -260,24 +318,40 @@ def arm_rows(results, diagnostics):
     (``experiment.add_near_optimal``); the transfer arm's ``pi_tr_seconds`` are the
     mapper's and transfer node's fit seconds, as in ``cst-ros table1``."""
     from cst_ros.core.experiment import add_near_optimal
-    pi_tr_seconds = sum(float(diagnostics.get(k, {}).get("fit_seconds", 0.0))
-                        for k in ("chi", "pi_tr"))
-    rows = [{**results[arm], "arm": arm, "experiment": "graph", "seed": 0, "samples": 0,
-             "pi_tr_seconds": pi_tr_seconds} for arm in ARMS if arm in results]
+
+    pi_tr_seconds = sum(
+        float(diagnostics.get(k, {}).get("fit_seconds", 0.0)) for k in ("chi", "pi_tr")
+    )
+    rows = [
+        {
+            **results[arm],
+            "arm": arm,
+            "experiment": "graph",
+            "seed": 0,
+            "samples": 0,
+            "pi_tr_seconds": pi_tr_seconds,
+        }
+        for arm in ARMS
+        if arm in results
+    ]
     return add_near_optimal(rows) if len(rows) == len(ARMS) else rows
 
 
 def format_results(results, diagnostics, experiment, n, seed):
     from cst_ros.core.experiment import speedups
+
     src = results.get("source", {})
-    lines = [f"\n{experiment}: seed {seed}, n = {n} target samples",
-             f"pi1* (source FVI): final-state reward {src.get('source_final_reward', float('nan')):.3f}, "
-             f"{src.get('source_iterations', '-')} outer iterations, "
-             f"{src.get('source_seconds', float('nan')):.2f} s",
-             f"chi: matched fraction {diagnostics.get('chi', {}).get('matched_fraction', '-')}; "
-             f"pi_tr: accepted fraction {diagnostics.get('pi_tr', {}).get('accepted_fraction', '-')}",
-             f"{'arm':<12} | {'reward A1':>10} | {'reward A4':>10} | {'per-step A1':>11} | "
-             f"{'A4 rounds':>9} | {'stop':<11} | {'A4 s':>7} | {'rounds→near':>11} | {'s→near':>7}"]
+    lines = [
+        f"\n{experiment}: seed {seed}, n = {n} target samples",
+        "pi1* (source FVI): final-state reward "
+        f"{src.get('source_final_reward', float('nan')):.3f}, "
+        f"{src.get('source_iterations', '-')} outer iterations, "
+        f"{src.get('source_seconds', float('nan')):.2f} s",
+        f"chi: matched fraction {diagnostics.get('chi', {}).get('matched_fraction', '-')}; "
+        f"pi_tr: accepted fraction {diagnostics.get('pi_tr', {}).get('accepted_fraction', '-')}",
+        f"{'arm':<12} | {'reward A1':>10} | {'reward A4':>10} | {'per-step A1':>11} | "
+        f"{'A4 rounds':>9} | {'stop':<11} | {'A4 s':>7} | {'rounds→near':>11} | {'s→near':>7}",
+    ]
     rows = arm_rows(results, diagnostics)
 
     def num(r, key, fmt):
@@ -285,27 +359,38 @@ def format_results(results, diagnostics, experiment, n, seed):
         return "-" if v is None else fmt.format(v)
 
     for r in rows:
-        lines.append(f"{r['arm']:<12} | {r.get('fixed_final_reward', float('nan')):>10.3f} | "
-                     f"{r.get('alg4_final_reward', float('nan')):>10.3f} | "
-                     f"{r.get('fixed_mean_reward', float('nan')):>11.3f} | "
-                     f"{r.get('alg4_iterations', '-'):>9} | {r.get('alg4_stop_reason', '-'):<11} | "
-                     f"{num(r, 'alg4_total_seconds', '{:.2f}'):>7} | "
-                     f"{num(r, 'alg4_rounds_to_near_optimal', '{}'):>11} | "
-                     f"{num(r, 'alg4_seconds_to_near_optimal', '{:.2f}'):>7}")
+        lines.append(
+            f"{r['arm']:<12} | {r.get('fixed_final_reward', float('nan')):>10.3f} | "
+            f"{r.get('alg4_final_reward', float('nan')):>10.3f} | "
+            f"{r.get('fixed_mean_reward', float('nan')):>11.3f} | "
+            f"{r.get('alg4_iterations', '-'):>9} | {r.get('alg4_stop_reason', '-'):<11} | "
+            f"{num(r, 'alg4_total_seconds', '{:.2f}'):>7} | "
+            f"{num(r, 'alg4_rounds_to_near_optimal', '{}'):>11} | "
+            f"{num(r, 'alg4_seconds_to_near_optimal', '{:.2f}'):>7}"
+        )
     if len(rows) == len(ARMS):
-        lines.append(f"near-optimal: monitor reward >= 0.95 x {rows[0]['near_optimal_reference']:.3f}"
-                     f" (the best any arm reached); transfer seconds include chi and pi_tr")
+        lines.append(
+            f"near-optimal: monitor reward >= 0.95 x {rows[0]['near_optimal_reference']:.3f}"
+            f" (the best any arm reached); transfer seconds include chi and pi_tr"
+        )
         for sp in speedups(rows):
             value = "not reached by both" if sp["geomean"] is None else f"{sp['geomean']:.2f}x"
-            lines.append(f"speed-up vs {sp['baseline']:<11} in {sp['metric']:<7}: {value} "
-                         f"(one seed; `cst-ros speedup` gives the CI over seeds)")
+            lines.append(
+                f"speed-up vs {sp['baseline']:<11} in {sp['metric']:<7}: {value} "
+                f"(one seed; `cst-ros speedup` gives the CI over seeds)"
+            )
     return "\n".join(lines)
 
 
 def _dead(*launchers):
     """One line on the processes that ended, or None while all run."""
-    reasons = [ln.exit_reason(name) for ln in launchers if ln is not None
-               for name, code in ln.returncodes().items() if code is not None]
+    reasons = [
+        ln.exit_reason(name)
+        for ln in launchers
+        if ln is not None
+        for name, code in ln.returncodes().items()
+        if code is not None
+    ]
     return "; ".join(reasons) or None
 
 
@@ -313,39 +398,68 @@ def _start_graph(args, launcher, recorder, bag, n, seed, run_id, holder):
     """Start the recorder (if any), the monitor and every node; the monitor goes into
     ``holder`` as soon as it exists, so that the caller closes it whatever fails after."""
     from cst_ros.bag_evaluate import experiment_message_data
+
     if recorder is not None:
-        recorder.start("bag_recorder", [sys.executable, "-m", "cst_ros.nodes.bag_recorder",
-                                        "--ros-args", "-p", f"output:={bag}"])
+        recorder.start(
+            "bag_recorder",
+            [
+                sys.executable,
+                "-m",
+                "cst_ros.bag.recorder",
+                "--ros-args",
+                "-p",
+                f"output:={bag}",
+            ],
+        )
         recorder.wait_for_graph(nodes=["/bag_recorder"], timeout=30)
-    reporters = ["/_cst_launch_monitor"] + [f"{ns.rstrip('/')}/{node}"
-                                            for _, _, ns, node, _ in GRAPH]
-    monitor = _Monitor(experiment_message_data(args.params_file, {"samples": n, "seed": seed},
-                                               run_id=run_id, reporters=reporters), run_id)
+    reporters = ["/_cst_launch_monitor"] + [
+        f"{ns.rstrip('/')}/{node}" for _, _, ns, node, _ in GRAPH
+    ]
+    monitor = _Monitor(
+        experiment_message_data(
+            args.params_file, {"samples": n, "seed": seed}, run_id=run_id, reporters=reporters
+        ),
+        run_id,
+    )
     holder.append(monitor)
     gated = recorder is not None
     for proc, module, ns, node, extra in GRAPH:
         if gated and proc in _GATED:
             extra = {**extra, "autostart": False}
-        launcher.start(proc, node_command(module, ns, node, args.params_file,
-                                          {**extra, "samples": n, "seed": seed,
-                                           "run_id": run_id}))
+        launcher.start(
+            proc,
+            node_command(
+                module,
+                ns,
+                node,
+                args.params_file,
+                {**extra, "samples": n, "seed": seed, "run_id": run_id},
+            ),
+        )
     if gated:
         # the recorder discovers topics some time after they appear (DDS discovery, up to
         # seconds here): start the work only once it subscribed to all of them, so the
         # bag holds the run's volatile traffic (RPC requests/replies) too
-        launcher.wait_for_graph(nodes=[f"{ns.rstrip('/')}/{node}" for _, _, ns, node, _ in GRAPH],
-                                timeout=60)
+        launcher.wait_for_graph(
+            nodes=[f"{ns.rstrip('/')}/{node}" for _, _, ns, node, _ in GRAPH], timeout=60
+        )
         missing = monitor.wait_recorded(timeout=30, abort=lambda: _dead(launcher, recorder))
         if missing:
-            print(f"cst-ros launch: the recorder is not subscribed to {missing} yet; "
-                  f"their first messages may be missing from the bag", file=sys.stderr)
+            print(
+                f"cst-ros launch: the recorder is not subscribed to {missing} yet; "
+                f"their first messages may be missing from the bag",
+                file=sys.stderr,
+            )
         # ... and every publisher has matched the recorder (discovery is per direction)
-        unmatched = monitor.wait_matched(reporters[1:], timeout=30,
-                                         abort=lambda: _dead(launcher, recorder))
+        unmatched = monitor.wait_matched(
+            reporters[1:], timeout=30, abort=lambda: _dead(launcher, recorder)
+        )
         if unmatched:
-            print(f"cst-ros launch: after 30 s these publishers still have not matched every "
-                  f"subscriber: {unmatched[:5]}; their messages may be missing from the bag",
-                  file=sys.stderr)
+            print(
+                f"cst-ros launch: after 30 s these publishers still have not matched every "
+                f"subscriber: {unmatched[:5]}; their messages may be missing from the bag",
+                file=sys.stderr,
+            )
         started_ns = time.time_ns()
         monitor.start_run(abort=lambda: _dead(launcher, recorder))
         monitor.publish_gate(started_ns)
@@ -355,35 +469,45 @@ def _start_graph(args, launcher, recorder, bag, n, seed, run_id, holder):
 def _check_domain(args, env_domain):
     """Refuse a domain that already has participants on this host (unless --share-domain)."""
     from cst_ros.ros.launcher import domain_in_use
+
     chosen = args.domain_id if args.domain_id is not None else env_domain
     if chosen is None or args.share_domain or not domain_in_use(chosen):
         return None
     source = "--domain-id" if args.domain_id is not None else "$ROS_DOMAIN_ID"
-    return (f"ROS_DOMAIN_ID {chosen} ({source}) already has participants on this host "
-            f"(another launch or ROS tool?); choose another --domain-id, unset ROS_DOMAIN_ID "
-            f"for a free one, or pass --share-domain")
+    return (
+        f"ROS_DOMAIN_ID {chosen} ({source}) already has participants on this host "
+        f"(another launch or ROS tool?); choose another --domain-id, unset ROS_DOMAIN_ID "
+        f"for a free one, or pass --share-domain"
+    )
 
 
 def _check_bag(bag, run_id, allow_loss):
     """Print what the bag proves; returns False if it is not proven complete."""
     from cst_ros.bag.counts import check, summary_line
     from cst_ros.bag.reader import BagError, recover
+
     try:
         result = check(bag, run_id=run_id)
     except BagError as exc:
         print(f"cst-ros launch: bag: {exc}", file=sys.stderr)
         return False
     if result["truncated"]:
-        fixed = bag[:-len(".mcap")] + ".recovered.mcap"
+        fixed = bag[: -len(".mcap")] + ".recovered.mcap"
         try:
             report = recover(bag, fixed, overwrite=True)
-            print(f"cst-ros launch: bag {bag} was cut; recovered {report['messages']} messages "
-                  f"into {fixed}", file=sys.stderr)
+            print(
+                f"cst-ros launch: bag {bag} was cut; recovered {report['messages']} messages "
+                f"into {fixed}",
+                file=sys.stderr,
+            )
         except BagError as exc:
-            print(f"cst-ros launch: bag {bag} was cut and cannot be recovered: {exc}",
-                  file=sys.stderr)
-    line = (f"bag check: {summary_line(result)}  "
-            f"(details: cst-ros bag check {os.path.relpath(bag)})")
+            print(
+                f"cst-ros launch: bag {bag} was cut and cannot be recovered: {exc}",
+                file=sys.stderr,
+            )
+    line = (
+        f"bag check: {summary_line(result)}  (details: cst-ros bag check {os.path.relpath(bag)})"
+    )
     print(line, file=sys.stdout if not result["problems"] else sys.stderr, flush=True)
     return not result["problems"] or allow_loss
 
@@ -407,15 +531,19 @@ def main(argv=None):
     launcher = Launcher(domain_id=args.domain_id, output=out)
     # the recorder has a launcher of its own so that it is stopped after the nodes
     recorder = None if args.no_record else Launcher(domain_id=launcher.domain_id, output=out)
-    name = args.name or time.strftime(f"{os.path.splitext(os.path.basename(args.experiment))[0]}"
-                                      f"_%Y_%m_%d-%H_%M_%S")
+    name = args.name or time.strftime(
+        f"{os.path.splitext(os.path.basename(args.experiment))[0]}_%Y_%m_%d-%H_%M_%S"
+    )
     bag = os.path.abspath(os.path.join("runs", name, f"{name}.mcap"))
     run_id = f"run-{uuid.uuid4().hex[:12]}"  # "run-": a YAML string whatever the digits
     # this process's monitor node must join the same isolated domain
     os.environ.update({k: v for k, v in launcher.env.items() if k.startswith("ROS_")})
-    print(f"cst-ros launch {args.experiment}: ROS_DOMAIN_ID={launcher.domain_id}, "
-          f"discovery {launcher.env.get('ROS_AUTOMATIC_DISCOVERY_RANGE')}, n={n}, seed={seed}, "
-          f"run id {run_id}", flush=True)
+    print(
+        f"cst-ros launch {args.experiment}: ROS_DOMAIN_ID={launcher.domain_id}, "
+        f"discovery {launcher.env.get('ROS_AUTOMATIC_DISCOVERY_RANGE')}, n={n}, seed={seed}, "
+        f"run id {run_id}",
+        flush=True,
+    )
     t0 = time.perf_counter()
     holder = []
     code = 1
@@ -455,8 +583,11 @@ def main(argv=None):
                 print(f"cst-ros launch: error: {dead} during the run", file=sys.stderr)
                 break
             if time.monotonic() > deadline:
-                print(f"cst-ros launch: error: timed out after {args.timeout:g} s; have results "
-                      f"{sorted(monitor.results)}", file=sys.stderr)
+                print(
+                    f"cst-ros launch: error: timed out after {args.timeout:g} s; have results "
+                    f"{sorted(monitor.results)}",
+                    file=sys.stderr,
+                )
                 break
             monitor.changed.wait(0.25)
             monitor.changed.clear()
@@ -480,22 +611,36 @@ def main(argv=None):
     monitor = holder[0] if holder else None
     if recorder is not None and os.path.exists(bag):
         if not _check_bag(bag, run_id, args.allow_loss) and code == 0:
-            print("cst-ros launch: error: the bag is not proven complete (--allow-loss to "
-                  "accept that)", file=sys.stderr)
+            print(
+                "cst-ros launch: error: the bag is not proven complete (--allow-loss to "
+                "accept that)",
+                file=sys.stderr,
+            )
             code = 1
     if monitor is not None and code == 0:
         print(format_results(monitor.results, monitor.diagnostics, args.experiment, n, seed))
-        print(f"\npipeline wall time: {time.perf_counter() - t0:.1f} s "
-              f"({len(GRAPH)} node processes, all stopped)")
+        print(
+            f"\npipeline wall time: {time.perf_counter() - t0:.1f} s "
+            f"({len(GRAPH)} node processes, all stopped)"
+        )
         if recorder is not None:
             print(f"bag: {bag}  (cst-ros bag info / evaluate {os.path.relpath(bag)})")
         if args.json:
             os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
             with open(args.json, "w") as f:
-                json.dump({"experiment": args.experiment, "samples": n, "seed": seed,
-                           "run_id": run_id, "results": monitor.results,
-                           "arms": arm_rows(monitor.results, monitor.diagnostics),
-                           "diagnostics": monitor.diagnostics}, f, indent=1)
+                json.dump(
+                    {
+                        "experiment": args.experiment,
+                        "samples": n,
+                        "seed": seed,
+                        "run_id": run_id,
+                        "results": monitor.results,
+                        "arms": arm_rows(monitor.results, monitor.diagnostics),
+                        "diagnostics": monitor.diagnostics,
+                    },
+                    f,
+                    indent=1,
+                )
     return code
 
 

@@ -5,6 +5,7 @@ def pyplot():
     """matplotlib.pyplot with the Agg backend, or a clear exit if matplotlib is missing."""
     try:
         import matplotlib
+
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:

@@ -6,6 +6,7 @@ greedy policy is near-optimal (0.95 x the best monitor reward any arm of the see
 reaches), and their paired geometric-mean ratio baseline / transfer with a 95 % CI.
 The paper reports 4.5x (double mass) and 6.3x (cart-pole).
 """
+
 import argparse
 import os
 import platform
@@ -15,28 +16,56 @@ import numpy as np
 
 from .core.experiment import ARMS, speedups
 from .plotting import pyplot
-from .table1 import (_STYLES, add_grid_arguments, check_grid_arguments, format_speedup,
-                     run_rows, save, write_outputs)
+from .table1 import (
+    ARM_STYLES,
+    add_grid_arguments,
+    check_grid_arguments,
+    format_speedup,
+    run_rows,
+    save,
+    write_outputs,
+)
 
 SCHEMA_VERSION = 1
 PAPER_SPEEDUP = {"mass_spring": 4.5, "pendulum_cartpole": 6.3}
-ROW_KEYS = ("experiment", "seed", "samples", "arm", "alg4_final_reward", "fixed_final_reward",
-            "alg4_iterations", "alg4_stop_reason", "alg4_rounds_to_near_optimal",
-            "alg4_seconds_to_near_optimal", "alg4_seconds", "alg4_prior_seconds",
-            "alg4_total_seconds", "pi_tr_seconds", "near_optimal_reference",
-            "alg4_monitor_rewards", "alg4_round_seconds", "alg4_changed_shares")
+ROW_KEYS = (
+    "experiment",
+    "seed",
+    "samples",
+    "arm",
+    "alg4_final_reward",
+    "fixed_final_reward",
+    "alg4_iterations",
+    "alg4_stop_reason",
+    "alg4_rounds_to_near_optimal",
+    "alg4_seconds_to_near_optimal",
+    "alg4_seconds",
+    "alg4_prior_seconds",
+    "alg4_total_seconds",
+    "pi_tr_seconds",
+    "near_optimal_reference",
+    "alg4_monitor_rewards",
+    "alg4_round_seconds",
+    "alg4_changed_shares",
+)
 
 
 def parse_args(argv):
     p = argparse.ArgumentParser(
         prog="cst-ros speedup",
         description="The paper's speed-up experiment offline: Algorithm 4 from N initial "
-                    "points, transfer vs each baseline, rounds and seconds to a "
-                    "near-optimal policy, paired geometric-mean speed-up with 95%% CI.")
-    add_grid_arguments(p, "write the speed-ups and per-seed rows as JSON",
-                       "write reward vs seconds and vs rounds")
-    p.add_argument("--points", type=int, default=7000,
-                   help="initial points of Algorithm 4 (default 7000, as the paper)")
+        "points, transfer vs each baseline, rounds and seconds to a "
+        "near-optimal policy, paired geometric-mean speed-up with 95%% CI.",
+    )
+    add_grid_arguments(
+        p, "write the speed-ups and per-seed rows as JSON", "write reward vs seconds and vs rounds"
+    )
+    p.add_argument(
+        "--points",
+        type=int,
+        default=7000,
+        help="initial points of Algorithm 4 (default 7000, as the paper)",
+    )
     a = p.parse_args(argv)
     check_grid_arguments(p, a)
     if a.points < 1:
@@ -45,21 +74,27 @@ def parse_args(argv):
 
 
 def format_rows(rows):
-    lines = [f"{'experiment':<18} | {'seed':>4} | {'arm':<11} | {'A4 reward':>9} | {'rounds':>6} | "
-             f"{'stop':<11} | {'rounds→near':>11} | {'s→near':>8} | {'total s':>8}"]
+    lines = [
+        f"{'experiment':<18} | {'seed':>4} | {'arm':<11} | {'A4 reward':>9} | {'rounds':>6} | "
+        f"{'stop':<11} | {'rounds→near':>11} | {'s→near':>8} | {'total s':>8}"
+    ]
     for r in rows:
         rn, sn = r["alg4_rounds_to_near_optimal"], r["alg4_seconds_to_near_optimal"]
-        lines.append(f"{r['experiment']:<18} | {r['seed']:>4} | {r['arm']:<11} | "
-                     f"{r['alg4_final_reward']:>9.2f} | {r['alg4_iterations']:>6} | "
-                     f"{r['alg4_stop_reason']:<11} | {'-' if rn is None else rn:>11} | "
-                     f"{'-' if sn is None else f'{sn:.3f}':>8} | {r['alg4_total_seconds']:>8.3f}")
+        lines.append(
+            f"{r['experiment']:<18} | {r['seed']:>4} | {r['arm']:<11} | "
+            f"{r['alg4_final_reward']:>9.2f} | {r['alg4_iterations']:>6} | "
+            f"{r['alg4_stop_reason']:<11} | {'-' if rn is None else rn:>11} | "
+            f"{'-' if sn is None else f'{sn:.3f}':>8} | {r['alg4_total_seconds']:>8.3f}"
+        )
     return "\n".join(lines)
 
 
 def _curve(row):
     """(seconds (k,), rounds (k,), rewards (k,)) of one run's greedy policy per round; the
     transfer arm's seconds include building chi and pi_tr, as its time to near-optimal."""
-    t = np.asarray(row["alg4_round_seconds"]) + (row["pi_tr_seconds"] if row["arm"] == "transfer" else 0.0)
+    t = np.asarray(row["alg4_round_seconds"]) + (
+        row["pi_tr_seconds"] if row["arm"] == "transfer" else 0.0
+    )
     return t, np.arange(1, t.size + 1), np.asarray(row["alg4_monitor_rewards"])
 
 
@@ -74,7 +109,7 @@ def plot(rows, path):
         t_max = max(_curve(r)[0][-1] for r in runs)
         k_max = max(r["alg4_iterations"] for r in runs)
         grids = {0: np.linspace(0, t_max, 300), 1: np.arange(1, k_max + 1)}
-        for arm, style in _STYLES.items():
+        for arm, style in ARM_STYLES.items():
             mine = [r for r in runs if r["arm"] == arm]
             if not mine:
                 continue
@@ -91,8 +126,9 @@ def plot(rows, path):
                     continue
                 lo, med, hi = np.nanpercentile(vals[:, ok], (25, 50, 75), axis=0)
                 # markers only per round: on the seconds grid they would hide the bands
-                line, = ax.plot(g[ok], med, style if axis else style[1:], label=arm,
-                                drawstyle="steps-post")
+                (line,) = ax.plot(
+                    g[ok], med, style if axis else style[1:], label=arm, drawstyle="steps-post"
+                )
                 ax.fill_between(g[ok], lo, hi, alpha=0.2, color=line.get_color(), step="post")
         ax_t.set_xlabel("wall seconds (transfer: incl. building chi and pi_tr)")
         ax_k.set_xlabel("Algorithm 4 rounds")
@@ -113,17 +149,27 @@ def main(argv=None):
     rows = [{k: r[k] for k in ROW_KEYS} for r in rows]
     result = speedups(rows)
     print(format_rows(rows))
-    print(f"\nspeed-up to a near-optimal policy at {args.points} initial points, baseline / "
-          f"transfer (paired geometric mean, 95% CI, seeds where both reached it):")
+    print(
+        f"\nspeed-up to a near-optimal policy at {args.points} initial points, baseline / "
+        f"transfer (paired geometric mean, 95% CI, seeds where both reached it):"
+    )
     for s in result:
         paper = PAPER_SPEEDUP.get(s["experiment"])
         print("  " + format_speedup(s) + (f"   (paper: {paper}x)" if paper else ""))
     print(f"\nwall time: {wall:.1f} s ({len(rows)} runs)")
-    doc = {"schema_version": SCHEMA_VERSION, "command": "speedup",
-           "experiments": {p["experiment"]: p for p in params}, "overrides": args.set,
-           "seeds": list(seeds), "points": args.points, "arms": list(ARMS),
-           "wall_seconds": wall, "paper_speedup": PAPER_SPEEDUP,
-           "machine": {"python": platform.python_version(), "cpus": os.cpu_count()},
-           "speedup": result, "rows": rows}
+    doc = {
+        "schema_version": SCHEMA_VERSION,
+        "command": "speedup",
+        "experiments": {p["experiment"]: p for p in params},
+        "overrides": args.set,
+        "seeds": list(seeds),
+        "points": args.points,
+        "arms": list(ARMS),
+        "wall_seconds": wall,
+        "paper_speedup": PAPER_SPEEDUP,
+        "machine": {"python": platform.python_version(), "cpus": os.cpu_count()},
+        "speedup": result,
+        "rows": rows,
+    }
     write_outputs(args, doc, lambda path: plot(rows, path))
     return 0

@@ -1,4 +1,5 @@
 """`cst-ros table1`: the paper's Table 1 reproduced offline with the core library."""
+
 import argparse
 import json
 import os
@@ -7,32 +8,47 @@ import sys
 import time
 
 from .core.config import EXPERIMENTS, apply_overrides, load_parameters
-from .plotting import pyplot
 from .core.experiment import ARMS, paired_differences, run_grid, speedups, summarize
+from .plotting import pyplot
 
 # Table 1 of the paper: reward and time [min] to converge, without and with transfer.
 PAPER_TABLE1 = {
-    "mass_spring": {1000: (1.7, 6.5, 3.9, 4.5), 5000: (8.7, 27, 9.1, 9.5),
-                    10000: (9.9, 43, 9.9, 11.8)},
-    "pendulum_cartpole": {1000: (1.4, 10, 3.1, 7), 5000: (6.09, 32, 8.4, 15),
-                          10000: (9.9, 160, 9.9, 27)},
+    "mass_spring": {
+        1000: (1.7, 6.5, 3.9, 4.5),
+        5000: (8.7, 27, 9.1, 9.5),
+        10000: (9.9, 43, 9.9, 11.8),
+    },
+    "pendulum_cartpole": {
+        1000: (1.4, 10, 3.1, 7),
+        5000: (6.09, 32, 8.4, 15),
+        10000: (9.9, 160, 9.9, 27),
+    },
 }
 SCHEMA_VERSION = 2
 
 
 def add_grid_arguments(p, json_help, plot_help):
     """The options ``table1`` and ``speedup`` share (experiments, seeds, workers, output)."""
-    p.add_argument("--experiment", default="all",
-                   help="mass_spring, pendulum_cartpole, all, or a parameter file path (default all)")
+    p.add_argument(
+        "--experiment",
+        default="all",
+        help="mass_spring, pendulum_cartpole, all, or a parameter file path (default all)",
+    )
     p.add_argument("--seeds", type=int, default=10, help="number of seeds (default 10)")
     p.add_argument("--first-seed", type=int, default=0, help="first seed (default 0)")
-    p.add_argument("--workers", type=int, default=0,
-                   help="worker processes (default: one per core)")
+    p.add_argument(
+        "--workers", type=int, default=0, help="worker processes (default: one per core)"
+    )
     p.add_argument("--json", metavar="PATH", help=json_help)
     p.add_argument("--plot", metavar="PATH.png", help=plot_help + " (needs matplotlib)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a parameter of every experiment, e.g. target.features=rbf5 "
-                        "or fvi.sample_handling=replace (repeatable)")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a parameter of every experiment, e.g. target.features=rbf5 "
+        "or fvi.sample_handling=replace (repeatable)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 
 
@@ -58,11 +74,13 @@ def run_rows(args, prog, sample_counts):
 
     def progress(done, total, label):
         if not args.quiet:
-            print(f"[{done}/{total}] {label} done ({time.perf_counter() - t0:.1f} s)",
-                  file=sys.stderr, flush=True)
+            print(
+                f"[{done}/{total}] {label} done ({time.perf_counter() - t0:.1f} s)",
+                file=sys.stderr,
+                flush=True,
+            )
 
-    rows = run_grid(params, seeds, sample_counts, workers=args.workers or None,
-                    progress=progress)
+    rows = run_grid(params, seeds, sample_counts, workers=args.workers or None, progress=progress)
     return params, seeds, rows, time.perf_counter() - t0
 
 
@@ -70,12 +88,19 @@ def parse_args(argv):
     p = argparse.ArgumentParser(
         prog="cst-ros table1",
         description="Reproduce Table 1 of the paper offline: both experiments, every arm "
-                    "(transfer, no_transfer, uniform), several seeds, printed next to the "
-                    "paper's figures.")
-    add_grid_arguments(p, "write all rows, the summary, paired differences and speed-ups "
-                          "as JSON", "write reward vs samples")
-    p.add_argument("--samples", default="1000,5000,10000",
-                   help="comma-separated target sample counts (default 1000,5000,10000)")
+        "(transfer, no_transfer, uniform), several seeds, printed next to the "
+        "paper's figures.",
+    )
+    add_grid_arguments(
+        p,
+        "write all rows, the summary, paired differences and speed-ups as JSON",
+        "write reward vs samples",
+    )
+    p.add_argument(
+        "--samples",
+        default="1000,5000,10000",
+        help="comma-separated target sample counts (default 1000,5000,10000)",
+    )
     args = p.parse_args(argv)
     check_grid_arguments(p, args)
     try:
@@ -110,11 +135,15 @@ def format_table(summary, experiments_order, paired=(), speedup=()):
             continue
         arms = [a for a in ARMS if (exp, counts[0], a) in by]
         seeds = by[(exp, counts[0], arms[0])]["seeds"]
-        lines.append(f"\n{exp}  ({seeds} seeds, mean ± 95% CI; reward = final-state reward "
-                     f"averaged over the evaluation start states)")
-        head = (f"{'samples':>7} | {'arm':<11} | {'reward A1':>12} | {'reward A4':>12} | "
-                f"{'A4 rounds':>9} | {'A4 s':>11} | {'near-opt':>8} | {'rounds→near':>11} | "
-                f"{'s→near':>11} | {'pi_tr':>11} | {'paper':>5} | {'min':>4} | stops")
+        lines.append(
+            f"\n{exp}  ({seeds} seeds, mean ± 95% CI; reward = final-state reward "
+            f"averaged over the evaluation start states)"
+        )
+        head = (
+            f"{'samples':>7} | {'arm':<11} | {'reward A1':>12} | {'reward A4':>12} | "
+            f"{'A4 rounds':>9} | {'A4 s':>11} | {'near-opt':>8} | {'rounds→near':>11} | "
+            f"{'s→near':>11} | {'pi_tr':>11} | {'paper':>5} | {'min':>4} | stops"
+        )
         lines.append(head)
         lines.append("-" * len(head))
         for n in counts:
@@ -122,8 +151,11 @@ def format_table(summary, experiments_order, paired=(), speedup=()):
             for arm in arms:
                 e = by[(exp, n, arm)]
                 off = {"transfer": 2, "no_transfer": 0}.get(arm)
-                pr = (f"{paper[off]:>5g} | {paper[off + 1]:>4g}" if paper and off is not None
-                      else f"{'-':>5} | {'-':>4}")
+                pr = (
+                    f"{paper[off]:>5g} | {paper[off + 1]:>4g}"
+                    if paper and off is not None
+                    else f"{'-':>5} | {'-':>4}"
+                )
                 pi_tr = _cell(e, "pi_tr_final_reward") if arm == "transfer" else "-"
                 lines.append(
                     f"{n:>7} | {arm:<11} | {_cell(e, 'fixed_final_reward'):>12} | "
@@ -133,24 +165,31 @@ def format_table(summary, experiments_order, paired=(), speedup=()):
                     f"{e['reached']:>3}/{e['seeds']:<4} | "
                     f"{_cell(e, 'alg4_rounds_to_near_optimal', '{:.1f}'):>11} | "
                     f"{_cell(e, 'alg4_seconds_to_near_optimal', '{:.3f}'):>11} | "
-                    f"{pi_tr:>11} | {pr} | {_reasons(e)}")
+                    f"{pi_tr:>11} | {pr} | {_reasons(e)}"
+                )
     if paired:
         lines.append("\npaired differences transfer - baseline (mean ± 95% CI over seeds)")
         for d in paired:
             if d["mean"] is None:
                 continue
             ci = "" if d["ci95"] != d["ci95"] else f" ± {d['ci95']:.2f}"
-            lines.append(f"  {d['experiment']:<18} n={d['samples']:<6} vs {d['baseline']:<11} "
-                         f"{d['metric']:<20} {d['mean']:+.2f}{ci}")
+            lines.append(
+                f"  {d['experiment']:<18} n={d['samples']:<6} vs {d['baseline']:<11} "
+                f"{d['metric']:<20} {d['mean']:+.2f}{ci}"
+            )
     if speedup:
-        lines.append("\nspeed-up to a near-optimal policy, baseline / transfer (paired geometric "
-                     "mean, 95% CI, over seeds where both reached it)")
+        lines.append(
+            "\nspeed-up to a near-optimal policy, baseline / transfer (paired geometric "
+            "mean, 95% CI, over seeds where both reached it)"
+        )
         lines += ["  " + format_speedup(s) for s in speedup]
-    lines.append("\nA1 = Algorithm 1 on the prior's samples (the paper's Figures 3-4); "
-                 "A4 = Algorithm 4 from them (Table 1's time). A4 s = the arm's seconds "
-                 "(prior sampling + rounds; transfer adds building chi and pi_tr). "
-                 "near-opt = runs whose greedy policy reached 0.95 x the best monitor reward "
-                 "of any arm. Paper minutes are on a 2.2 GHz core, ours are seconds.")
+    lines.append(
+        "\nA1 = Algorithm 1 on the prior's samples (the paper's Figures 3-4); "
+        "A4 = Algorithm 4 from them (Table 1's time). A4 s = the arm's seconds "
+        "(prior sampling + rounds; transfer adds building chi and pi_tr). "
+        "near-opt = runs whose greedy policy reached 0.95 x the best monitor reward "
+        "of any arm. Paper minutes are on a 2.2 GHz core, ours are seconds."
+    )
     return "\n".join(lines)
 
 
@@ -162,12 +201,14 @@ def format_speedup(s):
         value = f"{s['geomean']:.2f}x"
     else:
         value = f"{s['geomean']:.2f}x [{s['ci95_low']:.2f}, {s['ci95_high']:.2f}]"
-    return (f"{s['experiment']:<18} n={s['samples']:<6} vs {s['baseline']:<11} "
-            f"{s['metric']:<7} {value:<22} reached: transfer {s['reached_tl']}/{s['seeds']}, "
-            f"{s['baseline']} {s['reached_baseline']}/{s['seeds']}")
+    return (
+        f"{s['experiment']:<18} n={s['samples']:<6} vs {s['baseline']:<11} "
+        f"{s['metric']:<7} {value:<22} reached: transfer {s['reached_tl']}/{s['seeds']}, "
+        f"{s['baseline']} {s['reached_baseline']}/{s['seeds']}"
+    )
 
 
-_STYLES = {"transfer": "o-", "no_transfer": "s--", "uniform": "^:"}
+ARM_STYLES = {"transfer": "o-", "no_transfer": "s--", "uniform": "^:"}
 
 
 def plot(summary, path):
@@ -176,15 +217,26 @@ def plot(summary, path):
     exps = sorted({e["experiment"] for e in summary})
     fig, axes = plt.subplots(1, len(exps), figsize=(6 * len(exps), 4.2), squeeze=False)
     for ax, exp in zip(axes[0], exps):
-        for arm, style in _STYLES.items():
-            es = sorted((e for e in summary if e["experiment"] == exp and e["arm"] == arm),
-                        key=lambda e: e["samples"])
+        for arm, style in ARM_STYLES.items():
+            es = sorted(
+                (e for e in summary if e["experiment"] == exp and e["arm"] == arm),
+                key=lambda e: e["samples"],
+            )
             if not es:
                 continue
-            for key, alpha, tag in (("fixed_final_reward", 1.0, "A1"), ("alg4_final_reward", 0.5, "A4")):
-                ax.errorbar([e["samples"] for e in es], [e[key]["mean"] for e in es],
-                            yerr=[0 if e[key]["ci95"] != e[key]["ci95"] else e[key]["ci95"] for e in es],
-                            fmt=style, alpha=alpha, capsize=3, label=f"{arm} ({tag})")
+            for key, alpha, tag in (
+                ("fixed_final_reward", 1.0, "A1"),
+                ("alg4_final_reward", 0.5, "A4"),
+            ):
+                ax.errorbar(
+                    [e["samples"] for e in es],
+                    [e[key]["mean"] for e in es],
+                    yerr=[0 if e[key]["ci95"] != e[key]["ci95"] else e[key]["ci95"] for e in es],
+                    fmt=style,
+                    alpha=alpha,
+                    capsize=3,
+                    label=f"{arm} ({tag})",
+                )
         ax.set_title(exp)
         ax.set_xlabel("target samples")
         ax.set_ylabel("final-state reward")
@@ -209,14 +261,27 @@ def main(argv=None):
     names = [r["experiment"] for r in rows]
     print(format_table(summary, list(dict.fromkeys(names)), paired, speedup))
     print(f"\ngrid wall time: {wall:.1f} s ({len(rows)} runs)")
-    doc = {"schema_version": SCHEMA_VERSION, "command": "table1",
-           "experiments": {p["experiment"]: p for p in params}, "overrides": args.set,
-           "seeds": list(seeds), "samples": args.samples, "wall_seconds": wall,
-           "machine": {"python": platform.python_version(), "cpus": os.cpu_count()},
-           "paper_table1": {e: {str(n): dict(zip(("no_tl_reward", "no_tl_minutes",
-                                                   "tl_reward", "tl_minutes"), v))
-                                for n, v in t.items()} for e, t in PAPER_TABLE1.items()},
-           "summary": summary, "paired": paired, "speedup": speedup, "rows": rows}
+    doc = {
+        "schema_version": SCHEMA_VERSION,
+        "command": "table1",
+        "experiments": {p["experiment"]: p for p in params},
+        "overrides": args.set,
+        "seeds": list(seeds),
+        "samples": args.samples,
+        "wall_seconds": wall,
+        "machine": {"python": platform.python_version(), "cpus": os.cpu_count()},
+        "paper_table1": {
+            e: {
+                str(n): dict(zip(("no_tl_reward", "no_tl_minutes", "tl_reward", "tl_minutes"), v))
+                for n, v in t.items()
+            }
+            for e, t in PAPER_TABLE1.items()
+        },
+        "summary": summary,
+        "paired": paired,
+        "speedup": speedup,
+        "rows": rows,
+    }
     write_outputs(args, doc, lambda path: plot(summary, path))
     return 0
 

@@ -23,6 +23,7 @@ exactly at each successor and only W interpolated:
 so the sparse goal reward of the mass task is not smeared by the interpolation.  Its
 greedy policy is argmax_a V*(P(s, a)), the same rule as the project's GreedyPolicy.
 """
+
 import argparse
 import json
 import os
@@ -35,9 +36,16 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 from scipy import sparse  # noqa: E402
 
-from cst_ros.core.evaluation import confidence_interval, evaluate_policy  # noqa: E402
-from cst_ros.core.experiment import (Setup, learn_chi, learn_pi_tr, learn_source_policy,  # noqa: E402
-                                     random_prior, stream, _STARTS)
+from cst_ros.core.evaluation import confidence_interval  # noqa: E402
+from cst_ros.core.experiment import (  # noqa: E402
+    _STARTS,
+    Setup,
+    learn_chi,
+    learn_pi_tr,
+    learn_source_policy,
+    random_prior,
+    stream,
+)
 from cst_ros.core.features import Features  # noqa: E402
 from cst_ros.core.fitted_value_iteration import FittedValueIteration  # noqa: E402
 from cst_ros.core.policies import GreedyPolicy, sample_by_policy  # noqa: E402
@@ -73,10 +81,11 @@ class Grid:
         self.box, self.counts = box, tuple(counts)
         self.axes = []
         for b, k in zip(box, counts):
-            self.axes.append(-np.pi + 2 * np.pi * np.arange(k) / k if b is None
-                             else np.linspace(b[0], b[1], k))
+            self.axes.append(
+                -np.pi + 2 * np.pi * np.arange(k) / k if b is None else np.linspace(b[0], b[1], k)
+            )
         self.size = int(np.prod(counts))
-        self.strides = np.array([int(np.prod(counts[i + 1:])) for i in range(len(counts))])
+        self.strides = np.array([int(np.prod(counts[i + 1 :])) for i in range(len(counts))])
 
     def nodes(self):
         mesh = np.meshgrid(*self.axes, indexing="ij")
@@ -95,10 +104,10 @@ class Grid:
                 u = (np.clip(X[:, i], b[0], b[1]) - b[0]) / h
             j = np.minimum(np.floor(u).astype(np.int64), k - 1 if b is None else k - 2)
             base[:, i], frac[:, i] = j, u - j
-        rows = np.repeat(np.arange(N), 2 ** d)
-        cols = np.zeros((N, 2 ** d), dtype=np.int64)
-        w = np.ones((N, 2 ** d))
-        for c in range(2 ** d):
+        rows = np.repeat(np.arange(N), 2**d)
+        cols = np.zeros((N, 2**d), dtype=np.int64)
+        w = np.ones((N, 2**d))
+        for c in range(2**d):
             for i, k in enumerate(self.counts):
                 bit = (c >> (d - 1 - i)) & 1
                 j = base[:, i] + bit
@@ -133,7 +142,7 @@ def value_iteration(system, gamma, grid, tol=1e-6, max_iter=500):
     R = [system.reward(s) for s in succ]
     M = [grid.matrix(s) for s in succ]
     W = np.zeros(grid.size)
-    for it in range(1, max_iter + 1):
+    for it in range(1, max_iter + 1):  # noqa: B007 (returned)
         new = np.max([r + gamma * (m @ W) for r, m in zip(R, M)], axis=0)
         delta = float(np.max(np.abs(new - W)))
         W = new
@@ -183,21 +192,31 @@ def cmd_reference(args):
             e = setup.evaluate(setup.target, ref, setup.evaluation_starts(seed))
             finals.append(e["final_reward"])
         m, h = confidence_interval(finals)
-        out["resolutions"][res] = {"counts": list(grid.counts), "nodes": grid.size,
-                                   "iterations": it, "last_delta": delta, "seconds": secs,
-                                   "greedy_final_reward": finals, "greedy_mean": m,
-                                   "greedy_ci95": h}
-        print(f"{args.experiment} {res} {grid.counts} nodes={grid.size} it={it} "
-              f"{secs:.1f}s greedy final reward {m:.3f} ± {h:.3f} (eval seeds {args.seeds})",
-              flush=True)
+        out["resolutions"][res] = {
+            "counts": list(grid.counts),
+            "nodes": grid.size,
+            "iterations": it,
+            "last_delta": delta,
+            "seconds": secs,
+            "greedy_final_reward": finals,
+            "greedy_mean": m,
+            "greedy_ci95": h,
+        }
+        print(
+            f"{args.experiment} {res} {grid.counts} nodes={grid.size} it={it} "
+            f"{secs:.1f}s greedy final reward {m:.3f} ± {h:.3f} (eval seeds {args.seeds})",
+            flush=True,
+        )
     test = setup.target.sample_states(np.random.default_rng(_TEST_SEED), 20000)
     vc, vf = refs["coarse"].value(test), refs["fine"].value(test)
     starts = setup.evaluation_starts(args.seeds[0])
     agree = float(np.mean(refs["coarse"].predict(starts) == refs["fine"].predict(starts)))
-    out["coarse_vs_fine"] = {"rms": float(np.sqrt(np.mean((vc - vf) ** 2))),
-                             "max_abs": float(np.max(np.abs(vc - vf))),
-                             "value_std_fine": float(np.std(vf)),
-                             "greedy_action_agreement": agree}
+    out["coarse_vs_fine"] = {
+        "rms": float(np.sqrt(np.mean((vc - vf) ** 2))),
+        "max_abs": float(np.max(np.abs(vc - vf))),
+        "value_std_fine": float(np.std(vf)),
+        "greedy_action_agreement": agree,
+    }
     # how close is the grid V* to the return its own greedy policy really earns?
     # (V^pi_ref <= V*, so a small gap bounds the grid's error from one side)
     starts = test[:2000]
@@ -206,7 +225,8 @@ def cmd_reference(args):
         v = ref.value(starts)
         out["resolutions"][res]["return_check"] = {
             "rms_V_minus_return": float(np.sqrt(np.mean((v - ret) ** 2))),
-            "mean_V_minus_return": float(np.mean(v - ret))}
+            "mean_V_minus_return": float(np.mean(v - ret)),
+        }
         print(res, json.dumps(out["resolutions"][res]["return_check"]))
     print(json.dumps(out["coarse_vs_fine"]))
     _write(f"reference_{args.experiment}.json", out)
@@ -216,7 +236,7 @@ def discounted_return(system, policy, starts, gamma, steps=80):
     """sum_t gamma^t R(s_t) of ``policy`` from ``starts`` (gamma^80 < 2e-8)."""
     s, total = np.asarray(starts, dtype=np.float64), 0.0
     for t in range(steps):
-        total = total + gamma ** t * system.reward(s)
+        total = total + gamma**t * system.reward(s)
         s = system.step(s, policy.predict(s))
     return total
 
@@ -241,20 +261,38 @@ def cmd_represent(args):
         secs = time.perf_counter() - t0
         rms = float(np.sqrt(np.mean((phi(test) @ psi - y_test) ** 2)))
         pol = GreedyPolicy(tgt, phi, psi)
-        finals = [setup.evaluate(tgt, pol, setup.evaluation_starts(s))["final_reward"]
-                  for s in args.seeds]
+        finals = [
+            setup.evaluate(tgt, pol, setup.evaluation_starts(s))["final_reward"]
+            for s in args.seeds
+        ]
         m, h = confidence_interval(finals)
-        row = {"features": fs, "n_features": phi.n_features, "gram_cond": cond,
-               "rms": rms, "value_std": float(np.std(y_test)), "greedy_final_reward": finals,
-               "greedy_mean": m, "greedy_ci95": h, "fit_seconds": secs}
+        row = {
+            "features": fs,
+            "n_features": phi.n_features,
+            "gram_cond": cond,
+            "rms": rms,
+            "value_std": float(np.std(y_test)),
+            "greedy_final_reward": finals,
+            "greedy_mean": m,
+            "greedy_ci95": h,
+            "fit_seconds": secs,
+        }
         rows.append(row)
-        print(f"{args.experiment:18s} {fs:14s} p={phi.n_features:5d} cond={cond:9.3g} "
-              f"rms={rms:6.3f} (std V* {row['value_std']:.2f}) greedy {m:6.2f} ± {h:.2f}",
-              flush=True)
-    _write(f"represent_{args.experiment}_{args.target}.json",
-           {"experiment": args.experiment, "target": args.target,
-                                                 "fit_samples": args.fit_samples,
-                                                 "eval_seeds": args.seeds, "rows": rows})
+        print(
+            f"{args.experiment:18s} {fs:14s} p={phi.n_features:5d} cond={cond:9.3g} "
+            f"rms={rms:6.3f} (std V* {row['value_std']:.2f}) greedy {m:6.2f} ± {h:.2f}",
+            flush=True,
+        )
+    _write(
+        f"represent_{args.experiment}_{args.target}.json",
+        {
+            "experiment": args.experiment,
+            "target": args.target,
+            "fit_samples": args.fit_samples,
+            "eval_seeds": args.seeds,
+            "rows": rows,
+        },
+    )
 
 
 # -- Algorithm 1 on three sample sources ------------------------------------------------------
@@ -300,15 +338,26 @@ def run_seed(job):
                 e = setup.evaluate(tgt, pol, eval_starts)
                 eval_seconds = time.perf_counter() - t0
                 actions[arm] = pol.predict(eval_starts)
-                rows.append({"experiment": exp, "seed": seed, "samples": n, "features": fs,
-                             "arm": arm, "final_reward": e["final_reward"],
-                             "mean_reward": e["mean_reward"], "iterations": fvi.n_iter_,
-                             "converged": fvi.converged_, "fit_seconds": fit_total,
-                             "max_abs_value": float(np.max(np.abs(fvi.value(S)))),
-                             "backup_seconds": fvi.fit_seconds_, "eval_seconds": eval_seconds,
-                             "agree_ref": float(np.mean(actions[arm] == ref_actions)),
-                             "pi_tr_seconds": pi_tr_seconds})
-            for r in rows[-len(ARMS):]:
+                rows.append(
+                    {
+                        "experiment": exp,
+                        "seed": seed,
+                        "samples": n,
+                        "features": fs,
+                        "arm": arm,
+                        "final_reward": e["final_reward"],
+                        "mean_reward": e["mean_reward"],
+                        "iterations": fvi.n_iter_,
+                        "converged": fvi.converged_,
+                        "fit_seconds": fit_total,
+                        "max_abs_value": float(np.max(np.abs(fvi.value(S)))),
+                        "backup_seconds": fvi.fit_seconds_,
+                        "eval_seconds": eval_seconds,
+                        "agree_ref": float(np.mean(actions[arm] == ref_actions)),
+                        "pi_tr_seconds": pi_tr_seconds,
+                    }
+                )
+            for r in rows[-len(ARMS) :]:
                 r["agree"] = {b: float(np.mean(actions[r["arm"]] == actions[b])) for b in ARMS}
     return rows
 
@@ -336,9 +385,17 @@ def run_projection_seed(job):
                 P = phi(S)
                 psi = np.linalg.lstsq(P, v, rcond=None)[0]
                 e = setup.evaluate(tgt, GreedyPolicy(tgt, phi, psi), eval_starts)
-                rows.append({"experiment": exp, "seed": seed, "samples": n, "features": fs,
-                             "arm": arm, "projection_final_reward": e["final_reward"],
-                             "projection_rms_on_samples": float(np.sqrt(np.mean((P @ psi - v) ** 2)))})
+                rows.append(
+                    {
+                        "experiment": exp,
+                        "seed": seed,
+                        "samples": n,
+                        "features": fs,
+                        "arm": arm,
+                        "projection_final_reward": e["final_reward"],
+                        "projection_rms_on_samples": float(np.sqrt(np.mean((P @ psi - v) ** 2))),
+                    }
+                )
     return rows
 
 
@@ -349,16 +406,24 @@ def cmd_project(args):
     jobs = [(args.experiment, s, args.samples, args.features, args.target) for s in args.seeds]
     from concurrent.futures import ProcessPoolExecutor
     from multiprocessing import get_context
+
     with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
         rows = [r for res in pool.map(run_projection_seed, jobs) for r in res]
-    print("| experiment | features | n | " + " | ".join(f"proj. V* on {a} samples" for a in ARMS) + " |")
+    print(
+        "| experiment | features | n | "
+        + " | ".join(f"proj. V* on {a} samples" for a in ARMS)
+        + " |"
+    )
     print("|---|---|---|---|---|---|")
     keys = sorted({(r["experiment"], r["features"], r["samples"]) for r in rows})
     for k in keys:
         cells = []
         for arm in ARMS:
-            vals = [r["projection_final_reward"] for r in rows
-                    if (r["experiment"], r["features"], r["samples"]) == k and r["arm"] == arm]
+            vals = [
+                r["projection_final_reward"]
+                for r in rows
+                if (r["experiment"], r["features"], r["samples"]) == k and r["arm"] == arm
+            ]
             m, h = confidence_interval(vals)
             cells.append(f"{m:.2f} ± {h:.2f}")
         print(f"| {k[0]} | {k[1]} | {k[2]} | " + " | ".join(cells) + " |")
@@ -376,23 +441,30 @@ def parse_seeds(text):
 def summarize(rows):
     groups = {}
     for r in rows:
-        groups.setdefault((r["experiment"], r["features"], r["samples"]), {}) \
-            .setdefault(r["arm"], {})[r["seed"]] = r
+        groups.setdefault((r["experiment"], r["features"], r["samples"]), {}).setdefault(
+            r["arm"], {}
+        )[r["seed"]] = r
     lines = []
     for (exp, fs, n), arms in sorted(groups.items()):
         entry = {"experiment": exp, "features": fs, "samples": n}
         for arm in ARMS:
             rs = arms[arm]
             m, h = confidence_interval([rs[s]["final_reward"] for s in sorted(rs)])
-            entry[arm] = {"mean": m, "ci95": h,
-                          "agree_ref": float(np.mean([r["agree_ref"] for r in rs.values()])),
-                          "fit_seconds": float(np.mean([r["fit_seconds"] for r in rs.values()])),
-                          "eval_seconds": float(np.mean([r["eval_seconds"] for r in rs.values()])),
-                          "iterations": float(np.mean([r["iterations"] for r in rs.values()])),
-                          "converged": int(sum(r["converged"] for r in rs.values())),
-                          "diverged": int(sum(not r["max_abs_value"] <= 1e3 for r in rs.values()))}
-        for a, b in (("transfer", "no_transfer"), ("transfer", "uniform"),
-                     ("no_transfer", "uniform")):
+            entry[arm] = {
+                "mean": m,
+                "ci95": h,
+                "agree_ref": float(np.mean([r["agree_ref"] for r in rs.values()])),
+                "fit_seconds": float(np.mean([r["fit_seconds"] for r in rs.values()])),
+                "eval_seconds": float(np.mean([r["eval_seconds"] for r in rs.values()])),
+                "iterations": float(np.mean([r["iterations"] for r in rs.values()])),
+                "converged": int(sum(r["converged"] for r in rs.values())),
+                "diverged": int(sum(not r["max_abs_value"] <= 1e3 for r in rs.values())),
+            }
+        for a, b in (
+            ("transfer", "no_transfer"),
+            ("transfer", "uniform"),
+            ("no_transfer", "uniform"),
+        ):
             seeds = sorted(set(arms[a]) & set(arms[b]))
             d = [arms[a][s]["final_reward"] - arms[b][s]["final_reward"] for s in seeds]
             m, h = confidence_interval(d)
@@ -403,18 +475,22 @@ def summarize(rows):
 
 
 def print_summary(summary):
-    print("| experiment | features | n | uniform | no_transfer | transfer | TL−noTL | TL−unif "
-          "| noTL−unif | agree TL/noTL/unif with V*-greedy | fit s |")
+    print(
+        "| experiment | features | n | uniform | no_transfer | transfer | TL−noTL | TL−unif "
+        "| noTL−unif | agree TL/noTL/unif with V*-greedy | fit s |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for e in summary:
         cell = lambda x: f"{x['mean']:.2f} ± {x['ci95']:.2f}"  # noqa: E731
-        print(f"| {e['experiment']} | {e['features']} | {e['samples']} | {cell(e['uniform'])} | "
-              f"{cell(e['no_transfer'])} | {cell(e['transfer'])} | "
-              f"{cell(e['transfer-no_transfer'])} | {cell(e['transfer-uniform'])} | "
-              f"{cell(e['no_transfer-uniform'])} | "
-              f"{e['transfer']['agree_ref']:.2f}/{e['no_transfer']['agree_ref']:.2f}/"
-              f"{e['uniform']['agree_ref']:.2f} | "
-              f"{max(e[a]['fit_seconds'] for a in ARMS):.2f} |")
+        print(
+            f"| {e['experiment']} | {e['features']} | {e['samples']} | {cell(e['uniform'])} | "
+            f"{cell(e['no_transfer'])} | {cell(e['transfer'])} | "
+            f"{cell(e['transfer-no_transfer'])} | {cell(e['transfer-uniform'])} | "
+            f"{cell(e['no_transfer-uniform'])} | "
+            f"{e['transfer']['agree_ref']:.2f}/{e['no_transfer']['agree_ref']:.2f}/"
+            f"{e['uniform']['agree_ref']:.2f} | "
+            f"{max(e[a]['fit_seconds'] for a in ARMS):.2f} |"
+        )
 
 
 def cmd_fvi(args):
@@ -426,6 +502,7 @@ def cmd_fvi(args):
     if args.workers > 1:
         from concurrent.futures import ProcessPoolExecutor
         from multiprocessing import get_context
+
         with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
             results = list(pool.map(run_seed, jobs))
     else:
@@ -434,8 +511,10 @@ def cmd_fvi(args):
     summary = summarize(rows)
     print_summary(summary)
     print(f"wall {time.perf_counter() - t0:.1f} s")
-    _write(f"fvi_{args.experiment}_{args.tag}.json", {"args": vars(args), "rows": rows,
-                                                        "summary": summary})
+    _write(
+        f"fvi_{args.experiment}_{args.tag}.json",
+        {"args": vars(args), "rows": rows, "summary": summary},
+    )
 
 
 def cmd_summary(args):
@@ -447,18 +526,25 @@ def cmd_summary(args):
     summary = summarize(rows)
     print_summary(summary)
     print()
-    print("| experiment | features | n | diverged unif/noTL/TL | backups unif/noTL/TL | "
-          "fit s unif/noTL/TL | eval s | agree TL–noTL / TL–unif / noTL–unif |")
+    print(
+        "| experiment | features | n | diverged unif/noTL/TL | backups unif/noTL/TL | "
+        "fit s unif/noTL/TL | eval s | agree TL–noTL / TL–unif / noTL–unif |"
+    )
     print("|---|---|---|---|---|---|---|---|")
     for e in summary:
-        print(f"| {e['experiment']} | {e['features']} | {e['samples']} | "
-              + "/".join(str(e[a]["diverged"]) for a in ARMS) + " | "
-              + "/".join(f"{e[a]['iterations']:.0f}" for a in ARMS) + " | "
-              + "/".join(f"{e[a]['fit_seconds']:.2f}" for a in ARMS) + " | "
-              + f"{np.mean([e[a]['eval_seconds'] for a in ARMS]):.2f} | "
-              + f"{e['transfer-no_transfer']['action_agreement']:.2f} / "
-              + f"{e['transfer-uniform']['action_agreement']:.2f} / "
-              + f"{e['no_transfer-uniform']['action_agreement']:.2f} |")
+        print(
+            f"| {e['experiment']} | {e['features']} | {e['samples']} | "
+            + "/".join(str(e[a]["diverged"]) for a in ARMS)
+            + " | "
+            + "/".join(f"{e[a]['iterations']:.0f}" for a in ARMS)
+            + " | "
+            + "/".join(f"{e[a]['fit_seconds']:.2f}" for a in ARMS)
+            + " | "
+            + f"{np.mean([e[a]['eval_seconds'] for a in ARMS]):.2f} | "
+            + f"{e['transfer-no_transfer']['action_agreement']:.2f} / "
+            + f"{e['transfer-uniform']['action_agreement']:.2f} / "
+            + f"{e['no_transfer-uniform']['action_agreement']:.2f} |"
+        )
     if args.json:
         _write(args.json, {"files": args.files, "summary": summary})
 
@@ -475,15 +561,23 @@ def main(argv=None):
     for name in ("reference", "represent", "fvi", "project"):
         q = sub.add_parser(name)
         q.add_argument("--experiment", required=True, choices=sorted(GRIDS))
-        q.add_argument("--seeds", type=parse_seeds, default=parse_seeds("100-102"),
-                       help="evaluation / run seeds, e.g. 100-109 (0-9 are reserved)")
+        q.add_argument(
+            "--seeds",
+            type=parse_seeds,
+            default=parse_seeds("100-102"),
+            help="evaluation / run seeds, e.g. 100-109 (0-9 are reserved)",
+        )
         if name != "reference":
             q.add_argument("--features", nargs="+", required=True)
         if name == "represent":
             q.add_argument("--fit-samples", type=int, default=20000)
         if name in ("represent", "project"):
-            q.add_argument("--target", choices=("grid", "return"), default="grid",
-                           help="V* targets: the grid's values, or the return of its greedy policy")
+            q.add_argument(
+                "--target",
+                choices=("grid", "return"),
+                default="grid",
+                help="V* targets: the grid's values, or the return of its greedy policy",
+            )
         if name in ("fvi", "project"):
             q.add_argument("--samples", type=int, nargs="+", default=[1000, 5000, 10000])
             q.add_argument("--workers", type=int, default=2)
@@ -493,9 +587,13 @@ def main(argv=None):
     q.add_argument("files", nargs="+")
     q.add_argument("--json", default=None, help="file name under runs/feature_study/")
     args = p.parse_args(argv)
-    {"reference": cmd_reference, "represent": cmd_represent, "fvi": cmd_fvi,
-     "project": cmd_project,
-     "summary": cmd_summary}[args.cmd](args)
+    {
+        "reference": cmd_reference,
+        "represent": cmd_represent,
+        "fvi": cmd_fvi,
+        "project": cmd_project,
+        "summary": cmd_summary,
+    }[args.cmd](args)
 
 
 if __name__ == "__main__":

@@ -9,6 +9,7 @@ paired speed-ups.  Usage:
 
     python scripts/protocol_selection.py [--experiment E] [--protocols P0,P1] [--json PATH]
 """
+
 import argparse
 import copy
 import json
@@ -22,22 +23,40 @@ from cst_ros.core.experiment import run_grid, speedups, summarize
 
 PROTOCOLS = {
     "P0": {"sample_handling": "replace", "stop": "psi"},
-    "P1": {"sample_handling": "replace", "stop": "policy_or_reward", "policy_tol": 0.02,
-           "reward_tol": 0.1, "patience": 2},
-    "P2": {"sample_handling": "accumulate", "stop": "policy_or_reward",
-           "policy_tol": 0.02, "reward_tol": 0.1, "patience": 2},
+    "P1": {
+        "sample_handling": "replace",
+        "stop": "policy_or_reward",
+        "policy_tol": 0.02,
+        "reward_tol": 0.1,
+        "patience": 2,
+    },
+    "P2": {
+        "sample_handling": "accumulate",
+        "stop": "policy_or_reward",
+        "policy_tol": 0.02,
+        "reward_tol": 0.1,
+        "patience": 2,
+    },
     "P3": {"sample_handling": "accumulate", "stop": "psi"},
-    "P4": {"sample_handling": "accumulate", "stop": "policy_or_reward", "policy_tol": 0.02,
-           "reward_tol": 0.1, "patience": 3},
-    "P5": {"sample_handling": "replace", "stop": "policy_or_reward", "policy_tol": 0.02,
-           "reward_tol": 0.1, "patience": 3},
+    "P4": {
+        "sample_handling": "accumulate",
+        "stop": "policy_or_reward",
+        "policy_tol": 0.02,
+        "reward_tol": 0.1,
+        "patience": 3,
+    },
+    "P5": {
+        "sample_handling": "replace",
+        "stop": "policy_or_reward",
+        "policy_tol": 0.02,
+        "reward_tol": 0.1,
+        "patience": 3,
+    },
     # second round, after P2 was found to stop pi1* on the pendulum at a stable failure
     # (the reward test fires while nothing swings up): the policy test on changed
     # actions only
-    "Q2": {"sample_handling": "accumulate", "stop": "policy", "policy_tol": 0.02,
-           "patience": 2},
-    "Q3": {"sample_handling": "accumulate", "stop": "policy", "policy_tol": 0.05,
-           "patience": 2},
+    "Q2": {"sample_handling": "accumulate", "stop": "policy", "policy_tol": 0.02, "patience": 2},
+    "Q3": {"sample_handling": "accumulate", "stop": "policy", "policy_tol": 0.05, "patience": 2},
 }
 SEEDS = range(100, 110)
 SOURCE_FIXED = True
@@ -65,8 +84,11 @@ def main(argv=None):
     ap.add_argument("--cap", type=int, default=15, help="max_outer of every protocol")
     ap.add_argument("--counts", default=",".join(map(str, COUNTS)))
     ap.add_argument("--json")
-    ap.add_argument("--source-follows", action="store_true",
-                    help="pi1* with the candidate protocol too (the first two rounds)")
+    ap.add_argument(
+        "--source-follows",
+        action="store_true",
+        help="pi1* with the candidate protocol too (the first two rounds)",
+    )
     a = ap.parse_args(argv)
     global SOURCE_FIXED
     SOURCE_FIXED = not a.source_follows
@@ -75,7 +97,11 @@ def main(argv=None):
     out = {}
     for exp in exps:
         for proto in a.protocols.split(","):
-            import tempfile, yaml, os
+            import os
+            import tempfile
+
+            import yaml
+
             d = tempfile.mkdtemp()
             path = os.path.join(d, f"{exp}.yaml")
             with open(path, "w") as f:
@@ -90,24 +116,38 @@ def main(argv=None):
             capped = np.mean([r["alg4_stop_reason"] == "max_outer" for r in rows])
             mean_a4 = np.mean([r["alg4_final_reward"] for r in rows])
             src = {r["seed"]: r["source_final_reward"] for r in rows}
-            print(f"\n== {exp} {proto} {PROTOCOLS[proto]}: grid {wall:.1f} s; mean A4 reward "
-                  f"(all arms, counts) {mean_a4:.3f}; capped {capped:.0%}; mean rounds "
-                  f"{np.mean([r['alg4_iterations'] for r in rows]):.1f}; pi1* final reward per seed "
-                  f"{np.round(list(src.values()), 2).tolist()}", flush=True)
+            print(
+                f"\n== {exp} {proto} {PROTOCOLS[proto]}: grid {wall:.1f} s; mean A4 reward "
+                f"(all arms, counts) {mean_a4:.3f}; capped {capped:.0%}; mean rounds "
+                f"{np.mean([r['alg4_iterations'] for r in rows]):.1f}; pi1* final reward per seed "
+                f"{np.round(list(src.values()), 2).tolist()}",
+                flush=True,
+            )
             for e in sorted(summ, key=lambda e: (e["samples"], e["arm"])):
-                print(f"  n={e['samples']:>5} {e['arm']:<11} A1 {e['fixed_final_reward']['mean']:6.2f}"
-                      f" A4 {e['alg4_final_reward']['mean']:6.2f} ±{e['alg4_final_reward']['ci95']:.2f}"
-                      f" rounds {e['alg4_iterations']['mean']:5.1f} reached {e['reached']:>2}"
-                      f" rounds-to-near {e['alg4_rounds_to_near_optimal']['mean'] or float('nan'):5.2f}"
-                      f" stops {e['stop_reasons']}")
+                a1, a4 = e["fixed_final_reward"], e["alg4_final_reward"]
+                near = e["alg4_rounds_to_near_optimal"]["mean"] or float("nan")
+                print(
+                    f"  n={e['samples']:>5} {e['arm']:<11} A1 {a1['mean']:6.2f}"
+                    f" A4 {a4['mean']:6.2f} ±{a4['ci95']:.2f}"
+                    f" rounds {e['alg4_iterations']['mean']:5.1f} reached {e['reached']:>2}"
+                    f" rounds-to-near {near:5.2f}"
+                    f" stops {e['stop_reasons']}"
+                )
             for s in sp:
                 if s["geomean"] is not None:
-                    print(f"  speed-up n={s['samples']} vs {s['baseline']:<11} {s['metric']:<7} "
-                          f"{s['geomean']:.2f} [{s['ci95_low'] or float('nan'):.2f}, "
-                          f"{s['ci95_high'] or float('nan'):.2f}] both reached {s['both_reached']}")
-            out[f"{exp}/{proto}"] = {"protocol": PROTOCOLS[proto], "wall": wall,
-                                     "mean_a4": mean_a4, "capped": capped,
-                                     "summary": summ, "speedups": sp}
+                    print(
+                        f"  speed-up n={s['samples']} vs {s['baseline']:<11} {s['metric']:<7} "
+                        f"{s['geomean']:.2f} [{s['ci95_low'] or float('nan'):.2f}, "
+                        f"{s['ci95_high'] or float('nan'):.2f}] both reached {s['both_reached']}"
+                    )
+            out[f"{exp}/{proto}"] = {
+                "protocol": PROTOCOLS[proto],
+                "wall": wall,
+                "mean_a4": mean_a4,
+                "capped": capped,
+                "summary": summ,
+                "speedups": sp,
+            }
     if a.json:
         with open(a.json, "w") as f:
             json.dump(out, f, indent=1)

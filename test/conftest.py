@@ -16,10 +16,12 @@ def pytest_configure(config):
     except ImportError:  # plain `pytest` puts test/ on sys.path, not the repo
         sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
         from cst_ros.ros.launcher import pick_domain_id
-    os.environ['ROS_DOMAIN_ID'] = str(pick_domain_id())
-    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    os.environ["ROS_DOMAIN_ID"] = str(pick_domain_id())
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 
 
 def pytest_report_header(config):
-    return (f"ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID')} "
-            f"ROS_AUTOMATIC_DISCOVERY_RANGE={os.environ.get('ROS_AUTOMATIC_DISCOVERY_RANGE')}")
+    return (
+        f"ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID')} "
+        f"ROS_AUTOMATIC_DISCOVERY_RANGE={os.environ.get('ROS_AUTOMATIC_DISCOVERY_RANGE')}"
+    )

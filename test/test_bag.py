@@ -22,57 +22,81 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 # The package may not be installed in the test venv, and test/ may become a package:
 # make both the repository root and test/ importable either way.
-for _path in (ROOT, ROOT / 'test'):
+for _path in (ROOT, ROOT / "test"):
     if str(_path) not in sys.path:
         sys.path.insert(0, str(_path))
 
 from bag_helpers.fixtures import (  # noqa: E402,F401  (procs, ros_env: fixtures)
-    decode_all, listener_args, procs, read_json_line, recorder_args, ros2_decoder_factory,
-    ros_env, talker_args, wait_for)
-from cst_ros.bag import cli, reader, schema  # noqa: E402
+    decode_all,
+    listener_args,
+    procs,
+    read_json_line,
+    recorder_args,
+    ros2_decoder_factory,
+    ros_env,
+    talker_args,
+    wait_for,
+)
+
+from cst_ros import bag_cli as cli  # noqa: E402
+from cst_ros.bag import reader, schema  # noqa: E402
 from cst_ros.bag.writer import BagWriter, qos_profiles_to_yaml, yaml_dump  # noqa: E402
 
-SHARE = Path(sys.prefix) / 'share'
-SEP = '\n' + '=' * 80 + '\n'
-INFINITE = 'sec: 9223372036\n    nsec: 854775807'
+SHARE = Path(sys.prefix) / "share"
+SEP = "\n" + "=" * 80 + "\n"
+INFINITE = "sec: 9223372036\n    nsec: 854775807"
 
 
 def _msg(pkg, name):
-    return (SHARE / pkg / 'msg' / f'{name}.msg').read_text()
+    return (SHARE / pkg / "msg" / f"{name}.msg").read_text()
 
 
 # ----------------------------------------------------------------------------- schema
 
+
 def test_schema_text_is_rosbag2_concatenation():
-    text = schema.message_definition('sensor_msgs/msg/JointState').text
-    expected = (_msg('sensor_msgs', 'JointState') + SEP + 'MSG: std_msgs/Header\n'
-                + _msg('std_msgs', 'Header') + SEP + 'MSG: builtin_interfaces/Time\n'
-                + _msg('builtin_interfaces', 'Time'))
+    text = schema.message_definition("sensor_msgs/msg/JointState").text
+    expected = (
+        _msg("sensor_msgs", "JointState")
+        + SEP
+        + "MSG: std_msgs/Header\n"
+        + _msg("std_msgs", "Header")
+        + SEP
+        + "MSG: builtin_interfaces/Time\n"
+        + _msg("builtin_interfaces", "Time")
+    )
     assert text == expected
     # Bare names resolve in the package context; dependencies of dependencies follow.
-    multi = schema.message_definition('std_msgs/Float64MultiArray')
-    assert multi.type_name == 'std_msgs/msg/Float64MultiArray'
+    multi = schema.message_definition("std_msgs/Float64MultiArray")
+    assert multi.type_name == "std_msgs/msg/Float64MultiArray"
     assert multi.text == (
-        _msg('std_msgs', 'Float64MultiArray')
-        + SEP + 'MSG: std_msgs/MultiArrayLayout\n' + _msg('std_msgs', 'MultiArrayLayout')
-        + SEP + 'MSG: std_msgs/MultiArrayDimension\n' + _msg('std_msgs', 'MultiArrayDimension'))
+        _msg("std_msgs", "Float64MultiArray")
+        + SEP
+        + "MSG: std_msgs/MultiArrayLayout\n"
+        + _msg("std_msgs", "MultiArrayLayout")
+        + SEP
+        + "MSG: std_msgs/MultiArrayDimension\n"
+        + _msg("std_msgs", "MultiArrayDimension")
+    )
     # A dependency used by several fields appears once.
-    imu = schema.schema_text('sensor_msgs/msg/Imu')
-    assert imu.count('MSG: geometry_msgs/Vector3\n') == 1
-    assert schema.message_definition('sensor_msgs/msg/Imu').encoding == 'ros2msg'
+    imu = schema.schema_text("sensor_msgs/msg/Imu")
+    assert imu.count("MSG: geometry_msgs/Vector3\n") == 1
+    assert schema.message_definition("sensor_msgs/msg/Imu").encoding == "ros2msg"
 
 
 def test_service_event_schema_follows_rosidl_members():
-    text = schema.schema_text('std_srvs/srv/SetBool_Event')
-    assert text.startswith('service_msgs/ServiceEventInfo info\n'
-                           'std_srvs/SetBool_Request[<=1] request\n'
-                           'std_srvs/SetBool_Response[<=1] response\n')
-    assert 'MSG: std_srvs/SetBool_Request\nbool data' in text
-    assert 'MSG: builtin_interfaces/Time\n' in text
+    text = schema.schema_text("std_srvs/srv/SetBool_Event")
+    assert text.startswith(
+        "service_msgs/ServiceEventInfo info\n"
+        "std_srvs/SetBool_Request[<=1] request\n"
+        "std_srvs/SetBool_Response[<=1] response\n"
+    )
+    assert "MSG: std_srvs/SetBool_Request\nbool data" in text
+    assert "MSG: builtin_interfaces/Time\n" in text
     with pytest.raises(schema.SchemaError):
-        schema.message_definition('no_such_pkg/msg/Nothing')
+        schema.message_definition("no_such_pkg/msg/Nothing")
     with pytest.raises(schema.SchemaError):
-        schema.message_definition('not a type')
+        schema.message_definition("not a type")
 
 
 def test_every_installed_type_builds_a_decodable_schema_and_hash():
@@ -80,26 +104,28 @@ def test_every_installed_type_builds_a_decodable_schema_and_hash():
 
     ros2_decoder_factory()  # accept _Event names
     checked = 0
-    for description in sorted(SHARE.glob('*/*/*.json')):
+    for description in sorted(SHARE.glob("*/*/*.json")):
         namespace = description.parent.name
-        if namespace not in ('msg', 'srv', 'action'):
+        if namespace not in ("msg", "srv", "action"):
             continue
         doc = json.loads(description.read_text())
-        hashes = {h['type_name']: h['hash_string'] for h in doc['type_hashes']}
-        types = [doc['type_description_msg']['type_description'],
-                 *doc['type_description_msg']['referenced_type_descriptions']]
-        interface = f'{description.parent.parent.name}/{namespace}/{description.stem}'
+        hashes = {h["type_name"]: h["hash_string"] for h in doc["type_hashes"]}
+        types = [
+            doc["type_description_msg"]["type_description"],
+            *doc["type_description_msg"]["referenced_type_descriptions"],
+        ]
+        interface = f"{description.parent.parent.name}/{namespace}/{description.stem}"
         for entry in types:
-            name = entry['type_name']
-            if name == interface and namespace != 'msg':
+            name = entry["type_name"]
+            if name == interface and namespace != "msg":
                 continue  # the service/action itself is not a message
             definition = schema.message_definition(name)
             decoders = generate_dynamic(name, definition.text)
             assert name in decoders
             # Same members as rosidl's type description (empty messages get a dummy member).
             parsed = [f.name for f in _parse_fields(name, definition.text)]
-            members = [f['name'] for f in entry['fields']]
-            assert parsed == members or members == ['structure_needs_at_least_one_member']
+            members = [f["name"] for f in entry["fields"]]
+            assert parsed == members or members == ["structure_needs_at_least_one_member"]
             assert schema.type_hash(name) == hashes[name]
             checked += 1
     assert checked > 300
@@ -109,7 +135,7 @@ def _parse_fields(name, text):
     from mcap_ros2._vendor.rosidl_adapter.parser import parse_message_string
 
     first = text.split(SEP)[0]
-    package, *_, short = name.split('/')
+    package, *_, short = name.split("/")
     return parse_message_string(package, short, first).fields
 
 
@@ -133,11 +159,11 @@ QOS_LATCHED_RCLPY = """- history: keep_last
 
 
 def test_yaml_dump_layout_is_yaml_cpp():
-    assert yaml_dump({'a': [], 'b': {}, 'c': '', 'd': None, 'e': 'true', 'f': [1, 2]}) == (
-        'a:\n  []\nb:\n  {}\nc: ""\nd: ~\ne: "true"\nf:\n  - 1\n  - 2')
-    assert yaml_dump([{'k': {'x': 1}, 'l': [{'m': 'v'}]}]) == (
-        '- k:\n    x: 1\n  l:\n    - m: v')
-    assert yaml_dump([]) == '[]'
+    assert yaml_dump({"a": [], "b": {}, "c": "", "d": None, "e": "true", "f": [1, 2]}) == (
+        'a:\n  []\nb:\n  {}\nc: ""\nd: ~\ne: "true"\nf:\n  - 1\n  - 2'
+    )
+    assert yaml_dump([{"k": {"x": 1}, "l": [{"m": "v"}]}]) == ("- k:\n    x: 1\n  l:\n    - m: v")
+    assert yaml_dump([]) == "[]"
 
 
 def _write_sample_bag(path):
@@ -148,76 +174,102 @@ def _write_sample_bag(path):
     from std_srvs.srv import SetBool
 
     latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL)
-    with BagWriter(path, chunk_size=4096, custom_data={'run': 'unit'}) as bag:
-        bag.add_topic('/robot_description', 'std_msgs/msg/String', [latched])
-        bag.write('/robot_description', 'std_msgs/msg/String',
-                  serialize_message(String(data='<robot/>')), 1_000, 900)
+    with BagWriter(path, chunk_size=4096, custom_data={"run": "unit"}) as bag:
+        bag.add_topic("/robot_description", "std_msgs/msg/String", [latched])
+        bag.write(
+            "/robot_description",
+            "std_msgs/msg/String",
+            serialize_message(String(data="<robot/>")),
+            1_000,
+            900,
+        )
         for i in range(300):
-            js = JointState(name=['a'], position=[float(i)])
-            bag.write('/joint_states', 'sensor_msgs/msg/JointState', serialize_message(js),
-                      2_000 + i, 1_990 + i)
-            bag.write('/chatter', 'std_msgs/msg/String',
-                      serialize_message(String(data=f'hello {i}')), 2_000 + i)
+            js = JointState(name=["a"], position=[float(i)])
+            bag.write(
+                "/joint_states",
+                "sensor_msgs/msg/JointState",
+                serialize_message(js),
+                2_000 + i,
+                1_990 + i,
+            )
+            bag.write(
+                "/chatter",
+                "std_msgs/msg/String",
+                serialize_message(String(data=f"hello {i}")),
+                2_000 + i,
+            )
         event = SetBool.Event()
         event.info.event_type = event.info.REQUEST_RECEIVED
         event.request.append(SetBool.Request(data=True))
-        bag.write('/svc/_service_event', 'std_srvs/srv/SetBool_Event',
-                  serialize_message(event), 5_000)
+        bag.write(
+            "/svc/_service_event", "std_srvs/srv/SetBool_Event", serialize_message(event), 5_000
+        )
     return path
 
 
 def test_writer_output_matches_rosbag2_mcap_storage(tmp_path):
     from mcap.reader import make_reader
 
-    path = _write_sample_bag(tmp_path / 'sample.mcap')
-    with open(path, 'rb') as handle:
+    path = _write_sample_bag(tmp_path / "sample.mcap")
+    with open(path, "rb") as handle:
         mcap = make_reader(handle)
-        assert mcap.get_header().profile == 'ros2'
+        assert mcap.get_header().profile == "ros2"
         summary = mcap.get_summary()
         schemas = {s.name: s for s in summary.schemas.values()}
-        assert set(schemas) == {'std_msgs/msg/String', 'sensor_msgs/msg/JointState',
-                                'std_srvs/srv/SetBool_Event'}  # one schema per type
-        assert {s.encoding for s in schemas.values()} == {'ros2msg'}
+        assert set(schemas) == {
+            "std_msgs/msg/String",
+            "sensor_msgs/msg/JointState",
+            "std_srvs/srv/SetBool_Event",
+        }  # one schema per type
+        assert {s.encoding for s in schemas.values()} == {"ros2msg"}
         channels = {c.topic: c for c in summary.channels.values()}
         for channel in channels.values():
-            assert channel.message_encoding == 'cdr'
-            assert set(channel.metadata) == {'offered_qos_profiles', 'topic_type_hash'}
-            assert channel.metadata['topic_type_hash'] == schema.type_hash(
-                schemas_by_id(summary)[channel.schema_id])
-        assert channels['/robot_description'].metadata['offered_qos_profiles'] \
-            == QOS_LATCHED_RCLPY
-        assert channels['/chatter'].metadata['offered_qos_profiles'] == '[]'
+            assert channel.message_encoding == "cdr"
+            assert set(channel.metadata) == {"offered_qos_profiles", "topic_type_hash"}
+            assert channel.metadata["topic_type_hash"] == schema.type_hash(
+                schemas_by_id(summary)[channel.schema_id]
+            )
+        assert channels["/robot_description"].metadata["offered_qos_profiles"] == QOS_LATCHED_RCLPY
+        assert channels["/chatter"].metadata["offered_qos_profiles"] == "[]"
         stats = summary.statistics
         assert stats.message_count == 602
         assert stats.message_start_time == 1_000 and stats.message_end_time == 5_000
         assert stats.chunk_count > 1
-        records = [m for m in mcap.iter_metadata() if m.name == 'rosbag2']
+        records = [m for m in mcap.iter_metadata() if m.name == "rosbag2"]
     assert len(records) == 1
-    text = records[0].metadata['serialized_metadata']
-    assert text.startswith('version: 9\nstorage_identifier: mcap\nduration:\n'
-                           '  nanoseconds: 4000\nstarting_time:\n'
-                           '  nanoseconds_since_epoch: 1000\nmessage_count: 602\n'
-                           'topics_with_message_count:\n  - topic_metadata:\n'
-                           '      name: /robot_description\n')
-    assert text.endswith('custom_data:\n  run: unit\nros_distro: jazzy')
+    text = records[0].metadata["serialized_metadata"]
+    assert text.startswith(
+        "version: 9\nstorage_identifier: mcap\nduration:\n"
+        "  nanoseconds: 4000\nstarting_time:\n"
+        "  nanoseconds_since_epoch: 1000\nmessage_count: 602\n"
+        "topics_with_message_count:\n  - topic_metadata:\n"
+        "      name: /robot_description\n"
+    )
+    assert text.endswith("custom_data:\n  run: unit\nros_distro: jazzy")
     meta = yaml.safe_load(text)
-    topics = {t['topic_metadata']['name']: t for t in meta['topics_with_message_count']}
-    assert topics['/chatter']['message_count'] == 300
-    assert topics['/robot_description']['topic_metadata']['offered_qos_profiles'] == \
-        yaml.safe_load(QOS_LATCHED_RCLPY)
-    assert meta['files'] == [{'path': 'sample.mcap', 'message_count': 602,
-                              'starting_time': {'nanoseconds_since_epoch': 1000},
-                              'duration': {'nanoseconds': 4000}}]
-    assert meta['relative_file_paths'] == ['sample.mcap']
-    assert meta['compression_format'] == '' and meta['compression_mode'] == ''
+    topics = {t["topic_metadata"]["name"]: t for t in meta["topics_with_message_count"]}
+    assert topics["/chatter"]["message_count"] == 300
+    assert topics["/robot_description"]["topic_metadata"][
+        "offered_qos_profiles"
+    ] == yaml.safe_load(QOS_LATCHED_RCLPY)
+    assert meta["files"] == [
+        {
+            "path": "sample.mcap",
+            "message_count": 602,
+            "starting_time": {"nanoseconds_since_epoch": 1000},
+            "duration": {"nanoseconds": 4000},
+        }
+    ]
+    assert meta["relative_file_paths"] == ["sample.mcap"]
+    assert meta["compression_format"] == "" and meta["compression_mode"] == ""
 
     decoded = decode_all(path)
-    assert [d.data for _, d in decoded['/chatter']] == [f'hello {i}' for i in range(300)]
-    assert [list(d.position) for _, d in decoded['/joint_states']][-1] == [299.0]
-    message, event = decoded['/svc/_service_event'][0]
+    assert [d.data for _, d in decoded["/chatter"]] == [f"hello {i}" for i in range(300)]
+    assert [list(d.position) for _, d in decoded["/joint_states"]][-1] == [299.0]
+    message, event = decoded["/svc/_service_event"][0]
     assert event.request[0].data is True and event.response == []
     assert (message.log_time, message.publish_time) == (5_000, 5_000)
-    first = decoded['/joint_states'][0][0]
+    first = decoded["/joint_states"][0][0]
     assert (first.log_time, first.publish_time, first.sequence) == (2_000, 1_990, 1)
 
 
@@ -227,230 +279,269 @@ def schemas_by_id(summary):
 
 def test_qos_yaml_for_graph_profiles():
     from rclpy.duration import Duration
-    from rclpy.qos import (DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile,
-                           ReliabilityPolicy)
+    from rclpy.qos import (
+        DurabilityPolicy,
+        HistoryPolicy,
+        LivelinessPolicy,
+        QoSProfile,
+        ReliabilityPolicy,
+    )
 
     # What get_publishers_info_by_topic reports for a latched publisher (Fast DDS).
-    profile = QoSProfile(depth=0, history=HistoryPolicy.UNKNOWN,
-                         reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.TRANSIENT_LOCAL,
-                         liveliness=LivelinessPolicy.AUTOMATIC,
-                         deadline=Duration(nanoseconds=2**63 - 1),
-                         lifespan=Duration(nanoseconds=2**63 - 1),
-                         liveliness_lease_duration=Duration(nanoseconds=2**63 - 1))
+    profile = QoSProfile(
+        depth=0,
+        history=HistoryPolicy.UNKNOWN,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL,
+        liveliness=LivelinessPolicy.AUTOMATIC,
+        deadline=Duration(nanoseconds=2**63 - 1),
+        lifespan=Duration(nanoseconds=2**63 - 1),
+        liveliness_lease_duration=Duration(nanoseconds=2**63 - 1),
+    )
     assert qos_profiles_to_yaml([profile]) == (
-        '- history: unknown\n  depth: 0\n  reliability: reliable\n'
-        '  durability: transient_local\n'
-        f'  deadline:\n    {INFINITE}\n  lifespan:\n    {INFINITE}\n'
-        f'  liveliness: automatic\n  liveliness_lease_duration:\n    {INFINITE}\n'
-        '  avoid_ros_namespace_conventions: false')
+        "- history: unknown\n  depth: 0\n  reliability: reliable\n"
+        "  durability: transient_local\n"
+        f"  deadline:\n    {INFINITE}\n  lifespan:\n    {INFINITE}\n"
+        f"  liveliness: automatic\n  liveliness_lease_duration:\n    {INFINITE}\n"
+        "  avoid_ros_namespace_conventions: false"
+    )
 
 
 # ----------------------------------------------------------------------------- reader
 
+
 def test_info_and_iteration(tmp_path):
-    path = _write_sample_bag(tmp_path / 'sample.mcap')
+    path = _write_sample_bag(tmp_path / "sample.mcap")
     info = reader.bag_info(path)
-    assert info['message_count'] == 602
-    assert info['duration_ns'] == 4000
-    assert info['services'] == ['/svc']
-    assert info['ros_distro'] == 'jazzy'
-    counts = {t['name']: t['count'] for t in info['topics']}
-    assert counts == {'/chatter': 300, '/joint_states': 300, '/robot_description': 1,
-                      '/svc/_service_event': 1}
-    assert info['types'] == ['sensor_msgs/msg/JointState', 'std_msgs/msg/String',
-                             'std_srvs/srv/SetBool_Event']
-    latched = next(t for t in info['topics'] if t['name'] == '/robot_description')
-    assert latched['offered_qos_profiles'][0]['durability'] == 'transient_local'
+    assert info["message_count"] == 602
+    assert info["duration_ns"] == 4000
+    assert info["services"] == ["/svc"]
+    assert info["ros_distro"] == "jazzy"
+    counts = {t["name"]: t["count"] for t in info["topics"]}
+    assert counts == {
+        "/chatter": 300,
+        "/joint_states": 300,
+        "/robot_description": 1,
+        "/svc/_service_event": 1,
+    }
+    assert info["types"] == [
+        "sensor_msgs/msg/JointState",
+        "std_msgs/msg/String",
+        "std_srvs/srv/SetBool_Event",
+    ]
+    latched = next(t for t in info["topics"] if t["name"] == "/robot_description")
+    assert latched["offered_qos_profiles"][0]["durability"] == "transient_local"
     times = [m.log_time for m in reader.iter_raw(path)]
     assert times == sorted(times) and len(times) == 602
-    assert sum(1 for _ in reader.iter_raw(path, ['/chatter'])) == 300
-    assert 'Topic: /chatter | Type: std_msgs/msg/String | Count: 300' in reader.format_info(info)
+    assert sum(1 for _ in reader.iter_raw(path, ["/chatter"])) == 300
+    assert "Topic: /chatter | Type: std_msgs/msg/String | Count: 300" in reader.format_info(info)
 
 
-@pytest.mark.parametrize('content, words', [
-    (b'', 'is empty (0 bytes)'),
-    (b'PK\x03\x04 zip file', 'is not an MCAP file'),
-    (b'\x89MCA', 'truncated inside the MCAP magic'),
-])
+@pytest.mark.parametrize(
+    "content, words",
+    [
+        (b"", "is empty (0 bytes)"),
+        (b"PK\x03\x04 zip file", "is not an MCAP file"),
+        (b"\x89MCA", "truncated inside the MCAP magic"),
+    ],
+)
 def test_unreadable_files_give_clear_errors(tmp_path, content, words):
-    path = tmp_path / 'bad.mcap'
+    path = tmp_path / "bad.mcap"
     path.write_bytes(content)
-    for call in (reader.bag_info, reader.scan, lambda p: list(reader.iter_raw(p)),
-                 lambda p: reader.recover(p, tmp_path / 'out.mcap')):
+    for call in (
+        reader.bag_info,
+        reader.scan,
+        lambda p: list(reader.iter_raw(p)),
+        lambda p: reader.recover(p, tmp_path / "out.mcap"),
+    ):
         with pytest.raises(reader.BagError, match=re.escape(words)):
             call(path)
-    assert not (tmp_path / 'out.mcap').exists()
+    assert not (tmp_path / "out.mcap").exists()
 
 
 def test_foreign_profile_and_missing_file(tmp_path):
     from mcap.writer import Writer
 
-    path = tmp_path / 'ros1.mcap'
-    with open(path, 'wb') as handle:
+    path = tmp_path / "ros1.mcap"
+    with open(path, "wb") as handle:
         writer = Writer(handle)
-        writer.start(profile='ros1', library='someone-else')
+        writer.start(profile="ros1", library="someone-else")
         writer.finish()
     with pytest.raises(reader.BagError, match="profile 'ros1'.*not a ROS 2 bag"):
         reader.bag_info(path)
     with pytest.raises(reader.BagError, match="profile 'ros1'"):
-        reader.recover(path, tmp_path / 'x.mcap')
-    with pytest.raises(reader.BagError, match='no such file'):
-        reader.bag_info(tmp_path / 'missing.mcap')
-    with pytest.raises(reader.BagError, match='is a directory'):
+        reader.recover(path, tmp_path / "x.mcap")
+    with pytest.raises(reader.BagError, match="no such file"):
+        reader.bag_info(tmp_path / "missing.mcap")
+    with pytest.raises(reader.BagError, match="is a directory"):
         reader.bag_info(tmp_path)
 
 
 def test_truncated_file_reports_what_is_recoverable_and_recovers(tmp_path):
-    full = _write_sample_bag(tmp_path / 'full.mcap')
+    full = _write_sample_bag(tmp_path / "full.mcap")
     data = full.read_bytes()
     complete = reader.scan(full)
     assert complete.complete and complete.messages == 602
-    header_cut = tmp_path / 'header.mcap'
+    header_cut = tmp_path / "header.mcap"
     header_cut.write_bytes(data[:30])  # inside the Header record
-    with pytest.raises(reader.BagError, match='before its MCAP Header record'):
+    with pytest.raises(reader.BagError, match="before its MCAP Header record"):
         reader.bag_info(header_cut)
-    after_header = 8 + 9 + struct.unpack_from('<Q', data, 9)[0]
+    after_header = 8 + 9 + struct.unpack_from("<Q", data, 9)[0]
     for cut in (len(data) // 3, len(data) // 2, len(data) - 40, after_header + 5):
-        path = tmp_path / f'cut{cut}.mcap'
+        path = tmp_path / f"cut{cut}.mcap"
         path.write_bytes(data[:cut])
         with pytest.raises(reader.TruncatedBagError) as caught:
             reader.bag_info(path)
         found = caught.value.scan
-        assert f'{found.chunks} complete chunk(s) with {found.messages} message(s)' in str(
-            caught.value)
-        assert 'bag recover' in str(caught.value)
+        assert f"{found.chunks} complete chunk(s) with {found.messages} message(s)" in str(
+            caught.value
+        )
+        assert "bag recover" in str(caught.value)
         assert found.messages <= 602
-        out = tmp_path / f'fixed{cut}.mcap'
+        out = tmp_path / f"fixed{cut}.mcap"
         report = reader.recover(path, out)
-        assert report['truncated'] and report['messages'] == found.messages
+        assert report["truncated"] and report["messages"] == found.messages
         info = reader.bag_info(out)
-        assert info['message_count'] == found.messages
+        assert info["message_count"] == found.messages
         decoded = decode_all(out)
         assert sum(len(v) for v in decoded.values()) == found.messages
         # Every complete chunk survived: chatter is a prefix of what was written.
-        chatter = [d.data for _, d in decoded.get('/chatter', [])]
-        assert chatter == [f'hello {i}' for i in range(len(chatter))]
+        chatter = [d.data for _, d in decoded.get("/chatter", [])]
+        assert chatter == [f"hello {i}" for i in range(len(chatter))]
         raw = list(reader.iter_raw(path, allow_truncated=True))
         assert len(raw) == found.messages
     # Cutting in the middle loses at most the chunk being cut.
-    half = reader.scan(tmp_path / f'cut{len(data) // 2}.mcap')
+    half = reader.scan(tmp_path / f"cut{len(data) // 2}.mcap")
     assert half.messages > 0 and half.chunks > 0
 
 
 def test_corrupt_chunk_is_not_recovered(tmp_path):
-    full = _write_sample_bag(tmp_path / 'full.mcap')
+    full = _write_sample_bag(tmp_path / "full.mcap")
     data = bytearray(full.read_bytes())
     # Damage the compressed bytes of the second chunk: its CRC/decompression must fail.
     offsets = []
     pos = 8
     while pos < len(data):
-        opcode, length = struct.unpack_from('<BQ', data, pos)
+        opcode, length = struct.unpack_from("<BQ", data, pos)
         if opcode == 0x06:
             offsets.append(pos)
         if opcode == 0x0F:  # data end
             break
         pos += 9 + length
-    data[offsets[1] + 9 + 60:offsets[1] + 9 + 80] = b'\xff' * 20
-    del data[offsets[2]:]
-    path = tmp_path / 'corrupt.mcap'
+    data[offsets[1] + 9 + 60 : offsets[1] + 9 + 80] = b"\xff" * 20
+    del data[offsets[2] :]
+    path = tmp_path / "corrupt.mcap"
     path.write_bytes(bytes(data))
     result = reader.scan(path)
-    assert result.chunks == 1 and 'corrupt' in result.stop_reason
-    report = reader.recover(path, tmp_path / 'fixed.mcap')
-    assert report['messages'] == result.messages
+    assert result.chunks == 1 and "corrupt" in result.stop_reason
+    report = reader.recover(path, tmp_path / "fixed.mcap")
+    assert report["messages"] == result.messages
 
 
 def test_cli_prints_errors_without_traceback(tmp_path, capsys):
-    empty = tmp_path / 'empty.mcap'
-    empty.write_bytes(b'')
-    assert cli.main(['info', str(empty)]) == 1
+    empty = tmp_path / "empty.mcap"
+    empty.write_bytes(b"")
+    assert cli.main(["info", str(empty)]) == 1
     captured = capsys.readouterr()
-    assert captured.err.startswith('error: ') and 'Traceback' not in captured.err
-    sample = _write_sample_bag(tmp_path / 'sample.mcap')
-    assert cli.main(['info', str(sample), '--json']) == 0
-    assert json.loads(capsys.readouterr().out)['message_count'] == 602
-    truncated = tmp_path / 'trunc.mcap'
-    truncated.write_bytes(sample.read_bytes()[:len(sample.read_bytes()) // 2])
-    assert cli.main(['info', str(truncated)]) == 1
-    assert 'can be recovered' in capsys.readouterr().err
-    assert cli.main(['recover', str(truncated), str(tmp_path / 'ok.mcap')]) == 0
-    assert 'wrote' in capsys.readouterr().out
-    assert cli.main(['recover', str(truncated), str(tmp_path / 'ok.mcap')]) == 1
-    assert 'already exists' in capsys.readouterr().err
+    assert captured.err.startswith("error: ") and "Traceback" not in captured.err
+    sample = _write_sample_bag(tmp_path / "sample.mcap")
+    assert cli.main(["info", str(sample), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["message_count"] == 602
+    truncated = tmp_path / "trunc.mcap"
+    truncated.write_bytes(sample.read_bytes()[: len(sample.read_bytes()) // 2])
+    assert cli.main(["info", str(truncated)]) == 1
+    assert "can be recovered" in capsys.readouterr().err
+    assert cli.main(["recover", str(truncated), str(tmp_path / "ok.mcap")]) == 0
+    assert "wrote" in capsys.readouterr().out
+    assert cli.main(["recover", str(truncated), str(tmp_path / "ok.mcap")]) == 1
+    assert "already exists" in capsys.readouterr().err
 
 
 def test_player_schedule():
-    from cst_ros.bag.player import playback_qos, schedule
     from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 
+    from cst_ros.bag.player import playback_qos, schedule
+
     stamps = (10**9, 2 * 10**9, 4 * 10**9)
-    messages = [reader.RawMessage('/a', 't', b'', t, t, 0) for t in stamps]
+    messages = [reader.RawMessage("/a", "t", b"", t, t, 0) for t in stamps]
     assert [due for due, _ in schedule(messages, rate=2.0, start=5.0)] == [5.0, 5.5, 6.5]
     with pytest.raises(ValueError):
         list(schedule(messages, rate=0))
-    latched = playback_qos([{'reliability': 'reliable', 'durability': 'transient_local'}] * 2)
+    latched = playback_qos([{"reliability": "reliable", "durability": "transient_local"}] * 2)
     assert latched.durability == DurabilityPolicy.TRANSIENT_LOCAL and latched.depth == 2
-    mixed = playback_qos([{'reliability': 'best_effort', 'durability': 'volatile'},
-                          {'reliability': 'reliable', 'durability': 'volatile'}])
+    mixed = playback_qos(
+        [
+            {"reliability": "best_effort", "durability": "volatile"},
+            {"reliability": "reliable", "durability": "volatile"},
+        ]
+    )
     assert mixed.reliability == ReliabilityPolicy.RELIABLE  # rosbag2's fallback default
-    assert playback_qos([{'reliability': 'best_effort', 'durability': 'volatile'}]) \
-        .reliability == ReliabilityPolicy.BEST_EFFORT
+    assert (
+        playback_qos([{"reliability": "best_effort", "durability": "volatile"}]).reliability
+        == ReliabilityPolicy.BEST_EFFORT
+    )
 
 
 # ----------------------------------------------------------------------------- ROS graph
 
-@pytest.fixture(scope='module')
+
+@pytest.fixture(scope="module")
 def recording(procs, tmp_path_factory):
     """Run talker and recorder processes; SIGINT the recorder; return (bag, sent)."""
-    workdir = tmp_path_factory.mktemp('recording')
-    bag = workdir / 'run.mcap'
-    talker = procs.start(talker_args('--count', '60', '--late-count', '7',
-                                     '--service-calls', '3', '--log-lines', '4'),
-                         stdout=-1, stderr=open(workdir / 'talker.log', 'w'))
+    workdir = tmp_path_factory.mktemp("recording")
+    bag = workdir / "run.mcap"
+    talker = procs.start(
+        talker_args(
+            "--count", "60", "--late-count", "7", "--service-calls", "3", "--log-lines", "4"
+        ),
+        stdout=-1,
+        stderr=open(workdir / "talker.log", "w"),
+    )
     # The latched sample is published before any recorder exists.
-    assert talker.stdout.readline().strip() == 'LATCHED'
-    recorder = procs.start(recorder_args(bag), log=workdir / 'recorder.log')
+    assert talker.stdout.readline().strip() == "LATCHED"
+    recorder = procs.start(recorder_args(bag), log=workdir / "recorder.log")
     sent = read_json_line(talker, timeout=30)
     recorder.send_signal(signal.SIGINT)
-    assert recorder.wait(timeout=20) == 0, (workdir / 'recorder.log').read_text()
-    return bag, sent, workdir / 'recorder.log'
+    assert recorder.wait(timeout=20) == 0, (workdir / "recorder.log").read_text()
+    return bag, sent, workdir / "recorder.log"
 
 
 def test_recorder_records_everything_published(recording):
     bag, sent, _log = recording
     info = reader.bag_info(bag)  # SIGINT finished the file: summary and footer are there
-    counts = {t['name']: t['count'] for t in info['topics']}
+    counts = {t["name"]: t["count"] for t in info["topics"]}
     for topic, count in sent.items():
-        if topic == '/best_effort':
+        if topic == "/best_effort":
             assert 0 < counts[topic] <= count
         else:
             assert counts[topic] == count, topic
-    assert '/rosout' in counts and '/parameter_events' in counts
-    assert info['services'] == ['/bag_test/set_flag']
-    meta = info['rosbag2_metadata']
-    assert meta['version'] == 9 and meta['message_count'] == info['message_count']
-    assert {t['topic_metadata']['name']: t['message_count']
-            for t in meta['topics_with_message_count']} == counts
+    assert "/rosout" in counts and "/parameter_events" in counts
+    assert info["services"] == ["/bag_test/set_flag"]
+    meta = info["rosbag2_metadata"]
+    assert meta["version"] == 9 and meta["message_count"] == info["message_count"]
+    assert {
+        t["topic_metadata"]["name"]: t["message_count"] for t in meta["topics_with_message_count"]
+    } == counts
 
 
 def test_recorded_messages_decode_with_mcap_ros2(recording):
     bag, sent, _log = recording
     decoded = decode_all(bag)
     assert set(decoded) >= set(sent)
-    chatter = [d.data for _, d in decoded['/chatter']]
-    assert chatter == [f'hello {i}' for i in range(sent['/chatter'])]
-    assert [d.data for _, d in decoded['/late_topic']] == [f'late {i}' for i in range(7)]
-    assert decoded['/robot_description'][0][1].data == '<robot name="bag_test"/>'
-    joints = [d for _, d in decoded['/joint_states']]
-    assert list(joints[5].name) == ['cart', 'pole'] and list(joints[5].effort) == [0.0, 5.0]
-    assert decoded['/diagnostics'][-1][1].status[0].message == f'ok {sent["/chatter"] - 1}'
-    events = [d for _, d in decoded['/bag_test/set_flag/_service_event']]
+    chatter = [d.data for _, d in decoded["/chatter"]]
+    assert chatter == [f"hello {i}" for i in range(sent["/chatter"])]
+    assert [d.data for _, d in decoded["/late_topic"]] == [f"late {i}" for i in range(7)]
+    assert decoded["/robot_description"][0][1].data == '<robot name="bag_test"/>'
+    joints = [d for _, d in decoded["/joint_states"]]
+    assert list(joints[5].name) == ["cart", "pole"] and list(joints[5].effort) == [0.0, 5.0]
+    assert decoded["/diagnostics"][-1][1].status[0].message == f"ok {sent['/chatter'] - 1}"
+    events = [d for _, d in decoded["/bag_test/set_flag/_service_event"]]
     assert sorted(e.info.event_type for e in events) == [0, 0, 0, 1, 1, 1, 2, 2, 2, 3, 3, 3]
     assert {e.request[0].data for e in events if e.request} == {False, True}
-    logs = [d.msg for _, d in decoded['/rosout'] if d.name == 'bag_test_talker']
-    assert [line for line in logs if line.startswith('bag-test-marker')] == [
-        f'bag-test-marker {i}' for i in range(4)]
+    logs = [d.msg for _, d in decoded["/rosout"] if d.name == "bag_test_talker"]
+    assert [line for line in logs if line.startswith("bag-test-marker")] == [
+        f"bag-test-marker {i}" for i in range(4)
+    ]
     for topic, items in decoded.items():
         for message, _ in items:
             # Send time from the publisher, receive time at the recorder, same clock.
@@ -459,58 +550,84 @@ def test_recorded_messages_decode_with_mcap_ros2(recording):
 
 def test_recorded_channels_carry_publisher_qos_and_graph_hash(recording):
     bag, _sent, log = recording
-    topics = {t['name']: t for t in reader.bag_info(bag)['topics']}
-    latched = topics['/robot_description']['offered_qos_profiles']
-    assert [(q['reliability'], q['durability']) for q in latched] == [
-        ('reliable', 'transient_local')]
-    assert topics['/chatter']['offered_qos_profiles'][0]['durability'] == 'volatile'
-    assert topics['/best_effort']['offered_qos_profiles'][0]['reliability'] == 'best_effort'
+    topics = {t["name"]: t for t in reader.bag_info(bag)["topics"]}
+    latched = topics["/robot_description"]["offered_qos_profiles"]
+    assert [(q["reliability"], q["durability"]) for q in latched] == [
+        ("reliable", "transient_local")
+    ]
+    assert topics["/chatter"]["offered_qos_profiles"][0]["durability"] == "volatile"
+    assert topics["/best_effort"]["offered_qos_profiles"][0]["reliability"] == "best_effort"
     for topic in topics.values():
-        assert topic['type_hash'] == schema.type_hash(topic['type'])
+        assert topic["type_hash"] == schema.type_hash(topic["type"])
     text = log.read_text()
-    assert 'Subscribed to /robot_description [std_msgs/msg/String] (reliable, transient_local' \
-        in text
-    assert 'Subscribed to /late_topic' in text and 'Stopped: ' in text
+    assert (
+        "Subscribed to /robot_description [std_msgs/msg/String] (reliable, transient_local" in text
+    )
+    assert "Subscribed to /late_topic" in text and "Stopped: " in text
 
 
 def test_cli_info_on_recording(recording, capsys):
     bag, _sent, _log = recording
-    assert cli.main(['info', str(bag)]) == 0
+    assert cli.main(["info", str(bag)]) == 0
     out = capsys.readouterr().out
-    assert 'Storage id:        mcap' in out
-    assert 'Service: /bag_test/set_flag | Type: std_srvs/srv/SetBool | Event Count: 12' in out
+    assert "Storage id:        mcap" in out
+    assert "Service: /bag_test/set_flag | Type: std_srvs/srv/SetBool | Event Count: 12" in out
 
 
 def test_player_republishes_with_recorded_qos(recording, procs):
     bag, sent, _log = recording
-    n = sent['/chatter']
-    listener = procs.start(listener_args(
-        '--expect', f'/chatter=std_msgs/msg/String={n}',
-        '/robot_description=std_msgs/msg/String=1=latched',
-        '/late_topic=std_msgs/msg/String=7', '--timeout', '20'), stdout=-1)
-    assert listener.stdout.readline().strip() == 'LISTENING'
-    player = procs.start(['-m', 'cst_ros.bag.cli', 'play', str(bag), '--rate', '4',
-                          '--topics', '/chatter', '/robot_description', '/late_topic',
-                          '--wait-for-subscribers', '15'], stdout=-1, stderr=-1)
+    n = sent["/chatter"]
+    listener = procs.start(
+        listener_args(
+            "--expect",
+            f"/chatter=std_msgs/msg/String={n}",
+            "/robot_description=std_msgs/msg/String=1=latched",
+            "/late_topic=std_msgs/msg/String=7",
+            "--timeout",
+            "20",
+        ),
+        stdout=-1,
+    )
+    assert listener.stdout.readline().strip() == "LISTENING"
+    player = procs.start(
+        [
+            "-m",
+            "cst_ros.bag_cli",
+            "play",
+            str(bag),
+            "--rate",
+            "4",
+            "--topics",
+            "/chatter",
+            "/robot_description",
+            "/late_topic",
+            "--wait-for-subscribers",
+            "15",
+        ],
+        stdout=-1,
+        stderr=-1,
+    )
     got = read_json_line(listener, timeout=30)
     out, err = player.communicate(timeout=30)
     assert player.returncode == 0, err
-    assert got['/chatter']['count'] == n
-    assert (got['/chatter']['first'], got['/chatter']['last']) == ('hello 0', f'hello {n - 1}')
-    assert got['/late_topic']['count'] == 7
-    assert got['/robot_description']['count'] == 1
-    assert got['/robot_description']['durability'] == ['TRANSIENT_LOCAL']
-    assert got['/chatter']['durability'] == ['VOLATILE']
-    assert f'Done: published {n + 8} messages' in err
+    assert got["/chatter"]["count"] == n
+    assert (got["/chatter"]["first"], got["/chatter"]["last"]) == ("hello 0", f"hello {n - 1}")
+    assert got["/late_topic"]["count"] == 7
+    assert got["/robot_description"]["count"] == 1
+    assert got["/robot_description"]["durability"] == ["TRANSIENT_LOCAL"]
+    assert got["/chatter"]["durability"] == ["VOLATILE"]
+    assert f"Done: published {n + 8} messages" in err
 
 
 def test_kill_9_leaves_a_recoverable_file(procs, tmp_path):
-    bag = tmp_path / 'killed.mcap'
-    recorder = procs.start(recorder_args(bag, 'flush_interval:=0.2', 'include:=^/chatter$'),
-                           log=tmp_path / 'recorder.log')
-    talker = procs.start(talker_args('--only-chatter', '--count', '300'), stdout=-1)
+    bag = tmp_path / "killed.mcap"
+    recorder = procs.start(
+        recorder_args(bag, "flush_interval:=0.2", "include:=^/chatter$"),
+        log=tmp_path / "recorder.log",
+    )
+    talker = procs.start(talker_args("--only-chatter", "--count", "300"), stdout=-1)
     sent = read_json_line(talker, timeout=30)
-    assert sent == {'/chatter': 300}
+    assert sent == {"/chatter": 300}
 
     def flushed():  # everything received reached the file (closed chunks only)
         try:
@@ -518,28 +635,31 @@ def test_kill_9_leaves_a_recoverable_file(procs, tmp_path):
         except reader.BagError:
             return False
 
-    wait_for(flushed, timeout=15, what='the recorder to flush its chunks')
+    wait_for(flushed, timeout=15, what="the recorder to flush its chunks")
     recorder.kill()  # SIGKILL: no handler runs, no summary is written
     recorder.wait(timeout=10)
     assert recorder.returncode == -signal.SIGKILL
-    with pytest.raises(reader.TruncatedBagError, match='300 message'):
+    with pytest.raises(reader.TruncatedBagError, match="300 message"):
         reader.bag_info(bag)
-    fixed = tmp_path / 'fixed.mcap'
+    fixed = tmp_path / "fixed.mcap"
     report = reader.recover(bag, fixed)
-    assert report['truncated'] and report['topics'] == {'/chatter': 300}
-    assert reader.bag_info(fixed)['message_count'] == 300
-    assert [d.data for _, d in decode_all(fixed)['/chatter']] == [
-        f'hello {i}' for i in range(300)]
+    assert report["truncated"] and report["topics"] == {"/chatter": 300}
+    assert reader.bag_info(fixed)["message_count"] == 300
+    assert [d.data for _, d in decode_all(fixed)["/chatter"]] == [f"hello {i}" for i in range(300)]
 
 
 def test_sigterm_finishes_an_idle_recording(procs, tmp_path):
-    bag = tmp_path / 'idle.mcap'
-    recorder = procs.start(recorder_args(bag, 'include:=^/nothing_here$'),
-                           log=tmp_path / 'recorder.log')
-    wait_for(lambda: 'Recording to' in (tmp_path / 'recorder.log').read_text(), timeout=15,
-             what='the recorder to start')
+    bag = tmp_path / "idle.mcap"
+    recorder = procs.start(
+        recorder_args(bag, "include:=^/nothing_here$"), log=tmp_path / "recorder.log"
+    )
+    wait_for(
+        lambda: "Recording to" in (tmp_path / "recorder.log").read_text(),
+        timeout=15,
+        what="the recorder to start",
+    )
     recorder.send_signal(signal.SIGTERM)
     assert recorder.wait(timeout=15) == 0
     info = reader.bag_info(bag)
-    assert info['message_count'] == 0 and info['topics'] == []
-    assert info['rosbag2_metadata']['starting_time']['nanoseconds_since_epoch'] == 2**63 - 1
+    assert info["message_count"] == 0 and info["topics"] == []
+    assert info["rosbag2_metadata"]["starting_time"]["nanoseconds_since_epoch"] == 2**63 - 1

@@ -1,4 +1,5 @@
 """Exit codes of `cst-ros bag evaluate`: 0 match, 1 mismatch, 2 the bag lacks something."""
+
 import argparse
 
 import pytest
@@ -7,26 +8,50 @@ from cst_ros import bag_evaluate
 
 
 def _run(monkeypatch, checks, mismatches):
-    report = {"bag": "x.mcap", "experiment": "e", "seed": 0, "samples": 1,
-              "chi_matched_fraction": 1.0, "pi_tr_accepted_fraction": 1.0,
-              "source_final_reward": 1.0, "checks": checks, "fresh_evaluation": {},
-              "fresh_starts": 1, "seconds": 0.0}
+    report = {
+        "bag": "x.mcap",
+        "experiment": "e",
+        "seed": 0,
+        "samples": 1,
+        "chi_matched_fraction": 1.0,
+        "pi_tr_accepted_fraction": 1.0,
+        "source_final_reward": 1.0,
+        "checks": checks,
+        "fresh_evaluation": {},
+        "fresh_starts": 1,
+        "seconds": 0.0,
+    }
     monkeypatch.setattr(bag_evaluate, "evaluate", lambda *a: (report, mismatches))
     # a complete recording: these cases are about the checks (test_bag_pipeline covers loss)
     from cst_ros.bag import counts
+
     monkeypatch.setattr(counts, "check", lambda path: {"problems": [], "lost": 0})
     monkeypatch.setattr(counts, "summary_line", lambda result: "complete")
-    args = argparse.Namespace(bag="x.mcap", params=None, tolerance=1e-9, fresh_starts=1,
-                              json=None, plot=None, allow_loss=False)
+    args = argparse.Namespace(
+        bag="x.mcap",
+        params=None,
+        tolerance=1e-9,
+        fresh_starts=1,
+        json=None,
+        plot=None,
+        allow_loss=False,
+    )
     return bag_evaluate.run(args)
 
 
-@pytest.mark.parametrize("checks, mismatches, code", [
-    ({"chi training set": 0.0}, [], 0),
-    ({"chi training set": 1.0}, ["chi training set: differ"], 1),
-    ({"chi training set": None, "pi1* Psi": 0.0}, ["chi training set: /chi not in the bag"], 2),
-    ({"chi training set": None, "pi1* Psi": 1.0}, ["missing", "differ"], 2),
-])
+@pytest.mark.parametrize(
+    "checks, mismatches, code",
+    [
+        ({"chi training set": 0.0}, [], 0),
+        ({"chi training set": 1.0}, ["chi training set: differ"], 1),
+        (
+            {"chi training set": None, "pi1* Psi": 0.0},
+            ["chi training set: /chi not in the bag"],
+            2,
+        ),
+        ({"chi training set": None, "pi1* Psi": 1.0}, ["missing", "differ"], 2),
+    ],
+)
 def test_exit_codes(monkeypatch, capsys, checks, mismatches, code):
     assert _run(monkeypatch, checks, mismatches) == code
     out = capsys.readouterr().out

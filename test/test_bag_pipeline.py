@@ -6,6 +6,7 @@
 * the recorded transitions replayed into fresh nodes (simulators not publishing any)
   reproduce the recorded chi and every Psi within 1e-9.
 """
+
 import json
 import os
 import re
@@ -52,9 +53,24 @@ def write_params(path, params):
 def run_dir(tmp_path_factory):
     d = tmp_path_factory.mktemp("run")
     cfg = write_params(d / "small.yaml", small_params())
-    proc = subprocess.run(CLI + ["launch", cfg, "--name", "rec", "--quiet", "--domain-id",
-                                 str(pick_domain_id()), "--json", str(d / "result.json")],
-                          cwd=d, capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        CLI
+        + [
+            "launch",
+            cfg,
+            "--name",
+            "rec",
+            "--quiet",
+            "--domain-id",
+            str(pick_domain_id()),
+            "--json",
+            str(d / "result.json"),
+        ],
+        cwd=d,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert (d / "runs" / "rec" / "rec.mcap").is_file()
     return d
@@ -66,16 +82,26 @@ def bag_of(run_dir):
 
 def test_every_message_of_every_topic_decodes_with_mcap_ros2(run_dir):
     decoded = decode_all(bag_of(run_dir))
-    for topic in ["/cst_ros/experiment", "/chi", "/pi_tr", "/source/transitions",
-                  "/target/transitions", "/source/task_description", "/rosout", "/diagnostics",
-                  "/chi/diagnostics", "/pi_tr/request", "/pi_tr/reply",
-                  "/source/fvi/run/_service_event"] + PSI_TOPICS:
+    for topic in [
+        "/cst_ros/experiment",
+        "/chi",
+        "/pi_tr",
+        "/source/transitions",
+        "/target/transitions",
+        "/source/task_description",
+        "/rosout",
+        "/diagnostics",
+        "/chi/diagnostics",
+        "/pi_tr/request",
+        "/pi_tr/reply",
+        "/source/fvi/run/_service_event",
+    ] + PSI_TOPICS:
         assert decoded.get(topic), f"{topic} missing or empty"
     # the volatile RPC traffic is complete: the launch starts the work only once the
     # recorder is subscribed, so every request and every reply is in the bag
     for prefix in ("/source/model", "/target/model", "/pi_tr"):
         assert len(decoded[prefix + "/request"]) == len(decoded[prefix + "/reply"]) > 0, prefix
-    assert len(decoded["/source/fvi/run/_service_event"]) == 2     # request and response
+    assert len(decoded["/source/fvi/run/_service_event"]) == 2  # request and response
     result = json.loads((run_dir / "result.json").read_text())["results"]
     _, psi = decoded["/target/fvi_transfer/psi"][-1]
     np.testing.assert_array_equal(np.asarray(psi.data), result["transfer"]["psi_alg4"])
@@ -87,14 +113,23 @@ def test_every_message_of_every_topic_decodes_with_mcap_ros2(run_dir):
 
 def test_bag_evaluate_reproduces_every_recorded_model(run_dir, tmp_path):
     out = tmp_path / "eval.json"
-    proc = subprocess.run(CLI + ["bag", "evaluate", bag_of(run_dir), "--json", str(out),
-                                 "--fresh-starts", "200"],
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        CLI + ["bag", "evaluate", bag_of(run_dir), "--json", str(out), "--fresh-starts", "200"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     report = json.loads(out.read_text())
     assert report["mismatches"] == []
-    assert set(report["checks"]) == {"chi training set", "pi1* Psi", "pi_tr pairs",
-                                     "transfer Psi", "no_transfer Psi", "uniform Psi"}
+    assert set(report["checks"]) == {
+        "chi training set",
+        "pi1* Psi",
+        "pi_tr pairs",
+        "transfer Psi",
+        "no_transfer Psi",
+        "uniform Psi",
+    }
     assert all(d is not None and d <= 1e-9 for d in report["checks"].values())
     assert set(report["fresh_evaluation"]) == {"transfer", "no_transfer", "uniform"}
     for r in report["fresh_evaluation"].values():
@@ -105,21 +140,32 @@ def test_bag_evaluate_reproduces_every_recorded_model(run_dir, tmp_path):
 
 def test_every_sent_message_is_in_the_bag(run_dir):
     from cst_ros.bag.counts import check
+
     result = check(bag_of(run_dir))
     assert result["problems"] == [] and result["lost"] == 0
     assert result["reporters"] == result["final_reporters"] == len(GRAPH) + 1  # + the monitor
-    for topic in ("/source/model/request", "/source/model/reply", "/target/model/request",
-                  "/pi_tr/reply", "/source/fvi/progress", "/source/fvi/result", "/chi"):
+    for topic in (
+        "/source/model/request",
+        "/source/model/reply",
+        "/target/model/request",
+        "/pi_tr/reply",
+        "/source/fvi/progress",
+        "/source/fvi/result",
+        "/chi",
+    ):
         row = result["topics"][topic]
         assert row["sent"] == row["recorded"] > 0 and not row["early"], (topic, row)
     assert all(req == rep for req, rep in result["rpc"].values()), result["rpc"]
-    proc = subprocess.run(CLI + ["bag", "check", bag_of(run_dir)], capture_output=True,
-                          text=True, timeout=60)
+    proc = subprocess.run(
+        CLI + ["bag", "check", bag_of(run_dir)], capture_output=True, text=True, timeout=60
+    )
     assert proc.returncode == 0 and "complete: 0 lost" in proc.stdout, proc.stdout
-    info = subprocess.run(CLI + ["bag", "info", bag_of(run_dir)], capture_output=True,
-                          text=True, timeout=60)
-    assert re.search(r"^Recorder: +(\d+) received, \1 written, 0 lost$", info.stdout, re.M), \
+    info = subprocess.run(
+        CLI + ["bag", "info", bag_of(run_dir)], capture_output=True, text=True, timeout=60
+    )
+    assert re.search(r"^Recorder: +(\d+) received, \1 written, 0 lost$", info.stdout, re.M), (
         info.stdout[-500:]
+    )
 
 
 def test_bag_evaluate_fails_on_an_unproven_recording_unless_allow_loss(run_dir, tmp_path):
@@ -127,34 +173,40 @@ def test_bag_evaluate_fails_on_an_unproven_recording_unless_allow_loss(run_dir, 
     # is there, but nothing says how many the recorder lost
     data = open(bag_of(run_dir), "rb").read()
     cut = tmp_path / "cut.mcap"
-    cut.write_bytes(data[:data.index(b"cst_ros_recorder") - 13])  # opcode, length, name length
+    cut.write_bytes(data[: data.index(b"cst_ros_recorder") - 13])  # opcode, length, name length
     fixed = tmp_path / "fixed.mcap"
-    subprocess.run(CLI + ["bag", "recover", str(cut), str(fixed)], check=True,
-                   capture_output=True, timeout=60)
+    subprocess.run(
+        CLI + ["bag", "recover", str(cut), str(fixed)], check=True, capture_output=True, timeout=60
+    )
     base = CLI + ["bag", "evaluate", str(fixed), "--fresh-starts", "20"]
     strict = subprocess.run(base, capture_output=True, text=True, timeout=120)
     assert strict.returncode == 1 and "OK: every recorded model" in strict.stdout
     assert "NOT PROVEN COMPLETE: no cst_ros_recorder metadata" in strict.stdout
-    lenient = subprocess.run(base + ["--allow-loss"], capture_output=True, text=True,
-                             timeout=120)
+    lenient = subprocess.run(base + ["--allow-loss"], capture_output=True, text=True, timeout=120)
     assert lenient.returncode == 0 and "(accepted: --allow-loss)" in lenient.stdout
 
 
 def test_bag_evaluate_reports_a_mismatch_when_the_parameters_differ(run_dir, tmp_path):
     other = small_params()
-    other["mapping"]["beta1"] = 0.3          # another chi than the one recorded
+    other["mapping"]["beta1"] = 0.3  # another chi than the one recorded
     cfg = write_params(tmp_path / "other.yaml", other)
-    proc = subprocess.run(CLI + ["bag", "evaluate", bag_of(run_dir), "--params", cfg,
-                                 "--fresh-starts", "50"],
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        CLI + ["bag", "evaluate", bag_of(run_dir), "--params", cfg, "--fresh-starts", "50"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 1
     assert "MISMATCH" in proc.stdout and "chi training set" in proc.stdout
 
 
-@pytest.mark.parametrize("content, message", [
-    (b"", "empty"),
-    (b"this is not an mcap file at all" * 10, "MCAP"),
-])
+@pytest.mark.parametrize(
+    "content, message",
+    [
+        (b"", "empty"),
+        (b"this is not an mcap file at all" * 10, "MCAP"),
+    ],
+)
 def test_bag_evaluate_and_info_explain_bad_files(tmp_path, content, message):
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(content)
@@ -168,19 +220,22 @@ def test_bag_evaluate_explains_a_truncated_bag(run_dir, tmp_path):
     data = open(bag_of(run_dir), "rb").read()
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: len(data) // 2])
-    proc = subprocess.run(CLI + ["bag", "evaluate", str(cut)], capture_output=True, text=True,
-                          timeout=60)
+    proc = subprocess.run(
+        CLI + ["bag", "evaluate", str(cut)], capture_output=True, text=True, timeout=60
+    )
     assert proc.returncode != 0 and "Traceback" not in proc.stderr
     assert "truncated" in proc.stderr.lower() and "recover" in proc.stderr.lower()
 
 
 def test_a_bag_without_the_run_parameters_needs_them(tmp_path):
     from cst_ros.bag.writer import BagWriter
+
     path = tmp_path / "plain.mcap"
     with BagWriter(path):
         pass
-    proc = subprocess.run(CLI + ["bag", "evaluate", str(path)], capture_output=True, text=True,
-                          timeout=60)
+    proc = subprocess.run(
+        CLI + ["bag", "evaluate", str(path)], capture_output=True, text=True, timeout=60
+    )
     assert proc.returncode == 2 and "/cst_ros/experiment" in proc.stderr
 
 
@@ -192,7 +247,8 @@ class _Latest:
         self.msgs, self.cv = {}, threading.Condition()
         for t in topics:
             self.background.node.create_subscription(
-                Float64MultiArray, t, lambda m, t=t: self._on(t, m), latched_qos())
+                Float64MultiArray, t, lambda m, t=t: self._on(t, m), latched_qos()
+            )
 
     def _on(self, topic, msg):
         with self.cv:
@@ -217,9 +273,20 @@ def test_replaying_the_transitions_into_fresh_nodes_reproduces_chi_and_psi(run_d
             if module == "simulator_node":  # models only: the transitions come from the bag
                 extra = {**extra, "publish_transitions": False}
             launcher.start(name, node_command(module, ns, node, cfg, extra))
-        launcher.start("player", CLI + ["bag", "play", bag_of(run_dir), "--topics",
-                                        "/source/transitions", "/target/transitions",
-                                        "--wait-for-subscribers", "30"])
+        launcher.start(
+            "player",
+            CLI
+            + [
+                "bag",
+                "play",
+                bag_of(run_dir),
+                "--topics",
+                "/source/transitions",
+                "/target/transitions",
+                "--wait-for-subscribers",
+                "30",
+            ],
+        )
         assert probe.wait_all(["/chi"] + PSI_TOPICS, 180), f"have {sorted(probe.msgs)}"
         for topic in ["/chi"] + PSI_TOPICS:
             fresh = np.asarray(probe.msgs[topic].data)

@@ -1,4 +1,5 @@
 """Algorithm 4's stopping rules, sample handling and the near-optimal / speed-up metrics."""
+
 import numpy as np
 import pytest
 
@@ -43,10 +44,21 @@ def _fit(**kw):
     monitor = Monitor(system, system.sample_states(np.random.default_rng(1), 50), 12)
     # one backup per round: Psi is still far from its fixed point when the policy is
     # already optimal, and keeps moving (by gamma^k), so only the policy test can stop it
-    fvi = FittedValueIterationTransfer(gamma=0.8, features=Bins(), max_iter=1, ridge=0.0,
-                                       rollout_length=10, outer_tol=1e-12, max_outer=60, **kw)
-    return system, monitor, fvi.fit(system, RandomPolicy(system.actions, 2), 300, rng=rng,
-                                    monitor=monitor)
+    fvi = FittedValueIterationTransfer(
+        gamma=0.8,
+        features=Bins(),
+        max_iter=1,
+        ridge=0.0,
+        rollout_length=10,
+        outer_tol=1e-12,
+        max_outer=60,
+        **kw,
+    )
+    return (
+        system,
+        monitor,
+        fvi.fit(system, RandomPolicy(system.actions, 2), 300, rng=rng, monitor=monitor),
+    )
 
 
 @pytest.mark.parametrize("handling", ["replace", "accumulate"])
@@ -89,8 +101,9 @@ def test_bad_protocol_parameters_are_rejected():
     with pytest.raises(ValueError, match="patience"):
         FittedValueIterationTransfer(patience=0)
     with pytest.raises(ValueError, match="monitor"):
-        FittedValueIterationTransfer(policy_tol=0.1).fit(Line(), RandomPolicy((-1.0, 1.0)), 10,
-                                                         rng=np.random.default_rng(0))
+        FittedValueIterationTransfer(policy_tol=0.1).fit(
+            Line(), RandomPolicy((-1.0, 1.0)), 10, rng=np.random.default_rng(0)
+        )
 
 
 def test_initial_samples_replace_the_prior_roll_outs():
@@ -110,14 +123,25 @@ def test_near_optimal_time_is_null_when_never_reached():
 
 
 def _row(exp, seed, arm, rounds, seconds):
-    return {"experiment": exp, "samples": 7000, "seed": seed, "arm": arm,
-            "alg4_rounds_to_near_optimal": rounds, "alg4_seconds_to_near_optimal": seconds}
+    return {
+        "experiment": exp,
+        "samples": 7000,
+        "seed": seed,
+        "arm": arm,
+        "alg4_rounds_to_near_optimal": rounds,
+        "alg4_seconds_to_near_optimal": seconds,
+    }
 
 
 def test_speedups_pair_seeds_and_leave_out_runs_that_never_got_there():
-    rows = [_row("e", 0, "transfer", 1, 1.0), _row("e", 0, "no_transfer", 4, 2.0),
-            _row("e", 1, "transfer", 2, 1.0), _row("e", 1, "no_transfer", 2, 8.0),
-            _row("e", 2, "transfer", 1, 1.0), _row("e", 2, "no_transfer", None, None)]
+    rows = [
+        _row("e", 0, "transfer", 1, 1.0),
+        _row("e", 0, "no_transfer", 4, 2.0),
+        _row("e", 1, "transfer", 2, 1.0),
+        _row("e", 1, "no_transfer", 2, 8.0),
+        _row("e", 2, "transfer", 1, 1.0),
+        _row("e", 2, "no_transfer", None, None),
+    ]
     out = {s["metric"]: s for s in speedups(rows, baselines=("no_transfer",))}
     assert out["rounds"]["both_reached"] == 2 and out["rounds"]["reached_baseline"] == 2
     assert out["rounds"]["reached_tl"] == 3
@@ -147,4 +171,5 @@ def test_every_arm_reports_the_near_optimal_fields():
             assert r["alg4_monitor_rewards"][k - 1] >= 0.95 * ref
             extra = r["pi_tr_seconds"] if r["arm"] == "transfer" else 0.0
             assert r["alg4_seconds_to_near_optimal"] == pytest.approx(
-                r["alg4_round_seconds"][k - 1] + extra)
+                r["alg4_round_seconds"][k - 1] + extra
+            )

@@ -1,4 +1,5 @@
 """Grid feature sets (issue 7, item 4): hat<k> and rbf<k>."""
+
 import numpy as np
 import pytest
 
@@ -7,9 +8,15 @@ from cst_ros.core.fitted_value_iteration import FittedValueIteration
 from cst_ros.core.systems import CartPole, DoubleMass
 
 
-@pytest.mark.parametrize("kind,system,p", [("hat5", DoubleMass, 625), ("rbf4", CartPole, 256),
-                                           ("hat9x7x5x5", CartPole, 1575),
-                                           ("rbf3x3x2x2", DoubleMass, 36)])
+@pytest.mark.parametrize(
+    "kind,system,p",
+    [
+        ("hat5", DoubleMass, 625),
+        ("rbf4", CartPole, 256),
+        ("hat9x7x5x5", CartPole, 1575),
+        ("rbf3x3x2x2", DoubleMass, 36),
+    ],
+)
 def test_grid_features_shape_bounded_partition_of_unity(kind, system, p):
     sys_ = system()
     phi = Features.for_system(kind, sys_)
@@ -38,8 +45,11 @@ def test_hat_features_known_values():
 def test_hat_features_interpolate_multilinear_functions_exactly():
     phi = Features("hat4x3", ("x", "y"), low=(-1.0, 0.0), high=(2.0, 3.0))
     rng = np.random.default_rng(1)
-    nodes = np.array(np.meshgrid(np.linspace(-1, 2, 4), np.linspace(0, 3, 3),
-                                 indexing="ij")).reshape(2, -1).T
+    nodes = (
+        np.array(np.meshgrid(np.linspace(-1, 2, 4), np.linspace(0, 3, 3), indexing="ij"))
+        .reshape(2, -1)
+        .T
+    )
     f = lambda z: 1.0 + 2.0 * z[:, 0] - z[:, 1] + 0.5 * z[:, 0] * z[:, 1]  # noqa: E731
     s = rng.uniform((-1, 0), (2, 3), size=(50, 2))
     np.testing.assert_allclose(phi(s) @ f(nodes), f(s), atol=1e-12)

@@ -1,12 +1,19 @@
 """Core numerics: LWR, dynamics, FVI on a problem with a known optimum, features."""
+
 import numpy as np
 import pytest
 
 from cst_ros.core.features import Features
 from cst_ros.core.fitted_value_iteration import FittedValueIteration
 from cst_ros.core.lwr import LocallyWeightedRegression
-from cst_ros.core.systems import (CartPole, DoubleMass, InvertedPendulum, SingleMass, System,
-                                  make_system)
+from cst_ros.core.systems import (
+    CartPole,
+    DoubleMass,
+    InvertedPendulum,
+    SingleMass,
+    System,
+    make_system,
+)
 
 
 # -- LWR ---------------------------------------------------------------------------
@@ -28,7 +35,7 @@ def test_lwr_fits_a_smooth_map_within_tolerance():
     Q = rng.uniform(-2.5, 2.5, size=(500, 2))
     err = model.predict(Q) - f(Q)
     assert model.predict(Q).shape == (500,)
-    assert np.sqrt(np.mean(err ** 2)) < 0.01          # stated tolerance: RMS 0.01
+    assert np.sqrt(np.mean(err**2)) < 0.01  # stated tolerance: RMS 0.01
     assert np.max(np.abs(err)) < 0.05
 
 
@@ -48,10 +55,13 @@ def _energy_drift(system, s0, steps):
     return np.max(np.abs(system.energy(s) - e0) / np.maximum(np.abs(e0), 1e-9))
 
 
-@pytest.mark.parametrize("system, s0", [
-    (SingleMass(damping=0.0), [[0.5, -1.0], [2.0, 0.3]]),
-    (DoubleMass(damping1=0.0, damping2=0.0), [[0.5, -1.0, 1.2, 0.0], [-0.7, 0.2, 0.1, 2.0]]),
-])
+@pytest.mark.parametrize(
+    "system, s0",
+    [
+        (SingleMass(damping=0.0), [[0.5, -1.0], [2.0, 0.3]]),
+        (DoubleMass(damping1=0.0, damping2=0.0), [[0.5, -1.0, 1.2, 0.0], [-0.7, 0.2, 0.1, 2.0]]),
+    ],
+)
 def test_mass_systems_conserve_energy_without_damping_and_force(system, s0):
     assert _energy_drift(system, np.array(s0), 500) < 1e-9
 
@@ -91,9 +101,11 @@ def test_a_cart_pushed_into_the_wall_stays_and_the_pole_pivots():
     cp = CartPole(substeps=10)
     s = np.array([[0.3, 0.0, cp.x_limit, 0.0]])
     theta = np.array([[0.3, 0.0]])
-    # the fixed-pivot pole: (4/3) l theta'' = g sin(theta), a pendulum with m l^2 = 4/3 l, m g l = g
-    pivot = InvertedPendulum(mass=1.0, length=1.0, gravity=cp.gravity / (cp.pole_half_length * 4 / 3),
-                             substeps=10)
+    # the fixed-pivot pole: (4/3) l theta'' = g sin(theta),
+    # a pendulum with m l^2 = 4/3 l, m g l = g
+    pivot = InvertedPendulum(
+        mass=1.0, length=1.0, gravity=cp.gravity / (cp.pole_half_length * 4 / 3), substeps=10
+    )
     for _ in range(5):
         s = cp.step(s, 10.0)
         theta = pivot.step(theta, 0.0)
@@ -113,10 +125,13 @@ def test_angles_are_wrapped_and_rewards_match_the_paper():
     p = InvertedPendulum()
     s = p.step([[np.pi - 1e-3, 5.0]], 0.0)
     assert -np.pi <= s[0, 0] < np.pi
-    np.testing.assert_allclose(CartPole().reward([[0.0, 0, 0, 0], [np.pi, 0, 0, 0]]), [10.0, -10.0])
+    np.testing.assert_allclose(
+        CartPole().reward([[0.0, 0, 0, 0], [np.pi, 0, 0, 0]]), [10.0, -10.0]
+    )
     dm = DoubleMass()
-    np.testing.assert_array_equal(dm.reward([[1.05, 0.1, 0, 0], [1.05, 0.5, 0, 0], [1.5, 0, 0, 0]]),
-                                  [10.0, -10.0, -10.0])
+    np.testing.assert_array_equal(
+        dm.reward([[1.05, 0.1, 0, 0], [1.05, 0.5, 0, 0], [1.5, 0, 0, 0]]), [10.0, -10.0, -10.0]
+    )
     np.testing.assert_array_equal(SingleMass().reward([[0.95, 3.0], [0.5, 0.0]]), [1.0, -1.0])
 
 
@@ -131,6 +146,7 @@ def test_action_sets_are_the_papers():
 @pytest.mark.parametrize("kind", ["angle3", "angle4", "squashed3", "squashed4"])
 def test_polynomial_feature_columns_are_products_of_their_factors(kind):
     from cst_ros.core.features import _monomials
+
     cp = CartPole()
     phi = Features.for_system(kind, cp)
     s = cp.sample_states(np.random.default_rng(4), 30)
@@ -180,7 +196,7 @@ def test_fvi_reaches_the_known_optimum_on_a_chain():
     gamma = 0.8
     fvi = FittedValueIteration(gamma=gamma, features=OneHot(), tol=1e-10, max_iter=1000, ridge=0.0)
     fvi.fit(Chain(), np.arange(5.0)[:, None])
-    v_star = gamma ** (4 - np.arange(5.0)) / (1 - gamma)   # walk right, then stay
+    v_star = gamma ** (4 - np.arange(5.0)) / (1 - gamma)  # walk right, then stay
     np.testing.assert_allclose(fvi.value(np.arange(5.0)[:, None]), v_star, atol=1e-8)
     assert fvi.converged_
     np.testing.assert_array_equal(fvi.policy_.predict(np.arange(4.0)[:, None]), [1, 1, 1, 1])

@@ -1,4 +1,5 @@
 """Algorithms 2 and 3 on a synthetic pair with a known chi, determinism, bad input."""
+
 import numpy as np
 import pytest
 from scipy.spatial.distance import cdist
@@ -48,12 +49,12 @@ def pair():
 def test_algorithm2_recovers_a_known_chi(pair):
     src, tgt, chi = pair
     Q = tgt.sample_states(np.random.default_rng(1), 2000)
-    err = chi.predict(Q) - Q[:, :2]          # the true chi drops (z, w)
-    assert np.sqrt(np.mean(err ** 2)) < 0.05
+    err = chi.predict(Q) - Q[:, :2]  # the true chi drops (z, w)
+    assert np.sqrt(np.mean(err**2)) < 0.05
     d = chi.diagnostics()
     assert 0.5 < d["matched_fraction"] <= 1.0
     assert d["matched_distance_mean"] <= chi.beta1
-    assert d["n_pairs"] == 2 * d["n_matched"]       # states and successors
+    assert d["n_pairs"] == 2 * d["n_matched"]  # states and successors
 
 
 def test_algorithm2_rejects_all_when_beta1_is_tiny():
@@ -73,7 +74,9 @@ def test_all_combinations_pairs_every_source_state_with_the_matched_projection()
     S1 = np.array([[0.0, 5.0], [0.0, 7.0], [3.0, 1.0]])
     S1n = np.array([[0.1, 5.0], [0.1, 7.0], [3.0, 1.0]])
     S2, S2n = np.array([[0.0]]), np.array([[0.1]])
-    chi = InterStateMapping(sp1, sp2, beta1=0.5, use_successors=False, n_neighbors=1).fit(S1, S1n, S2, S2n)
+    chi = InterStateMapping(sp1, sp2, beta1=0.5, use_successors=False, n_neighbors=1).fit(
+        S1, S1n, S2, S2n
+    )
     assert chi.n_pairs_ == 2
     assert sorted(chi.chi_.Y_[:, 1].tolist()) == [5.0, 7.0]
 
@@ -109,8 +112,9 @@ def test_algorithm3_transfers_the_source_policy(pair):
 
 
 def test_pi_tr_snaps_to_the_nearest_valid_action():
-    pi = TransferredPolicy(n_neighbors=1).fit_pairs([[0.0], [1.0], [2.0]], [-15.0, 0.0, 15.0],
-                                                      [-15.0, -10.0, 0.0, 10.0, 15.0])
+    pi = TransferredPolicy(n_neighbors=1).fit_pairs(
+        [[0.0], [1.0], [2.0]], [-15.0, 0.0, 15.0], [-15.0, -10.0, 0.0, 10.0, 15.0]
+    )
     np.testing.assert_array_equal(pi.predict([[0.0], [1.0], [2.0]]), [-15.0, 0.0, 15.0])
     pi.lwr_.Y_[:] = np.array([[-12.0], [4.0], [11.0]])
     np.testing.assert_array_equal(pi.predict([[0.0], [1.0], [2.0]]), [-10.0, 0.0, 10.0])
@@ -130,8 +134,14 @@ def test_same_seed_gives_the_same_result():
     a = run_seed(_small_params(), 7, [300])
     b = run_seed(_small_params(), 7, [300])
     for ra, rb in zip(a, b):
-        for k in ("psi_fixed", "psi_alg4", "fixed_final_reward", "pi_tr_final_reward",
-                  "chi_matched_fraction", "alg4_iterations"):
+        for k in (
+            "psi_fixed",
+            "psi_alg4",
+            "fixed_final_reward",
+            "pi_tr_final_reward",
+            "chi_matched_fraction",
+            "alg4_iterations",
+        ):
             assert ra[k] == rb[k], k
     c = run_seed(_small_params(), 8, [300])
     assert c[0]["psi_fixed"] != a[0]["psi_fixed"]
@@ -166,8 +176,12 @@ def test_public_functions_reject_bad_states(label, bad, pair):
         ("states", lambda: src.reward(bad)),
         ("states", lambda: FittedValueIteration().fit(src, bad)),
         ("starts", lambda: evaluate_policy(src, RandomPolicy(src.actions), bad, 10)),
-        ("S1", lambda: InterStateMapping(src.space(["x1", "v1"]), tgt.space(["x1", "v1"]))
-         .fit(bad, good, good, good)),
+        (
+            "S1",
+            lambda: InterStateMapping(src.space(["x1", "v1"]), tgt.space(["x1", "v1"])).fit(
+                bad, good, good, good
+            ),
+        ),
         ("starts", lambda: sample_by_policy(src, RandomPolicy(src.actions), 10, 5, starts=bad)),
     ]
     if label != "wrong shape":  # LWR takes any input dimension
@@ -190,24 +204,36 @@ def test_predict_rejects_bad_queries(pair):
     assert chi.predict(np.zeros((0, 4))).shape == (0, 2)
 
 
-@pytest.mark.parametrize("make, name", [
-    (lambda: TransferredPolicy(beta2=0.0), "beta2"),
-    (lambda: TransferredPolicy(beta2=-1.0), "beta2"),
-    (lambda: InterStateMapping(StateSpace(("x",), (), ("x",)), StateSpace(("x",), (), ("x",)), beta1=0), "beta1"),
-    (lambda: InterStateMapping(StateSpace(("x",), (), ("x",)), StateSpace(("x",), (), ("x",)),
-                               beta1=float("nan")), "beta1"),
-    (lambda: SingleMass().space(["x1", "speed"]), "speed"),
-    (lambda: StateSpace(("x",), (), ("y",)), "'y'"),
-    (lambda: FittedValueIteration(gamma=1.0), "gamma"),
-    (lambda: FittedValueIteration(features="cubic"), "features"),
-    (lambda: FittedValueIteration(max_iter=0), "max_iter"),
-    (lambda: LocallyWeightedRegression(n_neighbors=0), "n_neighbors"),
-    (lambda: make_system("triple_mass"), "kind"),
-    (lambda: make_system("single_mass", mass=-1.0), "mass"),
-    (lambda: make_system("single_mass", colour=1), "single_mass"),
-    (lambda: make_system("cartpole", dt=float("inf")), "dt"),
-    (lambda: confidence_interval([]), "values"),
-])
+@pytest.mark.parametrize(
+    "make, name",
+    [
+        (lambda: TransferredPolicy(beta2=0.0), "beta2"),
+        (lambda: TransferredPolicy(beta2=-1.0), "beta2"),
+        (
+            lambda: InterStateMapping(
+                StateSpace(("x",), (), ("x",)), StateSpace(("x",), (), ("x",)), beta1=0
+            ),
+            "beta1",
+        ),
+        (
+            lambda: InterStateMapping(
+                StateSpace(("x",), (), ("x",)), StateSpace(("x",), (), ("x",)), beta1=float("nan")
+            ),
+            "beta1",
+        ),
+        (lambda: SingleMass().space(["x1", "speed"]), "speed"),
+        (lambda: StateSpace(("x",), (), ("y",)), "'y'"),
+        (lambda: FittedValueIteration(gamma=1.0), "gamma"),
+        (lambda: FittedValueIteration(features="cubic"), "features"),
+        (lambda: FittedValueIteration(max_iter=0), "max_iter"),
+        (lambda: LocallyWeightedRegression(n_neighbors=0), "n_neighbors"),
+        (lambda: make_system("triple_mass"), "kind"),
+        (lambda: make_system("single_mass", mass=-1.0), "mass"),
+        (lambda: make_system("single_mass", colour=1), "single_mass"),
+        (lambda: make_system("cartpole", dt=float("inf")), "dt"),
+        (lambda: confidence_interval([]), "values"),
+    ],
+)
 def test_bad_parameters_raise_value_errors_naming_them(make, name):
     with pytest.raises(ValueError, match=name):
         make()

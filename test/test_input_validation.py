@@ -1,5 +1,6 @@
 """The nodes' input validation in-process: whatever arrives, a ValueError with a reason or
 a value the nodes can use, never another exception (which would reach the executor)."""
+
 import json
 
 import numpy as np
@@ -8,14 +9,14 @@ import pytest
 pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy) is not installed")
 pytest.importorskip("hypothesis", reason="hypothesis is not installed")
 
-from hypothesis import given, settings, strategies as st  # noqa: E402
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension  # noqa: E402
 
 from cst_ros.core.experiment import Setup  # noqa: E402
 from cst_ros.core.features import Features  # noqa: E402
 from cst_ros.core.inter_state_mapping import StateSpace  # noqa: E402
-from cst_ros.nodes.common import (RemoteSystem, check_actions, parse_description,  # noqa: E402
-                                  space_from_json)
+from cst_ros.nodes.common import RemoteSystem, check_actions, parse_description, space_from_json  # noqa: E402
 from cst_ros.nodes.mapper_node import chi_msg  # noqa: E402
 from cst_ros.nodes.transfer_node import chi_from_msg  # noqa: E402
 from cst_ros.ros.arrays import MAX_ABS, batch_to_msg, msg_to_batch  # noqa: E402
@@ -27,18 +28,22 @@ SETUP = Setup.load("pendulum_cartpole")
 
 def description(system, role, subspace, features):
     d = system.describe()
-    d.update(role=role, subspace=subspace, features=features, seed=0, samples=10,
-             transitions=10)
+    d.update(role=role, subspace=subspace, features=features, seed=0, samples=10, transitions=10)
     return d
 
 
 GOOD = description(SETUP.target, "target", ["theta", "omega"], "squashed4")
 json_values = st.recursive(
-    st.none() | st.booleans() | st.integers(-2**70, 2**70) | st.floats(allow_nan=False)
+    st.none()
+    | st.booleans()
+    | st.integers(-(2**70), 2**70)
+    | st.floats(allow_nan=False)
     | st.text(max_size=8),
-    lambda kids: st.lists(kids, max_size=4) | st.dictionaries(st.text(max_size=6), kids,
-                                                              max_size=4),
-    max_leaves=10)
+    lambda kids: (
+        st.lists(kids, max_size=4) | st.dictionaries(st.text(max_size=6), kids, max_size=4)
+    ),
+    max_leaves=10,
+)
 
 
 def test_the_real_descriptions_pass():
@@ -47,23 +52,26 @@ def test_the_real_descriptions_pass():
         assert parse_description(json.dumps(d), role)["kind"] == system.kind
 
 
-@pytest.mark.parametrize("key, value, reason", [
-    ("state_names", 5, "'state_names' must be a list of strings"),
-    ("state_names", ["theta", "theta", "x", "xdot"], "duplicate"),
-    ("angle_names", ["phi"], "'angle_names' must be distinct names of state_names"),
-    ("subspace", [], "'subspace' must not be empty"),
-    ("actions", [1e7], "magnitude bound"),
-    ("actions", [1.0, 1.0], "distinct"),
-    ("actions", [True], "finite numbers"),
-    ("dt", -0.1, "'dt' must be a number"),
-    ("dt", "0.1", "'dt' must be a number"),
-    ("state_low", [0.0, 0.0, 0.0], "has 3 entries, expected 4"),
-    ("state_high", [-9.0, -9.0, -9.0, -9.0], "must exceed"),
-    ("features", "cubic", "'features' must be one of"),
-    ("kind", ["cartpole"], "'kind' must be one of"),
-    ("role", "source", "'role' is 'source' on the target topic"),
-    ("substeps", 2.5, "'substeps' must be an integer"),
-])
+@pytest.mark.parametrize(
+    "key, value, reason",
+    [
+        ("state_names", 5, "'state_names' must be a list of strings"),
+        ("state_names", ["theta", "theta", "x", "xdot"], "duplicate"),
+        ("angle_names", ["phi"], "'angle_names' must be distinct names of state_names"),
+        ("subspace", [], "'subspace' must not be empty"),
+        ("actions", [1e7], "magnitude bound"),
+        ("actions", [1.0, 1.0], "distinct"),
+        ("actions", [True], "finite numbers"),
+        ("dt", -0.1, "'dt' must be a number"),
+        ("dt", "0.1", "'dt' must be a number"),
+        ("state_low", [0.0, 0.0, 0.0], "has 3 entries, expected 4"),
+        ("state_high", [-9.0, -9.0, -9.0, -9.0], "must exceed"),
+        ("features", "cubic", "'features' must be one of"),
+        ("kind", ["cartpole"], "'kind' must be one of"),
+        ("role", "source", "'role' is 'source' on the target topic"),
+        ("substeps", 2.5, "'substeps' must be an integer"),
+    ],
+)
 def test_each_field_is_checked(key, value, reason):
     with pytest.raises(ValueError, match=reason):
         parse_description(json.dumps(dict(GOOD, **{key: value})), "target")
@@ -102,6 +110,7 @@ def test_space_tags_parse_or_raise_value_error(value):
 
 def _real_chi():
     from cst_ros.core.experiment import learn_chi
+
     setup = Setup.load("mass_spring")
     chi = learn_chi(setup, n=100, seed=0)
     src = description(setup.source, "source", ["x1", "v1"], "quadratic")
@@ -119,11 +128,18 @@ def test_the_real_chi_message_round_trips():
 
 
 @FAST
-@given(index=st.integers(0, 20), label=st.one_of(st.text(max_size=30), json_values.map(
-    lambda v: "lwr:" + json.dumps(v)), json_values.map(lambda v: "source_space:" + json.dumps(v)),
-    st.sampled_from(["x_dim:4", "x_dim:-1", "x_dim:abc", "y_dim:3", "target_space:[]"])))
+@given(
+    index=st.integers(0, 20),
+    label=st.one_of(
+        st.text(max_size=30),
+        json_values.map(lambda v: "lwr:" + json.dumps(v)),
+        json_values.map(lambda v: "source_space:" + json.dumps(v)),
+        st.sampled_from(["x_dim:4", "x_dim:-1", "x_dim:abc", "y_dim:3", "target_space:[]"]),
+    ),
+)
 def test_a_chi_message_with_any_tag_replaced_is_rebuilt_or_refused(index, label):
     import copy
+
     msg = copy.deepcopy(CHI)
     dims = list(msg.layout.dim)
     i = 2 + index % (len(dims) - 2)
@@ -137,13 +153,20 @@ def test_a_chi_message_with_any_tag_replaced_is_rebuilt_or_refused(index, label)
 
 
 @FAST
-@given(n=st.integers(0, 2**32 - 1), d=st.integers(0, 2**32 - 1),
-       s0=st.integers(0, 2**32 - 1), s1=st.integers(0, 2**32 - 1),
-       data=st.lists(st.floats(), max_size=20), offset=st.integers(0, 3))
+@given(
+    n=st.integers(0, 2**32 - 1),
+    d=st.integers(0, 2**32 - 1),
+    s0=st.integers(0, 2**32 - 1),
+    s1=st.integers(0, 2**32 - 1),
+    data=st.lists(st.floats(), max_size=20),
+    offset=st.integers(0, 3),
+)
 def test_any_layout_unpacks_within_the_limits_or_raises_value_error(n, d, s0, s1, data, offset):
     msg = Float64MultiArray(data=data)
-    msg.layout.dim = [MultiArrayDimension(label="batch", size=n, stride=s0),
-                      MultiArrayDimension(label="dim", size=d, stride=s1)]
+    msg.layout.dim = [
+        MultiArrayDimension(label="batch", size=n, stride=s0),
+        MultiArrayDimension(label="dim", size=d, stride=s1),
+    ]
     msg.layout.data_offset = offset
     try:
         x = msg_to_batch(msg, max_abs=MAX_ABS)
@@ -177,6 +200,7 @@ class _Logger:
 
 def test_throttled_log_keeps_one_line_per_key_and_counts_the_rest(monkeypatch):
     import cst_ros.ros.throttle as throttle
+
     now = [100.0]
     monkeypatch.setattr(throttle.time, "monotonic", lambda: now[0])
     log = _Logger()
@@ -186,5 +210,8 @@ def test_throttled_log_keeps_one_line_per_key_and_counts_the_rest(monkeypatch):
         t.warning("a", "again")
     now[0] += 10.0
     assert t.warning("a", "later")
-    assert log.lines == [("W", "first"), ("E", "other"),
-                         ("W", "later [6 similar line(s) suppressed in the last 10 s]")]
+    assert log.lines == [
+        ("W", "first"),
+        ("E", "other"),
+        ("W", "later [6 similar line(s) suppressed in the last 10 s]"),
+    ]

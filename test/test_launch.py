@@ -1,6 +1,7 @@
 """`cst-ros launch` never hangs or lies: Ctrl-C stops every node (no orphans, rc 130); a
 killed process, an error result, a result of another run, a busy domain or a start-up
 failure ends it with one line and rc 1."""
+
 import json
 import os
 import re
@@ -18,10 +19,23 @@ from cst_ros.ros.launcher import pick_domain_id, process_alive  # noqa: E402
 
 
 def test_ctrl_c_stops_every_node_and_leaves_no_orphans():
-    proc = subprocess.Popen([sys.executable, "-m", "cst_ros.cli", "launch", "mass_spring",
-                             "--no-record", "--samples", "100000", "--domain-id",
-                             str(pick_domain_id())],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "cst_ros.cli",
+            "launch",
+            "mass_spring",
+            "--no-record",
+            "--samples",
+            "100000",
+            "--domain-id",
+            str(pick_domain_id()),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     pids, lines = {}, []
     deadline = time.monotonic() + 120
     try:
@@ -54,8 +68,12 @@ CLI = [sys.executable, "-m", "cst_ros.cli"]
 
 def _kill_run():
     import importlib.util
-    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "bench",
-                        "bench_launch_kill.py")
+
+    path = os.path.join(
+        os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+        "bench",
+        "bench_launch_kill.py",
+    )
     spec = importlib.util.spec_from_file_location("bench_launch_kill", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
@@ -70,7 +88,8 @@ def test_kill_9_of_one_process_ends_the_launch_with_one_line_fast(tmp_path, vict
     assert r["rc"] == 1 and r["seconds"] < 10, (r["rc"], r["seconds"], r["output"][-3000:])
     assert len(r["errors"]) == 1 and re.fullmatch(
         rf"cst-ros launch: error: {victim} \(pid \d+\) was killed by SIGKILL during the run",
-        r["errors"][0]), r["errors"]
+        r["errors"][0],
+    ), r["errors"]
     assert not r["left"], f"left behind: {r['left']}"
     assert not r["bag"].startswith("unreadable"), r["bag"]
     assert r["recovered"] == (victim == "bag_recorder")
@@ -82,6 +101,7 @@ def _publish_latched(domain_id, topic, data):
 
     from cst_ros.nodes.common import latched_qos
     from cst_ros.ros.background import BackgroundNode
+
     probe = BackgroundNode("_test_foreign_run", domain_id=domain_id)
     probe.node.create_publisher(String, topic, latched_qos()).publish(String(data=data))
     return probe
@@ -89,16 +109,29 @@ def _publish_latched(domain_id, topic, data):
 
 def test_a_busy_domain_is_refused_and_a_result_of_another_run_is_not_taken(tmp_path):
     domain = pick_domain_id()
-    probe = _publish_latched(domain, "/target/fvi_no_transfer/result",
-                             json.dumps({"mode": "no_transfer", "run_id": "run-someone-else"}))
+    probe = _publish_latched(
+        domain,
+        "/target/fvi_no_transfer/result",
+        json.dumps({"mode": "no_transfer", "run_id": "run-someone-else"}),
+    )
     try:
-        refused = subprocess.run(CLI + ["launch", "--no-record", "--domain-id", str(domain)],
-                                 cwd=tmp_path, capture_output=True, text=True, timeout=60)
+        refused = subprocess.run(
+            CLI + ["launch", "--no-record", "--domain-id", str(domain)],
+            cwd=tmp_path,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert refused.returncode == 1, refused.stdout + refused.stderr
         assert refused.stderr.count("\n") == 1 and "already has participants" in refused.stderr
-        shared = subprocess.run(CLI + ["launch", "--no-record", "--quiet", "--share-domain",
-                                       "--domain-id", str(domain)],
-                                cwd=tmp_path, capture_output=True, text=True, timeout=120)
+        shared = subprocess.run(
+            CLI
+            + ["launch", "--no-record", "--quiet", "--share-domain", "--domain-id", str(domain)],
+            cwd=tmp_path,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
     finally:
         probe.close()
     assert shared.returncode == 1, shared.stdout + shared.stderr
@@ -108,17 +141,23 @@ def test_a_busy_domain_is_refused_and_a_result_of_another_run_is_not_taken(tmp_p
 
 def test_the_first_error_result_ends_the_launch(tmp_path):
     domain = pick_domain_id()
-    proc = subprocess.Popen(CLI + ["launch", "--no-record", "--quiet", "--domain-id",
-                                   str(domain), "--samples", "100000"],
-                            cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+    proc = subprocess.Popen(
+        CLI
+        + ["launch", "--no-record", "--quiet", "--domain-id", str(domain), "--samples", "100000"],
+        cwd=tmp_path,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     probe = None
     try:
         first = proc.stdout.readline()
         run_id = re.search(r"run id (run-\w+)", first).group(1)
-        probe = _publish_latched(domain, "/source/fvi/result",
-                                 json.dumps({"mode": "source", "run_id": run_id,
-                                             "error": "boom"}))
+        probe = _publish_latched(
+            domain,
+            "/source/fvi/result",
+            json.dumps({"mode": "source", "run_id": run_id, "error": "boom"}),
+        )
         out, err = proc.communicate(timeout=60)
     finally:
         if probe is not None:
@@ -134,25 +173,43 @@ def test_a_start_up_failure_is_one_line_and_rc_1(tmp_path):
     import yaml
 
     from cst_ros.core.config import load_parameters
+
     params = load_parameters("mass_spring")
     params["mapping"]["beta1"] = -1.0  # out of range: the mapper refuses to start
     cfg = tmp_path / "bad.yaml"
     cfg.write_text(yaml.safe_dump({"/**": {"ros__parameters": params}}))
-    proc = subprocess.run(CLI + ["launch", str(cfg), "--quiet", "--domain-id",
-                                 str(pick_domain_id())],
-                          cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        CLI + ["launch", str(cfg), "--quiet", "--domain-id", str(pick_domain_id())],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 1, proc.stdout + proc.stderr  # not 134 (SIGABRT)
     errors = [ln for ln in proc.stderr.splitlines() if ln.startswith("cst-ros launch: error:")]
     # mapper and transfer both declare mapping.beta1: whichever exits first is reported
-    assert len(errors) == 1 and re.search(r"error: (mapper|transfer) \(pid \d+\) exited with "
-                                          r"code 1: .*mapping\.beta1", errors[0]), proc.stderr
+    assert len(errors) == 1 and re.search(
+        r"error: (mapper|transfer) \(pid \d+\) exited with "
+        r"code 1: .*mapping\.beta1",
+        errors[0],
+    ), proc.stderr
     assert "Traceback" not in proc.stdout + proc.stderr
 
 
 def test_a_node_with_a_missing_params_file_says_so_in_one_line(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "cst_ros.nodes.mapper_node", "--ros-args",
-                           "--params-file", str(tmp_path / "nope.yaml")],
-                          capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "cst_ros.nodes.mapper_node",
+            "--ros-args",
+            "--params-file",
+            str(tmp_path / "nope.yaml"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 1
     assert proc.stdout == "" and proc.stderr.count("\n") == 1, proc.stderr
     assert "cannot start: --params-file" in proc.stderr and "No such file" in proc.stderr

@@ -5,6 +5,7 @@ One module-scoped graph (the 7 node processes, a small configuration, this run's
 ROS_DOMAIN_ID); every test ends by checking that all processes are still running and
 still answer valid queries with valid results, i.e. the last good state was kept.
 """
+
 import copy
 import json
 import threading
@@ -17,9 +18,14 @@ import yaml
 rclpy = pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy) is not installed")
 hypothesis = pytest.importorskip("hypothesis", reason="hypothesis is not installed")
 
-from hypothesis import HealthCheck, given, settings, strategies as st  # noqa: E402
-from rcl_interfaces.msg import ParameterEvent  # noqa: E402
-from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue  # noqa: E402
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st
+from rcl_interfaces.msg import (  # noqa: E402
+    Parameter,
+    ParameterEvent,  # noqa: E402
+    ParameterType,
+    ParameterValue,
+)
 from rcl_interfaces.srv import GetParameters, SetParameters  # noqa: E402
 from rclpy.event_handler import PublisherEventCallbacks  # noqa: E402
 from rclpy.qos import qos_profile_parameter_events  # noqa: E402
@@ -71,8 +77,7 @@ class Lines:
 
     def wait_for(self, needle, timeout=20.0, times=1):
         with self._cond:
-            return self._cond.wait_for(lambda: "".join(self._text).count(needle) >= times,
-                                       timeout)
+            return self._cond.wait_for(lambda: "".join(self._text).count(needle) >= times, timeout)
 
     def lines(self, process):
         return [ln for ln in self.text().splitlines() if ln.startswith(f"[{process}] ")]
@@ -80,7 +85,8 @@ class Lines:
     def wait_line(self, process, needle, timeout=20.0):
         with self._cond:
             return self._cond.wait_for(
-                lambda: any(needle in ln for ln in self.lines(process)), timeout)
+                lambda: any(needle in ln for ln in self.lines(process)), timeout
+            )
 
 
 class Probe:
@@ -97,12 +103,14 @@ class Probe:
             with self.cv:
                 self.latest.setdefault(topic, []).append(msg)
                 self.cv.notify_all()
+
         self.node.create_subscription(msg_type, topic, cb, qos or latched_qos())
 
     def wait(self, topic, timeout=20.0, where=lambda m: True):
         with self.cv:
-            assert self.cv.wait_for(lambda: any(where(m) for m in self.latest.get(topic, [])),
-                                    timeout), f"no (matching) message on {topic}"
+            assert self.cv.wait_for(
+                lambda: any(where(m) for m in self.latest.get(topic, [])), timeout
+            ), f"no (matching) message on {topic}"
             return [m for m in self.latest[topic] if where(m)][-1]
 
     def publish(self, msg_type, topic, qos, msg, subscribers=1):
@@ -111,12 +119,16 @@ class Probe:
         key = (topic, msg_type)
         if key not in self.publishers:
             self.publishers[key] = self.node.create_publisher(
-                msg_type, topic, qos,
-                event_callbacks=PublisherEventCallbacks(matched=self._on_matched))
+                msg_type,
+                topic,
+                qos,
+                event_callbacks=PublisherEventCallbacks(matched=self._on_matched),
+            )
         pub = self.publishers[key]
         with self.cv:
-            assert self.cv.wait_for(lambda: pub.get_subscription_count() >= subscribers, 20), \
+            assert self.cv.wait_for(lambda: pub.get_subscription_count() >= subscribers, 20), (
                 f"{topic}: {pub.get_subscription_count()} of {subscribers} subscriptions matched"
+            )
         pub.publish(msg)
 
     def _on_matched(self, _status):
@@ -134,7 +146,7 @@ class Probe:
         while True:
             future = client.call_async(request)
             done = threading.Event()
-            future.add_done_callback(lambda _f: done.set())
+            future.add_done_callback(lambda _f, ev=done: ev.set())
             if done.wait(min(5.0, max(0.0, deadline - time.monotonic()))):
                 return future.result()
             client.remove_pending_request(future)
@@ -143,8 +155,9 @@ class Probe:
     def barrier(self, node):
         """A service round trip through ``node``'s executor: what it received before has
         been taken (it lists subscriptions before services)."""
-        return self.call(GetParameters, f"{node}/get_parameters",
-                         GetParameters.Request(names=["seed"]))
+        return self.call(
+            GetParameters, f"{node}/get_parameters", GetParameters.Request(names=["seed"])
+        )
 
     def close(self):
         self.background.close()
@@ -218,6 +231,7 @@ def assert_graph_healthy(graph):
 
 # -- the crashing messages of issue 8, one by one ---------------------------------------
 
+
 def test_chi_with_a_list_as_source_space_is_rejected_and_transfer_keeps_pi_tr(graph):
     _, probe, out = graph
     msg = copy.deepcopy(real(probe, "/chi"))
@@ -225,8 +239,9 @@ def test_chi_with_a_list_as_source_space_is_rejected_and_transfer_keeps_pi_tr(gr
         if d.label.startswith("source_space:"):
             d.label = "source_space:" + json.dumps(["x1", "v1"])
     probe.publish(Float64MultiArray, "/chi", latched_qos(), msg)
-    assert out.wait_line("transfer", "chi: rejected: chi message: tag source_space: expected an object"), \
-        out.text()[-3000:]
+    assert out.wait_line(
+        "transfer", "chi: rejected: chi message: tag source_space: expected an object"
+    ), out.text()[-3000:]
     assert_graph_healthy(graph)
 
 
@@ -238,12 +253,18 @@ def test_description_with_a_number_as_state_names_is_rejected_and_the_good_one_k
     probe.publish(String, "/source/task_description", latched_qos(), String(data=json.dumps(bad)))
     # a transitions batch right after it made the mapper die
     rows = np.array([[0.1, 0.2, 15.0, 0.3, 0.4]])
-    probe.publish(Float64MultiArray, "/source/transitions", latched_qos(1000),
-                  batch_to_msg(rows, tags=["first_row:0", "total:1"]))
+    probe.publish(
+        Float64MultiArray,
+        "/source/transitions",
+        latched_qos(1000),
+        batch_to_msg(rows, tags=["first_row:0", "total:1"]),
+    )
     for process in ("mapper", "transfer", "source_fvi"):
-        assert out.wait_line(process, "task_description: rejected: task description: "
-                             "'state_names' must be a list of strings, got 5"), \
-            out.text()[-3000:]
+        assert out.wait_line(
+            process,
+            "task_description: rejected: task description: "
+            "'state_names' must be a list of strings, got 5",
+        ), out.text()[-3000:]
     probe.barrier("/mapper")
     # transfer still holds the good description: a rebuild works
     rebuild = probe.call(Trigger, "/transfer/rebuild", Trigger.Request(), timeout=60)
@@ -278,14 +299,21 @@ def test_one_param_set_gives_one_event_and_one_log_line(graph):
         if msg.node == "/target/simulator" and msg.changed_parameters:
             events.append(msg)
             got.set()
-    probe.node.create_subscription(ParameterEvent, "/parameter_events", on_event,
-                                   qos_profile_parameter_events)
+
+    probe.node.create_subscription(
+        ParameterEvent, "/parameter_events", on_event, qos_profile_parameter_events
+    )
     probe.barrier("/target/simulator")  # the subscription is matched by now, or soon
     for rate in (31.0, 32.0):
         got.clear()
-        req = SetParameters.Request(parameters=[Parameter(
-            name="publish_rate", value=ParameterValue(type=ParameterType.PARAMETER_DOUBLE,
-                                                      double_value=rate))])
+        req = SetParameters.Request(
+            parameters=[
+                Parameter(
+                    name="publish_rate",
+                    value=ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=rate),
+                )
+            ]
+        )
         res = probe.call(SetParameters, "/target/simulator/set_parameters", req)
         assert res.results[0].successful, res.results[0].reason
         assert out.wait_for(f"publish_rate set to {rate} Hz")
@@ -300,9 +328,16 @@ def test_one_param_set_gives_one_event_and_one_log_line(graph):
 def test_autostart_false_logs_publishing_only_after_publishing(graph, params_file):
     launcher, probe, out = graph
     ns = "/autostart_probe"
-    launcher.start("autostart_probe", node_command(
-        "simulator_node", ns, "simulator", params_file,
-        {"role": "source", "autostart": "false", "live": "false", "publish_rate": 200.0}))
+    launcher.start(
+        "autostart_probe",
+        node_command(
+            "simulator_node",
+            ns,
+            "simulator",
+            params_file,
+            {"role": "source", "autostart": "false", "live": "false", "publish_rate": 200.0},
+        ),
+    )
     res = probe.call(Trigger, f"{ns}/simulator/publish_transitions", Trigger.Request())
     assert res.success and "again" not in res.message, res.message
     assert out.wait_line("autostart_probe", f"published all {N} transitions")
@@ -328,14 +363,20 @@ def test_a_fresh_mapper_refuses_the_bad_description_and_takes_the_good_one(graph
     good = real(probe, "/source/task_description").data
     bad = json.dumps(dict(json.loads(good), state_names=5))
     rows = np.array([[0.1, 0.2, 15.0, 0.3, 0.4], [0.2, 0.1, 0.0, 0.25, 0.05]])
-    probe.publish(String, "/fresh/source/task_description", latched_qos(), String(data=bad),
-                  subscribers=2)
-    probe.publish(Float64MultiArray, "/fresh/source/transitions", latched_qos(1000),
-                  batch_to_msg(rows, tags=["first_row:0", "total:2"]))
+    probe.publish(
+        String, "/fresh/source/task_description", latched_qos(), String(data=bad), subscribers=2
+    )
+    probe.publish(
+        Float64MultiArray,
+        "/fresh/source/transitions",
+        latched_qos(1000),
+        batch_to_msg(rows, tags=["first_row:0", "total:2"]),
+    )
     # the latched writer holds the bad one until it is replaced: wait until it was seen
     assert out.wait_line("fresh_mapper", "'state_names' must be a list of strings, got 5")
-    probe.publish(String, "/fresh/source/task_description", latched_qos(), String(data=good),
-                  subscribers=2)
+    probe.publish(
+        String, "/fresh/source/task_description", latched_qos(), String(data=good), subscribers=2
+    )
     with ArrayRpcClient("/fresh/chi/request", "/fresh/chi/reply") as c:
         deadline = time.monotonic() + 20
         while True:  # the batch that waited for a description counts once the good one is in
@@ -353,8 +394,11 @@ def test_a_fresh_mapper_refuses_the_bad_description_and_takes_the_good_one(graph
     probe.barrier("/fresh/transfer")
     with ArrayRpcClient("/fresh/pi_tr/request", "/fresh/pi_tr/reply") as c:
         # the good source description was taken, the bad chi was not
-        with pytest.raises(RpcError, match=r"not built yet: waiting for \['target', 'chi', "
-                                           r"'psi'\]"):
+        with pytest.raises(
+            RpcError,
+            match=r"not built yet: waiting for \['target', 'chi', "
+            r"'psi'\]",
+        ):
             c.query([[0.0, 0.0, 0.0, 0.0]], timeout=20)
     codes = launcher.returncodes()
     assert codes["fresh_mapper"] is None and codes["fresh_transfer"] is None
@@ -367,11 +411,18 @@ def test_a_fresh_mapper_refuses_the_bad_description_and_takes_the_good_one(graph
 TOPICS = {
     "/source/commands": ("f64", reliable_qos(10), ["/source/simulator"], None),
     "/target/commands": ("f64", reliable_qos(10), ["/target/simulator"], None),
-    "/source/task_description": ("str", latched_qos(), ["/mapper", "/transfer", "/source/fvi"],
-                                 "/source/task_description"),
-    "/target/task_description": ("str", latched_qos(), [
-        "/mapper", "/transfer", "/target/fvi_transfer", "/target/fvi_no_transfer"],
-        "/target/task_description"),
+    "/source/task_description": (
+        "str",
+        latched_qos(),
+        ["/mapper", "/transfer", "/source/fvi"],
+        "/source/task_description",
+    ),
+    "/target/task_description": (
+        "str",
+        latched_qos(),
+        ["/mapper", "/transfer", "/target/fvi_transfer", "/target/fvi_no_transfer"],
+        "/target/task_description",
+    ),
     "/source/transitions": ("f64", latched_qos(1000), ["/mapper"], None),
     "/target/transitions": ("f64", latched_qos(1000), ["/mapper"], None),
     "/chi": ("f64", latched_qos(), ["/transfer"], "/chi"),
@@ -385,31 +436,69 @@ TOPICS = {
 # The same inputs of a mapper and a transfer node in /fresh that have accepted nothing yet:
 # the first description they see is a fuzzed one. No Psi: with all four inputs valid the
 # fresh transfer would build, and block on model RPCs no simulator answers (30 s timeout).
-for _topic in ("/source/task_description", "/target/task_description", "/source/transitions",
-               "/target/transitions", "/chi", "/chi/request", "/pi_tr/request"):
+for _topic in (
+    "/source/task_description",
+    "/target/task_description",
+    "/source/transitions",
+    "/target/transitions",
+    "/chi",
+    "/chi/request",
+    "/pi_tr/request",
+):
     _kind, _qos, _nodes, _base = TOPICS[_topic]
-    TOPICS["/fresh" + _topic] = (_kind, _qos, ["/fresh" + n for n in _nodes
-                                               if n in ("/mapper", "/transfer")], _base)
+    TOPICS["/fresh" + _topic] = (
+        _kind,
+        _qos,
+        ["/fresh" + n for n in _nodes if n in ("/mapper", "/transfer")],
+        _base,
+    )
 
 floats = st.one_of(
     st.floats(allow_nan=True, allow_infinity=True),
     st.sampled_from([0.0, 1.0, -1.0, 15.0, -10.0, 1e6, 1e7, 1e308, -1e308, 5e-324]),
-    st.floats(-3.0, 3.0))
+    st.floats(-3.0, 3.0),
+)
 json_values = st.recursive(
-    st.none() | st.booleans() | st.integers(-2**70, 2**70) | st.floats(allow_nan=False)
+    st.none()
+    | st.booleans()
+    | st.integers(-(2**70), 2**70)
+    | st.floats(allow_nan=False)
     | st.text(max_size=12),
-    lambda kids: st.lists(kids, max_size=5) | st.dictionaries(st.text(max_size=8), kids,
-                                                              max_size=5),
-    max_leaves=12)
+    lambda kids: (
+        st.lists(kids, max_size=5) | st.dictionaries(st.text(max_size=8), kids, max_size=5)
+    ),
+    max_leaves=12,
+)
 tag_labels = st.one_of(
-    st.sampled_from(["request_id:fuzz:1", "first_row:0", "first_row:-4", "first_row:1e9",
-                     "first_row:99999999999999999999", "total:5", "x_dim:4", "x_dim:0",
-                     "y_dim:2", "y_dim:-1", "features:quadratic", "features:nope", "ping",
-                     "pong", "error:x", "lwr:{}", 'lwr:{"n_neighbors": 0, "bandwidth": null, '
-                     '"ridge": 0}', "source_space:[1]", 'source_space:{"state_names": 5}',
-                     "target_space:null", "source_space:" + "[" * 5000, "mode:source",
-                     "action_set:[1]"]),
-    st.text(max_size=30))
+    st.sampled_from(
+        [
+            "request_id:fuzz:1",
+            "first_row:0",
+            "first_row:-4",
+            "first_row:1e9",
+            "first_row:99999999999999999999",
+            "total:5",
+            "x_dim:4",
+            "x_dim:0",
+            "y_dim:2",
+            "y_dim:-1",
+            "features:quadratic",
+            "features:nope",
+            "ping",
+            "pong",
+            "error:x",
+            "lwr:{}",
+            'lwr:{"n_neighbors": 0, "bandwidth": null, "ridge": 0}',
+            "source_space:[1]",
+            'source_space:{"state_names": 5}',
+            "target_space:null",
+            "source_space:" + "[" * 5000,
+            "mode:source",
+            "action_set:[1]",
+        ]
+    ),
+    st.text(max_size=30),
+)
 sizes = st.one_of(st.integers(0, 8), st.sampled_from([2**32 - 1, 2**31, 10**6 + 1, 5000]))
 
 
@@ -418,9 +507,14 @@ def raw_layouts(draw):
     """Anything a Float64MultiArray can hold: random labels, sizes, strides, offsets."""
     msg = Float64MultiArray()
     labels = ["batch", "dim", "BATCH", ""]
-    msg.layout.dim = [MultiArrayDimension(
-        label=draw(st.one_of(st.sampled_from(labels), tag_labels)), size=draw(sizes),
-        stride=draw(sizes)) for _ in range(draw(st.integers(0, 5)))]
+    msg.layout.dim = [
+        MultiArrayDimension(
+            label=draw(st.one_of(st.sampled_from(labels), tag_labels)),
+            size=draw(sizes),
+            stride=draw(sizes),
+        )
+        for _ in range(draw(st.integers(0, 5)))
+    ]
     msg.layout.data_offset = draw(st.sampled_from([0, 0, 0, 1, 2**32 - 1]))
     msg.data = draw(st.lists(floats, max_size=40))
     return msg
@@ -432,11 +526,14 @@ def batches(draw, widths=(1, 2, 3, 4, 5, 6, 8, 9)):
     check, so the nodes' own validation is exercised."""
     n = draw(st.integers(0, 6))
     d = draw(st.sampled_from(widths))
-    values = draw(st.lists(st.one_of(floats, st.sampled_from(A2)), min_size=n * d,
-                           max_size=n * d))
+    values = draw(st.lists(st.one_of(floats, st.sampled_from(A2)), min_size=n * d, max_size=n * d))
     tags = draw(st.lists(tag_labels, max_size=4))
-    return batch_to_msg(np.array(values, dtype=float).reshape(n, d), tags=tags,
-                        allow_empty=True, check_finite=False)
+    return batch_to_msg(
+        np.array(values, dtype=float).reshape(n, d),
+        tags=tags,
+        allow_empty=True,
+        check_finite=False,
+    )
 
 
 @st.composite
@@ -472,13 +569,17 @@ def descriptions(draw, base):
     elif kind == "json":
         return json.dumps(draw(json_values))
     else:
-        return draw(st.one_of(st.text(max_size=50), st.just("[" * 100_000),
-                              st.just('{"a": NaN}')))
+        return draw(st.one_of(st.text(max_size=50), st.just("[" * 100_000), st.just('{"a": NaN}')))
     return json.dumps(d)
 
 
-@settings(max_examples=FUZZ_EXAMPLES, derandomize=True, deadline=None, database=None,
-          suppress_health_check=list(HealthCheck))
+@settings(
+    max_examples=FUZZ_EXAMPLES,
+    derandomize=True,
+    deadline=None,
+    database=None,
+    suppress_health_check=list(HealthCheck),
+)
 @given(data=st.data())
 def test_fuzz_every_subscribed_topic(graph, fresh, data):
     launcher, probe, out = graph
@@ -493,8 +594,7 @@ def test_fuzz_every_subscribed_topic(graph, fresh, data):
             choices.append(mutated(real(probe, base)))
         msg = data.draw(st.one_of(*choices), label="message")
         if topic.endswith("/request") and data.draw(st.booleans(), label="with id"):
-            msg.layout.dim.append(MultiArrayDimension(label="request_id:fuzz:7", size=1,
-                                                      stride=1))
+            msg.layout.dim.append(MultiArrayDimension(label="request_id:fuzz:7", size=1, stride=1))
         probe.publish(Float64MultiArray, topic, qos, msg, subscribers=len(nodes))
     for node in nodes:
         probe.barrier(node)
@@ -508,9 +608,15 @@ def test_graph_is_healthy_after_the_fuzz(graph):
 
 # -- msg_docs against the running graph --------------------------------------------------
 
-STANDARD_SERVICES = ("describe_parameters", "get_parameter_types", "get_parameters",
-                     "list_parameters", "set_parameters", "set_parameters_atomically",
-                     "get_type_description")
+STANDARD_SERVICES = (
+    "describe_parameters",
+    "get_parameter_types",
+    "get_parameters",
+    "list_parameters",
+    "set_parameters",
+    "set_parameters_atomically",
+    "get_type_description",
+)
 LAUNCH_ONLY = {"/cst_ros/experiment"}  # published by the `cst-ros launch` monitor
 
 
@@ -518,6 +624,7 @@ def documented_interfaces():
     """(topics, services) of msg_docs/README.md's index: name -> type."""
     import re
     from pathlib import Path
+
     text = (Path(__file__).resolve().parents[1] / "msg_docs" / "README.md").read_text()
     index = text.split("## Index", 1)[1].split("\n\n", 2)[2].split("\n\n", 1)[0]
     topics, services, qos = {}, {}, {}
@@ -544,22 +651,32 @@ def test_msg_docs_index_matches_the_running_graph(graph):
 
     def ours(name):  # the graph's, not this module's extra nodes
         return not name.startswith(("/autostart_probe", "/fresh")) and name not in (
-            "/rosout", "/parameter_events")
+            "/rosout",
+            "/parameter_events",
+        )
+
     running = {n: t for n, t in probe.node.get_topic_names_and_types() if ours(n)}
     assert {n: [t] for n, t in topics.items() if n not in LAUNCH_ONLY} == running
-    running = {n: t for n, t in probe.node.get_service_names_and_types()
-               if ours(n) and n.rsplit("/", 1)[-1] not in STANDARD_SERVICES}
+    running = {
+        n: t
+        for n, t in probe.node.get_service_names_and_types()
+        if ours(n) and n.rsplit("/", 1)[-1] not in STANDARD_SERVICES
+    }
     assert {n: [t] for n, t in services.items()} == running
 
 
 def test_msg_docs_qos_matches_every_publisher_of_the_running_graph(graph):
     from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
+
     _, probe, _ = graph
     topics, _, qos = documented_interfaces()
     checked = 0
     for name in topics:
-        want = DurabilityPolicy.TRANSIENT_LOCAL if qos[name].startswith("latched") \
+        want = (
+            DurabilityPolicy.TRANSIENT_LOCAL
+            if qos[name].startswith("latched")
             else DurabilityPolicy.VOLATILE
+        )
         for info in probe.node.get_publishers_info_by_topic(name):
             if info.node_name.startswith("_test"):
                 continue  # this module's own publishers

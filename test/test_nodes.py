@@ -4,6 +4,7 @@ One module-scoped graph (7 node processes on this run's isolated ROS domain) run
 whole pipeline on a small configuration; the tests then query it like a user would and
 compare its numbers with the core library's for the same seed and parameters.
 """
+
 import json
 import subprocess
 import sys
@@ -53,11 +54,14 @@ class Probe:
             with self.cv:
                 self.latest[topic] = msg
                 self.cv.notify_all()
+
         self.node.create_subscription(msg_type, topic, cb, latched_qos())
 
     def wait(self, topic, timeout):
         with self.cv:
-            assert self.cv.wait_for(lambda: topic in self.latest, timeout), f"no message on {topic}"
+            assert self.cv.wait_for(lambda: topic in self.latest, timeout), (
+                f"no message on {topic}"
+            )
             return self.latest[topic]
 
     def call(self, srv_type, name, request, timeout=10.0):
@@ -106,19 +110,24 @@ def test_pipeline_reproduces_the_core_library(graph):
         assert "error" not in got, got
         np.testing.assert_allclose(got["psi_alg4"], want["psi_alg4"], rtol=0, atol=1e-9)
         np.testing.assert_allclose(got["psi_fixed"], want["psi_fixed"], rtol=0, atol=1e-9)
-        np.testing.assert_allclose(got["alg4_monitor_rewards"], want["alg4_monitor_rewards"],
-                                   rtol=0, atol=1e-9)
+        np.testing.assert_allclose(
+            got["alg4_monitor_rewards"], want["alg4_monitor_rewards"], rtol=0, atol=1e-9
+        )
         for k in ("fixed_final_reward", "alg4_final_reward", "alg4_iterations", "alg4_backups"):
             assert got[k] == pytest.approx(want[k], abs=1e-9), (arm, k)
         assert got["alg4_stop_reason"] == want["alg4_stop_reason"]
     # the launch's near-optimal rounds are the library's (seconds are wall times)
     from cst_ros.launch import arm_rows
+
     graph_rows = {r["arm"]: r for r in arm_rows(results, {})}
     for arm in ("transfer", "no_transfer", "uniform"):
-        assert graph_rows[arm]["alg4_rounds_to_near_optimal"] == \
-            core[arm]["alg4_rounds_to_near_optimal"], arm
+        assert (
+            graph_rows[arm]["alg4_rounds_to_near_optimal"]
+            == core[arm]["alg4_rounds_to_near_optimal"]
+        ), arm
     assert results["source"]["source_final_reward"] == pytest.approx(
-        core["transfer"]["source_final_reward"], abs=1e-9)
+        core["transfer"]["source_final_reward"], abs=1e-9
+    )
 
 
 def test_fvi_runs_end_with_finite_psi_within_the_caps(graph):
@@ -152,11 +161,14 @@ def test_pi_tr_answers_single_and_batch_queries_with_valid_actions(graph):
     assert set(np.unique(batch)) <= actions and one[0, 0] in actions
 
 
-@pytest.mark.parametrize("bad, reason", [
-    (np.zeros((3, 5)), "4 columns"),
-    (np.array([[np.nan, 0.0, 0.0, 0.0]]), "NaN"),
-    (np.zeros((0, 4)), "empty"),
-])
+@pytest.mark.parametrize(
+    "bad, reason",
+    [
+        (np.zeros((3, 5)), "4 columns"),
+        (np.array([[np.nan, 0.0, 0.0, 0.0]]), "NaN"),
+        (np.zeros((0, 4)), "empty"),
+    ],
+)
 def test_bad_queries_get_error_replies_and_the_node_keeps_serving(graph, bad, reason):
     with ArrayRpcClient("/pi_tr/request", "/pi_tr/reply") as client:
         with pytest.raises(RpcError, match=reason):
@@ -170,14 +182,24 @@ def test_bad_queries_get_error_replies_and_the_node_keeps_serving(graph, bad, re
 
 def test_out_of_range_parameter_is_rejected_with_a_reason(graph):
     _, probe, _ = graph
-    req = SetParameters.Request(parameters=[Parameter(
-        name="publish_rate", value=ParameterValue(type=ParameterType.PARAMETER_DOUBLE,
-                                                  double_value=-5.0))])
+    req = SetParameters.Request(
+        parameters=[
+            Parameter(
+                name="publish_rate",
+                value=ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=-5.0),
+            )
+        ]
+    )
     res = probe.call(SetParameters, "/target/simulator/set_parameters", req)
     assert not res.results[0].successful and "publish_rate" in res.results[0].reason
-    ok = SetParameters.Request(parameters=[Parameter(
-        name="publish_rate", value=ParameterValue(type=ParameterType.PARAMETER_DOUBLE,
-                                                  double_value=20.0))])
+    ok = SetParameters.Request(
+        parameters=[
+            Parameter(
+                name="publish_rate",
+                value=ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=20.0),
+            )
+        ]
+    )
     assert probe.call(SetParameters, "/target/simulator/set_parameters", ok).results[0].successful
 
 
@@ -194,8 +216,9 @@ def test_a_query_before_pi_tr_exists_is_refused_with_the_reason(params_file):
     launcher = Launcher(domain_id=pick_domain_id(), output=open("/dev/null", "w"))
     try:
         launcher.start("transfer", node_command("transfer_node", "/", "transfer", params_file, {}))
-        with ArrayRpcClient("/pi_tr/request", "/pi_tr/reply",
-                            domain_id=launcher.domain_id) as client:
+        with ArrayRpcClient(
+            "/pi_tr/request", "/pi_tr/reply", domain_id=launcher.domain_id
+        ) as client:
             with pytest.raises(RpcError, match="not built yet"):
                 client.query([[0.0, 0.0, 0.0, 0.0]], timeout=20)
         assert launcher.returncodes()["transfer"] is None  # still running
@@ -213,9 +236,11 @@ def test_a_bad_start_up_parameter_stops_the_node_with_one_clear_line(params_file
 
 
 def test_cst_ros_run_lists_nodes_and_rejects_unknown_ones():
-    ok = subprocess.run([sys.executable, "-m", "cst_ros.cli", "run", "--help"],
-                        capture_output=True, text=True)
+    ok = subprocess.run(
+        [sys.executable, "-m", "cst_ros.cli", "run", "--help"], capture_output=True, text=True
+    )
     assert ok.returncode == 0 and "simulator_node" in ok.stdout
-    bad = subprocess.run([sys.executable, "-m", "cst_ros.cli", "run", "nope"],
-                         capture_output=True, text=True)
+    bad = subprocess.run(
+        [sys.executable, "-m", "cst_ros.cli", "run", "nope"], capture_output=True, text=True
+    )
     assert bad.returncode == 2 and "unknown node" in bad.stderr

@@ -1,4 +1,5 @@
 """The ament_python package is complete: package.xml, setup.py/cfg, shims, launch file."""
+
 import ast
 import importlib
 import os
@@ -10,8 +11,11 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 def _setup_entry_points():
     tree = ast.parse(open(os.path.join(ROOT, "setup.py")).read())
-    nodes = next(n for n in ast.walk(tree) if isinstance(n, ast.Assign)
-                 and getattr(n.targets[0], "id", "") == "NODES")
+    nodes = next(
+        n
+        for n in ast.walk(tree)
+        if isinstance(n, ast.Assign) and getattr(n.targets[0], "id", "") == "NODES"
+    )
     return ast.literal_eval(nodes.value)
 
 
@@ -41,11 +45,12 @@ def test_console_scripts_import_and_every_node_has_a_ros2_run_shim():
         assert callable(getattr(importlib.import_module(module), func)), target
         shim = os.path.join(ROOT, "scripts", "ros2_run", name)
         assert os.access(shim, os.X_OK), f"{shim} missing or not executable"
-        assert f"cst_ros.nodes.{name}" in open(shim).read()
+        assert f"-m {module} " in open(shim).read(), f"{shim} does not run {module}"
 
 
 def test_the_ros2_launch_file_describes_the_same_graph():
     text = open(os.path.join(ROOT, "launch", "cst_ros.launch.py")).read()
     assert "def generate_launch_description" in text and "from cst_ros.launch import GRAPH" in text
     from cst_ros.launch import GRAPH
+
     assert {g[1] for g in GRAPH} <= set(_setup_entry_points())

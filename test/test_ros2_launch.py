@@ -7,6 +7,7 @@ this test's venv (rclpy, numpy, scipy), while the launch file itself runs in ros
 Both experiments run until both target results are published, then the launch is stopped
 with SIGINT to its process group, as a terminal's Ctrl-C does.
 """
+
 import json
 import os
 import re
@@ -25,19 +26,30 @@ from cst_ros.launch import GRAPH  # noqa: E402
 from cst_ros.ros.launcher import pick_domain_id, process_alive  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-RESULTS = ("/target/fvi_transfer/result", "/target/fvi_no_transfer/result",
-           "/target/fvi_uniform/result")
+RESULTS = (
+    "/target/fvi_transfer/result",
+    "/target/fvi_no_transfer/result",
+    "/target/fvi_uniform/result",
+)
 
 
 def _ros2cli_venv():
-    for venv in (os.environ.get("CST_ROS2CLI_VENV"), os.path.join(ROOT, "..", "ros2venv"),
-                 "/work/ros2venv"):
-        if venv and os.path.isfile(os.path.join(venv, "env.sh")) and \
-                os.access(os.path.join(venv, "bin", "ros2"), os.X_OK):
+    for venv in (
+        os.environ.get("CST_ROS2CLI_VENV"),
+        os.path.join(ROOT, "..", "ros2venv"),
+        "/work/ros2venv",
+    ):
+        if (
+            venv
+            and os.path.isfile(os.path.join(venv, "env.sh"))
+            and os.access(os.path.join(venv, "bin", "ros2"), os.X_OK)
+        ):
             return os.path.abspath(venv)
-    pytest.skip("the real ros2 CLI is not installed: run ../shared/tools/ros2cli/install VENV "
-                "and set CST_ROS2CLI_VENV=VENV (looked in $CST_ROS2CLI_VENV, ../ros2venv, "
-                "/work/ros2venv)")
+    pytest.skip(
+        "the real ros2 CLI is not installed: run ../shared/tools/ros2cli/install VENV "
+        "and set CST_ROS2CLI_VENV=VENV (looked in $CST_ROS2CLI_VENV, ../ros2venv, "
+        "/work/ros2venv)"
+    )
 
 
 @pytest.fixture(scope="module")
@@ -46,22 +58,49 @@ def installed(tmp_path_factory):
     venv = _ros2cli_venv()
     work = tmp_path_factory.mktemp("ros2_launch")
     src = work / "src"
-    files = subprocess.run(["git", "-C", ROOT, "ls-files", "-z"], capture_output=True,
-                           check=True).stdout.decode().split("\0")
+    files = (
+        subprocess.run(["git", "-C", ROOT, "ls-files", "-z"], capture_output=True, check=True)
+        .stdout.decode()
+        .split("\0")
+    )
     for rel in filter(None, files):  # the working tree's versions of the tracked files
         if os.path.isfile(os.path.join(ROOT, rel)):
             os.makedirs(os.path.dirname(src / rel), exist_ok=True)
             shutil.copy2(os.path.join(ROOT, rel), src / rel)
     # ros2cli's pip has `wheel` (bdist_wheel); installing the wheel with this venv's pip
     # gives console scripts that run this venv's Python
-    subprocess.run([os.path.join(venv, "bin", "pip"), "wheel", "-q", "--no-deps",
-                    "--no-build-isolation", "-w", str(work / "wheel"), str(src)], check=True,
-                   cwd=work)
+    subprocess.run(
+        [
+            os.path.join(venv, "bin", "pip"),
+            "wheel",
+            "-q",
+            "--no-deps",
+            "--no-build-isolation",
+            "-w",
+            str(work / "wheel"),
+            str(src),
+        ],
+        check=True,
+        cwd=work,
+    )
     wheel = next((work / "wheel").glob("cst_ros-*.whl"))
     # --ignore-installed: without it pip uninstalls the editable install of this venv
-    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps",
-                    "--ignore-installed", "--prefix", str(work / "prefix"), str(wheel)],
-                   check=True, cwd=work)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "install",
+            "-q",
+            "--no-deps",
+            "--ignore-installed",
+            "--prefix",
+            str(work / "prefix"),
+            str(wheel),
+        ],
+        check=True,
+        cwd=work,
+    )
     return venv, work / "prefix", work
 
 
@@ -73,12 +112,14 @@ class _Results:
 
         from cst_ros.nodes.common import latched_qos
         from cst_ros.ros.background import BackgroundNode
+
         self.background = BackgroundNode("_test_ros2_launch_probe", domain_id=domain_id)
         self.results = {}
         self.done = threading.Event()
         for topic in RESULTS:
             self.background.node.create_subscription(
-                String, topic, lambda m, t=topic: self._on(t, m), latched_qos())
+                String, topic, lambda m, t=topic: self._on(t, m), latched_qos()
+            )
 
     def _on(self, topic, msg):
         self.results[topic] = json.loads(msg.data)
@@ -96,16 +137,24 @@ def test_ros2_launch_runs_the_graph_and_stops_cleanly_on_sigint(installed, exper
     site = prefix / "lib" / f"python{sys.version_info[0]}.{sys.version_info[1]}" / "site-packages"
     scratch = work / f"tmp_{experiment}"
     scratch.mkdir()
-    script = (f". {venv}/env.sh && export ROS_DOMAIN_ID={domain} ROS_HOME={scratch} "
-              f"ROS_LOG_DIR={scratch}/log TMPDIR={scratch} && "
-              f"exec ros2 launch cst_ros cst_ros.launch.py experiment:={experiment} "
-              f"samples:=200 run_id:=test-{experiment}")
+    script = (
+        f". {venv}/env.sh && export ROS_DOMAIN_ID={domain} ROS_HOME={scratch} "
+        f"ROS_LOG_DIR={scratch}/log TMPDIR={scratch} && "
+        f"exec ros2 launch cst_ros cst_ros.launch.py experiment:={experiment} "
+        f"samples:=200 run_id:=test-{experiment}"
+    )
     env = {k: v for k, v in os.environ.items() if not k.startswith(("ROS_", "AMENT_"))}
     env.update(AMENT_PREFIX_PATH=str(prefix), PYTHONPATH=str(site), PYTHONUNBUFFERED="1")
     probe = _Results(domain)
     lines = []
-    proc = subprocess.Popen(["bash", "-c", script], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    proc = subprocess.Popen(
+        ["bash", "-c", script],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+    )
     reader = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)
     reader.start()
     try:

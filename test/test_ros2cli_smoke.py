@@ -6,6 +6,7 @@ plain (non-editable) ``pip install`` into a temporary prefix, which is what `ros
 finds through AMENT_PREFIX_PATH: the ament index entry and the per-node shims in
 ``<prefix>/lib/cst_ros/`` (see setup.py). The node runs on this test run's ROS_DOMAIN_ID.
 """
+
 import os
 import signal
 import subprocess
@@ -21,13 +22,18 @@ VENV = Path(os.environ.get("CST_ROS2CLI_VENV", "/work/ros2venv"))
 
 pytestmark = pytest.mark.skipif(
     not (VENV / "env.sh").is_file() or not (VENV / "bin" / "ros2").exists(),
-    reason=f"no ros2cli venv at {VENV} (set CST_ROS2CLI_VENV; ../shared/tools/ros2cli/install)")
+    reason=f"no ros2cli venv at {VENV} (set CST_ROS2CLI_VENV; ../shared/tools/ros2cli/install)",
+)
 
 
 def ros2_env(prefix, tmp):
     """The environment of `. env.sh`, with our prefix first and this run's domain."""
-    dump = subprocess.run(["bash", "-c", f". '{VENV}/env.sh' && env -0"], capture_output=True,
-                          check=True, env={"PATH": os.environ["PATH"], "HOME": str(tmp)})
+    dump = subprocess.run(
+        ["bash", "-c", f". '{VENV}/env.sh' && env -0"],
+        capture_output=True,
+        check=True,
+        env={"PATH": os.environ["PATH"], "HOME": str(tmp)},
+    )
     env = dict(kv.split("=", 1) for kv in dump.stdout.decode().split("\0") if "=" in kv)
     env["AMENT_PREFIX_PATH"] = f"{prefix}:{env['AMENT_PREFIX_PATH']}"
     env["ROS_DOMAIN_ID"] = os.environ["ROS_DOMAIN_ID"]  # conftest: this run's own domain
@@ -38,8 +44,13 @@ def ros2_env(prefix, tmp):
 
 
 def ros2(env, *args, timeout=20):
-    return subprocess.run([str(VENV / "bin" / "ros2"), *args], env=env, capture_output=True,
-                          text=True, timeout=timeout)
+    return subprocess.run(
+        [str(VENV / "bin" / "ros2"), *args],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
 
 
 class Output:
@@ -62,31 +73,76 @@ def test_ros2_run_topic_echo_and_param_set(tmp_path):
     prefix = tmp_path / "prefix"
     install = subprocess.run(
         # --ignore-installed: without it pip uninstalls the venv's own (editable) cst_ros
-        [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--ignore-installed",
-         "--prefix", str(prefix), str(REPO)], capture_output=True, text=True, timeout=120,
-        cwd=tmp_path)
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "install",
+            "-q",
+            "--no-deps",
+            "--ignore-installed",
+            "--prefix",
+            str(prefix),
+            str(REPO),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=tmp_path,
+    )
     assert install.returncode == 0, install.stderr
     assert (prefix / "lib" / "cst_ros" / "simulator_node").exists()
     env = ros2_env(prefix, tmp_path)
     # the console scripts run this interpreter; the installed copy comes first
-    site = prefix / "lib" / f"python{sys.version_info.major}.{sys.version_info.minor}" / \
-        "site-packages"
+    site = (
+        prefix
+        / "lib"
+        / f"python{sys.version_info.major}.{sys.version_info.minor}"
+        / "site-packages"
+    )
     env["PYTHONPATH"] = str(site)
     assert ros2(env, "pkg", "prefix", "cst_ros").stdout.strip() == str(prefix)
     config = prefix / "share" / "cst_ros" / "config" / "mass_spring.yaml"
     # `ros2 run` does not forward signals: the node is stopped through its process group
     node = subprocess.Popen(
-        [str(VENV / "bin" / "ros2"), "run", "cst_ros", "simulator_node", "--ros-args",
-         "-r", "__ns:=/smoke", "-p", "role:=source", "-p", "samples:=50",
-         "--params-file", str(config)],
-        env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-        start_new_session=True)
+        [
+            str(VENV / "bin" / "ros2"),
+            "run",
+            "cst_ros",
+            "simulator_node",
+            "--ros-args",
+            "-r",
+            "__ns:=/smoke",
+            "-p",
+            "role:=source",
+            "-p",
+            "samples:=50",
+            "--params-file",
+            str(config),
+        ],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+    )
     out = Output(node.stdout)
     try:
         assert out.wait_for("model RPC on /smoke/model/request", 30), out.text
-        echo = ros2(env, "topic", "echo", "--once", "--field", "data",
-                    "--qos-reliability", "reliable", "--qos-durability", "transient_local",
-                    "/smoke/task_description", "std_msgs/msg/String")
+        echo = ros2(
+            env,
+            "topic",
+            "echo",
+            "--once",
+            "--field",
+            "data",
+            "--qos-reliability",
+            "reliable",
+            "--qos-durability",
+            "transient_local",
+            "/smoke/task_description",
+            "std_msgs/msg/String",
+        )
         assert echo.returncode == 0, echo.stderr
         assert '"kind": "single_mass"' in echo.stdout and '"role": "source"' in echo.stdout
 

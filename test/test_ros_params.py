@@ -15,24 +15,25 @@ try:
     from rclpy.context import Context
     from rclpy.node import Node
     from rclpy.parameter import Parameter
+
     _NO_RCLPY = None
 except ImportError as exc:  # pragma: no cover - depends on the machine
-    _NO_RCLPY = f'rclpy cannot be imported: {exc}'
+    _NO_RCLPY = f"rclpy cannot be imported: {exc}"
 
-needs_rclpy = pytest.mark.skipif(_NO_RCLPY is not None, reason=_NO_RCLPY or '')
+needs_rclpy = pytest.mark.skipif(_NO_RCLPY is not None, reason=_NO_RCLPY or "")
 
 SPECS = [
-    Param('rate_hz', 50.0, 'publish rate [Hz]', range=(1.0, 1000.0)),
-    Param('horizon', 100, 'steps per episode', range=(1, 10_000)),
-    Param('task', 'cartpole', 'task name', choices=('cartpole', 'pendulum')),
-    Param('gains', [1.0, 2.0], 'feedback gains', range=(0.0, 10.0)),
-    Param('frame', 'world', 'frame id', read_only=True),
-    Param('model.gamma', 0.99, 'discount', range=(0.0, 1.0)),
-    Param('verbose', False, 'log more'),
+    Param("rate_hz", 50.0, "publish rate [Hz]", range=(1.0, 1000.0)),
+    Param("horizon", 100, "steps per episode", range=(1, 10_000)),
+    Param("task", "cartpole", "task name", choices=("cartpole", "pendulum")),
+    Param("gains", [1.0, 2.0], "feedback gains", range=(0.0, 10.0)),
+    Param("frame", "world", "frame id", read_only=True),
+    Param("model.gamma", 0.99, "discount", range=(0.0, 1.0)),
+    Param("verbose", False, "log more"),
 ]
 
 
-def write(tmp_path, text, name='params.yaml'):
+def write(tmp_path, text, name="params.yaml"):
     path = tmp_path / name
     path.write_text(textwrap.dedent(text))
     return path
@@ -40,8 +41,11 @@ def write(tmp_path, text, name='params.yaml'):
 
 # -- YAML ---------------------------------------------------------------------
 
+
 def test_load_flattens_nested_names_and_reads_rcl_floats(tmp_path):
-    path = write(tmp_path, """
+    path = write(
+        tmp_path,
+        """
         /**:
           ros__parameters:
             rate_hz: 20.0
@@ -49,13 +53,20 @@ def test_load_flattens_nested_names_and_reads_rcl_floats(tmp_path):
             model:
               gamma: 0.9
               layers: [64, 64]
-        """)
-    assert load_param_file(path) == {'rate_hz': 20.0, 'tol': 1e-6, 'model.gamma': 0.9,
-                                      'model.layers': [64, 64]}
+        """,
+    )
+    assert load_param_file(path) == {
+        "rate_hz": 20.0,
+        "tol": 1e-6,
+        "model.gamma": 0.9,
+        "model.layers": [64, 64],
+    }
 
 
 def test_load_selects_node_entries_in_file_order(tmp_path):
-    path = write(tmp_path, """
+    path = write(
+        tmp_path,
+        """
         /**:
           ros__parameters:
             rate_hz: 20.0
@@ -73,32 +84,42 @@ def test_load_selects_node_entries_in_file_order(tmp_path):
         mapper:
           ros__parameters:
             horizon: 99
-        """)
-    assert load_param_file(path, '/target/mapper') == {
-        'rate_hz': 20.0, 'horizon': 30, 'task': 'pendulum'}
-    assert load_param_file(path, '/target/transfer') == {'rate_hz': 20.0, 'horizon': 40}
+        """,
+    )
+    assert load_param_file(path, "/target/mapper") == {
+        "rate_hz": 20.0,
+        "horizon": 30,
+        "task": "pendulum",
+    }
+    assert load_param_file(path, "/target/transfer") == {"rate_hz": 20.0, "horizon": 40}
     # A plain name is the root namespace, as in rcl: only '/**' and 'mapper:' match.
-    assert load_param_file(path, 'mapper') == {'rate_hz': 20.0, 'horizon': 99}
+    assert load_param_file(path, "mapper") == {"rate_hz": 20.0, "horizon": 99}
 
 
 def test_load_without_node_rejects_conflicts(tmp_path):
-    path = write(tmp_path, """
+    path = write(
+        tmp_path,
+        """
         a:
           ros__parameters: {x: 1}
         b:
           ros__parameters: {x: 2}
-        """)
+        """,
+    )
     with pytest.raises(ValueError, match="'x' is 1 for '/a' but 2 for '/b'; pass node="):
         load_param_file(path)
-    assert load_param_file(path, 'b') == {'x': 2}
+    assert load_param_file(path, "b") == {"x": 2}
 
 
-@pytest.mark.parametrize('text, message', [
-    ('/**:\n  rate_hz: 1.0\n', "should map to 'ros__parameters:'"),
-    ('/**:\n  ros__parameters: [1, 2]\n', "'/\\*\\*/ros__parameters' should be a mapping"),
-    ('- 1\n- 2\n', 'expected a mapping of node names'),
-    ('/**:\n  ros__parameters: {a: 1}\n  extra: {}\n', "unexpected keys \\['extra'\\]"),
-])
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("/**:\n  rate_hz: 1.0\n", "should map to 'ros__parameters:'"),
+        ("/**:\n  ros__parameters: [1, 2]\n", "'/\\*\\*/ros__parameters' should be a mapping"),
+        ("- 1\n- 2\n", "expected a mapping of node names"),
+        ("/**:\n  ros__parameters: {a: 1}\n  extra: {}\n", "unexpected keys \\['extra'\\]"),
+    ],
+)
 def test_load_reports_bad_structure(tmp_path, text, message):
     with pytest.raises(ValueError, match=message):
         load_param_file(write(tmp_path, text))
@@ -107,41 +128,53 @@ def test_load_reports_bad_structure(tmp_path, text, message):
 def test_load_does_not_need_rclpy(tmp_path):
     import subprocess
     import sys
-    path = write(tmp_path, '/**:\n  ros__parameters: {a: 1}\n')
-    code = ('import sys; sys.modules["rclpy"] = None\n'
-            'from cst_ros.ros.params import load_param_file\n'
-            f'assert load_param_file({str(path)!r}) == {{"a": 1}}\n')
-    subprocess.run([sys.executable, '-c', code], check=True, timeout=30,
-                   cwd=str(__import__('pathlib').Path(__file__).resolve().parents[1]))
+
+    path = write(tmp_path, "/**:\n  ros__parameters: {a: 1}\n")
+    code = (
+        'import sys; sys.modules["rclpy"] = None\n'
+        "from cst_ros.ros.params import load_param_file\n"
+        f'assert load_param_file({str(path)!r}) == {{"a": 1}}\n'
+    )
+    subprocess.run(
+        [sys.executable, "-c", code],
+        check=True,
+        timeout=30,
+        cwd=str(__import__("pathlib").Path(__file__).resolve().parents[1]),
+    )
 
 
 # -- specs --------------------------------------------------------------------
 
+
 def test_spec_check():
     rate = SPECS[0]
     assert rate.check(10.0) is None
-    assert 'out of range [1.0, 1000.0]' in rate.check(0.5)
-    assert 'expected float, got 5' in rate.check(5)
-    assert 'finite' in rate.check(math.nan)
-    assert "not one of ['cartpole', 'pendulum']" in SPECS[2].check('acrobot')
-    assert '11.0 out of range' in SPECS[3].check([1.0, 11.0])
-    assert 'expected a list' in SPECS[3].check(1.0)
-    assert 'expected bool' in SPECS[6].check(1)
+    assert "out of range [1.0, 1000.0]" in rate.check(0.5)
+    assert "expected float, got 5" in rate.check(5)
+    assert "finite" in rate.check(math.nan)
+    assert "not one of ['cartpole', 'pendulum']" in SPECS[2].check("acrobot")
+    assert "11.0 out of range" in SPECS[3].check([1.0, 11.0])
+    assert "expected a list" in SPECS[3].check(1.0)
+    assert "expected bool" in SPECS[6].check(1)
 
 
-@pytest.mark.parametrize('kwargs, message', [
-    (dict(name='a', default='x', range=(0, 1)), 'range needs an int or float'),
-    (dict(name='a', default=1.0, choices=('x',)), 'choices need a str'),
-    (dict(name='a', default=5.0, range=(0.0, 1.0)), 'default: .*out of range'),
-    (dict(name='a', default=[]), 'empty list default has no type'),
-    (dict(name='a', default=1.0, range=(2.0, 1.0)), 'is empty'),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(name="a", default="x", range=(0, 1)), "range needs an int or float"),
+        (dict(name="a", default=1.0, choices=("x",)), "choices need a str"),
+        (dict(name="a", default=5.0, range=(0.0, 1.0)), "default: .*out of range"),
+        (dict(name="a", default=[]), "empty list default has no type"),
+        (dict(name="a", default=1.0, range=(2.0, 1.0)), "is empty"),
+    ],
+)
 def test_spec_rejects_bad_definitions(kwargs, message):
     with pytest.raises(ValueError, match=message):
         Param(**kwargs)
 
 
 # -- on a node ----------------------------------------------------------------
+
 
 @pytest.fixture
 def make_node():
@@ -150,8 +183,11 @@ def make_node():
     def make(cli_args=()):
         context = Context()
         rclpy.init(args=[], context=context)
-        node = Node('params_test', context=context,
-                    cli_args=['--ros-args', *cli_args] if cli_args else None)
+        node = Node(
+            "params_test",
+            context=context,
+            cli_args=["--ros-args", *cli_args] if cli_args else None,
+        )
         made.append((node, context))
         return node
 
@@ -164,52 +200,72 @@ def make_node():
 @needs_rclpy
 def test_declare_params_values_and_descriptors(make_node):
     from cst_ros.ros.params import declare_params
-    node = make_node(['-p', 'rate_hz:=25.0', '-p', 'model.gamma:=0.5'])
+
+    node = make_node(["-p", "rate_hz:=25.0", "-p", "model.gamma:=0.5"])
     values = declare_params(node, SPECS)
-    assert values == {'rate_hz': 25.0, 'horizon': 100, 'task': 'cartpole', 'gains': [1.0, 2.0],
-                      'frame': 'world', 'model.gamma': 0.5, 'verbose': False}
-    rate = node.describe_parameter('rate_hz')
-    assert (rate.floating_point_range[0].from_value, rate.floating_point_range[0].to_value) == \
-        (1.0, 1000.0)
-    assert node.describe_parameter('horizon').integer_range[0].to_value == 10_000
-    assert node.describe_parameter('frame').read_only
-    assert 'one of: cartpole, pendulum' in node.describe_parameter('task').description
+    assert values == {
+        "rate_hz": 25.0,
+        "horizon": 100,
+        "task": "cartpole",
+        "gains": [1.0, 2.0],
+        "frame": "world",
+        "model.gamma": 0.5,
+        "verbose": False,
+    }
+    rate = node.describe_parameter("rate_hz")
+    assert (rate.floating_point_range[0].from_value, rate.floating_point_range[0].to_value) == (
+        1.0,
+        1000.0,
+    )
+    assert node.describe_parameter("horizon").integer_range[0].to_value == 10_000
+    assert node.describe_parameter("frame").read_only
+    assert "one of: cartpole, pendulum" in node.describe_parameter("task").description
 
 
 @needs_rclpy
-@pytest.mark.parametrize('override, message', [
-    ('rate_hz:=5000.0', 'rate_hz'),
-    ('task:=acrobot', "not one of \\['cartpole', 'pendulum'\\]"),
-    ('gains:=[1.0,20.0]', '20.0 out of range'),
-    ('horizon:=2.5', 'horizon'),
-])
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("rate_hz:=5000.0", "rate_hz"),
+        ("task:=acrobot", "not one of \\['cartpole', 'pendulum'\\]"),
+        ("gains:=[1.0,20.0]", "20.0 out of range"),
+        ("horizon:=2.5", "horizon"),
+    ],
+)
 def test_declare_params_rejects_bad_start_values(make_node, override, message):
     from cst_ros.ros.params import declare_params
+
     with pytest.raises(ValueError, match=message):
-        declare_params(make_node(['-p', override]), SPECS)
+        declare_params(make_node(["-p", override]), SPECS)
 
 
 @needs_rclpy
 def test_later_changes_are_validated_and_logged(make_node, capfd):
     from cst_ros.ros.params import declare_params
+
     node = make_node()
     declare_params(node, SPECS)
 
     def set_one(name, value):
         return node.set_parameters([Parameter(name, value=value)])[0]
 
-    cases = [('rate_hz', 0.5, 'out of range'), ('horizon', 0, 'out of range'),
-             ('task', 'acrobot', 'not one of'), ('gains', [1.0, -1.0], 'out of range'),
-             ('frame', 'map', 'read-only'), ('rate_hz', math.inf, 'out of range'),
-             ('model.gamma', 'high', 'type')]
+    cases = [
+        ("rate_hz", 0.5, "out of range"),
+        ("horizon", 0, "out of range"),
+        ("task", "acrobot", "not one of"),
+        ("gains", [1.0, -1.0], "out of range"),
+        ("frame", "map", "read-only"),
+        ("rate_hz", math.inf, "out of range"),
+        ("model.gamma", "high", "type"),
+    ]
     for name, value, reason in cases:
         result = set_one(name, value)
         assert not result.successful, (name, value)
         assert reason in result.reason, (name, value, result.reason)
-    assert node.get_parameter('rate_hz').value == 50.0
-    assert set_one('rate_hz', 200.0).successful
-    assert set_one('task', 'pendulum').successful
-    assert node.get_parameter('rate_hz').value == 200.0
+    assert node.get_parameter("rate_hz").value == 50.0
+    assert set_one("rate_hz", 200.0).successful
+    assert set_one("task", "pendulum").successful
+    assert node.get_parameter("rate_hz").value == 200.0
     err = capfd.readouterr().err
     assert "rejected parameter change: parameter 'task': 'acrobot' not one of" in err
     assert "rejected parameter change: parameter 'frame' is read-only" in err

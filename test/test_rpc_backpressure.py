@@ -4,6 +4,7 @@ silently, and a flood of requests without an id logs one line, not one per messa
 The server is test/ros_helpers/rpc_server.py in its own process; the test talks raw
 topics, so it sees every single reply (ArrayRpcClient would hide the ids).
 """
+
 import os
 import sys
 import threading
@@ -50,11 +51,11 @@ class RawPeer:
     def __init__(self):
         self.bg = BackgroundNode("_test_backpressure")
         # deep enough for the whole burst: the test measures the server, not its own queues
-        self.pub = self.bg.node.create_publisher(Float64MultiArray, f"{NS}/query",
-                                                 rpc_qos(1000))
+        self.pub = self.bg.node.create_publisher(Float64MultiArray, f"{NS}/query", rpc_qos(1000))
         self.replies, self.cond = [], threading.Condition()
-        self.bg.node.create_subscription(Float64MultiArray, f"{NS}/reply", self._on_reply,
-                                         rpc_qos(1000))
+        self.bg.node.create_subscription(
+            Float64MultiArray, f"{NS}/reply", self._on_reply, rpc_qos(1000)
+        )
 
     def _on_reply(self, msg):
         with self.cond:
@@ -63,15 +64,16 @@ class RawPeer:
 
     def send(self, states, request_id=None, extra=()):
         tags = ([request_id] if request_id else []) + list(extra)
-        self.pub.publish(batch_to_msg(np.asarray(states, dtype=float), tags=tags,
-                                      allow_empty=True))
+        self.pub.publish(
+            batch_to_msg(np.asarray(states, dtype=float), tags=tags, allow_empty=True)
+        )
 
     def wait_replies(self, ids, timeout=20.0):
         ids = set(ids)
         with self.cond:
             assert self.cond.wait_for(
-                lambda: ids <= {t[0] for _, t in self.replies if t}, timeout), \
-                f"missing replies: {sorted(ids - {t[0] for _, t in self.replies if t})[:5]}"
+                lambda: ids <= {t[0] for _, t in self.replies if t}, timeout
+            ), f"missing replies: {sorted(ids - {t[0] for _, t in self.replies if t})[:5]}"
             return [(at, tags) for at, tags in self.replies if tags and tags[0] in ids]
 
     def handshake(self, name, timeout=20.0):
@@ -83,8 +85,9 @@ class RawPeer:
             rid = f"request_id:{name}:{i}"
             self.send(np.empty((0, 0)), rid, ["ping"])
             with self.cond:
-                if self.cond.wait_for(lambda: any(t and t[0] == rid for _, t in self.replies),
-                                      0.2):
+                if self.cond.wait_for(
+                    lambda rid=rid: any(t and t[0] == rid for _, t in self.replies), 0.2
+                ):
                     return
             i += 1
         raise AssertionError("no pong")
@@ -96,13 +99,19 @@ class RawPeer:
 @pytest.fixture(scope="module")
 def server():
     out = Output()
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
-        [str(REPO)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p])}
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join(
+            [str(REPO)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]
+        ),
+    }
     launcher = Launcher(env=env, output=out)
     peer = RawPeer()
     try:
-        launcher.start("echo", [sys.executable, str(SERVER), "--ros-args",
-                                "-r", f"__ns:={NS}", "-r", "__node:=echo"])
+        launcher.start(
+            "echo",
+            [sys.executable, str(SERVER), "--ros-args", "-r", f"__ns:={NS}", "-r", "__node:=echo"],
+        )
         peer.handshake("hello")
         yield launcher, peer, out
     finally:

@@ -1,4 +1,5 @@
 """ArrayRpcClient resends an unanswered request with the same request id."""
+
 import uuid
 
 import numpy as np
@@ -27,8 +28,9 @@ class _ForgetfulServer:
         tags = msg_tags(msg)
         request_id = next(t for t in tags if t.startswith("request_id:"))
         if "ping" in tags:
-            self.pub.publish(batch_to_msg(np.empty((0, 0)), tags=[request_id, "pong"],
-                                          allow_empty=True))
+            self.pub.publish(
+                batch_to_msg(np.empty((0, 0)), tags=[request_id, "pong"], allow_empty=True)
+            )
             return
         self.seen[request_id] = self.seen.get(request_id, 0) + 1
         if self.seen[request_id] > 1:

@@ -1,4 +1,5 @@
 """`cst-ros table1` end to end on a tiny grid: table, JSON schema, plot, bad arguments."""
+
 import json
 import subprocess
 import sys
@@ -23,25 +24,53 @@ def tiny_config(tmp_path):
 
 def test_table1_prints_the_table_and_writes_json_and_png(tiny_config, tmp_path, capsys):
     out_json, out_png = tmp_path / "t.json", tmp_path / "t.png"
-    assert table1.main(["--experiment", tiny_config, "--seeds", "2", "--samples", "200,300",
-                        "--workers", "1", "--json", str(out_json), "--plot", str(out_png),
-                        "--quiet"]) == 0
+    assert (
+        table1.main(
+            [
+                "--experiment",
+                tiny_config,
+                "--seeds",
+                "2",
+                "--samples",
+                "200,300",
+                "--workers",
+                "1",
+                "--json",
+                str(out_json),
+                "--plot",
+                str(out_png),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     text = capsys.readouterr().out
     assert "no_transfer" in text and "uniform" in text and "paper" in text
     assert "paired differences" in text and "speed-up" in text
     doc = json.loads(out_json.read_text())
     assert doc["schema_version"] == table1.SCHEMA_VERSION
     assert doc["seeds"] == [0, 1] and doc["samples"] == [200, 300]
-    assert len(doc["rows"]) == 2 * 2 * 3               # seeds x samples x arms
+    assert len(doc["rows"]) == 2 * 2 * 3  # seeds x samples x arms
     assert {r["arm"] for r in doc["rows"]} == {"transfer", "no_transfer", "uniform"}
     for r in doc["rows"]:
-        assert {"alg4_rounds_to_near_optimal", "alg4_seconds_to_near_optimal",
-                "alg4_stop_reason", "pi_tr_seconds"} <= set(r)
+        assert {
+            "alg4_rounds_to_near_optimal",
+            "alg4_seconds_to_near_optimal",
+            "alg4_stop_reason",
+            "pi_tr_seconds",
+        } <= set(r)
     assert {d["baseline"] for d in doc["paired"]} == {"no_transfer", "uniform"}
     assert {s["metric"] for s in doc["speedup"]} == {"rounds", "seconds"}
     entry = doc["summary"][0]
-    assert set(entry) >= {"experiment", "samples", "arm", "seeds", "fixed_final_reward",
-                          "alg4_iterations", "alg4_seconds"}
+    assert set(entry) >= {
+        "experiment",
+        "samples",
+        "arm",
+        "seeds",
+        "fixed_final_reward",
+        "alg4_iterations",
+        "alg4_seconds",
+    }
     assert set(entry["fixed_final_reward"]) == {"mean", "ci95"}
     assert out_png.stat().st_size > 1000
 
@@ -49,24 +78,41 @@ def test_table1_prints_the_table_and_writes_json_and_png(tiny_config, tmp_path, 
 def test_table1_is_deterministic_across_worker_counts(tiny_config, tmp_path):
     a, b = tmp_path / "a.json", tmp_path / "b.json"
     for workers, path in ((1, a), (2, b)):
-        table1.main(["--experiment", tiny_config, "--seeds", "2", "--samples", "200",
-                     "--workers", str(workers), "--json", str(path), "--quiet"])
+        table1.main(
+            [
+                "--experiment",
+                tiny_config,
+                "--seeds",
+                "2",
+                "--samples",
+                "200",
+                "--workers",
+                str(workers),
+                "--json",
+                str(path),
+                "--quiet",
+            ]
+        )
     ra, rb = (json.loads(p.read_text())["rows"] for p in (a, b))
     strip = lambda rows: [{k: v for k, v in r.items() if "seconds" not in k} for r in rows]  # noqa: E731
     assert strip(ra) == strip(rb)
 
 
-@pytest.mark.parametrize("args, message", [
-    (["--seeds", "0"], "--seeds"),
-    (["--samples", "ten"], "--samples"),
-    (["--samples", "0"], "--samples"),
-    (["--experiment", "triple_mass"], "triple_mass"),
-    (["--set", "fvi.nope=1"], "fvi.nope"),
-    (["--set", "fvi.sample_handling"], "KEY=VALUE"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--seeds", "0"], "--seeds"),
+        (["--samples", "ten"], "--samples"),
+        (["--samples", "0"], "--samples"),
+        (["--experiment", "triple_mass"], "triple_mass"),
+        (["--set", "fvi.nope=1"], "fvi.nope"),
+        (["--set", "fvi.sample_handling"], "KEY=VALUE"),
+    ],
+)
 def test_table1_rejects_bad_arguments(args, message):
-    proc = subprocess.run([sys.executable, "-m", "cst_ros.cli", "table1", *args],
-                          capture_output=True, text=True)
+    proc = subprocess.run(
+        [sys.executable, "-m", "cst_ros.cli", "table1", *args], capture_output=True, text=True
+    )
     assert proc.returncode != 0
     assert message in proc.stderr
     assert "Traceback" not in proc.stderr
@@ -74,9 +120,28 @@ def test_table1_rejects_bad_arguments(args, message):
 
 def test_set_overrides_a_parameter_of_every_experiment(tiny_config, tmp_path):
     out = tmp_path / "o.json"
-    assert table1.main(["--experiment", tiny_config, "--seeds", "1", "--samples", "200",
-                        "--workers", "1", "--json", str(out), "--quiet",
-                        "--set", "fvi.sample_handling=replace", "--set", "fvi.max_outer=2"]) == 0
+    assert (
+        table1.main(
+            [
+                "--experiment",
+                tiny_config,
+                "--seeds",
+                "1",
+                "--samples",
+                "200",
+                "--workers",
+                "1",
+                "--json",
+                str(out),
+                "--quiet",
+                "--set",
+                "fvi.sample_handling=replace",
+                "--set",
+                "fvi.max_outer=2",
+            ]
+        )
+        == 0
+    )
     doc = json.loads(out.read_text())
     (params,) = doc["experiments"].values()
     assert params["fvi"]["sample_handling"] == "replace" and params["fvi"]["max_outer"] == 2

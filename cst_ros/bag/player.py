@@ -15,13 +15,19 @@ new calls to anyone watching.
 
 from __future__ import annotations
 
+# isort: off
+# first, before the heavy imports: a stop request meanwhile is remembered, not raised
+from cst_ros.ros import early_signals  # noqa: F401
+# isort: on
+
 import argparse
 import signal
 import sys
 import threading
 import time
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
-from typing import Any, Dict, Iterable, Iterator, Optional, Sequence, Tuple
+from typing import Any
 
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
@@ -33,13 +39,13 @@ from rclpy.utilities import remove_ros_args
 from .reader import BagError, RawMessage, bag_info, iter_raw
 from .recorder import message_class
 
-__all__ = ['BagPlayer', 'add_play_arguments', 'main', 'playback_qos', 'schedule']
+__all__ = ["BagPlayer", "add_play_arguments", "main", "playback_qos", "schedule"]
 
-_SERVICE_EVENT_SUFFIX = '/_service_event'
+_SERVICE_EVENT_SUFFIX = "/_service_event"
 _VOLATILE_DEPTH = 100  # absorbs a subscriber that briefly falls behind a recorded burst
 
 
-def playback_qos(offers: Sequence[Dict[str, Any]]) -> QoSProfile:
+def playback_qos(offers: Sequence[dict[str, Any]]) -> QoSProfile:
     """Return the publisher QoS for a topic recorded with these offered profiles.
 
     Parameters
@@ -47,11 +53,11 @@ def playback_qos(offers: Sequence[Dict[str, Any]]) -> QoSProfile:
     offers : list of dict
         ``offered_qos_profiles`` of the channel (rosbag2 v9 mapping form).
     """
-    reliability = {o.get('reliability') for o in offers}
-    durability = {o.get('durability') for o in offers}
+    reliability = {o.get("reliability") for o in offers}
+    durability = {o.get("durability") for o in offers}
     if offers and len(reliability) == 1 and len(durability) == 1:
-        reliable = reliability != {'best_effort'}
-        latched = durability == {'transient_local'}
+        reliable = reliability != {"best_effort"}
+        latched = durability == {"transient_local"}
     else:
         # Mixed or unknown offers: rosbag2 falls back to its default profile.
         reliable, latched = True, False
@@ -59,11 +65,13 @@ def playback_qos(offers: Sequence[Dict[str, Any]]) -> QoSProfile:
         history=HistoryPolicy.KEEP_LAST,
         depth=max(1, len(offers)) if latched else _VOLATILE_DEPTH,
         reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
-        durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
+        durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE,
+    )
 
 
-def schedule(messages: Iterable[RawMessage], rate: float,
-             start: float = 0.0) -> Iterator[Tuple[float, RawMessage]]:
+def schedule(
+    messages: Iterable[RawMessage], rate: float, start: float = 0.0
+) -> Iterator[tuple[float, RawMessage]]:
     """Pair each message with its due time: ``start + (log_time - first) / rate``.
 
     Parameters
@@ -76,7 +84,7 @@ def schedule(messages: Iterable[RawMessage], rate: float,
         Due time of the first message (seconds, any monotonic clock).
     """
     if rate <= 0:
-        raise ValueError('rate must be > 0')
+        raise ValueError("rate must be > 0")
     first = None
     for message in messages:
         if first is None:
@@ -104,50 +112,63 @@ class BagPlayer(Node):
         Also republish ``/_service_event`` topics.
     """
 
-    def __init__(self, path, *, rate: float = 1.0, topics: Optional[Iterable[str]] = None,
-                 loop: bool = False, wait_for_subscribers: float = 0.0,
-                 services: bool = False, **node_kwargs):
-        super().__init__('bag_player', **node_kwargs)
+    def __init__(
+        self,
+        path,
+        *,
+        rate: float = 1.0,
+        topics: Iterable[str] | None = None,
+        loop: bool = False,
+        wait_for_subscribers: float = 0.0,
+        services: bool = False,
+        **node_kwargs,
+    ):
+        super().__init__("bag_player", **node_kwargs)
         if rate <= 0:
-            raise BagError(f'--rate must be > 0, got {rate}')
+            raise BagError(f"--rate must be > 0, got {rate}")
         self.path = Path(path)
         self._rate = float(rate)
         self._loop = bool(loop)
         self._wait = float(wait_for_subscribers)
         info = bag_info(self.path)
-        recorded = {t['name']: t for t in info['topics']}
+        recorded = {t["name"]: t for t in info["topics"]}
         if topics is not None:
             wanted = list(dict.fromkeys(topics))
             missing = [t for t in wanted if t not in recorded]
             if missing:
-                raise BagError(f'{self.path} has no topic(s) {", ".join(missing)}; it has '
-                               f'{", ".join(sorted(recorded)) or "none"}')
+                raise BagError(
+                    f"{self.path} has no topic(s) {', '.join(missing)}; it has "
+                    f"{', '.join(sorted(recorded)) or 'none'}"
+                )
         else:
-            wanted = [name for name in recorded
-                      if services or not name.endswith(_SERVICE_EVENT_SUFFIX)]
-        self._pubs: Dict[str, Any] = {}
+            wanted = [
+                name for name in recorded if services or not name.endswith(_SERVICE_EVENT_SUFFIX)
+            ]
+        self._pubs: dict[str, Any] = {}
         for name in wanted:
             topic = recorded[name]
-            if topic['count'] == 0:
+            if topic["count"] == 0:
                 continue
             try:
-                cls = message_class(topic['type'])
+                cls = message_class(topic["type"])
             except ImportError as err:
-                self.get_logger().warning(f'Not playing {name}: type {topic["type"]} is not '
-                                          f'installed ({err})')
+                self.get_logger().warning(
+                    f"Not playing {name}: type {topic['type']} is not installed ({err})"
+                )
                 continue
-            qos = playback_qos(topic['offered_qos_profiles'])
+            qos = playback_qos(topic["offered_qos_profiles"])
             self._pubs[name] = self.create_publisher(cls, name, qos)
             self.get_logger().info(
-                f'Publishing {name} [{topic["type"]}] ({qos.reliability.name.lower()}, '
-                f'{qos.durability.name.lower()}, depth {qos.depth})')
-        self._count = sum(recorded[n]['count'] for n in self._pubs)
+                f"Publishing {name} [{topic['type']}] ({qos.reliability.name.lower()}, "
+                f"{qos.durability.name.lower()}, depth {qos.depth})"
+            )
+        self._count = sum(recorded[n]["count"] for n in self._pubs)
         self.published = 0
         self.passes = 0
         self.finished = threading.Event()
         self._stop = threading.Event()
-        self._error: Optional[BaseException] = None
-        self._thread = threading.Thread(target=self._run, name='bag_player', daemon=True)
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="bag_player", daemon=True)
 
     def start(self) -> None:
         """Start playing in a background thread (the caller keeps spinning the node)."""
@@ -158,7 +179,7 @@ class BagPlayer(Node):
         self._stop.set()
 
     @property
-    def error(self) -> Optional[BaseException]:
+    def error(self) -> BaseException | None:
         """The exception that ended playback early, if any."""
         return self._error
 
@@ -170,15 +191,16 @@ class BagPlayer(Node):
             self._stop.wait(0.01)
         lonely = [t for t, p in self._pubs.items() if p.get_subscription_count() == 0]
         if lonely:
-            self.get_logger().info(f'No subscriber yet on {", ".join(lonely)}; playing anyway')
+            self.get_logger().info(f"No subscriber yet on {', '.join(lonely)}; playing anyway")
 
     def _run(self) -> None:
         try:
             if self._wait > 0:
                 self._wait_for_subscribers()
             self.get_logger().info(
-                f'Playing {self._count} messages on {len(self._pubs)} topics from '
-                f'{self.path} at rate {self._rate:g}{" (looping)" if self._loop else ""}')
+                f"Playing {self._count} messages on {len(self._pubs)} topics from "
+                f"{self.path} at rate {self._rate:g}{' (looping)' if self._loop else ''}"
+            )
             topics = sorted(self._pubs)
             while not self._stop.is_set():
                 start = time.monotonic()
@@ -195,41 +217,63 @@ class BagPlayer(Node):
             for pub in self._pubs.values():
                 if pub.qos_profile.reliability == ReliabilityPolicy.RELIABLE:
                     pub.wait_for_all_acked(rclpy.duration.Duration(seconds=2.0))
-            self.get_logger().info(f'Done: published {self.published} messages')
+            self.get_logger().info(f"Done: published {self.published} messages")
         except BaseException as err:  # reported by main(); the thread must not die silently
             self._error = err
-            self.get_logger().error(f'Playback failed: {err}')
+            self.get_logger().error(f"Playback failed: {err}")
         finally:
             self.finished.set()
 
 
 def add_play_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``bag play`` options to ``parser``."""
-    parser.add_argument('bag', help='the .mcap file to play')
-    parser.add_argument('--rate', '-r', type=float, default=1.0,
-                        help='speed factor, e.g. 2.0 plays twice as fast (default 1.0)')
-    parser.add_argument('--topics', nargs='+', metavar='TOPIC',
-                        help='play only these topics (default: all but service events)')
-    parser.add_argument('--loop', '-l', action='store_true',
-                        help='start over at the end, until interrupted')
-    parser.add_argument('--wait-for-subscribers', type=float, default=0.0, metavar='SECONDS',
-                        help='wait up to SECONDS for every topic to have a subscriber '
-                             'before the first message (default 0)')
-    parser.add_argument('--services', action='store_true',
-                        help='also republish /_service_event topics')
+    parser.add_argument("bag", help="the .mcap file to play")
+    parser.add_argument(
+        "--rate",
+        "-r",
+        type=float,
+        default=1.0,
+        help="speed factor, e.g. 2.0 plays twice as fast (default 1.0)",
+    )
+    parser.add_argument(
+        "--topics",
+        nargs="+",
+        metavar="TOPIC",
+        help="play only these topics (default: all but service events)",
+    )
+    parser.add_argument(
+        "--loop", "-l", action="store_true", help="start over at the end, until interrupted"
+    )
+    parser.add_argument(
+        "--wait-for-subscribers",
+        type=float,
+        default=0.0,
+        metavar="SECONDS",
+        help="wait up to SECONDS for every topic to have a subscriber "
+        "before the first message (default 0)",
+    )
+    parser.add_argument(
+        "--services", action="store_true", help="also republish /_service_event topics"
+    )
 
 
 def run(args: argparse.Namespace, ros_args: Sequence[str] = ()) -> int:
     """Play according to parsed :func:`add_play_arguments` options; return the exit code."""
-    rclpy.init(args=['bag_player', *ros_args], signal_handler_options=SignalHandlerOptions.NO)
+    rclpy.init(args=["bag_player", *ros_args], signal_handler_options=SignalHandlerOptions.NO)
     stop = threading.Event()
-    previous = {s: signal.signal(s, lambda *_: stop.set())
-                for s in (signal.SIGINT, signal.SIGTERM)}
+    previous = {
+        s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)
+    }
     node = None
     try:
-        node = BagPlayer(args.bag, rate=args.rate, topics=args.topics, loop=args.loop,
-                         wait_for_subscribers=args.wait_for_subscribers,
-                         services=args.services)
+        node = BagPlayer(
+            args.bag,
+            rate=args.rate,
+            topics=args.topics,
+            loop=args.loop,
+            wait_for_subscribers=args.wait_for_subscribers,
+            services=args.services,
+        )
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         node.start()
@@ -238,8 +282,11 @@ def run(args: argparse.Namespace, ros_args: Sequence[str] = ()) -> int:
         node.stop()
         node.finished.wait(5.0)
         if node.error is not None:
-            raise node.error if isinstance(node.error, BagError) else BagError(
-                f'playback failed: {node.error}')
+            raise (
+                node.error
+                if isinstance(node.error, BagError)
+                else BagError(f"playback failed: {node.error}")
+            )
         return 0
     finally:
         if node is not None:
@@ -250,19 +297,19 @@ def run(args: argparse.Namespace, ros_args: Sequence[str] = ()) -> int:
             signal.signal(sig, handler)
 
 
-def main(argv: Optional[Sequence[str]] = None) -> int:
+def main(argv: Sequence[str] | None = None) -> int:
     """``bag_player BAG [--rate R] [--topics ...] [--loop]`` (ROS args after ``--ros-args``)."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    ros_args = argv[argv.index('--ros-args'):] if '--ros-args' in argv else []
-    parser = argparse.ArgumentParser(prog='bag_player', description=__doc__.splitlines()[0])
+    ros_args = argv[argv.index("--ros-args") :] if "--ros-args" in argv else []
+    parser = argparse.ArgumentParser(prog="bag_player", description=__doc__.splitlines()[0])
     add_play_arguments(parser)
-    args = parser.parse_args(remove_ros_args(['bag_player', *argv])[1:])
+    args = parser.parse_args(remove_ros_args(["bag_player", *argv])[1:])
     try:
         return run(args, ros_args)
     except BagError as err:
-        print(f'bag_player: {err}', file=sys.stderr)
+        print(f"bag_player: {err}", file=sys.stderr)
         return 1
 
 
-if __name__ == '__main__':
+if __name__ == "__main__":
     sys.exit(main())

@@ -17,10 +17,11 @@ import io
 import os
 import struct
 import zlib
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Callable, Dict, Iterable, Iterator, List, NamedTuple, Optional, Union
+from typing import Any, NamedTuple
 
 import zstandard
 from mcap.data_stream import ReadDataStream
@@ -30,26 +31,34 @@ from mcap.reader import SeekingReader
 from mcap.records import Channel, Chunk, Footer, Header, Message, Metadata, Schema, Statistics
 from mcap.stream_reader import breakup_chunk
 
-from .writer import BagError, BagWriter, DEFAULT_CHUNK_SIZE
+from .writer import DEFAULT_CHUNK_SIZE, BagError, BagWriter
 
 __all__ = [
-    'BagError',
-    'RawMessage',
-    'TruncatedBagError',
-    'bag_info',
-    'format_info',
-    'iter_raw',
-    'recover',
-    'scan',
+    "BagError",
+    "RawMessage",
+    "TruncatedBagError",
+    "bag_info",
+    "format_info",
+    "iter_raw",
+    "recover",
+    "scan",
 ]
 
-_MAGIC = b'\x89MCAP0\r\n'
+_MAGIC = b"\x89MCAP0\r\n"
 # What a torn or corrupted record raises while being parsed: CRC mismatches are
 # ValueErrors, zstd raises ZstdError, lz4 RuntimeError, short reads EndOfFile (McapError).
-_DECODE_ERRORS = (McapError, ValueError, struct.error, UnicodeDecodeError, zlib.error,
-                  zstandard.ZstdError, RuntimeError, EOFError)
+_DECODE_ERRORS = (
+    McapError,
+    ValueError,
+    struct.error,
+    UnicodeDecodeError,
+    zlib.error,
+    zstandard.ZstdError,
+    RuntimeError,
+    EOFError,
+)
 _FOOTER_LENGTH = 1 + 8 + 8 + 8 + 4  # opcode + length + summary_start + offset_start + crc
-PathLike = Union[str, os.PathLike]
+PathLike = str | os.PathLike
 
 
 class TruncatedBagError(BagError):
@@ -61,7 +70,7 @@ class TruncatedBagError(BagError):
         What a linear scan of the file found (complete chunks, messages, ...).
     """
 
-    def __init__(self, message: str, scan_result: 'ScanResult'):
+    def __init__(self, message: str, scan_result: ScanResult):
         super().__init__(message)
         self.scan = scan_result
 
@@ -100,62 +109,69 @@ class ScanResult:
     """
 
     size: int
-    header: Optional[Header] = None
+    header: Header | None = None
     complete: bool = False
     chunks: int = 0
     messages: int = 0
     valid_until: int = 0
-    stop_reason: str = ''
-    schemas: Dict[int, Schema] = field(default_factory=dict)
-    channels: Dict[int, Channel] = field(default_factory=dict)
-    channel_counts: Dict[int, int] = field(default_factory=dict)
-    metadata: List[Metadata] = field(default_factory=list)
-    start_ns: Optional[int] = None
-    end_ns: Optional[int] = None
+    stop_reason: str = ""
+    schemas: dict[int, Schema] = field(default_factory=dict)
+    channels: dict[int, Channel] = field(default_factory=dict)
+    channel_counts: dict[int, int] = field(default_factory=dict)
+    metadata: list[Metadata] = field(default_factory=list)
+    start_ns: int | None = None
+    end_ns: int | None = None
 
 
 # --------------------------------------------------------------------------------------
 # Checks shared by every entry point
 # --------------------------------------------------------------------------------------
 
+
 def _check_file(path: Path) -> int:
     """Return the size of ``path`` or raise BagError if it cannot be an MCAP file."""
     if not path.exists():
-        raise BagError(f'{path}: no such file')
+        raise BagError(f"{path}: no such file")
     if path.is_dir():
-        raise BagError(f'{path} is a directory; give the .mcap file inside it')
+        raise BagError(f"{path} is a directory; give the .mcap file inside it")
     size = path.stat().st_size
     if size == 0:
-        raise BagError(f'{path} is empty (0 bytes): the recorder wrote nothing, '
-                       'there is nothing to read or recover')
-    with open(path, 'rb') as handle:
+        raise BagError(
+            f"{path} is empty (0 bytes): the recorder wrote nothing, "
+            "there is nothing to read or recover"
+        )
+    with open(path, "rb") as handle:
         start = handle.read(len(_MAGIC))
-    if start != _MAGIC[:len(start)] or len(start) < len(_MAGIC):
-        if start == _MAGIC[:len(start)]:
-            raise BagError(f'{path} is truncated inside the MCAP magic ({size} bytes): '
-                           'nothing to recover')
-        raise BagError(f'{path} is not an MCAP file (it starts with {start!r}, '
-                       f'an MCAP file starts with {_MAGIC!r})')
+    if start != _MAGIC[: len(start)] or len(start) < len(_MAGIC):
+        if start == _MAGIC[: len(start)]:
+            raise BagError(
+                f"{path} is truncated inside the MCAP magic ({size} bytes): nothing to recover"
+            )
+        raise BagError(
+            f"{path} is not an MCAP file (it starts with {start!r}, "
+            f"an MCAP file starts with {_MAGIC!r})"
+        )
     return size
 
 
-def _check_profile(path: Path, header: Optional[Header]) -> None:
+def _check_profile(path: Path, header: Header | None) -> None:
     if header is None:
-        raise BagError(f'{path} has no MCAP Header record: not a valid MCAP file')
-    if header.profile != 'ros2':
-        shown = f'profile {header.profile!r}' if header.profile else 'no profile'
+        raise BagError(f"{path} has no MCAP Header record: not a valid MCAP file")
+    if header.profile != "ros2":
+        shown = f"profile {header.profile!r}" if header.profile else "no profile"
         raise BagError(
             f"{path} is an MCAP file with {shown} (written by {header.library or 'unknown'}), "
-            "not a ROS 2 bag (profile 'ros2'); it cannot be read or played as one")
+            "not a ROS 2 bag (profile 'ros2'); it cannot be read or played as one"
+        )
 
 
 def _has_footer(path: Path, size: int) -> bool:
     if size < 2 * len(_MAGIC) + _FOOTER_LENGTH:
         return False
-    with open(path, 'rb') as handle:
+    with open(path, "rb") as handle:
         handle.seek(size - len(_MAGIC) - _FOOTER_LENGTH)
         tail = handle.read()
-    return tail[-len(_MAGIC):] == _MAGIC and tail[0] == Opcode.FOOTER
+    return tail[-len(_MAGIC) :] == _MAGIC and tail[0] == Opcode.FOOTER
 
 
 def _parse(cls, body: bytes, length: int = 0):
@@ -167,8 +183,8 @@ def _parse(cls, body: bytes, length: int = 0):
 # Linear scan (works on truncated files)
 # --------------------------------------------------------------------------------------
 
-def scan(path: PathLike,
-         on_record: Optional[Callable[[Any], None]] = None) -> ScanResult:
+
+def scan(path: PathLike, on_record: Callable[[Any], None] | None = None) -> ScanResult:
     """Walk an MCAP file record by record, stopping at the first incomplete one.
 
     Parameters
@@ -209,7 +225,8 @@ def _walk(path: Path, result: ScanResult) -> Iterator[Any]:
         elif isinstance(record, Message):
             result.messages += 1
             result.channel_counts[record.channel_id] = (
-                result.channel_counts.get(record.channel_id, 0) + 1)
+                result.channel_counts.get(record.channel_id, 0) + 1
+            )
             t = record.log_time
             result.start_ns = t if result.start_ns is None else min(result.start_ns, t)
             result.end_ns = t if result.end_ns is None else max(result.end_ns, t)
@@ -217,36 +234,40 @@ def _walk(path: Path, result: ScanResult) -> Iterator[Any]:
             result.metadata.append(record)
         return record
 
-    with open(path, 'rb') as handle:
+    with open(path, "rb") as handle:
         handle.seek(len(_MAGIC))
         offset = len(_MAGIC)
         while True:
             head = handle.read(9)
             if len(head) < 9:
                 result.stop_reason = (
-                    'the file ends without a footer' if not head
-                    else f'the file ends inside a record header at byte {offset}')
+                    "the file ends without a footer"
+                    if not head
+                    else f"the file ends inside a record header at byte {offset}"
+                )
                 break
-            opcode, length = struct.unpack('<BQ', head)
+            opcode, length = struct.unpack("<BQ", head)
             if length > size - offset - 9:
                 name = Opcode(opcode).name if opcode in Opcode._value2member_map_ else opcode
-                result.stop_reason = (f'the last {name} record at byte {offset} is cut off '
-                                      f'({size - offset - 9} of {length} bytes present)')
+                result.stop_reason = (
+                    f"the last {name} record at byte {offset} is cut off "
+                    f"({size - offset - 9} of {length} bytes present)"
+                )
                 break
             body = handle.read(length)
-            records: List[Any] = []
+            records: list[Any] = []
             try:
                 if opcode == Opcode.HEADER:
                     result.header = _parse(Header, body)
                     _check_profile(path, result.header)
                 elif result.header is None:
-                    raise BagError(f'{path} does not start with an MCAP Header record')
+                    raise BagError(f"{path} does not start with an MCAP Header record")
                 elif opcode == Opcode.FOOTER:
                     _parse(Footer, body)
                     if handle.read(len(_MAGIC)) == _MAGIC:
                         result.complete = True
                     else:
-                        result.stop_reason = 'the footer is not followed by the closing magic'
+                        result.stop_reason = "the footer is not followed by the closing magic"
                     break
                 elif opcode == Opcode.DATA_END:
                     in_data_section = False
@@ -267,8 +288,9 @@ def _walk(path: Path, result: ScanResult) -> Iterator[Any]:
             except BagError:
                 raise
             except _DECODE_ERRORS as err:
-                result.stop_reason = (f'the record at byte {offset} is corrupt '
-                                      f'({type(err).__name__}: {err})')
+                result.stop_reason = (
+                    f"the record at byte {offset} is corrupt ({type(err).__name__}: {err})"
+                )
                 break
             offset += 9 + length
             if in_data_section or opcode == Opcode.DATA_END:
@@ -276,22 +298,24 @@ def _walk(path: Path, result: ScanResult) -> Iterator[Any]:
             for record in records:
                 yield account(record)
     if result.header is None:
-        raise BagError(f'{path} is truncated before its MCAP Header record: nothing to recover')
+        raise BagError(f"{path} is truncated before its MCAP Header record: nothing to recover")
 
 
 def _truncation_message(path: Path, result: ScanResult) -> str:
     lost = result.size - result.valid_until
     return (
-        f'{path} is truncated: {result.stop_reason} (the recorder was probably killed '
-        f'before it could finish the file). {result.chunks} complete chunk(s) with '
-        f'{result.messages} message(s) on {len(result.channel_counts)} topic(s) can be '
-        f'recovered; the last {lost} byte(s) are lost. Repair it with '
-        f'`bag recover {path} <new.mcap>`.')
+        f"{path} is truncated: {result.stop_reason} (the recorder was probably killed "
+        f"before it could finish the file). {result.chunks} complete chunk(s) with "
+        f"{result.messages} message(s) on {len(result.channel_counts)} topic(s) can be "
+        f"recovered; the last {lost} byte(s) are lost. Repair it with "
+        f"`bag recover {path} <new.mcap>`."
+    )
 
 
 # --------------------------------------------------------------------------------------
 # Complete files: summary fast path
 # --------------------------------------------------------------------------------------
+
 
 def _open_complete(path: Path):
     """Return (size, reader, header, summary, open handle) of a finished file, else raise."""
@@ -299,10 +323,9 @@ def _open_complete(path: Path):
     if not _has_footer(path, size):
         result = scan(path)
         if result.complete:  # a footer exists, but bytes follow the closing magic
-            raise BagError(f'{path} has data after its MCAP footer; rewrite it with '
-                           '`bag recover`')
+            raise BagError(f"{path} has data after its MCAP footer; rewrite it with `bag recover`")
         raise TruncatedBagError(_truncation_message(path, result), result)
-    handle = open(path, 'rb')
+    handle = open(path, "rb")
     try:
         reader = SeekingReader(handle, validate_crcs=True)
         header = reader.get_header()
@@ -313,8 +336,9 @@ def _open_complete(path: Path):
         raise
     except _DECODE_ERRORS as err:
         handle.close()
-        raise BagError(f'{path} has an unreadable MCAP summary ({err}); '
-                       'try `bag recover` to rebuild it') from None
+        raise BagError(
+            f"{path} has an unreadable MCAP summary ({err}); try `bag recover` to rebuild it"
+        ) from None
     return size, reader, header, summary, handle
 
 
@@ -327,21 +351,21 @@ def _yaml_load(text: str) -> Any:
         return None
 
 
-def _topic_entry(channel: Channel, schema: Optional[Schema], count: int) -> Dict[str, Any]:
-    qos_text = channel.metadata.get('offered_qos_profiles', '')
+def _topic_entry(channel: Channel, schema: Schema | None, count: int) -> dict[str, Any]:
+    qos_text = channel.metadata.get("offered_qos_profiles", "")
     qos = _yaml_load(qos_text) if qos_text else []
     return {
-        'name': channel.topic,
-        'type': schema.name if schema is not None else '',
-        'count': count,
-        'serialization_format': channel.message_encoding,
-        'offered_qos_profiles': qos if isinstance(qos, list) else [],
-        'type_hash': channel.metadata.get('topic_type_hash', ''),
-        'schema_encoding': schema.encoding if schema is not None else '',
+        "name": channel.topic,
+        "type": schema.name if schema is not None else "",
+        "count": count,
+        "serialization_format": channel.message_encoding,
+        "offered_qos_profiles": qos if isinstance(qos, list) else [],
+        "type_hash": channel.metadata.get("topic_type_hash", ""),
+        "schema_encoding": schema.encoding if schema is not None else "",
     }
 
 
-def bag_info(path: PathLike) -> Dict[str, Any]:
+def bag_info(path: PathLike) -> dict[str, Any]:
     """Describe a bag like ``ros2 bag info`` does.
 
     Parameters
@@ -372,12 +396,12 @@ def bag_info(path: PathLike) -> Dict[str, Any]:
     path = Path(path)
     size, reader, header, summary, handle = _open_complete(path)
     try:
-        metadata: Dict[str, Dict[str, str]] = {}
+        metadata: dict[str, dict[str, str]] = {}
         try:
             for record in reader.iter_metadata():
                 metadata[record.name] = dict(record.metadata)
         except _DECODE_ERRORS as err:
-            raise BagError(f'{path}: a metadata record is unreadable ({err})') from None
+            raise BagError(f"{path}: a metadata record is unreadable ({err})") from None
         if summary is None or summary.statistics is None:
             # A writer without summary/statistics: count by scanning (ros2 bag info would fail).
             result = scan(path)
@@ -394,62 +418,63 @@ def bag_info(path: PathLike) -> Dict[str, Any]:
             start = stats.message_start_time if message_count else None
             end = stats.message_end_time if message_count else None
             chunk_count = stats.chunk_count
-            compression = sorted({c.compression or 'none' for c in summary.chunk_indexes})
+            compression = sorted({c.compression or "none" for c in summary.chunk_indexes})
     finally:
         handle.close()
     topics = [
         _topic_entry(ch, schemas.get(ch.schema_id), counts.get(ch.id, 0))
         for ch in channels.values()
     ]
-    topics.sort(key=lambda t: t['name'])
+    topics.sort(key=lambda t: t["name"])
     rosbag2 = None
-    if 'rosbag2' in metadata and 'serialized_metadata' in metadata['rosbag2']:
-        loaded = _yaml_load(metadata['rosbag2']['serialized_metadata'])
+    if "rosbag2" in metadata and "serialized_metadata" in metadata["rosbag2"]:
+        loaded = _yaml_load(metadata["rosbag2"]["serialized_metadata"])
         rosbag2 = loaded if isinstance(loaded, dict) else None
     duration = (end - start) if start is not None else 0
-    suffix = '/_service_event'
+    suffix = "/_service_event"
     return {
-        'path': str(path),
-        'size': size,
-        'storage_identifier': 'mcap',
-        'profile': header.profile,
-        'library': header.library,
-        'message_count': message_count,
-        'start_ns': start,
-        'end_ns': end,
-        'duration_ns': duration,
-        'duration_s': duration / 1e9,
-        'chunk_count': chunk_count,
-        'compression': compression,
-        'topics': topics,
-        'types': sorted({t['type'] for t in topics if t['type']}),
-        'services': sorted(t['name'][:-len(suffix)] for t in topics
-                           if t['name'].endswith(suffix)),
-        'metadata': metadata,
-        'rosbag2_metadata': rosbag2,
-        'ros_distro': (rosbag2 or {}).get('ros_distro', '') or metadata.get(
-            'rosbag2', {}).get('ROS_DISTRO', ''),
+        "path": str(path),
+        "size": size,
+        "storage_identifier": "mcap",
+        "profile": header.profile,
+        "library": header.library,
+        "message_count": message_count,
+        "start_ns": start,
+        "end_ns": end,
+        "duration_ns": duration,
+        "duration_s": duration / 1e9,
+        "chunk_count": chunk_count,
+        "compression": compression,
+        "topics": topics,
+        "types": sorted({t["type"] for t in topics if t["type"]}),
+        "services": sorted(
+            t["name"][: -len(suffix)] for t in topics if t["name"].endswith(suffix)
+        ),
+        "metadata": metadata,
+        "rosbag2_metadata": rosbag2,
+        "ros_distro": (rosbag2 or {}).get("ros_distro", "")
+        or metadata.get("rosbag2", {}).get("ROS_DISTRO", ""),
     }
 
 
 def _human_size(size: float) -> str:
-    for unit in ('B', 'KiB', 'MiB', 'GiB'):
-        if size < 1024 or unit == 'GiB':
-            return f'{size:.1f} {unit}' if unit != 'B' else f'{int(size)} B'
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if size < 1024 or unit == "GiB":
+            return f"{size:.1f} {unit}" if unit != "B" else f"{int(size)} B"
         size /= 1024
-    return f'{size:.1f} TiB'
+    return f"{size:.1f} TiB"
 
 
-def _stamp(ns: Optional[int]) -> str:
+def _stamp(ns: int | None) -> str:
     if ns is None:
-        return '-'
+        return "-"
     moment = datetime.fromtimestamp(ns / 1e9, tz=timezone.utc).astimezone()
     return f"{moment.strftime('%b %d %Y %H:%M:%S.%f')[:-3]} ({ns / 1e9:.3f})"
 
 
-def format_info(info: Dict[str, Any]) -> str:
+def format_info(info: dict[str, Any]) -> str:
     """Render :func:`bag_info` output in the layout of ``ros2 bag info``."""
-    pad = ' ' * 19
+    pad = " " * 19
     lines = [
         f"Files:             {info['path']}",
         f"Bag size:          {_human_size(info['size'])}",
@@ -461,32 +486,39 @@ def format_info(info: Dict[str, Any]) -> str:
         f"Messages:          {info['message_count']}",
         f"Chunks:            {info['chunk_count']} ({', '.join(info['compression']) or '-'})",
     ]
-    regular = [t for t in info['topics'] if not t['name'].endswith('/_service_event')]
-    services = [t for t in info['topics'] if t['name'].endswith('/_service_event')]
+    regular = [t for t in info["topics"] if not t["name"].endswith("/_service_event")]
+    services = [t for t in info["topics"] if t["name"].endswith("/_service_event")]
     for index, topic in enumerate(regular):
-        lead = 'Topic information: ' if index == 0 else pad
-        lines.append(f"{lead}Topic: {topic['name']} | Type: {topic['type']} | "
-                     f"Count: {topic['count']} | Serialization Format: "
-                     f"{topic['serialization_format']}")
+        lead = "Topic information: " if index == 0 else pad
+        lines.append(
+            f"{lead}Topic: {topic['name']} | Type: {topic['type']} | "
+            f"Count: {topic['count']} | Serialization Format: "
+            f"{topic['serialization_format']}"
+        )
     if not regular:
-        lines.append('Topic information: ')
-    lines.append(f'Services:          {len(services)}')
+        lines.append("Topic information: ")
+    lines.append(f"Services:          {len(services)}")
     for index, topic in enumerate(services):
-        lead = 'Service information: ' if index == 0 else pad + '  '
-        name = topic['name'][:-len('/_service_event')]
-        kind = topic['type'][:-len('_Event')] if topic['type'].endswith('_Event') \
-            else topic['type']
-        lines.append(f"{lead}Service: {name} | Type: {kind} | Event Count: {topic['count']} | "
-                     f"Serialization Format: {topic['serialization_format']}")
-    return '\n'.join(lines)
+        lead = "Service information: " if index == 0 else pad + "  "
+        name = topic["name"][: -len("/_service_event")]
+        kind = (
+            topic["type"][: -len("_Event")] if topic["type"].endswith("_Event") else topic["type"]
+        )
+        lines.append(
+            f"{lead}Service: {name} | Type: {kind} | Event Count: {topic['count']} | "
+            f"Serialization Format: {topic['serialization_format']}"
+        )
+    return "\n".join(lines)
 
 
 # --------------------------------------------------------------------------------------
 # Messages
 # --------------------------------------------------------------------------------------
 
-def iter_raw(path: PathLike, topics: Optional[Iterable[str]] = None,
-             allow_truncated: bool = False) -> Iterator[RawMessage]:
+
+def iter_raw(
+    path: PathLike, topics: Iterable[str] | None = None, allow_truncated: bool = False
+) -> Iterator[RawMessage]:
     """Yield the recorded messages of a bag as raw CDR bytes.
 
     Parameters
@@ -516,17 +548,23 @@ def iter_raw(path: PathLike, topics: Optional[Iterable[str]] = None,
     try:
         try:
             for schema, channel, message in reader.iter_messages(
-                    topics=sorted(wanted) if wanted is not None else None,
-                    log_time_order=True):
-                yield RawMessage(channel.topic, schema.name if schema else '', message.data,
-                                 message.log_time, message.publish_time, message.sequence)
+                topics=sorted(wanted) if wanted is not None else None, log_time_order=True
+            ):
+                yield RawMessage(
+                    channel.topic,
+                    schema.name if schema else "",
+                    message.data,
+                    message.log_time,
+                    message.publish_time,
+                    message.sequence,
+                )
         except _DECODE_ERRORS as err:
-            raise BagError(f'{path}: a chunk is unreadable ({err}); try `bag recover`') from None
+            raise BagError(f"{path}: a chunk is unreadable ({err}); try `bag recover`") from None
     finally:
         handle.close()
 
 
-def _iter_truncated(path: Path, wanted: Optional[set]) -> Iterator[RawMessage]:
+def _iter_truncated(path: Path, wanted: set | None) -> Iterator[RawMessage]:
     result = ScanResult(size=_check_file(path), valid_until=len(_MAGIC))
     for record in _walk(path, result):
         if not isinstance(record, Message):
@@ -535,15 +573,22 @@ def _iter_truncated(path: Path, wanted: Optional[set]) -> Iterator[RawMessage]:
         if channel is None or (wanted is not None and channel.topic not in wanted):
             continue
         schema = result.schemas.get(channel.schema_id)
-        yield RawMessage(channel.topic, schema.name if schema else '', record.data,
-                         record.log_time, record.publish_time, record.sequence)
+        yield RawMessage(
+            channel.topic,
+            schema.name if schema else "",
+            record.data,
+            record.log_time,
+            record.publish_time,
+            record.sequence,
+        )
 
 
 # --------------------------------------------------------------------------------------
 # Repair
 # --------------------------------------------------------------------------------------
 
-def recover(src: PathLike, dst: PathLike, overwrite: bool = False) -> Dict[str, Any]:
+
+def recover(src: PathLike, dst: PathLike, overwrite: bool = False) -> dict[str, Any]:
     """Rewrite ``src`` (typically truncated) into a valid, finished bag at ``dst``.
 
     Everything in the complete chunks is kept: schemas and channel metadata as
@@ -570,18 +615,18 @@ def recover(src: PathLike, dst: PathLike, overwrite: bool = False) -> Dict[str, 
     """
     src, dst = Path(src), Path(dst)
     if src.resolve() == dst.resolve():
-        raise BagError('recover needs a different output file than its input')
+        raise BagError("recover needs a different output file than its input")
     if dst.exists() and not overwrite:
-        raise BagError(f'{dst} already exists; choose another output or pass overwrite')
+        raise BagError(f"{dst} already exists; choose another output or pass overwrite")
     _check_file(src)
-    temp = dst.with_name(dst.name + '.partial')
+    temp = dst.with_name(dst.name + ".partial")
     if temp.exists():
         temp.unlink()
     writer = BagWriter(temp, chunk_size=DEFAULT_CHUNK_SIZE, flush_interval=0)
-    channels: Dict[int, Channel] = {}
-    schemas: Dict[int, Schema] = {}
-    registered: Dict[int, str] = {}
-    counts: Dict[str, int] = {}
+    channels: dict[int, Channel] = {}
+    schemas: dict[int, Schema] = {}
+    registered: dict[int, str] = {}
+    counts: dict[str, int] = {}
 
     def on_record(record):
         if isinstance(record, Schema):
@@ -589,12 +634,14 @@ def recover(src: PathLike, dst: PathLike, overwrite: bool = False) -> Dict[str, 
         elif isinstance(record, Channel):
             channels[record.id] = record
         elif isinstance(record, Metadata):
-            if record.name == 'rosbag2':
+            if record.name == "rosbag2":
                 # Keep what the old bag said about itself; counts are rebuilt from the data.
-                old = _yaml_load(record.metadata.get('serialized_metadata', '')) or {}
+                old = _yaml_load(record.metadata.get("serialized_metadata", "")) or {}
                 if isinstance(old, dict):
-                    writer.update_metadata(custom_data=old.get('custom_data') or None,
-                                           ros_distro=old.get('ros_distro') or None)
+                    writer.update_metadata(
+                        custom_data=old.get("custom_data") or None,
+                        ros_distro=old.get("ros_distro") or None,
+                    )
             else:
                 writer.add_metadata(record.name, record.metadata)
         elif isinstance(record, Message):
@@ -605,16 +652,26 @@ def recover(src: PathLike, dst: PathLike, overwrite: bool = False) -> Dict[str, 
             if topic is None:
                 schema = schemas.get(channel.schema_id)
                 if schema is None:
-                    raise BagError(f'{src}: topic {channel.topic} has no schema record; '
-                                   'it is not a rosbag2-style bag')
+                    raise BagError(
+                        f"{src}: topic {channel.topic} has no schema record; "
+                        "it is not a rosbag2-style bag"
+                    )
                 writer.add_topic(
-                    channel.topic, schema.name,
-                    channel.metadata.get('offered_qos_profiles', ''),
-                    channel.metadata.get('topic_type_hash', ''),
-                    schema=(schema.encoding, schema.data))
+                    channel.topic,
+                    schema.name,
+                    channel.metadata.get("offered_qos_profiles", ""),
+                    channel.metadata.get("topic_type_hash", ""),
+                    schema=(schema.encoding, schema.data),
+                )
                 topic = registered[channel.id] = channel.topic
-            writer.write(topic, schemas[channel.schema_id].name, record.data,
-                         record.log_time, record.publish_time, record.sequence)
+            writer.write(
+                topic,
+                schemas[channel.schema_id].name,
+                record.data,
+                record.log_time,
+                record.publish_time,
+                record.sequence,
+            )
             counts[topic] = counts.get(topic, 0) + 1
 
     try:
@@ -623,10 +680,13 @@ def recover(src: PathLike, dst: PathLike, overwrite: bool = False) -> Dict[str, 
         for channel in channels.values():
             if channel.id not in registered and channel.schema_id in schemas:
                 schema = schemas[channel.schema_id]
-                writer.add_topic(channel.topic, schema.name,
-                                 channel.metadata.get('offered_qos_profiles', ''),
-                                 channel.metadata.get('topic_type_hash', ''),
-                                 schema=(schema.encoding, schema.data))
+                writer.add_topic(
+                    channel.topic,
+                    schema.name,
+                    channel.metadata.get("offered_qos_profiles", ""),
+                    channel.metadata.get("topic_type_hash", ""),
+                    schema=(schema.encoding, schema.data),
+                )
                 counts.setdefault(channel.topic, 0)
         writer.close()
         os.replace(temp, dst)
@@ -636,12 +696,12 @@ def recover(src: PathLike, dst: PathLike, overwrite: bool = False) -> Dict[str, 
             temp.unlink()
         raise
     return {
-        'src': str(src),
-        'dst': str(dst),
-        'truncated': not result.complete,
-        'reason': result.stop_reason,
-        'messages': result.messages,
-        'chunks': result.chunks,
-        'topics': counts,
-        'lost_bytes': 0 if result.complete else result.size - result.valid_until,
+        "src": str(src),
+        "dst": str(dst),
+        "truncated": not result.complete,
+        "reason": result.stop_reason,
+        "messages": result.messages,
+        "chunks": result.chunks,
+        "topics": counts,
+        "lost_bytes": 0 if result.complete else result.size - result.valid_until,
     }

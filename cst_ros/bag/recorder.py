@@ -40,6 +40,11 @@ chunk_size, compression, flush_interval
 
 from __future__ import annotations
 
+# isort: off
+# first, before the heavy imports: a stop request meanwhile is remembered, not raised
+from cst_ros.ros import early_signals  # noqa: F401
+# isort: on
+
 import importlib
 import json
 import queue
@@ -48,9 +53,10 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from datetime import datetime
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any
 
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
@@ -64,19 +70,19 @@ from rclpy.signals import SignalHandlerOptions
 from .schema import type_hash as installed_type_hash
 from .writer import DEFAULT_CHUNK_SIZE, BagError, BagWriter
 
-__all__ = ['BagRecorder', 'default_output', 'main', 'message_class', 'subscription_qos']
+__all__ = ["BagRecorder", "default_output", "main", "message_class", "subscription_qos"]
 
-_SERVICE_EVENT_SUFFIX = '/_service_event'
-RECORDER_METADATA = 'cst_ros_recorder'  # see cst_ros.bag.counts
+_SERVICE_EVENT_SUFFIX = "/_service_event"
+RECORDER_METADATA = "cst_ros_recorder"  # see cst_ros.bag.counts
 _STOP = object()
 _DRAIN_BATCH = 1000  # most messages taken per callback, so one busy topic cannot starve others
 _BACKLOG_WARNING = 20000
 
 
-def default_output(bag_name: str = '') -> Path:
+def default_output(bag_name: str = "") -> Path:
     """Return ``runs/<name>/<name>.mcap`` (name defaults to rosbag2's timestamp name)."""
-    name = bag_name or datetime.now().strftime('rosbag2_%Y_%m_%d-%H_%M_%S')
-    return Path('runs') / name / f'{name}.mcap'
+    name = bag_name or datetime.now().strftime("rosbag2_%Y_%m_%d-%H_%M_%S")
+    return Path("runs") / name / f"{name}.mcap"
 
 
 def message_class(type_name: str):
@@ -87,15 +93,15 @@ def message_class(type_name: str):
     ImportError
         If the interface package is not installed for Python.
     """
-    parts = type_name.split('/')
+    parts = type_name.split("/")
     if len(parts) != 3:
-        raise ImportError(f'type name {type_name!r} is not pkg/namespace/Type')
+        raise ImportError(f"type name {type_name!r} is not pkg/namespace/Type")
     package, namespace, name = parts
-    module = importlib.import_module(f'{package}.{namespace}')
+    module = importlib.import_module(f"{package}.{namespace}")
     try:
         return getattr(module, name)
     except AttributeError:
-        raise ImportError(f'{package}.{namespace} has no type {name}') from None
+        raise ImportError(f"{package}.{namespace} has no type {name}") from None
 
 
 def subscription_qos(publisher_profiles: Sequence[QoSProfile], depth: int = 0) -> QoSProfile:
@@ -106,9 +112,11 @@ def subscription_qos(publisher_profiles: Sequence[QoSProfile], depth: int = 0) -
     latched messages when it can.
     """
     reliable = bool(publisher_profiles) and all(
-        p.reliability == ReliabilityPolicy.RELIABLE for p in publisher_profiles)
+        p.reliability == ReliabilityPolicy.RELIABLE for p in publisher_profiles
+    )
     latched = bool(publisher_profiles) and all(
-        p.durability == DurabilityPolicy.TRANSIENT_LOCAL for p in publisher_profiles)
+        p.durability == DurabilityPolicy.TRANSIENT_LOCAL for p in publisher_profiles
+    )
     if depth > 0:
         history = dict(history=HistoryPolicy.KEEP_LAST, depth=depth)
     else:
@@ -116,15 +124,20 @@ def subscription_qos(publisher_profiles: Sequence[QoSProfile], depth: int = 0) -
     return QoSProfile(
         **history,
         reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
-        durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
+        durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE,
+    )
 
 
 def _compatible(sub: QoSProfile, pub: QoSProfile) -> bool:
-    if sub.reliability == ReliabilityPolicy.RELIABLE and \
-            pub.reliability != ReliabilityPolicy.RELIABLE:
+    if (
+        sub.reliability == ReliabilityPolicy.RELIABLE
+        and pub.reliability != ReliabilityPolicy.RELIABLE
+    ):
         return False
-    if sub.durability == DurabilityPolicy.TRANSIENT_LOCAL and \
-            pub.durability != DurabilityPolicy.TRANSIENT_LOCAL:
+    if (
+        sub.durability == DurabilityPolicy.TRANSIENT_LOCAL
+        and pub.durability != DurabilityPolicy.TRANSIENT_LOCAL
+    ):
         return False
     return True
 
@@ -132,7 +145,7 @@ def _compatible(sub: QoSProfile, pub: QoSProfile) -> bool:
 class _Register:
     """Writer-thread command: create the channel of a topic."""
 
-    __slots__ = ('topic', 'type_name', 'qos', 'hash')
+    __slots__ = ("topic", "type_name", "qos", "hash")
 
     def __init__(self, topic, type_name, qos, hash_):
         self.topic, self.type_name, self.qos, self.hash = topic, type_name, qos, hash_
@@ -152,53 +165,59 @@ class BagRecorder(Node):
         Passed to :class:`rclpy.node.Node`.
     """
 
-    def __init__(self, params: Optional[Dict[str, Any]] = None, **node_kwargs):
-        overrides = list(node_kwargs.pop('parameter_overrides', []))
+    def __init__(self, params: dict[str, Any] | None = None, **node_kwargs):
+        overrides = list(node_kwargs.pop("parameter_overrides", []))
         for key, value in (params or {}).items():
             if value is not None:
                 overrides.append(Parameter(key, value=value))
-        super().__init__('bag_recorder', parameter_overrides=overrides, **node_kwargs)
+        super().__init__("bag_recorder", parameter_overrides=overrides, **node_kwargs)
         p = self.declare_parameter
         # Numbers accept int or float (`-p flush_interval:=1` must not be a type error).
         number = ParameterDescriptor(dynamic_typing=True)
-        out = p('output', '').value
-        name = p('bag_name', '').value
-        include_re = p('include', '').value
-        exclude_re = p('exclude', '').value
-        self._record_services = p('services', True).value
-        self._depth = int(p('depth', 0, number).value)
-        poll = float(p('poll_period', 0.1, number).value)
-        chunk_size = int(p('chunk_size', DEFAULT_CHUNK_SIZE, number).value)
-        compression = p('compression', 'zstd').value
-        flush_interval = float(p('flush_interval', 1.0, number).value)
+        out = p("output", "").value
+        name = p("bag_name", "").value
+        include_re = p("include", "").value
+        exclude_re = p("exclude", "").value
+        self._record_services = p("services", True).value
+        self._depth = int(p("depth", 0, number).value)
+        poll = float(p("poll_period", 0.1, number).value)
+        chunk_size = int(p("chunk_size", DEFAULT_CHUNK_SIZE, number).value)
+        compression = p("compression", "zstd").value
+        flush_interval = float(p("flush_interval", 1.0, number).value)
         try:
             self._include = re.compile(include_re) if include_re else None
             self._exclude = re.compile(exclude_re) if exclude_re else None
         except re.error as err:
-            raise BagError(f'bad topic regex: {err}') from None
+            raise BagError(f"bad topic regex: {err}") from None
 
         self.path = Path(out) if out else default_output(name)
-        self._bag = BagWriter(self.path, chunk_size=chunk_size, compression=compression,
-                              flush_interval=flush_interval)
-        self._queue: 'queue.SimpleQueue[Any]' = queue.SimpleQueue()
-        self._subs: Dict[str, Any] = {}
-        self._sub_qos: Dict[str, QoSProfile] = {}
-        self._pub_counts: Dict[str, int] = {}
-        self._types: Dict[str, str] = {}
+        self._bag = BagWriter(
+            self.path,
+            chunk_size=chunk_size,
+            compression=compression,
+            flush_interval=flush_interval,
+        )
+        self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self._subs: dict[str, Any] = {}
+        self._sub_qos: dict[str, QoSProfile] = {}
+        self._pub_counts: dict[str, int] = {}
+        self._types: dict[str, str] = {}
         self._ignored: set = set()
         self._received = 0
         self._lost = 0
-        self._lost_by_topic: Dict[str, int] = {}
-        self._subscribed_ns: Dict[str, int] = {}
-        self._matched_ns: Dict[str, int] = {}
-        self._write_error: Optional[str] = None
+        self._lost_by_topic: dict[str, int] = {}
+        self._subscribed_ns: dict[str, int] = {}
+        self._matched_ns: dict[str, int] = {}
+        self._write_error: str | None = None
         self._closed = False
-        self._writer = threading.Thread(target=self._write_loop, name='bag_writer', daemon=True)
+        self._writer = threading.Thread(target=self._write_loop, name="bag_writer", daemon=True)
         self._writer.start()
-        filters = ', '.join(
-            f'{k} {v!r}' for k, v in (('include', include_re), ('exclude', exclude_re)) if v)
-        self.get_logger().info(f'Recording to {self.path}'
-                               + (f' ({filters})' if filters else ' (all topics)'))
+        filters = ", ".join(
+            f"{k} {v!r}" for k, v in (("include", include_re), ("exclude", exclude_re)) if v
+        )
+        self.get_logger().info(
+            f"Recording to {self.path}" + (f" ({filters})" if filters else " (all topics)")
+        )
         self._poll_graph()
         self._timer = self.create_timer(poll, self._poll_graph)
 
@@ -230,27 +249,30 @@ class BagRecorder(Node):
                 continue  # wait for a publisher: its QoS decides what to request
             self._subscribe(topic, types, infos)
 
-    def _subscribe(self, topic: str, types: List[str], infos) -> None:
+    def _subscribe(self, topic: str, types: list[str], infos) -> None:
         type_name = types[0]
         if len(types) > 1:
             self.get_logger().warning(
-                f'{topic} is published with several types {types}; recording {type_name}')
+                f"{topic} is published with several types {types}; recording {type_name}"
+            )
         try:
             cls = message_class(type_name)
         except ImportError as err:
             self._ignored.add(topic)
-            self.get_logger().warning(f'Not recording {topic}: type {type_name} is not '
-                                      f'installed here ({err})')
+            self.get_logger().warning(
+                f"Not recording {topic}: type {type_name} is not installed here ({err})"
+            )
             return
         profiles = [info.qos_profile for info in infos]
         qos = subscription_qos(profiles, self._depth)
-        hashes = {str(info.topic_type_hash) for info in infos} - {'INVALID'}
-        graph_hash = sorted(hashes)[0] if hashes else ''
+        hashes = {str(info.topic_type_hash) for info in infos} - {"INVALID"}
+        graph_hash = sorted(hashes)[0] if hashes else ""
         local_hash = installed_type_hash(type_name)
         if graph_hash and local_hash and graph_hash != local_hash:
             self.get_logger().warning(
-                f'{topic}: publishers use {type_name} {graph_hash} but the installed definition '
-                f'is {local_hash}; the stored schema may not match the data')
+                f"{topic}: publishers use {type_name} {graph_hash} but the installed definition "
+                f"is {local_hash}; the stored schema may not match the data"
+            )
         # before the subscription exists: a message sent after this moment must be in the bag
         self._subscribed_ns.setdefault(topic, time.time_ns())
         sub = self._create_sub(topic, type_name, cls, qos)
@@ -260,17 +282,18 @@ class BagRecorder(Node):
         self._types[topic] = type_name
         self._queue.put(_Register(topic, type_name, profiles, graph_hash or local_hash))
         self.get_logger().info(
-            f'Subscribed to {topic} [{type_name}] '
-            f'({qos.reliability.name.lower()}, {qos.durability.name.lower()}, '
-            f'{len(infos)} publisher(s))')
+            f"Subscribed to {topic} [{type_name}] "
+            f"({qos.reliability.name.lower()}, {qos.durability.name.lower()}, "
+            f"{len(infos)} publisher(s))"
+        )
 
     def _create_sub(self, topic: str, type_name: str, cls, qos: QoSProfile):
         put = self._queue.put
-        holder: List[Any] = []
+        holder: list[Any] = []
 
         def on_message(data, info, _topic=topic, _type=type_name):
-            received = info['received_timestamp'] or time.time_ns()
-            put((_topic, _type, data, received, info['source_timestamp'] or received))
+            received = info["received_timestamp"] or time.time_ns()
+            put((_topic, _type, data, received, info["source_timestamp"] or received))
             taken = 1
             # The executor hands over one message per wait (~0.4 ms of Python each); take
             # the rest of the backlog here directly, which is ~30x cheaper per message.
@@ -281,22 +304,25 @@ class BagRecorder(Node):
                     if more is None:
                         break
                     data, info = more
-                    received = info['received_timestamp'] or time.time_ns()
-                    put((_topic, _type, data, received, info['source_timestamp'] or received))
+                    received = info["received_timestamp"] or time.time_ns()
+                    put((_topic, _type, data, received, info["source_timestamp"] or received))
                     taken += 1
             self._received += taken
 
         def on_lost(event, _topic=topic):
             self._lost += event.total_count_change
-            self._lost_by_topic[_topic] = self._lost_by_topic.get(_topic, 0) + \
-                event.total_count_change
+            self._lost_by_topic[_topic] = (
+                self._lost_by_topic.get(_topic, 0) + event.total_count_change
+            )
             self.get_logger().warning(
-                f'{_topic}: the middleware lost {event.total_count_change} message(s) '
-                f'({event.total_count} so far)')
+                f"{_topic}: the middleware lost {event.total_count_change} message(s) "
+                f"({event.total_count} so far)"
+            )
 
         def on_incompatible(event, _topic=topic):
             self.get_logger().warning(
-                f'{_topic}: a publisher offers incompatible QoS ({event.last_policy_kind})')
+                f"{_topic}: a publisher offers incompatible QoS ({event.last_policy_kind})"
+            )
 
         def on_matched(event, _topic=topic):
             # a volatile publisher sends only to readers it has matched: what it sent
@@ -304,11 +330,13 @@ class BagRecorder(Node):
             if event.current_count_change > 0:
                 self._matched_ns[_topic] = time.time_ns()
 
-        events = SubscriptionEventCallbacks(message_lost=on_lost, incompatible_qos=on_incompatible,
-                                            matched=on_matched)
+        events = SubscriptionEventCallbacks(
+            message_lost=on_lost, incompatible_qos=on_incompatible, matched=on_matched
+        )
         try:
-            sub = self.create_subscription(cls, topic, on_message, qos, raw=True,
-                                           event_callbacks=events)
+            sub = self.create_subscription(
+                cls, topic, on_message, qos, raw=True, event_callbacks=events
+            )
         except UnsupportedEventTypeError:  # an rmw without the message-lost event
             sub = self.create_subscription(cls, topic, on_message, qos, raw=True)
         holder.append(sub)
@@ -326,9 +354,10 @@ class BagRecorder(Node):
             return
         qos = subscription_qos([info.qos_profile for info in infos], self._depth)
         self.get_logger().warning(
-            f'{topic}: a new publisher does not match {current.reliability.name.lower()}/'
-            f'{current.durability.name.lower()}; re-subscribing as '
-            f'{qos.reliability.name.lower()}/{qos.durability.name.lower()}')
+            f"{topic}: a new publisher does not match {current.reliability.name.lower()}/"
+            f"{current.durability.name.lower()}; re-subscribing as "
+            f"{qos.reliability.name.lower()}/{qos.durability.name.lower()}"
+        )
         self.destroy_subscription(self._subs[topic])
         cls = message_class(self._types[topic])
         self._subs[topic] = self._create_sub(topic, self._types[topic], cls, qos)
@@ -352,7 +381,8 @@ class BagRecorder(Node):
                 backlog = self._queue.qsize()
                 if backlog > _BACKLOG_WARNING:
                     self.get_logger().warning(
-                        f'{backlog} messages waiting to be written to {self.path}')
+                        f"{backlog} messages waiting to be written to {self.path}"
+                    )
             if item is _STOP:
                 return
             if self._write_error is not None:
@@ -364,7 +394,7 @@ class BagRecorder(Node):
                     bag.add_topic(item.topic, item.type_name, item.qos, item.hash)
             except (OSError, BagError) as err:
                 self._write_error = str(err)
-                self.get_logger().error(f'Writing {self.path} failed, recording stopped: {err}')
+                self.get_logger().error(f"Writing {self.path} failed, recording stopped: {err}")
 
     @property
     def message_count(self) -> int:
@@ -394,9 +424,16 @@ class BagRecorder(Node):
                     if taken is None:
                         break
                     data, info = taken
-                    received = info['received_timestamp'] or time.time_ns()
-                    self._queue.put((topic, self._types[topic], data, received,
-                                     info['source_timestamp'] or received))
+                    received = info["received_timestamp"] or time.time_ns()
+                    self._queue.put(
+                        (
+                            topic,
+                            self._types[topic],
+                            data,
+                            received,
+                            info["source_timestamp"] or received,
+                        )
+                    )
                     self._received += 1
         return self._received - start_count
 
@@ -413,36 +450,39 @@ class BagRecorder(Node):
         self._writer.join()
         try:
             # one MCAP record, written whole here or (killed recorder) not at all
-            self._bag.add_metadata(RECORDER_METADATA, {
-                'complete': 'true',
-                'messages_received': str(self._received),
-                'messages_written': str(self._bag.message_count),
-                'messages_lost': str(self._lost),
-                'lost_by_topic': json.dumps(self._lost_by_topic, sort_keys=True),
-                'subscribed_ns': json.dumps(self._subscribed_ns, sort_keys=True),
-                'matched_ns': json.dumps(self._matched_ns, sort_keys=True),
-                'write_error': self._write_error or '',
-            })
-            self._bag.update_metadata(custom_data={'cst_ros.messages_lost': str(self._lost)})
+            self._bag.add_metadata(
+                RECORDER_METADATA,
+                {
+                    "complete": "true",
+                    "messages_received": str(self._received),
+                    "messages_written": str(self._bag.message_count),
+                    "messages_lost": str(self._lost),
+                    "lost_by_topic": json.dumps(self._lost_by_topic, sort_keys=True),
+                    "subscribed_ns": json.dumps(self._subscribed_ns, sort_keys=True),
+                    "matched_ns": json.dumps(self._matched_ns, sort_keys=True),
+                    "write_error": self._write_error or "",
+                },
+            )
+            self._bag.update_metadata(custom_data={"cst_ros.messages_lost": str(self._lost)})
         except (OSError, BagError) as err:
-            self.get_logger().error(f'Could not write the recording record to {self.path}: {err}')
+            self.get_logger().error(f"Could not write the recording record to {self.path}: {err}")
         try:
             self._bag.close()
         except OSError as err:
-            self.get_logger().error(f'Could not finish {self.path}: {err}')
+            self.get_logger().error(f"Could not finish {self.path}: {err}")
             return
         counts = self._bag.topic_counts
         size = self.path.stat().st_size if self.path.exists() else 0
-        lost = f', {self._lost} reported lost by the middleware' if self._lost else ''
+        lost = f", {self._lost} reported lost by the middleware" if self._lost else ""
         if self._write_error is not None:
-            lost += f'; writing stopped early: {self._write_error}'
+            lost += f"; writing stopped early: {self._write_error}"
         self.get_logger().info(
-            f'Stopped: {self._bag.message_count} messages on {len(counts)} topics written to '
-            f'{self.path} ({size / 1e6:.2f} MB){lost}')
+            f"Stopped: {self._bag.message_count} messages on {len(counts)} topics written to "
+            f"{self.path} ({size / 1e6:.2f} MB){lost}"
+        )
 
 
-def main(argv: Optional[Sequence[str]] = None,
-         params: Optional[Dict[str, Any]] = None) -> int:
+def main(argv: Sequence[str] | None = None, params: dict[str, Any] | None = None) -> int:
     """Run ``bag_recorder`` until SIGINT/SIGTERM; return the exit code.
 
     Parameters
@@ -461,7 +501,6 @@ def main(argv: Optional[Sequence[str]] = None,
     def on_signal(signum, _frame):
         stop.set()
 
-    from cst_ros.ros import early_signals  # imported (handlers installed) before ours
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     if early_signals.received is not None:
         stop.set()  # asked to stop while the modules were being imported
@@ -470,13 +509,13 @@ def main(argv: Optional[Sequence[str]] = None,
         try:
             node = BagRecorder(params)
         except BagError as err:
-            print(f'bag_recorder: {err}', file=sys.stderr)
+            print(f"bag_recorder: {err}", file=sys.stderr)
             return 1
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         while not stop.is_set() and rclpy.ok():
             executor.spin_once(timeout_sec=0.1)
-        node.get_logger().info('Stop requested; taking the messages already delivered')
+        node.get_logger().info("Stop requested; taking the messages already delivered")
         node.take_pending(executor)
         node.close()
         return 0
@@ -489,5 +528,5 @@ def main(argv: Optional[Sequence[str]] = None,
             signal.signal(sig, handler)
 
 
-if __name__ == '__main__':
+if __name__ == "__main__":
     sys.exit(main())

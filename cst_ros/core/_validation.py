@@ -3,6 +3,7 @@
 All checks raise ``ValueError`` naming the argument and what was expected, so a node
 can turn them into an error reply verbatim.
 """
+
 import numpy as np
 
 
@@ -55,7 +56,9 @@ def positive(name, value, allow_zero=False):
         raise ValueError(f"{name}: expected a number, got {value!r}") from exc
     ok = np.isfinite(v) and (v >= 0 if allow_zero else v > 0)
     if not ok:
-        raise ValueError(f"{name}: expected a finite number {'>=' if allow_zero else '>'} 0, got {value!r}")
+        raise ValueError(
+            f"{name}: expected a finite number {'>=' if allow_zero else '>'} 0, got {value!r}"
+        )
     return v
 
 

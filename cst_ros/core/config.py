@@ -3,11 +3,12 @@
 A file holds ``/**:`` (or a node name) -> ``ros__parameters:`` -> nested keys.  Nested
 keys are what ROS turns into dotted parameter names; ``flatten`` gives that view.
 """
+
 import os
 import re
 import sys
 from pathlib import Path
-from typing import Any, Dict, Optional, Union
+from typing import Any
 
 import yaml
 
@@ -16,10 +17,13 @@ EXPERIMENTS = ("mass_spring", "pendulum_cartpole")
 
 def config_dir():
     """The installed ``share/cst_ros/config`` or, from a source checkout, ``config/``."""
-    candidates = [os.path.join(sys.prefix, "share", "cst_ros", "config"),
-                  os.path.join(os.path.dirname(__file__), "..", "..", "config")]
+    candidates = [
+        os.path.join(sys.prefix, "share", "cst_ros", "config"),
+        os.path.join(os.path.dirname(__file__), "..", "..", "config"),
+    ]
     try:  # a colcon/ROS install: the ament index knows the share directory
         from ament_index_python.packages import get_package_share_directory
+
         candidates.insert(0, os.path.join(get_package_share_directory("cst_ros"), "config"))
     except Exception:  # noqa: BLE001 - not installed through ament: fall back to the others
         pass
@@ -44,7 +48,9 @@ def load_parameters(name_or_path, node_name=None):
     path = config_path(name_or_path)
     params = unflatten(load_param_file(path, node_name))
     if not params:
-        raise ValueError(f"{path}: no ros__parameters" + (f" for {node_name!r}" if node_name else ""))
+        raise ValueError(
+            f"{path}: no ros__parameters" + (f" for {node_name!r}" if node_name else "")
+        )
     return params
 
 
@@ -95,49 +101,58 @@ class _RosYamlLoader(yaml.SafeLoader):
 
 
 _RosYamlLoader.add_implicit_resolver(
-    'tag:yaml.org,2002:float',
-    re.compile(r'''^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+    "tag:yaml.org,2002:float",
+    re.compile(
+        r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
                    |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
                    |\.[0-9_]+(?:[eE][-+]?[0-9]+)?
                    |[-+]?\.(?:inf|Inf|INF)
-                   |\.(?:nan|NaN|NAN))$''', re.X),
-    list('-+0123456789.'))
+                   |\.(?:nan|NaN|NAN))$""",
+        re.X,
+    ),
+    list("-+0123456789."),
+)
+
 
 def _node_pattern(key: str) -> re.Pattern:
     # rcl's wildcards: '**' matches any number of name tokens, '*' exactly one.
-    tokens = [t for t in key.strip('/').split('/') if t]
+    tokens = [t for t in key.strip("/").split("/") if t]
     parts = []
     for token in tokens:
-        if token == '**':
-            parts.append(r'(/[^/]+)*')
-        elif token == '*':
-            parts.append(r'/[^/]+')
+        if token == "**":
+            parts.append(r"(/[^/]+)*")
+        elif token == "*":
+            parts.append(r"/[^/]+")
         else:
-            parts.append('/' + re.escape(token))
-    return re.compile(''.join(parts) + r'\Z')
+            parts.append("/" + re.escape(token))
+    return re.compile("".join(parts) + r"\Z")
 
 
 def _node_entries(tree: dict, prefix: str, where: str, out: list) -> None:
     for key, value in tree.items():
         if not isinstance(value, dict):
-            raise ValueError(f"{where}: '{prefix}/{key}' should map to 'ros__parameters:' "
-                             f'or to nested node names, got {value!r}')
+            raise ValueError(
+                f"{where}: '{prefix}/{key}' should map to 'ros__parameters:' "
+                f"or to nested node names, got {value!r}"
+            )
         name = f"{prefix}/{str(key).strip('/')}"
-        if 'ros__parameters' in value:
-            params = value['ros__parameters']
+        if "ros__parameters" in value:
+            params = value["ros__parameters"]
             if not isinstance(params, dict):
-                raise ValueError(f"{where}: '{name}/ros__parameters' should be a mapping, "
-                                 f'got {params!r}')
+                raise ValueError(
+                    f"{where}: '{name}/ros__parameters' should be a mapping, got {params!r}"
+                )
             out.append((name, flatten(params)))
-            rest = {k: v for k, v in value.items() if k != 'ros__parameters'}
+            rest = {k: v for k, v in value.items() if k != "ros__parameters"}
             if rest:
-                raise ValueError(f"{where}: unexpected keys {sorted(rest)} next to "
-                                 f"'{name}/ros__parameters'")
+                raise ValueError(
+                    f"{where}: unexpected keys {sorted(rest)} next to '{name}/ros__parameters'"
+                )
         else:
             _node_entries(value, name, where, out)
 
 
-def load_param_file(path: Union[str, Path], node: Optional[str] = None) -> Dict[str, Any]:
+def load_param_file(path: str | Path, node: str | None = None) -> dict[str, Any]:
     """Read a ROS ``ros__parameters`` YAML file into a flat ``{name: value}`` dict.
 
     Nested mappings below ``ros__parameters`` become dotted names, as in ROS
@@ -160,27 +175,29 @@ def load_param_file(path: Union[str, Path], node: Optional[str] = None) -> Dict[
         File structure not in the ROS format (message says where).
     """
     where = str(path)
-    with open(path, encoding='utf-8') as f:
+    with open(path, encoding="utf-8") as f:
         tree = yaml.load(f, Loader=_RosYamlLoader)
     if tree is None:
         return {}
     if not isinstance(tree, dict):
         raise ValueError(f"{where}: expected a mapping of node names to 'ros__parameters:'")
     entries: list = []
-    _node_entries(tree, '', where, entries)
-    result: Dict[str, Any] = {}
+    _node_entries(tree, "", where, entries)
+    result: dict[str, Any] = {}
     if node is not None:
-        fqn = node if node.startswith('/') else '/' + node
+        fqn = node if node.startswith("/") else "/" + node
         for key, flat in entries:
             if _node_pattern(key).match(fqn):
                 result.update(flat)
         return result
-    origin: Dict[str, str] = {}
+    origin: dict[str, str] = {}
     for key, flat in entries:
         for name, value in flat.items():
             if name in result and result[name] != value:
-                raise ValueError(f"{where}: '{name}' is {result[name]!r} for '{origin[name]}' "
-                                 f"but {value!r} for '{key}'; pass node= to choose")
+                raise ValueError(
+                    f"{where}: '{name}' is {result[name]!r} for '{origin[name]}' "
+                    f"but {value!r} for '{key}'; pass node= to choose"
+                )
             result[name] = value
             origin[name] = key
     return result

@@ -7,6 +7,7 @@ Two metrics are reported (see README, "Metrics"):
                   suggest the paper reports (paper notes, item 1).
 ``mean_reward``   the per-step reward averaged over the H steps s_1..s_H and the starts.
 """
+
 import numpy as np
 from scipy import stats
 
@@ -24,8 +25,12 @@ def evaluate_policy(system, policy, starts, horizon):
     horizon = positive_int("horizon", horizon)
     states, _ = rollout(system, policy, starts, horizon)
     r = system.reward(states[1:].reshape(-1, system.state_dim)).reshape(horizon, -1)
-    return {"final_reward": float(r[-1].mean()), "mean_reward": float(r.mean()),
-            "final_rewards": r[-1], "mean_rewards": r.mean(axis=0)}
+    return {
+        "final_reward": float(r[-1].mean()),
+        "mean_reward": float(r.mean()),
+        "final_rewards": r[-1],
+        "mean_rewards": r.mean(axis=0),
+    }
 
 
 def confidence_interval(values, level=0.95):

@@ -18,18 +18,24 @@ For one experiment, seed and target sample count n:
 Every random draw comes from ``numpy.random.SeedSequence([seed, n, stage])``, so a seed
 gives the same numbers in any process and in any order of runs.
 """
+
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from multiprocessing import get_context
 from dataclasses import dataclass
+from multiprocessing import get_context
 
 import numpy as np
 
 from ._validation import positive_int
 from .config import load_parameters
-from .evaluation import (Monitor, confidence_interval, evaluate_policy,
-                         near_optimal_reference, time_to_near_optimal)
+from .evaluation import (
+    Monitor,
+    confidence_interval,
+    evaluate_policy,
+    near_optimal_reference,
+    time_to_near_optimal,
+)
 from .features import Features
 from .fitted_value_iteration import FittedValueIteration, FittedValueIterationTransfer
 from .inter_state_mapping import InterStateMapping
@@ -38,8 +44,18 @@ from .systems import make_system
 from .transferred_policy import TransferredPolicy
 
 # Stage ids of the random streams (never reorder: results depend on them).
-(_SOURCE, _CHI_SRC, _CHI_TGT, _PI_TR, _STARTS, _EVAL, _RANDOM_PRIOR, _SOURCE_PRIOR,
- _UNIFORM, _MONITOR) = range(10)
+(
+    _SOURCE,
+    _CHI_SRC,
+    _CHI_TGT,
+    _PI_TR,
+    _STARTS,
+    _EVAL,
+    _RANDOM_PRIOR,
+    _SOURCE_PRIOR,
+    _UNIFORM,
+    _MONITOR,
+) = range(10)
 ARMS = ("transfer", "no_transfer", "uniform")
 # fvi.stop: the Psi test only; with the policy test on changed greedy actions; with it
 # or a stable monitor reward (see FittedValueIterationTransfer)
@@ -50,6 +66,14 @@ TASK_FVI_KEYS = ("sample_handling", "stop")  # fvi keys a task section may set f
 def stream(seed, n, stage):
     """The Generator of one stage of one run."""
     return np.random.default_rng(np.random.SeedSequence([int(seed), int(n), int(stage)]))
+
+
+def chi_stream(seed, n, role):
+    """The Generator of the transitions Algorithm 2 learns chi from, for ``role``
+    ``"source"`` or ``"target"`` (the simulator nodes draw from the same one)."""
+    if role not in ("source", "target"):
+        raise ValueError(f"role: expected 'source' or 'target', got {role!r}")
+    return stream(seed, n, _CHI_SRC if role == "source" else _CHI_TGT)
 
 
 @dataclass
@@ -68,8 +92,14 @@ class Setup:
         src, tgt = params["source"], params["target"]
         source = make_system(**src["system"])
         target = make_system(**tgt["system"])
-        return cls(params.get("experiment", "experiment"), params, source, target,
-                   source.space(src["subspace"]), target.space(tgt["subspace"]))
+        return cls(
+            params.get("experiment", "experiment"),
+            params,
+            source,
+            target,
+            source.space(src["subspace"]),
+            target.space(tgt["subspace"]),
+        )
 
     @classmethod
     def load(cls, name_or_path):
@@ -77,24 +107,34 @@ class Setup:
 
     def fvi_kwargs(self, task):
         f = self.params["fvi"]
-        return dict(gamma=self.params["gamma"], features=self.params[task]["features"],
-                    tol=f["tol"], max_iter=f["max_iter"])
+        return dict(
+            gamma=self.params["gamma"],
+            features=self.params[task]["features"],
+            tol=f["tol"],
+            max_iter=f["max_iter"],
+        )
 
     def alg4(self, task):
         """Algorithm 4 for ``task`` ('source' or 'target'): the ``fvi`` parameters, with
         the task's own ``sample_handling`` and ``stop`` where it sets them (pi1* is
         learned with the protocol that solves the source task, see docs/protocol.md)."""
-        f = {**self.params["fvi"], **{k: self.params[task][k] for k in TASK_FVI_KEYS
-                                      if k in self.params.get(task, {})}}
+        f = {
+            **self.params["fvi"],
+            **{k: self.params[task][k] for k in TASK_FVI_KEYS if k in self.params.get(task, {})},
+        }
         stop = f.get("stop", "psi")
         if stop not in STOP_TESTS:
             raise ValueError(f"fvi.stop: expected one of {STOP_TESTS}, got {stop!r}")
         return FittedValueIterationTransfer(
-            rollout_length=f["rollout_length"], outer_tol=f["outer_tol"],
-            max_outer=f["max_outer"], sample_handling=f.get("sample_handling", "replace"),
+            rollout_length=f["rollout_length"],
+            outer_tol=f["outer_tol"],
+            max_outer=f["max_outer"],
+            sample_handling=f.get("sample_handling", "replace"),
             policy_tol=f["policy_tol"] if stop != "psi" else None,
             reward_tol=f["reward_tol"] if stop == "policy_or_reward" else None,
-            patience=f.get("patience", 2), **self.fvi_kwargs(task))
+            patience=f.get("patience", 2),
+            **self.fvi_kwargs(task),
+        )
 
     def monitor(self, system, seed):
         """The fixed monitor states of a run (the same for every arm and round)."""
@@ -104,9 +144,14 @@ class Setup:
 
     def mapping(self):
         m = self.params["mapping"]
-        return InterStateMapping(self.source_space, self.target_space, beta1=m["beta1"],
-                                 scale_subspace=m["scale_subspace"],
-                                 use_successors=m["use_successors"], n_neighbors=m["n_neighbors"])
+        return InterStateMapping(
+            self.source_space,
+            self.target_space,
+            beta1=m["beta1"],
+            scale_subspace=m["scale_subspace"],
+            use_successors=m["use_successors"],
+            n_neighbors=m["n_neighbors"],
+        )
 
     def transferred_policy(self):
         t = self.params["transfer"]
@@ -125,13 +170,21 @@ def learn_source_policy(setup, seed, callback=None):
     fvi = setup.alg4("source")
     prior = RandomPolicy(setup.source.actions, seed=stream(seed, 0, _SOURCE_PRIOR).integers(2**63))
     monitor = setup.monitor(setup.source, seed) if fvi.policy_test else None
-    return fvi.fit(setup.source, prior, setup.params["source"]["fvi_samples"],
-                   rng=stream(seed, 0, _SOURCE), callback=callback, monitor=monitor)
+    return fvi.fit(
+        setup.source,
+        prior,
+        setup.params["source"]["fvi_samples"],
+        rng=stream(seed, 0, _SOURCE),
+        callback=callback,
+        monitor=monitor,
+    )
 
 
 def evaluate_source(setup, fvi, seed):
     """pi1* evaluated on the source task from the run's evaluation start states."""
-    starts = setup.source.sample_states(stream(seed, 0, _EVAL), setup.params["evaluation"]["n_starts"])
+    starts = setup.source.sample_states(
+        stream(seed, 0, _EVAL), setup.params["evaluation"]["n_starts"]
+    )
     return setup.evaluate(setup.source, fvi.policy_, starts)
 
 
@@ -148,8 +201,8 @@ def uniform_samples(setup, n, seed):
 
 def learn_chi(setup, n, seed):
     """chi from n random transitions of each task (Algorithm 2)."""
-    S1, _, S1n = setup.source.sample_transitions(stream(seed, n, _CHI_SRC), n)
-    S2, _, S2n = setup.target.sample_transitions(stream(seed, n, _CHI_TGT), n)
+    S1, _, S1n = setup.source.sample_transitions(chi_stream(seed, n, "source"), n)
+    S2, _, S2n = setup.target.sample_transitions(chi_stream(seed, n, "target"), n)
     return setup.mapping().fit(S1, S1n, S2, S2n)
 
 
@@ -159,8 +212,7 @@ def learn_pi_tr(setup, chi, source_policy, n, seed):
     return setup.transferred_policy().fit(chi, source_policy, setup.source, setup.target, states)
 
 
-def run_arm(setup, prior, n, seed, eval_starts, callback=None, initial_samples=None,
-            monitor=None):
+def run_arm(setup, prior, n, seed, eval_starts, callback=None, initial_samples=None, monitor=None):
     """Algorithm 1 on the prior's n samples and Algorithm 4 from them; evaluated.
 
     ``prior`` is a policy whose roll-outs give the samples, or None with
@@ -170,26 +222,42 @@ def run_arm(setup, prior, n, seed, eval_starts, callback=None, initial_samples=N
     starts = setup.target.sample_states(stream(seed, n, _STARTS), -(-n // L))
     monitor = setup.monitor(setup.target, seed) if monitor is None else monitor
     alg4 = setup.alg4("target")
-    alg4.fit(setup.target, prior, n, starts=starts, callback=callback,
-             initial_samples=initial_samples, monitor=monitor)
+    alg4.fit(
+        setup.target,
+        prior,
+        n,
+        starts=starts,
+        callback=callback,
+        initial_samples=initial_samples,
+        monitor=monitor,
+    )
     alg1 = FittedValueIteration(**setup.fvi_kwargs("target")).fit(
-        setup.target, alg4.prior_samples_, features=alg4.prior_features_)
+        setup.target, alg4.prior_samples_, features=alg4.prior_features_
+    )
     t0 = time.perf_counter()
     e1 = setup.evaluate(setup.target, alg1.policy_, eval_starts)
     e4 = setup.evaluate(setup.target, alg4.policy_, eval_starts)
     evaluation_seconds = time.perf_counter() - t0
     return {
-        "fixed_final_reward": e1["final_reward"], "fixed_mean_reward": e1["mean_reward"],
-        "fixed_iterations": alg1.n_iter_, "fixed_seconds": alg1.fit_seconds_,
-        "alg4_final_reward": e4["final_reward"], "alg4_mean_reward": e4["mean_reward"],
-        "alg4_iterations": alg4.n_outer_, "alg4_backups": alg4.n_iter_,
-        "alg4_seconds": alg4.fit_seconds_, "alg4_prior_seconds": alg4.prior_seconds_,
-        "alg4_monitor_seconds": alg4.monitor_seconds_, "evaluation_seconds": evaluation_seconds,
-        "alg4_converged": alg4.converged_, "alg4_stop_reason": alg4.stop_reason_,
+        "fixed_final_reward": e1["final_reward"],
+        "fixed_mean_reward": e1["mean_reward"],
+        "fixed_iterations": alg1.n_iter_,
+        "fixed_seconds": alg1.fit_seconds_,
+        "alg4_final_reward": e4["final_reward"],
+        "alg4_mean_reward": e4["mean_reward"],
+        "alg4_iterations": alg4.n_outer_,
+        "alg4_backups": alg4.n_iter_,
+        "alg4_seconds": alg4.fit_seconds_,
+        "alg4_prior_seconds": alg4.prior_seconds_,
+        "alg4_monitor_seconds": alg4.monitor_seconds_,
+        "evaluation_seconds": evaluation_seconds,
+        "alg4_converged": alg4.converged_,
+        "alg4_stop_reason": alg4.stop_reason_,
         "alg4_monitor_rewards": [h["monitor_reward"] for h in alg4.history_],
         "alg4_round_seconds": [h["seconds"] for h in alg4.history_],
         "alg4_changed_shares": [h["changed_share"] for h in alg4.history_],
-        "psi_fixed": alg1.psi_.tolist(), "psi_alg4": alg4.psi_.tolist(),
+        "psi_fixed": alg1.psi_.tolist(),
+        "psi_alg4": alg4.psi_.tolist(),
     }
 
 
@@ -203,8 +271,9 @@ def add_near_optimal(rows):
     """
     reference = near_optimal_reference([r["alg4_monitor_rewards"] for r in rows])
     for r in rows:
-        rounds, seconds = time_to_near_optimal(r["alg4_monitor_rewards"],
-                                               r["alg4_round_seconds"], reference)
+        rounds, seconds = time_to_near_optimal(
+            r["alg4_monitor_rewards"], r["alg4_round_seconds"], reference
+        )
         extra = r.get("pi_tr_seconds", 0.0) if r["arm"] == "transfer" else 0.0
         r["near_optimal_reference"] = reference
         r["alg4_rounds_to_near_optimal"] = rounds
@@ -222,9 +291,12 @@ def run_seed(params, seed, sample_counts, arms=ARMS):
     t0 = time.perf_counter()
     src = learn_source_policy(setup, seed)
     src_eval = evaluate_source(setup, src, seed)
-    source_info = {"source_final_reward": src_eval["final_reward"],
-                   "source_mean_reward": src_eval["mean_reward"],
-                   "source_iterations": src.n_iter_, "source_seconds": time.perf_counter() - t0}
+    source_info = {
+        "source_final_reward": src_eval["final_reward"],
+        "source_mean_reward": src_eval["mean_reward"],
+        "source_iterations": src.n_iter_,
+        "source_seconds": time.perf_counter() - t0,
+    }
     eval_starts = setup.evaluation_starts(seed)
     monitor = setup.monitor(setup.target, seed)
     rows = []
@@ -234,19 +306,39 @@ def run_seed(params, seed, sample_counts, arms=ARMS):
         pi_tr = learn_pi_tr(setup, chi, src.policy_, n, seed)
         pi_tr_seconds = time.perf_counter() - t1
         pi_tr_eval = setup.evaluate(setup.target, pi_tr, eval_starts)
-        common = {"experiment": setup.name, "seed": int(seed), "samples": int(n), **source_info,
-                  "chi_matched_fraction": chi.matched_fraction_,
-                  "chi_matched_distance_mean": chi.diagnostics()["matched_distance_mean"],
-                  "pi_tr_accepted_fraction": pi_tr.accepted_fraction_,
-                  "pi_tr_final_reward": pi_tr_eval["final_reward"],
-                  "pi_tr_mean_reward": pi_tr_eval["mean_reward"],
-                  "pi_tr_seconds": pi_tr_seconds}
-        priors = {"transfer": (pi_tr, None), "no_transfer": (random_prior(setup, n, seed), None),
-                  "uniform": (None, uniform_samples(setup, n, seed))}
-        arm_rows = [{**common, "arm": arm,
-                     **run_arm(setup, priors[arm][0], n, seed, eval_starts,
-                               initial_samples=priors[arm][1], monitor=monitor)}
-                    for arm in arms]
+        common = {
+            "experiment": setup.name,
+            "seed": int(seed),
+            "samples": int(n),
+            **source_info,
+            "chi_matched_fraction": chi.matched_fraction_,
+            "chi_matched_distance_mean": chi.diagnostics()["matched_distance_mean"],
+            "pi_tr_accepted_fraction": pi_tr.accepted_fraction_,
+            "pi_tr_final_reward": pi_tr_eval["final_reward"],
+            "pi_tr_mean_reward": pi_tr_eval["mean_reward"],
+            "pi_tr_seconds": pi_tr_seconds,
+        }
+        priors = {
+            "transfer": (pi_tr, None),
+            "no_transfer": (random_prior(setup, n, seed), None),
+            "uniform": (None, uniform_samples(setup, n, seed)),
+        }
+        arm_rows = [
+            {
+                **common,
+                "arm": arm,
+                **run_arm(
+                    setup,
+                    priors[arm][0],
+                    n,
+                    seed,
+                    eval_starts,
+                    initial_samples=priors[arm][1],
+                    monitor=monitor,
+                ),
+            }
+            for arm in arms
+        ]
         rows += add_near_optimal(arm_rows)
     return rows
 
@@ -313,9 +405,19 @@ def _job_cost(params):
     return Features.for_system(params["target"]["features"], target).n_features * target.n_actions
 
 
-METRICS = ("fixed_final_reward", "fixed_mean_reward", "alg4_final_reward", "alg4_mean_reward",
-           "alg4_iterations", "alg4_seconds", "alg4_total_seconds", "pi_tr_final_reward",
-           "chi_matched_fraction", "pi_tr_accepted_fraction", "pi_tr_seconds")
+METRICS = (
+    "fixed_final_reward",
+    "fixed_mean_reward",
+    "alg4_final_reward",
+    "alg4_mean_reward",
+    "alg4_iterations",
+    "alg4_seconds",
+    "alg4_total_seconds",
+    "pi_tr_final_reward",
+    "chi_matched_fraction",
+    "pi_tr_accepted_fraction",
+    "pi_tr_seconds",
+)
 
 
 NEAR_OPTIMAL_METRICS = ("alg4_rounds_to_near_optimal", "alg4_seconds_to_near_optimal")
@@ -354,22 +456,34 @@ def _paired_rows(rows, arm, baselines):
     for exp, n in dict.fromkeys((r["experiment"], r["samples"]) for r in rows):
         seeds = sorted({r["seed"] for r in rows if (r["experiment"], r["samples"]) == (exp, n)})
         for base in baselines:
-            pairs = [(by[(exp, n, arm, s)], by[(exp, n, base, s)]) for s in seeds
-                     if (exp, n, arm, s) in by and (exp, n, base, s) in by]
+            pairs = [
+                (by[(exp, n, arm, s)], by[(exp, n, base, s)])
+                for s in seeds
+                if (exp, n, arm, s) in by and (exp, n, base, s) in by
+            ]
             if pairs:
                 yield exp, n, base, pairs
 
 
-def paired_differences(rows, arm="transfer", baselines=("no_transfer", "uniform"),
-                       metrics=PAIRED_METRICS):
+def paired_differences(
+    rows, arm="transfer", baselines=("no_transfer", "uniform"), metrics=PAIRED_METRICS
+):
     """Per experiment/samples/baseline/metric: mean and 95% CI of ``arm`` - baseline over
     the seeds both have."""
     out = []
     for exp, n, base, pairs in _paired_rows(rows, arm, baselines):
         for m in metrics:
-            out.append({"experiment": exp, "samples": n, "arm": arm, "baseline": base,
-                        "metric": m, "seeds": len(pairs),
-                        **_stat([a[m] - b[m] for a, b in pairs])})
+            out.append(
+                {
+                    "experiment": exp,
+                    "samples": n,
+                    "arm": arm,
+                    "baseline": base,
+                    "metric": m,
+                    "seeds": len(pairs),
+                    **_stat([a[m] - b[m] for a, b in pairs]),
+                }
+            )
     return out
 
 
@@ -381,15 +495,28 @@ def speedups(rows, arm="transfer", baselines=("no_transfer", "uniform")):
     reached it in (a run that never does is not counted as the cap)."""
     out = []
     for exp, n, base, pairs in _paired_rows(rows, arm, baselines):
-        for metric, key in (("rounds", "alg4_rounds_to_near_optimal"),
-                            ("seconds", "alg4_seconds_to_near_optimal")):
-            logs = [np.log(b[key] / a[key]) for a, b in pairs
-                    if a[key] is not None and b[key] is not None]
-            entry = {"experiment": exp, "samples": n, "baseline": base, "metric": metric,
-                     "seeds": len(pairs), "both_reached": len(logs),
-                     "reached_tl": sum(a[key] is not None for a, _ in pairs),
-                     "reached_baseline": sum(b[key] is not None for _, b in pairs),
-                     "geomean": None, "ci95_low": None, "ci95_high": None}
+        for metric, key in (
+            ("rounds", "alg4_rounds_to_near_optimal"),
+            ("seconds", "alg4_seconds_to_near_optimal"),
+        ):
+            logs = [
+                np.log(b[key] / a[key])
+                for a, b in pairs
+                if a[key] is not None and b[key] is not None
+            ]
+            entry = {
+                "experiment": exp,
+                "samples": n,
+                "baseline": base,
+                "metric": metric,
+                "seeds": len(pairs),
+                "both_reached": len(logs),
+                "reached_tl": sum(a[key] is not None for a, _ in pairs),
+                "reached_baseline": sum(b[key] is not None for _, b in pairs),
+                "geomean": None,
+                "ci95_low": None,
+                "ci95_high": None,
+            }
             if logs:
                 mean, half = confidence_interval(logs)
                 entry["geomean"] = float(np.exp(mean))

@@ -35,12 +35,20 @@ parameter:
                      ``high`` are passed.  p = prod(k) features (no constant column: the
                      partition of unity already spans it).
 """
+
 import re
 
 import numpy as np
 
-FEATURE_SETS = ("quadratic", "quadratic_cross", "angle", "angle3", "angle4",
-                "squashed3", "squashed4")
+FEATURE_SETS = (
+    "quadratic",
+    "quadratic_cross",
+    "angle",
+    "angle3",
+    "angle4",
+    "squashed3",
+    "squashed4",
+)
 _POLY_DEGREE = {"angle3": 3, "angle4": 4, "squashed3": 3, "squashed4": 4}
 _SQUASHED = ("squashed3", "squashed4")
 # grid families: name pattern, e.g. hat5 or rbf9x9x5x5 (one k per variable)
@@ -86,16 +94,24 @@ class Features:
     def __init__(self, kind, state_names, angle_names=(), scales=None, low=None, high=None):
         grid = _parse_grid(kind)
         if kind not in FEATURE_SETS and grid is None:
-            raise ValueError(f"features: unknown feature set {kind!r}; expected one of "
-                             f"{FEATURE_SETS} or 'hat<k>'/'rbf<k>' (e.g. 'hat5', 'rbf9x9x5x5')")
+            raise ValueError(
+                f"features: unknown feature set {kind!r}; expected one of "
+                f"{FEATURE_SETS} or 'hat<k>'/'rbf<k>' (e.g. 'hat5', 'rbf9x9x5x5')"
+            )
         self.kind = kind
         if grid is not None:
             self._init_grid(grid, state_names, angle_names, low, high)
             return
         self.state_names = tuple(state_names)
-        sc = np.ones(len(self.state_names)) if scales is None else np.asarray(scales, dtype=np.float64)
+        sc = (
+            np.ones(len(self.state_names))
+            if scales is None
+            else np.asarray(scales, dtype=np.float64)
+        )
         if sc.shape != (len(self.state_names),) or not np.all(np.isfinite(sc)) or np.any(sc <= 0):
-            raise ValueError(f"scales: expected {len(self.state_names)} positive finite values, got {scales!r}")
+            raise ValueError(
+                f"scales: expected {len(self.state_names)} positive finite values, got {scales!r}"
+            )
         self.scales = sc
         self.angle_idx = [self.state_names.index(a) for a in angle_names if a in self.state_names]
         if kind == "quadratic":
@@ -129,8 +145,10 @@ class Features:
         if len(ks) == 1:
             ks = ks * d
         if len(ks) != d or any(k < 2 for k in ks):
-            raise ValueError(f"features: {self.kind!r} needs one node count >= 2 for all "
-                             f"{d} variables or one per variable")
+            raise ValueError(
+                f"features: {self.kind!r} needs one node count >= 2 for all "
+                f"{d} variables or one per variable"
+            )
         self.resolution = ks
         self.scales = np.ones(d)
         self.angle_idx = [self.state_names.index(a) for a in angle_names if a in self.state_names]
@@ -140,8 +158,9 @@ class Features:
             if v.shape != (d,) or not np.all(np.isfinite(v)):
                 raise ValueError(f"{name}: expected {d} finite values, got {v.tolist()}")
         if np.any(hi <= lo):
-            raise ValueError(f"high: every entry must exceed low, got low={lo.tolist()}, "
-                             f"high={hi.tolist()}")
+            raise ValueError(
+                f"high: every entry must exceed low, got low={lo.tolist()}, high={hi.tolist()}"
+            )
         self.low, self.high = lo, hi
         self.centers = []
         for i, k in enumerate(ks):
@@ -149,9 +168,13 @@ class Features:
                 self.centers.append(-np.pi + 2 * np.pi * np.arange(k) / k)
             else:
                 self.centers.append(np.linspace(lo[i], hi[i], k))
-        self.names = ["*".join(f"{family}({n}@{self.centers[i][j]:.3g})"
-                               for i, (n, j) in enumerate(zip(self.state_names, idx)))
-                      for idx in np.ndindex(*ks)]
+        self.names = [
+            "*".join(
+                f"{family}({n}@{self.centers[i][j]:.3g})"
+                for i, (n, j) in enumerate(zip(self.state_names, idx))
+            )
+            for idx in np.ndindex(*ks)
+        ]
 
     def _grid_1d(self, i, v):
         """(n, k_i) per-variable factors of a grid set for the values v (n,) of variable i."""
@@ -216,7 +239,9 @@ class Features:
     def __call__(self, states):
         s = np.asarray(states, dtype=np.float64)
         if s.shape[-1] != len(self.state_names):
-            raise ValueError(f"states: expected last dimension {len(self.state_names)}, got shape {s.shape}")
+            raise ValueError(
+                f"states: expected last dimension {len(self.state_names)}, got shape {s.shape}"
+            )
         lead = s.shape[:-1]
         s = s.reshape(-1, s.shape[-1])
         if hasattr(self, "family"):
@@ -225,7 +250,7 @@ class Features:
         ones = np.ones((s.shape[0], 1))
         if self.kind == "quadratic":
             out = np.empty((s.shape[0], 2 * s.shape[1] + 1))
-            out[:, 0:-1:2] = s ** 2
+            out[:, 0:-1:2] = s**2
             out[:, 1:-1:2] = s
             out[:, -1] = 1.0
         elif self.kind in _POLY_DEGREE:

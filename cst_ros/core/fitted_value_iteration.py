@@ -11,17 +11,23 @@ policy (pi_tr, or a random policy for the no-transfer baseline) and re-samples f
 by following the greedy policy of the fitted Psi.  The start states are drawn once, so
 the samples change only where the greedy policy changes.
 """
+
 import time
 from contextlib import contextmanager
 
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve
 
-from ._validation import (as_batch, check_fitted, in_closed_unit_interval, in_unit_interval,
-                          positive, positive_int)
+from ._validation import (
+    as_batch,
+    check_fitted,
+    in_closed_unit_interval,
+    in_unit_interval,
+    positive,
+    positive_int,
+)
 from .features import Features
 from .policies import GreedyPolicy, sample_by_policy
-
 
 SAMPLE_HANDLING = ("replace", "accumulate")
 STOP_REASONS = ("psi", "policy", "fixed_point", "cycle", "max_outer")
@@ -93,10 +99,14 @@ class FittedValueIteration:
             Phi, Phi_next = phi(S), phi(system.successors(S))
         else:
             Phi, Phi_next = features
-            if Phi.shape != (S.shape[0], phi.n_features) or \
-                    Phi_next.shape != (system.n_actions,) + Phi.shape:
-                raise ValueError(f"features: expected shapes ({S.shape[0]}, {phi.n_features}) "
-                                 f"and ({system.n_actions}, {S.shape[0]}, {phi.n_features})")
+            if (
+                Phi.shape != (S.shape[0], phi.n_features)
+                or Phi_next.shape != (system.n_actions,) + Phi.shape
+            ):
+                raise ValueError(
+                    f"features: expected shapes ({S.shape[0]}, {phi.n_features}) "
+                    f"and ({system.n_actions}, {S.shape[0]}, {phi.n_features})"
+                )
         R, solve = system.reward(S), self._solver(Phi)
         psi = np.zeros(phi.n_features)
         deltas, converged = [], False
@@ -181,25 +191,49 @@ class FittedValueIterationTransfer(FittedValueIteration):
     without monitoring (``monitor_seconds_``).
     """
 
-    def __init__(self, gamma=0.8, features="quadratic", tol=1e-4, max_iter=200, ridge=1e-8,
-                 rollout_length=20, outer_tol=1e-3, max_outer=30, sample_handling="replace",
-                 policy_tol=None, reward_tol=None, patience=2):
+    def __init__(
+        self,
+        gamma=0.8,
+        features="quadratic",
+        tol=1e-4,
+        max_iter=200,
+        ridge=1e-8,
+        rollout_length=20,
+        outer_tol=1e-3,
+        max_outer=30,
+        sample_handling="replace",
+        policy_tol=None,
+        reward_tol=None,
+        patience=2,
+    ):
         super().__init__(gamma, features, tol, max_iter, ridge)
         self.rollout_length = positive_int("rollout_length", rollout_length)
         self.outer_tol = positive("outer_tol", outer_tol)
         self.max_outer = positive_int("max_outer", max_outer)
         if sample_handling not in SAMPLE_HANDLING:
-            raise ValueError(f"sample_handling: expected one of {SAMPLE_HANDLING}, "
-                             f"got {sample_handling!r}")
+            raise ValueError(
+                f"sample_handling: expected one of {SAMPLE_HANDLING}, got {sample_handling!r}"
+            )
         self.sample_handling = sample_handling
-        self.policy_tol = None if policy_tol is None else in_closed_unit_interval(
-            "policy_tol", policy_tol)
-        self.reward_tol = None if reward_tol is None else positive(
-            "reward_tol", reward_tol, allow_zero=True)
+        self.policy_tol = (
+            None if policy_tol is None else in_closed_unit_interval("policy_tol", policy_tol)
+        )
+        self.reward_tol = (
+            None if reward_tol is None else positive("reward_tol", reward_tol, allow_zero=True)
+        )
         self.patience = positive_int("patience", patience)
 
-    def fit(self, system, prior_policy, n_samples, rng=None, starts=None, callback=None,
-            initial_samples=None, monitor=None):
+    def fit(
+        self,
+        system,
+        prior_policy,
+        n_samples,
+        rng=None,
+        starts=None,
+        callback=None,
+        initial_samples=None,
+        monitor=None,
+    ):
         """Run Algorithm 4 on ``system`` starting from ``prior_policy``; returns self.
 
         ``rng`` (numpy Generator) draws the start states unless ``starts`` is given.
@@ -221,8 +255,9 @@ class FittedValueIterationTransfer(FittedValueIteration):
         f = positive_int("n_samples", n_samples)
         clock = _Clock()
         if initial_samples is None:
-            S, starts = sample_by_policy(system, prior_policy, f, self.rollout_length,
-                                         rng=rng, starts=starts)
+            S, starts = sample_by_policy(
+                system, prior_policy, f, self.rollout_length, rng=rng, starts=starts
+            )
         else:
             S = as_batch("initial_samples", initial_samples, system.state_dim)
             if starts is None:
@@ -250,16 +285,25 @@ class FittedValueIterationTransfer(FittedValueIteration):
                 if done:
                     break
             outer_delta, psi_settled = self._outer_converged(psi, before)
-            entry = {"round": outer, "seconds": clock.elapsed(), "backups": len(deltas),
-                     "delta": outer_delta, "samples": int(S.shape[0])}
+            entry = {
+                "round": outer,
+                "seconds": clock.elapsed(),
+                "backups": len(deltas),
+                "delta": outer_delta,
+                "samples": int(S.shape[0]),
+            }
             if monitor is not None:
                 with clock.paused():
                     reward, actions = monitor(GreedyPolicy(system, phi, psi))
                 changed = 1.0 if last_actions is None else float(np.mean(actions != last_actions))
                 entry.update(monitor_reward=reward, changed_share=changed)
                 quiet = last_actions is not None and (
-                    (self.policy_tol is not None and changed <= self.policy_tol) or
-                    (self.reward_tol is not None and abs(reward - last_reward) <= self.reward_tol))
+                    (self.policy_tol is not None and changed <= self.policy_tol)
+                    or (
+                        self.reward_tol is not None
+                        and abs(reward - last_reward) <= self.reward_tol
+                    )
+                )
                 settled = settled + 1 if quiet else 0
                 last_reward, last_actions = reward, actions
             history.append(entry)
@@ -335,8 +379,7 @@ class FittedValueIterationTransfer(FittedValueIteration):
             if t + 1 < L:
                 S[:, t + 1] = nxt
                 Phi[:, t + 1] = Phi_next[np.searchsorted(system.actions, actions), np.arange(n), t]
-        return (S.reshape(-1, d)[:f], Phi_next.reshape(A, -1, p)[:, :f],
-                Phi.reshape(-1, p)[:f])
+        return (S.reshape(-1, d)[:f], Phi_next.reshape(A, -1, p)[:, :f], Phi.reshape(-1, p)[:f])
 
 
 class _Clock:

@@ -13,6 +13,7 @@ Distances are in the units of the subspace variables (paper: beta1 = 0.9), unles
 Angles enter patterns as (cos, sin), so a distance across the +-pi seam stays small and
 is, for small differences, the angle difference in radians.
 """
+
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -41,8 +42,10 @@ class StateSpace:
         object.__setattr__(self, "subspace", tuple(self.subspace))
         for n in self.angle_names + self.subspace:
             if n not in self.state_names:
-                raise ValueError(f"subspace variable {n!r} is not a state variable; "
-                                 f"expected one of {list(self.state_names)}")
+                raise ValueError(
+                    f"subspace variable {n!r} is not a state variable; "
+                    f"expected one of {list(self.state_names)}"
+                )
         if len(set(self.subspace)) != len(self.subspace):
             raise ValueError(f"subspace: duplicate variables in {list(self.subspace)}")
 
@@ -85,8 +88,9 @@ class StateSpace:
 
 def project_patterns(space, states, next_states):
     """f(<s, s'>): the common-subspace pattern <s_c, s_c'> of each transition, (n, 2 d_c')."""
-    return np.concatenate([space.embed(states, space.subspace),
-                           space.embed(next_states, space.subspace)], axis=1)
+    return np.concatenate(
+        [space.embed(states, space.subspace), space.embed(next_states, space.subspace)], axis=1
+    )
 
 
 class InterStateMapping:
@@ -110,8 +114,17 @@ class InterStateMapping:
     n_pairs_ : number of training pairs of chi.
     """
 
-    def __init__(self, source_space, target_space, beta1=0.9, scale_subspace=False,
-                 use_successors=True, n_neighbors=16, bandwidth=None, ridge=1e-6):
+    def __init__(
+        self,
+        source_space,
+        target_space,
+        beta1=0.9,
+        scale_subspace=False,
+        use_successors=True,
+        n_neighbors=16,
+        bandwidth=None,
+        ridge=1e-6,
+    ):
         for name, sp in (("source_space", source_space), ("target_space", target_space)):
             if not isinstance(sp, StateSpace):
                 raise ValueError(f"{name}: expected a StateSpace, got {type(sp).__name__}")
@@ -120,7 +133,8 @@ class InterStateMapping:
         if len(source_space.subspace) != len(target_space.subspace):
             raise ValueError(
                 f"target_space: subspace {list(target_space.subspace)} has a different "
-                f"dimension than the source subspace {list(source_space.subspace)}")
+                f"dimension than the source subspace {list(source_space.subspace)}"
+            )
         if len(source_space.subspace) > min(source_space.dim, target_space.dim):
             raise ValueError("source_space: d_c must not exceed min(d1, d2)")
         self.source_space, self.target_space = source_space, target_space
@@ -142,9 +156,13 @@ class InterStateMapping:
         S1, S1_next = as_batch("S1", S1, d1), as_batch("S1_next", S1_next, d1)
         S2, S2_next = as_batch("S2", S2, d2), as_batch("S2_next", S2_next, d2)
         if S1.shape != S1_next.shape:
-            raise ValueError(f"S1_next: expected shape {S1.shape} to match S1, got {S1_next.shape}")
+            raise ValueError(
+                f"S1_next: expected shape {S1.shape} to match S1, got {S1_next.shape}"
+            )
         if S2.shape != S2_next.shape:
-            raise ValueError(f"S2_next: expected shape {S2.shape} to match S2, got {S2_next.shape}")
+            raise ValueError(
+                f"S2_next: expected shape {S2.shape} to match S2, got {S2_next.shape}"
+            )
         P1 = project_patterns(self.source_space, S1, S1_next)
         P2 = project_patterns(self.target_space, S2, S2_next)
         if self.scale_subspace:
@@ -159,7 +177,8 @@ class InterStateMapping:
         if self.n_matched_ == 0:
             raise ValueError(
                 f"beta1: no target transition lies within beta1={self.beta1:g} of a source "
-                f"transition (closest {dist.min():.3g}); raise beta1 or collect more samples")
+                f"transition (closest {dist.min():.3g}); raise beta1 or collect more samples"
+            )
         tgt, src = _all_combinations(P1, np.flatnonzero(ok), idx[ok])
         X = [self.target_space.embed(S2[tgt])]
         Y = [self.source_space.embed(S1[src])]
@@ -175,12 +194,18 @@ class InterStateMapping:
 
     def set_training_set(self, X, Y):
         """Rebuild chi from pairs published by another process (what ``training_set`` gave)."""
-        X = as_batch("X", X, self.target_space.embed(np.zeros((1, self.target_space.dim))).shape[1])
-        Y = as_batch("Y", Y, self.source_space.embed(np.zeros((1, self.source_space.dim))).shape[1])
+        X = as_batch(
+            "X", X, self.target_space.embed(np.zeros((1, self.target_space.dim))).shape[1]
+        )
+        Y = as_batch(
+            "Y", Y, self.source_space.embed(np.zeros((1, self.source_space.dim))).shape[1]
+        )
         if X.shape[0] != Y.shape[0]:
             raise ValueError(f"Y: expected {X.shape[0]} rows to match X, got {Y.shape[0]}")
         self.n_pairs_ = X.shape[0]
-        self.chi_ = LocallyWeightedRegression(self.n_neighbors, self.bandwidth, self.ridge).fit(X, Y)
+        self.chi_ = LocallyWeightedRegression(self.n_neighbors, self.bandwidth, self.ridge).fit(
+            X, Y
+        )
         return self
 
     def predict(self, S2):
@@ -197,11 +222,16 @@ class InterStateMapping:
         d = self.distances_
         ok = d <= self.beta1
         return {
-            "n_target": int(d.size), "n_matched": self.n_matched_,
-            "matched_fraction": self.matched_fraction_, "n_pairs": self.n_pairs_,
-            "beta1": self.beta1, "scale_subspace": self.scale_subspace,
-            "distance_median": float(np.median(d)), "distance_p90": float(np.quantile(d, 0.9)),
-            "distance_max": float(d.max()), "matched_distance_mean": float(d[ok].mean()),
+            "n_target": int(d.size),
+            "n_matched": self.n_matched_,
+            "matched_fraction": self.matched_fraction_,
+            "n_pairs": self.n_pairs_,
+            "beta1": self.beta1,
+            "scale_subspace": self.scale_subspace,
+            "distance_median": float(np.median(d)),
+            "distance_p90": float(np.quantile(d, 0.9)),
+            "distance_max": float(d.max()),
+            "matched_distance_mean": float(d[ok].mean()),
         }
 
 

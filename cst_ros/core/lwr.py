@@ -5,6 +5,7 @@ w_i = exp(-|x_i - q|^2 / (2 h^2)) and a weighted least-squares affine model
 y ~ b0 + B (x - q) is solved with a small ridge on B; the prediction is b0.
 All queries of a batch are solved at once with batched ``numpy.linalg.solve``.
 """
+
 import os
 from concurrent.futures import ThreadPoolExecutor
 
@@ -69,7 +70,7 @@ class LocallyWeightedRegression:
         starts = range(0, Xq.shape[0], chunk)
 
         def work(start):
-            out[start:start + chunk] = self._predict_chunk(Xq[start:start + chunk])
+            out[start : start + chunk] = self._predict_chunk(Xq[start : start + chunk])
 
         if threads > 1 and len(starts) > 1:
             # numpy and the KD-tree release the GIL: chunks run in parallel, and every row's
@@ -88,11 +89,11 @@ class LocallyWeightedRegression:
         if k == 1:
             return self.Y_[idx]
         h = self.bandwidth if self.bandwidth is not None else np.maximum(dist[:, -1:], 1e-12)
-        w = np.exp(-0.5 * (dist / h) ** 2)                      # (m, k)
+        w = np.exp(-0.5 * (dist / h) ** 2)  # (m, k)
         w = np.maximum(w, 1e-300)  # far neighbours still count a little: avoids 0/0
-        D = self.tree_.data[idx] - Qs[:, None, :]               # (m, k, dx), centred at q
-        Y = self.Y_[idx]                                         # (m, k, dy)
-        DwT = (D * w[:, :, None]).transpose(0, 2, 1)             # (m, dx, k)
+        D = self.tree_.data[idx] - Qs[:, None, :]  # (m, k, dx), centred at q
+        Y = self.Y_[idx]  # (m, k, dy)
+        DwT = (D * w[:, :, None]).transpose(0, 2, 1)  # (m, dx, k)
         dx = D.shape[2]
         # normal equations of the affine model [1, D] assembled block-wise, which
         # avoids building the (m, k, dx + 1) design matrix

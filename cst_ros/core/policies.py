@@ -4,6 +4,7 @@ A policy is any object with ``predict(states (n, d)) -> actions (n,)`` returning
 from the system's action set.  ``GreedyPolicy`` is pi(s) = argmax_a Psi^T Phi(P(s, a))
 (Algorithm 4, lines 10 and 12).
 """
+
 import numpy as np
 
 from ._validation import as_batch, positive_int

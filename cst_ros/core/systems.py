@@ -20,6 +20,7 @@ cartpole           theta [rad], omega [rad/s], x [m], xdot [m/s]  force [N]   {-
 
 Angles are wrapped to [-pi, pi) with theta = 0 upright.
 """
+
 import inspect
 
 import numpy as np
@@ -80,7 +81,8 @@ class System:
             if n not in self.state_names:
                 raise ValueError(
                     f"subspace variable {n!r} is not a state of {self.kind}; "
-                    f"expected one of {list(self.state_names)}")
+                    f"expected one of {list(self.state_names)}"
+                )
             out.append(self.state_names.index(n))
         return np.array(out, dtype=int)
 
@@ -218,7 +220,7 @@ class LinearSystem(System):
         # bit-identical to the same rows stepped in-process
         out = u[:, None] * self._Bd
         for j in range(s.shape[1]):
-            out += s[:, j:j + 1] * self._Ad_T[j]
+            out += s[:, j : j + 1] * self._Ad_T[j]
         return out
 
 
@@ -242,10 +244,21 @@ class SingleMass(LinearSystem, _MassGoal):
     joints = (("mass1", "x1", "v1"),)
     actuated_joint = "mass1"
 
-    def __init__(self, mass=1.0, stiffness=15.0, damping=1.0, goal_position=1.0,
-                 position_tolerance=0.1, velocity_tolerance=0.2, goal_reward=1.0,
-                 actions=(-15.0, 0.0, 15.0), dt=0.2, substeps=4,
-                 state_low=(-1.0, -3.0), state_high=(3.0, 3.0)):
+    def __init__(
+        self,
+        mass=1.0,
+        stiffness=15.0,
+        damping=1.0,
+        goal_position=1.0,
+        position_tolerance=0.1,
+        velocity_tolerance=0.2,
+        goal_reward=1.0,
+        actions=(-15.0, 0.0, 15.0),
+        dt=0.2,
+        substeps=4,
+        state_low=(-1.0, -3.0),
+        state_high=(3.0, 3.0),
+    ):
         super().__init__(actions, dt, substeps, state_low, state_high)
         self.mass = positive("mass", mass)
         self.stiffness = positive("stiffness", stiffness)
@@ -254,8 +267,10 @@ class SingleMass(LinearSystem, _MassGoal):
         self.position_tolerance = positive("position_tolerance", position_tolerance)
         self.velocity_tolerance = positive("velocity_tolerance", velocity_tolerance)
         self.goal_reward = positive("goal_reward", goal_reward)
-        self.reward_text = (f"+{self.goal_reward:g} if |x1-{self.goal_position:g}| <= "
-                            f"{self.position_tolerance:g} m else -{self.goal_reward:g}")
+        self.reward_text = (
+            f"+{self.goal_reward:g} if |x1-{self.goal_position:g}| <= "
+            f"{self.position_tolerance:g} m else -{self.goal_reward:g}"
+        )
         self._discretise()
 
     def _matrices(self):
@@ -268,7 +283,6 @@ class SingleMass(LinearSystem, _MassGoal):
     def energy(self, states):
         s = as_batch("states", states, 2)
         return 0.5 * self.mass * s[:, 1] ** 2 + 0.5 * self.stiffness * s[:, 0] ** 2
-
 
 
 class DoubleMass(LinearSystem, _MassGoal):
@@ -284,11 +298,24 @@ class DoubleMass(LinearSystem, _MassGoal):
     joints = (("mass1", "x1", "v1"), ("mass2", "x2", "v2"))
     actuated_joint = "mass1"
 
-    def __init__(self, mass1=1.0, mass2=1.0, stiffness1=15.0, stiffness2=15.0,
-                 damping1=1.0, damping2=1.0, goal_position=1.0, position_tolerance=0.1,
-                 velocity_tolerance=0.2, goal_reward=10.0,
-                 actions=(-15.0, -10.0, 0.0, 10.0, 15.0), dt=0.2, substeps=4,
-                 state_low=(-1.0, -3.0, -1.0, -3.0), state_high=(3.0, 3.0, 3.0, 3.0)):
+    def __init__(
+        self,
+        mass1=1.0,
+        mass2=1.0,
+        stiffness1=15.0,
+        stiffness2=15.0,
+        damping1=1.0,
+        damping2=1.0,
+        goal_position=1.0,
+        position_tolerance=0.1,
+        velocity_tolerance=0.2,
+        goal_reward=10.0,
+        actions=(-15.0, -10.0, 0.0, 10.0, 15.0),
+        dt=0.2,
+        substeps=4,
+        state_low=(-1.0, -3.0, -1.0, -3.0),
+        state_high=(3.0, 3.0, 3.0, 3.0),
+    ):
         super().__init__(actions, dt, substeps, state_low, state_high)
         self.mass1 = positive("mass1", mass1)
         self.mass2 = positive("mass2", mass2)
@@ -300,18 +327,24 @@ class DoubleMass(LinearSystem, _MassGoal):
         self.position_tolerance = positive("position_tolerance", position_tolerance)
         self.velocity_tolerance = positive("velocity_tolerance", velocity_tolerance)
         self.goal_reward = positive("goal_reward", goal_reward)
-        self.reward_text = (f"+{self.goal_reward:g} if |x1-{self.goal_position:g}| <= "
-                            f"{self.position_tolerance:g} m and |v1| <= "
-                            f"{self.velocity_tolerance:g} m/s else -{self.goal_reward:g}")
+        self.reward_text = (
+            f"+{self.goal_reward:g} if |x1-{self.goal_position:g}| <= "
+            f"{self.position_tolerance:g} m and |v1| <= "
+            f"{self.velocity_tolerance:g} m/s else -{self.goal_reward:g}"
+        )
         self._discretise()
 
     def _matrices(self):
         m1, m2 = self.mass1, self.mass2
         k1, k2, c1, c2 = self.stiffness1, self.stiffness2, self.damping1, self.damping2
-        A = np.array([[0.0, 1.0, 0.0, 0.0],
-                      [-(k1 + k2) / m1, -(c1 + c2) / m1, k2 / m1, c2 / m1],
-                      [0.0, 0.0, 0.0, 1.0],
-                      [k2 / m2, c2 / m2, -k2 / m2, -c2 / m2]])
+        A = np.array(
+            [
+                [0.0, 1.0, 0.0, 0.0],
+                [-(k1 + k2) / m1, -(c1 + c2) / m1, k2 / m1, c2 / m1],
+                [0.0, 0.0, 0.0, 1.0],
+                [k2 / m2, c2 / m2, -k2 / m2, -c2 / m2],
+            ]
+        )
         return A, np.array([0.0, 1.0 / m1, 0.0, 0.0])
 
     def reward(self, states):
@@ -320,9 +353,12 @@ class DoubleMass(LinearSystem, _MassGoal):
     def energy(self, states):
         s = as_batch("states", states, 4)
         x1, v1, x2, v2 = s.T
-        return (0.5 * self.mass1 * v1 ** 2 + 0.5 * self.mass2 * v2 ** 2
-                + 0.5 * self.stiffness1 * x1 ** 2 + 0.5 * self.stiffness2 * (x2 - x1) ** 2)
-
+        return (
+            0.5 * self.mass1 * v1**2
+            + 0.5 * self.mass2 * v2**2
+            + 0.5 * self.stiffness1 * x1**2
+            + 0.5 * self.stiffness2 * (x2 - x1) ** 2
+        )
 
 
 class InvertedPendulum(System):
@@ -337,9 +373,19 @@ class InvertedPendulum(System):
     action_name = "torque"
     action_unit = "N m"
 
-    def __init__(self, mass=2.25, length=2.0 / 3.0, damping=0.0, gravity=9.8,
-                 reward_scale=1.0, actions=(-15.0, -1.0, 0.0, 1.0, 15.0), dt=0.1,
-                 substeps=5, state_low=(-np.pi, -6.0), state_high=(np.pi, 6.0)):
+    def __init__(
+        self,
+        mass=2.25,
+        length=2.0 / 3.0,
+        damping=0.0,
+        gravity=9.8,
+        reward_scale=1.0,
+        actions=(-15.0, -1.0, 0.0, 1.0, 15.0),
+        dt=0.1,
+        substeps=5,
+        state_low=(-np.pi, -6.0),
+        state_high=(np.pi, 6.0),
+    ):
         super().__init__(actions, dt, substeps, state_low, state_high)
         self.mass = positive("mass", mass)
         self.length = positive("length", length)
@@ -349,10 +395,12 @@ class InvertedPendulum(System):
         self.reward_text = f"{self.reward_scale:g} cos(theta)"
 
     def _derivatives(self, x, u):
-        ml2 = self.mass * self.length ** 2
+        ml2 = self.mass * self.length**2
         out = np.empty_like(x)
         out[0] = x[1]
-        out[1] = (u - self.damping * x[1] + self.mass * self.gravity * self.length * np.sin(x[0])) / ml2
+        out[1] = (
+            u - self.damping * x[1] + self.mass * self.gravity * self.length * np.sin(x[0])
+        ) / ml2
         return out
 
     def reward(self, states):
@@ -361,9 +409,9 @@ class InvertedPendulum(System):
 
     def energy(self, states):
         s = as_batch("states", states, 2)
-        return (0.5 * self.mass * self.length ** 2 * s[:, 1] ** 2
-                + self.mass * self.gravity * self.length * np.cos(s[:, 0]))
-
+        return 0.5 * self.mass * self.length**2 * s[
+            :, 1
+        ] ** 2 + self.mass * self.gravity * self.length * np.cos(s[:, 0])
 
 
 class CartPole(System):
@@ -381,10 +429,20 @@ class CartPole(System):
     joints = (("pole", "theta", "omega"), ("cart", "x", "xdot"))
     actuated_joint = "cart"
 
-    def __init__(self, cart_mass=1.0, pole_mass=0.1, pole_half_length=0.5, gravity=9.8,
-                 x_limit=2.5, reward_scale=10.0, actions=(-10.0, 10.0), dt=0.1,
-                 substeps=5, state_low=(-np.pi, -6.0, -2.4, -3.0),
-                 state_high=(np.pi, 6.0, 2.4, 3.0)):
+    def __init__(
+        self,
+        cart_mass=1.0,
+        pole_mass=0.1,
+        pole_half_length=0.5,
+        gravity=9.8,
+        x_limit=2.5,
+        reward_scale=10.0,
+        actions=(-10.0, 10.0),
+        dt=0.1,
+        substeps=5,
+        state_low=(-np.pi, -6.0, -2.4, -3.0),
+        state_high=(np.pi, 6.0, 2.4, 3.0),
+    ):
         super().__init__(actions, dt, substeps, state_low, state_high)
         self.cart_mass = positive("cart_mass", cart_mass)
         self.pole_mass = positive("pole_mass", pole_mass)
@@ -403,7 +461,8 @@ class CartPole(System):
         out[0] = om
         out[2] = x[3]
         # in-place steps in the same order of operations as the closed form
-        #   temp = (u + (mp l) w^2 sin) / mt,  th'' = (g sin - cos temp) / (4/3 l - (l mp/mt) cos^2),
+        #   temp = (u + (mp l) w^2 sin) / mt,
+        #   th'' = (g sin - cos temp) / (4/3 l - (l mp/mt) cos^2),
         #   x'' = temp - (mp l / mt) th'' cos
         # so the numbers are bit-identical, with fewer temporaries on this hot path
         temp = om * (mp * l)
@@ -446,9 +505,12 @@ class CartPole(System):
         s = as_batch("states", states, 4)
         th, om, _, xd = s.T
         mt, mp, l = self.cart_mass + self.pole_mass, self.pole_mass, self.pole_half_length
-        return (0.5 * mt * xd ** 2 + mp * l * np.cos(th) * xd * om
-                + (2.0 / 3.0) * mp * l ** 2 * om ** 2 + mp * self.gravity * l * np.cos(th))
-
+        return (
+            0.5 * mt * xd**2
+            + mp * l * np.cos(th) * xd * om
+            + (2.0 / 3.0) * mp * l**2 * om**2
+            + mp * self.gravity * l * np.cos(th)
+        )
 
 
 SYSTEMS = {cls.kind: cls for cls in (SingleMass, DoubleMass, InvertedPendulum, CartPole)}

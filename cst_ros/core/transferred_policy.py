@@ -7,6 +7,7 @@ pi_tr is an LWR fitted on the kept (s2, a2) pairs whose output is snapped to the
 nearest action of A2 (the paper fits pi_tr by LWR; snapping makes it a valid policy).
 Distances are in source-state units with angles wrapped.
 """
+
 import numpy as np
 
 from ._validation import as_batch, check_fitted, positive, positive_int
@@ -41,11 +42,11 @@ class TransferredPolicy:
         S2 = as_batch("states", states, target_system.state_dim)
         S1 = chi.predict(S2)
         S1_next = source_system.step(S1, source_policy.predict(S1))
-        succ2 = target_system.successors(S2)                       # (A2, m, d2)
+        succ2 = target_system.successors(S2)  # (A2, m, d2)
         A2, m = succ2.shape[0], S2.shape[0]
         mapped = chi.predict(succ2.reshape(A2 * m, -1)).reshape(A2, m, -1)
         diff = source_system.space().difference(mapped, S1_next[None])
-        dist = np.linalg.norm(diff, axis=2)                         # (A2, m)
+        dist = np.linalg.norm(diff, axis=2)  # (A2, m)
         best = np.argmin(dist, axis=0)
         d_best = dist[best, np.arange(m)]
         return S2, target_system.actions[best], d_best, d_best <= self.beta2
@@ -57,13 +58,16 @@ class TransferredPolicy:
         source_policy : pi1*, an object with predict(S1) -> A1 values.
         source_system, target_system : the models P1 and P2.
         """
-        S2, a2, d_best, keep = self.collect(chi, source_policy, source_system, target_system, states)
+        S2, a2, d_best, keep = self.collect(
+            chi, source_policy, source_system, target_system, states
+        )
         self.distances_ = d_best
         self.accepted_fraction_ = float(keep.mean())
         if not keep.any():
             raise ValueError(
                 f"beta2: no target state has a successor within beta2={self.beta2:g} of the "
-                f"source policy's successor (closest {d_best.min():.3g}); raise beta2")
+                f"source policy's successor (closest {d_best.min():.3g}); raise beta2"
+            )
         self.fit_pairs(S2[keep], a2[keep], target_system.actions, target_system.space())
         return self
 
@@ -75,13 +79,18 @@ class TransferredPolicy:
         S = as_batch("states", states)
         a = np.asarray(actions, dtype=np.float64).ravel()
         if a.shape[0] != S.shape[0]:
-            raise ValueError(f"actions: expected {S.shape[0]} values to match states, got {a.shape[0]}")
+            raise ValueError(
+                f"actions: expected {S.shape[0]} values to match states, got {a.shape[0]}"
+            )
         self.action_set_ = np.sort(np.asarray(action_set, dtype=np.float64))
         if not np.all(np.isin(a, self.action_set_)):
-            raise ValueError(f"actions: every value must be in the action set {self.action_set_.tolist()}")
+            raise ValueError(
+                f"actions: every value must be in the action set {self.action_set_.tolist()}"
+            )
         self.states_, self.actions_, self.space_ = S, a, space
-        self.lwr_ = LocallyWeightedRegression(self.n_neighbors, self.bandwidth, self.ridge,
-                                              n_jobs=self.n_jobs).fit(self._inputs(S), a)
+        self.lwr_ = LocallyWeightedRegression(
+            self.n_neighbors, self.bandwidth, self.ridge, n_jobs=self.n_jobs
+        ).fit(self._inputs(S), a)
         return self
 
     def _inputs(self, S):
@@ -96,7 +105,11 @@ class TransferredPolicy:
         raw = self.lwr_.predict(self._inputs(S))
         A = self.action_set_
         # A is sorted, so the nearest action is one of the two around searchsorted's slot
-        hi = np.clip(np.searchsorted(A, raw), 1, A.size - 1) if A.size > 1 else np.zeros(raw.shape, int)
+        hi = (
+            np.clip(np.searchsorted(A, raw), 1, A.size - 1)
+            if A.size > 1
+            else np.zeros(raw.shape, int)
+        )
         lo = np.maximum(hi - 1, 0)
         pick = np.where(np.abs(raw - A[lo]) <= np.abs(A[hi] - raw), lo, hi)
         return A[pick]

@@ -6,6 +6,7 @@ are answered by the simulator's model RPC.  The core algorithms therefore run
 unchanged inside the nodes, and a node pipeline reproduces the core library's numbers
 for the same seed and parameters.
 """
+
 import json
 import math
 import traceback
@@ -24,31 +25,37 @@ from cst_ros.ros.params import Param
 from cst_ros.ros.throttle import ThrottledLog
 
 # Topic names, relative so that namespaces and remaps apply (see msg_docs/).
-TASK_DESCRIPTION = "task_description"      # std_msgs/String, latched, JSON
-TRANSITIONS = "transitions"                # std_msgs/Float64MultiArray rows [s, a, s']
-MODEL_REQUEST, MODEL_REPLY = "model/request", "model/reply"      # rows [s, a] -> [s', R(s)]
-CHI = "chi"                                # Float64MultiArray, latched: chi's training set
-CHI_REQUEST, CHI_REPLY = "chi/request", "chi/reply"              # s2 -> chi(s2)
-PI_TR = "pi_tr"                            # Float64MultiArray, latched: pairs [s2, a2]
-PI_TR_REQUEST, PI_TR_REPLY = "pi_tr/request", "pi_tr/reply"      # s2 -> pi_tr(s2)
-PSI = "psi"                                # Float64MultiArray, latched: the fitted Psi
-PROGRESS = "progress"                      # std_msgs/String, JSON per outer iteration
-RESULT = "result"                          # std_msgs/String, latched, JSON
+TASK_DESCRIPTION = "task_description"  # std_msgs/String, latched, JSON
+TRANSITIONS = "transitions"  # std_msgs/Float64MultiArray rows [s, a, s']
+MODEL_REQUEST, MODEL_REPLY = "model/request", "model/reply"  # rows [s, a] -> [s', R(s)]
+CHI = "chi"  # Float64MultiArray, latched: chi's training set
+CHI_REQUEST, CHI_REPLY = "chi/request", "chi/reply"  # s2 -> chi(s2)
+PI_TR = "pi_tr"  # Float64MultiArray, latched: pairs [s2, a2]
+PI_TR_REQUEST, PI_TR_REPLY = "pi_tr/request", "pi_tr/reply"  # s2 -> pi_tr(s2)
+PSI = "psi"  # Float64MultiArray, latched: the fitted Psi
+PROGRESS = "progress"  # std_msgs/String, JSON per outer iteration
+RESULT = "result"  # std_msgs/String, latched, JSON
 
 RPC_TIMEOUT = 30.0  # s; a batch of 10^5 model steps stays far below it
 
 
 def latched_qos(depth=1):
     """Reliable + transient local: late subscribers get the last ``depth`` messages."""
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
-                      reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=depth,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL,
+    )
 
 
 def reliable_qos(depth=100):
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
-                      reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.VOLATILE)
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=depth,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.VOLATILE,
+    )
 
 
 # -- parameters of the experiment (same names as in config/*.yaml) ----------------------
@@ -65,49 +72,88 @@ def fixed(*args, **kwargs):
 EXPERIMENT_PARAMS = [
     fixed("experiment", "mass_spring", "experiment name (label only)"),
     fixed("seed", 0, "seed of every random stream of the run", range=(0, 2**31 - 1)),
-    fixed("samples", 1000, "n: target samples (n1 = n2 = m = f = n, Table 1)",
-          range=(1, 10_000_000)),
+    fixed(
+        "samples", 1000, "n: target samples (n1 = n2 = m = f = n, Table 1)", range=(1, 10_000_000)
+    ),
     fixed("gamma", 0.8, "discount of Algorithms 1 and 4", range=(0.0, 0.999999)),
     # copied into every result and diagnostics message, so `cst-ros launch` can tell its own
     # run's results from those of another launch sharing the ROS domain
     fixed("run_id", "", "id of the launch this node belongs to (label only)"),
 ]
 MAPPING_PARAMS = [
-    fixed("mapping.beta1", 0.9, "Algorithm 2 pattern distance threshold [subspace units]",
-          range=_POS),
+    fixed(
+        "mapping.beta1", 0.9, "Algorithm 2 pattern distance threshold [subspace units]", range=_POS
+    ),
     fixed("mapping.scale_subspace", False, "divide patterns by their std before matching"),
     fixed("mapping.use_successors", True, "train chi on matched successor pairs too"),
     fixed("mapping.n_neighbors", 16, "LWR neighbours of chi", range=(1, 10_000)),
 ]
 TRANSFER_PARAMS = [
-    fixed("transfer.beta2", 1.5, "Algorithm 3 successor distance threshold [source units]",
-          range=_POS),
+    fixed(
+        "transfer.beta2",
+        1.5,
+        "Algorithm 3 successor distance threshold [source units]",
+        range=_POS,
+    ),
     fixed("transfer.n_neighbors", 16, "LWR neighbours of pi_tr", range=(1, 10_000)),
 ]
 FVI_PARAMS = [
     fixed("fvi.tol", 1e-4, "backup convergence: max|dPsi| <= tol max(1, max|Psi|)", range=_POS),
     fixed("fvi.max_iter", 200, "backups per fit", range=(1, 1_000_000)),
-    fixed("fvi.rollout_length", 20, "states per roll-out when sampling by a policy",
-          range=(1, 100_000)),
+    fixed(
+        "fvi.rollout_length",
+        20,
+        "states per roll-out when sampling by a policy",
+        range=(1, 100_000),
+    ),
     fixed("fvi.outer_tol", 2e-2, "Algorithm 4 re-sampling convergence", range=_POS),
     fixed("fvi.max_outer", 30, "Algorithm 4 cap on re-sampling rounds", range=(1, 100_000)),
-    fixed("fvi.sample_handling", "accumulate", "Algorithm 4 fits the newest samples (replace) "
-          "or the union of every round's (accumulate)", choices=SAMPLE_HANDLING),
-    fixed("fvi.stop", "policy", "Algorithm 4 stop tests: psi; policy (also changed actions); "
-          "policy_or_reward (also a stable monitor reward)", choices=STOP_TESTS),
-    fixed("fvi.policy_tol", 0.02, "policy test: share of changed greedy actions on the monitor",
-          range=(0.0, 1.0)),
-    fixed("fvi.reward_tol", 0.1, "policy_or_reward: change of the monitor reward [reward units]",
-          range=(0.0, 1e12)),
-    fixed("fvi.patience", 2, "policy test: settled rounds in a row that stop Algorithm 4",
-          range=(1, 100_000)),
-    fixed("evaluation.monitor_starts", 200, "fixed states watched after every round",
-          range=(1, 10_000_000)),
+    fixed(
+        "fvi.sample_handling",
+        "accumulate",
+        "Algorithm 4 fits the newest samples (replace) or the union of every round's (accumulate)",
+        choices=SAMPLE_HANDLING,
+    ),
+    fixed(
+        "fvi.stop",
+        "policy",
+        "Algorithm 4 stop tests: psi; policy (also changed actions); "
+        "policy_or_reward (also a stable monitor reward)",
+        choices=STOP_TESTS,
+    ),
+    fixed(
+        "fvi.policy_tol",
+        0.02,
+        "policy test: share of changed greedy actions on the monitor",
+        range=(0.0, 1.0),
+    ),
+    fixed(
+        "fvi.reward_tol",
+        0.1,
+        "policy_or_reward: change of the monitor reward [reward units]",
+        range=(0.0, 1e12),
+    ),
+    fixed(
+        "fvi.patience",
+        2,
+        "policy test: settled rounds in a row that stop Algorithm 4",
+        range=(1, 100_000),
+    ),
+    fixed(
+        "evaluation.monitor_starts",
+        200,
+        "fixed states watched after every round",
+        range=(1, 10_000_000),
+    ),
     fixed("evaluation.n_starts", 1000, "evaluation start states", range=(1, 10_000_000)),
     fixed("evaluation.horizon", 50, "evaluation horizon [control steps]", range=(1, 1_000_000)),
     fixed("source.fvi_samples", 5000, "f of the source-task FVI", range=(1, 10_000_000)),
-    fixed("source.sample_handling", "replace", "pi1*'s Algorithm 4 sample handling",
-          choices=SAMPLE_HANDLING),
+    fixed(
+        "source.sample_handling",
+        "replace",
+        "pi1*'s Algorithm 4 sample handling",
+        choices=SAMPLE_HANDLING,
+    ),
     fixed("source.stop", "psi", "pi1*'s Algorithm 4 stop tests", choices=STOP_TESTS),
 ]
 
@@ -116,8 +162,12 @@ def role_params(role):
     """Subspace and feature parameters of one task ('source' or 'target')."""
     return [
         fixed(f"{role}.subspace", ["x1", "v1"], "common-subspace variables of this task"),
-        fixed(f"{role}.features", "quadratic", "feature set of V = Psi^T Phi(s)",
-              choices=FEATURE_SETS),
+        fixed(
+            f"{role}.features",
+            "quadratic",
+            "feature set of V = Psi^T Phi(s)",
+            choices=FEATURE_SETS,
+        ),
     ]
 
 
@@ -125,8 +175,10 @@ def introspect(node, service):
     """Publish the service's requests and responses on <service>/_service_event, so a bag
     records service traffic too (rcl service introspection, Jazzy)."""
     from rclpy.service_introspection import ServiceIntrospectionState
-    service.configure_introspection(node.get_clock(), reliable_qos(100),
-                                    ServiceIntrospectionState.CONTENTS)
+
+    service.configure_introspection(
+        node.get_clock(), reliable_qos(100), ServiceIntrospectionState.CONTENTS
+    )
     return service
 
 
@@ -135,20 +187,25 @@ class Diagnostics:
 
     def __init__(self, node, topic, name):
         from diagnostic_msgs.msg import DiagnosticArray
+
         self.node, self.name = node, name
         self.latched = node.create_publisher(DiagnosticArray, topic, latched_qos())
         # depth 100 like every volatile topic the recorder must get in full (see joint_states)
-        self.aggregate = node.create_publisher(DiagnosticArray, "/diagnostics",
-                                               reliable_qos(100))
+        self.aggregate = node.create_publisher(DiagnosticArray, "/diagnostics", reliable_qos(100))
 
     def publish(self, message, values):
         """An OK status with ``values`` (dict) as key/value strings."""
         from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
         if self.node.has_parameter("run_id"):
             values = {**values, "run_id": self.node.get_parameter("run_id").value}
-        status = DiagnosticStatus(level=DiagnosticStatus.OK, name=self.name, message=message,
-                                  hardware_id="cst_ros",
-                                  values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
+        status = DiagnosticStatus(
+            level=DiagnosticStatus.OK,
+            name=self.name,
+            message=message,
+            hardware_id="cst_ros",
+            values=[KeyValue(key=k, value=str(v)) for k, v in values.items()],
+        )
         arr = DiagnosticArray(status=[status])
         arr.header.stamp = self.node.get_clock().now().to_msg()
         self.latched.publish(arr)
@@ -174,22 +231,23 @@ def make_setup(values, source=None, target=None, source_space=None, target_space
         source_space = source.space(values.get("source.subspace", ()))
     if target is not None:
         target_space = target.space(values.get("target.subspace", ()))
-    return Setup(values.get("experiment", "experiment"), params, source, target,
-                 source_space, target_space)
+    return Setup(
+        values.get("experiment", "experiment"), params, source, target, source_space, target_space
+    )
 
 
 # -- validation of everything a node receives ------------------------------------------
 # A callback validates the whole message before it touches state; what fails is logged
 # (throttled per topic) and the node keeps its last good state. Bounds on batches are in
 # cst_ros.ros.arrays (MAX_ABS, MAX_ROWS, MAX_COLS); the ones on task descriptions here.
-MAX_DESCRIPTION_CHARS = 1 << 20   # a real description is ~1 kB
-MAX_STATE_DIM = 16               # the tasks have 2-4; polynomial features grow as d^4
+MAX_DESCRIPTION_CHARS = 1 << 20  # a real description is ~1 kB
+MAX_STATE_DIM = 16  # the tasks have 2-4; polynomial features grow as d^4
 MAX_ACTIONS = 64
 MAX_NAME_CHARS = 64
-MAX_DT = 3600.0                   # s
+MAX_DT = 3600.0  # s
 MAX_SUBSTEPS = 10_000
-MAX_FIRST_ROW = 10**8             # the largest n_transitions a simulator accepts
-MAX_EARLY_BATCHES = 1000          # batches held while their task description is missing
+MAX_FIRST_ROW = 10**8  # the largest n_transitions a simulator accepts
+MAX_EARLY_BATCHES = 1000  # batches held while their task description is missing
 ROLES = ("source", "target")
 
 
@@ -201,6 +259,7 @@ def _json(text, what):
 
     def no_constants(name):  # NaN / Infinity are not JSON, but Python's json accepts them
         raise ValueError(f"non-finite number {name}")
+
     try:
         return json.loads(text, parse_constant=no_constants)
     except (ValueError, RecursionError) as exc:
@@ -224,8 +283,9 @@ def _names(d, key, what, *, length=None, allow_empty=False, within=None):
     if within is not None:
         unknown = [n for n in v if n not in within]
         if unknown or len(set(v)) != len(v):
-            raise ValueError(f"{what}: '{key}' must be distinct names of state_names "
-                             f"{list(within)}, got {v}")
+            raise ValueError(
+                f"{what}: '{key}' must be distinct names of state_names {list(within)}, got {v}"
+            )
     return v
 
 
@@ -236,8 +296,9 @@ def _number(v):
 def _numbers(d, key, what, *, length=None, bound=MAX_ABS):
     v = d.get(key)
     if not isinstance(v, list) or not v or not all(_number(x) for x in v):
-        raise ValueError(f"{what}: '{key}' must be a non-empty list of finite numbers, "
-                         f"got {_short(v)}")
+        raise ValueError(
+            f"{what}: '{key}' must be a non-empty list of finite numbers, got {_short(v)}"
+        )
     if length is not None and len(v) != length:
         raise ValueError(f"{what}: '{key}' has {len(v)} entries, expected {length}")
     if any(abs(x) > bound for x in v):
@@ -262,8 +323,22 @@ def parse_description(text, role=None):
     d = _json(text, what)
     if not isinstance(d, dict):
         raise ValueError(f"{what}: expected a JSON object, got {type(d).__name__}")
-    missing = [k for k in ("role", "kind", "state_names", "angle_names", "actions", "dt",
-                           "state_low", "state_high", "subspace", "features") if k not in d]
+    missing = [
+        k
+        for k in (
+            "role",
+            "kind",
+            "state_names",
+            "angle_names",
+            "actions",
+            "dt",
+            "state_low",
+            "state_high",
+            "subspace",
+            "features",
+        )
+        if k not in d
+    ]
     if missing:
         raise ValueError(f"{what}: missing keys {missing}")
     if not isinstance(d["role"], str) or d["role"] not in ROLES:
@@ -279,23 +354,30 @@ def parse_description(text, role=None):
     _names(d, "subspace", what, within=names)
     actions = _numbers(d, "actions", what)
     if len(actions) > MAX_ACTIONS or len(set(actions)) != len(actions):
-        raise ValueError(f"{what}: 'actions' must be 1-{MAX_ACTIONS} distinct values, "
-                         f"got {_short(actions)}")
+        raise ValueError(
+            f"{what}: 'actions' must be 1-{MAX_ACTIONS} distinct values, got {_short(actions)}"
+        )
     if not _number(d["dt"]) or not 0 < d["dt"] <= MAX_DT:
-        raise ValueError(f"{what}: 'dt' must be a number in (0, {MAX_DT:g}] s, "
-                         f"got {_short(d['dt'])}")
+        raise ValueError(
+            f"{what}: 'dt' must be a number in (0, {MAX_DT:g}] s, got {_short(d['dt'])}"
+        )
     substeps = d.get("substeps", 1)
-    if not isinstance(substeps, int) or isinstance(substeps, bool) \
-            or not 1 <= substeps <= MAX_SUBSTEPS:
-        raise ValueError(f"{what}: 'substeps' must be an integer in [1, {MAX_SUBSTEPS}], "
-                         f"got {_short(substeps)}")
+    if (
+        not isinstance(substeps, int)
+        or isinstance(substeps, bool)
+        or not 1 <= substeps <= MAX_SUBSTEPS
+    ):
+        raise ValueError(
+            f"{what}: 'substeps' must be an integer in [1, {MAX_SUBSTEPS}], got {_short(substeps)}"
+        )
     low = _numbers(d, "state_low", what, length=len(names))
     high = _numbers(d, "state_high", what, length=len(names))
     if any(h <= lo for lo, h in zip(low, high)):
         raise ValueError(f"{what}: every 'state_high' entry must exceed 'state_low'")
     if not isinstance(d["features"], str) or d["features"] not in FEATURE_SETS:
-        raise ValueError(f"{what}: 'features' must be one of {list(FEATURE_SETS)}, "
-                         f"got {_short(d['features'])}")
+        raise ValueError(
+            f"{what}: 'features' must be one of {list(FEATURE_SETS)}, got {_short(d['features'])}"
+        )
     for key in ("seed", "samples", "transitions"):
         v = d.get(key, 0)
         if not isinstance(v, int) or isinstance(v, bool) or v < 0:
@@ -306,8 +388,9 @@ def parse_description(text, role=None):
 def _units(d, what, length):
     v = d["state_units"]
     if not isinstance(v, list) or len(v) != length or not all(isinstance(u, str) for u in v):
-        raise ValueError(f"{what}: 'state_units' must be a list of {length} strings, "
-                         f"got {_short(v)}")
+        raise ValueError(
+            f"{what}: 'state_units' must be a list of {length} strings, got {_short(v)}"
+        )
 
 
 def same_task(a, b):
@@ -319,8 +402,10 @@ def space_from_json(text, what):
     """A StateSpace from the JSON object ``{"state_names", "angle_names", "subspace"}``."""
     d = _json(text, what)
     if not isinstance(d, dict) or set(d) != {"state_names", "angle_names", "subspace"}:
-        raise ValueError(f"{what}: expected an object with exactly state_names, angle_names, "
-                         f"subspace, got {_short(d)}")
+        raise ValueError(
+            f"{what}: expected an object with exactly state_names, angle_names, "
+            f"subspace, got {_short(d)}"
+        )
     names = _names(d, "state_names", what)
     _names(d, "angle_names", what, allow_empty=True, within=names)
     _names(d, "subspace", what, within=names)
@@ -329,9 +414,11 @@ def space_from_json(text, what):
 
 def space_matches(space, desc):
     """Whether a StateSpace is the one of a task description."""
-    return (list(space.state_names) == desc["state_names"]
-            and list(space.angle_names) == desc["angle_names"]
-            and list(space.subspace) == desc["subspace"])
+    return (
+        list(space.state_names) == desc["state_names"]
+        and list(space.angle_names) == desc["angle_names"]
+        and list(space.subspace) == desc["subspace"]
+    )
 
 
 def check_actions(values, actions, what):
@@ -340,8 +427,10 @@ def check_actions(values, actions, what):
     ok = np.isclose(np.asarray(values)[..., None], actions, rtol=0.0, atol=1e-9).any(axis=-1)
     if not ok.all():
         bad = np.asarray(values)[~ok]
-        raise ValueError(f"{what}: {bad.size} action(s) not in the action set "
-                         f"{actions.tolist()} (first: {bad.ravel()[0]:g})")
+        raise ValueError(
+            f"{what}: {bad.size} action(s) not in the action set "
+            f"{actions.tolist()} (first: {bad.ravel()[0]:g})"
+        )
 
 
 def tag_int(tags, key, default, low, high):
@@ -376,8 +465,11 @@ def guarded(node, what, callback):
         except ValueError as exc:
             log.error(what, f"{what}: rejected: {exc}")
         except Exception:  # noqa: BLE001 - last line of defence, see the docstring
-            log.error(what + "#bug", f"{what}: unexpected error, message ignored:\n"
-                      f"{traceback.format_exc().rstrip()}")
+            log.error(
+                what + "#bug",
+                f"{what}: unexpected error, message ignored:\n{traceback.format_exc().rstrip()}",
+            )
+
     return cb
 
 
@@ -394,8 +486,13 @@ class RemoteSystem(System):
         self.state_units = tuple(description.get("state_units", ()))
         self.angle_names = tuple(description["angle_names"])
         self.description = description
-        super().__init__(description["actions"], description["dt"], description.get("substeps", 1),
-                         description["state_low"], description["state_high"])
+        super().__init__(
+            description["actions"],
+            description["dt"],
+            description.get("substeps", 1),
+            description["state_low"],
+            description["state_high"],
+        )
         self.client, self.timeout = client, timeout
 
     def _model(self, s, u):
@@ -430,5 +527,5 @@ def tag_value(tags, key, default=None):
     prefix = key + ":"
     for t in tags:
         if t.startswith(prefix):
-            return t[len(prefix):]
+            return t[len(prefix) :]
     return default

@@ -15,6 +15,7 @@ Serves:
   ~/run       std_srvs/Trigger: start (again), or as soon as the inputs are there;
               with autostart (default) the run starts by itself when they are
 """
+
 import json
 import sys
 import threading
@@ -26,11 +27,27 @@ from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 
 from cst_ros.core import experiment
-from cst_ros.nodes.common import (EXPERIMENT_PARAMS, FVI_PARAMS, MODEL_REPLY, MODEL_REQUEST,
-                                  PI_TR, PROGRESS, PSI, RESULT,
-                                  TASK_DESCRIPTION, RemotePolicy, RemoteSystem, check_actions,
-                                  guarded, introspect, latched_qos, make_setup,
-                                  parse_description, role_params, same_task)
+from cst_ros.nodes.common import (
+    EXPERIMENT_PARAMS,
+    FVI_PARAMS,
+    MODEL_REPLY,
+    MODEL_REQUEST,
+    PI_TR,
+    PROGRESS,
+    PSI,
+    RESULT,
+    TASK_DESCRIPTION,
+    RemotePolicy,
+    RemoteSystem,
+    check_actions,
+    guarded,
+    introspect,
+    latched_qos,
+    make_setup,
+    parse_description,
+    role_params,
+    same_task,
+)
 from cst_ros.ros.arrays import MAX_ABS, batch_to_msg, msg_to_batch
 from cst_ros.ros.params import Param, declare_params
 from cst_ros.ros.rpc import ArrayRpcClient
@@ -42,27 +59,40 @@ MODES = ("source", "transfer", "no_transfer", "uniform")
 class FviNode(Node):
     def __init__(self):
         super().__init__("fvi")
-        self.mode = declare_params(self, [Param("mode", "source", "what to learn",
-                                                choices=MODES, read_only=True)])["mode"]
+        self.mode = declare_params(
+            self, [Param("mode", "source", "what to learn", choices=MODES, read_only=True)]
+        )["mode"]
         self.role = "source" if self.mode == "source" else "target"
-        self.values = declare_params(self, EXPERIMENT_PARAMS + FVI_PARAMS + role_params(self.role) + [
-            Param("autostart", True, "start as soon as the inputs are there"),
-            Param("pi_tr_prefix", "/" + PI_TR, "transfer_node's pi_tr topic prefix",
-                  read_only=True),
-        ])
+        self.values = declare_params(
+            self,
+            EXPERIMENT_PARAMS
+            + FVI_PARAMS
+            + role_params(self.role)
+            + [
+                Param("autostart", True, "start as soon as the inputs are there"),
+                Param(
+                    "pi_tr_prefix",
+                    "/" + PI_TR,
+                    "transfer_node's pi_tr topic prefix",
+                    read_only=True,
+                ),
+            ],
+        )
         self.desc = None
         self.pi_tr_ready = False
         self.thread = None
         self.armed = False  # ~/run was called before the inputs arrived
         self.lock = threading.Lock()
-        self.create_subscription(String, TASK_DESCRIPTION,
-                                 guarded(self, TASK_DESCRIPTION, self._on_desc), latched_qos())
+        self.create_subscription(
+            String, TASK_DESCRIPTION, guarded(self, TASK_DESCRIPTION, self._on_desc), latched_qos()
+        )
         self.model = ArrayRpcClient(MODEL_REQUEST, MODEL_REPLY, node=self)
         self.policy_client = None
         if self.mode == "transfer":
             prefix = self.values["pi_tr_prefix"]
-            self.create_subscription(Float64MultiArray, prefix,
-                                     guarded(self, prefix, self._on_pi_tr), latched_qos())
+            self.create_subscription(
+                Float64MultiArray, prefix, guarded(self, prefix, self._on_pi_tr), latched_qos()
+            )
             self.policy_client = ArrayRpcClient(prefix + "/request", prefix + "/reply", node=self)
         self.psi_pub = self.create_publisher(Float64MultiArray, "~/" + PSI, latched_qos())
         # transient local: a writer can match the recorder's reader later than the launch's
@@ -79,14 +109,17 @@ class FviNode(Node):
         for key in ("subspace", "features"):
             mine = self.values[f"{self.role}.{key}"]
             if desc[key] != mine:
-                raise ValueError(f"'{key}' is {desc[key]!r}, this node's "
-                                 f"{self.role}.{key} is {mine!r}")
+                raise ValueError(
+                    f"'{key}' is {desc[key]!r}, this node's {self.role}.{key} is {mine!r}"
+                )
         if self.desc is not None:
             if same_task(self.desc, desc):
                 return  # the latched description again: no new run
             # a run (or its result) belongs to the first task: keep it
-            raise ValueError(f"differs from the task already in use ({self.desc['kind']}); "
-                             f"restart the node to change tasks")
+            raise ValueError(
+                f"differs from the task already in use ({self.desc['kind']}); "
+                f"restart the node to change tasks"
+            )
         self.desc = desc
         self._maybe_start()
 
@@ -97,8 +130,9 @@ class FviNode(Node):
         if self.desc is not None:
             d = len(self.desc["state_names"])
             if rows.shape[1] != d + 1:
-                raise ValueError(f"expected rows [s2 ({d}), a2 (1)] = {d + 1} columns, "
-                                 f"got {rows.shape[1]}")
+                raise ValueError(
+                    f"expected rows [s2 ({d}), a2 (1)] = {d + 1} columns, got {rows.shape[1]}"
+                )
             check_actions(rows[:, d], self.desc["actions"], "column a2")
         self.pi_tr_ready = True
         self._maybe_start()
@@ -142,16 +176,33 @@ class FviNode(Node):
             self._run()
         except Exception as exc:  # noqa: BLE001 - reported on ~/result; the node keeps serving
             self.get_logger().error(f"{self.mode} run failed: {exc}")
-            self.result_pub.publish(String(data=json.dumps({"mode": self.mode, "error": str(exc),
-                                                            "run_id": self.values["run_id"]})))
+            self.result_pub.publish(
+                String(
+                    data=json.dumps(
+                        {"mode": self.mode, "error": str(exc), "run_id": self.values["run_id"]}
+                    )
+                )
+            )
 
     def _progress(self, t0):
         def cb(outer, backups, delta, psi):
-            self.progress_pub.publish(String(data=json.dumps({
-                "mode": self.mode, "outer": outer, "backups": backups, "delta": delta,
-                "seconds": time.perf_counter() - t0})))
-            self.get_logger().info(f"outer iteration {outer}: {backups} backups, "
-                                   f"max|dPsi| {delta:.3g}")
+            self.progress_pub.publish(
+                String(
+                    data=json.dumps(
+                        {
+                            "mode": self.mode,
+                            "outer": outer,
+                            "backups": backups,
+                            "delta": delta,
+                            "seconds": time.perf_counter() - t0,
+                        }
+                    )
+                )
+            )
+            self.get_logger().info(
+                f"outer iteration {outer}: {backups} backups, max|dPsi| {delta:.3g}"
+            )
+
         return cb
 
     def _run(self):
@@ -163,10 +214,14 @@ class FviNode(Node):
             fvi = experiment.learn_source_policy(setup, seed, callback=self._progress(t0))
             ev = experiment.evaluate_source(setup, fvi, seed)
             psi = fvi.psi_
-            result = {"source_final_reward": ev["final_reward"],
-                      "source_mean_reward": ev["mean_reward"], "source_iterations": fvi.n_outer_,
-                      "source_backups": fvi.n_iter_, "source_converged": fvi.converged_,
-                      "source_seconds": fvi.fit_seconds_}
+            result = {
+                "source_final_reward": ev["final_reward"],
+                "source_mean_reward": ev["mean_reward"],
+                "source_iterations": fvi.n_outer_,
+                "source_backups": fvi.n_iter_,
+                "source_converged": fvi.converged_,
+                "source_seconds": fvi.fit_seconds_,
+            }
         else:
             setup = make_setup(self.values, target=system)
             initial = None
@@ -176,17 +231,35 @@ class FviNode(Node):
                 prior = experiment.random_prior(setup, n, seed)
             else:  # uniform states, no roll-out (Algorithm 1, line 1)
                 prior, initial = None, experiment.uniform_samples(setup, n, seed)
-            result = experiment.run_arm(setup, prior, n, seed, setup.evaluation_starts(seed),
-                                        callback=self._progress(t0), initial_samples=initial)
+            result = experiment.run_arm(
+                setup,
+                prior,
+                n,
+                seed,
+                setup.evaluation_starts(seed),
+                callback=self._progress(t0),
+                initial_samples=initial,
+            )
             psi = np.array(result["psi_alg4"])
-        self.psi_pub.publish(batch_to_msg(psi[None, :], tags=[
-            f"features:{self.values[self.role + '.features']}", f"mode:{self.mode}"]))
-        result.update(mode=self.mode, seed=seed, samples=n, run_id=self.values["run_id"],
-                      wall_seconds=time.perf_counter() - t0)
+        self.psi_pub.publish(
+            batch_to_msg(
+                psi[None, :],
+                tags=[f"features:{self.values[self.role + '.features']}", f"mode:{self.mode}"],
+            )
+        )
+        result.update(
+            mode=self.mode,
+            seed=seed,
+            samples=n,
+            run_id=self.values["run_id"],
+            wall_seconds=time.perf_counter() - t0,
+        )
         self.result_pub.publish(String(data=json.dumps(result)))
         key = "source_final_reward" if self.mode == "source" else "alg4_final_reward"
-        self.get_logger().info(f"{self.mode} done in {result['wall_seconds']:.2f} s: final-state "
-                               f"reward {result[key]:.3f}")
+        self.get_logger().info(
+            f"{self.mode} done in {result['wall_seconds']:.2f} s: final-state "
+            f"reward {result[key]:.3f}"
+        )
 
     def destroy_node(self):
         for c in (self.model, self.policy_client):

@@ -12,6 +12,7 @@ Serves:
   ~/learn                    std_srvs/Trigger: learn now from what has arrived
 chi is learned automatically once n1 and n2 transitions have arrived.
 """
+
 import json
 import sys
 import threading
@@ -22,12 +23,28 @@ from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 
-from cst_ros.nodes.common import (CHI, CHI_REPLY, CHI_REQUEST, EXPERIMENT_PARAMS,
-                                  MAPPING_PARAMS, MAX_EARLY_BATCHES, MAX_FIRST_ROW,
-                                  TASK_DESCRIPTION, TRANSITIONS, Diagnostics, check_actions,
-                                  guarded, introspect, latched_qos, make_setup,
-                                  parse_description, same_task, tag_int, trigger_reply)
 from cst_ros.core.inter_state_mapping import StateSpace
+from cst_ros.nodes.common import (
+    CHI,
+    CHI_REPLY,
+    CHI_REQUEST,
+    EXPERIMENT_PARAMS,
+    MAPPING_PARAMS,
+    MAX_EARLY_BATCHES,
+    MAX_FIRST_ROW,
+    TASK_DESCRIPTION,
+    TRANSITIONS,
+    Diagnostics,
+    check_actions,
+    guarded,
+    introspect,
+    latched_qos,
+    make_setup,
+    parse_description,
+    same_task,
+    tag_int,
+    trigger_reply,
+)
 from cst_ros.ros.arrays import MAX_ABS, batch_to_msg, msg_tags, msg_to_batch
 from cst_ros.ros.params import Param, declare_params
 from cst_ros.ros.rpc import ArrayRpcServer
@@ -59,50 +76,83 @@ def space_of(desc):
 def chi_msg(chi, source_desc, target_desc):
     """chi as a latched message: its training set plus what is needed to rebuild it."""
     X, Y = chi.training_set()
-    tags = [f"x_dim:{X.shape[1]}", f"y_dim:{Y.shape[1]}",
-            "lwr:" + json.dumps({"n_neighbors": chi.n_neighbors, "bandwidth": chi.bandwidth,
-                                 "ridge": chi.ridge}),
-            "source_space:" + json.dumps(space_dict(space_of(source_desc))),
-            "target_space:" + json.dumps(space_dict(space_of(target_desc)))]
+    tags = [
+        f"x_dim:{X.shape[1]}",
+        f"y_dim:{Y.shape[1]}",
+        "lwr:"
+        + json.dumps(
+            {"n_neighbors": chi.n_neighbors, "bandwidth": chi.bandwidth, "ridge": chi.ridge}
+        ),
+        "source_space:" + json.dumps(space_dict(space_of(source_desc))),
+        "target_space:" + json.dumps(space_dict(space_of(target_desc))),
+    ]
     return batch_to_msg(np.concatenate([X, Y], axis=1), tags=tags)
 
 
 def space_dict(sp):
-    return {"state_names": list(sp.state_names), "angle_names": list(sp.angle_names),
-            "subspace": list(sp.subspace)}
+    return {
+        "state_names": list(sp.state_names),
+        "angle_names": list(sp.angle_names),
+        "subspace": list(sp.subspace),
+    }
 
 
 class MapperNode(Node):
     def __init__(self):
         super().__init__("mapper")
-        self.values = declare_params(self, EXPERIMENT_PARAMS + MAPPING_PARAMS + [
-            Param("n_source", 0, "n1: source transitions to use (0: 'samples')", range=(0, 10**8),
-                  read_only=True),
-            Param("n_target", 0, "n2: target transitions to use (0: 'samples')", range=(0, 10**8),
-                  read_only=True),
-        ])
-        self.need = {"source": self.values["n_source"] or self.values["samples"],
-                     "target": self.values["n_target"] or self.values["samples"]}
+        self.values = declare_params(
+            self,
+            EXPERIMENT_PARAMS
+            + MAPPING_PARAMS
+            + [
+                Param(
+                    "n_source",
+                    0,
+                    "n1: source transitions to use (0: 'samples')",
+                    range=(0, 10**8),
+                    read_only=True,
+                ),
+                Param(
+                    "n_target",
+                    0,
+                    "n2: target transitions to use (0: 'samples')",
+                    range=(0, 10**8),
+                    read_only=True,
+                ),
+            ],
+        )
+        self.need = {
+            "source": self.values["n_source"] or self.values["samples"],
+            "target": self.values["n_target"] or self.values["samples"],
+        }
         self.lock = threading.Lock()
         self.desc = {r: None for r in ROLES}
-        self.batches = {r: {} for r in ROLES}   # first_row -> rows, so order is the sender's
+        self.batches = {r: {} for r in ROLES}  # first_row -> rows, so order is the sender's
         self.early = {r: [] for r in ROLES}
         self.count = {r: 0 for r in ROLES}
         self.chi = None
         self.last_error = None
         for r in ROLES:
-            self.create_subscription(String, f"{r}/{TASK_DESCRIPTION}", guarded(
-                self, f"{r}/{TASK_DESCRIPTION}", lambda m, r=r: self._on_desc(r, m)),
-                latched_qos())
-            self.create_subscription(Float64MultiArray, f"{r}/{TRANSITIONS}", guarded(
-                self, f"{r}/{TRANSITIONS}", lambda m, r=r: self._on_transitions(r, m)),
-                latched_qos(1000))
+            self.create_subscription(
+                String,
+                f"{r}/{TASK_DESCRIPTION}",
+                guarded(self, f"{r}/{TASK_DESCRIPTION}", lambda m, r=r: self._on_desc(r, m)),
+                latched_qos(),
+            )
+            self.create_subscription(
+                Float64MultiArray,
+                f"{r}/{TRANSITIONS}",
+                guarded(self, f"{r}/{TRANSITIONS}", lambda m, r=r: self._on_transitions(r, m)),
+                latched_qos(1000),
+            )
         self.chi_pub = self.create_publisher(Float64MultiArray, CHI, latched_qos())
         self.diagnostics = Diagnostics(self, "chi/diagnostics", "cst_ros/mapper/chi")
         self.server = ArrayRpcServer(self, CHI_REQUEST, CHI_REPLY, self._query)
         introspect(self, self.create_service(Trigger, "~/learn", self._learn_srv))
-        self.get_logger().info(f"waiting for {self.need['source']} source and "
-                               f"{self.need['target']} target transitions")
+        self.get_logger().info(
+            f"waiting for {self.need['source']} source and "
+            f"{self.need['target']} target transitions"
+        )
 
     def _on_desc(self, role, msg):
         desc = parse_description(msg.data, role)
@@ -112,8 +162,10 @@ class MapperNode(Node):
                 if same_task(old, desc):
                     return  # the latched description again (e.g. a restarted simulator)
                 # the collected transitions belong to the first task: keep it
-                raise ValueError(f"differs from the {role} task already in use "
-                                 f"({old['kind']}); restart the mapper to change tasks")
+                raise ValueError(
+                    f"differs from the {role} task already in use "
+                    f"({old['kind']}); restart the mapper to change tasks"
+                )
             self.desc[role] = desc
             early, self.early[role] = self.early[role], []
         for m in early:  # batches that overtook the description on another topic
@@ -124,8 +176,10 @@ class MapperNode(Node):
             d = self.desc[role]
             if d is None:
                 if len(self.early[role]) >= MAX_EARLY_BATCHES:
-                    raise ValueError(f"{MAX_EARLY_BATCHES} batches already wait for the "
-                                     f"{role} task description; batch dropped")
+                    raise ValueError(
+                        f"{MAX_EARLY_BATCHES} batches already wait for the "
+                        f"{role} task description; batch dropped"
+                    )
                 self.early[role].append(msg)
                 return
         d_s = len(d["state_names"])
@@ -137,8 +191,10 @@ class MapperNode(Node):
                 return  # enough rows: later ones are never used, so memory stays bounded
             held = sum(b.shape[0] for b in self.batches[role].values())
             if held + rows.shape[0] > 2 * self.need[role] + _SLACK_ROWS:
-                raise ValueError(f"already holding {held} {role} rows for n={self.need[role]} "
-                                 f"without a gap-free sequence from first_row:0; batch dropped")
+                raise ValueError(
+                    f"already holding {held} {role} rows for n={self.need[role]} "
+                    f"without a gap-free sequence from first_row:0; batch dropped"
+                )
             if first < 0:  # a batch from some other publisher: append in arrival order
                 first = _UNTAGGED + len(self.batches[role])
             self.batches[role].setdefault(first, np.array(rows))
@@ -154,17 +210,26 @@ class MapperNode(Node):
     def _learn(self):
         with self.lock:
             if any(self.desc[r] is None or not self.batches[r] for r in ROLES):
-                raise ValueError("no transitions of both tasks yet: "
-                                 + ", ".join(f"{r} {self.count[r]}/{self.need[r]}" for r in ROLES))
-            data = {r: np.concatenate([self.batches[r][k] for k in sorted(self.batches[r])])
-                    [:self.need[r]] for r in ROLES}
+                raise ValueError(
+                    "no transitions of both tasks yet: "
+                    + ", ".join(f"{r} {self.count[r]}/{self.need[r]}" for r in ROLES)
+                )
+            data = {
+                r: np.concatenate([self.batches[r][k] for k in sorted(self.batches[r])])[
+                    : self.need[r]
+                ]
+                for r in ROLES
+            }
             desc = dict(self.desc)
-        setup = make_setup(self.values, source_space=space_of(desc["source"]),
-                           target_space=space_of(desc["target"]))
+        setup = make_setup(
+            self.values,
+            source_space=space_of(desc["source"]),
+            target_space=space_of(desc["target"]),
+        )
         d1, d2 = (len(desc[r]["state_names"]) for r in ROLES)
         src, tgt = data["source"], data["target"]
         t0 = time.perf_counter()
-        chi = setup.mapping().fit(src[:, :d1], src[:, d1 + 1:], tgt[:, :d2], tgt[:, d2 + 1:])
+        chi = setup.mapping().fit(src[:, :d1], src[:, d1 + 1 :], tgt[:, :d2], tgt[:, d2 + 1 :])
         fit_seconds = time.perf_counter() - t0
         self.chi = chi
         self.chi_pub.publish(chi_msg(chi, desc["source"], desc["target"]))
@@ -173,7 +238,8 @@ class MapperNode(Node):
         self.get_logger().info(
             f"chi learned: n1={src.shape[0]}, n2={tgt.shape[0]}, matched "
             f"{diag['matched_fraction']:.3f} within beta1={diag['beta1']:g} (median distance "
-            f"{diag['distance_median']:.3g}), {diag['n_pairs']} training pairs")
+            f"{diag['distance_median']:.3g}), {diag['n_pairs']} training pairs"
+        )
         return diag
 
     def _learn_srv(self, _req, resp):
@@ -184,8 +250,11 @@ class MapperNode(Node):
         if chi is None:
             if self.last_error:
                 raise ValueError(f"chi is not learned: the last attempt failed: {self.last_error}")
-            raise ValueError("chi is not learned yet: waiting for transitions ("
-                             + ", ".join(f"{r} {self.count[r]}/{self.need[r]}" for r in ROLES) + ")")
+            raise ValueError(
+                "chi is not learned yet: waiting for transitions ("
+                + ", ".join(f"{r} {self.count[r]}/{self.need[r]}" for r in ROLES)
+                + ")"
+            )
         return chi.predict(states)
 
     def destroy_node(self):

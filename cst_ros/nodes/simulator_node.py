@@ -12,6 +12,7 @@ Serves:
   ~/reset                        std_srvs/Trigger: new random live state
   ~/publish_transitions          std_srvs/Trigger: publish the transition set again
 """
+
 import inspect
 import json
 import sys
@@ -24,9 +25,19 @@ from std_srvs.srv import Trigger
 
 from cst_ros.core import experiment
 from cst_ros.core.systems import SYSTEMS, make_system
-from cst_ros.nodes.common import (EXPERIMENT_PARAMS, MODEL_REPLY, MODEL_REQUEST,
-                                  TASK_DESCRIPTION, TRANSITIONS, check_actions, guarded,
-                                  introspect, latched_qos, reliable_qos, role_params)
+from cst_ros.nodes.common import (
+    EXPERIMENT_PARAMS,
+    MODEL_REPLY,
+    MODEL_REQUEST,
+    TASK_DESCRIPTION,
+    TRANSITIONS,
+    check_actions,
+    guarded,
+    introspect,
+    latched_qos,
+    reliable_qos,
+    role_params,
+)
 from cst_ros.ros.arrays import as_batch, batch_to_msg, joint_state_msg
 from cst_ros.ros.params import Param, declare_params
 from cst_ros.ros.rpc import ArrayRpcServer
@@ -42,60 +53,115 @@ def system_params(role, kind):
     for name, p in inspect.signature(SYSTEMS[kind].__init__).parameters.items():
         if name != "self":
             default = list(p.default) if isinstance(p.default, tuple) else p.default
-            specs.append(Param(f"{role}.system.{name}", default, f"{kind} parameter {name}",
-                               read_only=True))
+            specs.append(
+                Param(f"{role}.system.{name}", default, f"{kind} parameter {name}", read_only=True)
+            )
     return specs
 
 
 class SimulatorNode(Node):
     def __init__(self):
         super().__init__("simulator")
-        role = declare_params(self, [Param("role", "source", "which task of the experiment",
-                                           choices=("source", "target"), read_only=True)])["role"]
+        role = declare_params(
+            self,
+            [
+                Param(
+                    "role",
+                    "source",
+                    "which task of the experiment",
+                    choices=("source", "target"),
+                    read_only=True,
+                )
+            ],
+        )["role"]
         self.role = role
         default_kind = "single_mass" if role == "source" else "double_mass"
-        kind = declare_params(self, [Param(f"{role}.system.kind", default_kind, "system kind",
-                                           choices=tuple(SYSTEMS), read_only=True)])[
-            f"{role}.system.kind"]
+        kind = declare_params(
+            self,
+            [
+                Param(
+                    f"{role}.system.kind",
+                    default_kind,
+                    "system kind",
+                    choices=tuple(SYSTEMS),
+                    read_only=True,
+                )
+            ],
+        )[f"{role}.system.kind"]
         sys_vals = declare_params(self, system_params(role, kind))
-        self.values = declare_params(self, EXPERIMENT_PARAMS + role_params(role) + [
-            Param("n_transitions", 0, "transitions to publish (0: the 'samples' parameter)",
-                  range=(0, 100_000_000), read_only=True),
-            Param("batch_size", 500, "transition rows per message", range=(1, 1_000_000),
-                  read_only=True),
-            Param("publish_rate", 50.0, "transition messages per second [Hz]",
-                  range=(0.01, 10_000.0)),
-            Param("live", True, "step a live system at 1/dt Hz and publish joint_states",
-                  read_only=True),
-            Param("publish_transitions", True, "publish the transition set (off when a bag "
-                  "replay provides it)", read_only=True),
-            Param("autostart", True, "publish the transitions at start-up; if false, on the "
-                  "first ~/publish_transitions call", read_only=True),
-        ])
+        self.values = declare_params(
+            self,
+            EXPERIMENT_PARAMS
+            + role_params(role)
+            + [
+                Param(
+                    "n_transitions",
+                    0,
+                    "transitions to publish (0: the 'samples' parameter)",
+                    range=(0, 100_000_000),
+                    read_only=True,
+                ),
+                Param(
+                    "batch_size",
+                    500,
+                    "transition rows per message",
+                    range=(1, 1_000_000),
+                    read_only=True,
+                ),
+                Param(
+                    "publish_rate",
+                    50.0,
+                    "transition messages per second [Hz]",
+                    range=(0.01, 10_000.0),
+                ),
+                Param(
+                    "live",
+                    True,
+                    "step a live system at 1/dt Hz and publish joint_states",
+                    read_only=True,
+                ),
+                Param(
+                    "publish_transitions",
+                    True,
+                    "publish the transition set (off when a bag replay provides it)",
+                    read_only=True,
+                ),
+                Param(
+                    "autostart",
+                    True,
+                    "publish the transitions at start-up; if false, on the "
+                    "first ~/publish_transitions call",
+                    read_only=True,
+                ),
+            ],
+        )
         prefix = f"{role}.system."
-        self.system = make_system(kind, **{k[len(prefix):]: v for k, v in sys_vals.items()})
+        self.system = make_system(kind, **{k[len(prefix) :]: v for k, v in sys_vals.items()})
         self.space = self.system.space(self.values[f"{role}.subspace"])  # validates names
 
         self.desc_pub = self.create_publisher(String, TASK_DESCRIPTION, latched_qos())
         self.desc_pub.publish(String(data=json.dumps(self.description())))
 
         n = self.values["n_transitions"] or self.values["samples"]
-        stage = experiment._CHI_SRC if role == "source" else experiment._CHI_TGT
         S, A, Sn = self.system.sample_transitions(
-            experiment.stream(self.values["seed"], self.values["samples"], stage), n)
+            experiment.chi_stream(self.values["seed"], self.values["samples"], role), n
+        )
         self.transitions = np.concatenate([S, A[:, None], Sn], axis=1)
         bs = self.values["batch_size"]
         depth = -(-n // bs)
         if depth > _MAX_BATCHES:
             self.get_logger().warning(
                 f"{depth} transition batches exceed the latched history of {_MAX_BATCHES}: a "
-                f"subscriber that joins late misses the first ones; raise batch_size")
+                f"subscriber that joins late misses the first ones; raise batch_size"
+            )
             depth = _MAX_BATCHES
         self.trans_pub = self.create_publisher(Float64MultiArray, TRANSITIONS, latched_qos(depth))
         started = self.values["publish_transitions"] and self.values["autostart"]
         self._next_row = 0 if started else n
         self._published = started
-        self.trans_timer = self.create_timer(1.0 / self.values["publish_rate"], self._publish_batch)
+        self.trans_timer = self.create_timer(
+            1.0 / self.values["publish_rate"], self._publish_batch
+        )
 
         self.add_post_set_parameters_callback(self._on_params_set)
         self.model = ArrayRpcServer(self, MODEL_REQUEST, MODEL_REPLY, self._model)
@@ -108,22 +174,31 @@ class SimulatorNode(Node):
         # 100 (20 s at 5 Hz), not 10: while RPC batches flood the recorder a lost sample is
         # repaired only after a heartbeat; a keep-last 10 writer had replaced it by then
         self.js_pub = self.create_publisher(JointState, "joint_states", reliable_qos(100))
-        self.create_subscription(Float64MultiArray, "commands",
-                                 guarded(self, "commands", self._on_command), reliable_qos(10))
+        self.create_subscription(
+            Float64MultiArray,
+            "commands",
+            guarded(self, "commands", self._on_command),
+            reliable_qos(10),
+        )
         if self.values["live"]:
             self.create_timer(self.system.dt, self._live_step)
         self.get_logger().info(
             f"{role} task {kind}: d={self.system.state_dim}, A={self.system.actions.tolist()}, "
             f"dt={self.system.dt:g} s; publishing {n} transitions in batches of {bs} "
-            f"on {self.trans_pub.topic_name}; model RPC on {self.model.request_topic}")
+            f"on {self.trans_pub.topic_name}; model RPC on {self.model.request_topic}"
+        )
 
     def description(self):
         d = self.system.describe()
-        d.update(role=self.role, subspace=list(self.space.subspace),
-                 features=self.values[f"{self.role}.features"], seed=self.values["seed"],
-                 samples=self.values["samples"], transitions=int(self.values["n_transitions"]
-                                                                  or self.values["samples"]),
-                 transition_layout="rows [s (d), a (1), s' (d)]")
+        d.update(
+            role=self.role,
+            subspace=list(self.space.subspace),
+            features=self.values[f"{self.role}.features"],
+            seed=self.values["seed"],
+            samples=self.values["samples"],
+            transitions=int(self.values["n_transitions"] or self.values["samples"]),
+            transition_layout="rows [s (d), a (1), s' (d)]",
+        )
         return d
 
     # -- transitions ------------------------------------------------------------------
@@ -134,9 +209,12 @@ class SimulatorNode(Node):
                 self.get_logger().info(f"published all {self.transitions.shape[0]} transitions")
             return
         self._published = True
-        rows = self.transitions[self._next_row:self._next_row + self.values["batch_size"]]
-        self.trans_pub.publish(batch_to_msg(rows, tags=[f"first_row:{self._next_row}",
-                                                        f"total:{self.transitions.shape[0]}"]))
+        rows = self.transitions[self._next_row : self._next_row + self.values["batch_size"]]
+        self.trans_pub.publish(
+            batch_to_msg(
+                rows, tags=[f"first_row:{self._next_row}", f"total:{self.transitions.shape[0]}"]
+            )
+        )
         self._next_row += rows.shape[0]
 
     def _on_params_set(self, params):
@@ -154,15 +232,20 @@ class SimulatorNode(Node):
         again = " again" if self._published else ""
         self._next_row = 0
         self.trans_timer.reset()
-        resp.success, resp.message = True, f"publishing {self.transitions.shape[0]} transitions{again}"
+        resp.success, resp.message = (
+            True,
+            f"publishing {self.transitions.shape[0]} transitions{again}",
+        )
         return resp
 
     # -- model RPC --------------------------------------------------------------------
     def _model(self, batch):
         d = self.system.state_dim
         if batch.shape[1] != d + 1:
-            raise ValueError(f"model query: expected rows [s ({d}), a (1)] = {d + 1} columns, "
-                             f"got {batch.shape[1]}")
+            raise ValueError(
+                f"model query: expected rows [s ({d}), a (1)] = {d + 1} columns, "
+                f"got {batch.shape[1]}"
+            )
         s, a = batch[:, :d], batch[:, d]
         # the live system (commands) accepts only A; a model answering other forces would
         # let a caller learn dynamics no controller can use
@@ -173,8 +256,10 @@ class SimulatorNode(Node):
     def _on_command(self, msg):
         # ros2_control's forward controllers read only data; the layout is not checked
         if len(msg.data) != 1 or not np.isfinite(msg.data[0]):
-            raise ValueError(f"expected data = [force] with 1 finite value, got "
-                             f"{list(msg.data)[:4]}; command ignored")
+            raise ValueError(
+                f"expected data = [force] with 1 finite value, got "
+                f"{list(msg.data)[:4]}; command ignored"
+            )
         check_actions(np.array(msg.data), self.system.actions, "commands (ignored)")
         self.command = float(msg.data[0])
 
@@ -192,9 +277,11 @@ class SimulatorNode(Node):
     def _reset(self, _req, resp):
         self.state = self.system.sample_states(self.live_rng, 1)
         self.command = 0.0
-        resp.success, resp.message = True, f"state reset to {as_batch(self.state).ravel().tolist()}"
+        resp.success, resp.message = (
+            True,
+            f"state reset to {as_batch(self.state).ravel().tolist()}",
+        )
         return resp
-
 
     def destroy_node(self):
         self.model.destroy()

@@ -23,14 +23,14 @@ they run on lists, and reading back is a zero-copy ``np.frombuffer``.
 from __future__ import annotations
 
 import array
-from typing import Iterable, Optional, Sequence
+from collections.abc import Iterable, Sequence
 
 import numpy as np
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-BATCH_LABEL = 'batch'
-DIM_LABEL = 'dim'
+BATCH_LABEL = "batch"
+DIM_LABEL = "dim"
 
 # Limits every cst_ros node applies to the batches it receives (msg_docs/README.md,
 # "Limits"). MAX_ABS: states, actions and model inputs are physical quantities of
@@ -45,19 +45,26 @@ MAX_ROWS = 1_000_000
 # Psi weights are no physical quantities and may legitimately be larger than states;
 # a Psi beyond 1e12 comes from a diverged fit or a wrong sender.
 MAX_ABS_PSI = 1e12
-MAX_COLS = 4096   # Psi of the 105 squashed4 features is the widest row in the graph
+MAX_COLS = 4096  # Psi of the 105 squashed4 features is the widest row in the graph
 
 
 def _describe_bad_values(x: np.ndarray) -> str:
     bad_rows = np.flatnonzero(~np.isfinite(x).all(axis=1))
-    shown = ', '.join(str(i) for i in bad_rows[:5])
-    more = f' (+{bad_rows.size - 5} more)' if bad_rows.size > 5 else ''
-    return f'{bad_rows.size} row(s) contain NaN/inf (rows {shown}{more})'
+    shown = ", ".join(str(i) for i in bad_rows[:5])
+    more = f" (+{bad_rows.size - 5} more)" if bad_rows.size > 5 else ""
+    return f"{bad_rows.size} row(s) contain NaN/inf (rows {shown}{more})"
 
 
-def as_batch(states, *, dim: Optional[int] = None, rows: Optional[int] = None,
-             name: str = 'states', allow_empty: bool = False,
-             check_finite: bool = True, max_abs: Optional[float] = None) -> np.ndarray:
+def as_batch(
+    states,
+    *,
+    dim: int | None = None,
+    rows: int | None = None,
+    name: str = "states",
+    allow_empty: bool = False,
+    check_finite: bool = True,
+    max_abs: float | None = None,
+) -> np.ndarray:
     """Validate and return ``states`` as a C-contiguous float64 ``(n, d)`` array.
 
     Parameters
@@ -84,39 +91,47 @@ def as_batch(states, *, dim: Optional[int] = None, rows: Optional[int] = None,
     try:
         x = np.ascontiguousarray(states, dtype=np.float64)
     except (TypeError, ValueError) as exc:
-        raise ValueError(f'{name}: expected a numeric (n, d) array ({exc})') from None
-    want = f'({"n" if rows is None else rows}, {"d" if dim is None else dim})'
+        raise ValueError(f"{name}: expected a numeric (n, d) array ({exc})") from None
+    want = f"({'n' if rows is None else rows}, {'d' if dim is None else dim})"
     if x.ndim != 2:
-        hint = ' (use x[None, :] for a single state)' if x.ndim == 1 else ''
-        raise ValueError(f'{name}: expected shape {want}, got {x.shape}{hint}')
+        hint = " (use x[None, :] for a single state)" if x.ndim == 1 else ""
+        raise ValueError(f"{name}: expected shape {want}, got {x.shape}{hint}")
     if dim is not None and x.shape[1] != dim:
-        raise ValueError(f'{name}: expected shape {want}, got {x.shape}')
+        raise ValueError(f"{name}: expected shape {want}, got {x.shape}")
     if rows is not None and x.shape[0] != rows:
-        raise ValueError(f'{name}: expected shape {want}, got {x.shape}')
+        raise ValueError(f"{name}: expected shape {want}, got {x.shape}")
     if not allow_empty and x.shape[0] == 0:
-        raise ValueError(f'{name}: empty batch, expected shape {want} with n >= 1')
+        raise ValueError(f"{name}: empty batch, expected shape {want} with n >= 1")
     if check_finite and not np.isfinite(x).all():
-        raise ValueError(f'{name}: {_describe_bad_values(x)}, expected finite values')
+        raise ValueError(f"{name}: {_describe_bad_values(x)}, expected finite values")
     if max_abs is not None and x.size and np.abs(x).max() > max_abs:
         big = np.flatnonzero((np.abs(x) > max_abs).any(axis=1))
-        raise ValueError(f'{name}: {big.size} row(s) exceed the magnitude bound |x| <= '
-                         f'{max_abs:g} (first: row {big[0]}, max |x| = {np.abs(x).max():.3g})')
+        raise ValueError(
+            f"{name}: {big.size} row(s) exceed the magnitude bound |x| <= "
+            f"{max_abs:g} (first: row {big[0]}, max |x| = {np.abs(x).max():.3g})"
+        )
     return x
 
 
 def _to_double_array(values: np.ndarray) -> array.array:
     # One memcpy through the buffer protocol; the setter accepts array.array
     # as is, whereas a list would be checked element by element in Python.
-    out = array.array('d')
+    out = array.array("d")
     flat = np.ascontiguousarray(values, dtype=np.float64).reshape(-1)
     if flat.size:
-        out.frombytes(memoryview(flat).cast('B'))
+        out.frombytes(memoryview(flat).cast("B"))
     return out
 
 
-def batch_to_msg(states, *, tags: Iterable[str] = (), dim: Optional[int] = None,
-                 allow_empty: bool = False, check_finite: bool = True,
-                 msg: Optional[Float64MultiArray] = None) -> Float64MultiArray:
+def batch_to_msg(
+    states,
+    *,
+    tags: Iterable[str] = (),
+    dim: int | None = None,
+    allow_empty: bool = False,
+    check_finite: bool = True,
+    msg: Float64MultiArray | None = None,
+) -> Float64MultiArray:
     """Pack a ``(n, d)`` batch into a ``Float64MultiArray`` (layout: module docstring).
 
     Parameters
@@ -146,10 +161,17 @@ def msg_tags(msg: Float64MultiArray) -> list:
     return [d.label for d in msg.layout.dim[2:]]
 
 
-def msg_to_batch(msg: Float64MultiArray, *, dim: Optional[int] = None,
-                 rows: Optional[int] = None, allow_empty: bool = False,
-                 check_finite: bool = True, max_abs: Optional[float] = None,
-                 max_rows: int = MAX_ROWS, max_cols: int = MAX_COLS) -> np.ndarray:
+def msg_to_batch(
+    msg: Float64MultiArray,
+    *,
+    dim: int | None = None,
+    rows: int | None = None,
+    allow_empty: bool = False,
+    check_finite: bool = True,
+    max_abs: float | None = None,
+    max_rows: int = MAX_ROWS,
+    max_cols: int = MAX_COLS,
+) -> np.ndarray:
     """Unpack a batch message into a float64 ``(n, d)`` array.
 
     The layout must be the one in the module docstring, with at most
@@ -160,32 +182,42 @@ def msg_to_batch(msg: Float64MultiArray, *, dim: Optional[int] = None,
     dims = msg.layout.dim
     if len(dims) < 2 or dims[0].label != BATCH_LABEL or dims[1].label != DIM_LABEL:
         got = [d.label for d in dims[:2]]
-        raise ValueError(f"batch layout: expected dim labels ['{BATCH_LABEL}', "
-                         f"'{DIM_LABEL}', tags...], got {got}")
+        raise ValueError(
+            f"batch layout: expected dim labels ['{BATCH_LABEL}', "
+            f"'{DIM_LABEL}', tags...], got {got}"
+        )
     n, d = dims[0].size, dims[1].size
     if n > max_rows or d > max_cols:
-        raise ValueError(f'batch layout: shape ({n}, {d}) exceeds the limit of {max_rows} rows '
-                         f'and {max_cols} columns')
+        raise ValueError(
+            f"batch layout: shape ({n}, {d}) exceeds the limit of {max_rows} rows "
+            f"and {max_cols} columns"
+        )
     if msg.layout.data_offset != 0:
-        raise ValueError(f'batch layout: expected data_offset 0, got {msg.layout.data_offset}')
+        raise ValueError(f"batch layout: expected data_offset 0, got {msg.layout.data_offset}")
     if dims[0].stride != n * d or dims[1].stride != d:
-        raise ValueError(f'batch layout: expected strides ({n * d}, {d}) for shape ({n}, {d}), '
-                         f'got ({dims[0].stride}, {dims[1].stride})')
+        raise ValueError(
+            f"batch layout: expected strides ({n * d}, {d}) for shape ({n}, {d}), "
+            f"got ({dims[0].stride}, {dims[1].stride})"
+        )
     for tag in dims[2:]:
         if tag.size != 1 or tag.stride != 1:
-            raise ValueError(f"batch layout: tag '{tag.label}' must have size 1 and stride 1, "
-                             f'got size {tag.size}, stride {tag.stride}')
+            raise ValueError(
+                f"batch layout: tag '{tag.label}' must have size 1 and stride 1, "
+                f"got size {tag.size}, stride {tag.stride}"
+            )
     if len(msg.data) != n * d:
-        raise ValueError(f'batch layout: shape ({n}, {d}) needs {n * d} values, '
-                         f'got {len(msg.data)}')
-    x = np.frombuffer(msg.data, dtype=np.float64).reshape(n, d) if n * d else \
-        np.empty((n, d))
-    return as_batch(x, dim=dim, rows=rows, allow_empty=allow_empty, check_finite=check_finite,
-                    max_abs=max_abs)
+        raise ValueError(
+            f"batch layout: shape ({n}, {d}) needs {n * d} values, got {len(msg.data)}"
+        )
+    x = np.frombuffer(msg.data, dtype=np.float64).reshape(n, d) if n * d else np.empty((n, d))
+    return as_batch(
+        x, dim=dim, rows=rows, allow_empty=allow_empty, check_finite=check_finite, max_abs=max_abs
+    )
 
 
-def joint_state_msg(names: Sequence[str], position, velocity=None, effort=None,
-                    stamp=None) -> JointState:
+def joint_state_msg(
+    names: Sequence[str], position, velocity=None, effort=None, stamp=None
+) -> JointState:
     """Build a ``sensor_msgs/JointState`` for one state (ros2_control style).
 
     Parameters
@@ -202,21 +234,24 @@ def joint_state_msg(names: Sequence[str], position, velocity=None, effort=None,
     msg = JointState(name=names)
     if stamp is not None:
         msg.header.stamp = stamp
-    for field, values in (('position', position), ('velocity', velocity), ('effort', effort)):
+    for field, values in (("position", position), ("velocity", velocity), ("effort", effort)):
         if values is None:
             continue
         v = np.asarray(values, dtype=np.float64)
         if v.shape != (len(names),):
-            raise ValueError(f'joint state {field}: expected shape ({len(names)},) for joints '
-                             f'{names}, got {v.shape}')
+            raise ValueError(
+                f"joint state {field}: expected shape ({len(names)},) for joints "
+                f"{names}, got {v.shape}"
+            )
         if not np.isfinite(v).all():
-            raise ValueError(f'joint state {field}: expected finite values, got {v.tolist()}')
+            raise ValueError(f"joint state {field}: expected finite values, got {v.tolist()}")
         setattr(msg, field, _to_double_array(v))
     return msg
 
 
-def joint_state_arrays(msg: JointState, names: Optional[Sequence[str]] = None,
-                       *, require_velocity: bool = True):
+def joint_state_arrays(
+    msg: JointState, names: Sequence[str] | None = None, *, require_velocity: bool = True
+):
     """Positions and velocities of a ``JointState``, optionally reordered.
 
     Parameters
@@ -239,21 +274,28 @@ def joint_state_arrays(msg: JointState, names: Optional[Sequence[str]] = None,
     else:
         missing = [n for n in names if n not in have]
         if missing:
-            raise ValueError(f'joint state: expected joints {list(names)}, missing {missing} '
-                             f'(message has {have})')
+            raise ValueError(
+                f"joint state: expected joints {list(names)}, missing {missing} "
+                f"(message has {have})"
+            )
         index = np.array([have.index(n) for n in names], dtype=np.intp)
     out = []
-    for field in ('position', 'velocity'):
-        values = np.frombuffer(getattr(msg, field), dtype=np.float64) \
-            if len(getattr(msg, field)) else np.empty(0)
-        if field == 'velocity' and values.size == 0 and not require_velocity:
+    for field in ("position", "velocity"):
+        values = (
+            np.frombuffer(getattr(msg, field), dtype=np.float64)
+            if len(getattr(msg, field))
+            else np.empty(0)
+        )
+        if field == "velocity" and values.size == 0 and not require_velocity:
             out.append(None)
             continue
         if values.size != len(have):
-            raise ValueError(f'joint state {field}: expected {len(have)} values for joints '
-                             f'{have}, got {values.size}')
+            raise ValueError(
+                f"joint state {field}: expected {len(have)} values for joints "
+                f"{have}, got {values.size}"
+            )
         v = values[index]
         if not np.isfinite(v).all():
-            raise ValueError(f'joint state {field}: expected finite values, got {v.tolist()}')
+            raise ValueError(f"joint state {field}: expected finite values, got {v.tolist()}")
         out.append(v)
     return out[0], out[1]

@@ -1,10 +1,10 @@
 """A node spun by a thread of its own, in a private context (monitors, probes, tools)."""
+
 import sys
 import threading
 
 import rclpy
-from rclpy.executors import ExternalShutdownException, ShutdownException, \
-    SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException, ShutdownException, SingleThreadedExecutor
 
 
 class BackgroundNode:
@@ -25,8 +25,9 @@ class BackgroundNode:
         self.context = rclpy.Context()
         rclpy.init(args=[], context=self.context, domain_id=domain_id)
         try:
-            self.node = rclpy.create_node(name, context=self.context,
-                                          start_parameter_services=False)
+            self.node = rclpy.create_node(
+                name, context=self.context, start_parameter_services=False
+            )
             self.executor = SingleThreadedExecutor(context=self.context)
             self.executor.add_node(self.node)
         except Exception:
@@ -46,8 +47,11 @@ class BackgroundNode:
                 if self._closing or not self.context.ok():
                     return  # the context was shut down under the spin: expected in close()
                 self.error = exc
-                print(f"{self.name}: a callback failed: {type(exc).__name__}: {exc}",
-                      file=sys.stderr, flush=True)
+                print(
+                    f"{self.name}: a callback failed: {type(exc).__name__}: {exc}",
+                    file=sys.stderr,
+                    flush=True,
+                )
 
     def close(self):
         """Stop the spin thread first, then the context (the thread never waits on a

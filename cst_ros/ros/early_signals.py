@@ -7,6 +7,7 @@ imports this module first; it installs the handlers only in a ROS node process (
 started with ``--ros-args``, as every launcher does), never in a program that merely
 imports the nodes (tests, the CLI).
 """
+
 import signal
 import sys
 import threading
@@ -20,6 +21,6 @@ def _remember(signum, _frame):
         received = signum
 
 
-if '--ros-args' in sys.argv and threading.current_thread() is threading.main_thread():
+if "--ros-args" in sys.argv and threading.current_thread() is threading.main_thread():
     for _sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(_sig, _remember)

@@ -29,12 +29,13 @@ import sys
 import threading
 import time
 import uuid
-from typing import Callable, Dict, Iterable, List, Mapping, Optional, Sequence, TextIO
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from typing import TextIO
 
 # ROS 2 documents 0..101 as safe on every OS (higher ids collide with the
 # ephemeral port range on some); 0 is everybody's default, so skip it.
 DOMAIN_ID_RANGE = (1, 101)
-DEFAULT_DISCOVERY_RANGE = 'LOCALHOST'
+DEFAULT_DISCOVERY_RANGE = "LOCALHOST"
 _GRAPH_RECHECK_S = 0.1
 
 
@@ -48,17 +49,18 @@ def _domain_in_use(domain_id: int, participants: int = 4) -> bool:
     # 7400 + 250*domain + 10 + 2*participant without SO_REUSEADDR: if we
     # cannot bind it, a participant of that domain runs on this host.
     import socket
+
     for participant in range(participants):
         port = 7410 + 250 * domain_id + 2 * participant
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
             try:
-                sock.bind(('0.0.0.0', port))
+                sock.bind(("0.0.0.0", port))
             except OSError:
                 return True
     return False
 
 
-def pick_domain_id(rng: Optional[random.Random] = None) -> int:
+def pick_domain_id(rng: random.Random | None = None) -> int:
     """A random ROS_DOMAIN_ID in :data:`DOMAIN_ID_RANGE` with no local participant."""
     rng = rng or random.SystemRandom()
     candidates = list(range(DOMAIN_ID_RANGE[0], DOMAIN_ID_RANGE[1] + 1))
@@ -66,11 +68,15 @@ def pick_domain_id(rng: Optional[random.Random] = None) -> int:
     for domain_id in candidates:
         if not _domain_in_use(domain_id):
             return domain_id
-    raise RuntimeError(f'every ROS_DOMAIN_ID in {DOMAIN_ID_RANGE} is in use on this host')
+    raise RuntimeError(f"every ROS_DOMAIN_ID in {DOMAIN_ID_RANGE} is in use on this host")
 
 
-def ros_env(base: Optional[Mapping[str, str]] = None, *, domain_id: Optional[int] = None,
-            discovery_range: Optional[str] = DEFAULT_DISCOVERY_RANGE) -> Dict[str, str]:
+def ros_env(
+    base: Mapping[str, str] | None = None,
+    *,
+    domain_id: int | None = None,
+    discovery_range: str | None = DEFAULT_DISCOVERY_RANGE,
+) -> dict[str, str]:
     """Environment for node processes: ``base`` (default ``os.environ``) plus ROS settings.
 
     ``domain_id`` None keeps ``ROS_DOMAIN_ID`` of ``base`` or picks a free one;
@@ -78,44 +84,49 @@ def ros_env(base: Optional[Mapping[str, str]] = None, *, domain_id: Optional[int
     """
     env = dict(os.environ if base is None else base)
     if domain_id is not None:
-        env['ROS_DOMAIN_ID'] = str(domain_id)
-    elif not env.get('ROS_DOMAIN_ID'):
-        env['ROS_DOMAIN_ID'] = str(pick_domain_id())
+        env["ROS_DOMAIN_ID"] = str(domain_id)
+    elif not env.get("ROS_DOMAIN_ID"):
+        env["ROS_DOMAIN_ID"] = str(pick_domain_id())
     if discovery_range is not None:
-        env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = discovery_range
+        env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = discovery_range
     # Output goes to a pipe: without this Python block-buffers print().
-    env['PYTHONUNBUFFERED'] = '1'
+    env["PYTHONUNBUFFERED"] = "1"
     return env
 
 
 @contextlib.contextmanager
-def _ros_environ(env: Optional[Mapping[str, str]]):
+def _ros_environ(env: Mapping[str, str] | None):
     # rcl reads discovery settings from the process environment at init; make
     # the helper node see the same ROS_* settings as the launched nodes.
     if env is None:
         yield
         return
-    saved = {k: v for k, v in os.environ.items() if k.startswith('ROS_')}
+    saved = {k: v for k, v in os.environ.items() if k.startswith("ROS_")}
     try:
         for k in saved:
             if k not in env:
                 del os.environ[k]
-        os.environ.update({k: v for k, v in env.items() if k.startswith('ROS_')})
+        os.environ.update({k: v for k, v in env.items() if k.startswith("ROS_")})
         yield
     finally:
-        for k in [k for k in os.environ if k.startswith('ROS_')]:
+        for k in [k for k in os.environ if k.startswith("ROS_")]:
             del os.environ[k]
         os.environ.update(saved)
 
 
 def _absolute(name: str) -> str:
-    return name if name.startswith('/') else '/' + name
+    return name if name.startswith("/") else "/" + name
 
 
-def wait_for_graph(*, nodes: Iterable[str] = (), topics: Iterable[str] = (),
-                   services: Iterable[str] = (), timeout: float = 10.0,
-                   env: Optional[Mapping[str, str]] = None,
-                   abort: Optional[Callable[[], Optional[str]]] = None) -> None:
+def wait_for_graph(
+    *,
+    nodes: Iterable[str] = (),
+    topics: Iterable[str] = (),
+    services: Iterable[str] = (),
+    timeout: float = 10.0,
+    env: Mapping[str, str] | None = None,
+    abort: Callable[[], str | None] | None = None,
+) -> None:
     """Block until all given nodes, topics and services are in the ROS graph.
 
     Names are absolute (a relative name is taken under ``/``). A private
@@ -143,17 +154,24 @@ def wait_for_graph(*, nodes: Iterable[str] = (), topics: Iterable[str] = (),
     from rclpy.node import Node
     from rclpy.qos import qos_profile_sensor_data
 
-    want = {'nodes': {_absolute(n) for n in nodes}, 'topics': {_absolute(t) for t in topics},
-            'services': {_absolute(s) for s in services}}
+    want = {
+        "nodes": {_absolute(n) for n in nodes},
+        "topics": {_absolute(t) for t in topics},
+        "services": {_absolute(s) for s in services},
+    }
     deadline = time.monotonic() + timeout
     context = Context()
     with _ros_environ(env):
-        domain = (env or os.environ).get('ROS_DOMAIN_ID')
+        domain = (env or os.environ).get("ROS_DOMAIN_ID")
         rclpy.init(args=[], context=context, domain_id=int(domain) if domain else None)
         try:
-            node = Node(f'_cst_graph_wait_{uuid.uuid4().hex[:12]}', context=context,
-                        use_global_arguments=False, start_parameter_services=False,
-                        enable_rosout=False)
+            node = Node(
+                f"_cst_graph_wait_{uuid.uuid4().hex[:12]}",
+                context=context,
+                use_global_arguments=False,
+                start_parameter_services=False,
+                enable_rosout=False,
+            )
         except Exception:
             context.try_shutdown()
             raise
@@ -161,16 +179,24 @@ def wait_for_graph(*, nodes: Iterable[str] = (), topics: Iterable[str] = (),
     try:
         events = SubscriptionEventCallbacks(matched=lambda _status: None)
         # Best effort + volatile matches any publisher; raw skips decoding.
-        for msg_type, topic in ((Log, '/rosout'), (ParameterEvent, '/parameter_events')):
-            node.create_subscription(msg_type, topic, lambda _msg: None, qos_profile_sensor_data,
-                                     event_callbacks=events, raw=True)
+        for msg_type, topic in ((Log, "/rosout"), (ParameterEvent, "/parameter_events")):
+            node.create_subscription(
+                msg_type,
+                topic,
+                lambda _msg: None,
+                qos_profile_sensor_data,
+                event_callbacks=events,
+                raw=True,
+            )
         executor.add_node(node)
         while True:
             have = {
-                'nodes': {_absolute(f"{ns.rstrip('/')}/{name}")
-                          for name, ns in node.get_node_names_and_namespaces()},
-                'topics': {t for t, _ in node.get_topic_names_and_types()},
-                'services': {s for s, _ in node.get_service_names_and_types()},
+                "nodes": {
+                    _absolute(f"{ns.rstrip('/')}/{name}")
+                    for name, ns in node.get_node_names_and_namespaces()
+                },
+                "topics": {t for t, _ in node.get_topic_names_and_types()},
+                "services": {s for s, _ in node.get_service_names_and_types()},
             }
             missing = {kind: sorted(want[kind] - have[kind]) for kind in want}
             if not any(missing.values()):
@@ -180,8 +206,8 @@ def wait_for_graph(*, nodes: Iterable[str] = (), topics: Iterable[str] = (),
                 raise RuntimeError(reason)
             remaining = deadline - time.monotonic()
             if remaining <= 0:
-                what = '; '.join(f'{k}: {", ".join(v)}' for k, v in missing.items() if v)
-                raise TimeoutError(f'not in the ROS graph after {timeout:g} s: {what}')
+                what = "; ".join(f"{k}: {', '.join(v)}" for k, v in missing.items() if v)
+                raise TimeoutError(f"not in the ROS graph after {timeout:g} s: {what}")
             executor.spin_once(timeout_sec=min(remaining, _GRAPH_RECHECK_S))
     finally:
         executor.shutdown()
@@ -192,26 +218,26 @@ def wait_for_graph(*, nodes: Iterable[str] = (), topics: Iterable[str] = (),
 def process_alive(pid: int) -> bool:
     """Whether process ``pid`` exists and is not a zombie (dead, not yet reaped)."""
     try:
-        with open(f'/proc/{pid}/stat') as f:
-            return f.read().rsplit(')', 1)[1].split()[0] != 'Z'
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
     except (OSError, IndexError):
         return False
 
 
-def _group_members(pgid: int) -> Optional[List[int]]:
+def _group_members(pgid: int) -> list[int] | None:
     """Live (non-zombie) processes of group ``pgid``; None where /proc is missing."""
-    if not os.path.isdir('/proc'):
+    if not os.path.isdir("/proc"):
         return None
     members = []
-    for entry in os.listdir('/proc'):
+    for entry in os.listdir("/proc"):
         if not entry.isdigit():
             continue
         try:
-            with open(f'/proc/{entry}/stat') as f:
-                state, _ppid, pgrp = f.read().rsplit(')', 1)[1].split()[:3]
+            with open(f"/proc/{entry}/stat") as f:
+                state, _ppid, pgrp = f.read().rsplit(")", 1)[1].split()[:3]
         except (OSError, ValueError):
             continue  # exited meanwhile
-        if int(pgrp) == pgid and state != 'Z':
+        if int(pgrp) == pgid and state != "Z":
             members.append(int(entry))
     return members
 
@@ -236,23 +262,23 @@ def _wait_gone(pids: Iterable[int], timeout: float) -> None:
 
 
 class _Proc:
-    __slots__ = ('name', 'popen', 'threads', 'last_lines')
+    __slots__ = ("name", "popen", "threads", "last_lines")
 
     def __init__(self, name: str, popen: subprocess.Popen):
         self.name = name
         self.popen = popen
-        self.threads: List[threading.Thread] = []
-        self.last_lines: 'collections.deque[str]' = collections.deque(maxlen=5)
+        self.threads: list[threading.Thread] = []
+        self.last_lines: collections.deque[str] = collections.deque(maxlen=5)
 
 
 def describe_returncode(code: int) -> str:
     """'exited with code 1' or 'was killed by SIGKILL'."""
     if code < 0:
         try:
-            return f'was killed by {signal.Signals(-code).name}'
+            return f"was killed by {signal.Signals(-code).name}"
         except ValueError:
-            return f'was killed by signal {-code}'
-    return f'exited with code {code}'
+            return f"was killed by signal {-code}"
+    return f"exited with code {code}"
 
 
 class Launcher:
@@ -280,17 +306,23 @@ class Launcher:
     ...     code = launch.run()       # until a node exits or SIGINT/SIGTERM
     """
 
-    def __init__(self, *, domain_id: Optional[int] = None,
-                 discovery_range: Optional[str] = DEFAULT_DISCOVERY_RANGE,
-                 env: Optional[Mapping[str, str]] = None, output: Optional[TextIO] = None,
-                 sigint_timeout: float = 5.0, sigterm_timeout: float = 3.0):
+    def __init__(
+        self,
+        *,
+        domain_id: int | None = None,
+        discovery_range: str | None = DEFAULT_DISCOVERY_RANGE,
+        env: Mapping[str, str] | None = None,
+        output: TextIO | None = None,
+        sigint_timeout: float = 5.0,
+        sigterm_timeout: float = 3.0,
+    ):
         self.env = ros_env(env, domain_id=domain_id, discovery_range=discovery_range)
-        self.domain_id = int(self.env['ROS_DOMAIN_ID'])
+        self.domain_id = int(self.env["ROS_DOMAIN_ID"])
         self.sigint_timeout = sigint_timeout
         self.sigterm_timeout = sigterm_timeout
         self._output = output or sys.stdout
         self._out_lock = threading.Lock()
-        self._procs: Dict[str, _Proc] = {}
+        self._procs: dict[str, _Proc] = {}
         self._stop_requested = False
         # Self-pipe: written by reaper threads and signal handlers (a write is
         # async-signal-safe and takes no lock), read by wait()'s select.
@@ -298,8 +330,14 @@ class Launcher:
         os.set_blocking(self._wake_w, False)
 
     # -- starting ------------------------------------------------------------
-    def start(self, name: str, cmd: Sequence[str], *, env: Optional[Mapping[str, str]] = None,
-              cwd: Optional[str] = None) -> subprocess.Popen:
+    def start(
+        self,
+        name: str,
+        cmd: Sequence[str],
+        *,
+        env: Mapping[str, str] | None = None,
+        cwd: str | None = None,
+    ) -> subprocess.Popen:
         """Start ``cmd`` as node process ``name`` (its own session/process group).
 
         ``env`` entries are added to the launcher's environment. Call it from
@@ -310,28 +348,38 @@ class Launcher:
             raise ValueError(f"a process named '{name}' was already started")
         # The launcher pid lets run_node() nodes exit if the launcher dies
         # without stopping them (Linux parent-death signal, see runner.py).
-        child_env = {**self.env, **(env or {}), 'CST_ROS_LAUNCHER_PID': str(os.getpid())}
+        child_env = {**self.env, **(env or {}), "CST_ROS_LAUNCHER_PID": str(os.getpid())}
         popen = subprocess.Popen(
-            list(cmd), env=child_env, cwd=cwd, stdin=subprocess.DEVNULL,
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+            list(cmd),
+            env=child_env,
+            cwd=cwd,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
         proc = _Proc(name, popen)
         self._procs[name] = proc
         for target in (self._pump, self._reap):
-            thread = threading.Thread(target=target, args=(proc,), daemon=True,
-                                      name=f'launch-{name}-{target.__name__[1:]}')
+            thread = threading.Thread(
+                target=target,
+                args=(proc,),
+                daemon=True,
+                name=f"launch-{name}-{target.__name__[1:]}",
+            )
             thread.start()
             proc.threads.append(thread)
-        self._print(name, f'started pid {popen.pid}: {" ".join(cmd)}')
+        self._print(name, f"started pid {popen.pid}: {' '.join(cmd)}")
         return popen
 
     def _print(self, name: str, line: str) -> None:
         with self._out_lock:
-            self._output.write(f'[{name}] {line}\n')
+            self._output.write(f"[{name}] {line}\n")
             self._output.flush()
 
     def _pump(self, proc: _Proc) -> None:
         for raw in proc.popen.stdout:
-            line = raw.decode('utf-8', 'replace').rstrip('\r\n')
+            line = raw.decode("utf-8", "replace").rstrip("\r\n")
             if line.strip():
                 proc.last_lines.append(line)
             self._print(proc.name, line)
@@ -339,22 +387,22 @@ class Launcher:
 
     def _reap(self, proc: _Proc) -> None:
         code = proc.popen.wait()
-        self._print(proc.name, f'exited with code {code}')
+        self._print(proc.name, f"exited with code {code}")
         self._wake()
 
     def _wake(self) -> None:
         try:
-            os.write(self._wake_w, b'\0')
+            os.write(self._wake_w, b"\0")
         except (BlockingIOError, OSError):
             pass  # pipe full (already woken) or closed
 
     # -- querying ------------------------------------------------------------
     @property
-    def processes(self) -> Dict[str, subprocess.Popen]:
+    def processes(self) -> dict[str, subprocess.Popen]:
         """Started processes by name."""
         return {name: p.popen for name, p in self._procs.items()}
 
-    def returncodes(self) -> Dict[str, Optional[int]]:
+    def returncodes(self) -> dict[str, int | None]:
         """Exit code per process, None while running."""
         return {name: p.popen.poll() for name, p in self._procs.items()}
 
@@ -364,24 +412,38 @@ class Launcher:
         proc = self._procs[name]
         code = proc.popen.poll()
         if code is None:
-            return f'{name} (pid {proc.popen.pid}) is running'
-        reason = f'{name} (pid {proc.popen.pid}) {describe_returncode(code)}'
+            return f"{name} (pid {proc.popen.pid}) is running"
+        reason = f"{name} (pid {proc.popen.pid}) {describe_returncode(code)}"
         if code > 0:
             proc.threads[0].join(timeout=1.0)  # the pump: the process's last lines
             if proc.last_lines:
-                reason += f': {proc.last_lines[-1].strip()}'
+                reason += f": {proc.last_lines[-1].strip()}"
         return reason
 
-    def wait_for_graph(self, *, nodes: Iterable[str] = (), topics: Iterable[str] = (),
-                       services: Iterable[str] = (), timeout: float = 10.0) -> None:
+    def wait_for_graph(
+        self,
+        *,
+        nodes: Iterable[str] = (),
+        topics: Iterable[str] = (),
+        services: Iterable[str] = (),
+        timeout: float = 10.0,
+    ) -> None:
         """:func:`wait_for_graph` in the nodes' domain; RuntimeError if a node dies."""
-        def dead() -> Optional[str]:
-            gone = [n for n, c in self.returncodes().items() if c is not None]
-            return '; '.join(self.exit_reason(n) for n in gone) + ' while starting' \
-                if gone else None
 
-        wait_for_graph(nodes=nodes, topics=topics, services=services, timeout=timeout,
-                       env=self.env, abort=dead)
+        def dead() -> str | None:
+            gone = [n for n, c in self.returncodes().items() if c is not None]
+            return (
+                "; ".join(self.exit_reason(n) for n in gone) + " while starting" if gone else None
+            )
+
+        wait_for_graph(
+            nodes=nodes,
+            topics=topics,
+            services=services,
+            timeout=timeout,
+            env=self.env,
+            abort=dead,
+        )
 
     # -- waiting and stopping -----------------------------------------------
     def request_stop(self, *_signal_args) -> None:
@@ -389,7 +451,7 @@ class Launcher:
         self._stop_requested = True
         self._wake()
 
-    def wait(self, timeout: Optional[float] = None) -> Optional[str]:
+    def wait(self, timeout: float | None = None) -> str | None:
         """Block until a process exits (return its name), a stop request or timeout (None)."""
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
@@ -420,7 +482,7 @@ class Launcher:
             first = self.wait()
             code = 0 if first is None else self._procs[first].popen.returncode
             if first is not None:
-                self._print(first, 'ended: stopping all nodes')
+                self._print(first, "ended: stopping all nodes")
         finally:
             self.stop()
             for sig, handler in previous.items():
@@ -434,7 +496,7 @@ class Launcher:
             except (ProcessLookupError, PermissionError):
                 pass  # group already empty
 
-    def _wait_all(self, procs: List[_Proc], timeout: float) -> List[_Proc]:
+    def _wait_all(self, procs: list[_Proc], timeout: float) -> list[_Proc]:
         deadline = time.monotonic() + timeout
         for proc in procs:
             try:
@@ -443,17 +505,19 @@ class Launcher:
                 pass
         return [p for p in procs if p.popen.poll() is None]
 
-    def stop(self) -> Dict[str, int]:
+    def stop(self) -> dict[str, int]:
         """Stop every process: SIGINT, then SIGTERM, then SIGKILL; returns exit codes."""
         alive = [p for p in self._procs.values() if p.popen.poll() is None]
-        for sig, timeout in ((signal.SIGINT, self.sigint_timeout),
-                             (signal.SIGTERM, self.sigterm_timeout),
-                             (signal.SIGKILL, 5.0)):
+        for sig, timeout in (
+            (signal.SIGINT, self.sigint_timeout),
+            (signal.SIGTERM, self.sigterm_timeout),
+            (signal.SIGKILL, 5.0),
+        ):
             if not alive:
                 break
             if sig != signal.SIGINT:
-                names = ', '.join(p.name for p in alive)
-                self._print('launch', f'{names} still running: sending {signal.Signals(sig).name}')
+                names = ", ".join(p.name for p in alive)
+                self._print("launch", f"{names} still running: sending {signal.Signals(sig).name}")
             self._signal_groups(alive, sig)
             alive = self._wait_all(alive, timeout)
         # Children a node left behind keep its group alive after it exited
@@ -462,7 +526,7 @@ class Launcher:
             members = _group_members(proc.popen.pid)
             if members is None or members:
                 if members:
-                    self._print(proc.name, f'killing leftover processes {members}')
+                    self._print(proc.name, f"killing leftover processes {members}")
                 self._signal_groups([proc], signal.SIGKILL)
                 _wait_gone(members or [], timeout=2.0)
         for proc in self._procs.values():
@@ -478,7 +542,7 @@ class Launcher:
                 os.close(fd)
         self._wake_r = self._wake_w = -1
 
-    def __enter__(self) -> 'Launcher':
+    def __enter__(self) -> Launcher:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -22,8 +22,9 @@ only PyYAML, not rclpy, so non-ROS code reads the same config files.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import Any, Dict, Iterable, List, Optional, Sequence, Tuple
+from typing import Any
 
 from cst_ros.core.config import load_param_file  # noqa: F401 - the one YAML reader, re-exported
 
@@ -51,26 +52,29 @@ class Param:
 
     name: str
     default: Any
-    description: str = ''
-    range: Optional[Tuple[float, float]] = None
+    description: str = ""
+    range: tuple[float, float] | None = None
     read_only: bool = False
-    choices: Optional[Sequence[str]] = None
+    choices: Sequence[str] | None = None
 
     def __post_init__(self):
         kind = self.kind
         if self.range is not None:
             if kind not in (int, float):
-                raise ValueError(f"parameter '{self.name}': range needs an int or float "
-                                 f'default, got {self.default!r}')
+                raise ValueError(
+                    f"parameter '{self.name}': range needs an int or float "
+                    f"default, got {self.default!r}"
+                )
             low, high = self.range
             if not low <= high:
                 raise ValueError(f"parameter '{self.name}': range {self.range} is empty")
         if self.choices is not None and kind is not str:
-            raise ValueError(f"parameter '{self.name}': choices need a str default, "
-                             f'got {self.default!r}')
+            raise ValueError(
+                f"parameter '{self.name}': choices need a str default, got {self.default!r}"
+            )
         problem = self.check(self.default)
         if problem:
-            raise ValueError(f'default: {problem}')
+            raise ValueError(f"default: {problem}")
 
     @property
     def kind(self) -> type:
@@ -85,21 +89,25 @@ class Param:
                 return t
         raise ValueError(f"parameter '{self.name}': unsupported default {self.default!r}")
 
-    def check(self, value) -> Optional[str]:
+    def check(self, value) -> str | None:
         """Why ``value`` is not acceptable, or None if it is."""
         is_list = isinstance(self.default, (list, tuple))
         items = value if is_list and isinstance(value, (list, tuple)) else [value]
         if is_list != isinstance(value, (list, tuple)):
-            return f"parameter '{self.name}': expected {'a list' if is_list else 'a scalar'}, " \
-                   f'got {value!r}'
+            return (
+                f"parameter '{self.name}': expected {'a list' if is_list else 'a scalar'}, "
+                f"got {value!r}"
+            )
         for item in items:
             if type(item) is not self.kind:
                 return f"parameter '{self.name}': expected {self.kind.__name__}, got {item!r}"
             if self.kind is float and not math.isfinite(item):
                 return f"parameter '{self.name}': expected a finite value, got {item!r}"
             if self.range is not None and not self.range[0] <= item <= self.range[1]:
-                return (f"parameter '{self.name}': {item!r} out of range "
-                        f'[{self.range[0]}, {self.range[1]}]')
+                return (
+                    f"parameter '{self.name}': {item!r} out of range "
+                    f"[{self.range[0]}, {self.range[1]}]"
+                )
             if self.choices is not None and item not in self.choices:
                 return f"parameter '{self.name}': {item!r} not one of {list(self.choices)}"
         return None
@@ -111,22 +119,25 @@ def _descriptor(spec: Param):
     description = spec.description
     if spec.choices is not None:
         description = f"{description} (one of: {', '.join(spec.choices)})".lstrip()
-    descriptor = ParameterDescriptor(name=spec.name, description=description,
-                                     read_only=spec.read_only)
+    descriptor = ParameterDescriptor(
+        name=spec.name, description=description, read_only=spec.read_only
+    )
     # Descriptor ranges only apply to scalars in ROS; list elements are
     # checked by the set-parameters callback alone.
     if spec.range is not None and not isinstance(spec.default, (list, tuple)):
         low, high = spec.range
         if spec.kind is float:
             descriptor.floating_point_range = [
-                FloatingPointRange(from_value=float(low), to_value=float(high), step=0.0)]
+                FloatingPointRange(from_value=float(low), to_value=float(high), step=0.0)
+            ]
         else:
-            descriptor.integer_range = [IntegerRange(from_value=int(low), to_value=int(high),
-                                                     step=1)]
+            descriptor.integer_range = [
+                IntegerRange(from_value=int(low), to_value=int(high), step=1)
+            ]
     return descriptor
 
 
-def declare_params(node, specs: Iterable[Param]) -> Dict[str, Any]:
+def declare_params(node, specs: Iterable[Param]) -> dict[str, Any]:
     """Declare ``specs`` on ``node`` and guard later changes.
 
     Start-up values (params file, ``-p name:=value``) are validated too.
@@ -148,7 +159,7 @@ def declare_params(node, specs: Iterable[Param]) -> Dict[str, Any]:
     # One pair of callbacks per node, however often declare_params is called: rclpy
     # concatenates what every pre-set callback returns, so a second pair made each
     # change arrive twice (4 calls: 4 copies in /parameter_events, 4 log lines).
-    specs = getattr(node, '_cst_param_specs', None)
+    specs = getattr(node, "_cst_param_specs", None)
     first_call = specs is None
     if first_call:
         specs = node._cst_param_specs = {}
@@ -162,16 +173,19 @@ def declare_params(node, specs: Iterable[Param]) -> Dict[str, Any]:
         value = _plain(param.value)
         problem = spec.check(value)
         if problem:
-            raise ValueError(f'invalid start-up value: {problem}')
+            raise ValueError(f"invalid start-up value: {problem}")
         values[spec.name] = value
         specs[spec.name] = spec
     if not first_call:
         return values
     log = node.get_logger()
 
-    def problems(parameters) -> List[str]:
-        return [p for p in (specs[q.name].check(_plain(q.value))
-                            for q in parameters if q.name in specs) if p]
+    def problems(parameters) -> list[str]:
+        return [
+            p
+            for p in (specs[q.name].check(_plain(q.value)) for q in parameters if q.name in specs)
+            if p
+        ]
 
     def pre_set(parameters):
         # rclpy applies the descriptor (range, read-only, type) before the
@@ -185,13 +199,13 @@ def declare_params(node, specs: Iterable[Param]) -> Dict[str, Any]:
             if spec.read_only:
                 problem = f"parameter '{q.name}' is read-only"
             if problem:
-                log.warning(f'rejected parameter change: {problem}')
+                log.warning(f"rejected parameter change: {problem}")
         return parameters
 
     def on_set(parameters):
         found = problems(parameters)
         if found:
-            return SetParametersResult(successful=False, reason='; '.join(found))
+            return SetParametersResult(successful=False, reason="; ".join(found))
         return SetParametersResult(successful=True)
 
     node.add_pre_set_parameters_callback(pre_set)
@@ -201,7 +215,6 @@ def declare_params(node, specs: Iterable[Param]) -> Dict[str, Any]:
 
 def _plain(value):
     # rclpy returns array parameters as array.array / numpy arrays.
-    if isinstance(value, (str, bytes)) or not hasattr(value, '__len__'):
+    if isinstance(value, (str, bytes)) or not hasattr(value, "__len__"):
         return value
-    return [v.item() if hasattr(v, 'item') else v for v in value]
-
+    return [v.item() if hasattr(v, "item") else v for v in value]

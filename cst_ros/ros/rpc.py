@@ -31,14 +31,13 @@ import time
 import traceback
 import uuid
 import weakref
-from typing import Callable, Optional
+from collections.abc import Callable
 
 import numpy as np
 import rclpy
 from rclpy.context import Context
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
-from rclpy.executors import ExternalShutdownException, ShutdownException, \
-    SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException, ShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray
@@ -46,10 +45,10 @@ from std_msgs.msg import Float64MultiArray
 from cst_ros.ros.arrays import MAX_ABS, as_batch, batch_to_msg, msg_tags, msg_to_batch
 from cst_ros.ros.throttle import ThrottledLog
 
-REQUEST_ID_PREFIX = 'request_id:'
-ERROR_PREFIX = 'error:'
-PING_TAG = 'ping'
-PONG_TAG = 'pong'
+REQUEST_ID_PREFIX = "request_id:"
+ERROR_PREFIX = "error:"
+PING_TAG = "ping"
+PONG_TAG = "pong"
 # Each blocking query() keeps one request in flight, so this covers 64
 # concurrent callers (threads, processes); the server answers the 65th
 # waiting request with 'busy: ...' (ArrayRpcServer).
@@ -97,12 +96,18 @@ def _park() -> None:
 def rpc_qos(depth: int = DEFAULT_DEPTH) -> QoSProfile:
     """QoS of both RPC topics: reliable, volatile, keep last ``depth`` (0: keep all)."""
     if depth == 0:
-        return QoSProfile(history=HistoryPolicy.KEEP_ALL, depth=1,
-                          reliability=ReliabilityPolicy.RELIABLE,
-                          durability=DurabilityPolicy.VOLATILE)
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
-                      reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.VOLATILE)
+        return QoSProfile(
+            history=HistoryPolicy.KEEP_ALL,
+            depth=1,
+            reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.VOLATILE,
+        )
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=depth,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.VOLATILE,
+    )
 
 
 class RpcError(RuntimeError):
@@ -117,7 +122,7 @@ def _status_msg(request_id: str, status: str) -> Float64MultiArray:
     return batch_to_msg(np.empty((0, 0)), tags=[request_id, status], allow_empty=True)
 
 
-def _find_request_id(msg: Float64MultiArray) -> Optional[str]:
+def _find_request_id(msg: Float64MultiArray) -> str | None:
     # Searched in all dims, not only the tags, so that even a request with a
     # broken layout gets its error reply.
     for d in msg.layout.dim:
@@ -162,10 +167,18 @@ class ArrayRpcServer:
         :data:`cst_ros.ros.arrays.MAX_ABS`); None: only finiteness.
     """
 
-    def __init__(self, node: Node, request_topic: str, reply_topic: str,
-                 handler: Callable[[np.ndarray], np.ndarray], callback_group=None,
-                 *, depth: int = DEFAULT_DEPTH, queue_limit: int = QUEUE_LIMIT,
-                 max_abs: Optional[float] = MAX_ABS):
+    def __init__(
+        self,
+        node: Node,
+        request_topic: str,
+        reply_topic: str,
+        handler: Callable[[np.ndarray], np.ndarray],
+        callback_group=None,
+        *,
+        depth: int = DEFAULT_DEPTH,
+        queue_limit: int = QUEUE_LIMIT,
+        max_abs: float | None = MAX_ABS,
+    ):
         self._node = node
         self._handler = handler
         self._log = node.get_logger()
@@ -178,27 +191,36 @@ class ArrayRpcServer:
         self.served = 0
         self.rejected = 0
         self.busy = 0
-        self._publisher = node.create_publisher(Float64MultiArray, reply_topic, rpc_qos(depth),
-                                                callback_group=callback_group)
+        self._publisher = node.create_publisher(
+            Float64MultiArray, reply_topic, rpc_qos(depth), callback_group=callback_group
+        )
         self._work = node.create_guard_condition(self._process, callback_group=callback_group)
         self.reply_topic = self._publisher.topic_name
         self.request_topic = node.resolve_topic_name(request_topic)
         # use_global_arguments=False: the name is resolved already, command-line
         # remaps must not apply twice.
-        self._intake = Node(f'_cst_rpc_server_{uuid.uuid4().hex[:12]}', context=node.context,
-                            use_global_arguments=False, start_parameter_services=False)
+        self._intake = Node(
+            f"_cst_rpc_server_{uuid.uuid4().hex[:12]}",
+            context=node.context,
+            use_global_arguments=False,
+            start_parameter_services=False,
+        )
         # A burst from many clients arrives faster than one take per wake-up: the
         # intake's own history is deeper than the queue, so nothing is lost before the
         # intake can answer 'busy' (measured: a burst of 101 requests into a 64-deep
         # intake history lost its oldest requests without any reply).
         self._subscription = self._intake.create_subscription(
-            Float64MultiArray, self.request_topic, self._on_request,
-            rpc_qos(depth if depth == 0 else max(depth, INTAKE_DEPTH)))
+            Float64MultiArray,
+            self.request_topic,
+            self._on_request,
+            rpc_qos(depth if depth == 0 else max(depth, INTAKE_DEPTH)),
+        )
         self._wake = self._intake.create_guard_condition(lambda: None)
         self._executor = SingleThreadedExecutor(context=node.context)
         self._executor.add_node(self._intake)
-        self._thread = threading.Thread(target=self._spin, daemon=True,
-                                        name=f'rpc-server-{self.request_topic}')
+        self._thread = threading.Thread(
+            target=self._spin, daemon=True, name=f"rpc-server-{self.request_topic}"
+        )
         self._thread.start()
         _live_servers.add(self)
 
@@ -212,16 +234,20 @@ class ArrayRpcServer:
             except Exception:  # noqa: BLE001 - context torn down under us: leave quietly
                 if self._closed or not self._intake.context.ok():
                     return
-                self._throttled.error('intake', f'{self.request_topic}: intake failed:\n'
-                                      f'{traceback.format_exc().rstrip()}')
+                self._throttled.error(
+                    "intake",
+                    f"{self.request_topic}: intake failed:\n{traceback.format_exc().rstrip()}",
+                )
 
     def _on_request(self, msg: Float64MultiArray) -> None:
         request_id = _find_request_id(msg)
         if request_id is None:
             self.rejected += 1
             self._throttled.warning(
-                'no-id', f'{self.request_topic}: dropped a request without a '
-                f"'{REQUEST_ID_PREFIX}<uuid>:<seq>' tag (nobody to answer)")
+                "no-id",
+                f"{self.request_topic}: dropped a request without a "
+                f"'{REQUEST_ID_PREFIX}<uuid>:<seq>' tag (nobody to answer)",
+            )
             return
         if PING_TAG in msg_tags(msg):
             self._publish(_status_msg(request_id, PONG_TAG))
@@ -232,10 +258,12 @@ class ArrayRpcServer:
                 self._queue.append((request_id, msg))
         if full:
             self.busy += 1
-            reason = (f'busy: request queue full ({self._queue_limit} requests waiting); '
-                      f'retry later')
-            self._throttled.warning('busy', f'{self.request_topic}: answered {request_id} '
-                                    f'with {reason}')
+            reason = (
+                f"busy: request queue full ({self._queue_limit} requests waiting); retry later"
+            )
+            self._throttled.warning(
+                "busy", f"{self.request_topic}: answered {request_id} with {reason}"
+            )
             self._publish(_status_msg(request_id, ERROR_PREFIX + reason))
             return
         self._work.trigger()
@@ -252,30 +280,39 @@ class ArrayRpcServer:
         try:
             self._serve(request_id, msg)
         except Exception:  # noqa: BLE001 - last line of defence: the node keeps serving
-            self._throttled.error('serve', f'{self.request_topic}: failed to answer '
-                                  f'{request_id}:\n{traceback.format_exc().rstrip()}')
+            self._throttled.error(
+                "serve",
+                f"{self.request_topic}: failed to answer "
+                f"{request_id}:\n{traceback.format_exc().rstrip()}",
+            )
 
     def _serve(self, request_id: str, msg: Float64MultiArray) -> None:
         try:
             states = msg_to_batch(msg, max_abs=self._max_abs)
         except ValueError as exc:
-            return self._reject(request_id, f'bad request: {exc}')
+            return self._reject(request_id, f"bad request: {exc}")
         try:
             result = self._handler(states)
         except ValueError as exc:
             return self._reject(request_id, str(exc))
         except Exception as exc:  # a handler bug must not kill the node
-            self._log.error(f'{self.request_topic}: handler failed on request {request_id}:\n'
-                            f'{traceback.format_exc().rstrip()}')
-            return self._reject(request_id, f'internal error: {type(exc).__name__}: {exc}',
-                                log=False)
+            self._log.error(
+                f"{self.request_topic}: handler failed on request {request_id}:\n"
+                f"{traceback.format_exc().rstrip()}"
+            )
+            return self._reject(
+                request_id, f"internal error: {type(exc).__name__}: {exc}", log=False
+            )
         try:
-            reply = batch_to_msg(as_batch(result, rows=states.shape[0], name='handler result'),
-                                 tags=[request_id])
+            reply = batch_to_msg(
+                as_batch(result, rows=states.shape[0], name="handler result"), tags=[request_id]
+            )
         except ValueError as exc:
-            self._log.error(f'{self.request_topic}: handler returned a bad result for '
-                            f'{states.shape} states: {exc}')
-            return self._reject(request_id, f'internal error: {exc}', log=False)
+            self._log.error(
+                f"{self.request_topic}: handler returned a bad result for "
+                f"{states.shape} states: {exc}"
+            )
+            return self._reject(request_id, f"internal error: {exc}", log=False)
         self._publish(reply)
         self.served += 1
 
@@ -289,8 +326,9 @@ class ArrayRpcServer:
         if log:
             # keyed by the reason: a flood of one bad request logs once per period,
             # a different mistake still gets its own line
-            self._throttled.warning(reason, f'{self.request_topic}: rejected request '
-                                    f'{request_id}: {reason}')
+            self._throttled.warning(
+                reason, f"{self.request_topic}: rejected request {request_id}: {reason}"
+            )
         self._publish(_status_msg(request_id, ERROR_PREFIX + reason))
 
     def destroy(self) -> None:
@@ -306,16 +344,19 @@ class ArrayRpcServer:
         except Exception:  # noqa: BLE001 - context already shut down: the thread is leaving
             pass
         self._thread.join(timeout=5.0)
-        for step in (self._executor.shutdown, self._intake.destroy_node,
-                     lambda: self._node.destroy_guard_condition(self._work),
-                     lambda: self._node.destroy_publisher(self._publisher)):
+        for step in (
+            self._executor.shutdown,
+            self._intake.destroy_node,
+            lambda: self._node.destroy_guard_condition(self._work),
+            lambda: self._node.destroy_publisher(self._publisher),
+        ):
             try:
                 step()
             except Exception:  # noqa: BLE001 - owner node or context already gone
                 pass
 
 
-_live_servers: 'weakref.WeakSet[ArrayRpcServer]' = weakref.WeakSet()
+_live_servers: weakref.WeakSet[ArrayRpcServer] = weakref.WeakSet()
 
 
 @atexit.register
@@ -331,10 +372,10 @@ def _close_live_servers() -> None:
 # period (3 s) to discover the others, an extra node in a known one does not.
 _contexts_lock = threading.Lock()
 _contexts: dict = {}  # domain_id -> [Context, number of clients]
-_live_clients: 'weakref.WeakSet[ArrayRpcClient]' = weakref.WeakSet()
+_live_clients: weakref.WeakSet[ArrayRpcClient] = weakref.WeakSet()
 
 
-def _acquire_context(domain_id: Optional[int]) -> Context:
+def _acquire_context(domain_id: int | None) -> Context:
     with _contexts_lock:
         entry = _contexts.get(domain_id)
         if entry is None or not entry[0].ok():
@@ -365,11 +406,11 @@ def _close_live_clients() -> None:
 
 
 class _Pending:
-    __slots__ = ('event', 'reply')
+    __slots__ = ("event", "reply")
 
     def __init__(self):
         self.event = threading.Event()
-        self.reply: Optional[Float64MultiArray] = None
+        self.reply: Float64MultiArray | None = None
 
 
 class ArrayRpcClient:
@@ -403,13 +444,20 @@ class ArrayRpcClient:
         (doubling each time); 0 = never.
     """
 
-    def __init__(self, request_topic: str, reply_topic: str, *, node: Optional[Node] = None,
-                 depth: int = DEFAULT_DEPTH, domain_id: Optional[int] = None,
-                 retry: float = DEFAULT_RETRY_S):
+    def __init__(
+        self,
+        request_topic: str,
+        reply_topic: str,
+        *,
+        node: Node | None = None,
+        depth: int = DEFAULT_DEPTH,
+        domain_id: int | None = None,
+        retry: float = DEFAULT_RETRY_S,
+    ):
         self.retry = retry
         self.retries = 0  # requests sent again so far
         self._uuid = uuid.uuid4().hex
-        self._prefix = f'{REQUEST_ID_PREFIX}{self._uuid}:'
+        self._prefix = f"{REQUEST_ID_PREFIX}{self._uuid}:"
         self._seq = itertools.count()
         self._lock = threading.Lock()
         self._changed = threading.Condition(self._lock)  # matched counts or pong
@@ -427,14 +475,25 @@ class ArrayRpcClient:
         try:
             # use_global_arguments=False: names are already resolved, command
             # line remaps must not be applied a second time.
-            self._node = Node(f'_cst_rpc_client_{self._uuid[:12]}', context=context,
-                              use_global_arguments=False, start_parameter_services=False)
+            self._node = Node(
+                f"_cst_rpc_client_{self._uuid[:12]}",
+                context=context,
+                use_global_arguments=False,
+                start_parameter_services=False,
+            )
             self._publisher = self._node.create_publisher(
-                Float64MultiArray, request_topic, rpc_qos(depth),
-                event_callbacks=PublisherEventCallbacks(matched=self._on_matched))
+                Float64MultiArray,
+                request_topic,
+                rpc_qos(depth),
+                event_callbacks=PublisherEventCallbacks(matched=self._on_matched),
+            )
             self._subscription = self._node.create_subscription(
-                Float64MultiArray, reply_topic, self._on_reply, rpc_qos(depth),
-                event_callbacks=SubscriptionEventCallbacks(matched=self._on_matched))
+                Float64MultiArray,
+                reply_topic,
+                self._on_reply,
+                rpc_qos(depth),
+                event_callbacks=SubscriptionEventCallbacks(matched=self._on_matched),
+            )
             self.request_topic = self._publisher.topic_name
             self.reply_topic = self._subscription.topic_name
             self._wake = self._node.create_guard_condition(lambda: None)
@@ -444,8 +503,9 @@ class ArrayRpcClient:
             if self._shared_context is not None:
                 _release_context(self._shared_context)
             raise
-        self._thread = threading.Thread(target=self._spin, daemon=True,
-                                        name=f'rpc-client-{self._uuid[:8]}')
+        self._thread = threading.Thread(
+            target=self._spin, daemon=True, name=f"rpc-client-{self._uuid[:8]}"
+        )
         self._thread.start()
         _live_clients.add(self)
 
@@ -473,7 +533,7 @@ class ArrayRpcClient:
         if request_id is None or not request_id.startswith(self._prefix):
             return  # another client's reply
         try:
-            seq = int(request_id[len(self._prefix):])
+            seq = int(request_id[len(self._prefix) :])
         except ValueError:
             return
         with self._lock:
@@ -486,12 +546,14 @@ class ArrayRpcClient:
 
     # -- caller side -------------------------------------------------------
     def _is_matched(self) -> bool:
-        return (self._publisher.get_subscription_count() > 0
-                and self._subscription.get_publisher_count() > 0)
+        return (
+            self._publisher.get_subscription_count() > 0
+            and self._subscription.get_publisher_count() > 0
+        )
 
     def _request_id(self) -> tuple:
         seq = next(self._seq)
-        return seq, f'{self._prefix}{seq}'
+        return seq, f"{self._prefix}{seq}"
 
     def wait_for_server(self, timeout: float = 5.0) -> bool:
         """Wait until a server answers a ping; False after ``timeout`` seconds.
@@ -500,7 +562,7 @@ class ArrayRpcClient:
         arrives (which proves the reply path has matched too).
         """
         deadline = time.monotonic() + timeout
-        last_ping = -float('inf')
+        last_ping = -float("inf")
         with self._lock:
             while not self._connected:
                 if self._closed:
@@ -538,13 +600,15 @@ class ArrayRpcClient:
             _park()
         deadline = time.monotonic() + timeout
         if not self._connected and not self.wait_for_server(timeout):
-            raise TimeoutError(f'no ArrayRpcServer answered on {self.request_topic} -> '
-                               f'{self.reply_topic} within {timeout:g} s')
+            raise TimeoutError(
+                f"no ArrayRpcServer answered on {self.request_topic} -> "
+                f"{self.reply_topic} within {timeout:g} s"
+            )
         seq, request_id = self._request_id()
         pending = _Pending()
         with self._lock:
             if self._closed:
-                raise RpcError('client closed')
+                raise RpcError("client closed")
             self._pending[seq] = pending
         msg = batch_to_msg(x, tags=[request_id], allow_empty=True, check_finite=False)
         self._publisher.publish(msg)
@@ -559,8 +623,10 @@ class ArrayRpcClient:
             if time.monotonic() >= deadline:
                 with self._lock:
                     self._pending.pop(seq, None)
-                raise TimeoutError(f'no reply to {x.shape} request {seq} on '
-                                   f'{self.request_topic} within {timeout:g} s')
+                raise TimeoutError(
+                    f"no reply to {x.shape} request {seq} on "
+                    f"{self.request_topic} within {timeout:g} s"
+                )
             with self._lock:
                 if self._closed:
                     break
@@ -570,10 +636,10 @@ class ArrayRpcClient:
         if pending.reply is None:
             if _shutting_down.is_set():
                 _park()
-            raise RpcError('client closed')
+            raise RpcError("client closed")
         for tag in msg_tags(pending.reply):
             if tag.startswith(ERROR_PREFIX):
-                raise RpcError(tag[len(ERROR_PREFIX):])
+                raise RpcError(tag[len(ERROR_PREFIX) :])
         return msg_to_batch(pending.reply, rows=x.shape[0])
 
     def close(self) -> None:
@@ -597,7 +663,7 @@ class ArrayRpcClient:
             _release_context(self._shared_context)
         _live_clients.discard(self)
 
-    def __enter__(self) -> 'ArrayRpcClient':
+    def __enter__(self) -> ArrayRpcClient:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -17,21 +17,23 @@ import os
 import signal
 import sys
 import threading
-from typing import Callable, Optional, Sequence
+from collections.abc import Callable, Sequence
 
 import rclpy
 from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, \
-    SingleThreadedExecutor
+from rclpy.executors import (
+    ExternalShutdownException,
+    MultiThreadedExecutor,
+    SingleThreadedExecutor,
+)
 from rclpy.logging import get_logger
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
 from cst_ros.ros import early_signals, sent  # early_signals: before our handlers
 
-
 #: Set by :class:`cst_ros.ros.launcher.Launcher` in each node's environment.
-LAUNCHER_PID_ENV = 'CST_ROS_LAUNCHER_PID'
+LAUNCHER_PID_ENV = "CST_ROS_LAUNCHER_PID"
 _SPIN_PERIOD_S = 0.2
 # the whole ordered shutdown, final acknowledgements (sent.FINAL_ACK_TIMEOUT) included
 _SHUTDOWN_LIMIT_S = 4.6
@@ -43,9 +45,10 @@ def _exit_with_launcher() -> None:
     # Linux to send SIGTERM (a clean rclpy shutdown) when the parent dies.
     # Popped so that processes this node starts do not inherit it.
     launcher = os.environ.pop(LAUNCHER_PID_ENV, None)
-    if not launcher or not sys.platform.startswith('linux'):
+    if not launcher or not sys.platform.startswith("linux"):
         return
     import ctypes
+
     pr_set_pdeathsig = 1
     libc = ctypes.CDLL(None, use_errno=True)
     if libc.prctl(pr_set_pdeathsig, int(signal.SIGTERM), 0, 0, 0) != 0:
@@ -54,8 +57,13 @@ def _exit_with_launcher() -> None:
         os.kill(os.getpid(), signal.SIGTERM)
 
 
-def run_node(node_factory: Callable[[], Node], argv: Optional[Sequence[str]] = None,
-             *, multi_threaded: bool = False, num_threads: Optional[int] = None) -> int:
+def run_node(
+    node_factory: Callable[[], Node],
+    argv: Sequence[str] | None = None,
+    *,
+    multi_threaded: bool = False,
+    num_threads: int | None = None,
+) -> int:
     """Initialize rclpy with ``argv``, spin the node, shut down cleanly.
 
     Parameters
@@ -83,7 +91,7 @@ def run_node(node_factory: Callable[[], Node], argv: Optional[Sequence[str]] = N
         line, no traceback). Other exceptions propagate.
     """
     argv = list(sys.argv if argv is None else argv)
-    name = argv[0].rsplit('/', 1)[-1].removesuffix('.py') if argv else 'node'
+    name = argv[0].rsplit("/", 1)[-1].removesuffix(".py") if argv else "node"
     _exit_with_launcher()
     stop = threading.Event()
     # Our own handlers instead of rclpy's: rclpy's shut the context down at once, under
@@ -99,12 +107,12 @@ def run_node(node_factory: Callable[[], Node], argv: Optional[Sequence[str]] = N
     try:
         problem = _params_file_problem(argv)
         if problem:  # checked first: rcl would log a line of its own before failing
-            print(f'{name}: cannot start: {problem}', file=sys.stderr, flush=True)
+            print(f"{name}: cannot start: {problem}", file=sys.stderr, flush=True)
             return 1
         try:
             rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
         except Exception as exc:  # noqa: BLE001 - rcl's argument/params-file errors
-            print(f'{name}: cannot start: {_one_line(exc)}', file=sys.stderr, flush=True)
+            print(f"{name}: cannot start: {_one_line(exc)}", file=sys.stderr, flush=True)
             return 1
         sent.install()  # before the node: its publishers are tracked from creation on
         if stop.is_set():
@@ -114,11 +122,14 @@ def run_node(node_factory: Callable[[], Node], argv: Optional[Sequence[str]] = N
         except (ValueError, ParameterException) as exc:
             if stop.is_set():
                 return 0  # interrupted while starting
-            get_logger(name).fatal(f'cannot start: {exc}')
+            get_logger(name).fatal(f"cannot start: {exc}")
             return 1
         reporter = sent.SentReporter(node)
-        executor = MultiThreadedExecutor(num_threads=num_threads) if multi_threaded \
+        executor = (
+            MultiThreadedExecutor(num_threads=num_threads)
+            if multi_threaded
             else SingleThreadedExecutor()
+        )
         executor.add_node(node)
         while not stop.is_set() and rclpy.ok():
             # a bounded wait: the Python signal handler runs only between waits
@@ -145,6 +156,7 @@ def _shutdown(node, executor, reporter) -> None:
     # see "client closed" and report the run as failed), the final counts are handed to
     # the recorder, then the RPC clients' threads stop (destroy_node) before the context.
     from cst_ros.ros import rpc
+
     rpc.begin_shutdown()
     threading.excepthook = _quiet_excepthook
     # a stop that hangs (seen once in a real `ros2 launch`: a node still there 15 s after
@@ -156,8 +168,11 @@ def _shutdown(node, executor, reporter) -> None:
         try:
             reporter.final()
         except Exception as exc:  # noqa: BLE001 - the counts are a report, not the job
-            print(f'could not publish the final sent counts: {_one_line(exc)}',
-                  file=sys.stderr, flush=True)
+            print(
+                f"could not publish the final sent counts: {_one_line(exc)}",
+                file=sys.stderr,
+                flush=True,
+            )
     if executor is not None:
         executor.shutdown(timeout_sec=1.0)
     if node is not None:
@@ -167,8 +182,11 @@ def _shutdown(node, executor, reporter) -> None:
 
 
 def _leave_stuck_shutdown() -> None:
-    print(f'shutdown did not finish within {_SHUTDOWN_LIMIT_S:g} s; leaving now',
-          file=sys.stderr, flush=True)
+    print(
+        f"shutdown did not finish within {_SHUTDOWN_LIMIT_S:g} s; leaving now",
+        file=sys.stderr,
+        flush=True,
+    )
     sys.stdout.flush()
     os._exit(0)
 
@@ -178,26 +196,31 @@ def _quiet_excepthook(args) -> None:
     # the closing node (destroyed publisher, invalid context): expected, one line at most.
     if args.exc_type is SystemExit:
         return
-    print(f'{args.thread.name if args.thread else "thread"} stopped by the shutdown: '
-          f'{args.exc_type.__name__}', file=sys.stderr, flush=True)
+    print(
+        f"{args.thread.name if args.thread else 'thread'} stopped by the shutdown: "
+        f"{args.exc_type.__name__}",
+        file=sys.stderr,
+        flush=True,
+    )
 
 
 def _one_line(exc: BaseException) -> str:
-    text = ' '.join(str(exc).split())
-    return f'{type(exc).__name__}: {text}' if text else type(exc).__name__
+    text = " ".join(str(exc).split())
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
 
-def _params_file_problem(argv: Sequence[str]) -> Optional[str]:
+def _params_file_problem(argv: Sequence[str]) -> str | None:
     """Why a ``--params-file`` of ``argv`` cannot be read (missing, not YAML), or None."""
     import yaml
+
     for flag, path in zip(argv, argv[1:]):
-        if flag != '--params-file':
+        if flag != "--params-file":
             continue
         try:
             with open(path) as f:
                 yaml.safe_load(f)
         except OSError as exc:
-            return f'--params-file {path}: {exc.strerror or exc}'
+            return f"--params-file {path}: {exc.strerror or exc}"
         except yaml.YAMLError as exc:
-            return f'--params-file {path}: not YAML ({" ".join(str(exc).split())})'
+            return f"--params-file {path}: not YAML ({' '.join(str(exc).split())})"
     return None

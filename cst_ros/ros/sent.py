@@ -19,20 +19,20 @@ RPC clients' helper nodes. Not counted: ``/cst_ros/sent`` itself, ``/rosout`` (w
 by rcl, not by a Python publisher), ``/parameter_events`` (per-node bookkeeping sent
 while a node is still being discovered) and service introspection events (rcl).
 """
+
 from __future__ import annotations
 
 import os
 import threading
 import time
 import weakref
-from typing import Dict, Optional, Tuple
 
 SENT_TOPIC = "/cst_ros/sent"
 _NOT_COUNTED = frozenset({SENT_TOPIC, "/rosout", "/parameter_events"})
 
 _lock = threading.Lock()
-_counts: Dict[str, list] = {}  # topic -> [count, first publish ns]
-_publishers: 'weakref.WeakSet' = weakref.WeakSet()
+_counts: dict[str, list] = {}  # topic -> [count, first publish ns]
+_publishers: weakref.WeakSet = weakref.WeakSet()
 _installed = False
 
 
@@ -45,6 +45,7 @@ def install() -> None:
             return
         from rclpy.node import Node
         from rclpy.publisher import Publisher
+
         original = Publisher.publish
         original_create = Node.create_publisher
 
@@ -73,15 +74,15 @@ def install() -> None:
         _installed = True
 
 
-def counts() -> Dict[str, Tuple[int, int]]:
+def counts() -> dict[str, tuple[int, int]]:
     """topic -> (messages sent, first publish time [ns]) so far."""
     with _lock:
         return {t: (c, first) for t, (c, first) in _counts.items()}
 
 
-def matched() -> Dict[str, int]:
+def matched() -> dict[str, int]:
     """topic -> the fewest subscriptions matched by one of this process's publishers."""
-    out: Dict[str, int] = {}
+    out: dict[str, int] = {}
     for publisher in list(_publishers):
         try:
             topic, n = publisher.topic_name, publisher.get_subscription_count()
@@ -99,9 +100,10 @@ FINAL_ACK_TIMEOUT = 3.5
 class SentReporter:
     """Publishes this process's counts on ``/cst_ros/sent`` (latched, one per process)."""
 
-    def __init__(self, node, period: float = 0.25, run_id: Optional[str] = None):
+    def __init__(self, node, period: float = 0.25, run_id: str | None = None):
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
         install()
         self.node = node
         if run_id is None:
@@ -109,9 +111,12 @@ class SentReporter:
         self.run_id = str(run_id)
         # keep-last 1 would replace a report the recorder has not acknowledged yet, which
         # the recorder counts as a lost message; 100 covers any backlog it can have here
-        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
-                         reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        qos = QoSProfile(
+            history=HistoryPolicy.KEEP_LAST,
+            depth=100,
+            reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.TRANSIENT_LOCAL,
+        )
         self._pub = node.create_publisher(DiagnosticArray, SENT_TOPIC, qos)
         self._last = None
         self._final = False
@@ -119,14 +124,21 @@ class SentReporter:
 
     def message(self, final: bool = False):
         from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
         values = [KeyValue(key="run_id", value=self.run_id)]
-        values += [KeyValue(key=t, value=f"{c} {first}") for t, (c, first)
-                   in sorted(counts().items())]
-        values += [KeyValue(key=f"matched {t}", value=str(n)) for t, n in sorted(matched().items())]
-        status = DiagnosticStatus(level=DiagnosticStatus.OK,
-                                  name=self.node.get_fully_qualified_name(),
-                                  hardware_id=f"pid {os.getpid()}",
-                                  message="final" if final else "running", values=values)
+        values += [
+            KeyValue(key=t, value=f"{c} {first}") for t, (c, first) in sorted(counts().items())
+        ]
+        values += [
+            KeyValue(key=f"matched {t}", value=str(n)) for t, n in sorted(matched().items())
+        ]
+        status = DiagnosticStatus(
+            level=DiagnosticStatus.OK,
+            name=self.node.get_fully_qualified_name(),
+            hardware_id=f"pid {os.getpid()}",
+            message="final" if final else "running",
+            values=values,
+        )
         msg = DiagnosticArray(status=[status])
         msg.header.stamp = self.node.get_clock().now().to_msg()
         return msg
@@ -153,6 +165,7 @@ class SentReporter:
         3 s apart in Fast DDS (with 2 s, 2 of 20 soak runs ended without a simulator's
         final report although every message was in the bag)."""
         from rclpy.duration import Duration
+
         self._final = True
         self._timer.cancel()
         self._pub.publish(self.message(final=True))

@@ -26,8 +26,8 @@ class ThrottledLog:
         self._logger = logger
         self._period = period
         self._lock = threading.Lock()
-        self._last: dict = {}        # key -> monotonic time of the last emitted line
-        self._held: dict = {}        # key -> lines held back since then
+        self._last: dict = {}  # key -> monotonic time of the last emitted line
+        self._held: dict = {}  # key -> lines held back since then
 
     def _admit(self, key):
         now = time.monotonic()
@@ -47,10 +47,10 @@ class ThrottledLog:
         if held is None:
             return False
         if held:
-            text = f'{text} [{held} similar line(s) suppressed in the last {self._period:g} s]'
+            text = f"{text} [{held} similar line(s) suppressed in the last {self._period:g} s]"
         # rclpy remembers the severity of each call site and raises if it changes,
         # so each severity needs a line of its own
-        if level == 'warning':
+        if level == "warning":
             self._logger.warning(text)
         else:
             self._logger.error(text)
@@ -58,8 +58,8 @@ class ThrottledLog:
 
     def warning(self, key, text) -> bool:
         """Log ``text`` as a warning unless ``key`` was logged less than a period ago."""
-        return self._emit('warning', key, text)
+        return self._emit("warning", key, text)
 
     def error(self, key, text) -> bool:
         """Log ``text`` as an error unless ``key`` was logged less than a period ago."""
-        return self._emit('error', key, text)
+        return self._emit("error", key, text)

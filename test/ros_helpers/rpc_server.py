@@ -18,36 +18,36 @@ from cst_ros.ros.rpc import ArrayRpcServer
 from cst_ros.ros.runner import run_node
 
 SPECS = [
-    Param('dim', 4, 'state dimension', range=(1, 64)),
-    Param('gain', 2.0, 'output gain', range=(0.0, 10.0)),
-    Param('mode', 'normal', 'test mode', choices=('normal', 'strict')),
-    Param('label', 'fixed', 'cannot change at run time', read_only=True),
+    Param("dim", 4, "state dimension", range=(1, 64)),
+    Param("gain", 2.0, "output gain", range=(0.0, 10.0)),
+    Param("mode", "normal", "test mode", choices=("normal", "strict")),
+    Param("label", "fixed", "cannot change at run time", read_only=True),
 ]
 
 
 class RpcTestServer(Node):
     def __init__(self):
-        super().__init__('rpc_test_server')
+        super().__init__("rpc_test_server")
         declare_params(self, SPECS)
-        self.server = ArrayRpcServer(self, 'query', 'reply', self.on_states)
-        self.get_logger().info(f'serving {self.server.request_topic} -> {self.server.reply_topic}')
+        self.server = ArrayRpcServer(self, "query", "reply", self.on_states)
+        self.get_logger().info(f"serving {self.server.request_topic} -> {self.server.reply_topic}")
 
     def on_states(self, states: np.ndarray) -> np.ndarray:
-        x = as_batch(states, dim=self.get_parameter('dim').value)
+        x = as_batch(states, dim=self.get_parameter("dim").value)
         if x[0, 0] == -999:
-            raise RuntimeError('simulated handler bug')
+            raise RuntimeError("simulated handler bug")
         if x[0, 0] == -555:
             time.sleep(x[0, 1])
         if x[0, 0] == -777:
             return np.full((x.shape[0], x.shape[1] + 1), np.nan)
-        gain = self.get_parameter('gain').value
+        gain = self.get_parameter("gain").value
         return np.hstack([gain * x, x.sum(axis=1, keepdims=True)])
 
 
-if __name__ == '__main__':
+if __name__ == "__main__":
     # Single-threaded: rclpy 7.1's MultiThreadedExecutor delays requests by up
     # to ~1 s under concurrent load (ros2/rclpy#1452), which would make the
     # test slow and timing-sensitive. Pass --multi-threaded to use it anyway.
-    multi = '--multi-threaded' in sys.argv
-    argv = [a for a in sys.argv if a != '--multi-threaded']
+    multi = "--multi-threaded" in sys.argv
+    argv = [a for a in sys.argv if a != "--multi-threaded"]
     sys.exit(run_node(RpcTestServer, argv, multi_threaded=multi))

@@ -1,0 +1,229 @@
+"""``bag`` command line: inspect, play, record and repair ROS 2 MCAP bags.
+
+Examples
+--------
+::
+
+    python -m cst_ros.bag_cli info runs/demo/demo.mcap
+    python -m cst_ros.bag_cli play runs/demo/demo.mcap --rate 2 --topics /joint_states
+    python -m cst_ros.bag_cli record -o runs/demo/demo.mcap --exclude '^/parameter_events$'
+    python -m cst_ros.bag_cli recover runs/crashed/crashed.mcap runs/crashed/fixed.mcap
+
+Every failure about a file is reported as one ``error: ...`` line (exit code
+1), never as a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from collections.abc import Callable, Sequence
+
+from cst_ros.bag.reader import BagError, bag_info, format_info, recover
+
+__all__ = ["SUBCOMMANDS", "main"]
+
+Handler = Callable[[argparse.Namespace, list[str]], int]
+
+
+def _info_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("bag", help="the .mcap file")
+    parser.add_argument(
+        "--json",
+        action="store_true",
+        help="print the full description (incl. QoS and metadata) as JSON",
+    )
+
+
+def _info(args: argparse.Namespace, _ros_args: list[str]) -> int:
+    from cst_ros.bag.counts import recorder_metadata
+
+    info = bag_info(args.bag)
+    if args.json:
+        print(json.dumps(info, indent=2))
+        return 0
+    print(format_info(info))
+    rec = recorder_metadata(info)
+    if rec is None:
+        print(
+            "Recorder:          no cst_ros_recorder record (recorder killed, or another "
+            "recorder): loss unknown"
+        )
+    else:
+        lost = rec.get("lost_by_topic") or {}
+        print(
+            f"Recorder:          {rec.get('messages_received', '?')} received, "
+            f"{rec.get('messages_written', '?')} written, {rec.get('messages_lost', '?')} "
+            f"lost"
+            + (f" ({', '.join(f'{t} {n}' for t, n in sorted(lost.items()))})" if lost else "")
+            + (f"; writing stopped early: {rec['write_error']}" if rec.get("write_error") else "")
+        )
+    return 0
+
+
+def _check_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("bag", help="the .mcap file")
+    parser.add_argument(
+        "--run-id", help="count only reports of this run (default: the first run id found)"
+    )
+    parser.add_argument("--json", action="store_true", help="print the result as JSON")
+
+
+def _check(args: argparse.Namespace, _ros_args: list[str]) -> int:
+    from cst_ros.bag.counts import check, format_check
+
+    result = check(args.bag, run_id=args.run_id)
+    print(json.dumps(result, indent=1) if args.json else format_check(result))
+    return 1 if result["problems"] else 0
+
+
+def _play_arguments(parser: argparse.ArgumentParser) -> None:
+    from cst_ros.bag.player import add_play_arguments  # imports rclpy only when playing
+
+    add_play_arguments(parser)
+
+
+def _play(args: argparse.Namespace, ros_args: list[str]) -> int:
+    from cst_ros.bag.player import run
+
+    return run(args, ros_args)
+
+
+def _record_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("-o", "--output", help="bag file (default runs/<name>/<name>.mcap)")
+    parser.add_argument(
+        "--name", help="bag name for the default output path (default rosbag2_YYYY_MM_DD-HH_MM_SS)"
+    )
+    parser.add_argument(
+        "--include", metavar="REGEX", help="record only topics matching REGEX (re.search)"
+    )
+    parser.add_argument("--exclude", metavar="REGEX", help="do not record topics matching REGEX")
+    parser.add_argument(
+        "--no-services",
+        action="store_true",
+        help="skip service introspection topics (/_service_event)",
+    )
+    parser.add_argument(
+        "--depth", type=int, help="subscription depth; 0 = keep all (default), n = keep last n"
+    )
+    parser.add_argument(
+        "--compression", choices=("zstd", "lz4", "none"), help="chunk compression (default zstd)"
+    )
+    parser.add_argument(
+        "--chunk-size", type=int, metavar="BYTES", help="uncompressed chunk size (default 786432)"
+    )
+    parser.add_argument(
+        "--flush-interval",
+        type=float,
+        metavar="SECONDS",
+        help="close a chunk after this long so a crash loses at most that much (default 1.0)",
+    )
+
+
+def _record(args: argparse.Namespace, ros_args: list[str]) -> int:
+    from cst_ros.bag.recorder import main as record_main
+
+    params = {
+        "output": args.output,
+        "bag_name": args.name,
+        "include": args.include,
+        "exclude": args.exclude,
+        "depth": args.depth,
+        "compression": args.compression,
+        "chunk_size": args.chunk_size,
+        "flush_interval": args.flush_interval,
+        "services": False if args.no_services else None,
+    }
+    return record_main(["bag_recorder", *ros_args], params)
+
+
+def _recover_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("src", help="the damaged (e.g. truncated) .mcap file")
+    parser.add_argument("dst", help="where to write the repaired bag")
+    parser.add_argument("--overwrite", action="store_true", help="replace DST if it exists")
+
+
+def _recover(args: argparse.Namespace, _ros_args: list[str]) -> int:
+    report = recover(args.src, args.dst, overwrite=args.overwrite)
+    state = (
+        f"truncated ({report['reason']}), {report['lost_bytes']} bytes lost"
+        if report["truncated"]
+        else "complete"
+    )
+    print(f"{report['src']}: {state}")
+    print(
+        f"wrote {report['dst']}: {report['messages']} messages from {report['chunks']} "
+        f"chunks on {len(report['topics'])} topics"
+    )
+    for topic, count in sorted(report["topics"].items()):
+        print(f"  {topic}: {count}")
+    return 0
+
+
+#: name -> (one-line help, add_arguments(parser), run(args, ros_args) -> exit code)
+SUBCOMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Handler]] = {
+    "info": ("describe a bag like `ros2 bag info`", _info_arguments, _info),
+    "play": ("republish a bag with its recorded timing", _play_arguments, _play),
+    "record": (
+        "record all (selected) topics of the graph until Ctrl-C",
+        _record_arguments,
+        _record,
+    ),
+    "recover": ("rewrite a truncated bag into a valid one", _recover_arguments, _recover),
+    "check": (
+        "compare the sent counts of every cst_ros publisher with the bag (exit 1 "
+        "unless proven complete)",
+        _check_arguments,
+        _check,
+    ),
+    "evaluate": (
+        "rebuild a recorded run offline, compare its models, evaluate its policies",
+        lambda parser: _evaluate_module().add_arguments(parser),
+        lambda args, ros_args: _evaluate_module().run(args, ros_args),
+    ),
+}
+
+
+def _evaluate_module():
+    from cst_ros import bag_evaluate  # the core library: imported only for `evaluate`
+
+    return bag_evaluate
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="cst-ros bag",
+        description="Inspect, play, record and repair ROS 2 MCAP bags.",
+        epilog="ROS arguments go last, after --ros-args (for play and record).",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name, (help_text, add_arguments, _run) in SUBCOMMANDS.items():
+        add_arguments(sub.add_parser(name, help=help_text, description=help_text))
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the ``bag`` command line; return the process exit code."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    ros_args: list[str] = []
+    if "--ros-args" in argv:
+        cut = argv.index("--ros-args")
+        argv, ros_args = argv[:cut], argv[cut:]
+    args = _parser().parse_args(argv)
+    try:
+        return SUBCOMMANDS[args.command][2](args, ros_args)
+    except BagError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 130
+    except BrokenPipeError:
+        # `bag info x | head`: the reader left; not an error of ours.
+        sys.stdout = open(os.devnull, "w")
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
