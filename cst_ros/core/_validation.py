@@ -4,10 +4,14 @@ All checks raise ``ValueError`` naming the argument and what was expected, so a 
 can turn them into an error reply verbatim.
 """
 
+from __future__ import annotations
+
 import numpy as np
 
 
-def as_batch(name, value, dim=None, allow_empty=False):
+def as_batch(
+    name: str, value: object, dim: int | None = None, allow_empty: bool = False
+) -> np.ndarray:
     """Return ``value`` as a finite float64 array of shape (n, dim).
 
     A 1-D input of length ``dim`` is accepted as a batch of one.
@@ -31,7 +35,7 @@ def as_batch(name, value, dim=None, allow_empty=False):
     return arr
 
 
-def as_vector(name, value, length=None):
+def as_vector(name: str, value: object, length: int | None = None) -> np.ndarray:
     """Return ``value`` as a finite 1-D float64 array (of ``length`` if given)."""
     try:
         arr = np.asarray(value, dtype=np.float64)
@@ -48,7 +52,7 @@ def as_vector(name, value, length=None):
     return arr
 
 
-def positive(name, value, allow_zero=False):
+def positive(name: str, value: object, allow_zero: bool = False) -> float:
     """Return ``value`` as float after checking it is finite and > 0 (or >= 0)."""
     try:
         v = float(value)
@@ -62,7 +66,7 @@ def positive(name, value, allow_zero=False):
     return v
 
 
-def positive_int(name, value, minimum=1):
+def positive_int(name: str, value: object, minimum: int = 1) -> int:
     """Return ``value`` as int after checking it is an integer >= ``minimum``."""
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
         if not (isinstance(value, float) and value.is_integer()):
@@ -73,7 +77,7 @@ def positive_int(name, value, minimum=1):
     return v
 
 
-def in_unit_interval(name, value):
+def in_unit_interval(name: str, value: object) -> float:
     """Return ``value`` as float after checking 0 <= value < 1 (a discount factor)."""
     try:
         v = float(value)
@@ -84,7 +88,7 @@ def in_unit_interval(name, value):
     return v
 
 
-def in_closed_unit_interval(name, value):
+def in_closed_unit_interval(name: str, value: object) -> float:
     """Return ``value`` as float after checking 0 <= value <= 1 (a share)."""
     try:
         v = float(value)
@@ -95,7 +99,7 @@ def in_closed_unit_interval(name, value):
     return v
 
 
-def check_fitted(obj, attr, what):
+def check_fitted(obj: object, attr: str, what: str) -> None:
     """Raise a ValueError if ``obj`` has not been fitted yet."""
     if getattr(obj, attr, None) is None:
         raise ValueError(f"{what}: not fitted yet; call fit(...) first")

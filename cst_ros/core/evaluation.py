@@ -8,14 +8,28 @@ Two metrics are reported (see README, "Metrics"):
 ``mean_reward``   the per-step reward averaged over the H steps s_1..s_H and the starts.
 """
 
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
 import numpy as np
 from scipy import stats
 
 from ._validation import as_batch, positive_int
 from .policies import rollout
 
+if TYPE_CHECKING:
+    from collections.abc import Iterable, Sequence
 
-def evaluate_policy(system, policy, starts, horizon):
+    from numpy.typing import ArrayLike
+
+    from .policies import Policy
+    from .systems import System
+
+
+def evaluate_policy(
+    system: System, policy: Policy, starts: ArrayLike, horizon: int
+) -> dict[str, Any]:
     """Roll ``policy`` out from ``starts`` (n, d) for ``horizon`` steps.
 
     Returns a dict with ``final_reward`` and ``mean_reward`` (floats) and the
@@ -33,7 +47,7 @@ def evaluate_policy(system, policy, starts, horizon):
     }
 
 
-def confidence_interval(values, level=0.95):
+def confidence_interval(values: ArrayLike, level: float = 0.95) -> tuple[float, float]:
     """Mean and half-width of the Student-t confidence interval of ``values`` (k,)."""
     v = np.asarray(values, dtype=np.float64).ravel()
     if v.size == 0:
@@ -55,12 +69,12 @@ class Monitor:
     policy test compares between rounds.
     """
 
-    def __init__(self, system, states, horizon):
+    def __init__(self, system: System, states: ArrayLike, horizon: int):
         self.system = system
         self.states = as_batch("states", states, system.state_dim)
         self.horizon = positive_int("horizon", horizon)
 
-    def __call__(self, policy):
+    def __call__(self, policy: Policy) -> tuple[float, np.ndarray]:
         states, actions = rollout(self.system, policy, self.states, self.horizon)
         return float(self.system.reward(states[-1]).mean()), actions[0]
 
@@ -68,13 +82,18 @@ class Monitor:
 NEAR_OPTIMAL_FRACTION = 0.95
 
 
-def near_optimal_reference(curves):
+def near_optimal_reference(curves: Iterable[Sequence[float]]) -> float:
     """R*: the best monitor reward in any round of any of ``curves`` (per-round monitor
     rewards of Algorithm 4 runs of one experiment, seed and sample count: every arm)."""
     return max(max(c) for c in curves)
 
 
-def time_to_near_optimal(rewards, seconds, reference, fraction=NEAR_OPTIMAL_FRACTION):
+def time_to_near_optimal(
+    rewards: ArrayLike,
+    seconds: ArrayLike,
+    reference: float,
+    fraction: float = NEAR_OPTIMAL_FRACTION,
+) -> tuple[int | None, float | None]:
     """(rounds, seconds) of the first round whose monitor reward (``rewards``, one per
     round) is at least ``fraction * reference``, or (None, None) if none is (or
     ``reference`` <= 0, where no fraction of it means near-optimal)."""

@@ -36,9 +36,19 @@ parameter:
                      partition of unity already spans it).
 """
 
+from __future__ import annotations
+
 import re
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from collections.abc import Sequence
+
+    from numpy.typing import ArrayLike
+
+    from .systems import System
 
 FEATURE_SETS = (
     "quadratic",
@@ -57,6 +67,14 @@ _GRID_RE = re.compile(r"^(hat|rbf)(\d+(?:x\d+)*)$")
 _RBF_WIDTH = 0.5  # sigma / node spacing
 
 
+class FeatureMap(Protocol):
+    """A feature map Phi: states (..., d) -> features (..., p); ``Features`` is one."""
+
+    n_features: int
+
+    def __call__(self, states: ArrayLike) -> np.ndarray: ...
+
+
 def _parse_grid(kind):
     """('hat'|'rbf', (k, ...)) for a grid feature-set name, or None for any other name."""
     m = _GRID_RE.match(kind) if isinstance(kind, str) else None
@@ -65,7 +83,7 @@ def _parse_grid(kind):
     return m.group(1), tuple(int(k) for k in m.group(2).split("x"))
 
 
-def is_feature_set(kind):
+def is_feature_set(kind: str) -> bool:
     """True if ``kind`` names a feature set (a fixed name or a valid grid name)."""
     if kind in FEATURE_SETS:
         return True
@@ -91,7 +109,15 @@ class Features:
         other sets).  Default [-1, 1].
     """
 
-    def __init__(self, kind, state_names, angle_names=(), scales=None, low=None, high=None):
+    def __init__(
+        self,
+        kind: str,
+        state_names: Sequence[str],
+        angle_names: Sequence[str] = (),
+        scales: ArrayLike | None = None,
+        low: ArrayLike | None = None,
+        high: ArrayLike | None = None,
+    ):
         grid = _parse_grid(kind)
         if kind not in FEATURE_SETS and grid is None:
             raise ValueError(
@@ -212,11 +238,11 @@ class Features:
         return out
 
     @property
-    def n_features(self):
+    def n_features(self) -> int:
         return len(self.names)
 
     @classmethod
-    def for_system(cls, kind, system):
+    def for_system(cls, kind: str, system: System) -> Features:
         scales = low = high = None
         if kind in _SQUASHED:
             scales = np.maximum(np.abs(system.state_low), np.abs(system.state_high))
@@ -236,7 +262,7 @@ class Features:
                 cols.append(np.tanh(s[:, i] / self.scales[i]) if squash else s[:, i])
         return np.stack(cols, axis=1)
 
-    def __call__(self, states):
+    def __call__(self, states: ArrayLike) -> np.ndarray:
         s = np.asarray(states, dtype=np.float64)
         if s.shape[-1] != len(self.state_names):
             raise ValueError(

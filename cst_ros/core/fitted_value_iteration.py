@@ -12,8 +12,11 @@ by following the greedy policy of the fitted Psi.  The start states are drawn on
 the samples change only where the greedy policy changes.
 """
 
+from __future__ import annotations
+
 import time
 from contextlib import contextmanager
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve
@@ -28,6 +31,16 @@ from ._validation import (
 )
 from .features import Features
 from .policies import GreedyPolicy, sample_by_policy
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
+    from numpy.typing import ArrayLike
+
+    from .evaluation import Monitor
+    from .features import FeatureMap
+    from .policies import Policy
+    from .systems import System
 
 SAMPLE_HANDLING = ("replace", "accumulate")
 STOP_REASONS = ("psi", "policy", "fixed_point", "cycle", "max_outer")
@@ -52,7 +65,14 @@ class FittedValueIteration:
     fit_seconds_ : wall time of the iterations [s].   delta_history_ : (n_iter_,) changes.
     """
 
-    def __init__(self, gamma=0.8, features="quadratic", tol=1e-4, max_iter=200, ridge=1e-8):
+    def __init__(
+        self,
+        gamma: float = 0.8,
+        features: str | FeatureMap = "quadratic",
+        tol: float = 1e-4,
+        max_iter: int = 200,
+        ridge: float = 1e-8,
+    ):
         self.gamma = in_unit_interval("gamma", gamma)
         if isinstance(features, str):
             Features(features, ("s",))  # validates the name early
@@ -87,7 +107,24 @@ class FittedValueIteration:
         delta = float(np.max(np.abs(new - old)))
         return delta, delta <= self.tol * max(1.0, float(np.max(np.abs(new))))
 
-    def fit(self, system, states, features=None):
+    def _iterate(self, psi, R, Phi_next, solve, deltas):
+        """Backups from ``psi`` until converged or ``max_iter``; each max|dPsi| is appended
+        to ``deltas``.  Returns (psi, converged)."""
+        for _ in range(self.max_iter):
+            new = self._backup(psi, R, Phi_next, solve)
+            delta, converged = self._converged(new, psi)
+            psi = new
+            deltas.append(delta)
+            if converged:
+                return psi, True
+        return psi, False
+
+    def fit(
+        self,
+        system: System,
+        states: ArrayLike,
+        features: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> FittedValueIteration:
         """Run Algorithm 1 on ``states`` (m, d) of ``system``; returns self.
 
         ``features``, optional: (Phi (m, p), Phi_next (A, m, p)) of these states and their
@@ -108,16 +145,9 @@ class FittedValueIteration:
                     f"and ({system.n_actions}, {S.shape[0]}, {phi.n_features})"
                 )
         R, solve = system.reward(S), self._solver(Phi)
-        psi = np.zeros(phi.n_features)
-        deltas, converged = [], False
+        deltas = []
         t0 = time.perf_counter()
-        for _ in range(self.max_iter):
-            new = self._backup(psi, R, Phi_next, solve)
-            delta, converged = self._converged(new, psi)
-            psi = new
-            deltas.append(delta)
-            if converged:
-                break
+        psi, converged = self._iterate(np.zeros(phi.n_features), R, Phi_next, solve, deltas)
         self._finish(system, phi, psi, deltas, converged, time.perf_counter() - t0, S)
         return self
 
@@ -129,12 +159,12 @@ class FittedValueIteration:
         self.samples_ = samples
 
     @property
-    def policy_(self):
+    def policy_(self) -> GreedyPolicy:
         """The greedy policy pi = argmax_a Psi^T Phi(P(s, a)) of the fitted Psi."""
         check_fitted(self, "psi_", type(self).__name__)
         return GreedyPolicy(self.system_, self.phi_, self.psi_)
 
-    def value(self, states):
+    def value(self, states: ArrayLike) -> np.ndarray:
         """V(s) = Psi^T Phi(s) for states (n, d): (n,)."""
         check_fitted(self, "psi_", type(self).__name__)
         return self.phi_(as_batch("states", states, self.system_.state_dim)) @ self.psi_
@@ -193,18 +223,18 @@ class FittedValueIterationTransfer(FittedValueIteration):
 
     def __init__(
         self,
-        gamma=0.8,
-        features="quadratic",
-        tol=1e-4,
-        max_iter=200,
-        ridge=1e-8,
-        rollout_length=20,
-        outer_tol=1e-3,
-        max_outer=30,
-        sample_handling="replace",
-        policy_tol=None,
-        reward_tol=None,
-        patience=2,
+        gamma: float = 0.8,
+        features: str | FeatureMap = "quadratic",
+        tol: float = 1e-4,
+        max_iter: int = 200,
+        ridge: float = 1e-8,
+        rollout_length: int = 20,
+        outer_tol: float = 1e-3,
+        max_outer: int = 30,
+        sample_handling: str = "replace",
+        policy_tol: float | None = None,
+        reward_tol: float | None = None,
+        patience: int = 2,
     ):
         super().__init__(gamma, features, tol, max_iter, ridge)
         self.rollout_length = positive_int("rollout_length", rollout_length)
@@ -225,15 +255,15 @@ class FittedValueIterationTransfer(FittedValueIteration):
 
     def fit(
         self,
-        system,
-        prior_policy,
-        n_samples,
-        rng=None,
-        starts=None,
-        callback=None,
-        initial_samples=None,
-        monitor=None,
-    ):
+        system: System,
+        prior_policy: Policy,
+        n_samples: int,
+        rng: np.random.Generator | None = None,
+        starts: ArrayLike | None = None,
+        callback: Callable[[int, int, float, np.ndarray], None] = None,
+        initial_samples: ArrayLike | None = None,
+        monitor: Monitor | None = None,
+    ) -> FittedValueIterationTransfer:
         """Run Algorithm 4 on ``system`` starting from ``prior_policy``; returns self.
 
         ``rng`` (numpy Generator) draws the start states unless ``starts`` is given.
@@ -272,18 +302,13 @@ class FittedValueIterationTransfer(FittedValueIteration):
         seen, cycle = {_key(S): (1, S)}, 0  # replace: sample set -> (round that used it, S)
         known = _RowSet(S) if self.sample_handling == "accumulate" else None
         settled, last_reward, last_actions, reason = 0, None, None, None
+        solve = None  # the factorised fit of the current samples (kept while they stay)
         while True:
             outer += 1
-            solve = self._solver(Phi)
+            if solve is None:
+                solve = self._solver(Phi)
             before = psi
-            done = False
-            for _ in range(self.max_iter):
-                new = self._backup(psi, R, Phi_next, solve)
-                delta, done = self._converged(new, psi)
-                psi = new
-                deltas.append(delta)
-                if done:
-                    break
+            psi, done = self._iterate(psi, R, Phi_next, solve, deltas)
             outer_delta, psi_settled = self._outer_converged(psi, before)
             entry = {
                 "round": outer,
@@ -331,6 +356,7 @@ class FittedValueIterationTransfer(FittedValueIteration):
                 Phi = np.concatenate([Phi, Phi_new[fresh]])
                 Phi_next = np.concatenate([Phi_next, Phi_next_new[:, fresh]], axis=1)
                 R = np.concatenate([R, system.reward(S_new[fresh])])
+                solve = None
                 continue
             key = _key(S_new)
             if done and key in seen and np.array_equal(seen[key][1], S_new):
@@ -340,6 +366,7 @@ class FittedValueIterationTransfer(FittedValueIteration):
                 reason = "fixed_point" if cycle == 1 else "cycle"
                 break
             S, Phi, Phi_next, R = S_new, Phi_new, Phi_next_new, system.reward(S_new)
+            solve = None
             seen[key] = (outer + 1, S)
         self.n_outer_ = outer
         self.stop_reason_ = reason
@@ -351,7 +378,7 @@ class FittedValueIterationTransfer(FittedValueIteration):
         return self
 
     @property
-    def policy_test(self):
+    def policy_test(self) -> bool:
         """Whether the policy test is on (it needs a monitor)."""
         return self.policy_tol is not None or self.reward_tol is not None
 

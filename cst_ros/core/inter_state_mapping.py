@@ -14,13 +14,21 @@ Angles enter patterns as (cos, sin), so a distance across the +-pi seam stays sm
 is, for small differences, the angle difference in radians.
 """
 
+from __future__ import annotations
+
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from ._validation import as_batch, check_fitted, positive, positive_int
 from .lwr import LocallyWeightedRegression
+
+if TYPE_CHECKING:
+    from collections.abc import Sequence
+
+    from numpy.typing import ArrayLike
 
 
 @dataclass(frozen=True)
@@ -50,13 +58,13 @@ class StateSpace:
             raise ValueError(f"subspace: duplicate variables in {list(self.subspace)}")
 
     @property
-    def dim(self):
+    def dim(self) -> int:
         return len(self.state_names)
 
     def _idx(self, names):
         return [self.state_names.index(n) for n in names]
 
-    def embed(self, states, names=None):
+    def embed(self, states: ArrayLike, names: Sequence[str] | None = None) -> np.ndarray:
         """Columns ``names`` of states (n, d) with each angle as (cos, sin): (n, d')."""
         names = self.state_names if names is None else names
         cols = []
@@ -65,7 +73,7 @@ class StateSpace:
             cols += [np.cos(c), np.sin(c)] if n in self.angle_names else [c]
         return np.stack(cols, axis=1)
 
-    def unembed(self, z):
+    def unembed(self, z: ArrayLike) -> np.ndarray:
         """Inverse of ``embed`` over all state variables (angles by atan2)."""
         out, j = np.empty((z.shape[0], self.dim)), 0
         for i, n in enumerate(self.state_names):
@@ -77,7 +85,7 @@ class StateSpace:
                 j += 1
         return out
 
-    def difference(self, a, b):
+    def difference(self, a: ArrayLike, b: ArrayLike) -> np.ndarray:
         """a - b with angle columns wrapped to [-pi, pi): same shape as a."""
         d = np.asarray(a, dtype=np.float64) - b
         idx = self._idx(self.angle_names)
@@ -86,7 +94,7 @@ class StateSpace:
         return d
 
 
-def project_patterns(space, states, next_states):
+def project_patterns(space: StateSpace, states: ArrayLike, next_states: ArrayLike) -> np.ndarray:
     """f(<s, s'>): the common-subspace pattern <s_c, s_c'> of each transition, (n, 2 d_c')."""
     return np.concatenate(
         [space.embed(states, space.subspace), space.embed(next_states, space.subspace)], axis=1
@@ -116,14 +124,14 @@ class InterStateMapping:
 
     def __init__(
         self,
-        source_space,
-        target_space,
-        beta1=0.9,
-        scale_subspace=False,
-        use_successors=True,
-        n_neighbors=16,
-        bandwidth=None,
-        ridge=1e-6,
+        source_space: StateSpace,
+        target_space: StateSpace,
+        beta1: float = 0.9,
+        scale_subspace: bool = False,
+        use_successors: bool = True,
+        n_neighbors: int = 16,
+        bandwidth: float | None = None,
+        ridge: float = 1e-6,
     ):
         for name, sp in (("source_space", source_space), ("target_space", target_space)):
             if not isinstance(sp, StateSpace):
@@ -146,7 +154,9 @@ class InterStateMapping:
         LocallyWeightedRegression(n_neighbors, bandwidth, ridge)  # validates early
         self.chi_ = None
 
-    def fit(self, S1, S1_next, S2, S2_next):
+    def fit(
+        self, S1: ArrayLike, S1_next: ArrayLike, S2: ArrayLike, S2_next: ArrayLike
+    ) -> InterStateMapping:
         """Learn chi from n1 source and n2 target transitions; returns self.
 
         S1, S1_next : (n1, d1) source states and successors.
@@ -187,12 +197,12 @@ class InterStateMapping:
             Y.append(self.source_space.embed(S1_next[src]))
         return self.set_training_set(np.concatenate(X), np.concatenate(Y))
 
-    def training_set(self):
+    def training_set(self) -> tuple[np.ndarray, np.ndarray]:
         """The pairs chi was fitted on, in embedded coordinates: X (k, d2'), Y (k, d1')."""
         check_fitted(self, "chi_", "InterStateMapping")
         return self.chi_.X_, self.chi_.Y_
 
-    def set_training_set(self, X, Y):
+    def set_training_set(self, X: ArrayLike, Y: ArrayLike) -> InterStateMapping:
         """Rebuild chi from pairs published by another process (what ``training_set`` gave)."""
         X = as_batch(
             "X", X, self.target_space.embed(np.zeros((1, self.target_space.dim))).shape[1]
@@ -208,7 +218,7 @@ class InterStateMapping:
         )
         return self
 
-    def predict(self, S2):
+    def predict(self, S2: ArrayLike) -> np.ndarray:
         """chi(s2) for target states (n, d2): source states (n, d1)."""
         check_fitted(self, "chi_", "InterStateMapping")
         S2 = as_batch("S2", S2, self.target_space.dim, allow_empty=True)
@@ -216,7 +226,7 @@ class InterStateMapping:
             return np.empty((0, self.source_space.dim))
         return self.source_space.unembed(self.chi_.predict(self.target_space.embed(S2)))
 
-    def diagnostics(self):
+    def diagnostics(self) -> dict[str, float]:
         """Matched fraction and distance statistics as a JSON-able dict."""
         check_fitted(self, "chi_", "InterStateMapping")
         d = self.distances_

@@ -6,13 +6,19 @@ y ~ b0 + B (x - q) is solved with a small ridge on B; the prediction is b0.
 All queries of a batch are solved at once with batched ``numpy.linalg.solve``.
 """
 
+from __future__ import annotations
+
 import os
 from concurrent.futures import ThreadPoolExecutor
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from ._validation import as_batch, check_fitted, positive, positive_int
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
 
 _CHUNK = 8192  # queries per batched solve: bounds the (chunk, k, d+1, d+1) temporaries
 
@@ -31,7 +37,14 @@ class LocallyWeightedRegression:
     n_jobs : int, threads of ``predict`` (-1: one per core); results do not depend on it.
     """
 
-    def __init__(self, n_neighbors=16, bandwidth=None, ridge=1e-6, standardize=True, n_jobs=1):
+    def __init__(
+        self,
+        n_neighbors: int = 16,
+        bandwidth: float | None = None,
+        ridge: float = 1e-6,
+        standardize: bool = True,
+        n_jobs: int = 1,
+    ):
         self.n_neighbors = positive_int("n_neighbors", n_neighbors)
         self.bandwidth = None if bandwidth is None else positive("bandwidth", bandwidth)
         self.ridge = positive("ridge", ridge, allow_zero=True)
@@ -41,7 +54,7 @@ class LocallyWeightedRegression:
         self.n_jobs = int(n_jobs)
         self.tree_ = None
 
-    def fit(self, X, Y):
+    def fit(self, X: ArrayLike, Y: ArrayLike) -> LocallyWeightedRegression:
         """Store the training set. X: (n, dx) inputs, Y: (n, dy) or (n,) outputs."""
         X = as_batch("X", X)
         Y = np.asarray(Y, dtype=np.float64)
@@ -56,11 +69,11 @@ class LocallyWeightedRegression:
         return self
 
     @property
-    def n_inputs(self):
+    def n_inputs(self) -> int:
         check_fitted(self, "tree_", "LocallyWeightedRegression")
         return self.X_.shape[1]
 
-    def predict(self, Xq):
+    def predict(self, Xq: ArrayLike) -> np.ndarray:
         """Predictions at Xq (m, dx): (m, dy), or (m,) when fitted on a 1-D Y."""
         check_fitted(self, "tree_", "LocallyWeightedRegression")
         Xq = as_batch("Xq", Xq, self.X_.shape[1], allow_empty=True)

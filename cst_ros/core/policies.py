@@ -5,19 +5,35 @@ from the system's action set.  ``GreedyPolicy`` is pi(s) = argmax_a Psi^T Phi(P(
 (Algorithm 4, lines 10 and 12).
 """
 
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Protocol
+
 import numpy as np
 
 from ._validation import as_batch, positive_int
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
+
+    from .features import FeatureMap
+    from .systems import System
+
+
+class Policy(Protocol):
+    """What the algorithms need of a policy: actions (n,) in A for states (n, d)."""
+
+    def predict(self, states: ArrayLike) -> np.ndarray: ...
 
 
 class RandomPolicy:
     """Uniformly random actions: the no-transfer prior of Algorithm 4."""
 
-    def __init__(self, actions, seed=0):
+    def __init__(self, actions: ArrayLike, seed: int = 0):
         self.actions = np.asarray(actions, dtype=np.float64)
         self.rng = np.random.default_rng(seed)
 
-    def predict(self, states):
+    def predict(self, states: ArrayLike) -> np.ndarray:
         s = as_batch("states", states)
         return self.actions[self.rng.integers(self.actions.size, size=s.shape[0])]
 
@@ -25,17 +41,19 @@ class RandomPolicy:
 class GreedyPolicy:
     """pi(s) = argmax_a V(P(s, a)) with V(s) = psi^T Phi(s), ties to the first action."""
 
-    def __init__(self, system, features, psi):
+    def __init__(self, system: System, features: FeatureMap, psi: ArrayLike):
         self.system = system
         self.features = features
         self.psi = np.asarray(psi, dtype=np.float64)
         if self.psi.shape != (features.n_features,):
             raise ValueError(f"psi: expected shape ({features.n_features},), got {self.psi.shape}")
 
-    def value(self, states):
+    def value(self, states: ArrayLike) -> np.ndarray:
         return self.features(states) @ self.psi
 
-    def step(self, states, features_out=None):
+    def step(
+        self, states: ArrayLike, features_out: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Greedy action, its successor and all successors: ((n,), (n, d), (A, n, d)).
 
         ``features_out``, an (A, n, p) array, receives Phi of the successors (so that a
@@ -49,11 +67,13 @@ class GreedyPolicy:
         nxt = succ[best, np.arange(succ.shape[1])]
         return self.system.actions[best], nxt, succ
 
-    def predict(self, states):
+    def predict(self, states: ArrayLike) -> np.ndarray:
         return self.step(states)[0]
 
 
-def rollout(system, policy, starts, steps):
+def rollout(
+    system: System, policy: Policy, starts: ArrayLike, steps: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Follow ``policy`` from ``starts`` (n, d) for ``steps`` steps.
 
     Returns
@@ -76,7 +96,14 @@ def rollout(system, policy, starts, steps):
     return states, actions
 
 
-def sample_by_policy(system, policy, n_samples, rollout_length, rng=None, starts=None):
+def sample_by_policy(
+    system: System,
+    policy: Policy,
+    n_samples: int,
+    rollout_length: int,
+    rng: np.random.Generator | None = None,
+    starts: ArrayLike | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """f = ``n_samples`` states visited by ``policy`` from random start states.
 
     ceil(f / L) start states are drawn uniformly from the system's box (or given as

@@ -21,13 +21,23 @@ cartpole           theta [rad], omega [rad/s], x [m], xdot [m/s]  force [N]   {-
 Angles are wrapped to [-pi, pi) with theta = 0 upright.
 """
 
+from __future__ import annotations
+
 import inspect
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy.linalg import expm
 
 from ._validation import as_batch, as_vector, positive, positive_int
 from .inter_state_mapping import StateSpace
+
+if TYPE_CHECKING:
+    from collections.abc import Sequence
+
+    from numpy.typing import ArrayLike
+
+    from .inter_state_mapping import StateSpace
 
 
 class System:
@@ -49,7 +59,14 @@ class System:
     joints = ()
     actuated_joint = ""
 
-    def __init__(self, actions, dt, substeps, state_low, state_high):
+    def __init__(
+        self,
+        actions: ArrayLike,
+        dt: float,
+        substeps: int,
+        state_low: ArrayLike,
+        state_high: ArrayLike,
+    ):
         self.actions = np.sort(as_vector("actions", actions))
         if np.unique(self.actions).size != self.actions.size:
             raise ValueError(f"actions: values must be distinct, got {self.actions.tolist()}")
@@ -63,18 +80,18 @@ class System:
         self._angles = np.array([self.state_names.index(n) for n in self.angle_names], dtype=int)
 
     @property
-    def state_dim(self):
+    def state_dim(self) -> int:
         return len(self.state_names)
 
     @property
-    def n_actions(self):
+    def n_actions(self) -> int:
         return self.actions.size
 
-    def space(self, subspace=()):
+    def space(self, subspace: Sequence[str] = ()) -> StateSpace:
         """The StateSpace of this system with the given common-subspace variables."""
         return StateSpace(self.state_names, self.angle_names, tuple(subspace))
 
-    def index_of(self, names):
+    def index_of(self, names: Sequence[str]) -> np.ndarray:
         """Indices of the named state variables; ValueError for an unknown name."""
         out = []
         for n in names:
@@ -100,7 +117,7 @@ class System:
             s[:, self._angles] = (s[:, self._angles] + np.pi) % (2 * np.pi) - np.pi
         return s
 
-    def step(self, states, actions):
+    def step(self, states: ArrayLike, actions: ArrayLike) -> np.ndarray:
         """Successor states P(s, a).
 
         Parameters
@@ -122,7 +139,7 @@ class System:
     def _integrate(self, s, u):
         return self.rk4(s, u)
 
-    def rk4(self, s, u):
+    def rk4(self, s: ArrayLike, u: ArrayLike) -> np.ndarray:
         """Classical RK4 over ``substeps`` sub-steps of one control step: (n, d) -> (n, d)."""
         h = self.dt / self.substeps
         f = self._derivatives
@@ -135,7 +152,7 @@ class System:
             x = self._constrain(x + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4))
         return self._wrap(np.ascontiguousarray(x.T))
 
-    def successors(self, states):
+    def successors(self, states: ArrayLike) -> np.ndarray:
         """Successors for every action: (n_actions, n, d), row a uses ``actions[a]``."""
         s = as_batch("states", states, self.state_dim)
         n = s.shape[0]
@@ -144,24 +161,26 @@ class System:
         return self._integrate(tiled, u).reshape(self.n_actions, n, self.state_dim)
 
     # -- sampling and description -------------------------------------------------
-    def sample_states(self, rng, n):
+    def sample_states(self, rng: np.random.Generator, n: int) -> np.ndarray:
         """``n`` states uniform in the box [state_low, state_high]: (n, d)."""
         n = positive_int("n", n)
         return rng.uniform(self.state_low, self.state_high, size=(n, self.state_dim))
 
-    def sample_transitions(self, rng, n):
+    def sample_transitions(
+        self, rng: np.random.Generator, n: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``n`` random transitions <s, a, s'> with a uniform over ``actions``."""
         s = self.sample_states(rng, n)
         a = self.actions[rng.integers(self.n_actions, size=s.shape[0])]
         return s, a, self._integrate(s.copy(), a)
 
-    def reward(self, states):
+    def reward(self, states: ArrayLike) -> np.ndarray:
         raise NotImplementedError
 
-    def energy(self, states):
+    def energy(self, states: ArrayLike) -> np.ndarray:
         raise NotImplementedError
 
-    def params(self):
+    def params(self) -> dict[str, Any]:
         """Every constructor argument as a plain dict: ``make_system(kind, **params())``
         rebuilds the same system (task descriptions and bags carry it)."""
         out = {}
@@ -171,7 +190,7 @@ class System:
                 out[name] = v.tolist() if isinstance(v, np.ndarray) else v
         return out
 
-    def describe(self):
+    def describe(self) -> dict[str, Any]:
         """A JSON-able task description (what the simulator node publishes latched)."""
         return {
             "kind": self.kind,
@@ -246,18 +265,18 @@ class SingleMass(LinearSystem, _MassGoal):
 
     def __init__(
         self,
-        mass=1.0,
-        stiffness=15.0,
-        damping=1.0,
-        goal_position=1.0,
-        position_tolerance=0.1,
-        velocity_tolerance=0.2,
-        goal_reward=1.0,
-        actions=(-15.0, 0.0, 15.0),
-        dt=0.2,
-        substeps=4,
-        state_low=(-1.0, -3.0),
-        state_high=(3.0, 3.0),
+        mass: float = 1.0,
+        stiffness: float = 15.0,
+        damping: float = 1.0,
+        goal_position: float = 1.0,
+        position_tolerance: float = 0.1,
+        velocity_tolerance: float = 0.2,
+        goal_reward: float = 1.0,
+        actions: ArrayLike = (-15.0, 0.0, 15.0),
+        dt: float = 0.2,
+        substeps: int = 4,
+        state_low: ArrayLike = (-1.0, -3.0),
+        state_high: ArrayLike = (3.0, 3.0),
     ):
         super().__init__(actions, dt, substeps, state_low, state_high)
         self.mass = positive("mass", mass)
@@ -277,10 +296,10 @@ class SingleMass(LinearSystem, _MassGoal):
         m, k, c = self.mass, self.stiffness, self.damping
         return np.array([[0.0, 1.0], [-k / m, -c / m]]), np.array([0.0, 1.0 / m])
 
-    def reward(self, states):
+    def reward(self, states: ArrayLike) -> np.ndarray:
         return self._goal_reward(states, self.goal_reward, -self.goal_reward, False)
 
-    def energy(self, states):
+    def energy(self, states: ArrayLike) -> np.ndarray:
         s = as_batch("states", states, 2)
         return 0.5 * self.mass * s[:, 1] ** 2 + 0.5 * self.stiffness * s[:, 0] ** 2
 
@@ -300,21 +319,21 @@ class DoubleMass(LinearSystem, _MassGoal):
 
     def __init__(
         self,
-        mass1=1.0,
-        mass2=1.0,
-        stiffness1=15.0,
-        stiffness2=15.0,
-        damping1=1.0,
-        damping2=1.0,
-        goal_position=1.0,
-        position_tolerance=0.1,
-        velocity_tolerance=0.2,
-        goal_reward=10.0,
-        actions=(-15.0, -10.0, 0.0, 10.0, 15.0),
-        dt=0.2,
-        substeps=4,
-        state_low=(-1.0, -3.0, -1.0, -3.0),
-        state_high=(3.0, 3.0, 3.0, 3.0),
+        mass1: float = 1.0,
+        mass2: float = 1.0,
+        stiffness1: float = 15.0,
+        stiffness2: float = 15.0,
+        damping1: float = 1.0,
+        damping2: float = 1.0,
+        goal_position: float = 1.0,
+        position_tolerance: float = 0.1,
+        velocity_tolerance: float = 0.2,
+        goal_reward: float = 10.0,
+        actions: ArrayLike = (-15.0, -10.0, 0.0, 10.0, 15.0),
+        dt: float = 0.2,
+        substeps: int = 4,
+        state_low: ArrayLike = (-1.0, -3.0, -1.0, -3.0),
+        state_high: ArrayLike = (3.0, 3.0, 3.0, 3.0),
     ):
         super().__init__(actions, dt, substeps, state_low, state_high)
         self.mass1 = positive("mass1", mass1)
@@ -347,10 +366,10 @@ class DoubleMass(LinearSystem, _MassGoal):
         )
         return A, np.array([0.0, 1.0 / m1, 0.0, 0.0])
 
-    def reward(self, states):
+    def reward(self, states: ArrayLike) -> np.ndarray:
         return self._goal_reward(states, self.goal_reward, -self.goal_reward, True)
 
-    def energy(self, states):
+    def energy(self, states: ArrayLike) -> np.ndarray:
         s = as_batch("states", states, 4)
         x1, v1, x2, v2 = s.T
         return (
@@ -375,16 +394,16 @@ class InvertedPendulum(System):
 
     def __init__(
         self,
-        mass=2.25,
-        length=2.0 / 3.0,
-        damping=0.0,
-        gravity=9.8,
-        reward_scale=1.0,
-        actions=(-15.0, -1.0, 0.0, 1.0, 15.0),
-        dt=0.1,
-        substeps=5,
-        state_low=(-np.pi, -6.0),
-        state_high=(np.pi, 6.0),
+        mass: float = 2.25,
+        length: float = 2.0 / 3.0,
+        damping: float = 0.0,
+        gravity: float = 9.8,
+        reward_scale: float = 1.0,
+        actions: ArrayLike = (-15.0, -1.0, 0.0, 1.0, 15.0),
+        dt: float = 0.1,
+        substeps: int = 5,
+        state_low: ArrayLike = (-np.pi, -6.0),
+        state_high: ArrayLike = (np.pi, 6.0),
     ):
         super().__init__(actions, dt, substeps, state_low, state_high)
         self.mass = positive("mass", mass)
@@ -403,11 +422,11 @@ class InvertedPendulum(System):
         ) / ml2
         return out
 
-    def reward(self, states):
+    def reward(self, states: ArrayLike) -> np.ndarray:
         s = as_batch("states", states, 2)
         return self.reward_scale * np.cos(s[:, 0])
 
-    def energy(self, states):
+    def energy(self, states: ArrayLike) -> np.ndarray:
         s = as_batch("states", states, 2)
         return 0.5 * self.mass * self.length**2 * s[
             :, 1
@@ -431,17 +450,17 @@ class CartPole(System):
 
     def __init__(
         self,
-        cart_mass=1.0,
-        pole_mass=0.1,
-        pole_half_length=0.5,
-        gravity=9.8,
-        x_limit=2.5,
-        reward_scale=10.0,
-        actions=(-10.0, 10.0),
-        dt=0.1,
-        substeps=5,
-        state_low=(-np.pi, -6.0, -2.4, -3.0),
-        state_high=(np.pi, 6.0, 2.4, 3.0),
+        cart_mass: float = 1.0,
+        pole_mass: float = 0.1,
+        pole_half_length: float = 0.5,
+        gravity: float = 9.8,
+        x_limit: float = 2.5,
+        reward_scale: float = 10.0,
+        actions: ArrayLike = (-10.0, 10.0),
+        dt: float = 0.1,
+        substeps: int = 5,
+        state_low: ArrayLike = (-np.pi, -6.0, -2.4, -3.0),
+        state_high: ArrayLike = (np.pi, 6.0, 2.4, 3.0),
     ):
         super().__init__(actions, dt, substeps, state_low, state_high)
         self.cart_mass = positive("cart_mass", cart_mass)
@@ -497,11 +516,11 @@ class CartPole(System):
             x[3, out] = np.where(pos * vel > 0, 0.0, vel)  # moving further out: stopped
         return x
 
-    def reward(self, states):
+    def reward(self, states: ArrayLike) -> np.ndarray:
         s = as_batch("states", states, 4)
         return self.reward_scale * np.cos(s[:, 0])
 
-    def energy(self, states):
+    def energy(self, states: ArrayLike) -> np.ndarray:
         s = as_batch("states", states, 4)
         th, om, _, xd = s.T
         mt, mp, l = self.cart_mass + self.pole_mass, self.pole_mass, self.pole_half_length
@@ -516,7 +535,7 @@ class CartPole(System):
 SYSTEMS = {cls.kind: cls for cls in (SingleMass, DoubleMass, InvertedPendulum, CartPole)}
 
 
-def make_system(kind, **params):
+def make_system(kind: str, **params: float) -> System:
     """Build a system by its ``kind`` name with keyword parameters (from config)."""
     if kind not in SYSTEMS:
         raise ValueError(f"kind: unknown system {kind!r}; expected one of {sorted(SYSTEMS)}")

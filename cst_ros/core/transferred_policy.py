@@ -8,10 +8,21 @@ nearest action of A2 (the paper fits pi_tr by LWR; snapping makes it a valid pol
 Distances are in source-state units with angles wrapped.
 """
 
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from ._validation import as_batch, check_fitted, positive, positive_int
 from .lwr import LocallyWeightedRegression
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
+
+    from .inter_state_mapping import InterStateMapping, StateSpace
+    from .policies import Policy
+    from .systems import System
 
 
 class TransferredPolicy:
@@ -30,14 +41,28 @@ class TransferredPolicy:
     distances_ : (m,) best successor distance of every state.
     """
 
-    def __init__(self, beta2=1.5, n_neighbors=16, bandwidth=None, ridge=1e-6, n_jobs=1):
+    def __init__(
+        self,
+        beta2: float = 1.5,
+        n_neighbors: int = 16,
+        bandwidth: float | None = None,
+        ridge: float = 1e-6,
+        n_jobs: int = 1,
+    ):
         self.beta2 = positive("beta2", beta2)
         self.n_neighbors = positive_int("n_neighbors", n_neighbors)
         self.bandwidth, self.ridge, self.n_jobs = bandwidth, ridge, n_jobs
         LocallyWeightedRegression(n_neighbors, bandwidth, ridge, n_jobs=n_jobs)  # validates early
         self.lwr_ = None
 
-    def collect(self, chi, source_policy, source_system, target_system, states):
+    def collect(
+        self,
+        chi: InterStateMapping,
+        source_policy: Policy,
+        source_system: System,
+        target_system: System,
+        states: ArrayLike,
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Lines 2-15 of Algorithm 3: the (s2, a2) pairs, distances and the accept mask."""
         S2 = as_batch("states", states, target_system.state_dim)
         S1 = chi.predict(S2)
@@ -51,7 +76,14 @@ class TransferredPolicy:
         d_best = dist[best, np.arange(m)]
         return S2, target_system.actions[best], d_best, d_best <= self.beta2
 
-    def fit(self, chi, source_policy, source_system, target_system, states):
+    def fit(
+        self,
+        chi: InterStateMapping,
+        source_policy: Policy,
+        source_system: System,
+        target_system: System,
+        states: ArrayLike,
+    ) -> TransferredPolicy:
         """Run Algorithm 3 on m target ``states`` (m, d2) and fit pi_tr; returns self.
 
         chi : fitted InterStateMapping (or any object with predict(S2) -> S1).
@@ -71,7 +103,13 @@ class TransferredPolicy:
         self.fit_pairs(S2[keep], a2[keep], target_system.actions, target_system.space())
         return self
 
-    def fit_pairs(self, states, actions, action_set, space=None):
+    def fit_pairs(
+        self,
+        states: ArrayLike,
+        actions: ArrayLike,
+        action_set: ArrayLike,
+        space: StateSpace | None = None,
+    ) -> TransferredPolicy:
         """Fit pi_tr directly from collected (s2, a2) pairs (e.g. received over ROS).
 
         ``space`` (the target's StateSpace), if given, makes the LWR see angles as
@@ -96,7 +134,7 @@ class TransferredPolicy:
     def _inputs(self, S):
         return S if self.space_ is None or not self.space_.angle_names else self.space_.embed(S)
 
-    def predict(self, states):
+    def predict(self, states: ArrayLike) -> np.ndarray:
         """Actions in A2 for target states (n, d2): (n,)."""
         check_fitted(self, "lwr_", "TransferredPolicy")
         S = as_batch("states", states, self.states_.shape[1], allow_empty=True)
