@@ -79,23 +79,22 @@ def positive_int(name: str, value: object, minimum: int = 1) -> int:
 
 def in_unit_interval(name: str, value: object) -> float:
     """Return ``value`` as float after checking 0 <= value < 1 (a discount factor)."""
-    try:
-        v = float(value)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name}: expected a number in [0, 1), got {value!r}") from exc
-    if not (0.0 <= v < 1.0):
-        raise ValueError(f"{name}: expected a number in [0, 1), got {value!r}")
-    return v
+    return _in_unit(name, value, closed=False)
 
 
 def in_closed_unit_interval(name: str, value: object) -> float:
     """Return ``value`` as float after checking 0 <= value <= 1 (a share)."""
+    return _in_unit(name, value, closed=True)
+
+
+def _in_unit(name, value, closed):
+    want = f"a number in [0, 1{']' if closed else ')'}"
     try:
         v = float(value)
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name}: expected a number in [0, 1], got {value!r}") from exc
-    if not (0.0 <= v <= 1.0):
-        raise ValueError(f"{name}: expected a number in [0, 1], got {value!r}")
+        raise ValueError(f"{name}: expected {want}, got {value!r}") from exc
+    if not (0.0 <= v <= 1.0 if closed else 0.0 <= v < 1.0):
+        raise ValueError(f"{name}: expected {want}, got {value!r}")
     return v
 
 
