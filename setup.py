@@ -1,18 +1,27 @@
 """cst_ros: an ament_python package, installable by colcon and by pip."""
 
+import ast
+import os
 from glob import glob
 
 from setuptools import find_packages, setup
 
 package_name = "cst_ros"
-NODES = {
-    "simulator_node": "cst_ros.nodes.simulator_node:main",
-    "mapper_node": "cst_ros.nodes.mapper_node:main",
-    "transfer_node": "cst_ros.nodes.transfer_node:main",
-    "fvi_node": "cst_ros.nodes.fvi_node:main",
-    "bag_recorder": "cst_ros.bag.recorder:main",
-    "bag_player": "cst_ros.bag.player:main",
-}
+
+
+def _nodes():
+    # The executables have one home, cst_ros/run.py's NODES (`cst-ros run` uses it too);
+    # read as a literal, so that building does not import the package.
+    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "cst_ros", "run.py")
+    with open(path, encoding="utf-8") as f:
+        tree = ast.parse(f.read())
+    for node in tree.body:
+        if isinstance(node, ast.Assign) and getattr(node.targets[0], "id", "") == "NODES":
+            return ast.literal_eval(node.value)
+    raise RuntimeError(f"{path}: no NODES table")
+
+
+NODES = _nodes()
 
 setup(
     name=package_name,

@@ -3,17 +3,19 @@
 import importlib
 import sys
 
-NODES = (
-    "simulator_node",
-    "mapper_node",
-    "transfer_node",
-    "fvi_node",
-    "bag_recorder",
-    "bag_player",
-)
+# The one table of the package's executables: setup.py reads it (console scripts, so
+# `ros2 run cst_ros <node>` finds them) and `cst-ros run` starts them.
+NODES = {
+    "simulator_node": "cst_ros.nodes.simulator_node:main",
+    "mapper_node": "cst_ros.nodes.mapper_node:main",
+    "transfer_node": "cst_ros.nodes.transfer_node:main",
+    "fvi_node": "cst_ros.nodes.fvi_node:main",
+    "bag_recorder": "cst_ros.bag.recorder:main",
+    "bag_player": "cst_ros.bag.player:main",
+}
 
 
-def main(argv=None):
+def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if not argv or argv[0] in ("-h", "--help"):
         print(
@@ -28,5 +30,5 @@ def main(argv=None):
             file=sys.stderr,
         )
         return 2
-    module = importlib.import_module(f"cst_ros.nodes.{name}")
-    return module.main([name] + rest)
+    module, func = NODES[name].split(":")
+    return getattr(importlib.import_module(module), func)([name] + rest)

@@ -1,6 +1,5 @@
 """The ament_python package is complete: package.xml, setup.py/cfg, shims, launch file."""
 
-import ast
 import importlib
 import os
 import re
@@ -10,13 +9,23 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def _setup_entry_points():
-    tree = ast.parse(open(os.path.join(ROOT, "setup.py")).read())
-    nodes = next(
-        n
-        for n in ast.walk(tree)
-        if isinstance(n, ast.Assign) and getattr(n.targets[0], "id", "") == "NODES"
-    )
-    return ast.literal_eval(nodes.value)
+    from cst_ros.run import NODES  # setup.py's console scripts come from this table
+
+    return dict(NODES)
+
+
+def test_the_installed_console_scripts_are_the_node_table_and_cst_ros_run_starts_each():
+    from importlib.metadata import entry_points
+
+    installed = {e.name: e.value for e in entry_points(group="console_scripts")}
+    for name, target in _setup_entry_points().items():
+        assert installed.get(name) == target, f"console script {name}: {installed.get(name)}"
+    assert installed.get("cst-ros") == "cst_ros.cli:main"
+    from cst_ros import run
+
+    for name, target in run.NODES.items():
+        module, func = target.split(":")
+        assert callable(getattr(importlib.import_module(module), func)), f"cst-ros run {name}"
 
 
 def test_package_xml_is_format_3_ament_python_and_declares_every_ros_dependency():
