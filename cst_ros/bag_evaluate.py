@@ -35,18 +35,21 @@ from cst_ros.core.experiment import (
 from cst_ros.core.features import Features
 from cst_ros.core.policies import GreedyPolicy
 from cst_ros.core.systems import make_system
+from cst_ros.launch import GRAPH
 from cst_ros.plotting import pyplot
+from cst_ros.ros import messages as wire
 
-EXPERIMENT = "/cst_ros/experiment"
-DESCRIPTIONS = {"source": "/source/task_description", "target": "/target/task_description"}
-TRANSITIONS = {"source": "/source/transitions", "target": "/target/transitions"}
+# the topics as `cst-ros launch` names them (the wire protocol's names in GRAPH)
+EXPERIMENT = wire.EXPERIMENT.name
+DESCRIPTIONS = {r: wire.resolve(wire.TASK_DESCRIPTION.name, f"/{r}", "") for r in wire.ROLES}
+TRANSITIONS = {r: wire.resolve(wire.TRANSITIONS.name, f"/{r}", "") for r in wire.ROLES}
 PSI = {
-    "source": "/source/fvi/psi",
-    "transfer": "/target/fvi_transfer/psi",
-    "no_transfer": "/target/fvi_no_transfer/psi",
-    "uniform": "/target/fvi_uniform/psi",
+    params["mode"]: wire.resolve(wire.PSI.name, ns, name)
+    for _, module, ns, name, params in GRAPH
+    if module == "fvi_node"
 }
-CHI, PI_TR = "/chi", "/pi_tr"
+(CHI,) = wire.launched_names(wire.CHI, GRAPH)
+(PI_TR,) = wire.launched_names(wire.PI_TR, GRAPH)
 _FRESH_EVAL_STAGE = 1000  # a stream no training stage uses: roll-outs the run never saw
 
 
@@ -54,48 +57,34 @@ class MissingData(Exception):
     """The bag lacks a topic the evaluation needs."""
 
 
-def _batch(msg):
-    """(rows, tags) of a Float64MultiArray in the cst_ros batch layout, without rclpy helpers."""
-    dims = msg.layout.dim
-    if len(dims) < 2 or dims[0].label != "batch" or dims[1].label != "dim":
-        raise ValueError("not a cst_ros batch (layout dims 'batch', 'dim')")
-    n, d = dims[0].size, dims[1].size
-    rows = np.asarray(msg.data, dtype=np.float64).reshape(n, d)
-    return rows, [x.label for x in dims[2:]]
-
-
-def _tag(tags, key, default=None):
-    for t in tags:
-        if t.startswith(key + ":"):
-            return t[len(key) + 1 :]
-    return default
-
-
 def read_run(path):
     """The messages of a run that the evaluation uses, decoded."""
     from rclpy.serialization import deserialize_message
-    from std_msgs.msg import Float64MultiArray, String
 
     from cst_ros.bag.reader import iter_raw
 
     wanted = {
-        EXPERIMENT: String,
-        CHI: Float64MultiArray,
-        PI_TR: Float64MultiArray,
-        **{t: String for t in DESCRIPTIONS.values()},
-        **{t: Float64MultiArray for t in TRANSITIONS.values()},
-        **{t: Float64MultiArray for t in PSI.values()},
+        EXPERIMENT: wire.EXPERIMENT,
+        CHI: wire.CHI,
+        PI_TR: wire.PI_TR,
+        **{t: wire.TASK_DESCRIPTION for t in DESCRIPTIONS.values()},
+        **{t: wire.TRANSITIONS for t in TRANSITIONS.values()},
+        **{t: wire.PSI for t in PSI.values()},
     }
     latest, batches = {}, {r: {} for r in TRANSITIONS}
     for m in iter_raw(path, topics=list(wanted)):
-        msg = deserialize_message(m.data, wanted[m.topic])
+        msg = deserialize_message(m.data, wanted[m.topic].msg_type)
         role = next((r for r, t in TRANSITIONS.items() if t == m.topic), None)
         if role is None:
             latest[m.topic] = msg
             continue
-        rows, tags = _batch(msg)
-        batches[role].setdefault(int(_tag(tags, "first_row", len(batches[role]) << 40)), rows)
+        rows, first = wire.decode_transitions(msg)  # layout only: the rows as recorded
+        batches[role].setdefault(wire.batch_key(first, len(batches[role])), rows)
     return latest, batches
+
+
+def _psi(msg):
+    return wire.decode_psi(msg, validate=False)[1]
 
 
 def build_setup(latest, params_file=None):
@@ -103,7 +92,7 @@ def build_setup(latest, params_file=None):
     if params_file:
         params = load_parameters(params_file)
     elif EXPERIMENT in latest:
-        params = unflatten(json.loads(latest[EXPERIMENT].data)["parameters"])
+        params = unflatten(wire.decode_experiment(latest[EXPERIMENT])["parameters"])
     else:
         raise MissingData(
             f"no {EXPERIMENT} in the bag (record with `cst-ros launch`) and no --params FILE given"
@@ -112,7 +101,7 @@ def build_setup(latest, params_file=None):
     for role, topic in DESCRIPTIONS.items():
         if topic not in latest:
             raise MissingData(f"no {topic} in the bag")
-        desc[role] = json.loads(latest[topic].data)
+        desc[role] = wire.decode_json_object(latest[topic], topic)
     systems = {r: make_system(d["kind"], **d["params"]) for r, d in desc.items()}
     for key in ("seed", "samples"):  # the run's own values, also with --params
         if key in desc["target"]:
@@ -132,7 +121,7 @@ def build_setup(latest, params_file=None):
 def _rows(batches, role, n, dim):
     if not batches[role]:
         raise MissingData(f"no {TRANSITIONS[role]} in the bag")
-    rows = np.concatenate([batches[role][k] for k in sorted(batches[role])])
+    rows = wire.ordered_rows(batches[role])
     if rows.shape[0] < n:
         raise MissingData(f"{TRANSITIONS[role]}: {rows.shape[0]} transitions recorded, {n} needed")
     return rows[:n, :dim], rows[:n, dim + 1 :]
@@ -164,13 +153,11 @@ def evaluate(path, params_file=None, tolerance=1e-9, fresh_starts=1000):
     S1, S1n = _rows(batches, "source", n, setup.source.state_dim)
     S2, S2n = _rows(batches, "target", n, setup.target.state_dim)
     chi = setup.mapping().fit(S1, S1n, S2, S2n)
-    check(
-        "chi training set", CHI, np.concatenate(chi.training_set(), axis=1), lambda m: _batch(m)[0]
-    )
+    check("chi training set", CHI, np.concatenate(chi.training_set(), axis=1), wire.chi_rows)
     src = learn_source_policy(setup, seed)
-    check("pi1* Psi", PSI["source"], src.psi_, lambda m: _batch(m)[0][0])
+    check("pi1* Psi", PSI["source"], src.psi_, _psi)
     # pi_tr from the recorded pi1*, so a pi1* mismatch does not hide a pi_tr check
-    psi_src = _batch(latest[PSI["source"]])[0][0] if PSI["source"] in latest else src.psi_
+    psi_src = _psi(latest[PSI["source"]]) if PSI["source"] in latest else src.psi_
     pi1 = GreedyPolicy(
         setup.source, Features.for_system(desc["source"]["features"], setup.source), psi_src
     )
@@ -179,7 +166,7 @@ def evaluate(path, params_file=None, tolerance=1e-9, fresh_starts=1000):
         "pi_tr pairs",
         PI_TR,
         np.concatenate([pi_tr.states_, pi_tr.actions_[:, None]], axis=1),
-        lambda m: _batch(m)[0],
+        wire.decode_pi_tr,
     )
     eval_starts = setup.evaluation_starts(seed)
     arms = {
@@ -193,7 +180,7 @@ def evaluate(path, params_file=None, tolerance=1e-9, fresh_starts=1000):
         row["arm"] = arm
     add_near_optimal(list(arms.values()))  # rounds to near-optimal of the rebuilt runs
     for arm, row in arms.items():
-        check(f"{arm} Psi", PSI[arm], row["psi_alg4"], lambda m: _batch(m)[0][0])
+        check(f"{arm} Psi", PSI[arm], row["psi_alg4"], _psi)
 
     # the recorded policies on roll-outs from start states no stage of the run used
     fresh = setup.target.sample_states(stream(seed, n, _FRESH_EVAL_STAGE), fresh_starts)
@@ -202,7 +189,7 @@ def evaluate(path, params_file=None, tolerance=1e-9, fresh_starts=1000):
     table = {}
     for arm in arms:
         if PSI[arm] in latest:
-            pol = GreedyPolicy(setup.target, phi, _batch(latest[PSI[arm]])[0][0])
+            pol = GreedyPolicy(setup.target, phi, _psi(latest[PSI[arm]]))
             ev = evaluate_policy(setup.target, pol, fresh, horizon)
             table[arm] = {
                 "final_reward": ev["final_reward"],
@@ -347,14 +334,7 @@ def experiment_message_data(params_file, overrides, run_id="", reporters=()):
     ``reporters``: the node names whose /cst_ros/sent counts the bag must hold."""
     flat = flatten(load_parameters(params_file))
     flat.update(overrides)
-    return json.dumps(
-        {
-            "params_file": os.path.abspath(params_file),
-            "run_id": run_id,
-            "reporters": list(reporters),
-            "parameters": flat,
-        }
-    )
+    return wire.encode_experiment(os.path.abspath(params_file), flat, run_id, reporters)
 
 
 def main(argv=None):

@@ -18,9 +18,11 @@ import sys
 import threading
 import time
 
-# Only the standard library and cst_ros.core.config (PyYAML) at import time: the ros2 launch
-# file imports GRAPH from here in ros2cli's own Python, which has no scipy.
+# Only the standard library, cst_ros.core.config (PyYAML) and the wire protocol (numpy and
+# the message packages) at import time: the ros2 launch file imports GRAPH from here in
+# ros2cli's own Python, which has no scipy.
 from cst_ros.core.config import EXPERIMENTS, config_path
+from cst_ros.ros import messages as wire
 
 # (process name, module, namespace, node name, extra parameters)
 GRAPH = [
@@ -35,20 +37,23 @@ GRAPH = [
 ]
 # with recording, these wait for the recorder: their ~/publish_transitions or ~/run starts them
 _GATED = {
-    "source_simulator": "/source/simulator/publish_transitions",
-    "target_simulator": "/target/simulator/publish_transitions",
-    "source_fvi": "/source/fvi/run",
-    "fvi_no_transfer": "/target/fvi_no_transfer/run",
-    "fvi_uniform": "/target/fvi_uniform/run",
+    proc: wire.resolve(
+        (wire.PUBLISH_TRANSITIONS if module == "simulator_node" else wire.RUN).name, ns, name
+    )
+    for proc, module, ns, name, params in GRAPH
+    if module == "simulator_node" or params.get("mode") in ("source", "no_transfer", "uniform")
 }
+# mode -> the FVI node's result topic
 RESULTS = {
-    "source": "/source/fvi/result",
-    "transfer": "/target/fvi_transfer/result",
-    "no_transfer": "/target/fvi_no_transfer/result",
-    "uniform": "/target/fvi_uniform/result",
+    params["mode"]: wire.resolve(wire.RESULT.name, ns, name)
+    for _, module, ns, name, params in GRAPH
+    if module == "fvi_node"
 }
 ARMS = ("transfer", "no_transfer", "uniform")  # = cst_ros.core.experiment.ARMS (no scipy here)
-DIAGNOSTICS = {"chi": "/chi/diagnostics", "pi_tr": "/pi_tr/diagnostics"}
+DIAGNOSTICS = {
+    "chi": wire.launched_names(wire.CHI_DIAGNOSTICS, GRAPH)[0],
+    "pi_tr": wire.launched_names(wire.PI_TR_DIAGNOSTICS, GRAPH)[0],
+}
 
 
 def node_command(module, namespace, name, params_file, params):
@@ -131,10 +136,6 @@ class _Monitor:
     publishes the run's parameters, latched, on /cst_ros/experiment (for bag evaluate)."""
 
     def __init__(self, experiment_json, run_id):
-        from diagnostic_msgs.msg import DiagnosticArray
-        from std_msgs.msg import String
-
-        from cst_ros.nodes.common import latched_qos
         from cst_ros.ros.background import BackgroundNode
         from cst_ros.ros.sent import SentReporter
 
@@ -146,46 +147,35 @@ class _Monitor:
         self.changed = threading.Event()
         self.reporter = SentReporter(self.node, run_id=run_id)
         self.matched = {}  # node name -> topic -> subscriptions its publishers matched
-        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-
-        from cst_ros.ros.sent import SENT_TOPIC
-
         self.node.create_subscription(
-            DiagnosticArray,
-            SENT_TOPIC,
-            self._on_sent,
-            QoSProfile(
-                history=HistoryPolicy.KEEP_LAST,
-                depth=100,
-                reliability=ReliabilityPolicy.RELIABLE,
-                durability=DurabilityPolicy.TRANSIENT_LOCAL,
-            ),
+            wire.SENT.msg_type, wire.SENT.name, self._on_sent, wire.SENT.profile()
         )
         for key, topic in RESULTS.items():
             self.node.create_subscription(
-                String, topic, lambda m, k=key, t=topic: self._on_result(k, t, m), latched_qos()
+                wire.RESULT.msg_type,
+                topic,
+                lambda m, k=key, t=topic: self._on_result(k, t, m),
+                wire.RESULT.profile(),
             )
         for key, topic in DIAGNOSTICS.items():
             self.node.create_subscription(
-                DiagnosticArray,
+                wire.CHI_DIAGNOSTICS.msg_type,
                 topic,
                 lambda m, k=key, t=topic: self._on_diag(k, t, m),
-                latched_qos(),
+                wire.CHI_DIAGNOSTICS.profile(),
             )
         self.experiment_json = experiment_json
         self.experiment_pub = self.node.create_publisher(
-            String, "/cst_ros/experiment", latched_qos()
+            wire.EXPERIMENT.msg_type, wire.EXPERIMENT.name, wire.EXPERIMENT.profile()
         )
-        self.experiment_pub.publish(String(data=experiment_json))
+        self.experiment_pub.publish(wire.EXPERIMENT.msg_type(data=experiment_json))
 
     def publish_gate(self, started_ns):
         """Publish /cst_ros/experiment again with the start gate's time: what a publisher
         sent before it (a joint_states stream) cannot be expected in the bag in full."""
-        from std_msgs.msg import String
-
         data = json.loads(self.experiment_json)
         data["started_ns"] = started_ns
-        self.experiment_pub.publish(String(data=json.dumps(data)))
+        self.experiment_pub.publish(wire.encode_json(data))
 
     def wait_recorded(self, timeout, recorder="bag_recorder", abort=None):
         """Wait until the recorder subscribes to every published topic; the ones it misses."""
@@ -242,7 +232,7 @@ class _Monitor:
     def start_run(self, timeout=30.0, abort=None):
         """Call the gated nodes' start services (std_srvs/Trigger); ``abort()`` (a reason
         or None) is checked while waiting, so a process that dies ends the wait at once."""
-        from std_srvs.srv import Trigger
+        Trigger = wire.RUN.msg_type  # noqa: N806 - the service class
 
         def check():
             reason = abort() if abort else None
@@ -271,9 +261,7 @@ class _Monitor:
 
     def _on_result(self, key, topic, msg):
         try:
-            result = json.loads(msg.data)
-            if not isinstance(result, dict):
-                raise ValueError("not a JSON object")
+            result = wire.decode_json_object(msg, "result")
         except ValueError as exc:
             self.problems.append(f"{topic}: unreadable result ({exc})")
         else:
@@ -290,8 +278,8 @@ class _Monitor:
         self.changed.set()
 
     def _on_diag(self, key, topic, msg):
-        if msg.status:
-            values = {kv.key: kv.value for kv in msg.status[0].values}
+        values = wire.decode_diagnostics(msg)
+        if values is not None:
             if values.get("run_id", self.run_id) != self.run_id:
                 self.problems.append(
                     f"{topic}: diagnostics of run {values.get('run_id')!r}, "

@@ -26,9 +26,9 @@ from std_msgs.msg import Float64MultiArray  # noqa: E402
 from cst_ros import bag_evaluate  # noqa: E402
 from cst_ros.core.config import load_parameters  # noqa: E402
 from cst_ros.launch import GRAPH, node_command  # noqa: E402
-from cst_ros.nodes.common import latched_qos  # noqa: E402
 from cst_ros.ros.background import BackgroundNode  # noqa: E402
 from cst_ros.ros.launcher import Launcher, pick_domain_id  # noqa: E402
+from cst_ros.ros.messages import latched_qos  # noqa: E402
 
 CLI = [sys.executable, "-m", "cst_ros.cli"]
 PSI_TOPICS = list(bag_evaluate.PSI.values())

@@ -16,10 +16,10 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension  # noqa: E402
 from cst_ros.core.experiment import Setup  # noqa: E402
 from cst_ros.core.features import Features  # noqa: E402
 from cst_ros.core.inter_state_mapping import StateSpace  # noqa: E402
-from cst_ros.nodes.common import RemoteSystem, check_actions, parse_description, space_from_json  # noqa: E402
-from cst_ros.nodes.mapper_node import chi_msg  # noqa: E402
-from cst_ros.nodes.transfer_node import chi_from_msg  # noqa: E402
+from cst_ros.nodes.common import RemoteSystem  # noqa: E402
 from cst_ros.ros.arrays import MAX_ABS, batch_to_msg, msg_to_batch  # noqa: E402
+from cst_ros.ros.messages import check_actions, decode_chi, parse_description, space_from_json  # noqa: E402
+from cst_ros.ros.messages import encode_chi as chi_msg  # noqa: E402
 from cst_ros.ros.throttle import ThrottledLog  # noqa: E402
 
 FAST = settings(max_examples=300, derandomize=True, deadline=None, database=None)
@@ -123,7 +123,7 @@ VALUES = {"mapping.beta1": 0.9}
 
 
 def test_the_real_chi_message_round_trips():
-    chi = chi_from_msg(CHI, VALUES)
+    chi = decode_chi(CHI, VALUES["mapping.beta1"])
     assert chi.predict(np.zeros((1, 4))).shape == (1, 2)
 
 
@@ -146,7 +146,7 @@ def test_a_chi_message_with_any_tag_replaced_is_rebuilt_or_refused(index, label)
     dims[i] = MultiArrayDimension(label=label, size=1, stride=1)
     msg.layout.dim = dims
     try:
-        chi = chi_from_msg(msg, VALUES)
+        chi = decode_chi(msg, VALUES["mapping.beta1"])
     except ValueError:
         return
     assert np.isfinite(chi.predict(np.zeros((1, 4)))).all()

@@ -99,8 +99,8 @@ def test_kill_9_of_one_process_ends_the_launch_with_one_line_fast(tmp_path, vict
 def _publish_latched(domain_id, topic, data):
     from std_msgs.msg import String
 
-    from cst_ros.nodes.common import latched_qos
     from cst_ros.ros.background import BackgroundNode
+    from cst_ros.ros.messages import latched_qos
 
     probe = BackgroundNode("_test_foreign_run", domain_id=domain_id)
     probe.node.create_publisher(String, topic, latched_qos()).publish(String(data=data))

@@ -34,10 +34,10 @@ from std_srvs.srv import Trigger  # noqa: E402
 
 from cst_ros.core.config import load_parameters  # noqa: E402
 from cst_ros.launch import GRAPH, RESULTS, node_command  # noqa: E402
-from cst_ros.nodes.common import latched_qos, reliable_qos  # noqa: E402
 from cst_ros.ros.arrays import batch_to_msg  # noqa: E402
 from cst_ros.ros.background import BackgroundNode  # noqa: E402
 from cst_ros.ros.launcher import Launcher  # noqa: E402
+from cst_ros.ros.messages import latched_qos, reliable_qos  # noqa: E402
 from cst_ros.ros.rpc import ArrayRpcClient, RpcError, rpc_qos  # noqa: E402
 
 N, SEED = 200, 5

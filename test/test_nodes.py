@@ -24,9 +24,9 @@ from std_srvs.srv import Trigger  # noqa: E402
 from cst_ros.core.config import load_parameters  # noqa: E402
 from cst_ros.core.experiment import run_seed  # noqa: E402
 from cst_ros.launch import GRAPH, RESULTS, node_command  # noqa: E402
-from cst_ros.nodes.common import latched_qos  # noqa: E402
 from cst_ros.ros.background import BackgroundNode  # noqa: E402
 from cst_ros.ros.launcher import Launcher, pick_domain_id  # noqa: E402
+from cst_ros.ros.messages import latched_qos  # noqa: E402
 from cst_ros.ros.rpc import ArrayRpcClient, RpcError  # noqa: E402
 
 N, SEED = 300, 3

@@ -110,8 +110,8 @@ class _Results:
     def __init__(self, domain_id):
         from std_msgs.msg import String
 
-        from cst_ros.nodes.common import latched_qos
         from cst_ros.ros.background import BackgroundNode
+        from cst_ros.ros.messages import latched_qos
 
         self.background = BackgroundNode("_test_ros2_launch_probe", domain_id=domain_id)
         self.results = {}

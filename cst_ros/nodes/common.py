@@ -1,4 +1,4 @@
-"""What the cst_ros nodes share: QoS, topic names, parameter specs, remote models.
+"""What the cst_ros nodes share: parameter specs, the input guard, remote models.
 
 The nodes hold no physics of their own except the simulator: every other node sees a
 task through ``RemoteSystem``, a core ``System`` whose one-step integration and reward
@@ -8,54 +8,21 @@ for the same seed and parameters.
 """
 
 import json
-import math
 import traceback
 
 import numpy as np
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from cst_ros.core.config import unflatten
 from cst_ros.core.experiment import STOP_TESTS, Setup
 from cst_ros.core.features import FEATURE_SETS
 from cst_ros.core.fitted_value_iteration import SAMPLE_HANDLING
-from cst_ros.core.inter_state_mapping import StateSpace
-from cst_ros.core.systems import SYSTEMS, System
-from cst_ros.ros.arrays import MAX_ABS
+from cst_ros.core.systems import System
+from cst_ros.ros import messages
 from cst_ros.ros.params import Param
 from cst_ros.ros.throttle import ThrottledLog
 
-# Topic names, relative so that namespaces and remaps apply (see msg_docs/).
-TASK_DESCRIPTION = "task_description"  # std_msgs/String, latched, JSON
-TRANSITIONS = "transitions"  # std_msgs/Float64MultiArray rows [s, a, s']
-MODEL_REQUEST, MODEL_REPLY = "model/request", "model/reply"  # rows [s, a] -> [s', R(s)]
-CHI = "chi"  # Float64MultiArray, latched: chi's training set
-CHI_REQUEST, CHI_REPLY = "chi/request", "chi/reply"  # s2 -> chi(s2)
-PI_TR = "pi_tr"  # Float64MultiArray, latched: pairs [s2, a2]
-PI_TR_REQUEST, PI_TR_REPLY = "pi_tr/request", "pi_tr/reply"  # s2 -> pi_tr(s2)
-PSI = "psi"  # Float64MultiArray, latched: the fitted Psi
-PROGRESS = "progress"  # std_msgs/String, JSON per outer iteration
-RESULT = "result"  # std_msgs/String, latched, JSON
-
+# Topic names, types and QoS are in cst_ros.ros.messages (the wire protocol).
 RPC_TIMEOUT = 30.0  # s; a batch of 10^5 model steps stays far below it
-
-
-def latched_qos(depth=1):
-    """Reliable + transient local: late subscribers get the last ``depth`` messages."""
-    return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST,
-        depth=depth,
-        reliability=ReliabilityPolicy.RELIABLE,
-        durability=DurabilityPolicy.TRANSIENT_LOCAL,
-    )
-
-
-def reliable_qos(depth=100):
-    return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST,
-        depth=depth,
-        reliability=ReliabilityPolicy.RELIABLE,
-        durability=DurabilityPolicy.VOLATILE,
-    )
 
 
 # -- parameters of the experiment (same names as in config/*.yaml) ----------------------
@@ -177,37 +144,33 @@ def introspect(node, service):
     from rclpy.service_introspection import ServiceIntrospectionState
 
     service.configure_introspection(
-        node.get_clock(), reliable_qos(100), ServiceIntrospectionState.CONTENTS
+        node.get_clock(),
+        messages.reliable_qos(int(messages.SERVICE_EVENT_QOS[len("reliable(") : -1])),
+        ServiceIntrospectionState.CONTENTS,
     )
     return service
 
 
 class Diagnostics:
-    """One diagnostic status, latched on ``topic`` and also sent on /diagnostics."""
+    """One diagnostic status, latched on ``topic`` (a :mod:`cst_ros.ros.messages` Topic)
+    and also sent on /diagnostics."""
 
     def __init__(self, node, topic, name):
-        from diagnostic_msgs.msg import DiagnosticArray
-
         self.node, self.name = node, name
-        self.latched = node.create_publisher(DiagnosticArray, topic, latched_qos())
-        # depth 100 like every volatile topic the recorder must get in full (see joint_states)
-        self.aggregate = node.create_publisher(DiagnosticArray, "/diagnostics", reliable_qos(100))
+        self.latched = node.create_publisher(topic.msg_type, topic.name, topic.profile())
+        self.aggregate = node.create_publisher(
+            messages.DIAGNOSTICS.msg_type,
+            messages.DIAGNOSTICS.name,
+            messages.DIAGNOSTICS.profile(),
+        )
 
     def publish(self, message, values):
         """An OK status with ``values`` (dict) as key/value strings."""
-        from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-
         if self.node.has_parameter("run_id"):
             values = {**values, "run_id": self.node.get_parameter("run_id").value}
-        status = DiagnosticStatus(
-            level=DiagnosticStatus.OK,
-            name=self.name,
-            message=message,
-            hardware_id="cst_ros",
-            values=[KeyValue(key=k, value=str(v)) for k, v in values.items()],
+        arr = messages.encode_diagnostics(
+            self.name, message, values, stamp=self.node.get_clock().now().to_msg()
         )
-        arr = DiagnosticArray(status=[status])
-        arr.header.stamp = self.node.get_clock().now().to_msg()
         self.latched.publish(arr)
         self.aggregate.publish(arr)
 
@@ -236,215 +199,11 @@ def make_setup(values, source=None, target=None, source_space=None, target_space
     )
 
 
-# -- validation of everything a node receives ------------------------------------------
-# A callback validates the whole message before it touches state; what fails is logged
-# (throttled per topic) and the node keeps its last good state. Bounds on batches are in
-# cst_ros.ros.arrays (MAX_ABS, MAX_ROWS, MAX_COLS); the ones on task descriptions here.
-MAX_DESCRIPTION_CHARS = 1 << 20  # a real description is ~1 kB
-MAX_STATE_DIM = 16  # the tasks have 2-4; polynomial features grow as d^4
-MAX_ACTIONS = 64
-MAX_NAME_CHARS = 64
-MAX_DT = 3600.0  # s
-MAX_SUBSTEPS = 10_000
-MAX_FIRST_ROW = 10**8  # the largest n_transitions a simulator accepts
+# -- what a node receives ----------------------------------------------------------------
+# A callback validates the whole message (the decoders of cst_ros.ros.messages) before it
+# touches state; what fails is logged (throttled per topic) and the node keeps its last
+# good state.
 MAX_EARLY_BATCHES = 1000  # batches held while their task description is missing
-ROLES = ("source", "target")
-
-
-def _json(text, what):
-    if not isinstance(text, str):
-        raise ValueError(f"{what}: expected a JSON string, got {type(text).__name__}")
-    if len(text) > MAX_DESCRIPTION_CHARS:
-        raise ValueError(f"{what}: {len(text)} characters, at most {MAX_DESCRIPTION_CHARS}")
-
-    def no_constants(name):  # NaN / Infinity are not JSON, but Python's json accepts them
-        raise ValueError(f"non-finite number {name}")
-
-    try:
-        return json.loads(text, parse_constant=no_constants)
-    except (ValueError, RecursionError) as exc:
-        raise ValueError(f"{what}: not valid JSON ({str(exc)[:200]})") from None
-
-
-def _names(d, key, what, *, length=None, allow_empty=False, within=None):
-    v = d.get(key)
-    if not isinstance(v, list) or not all(isinstance(n, str) for n in v):
-        raise ValueError(f"{what}: '{key}' must be a list of strings, got {_short(v)}")
-    if not allow_empty and not v:
-        raise ValueError(f"{what}: '{key}' must not be empty")
-    if len(v) > MAX_STATE_DIM:
-        raise ValueError(f"{what}: '{key}' has {len(v)} entries, at most {MAX_STATE_DIM}")
-    if length is not None and len(v) != length:
-        raise ValueError(f"{what}: '{key}' has {len(v)} entries, expected {length}")
-    if any(not n or len(n) > MAX_NAME_CHARS for n in v):
-        raise ValueError(f"{what}: '{key}' entries must be 1-{MAX_NAME_CHARS} characters")
-    if within is None and len(set(v)) != len(v):
-        raise ValueError(f"{what}: '{key}' has duplicate names {v}")
-    if within is not None:
-        unknown = [n for n in v if n not in within]
-        if unknown or len(set(v)) != len(v):
-            raise ValueError(
-                f"{what}: '{key}' must be distinct names of state_names {list(within)}, got {v}"
-            )
-    return v
-
-
-def _number(v):
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
-
-def _numbers(d, key, what, *, length=None, bound=MAX_ABS):
-    v = d.get(key)
-    if not isinstance(v, list) or not v or not all(_number(x) for x in v):
-        raise ValueError(
-            f"{what}: '{key}' must be a non-empty list of finite numbers, got {_short(v)}"
-        )
-    if length is not None and len(v) != length:
-        raise ValueError(f"{what}: '{key}' has {len(v)} entries, expected {length}")
-    if any(abs(x) > bound for x in v):
-        raise ValueError(f"{what}: '{key}' exceeds the magnitude bound {bound:g}")
-    return v
-
-
-def _short(v):
-    text = json.dumps(v) if not isinstance(v, str) else repr(v)
-    return text if len(text) <= 80 else text[:77] + "..."
-
-
-def parse_description(text, role=None):
-    """The JSON task description published by a simulator, validated field by field.
-
-    Every field a node uses is checked for type, length and consistency (names of
-    ``angle_names`` and ``subspace`` among ``state_names``, bounds per state, distinct
-    finite actions within ``MAX_ABS``); ``role``, if given, must match. Raises
-    ``ValueError`` naming the field.
-    """
-    what = "task description"
-    d = _json(text, what)
-    if not isinstance(d, dict):
-        raise ValueError(f"{what}: expected a JSON object, got {type(d).__name__}")
-    missing = [
-        k
-        for k in (
-            "role",
-            "kind",
-            "state_names",
-            "angle_names",
-            "actions",
-            "dt",
-            "state_low",
-            "state_high",
-            "subspace",
-            "features",
-        )
-        if k not in d
-    ]
-    if missing:
-        raise ValueError(f"{what}: missing keys {missing}")
-    if not isinstance(d["role"], str) or d["role"] not in ROLES:
-        raise ValueError(f"{what}: 'role' must be one of {list(ROLES)}, got {_short(d['role'])}")
-    if role is not None and d["role"] != role:
-        raise ValueError(f"{what}: 'role' is {d['role']!r} on the {role} topic")
-    if not isinstance(d["kind"], str) or d["kind"] not in SYSTEMS:
-        raise ValueError(f"{what}: 'kind' must be one of {list(SYSTEMS)}, got {_short(d['kind'])}")
-    names = _names(d, "state_names", what)
-    if "state_units" in d:
-        _units(d, what, len(names))
-    _names(d, "angle_names", what, allow_empty=True, within=names)
-    _names(d, "subspace", what, within=names)
-    actions = _numbers(d, "actions", what)
-    if len(actions) > MAX_ACTIONS or len(set(actions)) != len(actions):
-        raise ValueError(
-            f"{what}: 'actions' must be 1-{MAX_ACTIONS} distinct values, got {_short(actions)}"
-        )
-    if not _number(d["dt"]) or not 0 < d["dt"] <= MAX_DT:
-        raise ValueError(
-            f"{what}: 'dt' must be a number in (0, {MAX_DT:g}] s, got {_short(d['dt'])}"
-        )
-    substeps = d.get("substeps", 1)
-    if (
-        not isinstance(substeps, int)
-        or isinstance(substeps, bool)
-        or not 1 <= substeps <= MAX_SUBSTEPS
-    ):
-        raise ValueError(
-            f"{what}: 'substeps' must be an integer in [1, {MAX_SUBSTEPS}], got {_short(substeps)}"
-        )
-    low = _numbers(d, "state_low", what, length=len(names))
-    high = _numbers(d, "state_high", what, length=len(names))
-    if any(h <= lo for lo, h in zip(low, high)):
-        raise ValueError(f"{what}: every 'state_high' entry must exceed 'state_low'")
-    if not isinstance(d["features"], str) or d["features"] not in FEATURE_SETS:
-        raise ValueError(
-            f"{what}: 'features' must be one of {list(FEATURE_SETS)}, got {_short(d['features'])}"
-        )
-    for key in ("seed", "samples", "transitions"):
-        v = d.get(key, 0)
-        if not isinstance(v, int) or isinstance(v, bool) or v < 0:
-            raise ValueError(f"{what}: '{key}' must be a non-negative integer, got {_short(v)}")
-    return d
-
-
-def _units(d, what, length):
-    v = d["state_units"]
-    if not isinstance(v, list) or len(v) != length or not all(isinstance(u, str) for u in v):
-        raise ValueError(
-            f"{what}: 'state_units' must be a list of {length} strings, got {_short(v)}"
-        )
-
-
-def same_task(a, b):
-    """Whether two validated descriptions describe the same task (ignoring key order)."""
-    return json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
-
-
-def space_from_json(text, what):
-    """A StateSpace from the JSON object ``{"state_names", "angle_names", "subspace"}``."""
-    d = _json(text, what)
-    if not isinstance(d, dict) or set(d) != {"state_names", "angle_names", "subspace"}:
-        raise ValueError(
-            f"{what}: expected an object with exactly state_names, angle_names, "
-            f"subspace, got {_short(d)}"
-        )
-    names = _names(d, "state_names", what)
-    _names(d, "angle_names", what, allow_empty=True, within=names)
-    _names(d, "subspace", what, within=names)
-    return StateSpace(d["state_names"], d["angle_names"], d["subspace"])
-
-
-def space_matches(space, desc):
-    """Whether a StateSpace is the one of a task description."""
-    return (
-        list(space.state_names) == desc["state_names"]
-        and list(space.angle_names) == desc["angle_names"]
-        and list(space.subspace) == desc["subspace"]
-    )
-
-
-def check_actions(values, actions, what):
-    """``values`` (any shape) must all be members of the action set ``actions``."""
-    actions = np.asarray(actions, dtype=np.float64)
-    ok = np.isclose(np.asarray(values)[..., None], actions, rtol=0.0, atol=1e-9).any(axis=-1)
-    if not ok.all():
-        bad = np.asarray(values)[~ok]
-        raise ValueError(
-            f"{what}: {bad.size} action(s) not in the action set "
-            f"{actions.tolist()} (first: {bad.ravel()[0]:g})"
-        )
-
-
-def tag_int(tags, key, default, low, high):
-    """The integer value of a ``key:value`` tag within [low, high], or ``default``."""
-    raw = tag_value(tags, key)
-    if raw is None:
-        return default
-    try:
-        v = int(raw)
-    except ValueError:
-        raise ValueError(f"tag '{key}:{raw[:40]}' is not an integer") from None
-    if not low <= v <= high:
-        raise ValueError(f"tag '{key}:{v}' out of range [{low}, {high}]")
-    return v
 
 
 def guarded(node, what, callback):
@@ -496,8 +255,8 @@ class RemoteSystem(System):
         self.client, self.timeout = client, timeout
 
     def _model(self, s, u):
-        out = self.client.query(np.concatenate([s, u[:, None]], axis=1), timeout=self.timeout)
-        return out[:, :-1], out[:, -1]
+        out = self.client.query(messages.encode_model_request(s, u), timeout=self.timeout)
+        return messages.decode_model_reply(out)
 
     def _integrate(self, s, u):
         return self._wrap(np.array(self._model(s, u)[0]))
@@ -520,12 +279,3 @@ class RemotePolicy:
 
     def predict(self, states):
         return self.client.query(np.asarray(states, dtype=np.float64), timeout=self.timeout)[:, 0]
-
-
-def tag_value(tags, key, default=None):
-    """The value of the first ``key:value`` tag, or ``default``."""
-    prefix = key + ":"
-    for t in tags:
-        if t.startswith(prefix):
-            return t[len(prefix) :]
-    return default

@@ -16,41 +16,39 @@ Serves:
               with autostart (default) the run starts by itself when they are
 """
 
-import json
 import sys
 import threading
 import time
 
 import numpy as np
 from rclpy.node import Node
-from std_msgs.msg import Float64MultiArray, String
-from std_srvs.srv import Trigger
 
 from cst_ros.core import experiment
 from cst_ros.nodes.common import (
     EXPERIMENT_PARAMS,
     FVI_PARAMS,
-    MODEL_REPLY,
-    MODEL_REQUEST,
+    RemotePolicy,
+    RemoteSystem,
+    guarded,
+    introspect,
+    make_setup,
+    role_params,
+)
+from cst_ros.ros import messages as wire
+from cst_ros.ros.messages import (
+    MODEL,
     PI_TR,
+    PI_TR_RPC,
     PROGRESS,
     PSI,
     RESULT,
+    RUN,
     TASK_DESCRIPTION,
-    RemotePolicy,
-    RemoteSystem,
-    check_actions,
-    guarded,
-    introspect,
-    latched_qos,
-    make_setup,
     parse_description,
-    role_params,
     same_task,
 )
-from cst_ros.ros.arrays import MAX_ABS, batch_to_msg, msg_to_batch
 from cst_ros.ros.params import Param, declare_params
-from cst_ros.ros.rpc import ArrayRpcClient
+from cst_ros.ros.rpc import client
 from cst_ros.ros.runner import run_node
 
 MODES = ("source", "transfer", "no_transfer", "uniform")
@@ -72,7 +70,7 @@ class FviNode(Node):
                 Param("autostart", True, "start as soon as the inputs are there"),
                 Param(
                     "pi_tr_prefix",
-                    "/" + PI_TR,
+                    "/" + PI_TR.name,
                     "transfer_node's pi_tr topic prefix",
                     read_only=True,
                 ),
@@ -84,23 +82,28 @@ class FviNode(Node):
         self.armed = False  # ~/run was called before the inputs arrived
         self.lock = threading.Lock()
         self.create_subscription(
-            String, TASK_DESCRIPTION, guarded(self, TASK_DESCRIPTION, self._on_desc), latched_qos()
+            TASK_DESCRIPTION.msg_type,
+            TASK_DESCRIPTION.name,
+            guarded(self, TASK_DESCRIPTION.name, self._on_desc),
+            TASK_DESCRIPTION.profile(subscriber=True),
         )
-        self.model = ArrayRpcClient(MODEL_REQUEST, MODEL_REPLY, node=self)
+        self.model = client(MODEL, self)
         self.policy_client = None
         if self.mode == "transfer":
             prefix = self.values["pi_tr_prefix"]
             self.create_subscription(
-                Float64MultiArray, prefix, guarded(self, prefix, self._on_pi_tr), latched_qos()
+                PI_TR.msg_type, prefix, guarded(self, prefix, self._on_pi_tr), PI_TR.profile()
             )
-            self.policy_client = ArrayRpcClient(prefix + "/request", prefix + "/reply", node=self)
-        self.psi_pub = self.create_publisher(Float64MultiArray, "~/" + PSI, latched_qos())
-        # transient local: a writer can match the recorder's reader later than the launch's
-        # start gate sees that reader (measured: 12 of 17 progress messages missing in 1 of
-        # 20 soak runs, no loss event); its history then still reaches the recorder
-        self.progress_pub = self.create_publisher(String, "~/" + PROGRESS, latched_qos(100))
-        self.result_pub = self.create_publisher(String, "~/" + RESULT, latched_qos())
-        introspect(self, self.create_service(Trigger, "~/run", self._run_srv))
+            self.policy_client = client(PI_TR_RPC, self, prefix=prefix)
+        self.psi_pub = self.create_publisher(PSI.msg_type, PSI.name, PSI.profile())
+        # progress is latched(100): a writer can match the recorder's reader later than the
+        # launch's start gate sees that reader (measured: 12 of 17 progress messages missing
+        # in 1 of 20 soak runs, no loss event); its history then still reaches the recorder
+        self.progress_pub = self.create_publisher(
+            PROGRESS.msg_type, PROGRESS.name, PROGRESS.profile()
+        )
+        self.result_pub = self.create_publisher(RESULT.msg_type, RESULT.name, RESULT.profile())
+        introspect(self, self.create_service(RUN.msg_type, RUN.name, self._run_srv))
         waiting = "task description" + (" and pi_tr" if self.mode == "transfer" else "")
         self.get_logger().info(f"mode {self.mode}: waiting for the {waiting}")
 
@@ -126,14 +129,10 @@ class FviNode(Node):
     def _on_pi_tr(self, msg):
         # Only a signal that pi_tr exists (the run queries it over RPC), but a malformed
         # one must not start a run that is bound to fail
-        rows = msg_to_batch(msg, max_abs=MAX_ABS)
         if self.desc is not None:
-            d = len(self.desc["state_names"])
-            if rows.shape[1] != d + 1:
-                raise ValueError(
-                    f"expected rows [s2 ({d}), a2 (1)] = {d + 1} columns, got {rows.shape[1]}"
-                )
-            check_actions(rows[:, d], self.desc["actions"], "column a2")
+            wire.decode_pi_tr(msg, self.desc)
+        else:
+            wire.pi_tr_ready(msg)
         self.pi_tr_ready = True
         self._maybe_start()
 
@@ -177,26 +176,22 @@ class FviNode(Node):
         except Exception as exc:  # noqa: BLE001 - reported on ~/result; the node keeps serving
             self.get_logger().error(f"{self.mode} run failed: {exc}")
             self.result_pub.publish(
-                String(
-                    data=json.dumps(
-                        {"mode": self.mode, "error": str(exc), "run_id": self.values["run_id"]}
-                    )
+                wire.encode_json(
+                    {"mode": self.mode, "error": str(exc), "run_id": self.values["run_id"]}
                 )
             )
 
     def _progress(self, t0):
         def cb(outer, backups, delta, psi):
             self.progress_pub.publish(
-                String(
-                    data=json.dumps(
-                        {
-                            "mode": self.mode,
-                            "outer": outer,
-                            "backups": backups,
-                            "delta": delta,
-                            "seconds": time.perf_counter() - t0,
-                        }
-                    )
+                wire.encode_json(
+                    {
+                        "mode": self.mode,
+                        "outer": outer,
+                        "backups": backups,
+                        "delta": delta,
+                        "seconds": time.perf_counter() - t0,
+                    }
                 )
             )
             self.get_logger().info(
@@ -241,12 +236,7 @@ class FviNode(Node):
                 initial_samples=initial,
             )
             psi = np.array(result["psi_alg4"])
-        self.psi_pub.publish(
-            batch_to_msg(
-                psi[None, :],
-                tags=[f"features:{self.values[self.role + '.features']}", f"mode:{self.mode}"],
-            )
-        )
+        self.psi_pub.publish(wire.encode_psi(psi, self.values[self.role + ".features"], self.mode))
         result.update(
             mode=self.mode,
             seed=seed,
@@ -254,7 +244,7 @@ class FviNode(Node):
             run_id=self.values["run_id"],
             wall_seconds=time.perf_counter() - t0,
         )
-        self.result_pub.publish(String(data=json.dumps(result)))
+        self.result_pub.publish(wire.encode_json(result))
         key = "source_final_reward" if self.mode == "source" else "alg4_final_reward"
         self.get_logger().info(
             f"{self.mode} done in {result['wall_seconds']:.2f} s: final-state "

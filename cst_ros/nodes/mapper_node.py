@@ -13,88 +13,51 @@ Serves:
 chi is learned automatically once n1 and n2 transitions have arrived.
 """
 
-import json
 import sys
 import threading
 import time
 
 import numpy as np
 from rclpy.node import Node
-from std_msgs.msg import Float64MultiArray, String
-from std_srvs.srv import Trigger
 
 from cst_ros.core.inter_state_mapping import StateSpace
 from cst_ros.nodes.common import (
-    CHI,
-    CHI_REPLY,
-    CHI_REQUEST,
     EXPERIMENT_PARAMS,
     MAPPING_PARAMS,
     MAX_EARLY_BATCHES,
-    MAX_FIRST_ROW,
-    TASK_DESCRIPTION,
-    TRANSITIONS,
     Diagnostics,
-    check_actions,
     guarded,
     introspect,
-    latched_qos,
     make_setup,
-    parse_description,
-    same_task,
-    tag_int,
     trigger_reply,
 )
-from cst_ros.ros.arrays import MAX_ABS, batch_to_msg, msg_tags, msg_to_batch
+from cst_ros.ros import messages as wire
+from cst_ros.ros.messages import (
+    CHI,
+    CHI_DIAGNOSTICS,
+    CHI_RPC,
+    LEARN,
+    TASK_DESCRIPTION,
+    TRANSITIONS,
+    batch_key,
+    contiguous_rows,
+    ordered_rows,
+    parse_description,
+    same_task,
+)
 from cst_ros.ros.params import Param, declare_params
-from cst_ros.ros.rpc import ArrayRpcServer
+from cst_ros.ros.rpc import serve
 from cst_ros.ros.runner import run_node
 
 ROLES = ("source", "target")
 
-
-_UNTAGGED = 1 << 62  # keys of batches without a first_row tag: after all tagged ones
 # Rows held beyond 2 n while waiting for a gap to close: stray publishers cannot grow
 # the mapper's memory without bound.
 _SLACK_ROWS = 100_000
 
 
-def _contiguous_rows(batches):
-    """Rows usable in the sender's order: tagged ones from row 0 up to a gap, plus untagged."""
-    n = 0
-    for first in sorted(k for k in batches if k < _UNTAGGED):
-        if first != n:
-            break
-        n += batches[first].shape[0]
-    return n + sum(b.shape[0] for k, b in batches.items() if k >= _UNTAGGED)
-
-
 def space_of(desc):
     return StateSpace(desc["state_names"], desc["angle_names"], desc["subspace"])
-
-
-def chi_msg(chi, source_desc, target_desc):
-    """chi as a latched message: its training set plus what is needed to rebuild it."""
-    X, Y = chi.training_set()
-    tags = [
-        f"x_dim:{X.shape[1]}",
-        f"y_dim:{Y.shape[1]}",
-        "lwr:"
-        + json.dumps(
-            {"n_neighbors": chi.n_neighbors, "bandwidth": chi.bandwidth, "ridge": chi.ridge}
-        ),
-        "source_space:" + json.dumps(space_dict(space_of(source_desc))),
-        "target_space:" + json.dumps(space_dict(space_of(target_desc))),
-    ]
-    return batch_to_msg(np.concatenate([X, Y], axis=1), tags=tags)
-
-
-def space_dict(sp):
-    return {
-        "state_names": list(sp.state_names),
-        "angle_names": list(sp.angle_names),
-        "subspace": list(sp.subspace),
-    }
 
 
 class MapperNode(Node):
@@ -133,22 +96,23 @@ class MapperNode(Node):
         self.chi = None
         self.last_error = None
         for r in ROLES:
+            desc_topic, trans_topic = f"{r}/{TASK_DESCRIPTION.name}", f"{r}/{TRANSITIONS.name}"
             self.create_subscription(
-                String,
-                f"{r}/{TASK_DESCRIPTION}",
-                guarded(self, f"{r}/{TASK_DESCRIPTION}", lambda m, r=r: self._on_desc(r, m)),
-                latched_qos(),
+                TASK_DESCRIPTION.msg_type,
+                desc_topic,
+                guarded(self, desc_topic, lambda m, r=r: self._on_desc(r, m)),
+                TASK_DESCRIPTION.profile(subscriber=True),
             )
             self.create_subscription(
-                Float64MultiArray,
-                f"{r}/{TRANSITIONS}",
-                guarded(self, f"{r}/{TRANSITIONS}", lambda m, r=r: self._on_transitions(r, m)),
-                latched_qos(1000),
+                TRANSITIONS.msg_type,
+                trans_topic,
+                guarded(self, trans_topic, lambda m, r=r: self._on_transitions(r, m)),
+                TRANSITIONS.profile(subscriber=True),
             )
-        self.chi_pub = self.create_publisher(Float64MultiArray, CHI, latched_qos())
-        self.diagnostics = Diagnostics(self, "chi/diagnostics", "cst_ros/mapper/chi")
-        self.server = ArrayRpcServer(self, CHI_REQUEST, CHI_REPLY, self._query)
-        introspect(self, self.create_service(Trigger, "~/learn", self._learn_srv))
+        self.chi_pub = self.create_publisher(CHI.msg_type, CHI.name, CHI.profile())
+        self.diagnostics = Diagnostics(self, CHI_DIAGNOSTICS, "cst_ros/mapper/chi")
+        self.server = serve(self, CHI_RPC, self._query)
+        introspect(self, self.create_service(LEARN.msg_type, LEARN.name, self._learn_srv))
         self.get_logger().info(
             f"waiting for {self.need['source']} source and "
             f"{self.need['target']} target transitions"
@@ -169,7 +133,9 @@ class MapperNode(Node):
             self.desc[role] = desc
             early, self.early[role] = self.early[role], []
         for m in early:  # batches that overtook the description on another topic
-            guarded(self, f"{role}/{TRANSITIONS}", lambda m, r=role: self._on_transitions(r, m))(m)
+            guarded(
+                self, f"{role}/{TRANSITIONS.name}", lambda m, r=role: self._on_transitions(r, m)
+            )(m)
 
     def _on_transitions(self, role, msg):
         with self.lock:
@@ -182,10 +148,7 @@ class MapperNode(Node):
                     )
                 self.early[role].append(msg)
                 return
-        d_s = len(d["state_names"])
-        rows = msg_to_batch(msg, dim=2 * d_s + 1, max_abs=MAX_ABS)
-        check_actions(rows[:, d_s], d["actions"], "column a")
-        first = tag_int(msg_tags(msg), "first_row", -1, 0, MAX_FIRST_ROW)
+        rows, first = wire.decode_transitions(msg, d)
         with self.lock:
             if self.count[role] >= self.need[role]:
                 return  # enough rows: later ones are never used, so memory stays bounded
@@ -195,10 +158,9 @@ class MapperNode(Node):
                     f"already holding {held} {role} rows for n={self.need[role]} "
                     f"without a gap-free sequence from first_row:0; batch dropped"
                 )
-            if first < 0:  # a batch from some other publisher: append in arrival order
-                first = _UNTAGGED + len(self.batches[role])
-            self.batches[role].setdefault(first, np.array(rows))
-            self.count[role] = _contiguous_rows(self.batches[role])
+            key = batch_key(first, len(self.batches[role]))  # untagged: in arrival order
+            self.batches[role].setdefault(key, np.array(rows))
+            self.count[role] = contiguous_rows(self.batches[role])
             ready = all(self.count[r] >= self.need[r] for r in ROLES) and self.chi is None
         if ready:
             try:
@@ -214,12 +176,7 @@ class MapperNode(Node):
                     "no transitions of both tasks yet: "
                     + ", ".join(f"{r} {self.count[r]}/{self.need[r]}" for r in ROLES)
                 )
-            data = {
-                r: np.concatenate([self.batches[r][k] for k in sorted(self.batches[r])])[
-                    : self.need[r]
-                ]
-                for r in ROLES
-            }
+            data = {r: ordered_rows(self.batches[r])[: self.need[r]] for r in ROLES}
             desc = dict(self.desc)
         setup = make_setup(
             self.values,
@@ -232,7 +189,7 @@ class MapperNode(Node):
         chi = setup.mapping().fit(src[:, :d1], src[:, d1 + 1 :], tgt[:, :d2], tgt[:, d2 + 1 :])
         fit_seconds = time.perf_counter() - t0
         self.chi = chi
-        self.chi_pub.publish(chi_msg(chi, desc["source"], desc["target"]))
+        self.chi_pub.publish(wire.encode_chi(chi, desc["source"], desc["target"]))
         diag = {**chi.diagnostics(), "fit_seconds": fit_seconds}
         self.diagnostics.publish(f"chi learned from n1={src.shape[0]}, n2={tgt.shape[0]}", diag)
         self.get_logger().info(

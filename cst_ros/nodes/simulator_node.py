@@ -14,33 +14,32 @@ Serves:
 """
 
 import inspect
-import json
 import sys
 
 import numpy as np
 from rclpy.node import Node
-from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray, String
-from std_srvs.srv import Trigger
 
 from cst_ros.core import experiment
 from cst_ros.core.systems import SYSTEMS, make_system
 from cst_ros.nodes.common import (
     EXPERIMENT_PARAMS,
-    MODEL_REPLY,
-    MODEL_REQUEST,
-    TASK_DESCRIPTION,
-    TRANSITIONS,
-    check_actions,
     guarded,
     introspect,
-    latched_qos,
-    reliable_qos,
     role_params,
 )
-from cst_ros.ros.arrays import as_batch, batch_to_msg, joint_state_msg
+from cst_ros.ros import messages as wire
+from cst_ros.ros.arrays import as_batch, joint_state_msg
+from cst_ros.ros.messages import (
+    COMMANDS,
+    JOINT_STATES,
+    MODEL,
+    PUBLISH_TRANSITIONS,
+    RESET,
+    TASK_DESCRIPTION,
+    TRANSITIONS,
+)
 from cst_ros.ros.params import Param, declare_params
-from cst_ros.ros.rpc import ArrayRpcServer
+from cst_ros.ros.rpc import serve
 from cst_ros.ros.runner import run_node
 
 _MAX_BATCHES = 1000  # transient-local history: every batch of a run reaches late joiners
@@ -139,8 +138,10 @@ class SimulatorNode(Node):
         self.system = make_system(kind, **{k[len(prefix) :]: v for k, v in sys_vals.items()})
         self.space = self.system.space(self.values[f"{role}.subspace"])  # validates names
 
-        self.desc_pub = self.create_publisher(String, TASK_DESCRIPTION, latched_qos())
-        self.desc_pub.publish(String(data=json.dumps(self.description())))
+        self.desc_pub = self.create_publisher(
+            TASK_DESCRIPTION.msg_type, TASK_DESCRIPTION.name, TASK_DESCRIPTION.profile()
+        )
+        self.desc_pub.publish(wire.encode_task_description(self.description()))
 
         n = self.values["n_transitions"] or self.values["samples"]
         S, A, Sn = self.system.sample_transitions(
@@ -155,7 +156,9 @@ class SimulatorNode(Node):
                 f"subscriber that joins late misses the first ones; raise batch_size"
             )
             depth = _MAX_BATCHES
-        self.trans_pub = self.create_publisher(Float64MultiArray, TRANSITIONS, latched_qos(depth))
+        self.trans_pub = self.create_publisher(
+            TRANSITIONS.msg_type, TRANSITIONS.name, TRANSITIONS.profile(depth)
+        )
         started = self.values["publish_transitions"] and self.values["autostart"]
         self._next_row = 0 if started else n
         self._published = started
@@ -164,21 +167,28 @@ class SimulatorNode(Node):
         )
 
         self.add_post_set_parameters_callback(self._on_params_set)
-        self.model = ArrayRpcServer(self, MODEL_REQUEST, MODEL_REPLY, self._model)
-        introspect(self, self.create_service(Trigger, "~/reset", self._reset))
-        introspect(self, self.create_service(Trigger, "~/publish_transitions", self._republish))
+        self.model = serve(self, MODEL, self._model)
+        introspect(self, self.create_service(RESET.msg_type, RESET.name, self._reset))
+        introspect(
+            self,
+            self.create_service(
+                PUBLISH_TRANSITIONS.msg_type, PUBLISH_TRANSITIONS.name, self._republish
+            ),
+        )
 
         self.live_rng = np.random.default_rng(self.values["seed"])  # resets are reproducible
         self.state = self.system.sample_states(self.live_rng, 1)
         self.command = 0.0
         # 100 (20 s at 5 Hz), not 10: while RPC batches flood the recorder a lost sample is
         # repaired only after a heartbeat; a keep-last 10 writer had replaced it by then
-        self.js_pub = self.create_publisher(JointState, "joint_states", reliable_qos(100))
+        self.js_pub = self.create_publisher(
+            JOINT_STATES.msg_type, JOINT_STATES.name, JOINT_STATES.profile()
+        )
         self.create_subscription(
-            Float64MultiArray,
-            "commands",
-            guarded(self, "commands", self._on_command),
-            reliable_qos(10),
+            COMMANDS.msg_type,
+            COMMANDS.name,
+            guarded(self, COMMANDS.name, self._on_command),
+            COMMANDS.profile(),
         )
         if self.values["live"]:
             self.create_timer(self.system.dt, self._live_step)
@@ -211,9 +221,7 @@ class SimulatorNode(Node):
         self._published = True
         rows = self.transitions[self._next_row : self._next_row + self.values["batch_size"]]
         self.trans_pub.publish(
-            batch_to_msg(
-                rows, tags=[f"first_row:{self._next_row}", f"total:{self.transitions.shape[0]}"]
-            )
+            wire.encode_transitions(rows, self._next_row, self.transitions.shape[0])
         )
         self._next_row += rows.shape[0]
 
@@ -240,28 +248,16 @@ class SimulatorNode(Node):
 
     # -- model RPC --------------------------------------------------------------------
     def _model(self, batch):
-        d = self.system.state_dim
-        if batch.shape[1] != d + 1:
-            raise ValueError(
-                f"model query: expected rows [s ({d}), a (1)] = {d + 1} columns, "
-                f"got {batch.shape[1]}"
-            )
-        s, a = batch[:, :d], batch[:, d]
-        # the live system (commands) accepts only A; a model answering other forces would
-        # let a caller learn dynamics no controller can use
-        check_actions(a, self.system.actions, "model query: column a")
-        return np.concatenate([self.system.step(s, a), self.system.reward(s)[:, None]], axis=1)
+        # actions only in A: the live system (commands) accepts only A; a model answering
+        # other forces would let a caller learn dynamics no controller can use
+        s, a = wire.decode_model_request(
+            batch, {"state_names": self.system.state_names, "actions": self.system.actions}
+        )
+        return wire.encode_model_reply(self.system.step(s, a), self.system.reward(s))
 
     # -- live system (ros2_control conventions) ------------------------------------------
     def _on_command(self, msg):
-        # ros2_control's forward controllers read only data; the layout is not checked
-        if len(msg.data) != 1 or not np.isfinite(msg.data[0]):
-            raise ValueError(
-                f"expected data = [force] with 1 finite value, got "
-                f"{list(msg.data)[:4]}; command ignored"
-            )
-        check_actions(np.array(msg.data), self.system.actions, "commands (ignored)")
-        self.command = float(msg.data[0])
+        self.command = wire.decode_command(msg, self.system.actions)
 
     def _live_step(self):
         self.state = self.system.step(self.state, self.command)

@@ -13,113 +13,46 @@ Serves:
   ~/rebuild                      std_srvs/Trigger: build pi_tr again from the latest inputs
 """
 
-import json
 import sys
 import threading
 import time
 
 import numpy as np
 from rclpy.node import Node
-from std_msgs.msg import Float64MultiArray, String
-from std_srvs.srv import Trigger
 
 from cst_ros.core.experiment import learn_pi_tr
-from cst_ros.core.features import FEATURE_SETS, Features
-from cst_ros.core.inter_state_mapping import InterStateMapping
+from cst_ros.core.features import Features
 from cst_ros.core.policies import GreedyPolicy
 from cst_ros.nodes.common import (
-    CHI,
     EXPERIMENT_PARAMS,
     MAPPING_PARAMS,
-    MODEL_REPLY,
-    MODEL_REQUEST,
-    PI_TR,
-    PI_TR_REPLY,
-    PI_TR_REQUEST,
-    TASK_DESCRIPTION,
     TRANSFER_PARAMS,
     Diagnostics,
     RemoteSystem,
     guarded,
     introspect,
-    latched_qos,
     make_setup,
-    parse_description,
-    same_task,
-    space_from_json,
-    space_matches,
-    tag_int,
-    tag_value,
     trigger_reply,
 )
-from cst_ros.ros.arrays import MAX_ABS, MAX_ABS_PSI, MAX_COLS, batch_to_msg, msg_tags, msg_to_batch
+from cst_ros.ros import messages as wire
+from cst_ros.ros.messages import (
+    CHI,
+    MODEL,
+    PI_TR,
+    PI_TR_DIAGNOSTICS,
+    PI_TR_RPC,
+    PSI,
+    REBUILD,
+    TASK_DESCRIPTION,
+    parse_description,
+    same_task,
+    space_matches,
+)
 from cst_ros.ros.params import Param, declare_params
-from cst_ros.ros.rpc import ArrayRpcClient, ArrayRpcServer
+from cst_ros.ros.rpc import client, serve
 from cst_ros.ros.runner import run_node
 
 ROLES = ("source", "target")
-
-
-def _lwr_settings(text):
-    d = json.loads(text) if isinstance(text, str) else None
-    if not isinstance(d, dict) or set(d) != {"n_neighbors", "bandwidth", "ridge"}:
-        raise ValueError(
-            "chi message: tag lwr must be a JSON object with n_neighbors, bandwidth, ridge"
-        )
-    k, h, r = d["n_neighbors"], d["bandwidth"], d["ridge"]
-    if not isinstance(k, int) or isinstance(k, bool) or not 1 <= k <= 10_000:
-        raise ValueError(
-            f"chi message: lwr n_neighbors must be an integer in [1, 10000], got {k!r}"
-        )
-    for name, v, ok in (
-        ("bandwidth", h, h is None or _positive(h)),
-        ("ridge", r, _positive(r) or r == 0),
-    ):
-        if not ok:
-            raise ValueError(f"chi message: lwr {name} must be a finite number > 0, got {v!r}")
-    return d
-
-
-def _positive(v):
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and 0 < v < float("inf")
-
-
-def chi_from_msg(msg, values):
-    """Rebuild chi (an InterStateMapping) from the mapper's latched message, validated."""
-    tags = msg_tags(msg)
-    spaces = [tag_value(tags, k) for k in ("source_space", "target_space")]
-    lwr = tag_value(tags, "lwr")
-    if None in spaces or lwr is None:
-        raise ValueError(
-            "chi message: expected tags x_dim, y_dim, lwr, source_space, target_space"
-        )
-    src, tgt = (
-        space_from_json(s, f"chi message: tag {k}")
-        for s, k in zip(spaces, ("source_space", "target_space"))
-    )
-    try:
-        lwr = _lwr_settings(lwr)
-    except (json.JSONDecodeError, RecursionError):
-        raise ValueError("chi message: tag lwr is not JSON") from None
-    # the embedding (angles as cos, sin) fixes both widths; the tags must agree
-    x_want, y_want = (sp.dim + len(sp.angle_names) for sp in (tgt, src))
-    x_dim = tag_int(tags, "x_dim", None, 1, MAX_COLS)
-    y_dim = tag_int(tags, "y_dim", y_want, 1, MAX_COLS)
-    if (x_dim, y_dim) != (x_want, y_want):
-        raise ValueError(
-            f"chi message: x_dim/y_dim {x_dim}/{y_dim} do not match the spaces' "
-            f"embedded widths {x_want}/{y_want}"
-        )
-    rows = msg_to_batch(msg, dim=x_dim + y_dim, max_abs=MAX_ABS)
-    chi = InterStateMapping(
-        src,
-        tgt,
-        beta1=values["mapping.beta1"],
-        n_neighbors=lwr["n_neighbors"],
-        bandwidth=lwr["bandwidth"],
-        ridge=lwr["ridge"],
-    )
-    return chi.set_training_set(rows[:, :x_dim], rows[:, x_dim:])
 
 
 def consistency_problem(inputs):
@@ -177,27 +110,25 @@ class TransferNode(Node):
         self.pi_tr = None
         # one executor thread (run_node): a build delays queries instead of racing them
         for r in ROLES:
+            topic = f"{r}/{TASK_DESCRIPTION.name}"
             self.create_subscription(
-                String,
-                f"{r}/{TASK_DESCRIPTION}",
-                guarded(self, f"{r}/{TASK_DESCRIPTION}", lambda m, r=r: self._on_desc(r, m)),
-                latched_qos(),
+                TASK_DESCRIPTION.msg_type,
+                topic,
+                guarded(self, topic, lambda m, r=r: self._on_desc(r, m)),
+                TASK_DESCRIPTION.profile(subscriber=True),
             )
         self.create_subscription(
-            Float64MultiArray, CHI, guarded(self, CHI, self._on_chi), latched_qos()
+            CHI.msg_type, CHI.name, guarded(self, CHI.name, self._on_chi), CHI.profile()
         )
         psi_topic = self.values["source_psi_topic"]
         self.create_subscription(
-            Float64MultiArray, psi_topic, guarded(self, psi_topic, self._on_psi), latched_qos()
+            PSI.msg_type, psi_topic, guarded(self, psi_topic, self._on_psi), PSI.profile()
         )
-        self.models = {
-            r: ArrayRpcClient(f"{r}/{MODEL_REQUEST}", f"{r}/{MODEL_REPLY}", node=self)
-            for r in ROLES
-        }
-        self.pi_pub = self.create_publisher(Float64MultiArray, PI_TR, latched_qos())
-        self.diagnostics = Diagnostics(self, "pi_tr/diagnostics", "cst_ros/transfer/pi_tr")
-        self.server = ArrayRpcServer(self, PI_TR_REQUEST, PI_TR_REPLY, self._query)
-        introspect(self, self.create_service(Trigger, "~/rebuild", self._rebuild_srv))
+        self.models = {r: client(MODEL, self, prefix=f"{r}/{MODEL.name}") for r in ROLES}
+        self.pi_pub = self.create_publisher(PI_TR.msg_type, PI_TR.name, PI_TR.profile())
+        self.diagnostics = Diagnostics(self, PI_TR_DIAGNOSTICS, "cst_ros/transfer/pi_tr")
+        self.server = serve(self, PI_TR_RPC, self._query)
+        introspect(self, self.create_service(REBUILD.msg_type, REBUILD.name, self._rebuild_srv))
         self.get_logger().info(
             "waiting for chi, pi1* (Psi on "
             f"{self.values['source_psi_topic']}) and both task descriptions"
@@ -217,14 +148,10 @@ class TransferNode(Node):
         self._set_input(role, desc)
 
     def _on_chi(self, msg):
-        self._set_input("chi", chi_from_msg(msg, self.values))
+        self._set_input("chi", wire.decode_chi(msg, self.values["mapping.beta1"]))
 
     def _on_psi(self, msg):
-        features = tag_value(msg_tags(msg), "features")
-        if features not in FEATURE_SETS:
-            raise ValueError(f"expected a 'features:<kind>' tag with kind in {list(FEATURE_SETS)}")
-        psi = msg_to_batch(msg, rows=1, max_abs=MAX_ABS_PSI)[0].copy()
-        self._set_input("psi", (features, psi))
+        self._set_input("psi", wire.decode_psi(msg))
 
     def _set_input(self, key, value):
         with self.lock:
@@ -264,16 +191,7 @@ class TransferNode(Node):
         if self.values["query_threads"]:
             pi_tr.lwr_.n_jobs = self.values["query_threads"]
         self.pi_tr = pi_tr
-        rows = np.concatenate([pi_tr.states_, pi_tr.actions_[:, None]], axis=1)
-        self.pi_pub.publish(
-            batch_to_msg(
-                rows,
-                tags=[
-                    "action_set:" + json.dumps(pi_tr.action_set_.tolist()),
-                    f"accepted_fraction:{pi_tr.accepted_fraction_:.6f}",
-                ],
-            )
-        )
+        self.pi_pub.publish(wire.encode_pi_tr(pi_tr))
         diag = {
             "m": int(pi_tr.distances_.size),
             "accepted": int(pi_tr.states_.shape[0]),

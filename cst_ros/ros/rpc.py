@@ -39,10 +39,10 @@ from rclpy.context import Context
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException, ShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray
 
 from cst_ros.ros.arrays import MAX_ABS, as_batch, batch_to_msg, msg_tags, msg_to_batch
+from cst_ros.ros.messages import RPC_DEPTH, Service, rpc_qos
 from cst_ros.ros.throttle import ThrottledLog
 
 REQUEST_ID_PREFIX = "request_id:"
@@ -53,10 +53,8 @@ PONG_TAG = "pong"
 # concurrent callers (threads, processes); the server answers the 65th
 # waiting request with 'busy: ...' (ArrayRpcServer).
 QUEUE_LIMIT = 64
-# QoS depth of both RPC topics: 0 = keep all, so that a reliable reader that
-# is not the peer (the bag recorder) gets every request and reply (measured:
-# keep-last 64 lost 20-26 messages to the recorder in 2 of 4 launches).
-DEFAULT_DEPTH = 0
+# QoS depth of both RPC topics: 0 = keep all (cst_ros.ros.messages.rpc_qos)
+DEFAULT_DEPTH = RPC_DEPTH
 # History of a server's request subscription when a keep-last depth is asked
 # for (see ArrayRpcServer).
 INTAKE_DEPTH = 1024
@@ -91,23 +89,6 @@ def begin_shutdown() -> None:
 
 def _park() -> None:
     threading.Event().wait()  # never set: the thread waits for the process to exit
-
-
-def rpc_qos(depth: int = DEFAULT_DEPTH) -> QoSProfile:
-    """QoS of both RPC topics: reliable, volatile, keep last ``depth`` (0: keep all)."""
-    if depth == 0:
-        return QoSProfile(
-            history=HistoryPolicy.KEEP_ALL,
-            depth=1,
-            reliability=ReliabilityPolicy.RELIABLE,
-            durability=DurabilityPolicy.VOLATILE,
-        )
-    return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST,
-        depth=depth,
-        reliability=ReliabilityPolicy.RELIABLE,
-        durability=DurabilityPolicy.VOLATILE,
-    )
 
 
 class RpcError(RuntimeError):
@@ -668,3 +649,29 @@ class ArrayRpcClient:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+# -- the interface the nodes use: a Service spec of cst_ros.ros.messages ----------------------
+# Nodes call only these two, so that a real .srv (rclpy create_service / create_client with
+# a request and response built from the same spec) could replace the topic pair.
+def serve(
+    node: Node,
+    spec: Service,
+    handler: Callable[[np.ndarray], np.ndarray],
+    *,
+    prefix: str | None = None,
+    **kwargs,
+) -> ArrayRpcServer:
+    """Serve ``spec`` in ``node`` (topics ``<prefix or spec.name>/request`` -> ``/reply``);
+    ``kwargs`` as for :class:`ArrayRpcServer`."""
+    request, reply = spec.topics(prefix)
+    return ArrayRpcServer(node, request, reply, handler, **kwargs)
+
+
+def client(
+    spec: Service, node: Node | None = None, *, prefix: str | None = None, **kwargs
+) -> ArrayRpcClient:
+    """A blocking client of ``spec`` (topics under ``prefix`` instead of ``spec.name``, e.g.
+    ``source/model``); ``kwargs`` as for :class:`ArrayRpcClient`."""
+    request, reply = spec.topics(prefix)
+    return ArrayRpcClient(request, reply, node=node, **kwargs)

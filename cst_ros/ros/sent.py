@@ -27,7 +27,7 @@ import threading
 import time
 import weakref
 
-SENT_TOPIC = "/cst_ros/sent"
+SENT_TOPIC = "/cst_ros/sent"  # the table entry is cst_ros.ros.messages.SENT
 _NOT_COUNTED = frozenset({SENT_TOPIC, "/rosout", "/parameter_events"})
 
 _lock = threading.Lock()
@@ -101,47 +101,33 @@ class SentReporter:
     """Publishes this process's counts on ``/cst_ros/sent`` (latched, one per process)."""
 
     def __init__(self, node, period: float = 0.25, run_id: str | None = None):
-        from diagnostic_msgs.msg import DiagnosticArray
-        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+        from cst_ros.ros.messages import SENT
 
         install()
         self.node = node
         if run_id is None:
             run_id = node.get_parameter("run_id").value if node.has_parameter("run_id") else ""
         self.run_id = str(run_id)
-        # keep-last 1 would replace a report the recorder has not acknowledged yet, which
-        # the recorder counts as a lost message; 100 covers any backlog it can have here
-        qos = QoSProfile(
-            history=HistoryPolicy.KEEP_LAST,
-            depth=100,
-            reliability=ReliabilityPolicy.RELIABLE,
-            durability=DurabilityPolicy.TRANSIENT_LOCAL,
-        )
-        self._pub = node.create_publisher(DiagnosticArray, SENT_TOPIC, qos)
+        # latched(100): keep-last 1 would replace a report the recorder has not acknowledged
+        # yet, which the recorder counts as a lost message; 100 covers any backlog here
+        self._pub = node.create_publisher(SENT.msg_type, SENT.name, SENT.profile())
         self._last = None
         self._final = False
         self._timer = node.create_timer(period, self.publish)
 
     def message(self, final: bool = False):
-        from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+        from cst_ros.ros.messages import encode_diagnostics
 
-        values = [KeyValue(key="run_id", value=self.run_id)]
-        values += [
-            KeyValue(key=t, value=f"{c} {first}") for t, (c, first) in sorted(counts().items())
-        ]
-        values += [
-            KeyValue(key=f"matched {t}", value=str(n)) for t, n in sorted(matched().items())
-        ]
-        status = DiagnosticStatus(
-            level=DiagnosticStatus.OK,
-            name=self.node.get_fully_qualified_name(),
+        values = {"run_id": self.run_id}
+        values.update((t, f"{c} {first}") for t, (c, first) in sorted(counts().items()))
+        values.update((f"matched {t}", str(n)) for t, n in sorted(matched().items()))
+        return encode_diagnostics(
+            self.node.get_fully_qualified_name(),
+            "final" if final else "running",
+            values,
+            stamp=self.node.get_clock().now().to_msg(),
             hardware_id=f"pid {os.getpid()}",
-            message="final" if final else "running",
-            values=values,
         )
-        msg = DiagnosticArray(status=[status])
-        msg.header.stamp = self.node.get_clock().now().to_msg()
-        return msg
 
     def publish(self) -> None:
         """Publish the counts if they changed since the last report."""

@@ -1,0 +1,877 @@
+"""The cst_ros wire protocol: every topic and service of the graph, and the codec of each message.
+
+This module is the one home of
+
+* the **topic table** (:data:`TOPICS`): for every topic and service the name the nodes
+  use (relative or private, so that namespaces and remaps apply), the type, the QoS and
+  which executables publish / subscribe (serve / call). The names as launched follow
+  from it and :data:`cst_ros.launch.GRAPH` (:func:`launched_names`); ``msg_docs/`` is
+  checked against this table by ``test/test_msg_docs.py``;
+* the **RPC specs** (:class:`Service`): request/response of float batches, served and
+  called through :func:`cst_ros.ros.rpc.serve` / :func:`cst_ros.ros.rpc.client`;
+* an **encode/decode pair per message kind** (transitions, task description, chi, pi_tr,
+  Psi, progress, result, diagnostics, experiment, model queries). Every decoder is also
+  the message's validator: it returns values a node can use as they are or raises
+  ``ValueError`` with a message that names the field and what was expected;
+* the one rule that orders transition batches (:func:`batch_key`).
+
+The byte layout is that of ``std_msgs/Float64MultiArray`` batches
+(:mod:`cst_ros.ros.arrays`) with ``key:value`` tags, and JSON in ``std_msgs/String``.
+
+Import cost: the ROS 2 launch file imports :mod:`cst_ros.launch`, and through it this
+module, in ros2cli's own Python (numpy and the message packages, no scipy), so the core
+classes that need scipy are imported inside the decoders that build them.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import Float64MultiArray, String
+
+from cst_ros.core.features import FEATURE_SETS
+from cst_ros.ros.arrays import (
+    MAX_ABS,
+    MAX_ABS_PSI,
+    MAX_COLS,
+    batch_to_msg,
+    msg_tags,
+    msg_to_batch,
+)
+from cst_ros.ros.sent import SENT_TOPIC
+
+__all__ = [
+    "TOPICS",
+    "Topic",
+    "Service",
+    "latched_qos",
+    "reliable_qos",
+    "rpc_qos",
+    "resolve",
+    "launched_names",
+    "batch_key",
+    "contiguous_rows",
+    "ordered_rows",
+    "tag_value",
+    "tag_int",
+    "encode_transitions",
+    "decode_transitions",
+    "encode_task_description",
+    "parse_description",
+    "same_task",
+    "space_from_json",
+    "space_matches",
+    "check_actions",
+    "decode_command",
+    "encode_chi",
+    "decode_chi",
+    "chi_rows",
+    "encode_pi_tr",
+    "decode_pi_tr",
+    "encode_psi",
+    "decode_psi",
+    "encode_json",
+    "decode_json_object",
+    "encode_diagnostics",
+    "decode_diagnostics",
+    "encode_experiment",
+    "decode_experiment",
+    "encode_model_request",
+    "decode_model_reply",
+]
+
+# -- QoS ----------------------------------------------------------------------------------
+# RPC topics keep all: a reliable reader that is not the peer (the bag recorder) must get
+# every request and reply (measured: keep-last 64 lost 20-26 messages to the recorder in 2
+# of 4 launches).
+RPC_DEPTH = 0
+
+
+def latched_qos(depth: int = 1) -> QoSProfile:
+    """Reliable + transient local: late subscribers get the last ``depth`` messages."""
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=depth,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL,
+    )
+
+
+def reliable_qos(depth: int = 100) -> QoSProfile:
+    """Reliable + volatile, keep last ``depth``."""
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=depth,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.VOLATILE,
+    )
+
+
+def rpc_qos(depth: int = RPC_DEPTH) -> QoSProfile:
+    """QoS of both RPC topics: reliable, volatile, keep last ``depth`` (0: keep all)."""
+    if depth == 0:
+        return QoSProfile(
+            history=HistoryPolicy.KEEP_ALL,
+            depth=1,
+            reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.VOLATILE,
+        )
+    return reliable_qos(depth)
+
+
+_QOS = {"latched": latched_qos, "reliable": reliable_qos, "rpc": rpc_qos}
+
+
+# -- the topic table ------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Topic:
+    """One topic (or service, ``qos == 'service'``) of the graph.
+
+    Parameters
+    ----------
+    name : str
+        As the node creates it: relative (``task_description``), private (``~/psi``) or
+        absolute (``/diagnostics``).
+    type : str
+        ``pkg/msg/Type`` or ``pkg/srv/Type``.
+    qos : str
+        ``latched(d)``, ``reliable(d)``, ``rpc`` or ``service``, as in msg_docs/README.md;
+        ``latched(depth)`` where the publisher sizes its history at run time.
+    publishers, subscribers : tuple of str
+        Executables (``simulator_node``, ...) or ``launch`` (the ``cst-ros launch``
+        monitor) that publish / subscribe; for a service: servers / clients.
+    page : str
+        The msg_docs page (``topic_chi.md``), or ``README.md#...``.
+    subscriber_qos : str, optional
+        Where the subscription's QoS differs from the publisher's.
+    named_by_subscribers : bool
+        The subscribers' name resolution gives the names as launched (an RPC request,
+        whose server fixes the name and whose clients only use it).
+    """
+
+    name: str
+    type: str
+    qos: str
+    publishers: tuple[str, ...]
+    subscribers: tuple[str, ...] = ()
+    page: str = ""
+    subscriber_qos: str | None = None
+    named_by_subscribers: bool = False
+
+    @property
+    def is_service(self) -> bool:
+        return self.qos == "service"
+
+    @property
+    def msg_type(self) -> type:
+        """The Python message (or service) class, imported on first use."""
+        pkg, kind, cls = self.type.split("/")
+        return getattr(importlib.import_module(f"{pkg}.{kind}"), cls)
+
+    def profile(self, depth: int | None = None, *, subscriber: bool = False) -> QoSProfile:
+        """The rclpy QoS; ``depth`` for the run-time sized ``latched(depth)``."""
+        spec = self.subscriber_qos if subscriber and self.subscriber_qos else self.qos
+        kind, _, arg = spec.partition("(")
+        if kind not in _QOS:
+            raise ValueError(f"{self.name}: no QoS profile for {spec!r}")
+        arg = arg.rstrip(")")
+        if arg == "depth":
+            if depth is None:
+                raise ValueError(f"{self.name}: the publisher's depth must be given")
+            return _QOS[kind](depth)
+        return _QOS[kind](int(arg)) if arg else _QOS[kind]()
+
+
+@dataclass(frozen=True)
+class Service:
+    """A request/response of float batches (the graph's RPCs, see :mod:`cst_ros.ros.rpc`).
+
+    It travels as two ``Float64MultiArray`` topics ``<name>/request`` and
+    ``<name>/reply`` (QoS ``rpc``). With a full ROS install a ``.srv`` with the same
+    request and response could replace it: nodes only use :func:`cst_ros.ros.rpc.serve`
+    and :func:`cst_ros.ros.rpc.client` with this spec.
+
+    Parameters
+    ----------
+    name : str
+        Relative base name (``model``, ``chi``, ``pi_tr``).
+    request, reply : str
+        The row layouts (documentation, also in the request/reply pages).
+    servers, clients : tuple of str
+        Executables.
+    """
+
+    name: str
+    request: str
+    reply: str
+    servers: tuple[str, ...]
+    clients: tuple[str, ...] = ()
+    pages: tuple[str, str] = ("", "")
+
+    def topics(self, prefix: str | None = None) -> tuple[str, str]:
+        """(request topic, reply topic), under ``prefix`` instead of ``name`` if given."""
+        base = self.name if prefix is None else prefix
+        return f"{base}/request", f"{base}/reply"
+
+    def as_topics(self) -> tuple[Topic, Topic]:
+        """The two table entries of the pair."""
+        req, rep = self.topics()
+        f64 = "std_msgs/msg/Float64MultiArray"
+        return (
+            Topic(req, f64, "rpc", self.clients, self.servers, self.pages[0], None, True),
+            Topic(rep, f64, "rpc", self.servers, self.clients, self.pages[1]),
+        )
+
+
+SIM, MAPPER, TRANSFER, FVI, LAUNCH = (
+    "simulator_node",
+    "mapper_node",
+    "transfer_node",
+    "fvi_node",
+    "launch",
+)
+F64, STRING = "std_msgs/msg/Float64MultiArray", "std_msgs/msg/String"
+DIAG, TRIGGER = "diagnostic_msgs/msg/DiagnosticArray", "std_srvs/srv/Trigger"
+
+TASK_DESCRIPTION = Topic(
+    "task_description", STRING, "latched(1)", (SIM,), (MAPPER, TRANSFER, FVI),
+    "topic_task_description.md",
+)  # fmt: skip
+TRANSITIONS = Topic(
+    "transitions", F64, "latched(depth)", (SIM,), (MAPPER,), "topic_transitions.md",
+    subscriber_qos="latched(1000)",
+)  # fmt: skip
+JOINT_STATES = Topic(
+    "joint_states", "sensor_msgs/msg/JointState", "reliable(100)", (SIM,), (),
+    "topic_joint_states.md",
+)  # fmt: skip
+COMMANDS = Topic("commands", F64, "reliable(10)", (), (SIM,), "topic_commands.md")
+CHI = Topic("chi", F64, "latched(1)", (MAPPER,), (TRANSFER,), "topic_chi.md")
+CHI_DIAGNOSTICS = Topic(
+    "chi/diagnostics", DIAG, "latched(1)", (MAPPER,), (LAUNCH,), "topic_chi_diagnostics.md"
+)
+PI_TR = Topic("pi_tr", F64, "latched(1)", (TRANSFER,), (FVI,), "topic_pi_tr.md")
+PI_TR_DIAGNOSTICS = Topic(
+    "pi_tr/diagnostics", DIAG, "latched(1)", (TRANSFER,), (LAUNCH,), "topic_pi_tr_diagnostics.md"
+)
+DIAGNOSTICS = Topic(
+    "/diagnostics", DIAG, "reliable(100)", (MAPPER, TRANSFER), (), "topic_diagnostics.md"
+)
+PSI = Topic("~/psi", F64, "latched(1)", (FVI,), (TRANSFER,), "topic_fvi_psi.md")
+PROGRESS = Topic("~/progress", STRING, "latched(100)", (FVI,), (), "topic_fvi_progress.md")
+RESULT = Topic("~/result", STRING, "latched(1)", (FVI,), (LAUNCH,), "topic_fvi_result.md")
+EXPERIMENT = Topic(
+    "/cst_ros/experiment", STRING, "latched(1)", (LAUNCH,), (), "topic_experiment.md"
+)
+# every cst_ros process reports its counts (cst_ros.ros.sent)
+SENT = Topic(
+    SENT_TOPIC, DIAG, "latched(100)", (SIM, MAPPER, TRANSFER, FVI, LAUNCH), (LAUNCH,),
+    "README.md#sent-counts",
+)  # fmt: skip
+
+MODEL = Service(
+    "model",
+    "rows [s (d), a (1)], a in the action set",
+    "rows [s' (d), R(s) (1)]",
+    (SIM,),
+    (FVI, TRANSFER),
+    ("topic_model_request.md", "topic_model_reply.md"),
+)
+CHI_RPC = Service(
+    "chi",
+    "target states (n, d2)",
+    "chi(s2) (n, d1)",
+    (MAPPER,),
+    (),
+    ("topic_chi_request.md", "topic_chi_reply.md"),
+)
+PI_TR_RPC = Service(
+    "pi_tr",
+    "target states (n, d2)",
+    "actions (n, 1) in A2",
+    (TRANSFER,),
+    (FVI,),
+    ("topic_pi_tr_request.md", "topic_pi_tr_reply.md"),
+)
+SERVICES = (MODEL, CHI_RPC, PI_TR_RPC)
+
+RESET = Topic("~/reset", TRIGGER, "service", (SIM,), (), "srv_simulator_reset.md")
+PUBLISH_TRANSITIONS = Topic(
+    "~/publish_transitions", TRIGGER, "service", (SIM,), (LAUNCH,),
+    "srv_simulator_publish_transitions.md",
+)  # fmt: skip
+LEARN = Topic("~/learn", TRIGGER, "service", (MAPPER,), (), "srv_mapper_learn.md")
+REBUILD = Topic("~/rebuild", TRIGGER, "service", (TRANSFER,), (), "srv_transfer_rebuild.md")
+RUN = Topic("~/run", TRIGGER, "service", (FVI,), (LAUNCH,), "srv_fvi_run.md")
+TRIGGERS = (RESET, PUBLISH_TRANSITIONS, LEARN, REBUILD, RUN)
+# every Trigger service publishes its events on <service>/_service_event (introspection)
+SERVICE_EVENT_QOS = "reliable(100)"
+
+TOPICS: tuple[Topic, ...] = (
+    TASK_DESCRIPTION,
+    TRANSITIONS,
+    *MODEL.as_topics(),
+    JOINT_STATES,
+    COMMANDS,
+    CHI,
+    *CHI_RPC.as_topics(),
+    CHI_DIAGNOSTICS,
+    PI_TR,
+    *PI_TR_RPC.as_topics(),
+    PI_TR_DIAGNOSTICS,
+    DIAGNOSTICS,
+    PSI,
+    PROGRESS,
+    RESULT,
+    EXPERIMENT,
+    SENT,
+    *TRIGGERS,
+)
+
+
+def resolve(name: str, namespace: str, node: str) -> str:
+    """The fully qualified name of ``name`` for a node ``node`` in ``namespace`` (rcl's rule)."""
+    ns = namespace.rstrip("/")
+    if name.startswith("/"):
+        return name
+    if name.startswith("~/"):
+        return f"{ns}/{node}/{name[2:]}"
+    return f"{ns}/{name}"
+
+
+def launched_names(topic: Topic, graph: Iterable[Sequence]) -> list[str]:
+    """Names of ``topic`` in a launched graph (rows ``(process, module, namespace, node,
+    params)`` as :data:`cst_ros.launch.GRAPH`), resolved for every publisher (server), or
+    for every subscriber if no node of the graph publishes it (or ``named_by_subscribers``)."""
+    graph = list(graph)
+    sides = (topic.publishers, topic.subscribers)
+    for side in reversed(sides) if topic.named_by_subscribers else sides:
+        names = [
+            resolve(topic.name, ns, node) for _, module, ns, node, _ in graph if module in side
+        ]
+        if names:
+            return list(dict.fromkeys(names))
+    return [topic.name] if topic.name.startswith("/") else []
+
+
+# -- tags -------------------------------------------------------------------------------------
+def tag_value(tags: Iterable[str], key: str, default: str | None = None) -> str | None:
+    """The value of the first ``key:value`` tag, or ``default``."""
+    prefix = key + ":"
+    for t in tags:
+        if t.startswith(prefix):
+            return t[len(prefix) :]
+    return default
+
+
+def tag_int(tags: Iterable[str], key: str, default: Any, low: int, high: int) -> Any:
+    """The integer value of a ``key:value`` tag within [low, high], or ``default``."""
+    raw = tag_value(tags, key)
+    if raw is None:
+        return default
+    try:
+        v = int(raw)
+    except ValueError:
+        raise ValueError(f"tag '{key}:{raw[:40]}' is not an integer") from None
+    if not low <= v <= high:
+        raise ValueError(f"tag '{key}:{v}' out of range [{low}, {high}]")
+    return v
+
+
+# -- limits on what a node accepts (msg_docs/README.md, "Limits") --------------------------
+# Bounds on batches are in cst_ros.ros.arrays (MAX_ABS, MAX_ROWS, MAX_COLS).
+MAX_DESCRIPTION_CHARS = 1 << 20  # a real description is ~1 kB
+MAX_STATE_DIM = 16  # the tasks have 2-4; polynomial features grow as d^4
+MAX_ACTIONS = 64
+MAX_NAME_CHARS = 64
+MAX_DT = 3600.0  # s
+MAX_SUBSTEPS = 10_000
+MAX_FIRST_ROW = 10**8  # the largest n_transitions a simulator accepts
+ROLES = ("source", "target")
+
+
+# -- transitions --------------------------------------------------------------------------
+# Keys of batches without a first_row tag (another publisher's): after every tagged one, in
+# arrival order. The one rule for the mapper and `cst-ros bag evaluate`.
+UNTAGGED = 1 << 62
+
+
+def batch_key(first_row: int | None, arrival: int) -> int:
+    """Where a batch goes in the row order: its ``first_row`` tag, or (untagged)
+    ``UNTAGGED + arrival`` with ``arrival`` the number of batches held before it."""
+    return UNTAGGED + arrival if first_row is None else first_row
+
+
+def contiguous_rows(batches: Mapping[int, np.ndarray]) -> int:
+    """Rows usable in the sender's order: tagged ones from row 0 up to a gap, plus untagged."""
+    n = 0
+    for first in sorted(k for k in batches if k < UNTAGGED):
+        if first != n:
+            break
+        n += batches[first].shape[0]
+    return n + sum(b.shape[0] for k, b in batches.items() if k >= UNTAGGED)
+
+
+def ordered_rows(batches: Mapping[int, np.ndarray]) -> np.ndarray:
+    """All rows held, in the order of their keys (:func:`batch_key`)."""
+    return np.concatenate([batches[k] for k in sorted(batches)])
+
+
+def encode_transitions(rows: np.ndarray, first_row: int, total: int) -> Float64MultiArray:
+    """A batch of transitions, rows ``[s (d), a (1), s' (d)]``, tagged with its position."""
+    return batch_to_msg(rows, tags=[f"first_row:{first_row}", f"total:{total}"])
+
+
+def decode_transitions(
+    msg: Float64MultiArray, description: Mapping | None = None
+) -> tuple[np.ndarray, int | None]:
+    """(rows, first_row or None) of a transitions batch, validated.
+
+    With the task's ``description``, rows must have ``2 d + 1`` columns and actions in
+    the action set; without it (a bag read offline) only the layout is checked.
+    """
+    if description is None:
+        rows = msg_to_batch(msg, check_finite=False, allow_empty=True)
+    else:
+        d = len(description["state_names"])
+        rows = msg_to_batch(msg, dim=2 * d + 1, max_abs=MAX_ABS)
+        check_actions(rows[:, d], description["actions"], "column a")
+    return rows, tag_int(msg_tags(msg), "first_row", None, 0, MAX_FIRST_ROW)
+
+
+def check_actions(values: Any, actions: Sequence[float], what: str) -> None:
+    """``values`` (any shape) must all be members of the action set ``actions``."""
+    actions = np.asarray(actions, dtype=np.float64)
+    ok = np.isclose(np.asarray(values)[..., None], actions, rtol=0.0, atol=1e-9).any(axis=-1)
+    if not ok.all():
+        bad = np.asarray(values)[~ok]
+        raise ValueError(
+            f"{what}: {bad.size} action(s) not in the action set "
+            f"{actions.tolist()} (first: {bad.ravel()[0]:g})"
+        )
+
+
+def decode_command(msg: Float64MultiArray, actions: Sequence[float]) -> float:
+    """The force of a ``commands`` message, ``data = [force]`` with force in ``actions``.
+
+    As ros2_control's forward controllers, only ``data`` is read; the layout is not checked.
+    """
+    if len(msg.data) != 1 or not np.isfinite(msg.data[0]):
+        raise ValueError(
+            f"expected data = [force] with 1 finite value, got "
+            f"{list(msg.data)[:4]}; command ignored"
+        )
+    check_actions(np.array(msg.data), actions, "commands (ignored)")
+    return float(msg.data[0])
+
+
+# -- JSON in std_msgs/String and in tags ---------------------------------------------------
+def _json(text: Any, what: str) -> Any:
+    if not isinstance(text, str):
+        raise ValueError(f"{what}: expected a JSON string, got {type(text).__name__}")
+    if len(text) > MAX_DESCRIPTION_CHARS:
+        raise ValueError(f"{what}: {len(text)} characters, at most {MAX_DESCRIPTION_CHARS}")
+
+    def no_constants(name):  # NaN / Infinity are not JSON, but Python's json accepts them
+        raise ValueError(f"non-finite number {name}")
+
+    try:
+        return json.loads(text, parse_constant=no_constants)
+    except (ValueError, RecursionError) as exc:
+        raise ValueError(f"{what}: not valid JSON ({str(exc)[:200]})") from None
+
+
+def _short(v: Any) -> str:
+    text = json.dumps(v) if not isinstance(v, str) else repr(v)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+def encode_json(obj: Mapping) -> String:
+    """A JSON object as ``std_msgs/String`` (progress, result)."""
+    return String(data=json.dumps(obj))
+
+
+def decode_json_object(msg: String | str, what: str) -> dict:
+    """The JSON object of a ``std_msgs/String`` (or its text); ``ValueError`` otherwise."""
+    d = _json(msg if isinstance(msg, str) else msg.data, what)
+    if not isinstance(d, dict):
+        raise ValueError(f"{what}: expected a JSON object, got {type(d).__name__}")
+    return d
+
+
+# -- task description -------------------------------------------------------------------------
+def encode_task_description(description: Mapping) -> String:
+    """The simulator's task description (``System.describe()`` plus role, subspace, ...)."""
+    return String(data=json.dumps(description))
+
+
+def _names(d, key, what, *, allow_empty=False, within=None):
+    v = d.get(key)
+    if not isinstance(v, list) or not all(isinstance(n, str) for n in v):
+        raise ValueError(f"{what}: '{key}' must be a list of strings, got {_short(v)}")
+    if not allow_empty and not v:
+        raise ValueError(f"{what}: '{key}' must not be empty")
+    if len(v) > MAX_STATE_DIM:
+        raise ValueError(f"{what}: '{key}' has {len(v)} entries, at most {MAX_STATE_DIM}")
+    if any(not n or len(n) > MAX_NAME_CHARS for n in v):
+        raise ValueError(f"{what}: '{key}' entries must be 1-{MAX_NAME_CHARS} characters")
+    if within is None and len(set(v)) != len(v):
+        raise ValueError(f"{what}: '{key}' has duplicate names {v}")
+    if within is not None:
+        unknown = [n for n in v if n not in within]
+        if unknown or len(set(v)) != len(v):
+            raise ValueError(
+                f"{what}: '{key}' must be distinct names of state_names {list(within)}, got {v}"
+            )
+    return v
+
+
+def _number(v):
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _numbers(d, key, what, *, length=None, bound=MAX_ABS):
+    v = d.get(key)
+    if not isinstance(v, list) or not v or not all(_number(x) for x in v):
+        raise ValueError(
+            f"{what}: '{key}' must be a non-empty list of finite numbers, got {_short(v)}"
+        )
+    if length is not None and len(v) != length:
+        raise ValueError(f"{what}: '{key}' has {len(v)} entries, expected {length}")
+    if any(abs(x) > bound for x in v):
+        raise ValueError(f"{what}: '{key}' exceeds the magnitude bound {bound:g}")
+    return v
+
+
+_DESCRIPTION_KEYS = (
+    "role",
+    "kind",
+    "state_names",
+    "angle_names",
+    "actions",
+    "dt",
+    "state_low",
+    "state_high",
+    "subspace",
+    "features",
+)
+
+
+def parse_description(text: str | String, role: str | None = None) -> dict:
+    """The JSON task description published by a simulator, validated field by field.
+
+    Every field a node uses is checked for type, length and consistency (names of
+    ``angle_names`` and ``subspace`` among ``state_names``, bounds per state, distinct
+    finite actions within ``MAX_ABS``); ``role``, if given, must match. Raises
+    ``ValueError`` naming the field.
+    """
+    from cst_ros.core.systems import SYSTEMS  # scipy: not at import time (module docstring)
+
+    what = "task description"
+    d = decode_json_object(text if isinstance(text, str) else text.data, what)
+    missing = [k for k in _DESCRIPTION_KEYS if k not in d]
+    if missing:
+        raise ValueError(f"{what}: missing keys {missing}")
+    if not isinstance(d["role"], str) or d["role"] not in ROLES:
+        raise ValueError(f"{what}: 'role' must be one of {list(ROLES)}, got {_short(d['role'])}")
+    if role is not None and d["role"] != role:
+        raise ValueError(f"{what}: 'role' is {d['role']!r} on the {role} topic")
+    if not isinstance(d["kind"], str) or d["kind"] not in SYSTEMS:
+        raise ValueError(f"{what}: 'kind' must be one of {list(SYSTEMS)}, got {_short(d['kind'])}")
+    names = _names(d, "state_names", what)
+    if "state_units" in d:
+        v = d["state_units"]
+        if (
+            not isinstance(v, list)
+            or len(v) != len(names)
+            or not all(isinstance(u, str) for u in v)
+        ):
+            raise ValueError(
+                f"{what}: 'state_units' must be a list of {len(names)} strings, got {_short(v)}"
+            )
+    _names(d, "angle_names", what, allow_empty=True, within=names)
+    _names(d, "subspace", what, within=names)
+    actions = _numbers(d, "actions", what)
+    if len(actions) > MAX_ACTIONS or len(set(actions)) != len(actions):
+        raise ValueError(
+            f"{what}: 'actions' must be 1-{MAX_ACTIONS} distinct values, got {_short(actions)}"
+        )
+    if not _number(d["dt"]) or not 0 < d["dt"] <= MAX_DT:
+        raise ValueError(
+            f"{what}: 'dt' must be a number in (0, {MAX_DT:g}] s, got {_short(d['dt'])}"
+        )
+    substeps = d.get("substeps", 1)
+    if (
+        not isinstance(substeps, int)
+        or isinstance(substeps, bool)
+        or not 1 <= substeps <= MAX_SUBSTEPS
+    ):
+        raise ValueError(
+            f"{what}: 'substeps' must be an integer in [1, {MAX_SUBSTEPS}], got {_short(substeps)}"
+        )
+    low = _numbers(d, "state_low", what, length=len(names))
+    high = _numbers(d, "state_high", what, length=len(names))
+    if any(h <= lo for lo, h in zip(low, high)):
+        raise ValueError(f"{what}: every 'state_high' entry must exceed 'state_low'")
+    if not isinstance(d["features"], str) or d["features"] not in FEATURE_SETS:
+        raise ValueError(
+            f"{what}: 'features' must be one of {list(FEATURE_SETS)}, got {_short(d['features'])}"
+        )
+    for key in ("seed", "samples", "transitions"):
+        v = d.get(key, 0)
+        if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+            raise ValueError(f"{what}: '{key}' must be a non-negative integer, got {_short(v)}")
+    return d
+
+
+def same_task(a: Mapping, b: Mapping) -> bool:
+    """Whether two validated descriptions describe the same task (ignoring key order)."""
+    return json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
+
+
+def space_dict(space: Any) -> dict:
+    """A StateSpace (or a task description) as ``{state_names, angle_names, subspace}``."""
+    get = space.get if isinstance(space, Mapping) else lambda k: getattr(space, k)
+    return {k: list(get(k)) for k in ("state_names", "angle_names", "subspace")}
+
+
+def space_from_json(text: str, what: str) -> Any:
+    """A StateSpace from the JSON object ``{"state_names", "angle_names", "subspace"}``."""
+    from cst_ros.core.inter_state_mapping import StateSpace
+
+    d = _json(text, what)
+    if not isinstance(d, dict) or set(d) != {"state_names", "angle_names", "subspace"}:
+        raise ValueError(
+            f"{what}: expected an object with exactly state_names, angle_names, "
+            f"subspace, got {_short(d)}"
+        )
+    names = _names(d, "state_names", what)
+    _names(d, "angle_names", what, allow_empty=True, within=names)
+    _names(d, "subspace", what, within=names)
+    return StateSpace(d["state_names"], d["angle_names"], d["subspace"])
+
+
+def space_matches(space: Any, desc: Mapping) -> bool:
+    """Whether a StateSpace is the one of a task description."""
+    return space_dict(space) == space_dict(desc)
+
+
+# -- chi -----------------------------------------------------------------------------------------
+_CHI_TAGS = ("x_dim", "y_dim", "lwr", "source_space", "target_space")
+
+
+def encode_chi(chi: Any, source: Any, target: Any) -> Float64MultiArray:
+    """chi as a latched message: its training set ``[X, Y]`` plus what rebuilds it.
+
+    ``source`` and ``target`` are the task descriptions (or StateSpaces) of both tasks.
+    """
+    X, Y = chi.training_set()
+    lwr = {"n_neighbors": chi.n_neighbors, "bandwidth": chi.bandwidth, "ridge": chi.ridge}
+    tags = [
+        f"x_dim:{X.shape[1]}",
+        f"y_dim:{Y.shape[1]}",
+        "lwr:" + json.dumps(lwr),
+        "source_space:" + json.dumps(space_dict(source)),
+        "target_space:" + json.dumps(space_dict(target)),
+    ]
+    return batch_to_msg(np.concatenate([X, Y], axis=1), tags=tags)
+
+
+def _positive(v):
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and 0 < v < float("inf")
+
+
+def _lwr_settings(text: str) -> dict:
+    try:
+        d = json.loads(text)
+    except (ValueError, RecursionError):
+        raise ValueError("chi message: tag lwr is not JSON") from None
+    if not isinstance(d, dict) or set(d) != {"n_neighbors", "bandwidth", "ridge"}:
+        raise ValueError(
+            "chi message: tag lwr must be a JSON object with n_neighbors, bandwidth, ridge"
+        )
+    k, h, r = d["n_neighbors"], d["bandwidth"], d["ridge"]
+    if not isinstance(k, int) or isinstance(k, bool) or not 1 <= k <= 10_000:
+        raise ValueError(
+            f"chi message: lwr n_neighbors must be an integer in [1, 10000], got {k!r}"
+        )
+    for name, v, ok in (
+        ("bandwidth", h, h is None or _positive(h)),
+        ("ridge", r, _positive(r) or r == 0),
+    ):
+        if not ok:
+            raise ValueError(f"chi message: lwr {name} must be a finite number > 0, got {v!r}")
+    return d
+
+
+def chi_rows(msg: Float64MultiArray) -> np.ndarray:
+    """chi's training set ``[X, Y]`` as recorded (layout checked, values as they are)."""
+    return msg_to_batch(msg, check_finite=False, allow_empty=True)
+
+
+def decode_chi(msg: Float64MultiArray, beta1: float) -> Any:
+    """Rebuild chi (an InterStateMapping, ``beta1`` from the receiver's parameters) from
+    the mapper's latched message, validated: every tag, both spaces, the split, the data."""
+    from cst_ros.core.inter_state_mapping import InterStateMapping
+
+    tags = msg_tags(msg)
+    spaces = [tag_value(tags, k) for k in ("source_space", "target_space")]
+    lwr = tag_value(tags, "lwr")
+    if None in spaces or lwr is None:
+        raise ValueError(f"chi message: expected tags {', '.join(_CHI_TAGS)}")
+    src, tgt = (
+        space_from_json(s, f"chi message: tag {k}")
+        for s, k in zip(spaces, ("source_space", "target_space"))
+    )
+    lwr = _lwr_settings(lwr)
+    # the embedding (angles as cos, sin) fixes both widths; the tags must agree
+    x_want, y_want = (sp.dim + len(sp.angle_names) for sp in (tgt, src))
+    x_dim = tag_int(tags, "x_dim", None, 1, MAX_COLS)
+    y_dim = tag_int(tags, "y_dim", y_want, 1, MAX_COLS)
+    if (x_dim, y_dim) != (x_want, y_want):
+        raise ValueError(
+            f"chi message: x_dim/y_dim {x_dim}/{y_dim} do not match the spaces' "
+            f"embedded widths {x_want}/{y_want}"
+        )
+    rows = msg_to_batch(msg, dim=x_dim + y_dim, max_abs=MAX_ABS)
+    chi = InterStateMapping(
+        src,
+        tgt,
+        beta1=beta1,
+        n_neighbors=lwr["n_neighbors"],
+        bandwidth=lwr["bandwidth"],
+        ridge=lwr["ridge"],
+    )
+    return chi.set_training_set(rows[:, :x_dim], rows[:, x_dim:])
+
+
+# -- pi_tr ---------------------------------------------------------------------------------------
+def encode_pi_tr(pi_tr: Any) -> Float64MultiArray:
+    """pi_tr's accepted pairs, rows ``[s2 (d2), a2 (1)]``, tagged with A2 and the share kept."""
+    rows = np.concatenate([pi_tr.states_, pi_tr.actions_[:, None]], axis=1)
+    return batch_to_msg(
+        rows,
+        tags=[
+            "action_set:" + json.dumps(pi_tr.action_set_.tolist()),
+            f"accepted_fraction:{pi_tr.accepted_fraction_:.6f}",
+        ],
+    )
+
+
+def decode_pi_tr(msg: Float64MultiArray, description: Mapping | None = None) -> np.ndarray:
+    """pi_tr's pairs, validated: finite within ``MAX_ABS`` and, with the target task's
+    ``description``, ``d2 + 1`` columns with actions in A2. Without it, as recorded."""
+    if description is None:
+        return msg_to_batch(msg, check_finite=False, allow_empty=True)
+    rows = msg_to_batch(msg, max_abs=MAX_ABS)
+    d = len(description["state_names"])
+    if rows.shape[1] != d + 1:
+        raise ValueError(
+            f"expected rows [s2 ({d}), a2 (1)] = {d + 1} columns, got {rows.shape[1]}"
+        )
+    check_actions(rows[:, d], description["actions"], "column a2")
+    return rows
+
+
+def pi_tr_ready(msg: Float64MultiArray) -> np.ndarray:
+    """The rows of a pi_tr message whose task is not known yet (layout and bounds only)."""
+    return msg_to_batch(msg, max_abs=MAX_ABS)
+
+
+# -- Psi -----------------------------------------------------------------------------------------
+def encode_psi(psi: np.ndarray, features: str, mode: str) -> Float64MultiArray:
+    """Psi (p weights) as a 1 x p batch, tagged ``features:<kind>`` and ``mode:<mode>``."""
+    return batch_to_msg(np.asarray(psi)[None, :], tags=[f"features:{features}", f"mode:{mode}"])
+
+
+def decode_psi(msg: Float64MultiArray, *, validate: bool = True) -> tuple[str | None, np.ndarray]:
+    """(features, weights (p,)) of a Psi message; ``validate=False`` reads a bag as recorded."""
+    features = tag_value(msg_tags(msg), "features")
+    if not validate:
+        return features, msg_to_batch(msg, check_finite=False, allow_empty=True)[0].copy()
+    if features not in FEATURE_SETS:
+        raise ValueError(f"expected a 'features:<kind>' tag with kind in {list(FEATURE_SETS)}")
+    return features, msg_to_batch(msg, rows=1, max_abs=MAX_ABS_PSI)[0].copy()
+
+
+# -- diagnostics ----------------------------------------------------------------------------
+def encode_diagnostics(
+    name: str, message: str, values: Mapping, stamp: Any = None, hardware_id: str = "cst_ros"
+) -> Any:
+    """A ``DiagnosticArray`` with one OK status, ``values`` as key/value strings."""
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+    status = DiagnosticStatus(
+        level=DiagnosticStatus.OK,
+        name=name,
+        message=message,
+        hardware_id=hardware_id,
+        values=[KeyValue(key=k, value=str(v)) for k, v in values.items()],
+    )
+    arr = DiagnosticArray(status=[status])
+    if stamp is not None:
+        arr.header.stamp = stamp
+    return arr
+
+
+def decode_diagnostics(msg: Any) -> dict[str, str] | None:
+    """The key/value strings of the first status, or None for an empty array."""
+    return {kv.key: kv.value for kv in msg.status[0].values} if msg.status else None
+
+
+# -- experiment (published by `cst-ros launch`, read from bags) -------------------------------
+def encode_experiment(
+    params_file: str, parameters: Mapping, run_id: str = "", reporters: Iterable[str] = ()
+) -> str:
+    """The JSON of ``/cst_ros/experiment``: the run's flat parameters, its id and the
+    processes whose ``/cst_ros/sent`` counts the bag must hold."""
+    return json.dumps(
+        {
+            "params_file": params_file,
+            "run_id": run_id,
+            "reporters": list(reporters),
+            "parameters": dict(parameters),
+        }
+    )
+
+
+def decode_experiment(msg: String | str) -> dict:
+    """The experiment message, with ``parameters`` checked to be an object."""
+    d = decode_json_object(msg, EXPERIMENT.name)
+    if not isinstance(d.get("parameters"), dict):
+        raise ValueError(f"{EXPERIMENT.name}: 'parameters' must be a JSON object")
+    return d
+
+
+# -- model queries (Service MODEL) -------------------------------------------------------------
+def encode_model_request(states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """The request rows ``[s, a]`` of a model query."""
+    return np.concatenate([states, np.asarray(actions, dtype=np.float64)[:, None]], axis=1)
+
+
+def decode_model_request(batch: np.ndarray, description: Mapping) -> tuple[np.ndarray, np.ndarray]:
+    """(states, actions) of a model request for the task ``description``, validated."""
+    d = len(description["state_names"])
+    if batch.shape[1] != d + 1:
+        raise ValueError(
+            f"model query: expected rows [s ({d}), a (1)] = {d + 1} columns, got {batch.shape[1]}"
+        )
+    check_actions(batch[:, d], description["actions"], "model query: column a")
+    return batch[:, :d], batch[:, d]
+
+
+def encode_model_reply(successors: np.ndarray, rewards: np.ndarray) -> np.ndarray:
+    """The reply rows ``[s', R(s)]``."""
+    return np.concatenate([successors, np.asarray(rewards)[:, None]], axis=1)
+
+
+def decode_model_reply(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(successors, rewards) of a model reply."""
+    return rows[:, :-1], rows[:, -1]
