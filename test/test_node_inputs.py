@@ -688,9 +688,9 @@ def test_msg_docs_qos_matches_every_publisher_of_the_running_graph(graph):
 
 def test_the_wire_table_matches_every_publisher_of_the_running_graph(graph):
     """cst_ros/ros/messages.py's table, resolved for GRAPH, is what the nodes created:
-    each name exists with the table's type, and every publisher has the table's QoS."""
-    from rclpy.qos import HistoryPolicy
-
+    each name exists with the table's type, and every publisher has the table's reliability
+    and durability (history and depth are not announced by DDS: the graph reports them as
+    UNKNOWN / 0; test_msg_docs.py checks the profiles the table gives the nodes)."""
     from cst_ros.ros import messages
 
     _, probe, _ = graph
@@ -698,25 +698,21 @@ def test_the_wire_table_matches_every_publisher_of_the_running_graph(graph):
     services = dict(probe.node.get_service_names_and_types())
     checked = 0
     for topic in messages.TOPICS:
+        if topic.publishers == (messages.LAUNCH,):
+            continue  # the `cst-ros launch` monitor is not part of this graph
         for name in messages.launched_names(topic, GRAPH):
-            if topic.publishers == (messages.LAUNCH,):
-                continue  # the `cst-ros launch` monitor is not part of this graph
             have = services if topic.is_service else running
             assert have.get(name) == [topic.type], (name, have.get(name))
             if topic.is_service:
                 continue
+            want = topic.profile(1 if topic.qos == "latched(depth)" else None)
             for info in probe.node.get_publishers_info_by_topic(name):
                 if info.node_name.startswith("_test"):
                     continue  # this module's own publishers
-                depth = info.qos_profile.depth if topic.qos == "latched(depth)" else None
-                want = topic.profile(depth)
                 got = info.qos_profile
-                assert (got.reliability, got.durability, got.history) == (
-                    want.reliability,
-                    want.durability,
-                    want.history,
-                ), (name, info.node_name)
-                if want.history == HistoryPolicy.KEEP_LAST:
-                    assert got.depth == want.depth, (name, info.node_name, got.depth)
+                assert (got.reliability, got.durability) == (want.reliability, want.durability), (
+                    name,
+                    info.node_name,
+                )
                 checked += 1
     assert checked > 30

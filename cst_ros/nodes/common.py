@@ -9,8 +9,12 @@ for the same seed and parameters.
 
 import json
 import traceback
+from collections.abc import Callable, Mapping
+from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
+from rclpy.node import Node
 
 from cst_ros.core.config import unflatten
 from cst_ros.core.experiment import STOP_TESTS, Setup
@@ -138,7 +142,7 @@ def role_params(role):
     ]
 
 
-def introspect(node, service):
+def introspect(node: Node, service: Any) -> Any:
     """Publish the service's requests and responses on <service>/_service_event, so a bag
     records service traffic too (rcl service introspection, Jazzy)."""
     from rclpy.service_introspection import ServiceIntrospectionState
@@ -155,7 +159,7 @@ class Diagnostics:
     """One diagnostic status, latched on ``topic`` (a :mod:`cst_ros.ros.messages` Topic)
     and also sent on /diagnostics."""
 
-    def __init__(self, node, topic, name):
+    def __init__(self, node: Node, topic: messages.Topic, name: str):
         self.node, self.name = node, name
         self.latched = node.create_publisher(topic.msg_type, topic.name, topic.profile())
         self.aggregate = node.create_publisher(
@@ -164,7 +168,7 @@ class Diagnostics:
             messages.DIAGNOSTICS.profile(),
         )
 
-    def publish(self, message, values):
+    def publish(self, message: str, values: Mapping[str, Any]) -> None:
         """An OK status with ``values`` (dict) as key/value strings."""
         if self.node.has_parameter("run_id"):
             values = {**values, "run_id": self.node.get_parameter("run_id").value}
@@ -175,7 +179,7 @@ class Diagnostics:
         self.aggregate.publish(arr)
 
 
-def trigger_reply(node, what, action, resp):
+def trigger_reply(node: Node, what: str, action: Callable[[], dict], resp: Any) -> Any:
     """Fill a std_srvs/Trigger response from ``action()`` (a dict, sent as JSON); a failure
     is a reply with the reason and a log line, never a crash of the node."""
     try:
@@ -206,7 +210,7 @@ def make_setup(values, source=None, target=None, source_space=None, target_space
 MAX_EARLY_BATCHES = 1000  # batches held while their task description is missing
 
 
-def guarded(node, what, callback):
+def guarded(node: Node, what: str, callback: Callable[[Any], None]) -> Callable[[Any], None]:
     """``callback(msg)`` behind the node's last line of defence.
 
     Callbacks validate explicitly and raise ``ValueError`` with a reason; that becomes
@@ -239,7 +243,7 @@ class RemoteSystem(System):
     ``model/request`` -> ``model/reply``: rows [s, a] -> [s', R(s)].
     """
 
-    def __init__(self, description, client, timeout=RPC_TIMEOUT):
+    def __init__(self, description: Mapping, client: Any, timeout: float = RPC_TIMEOUT):
         self.kind = description["kind"]
         self.state_names = tuple(description["state_names"])
         self.state_units = tuple(description.get("state_units", ()))
@@ -261,21 +265,21 @@ class RemoteSystem(System):
     def _integrate(self, s, u):
         return self._wrap(np.array(self._model(s, u)[0]))
 
-    def reward(self, states):
+    def reward(self, states: ArrayLike) -> np.ndarray:
         s = np.asarray(states, dtype=np.float64)
         # R depends on the state only; the action must still be one of A, which the
         # model RPC insists on (the cart-pole's A = {-10, 10} has no 0)
         return np.array(self._model(s, np.full(s.shape[0], self.actions[0]))[1])
 
-    def describe(self):
+    def describe(self) -> dict:
         return dict(self.description)
 
 
 class RemotePolicy:
     """A policy answered by the transfer node: states (n, d) -> actions (n,)."""
 
-    def __init__(self, client, timeout=RPC_TIMEOUT):
+    def __init__(self, client: Any, timeout: float = RPC_TIMEOUT):
         self.client, self.timeout = client, timeout
 
-    def predict(self, states):
+    def predict(self, states: ArrayLike) -> np.ndarray:
         return self.client.query(np.asarray(states, dtype=np.float64), timeout=self.timeout)[:, 0]

@@ -149,7 +149,7 @@ class FviNode(Node):
             self.armed = False
             self.start()
 
-    def start(self):
+    def start(self) -> bool:
         """Start a run in a worker thread; False if one is running."""
         with self.lock:
             if self.thread is not None and self.thread.is_alive():
@@ -251,7 +251,7 @@ class FviNode(Node):
             f"reward {result[key]:.3f}"
         )
 
-    def destroy_node(self):
+    def destroy_node(self) -> None:
         for c in (self.model, self.policy_client):
             if c is not None:
                 c.close()

@@ -56,7 +56,7 @@ ROLES = ("source", "target")
 _SLACK_ROWS = 100_000
 
 
-def space_of(desc):
+def space_of(desc: dict) -> StateSpace:
     return StateSpace(desc["state_names"], desc["angle_names"], desc["subspace"])
 
 
@@ -214,7 +214,7 @@ class MapperNode(Node):
             )
         return chi.predict(states)
 
-    def destroy_node(self):
+    def destroy_node(self) -> None:
         self.server.destroy()
         return super().destroy_node()
 

@@ -198,7 +198,7 @@ class SimulatorNode(Node):
             f"on {self.trans_pub.topic_name}; model RPC on {self.model.request_topic}"
         )
 
-    def description(self):
+    def description(self) -> dict:
         d = self.system.describe()
         d.update(
             role=self.role,
@@ -279,7 +279,7 @@ class SimulatorNode(Node):
         )
         return resp
 
-    def destroy_node(self):
+    def destroy_node(self) -> None:
         self.model.destroy()
         return super().destroy_node()
 

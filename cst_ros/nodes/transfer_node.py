@@ -55,7 +55,7 @@ from cst_ros.ros.runner import run_node
 ROLES = ("source", "target")
 
 
-def consistency_problem(inputs):
+def consistency_problem(inputs: dict) -> str | None:
     """Why the set of inputs cannot belong together, or None.
 
     Checked whenever an input arrives, so a message that contradicts the accepted ones
@@ -221,7 +221,7 @@ class TransferNode(Node):
             )
         return pi_tr.predict(states)[:, None]
 
-    def destroy_node(self):
+    def destroy_node(self) -> None:
         self.server.destroy()
         for c in self.models.values():
             c.close()

@@ -24,8 +24,10 @@ from __future__ import annotations
 
 import array
 from collections.abc import Iterable, Sequence
+from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
@@ -56,7 +58,7 @@ def _describe_bad_values(x: np.ndarray) -> str:
 
 
 def as_batch(
-    states,
+    states: ArrayLike,
     *,
     dim: int | None = None,
     rows: int | None = None,
@@ -124,7 +126,7 @@ def _to_double_array(values: np.ndarray) -> array.array:
 
 
 def batch_to_msg(
-    states,
+    states: ArrayLike,
     *,
     tags: Iterable[str] = (),
     dim: int | None = None,
@@ -216,7 +218,11 @@ def msg_to_batch(
 
 
 def joint_state_msg(
-    names: Sequence[str], position, velocity=None, effort=None, stamp=None
+    names: Sequence[str],
+    position: ArrayLike,
+    velocity: ArrayLike | None = None,
+    effort: ArrayLike | None = None,
+    stamp: Any = None,
 ) -> JointState:
     """Build a ``sensor_msgs/JointState`` for one state (ros2_control style).
 
@@ -251,7 +257,7 @@ def joint_state_msg(
 
 def joint_state_arrays(
     msg: JointState, names: Sequence[str] | None = None, *, require_velocity: bool = True
-):
+) -> tuple[np.ndarray, np.ndarray | None]:
     """Positions and velocities of a ``JointState``, optionally reordered.
 
     Parameters

@@ -13,6 +13,10 @@ error     shape (0, 0), no data;  tags ``['request_id:<uuid>:<seq>', 'error:<rea
 ping      shape (0, 0), no data;  tags ``['request_id:<uuid>:<seq>', 'ping']``
 pong      shape (0, 0), no data;  tags ``['request_id:<uuid>:<seq>', 'pong']``
 
+Nodes use it through a :class:`cst_ros.ros.messages.Service` spec
+(:func:`serve`, :func:`client`): the spec names the pair and documents the rows, so a
+real ``.srv`` could replace the topic pair without touching the nodes.
+
 ``<uuid>`` is 32 hex digits chosen by each client, ``<seq>`` a decimal
 counter. The server copies the request id tag verbatim into its reply. Every
 client receives all replies and keeps only those carrying its uuid, so any
@@ -32,9 +36,12 @@ import traceback
 import uuid
 import weakref
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import rclpy
+from numpy.typing import ArrayLike
+from rclpy.callback_groups import CallbackGroup
 from rclpy.context import Context
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException, ShutdownException, SingleThreadedExecutor
@@ -154,7 +161,7 @@ class ArrayRpcServer:
         request_topic: str,
         reply_topic: str,
         handler: Callable[[np.ndarray], np.ndarray],
-        callback_group=None,
+        callback_group: CallbackGroup | None = None,
         *,
         depth: int = DEFAULT_DEPTH,
         queue_limit: int = QUEUE_LIMIT,
@@ -561,7 +568,7 @@ class ArrayRpcClient:
                 self._changed.wait(min(wait, deadline - now))
             return True
 
-    def query(self, states, timeout: float = 5.0) -> np.ndarray:
+    def query(self, states: ArrayLike, timeout: float = 5.0) -> np.ndarray:
         """Send ``states`` (n, d) and return the server's result (n, k).
 
         Waits for the server first if it has not answered yet. ``timeout``
@@ -660,7 +667,7 @@ def serve(
     handler: Callable[[np.ndarray], np.ndarray],
     *,
     prefix: str | None = None,
-    **kwargs,
+    **kwargs: Any,
 ) -> ArrayRpcServer:
     """Serve ``spec`` in ``node`` (topics ``<prefix or spec.name>/request`` -> ``/reply``);
     ``kwargs`` as for :class:`ArrayRpcServer`."""
@@ -669,7 +676,7 @@ def serve(
 
 
 def client(
-    spec: Service, node: Node | None = None, *, prefix: str | None = None, **kwargs
+    spec: Service, node: Node | None = None, *, prefix: str | None = None, **kwargs: Any
 ) -> ArrayRpcClient:
     """A blocking client of ``spec`` (topics under ``prefix`` instead of ``spec.name``, e.g.
     ``source/model``); ``kwargs`` as for :class:`ArrayRpcClient`."""

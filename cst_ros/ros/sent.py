@@ -26,6 +26,7 @@ import os
 import threading
 import time
 import weakref
+from typing import Any
 
 SENT_TOPIC = "/cst_ros/sent"  # the table entry is cst_ros.ros.messages.SENT
 _NOT_COUNTED = frozenset({SENT_TOPIC, "/rosout", "/parameter_events"})
@@ -100,7 +101,7 @@ FINAL_ACK_TIMEOUT = 3.5
 class SentReporter:
     """Publishes this process's counts on ``/cst_ros/sent`` (latched, one per process)."""
 
-    def __init__(self, node, period: float = 0.25, run_id: str | None = None):
+    def __init__(self, node: Any, period: float = 0.25, run_id: str | None = None):
         from cst_ros.ros.messages import SENT
 
         install()
@@ -115,7 +116,7 @@ class SentReporter:
         self._final = False
         self._timer = node.create_timer(period, self.publish)
 
-    def message(self, final: bool = False):
+    def message(self, final: bool = False) -> Any:
         from cst_ros.ros.messages import encode_diagnostics
 
         values = {"run_id": self.run_id}
