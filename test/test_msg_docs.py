@@ -94,7 +94,7 @@ def test_the_index_lists_the_table():
     seen = set()
     for cells in index_rows():
         if "<service>" in cells[0]:
-            assert qos_key(cells[2]) == qos_key(messages.SERVICE_EVENT_QOS)
+            assert qos_key(cells[2]) == qos_key(messages.SERVICE_EVENT.qos)
             continue
         names = re.findall(r"`(/[^`]*)`", cells[0])
         (kind,) = re.findall(r"`([\w/]+)`", cells[1])

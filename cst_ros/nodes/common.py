@@ -149,7 +149,7 @@ def introspect(node: Node, service: Any) -> Any:
 
     service.configure_introspection(
         node.get_clock(),
-        messages.reliable_qos(int(messages.SERVICE_EVENT_QOS[len("reliable(") : -1])),
+        messages.SERVICE_EVENT.profile(),
         ServiceIntrospectionState.CONTENTS,
     )
     return service

@@ -311,8 +311,13 @@ LEARN = Topic("~/learn", TRIGGER, "service", (MAPPER,), (), "srv_mapper_learn.md
 REBUILD = Topic("~/rebuild", TRIGGER, "service", (TRANSFER,), (), "srv_transfer_rebuild.md")
 RUN = Topic("~/run", TRIGGER, "service", (FVI,), (LAUNCH,), "srv_fvi_run.md")
 TRIGGERS = (RESET, PUBLISH_TRANSITIONS, LEARN, REBUILD, RUN)
-# every Trigger service publishes its events on <service>/_service_event (introspection)
-SERVICE_EVENT_QOS = "reliable(100)"
+# every Trigger service publishes its events on <service>/_service_event (rcl service
+# introspection, cst_ros.nodes.common.introspect); not in TOPICS: one per service
+SERVICE_EVENT = Topic(
+    "<service>/_service_event", "std_srvs/srv/Trigger_Event", "reliable(100)",
+    tuple(sorted({s for t in TRIGGERS for s in t.publishers})), (),
+    "README.md#service-introspection",
+)  # fmt: skip
 
 TOPICS: tuple[Topic, ...] = (
     TASK_DESCRIPTION,
