@@ -78,7 +78,7 @@ def read_run(path):
         if role is None:
             latest[m.topic] = msg
             continue
-        rows, first = wire.decode_transitions(msg)  # layout only: the rows as recorded
+        rows, first = wire.decode_transitions(msg, validate=False)  # the rows as recorded
         batches[role].setdefault(wire.batch_key(first, len(batches[role])), rows)
     return latest, batches
 
@@ -166,7 +166,7 @@ def evaluate(path, params_file=None, tolerance=1e-9, fresh_starts=1000):
         "pi_tr pairs",
         PI_TR,
         np.concatenate([pi_tr.states_, pi_tr.actions_[:, None]], axis=1),
-        wire.decode_pi_tr,
+        lambda m: wire.decode_pi_tr(m, validate=False),
     )
     eval_starts = setup.evaluation_starts(seed)
     arms = {

@@ -60,7 +60,13 @@ def test_chi_round_trip():
     chi = learn_chi(SETUP, 200, 0)
     msg = wire_copy(wire.encode_chi(chi, description("source"), description("target")))
     tags = msg_tags(msg)
-    assert [t.split(":", 1)[0] for t in tags] == list(wire._CHI_TAGS)
+    assert [t.split(":", 1)[0] for t in tags] == [
+        "x_dim",
+        "y_dim",
+        "lwr",
+        "source_space",
+        "target_space",
+    ]
     back = wire.decode_chi(msg, chi.beta1)
     for a, b in zip(back.training_set(), chi.training_set()):
         np.testing.assert_array_equal(a, b)

@@ -129,10 +129,7 @@ class FviNode(Node):
     def _on_pi_tr(self, msg):
         # Only a signal that pi_tr exists (the run queries it over RPC), but a malformed
         # one must not start a run that is bound to fail
-        if self.desc is not None:
-            wire.decode_pi_tr(msg, self.desc)
-        else:
-            wire.pi_tr_ready(msg)
+        wire.decode_pi_tr(msg, self.desc)  # columns and actions once the task is known
         self.pi_tr_ready = True
         self._maybe_start()
 

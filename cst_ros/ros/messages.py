@@ -48,42 +48,80 @@ from cst_ros.ros.arrays import (
 from cst_ros.ros.sent import SENT_TOPIC
 
 __all__ = [
-    "TOPICS",
     "Topic",
     "Service",
+    "RPC_DEPTH",
+    "TASK_DESCRIPTION",
+    "TRANSITIONS",
+    "JOINT_STATES",
+    "COMMANDS",
+    "CHI",
+    "CHI_DIAGNOSTICS",
+    "PI_TR",
+    "PI_TR_DIAGNOSTICS",
+    "DIAGNOSTICS",
+    "PSI",
+    "PROGRESS",
+    "RESULT",
+    "EXPERIMENT",
+    "SENT",
+    "MODEL",
+    "CHI_RPC",
+    "PI_TR_RPC",
+    "SERVICES",
+    "RESET",
+    "PUBLISH_TRANSITIONS",
+    "LEARN",
+    "REBUILD",
+    "RUN",
+    "TRIGGERS",
+    "SERVICE_EVENT",
+    "TOPICS",
+    "MAX_DESCRIPTION_CHARS",
+    "MAX_STATE_DIM",
+    "MAX_ACTIONS",
+    "MAX_NAME_CHARS",
+    "MAX_DT",
+    "MAX_SUBSTEPS",
+    "MAX_FIRST_ROW",
+    "ROLES",
+    "UNTAGGED",
     "latched_qos",
     "reliable_qos",
     "rpc_qos",
     "resolve",
     "launched_names",
+    "tag_value",
+    "tag_int",
     "batch_key",
     "contiguous_rows",
     "ordered_rows",
-    "tag_value",
-    "tag_int",
     "encode_transitions",
     "decode_transitions",
+    "check_actions",
+    "decode_command",
+    "encode_json",
+    "decode_json_object",
     "encode_task_description",
     "parse_description",
     "same_task",
+    "space_dict",
     "space_from_json",
     "space_matches",
-    "check_actions",
-    "decode_command",
     "encode_chi",
-    "decode_chi",
     "chi_rows",
+    "decode_chi",
     "encode_pi_tr",
     "decode_pi_tr",
     "encode_psi",
     "decode_psi",
-    "encode_json",
-    "decode_json_object",
     "encode_diagnostics",
     "decode_diagnostics",
     "encode_experiment",
     "decode_experiment",
     "encode_model_request",
+    "decode_model_request",
+    "encode_model_reply",
     "decode_model_reply",
 ]
 
@@ -435,15 +473,18 @@ def encode_transitions(rows: np.ndarray, first_row: int, total: int) -> Float64M
 
 
 def decode_transitions(
-    msg: Float64MultiArray, description: Mapping | None = None
+    msg: Float64MultiArray, description: Mapping | None = None, *, validate: bool = True
 ) -> tuple[np.ndarray, int | None]:
     """(rows, first_row or None) of a transitions batch, validated.
 
-    With the task's ``description``, rows must have ``2 d + 1`` columns and actions in
-    the action set; without it (a bag read offline) only the layout is checked.
+    Rows are finite within ``MAX_ABS``; with the task's ``description`` they must have
+    ``2 d + 1`` columns and actions in the action set. ``validate=False`` checks only the
+    layout (a bag read offline: the rows as recorded).
     """
-    if description is None:
+    if not validate:
         rows = msg_to_batch(msg, check_finite=False, allow_empty=True)
+    elif description is None:
+        rows = msg_to_batch(msg, max_abs=MAX_ABS)
     else:
         d = len(description["state_names"])
         rows = msg_to_batch(msg, dim=2 * d + 1, max_abs=MAX_ABS)
@@ -770,12 +811,17 @@ def encode_pi_tr(pi_tr: Any) -> Float64MultiArray:
     )
 
 
-def decode_pi_tr(msg: Float64MultiArray, description: Mapping | None = None) -> np.ndarray:
+def decode_pi_tr(
+    msg: Float64MultiArray, description: Mapping | None = None, *, validate: bool = True
+) -> np.ndarray:
     """pi_tr's pairs, validated: finite within ``MAX_ABS`` and, with the target task's
-    ``description``, ``d2 + 1`` columns with actions in A2. Without it, as recorded."""
-    if description is None:
+    ``description``, ``d2 + 1`` columns with actions in A2. ``validate=False``: the rows
+    as recorded (layout only)."""
+    if not validate:
         return msg_to_batch(msg, check_finite=False, allow_empty=True)
     rows = msg_to_batch(msg, max_abs=MAX_ABS)
+    if description is None:
+        return rows
     d = len(description["state_names"])
     if rows.shape[1] != d + 1:
         raise ValueError(
@@ -783,11 +829,6 @@ def decode_pi_tr(msg: Float64MultiArray, description: Mapping | None = None) -> 
         )
     check_actions(rows[:, d], description["actions"], "column a2")
     return rows
-
-
-def pi_tr_ready(msg: Float64MultiArray) -> np.ndarray:
-    """The rows of a pi_tr message whose task is not known yet (layout and bounds only)."""
-    return msg_to_batch(msg, max_abs=MAX_ABS)
 
 
 # -- Psi -----------------------------------------------------------------------------------------
