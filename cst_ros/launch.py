@@ -36,6 +36,7 @@ GRAPH = [
     ("fvi_uniform", "fvi_node", "/target", "fvi_uniform", {"mode": "uniform"}),
 ]
 # with recording, these wait for the recorder: their ~/publish_transitions or ~/run starts them
+# (fvi_transfer needs pi_tr, which comes only after the gate)
 _GATED = {
     proc: wire.resolve(
         (wire.PUBLISH_TRANSITIONS if module == "simulator_node" else wire.RUN).name, ns, name

@@ -545,8 +545,17 @@ def encode_json(obj: Mapping) -> String:
 
 
 def decode_json_object(msg: String | str, what: str) -> dict:
-    """The JSON object of a ``std_msgs/String`` (or its text); ``ValueError`` otherwise."""
-    d = _json(msg if isinstance(msg, str) else msg.data, what)
+    """The JSON object of a ``std_msgs/String`` (or its text); ``ValueError`` otherwise.
+
+    As ``json.loads``: NaN and Infinity are accepted, since ``json.dumps`` writes them
+    (a result may hold a NaN reward); the task description is stricter
+    (:func:`parse_description`).
+    """
+    text = msg if isinstance(msg, str) else msg.data
+    try:
+        d = json.loads(text)
+    except (ValueError, RecursionError) as exc:
+        raise ValueError(f"{what}: not valid JSON ({str(exc)[:200]})") from None
     if not isinstance(d, dict):
         raise ValueError(f"{what}: expected a JSON object, got {type(d).__name__}")
     return d
@@ -621,7 +630,9 @@ def parse_description(text: str | String, role: str | None = None) -> dict:
     from cst_ros.core.systems import SYSTEMS  # scipy: not at import time (module docstring)
 
     what = "task description"
-    d = decode_json_object(text if isinstance(text, str) else text.data, what)
+    d = _json(text if isinstance(text, str) else text.data, what)
+    if not isinstance(d, dict):
+        raise ValueError(f"{what}: expected a JSON object, got {type(d).__name__}")
     missing = [k for k in _DESCRIPTION_KEYS if k not in d]
     if missing:
         raise ValueError(f"{what}: missing keys {missing}")
