@@ -244,6 +244,8 @@ class Service:
         The row layouts (documentation, also in the request/reply pages).
     servers, clients : tuple of str
         Executables.
+    pages : (str, str)
+        The msg_docs pages of the request and the reply topic.
     """
 
     name: str
@@ -268,6 +270,7 @@ class Service:
         )
 
 
+# who publishes / subscribes: the node executables, and `cst-ros launch`'s monitor
 SIM, MAPPER, TRANSFER, FVI, LAUNCH = (
     "simulator_node",
     "mapper_node",
