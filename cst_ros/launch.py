@@ -174,7 +174,7 @@ class _Monitor:
     def publish_gate(self, started_ns):
         """Publish /cst_ros/experiment again with the start gate's time: what a publisher
         sent before it (a joint_states stream) cannot be expected in the bag in full."""
-        data = json.loads(self.experiment_json)
+        data = wire.decode_experiment(self.experiment_json)
         data["started_ns"] = started_ns
         self.experiment_pub.publish(wire.encode_json(data))
 

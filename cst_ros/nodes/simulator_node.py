@@ -28,7 +28,6 @@ from cst_ros.nodes.common import (
     role_params,
 )
 from cst_ros.ros import messages as wire
-from cst_ros.ros.arrays import as_batch, joint_state_msg
 from cst_ros.ros.messages import (
     COMMANDS,
     JOINT_STATES,
@@ -266,16 +265,15 @@ class SimulatorNode(Node):
         pos = [self.state[0, sysm.state_names.index(j[1])] for j in sysm.joints]
         vel = [self.state[0, sysm.state_names.index(j[2])] for j in sysm.joints]
         eff = [self.command if j[0] == sysm.actuated_joint else 0.0 for j in sysm.joints]
-        msg = joint_state_msg(names, pos, vel, eff)
-        msg.header.stamp = self.get_clock().now().to_msg()
-        self.js_pub.publish(msg)
+        stamp = self.get_clock().now().to_msg()
+        self.js_pub.publish(wire.encode_joint_state(names, pos, vel, eff, stamp))
 
     def _reset(self, _req, resp):
         self.state = self.system.sample_states(self.live_rng, 1)
         self.command = 0.0
         resp.success, resp.message = (
             True,
-            f"state reset to {as_batch(self.state).ravel().tolist()}",
+            f"state reset to {np.asarray(self.state, dtype=float).ravel().tolist()}",
         )
         return resp
 

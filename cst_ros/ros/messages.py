@@ -42,6 +42,7 @@ from cst_ros.ros.arrays import (
     MAX_ABS_PSI,
     MAX_COLS,
     batch_to_msg,
+    joint_state_msg,
     msg_tags,
     msg_to_batch,
 )
@@ -99,6 +100,7 @@ __all__ = [
     "encode_transitions",
     "decode_transitions",
     "check_actions",
+    "encode_joint_state",
     "decode_command",
     "encode_json",
     "decode_json_object",
@@ -505,6 +507,18 @@ def check_actions(values: Any, actions: Sequence[float], what: str) -> None:
             f"{what}: {bad.size} action(s) not in the action set "
             f"{actions.tolist()} (first: {bad.ravel()[0]:g})"
         )
+
+
+def encode_joint_state(
+    names: Sequence[str],
+    position: Sequence[float],
+    velocity: Sequence[float],
+    effort: Sequence[float],
+    stamp: Any = None,
+) -> Any:
+    """The live system's ``sensor_msgs/JointState`` (ros2_control style, see
+    :func:`cst_ros.ros.arrays.joint_state_msg`)."""
+    return joint_state_msg(names, position, velocity, effort, stamp)
 
 
 def decode_command(msg: Float64MultiArray, actions: Sequence[float]) -> float:
