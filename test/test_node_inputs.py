@@ -34,10 +34,10 @@ from std_srvs.srv import Trigger  # noqa: E402
 
 from cst_ros.core.config import load_parameters  # noqa: E402
 from cst_ros.launch import GRAPH, RESULTS, node_command  # noqa: E402
-from cst_ros.nodes.common import latched_qos, reliable_qos  # noqa: E402
 from cst_ros.ros.arrays import batch_to_msg  # noqa: E402
 from cst_ros.ros.background import BackgroundNode  # noqa: E402
 from cst_ros.ros.launcher import Launcher  # noqa: E402
+from cst_ros.ros.messages import latched_qos, reliable_qos  # noqa: E402
 from cst_ros.ros.rpc import ArrayRpcClient, RpcError, rpc_qos  # noqa: E402
 
 N, SEED = 200, 5
@@ -683,4 +683,36 @@ def test_msg_docs_qos_matches_every_publisher_of_the_running_graph(graph):
             assert info.qos_profile.reliability == ReliabilityPolicy.RELIABLE, (name, info)
             assert info.qos_profile.durability == want, (name, info.node_name, qos[name])
             checked += 1
+    assert checked > 30
+
+
+def test_the_wire_table_matches_every_publisher_of_the_running_graph(graph):
+    """cst_ros/ros/messages.py's table, resolved for GRAPH, is what the nodes created:
+    each name exists with the table's type, and every publisher has the table's reliability
+    and durability (history and depth are not announced by DDS: the graph reports them as
+    UNKNOWN / 0; test_msg_docs.py checks the profiles the table gives the nodes)."""
+    from cst_ros.ros import messages
+
+    _, probe, _ = graph
+    running = dict(probe.node.get_topic_names_and_types())
+    services = dict(probe.node.get_service_names_and_types())
+    checked = 0
+    for topic in messages.TOPICS:
+        if topic.publishers == (messages.LAUNCH,):
+            continue  # the `cst-ros launch` monitor is not part of this graph
+        for name in messages.launched_names(topic, GRAPH):
+            have = services if topic.is_service else running
+            assert have.get(name) == [topic.type], (name, have.get(name))
+            if topic.is_service:
+                continue
+            want = topic.profile(1 if topic.qos == "latched(depth)" else None)
+            for info in probe.node.get_publishers_info_by_topic(name):
+                if info.node_name.startswith("_test"):
+                    continue  # this module's own publishers
+                got = info.qos_profile
+                assert (got.reliability, got.durability) == (want.reliability, want.durability), (
+                    name,
+                    info.node_name,
+                )
+                checked += 1
     assert checked > 30

@@ -13,6 +13,10 @@ error     shape (0, 0), no data;  tags ``['request_id:<uuid>:<seq>', 'error:<rea
 ping      shape (0, 0), no data;  tags ``['request_id:<uuid>:<seq>', 'ping']``
 pong      shape (0, 0), no data;  tags ``['request_id:<uuid>:<seq>', 'pong']``
 
+Nodes use it through a :class:`cst_ros.ros.messages.Service` spec
+(:func:`serve`, :func:`client`): the spec names the pair and documents the rows, so a
+real ``.srv`` could replace the topic pair without touching the nodes.
+
 ``<uuid>`` is 32 hex digits chosen by each client, ``<seq>`` a decimal
 counter. The server copies the request id tag verbatim into its reply. Every
 client receives all replies and keeps only those carrying its uuid, so any
@@ -32,17 +36,20 @@ import traceback
 import uuid
 import weakref
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import rclpy
+from numpy.typing import ArrayLike
+from rclpy.callback_groups import CallbackGroup
 from rclpy.context import Context
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException, ShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray
 
 from cst_ros.ros.arrays import MAX_ABS, as_batch, batch_to_msg, msg_tags, msg_to_batch
+from cst_ros.ros.messages import RPC_DEPTH, Service, rpc_qos
 from cst_ros.ros.throttle import ThrottledLog
 
 REQUEST_ID_PREFIX = "request_id:"
@@ -53,10 +60,8 @@ PONG_TAG = "pong"
 # concurrent callers (threads, processes); the server answers the 65th
 # waiting request with 'busy: ...' (ArrayRpcServer).
 QUEUE_LIMIT = 64
-# QoS depth of both RPC topics: 0 = keep all, so that a reliable reader that
-# is not the peer (the bag recorder) gets every request and reply (measured:
-# keep-last 64 lost 20-26 messages to the recorder in 2 of 4 launches).
-DEFAULT_DEPTH = 0
+# QoS depth of both RPC topics: 0 = keep all (cst_ros.ros.messages.rpc_qos)
+DEFAULT_DEPTH = RPC_DEPTH
 # History of a server's request subscription when a keep-last depth is asked
 # for (see ArrayRpcServer).
 INTAKE_DEPTH = 1024
@@ -91,23 +96,6 @@ def begin_shutdown() -> None:
 
 def _park() -> None:
     threading.Event().wait()  # never set: the thread waits for the process to exit
-
-
-def rpc_qos(depth: int = DEFAULT_DEPTH) -> QoSProfile:
-    """QoS of both RPC topics: reliable, volatile, keep last ``depth`` (0: keep all)."""
-    if depth == 0:
-        return QoSProfile(
-            history=HistoryPolicy.KEEP_ALL,
-            depth=1,
-            reliability=ReliabilityPolicy.RELIABLE,
-            durability=DurabilityPolicy.VOLATILE,
-        )
-    return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST,
-        depth=depth,
-        reliability=ReliabilityPolicy.RELIABLE,
-        durability=DurabilityPolicy.VOLATILE,
-    )
 
 
 class RpcError(RuntimeError):
@@ -173,7 +161,7 @@ class ArrayRpcServer:
         request_topic: str,
         reply_topic: str,
         handler: Callable[[np.ndarray], np.ndarray],
-        callback_group=None,
+        callback_group: CallbackGroup | None = None,
         *,
         depth: int = DEFAULT_DEPTH,
         queue_limit: int = QUEUE_LIMIT,
@@ -580,7 +568,7 @@ class ArrayRpcClient:
                 self._changed.wait(min(wait, deadline - now))
             return True
 
-    def query(self, states, timeout: float = 5.0) -> np.ndarray:
+    def query(self, states: ArrayLike, timeout: float = 5.0) -> np.ndarray:
         """Send ``states`` (n, d) and return the server's result (n, k).
 
         Waits for the server first if it has not answered yet. ``timeout``
@@ -668,3 +656,29 @@ class ArrayRpcClient:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+# -- the interface the nodes use: a Service spec of cst_ros.ros.messages ----------------------
+# Nodes call only these two, so that a real .srv (rclpy create_service / create_client with
+# a request and response built from the same spec) could replace the topic pair.
+def serve(
+    node: Node,
+    spec: Service,
+    handler: Callable[[np.ndarray], np.ndarray],
+    *,
+    prefix: str | None = None,
+    **kwargs: Any,
+) -> ArrayRpcServer:
+    """Serve ``spec`` in ``node`` (topics ``<prefix or spec.name>/request`` -> ``/reply``);
+    ``kwargs`` as for :class:`ArrayRpcServer`."""
+    request, reply = spec.topics(prefix)
+    return ArrayRpcServer(node, request, reply, handler, **kwargs)
+
+
+def client(
+    spec: Service, node: Node | None = None, *, prefix: str | None = None, **kwargs: Any
+) -> ArrayRpcClient:
+    """A blocking client of ``spec`` (topics under ``prefix`` instead of ``spec.name``, e.g.
+    ``source/model``); ``kwargs`` as for :class:`ArrayRpcClient`."""
+    request, reply = spec.topics(prefix)
+    return ArrayRpcClient(request, reply, node=node, **kwargs)
