@@ -131,6 +131,15 @@ class TransferredPolicy:
         ).fit(self._inputs(S), a)
         return self
 
+    def set_n_jobs(self, n_jobs: int) -> TransferredPolicy:
+        """KD-tree query threads of ``predict`` from now on (-1: all cores), e.g. for a
+        policy rebuilt from a message; the actions do not depend on it.  Returns self."""
+        LocallyWeightedRegression(self.n_neighbors, n_jobs=n_jobs)  # validates n_jobs
+        self.n_jobs = int(n_jobs)
+        if getattr(self, "lwr_", None) is not None:
+            self.lwr_.n_jobs = self.n_jobs
+        return self
+
     def _inputs(self, S):
         return S if self.space_ is None or not self.space_.angle_names else self.space_.embed(S)
 

@@ -189,7 +189,7 @@ class TransferNode(Node):
         pi_tr = learn_pi_tr(setup, inputs["chi"], pi1, self.values["samples"], self.values["seed"])
         fit_seconds = time.perf_counter() - t0
         if self.values["query_threads"]:
-            pi_tr.lwr_.n_jobs = self.values["query_threads"]
+            pi_tr.set_n_jobs(self.values["query_threads"])
         self.pi_tr = pi_tr
         self.pi_pub.publish(wire.encode_pi_tr(pi_tr))
         diag = {
