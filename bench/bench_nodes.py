@@ -33,7 +33,7 @@ def percentile_ms(t, q):
 def bench_queries(n_queries):
     params = load_parameters("mass_spring")
     seed, n = params["seed"], params["samples"]
-    setup = Setup.from_params(params)
+    setup = Setup.from_config(params)
     src = learn_source_policy(setup, seed)
     pi_tr = learn_pi_tr(setup, learn_chi(setup, n, seed), src.policy_, n, seed)
     rng = np.random.default_rng(0)

@@ -12,6 +12,7 @@ recorded output to compare with).
 """
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -19,7 +20,7 @@ import time
 
 import numpy as np
 
-from cst_ros.core.config import flatten, load_parameters, unflatten
+from cst_ros.core.config import ExperimentConfig
 from cst_ros.core.evaluation import evaluate_policy
 from cst_ros.core.experiment import (
     Setup,
@@ -101,9 +102,11 @@ def read_run(path):
 def build_setup(latest, params_file=None):
     """Setup with local systems rebuilt from the recorded task descriptions."""
     if params_file:
-        params = load_parameters(params_file)
+        config = ExperimentConfig.from_yaml(params_file)
     elif EXPERIMENT in latest:
-        params = unflatten(json.loads(latest[EXPERIMENT].data)["parameters"])
+        config = ExperimentConfig.from_parameters(
+            json.loads(latest[EXPERIMENT].data)["parameters"]
+        )
     else:
         raise MissingData(
             f"no {EXPERIMENT} in the bag (record with `cst-ros launch`) and no --params FILE given"
@@ -114,14 +117,22 @@ def build_setup(latest, params_file=None):
             raise MissingData(f"no {topic} in the bag")
         desc[role] = json.loads(latest[topic].data)
     systems = {r: make_system(d["kind"], **d["params"]) for r, d in desc.items()}
+    run = {}
     for key in ("seed", "samples"):  # the run's own values, also with --params
         if key in desc["target"]:
-            params[key] = desc["target"][key]
-    for r, d in desc.items():  # the recorded run's own subspace and features win
-        params[r]["subspace"], params[r]["features"] = d["subspace"], d["features"]
+            run[key] = desc["target"][key]
+    for r, d in desc.items():  # the recorded run's own system, subspace and features win
+        run[f"{r}.subspace"], run[f"{r}.features"] = d["subspace"], d["features"]
+    config = config.with_values(run)
+    config = dataclasses.replace(
+        config,
+        **{
+            r: dataclasses.replace(getattr(config, r), system={"kind": d["kind"], **d["params"]})
+            for r, d in desc.items()
+        },
+    )
     return Setup(
-        params.get("experiment", "experiment"),
-        params,
+        config,
         systems["source"],
         systems["target"],
         systems["source"].space(desc["source"]["subspace"]),
@@ -148,7 +159,7 @@ def evaluate(path, params_file=None, tolerance=1e-9, fresh_starts=1000):
     t0 = time.perf_counter()
     latest, batches = read_run(path)
     setup, desc = build_setup(latest, params_file)
-    seed, n = int(setup.params["seed"]), int(setup.params["samples"])
+    seed, n = setup.config.seed, setup.config.samples
     checks, mismatches = {}, []
 
     def check(name, recorded_topic, rebuilt, recorded_fn):
@@ -198,7 +209,7 @@ def evaluate(path, params_file=None, tolerance=1e-9, fresh_starts=1000):
     # the recorded policies on roll-outs from start states no stage of the run used
     fresh = setup.target.sample_states(stream(seed, n, _FRESH_EVAL_STAGE), fresh_starts)
     phi = Features.for_system(desc["target"]["features"], setup.target)
-    horizon = setup.params["evaluation"]["horizon"]
+    horizon = setup.config.evaluation.horizon
     table = {}
     for arm in arms:
         if PSI[arm] in latest:
@@ -345,8 +356,7 @@ def run(args, _ros_args=()):
 def experiment_message_data(params_file, overrides, run_id="", reporters=()):
     """The JSON that `cst-ros launch` publishes latched on /cst_ros/experiment;
     ``reporters``: the node names whose /cst_ros/sent counts the bag must hold."""
-    flat = flatten(load_parameters(params_file))
-    flat.update(overrides)
+    flat = ExperimentConfig.from_yaml(params_file).with_values(overrides).to_parameters()
     return json.dumps(
         {
             "params_file": os.path.abspath(params_file),

@@ -160,7 +160,7 @@ def main(argv=None):
     doc = {
         "schema_version": SCHEMA_VERSION,
         "command": "speedup",
-        "experiments": {p["experiment"]: p for p in params},
+        "experiments": {p.experiment: p.to_dict() for p in params},
         "overrides": args.set,
         "seeds": list(seeds),
         "points": args.points,

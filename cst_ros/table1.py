@@ -7,7 +7,7 @@ import platform
 import sys
 import time
 
-from .core.config import EXPERIMENTS, apply_overrides, load_parameters
+from .core.config import EXPERIMENTS, ExperimentConfig, apply_overrides
 from .core.experiment import ARMS, paired_differences, run_grid, speedups, summarize
 from .plotting import pyplot
 
@@ -61,11 +61,13 @@ def check_grid_arguments(p, args):
 def run_rows(args, prog, sample_counts):
     """Load the experiments (with ``--set``) and run the grid, printing progress.
 
-    Returns (params list, seeds, rows, wall seconds), or None after printing why the
-    parameters could not be loaded (the command then exits 2).
+    Returns (ExperimentConfig list, seeds, rows, wall seconds), or None after printing why
+    the parameters could not be loaded (the command then exits 2).
     """
     try:
-        params = [apply_overrides(load_parameters(e), args.set) for e in args.experiments]
+        params = [
+            apply_overrides(ExperimentConfig.from_yaml(e), args.set) for e in args.experiments
+        ]
     except (ValueError, OSError) as exc:
         print(f"cst-ros {prog}: error: {exc}", file=sys.stderr)
         return None
@@ -264,7 +266,7 @@ def main(argv=None):
     doc = {
         "schema_version": SCHEMA_VERSION,
         "command": "table1",
-        "experiments": {p["experiment"]: p for p in params},
+        "experiments": {p.experiment: p.to_dict() for p in params},
         "overrides": args.set,
         "seeds": list(seeds),
         "samples": args.samples,

@@ -160,10 +160,10 @@ def reference(exp, res, setup=None):
     if os.path.exists(path):
         W = np.load(path)["W"]
     else:
-        W, _, _ = value_iteration(setup.target, setup.params["gamma"], grid)
+        W, _, _ = value_iteration(setup.target, setup.config.gamma, grid)
         os.makedirs(OUT, exist_ok=True)
         np.savez(path, W=W)
-    return ReferenceValue(setup.target, setup.params["gamma"], grid, W)
+    return ReferenceValue(setup.target, setup.config.gamma, grid, W)
 
 
 def target_values(setup, ref, states, kind):
@@ -171,7 +171,7 @@ def target_values(setup, ref, states, kind):
     greedy policy, a near-optimal policy's exact value (a lower bound of V*)."""
     if kind == "grid":
         return ref.value(states)
-    return discounted_return(setup.target, ref, states, setup.params["gamma"])
+    return discounted_return(setup.target, ref, states, setup.config.gamma)
 
 
 def cmd_reference(args):
@@ -182,11 +182,11 @@ def cmd_reference(args):
         spec = GRIDS[args.experiment]
         grid = Grid(spec["box"], spec[res])
         t0 = time.perf_counter()
-        W, it, delta = value_iteration(setup.target, setup.params["gamma"], grid)
+        W, it, delta = value_iteration(setup.target, setup.config.gamma, grid)
         secs = time.perf_counter() - t0
         os.makedirs(OUT, exist_ok=True)
         np.savez(os.path.join(OUT, f"ref_{args.experiment}_{res}.npz"), W=W)
-        ref = refs[res] = ReferenceValue(setup.target, setup.params["gamma"], grid, W)
+        ref = refs[res] = ReferenceValue(setup.target, setup.config.gamma, grid, W)
         finals = []
         for seed in args.seeds:
             e = setup.evaluate(setup.target, ref, setup.evaluation_starts(seed))
@@ -221,7 +221,7 @@ def cmd_reference(args):
     # (V^pi_ref <= V*, so a small gap bounds the grid's error from one side)
     starts = test[:2000]
     for res, ref in refs.items():
-        ret = discounted_return(setup.target, ref, starts, setup.params["gamma"])
+        ret = discounted_return(setup.target, ref, starts, setup.config.gamma)
         v = ref.value(starts)
         out["resolutions"][res]["return_check"] = {
             "rms_V_minus_return": float(np.sqrt(np.mean((v - ret) ** 2))),
@@ -303,7 +303,7 @@ def samples_for(setup, arm, n, seed, pi_tr):
     tgt = setup.target
     if arm == "uniform":  # Algorithm 1, line 1 literally
         return tgt.sample_states(stream(seed, n, _UNIFORM), n)
-    L = setup.params["fvi"]["rollout_length"]
+    L = setup.config.fvi.rollout_length
     starts = tgt.sample_states(stream(seed, n, _STARTS), -(-n // L))  # as experiment.run_arm
     prior = pi_tr if arm == "transfer" else random_prior(setup, n, seed)
     return sample_by_policy(tgt, prior, n, L, starts=starts)[0]

@@ -152,10 +152,9 @@ def test_speedups_pair_seeds_and_leave_out_runs_that_never_got_there():
 
 def test_every_arm_reports_the_near_optimal_fields():
     s = Setup.load("mass_spring")
-    p = s.params
-    p["source"]["fvi_samples"] = 400
-    p["evaluation"]["n_starts"] = 50
-    p["fvi"]["max_outer"] = 4
+    p = s.config.with_values(
+        {"source.fvi_samples": 400, "evaluation.n_starts": 50, "fvi.max_outer": 4}
+    )
     rows = run_seed(p, 3, [300])
     assert [r["arm"] for r in rows] == list(ARMS)
     ref = max(max(r["alg4_monitor_rewards"]) for r in rows)

@@ -123,11 +123,9 @@ def test_pi_tr_snaps_to_the_nearest_valid_action():
 # -- determinism ------------------------------------------------------------------------
 def _small_params():
     s = Setup.load("mass_spring")
-    p = s.params
-    p["source"]["fvi_samples"] = 400
-    p["evaluation"]["n_starts"] = 50
-    p["fvi"]["max_outer"] = 3
-    return p
+    return s.config.with_values(
+        {"source.fvi_samples": 400, "evaluation.n_starts": 50, "fvi.max_outer": 3}
+    )
 
 
 def test_same_seed_gives_the_same_result():
@@ -150,8 +148,9 @@ def test_same_seed_gives_the_same_result():
 def test_both_experiments_load_and_run_a_tiny_seed():
     for name in ("mass_spring", "pendulum_cartpole"):
         s = Setup.load(name)
-        s.params["source"]["fvi_samples"] = 200
-        s.params["fvi"]["max_outer"] = 2
+        s = Setup.from_config(
+            s.config.with_values({"source.fvi_samples": 200, "fvi.max_outer": 2})
+        )
         src = learn_source_policy(s, 0)
         assert np.all(np.isfinite(src.psi_))
 

@@ -119,11 +119,11 @@ def _real_chi():
 
 
 CHI = _real_chi()
-VALUES = {"mapping.beta1": 0.9}
+BETA1 = 0.9  # mapping.beta1
 
 
 def test_the_real_chi_message_round_trips():
-    chi = chi_from_msg(CHI, VALUES)
+    chi = chi_from_msg(CHI, BETA1)
     assert chi.predict(np.zeros((1, 4))).shape == (1, 2)
 
 
@@ -146,7 +146,7 @@ def test_a_chi_message_with_any_tag_replaced_is_rebuilt_or_refused(index, label)
     dims[i] = MultiArrayDimension(label=label, size=1, stride=1)
     msg.layout.dim = dims
     try:
-        chi = chi_from_msg(msg, VALUES)
+        chi = chi_from_msg(msg, BETA1)
     except ValueError:
         return
     assert np.isfinite(chi.predict(np.zeros((1, 4)))).all()

@@ -1,14 +1,17 @@
-"""Parameter specs, their validation on a node, and the ros__parameters YAML reader.
+"""Parameters declared from config dataclasses, their validation on a node, and the
+ros__parameters YAML reader.
 
-The YAML and spec tests need no rclpy; the node tests skip without it.
+The YAML and dataclass tests need no rclpy; the node tests skip without it.
 """
 
 import math
 import textwrap
+from dataclasses import dataclass, fields, replace
 
 import pytest
 
-from cst_ros.ros.params import Param, load_param_file
+from cst_ros.core.config import Section, check_value, section, setting
+from cst_ros.ros.params import load_param_file
 
 try:
     import rclpy
@@ -22,15 +25,37 @@ except ImportError as exc:  # pragma: no cover - depends on the machine
 
 needs_rclpy = pytest.mark.skipif(_NO_RCLPY is not None, reason=_NO_RCLPY or "")
 
-SPECS = [
-    Param("rate_hz", 50.0, "publish rate [Hz]", range=(1.0, 1000.0)),
-    Param("horizon", 100, "steps per episode", range=(1, 10_000)),
-    Param("task", "cartpole", "task name", choices=("cartpole", "pendulum")),
-    Param("gains", [1.0, 2.0], "feedback gains", range=(0.0, 10.0)),
-    Param("frame", "world", "frame id", read_only=True),
-    Param("model.gamma", 0.99, "discount", range=(0.0, 1.0)),
-    Param("verbose", False, "log more"),
-]
+
+@dataclass(frozen=True)
+class Model(Section):
+    PREFIX = "model."
+    gamma: float = setting(0.99, "discount", range=(0.0, 1.0), read_only=False)
+
+
+@dataclass(frozen=True)
+class Specs(Section):
+    rate_hz: float = setting(50.0, "publish rate", unit="Hz", range=(1.0, 1000.0), read_only=False)
+    horizon: int = setting(100, "steps per episode", range=(1, 10_000), read_only=False)
+    task: str = setting("cartpole", "task name", choices=("cartpole", "pendulum"), read_only=False)
+    gains: tuple = setting((1.0, 2.0), "feedback gains", range=(0.0, 10.0), read_only=False)
+    frame: str = setting("world", "frame id", read_only=True)
+    model: Model = section(Model)
+    verbose: bool = setting(False, "log more", read_only=False)
+
+
+SPECS = {f.name: f for f in fields(Specs)}
+
+
+def check(name, value):
+    f = SPECS[name]
+    return check_value(name, value, f.metadata, f.default)
+
+
+def declare_all(node):
+    from cst_ros.ros.params import declare_section
+
+    specs = declare_section(node, Specs)
+    return replace(specs, model=declare_section(node, Model)).to_parameters()
 
 
 def write(tmp_path, text, name="params.yaml"):
@@ -143,34 +168,44 @@ def test_load_does_not_need_rclpy(tmp_path):
     )
 
 
-# -- specs --------------------------------------------------------------------
+# -- config dataclasses ------------------------------------------------------
 
 
 def test_spec_check():
-    rate = SPECS[0]
-    assert rate.check(10.0) is None
-    assert "out of range [1.0, 1000.0]" in rate.check(0.5)
-    assert "expected float, got 5" in rate.check(5)
-    assert "finite" in rate.check(math.nan)
-    assert "not one of ['cartpole', 'pendulum']" in SPECS[2].check("acrobot")
-    assert "11.0 out of range" in SPECS[3].check([1.0, 11.0])
-    assert "expected a list" in SPECS[3].check(1.0)
-    assert "expected bool" in SPECS[6].check(1)
+    assert check("rate_hz", 10.0) is None
+    assert "out of range [1.0, 1000.0]" in check("rate_hz", 0.5)
+    assert "expected float, got 5" in check("rate_hz", 5)
+    assert "finite" in check("rate_hz", math.nan)
+    assert "not one of ['cartpole', 'pendulum']" in check("task", "acrobot")
+    assert "11.0 out of range" in check("gains", [1.0, 11.0])
+    assert "expected a list" in check("gains", 1.0)
+    assert "expected bool" in check("verbose", 1)
+
+
+def test_dataclass_validates_on_construction():
+    assert Specs().rate_hz == 50.0 and Specs(gains=[3.0, 4.0]).gains == (3.0, 4.0)
+    with pytest.raises(ValueError, match="parameter 'rate_hz': 0.5 out of range"):
+        Specs(rate_hz=0.5)
+    with pytest.raises(ValueError, match="parameter 'model.gamma': 2.0 out of range"):
+        Specs.from_dict({"model": {"gamma": 2.0}})
+    with pytest.raises(ValueError, match="unknown parameter\\(s\\) \\['model.beta'\\]"):
+        Specs.from_dict({"model": {"beta": 2.0}})
+    assert Specs.from_parameters({"model.gamma": 0.5}).model.gamma == 0.5
 
 
 @pytest.mark.parametrize(
     "kwargs, message",
     [
-        (dict(name="a", default="x", range=(0, 1)), "range needs an int or float"),
-        (dict(name="a", default=1.0, choices=("x",)), "choices need a str"),
-        (dict(name="a", default=5.0, range=(0.0, 1.0)), "default: .*out of range"),
-        (dict(name="a", default=[]), "empty list default has no type"),
-        (dict(name="a", default=1.0, range=(2.0, 1.0)), "is empty"),
+        (dict(default="x", range=(0, 1)), "range needs an int or float"),
+        (dict(default=1.0, choices=("x",)), "choices need a str"),
+        (dict(default=5.0, range=(0.0, 1.0)), "default: .*out of range"),
+        (dict(default=()), "empty list default has no type"),
+        (dict(default=1.0, range=(2.0, 1.0)), "is empty"),
     ],
 )
 def test_spec_rejects_bad_definitions(kwargs, message):
     with pytest.raises(ValueError, match=message):
-        Param(**kwargs)
+        setting(description="a", **kwargs)
 
 
 # -- on a node ----------------------------------------------------------------
@@ -199,10 +234,8 @@ def make_node():
 
 @needs_rclpy
 def test_declare_params_values_and_descriptors(make_node):
-    from cst_ros.ros.params import declare_params
-
     node = make_node(["-p", "rate_hz:=25.0", "-p", "model.gamma:=0.5"])
-    values = declare_params(node, SPECS)
+    values = declare_all(node)
     assert values == {
         "rate_hz": 25.0,
         "horizon": 100,
@@ -233,18 +266,14 @@ def test_declare_params_values_and_descriptors(make_node):
     ],
 )
 def test_declare_params_rejects_bad_start_values(make_node, override, message):
-    from cst_ros.ros.params import declare_params
-
     with pytest.raises(ValueError, match=message):
-        declare_params(make_node(["-p", override]), SPECS)
+        declare_all(make_node(["-p", override]))
 
 
 @needs_rclpy
 def test_later_changes_are_validated_and_logged(make_node, capfd):
-    from cst_ros.ros.params import declare_params
-
     node = make_node()
-    declare_params(node, SPECS)
+    declare_all(node)
 
     def set_one(name, value):
         return node.set_parameters([Parameter(name, value=value)])[0]

@@ -1,21 +1,38 @@
-"""Experiment configuration: the ROS 2 parameter files in ``config/`` read without ROS.
+"""Experiment configuration: typed dataclasses, and the ROS 2 parameter files that override them.
 
-A file holds ``/**:`` (or a node name) -> ``ros__parameters:`` -> nested keys.  Nested
-keys are what ROS turns into dotted parameter names; ``flatten`` gives that view.
+``ExperimentConfig`` and its sections (``SourceTaskConfig``, ``TargetTaskConfig``,
+``MappingConfig``, ``TransferConfig``, ``FVIConfig``, ``EvaluationConfig``) are the one home
+of every parameter's default, unit, range, choices and description (dataclass field
+metadata, see ``setting``).  Constructing one validates it (``__post_init__``); the nodes
+declare their ROS parameters from the same fields (``cst_ros.ros.params``), so
+``ros2 param describe`` shows what the dataclasses say.
+
+The files in ``config/`` only override: ``/**:`` (or a node name) -> ``ros__parameters:``
+-> nested keys.  Nested keys are what ROS turns into dotted parameter names
+(``mapping.beta1``); ``ExperimentConfig.from_yaml`` reads a file, ``to_parameters`` gives
+the flat ROS view and ``from_parameters`` reads it back.
 """
 
+from __future__ import annotations
+
+import inspect
+import math
 import os
 import re
 import sys
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import yaml
+
+from .features import FEATURE_SETS
 
 EXPERIMENTS = ("mass_spring", "pendulum_cartpole")
 
 
-def config_dir():
+def config_dir() -> str:
     """The installed ``share/cst_ros/config`` or, from a source checkout, ``config/``."""
     candidates = [
         os.path.join(sys.prefix, "share", "cst_ros", "config"),
@@ -33,7 +50,7 @@ def config_dir():
     raise FileNotFoundError(f"cst_ros config directory not found; looked in {candidates}")
 
 
-def config_path(name_or_path):
+def config_path(name_or_path: str) -> str:
     """Path of an experiment's file: an existing path, or a name in EXPERIMENTS."""
     if os.path.isfile(name_or_path):
         return name_or_path
@@ -42,7 +59,7 @@ def config_path(name_or_path):
     raise ValueError(f"experiment: {name_or_path!r} is neither a file nor one of {EXPERIMENTS}")
 
 
-def load_parameters(name_or_path, node_name=None):
+def load_parameters(name_or_path: str, node_name: str | None = None) -> dict:
     """The nested ``ros__parameters`` of a parameter file (for ``node_name``, if given,
     merged as rcl does; otherwise every entry, which must not contradict each other)."""
     path = config_path(name_or_path)
@@ -54,19 +71,19 @@ def load_parameters(name_or_path, node_name=None):
     return params
 
 
-def flatten(params, prefix=""):
+def flatten(params: Mapping, prefix: str = "") -> dict:
     """Nested dict -> {'a.b.c': value}, the ROS parameter names."""
     out = {}
     for k, v in params.items():
         name = f"{prefix}{k}"
-        if isinstance(v, dict):
+        if isinstance(v, Mapping):
             out.update(flatten(v, name + "."))
         else:
             out[name] = v
     return out
 
 
-def unflatten(flat):
+def unflatten(flat: Mapping) -> dict:
     """{'a.b.c': value} -> nested dict (inverse of ``flatten``)."""
     out = {}
     for name, v in flat.items():
@@ -76,20 +93,6 @@ def unflatten(flat):
             node = node.setdefault(h, {})
         node[last] = v
     return out
-
-
-def apply_overrides(params, assignments):
-    """A copy of the nested ``params`` with ``key.sub=value`` assignments applied (values
-    read as YAML, as ``ros2 param set`` does); a key must already exist."""
-    flat = flatten(params)
-    for a in assignments:
-        name, sep, text = a.partition("=")
-        if not sep or not name:
-            raise ValueError(f"--set: expected KEY=VALUE, got {a!r}")
-        if name not in flat:
-            raise ValueError(f"--set: unknown parameter {name!r}")
-        flat[name] = yaml.load(text, Loader=_RosYamlLoader)
-    return unflatten(flat)
 
 
 class _RosYamlLoader(yaml.SafeLoader):
@@ -201,3 +204,420 @@ def load_param_file(path: str | Path, node: str | None = None) -> dict[str, Any]
             result[name] = value
             origin[name] = key
     return result
+
+
+# -- the typed configuration -------------------------------------------------------------
+# Algorithm 4's options (cst_ros.core.fitted_value_iteration and core.experiment use them):
+SAMPLE_HANDLING = ("replace", "accumulate")
+# fvi.stop: the Psi test only; with the policy test on changed greedy actions; with it or a
+# stable monitor reward (see FittedValueIterationTransfer)
+STOP_TESTS = ("psi", "policy", "policy_or_reward")
+POSITIVE = (1e-12, 1e12)  # the range of a strictly positive float parameter
+_SCALARS = (bool, int, float, str)
+
+
+def value_kind(name: str, default: Any) -> type:
+    """The element type of a parameter: bool, int, float or str (ROS parameters are
+    statically typed; a list's elements share one type)."""
+    value = default
+    if isinstance(value, (list, tuple)):
+        if not value:
+            raise ValueError(f"parameter '{name}': an empty list default has no type")
+        value = value[0]
+    for t in _SCALARS:  # bool first: bool is a subclass of int
+        if type(value) is t:
+            return t
+    raise ValueError(f"parameter '{name}': unsupported default {default!r}")
+
+
+def setting(
+    default: Any,
+    description: str,
+    *,
+    unit: str = "",
+    range: tuple[float, float] | None = None,
+    choices: Sequence[str] | None = None,
+    read_only: bool = True,
+) -> Any:
+    """A dataclass field that is a parameter: its default and what ROS shows of it.
+
+    Parameters
+    ----------
+    default : bool, int, float, str or non-empty tuple of one of them
+        Fixes the parameter type (a YAML ``1`` for a float parameter is an error, as in
+        ROS: write ``1.0``).
+    description : str
+    unit : str, optional
+        Shown after the description, e.g. ``"m/s"``.
+    range : (low, high), optional
+        Inclusive bounds of an int or float value (of each element of a list).
+    choices : sequence of str, optional
+        The allowed values of a string parameter.
+    read_only : bool
+        Settable only at start-up (command line, params file).  The experiment's
+        parameters are all read-only: a run uses one value throughout, so a change would
+        be accepted and silently ignored.
+    """
+    name = description or "?"
+    kind = value_kind(name, default)
+    if range is not None:
+        if kind not in (int, float):
+            raise ValueError(
+                f"parameter '{name}': range needs an int or float default, got {default!r}"
+            )
+        if not range[0] <= range[1]:
+            raise ValueError(f"parameter '{name}': range {range} is empty")
+    if choices is not None and kind is not str:
+        raise ValueError(f"parameter '{name}': choices need a str default, got {default!r}")
+    meta = {
+        "description": description,
+        "unit": unit,
+        "range": range,
+        "choices": tuple(choices) if choices is not None else None,
+        "read_only": read_only,
+    }
+    problem = check_value(name, default, meta, default)
+    if problem:
+        raise ValueError(f"default: {problem}")
+    return field(default=default, metadata=meta)
+
+
+def section(cls: type) -> Any:
+    """A dataclass field holding a nested section (its parameters get the field's name
+    and a dot as prefix)."""
+    return field(default_factory=cls, metadata={"section": cls})
+
+
+def check_value(name: str, value: Any, meta: Mapping, default: Any) -> str | None:
+    """Why ``value`` is not acceptable for the parameter ``name`` (with ``setting``
+    metadata ``meta`` and type of ``default``), or None if it is."""
+    kind = value_kind(name, default)
+    is_list = isinstance(default, (list, tuple))
+    if is_list != isinstance(value, (list, tuple)):
+        return f"parameter '{name}': expected {'a list' if is_list else 'a scalar'}, got {value!r}"
+    items = value if is_list else [value]
+    low_high = meta.get("range")
+    choices = meta.get("choices")
+    for item in items:
+        if type(item) is not kind:
+            hint = (
+                " (write it with a decimal point)" if kind is float and type(item) is int else ""
+            )
+            return f"parameter '{name}': expected {kind.__name__}, got {item!r}{hint}"
+        if kind is float and not math.isfinite(item):
+            return f"parameter '{name}': expected a finite value, got {item!r}"
+        if low_high is not None and not low_high[0] <= item <= low_high[1]:
+            return f"parameter '{name}': {item!r} out of range [{low_high[0]}, {low_high[1]}]"
+        if choices is not None and item not in choices:
+            return f"parameter '{name}': {item!r} not one of {list(choices)}"
+    return None
+
+
+def parameter_fields(cls: type) -> list:
+    """The fields of a config dataclass that are parameters (made by ``setting``)."""
+    return [f for f in fields(cls) if "description" in f.metadata]
+
+
+def describe(f: Any) -> str:
+    """A field's description as ROS shows it: with its unit and choices."""
+    text = f.metadata["description"]
+    if f.metadata.get("unit"):
+        text = f"{text} [{f.metadata['unit']}]"
+    if f.metadata.get("choices") is not None:
+        text = f"{text} (one of: {', '.join(f.metadata['choices'])})".lstrip()
+    return text
+
+
+@dataclass(frozen=True)
+class Section:
+    """Base of every config dataclass: validates its fields on construction.
+
+    ``PREFIX`` is the section's place in the parameter names (``"mapping."``), so that a
+    message names the parameter as it is written in a YAML file or on the command line.
+    """
+
+    PREFIX: ClassVar[str] = ""
+
+    def __post_init__(self) -> None:
+        for f in parameter_fields(type(self)):
+            value = getattr(self, f.name)
+            if isinstance(value, list):  # lists from YAML / ROS arrays: stored as tuples
+                value = tuple(v.item() if hasattr(v, "item") else v for v in value)
+                object.__setattr__(self, f.name, value)
+            problem = check_value(self.PREFIX + f.name, value, f.metadata, f.default)
+            if problem:
+                raise ValueError(problem)
+        self.check()
+
+    def check(self) -> None:
+        """Cross-field checks of a section (none by default)."""
+
+    def to_dict(self) -> dict:
+        """The nested dict of this section (lists for tuples), as in a YAML file."""
+        out = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, Section):
+                v = v.to_dict()
+            elif isinstance(v, tuple):
+                v = list(v)
+            elif isinstance(v, Mapping):
+                v = {k: list(x) if isinstance(x, tuple) else x for k, x in v.items()}
+            out[f.name] = v
+        return out
+
+    def to_parameters(self) -> dict:
+        """The flat ``{dotted.name: value}`` view: ROS parameter names and values."""
+        return flatten(self.to_dict())
+
+    @classmethod
+    def from_dict(cls, data: Mapping, where: str = "") -> Section:
+        """Build from a nested dict (a YAML file's ``ros__parameters``): keys not given
+        keep their defaults, an unknown key is an error."""
+        if not isinstance(data, Mapping):
+            raise ValueError(
+                f"{where}parameter '{cls.PREFIX.rstrip('.')}': expected a mapping, got {data!r}"
+            )
+        known = {f.name: f for f in fields(cls)}
+        unknown = [cls.PREFIX + k for k in data if k not in known]
+        if unknown:
+            raise ValueError(
+                f"{where}unknown parameter(s) {unknown}; the known ones of "
+                f"{cls.__name__}: {[cls.PREFIX + k for k in known]}"
+            )
+        kwargs = {}
+        for name, value in data.items():
+            sub = known[name].metadata.get("section")
+            kwargs[name] = sub.from_dict(value, where) if sub is not None else value
+        try:
+            return cls(**kwargs)
+        except ValueError as exc:
+            raise ValueError(f"{where}{exc}") from None
+
+    @classmethod
+    def from_parameters(cls, flat: Mapping) -> Section:
+        """Inverse of ``to_parameters`` (a subset of the names is enough)."""
+        return cls.from_dict(unflatten(flat))
+
+    def with_values(self, flat: Mapping) -> Section:
+        """A copy with some ``{dotted.name: value}`` parameters changed (validated)."""
+        current = self.to_parameters()
+        unknown = [k for k in flat if k not in current]
+        if unknown:
+            raise ValueError(f"unknown parameter(s) {unknown}")
+        return type(self).from_parameters({**current, **flat})
+
+
+def system_defaults(kind: str) -> dict:
+    """The constructor parameters of a system kind and their defaults (the systems'
+    constructors are the one home of the systems' parameters)."""
+    from .systems import SYSTEMS  # imported here: systems -> inter_state_mapping -> config
+
+    if kind not in SYSTEMS:
+        raise ValueError(f"unknown system kind {kind!r}; expected one of {sorted(SYSTEMS)}")
+    return {
+        name: p.default
+        for name, p in inspect.signature(SYSTEMS[kind].__init__).parameters.items()
+        if name != "self" and p.default is not inspect.Parameter.empty
+    }
+
+
+def system_field(kind: str) -> Any:
+    """The ``system`` field of a task: ``{"kind": ..., constructor parameters}``."""
+    return field(
+        default_factory=lambda: {"kind": kind},
+        metadata={"system": True},
+    )
+
+
+@dataclass(frozen=True)
+class TaskConfig(Section):
+    """One task of an experiment: its system, common subspace and feature set."""
+
+    system: dict = system_field("single_mass")
+    subspace: tuple[str, ...] = setting(("x1", "v1"), "common-subspace variables of this task")
+    features: str = setting("quadratic", "feature set of V = Psi^T Phi(s)", choices=FEATURE_SETS)
+
+    def check(self) -> None:
+        # the system's own parameters: names and types from its constructor, complete
+        where = f"{self.PREFIX}system"
+        if self.system is None:  # a node that learns the system from its task description
+            return
+        if not isinstance(self.system, Mapping) or "kind" not in self.system:
+            raise ValueError(
+                f"parameter '{where}': expected a mapping with 'kind', got {self.system!r}"
+            )
+        kind = self.system["kind"]
+        try:
+            defaults = system_defaults(kind)
+        except ValueError as exc:
+            raise ValueError(f"parameter '{where}.kind': {exc}") from None
+        unknown = [k for k in self.system if k != "kind" and k not in defaults]
+        if unknown:
+            raise ValueError(
+                f"parameter '{where}': {kind} has no parameter(s) {unknown}; "
+                f"its parameters: {sorted(defaults)}"
+            )
+        system = {"kind": kind}
+        for name, default in defaults.items():
+            value = self.system.get(name, default)
+            if isinstance(value, list):
+                value = tuple(v.item() if hasattr(v, "item") else v for v in value)
+            problem = check_value(f"{where}.{name}", value, {}, default)
+            if problem:
+                raise ValueError(problem)
+            system[name] = value
+        object.__setattr__(self, "system", system)
+        names = system_state_names(kind)
+        bad = [v for v in self.subspace if v not in names]
+        if bad or len(set(self.subspace)) != len(self.subspace):
+            raise ValueError(
+                f"parameter '{self.PREFIX}subspace': expected distinct names of "
+                f"{kind}'s state variables {list(names)}, got {list(self.subspace)}"
+            )
+
+
+def system_state_names(kind: str) -> tuple:
+    """The state variable names of a system kind."""
+    from .systems import SYSTEMS
+
+    return tuple(SYSTEMS[kind].state_names)
+
+
+@dataclass(frozen=True)
+class SourceTaskConfig(TaskConfig):
+    """The source task, and how its policy pi1* is learned (Algorithm 4, random prior)."""
+
+    PREFIX: ClassVar[str] = "source."
+    system: dict = system_field("single_mass")
+    fvi_samples: int = setting(5000, "f of the source-task FVI", range=(1, 10_000_000))
+    sample_handling: str = setting(
+        "replace", "pi1*'s Algorithm 4 sample handling", choices=SAMPLE_HANDLING
+    )
+    stop: str = setting("psi", "pi1*'s Algorithm 4 stop tests", choices=STOP_TESTS)
+
+
+@dataclass(frozen=True)
+class TargetTaskConfig(TaskConfig):
+    """The target task (its Algorithm 4 options are those of ``fvi``)."""
+
+    PREFIX: ClassVar[str] = "target."
+    system: dict = system_field("double_mass")
+
+
+@dataclass(frozen=True)
+class MappingConfig(Section):
+    """Algorithm 2: the inter-state mapping chi."""
+
+    PREFIX: ClassVar[str] = "mapping."
+    beta1: float = setting(
+        0.9, "Algorithm 2 pattern distance threshold", unit="subspace units", range=POSITIVE
+    )
+    scale_subspace: bool = setting(False, "divide patterns by their std before matching")
+    use_successors: bool = setting(True, "train chi on matched successor pairs too")
+    n_neighbors: int = setting(16, "LWR neighbours of chi", range=(1, 10_000))
+
+
+@dataclass(frozen=True)
+class TransferConfig(Section):
+    """Algorithm 3: the transferred policy pi_tr."""
+
+    PREFIX: ClassVar[str] = "transfer."
+    beta2: float = setting(
+        1.5, "Algorithm 3 successor distance threshold", unit="source units", range=POSITIVE
+    )
+    n_neighbors: int = setting(16, "LWR neighbours of pi_tr", range=(1, 10_000))
+
+
+@dataclass(frozen=True)
+class FVIConfig(Section):
+    """Algorithms 1 and 4 (fitted value iteration and its re-sampling loop)."""
+
+    PREFIX: ClassVar[str] = "fvi."
+    tol: float = setting(
+        1e-4, "backup convergence: max|dPsi| <= tol max(1, max|Psi|)", range=POSITIVE
+    )
+    max_iter: int = setting(200, "backups per fit", range=(1, 1_000_000))
+    rollout_length: int = setting(
+        20, "states per roll-out when sampling by a policy", range=(1, 100_000)
+    )
+    outer_tol: float = setting(2e-2, "Algorithm 4 re-sampling convergence", range=POSITIVE)
+    max_outer: int = setting(30, "Algorithm 4 cap on re-sampling rounds", range=(1, 100_000))
+    sample_handling: str = setting(
+        "accumulate",
+        "Algorithm 4 fits the newest samples (replace) or the union of every round's (accumulate)",
+        choices=SAMPLE_HANDLING,
+    )
+    stop: str = setting(
+        "policy",
+        "Algorithm 4 stop tests: psi; policy (also changed actions); "
+        "policy_or_reward (also a stable monitor reward)",
+        choices=STOP_TESTS,
+    )
+    policy_tol: float = setting(
+        0.02, "policy test: share of changed greedy actions on the monitor", range=(0.0, 1.0)
+    )
+    reward_tol: float = setting(
+        0.1,
+        "policy_or_reward: change of the monitor reward",
+        unit="reward units",
+        range=(0.0, 1e12),
+    )
+    patience: int = setting(
+        2, "policy test: settled rounds in a row that stop Algorithm 4", range=(1, 100_000)
+    )
+
+
+@dataclass(frozen=True)
+class EvaluationConfig(Section):
+    """How policies are evaluated and watched."""
+
+    PREFIX: ClassVar[str] = "evaluation."
+    n_starts: int = setting(1000, "evaluation start states", range=(1, 10_000_000))
+    monitor_starts: int = setting(
+        200, "fixed states watched after every round", range=(1, 10_000_000)
+    )
+    horizon: int = setting(50, "evaluation horizon", unit="control steps", range=(1, 1_000_000))
+
+
+@dataclass(frozen=True)
+class ExperimentConfig(Section):
+    """Everything an experiment's run is configured by (``config/<experiment>.yaml``)."""
+
+    experiment: str = setting("mass_spring", "experiment name (label only)")
+    seed: int = setting(0, "seed of every random stream of the run", range=(0, 2**31 - 1))
+    samples: int = setting(
+        1000, "n: target samples (n1 = n2 = m = f = n, Table 1)", range=(1, 10_000_000)
+    )
+    gamma: float = setting(0.8, "discount of Algorithms 1 and 4", range=(0.0, 0.999999))
+    source: SourceTaskConfig = section(SourceTaskConfig)
+    target: TargetTaskConfig = section(TargetTaskConfig)
+    mapping: MappingConfig = section(MappingConfig)
+    transfer: TransferConfig = section(TransferConfig)
+    fvi: FVIConfig = section(FVIConfig)
+    evaluation: EvaluationConfig = section(EvaluationConfig)
+
+    @classmethod
+    def from_yaml(cls, name_or_path: str) -> ExperimentConfig:
+        """An experiment's parameter file (a name in EXPERIMENTS or a path), its values
+        over the defaults; a message names the file and the parameter."""
+        path = config_path(name_or_path)
+        return cls.from_dict(load_parameters(path), where=f"{path}: ")
+
+
+def apply_overrides(config: Section, assignments: Sequence[str]) -> Section:
+    """A copy of ``config`` with ``key.sub=value`` assignments applied (values read as
+    YAML, as ``ros2 param set`` does); a key must be a parameter of the config."""
+    known = config.to_parameters()
+    changes = {}
+    for a in assignments:
+        name, sep, text = a.partition("=")
+        if not sep or not name:
+            raise ValueError(f"--set: expected KEY=VALUE, got {a!r}")
+        if name not in known:
+            raise ValueError(f"--set: unknown parameter {name!r}")
+        changes[name] = yaml.load(text, Loader=_RosYamlLoader)
+    try:
+        return config.with_values(changes)
+    except ValueError as exc:
+        raise ValueError(f"--set: {exc}") from None

@@ -28,7 +28,7 @@ from multiprocessing import get_context
 import numpy as np
 
 from ._validation import positive_int
-from .config import load_parameters
+from .config import STOP_TESTS, ExperimentConfig
 from .evaluation import (
     Monitor,
     confidence_interval,
@@ -38,9 +38,9 @@ from .evaluation import (
 )
 from .features import Features
 from .fitted_value_iteration import FittedValueIteration, FittedValueIterationTransfer
-from .inter_state_mapping import InterStateMapping
+from .inter_state_mapping import InterStateMapping, StateSpace
 from .policies import RandomPolicy
-from .systems import make_system
+from .systems import System, make_system
 from .transferred_policy import TransferredPolicy
 
 # Stage ids of the random streams (never reorder: results depend on them).
@@ -57,10 +57,7 @@ from .transferred_policy import TransferredPolicy
     _MONITOR,
 ) = range(10)
 ARMS = ("transfer", "no_transfer", "uniform")
-# fvi.stop: the Psi test only; with the policy test on changed greedy actions; with it
-# or a stable monitor reward (see FittedValueIterationTransfer)
-STOP_TESTS = ("psi", "policy", "policy_or_reward")
-TASK_FVI_KEYS = ("sample_handling", "stop")  # fvi keys a task section may set for itself
+__all__ = ["STOP_TESTS"]  # re-exported: the choices of fvi.stop live in core.config
 
 
 def stream(seed, n, stage):
@@ -78,91 +75,106 @@ def chi_stream(seed, n, role):
 
 @dataclass
 class Setup:
-    """Everything an experiment needs, built from its parameter dict."""
+    """Everything an experiment needs: its ``ExperimentConfig`` and the two tasks.
 
-    name: str
-    params: dict
-    source: object
-    target: object
-    source_space: object
-    target_space: object
+    ``source`` / ``target`` are core ``System`` objects (or the nodes' ``RemoteSystem``);
+    the spaces are their state spaces with the configured common subspace.
+    """
+
+    config: ExperimentConfig
+    source: System
+    target: System
+    source_space: StateSpace
+    target_space: StateSpace
+
+    @property
+    def name(self) -> str:
+        """The experiment's name (a label)."""
+        return self.config.experiment
 
     @classmethod
-    def from_params(cls, params):
-        src, tgt = params["source"], params["target"]
-        source = make_system(**src["system"])
-        target = make_system(**tgt["system"])
+    def from_config(cls, config: ExperimentConfig) -> "Setup":
+        """The setup of ``config`` with local systems."""
+        if isinstance(config, dict):  # a nested parameter dict (a YAML file's view)
+            config = ExperimentConfig.from_dict(config)
+        if not isinstance(config, ExperimentConfig):
+            raise ValueError(
+                f"config: expected an ExperimentConfig or its nested dict, got "
+                f"{type(config).__name__}"
+            )
+        source = make_system(**config.source.system)
+        target = make_system(**config.target.system)
         return cls(
-            params.get("experiment", "experiment"),
-            params,
+            config,
             source,
             target,
-            source.space(src["subspace"]),
-            target.space(tgt["subspace"]),
+            source.space(config.source.subspace),
+            target.space(config.target.subspace),
         )
 
     @classmethod
-    def load(cls, name_or_path):
-        return cls.from_params(load_parameters(name_or_path))
+    def load(cls, name_or_path: str) -> "Setup":
+        """The setup of ``config/<name>.yaml`` (or of a parameter file's path)."""
+        return cls.from_config(ExperimentConfig.from_yaml(name_or_path))
 
-    def fvi_kwargs(self, task):
-        f = self.params["fvi"]
+    def fvi_kwargs(self, task: str) -> dict:
+        """Algorithm 1's constructor arguments for ``task`` ('source' or 'target')."""
+        c = self.config
         return dict(
-            gamma=self.params["gamma"],
-            features=self.params[task]["features"],
-            tol=f["tol"],
-            max_iter=f["max_iter"],
+            gamma=c.gamma,
+            features=getattr(c, task).features,
+            tol=c.fvi.tol,
+            max_iter=c.fvi.max_iter,
         )
 
-    def alg4(self, task):
+    def alg4(self, task: str) -> FittedValueIterationTransfer:
         """Algorithm 4 for ``task`` ('source' or 'target'): the ``fvi`` parameters, with
-        the task's own ``sample_handling`` and ``stop`` where it sets them (pi1* is
+        the task's own ``sample_handling`` and ``stop`` where it has them (pi1* is
         learned with the protocol that solves the source task, see docs/protocol.md)."""
-        f = {
-            **self.params["fvi"],
-            **{k: self.params[task][k] for k in TASK_FVI_KEYS if k in self.params.get(task, {})},
-        }
-        stop = f.get("stop", "psi")
-        if stop not in STOP_TESTS:
-            raise ValueError(f"fvi.stop: expected one of {STOP_TESTS}, got {stop!r}")
+        f, own = self.config.fvi, getattr(self.config, task)
+        sample_handling = getattr(own, "sample_handling", f.sample_handling)
+        stop = getattr(own, "stop", f.stop)
         return FittedValueIterationTransfer(
-            rollout_length=f["rollout_length"],
-            outer_tol=f["outer_tol"],
-            max_outer=f["max_outer"],
-            sample_handling=f.get("sample_handling", "replace"),
-            policy_tol=f["policy_tol"] if stop != "psi" else None,
-            reward_tol=f["reward_tol"] if stop == "policy_or_reward" else None,
-            patience=f.get("patience", 2),
+            rollout_length=f.rollout_length,
+            outer_tol=f.outer_tol,
+            max_outer=f.max_outer,
+            sample_handling=sample_handling,
+            policy_tol=f.policy_tol if stop != "psi" else None,
+            reward_tol=f.reward_tol if stop == "policy_or_reward" else None,
+            patience=f.patience,
             **self.fvi_kwargs(task),
         )
 
-    def monitor(self, system, seed):
+    def monitor(self, system: System, seed: int) -> Monitor:
         """The fixed monitor states of a run (the same for every arm and round)."""
-        e = self.params["evaluation"]
-        states = system.sample_states(stream(seed, 0, _MONITOR), e.get("monitor_starts", 200))
-        return Monitor(system, states, e["horizon"])
+        e = self.config.evaluation
+        states = system.sample_states(stream(seed, 0, _MONITOR), e.monitor_starts)
+        return Monitor(system, states, e.horizon)
 
-    def mapping(self):
-        m = self.params["mapping"]
+    def mapping(self) -> InterStateMapping:
+        """Algorithm 2's estimator with the ``mapping`` parameters."""
+        m = self.config.mapping
         return InterStateMapping(
             self.source_space,
             self.target_space,
-            beta1=m["beta1"],
-            scale_subspace=m["scale_subspace"],
-            use_successors=m["use_successors"],
-            n_neighbors=m["n_neighbors"],
+            beta1=m.beta1,
+            scale_subspace=m.scale_subspace,
+            use_successors=m.use_successors,
+            n_neighbors=m.n_neighbors,
         )
 
-    def transferred_policy(self):
-        t = self.params["transfer"]
-        return TransferredPolicy(beta2=t["beta2"], n_neighbors=t["n_neighbors"])
+    def transferred_policy(self) -> TransferredPolicy:
+        """Algorithm 3's estimator with the ``transfer`` parameters."""
+        t = self.config.transfer
+        return TransferredPolicy(beta2=t.beta2, n_neighbors=t.n_neighbors)
 
-    def evaluation_starts(self, seed):
-        e = self.params["evaluation"]
-        return self.target.sample_states(stream(seed, 0, _EVAL), e["n_starts"])
+    def evaluation_starts(self, seed: int) -> np.ndarray:
+        """The run's evaluation start states in the target task."""
+        return self.target.sample_states(stream(seed, 0, _EVAL), self.config.evaluation.n_starts)
 
-    def evaluate(self, system, policy, starts):
-        return evaluate_policy(system, policy, starts, self.params["evaluation"]["horizon"])
+    def evaluate(self, system: System, policy: object, starts: np.ndarray) -> dict:
+        """``policy`` evaluated on ``system`` from ``starts`` over the evaluation horizon."""
+        return evaluate_policy(system, policy, starts, self.config.evaluation.horizon)
 
 
 def learn_source_policy(setup, seed, callback=None):
@@ -173,7 +185,7 @@ def learn_source_policy(setup, seed, callback=None):
     return fvi.fit(
         setup.source,
         prior,
-        setup.params["source"]["fvi_samples"],
+        setup.config.source.fvi_samples,
         rng=stream(seed, 0, _SOURCE),
         callback=callback,
         monitor=monitor,
@@ -182,9 +194,7 @@ def learn_source_policy(setup, seed, callback=None):
 
 def evaluate_source(setup, fvi, seed):
     """pi1* evaluated on the source task from the run's evaluation start states."""
-    starts = setup.source.sample_states(
-        stream(seed, 0, _EVAL), setup.params["evaluation"]["n_starts"]
-    )
+    starts = setup.source.sample_states(stream(seed, 0, _EVAL), setup.config.evaluation.n_starts)
     return setup.evaluate(setup.source, fvi.policy_, starts)
 
 
@@ -218,7 +228,7 @@ def run_arm(setup, prior, n, seed, eval_starts, callback=None, initial_samples=N
     ``prior`` is a policy whose roll-outs give the samples, or None with
     ``initial_samples`` (the ``uniform`` arm).  ``monitor`` defaults to the run's.
     """
-    L = setup.params["fvi"]["rollout_length"]
+    L = setup.config.fvi.rollout_length
     starts = setup.target.sample_states(stream(seed, n, _STARTS), -(-n // L))
     monitor = setup.monitor(setup.target, seed) if monitor is None else monitor
     alg4 = setup.alg4("target")
@@ -282,12 +292,14 @@ def add_near_optimal(rows):
     return rows
 
 
-def run_seed(params, seed, sample_counts, arms=ARMS):
-    """All sample counts and arms of one experiment and seed: a list of row dicts."""
+def run_seed(config, seed, sample_counts, arms=ARMS):
+    """All sample counts and arms of one experiment and seed: a list of row dicts.
+
+    ``config``: an ``ExperimentConfig`` (or its nested dict)."""
     unknown = [a for a in arms if a not in ARMS]
     if unknown or not arms:
         raise ValueError(f"arms: expected a non-empty subset of {ARMS}, got {list(arms)}")
-    setup = Setup.from_params(params)
+    setup = Setup.from_config(config)
     t0 = time.perf_counter()
     src = learn_source_policy(setup, seed)
     src_eval = evaluate_source(setup, src, seed)
@@ -353,13 +365,14 @@ def _run_job(job):
 def run_grid(experiments, seeds, sample_counts, workers=None, progress=None):
     """Run ``run_seed`` for every experiment and seed, in ``workers`` processes.
 
-    experiments : names or paths of parameter files, or parameter dicts.
+    experiments : names or paths of parameter files, ``ExperimentConfig``s or their
+        nested dicts.
     seeds : iterable of ints.
     progress : optional callable(done, total, label) called as jobs finish.
     Returns the list of all rows, ordered by experiment, seed, samples, arm.
     """
     sample_counts = [positive_int("samples", n) for n in sample_counts]
-    params = [e if isinstance(e, dict) else load_parameters(e) for e in experiments]
+    params = [_as_config(e) for e in experiments]
     jobs = [(p, int(s), sample_counts) for p in params for s in seeds]
     if not jobs:
         raise ValueError("seeds: at least one seed and one experiment are needed")
@@ -369,7 +382,7 @@ def run_grid(experiments, seeds, sample_counts, workers=None, progress=None):
     def finished(i, res, done):
         results[i] = res
         if progress:
-            progress(done, len(jobs), f"{jobs[i][0]['experiment']} seed {jobs[i][1]}")
+            progress(done, len(jobs), f"{jobs[i][0].experiment} seed {jobs[i][1]}")
 
     if workers <= 1:
         for i, job in enumerate(jobs):
@@ -399,10 +412,18 @@ def run_grid(experiments, seeds, sample_counts, workers=None, progress=None):
     return [row for res in results for row in res]
 
 
-def _job_cost(params):
+def _as_config(e):
+    if isinstance(e, ExperimentConfig):
+        return e
+    if isinstance(e, dict):
+        return ExperimentConfig.from_dict(e)
+    return ExperimentConfig.from_yaml(e)
+
+
+def _job_cost(config):
     """Relative cost of one seed: backups and roll-outs scale with features x actions."""
-    target = make_system(**params["target"]["system"])
-    return Features.for_system(params["target"]["features"], target).n_features * target.n_actions
+    target = make_system(**config.target.system)
+    return Features.for_system(config.target.features, target).n_features * target.n_actions
 
 
 METRICS = (

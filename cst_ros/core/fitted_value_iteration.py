@@ -26,10 +26,10 @@ from ._validation import (
     positive,
     positive_int,
 )
+from .config import SAMPLE_HANDLING, ExperimentConfig, FVIConfig, TaskConfig
 from .features import Features
 from .policies import GreedyPolicy, sample_by_policy
 
-SAMPLE_HANDLING = ("replace", "accumulate")
 STOP_REASONS = ("psi", "policy", "fixed_point", "cycle", "max_outer")
 CONVERGED_REASONS = ("psi", "policy", "fixed_point")
 
@@ -52,7 +52,14 @@ class FittedValueIteration:
     fit_seconds_ : wall time of the iterations [s].   delta_history_ : (n_iter_,) changes.
     """
 
-    def __init__(self, gamma=0.8, features="quadratic", tol=1e-4, max_iter=200, ridge=1e-8):
+    def __init__(
+        self,
+        gamma=ExperimentConfig.gamma,
+        features=TaskConfig.features,
+        tol=FVIConfig.tol,
+        max_iter=FVIConfig.max_iter,
+        ridge=1e-8,
+    ):
         self.gamma = in_unit_interval("gamma", gamma)
         if isinstance(features, str):
             Features(features, ("s",))  # validates the name early
@@ -193,18 +200,18 @@ class FittedValueIterationTransfer(FittedValueIteration):
 
     def __init__(
         self,
-        gamma=0.8,
-        features="quadratic",
-        tol=1e-4,
-        max_iter=200,
+        gamma=ExperimentConfig.gamma,
+        features=TaskConfig.features,
+        tol=FVIConfig.tol,
+        max_iter=FVIConfig.max_iter,
         ridge=1e-8,
-        rollout_length=20,
-        outer_tol=1e-3,
-        max_outer=30,
-        sample_handling="replace",
+        rollout_length=FVIConfig.rollout_length,
+        outer_tol=FVIConfig.outer_tol,
+        max_outer=FVIConfig.max_outer,
+        sample_handling=FVIConfig.sample_handling,
         policy_tol=None,
         reward_tol=None,
-        patience=2,
+        patience=FVIConfig.patience,
     ):
         super().__init__(gamma, features, tol, max_iter, ridge)
         self.rollout_length = positive_int("rollout_length", rollout_length)

@@ -20,6 +20,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ._validation import as_batch, check_fitted, positive, positive_int
+from .config import MappingConfig
 from .lwr import LocallyWeightedRegression
 
 
@@ -118,10 +119,10 @@ class InterStateMapping:
         self,
         source_space,
         target_space,
-        beta1=0.9,
-        scale_subspace=False,
-        use_successors=True,
-        n_neighbors=16,
+        beta1=MappingConfig.beta1,
+        scale_subspace=MappingConfig.scale_subspace,
+        use_successors=MappingConfig.use_successors,
+        n_neighbors=MappingConfig.n_neighbors,
         bandwidth=None,
         ridge=1e-6,
     ):

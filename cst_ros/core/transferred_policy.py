@@ -11,6 +11,7 @@ Distances are in source-state units with angles wrapped.
 import numpy as np
 
 from ._validation import as_batch, check_fitted, positive, positive_int
+from .config import TransferConfig
 from .lwr import LocallyWeightedRegression
 
 
@@ -30,7 +31,14 @@ class TransferredPolicy:
     distances_ : (m,) best successor distance of every state.
     """
 
-    def __init__(self, beta2=1.5, n_neighbors=16, bandwidth=None, ridge=1e-6, n_jobs=1):
+    def __init__(
+        self,
+        beta2=TransferConfig.beta2,
+        n_neighbors=TransferConfig.n_neighbors,
+        bandwidth=None,
+        ridge=1e-6,
+        n_jobs=1,
+    ):
         self.beta2 = positive("beta2", beta2)
         self.n_neighbors = positive_int("n_neighbors", n_neighbors)
         self.bandwidth, self.ridge, self.n_jobs = bandwidth, ridge, n_jobs

@@ -1,4 +1,4 @@
-"""What the cst_ros nodes share: QoS, topic names, parameter specs, remote models.
+"""What the cst_ros nodes share: QoS, topic names, the experiment's parameters, remote models.
 
 The nodes hold no physics of their own except the simulator: every other node sees a
 task through ``RemoteSystem``, a core ``System`` whose one-step integration and reward
@@ -7,21 +7,33 @@ unchanged inside the nodes, and a node pipeline reproduces the core library's nu
 for the same seed and parameters.
 """
 
+import dataclasses
 import json
 import math
 import traceback
+from dataclasses import dataclass
 
 import numpy as np
+from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from cst_ros.core.config import unflatten
-from cst_ros.core.experiment import STOP_TESTS, Setup
+from cst_ros.core.config import (
+    EvaluationConfig,
+    ExperimentConfig,
+    FVIConfig,
+    MappingConfig,
+    Section,
+    SourceTaskConfig,
+    TargetTaskConfig,
+    TransferConfig,
+    setting,
+)
+from cst_ros.core.experiment import Setup
 from cst_ros.core.features import FEATURE_SETS
-from cst_ros.core.fitted_value_iteration import SAMPLE_HANDLING
 from cst_ros.core.inter_state_mapping import StateSpace
 from cst_ros.core.systems import SYSTEMS, System
 from cst_ros.ros.arrays import MAX_ABS
-from cst_ros.ros.params import Param
+from cst_ros.ros.params import declare_section
 from cst_ros.ros.throttle import ThrottledLog
 
 # Topic names, relative so that namespaces and remaps apply (see msg_docs/).
@@ -59,116 +71,56 @@ def reliable_qos(depth=100):
 
 
 # -- parameters of the experiment (same names as in config/*.yaml) ----------------------
-# All are read-only: a run uses one value throughout, so a change would be accepted and
-# silently ignored; rcl rejects set requests on read-only parameters with a reason.
-_POS = (1e-12, 1e12)
+# Their defaults, units, ranges and descriptions are the fields of cst_ros.core.config's
+# dataclasses; cst_ros.ros.params declares them (all read-only: a run uses one value
+# throughout, so a change would be accepted and silently ignored).
+TASK_CONFIGS = {"source": SourceTaskConfig, "target": TargetTaskConfig}
+SECTIONS = {
+    "mapping": MappingConfig,
+    "transfer": TransferConfig,
+    "fvi": FVIConfig,
+    "evaluation": EvaluationConfig,
+}
+RUN_FIELDS = ("experiment", "seed", "samples", "gamma")  # ExperimentConfig's own scalars
 
 
-def fixed(*args, **kwargs):
-    """A read-only Param."""
-    return Param(*args, read_only=True, **kwargs)
+@dataclass(frozen=True)
+class RunLabel(Section):
+    """The launch a node belongs to."""
 
-
-EXPERIMENT_PARAMS = [
-    fixed("experiment", "mass_spring", "experiment name (label only)"),
-    fixed("seed", 0, "seed of every random stream of the run", range=(0, 2**31 - 1)),
-    fixed(
-        "samples", 1000, "n: target samples (n1 = n2 = m = f = n, Table 1)", range=(1, 10_000_000)
-    ),
-    fixed("gamma", 0.8, "discount of Algorithms 1 and 4", range=(0.0, 0.999999)),
     # copied into every result and diagnostics message, so `cst-ros launch` can tell its own
     # run's results from those of another launch sharing the ROS domain
-    fixed("run_id", "", "id of the launch this node belongs to (label only)"),
-]
-MAPPING_PARAMS = [
-    fixed(
-        "mapping.beta1", 0.9, "Algorithm 2 pattern distance threshold [subspace units]", range=_POS
-    ),
-    fixed("mapping.scale_subspace", False, "divide patterns by their std before matching"),
-    fixed("mapping.use_successors", True, "train chi on matched successor pairs too"),
-    fixed("mapping.n_neighbors", 16, "LWR neighbours of chi", range=(1, 10_000)),
-]
-TRANSFER_PARAMS = [
-    fixed(
-        "transfer.beta2",
-        1.5,
-        "Algorithm 3 successor distance threshold [source units]",
-        range=_POS,
-    ),
-    fixed("transfer.n_neighbors", 16, "LWR neighbours of pi_tr", range=(1, 10_000)),
-]
-FVI_PARAMS = [
-    fixed("fvi.tol", 1e-4, "backup convergence: max|dPsi| <= tol max(1, max|Psi|)", range=_POS),
-    fixed("fvi.max_iter", 200, "backups per fit", range=(1, 1_000_000)),
-    fixed(
-        "fvi.rollout_length",
-        20,
-        "states per roll-out when sampling by a policy",
-        range=(1, 100_000),
-    ),
-    fixed("fvi.outer_tol", 2e-2, "Algorithm 4 re-sampling convergence", range=_POS),
-    fixed("fvi.max_outer", 30, "Algorithm 4 cap on re-sampling rounds", range=(1, 100_000)),
-    fixed(
-        "fvi.sample_handling",
-        "accumulate",
-        "Algorithm 4 fits the newest samples (replace) or the union of every round's (accumulate)",
-        choices=SAMPLE_HANDLING,
-    ),
-    fixed(
-        "fvi.stop",
-        "policy",
-        "Algorithm 4 stop tests: psi; policy (also changed actions); "
-        "policy_or_reward (also a stable monitor reward)",
-        choices=STOP_TESTS,
-    ),
-    fixed(
-        "fvi.policy_tol",
-        0.02,
-        "policy test: share of changed greedy actions on the monitor",
-        range=(0.0, 1.0),
-    ),
-    fixed(
-        "fvi.reward_tol",
-        0.1,
-        "policy_or_reward: change of the monitor reward [reward units]",
-        range=(0.0, 1e12),
-    ),
-    fixed(
-        "fvi.patience",
-        2,
-        "policy test: settled rounds in a row that stop Algorithm 4",
-        range=(1, 100_000),
-    ),
-    fixed(
-        "evaluation.monitor_starts",
-        200,
-        "fixed states watched after every round",
-        range=(1, 10_000_000),
-    ),
-    fixed("evaluation.n_starts", 1000, "evaluation start states", range=(1, 10_000_000)),
-    fixed("evaluation.horizon", 50, "evaluation horizon [control steps]", range=(1, 1_000_000)),
-    fixed("source.fvi_samples", 5000, "f of the source-task FVI", range=(1, 10_000_000)),
-    fixed(
-        "source.sample_handling",
-        "replace",
-        "pi1*'s Algorithm 4 sample handling",
-        choices=SAMPLE_HANDLING,
-    ),
-    fixed("source.stop", "psi", "pi1*'s Algorithm 4 stop tests", choices=STOP_TESTS),
-]
+    run_id: str = setting("", "id of the launch this node belongs to (label only)")
 
 
-def role_params(role):
-    """Subspace and feature parameters of one task ('source' or 'target')."""
-    return [
-        fixed(f"{role}.subspace", ["x1", "v1"], "common-subspace variables of this task"),
-        fixed(
-            f"{role}.features",
-            "quadratic",
-            "feature set of V = Psi^T Phi(s)",
-            choices=FEATURE_SETS,
-        ),
-    ]
+def declare_experiment(
+    node: Node,
+    sections: tuple[str, ...] = (),
+    tasks: dict[str, tuple[str, ...]] | None = None,
+    systems: dict[str, dict] | None = None,
+) -> tuple[ExperimentConfig, str]:
+    """Declare the experiment's parameters a node uses and return them with its run id.
+
+    Parameters
+    ----------
+    sections : names of ``ExperimentConfig`` sections to declare in full (``"mapping"``,
+        ``"transfer"``, ``"fvi"``, ``"evaluation"``); the others keep their defaults.
+    tasks : ``{role: field names}`` of the task sections to declare, e.g.
+        ``{"target": ("subspace", "features")}``.
+    systems : ``{role: system dict}`` where the node hosts the system (the simulator);
+        elsewhere a task's ``system`` is None: the node learns it from the task description.
+    """
+    top = declare_section(node, ExperimentConfig, names=RUN_FIELDS)
+    run_id = declare_section(node, RunLabel).run_id
+    parts = {name: declare_section(node, SECTIONS[name]) for name in sections}
+    for role, names in (tasks or {}).items():
+        system = (systems or {}).get(role)
+        parts[role] = declare_section(
+            node, TASK_CONFIGS[role], names=names, extra={"system": system}
+        )
+    for role, cls in TASK_CONFIGS.items():
+        parts.setdefault(role, cls(system=None))
+    return dataclasses.replace(top, **parts), run_id
 
 
 def introspect(node, service):
@@ -224,16 +176,19 @@ def trigger_reply(node, what, action, resp):
     return resp
 
 
-def make_setup(values, source=None, target=None, source_space=None, target_space=None):
-    """A core ``Setup`` from flat parameter values and (remote) systems or spaces."""
-    params = unflatten(values)
+def make_setup(
+    config: ExperimentConfig,
+    source: System | None = None,
+    target: System | None = None,
+    source_space: StateSpace | None = None,
+    target_space: StateSpace | None = None,
+) -> Setup:
+    """A core ``Setup`` from a node's ``ExperimentConfig`` and (remote) systems or spaces."""
     if source is not None:
-        source_space = source.space(values.get("source.subspace", ()))
+        source_space = source.space(config.source.subspace)
     if target is not None:
-        target_space = target.space(values.get("target.subspace", ()))
-    return Setup(
-        values.get("experiment", "experiment"), params, source, target, source_space, target_space
-    )
+        target_space = target.space(config.target.subspace)
+    return Setup(config, source, target, source_space, target_space)
 
 
 # -- validation of everything a node receives ------------------------------------------

@@ -20,6 +20,7 @@ import json
 import sys
 import threading
 import time
+from dataclasses import dataclass
 
 import numpy as np
 from rclpy.node import Node
@@ -27,9 +28,8 @@ from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 
 from cst_ros.core import experiment
+from cst_ros.core.config import Section, setting
 from cst_ros.nodes.common import (
-    EXPERIMENT_PARAMS,
-    FVI_PARAMS,
     MODEL_REPLY,
     MODEL_REQUEST,
     PI_TR,
@@ -40,44 +40,41 @@ from cst_ros.nodes.common import (
     RemotePolicy,
     RemoteSystem,
     check_actions,
+    declare_experiment,
     guarded,
     introspect,
     latched_qos,
     make_setup,
     parse_description,
-    role_params,
     same_task,
 )
 from cst_ros.ros.arrays import MAX_ABS, batch_to_msg, msg_to_batch
-from cst_ros.ros.params import Param, declare_params
+from cst_ros.ros.params import declare_section
 from cst_ros.ros.rpc import ArrayRpcClient
 from cst_ros.ros.runner import run_node
 
 MODES = ("source", "transfer", "no_transfer", "uniform")
 
 
+@dataclass(frozen=True)
+class FviOptions(Section):
+    """The fvi node's own parameters (the experiment's are in ``self.config``)."""
+
+    mode: str = setting("source", "what to learn", choices=MODES)
+    autostart: bool = setting(True, "start as soon as the inputs are there", read_only=False)
+    pi_tr_prefix: str = setting("/" + PI_TR, "transfer_node's pi_tr topic prefix")
+
+
 class FviNode(Node):
     def __init__(self):
         super().__init__("fvi")
-        self.mode = declare_params(
-            self, [Param("mode", "source", "what to learn", choices=MODES, read_only=True)]
-        )["mode"]
+        self.options = declare_section(self, FviOptions)
+        self.mode = self.options.mode
         self.role = "source" if self.mode == "source" else "target"
-        self.values = declare_params(
-            self,
-            EXPERIMENT_PARAMS
-            + FVI_PARAMS
-            + role_params(self.role)
-            + [
-                Param("autostart", True, "start as soon as the inputs are there"),
-                Param(
-                    "pi_tr_prefix",
-                    "/" + PI_TR,
-                    "transfer_node's pi_tr topic prefix",
-                    read_only=True,
-                ),
-            ],
-        )
+        # pi1*'s own Algorithm 4 options are source.* whatever the mode (as before)
+        tasks = {"source": ("fvi_samples", "sample_handling", "stop")}
+        tasks[self.role] = tasks.get(self.role, ()) + ("subspace", "features")
+        self.config, self.run_id = declare_experiment(self, ("fvi", "evaluation"), tasks)
         self.desc = None
         self.pi_tr_ready = False
         self.thread = None
@@ -89,7 +86,7 @@ class FviNode(Node):
         self.model = ArrayRpcClient(MODEL_REQUEST, MODEL_REPLY, node=self)
         self.policy_client = None
         if self.mode == "transfer":
-            prefix = self.values["pi_tr_prefix"]
+            prefix = self.options.pi_tr_prefix
             self.create_subscription(
                 Float64MultiArray, prefix, guarded(self, prefix, self._on_pi_tr), latched_qos()
             )
@@ -107,7 +104,8 @@ class FviNode(Node):
     def _on_desc(self, msg):
         desc = parse_description(msg.data, self.role)
         for key in ("subspace", "features"):
-            mine = self.values[f"{self.role}.{key}"]
+            mine = getattr(getattr(self.config, self.role), key)
+            mine = list(mine) if isinstance(mine, tuple) else mine
             if desc[key] != mine:
                 raise ValueError(
                     f"'{key}' is {desc[key]!r}, this node's {self.role}.{key} is {mine!r}"
@@ -178,9 +176,7 @@ class FviNode(Node):
             self.get_logger().error(f"{self.mode} run failed: {exc}")
             self.result_pub.publish(
                 String(
-                    data=json.dumps(
-                        {"mode": self.mode, "error": str(exc), "run_id": self.values["run_id"]}
-                    )
+                    data=json.dumps({"mode": self.mode, "error": str(exc), "run_id": self.run_id})
                 )
             )
 
@@ -207,10 +203,10 @@ class FviNode(Node):
 
     def _run(self):
         system = RemoteSystem(self.desc, self.model)
-        seed, n = self.values["seed"], self.values["samples"]
+        seed, n = self.config.seed, self.config.samples
         t0 = time.perf_counter()
         if self.mode == "source":
-            setup = make_setup(self.values, source=system)
+            setup = make_setup(self.config, source=system)
             fvi = experiment.learn_source_policy(setup, seed, callback=self._progress(t0))
             ev = experiment.evaluate_source(setup, fvi, seed)
             psi = fvi.psi_
@@ -223,7 +219,7 @@ class FviNode(Node):
                 "source_seconds": fvi.fit_seconds_,
             }
         else:
-            setup = make_setup(self.values, target=system)
+            setup = make_setup(self.config, target=system)
             initial = None
             if self.mode == "transfer":
                 prior = RemotePolicy(self.policy_client)
@@ -244,14 +240,14 @@ class FviNode(Node):
         self.psi_pub.publish(
             batch_to_msg(
                 psi[None, :],
-                tags=[f"features:{self.values[self.role + '.features']}", f"mode:{self.mode}"],
+                tags=[f"features:{getattr(self.config, self.role).features}", f"mode:{self.mode}"],
             )
         )
         result.update(
             mode=self.mode,
             seed=seed,
             samples=n,
-            run_id=self.values["run_id"],
+            run_id=self.run_id,
             wall_seconds=time.perf_counter() - t0,
         )
         self.result_pub.publish(String(data=json.dumps(result)))

@@ -17,25 +17,26 @@ import json
 import sys
 import threading
 import time
+from dataclasses import dataclass
 
 import numpy as np
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 
+from cst_ros.core.config import Section, setting
 from cst_ros.core.inter_state_mapping import StateSpace
 from cst_ros.nodes.common import (
     CHI,
     CHI_REPLY,
     CHI_REQUEST,
-    EXPERIMENT_PARAMS,
-    MAPPING_PARAMS,
     MAX_EARLY_BATCHES,
     MAX_FIRST_ROW,
     TASK_DESCRIPTION,
     TRANSITIONS,
     Diagnostics,
     check_actions,
+    declare_experiment,
     guarded,
     introspect,
     latched_qos,
@@ -46,7 +47,7 @@ from cst_ros.nodes.common import (
     trigger_reply,
 )
 from cst_ros.ros.arrays import MAX_ABS, batch_to_msg, msg_tags, msg_to_batch
-from cst_ros.ros.params import Param, declare_params
+from cst_ros.ros.params import declare_section
 from cst_ros.ros.rpc import ArrayRpcServer
 from cst_ros.ros.runner import run_node
 
@@ -97,33 +98,22 @@ def space_dict(sp):
     }
 
 
+@dataclass(frozen=True)
+class MapperOptions(Section):
+    """The mapper's own parameters (the experiment's are in ``self.config``)."""
+
+    n_source: int = setting(0, "n1: source transitions to use (0: 'samples')", range=(0, 10**8))
+    n_target: int = setting(0, "n2: target transitions to use (0: 'samples')", range=(0, 10**8))
+
+
 class MapperNode(Node):
     def __init__(self):
         super().__init__("mapper")
-        self.values = declare_params(
-            self,
-            EXPERIMENT_PARAMS
-            + MAPPING_PARAMS
-            + [
-                Param(
-                    "n_source",
-                    0,
-                    "n1: source transitions to use (0: 'samples')",
-                    range=(0, 10**8),
-                    read_only=True,
-                ),
-                Param(
-                    "n_target",
-                    0,
-                    "n2: target transitions to use (0: 'samples')",
-                    range=(0, 10**8),
-                    read_only=True,
-                ),
-            ],
-        )
+        self.config, self.run_id = declare_experiment(self, ("mapping",))
+        self.options = declare_section(self, MapperOptions)
         self.need = {
-            "source": self.values["n_source"] or self.values["samples"],
-            "target": self.values["n_target"] or self.values["samples"],
+            "source": self.options.n_source or self.config.samples,
+            "target": self.options.n_target or self.config.samples,
         }
         self.lock = threading.Lock()
         self.desc = {r: None for r in ROLES}
@@ -222,7 +212,7 @@ class MapperNode(Node):
             }
             desc = dict(self.desc)
         setup = make_setup(
-            self.values,
+            self.config,
             source_space=space_of(desc["source"]),
             target_space=space_of(desc["target"]),
         )

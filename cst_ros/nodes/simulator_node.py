@@ -13,9 +13,10 @@ Serves:
   ~/publish_transitions          std_srvs/Trigger: publish the transition set again
 """
 
-import inspect
+import dataclasses
 import json
 import sys
+from dataclasses import dataclass
 
 import numpy as np
 from rclpy.node import Node
@@ -24,130 +25,80 @@ from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 
 from cst_ros.core import experiment
-from cst_ros.core.systems import SYSTEMS, make_system
+from cst_ros.core.config import Section, setting
+from cst_ros.core.systems import make_system
 from cst_ros.nodes.common import (
-    EXPERIMENT_PARAMS,
     MODEL_REPLY,
     MODEL_REQUEST,
+    ROLES,
+    TASK_CONFIGS,
     TASK_DESCRIPTION,
     TRANSITIONS,
     check_actions,
+    declare_experiment,
     guarded,
     introspect,
     latched_qos,
     reliable_qos,
-    role_params,
 )
 from cst_ros.ros.arrays import as_batch, batch_to_msg, joint_state_msg
-from cst_ros.ros.params import Param, declare_params
+from cst_ros.ros.params import declare_section, declare_system
 from cst_ros.ros.rpc import ArrayRpcServer
 from cst_ros.ros.runner import run_node
 
 _MAX_BATCHES = 1000  # transient-local history: every batch of a run reaches late joiners
 
 
-def system_params(role, kind):
-    """Read-only parameter specs ``<role>.system.<arg>`` from the system's constructor
-    (its defaults fix the types: floats, int substeps, tuples as double arrays)."""
-    specs = []
-    for name, p in inspect.signature(SYSTEMS[kind].__init__).parameters.items():
-        if name != "self":
-            default = list(p.default) if isinstance(p.default, tuple) else p.default
-            specs.append(
-                Param(f"{role}.system.{name}", default, f"{kind} parameter {name}", read_only=True)
-            )
-    return specs
+@dataclass(frozen=True)
+class SimulatorOptions(Section):
+    """The simulator's own parameters (the experiment's are in ``self.config``)."""
+
+    role: str = setting("source", "which task of the experiment", choices=ROLES)
+    n_transitions: int = setting(
+        0, "transitions to publish (0: the 'samples' parameter)", range=(0, 100_000_000)
+    )
+    batch_size: int = setting(500, "transition rows per message", range=(1, 1_000_000))
+    publish_rate: float = setting(
+        50.0,
+        "transition messages per second",
+        unit="Hz",
+        range=(0.01, 10_000.0),
+        read_only=False,
+    )
+    live: bool = setting(True, "step a live system at 1/dt Hz and publish joint_states")
+    publish_transitions: bool = setting(
+        True, "publish the transition set (off when a bag replay provides it)"
+    )
+    autostart: bool = setting(
+        True,
+        "publish the transitions at start-up; if false, on the first ~/publish_transitions call",
+    )
 
 
 class SimulatorNode(Node):
     def __init__(self):
         super().__init__("simulator")
-        role = declare_params(
-            self,
-            [
-                Param(
-                    "role",
-                    "source",
-                    "which task of the experiment",
-                    choices=("source", "target"),
-                    read_only=True,
-                )
-            ],
-        )["role"]
-        self.role = role
-        default_kind = "single_mass" if role == "source" else "double_mass"
-        kind = declare_params(
-            self,
-            [
-                Param(
-                    f"{role}.system.kind",
-                    default_kind,
-                    "system kind",
-                    choices=tuple(SYSTEMS),
-                    read_only=True,
-                )
-            ],
-        )[f"{role}.system.kind"]
-        sys_vals = declare_params(self, system_params(role, kind))
-        self.values = declare_params(
-            self,
-            EXPERIMENT_PARAMS
-            + role_params(role)
-            + [
-                Param(
-                    "n_transitions",
-                    0,
-                    "transitions to publish (0: the 'samples' parameter)",
-                    range=(0, 100_000_000),
-                    read_only=True,
-                ),
-                Param(
-                    "batch_size",
-                    500,
-                    "transition rows per message",
-                    range=(1, 1_000_000),
-                    read_only=True,
-                ),
-                Param(
-                    "publish_rate",
-                    50.0,
-                    "transition messages per second [Hz]",
-                    range=(0.01, 10_000.0),
-                ),
-                Param(
-                    "live",
-                    True,
-                    "step a live system at 1/dt Hz and publish joint_states",
-                    read_only=True,
-                ),
-                Param(
-                    "publish_transitions",
-                    True,
-                    "publish the transition set (off when a bag replay provides it)",
-                    read_only=True,
-                ),
-                Param(
-                    "autostart",
-                    True,
-                    "publish the transitions at start-up; if false, on the "
-                    "first ~/publish_transitions call",
-                    read_only=True,
-                ),
-            ],
+        self.options = declare_section(self, SimulatorOptions)
+        role = self.role = self.options.role
+        o = self.options
+        system = declare_system(self, f"{role}.system.", TASK_CONFIGS[role]().system["kind"])
+        kind = system["kind"]
+        self.config, self.run_id = declare_experiment(
+            self, tasks={role: ("subspace", "features")}, systems={role: system}
         )
-        prefix = f"{role}.system."
-        self.system = make_system(kind, **{k[len(prefix) :]: v for k, v in sys_vals.items()})
-        self.space = self.system.space(self.values[f"{role}.subspace"])  # validates names
+        self.system = make_system(**system)
+        self.task = getattr(self.config, role)
+        self.space = self.system.space(self.task.subspace)  # validates names
 
         self.desc_pub = self.create_publisher(String, TASK_DESCRIPTION, latched_qos())
         self.desc_pub.publish(String(data=json.dumps(self.description())))
 
-        n = self.values["n_transitions"] or self.values["samples"]
+        n = o.n_transitions or self.config.samples
         S, A, Sn = self.system.sample_transitions(
-            experiment.chi_stream(self.values["seed"], self.values["samples"], role), n
+            experiment.chi_stream(self.config.seed, self.config.samples, role), n
         )
         self.transitions = np.concatenate([S, A[:, None], Sn], axis=1)
-        bs = self.values["batch_size"]
+        bs = o.batch_size
         depth = -(-n // bs)
         if depth > _MAX_BATCHES:
             self.get_logger().warning(
@@ -156,19 +107,17 @@ class SimulatorNode(Node):
             )
             depth = _MAX_BATCHES
         self.trans_pub = self.create_publisher(Float64MultiArray, TRANSITIONS, latched_qos(depth))
-        started = self.values["publish_transitions"] and self.values["autostart"]
+        started = o.publish_transitions and o.autostart
         self._next_row = 0 if started else n
         self._published = started
-        self.trans_timer = self.create_timer(
-            1.0 / self.values["publish_rate"], self._publish_batch
-        )
+        self.trans_timer = self.create_timer(1.0 / o.publish_rate, self._publish_batch)
 
         self.add_post_set_parameters_callback(self._on_params_set)
         self.model = ArrayRpcServer(self, MODEL_REQUEST, MODEL_REPLY, self._model)
         introspect(self, self.create_service(Trigger, "~/reset", self._reset))
         introspect(self, self.create_service(Trigger, "~/publish_transitions", self._republish))
 
-        self.live_rng = np.random.default_rng(self.values["seed"])  # resets are reproducible
+        self.live_rng = np.random.default_rng(self.config.seed)  # resets are reproducible
         self.state = self.system.sample_states(self.live_rng, 1)
         self.command = 0.0
         # 100 (20 s at 5 Hz), not 10: while RPC batches flood the recorder a lost sample is
@@ -180,7 +129,7 @@ class SimulatorNode(Node):
             guarded(self, "commands", self._on_command),
             reliable_qos(10),
         )
-        if self.values["live"]:
+        if o.live:
             self.create_timer(self.system.dt, self._live_step)
         self.get_logger().info(
             f"{role} task {kind}: d={self.system.state_dim}, A={self.system.actions.tolist()}, "
@@ -193,10 +142,10 @@ class SimulatorNode(Node):
         d.update(
             role=self.role,
             subspace=list(self.space.subspace),
-            features=self.values[f"{self.role}.features"],
-            seed=self.values["seed"],
-            samples=self.values["samples"],
-            transitions=int(self.values["n_transitions"] or self.values["samples"]),
+            features=self.task.features,
+            seed=self.config.seed,
+            samples=self.config.samples,
+            transitions=int(self.options.n_transitions or self.config.samples),
             transition_layout="rows [s (d), a (1), s' (d)]",
         )
         return d
@@ -209,7 +158,7 @@ class SimulatorNode(Node):
                 self.get_logger().info(f"published all {self.transitions.shape[0]} transitions")
             return
         self._published = True
-        rows = self.transitions[self._next_row : self._next_row + self.values["batch_size"]]
+        rows = self.transitions[self._next_row : self._next_row + self.options.batch_size]
         self.trans_pub.publish(
             batch_to_msg(
                 rows, tags=[f"first_row:{self._next_row}", f"total:{self.transitions.shape[0]}"]
@@ -218,15 +167,15 @@ class SimulatorNode(Node):
         self._next_row += rows.shape[0]
 
     def _on_params_set(self, params):
-        # declare_params validated these already; only apply what can change at run time
+        # rclpy and the dataclass validated these already; only apply what can change
         for p in params:
             if p.name == "publish_rate":
-                self.values[p.name] = p.value
+                self.options = dataclasses.replace(self.options, publish_rate=p.value)
                 self.trans_timer.timer_period_ns = int(1e9 / p.value)
                 self.get_logger().info(f"publish_rate set to {p.value} Hz")
 
     def _republish(self, _req, resp):
-        if not self.values["publish_transitions"]:
+        if not self.options.publish_transitions:
             resp.success, resp.message = False, "publish_transitions is false for this simulator"
             return resp
         again = " again" if self._published else ""

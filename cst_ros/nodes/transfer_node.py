@@ -17,29 +17,29 @@ import json
 import sys
 import threading
 import time
+from dataclasses import dataclass
 
 import numpy as np
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 
+from cst_ros.core.config import Section, setting
 from cst_ros.core.experiment import learn_pi_tr
 from cst_ros.core.features import FEATURE_SETS, Features
 from cst_ros.core.inter_state_mapping import InterStateMapping
 from cst_ros.core.policies import GreedyPolicy
 from cst_ros.nodes.common import (
     CHI,
-    EXPERIMENT_PARAMS,
-    MAPPING_PARAMS,
     MODEL_REPLY,
     MODEL_REQUEST,
     PI_TR,
     PI_TR_REPLY,
     PI_TR_REQUEST,
     TASK_DESCRIPTION,
-    TRANSFER_PARAMS,
     Diagnostics,
     RemoteSystem,
+    declare_experiment,
     guarded,
     introspect,
     latched_qos,
@@ -53,7 +53,7 @@ from cst_ros.nodes.common import (
     trigger_reply,
 )
 from cst_ros.ros.arrays import MAX_ABS, MAX_ABS_PSI, MAX_COLS, batch_to_msg, msg_tags, msg_to_batch
-from cst_ros.ros.params import Param, declare_params
+from cst_ros.ros.params import declare_section
 from cst_ros.ros.rpc import ArrayRpcClient, ArrayRpcServer
 from cst_ros.ros.runner import run_node
 
@@ -84,7 +84,7 @@ def _positive(v):
     return isinstance(v, (int, float)) and not isinstance(v, bool) and 0 < v < float("inf")
 
 
-def chi_from_msg(msg, values):
+def chi_from_msg(msg, beta1):
     """Rebuild chi (an InterStateMapping) from the mapper's latched message, validated."""
     tags = msg_tags(msg)
     spaces = [tag_value(tags, k) for k in ("source_space", "target_space")]
@@ -114,7 +114,7 @@ def chi_from_msg(msg, values):
     chi = InterStateMapping(
         src,
         tgt,
-        beta1=values["mapping.beta1"],
+        beta1=beta1,
         n_neighbors=lwr["n_neighbors"],
         bandwidth=lwr["bandwidth"],
         ridge=lwr["ridge"],
@@ -148,30 +148,21 @@ def consistency_problem(inputs):
     return None
 
 
+@dataclass(frozen=True)
+class TransferOptions(Section):
+    """The transfer node's own parameters (the experiment's are in ``self.config``)."""
+
+    source_psi_topic: str = setting("source/fvi/psi", "where pi1*'s Psi is published")
+    query_threads: int = setting(
+        -1, "KD-tree threads per action query (-1: all cores, 0 or 1: one)", range=(-1, 256)
+    )
+
+
 class TransferNode(Node):
     def __init__(self):
         super().__init__("transfer")
-        self.values = declare_params(
-            self,
-            EXPERIMENT_PARAMS
-            + TRANSFER_PARAMS
-            + MAPPING_PARAMS
-            + [
-                Param(
-                    "source_psi_topic",
-                    "source/fvi/psi",
-                    "where pi1*'s Psi is published",
-                    read_only=True,
-                ),
-                Param(
-                    "query_threads",
-                    -1,
-                    "KD-tree threads per action query (-1: all cores, 0 or 1: one)",
-                    range=(-1, 256),
-                    read_only=True,
-                ),
-            ],
-        )
+        self.config, self.run_id = declare_experiment(self, ("transfer", "mapping"))
+        self.options = declare_section(self, TransferOptions)
         self.lock = threading.Lock()
         self.inputs = {"source": None, "target": None, "chi": None, "psi": None}
         self.pi_tr = None
@@ -186,7 +177,7 @@ class TransferNode(Node):
         self.create_subscription(
             Float64MultiArray, CHI, guarded(self, CHI, self._on_chi), latched_qos()
         )
-        psi_topic = self.values["source_psi_topic"]
+        psi_topic = self.options.source_psi_topic
         self.create_subscription(
             Float64MultiArray, psi_topic, guarded(self, psi_topic, self._on_psi), latched_qos()
         )
@@ -200,7 +191,7 @@ class TransferNode(Node):
         introspect(self, self.create_service(Trigger, "~/rebuild", self._rebuild_srv))
         self.get_logger().info(
             "waiting for chi, pi1* (Psi on "
-            f"{self.values['source_psi_topic']}) and both task descriptions"
+            f"{self.options.source_psi_topic}) and both task descriptions"
         )
 
     # -- inputs -----------------------------------------------------------------------
@@ -217,7 +208,7 @@ class TransferNode(Node):
         self._set_input(role, desc)
 
     def _on_chi(self, msg):
-        self._set_input("chi", chi_from_msg(msg, self.values))
+        self._set_input("chi", chi_from_msg(msg, self.config.mapping.beta1))
 
     def _on_psi(self, msg):
         features = tag_value(msg_tags(msg), "features")
@@ -253,16 +244,17 @@ class TransferNode(Node):
         target = RemoteSystem(inputs["target"], self.models["target"])
         features, psi = inputs["psi"]
         pi1 = GreedyPolicy(source, Features.for_system(features, source), psi)
-        setup = make_setup(self.values, source=source, target=target)
+        setup = make_setup(self.config, source=source, target=target)
+        c = self.config
         self.get_logger().info(
-            f"building pi_tr from m={self.values['samples']} target states "
-            f"(seed {self.values['seed']}, beta2={self.values['transfer.beta2']:g})"
+            f"building pi_tr from m={c.samples} target states "
+            f"(seed {c.seed}, beta2={c.transfer.beta2:g})"
         )
         t0 = time.perf_counter()
-        pi_tr = learn_pi_tr(setup, inputs["chi"], pi1, self.values["samples"], self.values["seed"])
+        pi_tr = learn_pi_tr(setup, inputs["chi"], pi1, c.samples, c.seed)
         fit_seconds = time.perf_counter() - t0
-        if self.values["query_threads"]:
-            pi_tr.lwr_.n_jobs = self.values["query_threads"]
+        if self.options.query_threads:
+            pi_tr.lwr_.n_jobs = self.options.query_threads
         self.pi_tr = pi_tr
         rows = np.concatenate([pi_tr.states_, pi_tr.actions_[:, None]], axis=1)
         self.pi_pub.publish(

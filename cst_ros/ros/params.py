@@ -1,220 +1,213 @@
-"""Declarative ROS parameters and a reader for ``ros__parameters`` YAML files.
+"""ROS parameters declared from the core's config dataclasses, and the YAML reader.
 
 Declaring::
 
-    SPECS = [
-        Param('rate_hz', 50.0, 'publish rate [Hz]', range=(1.0, 1000.0)),
-        Param('horizon', 100, 'steps per episode', range=(1, 10_000)),
-        Param('task', 'cartpole', 'task name', choices=('cartpole', 'pendulum'),
-              read_only=True),
-    ]
-    values = declare_params(node, SPECS)      # {'rate_hz': 50.0, ...}
+    @dataclass(frozen=True)
+    class Rates(Section):
+        rate_hz: float = setting(50.0, "publish rate", unit="Hz", range=(1.0, 1000.0),
+                                 read_only=False)
 
-Ranges go into the ``ParameterDescriptor`` (so ``ros2 param describe`` shows
-them) and are checked again, with choices and finiteness, on every later
-change; a rejected change returns ``SetParametersResult(successful=False,
-reason=...)`` and logs a warning.
+    rates = declare_section(node, Rates)            # Rates(rate_hz=...) as the node got it
+    mapping = declare_section(node, MappingConfig)  # the 'mapping.*' parameters
 
-:func:`load_param_file` (from :mod:`cst_ros.core.config`, re-exported here) needs
-only PyYAML, not rclpy, so non-ROS code reads the same config files.
+The dataclass field (``cst_ros.core.config.setting``) is the one home of a parameter's
+default, unit, range, choices and description.  Here it becomes a ``ParameterDescriptor``
+(description with the unit and choices, ``FloatingPointRange`` / ``IntegerRange``,
+``read_only``), so ``ros2 param describe`` shows it and rclpy itself refuses a value of the
+wrong type, out of range or read-only.  What a descriptor cannot express (choices, ranges
+of list elements, finiteness, cross-field checks) is the dataclass's own validation, run on
+the start-up values and on every later change; a refused change returns
+``SetParametersResult(successful=False, reason=...)`` and logs one warning.
+
+:func:`load_param_file` (from :mod:`cst_ros.core.config`, re-exported here) needs only
+PyYAML, not rclpy, so non-ROS code reads the same config files.
 """
 
 from __future__ import annotations
 
-import math
-from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
-from typing import Any
+import dataclasses
+from collections.abc import Iterable
+from typing import TYPE_CHECKING, Any
 
-from cst_ros.core.config import load_param_file  # noqa: F401 - the one YAML reader, re-exported
+from cst_ros.core.config import (  # noqa: F401 - load_param_file: the one YAML reader
+    Section,
+    check_value,
+    describe,
+    load_param_file,
+    parameter_fields,
+    system_defaults,
+    value_kind,
+)
 
-_SCALARS = (bool, int, float, str)
+if TYPE_CHECKING:  # rclpy only for the hints: this module imports without ROS
+    from rclpy.node import Node
 
-
-@dataclass(frozen=True)
-class Param:
-    """One parameter: ``name`` may be dotted (``'model.gamma'``).
-
-    Parameters
-    ----------
-    name : str
-    default : bool, int, float, str or non-empty list of one of them
-        Fixes the parameter type (ROS parameters are statically typed: a YAML
-        ``1`` for a float parameter is an error, write ``1.0``).
-    description : str
-    range : (low, high), optional
-        Inclusive bounds for int/float values (each element of a list).
-    read_only : bool
-        Settable only at start-up (command line, params file).
-    choices : sequence of str, optional
-        Allowed values of a string parameter.
-    """
-
-    name: str
-    default: Any
-    description: str = ""
-    range: tuple[float, float] | None = None
-    read_only: bool = False
-    choices: Sequence[str] | None = None
-
-    def __post_init__(self):
-        kind = self.kind
-        if self.range is not None:
-            if kind not in (int, float):
-                raise ValueError(
-                    f"parameter '{self.name}': range needs an int or float "
-                    f"default, got {self.default!r}"
-                )
-            low, high = self.range
-            if not low <= high:
-                raise ValueError(f"parameter '{self.name}': range {self.range} is empty")
-        if self.choices is not None and kind is not str:
-            raise ValueError(
-                f"parameter '{self.name}': choices need a str default, got {self.default!r}"
-            )
-        problem = self.check(self.default)
-        if problem:
-            raise ValueError(f"default: {problem}")
-
-    @property
-    def kind(self) -> type:
-        """Element type: bool, int, float or str."""
-        value = self.default
-        if isinstance(value, (list, tuple)):
-            if not value:
-                raise ValueError(f"parameter '{self.name}': an empty list default has no type")
-            value = value[0]
-        for t in _SCALARS:  # bool first: bool is a subclass of int
-            if type(value) is t:
-                return t
-        raise ValueError(f"parameter '{self.name}': unsupported default {self.default!r}")
-
-    def check(self, value) -> str | None:
-        """Why ``value`` is not acceptable, or None if it is."""
-        is_list = isinstance(self.default, (list, tuple))
-        items = value if is_list and isinstance(value, (list, tuple)) else [value]
-        if is_list != isinstance(value, (list, tuple)):
-            return (
-                f"parameter '{self.name}': expected {'a list' if is_list else 'a scalar'}, "
-                f"got {value!r}"
-            )
-        for item in items:
-            if type(item) is not self.kind:
-                return f"parameter '{self.name}': expected {self.kind.__name__}, got {item!r}"
-            if self.kind is float and not math.isfinite(item):
-                return f"parameter '{self.name}': expected a finite value, got {item!r}"
-            if self.range is not None and not self.range[0] <= item <= self.range[1]:
-                return (
-                    f"parameter '{self.name}': {item!r} out of range "
-                    f"[{self.range[0]}, {self.range[1]}]"
-                )
-            if self.choices is not None and item not in self.choices:
-                return f"parameter '{self.name}': {item!r} not one of {list(self.choices)}"
-        return None
+__all__ = ["declare_section", "declare_system", "descriptor", "load_param_file", "plain"]
 
 
-def _descriptor(spec: Param):
+def descriptor(name: str, f: dataclasses.Field) -> Any:
+    """The ``ParameterDescriptor`` of the config field ``f`` declared as ``name``."""
     from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 
-    description = spec.description
-    if spec.choices is not None:
-        description = f"{description} (one of: {', '.join(spec.choices)})".lstrip()
-    descriptor = ParameterDescriptor(
-        name=spec.name, description=description, read_only=spec.read_only
-    )
-    # Descriptor ranges only apply to scalars in ROS; list elements are
-    # checked by the set-parameters callback alone.
-    if spec.range is not None and not isinstance(spec.default, (list, tuple)):
-        low, high = spec.range
-        if spec.kind is float:
-            descriptor.floating_point_range = [
+    meta = f.metadata
+    d = ParameterDescriptor(name=name, description=describe(f), read_only=meta["read_only"])
+    # Descriptor ranges apply to scalars only in ROS; list elements are checked by the
+    # dataclass (on start-up and in the on-set callback).
+    if meta.get("range") is not None and not isinstance(f.default, (list, tuple)):
+        low, high = meta["range"]
+        if value_kind(name, f.default) is float:
+            d.floating_point_range = [
                 FloatingPointRange(from_value=float(low), to_value=float(high), step=0.0)
             ]
         else:
-            descriptor.integer_range = [
-                IntegerRange(from_value=int(low), to_value=int(high), step=1)
-            ]
-    return descriptor
+            d.integer_range = [IntegerRange(from_value=int(low), to_value=int(high), step=1)]
+    return d
 
 
-def declare_params(node, specs: Iterable[Param]) -> dict[str, Any]:
-    """Declare ``specs`` on ``node`` and guard later changes.
+def plain(value: Any) -> Any:
+    """A parameter value as plain Python (rclpy returns arrays as array.array / numpy)."""
+    if isinstance(value, (str, bytes)) or not hasattr(value, "__len__"):
+        return value
+    return [v.item() if hasattr(v, "item") else v for v in value]
 
-    Start-up values (params file, ``-p name:=value``) are validated too.
 
-    Returns
-    -------
-    dict
-        Parameter name -> current value (lists as Python lists).
+def _declare(node: Node, name: str, default: Any, desc) -> Any:
+    from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
+
+    default = list(default) if isinstance(default, tuple) else default
+    try:
+        return plain(node.declare_parameter(name, default, desc).value)
+    except (InvalidParameterTypeException, InvalidParameterValueException) as exc:
+        raise ValueError(f"parameter '{name}': invalid start-up value: {exc}") from None
+
+
+def declare_section(
+    node: Node,
+    cls: type[Section],
+    prefix: str | None = None,
+    names: Iterable[str] | None = None,
+    extra: dict | None = None,
+) -> Section:
+    """Declare the parameters of the config dataclass ``cls`` on ``node`` and return the
+    instance built from their values (read back with ``get_parameters_by_prefix``).
+
+    Parameters
+    ----------
+    node : rclpy.node.Node
+    cls : a ``Section`` subclass
+    prefix : str, optional
+        Dotted prefix of the names (default ``cls.PREFIX``, e.g. ``"mapping."``).
+    names : iterable of str, optional
+        Only these fields (the others keep their defaults and are not declared).
+    extra : dict, optional
+        Values of fields that are not ROS parameters of this node (e.g. a task's
+        ``system=None``: the node learns the system from its task description).
 
     Raises
     ------
     ValueError
-        A start-up value is invalid (message names the parameter and why).
+        A start-up value is invalid (the message names the parameter and why).
     """
-    from rcl_interfaces.msg import SetParametersResult
-    from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
+    prefix = cls.PREFIX if prefix is None else prefix
+    chosen = [f for f in parameter_fields(cls) if names is None or f.name in set(names)]
+    for f in chosen:
+        _declare(node, prefix + f.name, f.default, descriptor(prefix + f.name, f))
+    got = node.get_parameters_by_prefix(prefix.rstrip("."))
+    values = {f.name: plain(got[f.name].value) for f in chosen}
+    extra = dict(extra or {})
+    try:
+        instance = cls(**values, **extra)
+    except ValueError as exc:
+        raise ValueError(f"invalid start-up value: {exc}") from None
+    _guard(node, {prefix + f.name: (cls, prefix, f, extra) for f in chosen})
+    return instance
 
-    new = {s.name: s for s in specs}
-    # One pair of callbacks per node, however often declare_params is called: rclpy
-    # concatenates what every pre-set callback returns, so a second pair made each
-    # change arrive twice (4 calls: 4 copies in /parameter_events, 4 log lines).
-    specs = getattr(node, "_cst_param_specs", None)
-    first_call = specs is None
-    if first_call:
-        specs = node._cst_param_specs = {}
-    values = {}
-    for spec in new.values():
-        default = list(spec.default) if isinstance(spec.default, tuple) else spec.default
-        try:
-            param = node.declare_parameter(spec.name, default, _descriptor(spec))
-        except (InvalidParameterTypeException, InvalidParameterValueException) as exc:
-            raise ValueError(f"parameter '{spec.name}': invalid start-up value: {exc}") from None
-        value = _plain(param.value)
-        problem = spec.check(value)
+
+def declare_system(node: Node, prefix: str, default_kind: str) -> dict:
+    """Declare a task's system read-only: ``<prefix>kind`` (one of the core's SYSTEMS) and
+    ``<prefix><arg>`` for every constructor parameter of that kind (its defaults fix the
+    types); return ``{"kind": kind, arg: value, ...}``."""
+    from rcl_interfaces.msg import ParameterDescriptor
+
+    from cst_ros.core.systems import SYSTEMS
+
+    name = prefix + "kind"
+    meta = {"choices": tuple(SYSTEMS)}
+    desc = ParameterDescriptor(
+        name=name, description=f"system kind (one of: {', '.join(SYSTEMS)})", read_only=True
+    )
+    kind = _declare(node, name, default_kind, desc)
+    problem = check_value(name, kind, meta, default_kind)
+    if problem:
+        raise ValueError(f"invalid start-up value: {problem}")
+    values = {"kind": kind}
+    for arg, default in system_defaults(kind).items():
+        name = prefix + arg
+        desc = ParameterDescriptor(
+            name=name, description=f"{kind} parameter {arg}", read_only=True
+        )
+        values[arg] = _declare(node, name, default, desc)
+        problem = check_value(name, values[arg], {}, default)
         if problem:
             raise ValueError(f"invalid start-up value: {problem}")
-        values[spec.name] = value
-        specs[spec.name] = spec
+    return values
+
+
+def _guard(node: Node, new: dict) -> None:
+    """Check later changes of the parameters in ``new`` by their dataclass.
+
+    One pair of callbacks per node, however many sections are declared: rclpy
+    concatenates what every pre-set callback returns, so a second pair made each change
+    arrive twice (4 calls: 4 copies in /parameter_events, 4 log lines).
+    """
+    from rcl_interfaces.msg import SetParametersResult
+
+    fields = getattr(node, "_cst_param_fields", None)
+    first_call = fields is None
+    if first_call:
+        fields = node._cst_param_fields = {}
+    fields.update(new)
     if not first_call:
-        return values
+        return
     log = node.get_logger()
 
-    def problems(parameters) -> list[str]:
-        return [
-            p
-            for p in (specs[q.name].check(_plain(q.value)) for q in parameters if q.name in specs)
-            if p
-        ]
+    def problem(q) -> str | None:
+        cls, prefix, f, extra = fields[q.name]
+        found = check_value(q.name, plain(q.value), f.metadata, f.default)
+        if found is None:  # the cross-field checks of the section with the new value
+            current = {
+                g.name: plain(node.get_parameter(prefix + g.name).value)
+                for g in parameter_fields(cls)
+                if prefix + g.name in fields and node.has_parameter(prefix + g.name)
+            }
+            try:
+                cls(**{**current, **extra, f.name: plain(q.value)})
+            except ValueError as exc:
+                found = str(exc)
+        return found
 
     def pre_set(parameters):
-        # rclpy applies the descriptor (range, read-only, type) before the
-        # on-set callbacks and does not log its refusals; logging here covers
-        # every refused change with one line.
+        # rclpy applies the descriptor (range, read-only, type) after this callback and
+        # before the on-set ones, and does not log its refusals: this logs every refused
+        # change with one line.
         for q in parameters:
-            spec = specs.get(q.name)
-            if spec is None:
+            if q.name not in fields:
                 continue
-            problem = spec.check(_plain(q.value))
-            if spec.read_only:
-                problem = f"parameter '{q.name}' is read-only"
-            if problem:
-                log.warning(f"rejected parameter change: {problem}")
+            found = (
+                f"parameter '{q.name}' is read-only"
+                if fields[q.name][2].metadata["read_only"]
+                else problem(q)
+            )
+            if found:
+                log.warning(f"rejected parameter change: {found}")
         return parameters
 
     def on_set(parameters):
-        found = problems(parameters)
+        # only what the descriptor cannot say: choices, list elements, finiteness
+        found = [p for p in (problem(q) for q in parameters if q.name in fields) if p]
         if found:
             return SetParametersResult(successful=False, reason="; ".join(found))
         return SetParametersResult(successful=True)
 
     node.add_pre_set_parameters_callback(pre_set)
     node.add_on_set_parameters_callback(on_set)
-    return values
-
-
-def _plain(value):
-    # rclpy returns array parameters as array.array / numpy arrays.
-    if isinstance(value, (str, bytes)) or not hasattr(value, "__len__"):
-        return value
-    return [v.item() if hasattr(v, "item") else v for v in value]

@@ -8,27 +8,30 @@ makes it sleep ``x[0, 1]`` seconds (a slow handler, to fill the request queue).
 
 import sys
 import time
+from dataclasses import dataclass
 
 import numpy as np
 from rclpy.node import Node
 
+from cst_ros.core.config import Section, setting
 from cst_ros.ros.arrays import as_batch
-from cst_ros.ros.params import Param, declare_params
+from cst_ros.ros.params import declare_section
 from cst_ros.ros.rpc import ArrayRpcServer
 from cst_ros.ros.runner import run_node
 
-SPECS = [
-    Param("dim", 4, "state dimension", range=(1, 64)),
-    Param("gain", 2.0, "output gain", range=(0.0, 10.0)),
-    Param("mode", "normal", "test mode", choices=("normal", "strict")),
-    Param("label", "fixed", "cannot change at run time", read_only=True),
-]
+
+@dataclass(frozen=True)
+class Specs(Section):
+    dim: int = setting(4, "state dimension", range=(1, 64), read_only=False)
+    gain: float = setting(2.0, "output gain", range=(0.0, 10.0), read_only=False)
+    mode: str = setting("normal", "test mode", choices=("normal", "strict"), read_only=False)
+    label: str = setting("fixed", "cannot change at run time")
 
 
 class RpcTestServer(Node):
     def __init__(self):
         super().__init__("rpc_test_server")
-        declare_params(self, SPECS)
+        declare_section(self, Specs)
         self.server = ArrayRpcServer(self, "query", "reply", self.on_states)
         self.get_logger().info(f"serving {self.server.request_topic} -> {self.server.reply_topic}")
 
