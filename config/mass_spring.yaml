@@ -2,6 +2,10 @@
 # ROS 2 parameter file: every cst_ros node reads the parameters it needs from here
 # (nested keys become dotted parameter names, e.g. target.system.mass1), and
 # `cst-ros table1` reads the same file.  Units are given next to each value.
+# The file only overrides: every parameter's default, unit, range and description live in
+# cst_ros/core/config.py (ExperimentConfig; `ros2 param describe` shows them); a key left
+# out keeps its default, an unknown key is an error.  Values equal to the defaults are kept
+# here for the reader.
 /**:
   ros__parameters:
     experiment: mass_spring

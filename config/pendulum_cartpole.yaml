@@ -1,5 +1,7 @@
 # Experiment 2 of the paper (Section 6.2): inverted pendulum -> cart-pole swing-up.
 # ROS 2 parameter file, read by the nodes and by `cst-ros table1`.  Units next to values.
+# It only overrides the defaults of cst_ros/core/config.py (ExperimentConfig), which also
+# holds every parameter's unit, range and description; an unknown key is an error.
 /**:
   ros__parameters:
     experiment: pendulum_cartpole

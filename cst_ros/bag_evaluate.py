@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 
-from cst_ros.core.config import ExperimentConfig
+from cst_ros.core.config import ExperimentConfig, flatten, load_parameters
 from cst_ros.core.evaluation import evaluate_policy
 from cst_ros.core.experiment import (
     Setup,
@@ -356,7 +356,12 @@ def run(args, _ros_args=()):
 def experiment_message_data(params_file, overrides, run_id="", reporters=()):
     """The JSON that `cst-ros launch` publishes latched on /cst_ros/experiment;
     ``reporters``: the node names whose /cst_ros/sent counts the bag must hold."""
-    flat = ExperimentConfig.from_yaml(params_file).with_values(overrides).to_parameters()
+    try:  # the file's values over the defaults
+        flat = ExperimentConfig.from_yaml(params_file).with_values(overrides).to_parameters()
+    except ValueError:
+        # the nodes refuse such a file, each with one line that ends the launch; until then
+        # the message carries the file as written
+        flat = {**flatten(load_parameters(params_file)), **overrides}
     return json.dumps(
         {
             "params_file": os.path.abspath(params_file),

@@ -516,16 +516,14 @@ def main(argv=None):
     args = parse_args(sys.argv[1:] if argv is None else argv)
     import uuid
 
-    from cst_ros.core.config import ExperimentConfig
+    from cst_ros.core.config import ExperimentConfig, load_parameters
     from cst_ros.ros.launcher import Launcher
 
-    try:  # the file's values over the defaults, validated before any process starts
-        config = ExperimentConfig.from_yaml(args.params_file)
-    except ValueError as exc:
-        print(f"cst-ros launch: error: {exc}", file=sys.stderr)
-        return 1
-    n = args.samples or config.samples
-    seed = config.seed if args.seed is None else args.seed
+    # Not validated here: every node validates the parameters it declares and a refusal
+    # ends the launch with that node's one line (see README, "Running nodes").
+    file_params = load_parameters(args.params_file)
+    n = args.samples or file_params.get("samples", ExperimentConfig.samples)
+    seed = file_params.get("seed", ExperimentConfig.seed) if args.seed is None else args.seed
     env_domain = os.environ.get("ROS_DOMAIN_ID")
     problem = _check_domain(args, int(env_domain) if env_domain else None)
     if problem:

@@ -157,6 +157,19 @@ def test_ros2_run_topic_echo_and_param_set(tmp_path):
         said = refused.stdout + refused.stderr  # ros2param prints the refusal on stderr
         assert "Setting parameter failed" in said and "read-only" in said, said
         assert out.wait_for("rejected parameter change: parameter 'batch_size' is read-only")
+        # the ranges, units and choices of the config dataclasses, as ros2cli shows them
+        described = ros2(
+            env, "param", "describe", "/smoke/simulator", "publish_rate", "source.features"
+        ).stdout
+        assert "transition messages per second [Hz]" in described, described
+        assert "Min value: 0.01" in described and "Max value: 10000.0" in described, described
+        assert "(one of: quadratic," in described and "Read only: true" in described, described
+        too_fast = ros2(env, "param", "set", "/smoke/simulator", "publish_rate", "50000.0")
+        said = too_fast.stdout + too_fast.stderr
+        assert "Setting parameter failed" in said and "out of range" in said, said
+        assert out.wait_for("parameter 'publish_rate': 50000.0 out of range [0.01, 10000.0]")
+        rate = ros2(env, "param", "get", "/smoke/simulator", "publish_rate").stdout
+        assert "12.5" in rate, rate
         # by now the first change's copies, if any, would have been logged
         assert out.text.count("publish_rate set to 12.5 Hz") == 1, out.text
         assert "Traceback" not in out.text

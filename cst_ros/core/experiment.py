@@ -28,7 +28,7 @@ from multiprocessing import get_context
 import numpy as np
 
 from ._validation import positive_int
-from .config import STOP_TESTS, ExperimentConfig
+from .config import ExperimentConfig
 from .evaluation import (
     Monitor,
     confidence_interval,
@@ -57,7 +57,6 @@ from .transferred_policy import TransferredPolicy
     _MONITOR,
 ) = range(10)
 ARMS = ("transfer", "no_transfer", "uniform")
-__all__ = ["STOP_TESTS"]  # re-exported: the choices of fvi.stop live in core.config
 
 
 def stream(seed, n, stage):
