@@ -299,3 +299,33 @@ def test_later_changes_are_validated_and_logged(make_node, capfd):
     assert "rejected parameter change: parameter 'task': 'acrobot' not one of" in err
     assert "rejected parameter change: parameter 'frame' is read-only" in err
     assert "parameter 'horizon': 0 out of range [1, 10000]" in err
+
+
+@needs_rclpy
+def test_a_node_setup_takes_subspace_and_features_from_the_task_descriptions():
+    # The transfer node declares neither subspace: its Setup must not carry the defaults
+    # (x1, v1 of the mass-spring) for a pendulum -> cart-pole run.
+    from cst_ros.core.config import ExperimentConfig
+    from cst_ros.core.systems import make_system
+    from cst_ros.nodes.common import make_setup
+
+    class Described:
+        def __init__(self, system, subspace, features):
+            self.system, self.extra = system, {"subspace": subspace, "features": features}
+
+        def describe(self):
+            return {**self.system.describe(), **self.extra}
+
+        def space(self, names):
+            return self.system.space(names)
+
+    config = ExperimentConfig.from_yaml("pendulum_cartpole")
+    source = Described(make_system(**config.source.system), ["theta", "omega"], "angle")
+    target = Described(make_system(**config.target.system), ["theta", "omega"], "squashed4")
+    node_config = ExperimentConfig(
+        source=type(config.source)(system=None), target=type(config.target)(system=None)
+    )
+    setup = make_setup(node_config, source=source, target=target)
+    assert setup.config.source.subspace == ("theta", "omega")
+    assert setup.config.target.features == "squashed4"
+    assert list(setup.target_space.subspace) == ["theta", "omega"]

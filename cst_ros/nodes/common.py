@@ -183,12 +183,32 @@ def make_setup(
     source_space: StateSpace | None = None,
     target_space: StateSpace | None = None,
 ) -> Setup:
-    """A core ``Setup`` from a node's ``ExperimentConfig`` and (remote) systems or spaces."""
-    if source is not None:
-        source_space = source.space(config.source.subspace)
-    if target is not None:
-        target_space = target.space(config.target.subspace)
-    return Setup(config, source, target, source_space, target_space)
+    """A core ``Setup`` from a node's ``ExperimentConfig`` and remote systems or spaces.
+
+    A task given as a ``RemoteSystem`` takes its subspace and feature set from its task
+    description, a task given as a space its subspace (a node that declares them has
+    checked that they agree): a node that does not declare them (mapper, transfer) never
+    sees a default in their place.
+    """
+    systems = {"source": source, "target": target}
+    spaces = {"source": source_space, "target": target_space}
+    tasks = {}
+    for role, system in systems.items():
+        changes = {}
+        if system is not None:
+            d = system.describe()
+            spaces[role] = system.space(d["subspace"])
+            changes["features"] = d["features"]
+        if spaces[role] is not None:
+            changes["subspace"] = list(spaces[role].subspace)
+        tasks[role] = dataclasses.replace(getattr(config, role), **changes)
+    return Setup(
+        dataclasses.replace(config, **tasks),
+        source,
+        target,
+        spaces["source"],
+        spaces["target"],
+    )
 
 
 # -- validation of everything a node receives ------------------------------------------
