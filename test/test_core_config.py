@@ -128,6 +128,8 @@ def test_apply_overrides_reads_values_as_ros_does():
         ["fvi.tol=1e-3", "fvi.sample_handling=replace", "target.subspace=[x1, v1]"],
     )
     assert (c.fvi.tol, c.fvi.sample_handling, c.target.subspace) == (1e-3, "replace", ("x1", "v1"))
+    # the grid feature sets are valid names too (the README's example)
+    assert apply_overrides(c, ["target.features=rbf5"]).target.features == "rbf5"
     with pytest.raises(ValueError, match="--set: unknown parameter 'fvi.nope'"):
         apply_overrides(c, ["fvi.nope=1"])
     with pytest.raises(ValueError, match="--set: expected KEY=VALUE"):

@@ -27,7 +27,7 @@ from typing import Any, ClassVar
 
 import yaml
 
-from .features import FEATURE_SETS
+from .features import FEATURE_SETS, is_feature_set
 
 EXPERIMENTS = ("mass_spring", "pendulum_cartpole")
 
@@ -436,9 +436,19 @@ class TaskConfig(Section):
 
     system: dict = system_field("single_mass")
     subspace: tuple[str, ...] = setting(("x1", "v1"), "common-subspace variables of this task")
-    features: str = setting("quadratic", "feature set of V = Psi^T Phi(s)", choices=FEATURE_SETS)
+    # not a choices field: besides FEATURE_SETS any grid name hat<k> / rbf<k> is valid
+    features: str = setting(
+        "quadratic",
+        f"feature set of V = Psi^T Phi(s) (one of: {', '.join(FEATURE_SETS)}, "
+        "or a grid hat<k> / rbf<k>, e.g. rbf5)",
+    )
 
     def check(self) -> None:
+        if not is_feature_set(self.features):
+            raise ValueError(
+                f"parameter '{self.PREFIX}features': {self.features!r} not one of "
+                f"{list(FEATURE_SETS)} nor a grid name hat<k> / rbf<k> (e.g. rbf5)"
+            )
         # the system's own parameters: names and types from its constructor, complete
         where = f"{self.PREFIX}system"
         if self.system is None:  # a node that learns the system from its task description
