@@ -329,3 +329,26 @@ def test_a_node_setup_takes_subspace_and_features_from_the_task_descriptions():
     assert setup.config.source.subspace == ("theta", "omega")
     assert setup.config.target.features == "squashed4"
     assert list(setup.target_space.subspace) == ["theta", "omega"]
+
+
+@needs_rclpy
+def test_the_launch_graph_passes_only_declared_valid_node_parameters():
+    from cst_ros.core.config import parameter_fields
+    from cst_ros.launch import GRAPH
+    from cst_ros.nodes.fvi_node import FviOptions
+    from cst_ros.nodes.mapper_node import MapperOptions
+    from cst_ros.nodes.simulator_node import SimulatorOptions
+    from cst_ros.nodes.transfer_node import TransferOptions
+
+    options = {
+        "simulator_node": SimulatorOptions,
+        "mapper_node": MapperOptions,
+        "fvi_node": FviOptions,
+        "transfer_node": TransferOptions,
+    }
+    for _, module, _, _, extra in GRAPH:
+        cls = options[module]
+        assert set(extra) <= {f.name for f in parameter_fields(cls)}, (module, extra)
+        cls(**extra)  # valid values (e.g. a mode among the choices)
+        if "autostart" in cls.__dataclass_fields__:  # what the launch adds when it records
+            cls(**extra, autostart=False)
