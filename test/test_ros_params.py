@@ -1,14 +1,17 @@
-"""Parameter specs, their validation on a node, and the ros__parameters YAML reader.
+"""Parameters declared from config dataclasses, their validation on a node, and the
+ros__parameters YAML reader.
 
-The YAML and spec tests need no rclpy; the node tests skip without it.
+The YAML and dataclass tests need no rclpy; the node tests skip without it.
 """
 
 import math
 import textwrap
+from dataclasses import dataclass, fields, replace
 
 import pytest
 
-from cst_ros.ros.params import Param, load_param_file
+from cst_ros.core.config import Section, check_value, section, setting
+from cst_ros.ros.params import load_param_file
 
 try:
     import rclpy
@@ -22,15 +25,37 @@ except ImportError as exc:  # pragma: no cover - depends on the machine
 
 needs_rclpy = pytest.mark.skipif(_NO_RCLPY is not None, reason=_NO_RCLPY or "")
 
-SPECS = [
-    Param("rate_hz", 50.0, "publish rate [Hz]", range=(1.0, 1000.0)),
-    Param("horizon", 100, "steps per episode", range=(1, 10_000)),
-    Param("task", "cartpole", "task name", choices=("cartpole", "pendulum")),
-    Param("gains", [1.0, 2.0], "feedback gains", range=(0.0, 10.0)),
-    Param("frame", "world", "frame id", read_only=True),
-    Param("model.gamma", 0.99, "discount", range=(0.0, 1.0)),
-    Param("verbose", False, "log more"),
-]
+
+@dataclass(frozen=True)
+class Model(Section):
+    PREFIX = "model."
+    gamma: float = setting(0.99, "discount", range=(0.0, 1.0), read_only=False)
+
+
+@dataclass(frozen=True)
+class Specs(Section):
+    rate_hz: float = setting(50.0, "publish rate", unit="Hz", range=(1.0, 1000.0), read_only=False)
+    horizon: int = setting(100, "steps per episode", range=(1, 10_000), read_only=False)
+    task: str = setting("cartpole", "task name", choices=("cartpole", "pendulum"), read_only=False)
+    gains: tuple = setting((1.0, 2.0), "feedback gains", range=(0.0, 10.0), read_only=False)
+    frame: str = setting("world", "frame id", read_only=True)
+    model: Model = section(Model)
+    verbose: bool = setting(False, "log more", read_only=False)
+
+
+SPECS = {f.name: f for f in fields(Specs)}
+
+
+def check(name, value):
+    f = SPECS[name]
+    return check_value(name, value, f.metadata, f.default)
+
+
+def declare_all(node):
+    from cst_ros.ros.params import declare_section
+
+    specs = declare_section(node, Specs)
+    return replace(specs, model=declare_section(node, Model)).to_parameters()
 
 
 def write(tmp_path, text, name="params.yaml"):
@@ -143,34 +168,44 @@ def test_load_does_not_need_rclpy(tmp_path):
     )
 
 
-# -- specs --------------------------------------------------------------------
+# -- config dataclasses ------------------------------------------------------
 
 
 def test_spec_check():
-    rate = SPECS[0]
-    assert rate.check(10.0) is None
-    assert "out of range [1.0, 1000.0]" in rate.check(0.5)
-    assert "expected float, got 5" in rate.check(5)
-    assert "finite" in rate.check(math.nan)
-    assert "not one of ['cartpole', 'pendulum']" in SPECS[2].check("acrobot")
-    assert "11.0 out of range" in SPECS[3].check([1.0, 11.0])
-    assert "expected a list" in SPECS[3].check(1.0)
-    assert "expected bool" in SPECS[6].check(1)
+    assert check("rate_hz", 10.0) is None
+    assert "out of range [1.0, 1000.0]" in check("rate_hz", 0.5)
+    assert "expected float, got 5" in check("rate_hz", 5)
+    assert "finite" in check("rate_hz", math.nan)
+    assert "not one of ['cartpole', 'pendulum']" in check("task", "acrobot")
+    assert "11.0 out of range" in check("gains", [1.0, 11.0])
+    assert "expected a list" in check("gains", 1.0)
+    assert "expected bool" in check("verbose", 1)
+
+
+def test_dataclass_validates_on_construction():
+    assert Specs().rate_hz == 50.0 and Specs(gains=[3.0, 4.0]).gains == (3.0, 4.0)
+    with pytest.raises(ValueError, match="parameter 'rate_hz': 0.5 out of range"):
+        Specs(rate_hz=0.5)
+    with pytest.raises(ValueError, match="parameter 'model.gamma': 2.0 out of range"):
+        Specs.from_dict({"model": {"gamma": 2.0}})
+    with pytest.raises(ValueError, match="unknown parameter\\(s\\) \\['model.beta'\\]"):
+        Specs.from_dict({"model": {"beta": 2.0}})
+    assert Specs.from_parameters({"model.gamma": 0.5}).model.gamma == 0.5
 
 
 @pytest.mark.parametrize(
     "kwargs, message",
     [
-        (dict(name="a", default="x", range=(0, 1)), "range needs an int or float"),
-        (dict(name="a", default=1.0, choices=("x",)), "choices need a str"),
-        (dict(name="a", default=5.0, range=(0.0, 1.0)), "default: .*out of range"),
-        (dict(name="a", default=[]), "empty list default has no type"),
-        (dict(name="a", default=1.0, range=(2.0, 1.0)), "is empty"),
+        (dict(default="x", range=(0, 1)), "range needs an int or float"),
+        (dict(default=1.0, choices=("x",)), "choices need a str"),
+        (dict(default=5.0, range=(0.0, 1.0)), "default: .*out of range"),
+        (dict(default=()), "empty list default has no type"),
+        (dict(default=1.0, range=(2.0, 1.0)), "is empty"),
     ],
 )
 def test_spec_rejects_bad_definitions(kwargs, message):
     with pytest.raises(ValueError, match=message):
-        Param(**kwargs)
+        setting(description="a", **kwargs)
 
 
 # -- on a node ----------------------------------------------------------------
@@ -199,10 +234,8 @@ def make_node():
 
 @needs_rclpy
 def test_declare_params_values_and_descriptors(make_node):
-    from cst_ros.ros.params import declare_params
-
     node = make_node(["-p", "rate_hz:=25.0", "-p", "model.gamma:=0.5"])
-    values = declare_params(node, SPECS)
+    values = declare_all(node)
     assert values == {
         "rate_hz": 25.0,
         "horizon": 100,
@@ -233,18 +266,14 @@ def test_declare_params_values_and_descriptors(make_node):
     ],
 )
 def test_declare_params_rejects_bad_start_values(make_node, override, message):
-    from cst_ros.ros.params import declare_params
-
     with pytest.raises(ValueError, match=message):
-        declare_params(make_node(["-p", override]), SPECS)
+        declare_all(make_node(["-p", override]))
 
 
 @needs_rclpy
 def test_later_changes_are_validated_and_logged(make_node, capfd):
-    from cst_ros.ros.params import declare_params
-
     node = make_node()
-    declare_params(node, SPECS)
+    declare_all(node)
 
     def set_one(name, value):
         return node.set_parameters([Parameter(name, value=value)])[0]
@@ -270,3 +299,56 @@ def test_later_changes_are_validated_and_logged(make_node, capfd):
     assert "rejected parameter change: parameter 'task': 'acrobot' not one of" in err
     assert "rejected parameter change: parameter 'frame' is read-only" in err
     assert "parameter 'horizon': 0 out of range [1, 10000]" in err
+
+
+@needs_rclpy
+def test_a_node_setup_takes_subspace_and_features_from_the_task_descriptions():
+    # The transfer node declares neither subspace: its Setup must not carry the defaults
+    # (x1, v1 of the mass-spring) for a pendulum -> cart-pole run.
+    from cst_ros.core.config import ExperimentConfig
+    from cst_ros.core.systems import make_system
+    from cst_ros.nodes.common import make_setup
+
+    class Described:
+        def __init__(self, system, subspace, features):
+            self.system, self.extra = system, {"subspace": subspace, "features": features}
+
+        def describe(self):
+            return {**self.system.describe(), **self.extra}
+
+        def space(self, names):
+            return self.system.space(names)
+
+    config = ExperimentConfig.from_yaml("pendulum_cartpole")
+    source = Described(make_system(**config.source.system), ["theta", "omega"], "angle")
+    target = Described(make_system(**config.target.system), ["theta", "omega"], "squashed4")
+    node_config = ExperimentConfig(
+        source=type(config.source)(system=None), target=type(config.target)(system=None)
+    )
+    setup = make_setup(node_config, source=source, target=target)
+    assert setup.config.source.subspace == ("theta", "omega")
+    assert setup.config.target.features == "squashed4"
+    assert list(setup.target_space.subspace) == ["theta", "omega"]
+
+
+@needs_rclpy
+def test_the_launch_graph_passes_only_declared_valid_node_parameters():
+    from cst_ros.core.config import parameter_fields
+    from cst_ros.launch import GRAPH
+    from cst_ros.nodes.fvi_node import FviOptions
+    from cst_ros.nodes.mapper_node import MapperOptions
+    from cst_ros.nodes.simulator_node import SimulatorOptions
+    from cst_ros.nodes.transfer_node import TransferOptions
+
+    options = {
+        "simulator_node": SimulatorOptions,
+        "mapper_node": MapperOptions,
+        "fvi_node": FviOptions,
+        "transfer_node": TransferOptions,
+    }
+    for _, module, _, _, extra in GRAPH:
+        cls = options[module]
+        assert set(extra) <= {f.name for f in parameter_fields(cls)}, (module, extra)
+        cls(**extra)  # valid values (e.g. a mode among the choices)
+        if "autostart" in cls.__dataclass_fields__:  # what the launch adds when it records
+            cls(**extra, autostart=False)

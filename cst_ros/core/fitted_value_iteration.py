@@ -29,6 +29,7 @@ from ._validation import (
     positive,
     positive_int,
 )
+from .config import SAMPLE_HANDLING, ExperimentConfig, FVIConfig, TaskConfig
 from .features import Features
 from .policies import GreedyPolicy, sample_by_policy
 
@@ -42,7 +43,6 @@ if TYPE_CHECKING:
     from .policies import Policy
     from .systems import System
 
-SAMPLE_HANDLING = ("replace", "accumulate")
 STOP_REASONS = ("psi", "policy", "fixed_point", "cycle", "max_outer")
 CONVERGED_REASONS = ("psi", "policy", "fixed_point")
 
@@ -67,10 +67,10 @@ class FittedValueIteration:
 
     def __init__(
         self,
-        gamma: float = 0.8,
-        features: str | FeatureMap = "quadratic",
-        tol: float = 1e-4,
-        max_iter: int = 200,
+        gamma: float = ExperimentConfig.gamma,
+        features: str | FeatureMap = TaskConfig.features,
+        tol: float = FVIConfig.tol,
+        max_iter: int = FVIConfig.max_iter,
         ridge: float = 1e-8,
     ):
         self.gamma = in_unit_interval("gamma", gamma)
@@ -223,18 +223,18 @@ class FittedValueIterationTransfer(FittedValueIteration):
 
     def __init__(
         self,
-        gamma: float = 0.8,
-        features: str | FeatureMap = "quadratic",
-        tol: float = 1e-4,
-        max_iter: int = 200,
+        gamma: float = ExperimentConfig.gamma,
+        features: str | FeatureMap = TaskConfig.features,
+        tol: float = FVIConfig.tol,
+        max_iter: int = FVIConfig.max_iter,
         ridge: float = 1e-8,
-        rollout_length: int = 20,
-        outer_tol: float = 1e-3,
-        max_outer: int = 30,
-        sample_handling: str = "replace",
+        rollout_length: int = FVIConfig.rollout_length,
+        outer_tol: float = FVIConfig.outer_tol,
+        max_outer: int = FVIConfig.max_outer,
+        sample_handling: str = FVIConfig.sample_handling,
         policy_tol: float | None = None,
         reward_tol: float | None = None,
-        patience: int = 2,
+        patience: int = FVIConfig.patience,
     ):
         super().__init__(gamma, features, tol, max_iter, ridge)
         self.rollout_length = positive_int("rollout_length", rollout_length)

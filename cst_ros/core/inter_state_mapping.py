@@ -23,6 +23,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ._validation import as_batch, check_fitted, positive, positive_int
+from .config import MappingConfig
 from .lwr import LocallyWeightedRegression
 
 if TYPE_CHECKING:
@@ -126,10 +127,10 @@ class InterStateMapping:
         self,
         source_space: StateSpace,
         target_space: StateSpace,
-        beta1: float = 0.9,
-        scale_subspace: bool = False,
-        use_successors: bool = True,
-        n_neighbors: int = 16,
+        beta1: float = MappingConfig.beta1,
+        scale_subspace: bool = MappingConfig.scale_subspace,
+        use_successors: bool = MappingConfig.use_successors,
+        n_neighbors: int = MappingConfig.n_neighbors,
         bandwidth: float | None = None,
         ridge: float = 1e-6,
     ):

@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ._validation import as_batch, check_fitted, positive, positive_int
+from .config import TransferConfig
 from .lwr import LocallyWeightedRegression
 
 if TYPE_CHECKING:
@@ -43,8 +44,8 @@ class TransferredPolicy:
 
     def __init__(
         self,
-        beta2: float = 1.5,
-        n_neighbors: int = 16,
+        beta2: float = TransferConfig.beta2,
+        n_neighbors: int = TransferConfig.n_neighbors,
         bandwidth: float | None = None,
         ridge: float = 1e-6,
         n_jobs: int = 1,

@@ -16,16 +16,17 @@ chi is learned automatically once n1 and n2 transitions have arrived.
 import sys
 import threading
 import time
+from dataclasses import dataclass
 
 import numpy as np
 from rclpy.node import Node
 
+from cst_ros.core.config import Section, setting
 from cst_ros.core.inter_state_mapping import StateSpace
 from cst_ros.nodes.common import (
-    EXPERIMENT_PARAMS,
-    MAPPING_PARAMS,
     MAX_EARLY_BATCHES,
     Diagnostics,
+    declare_experiment,
     guarded,
     introspect,
     make_setup,
@@ -45,7 +46,7 @@ from cst_ros.ros.messages import (
     parse_description,
     same_task,
 )
-from cst_ros.ros.params import Param, declare_params
+from cst_ros.ros.params import declare_section
 from cst_ros.ros.rpc import serve
 from cst_ros.ros.runner import run_node
 
@@ -60,33 +61,22 @@ def space_of(desc: dict) -> StateSpace:
     return StateSpace(desc["state_names"], desc["angle_names"], desc["subspace"])
 
 
+@dataclass(frozen=True)
+class MapperOptions(Section):
+    """The mapper's own parameters (the experiment's are in ``self.config``)."""
+
+    n_source: int = setting(0, "n1: source transitions to use (0: 'samples')", range=(0, 10**8))
+    n_target: int = setting(0, "n2: target transitions to use (0: 'samples')", range=(0, 10**8))
+
+
 class MapperNode(Node):
     def __init__(self):
         super().__init__("mapper")
-        self.values = declare_params(
-            self,
-            EXPERIMENT_PARAMS
-            + MAPPING_PARAMS
-            + [
-                Param(
-                    "n_source",
-                    0,
-                    "n1: source transitions to use (0: 'samples')",
-                    range=(0, 10**8),
-                    read_only=True,
-                ),
-                Param(
-                    "n_target",
-                    0,
-                    "n2: target transitions to use (0: 'samples')",
-                    range=(0, 10**8),
-                    read_only=True,
-                ),
-            ],
-        )
+        self.config, self.run_id = declare_experiment(self, ("mapping",))
+        self.options = declare_section(self, MapperOptions)
         self.need = {
-            "source": self.values["n_source"] or self.values["samples"],
-            "target": self.values["n_target"] or self.values["samples"],
+            "source": self.options.n_source or self.config.samples,
+            "target": self.options.n_target or self.config.samples,
         }
         self.lock = threading.Lock()
         self.desc = {r: None for r in ROLES}
@@ -179,7 +169,7 @@ class MapperNode(Node):
             data = {r: ordered_rows(self.batches[r])[: self.need[r]] for r in ROLES}
             desc = dict(self.desc)
         setup = make_setup(
-            self.values,
+            self.config,
             source_space=space_of(desc["source"]),
             target_space=space_of(desc["target"]),
         )

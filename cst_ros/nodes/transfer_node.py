@@ -16,19 +16,19 @@ Serves:
 import sys
 import threading
 import time
+from dataclasses import dataclass
 
 import numpy as np
 from rclpy.node import Node
 
+from cst_ros.core.config import Section, setting
 from cst_ros.core.experiment import learn_pi_tr
 from cst_ros.core.features import Features
 from cst_ros.core.policies import GreedyPolicy
 from cst_ros.nodes.common import (
-    EXPERIMENT_PARAMS,
-    MAPPING_PARAMS,
-    TRANSFER_PARAMS,
     Diagnostics,
     RemoteSystem,
+    declare_experiment,
     guarded,
     introspect,
     make_setup,
@@ -48,7 +48,7 @@ from cst_ros.ros.messages import (
     same_task,
     space_matches,
 )
-from cst_ros.ros.params import Param, declare_params
+from cst_ros.ros.params import declare_section
 from cst_ros.ros.rpc import client, serve
 from cst_ros.ros.runner import run_node
 
@@ -81,30 +81,21 @@ def consistency_problem(inputs: dict) -> str | None:
     return None
 
 
+@dataclass(frozen=True)
+class TransferOptions(Section):
+    """The transfer node's own parameters (the experiment's are in ``self.config``)."""
+
+    source_psi_topic: str = setting("source/fvi/psi", "where pi1*'s Psi is published")
+    query_threads: int = setting(
+        -1, "KD-tree threads per action query (-1: all cores, 0 or 1: one)", range=(-1, 256)
+    )
+
+
 class TransferNode(Node):
     def __init__(self):
         super().__init__("transfer")
-        self.values = declare_params(
-            self,
-            EXPERIMENT_PARAMS
-            + TRANSFER_PARAMS
-            + MAPPING_PARAMS
-            + [
-                Param(
-                    "source_psi_topic",
-                    "source/fvi/psi",
-                    "where pi1*'s Psi is published",
-                    read_only=True,
-                ),
-                Param(
-                    "query_threads",
-                    -1,
-                    "KD-tree threads per action query (-1: all cores, 0 or 1: one)",
-                    range=(-1, 256),
-                    read_only=True,
-                ),
-            ],
-        )
+        self.config, self.run_id = declare_experiment(self, ("transfer", "mapping"))
+        self.options = declare_section(self, TransferOptions)
         self.lock = threading.Lock()
         self.inputs = {"source": None, "target": None, "chi": None, "psi": None}
         self.pi_tr = None
@@ -120,7 +111,7 @@ class TransferNode(Node):
         self.create_subscription(
             CHI.msg_type, CHI.name, guarded(self, CHI.name, self._on_chi), CHI.profile()
         )
-        psi_topic = self.values["source_psi_topic"]
+        psi_topic = self.options.source_psi_topic
         self.create_subscription(
             PSI.msg_type, psi_topic, guarded(self, psi_topic, self._on_psi), PSI.profile()
         )
@@ -131,7 +122,7 @@ class TransferNode(Node):
         introspect(self, self.create_service(REBUILD.msg_type, REBUILD.name, self._rebuild_srv))
         self.get_logger().info(
             "waiting for chi, pi1* (Psi on "
-            f"{self.values['source_psi_topic']}) and both task descriptions"
+            f"{self.options.source_psi_topic}) and both task descriptions"
         )
 
     # -- inputs -----------------------------------------------------------------------
@@ -148,7 +139,7 @@ class TransferNode(Node):
         self._set_input(role, desc)
 
     def _on_chi(self, msg):
-        self._set_input("chi", wire.decode_chi(msg, self.values["mapping.beta1"]))
+        self._set_input("chi", wire.decode_chi(msg, self.config.mapping.beta1))
 
     def _on_psi(self, msg):
         self._set_input("psi", wire.decode_psi(msg))
@@ -180,16 +171,17 @@ class TransferNode(Node):
         target = RemoteSystem(inputs["target"], self.models["target"])
         features, psi = inputs["psi"]
         pi1 = GreedyPolicy(source, Features.for_system(features, source), psi)
-        setup = make_setup(self.values, source=source, target=target)
+        setup = make_setup(self.config, source=source, target=target)
+        c = self.config
         self.get_logger().info(
-            f"building pi_tr from m={self.values['samples']} target states "
-            f"(seed {self.values['seed']}, beta2={self.values['transfer.beta2']:g})"
+            f"building pi_tr from m={c.samples} target states "
+            f"(seed {c.seed}, beta2={c.transfer.beta2:g})"
         )
         t0 = time.perf_counter()
-        pi_tr = learn_pi_tr(setup, inputs["chi"], pi1, self.values["samples"], self.values["seed"])
+        pi_tr = learn_pi_tr(setup, inputs["chi"], pi1, c.samples, c.seed)
         fit_seconds = time.perf_counter() - t0
-        if self.values["query_threads"]:
-            pi_tr.set_n_jobs(self.values["query_threads"])
+        if self.options.query_threads:
+            pi_tr.set_n_jobs(self.options.query_threads)
         self.pi_tr = pi_tr
         self.pi_pub.publish(wire.encode_pi_tr(pi_tr))
         diag = {
