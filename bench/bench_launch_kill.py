@@ -24,7 +24,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 from cst_ros.launch import GRAPH  # noqa: E402  (standard library + PyYAML only)
-from cst_ros.ros.launcher import process_alive  # noqa: E402
+from cst_ros.ros.supervisor import process_alive  # noqa: E402
 
 PROCESSES = [name for name, *_ in GRAPH] + ["bag_recorder"]
 _STARTED = re.compile(r"^\[(\w+)\] started pid (\d+)")

@@ -23,7 +23,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from cst_ros.core.config import config_path, load_parameters  # noqa: E402
 from cst_ros.core.experiment import Setup, learn_chi, learn_pi_tr, learn_source_policy, run_seed  # noqa: E402
 from cst_ros.launch import GRAPH, node_command  # noqa: E402
-from cst_ros.ros.launcher import Launcher  # noqa: E402
+from cst_ros.ros.supervisor import Supervisor  # noqa: E402
 
 
 def percentile_ms(t, q):
@@ -50,14 +50,14 @@ def bench_queries(n_queries):
 
     from cst_ros.ros.rpc import ArrayRpcClient
 
-    launcher = Launcher(output=open(os.devnull, "w"))
+    supervisor = Supervisor(output=open(os.devnull, "w"))
     path = os.path.abspath(config_path("mass_spring"))
     try:
         for name, module, ns, node, extra in GRAPH:
             if name in ("fvi_transfer", "fvi_no_transfer"):
                 continue  # no competing load while we measure
-            launcher.start(name, node_command(module, ns, node, path, extra))
-        with ArrayRpcClient("/pi_tr/request", "/pi_tr/reply", domain_id=launcher.domain_id) as c:
+            supervisor.start(name, node_command(module, ns, node, path, extra))
+        with ArrayRpcClient("/pi_tr/request", "/pi_tr/reply", domain_id=supervisor.domain_id) as c:
             deadline = time.monotonic() + 120
             while True:  # until pi_tr is built: 'not built yet' error replies before that
                 try:
@@ -82,8 +82,8 @@ def bench_queries(n_queries):
             assert out.shape == (10_000, 1)
             same = np.array_equal(c.query(batch)[:, 0], pi_tr.predict(batch))
     finally:
-        launcher.stop()
-        launcher.close()
+        supervisor.stop()
+        supervisor.close()
     p50, p99 = percentile_ms(t, 50), percentile_ms(t, 99)
     b50 = percentile_ms(tb, 50)
     print(

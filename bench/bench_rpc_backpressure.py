@@ -29,19 +29,19 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=20.0)
     args = ap.parse_args()
-    from cst_ros.ros.launcher import Launcher, pick_domain_id
+    from cst_ros.ros.supervisor import Supervisor, pick_domain_id
 
     log = REPO / "runs" / "bench_rpc_backpressure_server.log"
     log.parent.mkdir(exist_ok=True)
-    launcher = Launcher(domain_id=pick_domain_id(), output=open(log, "w"))
-    os.environ["ROS_DOMAIN_ID"] = str(launcher.domain_id)
+    supervisor = Supervisor(domain_id=pick_domain_id(), output=open(log, "w"))
+    os.environ["ROS_DOMAIN_ID"] = str(supervisor.domain_id)
     from std_msgs.msg import Float64MultiArray
 
     from cst_ros.ros.arrays import batch_to_msg
     from cst_ros.ros.background import BackgroundNode
     from cst_ros.ros.rpc import ArrayRpcClient, RpcError, rpc_qos
 
-    launcher.start(
+    supervisor.start(
         "echo",
         [
             sys.executable,
@@ -88,8 +88,8 @@ def main():
             thread.join()
     finally:
         flood_node.close()
-        launcher.stop()
-        launcher.close()
+        supervisor.stop()
+        supervisor.close()
     lines = sum("busy:" in ln for ln in open(log))
     a, b = np.array(answered or [np.nan]), np.array(busy or [np.nan])
     print(

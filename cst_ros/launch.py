@@ -10,10 +10,11 @@ seconds to a near-optimal policy and the speed-ups, and stops every process (als
 Ctrl-C).
 """
 
+from __future__ import annotations
+
 import argparse
 import json
 import os
-import signal
 import sys
 import threading
 import time
@@ -49,9 +50,12 @@ RESULTS = {
 }
 ARMS = ("transfer", "no_transfer", "uniform")  # = cst_ros.core.experiment.ARMS (no scipy here)
 DIAGNOSTICS = {"chi": "/chi/diagnostics", "pi_tr": "/pi_tr/diagnostics"}
+RECORDER = "bag_recorder"  # the recorder's process name
 
 
-def node_command(module, namespace, name, params_file, params):
+def node_command(
+    module: str, namespace: str, name: str, params_file: str, params: dict
+) -> list[str]:
     """The command line of one node: what `ros2 run cst_ros <module> --ros-args ...` runs."""
     cmd = [
         sys.executable,
@@ -70,7 +74,7 @@ def node_command(module, namespace, name, params_file, params):
     return cmd
 
 
-def parse_args(argv):
+def parse_args(argv: list[str]) -> argparse.Namespace:
     p = argparse.ArgumentParser(
         prog="cst-ros launch",
         description=__doc__,
@@ -126,11 +130,19 @@ class LaunchError(RuntimeError):
     """Ends the launch with one line on stderr and exit code 1."""
 
 
+class _MonitorError(RuntimeError):
+    """A monitor callback could not handle a message (names the topic)."""
+
+
 class _Monitor:
     """Collects the latched results and diagnostics of the run in this process and
-    publishes the run's parameters, latched, on /cst_ros/experiment (for bag evaluate)."""
+    publishes the run's parameters, latched, on /cst_ros/experiment (for bag evaluate).
 
-    def __init__(self, experiment_json, run_id):
+    A message a callback cannot handle is logged (one line) and becomes a problem that
+    ends the launch at once, instead of a result that never arrives; ``notify`` (the
+    supervisor's) is called on every change so that the launch's wait wakes up."""
+
+    def __init__(self, experiment_json, run_id, notify=None):
         from diagnostic_msgs.msg import DiagnosticArray
         from std_msgs.msg import String
 
@@ -139,7 +151,8 @@ class _Monitor:
         from cst_ros.ros.sent import SentReporter
 
         self.run_id = run_id
-        self.background = BackgroundNode("_cst_launch_monitor")
+        self.notify = notify
+        self.background = BackgroundNode("_cst_launch_monitor", on_error=self._on_error)
         self.node = self.background.node
         self.results, self.diagnostics = {}, {}
         self.problems = []  # error results, results of other runs: the first one ends the run
@@ -153,7 +166,7 @@ class _Monitor:
         self.node.create_subscription(
             DiagnosticArray,
             SENT_TOPIC,
-            self._on_sent,
+            self._guarded(SENT_TOPIC, self._on_sent),
             QoSProfile(
                 history=HistoryPolicy.KEEP_LAST,
                 depth=100,
@@ -163,13 +176,16 @@ class _Monitor:
         )
         for key, topic in RESULTS.items():
             self.node.create_subscription(
-                String, topic, lambda m, k=key, t=topic: self._on_result(k, t, m), latched_qos()
+                String,
+                topic,
+                self._guarded(topic, lambda m, k=key, t=topic: self._on_result(k, t, m)),
+                latched_qos(),
             )
         for key, topic in DIAGNOSTICS.items():
             self.node.create_subscription(
                 DiagnosticArray,
                 topic,
-                lambda m, k=key, t=topic: self._on_diag(k, t, m),
+                self._guarded(topic, lambda m, k=key, t=topic: self._on_diag(k, t, m)),
                 latched_qos(),
             )
         self.experiment_json = experiment_json
@@ -177,6 +193,27 @@ class _Monitor:
             String, "/cst_ros/experiment", latched_qos()
         )
         self.experiment_pub.publish(String(data=experiment_json))
+
+    def _guarded(self, topic, callback):
+        def run(msg):
+            try:
+                callback(msg)
+            except Exception as exc:
+                raise _MonitorError(
+                    f"{topic}: cannot handle a message: {type(exc).__name__}: {exc}"
+                ) from exc
+
+        return run
+
+    def _on_error(self, exc):
+        # after BackgroundNode's log line: end the launch with it (one line)
+        self.problems.append(f"the launch monitor failed: {exc}")
+        self._changed()
+
+    def _changed(self):
+        self.changed.set()
+        if self.notify is not None:
+            self.notify()
 
     def publish_gate(self, started_ns):
         """Publish /cst_ros/experiment again with the start gate's time: what a publisher
@@ -206,7 +243,7 @@ class _Monitor:
             time.sleep(0.05)  # rclpy offers no graph-change wait; the recorder polls at 0.1 s
 
     def _on_sent(self, msg):
-        self.changed.set()
+        self._changed()
         for status in msg.status:
             self.matched[status.name] = {
                 kv.key[len("matched ") :]: int(kv.value)
@@ -287,7 +324,7 @@ class _Monitor:
                 self.problems.append(f"{topic}: the run failed: {result['error']}")
             else:
                 self.results[key] = result
-        self.changed.set()
+        self._changed()
 
     def _on_diag(self, key, topic, msg):
         if msg.status:
@@ -300,7 +337,7 @@ class _Monitor:
                 )
             else:
                 self.diagnostics[key] = values
-        self.changed.set()
+        self._changed()
 
     def close(self):
         try:
@@ -313,7 +350,7 @@ class _Monitor:
         return self.background.context.ok()
 
 
-def arm_rows(results, diagnostics):
+def arm_rows(results: dict, diagnostics: dict) -> list[dict]:
     """The target arms' results as core-library rows, with the near-optimal fields
     (``experiment.add_near_optimal``); the transfer arm's ``pi_tr_seconds`` are the
     mapper's and transfer node's fit seconds, as in ``cst-ros table1``."""
@@ -337,7 +374,7 @@ def arm_rows(results, diagnostics):
     return add_near_optimal(rows) if len(rows) == len(ARMS) else rows
 
 
-def format_results(results, diagnostics, experiment, n, seed):
+def format_results(results: dict, diagnostics: dict, experiment: str, n: int, seed: int) -> str:
     from cst_ros.core.experiment import speedups
 
     src = results.get("source", {})
@@ -382,26 +419,15 @@ def format_results(results, diagnostics, experiment, n, seed):
     return "\n".join(lines)
 
 
-def _dead(*launchers):
-    """One line on the processes that ended, or None while all run."""
-    reasons = [
-        ln.exit_reason(name)
-        for ln in launchers
-        if ln is not None
-        for name, code in ln.returncodes().items()
-        if code is not None
-    ]
-    return "; ".join(reasons) or None
-
-
-def _start_graph(args, launcher, recorder, bag, n, seed, run_id, holder):
-    """Start the recorder (if any), the monitor and every node; the monitor goes into
-    ``holder`` as soon as it exists, so that the caller closes it whatever fails after."""
+def _start_graph(args, sup, record, bag, n, seed, run_id, holder):
+    """Start the recorder (if ``record``), the monitor and every node; the monitor goes
+    into ``holder`` as soon as it exists, so that the caller closes it whatever fails
+    after."""
     from cst_ros.bag_evaluate import experiment_message_data
 
-    if recorder is not None:
-        recorder.start(
-            "bag_recorder",
+    if record:
+        sup.start(
+            RECORDER,
             [
                 sys.executable,
                 "-m",
@@ -411,7 +437,7 @@ def _start_graph(args, launcher, recorder, bag, n, seed, run_id, holder):
                 f"output:={bag}",
             ],
         )
-        recorder.wait_for_graph(nodes=["/bag_recorder"], timeout=30)
+        sup.wait_for_graph(nodes=["/bag_recorder"], timeout=30)
     reporters = ["/_cst_launch_monitor"] + [
         f"{ns.rstrip('/')}/{node}" for _, _, ns, node, _ in GRAPH
     ]
@@ -420,13 +446,18 @@ def _start_graph(args, launcher, recorder, bag, n, seed, run_id, holder):
             args.params_file, {"samples": n, "seed": seed}, run_id=run_id, reporters=reporters
         ),
         run_id,
+        notify=sup.notify,
     )
     holder.append(monitor)
-    gated = recorder is not None
+
+    def abort():
+        # a process that ended, or a message the monitor could not handle
+        return sup.ended() or (monitor.problems[0] if monitor.problems else None)
+
     for proc, module, ns, node, extra in GRAPH:
-        if gated and proc in _GATED:
+        if record and proc in _GATED:
             extra = {**extra, "autostart": False}
-        launcher.start(
+        sup.start(
             proc,
             node_command(
                 module,
@@ -436,14 +467,14 @@ def _start_graph(args, launcher, recorder, bag, n, seed, run_id, holder):
                 {**extra, "samples": n, "seed": seed, "run_id": run_id},
             ),
         )
-    if gated:
+    if record:
         # the recorder discovers topics some time after they appear (DDS discovery, up to
         # seconds here): start the work only once it subscribed to all of them, so the
         # bag holds the run's volatile traffic (RPC requests/replies) too
-        launcher.wait_for_graph(
+        sup.wait_for_graph(
             nodes=[f"{ns.rstrip('/')}/{node}" for _, _, ns, node, _ in GRAPH], timeout=60
         )
-        missing = monitor.wait_recorded(timeout=30, abort=lambda: _dead(launcher, recorder))
+        missing = monitor.wait_recorded(timeout=30, abort=abort)
         if missing:
             print(
                 f"cst-ros launch: the recorder is not subscribed to {missing} yet; "
@@ -451,9 +482,7 @@ def _start_graph(args, launcher, recorder, bag, n, seed, run_id, holder):
                 file=sys.stderr,
             )
         # ... and every publisher has matched the recorder (discovery is per direction)
-        unmatched = monitor.wait_matched(
-            reporters[1:], timeout=30, abort=lambda: _dead(launcher, recorder)
-        )
+        unmatched = monitor.wait_matched(reporters[1:], timeout=30, abort=abort)
         if unmatched:
             print(
                 f"cst-ros launch: after 30 s these publishers still have not matched every "
@@ -461,14 +490,43 @@ def _start_graph(args, launcher, recorder, bag, n, seed, run_id, holder):
                 file=sys.stderr,
             )
         started_ns = time.time_ns()
-        monitor.start_run(abort=lambda: _dead(launcher, recorder))
+        monitor.start_run(abort=abort)
         monitor.publish_gate(started_ns)
     return monitor
 
 
+def _wait_for_results(sup, monitor, stop, timeout):
+    """Wait for the three arms' results; the exit code (0, 1 with one line, 130)."""
+    from cst_ros.ros.supervisor import ProcessEnded
+
+    try:
+        sup.wait_until(
+            lambda: stop.is_set() or monitor.problems or all(k in monitor.results for k in ARMS),
+            timeout=timeout,
+            what="the results",
+        )
+    except ProcessEnded as exc:
+        print(f"cst-ros launch: error: {exc} during the run", file=sys.stderr)
+        return 1
+    except TimeoutError:
+        print(
+            f"cst-ros launch: error: timed out after {timeout:g} s; have results "
+            f"{sorted(monitor.results)}",
+            file=sys.stderr,
+        )
+        return 1
+    if stop.is_set():
+        print("cst-ros launch: interrupted, stopping the nodes", file=sys.stderr)
+        return 130
+    if monitor.problems:
+        print(f"cst-ros launch: error: {monitor.problems[0]}", file=sys.stderr)
+        return 1
+    return 0
+
+
 def _check_domain(args, env_domain):
     """Refuse a domain that already has participants on this host (unless --share-domain)."""
-    from cst_ros.ros.launcher import domain_in_use
+    from cst_ros.ros.supervisor import domain_in_use
 
     chosen = args.domain_id if args.domain_id is not None else env_domain
     if chosen is None or args.share_domain or not domain_in_use(chosen):
@@ -512,12 +570,13 @@ def _check_bag(bag, run_id, allow_loss):
     return not result["problems"] or allow_loss
 
 
-def main(argv=None):
+def main(argv: list[str] | None = None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     import uuid
 
     from cst_ros.core.config import load_parameters
-    from cst_ros.ros.launcher import Launcher
+    from cst_ros.ros.early_signals import stop_on_signals
+    from cst_ros.ros.supervisor import Supervisor
 
     file_params = load_parameters(args.params_file)
     n = args.samples or file_params.get("samples", 1000)
@@ -528,88 +587,61 @@ def main(argv=None):
         print(f"cst-ros launch: error: {problem}", file=sys.stderr)
         return 1
     out = open(os.devnull, "w") if args.quiet else sys.stdout
-    launcher = Launcher(domain_id=args.domain_id, output=out)
-    # the recorder has a launcher of its own so that it is stopped after the nodes
-    recorder = None if args.no_record else Launcher(domain_id=launcher.domain_id, output=out)
+    sup = Supervisor(domain_id=args.domain_id, output=out)
+    record = not args.no_record
     name = args.name or time.strftime(
         f"{os.path.splitext(os.path.basename(args.experiment))[0]}_%Y_%m_%d-%H_%M_%S"
     )
     bag = os.path.abspath(os.path.join("runs", name, f"{name}.mcap"))
     run_id = f"run-{uuid.uuid4().hex[:12]}"  # "run-": a YAML string whatever the digits
     # this process's monitor node must join the same isolated domain
-    os.environ.update({k: v for k, v in launcher.env.items() if k.startswith("ROS_")})
+    os.environ.update({k: v for k, v in sup.env.items() if k.startswith("ROS_")})
     print(
-        f"cst-ros launch {args.experiment}: ROS_DOMAIN_ID={launcher.domain_id}, "
-        f"discovery {launcher.env.get('ROS_AUTOMATIC_DISCOVERY_RANGE')}, n={n}, seed={seed}, "
+        f"cst-ros launch {args.experiment}: ROS_DOMAIN_ID={sup.domain_id}, "
+        f"discovery {sup.env.get('ROS_AUTOMATIC_DISCOVERY_RANGE')}, n={n}, seed={seed}, "
         f"run id {run_id}",
         flush=True,
     )
     t0 = time.perf_counter()
     holder = []
     code = 1
-    if recorder is not None and os.path.exists(bag):
+    if record and os.path.exists(bag):
         print(f"cst-ros launch: error: {bag} exists; choose another --name", file=sys.stderr)
         return 1
-    stop = threading.Event()
     started = threading.Event()
 
-    def on_signal(*_):
-        stop.set()
+    def on_signal(_signum):
         if not started.is_set():
             raise KeyboardInterrupt  # interrupts the start-up wherever it waits
-        if holder:
-            holder[0].changed.set()
+        sup.notify()
 
-    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
+    # the one shutdown path (cst_ros.ros.early_signals); the old handlers come back after
+    with stop_on_signals(on_signal) as stop:
         try:
-            monitor = _start_graph(args, launcher, recorder, bag, n, seed, run_id, holder)
+            try:
+                monitor = _start_graph(args, sup, record, bag, n, seed, run_id, holder)
+            except KeyboardInterrupt:
+                raise
+            except Exception as exc:  # noqa: BLE001 - a node died, a start failed: one line
+                print(f"cst-ros launch: error: {_one_line(exc)}", file=sys.stderr)
+                return 1
+            started.set()
+            code = _wait_for_results(sup, monitor, stop, args.timeout)
         except KeyboardInterrupt:
-            raise
-        except Exception as exc:  # noqa: BLE001 - a node died, a start failed: one line
-            print(f"cst-ros launch: error: {_one_line(exc)}", file=sys.stderr)
-            return 1
-        started.set()
-        deadline = time.monotonic() + args.timeout
-        while not stop.is_set():
-            if monitor.problems:
-                print(f"cst-ros launch: error: {monitor.problems[0]}", file=sys.stderr)
-                break
-            if all(k in monitor.results for k in ARMS):
-                code = 0
-                break
-            dead = _dead(launcher, recorder)
-            if dead:
-                print(f"cst-ros launch: error: {dead} during the run", file=sys.stderr)
-                break
-            if time.monotonic() > deadline:
-                print(
-                    f"cst-ros launch: error: timed out after {args.timeout:g} s; have results "
-                    f"{sorted(monitor.results)}",
-                    file=sys.stderr,
-                )
-                break
-            monitor.changed.wait(0.25)
-            monitor.changed.clear()
-        if stop.is_set():
-            print("cst-ros launch: interrupted, stopping the nodes", file=sys.stderr)
+            print(
+                "cst-ros launch: interrupted while starting, stopping the nodes", file=sys.stderr
+            )
             code = 130
-    except KeyboardInterrupt:
-        print("cst-ros launch: interrupted while starting, stopping the nodes", file=sys.stderr)
-        code = 130
-    finally:
-        started.set()  # a second Ctrl-C while stopping must not raise in the middle of it
-        launcher.stop()
-        launcher.close()
-        if holder:
-            holder[0].close()
-        if recorder is not None:
-            recorder.stop()
-            recorder.close()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        finally:
+            started.set()  # a second Ctrl-C while stopping must not raise in the middle of it
+            # the nodes first, then the monitor's final report, then the recorder: it
+            # records the nodes' and the monitor's final /cst_ros/sent counts
+            sup.stop([proc for proc, *_ in GRAPH if proc in sup.processes])
+            if holder:
+                holder[0].close()
+            sup.close()
     monitor = holder[0] if holder else None
-    if recorder is not None and os.path.exists(bag):
+    if record and os.path.exists(bag):
         if not _check_bag(bag, run_id, args.allow_loss) and code == 0:
             print(
                 "cst-ros launch: error: the bag is not proven complete (--allow-loss to "
@@ -623,7 +655,7 @@ def main(argv=None):
             f"\npipeline wall time: {time.perf_counter() - t0:.1f} s "
             f"({len(GRAPH)} node processes, all stopped)"
         )
-        if recorder is not None:
+        if record:
             print(f"bag: {bag}  (cst-ros bag info / evaluate {os.path.relpath(bag)})")
         if args.json:
             os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)

@@ -1,5 +1,7 @@
 """`cst-ros run <node> [--ros-args ...]`: what `ros2 run cst_ros <node>` does."""
 
+from __future__ import annotations
+
 import importlib
 import sys
 
@@ -13,7 +15,7 @@ NODES = (
 )
 
 
-def main(argv=None):
+def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if not argv or argv[0] in ("-h", "--help"):
         print(

@@ -12,10 +12,10 @@ import sys
 
 def pytest_configure(config):
     try:
-        from cst_ros.ros.launcher import pick_domain_id  # no rclpy import
+        from cst_ros.ros.supervisor import pick_domain_id  # no rclpy import
     except ImportError:  # plain `pytest` puts test/ on sys.path, not the repo
         sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-        from cst_ros.ros.launcher import pick_domain_id
+        from cst_ros.ros.supervisor import pick_domain_id
     os.environ["ROS_DOMAIN_ID"] = str(pick_domain_id())
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 

@@ -28,7 +28,7 @@ from cst_ros.core.config import load_parameters  # noqa: E402
 from cst_ros.launch import GRAPH, node_command  # noqa: E402
 from cst_ros.nodes.common import latched_qos  # noqa: E402
 from cst_ros.ros.background import BackgroundNode  # noqa: E402
-from cst_ros.ros.launcher import Launcher, pick_domain_id  # noqa: E402
+from cst_ros.ros.supervisor import Supervisor, pick_domain_id  # noqa: E402
 
 CLI = [sys.executable, "-m", "cst_ros.cli"]
 PSI_TOPICS = list(bag_evaluate.PSI.values())
@@ -266,14 +266,14 @@ class _Latest:
 def test_replaying_the_transitions_into_fresh_nodes_reproduces_chi_and_psi(run_dir):
     recorded, _ = bag_evaluate.read_run(bag_of(run_dir))
     cfg = write_params(run_dir / "replay.yaml", small_params())
-    launcher = Launcher(domain_id=pick_domain_id(), output=open(os.devnull, "w"))
-    probe = _Latest(launcher.domain_id, ["/chi"] + PSI_TOPICS)
+    supervisor = Supervisor(domain_id=pick_domain_id(), output=open(os.devnull, "w"))
+    probe = _Latest(supervisor.domain_id, ["/chi"] + PSI_TOPICS)
     try:
         for name, module, ns, node, extra in GRAPH:
             if module == "simulator_node":  # models only: the transitions come from the bag
                 extra = {**extra, "publish_transitions": False}
-            launcher.start(name, node_command(module, ns, node, cfg, extra))
-        launcher.start(
+            supervisor.start(name, node_command(module, ns, node, cfg, extra))
+        supervisor.start(
             "player",
             CLI
             + [
@@ -295,5 +295,5 @@ def test_replaying_the_transitions_into_fresh_nodes_reproduces_chi_and_psi(run_d
             np.testing.assert_allclose(fresh, want, rtol=0, atol=1e-9, err_msg=topic)
     finally:
         probe.close()
-        launcher.stop()
-        launcher.close()
+        supervisor.stop()
+        supervisor.close()

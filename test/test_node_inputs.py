@@ -13,11 +13,12 @@ import time
 
 import numpy as np
 import pytest
-import yaml
 
 rclpy = pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy) is not installed")
 hypothesis = pytest.importorskip("hypothesis", reason="hypothesis is not installed")
 
+from common_helpers import Lines, write_params  # noqa: E402
+from common_helpers import small_params as shared_small_params  # noqa: E402
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st
 from rcl_interfaces.msg import (  # noqa: E402
@@ -32,13 +33,12 @@ from rclpy.qos import qos_profile_parameter_events  # noqa: E402
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
 
-from cst_ros.core.config import load_parameters  # noqa: E402
 from cst_ros.launch import GRAPH, RESULTS, node_command  # noqa: E402
 from cst_ros.nodes.common import latched_qos, reliable_qos  # noqa: E402
 from cst_ros.ros.arrays import batch_to_msg  # noqa: E402
 from cst_ros.ros.background import BackgroundNode  # noqa: E402
-from cst_ros.ros.launcher import Launcher  # noqa: E402
 from cst_ros.ros.rpc import ArrayRpcClient, RpcError, rpc_qos  # noqa: E402
+from cst_ros.ros.supervisor import Supervisor  # noqa: E402
 
 N, SEED = 200, 5
 A1, A2 = [-15.0, 0.0, 15.0], [-15.0, -10.0, 0.0, 10.0, 15.0]
@@ -46,47 +46,7 @@ FUZZ_EXAMPLES = 1500
 
 
 def small_params():
-    p = load_parameters("mass_spring")
-    p["source"]["fvi_samples"] = 300
-    p["evaluation"]["n_starts"] = 50
-    p["fvi"]["max_outer"] = 3
-    p["seed"], p["samples"] = SEED, N
-    return p
-
-
-class Lines:
-    """Launcher output sink: all node output, searchable while the graph runs."""
-
-    def __init__(self):
-        self._text, self._cond = [], threading.Condition()
-
-    def write(self, s):
-        with self._cond:
-            self._text.append(s)
-            self._cond.notify_all()
-
-    def flush(self):
-        pass
-
-    def text(self):
-        with self._cond:
-            return "".join(self._text)
-
-    def count(self, needle):
-        return self.text().count(needle)
-
-    def wait_for(self, needle, timeout=20.0, times=1):
-        with self._cond:
-            return self._cond.wait_for(lambda: "".join(self._text).count(needle) >= times, timeout)
-
-    def lines(self, process):
-        return [ln for ln in self.text().splitlines() if ln.startswith(f"[{process}] ")]
-
-    def wait_line(self, process, needle, timeout=20.0):
-        with self._cond:
-            return self._cond.wait_for(
-                lambda: any(needle in ln for ln in self.lines(process)), timeout
-            )
+    return shared_small_params(SEED, N, fvi_samples=300, n_starts=50, max_outer=3)
 
 
 class Probe:
@@ -166,14 +126,14 @@ class Probe:
 @pytest.fixture(scope="module")
 def params_file(tmp_path_factory):
     path = tmp_path_factory.mktemp("cfg") / "small.yaml"
-    path.write_text(yaml.safe_dump({"/**": {"ros__parameters": small_params()}}))
+    write_params(path, small_params())
     return str(path)
 
 
 @pytest.fixture(scope="module")
 def graph(params_file):
     out = Lines()
-    launcher = Launcher(output=out)
+    supervisor = Supervisor(output=out)
     probe = Probe()
     for topic in RESULTS.values():
         probe.latch(String, topic)
@@ -183,15 +143,15 @@ def graph(params_file):
         probe.latch(String, topic)
     try:
         for name, module, ns, node, extra in GRAPH:
-            launcher.start(name, node_command(module, ns, node, params_file, extra))
+            supervisor.start(name, node_command(module, ns, node, params_file, extra))
         for topic in RESULTS.values():
             result = json.loads(probe.wait(topic, 180).data)
             assert "error" not in result, result
-        yield launcher, probe, out
+        yield supervisor, probe, out
     finally:
         probe.close()
-        launcher.stop()
-        launcher.close()
+        supervisor.stop()
+        supervisor.close()
 
 
 def real(probe, topic):
@@ -204,8 +164,8 @@ def real(probe, topic):
 def assert_graph_healthy(graph):
     """Every process runs and answers a valid query with a valid result; no result
     was replaced by an error."""
-    launcher, probe, out = graph
-    codes = launcher.returncodes()
+    supervisor, probe, out = graph
+    codes = supervisor.returncodes()
     assert all(c is None for c in codes.values()), (codes, out.text()[-3000:])
     for node in ("/fresh/mapper", "/fresh/transfer"):
         if node.split("/")[2] in {n.rsplit("_", 1)[-1] for n in codes if n.startswith("fresh")}:
@@ -316,7 +276,7 @@ def test_one_param_set_gives_one_event_and_one_log_line(graph):
         )
         res = probe.call(SetParameters, "/target/simulator/set_parameters", req)
         assert res.results[0].successful, res.results[0].reason
-        assert out.wait_for(f"publish_rate set to {rate} Hz")
+        assert out.wait_for(f"publish_rate set to {rate} Hz", timeout=20.0)
     assert got.wait(10)
     # the second change is logged, so the first one's copies would have been by now
     assert out.count("publish_rate set to 31.0 Hz") == 1
@@ -326,9 +286,9 @@ def test_one_param_set_gives_one_event_and_one_log_line(graph):
 
 
 def test_autostart_false_logs_publishing_only_after_publishing(graph, params_file):
-    launcher, probe, out = graph
+    supervisor, probe, out = graph
     ns = "/autostart_probe"
-    launcher.start(
+    supervisor.start(
         "autostart_probe",
         node_command(
             "simulator_node",
@@ -350,16 +310,16 @@ def test_autostart_false_logs_publishing_only_after_publishing(graph, params_fil
 @pytest.fixture(scope="module")
 def fresh(graph, params_file):
     """A mapper and a transfer node in /fresh, with no simulator: nothing accepted yet."""
-    launcher, probe, _ = graph
+    supervisor, probe, _ = graph
     for name, module in (("fresh_mapper", "mapper_node"), ("fresh_transfer", "transfer_node")):
-        launcher.start(name, node_command(module, "/fresh", name.split("_")[1], params_file, {}))
+        supervisor.start(name, node_command(module, "/fresh", name.split("_")[1], params_file, {}))
     for node in ("/fresh/mapper", "/fresh/transfer"):
         probe.barrier(node)  # waits for the node's parameter service
     return "/fresh"
 
 
 def test_a_fresh_mapper_refuses_the_bad_description_and_takes_the_good_one(graph, fresh):
-    launcher, probe, out = graph
+    supervisor, probe, out = graph
     good = real(probe, "/source/task_description").data
     bad = json.dumps(dict(json.loads(good), state_names=5))
     rows = np.array([[0.1, 0.2, 15.0, 0.3, 0.4], [0.2, 0.1, 0.0, 0.25, 0.05]])
@@ -400,7 +360,7 @@ def test_a_fresh_mapper_refuses_the_bad_description_and_takes_the_good_one(graph
             r"'psi'\]",
         ):
             c.query([[0.0, 0.0, 0.0, 0.0]], timeout=20)
-    codes = launcher.returncodes()
+    codes = supervisor.returncodes()
     assert codes["fresh_mapper"] is None and codes["fresh_transfer"] is None
 
 
@@ -582,7 +542,7 @@ def descriptions(draw, base):
 )
 @given(data=st.data())
 def test_fuzz_every_subscribed_topic(graph, fresh, data):
-    launcher, probe, out = graph
+    supervisor, probe, out = graph
     topic = data.draw(st.sampled_from(sorted(TOPICS)), label="topic")
     kind, qos, nodes, base = TOPICS[topic]
     if kind == "str":
@@ -598,7 +558,7 @@ def test_fuzz_every_subscribed_topic(graph, fresh, data):
         probe.publish(Float64MultiArray, topic, qos, msg, subscribers=len(nodes))
     for node in nodes:
         probe.barrier(node)
-    codes = launcher.returncodes()
+    codes = supervisor.returncodes()
     assert all(c is None for c in codes.values()), (topic, msg, codes, out.text()[-3000:])
 
 

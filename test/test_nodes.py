@@ -12,33 +12,28 @@ import threading
 
 import numpy as np
 import pytest
-import yaml
 
 rclpy = pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy) is not installed")
 
+from common_helpers import small_params as shared_small_params  # noqa: E402
+from common_helpers import write_params  # noqa: E402
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue  # noqa: E402
 from rcl_interfaces.srv import SetParameters  # noqa: E402
 from std_msgs.msg import Float64MultiArray, String  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
 
-from cst_ros.core.config import load_parameters  # noqa: E402
 from cst_ros.core.experiment import run_seed  # noqa: E402
 from cst_ros.launch import GRAPH, RESULTS, node_command  # noqa: E402
 from cst_ros.nodes.common import latched_qos  # noqa: E402
 from cst_ros.ros.background import BackgroundNode  # noqa: E402
-from cst_ros.ros.launcher import Launcher, pick_domain_id  # noqa: E402
 from cst_ros.ros.rpc import ArrayRpcClient, RpcError  # noqa: E402
+from cst_ros.ros.supervisor import Supervisor, pick_domain_id  # noqa: E402
 
 N, SEED = 300, 3
 
 
 def small_params():
-    p = load_parameters("mass_spring")
-    p["source"]["fvi_samples"] = 600
-    p["evaluation"]["n_starts"] = 100
-    p["fvi"]["max_outer"] = 6
-    p["seed"], p["samples"] = SEED, N
-    return p
+    return shared_small_params(SEED, N, fvi_samples=600, n_starts=100, max_outer=6)
 
 
 class Probe:
@@ -80,26 +75,26 @@ class Probe:
 @pytest.fixture(scope="module")
 def params_file(tmp_path_factory):
     path = tmp_path_factory.mktemp("cfg") / "small.yaml"
-    path.write_text(yaml.safe_dump({"/**": {"ros__parameters": small_params()}}))
+    write_params(path, small_params())
     return str(path)
 
 
 @pytest.fixture(scope="module")
 def graph(params_file):
-    launcher = Launcher(output=open("/dev/null", "w"))
+    supervisor = Supervisor(output=open("/dev/null", "w"))
     probe = Probe()
     for topic in RESULTS.values():
         probe.latch(String, topic)
     probe.latch(Float64MultiArray, "/chi")
     try:
         for name, module, ns, node, extra in GRAPH:
-            launcher.start(name, node_command(module, ns, node, params_file, extra))
+            supervisor.start(name, node_command(module, ns, node, params_file, extra))
         results = {k: json.loads(probe.wait(t, 180).data) for k, t in RESULTS.items()}
-        yield launcher, probe, results
+        yield supervisor, probe, results
     finally:
         probe.close()
-        launcher.stop()
-        launcher.close()
+        supervisor.stop()
+        supervisor.close()
 
 
 def test_pipeline_reproduces_the_core_library(graph):
@@ -213,18 +208,20 @@ def test_learn_service_and_rebuild_service_answer(graph):
 
 def test_a_query_before_pi_tr_exists_is_refused_with_the_reason(params_file):
     # a domain of its own: the module's graph (with a built pi_tr) is still running
-    launcher = Launcher(domain_id=pick_domain_id(), output=open("/dev/null", "w"))
+    supervisor = Supervisor(domain_id=pick_domain_id(), output=open("/dev/null", "w"))
     try:
-        launcher.start("transfer", node_command("transfer_node", "/", "transfer", params_file, {}))
+        supervisor.start(
+            "transfer", node_command("transfer_node", "/", "transfer", params_file, {})
+        )
         with ArrayRpcClient(
-            "/pi_tr/request", "/pi_tr/reply", domain_id=launcher.domain_id
+            "/pi_tr/request", "/pi_tr/reply", domain_id=supervisor.domain_id
         ) as client:
             with pytest.raises(RpcError, match="not built yet"):
                 client.query([[0.0, 0.0, 0.0, 0.0]], timeout=20)
-        assert launcher.returncodes()["transfer"] is None  # still running
+        assert supervisor.returncodes()["transfer"] is None  # still running
     finally:
-        launcher.stop()
-        launcher.close()
+        supervisor.stop()
+        supervisor.close()
 
 
 def test_a_bad_start_up_parameter_stops_the_node_with_one_clear_line(params_file):

@@ -23,7 +23,7 @@ import pytest
 pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy) is not installed")
 
 from cst_ros.launch import GRAPH  # noqa: E402
-from cst_ros.ros.launcher import pick_domain_id, process_alive  # noqa: E402
+from cst_ros.ros.supervisor import pick_domain_id, process_alive  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESULTS = (

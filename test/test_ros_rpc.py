@@ -1,7 +1,7 @@
 """ArrayRpcServer / ArrayRpcClient across processes, plus the batch wire layout.
 
 The server is test/ros_helpers/rpc_server.py, started as its own process by
-the Launcher (own process group) and stopped by it with SIGINT at the end;
+the Supervisor (own process group) and stopped by it with SIGINT at the end;
 readiness is awaited through graph events, never fixed sleeps.
 """
 
@@ -19,6 +19,7 @@ import pytest
 
 rclpy = pytest.importorskip("rclpy", reason="rclpy cannot be imported (ROS 2 Python libs missing)")
 
+from common_helpers import Lines  # noqa: E402
 from rclpy.context import Context  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
@@ -31,8 +32,8 @@ from cst_ros.ros.arrays import (  # noqa: E402
     msg_tags,
     msg_to_batch,
 )
-from cst_ros.ros.launcher import Launcher, process_alive  # noqa: E402
 from cst_ros.ros.rpc import ArrayRpcClient, RpcError  # noqa: E402
+from cst_ros.ros.supervisor import Supervisor, process_alive  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 SERVER = REPO / "test" / "ros_helpers" / "rpc_server.py"
@@ -44,30 +45,6 @@ QUERY, REPLY = f"{NS}/query", f"{NS}/reply"
 def expected(x, gain=2.0):
     x = np.asarray(x, dtype=float)
     return np.hstack([gain * x, x.sum(axis=1, keepdims=True)])
-
-
-class Lines:
-    """Launcher output sink that lets a test wait for a line to appear."""
-
-    def __init__(self):
-        self._text = []
-        self._cond = threading.Condition()
-
-    def write(self, s):
-        with self._cond:
-            self._text.append(s)
-            self._cond.notify_all()
-
-    def flush(self):
-        pass
-
-    def text(self):
-        with self._cond:
-            return "".join(self._text)
-
-    def wait_for(self, needle, timeout=5.0):
-        with self._cond:
-            return self._cond.wait_for(lambda: needle in "".join(self._text), timeout)
 
 
 @pytest.fixture(scope="module")
@@ -96,22 +73,22 @@ def server(ros_node):
             [str(REPO)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]
         ),
     }
-    launcher = Launcher(env=env, output=out, sigint_timeout=5.0)
+    supervisor = Supervisor(env=env, output=out, sigint_timeout=5.0)
     try:
-        launcher.start(
+        supervisor.start(
             "echo",
             [sys.executable, str(SERVER), "--ros-args", "-r", f"__ns:={NS}", "-r", "__node:=echo"],
         )
-        launcher.wait_for_graph(
+        supervisor.wait_for_graph(
             nodes=[NODE], topics=[QUERY, REPLY], services=[f"{NODE}/set_parameters"], timeout=15.0
         )
-        yield launcher, out
-        codes = launcher.stop()
+        yield supervisor, out
+        codes = supervisor.stop()
         # run_node turns SIGINT into a clean exit: code 0, no traceback.
         assert codes == {"echo": 0}, out.text()
         assert "Traceback" not in out.text().split("simulated handler bug")[-1]
     finally:
-        launcher.close()
+        supervisor.close()
 
 
 @pytest.fixture(scope="module")
@@ -310,14 +287,14 @@ def test_server_parameters_remote(server, client, ros_node):
     assert set_param("gain", 2.0).successful
 
 
-# -- launcher -----------------------------------------------------------------
+# -- supervisor -----------------------------------------------------------------
 
 
 def _gone(pid):
     return not process_alive(pid)  # a zombie (dead, not reaped) counts as gone
 
 
-def test_launcher_escalates_and_leaves_no_orphans():
+def test_supervisor_escalates_and_leaves_no_orphans():
     # The node ignores SIGINT (so SIGTERM must follow) and leaves behind a
     # grandchild that ignores SIGINT and SIGTERM (so the group SIGKILL must
     # reach it after the node itself is gone).
@@ -331,12 +308,12 @@ def test_launcher_escalates_and_leaves_no_orphans():
         "time.sleep(60)\n"
     )
     out = Lines()
-    with Launcher(output=out, sigint_timeout=0.3, sigterm_timeout=2.0) as launcher:
-        proc = launcher.start("stubborn", [sys.executable, "-c", stubborn])
+    with Supervisor(output=out, sigint_timeout=0.3, sigterm_timeout=2.0) as supervisor:
+        proc = supervisor.start("stubborn", [sys.executable, "-c", stubborn])
         assert out.wait_for("[stubborn] grandchild ", timeout=10.0), out.text()
         grandchild = int(out.text().split("[stubborn] grandchild ")[1].split()[0])
         start = time.monotonic()
-        codes = launcher.stop()
+        codes = supervisor.stop()
         assert codes == {"stubborn": -signal.SIGTERM}
         assert time.monotonic() - start < 2.0
         assert "still running: sending SIGTERM" in out.text()

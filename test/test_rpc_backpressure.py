@@ -20,8 +20,8 @@ from std_msgs.msg import Float64MultiArray  # noqa: E402
 
 from cst_ros.ros.arrays import batch_to_msg, msg_tags  # noqa: E402
 from cst_ros.ros.background import BackgroundNode  # noqa: E402
-from cst_ros.ros.launcher import Launcher  # noqa: E402
 from cst_ros.ros.rpc import QUEUE_LIMIT, rpc_qos  # noqa: E402
+from cst_ros.ros.supervisor import Supervisor  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 SERVER = REPO / "test" / "ros_helpers" / "rpc_server.py"
@@ -105,23 +105,23 @@ def server():
             [str(REPO)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]
         ),
     }
-    launcher = Launcher(env=env, output=out)
+    supervisor = Supervisor(env=env, output=out)
     peer = RawPeer()
     try:
-        launcher.start(
+        supervisor.start(
             "echo",
             [sys.executable, str(SERVER), "--ros-args", "-r", f"__ns:={NS}", "-r", "__node:=echo"],
         )
         peer.handshake("hello")
-        yield launcher, peer, out
+        yield supervisor, peer, out
     finally:
         peer.close()
-        launcher.stop()
-        launcher.close()
+        supervisor.stop()
+        supervisor.close()
 
 
 def test_a_full_queue_answers_busy_at_once_and_every_request_gets_one_reply(server):
-    launcher, peer, _ = server
+    supervisor, peer, _ = server
     peer.send([[-555.0, 2.0, 0.0, 0.0]], "request_id:bp:slow")  # the handler sleeps 2 s
     quick = [f"request_id:bp:{i}" for i in range(100)]
     for rid in quick:
@@ -135,7 +135,7 @@ def test_a_full_queue_answers_busy_at_once_and_every_request_gets_one_reply(serv
     assert all(at < slow_done for at, _ in busy)
     answered = [tags for _, tags in replies if len(tags) == 1]
     assert len(answered) + len(busy) == 101  # the others got their results
-    assert launcher.returncodes()["echo"] is None
+    assert supervisor.returncodes()["echo"] is None
 
 
 def test_without_overload_nobody_is_busy(server):

@@ -4,22 +4,15 @@ import json
 import subprocess
 import sys
 
+import common_helpers
 import pytest
-import yaml
 
 from cst_ros import table1
-from cst_ros.core.config import load_parameters
 
 
 @pytest.fixture()
 def tiny_config(tmp_path):
-    p = load_parameters("mass_spring")
-    p["source"]["fvi_samples"] = 300
-    p["evaluation"]["n_starts"] = 40
-    p["fvi"]["max_outer"] = 3
-    path = tmp_path / "tiny.yaml"
-    path.write_text(yaml.safe_dump({"/**": {"ros__parameters": p}}))
-    return str(path)
+    return common_helpers.tiny_config(tmp_path, max_outer=3)
 
 
 def test_table1_prints_the_table_and_writes_json_and_png(tiny_config, tmp_path, capsys):

@@ -21,7 +21,6 @@ from cst_ros.ros import early_signals  # noqa: F401
 # isort: on
 
 import argparse
-import signal
 import sys
 import threading
 import time
@@ -33,8 +32,9 @@ import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
+
+from cst_ros.ros.runner import ros_session, spin_until_stopped
 
 from .reader import BagError, RawMessage, bag_info, iter_raw
 from .recorder import message_class
@@ -259,42 +259,34 @@ def add_play_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace, ros_args: Sequence[str] = ()) -> int:
     """Play according to parsed :func:`add_play_arguments` options; return the exit code."""
-    rclpy.init(args=["bag_player", *ros_args], signal_handler_options=SignalHandlerOptions.NO)
-    stop = threading.Event()
-    previous = {
-        s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)
-    }
-    node = None
-    try:
-        node = BagPlayer(
-            args.bag,
-            rate=args.rate,
-            topics=args.topics,
-            loop=args.loop,
-            wait_for_subscribers=args.wait_for_subscribers,
-            services=args.services,
-        )
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        node.start()
-        while not stop.is_set() and not node.finished.is_set() and rclpy.ok():
-            executor.spin_once(timeout_sec=0.05)
-        node.stop()
-        node.finished.wait(5.0)
-        if node.error is not None:
-            raise (
-                node.error
-                if isinstance(node.error, BagError)
-                else BagError(f"playback failed: {node.error}")
+    with ros_session(["bag_player", *ros_args]) as stop:  # the one shutdown path
+        node = None
+        try:
+            node = BagPlayer(
+                args.bag,
+                rate=args.rate,
+                topics=args.topics,
+                loop=args.loop,
+                wait_for_subscribers=args.wait_for_subscribers,
+                services=args.services,
             )
-        return 0
-    finally:
-        if node is not None:
+            executor = SingleThreadedExecutor()
+            executor.add_node(node)
+            node.start()
+            spin_until_stopped(executor, stop, 0.05, until=node.finished.is_set)
             node.stop()
-            node.destroy_node()
-        rclpy.try_shutdown()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+            node.finished.wait(5.0)
+            if node.error is not None:
+                raise (
+                    node.error
+                    if isinstance(node.error, BagError)
+                    else BagError(f"playback failed: {node.error}")
+                )
+            return 0
+        finally:
+            if node is not None:
+                node.stop()
+                node.destroy_node()
 
 
 def main(argv: Sequence[str] | None = None) -> int:

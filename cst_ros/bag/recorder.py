@@ -49,7 +49,6 @@ import importlib
 import json
 import queue
 import re
-import signal
 import sys
 import threading
 import time
@@ -58,14 +57,14 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.event_handler import SubscriptionEventCallbacks, UnsupportedEventTypeError
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.signals import SignalHandlerOptions
+
+from cst_ros.ros.runner import ros_session, spin_until_stopped
 
 from .schema import type_hash as installed_type_hash
 from .writer import DEFAULT_CHUNK_SIZE, BagError, BagWriter
@@ -493,39 +492,26 @@ def main(argv: Sequence[str] | None = None, params: dict[str, Any] | None = None
         Parameter values for :class:`BagRecorder` (``output``, ``include``, ...).
     """
     args = list(sys.argv if argv is None else argv)
-    # Our own handlers: the first signal ends the spin loop and the file is finished in
-    # `finally`; rclpy's default handler would shut the context down under our feet.
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    stop = threading.Event()
-
-    def on_signal(signum, _frame):
-        stop.set()
-
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    if early_signals.received is not None:
-        stop.set()  # asked to stop while the modules were being imported
-    node = None
-    try:
+    # the one shutdown path (cst_ros.ros.runner): a signal ends the spin loop and the file
+    # is finished below; rclpy's default handler would shut the context down under our feet
+    with ros_session(args) as stop:
+        node = None
         try:
-            node = BagRecorder(params)
-        except BagError as err:
-            print(f"bag_recorder: {err}", file=sys.stderr)
-            return 1
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        while not stop.is_set() and rclpy.ok():
-            executor.spin_once(timeout_sec=0.1)
-        node.get_logger().info("Stop requested; taking the messages already delivered")
-        node.take_pending(executor)
-        node.close()
-        return 0
-    finally:
-        if node is not None:
-            node.close()
-            node.destroy_node()
-        rclpy.try_shutdown()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+            try:
+                node = BagRecorder(params)
+            except BagError as err:
+                print(f"bag_recorder: {err}", file=sys.stderr)
+                return 1
+            executor = SingleThreadedExecutor()
+            executor.add_node(node)
+            spin_until_stopped(executor, stop, 0.1)
+            node.get_logger().info("Stop requested; taking the messages already delivered")
+            node.take_pending(executor)
+            return 0
+        finally:
+            if node is not None:
+                node.close()
+                node.destroy_node()
 
 
 if __name__ == "__main__":

@@ -13,15 +13,17 @@ global arguments of the default context.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import sys
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 
 import rclpy
 from rclpy.exceptions import ParameterException
 from rclpy.executors import (
+    Executor,
     ExternalShutdownException,
     MultiThreadedExecutor,
     SingleThreadedExecutor,
@@ -30,21 +32,22 @@ from rclpy.logging import get_logger
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
-from cst_ros.ros import early_signals, sent  # early_signals: before our handlers
+from cst_ros.ros import sent
+from cst_ros.ros.early_signals import stop_on_signals
 
-#: Set by :class:`cst_ros.ros.launcher.Launcher` in each node's environment.
-LAUNCHER_PID_ENV = "CST_ROS_LAUNCHER_PID"
+#: Set by :class:`cst_ros.ros.supervisor.Supervisor` in each process's environment.
+SUPERVISOR_PID_ENV = "CST_ROS_SUPERVISOR_PID"
 _SPIN_PERIOD_S = 0.2
 # the whole ordered shutdown, final acknowledgements (sent.FINAL_ACK_TIMEOUT) included
 _SHUTDOWN_LIMIT_S = 4.6
 
 
-def _exit_with_launcher() -> None:
+def _exit_with_supervisor() -> None:
     # Node processes run in their own session, so a launcher that dies
     # without stopping them (SIGKILL, crash) would leave them orphaned: ask
     # Linux to send SIGTERM (a clean rclpy shutdown) when the parent dies.
     # Popped so that processes this node starts do not inherit it.
-    launcher = os.environ.pop(LAUNCHER_PID_ENV, None)
+    launcher = os.environ.pop(SUPERVISOR_PID_ENV, None)
     if not launcher or not sys.platform.startswith("linux"):
         return
     import ctypes
@@ -92,15 +95,31 @@ def run_node(
     """
     argv = list(sys.argv if argv is None else argv)
     name = argv[0].rsplit("/", 1)[-1].removesuffix(".py") if argv else "node"
-    _exit_with_launcher()
-    stop = threading.Event()
-    # Our own handlers instead of rclpy's: rclpy's shut the context down at once, under
-    # the feet of RPC-client threads and worker threads still publishing (tracebacks).
-    # Here the first signal only ends the spin loop; the shutdown below is ordered.
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    if early_signals.received is not None:
-        stop.set()  # asked to stop while the modules were being imported
+    _exit_with_supervisor()
+    # The first signal only ends the spin loop; the shutdown below is ordered. The handlers
+    # stay until the process leaves: a second signal (`ros2 launch` SIGINTs its nodes itself
+    # on top of the terminal's Ctrl-C to the group) must not raise KeyboardInterrupt in the
+    # middle of the shutdown or the interpreter's exit (measured: exit code -2).
+    with stop_on_signals() as stop:
+        code = _run(node_factory, argv, name, stop, multi_threaded, num_threads)
+        if stop.is_set() and code == 0:
+            # Everything is closed; the interpreter's own teardown (module by module, numpy,
+            # scipy) only adds seconds under load, long enough for `ros2 launch` to escalate
+            # to SIGTERM, which then kills the half-finalized process (measured: exit -15).
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(0)
+    return code
+
+
+def _run(
+    node_factory: Callable[[], Node],
+    argv: list[str],
+    name: str,
+    stop: threading.Event,
+    multi_threaded: bool,
+    num_threads: int | None,
+) -> int:
     node = None
     executor = None
     reporter = None
@@ -131,24 +150,43 @@ def run_node(
             else SingleThreadedExecutor()
         )
         executor.add_node(node)
-        while not stop.is_set() and rclpy.ok():
-            # a bounded wait: the Python signal handler runs only between waits
-            executor.spin_once(timeout_sec=_SPIN_PERIOD_S)
+        spin_until_stopped(executor, stop, _SPIN_PERIOD_S)
     except (KeyboardInterrupt, ExternalShutdownException):
-        pass  # a signal arrived outside spin() or rclpy re-raised it
+        pass  # a signal arrived outside spin() or rclpy re-raised it: a stop, not an error
     finally:
-        # The handlers stay: a second signal (`ros2 launch` SIGINTs its nodes itself on top
-        # of the terminal's Ctrl-C to the group) must not raise KeyboardInterrupt in the
-        # middle of the shutdown or the interpreter's exit (measured: exit code -2).
         _shutdown(node, executor, reporter)
-    if stop.is_set():
-        # Everything is closed; the interpreter's own teardown (module by module, numpy,
-        # scipy) only adds seconds under load, long enough for `ros2 launch` to escalate
-        # to SIGTERM, which then kills the half-finalized process (measured: exit -15).
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(0)
     return 0
+
+
+def spin_until_stopped(
+    executor: Executor,
+    stop: threading.Event,
+    period: float,
+    until: Callable[[], bool] | None = None,
+) -> None:
+    """Spin ``executor`` until ``stop`` is set, the context shuts down or ``until()`` holds.
+
+    The wait is bounded (``period`` seconds): Python runs a signal handler only between
+    two waits.
+    """
+    while not stop.is_set() and rclpy.ok() and not (until is not None and until()):
+        executor.spin_once(timeout_sec=period)
+
+
+@contextlib.contextmanager
+def ros_session(argv: Sequence[str]) -> Iterator[threading.Event]:
+    """``rclpy.init(argv)`` under :func:`stop_on_signals` (yields its stop event);
+    ``rclpy.try_shutdown()`` and the previous signal handlers on exit.
+
+    For the processes that are no ``run_node`` node (the recorder, the player): they
+    close their node inside the block, then this closes the context.
+    """
+    with stop_on_signals() as stop:
+        rclpy.init(args=list(argv), signal_handler_options=SignalHandlerOptions.NO)
+        try:
+            yield stop
+        finally:
+            rclpy.try_shutdown()
 
 
 def _shutdown(node, executor, reporter) -> None:

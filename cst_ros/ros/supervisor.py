@@ -1,19 +1,20 @@
-"""A small process manager for ``cst-ros launch`` (no ros2 launch here).
+"""The one process supervisor: ``cst-ros launch``, the bag pipeline, the tests and benches.
 
-Each node command runs as its own OS process in its own session (so its
-own process group): Ctrl-C in the terminal reaches only the launcher, which
-then stops the nodes in order, and a node's whole process tree can be
-signalled through its group. The venv's ``python`` re-executes itself once
-at start-up (to set ``LD_LIBRARY_PATH``) with ``os.execve``: the PID, session
-and process group stay the same, so signalling by PID/group is reliable from
-the first moment.
+:class:`Supervisor` starts commands, each as its own OS process in its own session (so its
+own process group): Ctrl-C in the terminal reaches only the supervising process, which then
+stops the processes in order, and a process's whole tree can be signalled through its group.
+The venv's ``python`` re-executes itself once at start-up (to set ``LD_LIBRARY_PATH``) with
+``os.execve``: the PID, session and process group stay the same, so signalling by PID/group
+is reliable from the first moment.
 
-Stopping escalates per group: SIGINT (rclpy shuts down cleanly), then
-SIGTERM, then SIGKILL, each after a timeout; leftover members of a group
-are killed too, so nothing is orphaned.
+Its three verbs: :meth:`Supervisor.start`, :meth:`Supervisor.wait_until` (a predicate, while
+watching every process: the first one that ends ends the wait with one line) and
+:meth:`Supervisor.stop`, which escalates per group: SIGINT (rclpy shuts down cleanly), then
+SIGTERM, then SIGKILL, each after a timeout; leftover members of a group are killed too, so
+nothing is orphaned.
 
-Importing this module does not import rclpy (only :func:`wait_for_graph`
-does, lazily), so the CLI and tests can pick a domain id first.
+Importing this module does not import rclpy (only :func:`wait_for_graph` does, lazily), so
+the CLI and tests can pick a domain id first.
 """
 
 from __future__ import annotations
@@ -281,15 +282,27 @@ def describe_returncode(code: int) -> str:
     return f"exited with code {code}"
 
 
-class Launcher:
-    """Start node processes, prefix their output, stop them all.
+class ProcessEnded(RuntimeError):
+    """A supervised process ended while :meth:`Supervisor.wait_until` waited.
+
+    The message is one line per ended process (:meth:`Supervisor.exit_reason`), e.g.
+    ``mapper (pid 4711) was killed by SIGKILL``; ``names`` are the processes that ended.
+    """
+
+    def __init__(self, reason: str, names: Sequence[str]):
+        super().__init__(reason)
+        self.names = list(names)
+
+
+class Supervisor:
+    """Start processes, prefix their output, wait while watching them, stop them all.
 
     Parameters
     ----------
     domain_id : int, optional
         Default: ``ROS_DOMAIN_ID`` from the environment, else a free random one.
     discovery_range : str or None
-        ``ROS_AUTOMATIC_DISCOVERY_RANGE`` for the nodes (None: inherit).
+        ``ROS_AUTOMATIC_DISCOVERY_RANGE`` for the processes (None: inherit).
     env : mapping, optional
         Base environment (default ``os.environ``).
     output : text stream, optional
@@ -299,11 +312,12 @@ class Launcher:
 
     Examples
     --------
-    >>> with Launcher() as launch:                               # doctest: +SKIP
-    ...     launch.start('mapper', [sys.executable, '-m', 'cst_ros.nodes.mapper',
-    ...                             '--ros-args', '-r', '__ns:=/target'])
-    ...     launch.wait_for_graph(nodes=['/target/mapper'])
-    ...     code = launch.run()       # until a node exits or SIGINT/SIGTERM
+    >>> with Supervisor() as sup:                                # doctest: +SKIP
+    ...     sup.start('mapper', [sys.executable, '-m', 'cst_ros.nodes.mapper_node',
+    ...                          '--ros-args', '-r', '__ns:=/target'])
+    ...     sup.wait_for_graph(nodes=['/target/mapper'])
+    ...     sup.wait_until(lambda: result_arrived(), timeout=60)   # ProcessEnded if one ends
+    ... # leaving the block stops every process (SIGINT, SIGTERM, SIGKILL)
     """
 
     def __init__(
@@ -323,11 +337,8 @@ class Launcher:
         self._output = output or sys.stdout
         self._out_lock = threading.Lock()
         self._procs: dict[str, _Proc] = {}
-        self._stop_requested = False
-        # Self-pipe: written by reaper threads and signal handlers (a write is
-        # async-signal-safe and takes no lock), read by wait()'s select.
-        self._wake_r, self._wake_w = os.pipe()
-        os.set_blocking(self._wake_w, False)
+        # set by the reaper threads and by notify(): wakes wait_until()
+        self._changed = threading.Event()
 
     # -- starting ------------------------------------------------------------
     def start(
@@ -338,17 +349,17 @@ class Launcher:
         env: Mapping[str, str] | None = None,
         cwd: str | None = None,
     ) -> subprocess.Popen:
-        """Start ``cmd`` as node process ``name`` (its own session/process group).
+        """Start ``cmd`` as process ``name`` (its own session/process group).
 
-        ``env`` entries are added to the launcher's environment. Call it from
-        a thread that lives as long as the node: Linux sends the parent-death
-        signal when the creating thread ends.
+        ``env`` entries are added to the supervisor's environment. Call it from a thread
+        that lives as long as the process: Linux sends the parent-death signal when the
+        creating thread ends.
         """
         if name in self._procs:
             raise ValueError(f"a process named '{name}' was already started")
-        # The launcher pid lets run_node() nodes exit if the launcher dies
-        # without stopping them (Linux parent-death signal, see runner.py).
-        child_env = {**self.env, **(env or {}), "CST_ROS_LAUNCHER_PID": str(os.getpid())}
+        # The supervisor's pid lets run_node() nodes exit if it dies without stopping
+        # them (Linux parent-death signal, see runner.py).
+        child_env = {**self.env, **(env or {}), "CST_ROS_SUPERVISOR_PID": str(os.getpid())}
         popen = subprocess.Popen(
             list(cmd),
             env=child_env,
@@ -365,7 +376,7 @@ class Launcher:
                 target=target,
                 args=(proc,),
                 daemon=True,
-                name=f"launch-{name}-{target.__name__[1:]}",
+                name=f"supervise-{name}-{target.__name__[1:]}",
             )
             thread.start()
             proc.threads.append(thread)
@@ -388,13 +399,7 @@ class Launcher:
     def _reap(self, proc: _Proc) -> None:
         code = proc.popen.wait()
         self._print(proc.name, f"exited with code {code}")
-        self._wake()
-
-    def _wake(self) -> None:
-        try:
-            os.write(self._wake_w, b"\0")
-        except (BlockingIOError, OSError):
-            pass  # pipe full (already woken) or closed
+        self._changed.set()
 
     # -- querying ------------------------------------------------------------
     @property
@@ -420,6 +425,56 @@ class Launcher:
                 reason += f": {proc.last_lines[-1].strip()}"
         return reason
 
+    def ended(self) -> str | None:
+        """One line on the processes that ended (``; ``-joined), or None while all run."""
+        gone = [name for name, code in self.returncodes().items() if code is not None]
+        return "; ".join(self.exit_reason(name) for name in gone) or None
+
+    # -- waiting -------------------------------------------------------------
+    def notify(self) -> None:
+        """Wake :meth:`wait_until` to check its predicate again (from any thread)."""
+        self._changed.set()
+
+    def wait_until(
+        self,
+        predicate: Callable[[], object],
+        timeout: float | None = None,
+        *,
+        what: str = "the condition",
+        poll: float = 0.1,
+    ) -> object:
+        """Block until ``predicate()`` is true while watching every process.
+
+        ``predicate`` is checked at once, after every :meth:`notify` and process end, and
+        at the latest every ``poll`` seconds (a flag set by a signal handler is seen then).
+
+        Returns
+        -------
+        object
+            The predicate's (true) value.
+
+        Raises
+        ------
+        ProcessEnded
+            A process ended first (also one that ended before the call): one line.
+        TimeoutError
+            ``timeout`` seconds passed: ``timed out after T s waiting for <what>``.
+        """
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            self._changed.clear()
+            value = predicate()
+            if value:
+                return value
+            reason = self.ended()
+            if reason:
+                gone = [n for n, c in self.returncodes().items() if c is not None]
+                raise ProcessEnded(reason, gone)
+            remaining = poll if deadline is None else min(poll, deadline - time.monotonic())
+            if remaining <= 0:
+                raise TimeoutError(f"timed out after {timeout:g} s waiting for {what}")
+            self._changed.wait(remaining)
+
     def wait_for_graph(
         self,
         *,
@@ -428,13 +483,11 @@ class Launcher:
         services: Iterable[str] = (),
         timeout: float = 10.0,
     ) -> None:
-        """:func:`wait_for_graph` in the nodes' domain; RuntimeError if a node dies."""
+        """:func:`wait_for_graph` in the processes' domain; RuntimeError if one ends."""
 
         def dead() -> str | None:
-            gone = [n for n, c in self.returncodes().items() if c is not None]
-            return (
-                "; ".join(self.exit_reason(n) for n in gone) + " while starting" if gone else None
-            )
+            reason = self.ended()
+            return f"{reason} while starting" if reason else None
 
         wait_for_graph(
             nodes=nodes,
@@ -445,69 +498,27 @@ class Launcher:
             abort=dead,
         )
 
-    # -- waiting and stopping -----------------------------------------------
-    def request_stop(self, *_signal_args) -> None:
-        """Make :meth:`run` return; safe to call from a signal handler or thread."""
-        self._stop_requested = True
-        self._wake()
-
-    def wait(self, timeout: float | None = None) -> str | None:
-        """Block until a process exits (return its name), a stop request or timeout (None)."""
-        deadline = None if timeout is None else time.monotonic() + timeout
-        while True:
-            for name, code in self.returncodes().items():
-                if code is not None:
-                    return name
-            if self._stop_requested:
-                return None
-            remaining = None if deadline is None else deadline - time.monotonic()
-            if remaining is not None and remaining <= 0:
-                return None
-            ready, _, _ = select.select([self._wake_r], [], [], remaining)
-            if ready:
-                os.read(self._wake_r, 4096)
-
-    def run(self) -> int:
-        """Wait until a node exits or SIGINT/SIGTERM arrives, then stop all nodes.
-
-        Returns 0 after a signal or if the first node to end exited with 0,
-        otherwise that node's exit code (negative signal numbers become 128+n).
-        """
-        in_main = threading.current_thread() is threading.main_thread()
-        previous = {}
-        if in_main:
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                previous[sig] = signal.signal(sig, self.request_stop)
-        try:
-            first = self.wait()
-            code = 0 if first is None else self._procs[first].popen.returncode
-            if first is not None:
-                self._print(first, "ended: stopping all nodes")
-        finally:
-            self.stop()
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
-        return 128 - code if code < 0 else code
-
+    # -- stopping ------------------------------------------------------------
     def _signal_groups(self, procs: Iterable[_Proc], sig: int) -> None:
         for proc in procs:
             try:
                 os.killpg(proc.popen.pid, sig)  # pgid == pid: own session
             except (ProcessLookupError, PermissionError):
-                pass  # group already empty
+                continue  # the group is empty already: nothing to signal
 
     def _wait_all(self, procs: list[_Proc], timeout: float) -> list[_Proc]:
         deadline = time.monotonic() + timeout
         for proc in procs:
-            try:
+            with contextlib.suppress(subprocess.TimeoutExpired):  # the caller escalates
                 proc.popen.wait(max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                pass
         return [p for p in procs if p.popen.poll() is None]
 
-    def stop(self) -> dict[str, int]:
-        """Stop every process: SIGINT, then SIGTERM, then SIGKILL; returns exit codes."""
-        alive = [p for p in self._procs.values() if p.popen.poll() is None]
+    def stop(self, names: Iterable[str] | None = None) -> dict[str, int]:
+        """Stop processes ``names`` (default: all), each group in turn SIGINT, SIGTERM,
+        SIGKILL; returns their exit codes. Stopping some first gives an order (the
+        launch stops the nodes before the recorder)."""
+        chosen = list(self._procs.values()) if names is None else [self._procs[n] for n in names]
+        alive = [p for p in chosen if p.popen.poll() is None]
         for sig, timeout in (
             (signal.SIGINT, self.sigint_timeout),
             (signal.SIGTERM, self.sigterm_timeout),
@@ -516,34 +527,30 @@ class Launcher:
             if not alive:
                 break
             if sig != signal.SIGINT:
-                names = ", ".join(p.name for p in alive)
-                self._print("launch", f"{names} still running: sending {signal.Signals(sig).name}")
+                still = ", ".join(p.name for p in alive)
+                self._print("launch", f"{still} still running: sending {signal.Signals(sig).name}")
             self._signal_groups(alive, sig)
             alive = self._wait_all(alive, timeout)
-        # Children a node left behind keep its group alive after it exited
-        # (so the group id cannot have been reused): kill them too.
-        for proc in self._procs.values():
+        # Children a process left behind keep its group alive after it exited (so the
+        # group id cannot have been reused): kill them too.
+        for proc in chosen:
             members = _group_members(proc.popen.pid)
             if members is None or members:
                 if members:
                     self._print(proc.name, f"killing leftover processes {members}")
                 self._signal_groups([proc], signal.SIGKILL)
                 _wait_gone(members or [], timeout=2.0)
-        for proc in self._procs.values():
+        for proc in chosen:
             for thread in proc.threads:
                 thread.join(timeout=2.0)
-        return {name: p.popen.returncode for name, p in self._procs.items()}
+        return {p.name: p.popen.returncode for p in chosen}
 
     def close(self) -> None:
-        """Stop all processes and release the wake-up pipe."""
+        """Stop every process (idempotent)."""
         self.stop()
-        for fd in (self._wake_r, self._wake_w):
-            with contextlib.suppress(OSError):
-                os.close(fd)
-        self._wake_r = self._wake_w = -1
 
-    def __enter__(self) -> Launcher:
+    def __enter__(self) -> Supervisor:
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()

@@ -1,0 +1,92 @@
+"""Helpers shared by the test modules that start processes or build small parameter sets.
+
+Not a conftest: imported by name (pytest puts test/ on sys.path).
+
+- :class:`Lines`: the output sink of a :class:`cst_ros.ros.supervisor.Supervisor`; a test
+  waits for a line to appear instead of sleeping.
+- :func:`small_params`: the mass-spring parameters, made small enough for a test graph.
+- :func:`tiny_config`: such parameters written as a ROS parameter file.
+"""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import yaml
+
+from cst_ros.core.config import load_parameters
+
+
+class Lines:
+    """Supervisor output sink: all process output, searchable while the processes run."""
+
+    def __init__(self) -> None:
+        self._text: list[str] = []
+        self._cond = threading.Condition()
+
+    def write(self, s: str) -> None:
+        with self._cond:
+            self._text.append(s)
+            self._cond.notify_all()
+
+    def flush(self) -> None:
+        """Nothing is buffered."""
+
+    def text(self) -> str:
+        with self._cond:
+            return "".join(self._text)
+
+    def count(self, needle: str) -> int:
+        return self.text().count(needle)
+
+    def wait_for(self, needle: str, timeout: float = 5.0, times: int = 1) -> bool:
+        """Wait until ``needle`` was written ``times`` times; False after ``timeout`` s."""
+        with self._cond:
+            return self._cond.wait_for(lambda: "".join(self._text).count(needle) >= times, timeout)
+
+    def lines(self, process: str) -> list[str]:
+        return [ln for ln in self.text().splitlines() if ln.startswith(f"[{process}] ")]
+
+    def wait_line(self, process: str, needle: str, timeout: float = 20.0) -> bool:
+        """Wait until a line of ``process`` contains ``needle``; False after ``timeout`` s."""
+        with self._cond:
+            return self._cond.wait_for(
+                lambda: any(needle in ln for ln in self.lines(process)), timeout
+            )
+
+
+def small_params(
+    seed: int,
+    samples: int,
+    *,
+    fvi_samples: int,
+    n_starts: int,
+    max_outer: int,
+    monitor_starts: int | None = None,
+    experiment: str = "mass_spring",
+) -> dict:
+    """``experiment``'s parameters with the given sizes (nested, as the file has them)."""
+    p = load_parameters(experiment)
+    p["source"]["fvi_samples"] = fvi_samples
+    p["evaluation"]["n_starts"] = n_starts
+    if monitor_starts is not None:
+        p["evaluation"]["monitor_starts"] = monitor_starts
+    p["fvi"]["max_outer"] = max_outer
+    if seed is not None:
+        p["seed"] = seed
+    if samples is not None:
+        p["samples"] = samples
+    return p
+
+
+def write_params(path: Path, params: dict) -> str:
+    """Write ``params`` as a ROS parameter file for every node (``/**``); its path."""
+    path.write_text(yaml.safe_dump({"/**": {"ros__parameters": params}}))
+    return str(path)
+
+
+def tiny_config(tmp_path: Path, **sizes: int) -> str:
+    """A parameter file of a tiny mass-spring run in ``tmp_path`` (the CLI tests' grid)."""
+    params = small_params(None, None, **{"fvi_samples": 300, "n_starts": 40, **sizes})
+    return write_params(tmp_path / "tiny.yaml", params)
