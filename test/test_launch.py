@@ -213,3 +213,69 @@ def test_a_node_with_a_missing_params_file_says_so_in_one_line(tmp_path):
     assert proc.returncode == 1
     assert proc.stdout == "" and proc.stderr.count("\n") == 1, proc.stderr
     assert "cannot start: --params-file" in proc.stderr and "No such file" in proc.stderr
+
+
+def test_a_message_the_monitor_cannot_handle_is_logged_and_ends_the_launch_at_once(tmp_path):
+    # a /cst_ros/sent report whose matched count is no number: the monitor's callback fails;
+    # that is one log line and the end of the launch, not a silent wait for the timeout
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    from cst_ros.ros.background import BackgroundNode
+
+    domain = pick_domain_id()
+    timeout = 200
+    proc = subprocess.Popen(
+        CLI
+        + [
+            "launch",
+            "--no-record",
+            "--quiet",
+            "--domain-id",
+            str(domain),
+            "--samples",
+            "100000",
+            "--timeout",
+            str(timeout),
+        ],
+        cwd=tmp_path,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    probe = None
+    try:
+        proc.stdout.readline()  # the launch line: the domain is in use from now on
+        t0 = time.monotonic()
+        probe = BackgroundNode("_test_bad_report", domain_id=domain)
+        qos = QoSProfile(
+            history=HistoryPolicy.KEEP_LAST,
+            depth=1,
+            reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.TRANSIENT_LOCAL,
+        )
+        bad = DiagnosticArray(
+            status=[
+                DiagnosticStatus(
+                    name="/_test_bad_report",
+                    values=[KeyValue(key="matched /chi", value="many")],
+                )
+            ]
+        )
+        probe.node.create_publisher(DiagnosticArray, "/cst_ros/sent", qos).publish(bad)
+        out, err = proc.communicate(timeout=90)
+        seconds = time.monotonic() - t0
+    finally:
+        if probe is not None:
+            probe.close()
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 1, out + err
+    assert seconds < 60 < timeout, seconds
+    assert "_cst_launch_monitor: a callback failed: " in err, err
+    errors = [ln for ln in err.splitlines() if ln.startswith("cst-ros launch: error:")]
+    assert errors == [
+        "cst-ros launch: error: the launch monitor failed: /cst_ros/sent: cannot handle a "
+        "message: ValueError: invalid literal for int() with base 10: 'many'"
+    ], err
+    assert "Traceback" not in out + err

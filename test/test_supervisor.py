@@ -1,0 +1,109 @@
+"""The one supervisor and the one shutdown path: wait_until ends with one line when a
+process ends, stop() keeps an order, signal handlers come back, a failing callback of a
+BackgroundNode is logged and reported and the node keeps spinning."""
+
+import os
+import signal
+import sys
+import threading
+import time
+
+import pytest
+from common_helpers import Lines
+
+from cst_ros.ros.early_signals import stop_on_signals
+from cst_ros.ros.supervisor import ProcessEnded, Supervisor, process_alive
+
+SLEEPER = ["sleep", "60"]
+
+
+def test_wait_until_returns_the_predicate_value_and_times_out_with_a_message():
+    with Supervisor(output=Lines()) as sup:
+        sup.start("sleeper", SLEEPER)
+        box = []
+        threading.Timer(0.2, lambda: (box.append("yes"), sup.notify())).start()
+        t0 = time.monotonic()
+        assert sup.wait_until(lambda: box and box[0], timeout=10, poll=5.0) == "yes"
+        assert time.monotonic() - t0 < 2.0  # woken by notify(), not by the 5 s poll
+        with pytest.raises(TimeoutError, match=r"timed out after 0.3 s waiting for nothing"):
+            sup.wait_until(lambda: False, timeout=0.3, what="nothing")
+
+
+def test_wait_until_ends_with_one_line_when_a_process_ends():
+    out = Lines()
+    with Supervisor(output=out) as sup:
+        sup.start("sleeper", SLEEPER)
+        sup.start("failing", [sys.executable, "-c", "print('bad config'); raise SystemExit(3)"])
+        t0 = time.monotonic()
+        with pytest.raises(ProcessEnded) as info:
+            sup.wait_until(lambda: False, timeout=30, poll=5.0)
+        assert time.monotonic() - t0 < 5.0  # woken by the reaper, not the poll or timeout
+        assert info.value.names == ["failing"]
+        assert str(info.value) == f"failing (pid {sup.processes['failing'].pid}) " + (
+            "exited with code 3: bad config"
+        )
+        assert sup.ended() == str(info.value)
+        assert sup.returncodes()["sleeper"] is None
+
+
+def test_stop_of_some_processes_first_keeps_the_others_running():
+    with Supervisor(output=Lines()) as sup:
+        first = sup.start("first", SLEEPER)
+        last = sup.start("last", SLEEPER)
+        assert sup.stop(["first"]) == {"first": -signal.SIGINT}
+        assert not process_alive(first.pid) and process_alive(last.pid)
+        codes = sup.stop()
+        assert codes == {"first": -signal.SIGINT, "last": -signal.SIGINT}
+    assert not process_alive(last.pid)
+
+
+def test_stop_on_signals_sets_the_event_and_restores_the_handlers():
+    before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    seen = []
+    with stop_on_signals(seen.append) as stop:
+        assert not stop.is_set()
+        os.kill(os.getpid(), signal.SIGTERM)
+        deadline = time.monotonic() + 5
+        while not stop.is_set() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert stop.is_set() and seen == [signal.SIGTERM]
+        os.kill(os.getpid(), signal.SIGINT)  # no KeyboardInterrupt inside the block
+        time.sleep(0.1)
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
+
+
+def test_a_failing_callback_of_a_background_node_is_logged_reported_and_spinning_goes_on(
+    capfd,
+):
+    pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy) is not installed")
+    from std_msgs.msg import String
+
+    from cst_ros.nodes.common import reliable_qos
+    from cst_ros.ros.background import BackgroundNode
+
+    errors, got = [], []
+    bg = BackgroundNode("_test_failing_callback", on_error=errors.append)
+    try:
+
+        def cb(msg):
+            got.append(msg.data)
+            if msg.data == "bad":
+                raise ValueError("cannot read 'bad'")
+
+        bg.node.create_subscription(String, "/_test_failing_callback", cb, reliable_qos())
+        pub = bg.node.create_publisher(String, "/_test_failing_callback", reliable_qos())
+        deadline = time.monotonic() + 10
+        while pub.get_subscription_count() < 1 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        for data in ("bad", "good"):
+            pub.publish(String(data=data))
+        deadline = time.monotonic() + 10
+        while len(got) < 2 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert got == ["bad", "good"]  # still spinning after the failure
+        assert [str(e) for e in errors] == ["cannot read 'bad'"]
+        assert str(bg.error) == "cannot read 'bad'"
+    finally:
+        bg.close()
+    err = capfd.readouterr().err
+    assert "_test_failing_callback: a callback failed: ValueError: cannot read 'bad'" in err
