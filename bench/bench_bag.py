@@ -28,9 +28,7 @@ import json
 import os
 import random
 import shutil
-import signal
 import struct
-import subprocess
 import sys
 import tempfile
 import time
@@ -173,48 +171,39 @@ def main() -> int:
     bag = workdir / "bench.mcap"
     if bag.exists():
         bag.unlink()
-    recorder = subprocess.Popen(
-        [
-            python,
-            "-m",
-            "cst_ros.bag.recorder",
-            "--ros-args",
-            "-p",
-            f"output:={bag}",
-            "-p",
-            "include:=^/bench/",
-            "--log-level",
-            "warn",
-        ],
-        env=env,
-        cwd=ROOT,
-    )
-    try:
-        publisher = subprocess.run(
+    sys.path.insert(0, str(ROOT))
+    from cst_ros.ros.supervisor import Supervisor
+
+    # recorder and publisher under the one supervisor (own process groups, nothing left)
+    with Supervisor(env=env, discovery_range=None, output=sys.stderr) as sup:
+        sup.start(
+            "recorder",
             [
                 python,
-                __file__,
-                "--publisher",
-                "--seconds",
-                str(args.seconds),
-                "--offer",
-                str(args.offer),
+                "-m",
+                "cst_ros.bag.recorder",
+                "--ros-args",
+                "-p",
+                f"output:={bag}",
+                "-p",
+                "include:=^/bench/",
+                "--log-level",
+                "warn",
             ],
-            env=env,
-            cwd=ROOT,
-            stdout=subprocess.PIPE,
-            text=True,
-            timeout=120,
+            cwd=str(ROOT),
         )
-        if publisher.returncode != 0:
-            print(f"publisher failed with exit code {publisher.returncode}", file=sys.stderr)
+        cmd = [python, __file__, "--publisher", "--seconds", str(args.seconds)]
+        code, out = sup.run_to_end(
+            "publisher", [*cmd, "--offer", str(args.offer)], timeout=120, cwd=str(ROOT)
+        )
+        if code != 0:
+            print(f"publisher failed with exit code {code}: {out[-2000:]}", file=sys.stderr)
             return 1
-        sent = json.loads(publisher.stdout.strip().splitlines()[-1])
-    finally:
-        recorder.send_signal(signal.SIGINT)
-        recorder.wait(timeout=60)
-    if recorder.returncode != 0:
-        print(f"recorder exited with {recorder.returncode}", file=sys.stderr)
+        # the report is the last JSON line (stderr's log lines come in the same stream)
+        sent = json.loads([ln for ln in out.splitlines() if ln.startswith("{")][-1])
+        recorder_code = sup.stop(["recorder"])["recorder"]
+    if recorder_code != 0:
+        print(f"recorder exited with {recorder_code}", file=sys.stderr)
         return 1
 
     small = _analyse(bag, "/bench/small", lambda d: struct.unpack_from("<Q", d, 4)[0])

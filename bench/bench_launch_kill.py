@@ -11,10 +11,10 @@ killed with -9 leaves a cut file: the launch recovers it next to the original).
 """
 
 import argparse
+import contextlib
 import os
 import re
 import signal
-import subprocess
 import sys
 import tempfile
 import threading
@@ -24,7 +24,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 from cst_ros.launch import GRAPH  # noqa: E402  (standard library + PyYAML only)
-from cst_ros.ros.supervisor import process_alive  # noqa: E402
+from cst_ros.ros.supervisor import LineBuffer, Supervisor, process_alive  # noqa: E402
 
 PROCESSES = [name for name, *_ in GRAPH] + ["bag_recorder"]
 _STARTED = re.compile(r"^\[(\w+)\] started pid (\d+)")
@@ -40,39 +40,28 @@ def kill_run(victim, workdir, experiment="mass_spring", samples=None, timeout=12
     cmd = [sys.executable, "-m", "cst_ros.cli", "launch", experiment, "--name", name]
     if samples:
         cmd += ["--samples", str(samples)]
-    proc = subprocess.Popen(
-        cmd,
-        cwd=workdir,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        start_new_session=True,
-    )
     pids, lines, killed_at = {}, [], None
     under_way = threading.Event()
 
-    def pump():
-        for line in proc.stdout:
-            lines.append(line)
-            m = _STARTED.match(line)
-            if m:
-                pids[m.group(1)] = int(m.group(2))
-            if _UNDER_WAY.match(line):
-                under_way.set()
+    def on_line(line):
+        lines.append(line + "\n")
+        m = _STARTED.match(line)
+        if m:
+            pids[m.group(1)] = int(m.group(2))
+        if _UNDER_WAY.match(line):
+            under_way.set()
 
-    reader = threading.Thread(target=pump, daemon=True)
-    reader.start()
-    try:
+    # the launch under the one supervisor: its own process group, stopped with SIGINT,
+    # SIGTERM, SIGKILL if it outlives the wait; the supervisor's ROS_DOMAIN_ID is a free one
+    with Supervisor(output=open(os.devnull, "w")) as sup:
+        proc = sup.start("launch", cmd, cwd=workdir, output=LineBuffer(on_line))
         if under_way.wait(timeout) and victim in pids and proc.poll() is None:
             os.kill(pids[victim], signal.SIGKILL)
             killed_at = time.monotonic()
-        rc = proc.wait(timeout=timeout)
+        with contextlib.suppress(TimeoutError):  # rc None: the launch did not end
+            sup.wait_until(lambda: proc.poll() is not None, timeout=timeout)
         ended_at = time.monotonic()
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-        reader.join(5)
+        rc = proc.poll()
     errors = [ln.rstrip() for ln in lines if ln.startswith("cst-ros launch: error:")]
     left = {n: p for n, p in pids.items() if process_alive(p)}
     bag = os.path.join(workdir, "runs", name, f"{name}.mcap")
@@ -127,7 +116,7 @@ def main(argv=None):
         bad += not ok
         secs = "-" if r["seconds"] is None else f"{r['seconds']:.1f}"
         print(
-            f"{victim:<18} {r['rc']:>3} {secs:>9} {len(r['left']):>5} {r['tracebacks']:>10}  "
+            f"{victim:<18} {r['rc']!s:>3} {secs:>9} {len(r['left']):>5} {r['tracebacks']:>10}  "
             f"{r['bag']}{' (recovered)' if r['recovered'] else ''}; "
             f"{r['errors'][0] if r['errors'] else '(no error line)'}"
             + ("" if ok else "   <-- FAILED"),

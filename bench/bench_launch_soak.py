@@ -13,7 +13,6 @@ reported sent (/cst_ros/sent), and the number of tracebacks in the launch's outp
 import argparse
 import os
 import re
-import subprocess
 import sys
 import tempfile
 import time
@@ -22,21 +21,18 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 from cst_ros.bag.counts import check  # noqa: E402
+from cst_ros.ros.supervisor import Supervisor  # noqa: E402
 
 
 def one_run(experiment, name, workdir, extra):
     t0 = time.perf_counter()
-    proc = subprocess.run(
-        [sys.executable, "-m", "cst_ros.cli", "launch", experiment, "--name", name, *extra],
-        cwd=workdir,
-        capture_output=True,
-        text=True,
-    )
+    with Supervisor(output=open(os.devnull, "w")) as sup:  # the one supervisor
+        cmd = [sys.executable, "-m", "cst_ros.cli", "launch", experiment, "--name", name]
+        rc, out = sup.run_to_end("launch", [*cmd, *extra], cwd=workdir)
     wall = time.perf_counter() - t0
-    out = proc.stdout + proc.stderr
     row = {
         "experiment": experiment,
-        "rc": proc.returncode,
+        "rc": rc,
         "wall": wall,
         "tracebacks": len(re.findall(r"^.*Traceback \(most recent call last\)", out, re.M)),
         "out": out,

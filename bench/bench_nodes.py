@@ -12,7 +12,6 @@
 import argparse
 import os
 import shutil
-import subprocess
 import sys
 import tempfile
 import time
@@ -107,51 +106,36 @@ def bench_launch():
     t_core = time.perf_counter() - t0
     work = tempfile.mkdtemp(prefix="bench_nodes_")
     t0 = time.perf_counter()
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "cst_ros.cli",
-            "launch",
-            "mass_spring",
-            "--quiet",
-            "--name",
-            "bench",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        cwd=work,
-    )
+    with Supervisor(output=open(os.devnull, "w")) as sup:  # the one supervisor
+        cmd = [sys.executable, "-m", "cst_ros.cli", "launch", "mass_spring", "--quiet"]
+        rc, out = sup.run_to_end("launch", [*cmd, "--name", "bench"], timeout=300, cwd=work)
     t = time.perf_counter() - t0
-    ok = proc.returncode == 0
+    ok = rc == 0
     print(
         f"[cst-ros launch mass_spring] {t:.1f} s end to end incl. recording, exit "
-        f"{proc.returncode} (target < 60 s: {'ok' if ok and t < 60 else 'MISSED'}); the same "
+        f"{rc} (target < 60 s: {'ok' if ok and t < 60 else 'MISSED'}); the same "
         f"seed in-process with the core library {t_core:.1f} s -> the node graph costs "
         f"{t / t_core:.1f}x"
     )
     if not ok:
-        print(proc.stdout[-2000:], proc.stderr[-2000:])
+        print(out[-4000:])
         return False
     bag = os.path.join(work, "runs", "bench", "bench.mcap")
     t0 = time.perf_counter()
-    ev = subprocess.run(
-        [sys.executable, "-m", "cst_ros.cli", "bag", "evaluate", bag],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    with Supervisor(output=open(os.devnull, "w")) as sup:
+        code, _ = sup.run_to_end(
+            "evaluate", [sys.executable, "-m", "cst_ros.cli", "bag", "evaluate", bag], timeout=300
+        )
     te = time.perf_counter() - t0
-    verdict = "ok" if ev.returncode == 0 and te < 10 else "MISSED"
+    verdict = "ok" if code == 0 and te < 10 else "MISSED"
     print(
         f"[cst-ros bag evaluate] {te:.1f} s for the default run "
-        f"({os.path.getsize(bag) / 1e6:.0f} MB bag), exit {ev.returncode} "
+        f"({os.path.getsize(bag) / 1e6:.0f} MB bag), exit {code} "
         f"(target < 10 s: {verdict}); "
         f"{te / t_core:.1f}x the in-process computation it repeats"
     )
     shutil.rmtree(work, ignore_errors=True)
-    return t < 60 and ev.returncode == 0 and te < 10
+    return t < 60 and code == 0 and te < 10
 
 
 def main():

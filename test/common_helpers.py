@@ -2,58 +2,36 @@
 
 Not a conftest: imported by name (pytest puts test/ on sys.path).
 
-- :class:`Lines`: the output sink of a :class:`cst_ros.ros.supervisor.Supervisor`; a test
-  waits for a line to appear instead of sleeping.
+- :class:`Lines`: the supervisor's :class:`cst_ros.ros.supervisor.LineBuffer` with a
+  process's lines: a test waits for a line to appear instead of sleeping.
 - :func:`small_params`: the mass-spring parameters, made small enough for a test graph.
 - :func:`tiny_config`: such parameters written as a ROS parameter file.
 """
 
 from __future__ import annotations
 
-import threading
 from pathlib import Path
 
 import yaml
 
 from cst_ros.core.config import load_parameters
+from cst_ros.ros.supervisor import LineBuffer
 
 
-class Lines:
+class Lines(LineBuffer):
     """Supervisor output sink: all process output, searchable while the processes run."""
 
-    def __init__(self) -> None:
-        self._text: list[str] = []
-        self._cond = threading.Condition()
-
-    def write(self, s: str) -> None:
-        with self._cond:
-            self._text.append(s)
-            self._cond.notify_all()
-
-    def flush(self) -> None:
-        """Nothing is buffered."""
-
-    def text(self) -> str:
-        with self._cond:
-            return "".join(self._text)
-
-    def count(self, needle: str) -> int:
-        return self.text().count(needle)
-
-    def wait_for(self, needle: str, timeout: float = 5.0, times: int = 1) -> bool:
-        """Wait until ``needle`` was written ``times`` times; False after ``timeout`` s."""
-        with self._cond:
-            return self._cond.wait_for(lambda: "".join(self._text).count(needle) >= times, timeout)
-
     def lines(self, process: str) -> list[str]:
+        """The lines of ``process`` (``[process] `` prefixed)."""
         return [ln for ln in self.text().splitlines() if ln.startswith(f"[{process}] ")]
 
     def wait_line(self, process: str, needle: str, timeout: float = 20.0) -> bool:
         """Wait until a line of ``process`` contains ``needle``; False after ``timeout`` s."""
-        with self._cond:
-            return self._cond.wait_for(
-                lambda: any(needle in ln for ln in self.lines(process)), timeout
-            )
+        prefix = f"[{process}] "
+        return self.wait_text(
+            lambda text: any(needle in ln for ln in text.splitlines() if ln.startswith(prefix)),
+            timeout,
+        )
 
 
 def small_params(

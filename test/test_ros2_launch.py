@@ -12,7 +12,6 @@ import json
 import os
 import re
 import shutil
-import signal
 import subprocess
 import sys
 import threading
@@ -23,7 +22,7 @@ import pytest
 pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy) is not installed")
 
 from cst_ros.launch import GRAPH  # noqa: E402
-from cst_ros.ros.supervisor import pick_domain_id, process_alive  # noqa: E402
+from cst_ros.ros.supervisor import LineBuffer, Supervisor, pick_domain_id, process_alive  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESULTS = (
@@ -146,30 +145,18 @@ def test_ros2_launch_runs_the_graph_and_stops_cleanly_on_sigint(installed, exper
     env = {k: v for k, v in os.environ.items() if not k.startswith(("ROS_", "AMENT_"))}
     env.update(AMENT_PREFIX_PATH=str(prefix), PYTHONPATH=str(site), PYTHONUNBUFFERED="1")
     probe = _Results(domain)
-    lines = []
-    proc = subprocess.Popen(
-        ["bash", "-c", script],
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        start_new_session=True,
-    )
-    reader = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)
-    reader.start()
+    lines = LineBuffer()
+    # SIGINT to the process group: the terminal's Ctrl-C; ros2 launch gets 30 s to stop
+    sup = Supervisor(env=env, discovery_range=None, output=lines, sigint_timeout=30.0)
     try:
+        sup.start("ros2_launch", ["bash", "-c", script])
         finished = probe.done.wait(120)
-        running = proc.poll() is None
-        if running:
-            os.killpg(proc.pid, signal.SIGINT)  # the terminal's Ctrl-C: the whole group
-        rc = proc.wait(timeout=30)
+        running = sup.returncodes()["ros2_launch"] is None
+        rc = sup.stop()["ros2_launch"]
     finally:
         probe.close()
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-        reader.join(5)
-    out = "".join(lines)
+        sup.close()
+    out = lines.text()
     assert finished and running, out[-3000:]
     pids = [int(p) for p in re.findall(r"process started with pid \[(\d+)\]", out)]
     assert len(pids) == len(GRAPH), out[-3000:]

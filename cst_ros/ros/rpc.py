@@ -341,8 +341,9 @@ class ArrayRpcServer:
         _live_servers.discard(self)
         try:
             self._wake.trigger()
-        except Exception:  # noqa: BLE001 - context already shut down: the thread is leaving
-            pass
+        except Exception as exc:  # noqa: BLE001 - expected once the context is shut down
+            if self._node.context.ok():  # anything else is worth a line
+                self._log.warning(f"{self.request_topic}: could not wake the intake: {exc}")
         self._thread.join(timeout=5.0)
         for step in (
             self._executor.shutdown,
@@ -352,8 +353,9 @@ class ArrayRpcServer:
         ):
             try:
                 step()
-            except Exception:  # noqa: BLE001 - owner node or context already gone
-                pass
+            except Exception as exc:  # noqa: BLE001 - expected once node or context is gone
+                if self._node.context.ok():  # anything else is worth a line
+                    self._log.warning(f"{self.request_topic}: destroy: {exc}")
 
 
 _live_servers: weakref.WeakSet[ArrayRpcServer] = weakref.WeakSet()
@@ -654,8 +656,9 @@ class ArrayRpcClient:
             p.event.set()  # reply None -> RpcError('client closed'), or parked at shutdown
         try:
             self._wake.trigger()
-        except Exception:
-            pass  # context already shut down: the thread is leaving anyway
+        except Exception as exc:  # noqa: BLE001 - expected once the context is shut down
+            if self._node.context.ok():  # anything else is worth a line
+                self._node.get_logger().warning(f"{self.request_topic}: close: {exc}")
         self._thread.join()
         self._executor.shutdown()
         self._node.destroy_node()

@@ -43,12 +43,19 @@ _SHUTDOWN_LIMIT_S = 4.6
 
 
 def _exit_with_supervisor() -> None:
-    # Node processes run in their own session, so a launcher that dies
-    # without stopping them (SIGKILL, crash) would leave them orphaned: ask
-    # Linux to send SIGTERM (a clean rclpy shutdown) when the parent dies.
-    # Popped so that processes this node starts do not inherit it.
-    launcher = os.environ.pop(SUPERVISOR_PID_ENV, None)
-    if not launcher or not sys.platform.startswith("linux"):
+    # Node processes run in their own session, so a supervisor that dies without stopping
+    # them (SIGKILL, crash) would leave them orphaned: ask Linux to send SIGTERM (a clean
+    # rclpy shutdown) when the parent dies. Popped so that processes this node starts do
+    # not inherit it.
+    supervisor = os.environ.pop(SUPERVISOR_PID_ENV, None)
+    if not supervisor or not sys.platform.startswith("linux"):
+        return
+    supervisor = int(supervisor)
+    if os.getppid() != supervisor:
+        # started by a child of the supervisor (`ros2 launch` under a test, a shell): its
+        # parent watches it; but if the supervisor is gone already, leave with it
+        if not _pid_exists(supervisor):
+            os.kill(os.getpid(), signal.SIGTERM)
         return
     import ctypes
 
@@ -56,8 +63,18 @@ def _exit_with_supervisor() -> None:
     libc = ctypes.CDLL(None, use_errno=True)
     if libc.prctl(pr_set_pdeathsig, int(signal.SIGTERM), 0, 0, 0) != 0:
         return
-    if os.getppid() != int(launcher):  # died before prctl took effect
+    if os.getppid() != supervisor:  # died before prctl took effect
         os.kill(os.getpid(), signal.SIGTERM)
+
+
+def _pid_exists(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # someone else's process: it exists
+    return True
 
 
 def run_node(

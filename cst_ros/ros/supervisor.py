@@ -262,12 +262,64 @@ def _wait_gone(pids: Iterable[int], timeout: float) -> None:
             os.close(fd)
 
 
-class _Proc:
-    __slots__ = ("name", "popen", "threads", "last_lines")
+class LineBuffer:
+    """An output sink (``write``/``flush``) that keeps every line and can be waited on.
 
-    def __init__(self, name: str, popen: subprocess.Popen):
+    Parameters
+    ----------
+    on_line : callable, optional
+        Called with each complete line (without its newline) as it arrives, in the
+        writing thread: e.g. to watch a process's output for a state.
+
+    Pass it as a :class:`Supervisor`'s ``output`` (all processes, ``[name] `` prefixed) or
+    as one process's ``output`` in :meth:`Supervisor.start` (its lines as they are).
+    """
+
+    def __init__(self, on_line: Callable[[str], None] | None = None):
+        self.on_line = on_line
+        self._text: list[str] = []
+        self._partial = ""
+        self._cond = threading.Condition()
+
+    def write(self, s: str) -> int:
+        with self._cond:
+            self._text.append(s)
+            *done, self._partial = (self._partial + s).split("\n")
+            self._cond.notify_all()
+        if self.on_line is not None:
+            for line in done:
+                self.on_line(line)
+        return len(s)
+
+    def flush(self) -> None:
+        """Nothing is buffered."""
+
+    def text(self) -> str:
+        """Everything written so far."""
+        with self._cond:
+            return "".join(self._text)
+
+    def count(self, needle: str) -> int:
+        """How often ``needle`` was written."""
+        return self.text().count(needle)
+
+    def wait_for(self, needle: str, timeout: float = 5.0, times: int = 1) -> bool:
+        """Wait until ``needle`` was written ``times`` times; False after ``timeout`` s."""
+        return self.wait_text(lambda text: text.count(needle) >= times, timeout)
+
+    def wait_text(self, predicate: Callable[[str], bool], timeout: float) -> bool:
+        """Wait until ``predicate(everything written)`` holds; False after ``timeout`` s."""
+        with self._cond:
+            return self._cond.wait_for(lambda: predicate("".join(self._text)), timeout)
+
+
+class _Proc:
+    __slots__ = ("name", "popen", "threads", "last_lines", "output")
+
+    def __init__(self, name: str, popen: subprocess.Popen, output: TextIO | None):
         self.name = name
         self.popen = popen
+        self.output = output  # None: the supervisor's output, prefixed
         self.threads: list[threading.Thread] = []
         self.last_lines: collections.deque[str] = collections.deque(maxlen=5)
 
@@ -348,12 +400,14 @@ class Supervisor:
         *,
         env: Mapping[str, str] | None = None,
         cwd: str | None = None,
+        output: TextIO | None = None,
     ) -> subprocess.Popen:
         """Start ``cmd`` as process ``name`` (its own session/process group).
 
-        ``env`` entries are added to the supervisor's environment. Call it from a thread
-        that lives as long as the process: Linux sends the parent-death signal when the
-        creating thread ends.
+        ``env`` entries are added to the supervisor's environment; ``output`` (default:
+        the supervisor's, each line prefixed ``[name] ``) receives the process's stdout and
+        stderr lines as they are. Call it from a thread that lives as long as the process:
+        Linux sends the parent-death signal when the creating thread ends.
         """
         if name in self._procs:
             raise ValueError(f"a process named '{name}' was already started")
@@ -369,7 +423,7 @@ class Supervisor:
             stderr=subprocess.STDOUT,
             start_new_session=True,
         )
-        proc = _Proc(name, popen)
+        proc = _Proc(name, popen, output)
         self._procs[name] = proc
         for target in (self._pump, self._reap):
             thread = threading.Thread(
@@ -393,7 +447,10 @@ class Supervisor:
             line = raw.decode("utf-8", "replace").rstrip("\r\n")
             if line.strip():
                 proc.last_lines.append(line)
-            self._print(proc.name, line)
+            if proc.output is None:
+                self._print(proc.name, line)
+            else:
+                proc.output.write(line + "\n")
         proc.popen.stdout.close()
 
     def _reap(self, proc: _Proc) -> None:
@@ -474,6 +531,31 @@ class Supervisor:
             if remaining <= 0:
                 raise TimeoutError(f"timed out after {timeout:g} s waiting for {what}")
             self._changed.wait(remaining)
+
+    def run_to_end(
+        self,
+        name: str,
+        cmd: Sequence[str],
+        *,
+        timeout: float | None = None,
+        cwd: str | None = None,
+        on_line: Callable[[str], None] | None = None,
+    ) -> tuple[int, str]:
+        """Start ``cmd`` as process ``name`` and wait for its end; (exit code, its output).
+
+        The other processes keep running (one of them ending does not end this wait).
+        After ``timeout`` seconds the process is stopped (SIGINT, SIGTERM, SIGKILL) and
+        TimeoutError raised.
+        """
+        out = LineBuffer(on_line)
+        proc = self.start(name, cmd, cwd=cwd, output=out)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.stop([name])
+            raise TimeoutError(f"{name} still ran after {timeout:g} s: stopped") from None
+        self._procs[name].threads[0].join(timeout=2.0)  # the pump: all of its output
+        return proc.returncode, out.text()
 
     def wait_for_graph(
         self,
