@@ -139,16 +139,22 @@ def test_a_busy_domain_is_refused_and_a_result_of_another_run_is_not_taken(tmp_p
     assert "Traceback" not in shared.stdout + shared.stderr
 
 
-def test_the_first_error_result_ends_the_launch(tmp_path):
-    domain = pick_domain_id()
-    proc = subprocess.Popen(
+def _busy_launch(tmp_path, domain, *extra):
+    """A launch without recording whose run lasts long (100000 samples): stdout, stderr."""
+    return subprocess.Popen(
         CLI
-        + ["launch", "--no-record", "--quiet", "--domain-id", str(domain), "--samples", "100000"],
+        + ["launch", "--no-record", "--quiet", "--domain-id", str(domain), "--samples", "100000"]
+        + list(extra),
         cwd=tmp_path,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
     )
+
+
+def test_the_first_error_result_ends_the_launch(tmp_path):
+    domain = pick_domain_id()
+    proc = _busy_launch(tmp_path, domain)
     probe = None
     try:
         first = proc.stdout.readline()
@@ -225,24 +231,7 @@ def test_a_message_the_monitor_cannot_handle_is_logged_and_ends_the_launch_at_on
 
     domain = pick_domain_id()
     timeout = 200
-    proc = subprocess.Popen(
-        CLI
-        + [
-            "launch",
-            "--no-record",
-            "--quiet",
-            "--domain-id",
-            str(domain),
-            "--samples",
-            "100000",
-            "--timeout",
-            str(timeout),
-        ],
-        cwd=tmp_path,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    proc = _busy_launch(tmp_path, domain, "--timeout", str(timeout))
     probe = None
     try:
         proc.stdout.readline()  # the launch line: the domain is in use from now on
