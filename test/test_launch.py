@@ -268,3 +268,23 @@ def test_a_message_the_monitor_cannot_handle_is_logged_and_ends_the_launch_at_on
         "message: ValueError: invalid literal for int() with base 10: 'many'"
     ], err
     assert "Traceback" not in out + err
+
+
+def test_launch_restores_the_signal_handlers_it_installed(tmp_path, monkeypatch, capsys):
+    # cst-ros launch run in-process (as `cst_ros.cli` does) with a start-up that fails at
+    # once: one error line, rc 1, and the caller's SIGINT/SIGTERM handlers are back
+    from cst_ros import launch
+
+    seen = {}
+
+    def failing_start(*_args, **_kwargs):
+        seen["during"] = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+        raise RuntimeError("no graph today")
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(launch, "_start_graph", failing_start)
+    before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    assert launch.main(["--no-record", "--domain-id", str(pick_domain_id())]) == 1
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
+    assert seen["during"] != before  # the launch's own handlers while it ran
+    assert capsys.readouterr().err == "cst-ros launch: error: no graph today\n"
