@@ -139,11 +139,12 @@ def test_a_busy_domain_is_refused_and_a_result_of_another_run_is_not_taken(tmp_p
     assert "Traceback" not in shared.stdout + shared.stderr
 
 
-def _busy_launch(tmp_path, domain, *extra):
-    """A launch without recording whose run lasts long (100000 samples): stdout, stderr."""
+def _busy_launch(tmp_path, domain, *extra, record=False):
+    """A launch whose run lasts long (100000 samples), by default without recording."""
     return subprocess.Popen(
         CLI
-        + ["launch", "--no-record", "--quiet", "--domain-id", str(domain), "--samples", "100000"]
+        + ["launch", "--quiet", "--domain-id", str(domain), "--samples", "100000"]
+        + ([] if record else ["--no-record"])
         + list(extra),
         cwd=tmp_path,
         stdout=subprocess.PIPE,
@@ -221,9 +222,13 @@ def test_a_node_with_a_missing_params_file_says_so_in_one_line(tmp_path):
     assert "cannot start: --params-file" in proc.stderr and "No such file" in proc.stderr
 
 
-def test_a_message_the_monitor_cannot_handle_is_logged_and_ends_the_launch_at_once(tmp_path):
+@pytest.mark.parametrize("record", [False, True], ids=["no_record", "recorded"])
+def test_a_message_the_monitor_cannot_handle_is_logged_and_ends_the_launch_at_once(
+    tmp_path, record
+):
     # a /cst_ros/sent report whose matched count is no number: the monitor's callback fails;
-    # that is one log line and the end of the launch, not a silent wait for the timeout
+    # that is one log line and the end of the launch (recorded: while it starts the run),
+    # not a run that goes on as if nothing happened or a wait for the timeout
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -231,7 +236,7 @@ def test_a_message_the_monitor_cannot_handle_is_logged_and_ends_the_launch_at_on
 
     domain = pick_domain_id()
     timeout = 200
-    proc = _busy_launch(tmp_path, domain, "--timeout", str(timeout))
+    proc = _busy_launch(tmp_path, domain, "--timeout", str(timeout), record=record)
     probe = None
     try:
         proc.stdout.readline()  # the launch line: the domain is in use from now on
@@ -263,10 +268,16 @@ def test_a_message_the_monitor_cannot_handle_is_logged_and_ends_the_launch_at_on
     assert seconds < 60 < timeout, seconds
     assert "_cst_launch_monitor: a callback failed: " in err, err
     errors = [ln for ln in err.splitlines() if ln.startswith("cst-ros launch: error:")]
-    assert errors == [
-        "cst-ros launch: error: the launch monitor failed: /cst_ros/sent: cannot handle a "
-        "message: ValueError: invalid literal for int() with base 10: 'many'"
-    ], err
+    # recorded: found by the start-up's waits ("while starting" from the wait for matches)
+    suffix = "( while starting)?" if record else ""
+    assert len(errors) == 1 and re.fullmatch(
+        re.escape(
+            "cst-ros launch: error: the launch monitor failed: /cst_ros/sent: cannot handle a "
+            "message: ValueError: invalid literal for int() with base 10: 'many'"
+        )
+        + suffix,
+        errors[0],
+    ), err
     assert "Traceback" not in out + err
 
 
