@@ -8,14 +8,14 @@ finds through AMENT_PREFIX_PATH: the ament index entry and the per-node shims in
 """
 
 import os
-import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
 import pytest
+
+from cst_ros.ros.supervisor import LineBuffer, Supervisor
 
 REPO = Path(__file__).resolve().parents[1]
 VENV = Path(os.environ.get("CST_ROS2CLI_VENV", "/work/ros2venv"))
@@ -53,22 +53,6 @@ def ros2(env, *args, timeout=20):
     )
 
 
-class Output:
-    def __init__(self, stream):
-        self.text, self.cond = "", threading.Condition()
-        threading.Thread(target=self._pump, args=(stream,), daemon=True).start()
-
-    def _pump(self, stream):
-        for line in stream:
-            with self.cond:
-                self.text += line
-                self.cond.notify_all()
-
-    def wait_for(self, needle, timeout=15.0):
-        with self.cond:
-            return self.cond.wait_for(lambda: needle in self.text, timeout)
-
-
 def test_ros2_run_topic_echo_and_param_set(tmp_path):
     prefix = tmp_path / "prefix"
     install = subprocess.run(
@@ -103,8 +87,12 @@ def test_ros2_run_topic_echo_and_param_set(tmp_path):
     env["PYTHONPATH"] = str(site)
     assert ros2(env, "pkg", "prefix", "cst_ros").stdout.strip() == str(prefix)
     config = prefix / "share" / "cst_ros" / "config" / "mass_spring.yaml"
-    # `ros2 run` does not forward signals: the node is stopped through its process group
-    node = subprocess.Popen(
+    # `ros2 run` does not forward signals: the supervisor stops the node through its process
+    # group (SIGINT, after 10 s SIGTERM, then SIGKILL)
+    out = LineBuffer()
+    sup = Supervisor(env=env, discovery_range=None, output=out, sigint_timeout=10.0)
+    sup.start(
+        "ros2_run",
         [
             str(VENV / "bin" / "ros2"),
             "run",
@@ -120,15 +108,9 @@ def test_ros2_run_topic_echo_and_param_set(tmp_path):
             "--params-file",
             str(config),
         ],
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        start_new_session=True,
     )
-    out = Output(node.stdout)
     try:
-        assert out.wait_for("model RPC on /smoke/model/request", 30), out.text
+        assert out.wait_for("model RPC on /smoke/model/request", 30), out.text()
         echo = ros2(
             env,
             "topic",
@@ -152,22 +134,16 @@ def test_ros2_run_topic_echo_and_param_set(tmp_path):
             if "Set parameter successful" in res.stdout or time.monotonic() > deadline:
                 break
         assert "Set parameter successful" in res.stdout, res.stdout + res.stderr
-        assert out.wait_for("publish_rate set to 12.5 Hz"), out.text
+        assert out.wait_for("publish_rate set to 12.5 Hz", 15.0), out.text()
         refused = ros2(env, "param", "set", "/smoke/simulator", "batch_size", "7")
         said = refused.stdout + refused.stderr  # ros2param prints the refusal on stderr
         assert "Setting parameter failed" in said and "read-only" in said, said
-        assert out.wait_for("rejected parameter change: parameter 'batch_size' is read-only")
+        assert out.wait_for("rejected parameter change: parameter 'batch_size' is read-only", 15.0)
         # by now the first change's copies, if any, would have been logged
-        assert out.text.count("publish_rate set to 12.5 Hz") == 1, out.text
-        assert "Traceback" not in out.text
+        assert out.text().count("publish_rate set to 12.5 Hz") == 1, out.text()
+        assert "Traceback" not in out.text()
     finally:
-        if node.poll() is None:
-            os.killpg(node.pid, signal.SIGINT)
-            try:
-                node.wait(10)
-            except subprocess.TimeoutExpired:
-                os.killpg(node.pid, signal.SIGKILL)
-                node.wait()
+        rc = sup.stop()["ros2_run"]
         ros2(env, "daemon", "stop")
-    assert node.returncode == 0, out.text
-    assert "Traceback" not in out.text, out.text
+    assert rc == 0, out.text()
+    assert "Traceback" not in out.text(), out.text()
