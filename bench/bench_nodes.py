@@ -12,7 +12,6 @@
 import argparse
 import os
 import shutil
-import subprocess
 import sys
 import tempfile
 import time
@@ -23,7 +22,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from cst_ros.core.config import config_path, load_parameters  # noqa: E402
 from cst_ros.core.experiment import Setup, learn_chi, learn_pi_tr, learn_source_policy, run_seed  # noqa: E402
 from cst_ros.launch import GRAPH, node_command  # noqa: E402
-from cst_ros.ros.launcher import Launcher  # noqa: E402
+from cst_ros.ros.supervisor import Supervisor  # noqa: E402
 
 
 def percentile_ms(t, q):
@@ -50,14 +49,14 @@ def bench_queries(n_queries):
 
     from cst_ros.ros.rpc import ArrayRpcClient
 
-    launcher = Launcher(output=open(os.devnull, "w"))
+    supervisor = Supervisor(output=open(os.devnull, "w"))
     path = os.path.abspath(config_path("mass_spring"))
     try:
         for name, module, ns, node, extra in GRAPH:
             if name in ("fvi_transfer", "fvi_no_transfer"):
                 continue  # no competing load while we measure
-            launcher.start(name, node_command(module, ns, node, path, extra))
-        with ArrayRpcClient("/pi_tr/request", "/pi_tr/reply", domain_id=launcher.domain_id) as c:
+            supervisor.start(name, node_command(module, ns, node, path, extra))
+        with ArrayRpcClient("/pi_tr/request", "/pi_tr/reply", domain_id=supervisor.domain_id) as c:
             deadline = time.monotonic() + 120
             while True:  # until pi_tr is built: 'not built yet' error replies before that
                 try:
@@ -82,8 +81,8 @@ def bench_queries(n_queries):
             assert out.shape == (10_000, 1)
             same = np.array_equal(c.query(batch)[:, 0], pi_tr.predict(batch))
     finally:
-        launcher.stop()
-        launcher.close()
+        supervisor.stop()
+        supervisor.close()
     p50, p99 = percentile_ms(t, 50), percentile_ms(t, 99)
     b50 = percentile_ms(tb, 50)
     print(
@@ -107,51 +106,36 @@ def bench_launch():
     t_core = time.perf_counter() - t0
     work = tempfile.mkdtemp(prefix="bench_nodes_")
     t0 = time.perf_counter()
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "cst_ros.cli",
-            "launch",
-            "mass_spring",
-            "--quiet",
-            "--name",
-            "bench",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        cwd=work,
-    )
+    with Supervisor(output=open(os.devnull, "w")) as sup:  # the one supervisor
+        cmd = [sys.executable, "-m", "cst_ros.cli", "launch", "mass_spring", "--quiet"]
+        rc, out = sup.run_to_end("launch", [*cmd, "--name", "bench"], timeout=300, cwd=work)
     t = time.perf_counter() - t0
-    ok = proc.returncode == 0
+    ok = rc == 0
     print(
         f"[cst-ros launch mass_spring] {t:.1f} s end to end incl. recording, exit "
-        f"{proc.returncode} (target < 60 s: {'ok' if ok and t < 60 else 'MISSED'}); the same "
+        f"{rc} (target < 60 s: {'ok' if ok and t < 60 else 'MISSED'}); the same "
         f"seed in-process with the core library {t_core:.1f} s -> the node graph costs "
         f"{t / t_core:.1f}x"
     )
     if not ok:
-        print(proc.stdout[-2000:], proc.stderr[-2000:])
+        print(out[-4000:])
         return False
     bag = os.path.join(work, "runs", "bench", "bench.mcap")
     t0 = time.perf_counter()
-    ev = subprocess.run(
-        [sys.executable, "-m", "cst_ros.cli", "bag", "evaluate", bag],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    with Supervisor(output=open(os.devnull, "w")) as sup:
+        code, _ = sup.run_to_end(
+            "evaluate", [sys.executable, "-m", "cst_ros.cli", "bag", "evaluate", bag], timeout=300
+        )
     te = time.perf_counter() - t0
-    verdict = "ok" if ev.returncode == 0 and te < 10 else "MISSED"
+    verdict = "ok" if code == 0 and te < 10 else "MISSED"
     print(
         f"[cst-ros bag evaluate] {te:.1f} s for the default run "
-        f"({os.path.getsize(bag) / 1e6:.0f} MB bag), exit {ev.returncode} "
+        f"({os.path.getsize(bag) / 1e6:.0f} MB bag), exit {code} "
         f"(target < 10 s: {verdict}); "
         f"{te / t_core:.1f}x the in-process computation it repeats"
     )
     shutil.rmtree(work, ignore_errors=True)
-    return t < 60 and ev.returncode == 0 and te < 10
+    return t < 60 and code == 0 and te < 10
 
 
 def main():

@@ -1,5 +1,7 @@
 """`cst-ros run <node> [--ros-args ...]`: what `ros2 run cst_ros <node>` does."""
 
+from __future__ import annotations
+
 import importlib
 import sys
 

@@ -15,7 +15,7 @@ import pytest
 pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy) is not installed")
 
 from cst_ros.launch import GRAPH  # noqa: E402
-from cst_ros.ros.launcher import pick_domain_id, process_alive  # noqa: E402
+from cst_ros.ros.supervisor import pick_domain_id, process_alive  # noqa: E402
 
 
 def test_ctrl_c_stops_every_node_and_leaves_no_orphans():
@@ -139,16 +139,23 @@ def test_a_busy_domain_is_refused_and_a_result_of_another_run_is_not_taken(tmp_p
     assert "Traceback" not in shared.stdout + shared.stderr
 
 
-def test_the_first_error_result_ends_the_launch(tmp_path):
-    domain = pick_domain_id()
-    proc = subprocess.Popen(
+def _busy_launch(tmp_path, domain, *extra, record=False):
+    """A launch whose run lasts long (100000 samples), by default without recording."""
+    return subprocess.Popen(
         CLI
-        + ["launch", "--no-record", "--quiet", "--domain-id", str(domain), "--samples", "100000"],
+        + ["launch", "--quiet", "--domain-id", str(domain), "--samples", "100000"]
+        + ([] if record else ["--no-record"])
+        + list(extra),
         cwd=tmp_path,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
     )
+
+
+def test_the_first_error_result_ends_the_launch(tmp_path):
+    domain = pick_domain_id()
+    proc = _busy_launch(tmp_path, domain)
     probe = None
     try:
         first = proc.stdout.readline()
@@ -213,3 +220,82 @@ def test_a_node_with_a_missing_params_file_says_so_in_one_line(tmp_path):
     assert proc.returncode == 1
     assert proc.stdout == "" and proc.stderr.count("\n") == 1, proc.stderr
     assert "cannot start: --params-file" in proc.stderr and "No such file" in proc.stderr
+
+
+@pytest.mark.parametrize("record", [False, True], ids=["no_record", "recorded"])
+def test_a_message_the_monitor_cannot_handle_is_logged_and_ends_the_launch_at_once(
+    tmp_path, record
+):
+    # a /cst_ros/sent report whose matched count is no number: the monitor's callback fails;
+    # that is one log line and the end of the launch (recorded: while it starts the run),
+    # not a run that goes on as if nothing happened or a wait for the timeout
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    from cst_ros.ros.background import BackgroundNode
+
+    domain = pick_domain_id()
+    timeout = 200
+    proc = _busy_launch(tmp_path, domain, "--timeout", str(timeout), record=record)
+    probe = None
+    try:
+        proc.stdout.readline()  # the launch line: the domain is in use from now on
+        t0 = time.monotonic()
+        probe = BackgroundNode("_test_bad_report", domain_id=domain)
+        qos = QoSProfile(
+            history=HistoryPolicy.KEEP_LAST,
+            depth=1,
+            reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.TRANSIENT_LOCAL,
+        )
+        bad = DiagnosticArray(
+            status=[
+                DiagnosticStatus(
+                    name="/_test_bad_report",
+                    values=[KeyValue(key="matched /chi", value="many")],
+                )
+            ]
+        )
+        probe.node.create_publisher(DiagnosticArray, "/cst_ros/sent", qos).publish(bad)
+        out, err = proc.communicate(timeout=90)
+        seconds = time.monotonic() - t0
+    finally:
+        if probe is not None:
+            probe.close()
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 1, out + err
+    assert seconds < 60 < timeout, seconds
+    assert "_cst_launch_monitor: a callback failed: " in err, err
+    errors = [ln for ln in err.splitlines() if ln.startswith("cst-ros launch: error:")]
+    # recorded: found by the start-up's waits ("while starting" from the wait for matches)
+    suffix = "( while starting)?" if record else ""
+    assert len(errors) == 1 and re.fullmatch(
+        re.escape(
+            "cst-ros launch: error: the launch monitor failed: /cst_ros/sent: cannot handle a "
+            "message: ValueError: invalid literal for int() with base 10: 'many'"
+        )
+        + suffix,
+        errors[0],
+    ), err
+    assert "Traceback" not in out + err
+
+
+def test_launch_restores_the_signal_handlers_it_installed(tmp_path, monkeypatch, capsys):
+    # cst-ros launch run in-process (as `cst_ros.cli` does) with a start-up that fails at
+    # once: one error line, rc 1, and the caller's SIGINT/SIGTERM handlers are back
+    from cst_ros import launch
+
+    seen = {}
+
+    def failing_start(*_args, **_kwargs):
+        seen["during"] = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+        raise RuntimeError("no graph today")
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(launch, "_start_graph", failing_start)
+    before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    assert launch.main(["--no-record", "--domain-id", str(pick_domain_id())]) == 1
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
+    assert seen["during"] != before  # the launch's own handlers while it ran
+    assert capsys.readouterr().err == "cst-ros launch: error: no graph today\n"
