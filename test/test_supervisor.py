@@ -78,8 +78,8 @@ def test_a_failing_callback_of_a_background_node_is_logged_reported_and_spinning
     pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy) is not installed")
     from std_msgs.msg import String
 
-    from cst_ros.nodes.common import reliable_qos
     from cst_ros.ros.background import BackgroundNode
+    from cst_ros.ros.messages import reliable_qos
 
     errors, got = [], []
     bg = BackgroundNode("_test_failing_callback", on_error=errors.append)
