@@ -44,7 +44,6 @@ from cst_ros.bag.writer import BagWriter, qos_profiles_to_yaml, yaml_dump  # noq
 
 SHARE = Path(sys.prefix) / "share"
 SEP = "\n" + "=" * 80 + "\n"
-INFINITE = "sec: 9223372036\n    nsec: 854775807"
 
 
 def _msg(pkg, name):
@@ -54,30 +53,52 @@ def _msg(pkg, name):
 # ----------------------------------------------------------------------------- schema
 
 
+def _sections(text):
+    """(label, fields) of each part of a ros2msg schema; fields as (type, name) from mcap_ros2."""
+    from mcap_ros2._vendor.rosidl_adapter.parser import parse_message_string
+
+    parts = text.split(SEP)
+    labels = [None] + [p.split("\n", 1)[0] for p in parts[1:]]
+    bodies = [parts[0]] + [p.split("\n", 1)[1] for p in parts[1:]]
+    return [
+        (label, [(str(f.type), f.name) for f in parse_message_string("pkg", "T", b).fields])
+        for label, b in zip(labels, bodies)
+    ]
+
+
+def _msg_fields(pkg, name):
+    from mcap_ros2._vendor.rosidl_adapter.parser import parse_message_string
+
+    return [(str(f.type), f.name) for f in parse_message_string(pkg, name, _msg(pkg, name)).fields]
+
+
 def test_schema_text_is_rosbag2_concatenation():
+    # rosbag2's layout: the type, then each dependency once (depth first) after a line of
+    # 80 '=' and 'MSG: pkg/Type', every part with the installed .msg file's fields
+    # (rosbags' generate_msgdef writes the fields without the .msg comments).
     text = schema.message_definition("sensor_msgs/msg/JointState").text
-    expected = (
-        _msg("sensor_msgs", "JointState")
-        + SEP
-        + "MSG: std_msgs/Header\n"
-        + _msg("std_msgs", "Header")
-        + SEP
-        + "MSG: builtin_interfaces/Time\n"
-        + _msg("builtin_interfaces", "Time")
-    )
-    assert text == expected
+    assert text.count(SEP) == 2
+    got = _sections(text)
+    assert [label for label, _ in got] == [
+        None,
+        "MSG: std_msgs/Header",
+        "MSG: builtin_interfaces/Time",
+    ]
+    assert got[0][1] == _msg_fields("sensor_msgs", "JointState")
+    assert got[1][1] == _msg_fields("std_msgs", "Header")
+    assert got[2][1] == _msg_fields("builtin_interfaces", "Time")
     # Bare names resolve in the package context; dependencies of dependencies follow.
     multi = schema.message_definition("std_msgs/Float64MultiArray")
     assert multi.type_name == "std_msgs/msg/Float64MultiArray"
-    assert multi.text == (
-        _msg("std_msgs", "Float64MultiArray")
-        + SEP
-        + "MSG: std_msgs/MultiArrayLayout\n"
-        + _msg("std_msgs", "MultiArrayLayout")
-        + SEP
-        + "MSG: std_msgs/MultiArrayDimension\n"
-        + _msg("std_msgs", "MultiArrayDimension")
-    )
+    parts = _sections(multi.text)
+    assert [label for label, _ in parts] == [
+        None,
+        "MSG: std_msgs/MultiArrayLayout",
+        "MSG: std_msgs/MultiArrayDimension",
+    ]
+    assert parts[0][1] == _msg_fields("std_msgs", "Float64MultiArray")
+    assert parts[1][1] == _msg_fields("std_msgs", "MultiArrayLayout")
+    assert parts[2][1] == _msg_fields("std_msgs", "MultiArrayDimension")
     # A dependency used by several fields appears once.
     imu = schema.schema_text("sensor_msgs/msg/Imu")
     assert imu.count("MSG: geometry_msgs/Vector3\n") == 1
@@ -158,12 +179,31 @@ QOS_LATCHED_RCLPY = """- history: keep_last
   avoid_ros_namespace_conventions: false"""
 
 
-def test_yaml_dump_layout_is_yaml_cpp():
-    assert yaml_dump({"a": [], "b": {}, "c": "", "d": None, "e": "true", "f": [1, 2]}) == (
-        'a:\n  []\nb:\n  {}\nc: ""\nd: ~\ne: "true"\nf:\n  - 1\n  - 2'
-    )
-    assert yaml_dump([{"k": {"x": 1}, "l": [{"m": "v"}]}]) == ("- k:\n    x: 1\n  l:\n    - m: v")
-    assert yaml_dump([]) == "[]"
+def _yaml_same(text, expected):
+    """``text`` is block-style YAML holding exactly ``expected``, keys in the same order."""
+    loaded = yaml.safe_load(text)
+    assert loaded == expected
+
+    def keys(value):
+        if isinstance(value, dict):
+            return [(k, keys(v)) for k, v in value.items()]
+        if isinstance(value, list):
+            return [keys(v) for v in value]
+        return None
+
+    assert keys(loaded) == keys(expected)  # rosbag2's key order
+    assert "{" not in text.replace("{}", "")  # block style: no flow mappings
+
+
+def test_yaml_dump_round_trips_what_rosbag2_reads():
+    # PyYAML instead of a yaml-cpp look-alike: rosbag2 reads any valid YAML. What it reads
+    # back must be what was meant: strings that look like booleans or numbers stay strings,
+    # empty collections and null stay what they are, the keys keep their order.
+    value = {"a": [], "b": {}, "c": "", "d": None, "e": "true", "f": [1, 2], "g": "0x1f"}
+    _yaml_same(yaml_dump(value), value)
+    nested = [{"k": {"x": 1}, "l": [{"m": "v"}]}]
+    _yaml_same(yaml_dump(nested), nested)
+    assert yaml.safe_load(yaml_dump([])) == []
 
 
 def _write_sample_bag(path):
@@ -229,7 +269,10 @@ def test_writer_output_matches_rosbag2_mcap_storage(tmp_path):
             assert channel.metadata["topic_type_hash"] == schema.type_hash(
                 schemas_by_id(summary)[channel.schema_id]
             )
-        assert channels["/robot_description"].metadata["offered_qos_profiles"] == QOS_LATCHED_RCLPY
+        _yaml_same(
+            channels["/robot_description"].metadata["offered_qos_profiles"],
+            yaml.safe_load(QOS_LATCHED_RCLPY),
+        )
         assert channels["/chatter"].metadata["offered_qos_profiles"] == "[]"
         stats = summary.statistics
         assert stats.message_count == 602
@@ -238,14 +281,21 @@ def test_writer_output_matches_rosbag2_mcap_storage(tmp_path):
         records = [m for m in mcap.iter_metadata() if m.name == "rosbag2"]
     assert len(records) == 1
     text = records[0].metadata["serialized_metadata"]
-    assert text.startswith(
-        "version: 9\nstorage_identifier: mcap\nduration:\n"
-        "  nanoseconds: 4000\nstarting_time:\n"
-        "  nanoseconds_since_epoch: 1000\nmessage_count: 602\n"
-        "topics_with_message_count:\n  - topic_metadata:\n"
-        "      name: /robot_description\n"
-    )
-    assert text.endswith("custom_data:\n  run: unit\nros_distro: jazzy")
+    meta = yaml.safe_load(text)
+    assert list(meta)[:6] == [
+        "version",
+        "storage_identifier",
+        "duration",
+        "starting_time",
+        "message_count",
+        "topics_with_message_count",
+    ]
+    assert (meta["version"], meta["storage_identifier"], meta["message_count"]) == (9, "mcap", 602)
+    assert meta["duration"] == {"nanoseconds": 4000}
+    assert meta["starting_time"] == {"nanoseconds_since_epoch": 1000}
+    assert meta["topics_with_message_count"][0]["topic_metadata"]["name"] == "/robot_description"
+    assert list(meta)[-2:] == ["custom_data", "ros_distro"]
+    assert meta["custom_data"] == {"run": "unit"} and meta["ros_distro"] == "jazzy"
     meta = yaml.safe_load(text)
     topics = {t["topic_metadata"]["name"]: t for t in meta["topics_with_message_count"]}
     assert topics["/chatter"]["message_count"] == 300
@@ -298,12 +348,22 @@ def test_qos_yaml_for_graph_profiles():
         lifespan=Duration(nanoseconds=2**63 - 1),
         liveliness_lease_duration=Duration(nanoseconds=2**63 - 1),
     )
-    assert qos_profiles_to_yaml([profile]) == (
-        "- history: unknown\n  depth: 0\n  reliability: reliable\n"
-        "  durability: transient_local\n"
-        f"  deadline:\n    {INFINITE}\n  lifespan:\n    {INFINITE}\n"
-        f"  liveliness: automatic\n  liveliness_lease_duration:\n    {INFINITE}\n"
-        "  avoid_ros_namespace_conventions: false"
+    infinite = {"sec": 9223372036, "nsec": 854775807}
+    _yaml_same(
+        qos_profiles_to_yaml([profile]),
+        [
+            {
+                "history": "unknown",
+                "depth": 0,
+                "reliability": "reliable",
+                "durability": "transient_local",
+                "deadline": infinite,
+                "lifespan": infinite,
+                "liveliness": "automatic",
+                "liveliness_lease_duration": infinite,
+                "avoid_ros_namespace_conventions": False,
+            }
+        ],
     )
 
 

@@ -1,19 +1,19 @@
-"""Read ROS 2 MCAP bags, explain what is wrong with bad ones, and repair truncated ones.
+"""Read ROS 2 MCAP bags, say what is wrong with bad ones, and repair truncated ones.
 
-* :func:`bag_info` -- what ``ros2 bag info`` shows (topics, types, counts,
-  duration, size, ...) as a dict; :func:`format_info` renders it.
+* :func:`bag_info` -- what ``ros2 bag info`` shows, as a dict (from the MCAP summary);
+  :func:`format_info` renders it.
 * :func:`iter_raw` -- the raw CDR messages in log-time order.
-* :func:`recover` -- rewrite a truncated file (recorder killed, disk full)
-  into a valid bag holding every message of its complete chunks.
+* :func:`scan` -- ``mcap``'s ``StreamReader`` over a file that may be truncated: what the
+  complete chunks hold and why it stopped.
+* :func:`recover` -- rewrite a truncated file (recorder killed, disk full) into a valid bag
+  with every message of its complete chunks.
 
-Every failure is a :class:`BagError` whose message says what is wrong with the
-file in words (empty, not MCAP, another profile, truncated and how much is
-recoverable) -- callers print it, never a traceback.
+Every failure is a :class:`BagError` whose message says in words what is wrong with the
+file (empty, not MCAP, another profile, truncated and how much is recoverable).
 """
 
 from __future__ import annotations
 
-import io
 import os
 import struct
 import zlib
@@ -23,19 +23,20 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, NamedTuple
 
+import yaml
 import zstandard
-from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
-from mcap.records import Channel, Chunk, Footer, Header, Message, Metadata, Schema, Statistics
-from mcap.stream_reader import breakup_chunk
+from mcap.records import Channel, Chunk, DataEnd, Footer, Header, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader, breakup_chunk
 
-from .writer import DEFAULT_CHUNK_SIZE, BagError, BagWriter
+from .writer import BagError, BagWriter
 
 __all__ = [
     "BagError",
     "RawMessage",
+    "ScanResult",
     "TruncatedBagError",
     "bag_info",
     "format_info",
@@ -45,34 +46,19 @@ __all__ = [
 ]
 
 _MAGIC = b"\x89MCAP0\r\n"
-# What a torn or corrupted record raises while being parsed: CRC mismatches are
-# ValueErrors, zstd raises ZstdError, lz4 RuntimeError, short reads EndOfFile (McapError).
+# What a torn or corrupt record raises in mcap: CRC mismatches are ValueErrors, zstd raises
+# ZstdError, lz4 RuntimeError, short reads EndOfFile (McapError) or struct.error.
 _DECODE_ERRORS = (
     McapError,
     ValueError,
     struct.error,
-    UnicodeDecodeError,
     zlib.error,
     zstandard.ZstdError,
     RuntimeError,
     EOFError,
 )
-_FOOTER_LENGTH = 1 + 8 + 8 + 8 + 4  # opcode + length + summary_start + offset_start + crc
+_EVENT = "/_service_event"
 PathLike = str | os.PathLike
-
-
-class TruncatedBagError(BagError):
-    """The file has no footer (the writer died); ``scan`` says what survived.
-
-    Attributes
-    ----------
-    scan : ScanResult
-        What a linear scan of the file found (complete chunks, messages, ...).
-    """
-
-    def __init__(self, message: str, scan_result: ScanResult):
-        super().__init__(message)
-        self.scan = scan_result
 
 
 class RawMessage(NamedTuple):
@@ -90,22 +76,9 @@ class RawMessage(NamedTuple):
 class ScanResult:
     """What a linear scan of an MCAP file found.
 
-    Attributes
-    ----------
-    size : int
-        File size in bytes.
-    header : Header or None
-        The Header record.
-    complete : bool
-        The Footer and closing magic were found.
-    chunks : int
-        Complete, intact chunks.
-    messages : int
-        Messages in those chunks (plus unchunked ones).
-    valid_until : int
-        Offset after the last complete record of the data section.
-    stop_reason : str
-        Why the scan stopped before a Footer (empty when complete).
+    ``complete``: footer and closing magic found; ``chunks`` / ``messages``: complete chunks
+    and the messages in them; ``valid_until``: offset after the last complete record of the
+    data section; ``stop_reason``: why the scan stopped before a footer.
     """
 
     size: int
@@ -113,7 +86,7 @@ class ScanResult:
     complete: bool = False
     chunks: int = 0
     messages: int = 0
-    valid_until: int = 0
+    valid_until: int = len(_MAGIC)
     stop_reason: str = ""
     schemas: dict[int, Schema] = field(default_factory=dict)
     channels: dict[int, Channel] = field(default_factory=dict)
@@ -123,9 +96,13 @@ class ScanResult:
     end_ns: int | None = None
 
 
-# --------------------------------------------------------------------------------------
-# Checks shared by every entry point
-# --------------------------------------------------------------------------------------
+class TruncatedBagError(BagError):
+    """The file has no footer (the writer died); ``scan`` (a :class:`ScanResult`) says what
+    survived."""
+
+    def __init__(self, message: str, scan_result: ScanResult):
+        super().__init__(message)
+        self.scan = scan_result
 
 
 def _check_file(path: Path) -> int:
@@ -136,27 +113,19 @@ def _check_file(path: Path) -> int:
         raise BagError(f"{path} is a directory; give the .mcap file inside it")
     size = path.stat().st_size
     if size == 0:
-        raise BagError(
-            f"{path} is empty (0 bytes): the recorder wrote nothing, "
-            "there is nothing to read or recover"
-        )
+        raise BagError(f"{path} is empty (0 bytes): the recorder wrote nothing, nothing to read")
     with open(path, "rb") as handle:
         start = handle.read(len(_MAGIC))
-    if start != _MAGIC[: len(start)] or len(start) < len(_MAGIC):
-        if start == _MAGIC[: len(start)]:
+    if start != _MAGIC:
+        if _MAGIC.startswith(start):
             raise BagError(
                 f"{path} is truncated inside the MCAP magic ({size} bytes): nothing to recover"
             )
-        raise BagError(
-            f"{path} is not an MCAP file (it starts with {start!r}, "
-            f"an MCAP file starts with {_MAGIC!r})"
-        )
+        raise BagError(f"{path} is not an MCAP file (it starts with {start!r}, not {_MAGIC!r})")
     return size
 
 
-def _check_profile(path: Path, header: Header | None) -> None:
-    if header is None:
-        raise BagError(f"{path} has no MCAP Header record: not a valid MCAP file")
+def _check_profile(path: Path, header: Header) -> None:
     if header.profile != "ros2":
         shown = f"profile {header.profile!r}" if header.profile else "no profile"
         raise BagError(
@@ -165,304 +134,235 @@ def _check_profile(path: Path, header: Header | None) -> None:
         )
 
 
-def _has_footer(path: Path, size: int) -> bool:
-    if size < 2 * len(_MAGIC) + _FOOTER_LENGTH:
-        return False
+def _stop_reason(handle: Any, offset: int, size: int, err: Exception) -> str:
+    # Only to word the message: the opcode and length of the record that failed.
+    handle.seek(offset)
+    head = handle.read(9)
+    if len(head) < 9:
+        return (
+            "the file ends without a footer"
+            if not head
+            else f"the file ends inside a record header at byte {offset}"
+        )
+    opcode, length = struct.unpack("<BQ", head)
+    if offset + 9 + length > size:
+        name = next((o.name for o in Opcode if o == opcode), opcode)
+        present = size - offset - 9
+        return f"the last {name} record at byte {offset} is cut off ({present} of {length} bytes)"
+    return f"the record at byte {offset} is corrupt ({type(err).__name__}: {err})"
+
+
+def _records(path: Path, result: ScanResult) -> Iterator[Any]:
+    """Yield the data-section records of ``path`` (chunks expanded) while filling ``result``."""
     with open(path, "rb") as handle:
-        handle.seek(size - len(_MAGIC) - _FOOTER_LENGTH)
-        tail = handle.read()
-    return tail[-len(_MAGIC) :] == _MAGIC and tail[0] == Opcode.FOOTER
-
-
-def _parse(cls, body: bytes, length: int = 0):
-    stream = ReadDataStream(io.BytesIO(body))
-    return cls.read(stream, length) if cls is Message else cls.read(stream)
-
-
-# --------------------------------------------------------------------------------------
-# Linear scan (works on truncated files)
-# --------------------------------------------------------------------------------------
+        records = StreamReader(handle, emit_chunks=True, validate_crcs=True).records
+        offset, data_section = len(_MAGIC), True
+        while True:
+            try:
+                record = next(records)
+                # a torn chunk fails here (decompression or CRC) and is not counted
+                items = (
+                    breakup_chunk(record, validate_crc=True)
+                    if isinstance(record, Chunk)
+                    else [record]
+                )
+            except StopIteration:
+                break
+            except _DECODE_ERRORS as err:
+                if result.complete:
+                    result.complete = False
+                    result.stop_reason = "the footer is not followed by the closing magic"
+                    return
+                if result.header is None:
+                    raise BagError(
+                        f"{path} is truncated before its MCAP Header record: nothing to recover"
+                    ) from None
+                result.stop_reason = _stop_reason(handle, offset, result.size, err)
+                return
+            offset = handle.tell()
+            if result.header is None and not isinstance(record, Header):
+                raise BagError(f"{path} does not start with an MCAP Header record")
+            if isinstance(record, Header):
+                _check_profile(path, record)
+                result.header = record
+            elif isinstance(record, Footer):
+                result.complete = True
+            elif isinstance(record, DataEnd):
+                data_section, result.valid_until = False, offset
+            elif data_section:
+                result.valid_until = offset
+                result.chunks += isinstance(record, Chunk)
+                for item in items:
+                    if isinstance(item, Schema):
+                        result.schemas[item.id] = item
+                    elif isinstance(item, Channel):
+                        result.channels[item.id] = item
+                    elif isinstance(item, Metadata):
+                        result.metadata.append(item)
+                    elif isinstance(item, Message):
+                        result.messages += 1
+                        counts = result.channel_counts
+                        counts[item.channel_id] = counts.get(item.channel_id, 0) + 1
+                        t = item.log_time
+                        result.start_ns = t if result.start_ns is None else min(result.start_ns, t)
+                        result.end_ns = t if result.end_ns is None else max(result.end_ns, t)
+                    yield item
 
 
 def scan(path: PathLike, on_record: Callable[[Any], None] | None = None) -> ScanResult:
-    """Walk an MCAP file record by record, stopping at the first incomplete one.
+    """Read an MCAP file record by record up to its first incomplete or corrupt record.
 
-    Parameters
-    ----------
-    path : path-like
-        The file.
-    on_record : callable, optional
-        Called with every Schema, Channel, Message (in file order, chunk
-        contents expanded) and Metadata record of the data section.
-
-    Returns
-    -------
-    ScanResult
-
-    Raises
-    ------
-    BagError
-        For files that are empty, not MCAP at all, or not ROS 2 bags.
+    ``on_record`` is called with every Schema, Channel, Message and Metadata record of the
+    data section, in file order. Raises :class:`BagError` for files that are empty, not
+    MCAP or not ROS 2 bags.
     """
     path = Path(path)
-    result = ScanResult(size=_check_file(path), valid_until=len(_MAGIC))
-    for record in _walk(path, result):
+    result = ScanResult(size=_check_file(path))
+    for record in _records(path, result):
         if on_record is not None:
             on_record(record)
     return result
 
 
-def _walk(path: Path, result: ScanResult) -> Iterator[Any]:
-    """Yield the data-section records of ``path`` while filling ``result``."""
-    size = result.size
-    in_data_section = True
-
-    def account(record):
-        if isinstance(record, Schema):
-            result.schemas[record.id] = record
-        elif isinstance(record, Channel):
-            result.channels[record.id] = record
-        elif isinstance(record, Message):
-            result.messages += 1
-            result.channel_counts[record.channel_id] = (
-                result.channel_counts.get(record.channel_id, 0) + 1
-            )
-            t = record.log_time
-            result.start_ns = t if result.start_ns is None else min(result.start_ns, t)
-            result.end_ns = t if result.end_ns is None else max(result.end_ns, t)
-        elif isinstance(record, Metadata):
-            result.metadata.append(record)
-        return record
-
-    with open(path, "rb") as handle:
-        handle.seek(len(_MAGIC))
-        offset = len(_MAGIC)
-        while True:
-            head = handle.read(9)
-            if len(head) < 9:
-                result.stop_reason = (
-                    "the file ends without a footer"
-                    if not head
-                    else f"the file ends inside a record header at byte {offset}"
-                )
-                break
-            opcode, length = struct.unpack("<BQ", head)
-            if length > size - offset - 9:
-                name = Opcode(opcode).name if opcode in Opcode._value2member_map_ else opcode
-                result.stop_reason = (
-                    f"the last {name} record at byte {offset} is cut off "
-                    f"({size - offset - 9} of {length} bytes present)"
-                )
-                break
-            body = handle.read(length)
-            records: list[Any] = []
-            try:
-                if opcode == Opcode.HEADER:
-                    result.header = _parse(Header, body)
-                    _check_profile(path, result.header)
-                elif result.header is None:
-                    raise BagError(f"{path} does not start with an MCAP Header record")
-                elif opcode == Opcode.FOOTER:
-                    _parse(Footer, body)
-                    if handle.read(len(_MAGIC)) == _MAGIC:
-                        result.complete = True
-                    else:
-                        result.stop_reason = "the footer is not followed by the closing magic"
-                    break
-                elif opcode == Opcode.DATA_END:
-                    in_data_section = False
-                elif not in_data_section:
-                    pass  # summary section: repeats what the data section already held
-                elif opcode == Opcode.CHUNK:
-                    # Decompress and check the CRC before counting: a torn chunk is lost.
-                    records = breakup_chunk(_parse(Chunk, body), validate_crc=True)
-                    result.chunks += 1
-                elif opcode == Opcode.SCHEMA:
-                    records = [_parse(Schema, body)]
-                elif opcode == Opcode.CHANNEL:
-                    records = [_parse(Channel, body)]
-                elif opcode == Opcode.MESSAGE:
-                    records = [_parse(Message, body, length)]
-                elif opcode == Opcode.METADATA:
-                    records = [_parse(Metadata, body)]
-            except BagError:
-                raise
-            except _DECODE_ERRORS as err:
-                result.stop_reason = (
-                    f"the record at byte {offset} is corrupt ({type(err).__name__}: {err})"
-                )
-                break
-            offset += 9 + length
-            if in_data_section or opcode == Opcode.DATA_END:
-                result.valid_until = offset
-            for record in records:
-                yield account(record)
-    if result.header is None:
-        raise BagError(f"{path} is truncated before its MCAP Header record: nothing to recover")
-
-
-def _truncation_message(path: Path, result: ScanResult) -> str:
-    lost = result.size - result.valid_until
-    return (
-        f"{path} is truncated: {result.stop_reason} (the recorder was probably killed "
-        f"before it could finish the file). {result.chunks} complete chunk(s) with "
-        f"{result.messages} message(s) on {len(result.channel_counts)} topic(s) can be "
-        f"recovered; the last {lost} byte(s) are lost. Repair it with "
-        f"`bag recover {path} <new.mcap>`."
+def _truncated(path: Path) -> TruncatedBagError | BagError:
+    result = scan(path)
+    if result.complete:  # a footer exists, but bytes follow the closing magic
+        return BagError(f"{path} has data after its MCAP footer; rewrite it with `bag recover`")
+    return TruncatedBagError(
+        f"{path} is truncated: {result.stop_reason} (the recorder was probably killed before "
+        f"it could finish the file). {result.chunks} complete chunk(s) with {result.messages} "
+        f"message(s) on {len(result.channel_counts)} topic(s) can be recovered; the last "
+        f"{result.size - result.valid_until} byte(s) are lost. Repair it with "
+        f"`bag recover {path} <new.mcap>`.",
+        result,
     )
 
 
-# --------------------------------------------------------------------------------------
-# Complete files: summary fast path
-# --------------------------------------------------------------------------------------
-
-
-def _open_complete(path: Path):
-    """Return (size, reader, header, summary, open handle) of a finished file, else raise."""
+def _open_complete(path: Path) -> tuple[int, SeekingReader, Any, Any]:
+    """Return (size, reader, summary, open handle) of a finished bag, else raise."""
     size = _check_file(path)
-    if not _has_footer(path, size):
-        result = scan(path)
-        if result.complete:  # a footer exists, but bytes follow the closing magic
-            raise BagError(f"{path} has data after its MCAP footer; rewrite it with `bag recover`")
-        raise TruncatedBagError(_truncation_message(path, result), result)
+    with open(path, "rb") as handle:
+        handle.seek(max(0, size - len(_MAGIC)))
+        finished = size > 2 * len(_MAGIC) and handle.read() == _MAGIC
+    if not finished:
+        raise _truncated(path)
     handle = open(path, "rb")
     try:
         reader = SeekingReader(handle, validate_crcs=True)
-        header = reader.get_header()
-        _check_profile(path, header)
-        summary = reader.get_summary()
+        _check_profile(path, reader.get_header())
+        return size, reader, reader.get_summary(), handle
     except BagError:
         handle.close()
         raise
     except _DECODE_ERRORS as err:
         handle.close()
         raise BagError(
-            f"{path} has an unreadable MCAP summary ({err}); try `bag recover` to rebuild it"
+            f"{path} has an unreadable MCAP summary ({err}); try `bag recover`"
         ) from None
-    return size, reader, header, summary, handle
 
 
-def _yaml_load(text: str) -> Any:
-    import yaml
-
+def _yaml(text: str) -> Any:
     try:
-        return yaml.safe_load(text)
+        return yaml.safe_load(text) if text else None
     except yaml.YAMLError:
         return None
-
-
-def _topic_entry(channel: Channel, schema: Schema | None, count: int) -> dict[str, Any]:
-    qos_text = channel.metadata.get("offered_qos_profiles", "")
-    qos = _yaml_load(qos_text) if qos_text else []
-    return {
-        "name": channel.topic,
-        "type": schema.name if schema is not None else "",
-        "count": count,
-        "serialization_format": channel.message_encoding,
-        "offered_qos_profiles": qos if isinstance(qos, list) else [],
-        "type_hash": channel.metadata.get("topic_type_hash", ""),
-        "schema_encoding": schema.encoding if schema is not None else "",
-    }
 
 
 def bag_info(path: PathLike) -> dict[str, Any]:
     """Describe a bag like ``ros2 bag info`` does.
 
-    Parameters
-    ----------
-    path : path-like
-        A ``.mcap`` file written with the ``ros2`` profile.
-
     Returns
     -------
     dict
-        ``path``, ``size`` (bytes), ``storage_identifier``, ``profile``,
-        ``library``, ``message_count``, ``start_ns``, ``end_ns``,
-        ``duration_ns``, ``duration_s``, ``chunk_count``, ``compression``
-        (list), ``topics`` (list of dicts: ``name``, ``type``, ``count``,
-        ``serialization_format``, ``offered_qos_profiles``, ``type_hash``,
-        ``schema_encoding``; sorted by name), ``types`` (sorted list),
-        ``services`` (service names recorded through ``/_service_event``
-        topics), ``metadata`` (MCAP Metadata records by name),
-        ``rosbag2_metadata`` (the parsed ``serialized_metadata`` or None) and
-        ``ros_distro``.
+        ``path``, ``size`` (bytes), ``storage_identifier``, ``profile``, ``library``,
+        ``message_count``, ``start_ns``, ``end_ns``, ``duration_ns``, ``duration_s``,
+        ``chunk_count``, ``compression`` (list), ``topics`` (dicts ``name``, ``type``,
+        ``count``, ``serialization_format``, ``offered_qos_profiles``, ``type_hash``,
+        ``schema_encoding``; by name), ``types``, ``services`` (recorded through
+        ``/_service_event`` topics), ``metadata`` (MCAP Metadata records by name),
+        ``rosbag2_metadata`` (parsed ``serialized_metadata`` or None), ``ros_distro``.
 
     Raises
     ------
     BagError
-        Missing, empty, non-MCAP or non-ROS 2 file; :class:`TruncatedBagError`
-        (a BagError) for a file without footer, saying what can be recovered.
+        Missing, empty, non-MCAP or non-ROS 2 file; :class:`TruncatedBagError` for a file
+        without footer, saying what can be recovered.
     """
     path = Path(path)
-    size, reader, header, summary, handle = _open_complete(path)
-    try:
-        metadata: dict[str, dict[str, str]] = {}
+    size, reader, summary, handle = _open_complete(path)
+    with handle:
         try:
-            for record in reader.iter_metadata():
-                metadata[record.name] = dict(record.metadata)
+            header = reader.get_header()
+            metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
         except _DECODE_ERRORS as err:
             raise BagError(f"{path}: a metadata record is unreadable ({err})") from None
-        if summary is None or summary.statistics is None:
-            # A writer without summary/statistics: count by scanning (ros2 bag info would fail).
-            result = scan(path)
-            schemas, channels = result.schemas, result.channels
-            counts = result.channel_counts
-            message_count, start, end = result.messages, result.start_ns, result.end_ns
-            chunk_count = result.chunks
-            compression = []
-        else:
-            stats: Statistics = summary.statistics
-            schemas, channels = summary.schemas, summary.channels
-            counts = dict(stats.channel_message_counts)
-            message_count = stats.message_count
-            start = stats.message_start_time if message_count else None
-            end = stats.message_end_time if message_count else None
-            chunk_count = stats.chunk_count
-            compression = sorted({c.compression or "none" for c in summary.chunk_indexes})
-    finally:
-        handle.close()
-    topics = [
-        _topic_entry(ch, schemas.get(ch.schema_id), counts.get(ch.id, 0))
-        for ch in channels.values()
-    ]
+    if summary is None or summary.statistics is None:  # another writer: count by scanning
+        found = scan(path)
+        schemas, channels, counts = found.schemas, found.channels, found.channel_counts
+        count, start, end, chunks, compression = (
+            found.messages,
+            found.start_ns,
+            found.end_ns,
+            found.chunks,
+            [],
+        )
+    else:
+        stats = summary.statistics
+        schemas, channels, counts = summary.schemas, summary.channels, stats.channel_message_counts
+        count, chunks = stats.message_count, stats.chunk_count
+        start, end = (stats.message_start_time, stats.message_end_time) if count else (None, None)
+        compression = sorted({c.compression or "none" for c in summary.chunk_indexes})
+    topics = []
+    for channel in channels.values():
+        schema = schemas.get(channel.schema_id)
+        qos = _yaml(channel.metadata.get("offered_qos_profiles", ""))
+        topics.append(
+            {
+                "name": channel.topic,
+                "type": schema.name if schema else "",
+                "count": counts.get(channel.id, 0),
+                "serialization_format": channel.message_encoding,
+                "offered_qos_profiles": qos if isinstance(qos, list) else [],
+                "type_hash": channel.metadata.get("topic_type_hash", ""),
+                "schema_encoding": schema.encoding if schema else "",
+            }
+        )
     topics.sort(key=lambda t: t["name"])
-    rosbag2 = None
-    if "rosbag2" in metadata and "serialized_metadata" in metadata["rosbag2"]:
-        loaded = _yaml_load(metadata["rosbag2"]["serialized_metadata"])
-        rosbag2 = loaded if isinstance(loaded, dict) else None
-    duration = (end - start) if start is not None else 0
-    suffix = "/_service_event"
+    rosbag2 = _yaml(metadata.get("rosbag2", {}).get("serialized_metadata", ""))
+    rosbag2 = rosbag2 if isinstance(rosbag2, dict) else None
+    duration = 0 if start is None else end - start
     return {
         "path": str(path),
         "size": size,
         "storage_identifier": "mcap",
         "profile": header.profile,
         "library": header.library,
-        "message_count": message_count,
+        "message_count": count,
         "start_ns": start,
         "end_ns": end,
         "duration_ns": duration,
         "duration_s": duration / 1e9,
-        "chunk_count": chunk_count,
+        "chunk_count": chunks,
         "compression": compression,
         "topics": topics,
         "types": sorted({t["type"] for t in topics if t["type"]}),
         "services": sorted(
-            t["name"][: -len(suffix)] for t in topics if t["name"].endswith(suffix)
+            t["name"][: -len(_EVENT)] for t in topics if t["name"].endswith(_EVENT)
         ),
         "metadata": metadata,
         "rosbag2_metadata": rosbag2,
-        "ros_distro": (rosbag2 or {}).get("ros_distro", "")
-        or metadata.get("rosbag2", {}).get("ROS_DISTRO", ""),
+        "ros_distro": (rosbag2 or {}).get("ros_distro", ""),
     }
 
 
 def _human_size(size: float) -> str:
-    for unit in ("B", "KiB", "MiB", "GiB"):
-        if size < 1024 or unit == "GiB":
-            return f"{size:.1f} {unit}" if unit != "B" else f"{int(size)} B"
+    if size < 1024:
+        return f"{int(size)} B"
+    for unit in ("KiB", "MiB", "GiB"):
         size /= 1024
-    return f"{size:.1f} TiB"
+        if size < 1024 or unit == "GiB":
+            return f"{size:.1f} {unit}"
+    raise AssertionError("unreachable")
 
 
 def _stamp(ns: int | None) -> str:
@@ -486,132 +386,83 @@ def format_info(info: dict[str, Any]) -> str:
         f"Messages:          {info['message_count']}",
         f"Chunks:            {info['chunk_count']} ({', '.join(info['compression']) or '-'})",
     ]
-    regular = [t for t in info["topics"] if not t["name"].endswith("/_service_event")]
-    services = [t for t in info["topics"] if t["name"].endswith("/_service_event")]
-    for index, topic in enumerate(regular):
-        lead = "Topic information: " if index == 0 else pad
+    regular = [t for t in info["topics"] if not t["name"].endswith(_EVENT)]
+    services = [t for t in info["topics"] if t["name"].endswith(_EVENT)]
+    for i, t in enumerate(regular):
         lines.append(
-            f"{lead}Topic: {topic['name']} | Type: {topic['type']} | "
-            f"Count: {topic['count']} | Serialization Format: "
-            f"{topic['serialization_format']}"
+            f"{'Topic information: ' if i == 0 else pad}Topic: {t['name']} | Type: {t['type']} | "
+            f"Count: {t['count']} | Serialization Format: {t['serialization_format']}"
         )
     if not regular:
         lines.append("Topic information: ")
     lines.append(f"Services:          {len(services)}")
-    for index, topic in enumerate(services):
-        lead = "Service information: " if index == 0 else pad + "  "
-        name = topic["name"][: -len("/_service_event")]
-        kind = (
-            topic["type"][: -len("_Event")] if topic["type"].endswith("_Event") else topic["type"]
-        )
+    for i, t in enumerate(services):
+        kind = t["type"][: -len("_Event")] if t["type"].endswith("_Event") else t["type"]
         lines.append(
-            f"{lead}Service: {name} | Type: {kind} | Event Count: {topic['count']} | "
-            f"Serialization Format: {topic['serialization_format']}"
+            f"{'Service information: ' if i == 0 else pad + '  '}"
+            f"Service: {t['name'][: -len(_EVENT)]} | Type: {kind} | Event Count: {t['count']} | "
+            f"Serialization Format: {t['serialization_format']}"
         )
     return "\n".join(lines)
-
-
-# --------------------------------------------------------------------------------------
-# Messages
-# --------------------------------------------------------------------------------------
 
 
 def iter_raw(
     path: PathLike, topics: Iterable[str] | None = None, allow_truncated: bool = False
 ) -> Iterator[RawMessage]:
-    """Yield the recorded messages of a bag as raw CDR bytes.
+    """Yield the messages of a bag as raw CDR, in log-time order (file order if truncated).
 
-    Parameters
-    ----------
-    path : path-like
-        The bag.
-    topics : iterable of str, optional
-        Only these topics (default: all).
-    allow_truncated : bool, optional
-        Read a truncated file up to its last complete chunk (file order)
-        instead of raising :class:`TruncatedBagError`.
-
-    Yields
-    ------
-    RawMessage
-        In log-time order for finished files.
+    ``allow_truncated`` reads a truncated file up to its last complete chunk instead of
+    raising :class:`TruncatedBagError`.
     """
     path = Path(path)
-    wanted = set(topics) if topics is not None else None
+    wanted = None if topics is None else set(topics)
     try:
-        size, reader, header, summary, handle = _open_complete(path)
+        _size, reader, _summary, handle = _open_complete(path)
     except TruncatedBagError:
         if not allow_truncated:
             raise
-        yield from _iter_truncated(path, wanted)
-        return
-    try:
-        try:
-            for schema, channel, message in reader.iter_messages(
-                topics=sorted(wanted) if wanted is not None else None, log_time_order=True
+        result = ScanResult(size=_check_file(path))
+        for record in _records(path, result):
+            channel = result.channels.get(getattr(record, "channel_id", -1))
+            if (
+                isinstance(record, Message)
+                and channel
+                and (wanted is None or channel.topic in wanted)
             ):
+                schema = result.schemas.get(channel.schema_id)
                 yield RawMessage(
                     channel.topic,
                     schema.name if schema else "",
-                    message.data,
-                    message.log_time,
-                    message.publish_time,
-                    message.sequence,
+                    record.data,
+                    record.log_time,
+                    record.publish_time,
+                    record.sequence,
+                )
+        return
+    with handle:
+        try:
+            selected = None if wanted is None else sorted(wanted)
+            for schema, channel, m in reader.iter_messages(topics=selected, log_time_order=True):
+                name = schema.name if schema else ""
+                yield RawMessage(
+                    channel.topic, name, m.data, m.log_time, m.publish_time, m.sequence
                 )
         except _DECODE_ERRORS as err:
             raise BagError(f"{path}: a chunk is unreadable ({err}); try `bag recover`") from None
-    finally:
-        handle.close()
-
-
-def _iter_truncated(path: Path, wanted: set | None) -> Iterator[RawMessage]:
-    result = ScanResult(size=_check_file(path), valid_until=len(_MAGIC))
-    for record in _walk(path, result):
-        if not isinstance(record, Message):
-            continue
-        channel = result.channels.get(record.channel_id)
-        if channel is None or (wanted is not None and channel.topic not in wanted):
-            continue
-        schema = result.schemas.get(channel.schema_id)
-        yield RawMessage(
-            channel.topic,
-            schema.name if schema else "",
-            record.data,
-            record.log_time,
-            record.publish_time,
-            record.sequence,
-        )
-
-
-# --------------------------------------------------------------------------------------
-# Repair
-# --------------------------------------------------------------------------------------
 
 
 def recover(src: PathLike, dst: PathLike, overwrite: bool = False) -> dict[str, Any]:
     """Rewrite ``src`` (typically truncated) into a valid, finished bag at ``dst``.
 
-    Everything in the complete chunks is kept: schemas and channel metadata as
-    recorded, messages with their times and sequence numbers, extra metadata
-    records.  A fresh ``rosbag2`` metadata record and summary are written.
-
-    Parameters
-    ----------
-    src, dst : path-like
-        Input and output files (must differ).
-    overwrite : bool, optional
-        Replace an existing ``dst``.
+    Everything in the complete chunks is kept: schemas and channel metadata as recorded,
+    messages with their times and sequence numbers, the other metadata records (the
+    ``rosbag2`` one is rebuilt, keeping its ``custom_data`` and ``ros_distro``).
 
     Returns
     -------
     dict
-        ``src``, ``dst``, ``truncated`` (bool), ``reason``, ``messages``,
-        ``chunks``, ``topics`` (name -> count), ``lost_bytes``.
-
-    Raises
-    ------
-    BagError
-        If ``src`` is empty, not MCAP or not a ROS 2 bag, or ``dst`` exists.
+        ``src``, ``dst``, ``truncated``, ``reason``, ``messages``, ``chunks``, ``topics``
+        (name -> count), ``lost_bytes``.
     """
     src, dst = Path(src), Path(dst)
     if src.resolve() == dst.resolve():
@@ -620,80 +471,61 @@ def recover(src: PathLike, dst: PathLike, overwrite: bool = False) -> dict[str, 
         raise BagError(f"{dst} already exists; choose another output or pass overwrite")
     _check_file(src)
     temp = dst.with_name(dst.name + ".partial")
-    if temp.exists():
-        temp.unlink()
-    writer = BagWriter(temp, chunk_size=DEFAULT_CHUNK_SIZE, flush_interval=0)
+    writer = BagWriter(temp, flush_interval=0, overwrite=True)
     channels: dict[int, Channel] = {}
     schemas: dict[int, Schema] = {}
-    registered: dict[int, str] = {}
     counts: dict[str, int] = {}
 
-    def on_record(record):
+    def add(channel: Channel) -> str:
+        if channel.topic not in counts:
+            schema = schemas.get(channel.schema_id)
+            if schema is None:
+                raise BagError(
+                    f"{src}: topic {channel.topic} has no schema record; not a rosbag2 bag"
+                )
+            meta = channel.metadata
+            writer.add_topic(
+                channel.topic,
+                schema.name,
+                meta.get("offered_qos_profiles", ""),
+                meta.get("topic_type_hash", ""),
+                (schema.encoding, schema.data),
+            )
+            counts[channel.topic] = 0
+        return channel.topic
+
+    def on_record(record: Any) -> None:
         if isinstance(record, Schema):
             schemas[record.id] = record
         elif isinstance(record, Channel):
             channels[record.id] = record
-        elif isinstance(record, Metadata):
-            if record.name == "rosbag2":
-                # Keep what the old bag said about itself; counts are rebuilt from the data.
-                old = _yaml_load(record.metadata.get("serialized_metadata", "")) or {}
-                if isinstance(old, dict):
-                    writer.update_metadata(
-                        custom_data=old.get("custom_data") or None,
-                        ros_distro=old.get("ros_distro") or None,
-                    )
-            else:
-                writer.add_metadata(record.name, record.metadata)
-        elif isinstance(record, Message):
-            channel = channels.get(record.channel_id)
-            if channel is None:
-                return  # a message whose channel record was lost cannot be decoded
-            topic = registered.get(channel.id)
-            if topic is None:
-                schema = schemas.get(channel.schema_id)
-                if schema is None:
-                    raise BagError(
-                        f"{src}: topic {channel.topic} has no schema record; "
-                        "it is not a rosbag2-style bag"
-                    )
-                writer.add_topic(
-                    channel.topic,
-                    schema.name,
-                    channel.metadata.get("offered_qos_profiles", ""),
-                    channel.metadata.get("topic_type_hash", ""),
-                    schema=(schema.encoding, schema.data),
+        elif isinstance(record, Metadata) and record.name == "rosbag2":
+            old = _yaml(record.metadata.get("serialized_metadata", "")) or {}
+            if isinstance(old, dict):  # the counts are rebuilt from the data
+                writer.update_metadata(
+                    old.get("custom_data") or None, old.get("ros_distro") or None
                 )
-                topic = registered[channel.id] = channel.topic
+        elif isinstance(record, Metadata):
+            writer.add_metadata(record.name, record.metadata)
+        elif isinstance(record, Message) and record.channel_id in channels:
+            channel = channels[record.channel_id]
+            topic = add(channel)
+            name = schemas[channel.schema_id].name
             writer.write(
-                topic,
-                schemas[channel.schema_id].name,
-                record.data,
-                record.log_time,
-                record.publish_time,
-                record.sequence,
+                topic, name, record.data, record.log_time, record.publish_time, record.sequence
             )
-            counts[topic] = counts.get(topic, 0) + 1
+            counts[topic] += 1
 
     try:
         result = scan(src, on_record)
-        # Channels that never got a message are still part of the recording.
-        for channel in channels.values():
-            if channel.id not in registered and channel.schema_id in schemas:
-                schema = schemas[channel.schema_id]
-                writer.add_topic(
-                    channel.topic,
-                    schema.name,
-                    channel.metadata.get("offered_qos_profiles", ""),
-                    channel.metadata.get("topic_type_hash", ""),
-                    schema=(schema.encoding, schema.data),
-                )
-                counts.setdefault(channel.topic, 0)
+        for channel in channels.values():  # topics without a message belong to the recording
+            if channel.schema_id in schemas:
+                add(channel)
         writer.close()
         os.replace(temp, dst)
     except BaseException:
         writer.abort()
-        if temp.exists():
-            temp.unlink()
+        temp.unlink(missing_ok=True)
         raise
     return {
         "src": str(src),

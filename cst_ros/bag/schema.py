@@ -1,31 +1,16 @@
-"""Message schemas for MCAP bags, built the way rosbag2 builds them.
+"""Message definitions and type hashes of the installed ROS 2 interfaces, for MCAP schemas.
 
-rosbag2 (``rosbag2_cpp/message_definitions/local_message_definition_source.cpp``)
-stores, per type, the ``.msg`` text of the type followed, for every
-dependency, by ``"\\n" + "=" * 80 + "\\nMSG: <dep>\\n" + <dep .msg text>``.
-Dependencies are found with a regular expression over the raw ``.msg`` text,
-kept in a sorted set per file, expanded depth first and de-duplicated over the
-whole definition; the ``<dep>`` label is the name exactly as written in the
-field (``std_msgs/Header``, or ``<pkg>/<Type>`` for a bare ``Type``).  When a
-``.msg`` (or any dependency's ``.msg``) is missing, rosbag2 falls back to the
-same construction over ``.idl`` files, labelled ``IDL:`` and encoded
-``ros2idl``; this module does the same.
+The definitions come from a ``rosbags`` typestore filled from the installed ``.msg`` and
+``.srv`` files; ``generate_msgdef`` writes them in rosbag2's ``ros2msg`` layout (the type,
+then every dependency once after a line of 80 ``=`` and ``MSG: pkg/Type``). rosidl derives
+``_Request``, ``_Response`` and ``_Event`` from each ``.srv`` (service introspection topics
+carry ``_Event``); rosbags has no ``.srv`` parser, so the two halves are parsed as ``.msg``
+text and ``_Event`` is given rosidl's members. rosbags names service types
+``pkg/srv/msg/Name``; the schema text spells them ``pkg/Name`` as rosbag2 does.
 
-rosbag2 finds no ``.msg`` for the service and action types that rosidl
-derives (``pkg/srv/Name_Request``, ``_Response``, ``_Event``, action goal,
-result, feedback and their services) and leaves their schema empty.  Those
-types are what service introspection (``<service>/_service_event``) and action
-topics carry, so here they are rebuilt as ``ros2msg`` text from the ``.srv`` /
-``.action`` file and from the member lists rosidl uses
-(``rosidl_parser.definition.Service`` / ``Action``); every other reader of the
-``ros2msg`` encoding (Foxglove, ``mcap_ros2``) can then decode them.
-
-Type hashes (``RIHS01_<sha256>``) come from the type-description ``.json``
-files that rosidl installs next to each interface.  They are the hashes the
-typesupport libraries were built with, so they equal what a publisher of the
-locally installed type announces on the graph; the recorder still prefers the
-hash it reads from the graph (``topic_type_hash``), as rosbag2 does, because
-that is the hash of the type the publisher actually uses.
+Type hashes (``RIHS01_...``) are read from the type-description ``.json`` files rosidl
+installs: rosbags' ``hash_rihs01`` matches them for messages but not for service types,
+whose ``pkg/srv/msg/`` name enters its hash.
 """
 
 from __future__ import annotations
@@ -34,367 +19,127 @@ import json
 import os
 import re
 import sys
-from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
+from typing import NamedTuple
 
-__all__ = [
-    "MessageDefinition",
-    "SchemaError",
-    "SEPARATOR",
-    "interface_file",
-    "message_definition",
-    "normalize_type_name",
-    "schema_text",
-    "share_dirs",
-    "type_hash",
-]
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+from rosbags.typesys.store import Typestore
 
-#: The 80-character line rosbag2 puts between the definitions of a schema.
-SEPARATOR = "=" * 80
+__all__ = ["MessageDefinition", "SchemaError", "message_definition", "schema_text", "type_hash"]
 
-# rosbag2's MSG_FIELD_TYPE_REGEX: the first word of every line that is followed
-# by whitespace (an optional ``[...]`` array suffix is skipped).  It runs over
-# the raw text, comments included, exactly like the C++ std::regex does.
-_MSG_FIELD_TYPE_RE = re.compile(r"(?:^|\n)\s*([a-zA-Z0-9_/]+)(?:\[[^\]]*\])?\s+")
-# rosbag2's IDL_FIELD_TYPE_REGEX: ``#include <pkg/msg/Type.idl>`` lines.
-_IDL_INCLUDE_RE = re.compile(r'(?:^|\n)#include\s+(?:"|<)([a-zA-Z0-9_/]+)\.idl(?:"|>)')
-# rosbag2's PRIMITIVE_TYPES (note: no ``wstring``; rosbag2 then falls back to IDL).
-_PRIMITIVES = frozenset(
-    {
-        "bool",
-        "byte",
-        "char",
-        "float32",
-        "float64",
-        "int8",
-        "uint8",
-        "int16",
-        "uint16",
-        "int32",
-        "uint32",
-        "int64",
-        "uint64",
-        "string",
-    }
-)
-_ROS_NAME = r"[a-zA-Z][a-zA-Z0-9_]*"
-_TWO_PART_RE = re.compile(rf"^({_ROS_NAME})/({_ROS_NAME})$")
-_THREE_PART_RE = re.compile(rf"^({_ROS_NAME})/({_ROS_NAME})/({_ROS_NAME})$")
-# rosbag2's ROSBAG2_CPP_LOCAL_MESSAGE_DEFINITION_SOURCE_MAX_RECURSION_DEPTH.
-_MAX_DEPTH = 50
-
-# Suffixes of the types rosidl derives from a .srv / .action file (rosidl_parser.definition).
-_SERVICE_SUFFIXES = ("_Request", "_Response", "_Event")
-_ACTION_SUFFIXES = (
-    "_SendGoal_Request",
-    "_SendGoal_Response",
-    "_SendGoal_Event",
-    "_GetResult_Request",
-    "_GetResult_Response",
-    "_GetResult_Event",
-    "_FeedbackMessage",
-    "_Goal",
-    "_Result",
-    "_Feedback",
-)
+_NAME = re.compile(r"^([a-zA-Z]\w*)/(?:(msg|srv)/)?([a-zA-Z]\w*)$")
+_SRV_NAME = re.compile(r"\b(\w+)/srv/(\w+)\b")
 
 
 class SchemaError(LookupError):
     """A type's definition could not be found or understood."""
 
 
-@dataclass(frozen=True)
-class MessageDefinition:
-    """Schema of one type as stored in an MCAP Schema record.
-
-    Attributes
-    ----------
-    type_name : str
-        Full type name, e.g. ``'sensor_msgs/msg/JointState'`` (the schema name).
-    encoding : str
-        ``'ros2msg'`` or ``'ros2idl'``.
-    text : str
-        Concatenated definition text (the schema data, UTF-8).
-    """
+class MessageDefinition(NamedTuple):
+    """Schema of one type as stored in an MCAP Schema record (name, encoding, text)."""
 
     type_name: str
     encoding: str
     text: str
 
 
-def share_dirs() -> list[Path]:
-    """Return the ``share`` directories searched for interface files.
+def _share_dirs() -> list[Path]:
+    # AMENT_PREFIX_PATH first (as ament_index searches), then where the PyPI ROS wheels live.
+    prefixes = [p for p in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if p]
+    shares = [Path(p) / "share" for p in [*prefixes, sys.prefix, sys.base_prefix]]
+    return list(dict.fromkeys(s for s in shares if s.is_dir()))
 
-    ``AMENT_PREFIX_PATH`` entries come first (as ament_index would search
-    them), then the running interpreter's prefix, where the PyPI ROS wheels
-    install their ``share/<pkg>`` trees.
-    """
-    prefixes: list[str] = []
-    for entry in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep):
-        if entry:
-            prefixes.append(entry)
-    prefixes.extend([sys.prefix, sys.base_prefix])
-    seen: set[Path] = set()
-    out: list[Path] = []
-    for prefix in prefixes:
-        share = Path(prefix) / "share"
-        if share.is_dir() and share not in seen:
-            seen.add(share)
-            out.append(share)
-    return out
+
+def _split_name(type_name: str) -> tuple[str, str, str]:
+    match = _NAME.match(type_name)
+    if match is None:
+        raise SchemaError(f"type name {type_name!r} is not of the form 'pkg/msg/Type'")
+    package, namespace, name = match.groups()
+    return package, namespace or "msg", name
 
 
 @cache
-def _package_share(package: str) -> Path | None:
-    for share in share_dirs():
-        candidate = share / package
-        if candidate.is_dir():
-            return candidate
-    return None
+def typestore() -> Typestore:
+    """A rosbags typestore with every message and service type installed here."""
+    types: dict = {}
 
+    def add(text: str, parse_as: str, key: str) -> None:
+        for name, fields in get_types_from_msg(text, parse_as).items():
+            types[key if name == parse_as else name] = fields
 
-def interface_file(package: str, namespace: str, name: str, ext: str) -> Path | None:
-    """Return ``share/<package>/<namespace>/<name>.<ext>`` if it is installed."""
-    share = _package_share(package)
-    if share is None:
-        return None
-    path = share / namespace / f"{name}.{ext}"
-    return path if path.is_file() else None
-
-
-def _read_text(path: Path) -> str:
-    # Bytes as installed: rosbag2 copies the file unmodified (no newline translation).
-    return path.read_bytes().decode("utf-8")
-
-
-def normalize_type_name(type_name: str) -> str:
-    """Return the three-part form of a type name (``pkg/Type`` -> ``pkg/msg/Type``).
-
-    Raises
-    ------
-    SchemaError
-        If the name is neither ``pkg/Type`` nor ``pkg/namespace/Type``.
-    """
-    match = _THREE_PART_RE.match(type_name)
-    if match:
-        return type_name
-    match = _TWO_PART_RE.match(type_name)
-    if match:
-        return f"{match.group(1)}/msg/{match.group(2)}"
-    raise SchemaError(f"type name {type_name!r} is not of the form 'pkg/msg/Type'")
-
-
-def _split_name(type_name: str) -> tuple[str, str | None, str]:
-    """Split ``pkg/ns/Type`` or ``pkg/Type`` into (pkg, ns or None, Type)."""
-    match = _THREE_PART_RE.match(type_name)
-    if match:
-        return match.group(1), match.group(2), match.group(3)
-    match = _TWO_PART_RE.match(type_name)
-    if match:
-        return match.group(1), None, match.group(2)
-    raise SchemaError(f"type name {type_name!r} is not of the form 'pkg/msg/Type'")
-
-
-def _split_sections(text: str, count: int) -> list[str]:
-    """Split .srv/.action text on lines that are exactly ``---`` (as rosidl_adapter does)."""
-    lines = text.splitlines()
-    cuts = [i for i, line in enumerate(lines) if line == "---"]
-    if len(cuts) != count - 1:
-        raise SchemaError(f'expected {count - 1} "---" separator line(s), found {len(cuts)}')
-    sections = []
-    start = 0
-    for cut in cuts + [len(lines)]:
-        sections.append("\n".join(lines[start:cut]) + "\n")
-        start = cut + 1
-    return sections
-
-
-def _event_text(package: str, service: str) -> str:
-    # rosidl_parser.definition.Service.event_message
-    return (
-        "service_msgs/ServiceEventInfo info\n"
-        f"{package}/{service}_Request[<=1] request\n"
-        f"{package}/{service}_Response[<=1] response\n"
-    )
-
-
-def _derived_text(package: str, namespace: str | None, name: str) -> str | None:
-    """Return .msg-style text for a type rosidl derives from a .srv or .action file."""
-    namespaces = [namespace] if namespace else ["srv", "action"]
-    if "action" in namespaces:
-        for suffix in _ACTION_SUFFIXES:
-            if not name.endswith(suffix) or len(name) == len(suffix):
-                continue
-            action = name[: -len(suffix)]
-            path = interface_file(package, "action", action, "action")
-            if path is None:
-                continue
-            goal, result, feedback = _split_sections(_read_text(path), 3)
-            uuid = "unique_identifier_msgs/UUID goal_id\n"
-            # Member lists of rosidl_parser.definition.Action.
-            texts = {
-                "_Goal": goal,
-                "_Result": result,
-                "_Feedback": feedback,
-                "_SendGoal_Request": f"{uuid}{package}/{action}_Goal goal\n",
-                "_SendGoal_Response": "bool accepted\nbuiltin_interfaces/Time stamp\n",
-                "_SendGoal_Event": _event_text(package, f"{action}_SendGoal"),
-                "_GetResult_Request": uuid,
-                "_GetResult_Response": f"int8 status\n{package}/{action}_Result result\n",
-                "_GetResult_Event": _event_text(package, f"{action}_GetResult"),
-                "_FeedbackMessage": f"{uuid}{package}/{action}_Feedback feedback\n",
-            }
-            return texts[suffix]
-    if "srv" in namespaces:
-        for suffix in _SERVICE_SUFFIXES:
-            if not name.endswith(suffix) or len(name) == len(suffix):
-                continue
-            service = name[: -len(suffix)]
-            path = interface_file(package, "srv", service, "srv")
-            if path is None:
-                continue
-            if suffix == "_Event":
-                return _event_text(package, service)
-            request, response = _split_sections(_read_text(path), 2)
-            return request if suffix == "_Request" else response
-    return None
-
-
-class _NotFound(Exception):
-    """A definition file is missing (rosbag2's DefinitionNotFoundError)."""
-
-
-@cache
-def _load_msg(type_name: str) -> tuple[str, tuple[str, ...]]:
-    """Return (text, sorted dependency names) of a type in .msg form."""
-    package, namespace, name = _split_name(type_name)
-    text: str | None = None
-    path = interface_file(package, namespace or "msg", name, "msg")
-    if path is not None:
-        text = _read_text(path)
-    else:
-        text = _derived_text(package, namespace, name)
-    if text is None:
-        raise _NotFound(type_name)
-    deps = set()
-    for match in _MSG_FIELD_TYPE_RE.finditer(text):
-        dep = match.group(1)
-        if dep in _PRIMITIVES:
-            continue
-        deps.add(dep if "/" in dep else f"{package}/{dep}")
-    return text, tuple(sorted(deps))
-
-
-@cache
-def _load_idl(type_name: str) -> tuple[str, tuple[str, ...]]:
-    """Return (text, sorted dependency names) of a type in .idl form."""
-    package, namespace, name = _split_name(type_name)
-    path = interface_file(package, namespace or "msg", name, "idl")
-    if path is None:
-        raise _NotFound(type_name)
-    text = _read_text(path)
-    deps = {m.group(1) for m in _IDL_INCLUDE_RE.finditer(text)}
-    return text, tuple(sorted(deps))
-
-
-def _full_text(root: str, fmt: str) -> str:
-    """Concatenate root and dependency texts depth first (rosbag2's append_recursive)."""
-    load = _load_msg if fmt == "MSG" else _load_idl
-    seen: set[str] = set()
-
-    def append(type_name: str, depth: int) -> str:
-        if depth <= 0:
-            raise SchemaError(f"reached max recursion depth resolving definition of {root}")
-        try:
-            text, deps = load(type_name)
-        except SchemaError as err:
-            raise _NotFound(type_name) from err
-        result = text
-        for dep in deps:
-            if dep not in seen:
-                seen.add(dep)
-                result += f"\n{SEPARATOR}\n{fmt}: {dep}\n" + append(dep, depth - 1)
-        return result
-
-    return append(root, _MAX_DEPTH)
+    for share in reversed(_share_dirs()):  # the first prefix wins
+        for path in share.glob("*/msg/*.msg"):
+            name = f"{path.parent.parent.name}/msg/{path.stem}"
+            add(path.read_text(encoding="utf-8"), name, name)
+        for path in share.glob("*/srv/*.srv"):
+            package, service = path.parent.parent.name, path.stem
+            halves = re.split(r"^---$", path.read_text(encoding="utf-8"), maxsplit=1, flags=re.M)
+            if len(halves) != 2:
+                continue  # not a service definition; rosidl would not have built it either
+            request, response = halves
+            base = f"{package}/srv/msg/{service}"
+            # parsed as pkg/msg/... so that bare field types resolve to pkg/msg/ as in rosidl
+            add(request, f"{package}/msg/{service}_Request", f"{base}_Request")
+            add(response, f"{package}/msg/{service}_Response", f"{base}_Response")
+            event = (  # rosidl_parser.definition.Service.event_message
+                "service_msgs/msg/ServiceEventInfo info\n"
+                f"{base}_Request[<=1] request\n{base}_Response[<=1] response\n"
+            )
+            add(event, f"{base}_Event", f"{base}_Event")
+    store = get_typestore(Stores.EMPTY)
+    store.register(types)
+    return store
 
 
 @cache
 def message_definition(type_name: str) -> MessageDefinition:
-    """Return the schema rosbag2 would store for ``type_name``.
-
-    Parameters
-    ----------
-    type_name : str
-        ``'pkg/msg/Type'`` (or ``'pkg/Type'``), or a service/action derived
-        type such as ``'std_srvs/srv/SetBool_Event'``.
-
-    Returns
-    -------
-    MessageDefinition
-        ``ros2msg`` text when the ``.msg`` (or ``.srv`` / ``.action``) files
-        of the type and all its dependencies are installed, else ``ros2idl``
-        text built from the ``.idl`` files.
+    """Return the ``ros2msg`` schema of ``pkg/msg/Type`` (or ``pkg/Type``, ``pkg/srv/X_Event``).
 
     Raises
     ------
     SchemaError
-        If neither form can be built from the installed files.
+        If the type or one of its dependencies is not installed.
     """
-    full = normalize_type_name(type_name)
+    package, namespace, name = _split_name(type_name)
+    store = typestore()
+    key = f"{package}/srv/msg/{name}" if namespace == "srv" else f"{package}/msg/{name}"
+    if key not in store.fielddefs:
+        raise SchemaError(f"no definition of {type_name} under {[str(s) for s in _share_dirs()]}")
     try:
-        return MessageDefinition(full, "ros2msg", _full_text(full, "MSG"))
-    except _NotFound as missing_msg:
-        try:
-            text = f"{SEPARATOR}\nIDL: {full}\n" + _full_text(full, "IDL")
-        except _NotFound as missing_idl:
-            raise SchemaError(
-                f"no definition found for {full}: {missing_msg.args[0]} has no .msg and "
-                f"{missing_idl.args[0]} has no .idl under any of "
-                f"{[str(s) for s in share_dirs()]}"
-            ) from None
-        return MessageDefinition(full, "ros2idl", text)
+        text, _md5 = store.generate_msgdef(key, ros_version=2)
+    except Exception as err:  # rosbags raises TypesysError/KeyError for a missing dependency
+        raise SchemaError(f"cannot build the definition of {type_name}: {err!r}") from None
+    return MessageDefinition(
+        f"{package}/{namespace}/{name}", "ros2msg", _SRV_NAME.sub(r"\1/\2", text)
+    )
 
 
 def schema_text(type_name: str) -> str:
-    """Return just the schema text of :func:`message_definition`."""
+    """Return just the text of :func:`message_definition`."""
     return message_definition(type_name).text
 
 
 @cache
-def _hashes_in(path: Path) -> dict[str, str]:
-    with open(path, "rb") as handle:
-        doc = json.load(handle)
-    return {entry["type_name"]: entry["hash_string"] for entry in doc.get("type_hashes", [])}
-
-
 def type_hash(type_name: str) -> str:
-    """Return the ``RIHS01_...`` hash of an installed type, or ``''`` if unknown.
-
-    The hash is read from the type-description ``.json`` that rosidl
-    generated at build time for the interface (``.msg``, ``.srv`` or
-    ``.action``) the type comes from; derived service/action types are listed
-    in their interface's file.
-    """
+    """Return the ``RIHS01_...`` hash rosidl built for an installed type, or ``''``."""
     try:
-        full = normalize_type_name(type_name)
+        package, namespace, name = _split_name(type_name)
     except SchemaError:
         return ""
-    package, namespace, name = _split_name(full)
-    candidates = [name]
-    suffixes = _ACTION_SUFFIXES if namespace == "action" else _SERVICE_SUFFIXES
-    for suffix in suffixes:
-        if name.endswith(suffix) and len(name) > len(suffix):
-            candidates.append(name[: -len(suffix)])
-    for base in candidates:
-        path = interface_file(package, namespace, base, "json")
-        if path is None:
-            continue
-        try:
-            found = _hashes_in(path).get(full)
-        except (OSError, ValueError, KeyError):
-            continue
-        if found:
-            return found
+    full = f"{package}/{namespace}/{name}"
+    # a derived service type is listed in its service's file
+    bases = [name] + [
+        name[: -len(s)] for s in ("_Request", "_Response", "_Event") if name.endswith(s)
+    ]
+    for share in _share_dirs():
+        for base in bases:
+            path = share / package / namespace / f"{base}.json"
+            try:
+                hashes = json.loads(path.read_bytes())["type_hashes"]
+            except (OSError, ValueError, KeyError):
+                continue
+            found = [h["hash_string"] for h in hashes if h.get("type_name") == full]
+            if found:
+                return found[0]
     return ""
