@@ -20,12 +20,91 @@ import json
 import os
 import sys
 from collections.abc import Callable, Sequence
+from datetime import datetime, timezone
+from typing import Any
 
-from cst_ros.bag.reader import BagError, bag_info, format_info, recover
+from cst_ros.bag.reader import BagError, bag_info, recover
 
-__all__ = ["SUBCOMMANDS", "main"]
+__all__ = ["SUBCOMMANDS", "format_check", "format_info", "main"]
+
+_SERVICE_EVENT = "/_service_event"
 
 Handler = Callable[[argparse.Namespace, list[str]], int]
+
+
+def _human_size(size: float) -> str:
+    if size < 1024:
+        return f"{int(size)} B"
+    for unit in ("KiB", "MiB", "GiB"):
+        size /= 1024
+        if size < 1024 or unit == "GiB":
+            return f"{size:.1f} {unit}"
+    raise AssertionError("unreachable")
+
+
+def _stamp(ns: int | None) -> str:
+    if ns is None:
+        return "-"
+    moment = datetime.fromtimestamp(ns / 1e9, tz=timezone.utc).astimezone()
+    return f"{moment.strftime('%b %d %Y %H:%M:%S.%f')[:-3]} ({ns / 1e9:.3f})"
+
+
+def format_info(info: dict[str, Any]) -> str:
+    """Render :func:`bag_info` output in the layout of ``ros2 bag info``."""
+    pad = " " * 19
+    lines = [
+        f"Files:             {info['path']}",
+        f"Bag size:          {_human_size(info['size'])}",
+        f"Storage id:        {info['storage_identifier']}",
+        f"ROS Distro:        {info['ros_distro'] or 'unknown'}",
+        f"Duration:          {info['duration_s']:.3f}s",
+        f"Start:             {_stamp(info['start_ns'])}",
+        f"End:               {_stamp(info['end_ns'])}",
+        f"Messages:          {info['message_count']}",
+        f"Chunks:            {info['chunk_count']} ({', '.join(info['compression']) or '-'})",
+    ]
+    regular = [t for t in info["topics"] if not t["name"].endswith(_SERVICE_EVENT)]
+    services = [t for t in info["topics"] if t["name"].endswith(_SERVICE_EVENT)]
+    for i, t in enumerate(regular):
+        lines.append(
+            f"{'Topic information: ' if i == 0 else pad}Topic: {t['name']} | Type: {t['type']} | "
+            f"Count: {t['count']} | Serialization Format: {t['serialization_format']}"
+        )
+    if not regular:
+        lines.append("Topic information: ")
+    lines.append(f"Services:          {len(services)}")
+    for i, t in enumerate(services):
+        kind = t["type"][: -len("_Event")] if t["type"].endswith("_Event") else t["type"]
+        lines.append(
+            f"{'Service information: ' if i == 0 else pad + '  '}"
+            f"Service: {t['name'][: -len(_SERVICE_EVENT)]} | Type: {kind} | "
+            f"Event Count: {t['count']} | "
+            f"Serialization Format: {t['serialization_format']}"
+        )
+    return "\n".join(lines)
+
+
+def format_check(result: dict[str, Any]) -> str:
+    """Render :func:`cst_ros.bag.counts.check` output: a summary line, the table, problems."""
+    from cst_ros.bag.counts import summary_line
+
+    lines = [
+        f"{result['path']}: {summary_line(result)}",
+        f"{'topic':<44} {'sent':>8} {'recorded':>9}",
+    ]
+    for topic, row in result["topics"].items():
+        note = (
+            "  (started before the recorder matched it / the start gate)" if row["early"] else ""
+        )
+        flag = (
+            ""
+            if row["sent"] == row["recorded"] or row["early"] and row["recorded"] <= row["sent"]
+            else "  <--"
+        )
+        lines.append(f"{topic:<44} {row['sent']:>8} {row['recorded']:>9}{flag}{note}")
+    for p in result["problems"]:
+        lines.append(f"problem: {p}")
+    return "\n".join(lines)
 
 
 def _info_arguments(parser: argparse.ArgumentParser) -> None:
@@ -72,7 +151,7 @@ def _check_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _check(args: argparse.Namespace, _ros_args: list[str]) -> int:
-    from cst_ros.bag.counts import check, format_check
+    from cst_ros.bag.counts import check
 
     result = check(args.bag, run_id=args.run_id)
     print(json.dumps(result, indent=1) if args.json else format_check(result))

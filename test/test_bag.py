@@ -394,7 +394,7 @@ def test_info_and_iteration(tmp_path):
     times = [m.log_time for m in reader.iter_raw(path)]
     assert times == sorted(times) and len(times) == 602
     assert sum(1 for _ in reader.iter_raw(path, ["/chatter"])) == 300
-    assert "Topic: /chatter | Type: std_msgs/msg/String | Count: 300" in reader.format_info(info)
+    assert "Topic: /chatter | Type: std_msgs/msg/String | Count: 300" in cli.format_info(info)
 
 
 @pytest.mark.parametrize(

@@ -213,31 +213,10 @@ def summary_line(result: dict[str, Any]) -> str:
     return f"NOT PROVEN COMPLETE: {result['problems'][0]}" + (f" (+{more} more)" if more else "")
 
 
-def format_check(result: dict[str, Any]) -> str:
-    lines = [
-        f"{result['path']}: {summary_line(result)}",
-        f"{'topic':<44} {'sent':>8} {'recorded':>9}",
-    ]
-    for topic, row in result["topics"].items():
-        note = (
-            "  (started before the recorder matched it / the start gate)" if row["early"] else ""
-        )
-        flag = (
-            ""
-            if row["sent"] == row["recorded"] or row["early"] and row["recorded"] <= row["sent"]
-            else "  <--"
-        )
-        lines.append(f"{topic:<44} {row['sent']:>8} {row['recorded']:>9}{flag}{note}")
-    for p in result["problems"]:
-        lines.append(f"problem: {p}")
-    return "\n".join(lines)
-
-
 __all__ = [
     "BagError",
     "RECORDER_METADATA",
     "check",
-    "format_check",
     "recorder_metadata",
     "summary_line",
 ]

@@ -1,7 +1,6 @@
 """Read ROS 2 MCAP bags, say what is wrong with bad ones, and repair truncated ones.
 
-* :func:`bag_info` -- what ``ros2 bag info`` shows, as a dict (from the MCAP summary);
-  :func:`format_info` renders it.
+* :func:`bag_info` -- what ``ros2 bag info`` shows, as a dict (from the MCAP summary).
 * :func:`iter_raw` -- the raw CDR messages in log-time order.
 * :func:`scan` -- ``mcap``'s ``StreamReader`` over a file that may be truncated: what the
   complete chunks hold and why it stopped.
@@ -19,7 +18,6 @@ import struct
 import zlib
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -39,7 +37,6 @@ __all__ = [
     "ScanResult",
     "TruncatedBagError",
     "bag_info",
-    "format_info",
     "iter_raw",
     "recover",
     "scan",
@@ -48,15 +45,8 @@ __all__ = [
 _MAGIC = b"\x89MCAP0\r\n"
 # What a torn or corrupt record raises in mcap: CRC mismatches are ValueErrors, zstd raises
 # ZstdError, lz4 RuntimeError, short reads EndOfFile (McapError) or struct.error.
-_DECODE_ERRORS = (
-    McapError,
-    ValueError,
-    struct.error,
-    zlib.error,
-    zstandard.ZstdError,
-    RuntimeError,
-    EOFError,
-)
+_DECODE_ERRORS = (McapError, ValueError, struct.error, zlib.error, zstandard.ZstdError)
+_DECODE_ERRORS += (RuntimeError, EOFError)
 _EVENT = "/_service_event"
 PathLike = str | os.PathLike
 
@@ -91,9 +81,6 @@ class ScanResult:
     schemas: dict[int, Schema] = field(default_factory=dict)
     channels: dict[int, Channel] = field(default_factory=dict)
     channel_counts: dict[int, int] = field(default_factory=dict)
-    metadata: list[Metadata] = field(default_factory=list)
-    start_ns: int | None = None
-    end_ns: int | None = None
 
 
 class TruncatedBagError(BagError):
@@ -197,15 +184,10 @@ def _records(path: Path, result: ScanResult) -> Iterator[Any]:
                         result.schemas[item.id] = item
                     elif isinstance(item, Channel):
                         result.channels[item.id] = item
-                    elif isinstance(item, Metadata):
-                        result.metadata.append(item)
                     elif isinstance(item, Message):
                         result.messages += 1
                         counts = result.channel_counts
                         counts[item.channel_id] = counts.get(item.channel_id, 0) + 1
-                        t = item.log_time
-                        result.start_ns = t if result.start_ns is None else min(result.start_ns, t)
-                        result.end_ns = t if result.end_ns is None else max(result.end_ns, t)
                     yield item
 
 
@@ -296,22 +278,13 @@ def bag_info(path: PathLike) -> dict[str, Any]:
             metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
         except _DECODE_ERRORS as err:
             raise BagError(f"{path}: a metadata record is unreadable ({err})") from None
-    if summary is None or summary.statistics is None:  # another writer: count by scanning
-        found = scan(path)
-        schemas, channels, counts = found.schemas, found.channels, found.channel_counts
-        count, start, end, chunks, compression = (
-            found.messages,
-            found.start_ns,
-            found.end_ns,
-            found.chunks,
-            [],
-        )
-    else:
-        stats = summary.statistics
-        schemas, channels, counts = summary.schemas, summary.channels, stats.channel_message_counts
-        count, chunks = stats.message_count, stats.chunk_count
-        start, end = (stats.message_start_time, stats.message_end_time) if count else (None, None)
-        compression = sorted({c.compression or "none" for c in summary.chunk_indexes})
+    if summary is None or summary.statistics is None:
+        raise BagError(f"{path} has no MCAP statistics (rosbag2 writes them); `bag recover` it")
+    stats = summary.statistics
+    schemas, channels, counts = summary.schemas, summary.channels, stats.channel_message_counts
+    count, chunks = stats.message_count, stats.chunk_count
+    start, end = (stats.message_start_time, stats.message_end_time) if count else (None, None)
+    compression = sorted({c.compression or "none" for c in summary.chunk_indexes})
     topics = []
     for channel in channels.values():
         schema = schemas.get(channel.schema_id)
@@ -353,57 +326,6 @@ def bag_info(path: PathLike) -> dict[str, Any]:
         "rosbag2_metadata": rosbag2,
         "ros_distro": (rosbag2 or {}).get("ros_distro", ""),
     }
-
-
-def _human_size(size: float) -> str:
-    if size < 1024:
-        return f"{int(size)} B"
-    for unit in ("KiB", "MiB", "GiB"):
-        size /= 1024
-        if size < 1024 or unit == "GiB":
-            return f"{size:.1f} {unit}"
-    raise AssertionError("unreachable")
-
-
-def _stamp(ns: int | None) -> str:
-    if ns is None:
-        return "-"
-    moment = datetime.fromtimestamp(ns / 1e9, tz=timezone.utc).astimezone()
-    return f"{moment.strftime('%b %d %Y %H:%M:%S.%f')[:-3]} ({ns / 1e9:.3f})"
-
-
-def format_info(info: dict[str, Any]) -> str:
-    """Render :func:`bag_info` output in the layout of ``ros2 bag info``."""
-    pad = " " * 19
-    lines = [
-        f"Files:             {info['path']}",
-        f"Bag size:          {_human_size(info['size'])}",
-        f"Storage id:        {info['storage_identifier']}",
-        f"ROS Distro:        {info['ros_distro'] or 'unknown'}",
-        f"Duration:          {info['duration_s']:.3f}s",
-        f"Start:             {_stamp(info['start_ns'])}",
-        f"End:               {_stamp(info['end_ns'])}",
-        f"Messages:          {info['message_count']}",
-        f"Chunks:            {info['chunk_count']} ({', '.join(info['compression']) or '-'})",
-    ]
-    regular = [t for t in info["topics"] if not t["name"].endswith(_EVENT)]
-    services = [t for t in info["topics"] if t["name"].endswith(_EVENT)]
-    for i, t in enumerate(regular):
-        lines.append(
-            f"{'Topic information: ' if i == 0 else pad}Topic: {t['name']} | Type: {t['type']} | "
-            f"Count: {t['count']} | Serialization Format: {t['serialization_format']}"
-        )
-    if not regular:
-        lines.append("Topic information: ")
-    lines.append(f"Services:          {len(services)}")
-    for i, t in enumerate(services):
-        kind = t["type"][: -len("_Event")] if t["type"].endswith("_Event") else t["type"]
-        lines.append(
-            f"{'Service information: ' if i == 0 else pad + '  '}"
-            f"Service: {t['name'][: -len(_EVENT)]} | Type: {kind} | Event Count: {t['count']} | "
-            f"Serialization Format: {t['serialization_format']}"
-        )
-    return "\n".join(lines)
 
 
 def iter_raw(

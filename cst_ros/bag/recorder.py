@@ -55,6 +55,7 @@ import threading
 import time
 from collections.abc import Sequence
 from datetime import datetime
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -129,26 +130,11 @@ def subscription_qos(publisher_profiles: Sequence[QoSProfile], depth: int = 0) -
 
 
 def _compatible(sub: QoSProfile, pub: QoSProfile) -> bool:
-    if (
-        sub.reliability == ReliabilityPolicy.RELIABLE
-        and pub.reliability != ReliabilityPolicy.RELIABLE
-    ):
-        return False
-    if (
-        sub.durability == DurabilityPolicy.TRANSIENT_LOCAL
-        and pub.durability != DurabilityPolicy.TRANSIENT_LOCAL
-    ):
-        return False
-    return True
-
-
-class _Register:
-    """Writer-thread command: create the channel of a topic."""
-
-    __slots__ = ("topic", "type_name", "qos", "hash")
-
-    def __init__(self, topic, type_name, qos, hash_):
-        self.topic, self.type_name, self.qos, self.hash = topic, type_name, qos, hash_
+    # what the subscription requests must not be stricter than what the publisher offers
+    reliable, latched = ReliabilityPolicy.RELIABLE, DurabilityPolicy.TRANSIENT_LOCAL
+    return (sub.reliability != reliable or pub.reliability == reliable) and (
+        sub.durability != latched or pub.durability == latched
+    )
 
 
 class BagRecorder(Node):
@@ -280,34 +266,41 @@ class BagRecorder(Node):
         self._sub_qos[topic] = qos
         self._pub_counts[topic] = len(infos)
         self._types[topic] = type_name
-        self._queue.put(_Register(topic, type_name, profiles, graph_hash or local_hash))
+        # the writer thread owns the bag: it creates the channel before the first message
+        self._queue.put(
+            partial(self._bag.add_topic, topic, type_name, profiles, graph_hash or local_hash)
+        )
         self.get_logger().info(
             f"Subscribed to {topic} [{type_name}] "
             f"({qos.reliability.name.lower()}, {qos.durability.name.lower()}, "
             f"{len(infos)} publisher(s))"
         )
 
-    def _create_sub(self, topic: str, type_name: str, cls, qos: QoSProfile):
+    def _drain(self, sub: Any, topic: str, type_name: str, limit: int | None) -> None:
+        """Queue what the subscription holds (at most ``limit`` messages)."""
+        put, cls, taken = self._queue.put, sub.msg_type, 0
+        with sub.handle:
+            while limit is None or taken < limit:
+                more = sub.handle.take_message(cls, True)
+                if more is None:
+                    break
+                data, info = more
+                received = info["received_timestamp"] or time.time_ns()
+                put((topic, type_name, data, received, info["source_timestamp"] or received))
+                taken += 1
+        self._received += taken
+
+    def _create_sub(self, topic: str, type_name: str, cls: type, qos: QoSProfile) -> Any:
         put = self._queue.put
         holder: list[Any] = []
 
         def on_message(data, info, _topic=topic, _type=type_name):
             received = info["received_timestamp"] or time.time_ns()
             put((_topic, _type, data, received, info["source_timestamp"] or received))
-            taken = 1
+            self._received += 1
             # The executor hands over one message per wait (~0.4 ms of Python each); take
             # the rest of the backlog here directly, which is ~30x cheaper per message.
-            handle = holder[0].handle
-            with handle:
-                for _ in range(_DRAIN_BATCH):
-                    more = handle.take_message(cls, True)
-                    if more is None:
-                        break
-                    data, info = more
-                    received = info["received_timestamp"] or time.time_ns()
-                    put((_topic, _type, data, received, info["source_timestamp"] or received))
-                    taken += 1
-            self._received += taken
+            self._drain(holder[0], _topic, _type, _DRAIN_BATCH)
 
         def on_lost(event, _topic=topic):
             self._lost += event.total_count_change
@@ -391,7 +384,7 @@ class BagRecorder(Node):
                 if type(item) is tuple:
                     bag.write(*item)
                 else:
-                    bag.add_topic(item.topic, item.type_name, item.qos, item.hash)
+                    item()  # a topic to add
             except (OSError, BagError) as err:
                 self._write_error = str(err)
                 self.get_logger().error(f"Writing {self.path} failed, recording stopped: {err}")
@@ -417,24 +410,7 @@ class BagRecorder(Node):
         # that every subscription is empty (a run's last /target/fvi_transfer/psi, already
         # acknowledged, was missing from a bag). Take what each one still holds directly.
         for topic, sub in list(self._subs.items()):
-            cls = message_class(self._types[topic])
-            with sub.handle:
-                while True:
-                    taken = sub.handle.take_message(cls, True)
-                    if taken is None:
-                        break
-                    data, info = taken
-                    received = info["received_timestamp"] or time.time_ns()
-                    self._queue.put(
-                        (
-                            topic,
-                            self._types[topic],
-                            data,
-                            received,
-                            info["source_timestamp"] or received,
-                        )
-                    )
-                    self._received += 1
+            self._drain(sub, topic, self._types[topic], None)
         return self._received - start_count
 
     def close(self) -> None:
