@@ -608,6 +608,56 @@ def test_recorded_messages_decode_with_mcap_ros2(recording):
             assert message.publish_time <= message.log_time + 5_000_000, topic
 
 
+def _plain(value, fields=None):
+    """A decoded message as nested dicts/lists (rosbags dataclasses and mcap_ros2 objects)."""
+    import numpy as np
+
+    if fields is not None and hasattr(value, "__msgtype__"):  # rosbags: fields, no constants
+        names = [name for name, _ in fields[value.__msgtype__][1]]
+        return {k: _plain(getattr(value, k), fields) for k in names}
+    if hasattr(type(value), "__slots__") and not isinstance(value, (str, bytes)):
+        return {k: _plain(getattr(value, k), fields) for k in type(value).__slots__}
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return [_plain(item, fields) for item in value]
+    if isinstance(value, bytes):
+        return list(value)
+    return value.item() if isinstance(value, np.generic) else value
+
+
+def _decode_with_rosbags(path):
+    """Topic -> messages, decoded by rosbags from the bag's own schemas (its AnyReader).
+
+    rosbags' ``deserialize_cdr`` refuses more than 3 bytes after the last field, and Fast
+    DDS/rclpy CDR often carries up to 8 bytes of final alignment padding; the same generated
+    deserializer is called directly and the padding checked here instead.
+    """
+    from rosbags.highlevel import AnyReader
+
+    out = {}
+    with AnyReader([Path(path)]) as bag:
+        store = bag.typestore
+        for connection, _time, raw in bag.messages():
+            key = connection.msgtype  # rosbags names service types pkg/srv/msg/Name
+            key = key if key in store.fielddefs else key.replace("/srv/", "/srv/msg/")
+            msgdef = store.get_msgdef(key)
+            message, end = msgdef.deserialize_cdr_le(raw[4:], 0, msgdef.cls, store)
+            assert 0 <= len(raw) - 4 - end <= 8, (connection.topic, len(raw), end)
+            out.setdefault(connection.topic, []).append(_plain(message, store.fielddefs))
+    return out
+
+
+def test_recorded_messages_decode_with_rosbags_as_with_mcap_ros2(recording, tmp_path):
+    bag, sent, _log = recording
+    fixed = tmp_path / "recovered.mcap"
+    reader.recover(bag, fixed)  # a recovered bag is read the same way
+    for path in (bag, fixed, _write_sample_bag(tmp_path / "sample.mcap")):
+        with_mcap = {t: [_plain(d) for _, d in v] for t, v in decode_all(path).items()}
+        with_rosbags = _decode_with_rosbags(path)
+        assert with_rosbags == with_mcap
+    assert len(with_rosbags["/chatter"]) == 300
+    assert set(_decode_with_rosbags(bag)) >= set(sent)
+
+
 def test_recorded_channels_carry_publisher_qos_and_graph_hash(recording):
     bag, _sent, log = recording
     topics = {t["name"]: t for t in reader.bag_info(bag)["topics"]}

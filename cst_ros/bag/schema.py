@@ -30,6 +30,9 @@ __all__ = ["MessageDefinition", "SchemaError", "message_definition", "schema_tex
 
 _NAME = re.compile(r"^([a-zA-Z]\w*)/(?:(msg|srv)/)?([a-zA-Z]\w*)$")
 _SRV_NAME = re.compile(r"\b(\w+)/srv/(\w+)\b")
+# rosidl maps the .msg type ``char`` to uint8; written so, every decoder agrees (mcap_ros2
+# reads ``char`` as a signed byte)
+_CHAR = re.compile(r"^(\s*)char(?=[\[\s])", re.M)
 
 
 class SchemaError(LookupError):
@@ -65,7 +68,7 @@ def typestore() -> Typestore:
     types: dict = {}
 
     def add(text: str, parse_as: str, key: str) -> None:
-        for name, fields in get_types_from_msg(text, parse_as).items():
+        for name, fields in get_types_from_msg(_CHAR.sub(r"\1uint8", text), parse_as).items():
             types[key if name == parse_as else name] = fields
 
     for share in reversed(_share_dirs()):  # the first prefix wins
