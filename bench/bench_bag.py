@@ -164,7 +164,8 @@ def main() -> int:
     python = sys.executable
     env = dict(os.environ)
     env.update(
-        ROS_DOMAIN_ID=str(random.randint(120, 200)),
+        # $ROS_DOMAIN_ID if set (to stay inside a range of one's own), else a random one
+        ROS_DOMAIN_ID=os.environ.get("ROS_DOMAIN_ID") or str(random.randint(120, 200)),
         ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
         PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH")])),
     )
