@@ -475,6 +475,40 @@ def test_truncated_file_reports_what_is_recoverable_and_recovers(tmp_path):
     assert half.messages > 0 and half.chunks > 0
 
 
+def test_open_chunk_is_closed_after_flush_interval(tmp_path):
+    # The one piece of writing that is ours: a chunk open for flush_interval is closed, so
+    # what a killed recorder received more than that long ago is on disk.
+    import time
+
+    from rclpy.serialization import serialize_message
+    from std_msgs.msg import String
+
+    path = tmp_path / "slow.mcap"
+    bag = BagWriter(path, flush_interval=0.05)
+    data = serialize_message(String(data="slow"))
+    bag.write("/slow", "std_msgs/msg/String", data, 1)
+    assert not bag.flush_if_stale()  # just opened
+    with pytest.raises(reader.TruncatedBagError, match="0 complete chunk"):
+        reader.bag_info(path)
+    time.sleep(0.06)
+    assert bag.flush_if_stale() and not bag.flush_if_stale()
+    found = reader.scan(path)
+    assert (found.chunks, found.messages) == (1, 1) and not found.complete
+    bag.write("/slow", "std_msgs/msg/String", data, 2)  # a message after the interval ...
+    time.sleep(0.06)
+    bag.write("/slow", "std_msgs/msg/String", data, 3)  # ... closes the chunk at the next one
+    assert reader.scan(path).messages == 3
+    bag.abort()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[:-10])
+    found = reader.scan(cut)  # only the last chunk's message index is cut
+    assert re.fullmatch(
+        r"the last MESSAGE_INDEX record at byte \d+ is cut off \(28 of 38 bytes\)",
+        found.stop_reason,
+    )
+    assert found.messages == 3
+
+
 def test_corrupt_chunk_is_not_recovered(tmp_path):
     full = _write_sample_bag(tmp_path / "full.mcap")
     data = bytearray(full.read_bytes())

@@ -328,6 +328,11 @@ def bag_info(path: PathLike) -> dict[str, Any]:
     }
 
 
+def _raw(schema: Schema | None, channel: Channel, m: Message) -> RawMessage:
+    name = schema.name if schema else ""
+    return RawMessage(channel.topic, name, m.data, m.log_time, m.publish_time, m.sequence)
+
+
 def iter_raw(
     path: PathLike, topics: Iterable[str] | None = None, allow_truncated: bool = False
 ) -> Iterator[RawMessage]:
@@ -351,24 +356,13 @@ def iter_raw(
                 and channel
                 and (wanted is None or channel.topic in wanted)
             ):
-                schema = result.schemas.get(channel.schema_id)
-                yield RawMessage(
-                    channel.topic,
-                    schema.name if schema else "",
-                    record.data,
-                    record.log_time,
-                    record.publish_time,
-                    record.sequence,
-                )
+                yield _raw(result.schemas.get(channel.schema_id), channel, record)
         return
     with handle:
         try:
             selected = None if wanted is None else sorted(wanted)
             for schema, channel, m in reader.iter_messages(topics=selected, log_time_order=True):
-                name = schema.name if schema else ""
-                yield RawMessage(
-                    channel.topic, name, m.data, m.log_time, m.publish_time, m.sequence
-                )
+                yield _raw(schema, channel, m)
         except _DECODE_ERRORS as err:
             raise BagError(f"{path}: a chunk is unreadable ({err}); try `bag recover`") from None
 

@@ -43,16 +43,13 @@ _LOG = logging.getLogger("cst_ros.bag")
 #: The chunk size of the mcap C++ writer that rosbag2 uses (``mcap::DefaultChunkSize``).
 DEFAULT_CHUNK_SIZE = 768 * 1024
 _NO_START = 2**63 - 1  # rosbag2's starting time of a bag without messages
-_COMPRESSION = {
-    "zstd": CompressionType.ZSTD,
-    "lz4": CompressionType.LZ4,
-    "none": CompressionType.NONE,
-}
+_COMPRESSION = {name: CompressionType[name.upper()] for name in ("zstd", "lz4", "none")}
 # rmw enum value -> rosbag2's string (rosbag2_storage/qos.cpp)
 _POLICIES = {
     "history": ("system_default", "keep_last", "keep_all", "unknown"),
     "reliability": ("system_default", "reliable", "best_effort", "unknown", "best_available"),
     "durability": ("system_default", "transient_local", "volatile", "unknown", "best_available"),
+    # (rmw has no liveliness 2: RMW_QOS_POLICY_LIVELINESS_MANUAL_BY_NODE was removed)
     "liveliness": (
         "system_default",
         "automatic",
