@@ -18,24 +18,9 @@ compression releases the GIL), so the executor keeps taking messages while
 chunks are compressed and written.  SIGINT/SIGTERM stop recording, take what
 the middleware already delivered, and finish the file (summary + metadata).
 
-Parameters (``--ros-args -p name:=value``)
-------------------------------------------
-output : str
-    Bag file; default ``runs/<bag_name>/<bag_name>.mcap``.
-bag_name : str
-    Default ``rosbag2_YYYY_MM_DD-HH_MM_SS`` (the rosbag2 naming).
-include, exclude : str
-    Regular expressions (``re.search``) on topic names; empty = no filter.
-services : bool
-    Record ``/_service_event`` topics (default True).
-depth : int
-    Subscription history: 0 (default) = KEEP_ALL, so a burst the writer has
-    not taken yet is held back by reliable flow control instead of dropped;
-    ``n > 0`` = KEEP_LAST(n).
-poll_period : float
-    Graph poll period in seconds (default 0.1).
-chunk_size, compression, flush_interval
-    Passed to :class:`~cst_ros.bag.writer.BagWriter`.
+Its parameters (``output``, ``bag_name``, ``include``, ``exclude``, ``services``, ``depth``,
+``poll_period``, ``chunk_size``, ``compression``, ``flush_interval``) are described in
+``msg_docs/bags.md`` ("bag_recorder parameters").
 """
 
 from __future__ import annotations
