@@ -120,6 +120,29 @@ def test_service_event_schema_follows_rosidl_members():
         schema.message_definition("not a type")
 
 
+def test_a_bad_interface_file_does_not_hide_the_others(tmp_path, monkeypatch):
+    for name, text in (("Fine", "int32 x\nbad_pkg/Other o\n"), ("Other", "string s\n")):
+        (tmp_path / "share/bad_pkg/msg").mkdir(parents=True, exist_ok=True)
+        (tmp_path / f"share/bad_pkg/msg/{name}.msg").write_text(text)
+    (tmp_path / "share/bad_pkg/msg/Broken.msg").write_text("int32[ x\n")
+    (tmp_path / "share/bad_pkg/msg/Dangling.msg").write_text("no_pkg/Missing m\n")
+    monkeypatch.setenv("AMENT_PREFIX_PATH", str(tmp_path))
+    for cached in (schema.typestore, schema.message_definition):
+        cached.cache_clear()
+    try:
+        fine = schema.message_definition("bad_pkg/msg/Fine")
+        # (rosbags ends each part with one newline where rosbag2 leaves a blank line)
+        assert fine.text == f"int32 x\nbad_pkg/Other o{SEP}MSG: bad_pkg/Other\nstring s\n"
+        for broken in ("bad_pkg/msg/Broken", "bad_pkg/msg/Dangling"):
+            with pytest.raises(schema.SchemaError, match=broken):
+                schema.message_definition(broken)
+        assert schema.message_definition("std_msgs/msg/String").text == "string data\n"
+    finally:
+        monkeypatch.undo()
+        for cached in (schema.typestore, schema.message_definition):
+            cached.cache_clear()
+
+
 def test_every_installed_type_builds_a_decodable_schema_and_hash():
     from mcap_ros2._dynamic import generate_dynamic
 

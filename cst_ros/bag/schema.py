@@ -33,6 +33,7 @@ _SRV_NAME = re.compile(r"\b(\w+)/srv/(\w+)\b")
 # rosidl maps the .msg type ``char`` to uint8; written so, every decoder agrees (mcap_ros2
 # reads ``char`` as a signed byte)
 _CHAR = re.compile(r"^(\s*)char(?=[\[\s])", re.M)
+_UNREADABLE: dict[str, str] = {}  # type -> why rosbags could not parse its file
 
 
 class SchemaError(LookupError):
@@ -68,7 +69,12 @@ def typestore() -> Typestore:
     types: dict = {}
 
     def add(text: str, parse_as: str, key: str) -> None:
-        for name, fields in get_types_from_msg(_CHAR.sub(r"\1uint8", text), parse_as).items():
+        try:
+            parsed = get_types_from_msg(_CHAR.sub(r"\1uint8", text), parse_as)
+        except Exception as err:  # rosbags' TypesysError; one bad file must not hide the rest
+            _UNREADABLE[key] = f"{type(err).__name__}: {err}"
+            return
+        for name, fields in parsed.items():
             types[key if name == parse_as else name] = fields
 
     for share in reversed(_share_dirs()):  # the first prefix wins
@@ -107,6 +113,10 @@ def message_definition(type_name: str) -> MessageDefinition:
     package, namespace, name = _split_name(type_name)
     store = typestore()
     key = f"{package}/srv/msg/{name}" if namespace == "srv" else f"{package}/msg/{name}"
+    if key in _UNREADABLE and key not in store.fielddefs:
+        raise SchemaError(
+            f"the installed definition of {type_name} is unreadable: {_UNREADABLE[key]}"
+        )
     if key not in store.fielddefs:
         raise SchemaError(f"no definition of {type_name} under {[str(s) for s in _share_dirs()]}")
     try:
