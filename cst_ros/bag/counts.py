@@ -17,6 +17,7 @@ subscribed and a publisher last matched it).  Decoding the reports needs rclpy.
 from __future__ import annotations
 
 import json
+import os
 from typing import Any
 
 from .reader import BagError, TruncatedBagError, bag_info, iter_raw
@@ -79,7 +80,7 @@ def _experiment(path, allow_truncated):
     return names, started
 
 
-def check(path, run_id: str | None = None) -> dict[str, Any]:
+def check(path: str | os.PathLike, run_id: str | None = None) -> dict[str, Any]:
     """Compare what was sent with what the bag holds.
 
     Returns

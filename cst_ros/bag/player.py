@@ -114,14 +114,14 @@ class BagPlayer(Node):
 
     def __init__(
         self,
-        path,
+        path: str | Path,
         *,
         rate: float = 1.0,
         topics: Iterable[str] | None = None,
         loop: bool = False,
         wait_for_subscribers: float = 0.0,
         services: bool = False,
-        **node_kwargs,
+        **node_kwargs: Any,
     ):
         super().__init__("bag_player", **node_kwargs)
         if rate <= 0:

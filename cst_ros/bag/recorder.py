@@ -47,19 +47,19 @@ from typing import Any
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.event_handler import SubscriptionEventCallbacks, UnsupportedEventTypeError
-from rclpy.executors import SingleThreadedExecutor
+from rclpy.executors import Executor, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 
+from .counts import RECORDER_METADATA
 from .schema import type_hash as installed_type_hash
 from .writer import DEFAULT_CHUNK_SIZE, BagError, BagWriter
 
 __all__ = ["BagRecorder", "default_output", "main", "message_class", "subscription_qos"]
 
 _SERVICE_EVENT_SUFFIX = "/_service_event"
-RECORDER_METADATA = "cst_ros_recorder"  # see cst_ros.bag.counts
 _STOP = object()
 _DRAIN_BATCH = 1000  # most messages taken per callback, so one busy topic cannot starve others
 _BACKLOG_WARNING = 20000
@@ -71,7 +71,7 @@ def default_output(bag_name: str = "") -> Path:
     return Path("runs") / name / f"{name}.mcap"
 
 
-def message_class(type_name: str):
+def message_class(type_name: str) -> type:
     """Import the Python class of ``pkg/msg/Type`` (also ``srv``/``action`` derived types).
 
     Raises
@@ -136,7 +136,7 @@ class BagRecorder(Node):
         Passed to :class:`rclpy.node.Node`.
     """
 
-    def __init__(self, params: dict[str, Any] | None = None, **node_kwargs):
+    def __init__(self, params: dict[str, Any] | None = None, **node_kwargs: Any):
         overrides = list(node_kwargs.pop("parameter_overrides", []))
         for key, value in (params or {}).items():
             if value is not None:
@@ -379,7 +379,7 @@ class BagRecorder(Node):
         """Messages received so far (written or queued)."""
         return self._received
 
-    def take_pending(self, executor, timeout: float = 1.0) -> int:
+    def take_pending(self, executor: Executor, timeout: float = 1.0) -> int:
         """Spin until the middleware has nothing more to deliver (or ``timeout``).
 
         Returns the number of messages taken.
