@@ -460,6 +460,23 @@ def test_foreign_profile_and_missing_file(tmp_path):
         reader.bag_info(tmp_path)
 
 
+def test_bag_without_statistics_is_counted_by_scanning(tmp_path):
+    from mcap.writer import Writer
+
+    path = tmp_path / "nostats.mcap"
+    with open(path, "wb") as handle:
+        writer = Writer(handle, use_statistics=False)
+        writer.start(profile="ros2", library="another writer")
+        schema_id = writer.register_schema("std_msgs/msg/String", "ros2msg", b"string data\n")
+        channel = writer.register_channel("/a", "cdr", schema_id, {})
+        for t in (0, 5, 3):
+            writer.add_message(channel, t, b"\x00\x01\x00\x00\x02\x00\x00\x00a\x00", t)
+        writer.finish()
+    info = reader.bag_info(path)
+    assert (info["message_count"], info["start_ns"], info["end_ns"]) == (3, 0, 5)
+    assert info["topics"][0]["count"] == 3 and info["chunk_count"] == 1
+
+
 def test_truncated_file_reports_what_is_recoverable_and_recovers(tmp_path):
     full = _write_sample_bag(tmp_path / "full.mcap")
     data = full.read_bytes()

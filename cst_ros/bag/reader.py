@@ -81,6 +81,8 @@ class ScanResult:
     schemas: dict[int, Schema] = field(default_factory=dict)
     channels: dict[int, Channel] = field(default_factory=dict)
     channel_counts: dict[int, int] = field(default_factory=dict)
+    start_ns: int | None = None
+    end_ns: int | None = None
 
 
 class TruncatedBagError(BagError):
@@ -188,6 +190,9 @@ def _records(path: Path, result: ScanResult) -> Iterator[Any]:
                         result.messages += 1
                         counts = result.channel_counts
                         counts[item.channel_id] = counts.get(item.channel_id, 0) + 1
+                        t, first, last = item.log_time, result.start_ns, result.end_ns
+                        result.start_ns = t if first is None else min(first, t)
+                        result.end_ns = t if last is None else max(last, t)
                     yield item
 
 
@@ -278,13 +283,17 @@ def bag_info(path: PathLike) -> dict[str, Any]:
             metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
         except _DECODE_ERRORS as err:
             raise BagError(f"{path}: a metadata record is unreadable ({err})") from None
-    if summary is None or summary.statistics is None:
-        raise BagError(f"{path} has no MCAP statistics (rosbag2 writes them); `bag recover` it")
-    stats = summary.statistics
-    schemas, channels, counts = summary.schemas, summary.channels, stats.channel_message_counts
-    count, chunks = stats.message_count, stats.chunk_count
-    start, end = (stats.message_start_time, stats.message_end_time) if count else (None, None)
-    compression = sorted({c.compression or "none" for c in summary.chunk_indexes})
+    if summary is None or summary.statistics is None:  # another writer: count by scanning
+        found = scan(path)
+        schemas, channels, counts = found.schemas, found.channels, found.channel_counts
+        count, start, end, chunks = found.messages, found.start_ns, found.end_ns, found.chunks
+        compression: list[str] = []
+    else:
+        stats = summary.statistics
+        schemas, channels, counts = summary.schemas, summary.channels, stats.channel_message_counts
+        count, chunks = stats.message_count, stats.chunk_count
+        start, end = (stats.message_start_time, stats.message_end_time) if count else (None, None)
+        compression = sorted({c.compression or "none" for c in summary.chunk_indexes})
     topics = []
     for channel in channels.values():
         schema = schemas.get(channel.schema_id)
