@@ -23,11 +23,9 @@ from collections.abc import Callable, Sequence
 from datetime import datetime, timezone
 from typing import Any
 
-from cst_ros.bag.reader import BagError, bag_info, recover
+from cst_ros.bag.reader import SERVICE_EVENT_SUFFIX, BagError, bag_info, recover
 
 __all__ = ["SUBCOMMANDS", "format_check", "format_info", "main"]
-
-_SERVICE_EVENT = "/_service_event"
 
 Handler = Callable[[argparse.Namespace, list[str]], int]
 
@@ -63,8 +61,8 @@ def format_info(info: dict[str, Any]) -> str:
         f"Messages:          {info['message_count']}",
         f"Chunks:            {info['chunk_count']} ({', '.join(info['compression']) or '-'})",
     ]
-    regular = [t for t in info["topics"] if not t["name"].endswith(_SERVICE_EVENT)]
-    services = [t for t in info["topics"] if t["name"].endswith(_SERVICE_EVENT)]
+    regular = [t for t in info["topics"] if not t["name"].endswith(SERVICE_EVENT_SUFFIX)]
+    services = [t for t in info["topics"] if t["name"].endswith(SERVICE_EVENT_SUFFIX)]
     for i, t in enumerate(regular):
         lines.append(
             f"{'Topic information: ' if i == 0 else pad}Topic: {t['name']} | Type: {t['type']} | "
@@ -77,7 +75,7 @@ def format_info(info: dict[str, Any]) -> str:
         kind = t["type"][: -len("_Event")] if t["type"].endswith("_Event") else t["type"]
         lines.append(
             f"{'Service information: ' if i == 0 else pad + '  '}"
-            f"Service: {t['name'][: -len(_SERVICE_EVENT)]} | Type: {kind} | "
+            f"Service: {t['name'][: -len(SERVICE_EVENT_SUFFIX)]} | Type: {kind} | "
             f"Event Count: {t['count']} | "
             f"Serialization Format: {t['serialization_format']}"
         )

@@ -36,12 +36,11 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 
-from .reader import BagError, RawMessage, bag_info, iter_raw
+from .reader import SERVICE_EVENT_SUFFIX, BagError, RawMessage, bag_info, iter_raw
 from .recorder import message_class
 
 __all__ = ["BagPlayer", "add_play_arguments", "main", "playback_qos", "schedule"]
 
-_SERVICE_EVENT_SUFFIX = "/_service_event"
 _VOLATILE_DEPTH = 100  # absorbs a subscriber that briefly falls behind a recorded burst
 
 
@@ -142,7 +141,7 @@ class BagPlayer(Node):
                 )
         else:
             wanted = [
-                name for name in recorded if services or not name.endswith(_SERVICE_EVENT_SUFFIX)
+                name for name in recorded if services or not name.endswith(SERVICE_EVENT_SUFFIX)
             ]
         self._pubs: dict[str, Any] = {}
         for name in wanted:

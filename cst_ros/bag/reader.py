@@ -34,6 +34,7 @@ from .writer import BagError, BagWriter
 __all__ = [
     "BagError",
     "RawMessage",
+    "SERVICE_EVENT_SUFFIX",
     "ScanResult",
     "TruncatedBagError",
     "bag_info",
@@ -47,7 +48,8 @@ _MAGIC = b"\x89MCAP0\r\n"
 # ZstdError, lz4 RuntimeError, short reads EndOfFile (McapError) or struct.error.
 _DECODE_ERRORS = (McapError, ValueError, struct.error, zlib.error, zstandard.ZstdError)
 _DECODE_ERRORS += (RuntimeError, EOFError)
-_EVENT = "/_service_event"
+#: rosidl/rclpy: service introspection events are published on ``<service>`` + this
+SERVICE_EVENT_SUFFIX = "/_service_event"
 PathLike = str | os.PathLike
 
 
@@ -329,7 +331,9 @@ def bag_info(path: PathLike) -> dict[str, Any]:
         "topics": topics,
         "types": sorted({t["type"] for t in topics if t["type"]}),
         "services": sorted(
-            t["name"][: -len(_EVENT)] for t in topics if t["name"].endswith(_EVENT)
+            t["name"][: -len(SERVICE_EVENT_SUFFIX)]
+            for t in topics
+            if t["name"].endswith(SERVICE_EVENT_SUFFIX)
         ),
         "metadata": metadata,
         "rosbag2_metadata": rosbag2,

@@ -54,12 +54,12 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.signals import SignalHandlerOptions
 
 from .counts import RECORDER_METADATA
+from .reader import SERVICE_EVENT_SUFFIX
 from .schema import type_hash as installed_type_hash
 from .writer import DEFAULT_CHUNK_SIZE, BagError, BagWriter
 
 __all__ = ["BagRecorder", "default_output", "main", "message_class", "subscription_qos"]
 
-_SERVICE_EVENT_SUFFIX = "/_service_event"
 _STOP = object()
 _DRAIN_BATCH = 1000  # most messages taken per callback, so one busy topic cannot starve others
 _BACKLOG_WARNING = 20000
@@ -195,7 +195,7 @@ class BagRecorder(Node):
     # -- graph ---------------------------------------------------------------------------
 
     def _selected(self, topic: str) -> bool:
-        if topic.endswith(_SERVICE_EVENT_SUFFIX) and not self._record_services:
+        if topic.endswith(SERVICE_EVENT_SUFFIX) and not self._record_services:
             return False
         if self._include is not None and not self._include.search(topic):
             return False
