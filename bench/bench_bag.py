@@ -27,6 +27,7 @@ import argparse
 import json
 import os
 import random
+import resource
 import shutil
 import signal
 import struct
@@ -212,8 +213,13 @@ def main() -> int:
             return 1
         sent = json.loads(publisher.stdout.strip().splitlines()[-1])
     finally:
+        # CPU time of the recorder alone (the publisher was reaped before): a measure of
+        # its cost per message that does not depend on what else the machine is doing
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
         recorder.send_signal(signal.SIGINT)
         recorder.wait(timeout=60)
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
     if recorder.returncode != 0:
         print(f"recorder exited with {recorder.returncode}", file=sys.stderr)
         return 1
@@ -256,6 +262,12 @@ def main() -> int:
             f"recorded {rate:8.1f} {unit}{extra}  target {target:.0f} {unit}  "
             f"ratio {ratio:.2f}"
         )
+    total = small["bytes"] + large["bytes"]
+    count = small["recorded"] + large["recorded"]
+    print(
+        f"recorder CPU {cpu:.2f} s for {count} messages, {total / 1e6:.0f} MB: "
+        f"{cpu / count * 1e6:.1f} us/message (both phases)"
+    )
     print("PASS" if ok else "FAIL")
     if args.keep is None:
         shutil.rmtree(workdir, ignore_errors=True)
