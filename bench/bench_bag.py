@@ -27,6 +27,7 @@ import argparse
 import json
 import os
 import random
+import resource
 import shutil
 import struct
 import sys
@@ -162,7 +163,8 @@ def main() -> int:
     python = sys.executable
     env = dict(os.environ)
     env.update(
-        ROS_DOMAIN_ID=str(random.randint(120, 200)),
+        # $ROS_DOMAIN_ID if set (to stay inside a range of one's own), else a random one
+        ROS_DOMAIN_ID=os.environ.get("ROS_DOMAIN_ID") or str(random.randint(120, 200)),
         ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
         PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH")])),
     )
@@ -201,7 +203,12 @@ def main() -> int:
             return 1
         # the report is the last JSON line (stderr's log lines come in the same stream)
         sent = json.loads([ln for ln in out.splitlines() if ln.startswith("{")][-1])
+        # CPU time of the recorder alone (the publisher was reaped before): a measure of
+        # its cost per message that does not depend on what else the machine is doing
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
         recorder_code = sup.stop(["recorder"])["recorder"]
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
     if recorder_code != 0:
         print(f"recorder exited with {recorder_code}", file=sys.stderr)
         return 1
@@ -244,6 +251,12 @@ def main() -> int:
             f"recorded {rate:8.1f} {unit}{extra}  target {target:.0f} {unit}  "
             f"ratio {ratio:.2f}"
         )
+    total = small["bytes"] + large["bytes"]
+    count = small["recorded"] + large["recorded"]
+    print(
+        f"recorder CPU {cpu:.2f} s for {count} messages, {total / 1e6:.0f} MB: "
+        f"{cpu / count * 1e6:.1f} us/message (both phases)"
+    )
     print("PASS" if ok else "FAIL")
     if args.keep is None:
         shutil.rmtree(workdir, ignore_errors=True)

@@ -44,7 +44,6 @@ from cst_ros.bag.writer import BagWriter, qos_profiles_to_yaml, yaml_dump  # noq
 
 SHARE = Path(sys.prefix) / "share"
 SEP = "\n" + "=" * 80 + "\n"
-INFINITE = "sec: 9223372036\n    nsec: 854775807"
 
 
 def _msg(pkg, name):
@@ -54,30 +53,52 @@ def _msg(pkg, name):
 # ----------------------------------------------------------------------------- schema
 
 
+def _sections(text):
+    """(label, fields) of each part of a ros2msg schema; fields as (type, name) from mcap_ros2."""
+    from mcap_ros2._vendor.rosidl_adapter.parser import parse_message_string
+
+    parts = text.split(SEP)
+    labels = [None] + [p.split("\n", 1)[0] for p in parts[1:]]
+    bodies = [parts[0]] + [p.split("\n", 1)[1] for p in parts[1:]]
+    return [
+        (label, [(str(f.type), f.name) for f in parse_message_string("pkg", "T", b).fields])
+        for label, b in zip(labels, bodies)
+    ]
+
+
+def _msg_fields(pkg, name):
+    from mcap_ros2._vendor.rosidl_adapter.parser import parse_message_string
+
+    return [(str(f.type), f.name) for f in parse_message_string(pkg, name, _msg(pkg, name)).fields]
+
+
 def test_schema_text_is_rosbag2_concatenation():
+    # rosbag2's layout: the type, then each dependency once (depth first) after a line of
+    # 80 '=' and 'MSG: pkg/Type', every part with the installed .msg file's fields
+    # (rosbags' generate_msgdef writes the fields without the .msg comments).
     text = schema.message_definition("sensor_msgs/msg/JointState").text
-    expected = (
-        _msg("sensor_msgs", "JointState")
-        + SEP
-        + "MSG: std_msgs/Header\n"
-        + _msg("std_msgs", "Header")
-        + SEP
-        + "MSG: builtin_interfaces/Time\n"
-        + _msg("builtin_interfaces", "Time")
-    )
-    assert text == expected
+    assert text.count(SEP) == 2
+    got = _sections(text)
+    assert [label for label, _ in got] == [
+        None,
+        "MSG: std_msgs/Header",
+        "MSG: builtin_interfaces/Time",
+    ]
+    assert got[0][1] == _msg_fields("sensor_msgs", "JointState")
+    assert got[1][1] == _msg_fields("std_msgs", "Header")
+    assert got[2][1] == _msg_fields("builtin_interfaces", "Time")
     # Bare names resolve in the package context; dependencies of dependencies follow.
     multi = schema.message_definition("std_msgs/Float64MultiArray")
     assert multi.type_name == "std_msgs/msg/Float64MultiArray"
-    assert multi.text == (
-        _msg("std_msgs", "Float64MultiArray")
-        + SEP
-        + "MSG: std_msgs/MultiArrayLayout\n"
-        + _msg("std_msgs", "MultiArrayLayout")
-        + SEP
-        + "MSG: std_msgs/MultiArrayDimension\n"
-        + _msg("std_msgs", "MultiArrayDimension")
-    )
+    parts = _sections(multi.text)
+    assert [label for label, _ in parts] == [
+        None,
+        "MSG: std_msgs/MultiArrayLayout",
+        "MSG: std_msgs/MultiArrayDimension",
+    ]
+    assert parts[0][1] == _msg_fields("std_msgs", "Float64MultiArray")
+    assert parts[1][1] == _msg_fields("std_msgs", "MultiArrayLayout")
+    assert parts[2][1] == _msg_fields("std_msgs", "MultiArrayDimension")
     # A dependency used by several fields appears once.
     imu = schema.schema_text("sensor_msgs/msg/Imu")
     assert imu.count("MSG: geometry_msgs/Vector3\n") == 1
@@ -97,6 +118,29 @@ def test_service_event_schema_follows_rosidl_members():
         schema.message_definition("no_such_pkg/msg/Nothing")
     with pytest.raises(schema.SchemaError):
         schema.message_definition("not a type")
+
+
+def test_a_bad_interface_file_does_not_hide_the_others(tmp_path, monkeypatch):
+    for name, text in (("Fine", "int32 x\nbad_pkg/Other o\n"), ("Other", "string s\n")):
+        (tmp_path / "share/bad_pkg/msg").mkdir(parents=True, exist_ok=True)
+        (tmp_path / f"share/bad_pkg/msg/{name}.msg").write_text(text)
+    (tmp_path / "share/bad_pkg/msg/Broken.msg").write_text("int32[ x\n")
+    (tmp_path / "share/bad_pkg/msg/Dangling.msg").write_text("no_pkg/Missing m\n")
+    monkeypatch.setenv("AMENT_PREFIX_PATH", str(tmp_path))
+    for cached in (schema.typestore, schema.message_definition):
+        cached.cache_clear()
+    try:
+        fine = schema.message_definition("bad_pkg/msg/Fine")
+        # (rosbags ends each part with one newline where rosbag2 leaves a blank line)
+        assert fine.text == f"int32 x\nbad_pkg/Other o{SEP}MSG: bad_pkg/Other\nstring s\n"
+        for broken in ("bad_pkg/msg/Broken", "bad_pkg/msg/Dangling"):
+            with pytest.raises(schema.SchemaError, match=broken):
+                schema.message_definition(broken)
+        assert schema.message_definition("std_msgs/msg/String").text == "string data\n"
+    finally:
+        monkeypatch.undo()
+        for cached in (schema.typestore, schema.message_definition):
+            cached.cache_clear()
 
 
 def test_every_installed_type_builds_a_decodable_schema_and_hash():
@@ -158,12 +202,31 @@ QOS_LATCHED_RCLPY = """- history: keep_last
   avoid_ros_namespace_conventions: false"""
 
 
-def test_yaml_dump_layout_is_yaml_cpp():
-    assert yaml_dump({"a": [], "b": {}, "c": "", "d": None, "e": "true", "f": [1, 2]}) == (
-        'a:\n  []\nb:\n  {}\nc: ""\nd: ~\ne: "true"\nf:\n  - 1\n  - 2'
-    )
-    assert yaml_dump([{"k": {"x": 1}, "l": [{"m": "v"}]}]) == ("- k:\n    x: 1\n  l:\n    - m: v")
-    assert yaml_dump([]) == "[]"
+def _yaml_same(text, expected):
+    """``text`` is block-style YAML holding exactly ``expected``, keys in the same order."""
+    loaded = yaml.safe_load(text)
+    assert loaded == expected
+
+    def keys(value):
+        if isinstance(value, dict):
+            return [(k, keys(v)) for k, v in value.items()]
+        if isinstance(value, list):
+            return [keys(v) for v in value]
+        return None
+
+    assert keys(loaded) == keys(expected)  # rosbag2's key order
+    assert "{" not in text.replace("{}", "")  # block style: no flow mappings
+
+
+def test_yaml_dump_round_trips_what_rosbag2_reads():
+    # PyYAML instead of a yaml-cpp look-alike: rosbag2 reads any valid YAML. What it reads
+    # back must be what was meant: strings that look like booleans or numbers stay strings,
+    # empty collections and null stay what they are, the keys keep their order.
+    value = {"a": [], "b": {}, "c": "", "d": None, "e": "true", "f": [1, 2], "g": "0x1f"}
+    _yaml_same(yaml_dump(value), value)
+    nested = [{"k": {"x": 1}, "l": [{"m": "v"}]}]
+    _yaml_same(yaml_dump(nested), nested)
+    assert yaml.safe_load(yaml_dump([])) == []
 
 
 def _write_sample_bag(path):
@@ -229,7 +292,10 @@ def test_writer_output_matches_rosbag2_mcap_storage(tmp_path):
             assert channel.metadata["topic_type_hash"] == schema.type_hash(
                 schemas_by_id(summary)[channel.schema_id]
             )
-        assert channels["/robot_description"].metadata["offered_qos_profiles"] == QOS_LATCHED_RCLPY
+        _yaml_same(
+            channels["/robot_description"].metadata["offered_qos_profiles"],
+            yaml.safe_load(QOS_LATCHED_RCLPY),
+        )
         assert channels["/chatter"].metadata["offered_qos_profiles"] == "[]"
         stats = summary.statistics
         assert stats.message_count == 602
@@ -238,14 +304,21 @@ def test_writer_output_matches_rosbag2_mcap_storage(tmp_path):
         records = [m for m in mcap.iter_metadata() if m.name == "rosbag2"]
     assert len(records) == 1
     text = records[0].metadata["serialized_metadata"]
-    assert text.startswith(
-        "version: 9\nstorage_identifier: mcap\nduration:\n"
-        "  nanoseconds: 4000\nstarting_time:\n"
-        "  nanoseconds_since_epoch: 1000\nmessage_count: 602\n"
-        "topics_with_message_count:\n  - topic_metadata:\n"
-        "      name: /robot_description\n"
-    )
-    assert text.endswith("custom_data:\n  run: unit\nros_distro: jazzy")
+    meta = yaml.safe_load(text)
+    assert list(meta)[:6] == [
+        "version",
+        "storage_identifier",
+        "duration",
+        "starting_time",
+        "message_count",
+        "topics_with_message_count",
+    ]
+    assert (meta["version"], meta["storage_identifier"], meta["message_count"]) == (9, "mcap", 602)
+    assert meta["duration"] == {"nanoseconds": 4000}
+    assert meta["starting_time"] == {"nanoseconds_since_epoch": 1000}
+    assert meta["topics_with_message_count"][0]["topic_metadata"]["name"] == "/robot_description"
+    assert list(meta)[-2:] == ["custom_data", "ros_distro"]
+    assert meta["custom_data"] == {"run": "unit"} and meta["ros_distro"] == "jazzy"
     meta = yaml.safe_load(text)
     topics = {t["topic_metadata"]["name"]: t for t in meta["topics_with_message_count"]}
     assert topics["/chatter"]["message_count"] == 300
@@ -298,12 +371,22 @@ def test_qos_yaml_for_graph_profiles():
         lifespan=Duration(nanoseconds=2**63 - 1),
         liveliness_lease_duration=Duration(nanoseconds=2**63 - 1),
     )
-    assert qos_profiles_to_yaml([profile]) == (
-        "- history: unknown\n  depth: 0\n  reliability: reliable\n"
-        "  durability: transient_local\n"
-        f"  deadline:\n    {INFINITE}\n  lifespan:\n    {INFINITE}\n"
-        f"  liveliness: automatic\n  liveliness_lease_duration:\n    {INFINITE}\n"
-        "  avoid_ros_namespace_conventions: false"
+    infinite = {"sec": 9223372036, "nsec": 854775807}
+    _yaml_same(
+        qos_profiles_to_yaml([profile]),
+        [
+            {
+                "history": "unknown",
+                "depth": 0,
+                "reliability": "reliable",
+                "durability": "transient_local",
+                "deadline": infinite,
+                "lifespan": infinite,
+                "liveliness": "automatic",
+                "liveliness_lease_duration": infinite,
+                "avoid_ros_namespace_conventions": False,
+            }
+        ],
     )
 
 
@@ -334,7 +417,7 @@ def test_info_and_iteration(tmp_path):
     times = [m.log_time for m in reader.iter_raw(path)]
     assert times == sorted(times) and len(times) == 602
     assert sum(1 for _ in reader.iter_raw(path, ["/chatter"])) == 300
-    assert "Topic: /chatter | Type: std_msgs/msg/String | Count: 300" in reader.format_info(info)
+    assert "Topic: /chatter | Type: std_msgs/msg/String | Count: 300" in cli.format_info(info)
 
 
 @pytest.mark.parametrize(
@@ -377,6 +460,23 @@ def test_foreign_profile_and_missing_file(tmp_path):
         reader.bag_info(tmp_path)
 
 
+def test_bag_without_statistics_is_counted_by_scanning(tmp_path):
+    from mcap.writer import Writer
+
+    path = tmp_path / "nostats.mcap"
+    with open(path, "wb") as handle:
+        writer = Writer(handle, use_statistics=False)
+        writer.start(profile="ros2", library="another writer")
+        schema_id = writer.register_schema("std_msgs/msg/String", "ros2msg", b"string data\n")
+        channel = writer.register_channel("/a", "cdr", schema_id, {})
+        for t in (0, 5, 3):
+            writer.add_message(channel, t, b"\x00\x01\x00\x00\x02\x00\x00\x00a\x00", t)
+        writer.finish()
+    info = reader.bag_info(path)
+    assert (info["message_count"], info["start_ns"], info["end_ns"]) == (3, 0, 5)
+    assert info["topics"][0]["count"] == 3 and info["chunk_count"] == 1
+
+
 def test_truncated_file_reports_what_is_recoverable_and_recovers(tmp_path):
     full = _write_sample_bag(tmp_path / "full.mcap")
     data = full.read_bytes()
@@ -413,6 +513,40 @@ def test_truncated_file_reports_what_is_recoverable_and_recovers(tmp_path):
     # Cutting in the middle loses at most the chunk being cut.
     half = reader.scan(tmp_path / f"cut{len(data) // 2}.mcap")
     assert half.messages > 0 and half.chunks > 0
+
+
+def test_open_chunk_is_closed_after_flush_interval(tmp_path):
+    # The one piece of writing that is ours: a chunk open for flush_interval is closed, so
+    # what a killed recorder received more than that long ago is on disk.
+    import time
+
+    from rclpy.serialization import serialize_message
+    from std_msgs.msg import String
+
+    path = tmp_path / "slow.mcap"
+    bag = BagWriter(path, flush_interval=0.05)
+    data = serialize_message(String(data="slow"))
+    bag.write("/slow", "std_msgs/msg/String", data, 1)
+    assert not bag.flush_if_stale()  # just opened
+    with pytest.raises(reader.TruncatedBagError, match="0 complete chunk"):
+        reader.bag_info(path)
+    time.sleep(0.06)
+    assert bag.flush_if_stale() and not bag.flush_if_stale()
+    found = reader.scan(path)
+    assert (found.chunks, found.messages) == (1, 1) and not found.complete
+    bag.write("/slow", "std_msgs/msg/String", data, 2)  # a message after the interval ...
+    time.sleep(0.06)
+    bag.write("/slow", "std_msgs/msg/String", data, 3)  # ... closes the chunk at the next one
+    assert reader.scan(path).messages == 3
+    bag.abort()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[:-10])
+    found = reader.scan(cut)  # only the last chunk's message index is cut
+    assert re.fullmatch(
+        r"the last MESSAGE_INDEX record at byte \d+ is cut off \(28 of 38 bytes\)",
+        found.stop_reason,
+    )
+    assert found.messages == 3
 
 
 def test_corrupt_chunk_is_not_recovered(tmp_path):
@@ -546,6 +680,56 @@ def test_recorded_messages_decode_with_mcap_ros2(recording):
         for message, _ in items:
             # Send time from the publisher, receive time at the recorder, same clock.
             assert message.publish_time <= message.log_time + 5_000_000, topic
+
+
+def _plain(value, fields=None):
+    """A decoded message as nested dicts/lists (rosbags dataclasses and mcap_ros2 objects)."""
+    import numpy as np
+
+    if fields is not None and hasattr(value, "__msgtype__"):  # rosbags: fields, no constants
+        names = [name for name, _ in fields[value.__msgtype__][1]]
+        return {k: _plain(getattr(value, k), fields) for k in names}
+    if hasattr(type(value), "__slots__") and not isinstance(value, (str, bytes)):
+        return {k: _plain(getattr(value, k), fields) for k in type(value).__slots__}
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return [_plain(item, fields) for item in value]
+    if isinstance(value, bytes):
+        return list(value)
+    return value.item() if isinstance(value, np.generic) else value
+
+
+def _decode_with_rosbags(path):
+    """Topic -> messages, decoded by rosbags from the bag's own schemas (its AnyReader).
+
+    rosbags' ``deserialize_cdr`` refuses more than 3 bytes after the last field, and Fast
+    DDS/rclpy CDR often carries up to 8 bytes of final alignment padding; the same generated
+    deserializer is called directly and the padding checked here instead.
+    """
+    from rosbags.highlevel import AnyReader
+
+    out = {}
+    with AnyReader([Path(path)]) as bag:
+        store = bag.typestore
+        for connection, _time, raw in bag.messages():
+            key = connection.msgtype  # rosbags names service types pkg/srv/msg/Name
+            key = key if key in store.fielddefs else key.replace("/srv/", "/srv/msg/")
+            msgdef = store.get_msgdef(key)
+            message, end = msgdef.deserialize_cdr_le(raw[4:], 0, msgdef.cls, store)
+            assert 0 <= len(raw) - 4 - end <= 8, (connection.topic, len(raw), end)
+            out.setdefault(connection.topic, []).append(_plain(message, store.fielddefs))
+    return out
+
+
+def test_recorded_messages_decode_with_rosbags_as_with_mcap_ros2(recording, tmp_path):
+    bag, sent, _log = recording
+    fixed = tmp_path / "recovered.mcap"
+    reader.recover(bag, fixed)  # a recovered bag is read the same way
+    for path in (bag, fixed, _write_sample_bag(tmp_path / "sample.mcap")):
+        with_mcap = {t: [_plain(d) for _, d in v] for t, v in decode_all(path).items()}
+        with_rosbags = _decode_with_rosbags(path)
+        assert with_rosbags == with_mcap
+    assert len(with_rosbags["/chatter"]) == 300
+    assert set(_decode_with_rosbags(bag)) >= set(sent)
 
 
 def test_recorded_channels_carry_publisher_qos_and_graph_hash(recording):

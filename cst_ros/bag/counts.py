@@ -17,6 +17,7 @@ subscribed and a publisher last matched it).  Decoding the reports needs rclpy.
 from __future__ import annotations
 
 import json
+import os
 from typing import Any
 
 from .reader import BagError, TruncatedBagError, bag_info, iter_raw
@@ -79,7 +80,7 @@ def _experiment(path, allow_truncated):
     return names, started
 
 
-def check(path, run_id: str | None = None) -> dict[str, Any]:
+def check(path: str | os.PathLike, run_id: str | None = None) -> dict[str, Any]:
     """Compare what was sent with what the bag holds.
 
     Returns
@@ -213,31 +214,10 @@ def summary_line(result: dict[str, Any]) -> str:
     return f"NOT PROVEN COMPLETE: {result['problems'][0]}" + (f" (+{more} more)" if more else "")
 
 
-def format_check(result: dict[str, Any]) -> str:
-    lines = [
-        f"{result['path']}: {summary_line(result)}",
-        f"{'topic':<44} {'sent':>8} {'recorded':>9}",
-    ]
-    for topic, row in result["topics"].items():
-        note = (
-            "  (started before the recorder matched it / the start gate)" if row["early"] else ""
-        )
-        flag = (
-            ""
-            if row["sent"] == row["recorded"] or row["early"] and row["recorded"] <= row["sent"]
-            else "  <--"
-        )
-        lines.append(f"{topic:<44} {row['sent']:>8} {row['recorded']:>9}{flag}{note}")
-    for p in result["problems"]:
-        lines.append(f"problem: {p}")
-    return "\n".join(lines)
-
-
 __all__ = [
     "BagError",
     "RECORDER_METADATA",
     "check",
-    "format_check",
     "recorder_metadata",
     "summary_line",
 ]

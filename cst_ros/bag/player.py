@@ -36,12 +36,11 @@ from rclpy.utilities import remove_ros_args
 
 from cst_ros.ros.runner import ros_session, spin_until_stopped
 
-from .reader import BagError, RawMessage, bag_info, iter_raw
+from .reader import SERVICE_EVENT_SUFFIX, BagError, RawMessage, bag_info, iter_raw
 from .recorder import message_class
 
 __all__ = ["BagPlayer", "add_play_arguments", "main", "playback_qos", "schedule"]
 
-_SERVICE_EVENT_SUFFIX = "/_service_event"
 _VOLATILE_DEPTH = 100  # absorbs a subscriber that briefly falls behind a recorded burst
 
 
@@ -114,14 +113,14 @@ class BagPlayer(Node):
 
     def __init__(
         self,
-        path,
+        path: str | Path,
         *,
         rate: float = 1.0,
         topics: Iterable[str] | None = None,
         loop: bool = False,
         wait_for_subscribers: float = 0.0,
         services: bool = False,
-        **node_kwargs,
+        **node_kwargs: Any,
     ):
         super().__init__("bag_player", **node_kwargs)
         if rate <= 0:
@@ -142,7 +141,7 @@ class BagPlayer(Node):
                 )
         else:
             wanted = [
-                name for name in recorded if services or not name.endswith(_SERVICE_EVENT_SUFFIX)
+                name for name in recorded if services or not name.endswith(SERVICE_EVENT_SUFFIX)
             ]
         self._pubs: dict[str, Any] = {}
         for name in wanted:

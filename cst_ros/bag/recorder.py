@@ -18,24 +18,9 @@ compression releases the GIL), so the executor keeps taking messages while
 chunks are compressed and written.  SIGINT/SIGTERM stop recording, take what
 the middleware already delivered, and finish the file (summary + metadata).
 
-Parameters (``--ros-args -p name:=value``)
-------------------------------------------
-output : str
-    Bag file; default ``runs/<bag_name>/<bag_name>.mcap``.
-bag_name : str
-    Default ``rosbag2_YYYY_MM_DD-HH_MM_SS`` (the rosbag2 naming).
-include, exclude : str
-    Regular expressions (``re.search``) on topic names; empty = no filter.
-services : bool
-    Record ``/_service_event`` topics (default True).
-depth : int
-    Subscription history: 0 (default) = KEEP_ALL, so a burst the writer has
-    not taken yet is held back by reliable flow control instead of dropped;
-    ``n > 0`` = KEEP_LAST(n).
-poll_period : float
-    Graph poll period in seconds (default 0.1).
-chunk_size, compression, flush_interval
-    Passed to :class:`~cst_ros.bag.writer.BagWriter`.
+Its parameters (``output``, ``bag_name``, ``include``, ``exclude``, ``services``, ``depth``,
+``poll_period``, ``chunk_size``, ``compression``, ``flush_interval``) are described in
+``msg_docs/bags.md`` ("bag_recorder parameters").
 """
 
 from __future__ import annotations
@@ -54,25 +39,26 @@ import threading
 import time
 from collections.abc import Sequence
 from datetime import datetime
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.event_handler import SubscriptionEventCallbacks, UnsupportedEventTypeError
-from rclpy.executors import SingleThreadedExecutor
+from rclpy.executors import Executor, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from cst_ros.ros.runner import ros_session, spin_until_stopped
 
+from .counts import RECORDER_METADATA
+from .reader import SERVICE_EVENT_SUFFIX
 from .schema import type_hash as installed_type_hash
 from .writer import DEFAULT_CHUNK_SIZE, BagError, BagWriter
 
 __all__ = ["BagRecorder", "default_output", "main", "message_class", "subscription_qos"]
 
-_SERVICE_EVENT_SUFFIX = "/_service_event"
-RECORDER_METADATA = "cst_ros_recorder"  # see cst_ros.bag.counts
 _STOP = object()
 _DRAIN_BATCH = 1000  # most messages taken per callback, so one busy topic cannot starve others
 _BACKLOG_WARNING = 20000
@@ -84,7 +70,7 @@ def default_output(bag_name: str = "") -> Path:
     return Path("runs") / name / f"{name}.mcap"
 
 
-def message_class(type_name: str):
+def message_class(type_name: str) -> type:
     """Import the Python class of ``pkg/msg/Type`` (also ``srv``/``action`` derived types).
 
     Raises
@@ -128,26 +114,11 @@ def subscription_qos(publisher_profiles: Sequence[QoSProfile], depth: int = 0) -
 
 
 def _compatible(sub: QoSProfile, pub: QoSProfile) -> bool:
-    if (
-        sub.reliability == ReliabilityPolicy.RELIABLE
-        and pub.reliability != ReliabilityPolicy.RELIABLE
-    ):
-        return False
-    if (
-        sub.durability == DurabilityPolicy.TRANSIENT_LOCAL
-        and pub.durability != DurabilityPolicy.TRANSIENT_LOCAL
-    ):
-        return False
-    return True
-
-
-class _Register:
-    """Writer-thread command: create the channel of a topic."""
-
-    __slots__ = ("topic", "type_name", "qos", "hash")
-
-    def __init__(self, topic, type_name, qos, hash_):
-        self.topic, self.type_name, self.qos, self.hash = topic, type_name, qos, hash_
+    # what the subscription requests must not be stricter than what the publisher offers
+    reliable, latched = ReliabilityPolicy.RELIABLE, DurabilityPolicy.TRANSIENT_LOCAL
+    return (sub.reliability != reliable or pub.reliability == reliable) and (
+        sub.durability != latched or pub.durability == latched
+    )
 
 
 class BagRecorder(Node):
@@ -164,7 +135,7 @@ class BagRecorder(Node):
         Passed to :class:`rclpy.node.Node`.
     """
 
-    def __init__(self, params: dict[str, Any] | None = None, **node_kwargs):
+    def __init__(self, params: dict[str, Any] | None = None, **node_kwargs: Any):
         overrides = list(node_kwargs.pop("parameter_overrides", []))
         for key, value in (params or {}).items():
             if value is not None:
@@ -223,7 +194,7 @@ class BagRecorder(Node):
     # -- graph ---------------------------------------------------------------------------
 
     def _selected(self, topic: str) -> bool:
-        if topic.endswith(_SERVICE_EVENT_SUFFIX) and not self._record_services:
+        if topic.endswith(SERVICE_EVENT_SUFFIX) and not self._record_services:
             return False
         if self._include is not None and not self._include.search(topic):
             return False
@@ -279,34 +250,41 @@ class BagRecorder(Node):
         self._sub_qos[topic] = qos
         self._pub_counts[topic] = len(infos)
         self._types[topic] = type_name
-        self._queue.put(_Register(topic, type_name, profiles, graph_hash or local_hash))
+        # the writer thread owns the bag: it creates the channel before the first message
+        self._queue.put(
+            partial(self._bag.add_topic, topic, type_name, profiles, graph_hash or local_hash)
+        )
         self.get_logger().info(
             f"Subscribed to {topic} [{type_name}] "
             f"({qos.reliability.name.lower()}, {qos.durability.name.lower()}, "
             f"{len(infos)} publisher(s))"
         )
 
-    def _create_sub(self, topic: str, type_name: str, cls, qos: QoSProfile):
+    def _drain(self, sub: Any, topic: str, type_name: str, limit: int | None) -> None:
+        """Queue what the subscription holds (at most ``limit`` messages)."""
+        put, cls, taken = self._queue.put, sub.msg_type, 0
+        with sub.handle:
+            while limit is None or taken < limit:
+                more = sub.handle.take_message(cls, True)
+                if more is None:
+                    break
+                data, info = more
+                received = info["received_timestamp"] or time.time_ns()
+                put((topic, type_name, data, received, info["source_timestamp"] or received))
+                taken += 1
+        self._received += taken
+
+    def _create_sub(self, topic: str, type_name: str, cls: type, qos: QoSProfile) -> Any:
         put = self._queue.put
         holder: list[Any] = []
 
         def on_message(data, info, _topic=topic, _type=type_name):
             received = info["received_timestamp"] or time.time_ns()
             put((_topic, _type, data, received, info["source_timestamp"] or received))
-            taken = 1
+            self._received += 1
             # The executor hands over one message per wait (~0.4 ms of Python each); take
             # the rest of the backlog here directly, which is ~30x cheaper per message.
-            handle = holder[0].handle
-            with handle:
-                for _ in range(_DRAIN_BATCH):
-                    more = handle.take_message(cls, True)
-                    if more is None:
-                        break
-                    data, info = more
-                    received = info["received_timestamp"] or time.time_ns()
-                    put((_topic, _type, data, received, info["source_timestamp"] or received))
-                    taken += 1
-            self._received += taken
+            self._drain(holder[0], _topic, _type, _DRAIN_BATCH)
 
         def on_lost(event, _topic=topic):
             self._lost += event.total_count_change
@@ -390,7 +368,7 @@ class BagRecorder(Node):
                 if type(item) is tuple:
                     bag.write(*item)
                 else:
-                    bag.add_topic(item.topic, item.type_name, item.qos, item.hash)
+                    item()  # a topic to add
             except (OSError, BagError) as err:
                 self._write_error = str(err)
                 self.get_logger().error(f"Writing {self.path} failed, recording stopped: {err}")
@@ -400,7 +378,7 @@ class BagRecorder(Node):
         """Messages received so far (written or queued)."""
         return self._received
 
-    def take_pending(self, executor, timeout: float = 1.0) -> int:
+    def take_pending(self, executor: Executor, timeout: float = 1.0) -> int:
         """Spin until the middleware has nothing more to deliver (or ``timeout``).
 
         Returns the number of messages taken.
@@ -416,24 +394,7 @@ class BagRecorder(Node):
         # that every subscription is empty (a run's last /target/fvi_transfer/psi, already
         # acknowledged, was missing from a bag). Take what each one still holds directly.
         for topic, sub in list(self._subs.items()):
-            cls = message_class(self._types[topic])
-            with sub.handle:
-                while True:
-                    taken = sub.handle.take_message(cls, True)
-                    if taken is None:
-                        break
-                    data, info = taken
-                    received = info["received_timestamp"] or time.time_ns()
-                    self._queue.put(
-                        (
-                            topic,
-                            self._types[topic],
-                            data,
-                            received,
-                            info["source_timestamp"] or received,
-                        )
-                    )
-                    self._received += 1
+            self._drain(sub, topic, self._types[topic], None)
         return self._received - start_count
 
     def close(self) -> None:
