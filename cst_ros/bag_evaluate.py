@@ -17,6 +17,8 @@ import json
 import os
 import sys
 import time
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -58,7 +60,7 @@ class MissingData(Exception):
     """The bag lacks a topic the evaluation needs."""
 
 
-def read_run(path):
+def read_run(path: str | os.PathLike) -> tuple[dict[str, Any], dict[str, dict]]:
     """The messages of a run that the evaluation uses, decoded."""
     from rclpy.serialization import deserialize_message
 
@@ -88,7 +90,7 @@ def _psi(msg):
     return wire.decode_psi(msg, validate=False)[1]
 
 
-def build_setup(latest, params_file=None):
+def build_setup(latest: Mapping[str, Any], params_file: str | None = None) -> Setup:
     """Setup with local systems rebuilt from the recorded task descriptions."""
     if params_file:
         config = ExperimentConfig.from_yaml(params_file)
@@ -143,7 +145,12 @@ def _diff(a, b):
     return float("inf") if a.shape != b.shape else float(np.max(np.abs(a - b), initial=0.0))
 
 
-def evaluate(path, params_file=None, tolerance=1e-9, fresh_starts=1000):
+def evaluate(
+    path: str | os.PathLike,
+    params_file: str | None = None,
+    tolerance: float = 1e-9,
+    fresh_starts: int = 1000,
+) -> dict[str, Any]:
     """Rebuild and compare; returns (report dict, list of mismatch strings)."""
     t0 = time.perf_counter()
     latest, batches = read_run(path)
@@ -226,7 +233,7 @@ def evaluate(path, params_file=None, tolerance=1e-9, fresh_starts=1000):
     return report, mismatches
 
 
-def format_report(report, mismatches, tolerance):
+def format_report(report: dict[str, Any], mismatches: Sequence[str], tolerance: float) -> str:
     lines = [
         f"{report['bag']}: {report['experiment']}, seed {report['seed']}, n = {report['samples']}",
         f"chi matched fraction {report['chi_matched_fraction']:.3f}, pi_tr accepted "
@@ -260,7 +267,7 @@ def format_report(report, mismatches, tolerance):
     return "\n".join(lines)
 
 
-def plot(report, path):
+def plot(report: dict[str, Any], path: str | os.PathLike) -> None:
     plt = pyplot()
     arms = list(report["fresh_evaluation"])
     fig, ax = plt.subplots(figsize=(5, 3.5))
@@ -276,7 +283,7 @@ def plot(report, path):
     fig.savefig(path, dpi=110)
 
 
-def add_arguments(p):
+def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("bag", help="a bag recorded by `cst-ros launch` (runs/<name>/<name>.mcap)")
     p.add_argument("--params", metavar="FILE", help="experiment parameters if the bag has none")
     p.add_argument(
@@ -301,7 +308,7 @@ def add_arguments(p):
     )
 
 
-def run(args, _ros_args=()):
+def run(args: argparse.Namespace, _ros_args: Sequence[str] = ()) -> int:
     """Evaluate and print; BagError (unreadable file) is left to the bag CLI's handler."""
     if args.fresh_starts < 1:
         print("error: --fresh-starts must be >= 1", file=sys.stderr)
@@ -340,7 +347,9 @@ def run(args, _ros_args=()):
     return 1 if mismatches or (loss and not args.allow_loss) else 0
 
 
-def experiment_message_data(params_file, overrides, run_id="", reporters=()):
+def experiment_message_data(
+    params_file: str, overrides: Mapping[str, Any], run_id: str = "", reporters: Iterable[str] = ()
+) -> str:
     """The JSON that `cst-ros launch` publishes latched on /cst_ros/experiment;
     ``reporters``: the node names whose /cst_ros/sent counts the bag must hold."""
     try:  # the file's values over the defaults
@@ -352,7 +361,7 @@ def experiment_message_data(params_file, overrides, run_id="", reporters=()):
     return wire.encode_experiment(os.path.abspath(params_file), flat, run_id, reporters)
 
 
-def main(argv=None):
+def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="cst-ros bag evaluate",
         description=__doc__,

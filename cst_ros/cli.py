@@ -2,6 +2,7 @@
 
 import importlib
 import sys
+from collections.abc import Sequence
 
 # subcommand -> (module with main(argv), one-line help); imported lazily so that
 # `cst-ros table1` works without ROS installed.
@@ -23,7 +24,7 @@ USAGE = (
 )
 
 
-def main(argv=None):
+def main(argv: Sequence[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if not argv or argv[0] in ("-h", "--help", "help"):
         print(USAGE)

@@ -1,7 +1,9 @@
 """matplotlib for the commands' --plot options: optional, headless."""
 
+from typing import Any
 
-def pyplot():
+
+def pyplot() -> Any:
     """matplotlib.pyplot with the Agg backend, or a clear exit if matplotlib is missing."""
     try:
         import matplotlib

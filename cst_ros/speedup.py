@@ -11,6 +11,8 @@ import argparse
 import os
 import platform
 import sys
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -50,7 +52,7 @@ ROW_KEYS = (
 )
 
 
-def parse_args(argv):
+def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     p = argparse.ArgumentParser(
         prog="cst-ros speedup",
         description="The paper's speed-up experiment offline: Algorithm 4 from N initial "
@@ -73,7 +75,7 @@ def parse_args(argv):
     return a
 
 
-def format_rows(rows):
+def format_rows(rows: list[dict[str, Any]]) -> str:
     lines = [
         f"{'experiment':<18} | {'seed':>4} | {'arm':<11} | {'A4 reward':>9} | {'rounds':>6} | "
         f"{'stop':<11} | {'rounds→near':>11} | {'s→near':>8} | {'total s':>8}"
@@ -98,7 +100,7 @@ def _curve(row):
     return t, np.arange(1, t.size + 1), np.asarray(row["alg4_monitor_rewards"])
 
 
-def plot(rows, path):
+def plot(rows: list[dict[str, Any]], path: str | os.PathLike) -> None:
     """Per experiment: the greedy policy's monitor reward vs seconds and vs rounds, every
     arm, median and inter-quartile band over seeds (a run's value is its last round's)."""
     plt = pyplot()
@@ -140,7 +142,7 @@ def plot(rows, path):
     save(fig, path)
 
 
-def main(argv=None):
+def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     run = run_rows(args, "speedup", [args.points])
     if run is None:

@@ -6,6 +6,8 @@ import os
 import platform
 import sys
 import time
+from collections.abc import Callable, Sequence
+from typing import Any
 
 from .core.config import EXPERIMENTS, ExperimentConfig, apply_overrides
 from .core.experiment import ARMS, paired_differences, run_grid, speedups, summarize
@@ -27,7 +29,7 @@ PAPER_TABLE1 = {
 SCHEMA_VERSION = 2
 
 
-def add_grid_arguments(p, json_help, plot_help):
+def add_grid_arguments(p: argparse.ArgumentParser, json_help: str, plot_help: str) -> None:
     """The options ``table1`` and ``speedup`` share (experiments, seeds, workers, output)."""
     p.add_argument(
         "--experiment",
@@ -52,13 +54,15 @@ def add_grid_arguments(p, json_help, plot_help):
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 
 
-def check_grid_arguments(p, args):
+def check_grid_arguments(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     if args.seeds < 1:
         p.error("--seeds must be >= 1")
     args.experiments = list(EXPERIMENTS) if args.experiment == "all" else [args.experiment]
 
 
-def run_rows(args, prog, sample_counts):
+def run_rows(
+    args: argparse.Namespace, prog: str, sample_counts: Sequence[int]
+) -> list[dict[str, Any]]:
     """Load the experiments (with ``--set``) and run the grid, printing progress.
 
     Returns (ExperimentConfig list, seeds, rows, wall seconds), or None after printing why
@@ -86,7 +90,7 @@ def run_rows(args, prog, sample_counts):
     return params, seeds, rows, time.perf_counter() - t0
 
 
-def parse_args(argv):
+def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     p = argparse.ArgumentParser(
         prog="cst-ros table1",
         description="Reproduce Table 1 of the paper offline: both experiments, every arm "
@@ -126,7 +130,12 @@ def _reasons(entry):
     return ",".join(f"{k}:{v}" for k, v in entry["stop_reasons"].items())
 
 
-def format_table(summary, experiments_order, paired=(), speedup=()):
+def format_table(
+    summary: list[dict[str, Any]],
+    experiments_order: Sequence[str],
+    paired: Sequence[dict[str, Any]] = (),
+    speedup: Sequence[dict[str, Any]] = (),
+) -> str:
     """The summary as text, one block per experiment, paper figures alongside, then the
     paired differences transfer - baseline and the speed-ups to a near-optimal policy."""
     lines = []
@@ -195,7 +204,7 @@ def format_table(summary, experiments_order, paired=(), speedup=()):
     return "\n".join(lines)
 
 
-def format_speedup(s):
+def format_speedup(s: dict[str, Any]) -> str:
     """One speed-up entry as a line."""
     if s["geomean"] is None:
         value = "n/a"
@@ -213,7 +222,7 @@ def format_speedup(s):
 ARM_STYLES = {"transfer": "o-", "no_transfer": "s--", "uniform": "^:"}
 
 
-def plot(summary, path):
+def plot(summary: list[dict[str, Any]], path: str | os.PathLike) -> None:
     """Reward vs samples, every arm, one panel per experiment."""
     plt = pyplot()
     exps = sorted({e["experiment"] for e in summary})
@@ -247,13 +256,13 @@ def plot(summary, path):
     save(fig, path)
 
 
-def save(fig, path):
+def save(fig: Any, path: str | os.PathLike) -> None:
     fig.tight_layout()
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     fig.savefig(path, dpi=110)
 
 
-def main(argv=None):
+def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     run = run_rows(args, "table1", args.samples)
     if run is None:
@@ -288,7 +297,9 @@ def main(argv=None):
     return 0
 
 
-def write_outputs(args, doc, draw):
+def write_outputs(
+    args: argparse.Namespace, doc: dict[str, Any], draw: Callable[[str], None]
+) -> None:
     """``doc`` to ``--json`` and ``draw(path)`` to ``--plot``, where they are given."""
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)

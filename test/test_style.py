@@ -9,7 +9,8 @@ The layers, and what each may import from the package:
     nodes     core, ros
     commands  (the top-level modules: cli, launch, table1, ...) anything
 
-No module reaches into another module's private names (``_name``).
+No module reaches into another module's private names (``_name``), and every public
+function and method has type hints.
 """
 
 import ast
@@ -131,6 +132,11 @@ def test_no_module_uses_another_modules_private_names():
                     f"{path.relative_to(ROOT)}:{node.lineno}: uses {node.value.id}.{node.attr}"
                 )
     assert not wrong, "\n".join(wrong)
+
+
+def test_every_public_function_has_type_hints():
+    missing = [m for path in package_modules() for m in missing_hints(path)]
+    assert not missing, "\n".join(missing)
 
 
 def missing_hints(path):

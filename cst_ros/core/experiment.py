@@ -21,9 +21,11 @@ gives the same numbers in any process and in any order of runs.
 
 import os
 import time
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from multiprocessing import get_context
+from typing import Any
 
 import numpy as np
 
@@ -39,7 +41,7 @@ from .evaluation import (
 from .features import Features
 from .fitted_value_iteration import FittedValueIteration, FittedValueIterationTransfer
 from .inter_state_mapping import InterStateMapping, StateSpace
-from .policies import RandomPolicy
+from .policies import Policy, RandomPolicy
 from .systems import System, make_system
 from .transferred_policy import TransferredPolicy
 
@@ -59,12 +61,12 @@ from .transferred_policy import TransferredPolicy
 ARMS = ("transfer", "no_transfer", "uniform")
 
 
-def stream(seed, n, stage):
+def stream(seed: int, n: int, stage: int) -> np.random.Generator:
     """The Generator of one stage of one run."""
     return np.random.default_rng(np.random.SeedSequence([int(seed), int(n), int(stage)]))
 
 
-def chi_stream(seed, n, role):
+def chi_stream(seed: int, n: int, role: str) -> np.random.Generator:
     """The Generator of the transitions Algorithm 2 learns chi from, for ``role``
     ``"source"`` or ``"target"`` (the simulator nodes draw from the same one)."""
     if role not in ("source", "target"):
@@ -176,7 +178,9 @@ class Setup:
         return evaluate_policy(system, policy, starts, self.config.evaluation.horizon)
 
 
-def learn_source_policy(setup, seed, callback=None):
+def learn_source_policy(
+    setup: Setup, seed: int, callback: Callable[[int, int, float, np.ndarray], None] | None = None
+) -> FittedValueIterationTransfer:
     """pi1*: Algorithm 4 from a random prior on the source task; returns the fitted FVI."""
     fvi = setup.alg4("source")
     prior = RandomPolicy(setup.source.actions, seed=stream(seed, 0, _SOURCE_PRIOR).integers(2**63))
@@ -191,37 +195,48 @@ def learn_source_policy(setup, seed, callback=None):
     )
 
 
-def evaluate_source(setup, fvi, seed):
+def evaluate_source(setup: Setup, fvi: FittedValueIterationTransfer, seed: int) -> dict[str, Any]:
     """pi1* evaluated on the source task from the run's evaluation start states."""
     starts = setup.source.sample_states(stream(seed, 0, _EVAL), setup.config.evaluation.n_starts)
     return setup.evaluate(setup.source, fvi.policy_, starts)
 
 
-def random_prior(setup, n, seed):
+def random_prior(setup: Setup, n: int, seed: int) -> RandomPolicy:
     """The no-transfer prior of Algorithm 4: uniformly random target actions."""
     return RandomPolicy(setup.target.actions, seed=stream(seed, n, _RANDOM_PRIOR).integers(2**63))
 
 
-def uniform_samples(setup, n, seed):
+def uniform_samples(setup: Setup, n: int, seed: int) -> np.ndarray:
     """The ``uniform`` arm's f = n initial samples: states uniform in the target's box
     (Algorithm 1, line 1: "randomly sample m states from the MDP")."""
     return setup.target.sample_states(stream(seed, n, _UNIFORM), n)
 
 
-def learn_chi(setup, n, seed):
+def learn_chi(setup: Setup, n: int, seed: int) -> InterStateMapping:
     """chi from n random transitions of each task (Algorithm 2)."""
     S1, _, S1n = setup.source.sample_transitions(chi_stream(seed, n, "source"), n)
     S2, _, S2n = setup.target.sample_transitions(chi_stream(seed, n, "target"), n)
     return setup.mapping().fit(S1, S1n, S2, S2n)
 
 
-def learn_pi_tr(setup, chi, source_policy, n, seed):
+def learn_pi_tr(
+    setup: Setup, chi: InterStateMapping, source_policy: Policy, n: int, seed: int
+) -> TransferredPolicy:
     """pi_tr from n random target states (Algorithm 3)."""
     states = setup.target.sample_states(stream(seed, n, _PI_TR), n)
     return setup.transferred_policy().fit(chi, source_policy, setup.source, setup.target, states)
 
 
-def run_arm(setup, prior, n, seed, eval_starts, callback=None, initial_samples=None, monitor=None):
+def run_arm(
+    setup: Setup,
+    prior: Policy | None,
+    n: int,
+    seed: int,
+    eval_starts: np.ndarray,
+    callback: Callable[[int, int, float, np.ndarray], None] | None = None,
+    initial_samples: np.ndarray | None = None,
+    monitor: Monitor | None = None,
+) -> dict[str, Any]:
     """Algorithm 1 on the prior's n samples and Algorithm 4 from them; evaluated.
 
     ``prior`` is a policy whose roll-outs give the samples, or None with
@@ -270,7 +285,7 @@ def run_arm(setup, prior, n, seed, eval_starts, callback=None, initial_samples=N
     }
 
 
-def add_near_optimal(rows):
+def add_near_optimal(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Fill ``alg4_rounds_to_near_optimal`` / ``alg4_seconds_to_near_optimal`` (None when
     never reached) and ``near_optimal_reference`` in the arm rows of one experiment, seed
     and sample count, against the best monitor reward any of them reached.
@@ -291,7 +306,12 @@ def add_near_optimal(rows):
     return rows
 
 
-def run_seed(config, seed, sample_counts, arms=ARMS):
+def run_seed(
+    config: ExperimentConfig | Mapping[str, Any] | str,
+    seed: int,
+    sample_counts: Sequence[int],
+    arms: Sequence[str] = ARMS,
+) -> list[dict[str, Any]]:
     """All sample counts and arms of one experiment and seed: a list of row dicts.
 
     ``config``: an ``ExperimentConfig`` (or its nested dict)."""
@@ -361,7 +381,13 @@ def _run_job(job):
     return run_seed(*job)
 
 
-def run_grid(experiments, seeds, sample_counts, workers=None, progress=None):
+def run_grid(
+    experiments: Sequence[ExperimentConfig | Mapping[str, Any] | str],
+    seeds: int | Sequence[int],
+    sample_counts: Sequence[int],
+    workers: int | None = None,
+    progress: Callable[[int, int, str], None] | None = None,
+) -> list[dict[str, Any]]:
     """Run ``run_seed`` for every experiment and seed, in ``workers`` processes.
 
     experiments : names or paths of parameter files, ``ExperimentConfig``s or their
@@ -449,7 +475,7 @@ def _stat(values):
     return {"mean": mean, "ci95": half}
 
 
-def summarize(rows):
+def summarize(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Per experiment/samples/arm: mean and 95% CI half-width over seeds of every metric;
     for the near-optimal times the same over the runs that reached it, with ``reached``
     (how many did) and ``stop_reasons`` (counts)."""
@@ -486,8 +512,11 @@ def _paired_rows(rows, arm, baselines):
 
 
 def paired_differences(
-    rows, arm="transfer", baselines=("no_transfer", "uniform"), metrics=PAIRED_METRICS
-):
+    rows: list[dict[str, Any]],
+    arm: str = "transfer",
+    baselines: Sequence[str] = ("no_transfer", "uniform"),
+    metrics: Sequence[str] = PAIRED_METRICS,
+) -> list[dict[str, Any]]:
     """Per experiment/samples/baseline/metric: mean and 95% CI of ``arm`` - baseline over
     the seeds both have."""
     out = []
@@ -507,7 +536,11 @@ def paired_differences(
     return out
 
 
-def speedups(rows, arm="transfer", baselines=("no_transfer", "uniform")):
+def speedups(
+    rows: list[dict[str, Any]],
+    arm: str = "transfer",
+    baselines: Sequence[str] = ("no_transfer", "uniform"),
+) -> list[dict[str, Any]]:
     """The paired geometric-mean speed-up baseline time / ``arm`` time to a near-optimal
     policy, per experiment/samples/baseline, in rounds and in seconds, with its 95% CI
     (Student-t on the log ratios).  Only seeds where both runs reached a near-optimal

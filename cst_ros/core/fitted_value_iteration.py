@@ -260,7 +260,7 @@ class FittedValueIterationTransfer(FittedValueIteration):
         n_samples: int,
         rng: np.random.Generator | None = None,
         starts: ArrayLike | None = None,
-        callback: Callable[[int, int, float, np.ndarray], None] = None,
+        callback: Callable[[int, int, float, np.ndarray], None] | None = None,
         initial_samples: ArrayLike | None = None,
         monitor: Monitor | None = None,
     ) -> FittedValueIterationTransfer:

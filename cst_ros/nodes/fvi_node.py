@@ -19,6 +19,7 @@ Serves:
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -253,7 +254,7 @@ class FviNode(Node):
         return super().destroy_node()
 
 
-def main(argv=None):
+def main(argv: Sequence[str] | None = None) -> int:
     return run_node(FviNode, argv)
 
 

@@ -16,6 +16,7 @@ chi is learned automatically once n1 and n2 transitions have arrived.
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -209,7 +210,7 @@ class MapperNode(Node):
         return super().destroy_node()
 
 
-def main(argv=None):
+def main(argv: Sequence[str] | None = None) -> int:
     return run_node(MapperNode, argv)
 
 

@@ -15,6 +15,7 @@ Serves:
 
 import dataclasses
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -231,7 +232,7 @@ class SimulatorNode(Node):
         return super().destroy_node()
 
 
-def main(argv=None):
+def main(argv: Sequence[str] | None = None) -> int:
     return run_node(SimulatorNode, argv)
 
 

@@ -16,6 +16,7 @@ Serves:
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -220,7 +221,7 @@ class TransferNode(Node):
         return super().destroy_node()
 
 
-def main(argv=None):
+def main(argv: Sequence[str] | None = None) -> int:
     # run_node's single-threaded executor: a rebuild delays queries rather than racing them
     return run_node(TransferNode, argv)
 

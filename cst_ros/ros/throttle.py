@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import threading
 import time
+from typing import Any
 
 #: Seconds between two lines of the same key; the later line counts what was held back.
 DEFAULT_PERIOD = 10.0
@@ -22,7 +23,7 @@ _MAX_KEYS = 1024
 class ThrottledLog:
     """The first line of each key at once, then at most one per ``period`` seconds."""
 
-    def __init__(self, logger, period: float = DEFAULT_PERIOD):
+    def __init__(self, logger: Any, period: float = DEFAULT_PERIOD):
         self._logger = logger
         self._period = period
         self._lock = threading.Lock()
@@ -56,10 +57,10 @@ class ThrottledLog:
             self._logger.error(text)
         return True
 
-    def warning(self, key, text) -> bool:
+    def warning(self, key: str, text: str) -> bool:
         """Log ``text`` as a warning unless ``key`` was logged less than a period ago."""
         return self._emit("warning", key, text)
 
-    def error(self, key, text) -> bool:
+    def error(self, key: str, text: str) -> bool:
         """Log ``text`` as an error unless ``key`` was logged less than a period ago."""
         return self._emit("error", key, text)
