@@ -847,3 +847,24 @@ def test_sigterm_finishes_an_idle_recording(procs, tmp_path):
     info = reader.bag_info(bag)
     assert info["message_count"] == 0 and info["topics"] == []
     assert info["rosbag2_metadata"]["starting_time"]["nanoseconds_since_epoch"] == 2**63 - 1
+
+
+@pytest.mark.parametrize("module", ["cst_ros.bag.recorder", "cst_ros.bag.player"])
+def test_bad_ros_arguments_give_one_line_and_exit_code_1(module, ros_env, tmp_path):
+    import subprocess
+
+    args = ["--ros-args", "--bogus"] if module.endswith("recorder") else [str(tmp_path / "x")]
+    if module.endswith("player"):  # a bag that exists, then arguments rcl refuses
+        BagWriter(tmp_path / "x.mcap").close()
+        args = [str(tmp_path / "x.mcap"), "--ros-args", "--bogus"]
+    out = subprocess.run(
+        [sys.executable, "-m", module, *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=ros_env,
+        cwd=ROOT,
+    )
+    assert out.returncode == 1, out.stdout + out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and "cannot start: UnknownROSArgsError" in lines[0], out.stderr

@@ -32,7 +32,6 @@ import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.utilities import remove_ros_args
 
 from cst_ros.ros.runner import ros_session, spin_until_stopped
 
@@ -291,10 +290,12 @@ def run(args: argparse.Namespace, ros_args: Sequence[str] = ()) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     """``bag_player BAG [--rate R] [--topics ...] [--loop]`` (ROS args after ``--ros-args``)."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    ros_args = argv[argv.index("--ros-args") :] if "--ros-args" in argv else []
+    # ROS arguments go last; rcl checks them (one line if it refuses them, in ros_session)
+    cut = argv.index("--ros-args") if "--ros-args" in argv else len(argv)
+    ros_args = argv[cut:]
     parser = argparse.ArgumentParser(prog="bag_player", description=__doc__.splitlines()[0])
     add_play_arguments(parser)
-    args = parser.parse_args(remove_ros_args(["bag_player", *argv])[1:])
+    args = parser.parse_args(argv[:cut])
     try:
         return run(args, ros_args)
     except BagError as err:

@@ -198,8 +198,16 @@ def ros_session(argv: Sequence[str]) -> Iterator[threading.Event]:
     For the processes that are no ``run_node`` node (the recorder, the player): they
     close their node inside the block, then this closes the context.
     """
+    # the same one-line fatal errors as run_node's (SystemExit: message on stderr, code 1)
+    name = os.path.basename(argv[0]) if argv else "cst_ros"
+    problem = _params_file_problem(argv)
+    if problem:
+        raise SystemExit(f"{name}: cannot start: {problem}")
     with stop_on_signals() as stop:
-        rclpy.init(args=list(argv), signal_handler_options=SignalHandlerOptions.NO)
+        try:
+            rclpy.init(args=list(argv), signal_handler_options=SignalHandlerOptions.NO)
+        except Exception as exc:  # noqa: BLE001 - rcl's argument/params-file errors
+            raise SystemExit(f"{name}: cannot start: {_one_line(exc)}") from None
         try:
             yield stop
         finally:
