@@ -6,10 +6,13 @@ Not a conftest: imported by name (pytest puts test/ on sys.path).
   process's lines: a test waits for a line to appear instead of sleeping.
 - :func:`small_params`: the mass-spring parameters, made small enough for a test graph.
 - :func:`tiny_config`: such parameters written as a ROS parameter file.
+- :func:`pip_install_prefix`: a (non-editable) install of the package into a prefix.
 """
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import yaml
@@ -68,3 +71,30 @@ def tiny_config(tmp_path: Path, **sizes: int) -> str:
     """A parameter file of a tiny mass-spring run in ``tmp_path`` (the CLI tests' grid)."""
     params = small_params(None, None, **{"fvi_samples": 300, "n_starts": 40, **sizes})
     return write_params(tmp_path / "tiny.yaml", params)
+
+
+def pip_install_prefix(
+    source: Path | str, prefix: Path | str, cwd: Path | str
+) -> subprocess.CompletedProcess:
+    """``pip install --no-deps`` of ``source`` (the repo or a wheel) into ``prefix``.
+
+    --ignore-installed: without it pip uninstalls the venv's own (editable) cst_ros.
+    """
+    return subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "install",
+            "-q",
+            "--no-deps",
+            "--ignore-installed",
+            "--prefix",
+            str(prefix),
+            str(source),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=cwd,
+    )

@@ -21,6 +21,8 @@ import pytest
 
 pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy) is not installed")
 
+from common_helpers import pip_install_prefix  # noqa: E402
+
 from cst_ros.launch import GRAPH  # noqa: E402
 from cst_ros.ros.supervisor import LineBuffer, Supervisor, pick_domain_id, process_alive  # noqa: E402
 
@@ -83,23 +85,8 @@ def installed(tmp_path_factory):
         cwd=work,
     )
     wheel = next((work / "wheel").glob("cst_ros-*.whl"))
-    # --ignore-installed: without it pip uninstalls the editable install of this venv
-    subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "pip",
-            "install",
-            "-q",
-            "--no-deps",
-            "--ignore-installed",
-            "--prefix",
-            str(work / "prefix"),
-            str(wheel),
-        ],
-        check=True,
-        cwd=work,
-    )
+    installed = pip_install_prefix(wheel, work / "prefix", work)
+    assert installed.returncode == 0, installed.stderr
     return venv, work / "prefix", work
 
 

@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
+from common_helpers import pip_install_prefix
 
 from cst_ros.ros.supervisor import LineBuffer, Supervisor
 
@@ -55,25 +56,7 @@ def ros2(env, *args, timeout=20):
 
 def test_ros2_run_topic_echo_and_param_set(tmp_path):
     prefix = tmp_path / "prefix"
-    install = subprocess.run(
-        # --ignore-installed: without it pip uninstalls the venv's own (editable) cst_ros
-        [
-            sys.executable,
-            "-m",
-            "pip",
-            "install",
-            "-q",
-            "--no-deps",
-            "--ignore-installed",
-            "--prefix",
-            str(prefix),
-            str(REPO),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        cwd=tmp_path,
-    )
+    install = pip_install_prefix(REPO, prefix, tmp_path)
     assert install.returncode == 0, install.stderr
     assert (prefix / "lib" / "cst_ros" / "simulator_node").exists()
     env = ros2_env(prefix, tmp_path)

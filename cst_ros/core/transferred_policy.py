@@ -63,7 +63,7 @@ class TransferredPolicy:
         source_system: System,
         target_system: System,
         states: ArrayLike,
-    ) -> tuple[np.ndarray, np.ndarray]:
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Lines 2-15 of Algorithm 3: the (s2, a2) pairs, distances and the accept mask."""
         S2 = as_batch("states", states, target_system.state_dim)
         S1 = chi.predict(S2)
