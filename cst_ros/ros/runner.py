@@ -223,7 +223,7 @@ def _shutdown(node, executor, reporter) -> None:
     rpc.begin_shutdown()
     threading.excepthook = _quiet_excepthook
     # a stop that hangs (seen once in a real `ros2 launch`: a node still there 15 s after
-    # SIGINT, then SIGKILLed) must not outlive the launcher's SIGINT grace (5 s)
+    # SIGINT, then SIGKILLed) must not outlive the supervisor's SIGINT grace (5 s)
     watchdog = threading.Timer(_SHUTDOWN_LIMIT_S, _leave_stuck_shutdown)
     watchdog.daemon = True
     watchdog.start()

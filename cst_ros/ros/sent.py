@@ -94,7 +94,7 @@ def matched() -> dict[str, int]:
     return out
 
 
-# > Fast DDS's default heartbeat period (3 s), < the launcher's SIGINT grace (5 s)
+# > Fast DDS's default heartbeat period (3 s), < the supervisor's SIGINT grace (5 s)
 FINAL_ACK_TIMEOUT = 3.5
 
 
