@@ -1,7 +1,8 @@
 """The one process supervisor: ``cst-ros launch``, the bag pipeline, the tests and benches.
 
-:class:`Supervisor` starts commands, each as its own OS process in its own session (so its
-own process group): Ctrl-C in the terminal reaches only the supervising process, which then
+:class:`Supervisor` starts commands, each as its own OS process in a process group of its
+own (not the terminal's foreground group): Ctrl-C in the terminal reaches only the
+supervising process, which then
 stops the processes in order, and a process's whole tree can be signalled through its group.
 The venv's ``python`` re-executes itself once at start-up (to set ``LD_LIBRARY_PATH``) with
 ``os.execve``: the PID, session and process group stay the same, so signalling by PID/group
@@ -36,6 +37,10 @@ from typing import TextIO
 # ROS 2 documents 0..101 as safe on every OS (higher ids collide with the
 # ephemeral port range on some); 0 is everybody's default, so skip it.
 DOMAIN_ID_RANGE = (1, 101)
+# Popen arguments for "a process group of its own" (process_group: Python >= 3.11)
+_OWN_PROCESS_GROUP = (
+    {"process_group": 0} if sys.version_info >= (3, 11) else {"preexec_fn": os.setpgrp}
+)
 DEFAULT_DISCOVERY_RANGE = "LOCALHOST"
 _GRAPH_RECHECK_S = 0.1
 
@@ -402,7 +407,7 @@ class Supervisor:
         cwd: str | None = None,
         output: TextIO | None = None,
     ) -> subprocess.Popen:
-        """Start ``cmd`` as process ``name`` (its own session/process group).
+        """Start ``cmd`` as process ``name`` (its own process group).
 
         ``env`` entries are added to the supervisor's environment; ``output`` (default:
         the supervisor's, each line prefixed ``[name] ``) receives the process's stdout and
@@ -421,7 +426,12 @@ class Supervisor:
             stdin=subprocess.DEVNULL,
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
-            start_new_session=True,
+            # its own process group (pgid == pid) in our session, not a session of its own:
+            # with the kernel's sched_autogroup (on by default) every session is its own
+            # CPU-fairness group, so a recorder in a session of its own got at most its
+            # group's share next to a busy publisher (bench_bag --offer 10: 1 MiB messages
+            # dropped in 6 of 9 runs; with autogroup off 0 of 5; in our session 1 of 5)
+            **_OWN_PROCESS_GROUP,
         )
         proc = _Proc(name, popen, output)
         self._procs[name] = proc
@@ -584,7 +594,7 @@ class Supervisor:
     def _signal_groups(self, procs: Iterable[_Proc], sig: int) -> None:
         for proc in procs:
             try:
-                os.killpg(proc.popen.pid, sig)  # pgid == pid: own session
+                os.killpg(proc.popen.pid, sig)  # pgid == pid: own process group
             except (ProcessLookupError, PermissionError):
                 continue  # the group is empty already: nothing to signal
 
