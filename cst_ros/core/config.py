@@ -42,8 +42,8 @@ def config_dir() -> str:
         from ament_index_python.packages import get_package_share_directory
 
         candidates.insert(0, os.path.join(get_package_share_directory("cst_ros"), "config"))
-    except Exception:  # noqa: BLE001 - not installed through ament: fall back to the others
-        pass
+    except (ImportError, LookupError, ValueError, OSError):
+        pass  # no ament index (or $AMENT_PREFIX_PATH), or cst_ros not in it: the others
     for c in candidates:
         if os.path.isfile(os.path.join(c, "mass_spring.yaml")):
             return os.path.abspath(c)
