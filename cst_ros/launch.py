@@ -24,6 +24,7 @@ import time
 # ros2cli's own Python, which has no scipy.
 from cst_ros.core.config import EXPERIMENTS, config_path
 from cst_ros.ros import messages as wire
+from cst_ros.ros.network import NETWORKS, PROFILE_ENV, default_network, network_env
 
 # (process name, module, namespace, node name, extra parameters)
 GRAPH = [
@@ -105,6 +106,13 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         help="run even if the domain already has participants on this host "
         "(default: refuse, another run's messages would mix with this one's)",
     )
+    p.add_argument(
+        "--network",
+        choices=NETWORKS,
+        default=None,
+        help="loopback (default, or $CST_ROS_NETWORK): every DDS socket on 127.0.0.1; "
+        "subnet: every interface, as ROS 2 does by default (for several hosts)",
+    )
     p.add_argument("--timeout", type=float, default=300.0, help="give up after this many seconds")
     p.add_argument("--json", metavar="PATH", help="write the results as JSON")
     p.add_argument(
@@ -119,6 +127,11 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     )
     p.add_argument("--quiet", action="store_true", help="do not echo the nodes' log lines")
     a = p.parse_args(argv)
+    if a.network is None:
+        try:
+            a.network = default_network()
+        except ValueError as exc:
+            p.error(str(exc))
     if a.samples is not None and a.samples < 1:
         p.error("--samples must be >= 1")
     if a.seed is not None and not 0 <= a.seed < 2**31:
@@ -578,7 +591,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"cst-ros launch: error: {problem}", file=sys.stderr)
         return 1
     out = open(os.devnull, "w") if args.quiet else sys.stdout
-    sup = Supervisor(domain_id=args.domain_id, output=out)
+    sup = Supervisor(
+        domain_id=args.domain_id,
+        output=out,
+        env=network_env(args.network),
+        discovery_range=None,  # network_env's
+    )
     record = not args.no_record
     name = args.name or time.strftime(
         f"{os.path.splitext(os.path.basename(args.experiment))[0]}_%Y_%m_%d-%H_%M_%S"
@@ -587,9 +605,12 @@ def main(argv: list[str] | None = None) -> int:
     run_id = f"run-{uuid.uuid4().hex[:12]}"  # "run-": a YAML string whatever the digits
     # this process's monitor node must join the same isolated domain
     os.environ.update({k: v for k, v in sup.env.items() if k.startswith("ROS_")})
+    os.environ.pop(PROFILE_ENV, None)
+    if PROFILE_ENV in sup.env:
+        os.environ[PROFILE_ENV] = sup.env[PROFILE_ENV]
     print(
         f"cst-ros launch {args.experiment}: ROS_DOMAIN_ID={sup.domain_id}, "
-        f"discovery {sup.env.get('ROS_AUTOMATIC_DISCOVERY_RANGE')}, n={n}, seed={seed}, "
+        f"network {args.network}, n={n}, seed={seed}, "
         f"run id {run_id}",
         flush=True,
     )

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import importlib
+import os
 import sys
+
+from cst_ros.ros.network import NETWORKS, default_network, network_env
 
 # The one table of the package's executables: setup.py reads it (console scripts, so
 # `ros2 run cst_ros <node>` finds them) and `cst-ros run` starts them.
@@ -17,14 +20,41 @@ NODES = {
 }
 
 
+USAGE = (
+    "usage: cst-ros run [--network loopback|subnet] <node> [--ros-args -r __ns:=/target "
+    "--params-file FILE -p key:=value ...]\n\n"
+    "--network  loopback (default, or $CST_ROS_NETWORK): every DDS socket on 127.0.0.1;\n"
+    "           subnet: every interface (nodes on several hosts)\n\nnodes: "
+)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if not argv or argv[0] in ("-h", "--help"):
-        print(
-            "usage: cst-ros run <node> [--ros-args -r __ns:=/target --params-file FILE "
-            "-p key:=value ...]\n\nnodes: " + ", ".join(NODES)
-        )
+        print(USAGE + ", ".join(NODES))
         return 0 if argv else 2
+    try:
+        network = default_network()
+        if argv[0] == "--network" or argv[0].startswith("--network="):
+            value, argv = (
+                (argv[1], argv[2:])
+                if argv[0] == "--network"
+                else (
+                    argv[0].split("=", 1)[1],
+                    argv[1:],
+                )
+            )
+            network = value
+        env = network_env(network)
+    except IndexError:
+        print(f"cst-ros run: --network: expected one of {', '.join(NETWORKS)}", file=sys.stderr)
+        return 2
+    except ValueError as exc:
+        print(f"cst-ros run: {exc}", file=sys.stderr)
+        return 2
+    if not argv:
+        print(USAGE + ", ".join(NODES), file=sys.stderr)
+        return 2
     name, rest = argv[0], argv[1:]
     if name not in NODES:
         print(
@@ -32,5 +62,9 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 2
+    # read by the middleware when the node starts, below
+    for key in set(os.environ) - set(env):
+        del os.environ[key]
+    os.environ.update(env)
     module, func = NODES[name].split(":")
     return getattr(importlib.import_module(module), func)([name] + rest)
