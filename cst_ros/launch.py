@@ -573,6 +573,17 @@ def _check_bag(bag, run_id, allow_loss):
 
 
 def main(argv: list[str] | None = None) -> int:
+    # the launch sets the run's ROS_* and DDS profile variables for its own monitor node;
+    # a caller in the same process (tests, tools) gets its environment back
+    saved = dict(os.environ)
+    try:
+        return _main(argv)
+    finally:
+        os.environ.clear()
+        os.environ.update(saved)
+
+
+def _main(argv: list[str] | None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     import uuid
 
