@@ -35,16 +35,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0 if argv else 2
     try:
         network = default_network()
-        if argv[0] == "--network" or argv[0].startswith("--network="):
-            value, argv = (
-                (argv[1], argv[2:])
-                if argv[0] == "--network"
-                else (
-                    argv[0].split("=", 1)[1],
-                    argv[1:],
-                )
-            )
-            network = value
+        if argv[0] == "--network":
+            network, argv = argv[1], argv[2:]
+        elif argv[0].startswith("--network="):
+            network, argv = argv[0].partition("=")[2], argv[1:]
         env = network_env(network)
     except IndexError:
         print(f"cst-ros run: --network: expected one of {', '.join(NETWORKS)}", file=sys.stderr)
