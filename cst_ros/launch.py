@@ -341,10 +341,12 @@ class _Monitor:
                 self.diagnostics[key] = values
         self._changed()
 
-    def close(self):
+    def close(self, prompt=False):
+        from cst_ros.ros import sent
+
         try:
             if self.context_ok():
-                self.reporter.final()
+                self.reporter.final(sent.PROMPT_ACK_TIMEOUT if prompt else sent.FINAL_ACK_TIMEOUT)
         finally:
             self.background.close()
 
@@ -658,10 +660,13 @@ def _main(argv: list[str] | None) -> int:
         finally:
             started.set()  # a second Ctrl-C while stopping must not raise in the middle of it
             # the nodes first, then the monitor's final report, then the recorder: it
-            # records the nodes' and the monitor's final /cst_ros/sent counts
-            sup.stop([proc for proc, *_ in GRAPH if proc in sup.processes])
+            # records the nodes' and the monitor's final /cst_ros/sent counts. A process
+            # that died never acknowledges what was sent to it, so waiting for its
+            # acknowledgements would only delay the end: then the prompt stop (SIGTERM).
+            died = any(p.poll() is not None for p in sup.processes.values())
+            sup.stop([proc for proc, *_ in GRAPH if proc in sup.processes], prompt=died)
             if holder:
-                holder[0].close()
+                holder[0].close(prompt=died)
             sup.close()
     monitor = holder[0] if holder else None
     if record and os.path.exists(bag):

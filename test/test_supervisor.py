@@ -57,6 +57,14 @@ def test_stop_of_some_processes_first_keeps_the_others_running():
     assert not process_alive(last.pid)
 
 
+def test_a_prompt_stop_begins_with_sigterm():
+    with Supervisor(output=Lines()) as sup:
+        sup.start("a", SLEEPER)
+        sup.start("b", SLEEPER)
+        assert sup.stop(["a"], prompt=True) == {"a": -signal.SIGTERM}
+        assert sup.stop(["b"]) == {"b": -signal.SIGINT}
+
+
 def test_stop_on_signals_sets_the_event_and_restores_the_handlers():
     before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     seen = []
@@ -69,6 +77,7 @@ def test_stop_on_signals_sets_the_event_and_restores_the_handlers():
         assert stop.is_set() and seen == [signal.SIGTERM]
         os.kill(os.getpid(), signal.SIGINT)  # no KeyboardInterrupt inside the block
         time.sleep(0.1)
+        assert stop.signum == signal.SIGTERM  # the first one: a prompt stop (run_node)
     assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
 
 

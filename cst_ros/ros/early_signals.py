@@ -12,7 +12,9 @@ Two parts, both light enough to import first (only the standard library):
   the recorder, the player, ``cst-ros launch``). A signal only sets the yielded event: the
   spin loop ends and the process shuts down in order (rclpy's own handlers would shut the
   context down at once, under the feet of threads still publishing). A signal that came
-  during the imports sets it at once. The previous handlers come back on exit.
+  during the imports sets it at once. The previous handlers come back on exit. The event
+  says which signal came first (``stop.signum``): SIGTERM asks for a prompt stop
+  (``run_node`` then does not linger for acknowledgements, see ``cst_ros.ros.runner``).
 """
 
 from __future__ import annotations
@@ -38,10 +40,24 @@ if "--ros-args" in sys.argv and threading.current_thread() is threading.main_thr
         signal.signal(_sig, _remember)
 
 
+class StopEvent(threading.Event):
+    """A :class:`threading.Event` that also keeps the first stop signal's number."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.signum: int | None = None
+
+    def set_by(self, signum: int) -> None:
+        """Set the event; remember ``signum`` if it is the first signal."""
+        if self.signum is None:
+            self.signum = signum
+        self.set()
+
+
 @contextlib.contextmanager
 def stop_on_signals(
     on_signal: Callable[[int], None] | None = None,
-) -> Iterator[threading.Event]:
+) -> Iterator[StopEvent]:
     """SIGINT/SIGTERM set the yielded event while the block runs; then the old handlers.
 
     Parameters
@@ -53,12 +69,12 @@ def stop_on_signals(
     Outside the main thread (where Python cannot install handlers) the event is only set
     by a signal that arrived during the imports; the caller's own stop logic applies.
     """
-    stop = threading.Event()
+    stop = StopEvent()
     if received is not None:
-        stop.set()  # asked to stop while the modules were being imported
+        stop.set_by(received)  # asked to stop while the modules were being imported
 
     def handler(signum: int, _frame: object) -> None:
-        stop.set()
+        stop.set_by(signum)
         if on_signal is not None:
             on_signal(signum)
 

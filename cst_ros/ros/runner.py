@@ -102,6 +102,12 @@ def run_node(
     num_threads : int, optional
         Threads of the ``MultiThreadedExecutor`` (default: rclpy's choice).
 
+    Notes
+    -----
+    SIGINT and SIGTERM both stop the node in order; the final ``/cst_ros/sent`` counts
+    wait up to ``sent.FINAL_ACK_TIMEOUT`` (3.5 s) for the subscribers' acknowledgements
+    after SIGINT, up to ``sent.PROMPT_ACK_TIMEOUT`` (0.5 s) after SIGTERM.
+
     Returns
     -------
     int
@@ -171,7 +177,7 @@ def _run(
     except (KeyboardInterrupt, ExternalShutdownException):
         pass  # a signal arrived outside spin() or rclpy re-raised it: a stop, not an error
     finally:
-        _shutdown(node, executor, reporter)
+        _shutdown(node, executor, reporter, prompt=stop.signum == signal.SIGTERM)
     return 0
 
 
@@ -214,10 +220,13 @@ def ros_session(argv: Sequence[str]) -> Iterator[threading.Event]:
             rclpy.try_shutdown()
 
 
-def _shutdown(node, executor, reporter) -> None:
+def _shutdown(node, executor, reporter, prompt=False) -> None:
     # Order matters: queries still in flight are parked first (a worker thread must not
     # see "client closed" and report the run as failed), the final counts are handed to
     # the recorder, then the RPC clients' threads stop (destroy_node) before the context.
+    # After SIGTERM (``prompt``) the wait for acknowledgements is short: the supervisor
+    # sends it first when a process of the run has died, whose readers never acknowledge,
+    # and the full wait then only delays the end (measured: 3.5 s of a 8.4 s exit).
     from cst_ros.ros import rpc
 
     rpc.begin_shutdown()
@@ -229,7 +238,7 @@ def _shutdown(node, executor, reporter) -> None:
     watchdog.start()
     if reporter is not None and rclpy.ok():
         try:
-            reporter.final()
+            reporter.final(sent.PROMPT_ACK_TIMEOUT if prompt else sent.FINAL_ACK_TIMEOUT)
         except Exception as exc:  # noqa: BLE001 - the counts are a report, not the job
             print(
                 f"could not publish the final sent counts: {_one_line(exc)}",

@@ -96,6 +96,9 @@ def matched() -> dict[str, int]:
 
 # > Fast DDS's default heartbeat period (3 s), < the supervisor's SIGINT grace (5 s)
 FINAL_ACK_TIMEOUT = 3.5
+# after SIGTERM (a prompt stop: a process of the run died, so one reader may never ack):
+# enough for what is queued to leave over shared memory, not for a repair round
+PROMPT_ACK_TIMEOUT = 0.5
 
 
 class SentReporter:

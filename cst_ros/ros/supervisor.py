@@ -605,20 +605,22 @@ class Supervisor:
                 proc.popen.wait(max(0.0, deadline - time.monotonic()))
         return [p for p in procs if p.popen.poll() is None]
 
-    def stop(self, names: Iterable[str] | None = None) -> dict[str, int]:
+    def stop(self, names: Iterable[str] | None = None, *, prompt: bool = False) -> dict[str, int]:
         """Stop processes ``names`` (default: all), each group in turn SIGINT, SIGTERM,
         SIGKILL; returns their exit codes. Stopping some first gives an order (the
-        launch stops the nodes before the recorder)."""
+        launch stops the nodes before the recorder). ``prompt``: begin with SIGTERM (a
+        cst_ros node then waits at most 0.5 s for acknowledgements, see ``run_node``)."""
         chosen = list(self._procs.values()) if names is None else [self._procs[n] for n in names]
         alive = [p for p in chosen if p.popen.poll() is None]
-        for sig, timeout in (
+        steps = [
             (signal.SIGINT, self.sigint_timeout),
             (signal.SIGTERM, self.sigterm_timeout),
             (signal.SIGKILL, 5.0),
-        ):
+        ]
+        for i, (sig, timeout) in enumerate(steps[1:] if prompt else steps):
             if not alive:
                 break
-            if sig != signal.SIGINT:
+            if i > 0:
                 still = ", ".join(p.name for p in alive)
                 self._print("launch", f"{still} still running: sending {signal.Signals(sig).name}")
             self._signal_groups(alive, sig)
