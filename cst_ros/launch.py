@@ -58,6 +58,29 @@ DIAGNOSTICS = {
     "pi_tr": wire.launched_names(wire.PI_TR_DIAGNOSTICS, GRAPH)[0],
 }
 RECORDER = "bag_recorder"  # the recorder's process name
+# --nodes: a host's part of the graph, by process name or by one of these groups
+GROUPS = {
+    "simulators": ("source_simulator", "target_simulator"),
+    "models": ("mapper", "transfer"),
+    "learners": ("source_fvi", "fvi_transfer", "fvi_no_transfer", "fvi_uniform"),
+}
+
+
+def parse_nodes(text: str) -> list[str]:
+    """The processes of ``--nodes`` (comma-separated names or groups), in GRAPH order."""
+    names = [proc for proc, *_ in GRAPH]
+    chosen = set()
+    for item in (t.strip() for t in text.split(",")):
+        if item in GROUPS:
+            chosen.update(GROUPS[item])
+        elif item in names:
+            chosen.add(item)
+        else:
+            raise ValueError(
+                f"--nodes: unknown process {item!r}; choose from {', '.join(names)} or the "
+                f"groups {', '.join(GROUPS)}"
+            )
+    return [n for n in names if n in chosen]
 
 
 def node_command(
@@ -126,7 +149,43 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         help="exit 0 even if the bag is not proven complete (lost messages)",
     )
     p.add_argument("--quiet", action="store_true", help="do not echo the nodes' log lines")
+    hosts = p.add_argument_group(
+        "several hosts",
+        "one `cst-ros launch` per host, all with the same experiment, --domain-id and "
+        "--network subnet: the lead (without --join) runs its --nodes, the recorder and the "
+        "monitor; each other host runs `--join --nodes ...`. See README, 'Several hosts'.",
+    )
+    hosts.add_argument(
+        "--nodes",
+        metavar="LIST",
+        help="comma-separated processes to run on this host, or the groups "
+        + ", ".join(f"{g} ({'+'.join(m)})" for g, m in GROUPS.items())
+        + " (default: all)",
+    )
+    hosts.add_argument(
+        "--join",
+        action="store_true",
+        help="join the run that a lead `cst-ros launch` on another host leads: take its "
+        "run id, samples and seed, run --nodes here, end when it ends",
+    )
+    hosts.add_argument(
+        "--wait",
+        type=float,
+        default=120.0,
+        metavar="S",
+        help="seconds the lead waits for the other hosts' nodes, a joiner for the lead "
+        "(default 120)",
+    )
     a = p.parse_args(argv)
+    try:
+        a.nodes = parse_nodes(a.nodes) if a.nodes else [proc for proc, *_ in GRAPH]
+    except ValueError as exc:
+        p.error(str(exc))
+    if a.join and len(a.nodes) == len(GRAPH):
+        p.error("--join needs --nodes: the part of the graph this host runs")
+    if a.wait <= 0:
+        p.error("--wait must be > 0")
+    a.distributed = a.join or len(a.nodes) < len(GRAPH)
     if a.network is None:
         try:
             a.network = default_network()
@@ -153,6 +212,20 @@ class _MonitorError(RuntimeError):
     """A monitor callback could not handle a message (names the topic)."""
 
 
+def _guard(topic, callback):
+    """``callback`` whose failure names the topic (BackgroundNode logs and reports it)."""
+
+    def run(msg):
+        try:
+            callback(msg)
+        except Exception as exc:
+            raise _MonitorError(
+                f"{topic}: cannot handle a message: {type(exc).__name__}: {exc}"
+            ) from exc
+
+    return run
+
+
 class _Monitor:
     """Collects the latched results and diagnostics of the run in this process and
     publishes the run's parameters, latched, on /cst_ros/experiment (for bag evaluate).
@@ -174,6 +247,17 @@ class _Monitor:
         self.changed = threading.Event()
         self.reporter = SentReporter(self.node, run_id=run_id)
         self.matched = {}  # node name -> topic -> subscriptions its publishers matched
+        self.final = set()  # node names whose final counts of this run arrived
+        self.joined = {}  # launches that joined from other hosts: name -> last status
+        self.status_pub = self.node.create_publisher(
+            wire.LAUNCH_STATUS.msg_type, wire.LAUNCH_STATUS.name, wire.LAUNCH_STATUS.profile()
+        )
+        self.node.create_subscription(
+            wire.LAUNCH_STATUS.msg_type,
+            wire.LAUNCH_STATUS.name,
+            self._guarded(wire.LAUNCH_STATUS.name, self._on_status),
+            wire.LAUNCH_STATUS.profile(),
+        )
         self.node.create_subscription(
             wire.SENT.msg_type,
             wire.SENT.name,
@@ -201,15 +285,7 @@ class _Monitor:
         self.experiment_pub.publish(wire.EXPERIMENT.msg_type(data=experiment_json))
 
     def _guarded(self, topic, callback):
-        def run(msg):
-            try:
-                callback(msg)
-            except Exception as exc:
-                raise _MonitorError(
-                    f"{topic}: cannot handle a message: {type(exc).__name__}: {exc}"
-                ) from exc
-
-        return run
+        return _guard(topic, callback)
 
     def _on_error(self, exc):
         # after BackgroundNode's log line: end the launch with it (one line)
@@ -254,6 +330,39 @@ class _Monitor:
                 for kv in status.values
                 if kv.key.startswith("matched ")
             }
+            ours = any(kv.key == "run_id" and kv.value == self.run_id for kv in status.values)
+            if status.message == "final" and ours:
+                self.final.add(status.name)
+
+    def _on_status(self, msg):
+        status = wire.decode_launch_status(msg)
+        if status["run_id"] != self.run_id or status["role"] != "join":
+            return
+        self.joined[status["launch"]] = status
+        if status["state"] == "failed":
+            self.problems.append(
+                f"{status['launch']} (running {', '.join(status['nodes']) or 'nothing'}) "
+                f"failed: {status['reason']}"
+            )
+        self._changed()
+
+    def publish_status(self, state, reason="", nodes=()):
+        """This launch's part of the run on /cst_ros/launch_status (several hosts)."""
+        self.status_pub.publish(
+            wire.encode_launch_status(
+                self.run_id, self.node.get_fully_qualified_name(), "lead", state, reason, nodes
+            )
+        )
+
+    def wait_final(self, names, timeout):
+        """Wait until the final counts of ``names`` arrived; the ones still missing."""
+        deadline = time.monotonic() + timeout
+        while True:
+            missing = sorted(set(names) - self.final)
+            if not missing or time.monotonic() > deadline:
+                return missing
+            self.changed.wait(0.05)
+            self.changed.clear()
 
     def wait_matched(self, nodes, timeout, abort=None):
         """Wait until every publisher of ``nodes`` has matched every subscription of its
@@ -352,6 +461,190 @@ class _Monitor:
 
     def context_ok(self):
         return self.background.context.ok()
+
+
+class _Joiner:
+    """The node of a launch that joined a lead's run from another host (``--join``): it
+    learns the run from the lead's /cst_ros/experiment, tells its part and its end on
+    /cst_ros/launch_status and sees the lead's end there; it reports its own counts on
+    /cst_ros/sent like every process of the run."""
+
+    def __init__(self, notify):
+        import re
+        import socket
+
+        from cst_ros.ros.background import BackgroundNode
+
+        self.notify = notify
+        self.problems = []
+        self.experiment = None  # the lead's latest /cst_ros/experiment
+        self.lead = None  # the lead's latest status of the adopted run
+        self.run_id = None
+        self.reporter = None
+        suffix = re.sub(r"\W", "_", f"{socket.gethostname()}_{os.getpid()}")
+        self.background = BackgroundNode(f"_cst_launch_join_{suffix}", on_error=self._on_error)
+        self.node = self.background.node
+        self.status_pub = self.node.create_publisher(
+            wire.LAUNCH_STATUS.msg_type, wire.LAUNCH_STATUS.name, wire.LAUNCH_STATUS.profile()
+        )
+        for topic, callback in (
+            (wire.EXPERIMENT, self._on_experiment),
+            (wire.LAUNCH_STATUS, self._on_status),
+        ):
+            self.node.create_subscription(
+                topic.msg_type, topic.name, _guard(topic.name, callback), topic.profile()
+            )
+
+    def _on_error(self, exc):
+        self.problems.append(f"the launch monitor failed: {exc}")
+        self.notify()
+
+    def _on_experiment(self, msg):
+        data = wire.decode_experiment(msg)
+        if self.run_id is None or data.get("run_id") == self.run_id:
+            self.experiment = data
+            self.notify()
+
+    def _on_status(self, msg):
+        status = wire.decode_launch_status(msg)
+        if status["role"] == "lead" and self.run_id and status["run_id"] == self.run_id:
+            self.lead = status
+            self.notify()
+
+    def adopt(self, run_id):
+        """Take part in run ``run_id``: from now on this process reports its counts."""
+        from cst_ros.ros.sent import SentReporter
+
+        self.run_id = run_id
+        self.reporter = SentReporter(self.node, run_id=run_id)
+
+    def lead_ended(self):
+        return self.lead is not None and self.lead["state"] != "running"
+
+    def publish_status(self, state, reason="", nodes=()):
+        self.status_pub.publish(
+            wire.encode_launch_status(
+                self.run_id or "", self.node.get_fully_qualified_name(), "join", state, reason,
+                nodes,
+            )
+        )  # fmt: skip
+
+    def close(self, prompt=False):
+        from cst_ros.ros import sent
+
+        try:
+            if self.reporter is not None and self.background.context.ok():
+                self.reporter.final(sent.PROMPT_ACK_TIMEOUT if prompt else sent.FINAL_ACK_TIMEOUT)
+        finally:
+            self.background.close()
+
+
+def _differences(params_file, lead_parameters):
+    """The parameters in which this host's experiment file differs from the lead's run."""
+    from cst_ros.core.config import ExperimentConfig
+
+    overrides = {k: lead_parameters.get(k) for k in ("samples", "seed")}
+    try:
+        here = ExperimentConfig.from_yaml(params_file).with_values(overrides).to_parameters()
+    except ValueError as exc:
+        return [f"this host's file is refused: {exc}"]
+    here = json.loads(json.dumps(here))
+    keys = sorted(set(here) | set(lead_parameters))
+    return [
+        f"{k}: here {here.get(k)!r}, the lead {lead_parameters.get(k)!r}"
+        for k in keys
+        if here.get(k) != lead_parameters.get(k)
+    ]
+
+
+def _join(args, sup, stop):
+    """``--join``: run this host's nodes in the lead's run; the exit code."""
+    from cst_ros.ros.supervisor import ProcessEnded
+
+    joiner = _Joiner(sup.notify)
+    code, reason, lead_failed = 1, "", False
+    try:
+        print(
+            f"cst-ros launch --join: waiting up to {args.wait:g} s for a lead's "
+            f"{wire.EXPERIMENT.name} on ROS_DOMAIN_ID {sup.domain_id}",
+            flush=True,
+        )
+        sup.wait_until(
+            lambda: stop.is_set() or joiner.problems or joiner.experiment,
+            timeout=args.wait,
+            what=f"a lead's {wire.EXPERIMENT.name} (is `cst-ros launch` running on the lead "
+            f"host, with the same --domain-id and --network subnet on both?)",
+        )
+        if stop.is_set():
+            return 130
+        if joiner.problems:
+            raise LaunchError(joiner.problems[0])
+        experiment = joiner.experiment
+        run_id, params = experiment["run_id"], experiment["parameters"]
+        differ = _differences(args.params_file, params)
+        if differ:
+            raise LaunchError(
+                f"{args.experiment} on this host differs from the lead's run: {differ[0]}"
+                + (f" (+{len(differ) - 1} more)" if len(differ) > 1 else "")
+            )
+        joiner.adopt(run_id)
+        joiner.publish_status("running", nodes=args.nodes)
+        print(
+            f"cst-ros launch --join: run {run_id} (n={params['samples']}, "
+            f"seed={params['seed']}); starting {', '.join(args.nodes)}",
+            flush=True,
+        )
+        for proc, module, ns, node, extra in GRAPH:
+            if proc in args.nodes:
+                if proc in _GATED:  # the lead opens the gate once every node is up
+                    extra = {**extra, "autostart": False}
+                sup.start(
+                    proc,
+                    node_command(
+                        module,
+                        ns,
+                        node,
+                        args.params_file,
+                        {
+                            **extra,
+                            "samples": params["samples"],
+                            "seed": params["seed"],
+                            "run_id": run_id,
+                        },
+                    ),
+                )
+        sup.wait_until(
+            lambda: stop.is_set() or joiner.problems or joiner.lead_ended(),
+            timeout=args.timeout,
+            what="the lead's end of the run",
+        )
+        if stop.is_set():
+            code, reason = 130, "interrupted"
+            print("cst-ros launch: interrupted, stopping the nodes", file=sys.stderr)
+        elif joiner.problems:
+            raise LaunchError(joiner.problems[0])
+        elif joiner.lead["state"] == "failed":
+            lead_failed = True
+            raise LaunchError(f"the lead ended the run: {joiner.lead['reason']}")
+        else:
+            code = 0
+            print("cst-ros launch --join: the lead finished the run; stopping", flush=True)
+    except (LaunchError, TimeoutError) as exc:
+        reason = _one_line(exc)
+    except ProcessEnded as exc:
+        reason = f"{exc} during the run"
+    finally:
+        if code == 1:
+            print(f"cst-ros launch: error: {reason}", file=sys.stderr, flush=True)
+        died = any(p.poll() is not None for p in sup.processes.values())
+        if joiner.run_id is not None and joiner.background.context.ok() and code:
+            joiner.publish_status("failed", reason, args.nodes)  # the lead ends at once
+        sup.stop(prompt=died or lead_failed)
+        if joiner.run_id is not None and joiner.background.context.ok() and not code:
+            joiner.publish_status("done", "", args.nodes)
+        joiner.close(prompt=died or lead_failed)
+        sup.close()
+    return code
 
 
 def arm_rows(results: dict, diagnostics: dict) -> list[dict]:
@@ -458,8 +751,15 @@ def _start_graph(args, sup, record, bag, n, seed, run_id, holder):
         # a process that ended, or a message the monitor could not handle
         return sup.ended() or (monitor.problems[0] if monitor.problems else None)
 
+    # several hosts: the other hosts' nodes wait for the gate too, so that nothing is sent
+    # before every node of the run is up
+    gated = record or args.distributed
+    if args.distributed:
+        monitor.publish_status("running", nodes=args.nodes)
     for proc, module, ns, node, extra in GRAPH:
-        if record and proc in _GATED:
+        if proc not in args.nodes:
+            continue
+        if gated and proc in _GATED:
             extra = {**extra, "autostart": False}
         sup.start(
             proc,
@@ -471,13 +771,21 @@ def _start_graph(args, sup, record, bag, n, seed, run_id, holder):
                 {**extra, "samples": n, "seed": seed, "run_id": run_id},
             ),
         )
+    if not gated:
+        return monitor
+    everyone = reporters[1:]
+    if args.distributed:
+        print(
+            f"cst-ros launch: waiting up to {args.wait:g} s for the nodes of the other hosts "
+            f"({', '.join(p for p, *_ in GRAPH if p not in args.nodes)}: `cst-ros launch "
+            f"{args.experiment} --join --domain-id {sup.domain_id} --nodes ...` there)",
+            flush=True,
+        )
+    sup.wait_for_graph(nodes=everyone, timeout=args.wait if args.distributed else 60)
     if record:
         # the recorder discovers topics some time after they appear (DDS discovery, up to
         # seconds here): start the work only once it subscribed to all of them, so the
         # bag holds the run's volatile traffic (RPC requests/replies) too
-        sup.wait_for_graph(
-            nodes=[f"{ns.rstrip('/')}/{node}" for _, _, ns, node, _ in GRAPH], timeout=60
-        )
         missing = monitor.wait_recorded(timeout=30, abort=abort)
         if missing:
             print(
@@ -485,22 +793,23 @@ def _start_graph(args, sup, record, bag, n, seed, run_id, holder):
                 f"their first messages may be missing from the bag",
                 file=sys.stderr,
             )
-        # ... and every publisher has matched the recorder (discovery is per direction)
-        unmatched = monitor.wait_matched(reporters[1:], timeout=30, abort=abort)
-        if unmatched:
-            print(
-                f"cst-ros launch: after 30 s these publishers still have not matched every "
-                f"subscriber: {unmatched[:5]}; their messages may be missing from the bag",
-                file=sys.stderr,
-            )
-        started_ns = time.time_ns()
-        monitor.start_run(abort=abort)
-        monitor.publish_gate(started_ns)
+    # ... and every publisher has matched every reader (discovery is per direction)
+    unmatched = monitor.wait_matched(everyone, timeout=30, abort=abort)
+    if unmatched:
+        print(
+            f"cst-ros launch: after 30 s these publishers still have not matched every "
+            f"subscriber: {unmatched[:5]}; their messages may be missing"
+            + (" from the bag" if record else ""),
+            file=sys.stderr,
+        )
+    started_ns = time.time_ns()
+    monitor.start_run(abort=abort)
+    monitor.publish_gate(started_ns)
     return monitor
 
 
 def _wait_for_results(sup, monitor, stop, timeout):
-    """Wait for the three arms' results; the exit code (0, 1 with one line, 130)."""
+    """Wait for the three arms' results; (exit code 0, 1 or 130, the error line or '')."""
     from cst_ros.ros.supervisor import ProcessEnded
 
     try:
@@ -510,22 +819,14 @@ def _wait_for_results(sup, monitor, stop, timeout):
             what="the results",
         )
     except ProcessEnded as exc:
-        print(f"cst-ros launch: error: {exc} during the run", file=sys.stderr)
-        return 1
+        return 1, f"{exc} during the run"
     except TimeoutError:
-        print(
-            f"cst-ros launch: error: timed out after {timeout:g} s; have results "
-            f"{sorted(monitor.results)}",
-            file=sys.stderr,
-        )
-        return 1
+        return 1, f"timed out after {timeout:g} s; have results {sorted(monitor.results)}"
     if stop.is_set():
-        print("cst-ros launch: interrupted, stopping the nodes", file=sys.stderr)
-        return 130
+        return 130, "interrupted"
     if monitor.problems:
-        print(f"cst-ros launch: error: {monitor.problems[0]}", file=sys.stderr)
-        return 1
-    return 0
+        return 1, monitor.problems[0]
+    return 0, ""
 
 
 def _check_domain(args, env_domain):
@@ -599,7 +900,15 @@ def _main(argv: list[str] | None) -> int:
     n = args.samples or file_params.get("samples", ExperimentConfig.samples)
     seed = file_params.get("seed", ExperimentConfig.seed) if args.seed is None else args.seed
     env_domain = os.environ.get("ROS_DOMAIN_ID")
-    problem = _check_domain(args, int(env_domain) if env_domain else None)
+    if args.distributed and args.domain_id is None and not env_domain:
+        print(
+            "cst-ros launch: error: a run on several hosts needs one domain: give the same "
+            "--domain-id (or ROS_DOMAIN_ID) on every host",
+            file=sys.stderr,
+        )
+        return 1
+    # a joiner shares the lead's domain by design
+    problem = None if args.join else _check_domain(args, int(env_domain) if env_domain else None)
     if problem:
         print(f"cst-ros launch: error: {problem}", file=sys.stderr)
         return 1
@@ -621,15 +930,24 @@ def _main(argv: list[str] | None) -> int:
     os.environ.pop(PROFILE_ENV, None)
     if PROFILE_ENV in sup.env:
         os.environ[PROFILE_ENV] = sup.env[PROFILE_ENV]
+    here = f", here: {', '.join(args.nodes)}" if args.distributed else ""
+    if args.join:
+        print(
+            f"cst-ros launch {args.experiment} --join: ROS_DOMAIN_ID={sup.domain_id}, "
+            f"network {args.network}{here}",
+            flush=True,
+        )
+        with stop_on_signals(lambda _signum: sup.notify()) as stop:
+            return _join(args, sup, stop)
     print(
         f"cst-ros launch {args.experiment}: ROS_DOMAIN_ID={sup.domain_id}, "
         f"network {args.network}, n={n}, seed={seed}, "
-        f"run id {run_id}",
+        f"run id {run_id}{here}",
         flush=True,
     )
     t0 = time.perf_counter()
     holder = []
-    code = 1
+    code, reason = 1, "did not start"
     if record and os.path.exists(bag):
         print(f"cst-ros launch: error: {bag} exists; choose another --name", file=sys.stderr)
         return 1
@@ -651,23 +969,19 @@ def _main(argv: list[str] | None) -> int:
                 print(f"cst-ros launch: error: {_one_line(exc)}", file=sys.stderr)
                 return 1
             started.set()
-            code = _wait_for_results(sup, monitor, stop, args.timeout)
+            code, reason = _wait_for_results(sup, monitor, stop, args.timeout)
+            if code == 130:
+                print("cst-ros launch: interrupted, stopping the nodes", file=sys.stderr)
+            elif code:
+                print(f"cst-ros launch: error: {reason}", file=sys.stderr)
         except KeyboardInterrupt:
             print(
                 "cst-ros launch: interrupted while starting, stopping the nodes", file=sys.stderr
             )
-            code = 130
+            code, reason = 130, "interrupted while starting"
         finally:
             started.set()  # a second Ctrl-C while stopping must not raise in the middle of it
-            # the nodes first, then the monitor's final report, then the recorder: it
-            # records the nodes' and the monitor's final /cst_ros/sent counts. A process
-            # that died never acknowledges what was sent to it, so waiting for its
-            # acknowledgements would only delay the end: then the prompt stop (SIGTERM).
-            died = any(p.poll() is not None for p in sup.processes.values())
-            sup.stop([proc for proc, *_ in GRAPH if proc in sup.processes], prompt=died)
-            if holder:
-                holder[0].close(prompt=died)
-            sup.close()
+            _stop_lead(args, sup, holder, code, reason)
     monitor = holder[0] if holder else None
     if record and os.path.exists(bag):
         if not _check_bag(bag, run_id, args.allow_loss) and code == 0:
@@ -702,6 +1016,35 @@ def _main(argv: list[str] | None) -> int:
                     indent=1,
                 )
     return code
+
+
+def _stop_lead(args, sup, holder, code, reason):
+    """The lead's end: the nodes first, then the monitor's final report, then the
+    recorder, which records the nodes' and the monitor's final /cst_ros/sent counts.
+
+    A process that died never acknowledges what was sent to it, so waiting for its
+    acknowledgements would only delay the end: then the prompt stop (SIGTERM). With
+    several hosts the joined launches are told the end first and their nodes' final
+    counts awaited (up to 15 s) before the recorder stops."""
+    monitor = holder[0] if holder else None
+    died = any(p.poll() is not None for p in sup.processes.values())
+    if monitor is not None and args.distributed and monitor.context_ok():
+        monitor.publish_status("done" if code == 0 else "failed", reason, args.nodes)
+    sup.stop([proc for proc, *_ in GRAPH if proc in sup.processes], prompt=died)
+    if monitor is not None and args.distributed and monitor.context_ok():
+        remote = [
+            f"{ns.rstrip('/')}/{node}" for proc, _, ns, node, _ in GRAPH if proc not in args.nodes
+        ] + [name for name, st in monitor.joined.items() if st["state"] != "failed"]
+        missing = monitor.wait_final(remote, timeout=15.0 if code == 0 else 3.0)
+        if missing:
+            print(
+                f"cst-ros launch: no final counts from {', '.join(missing)} on the other "
+                f"hosts (the bag cannot prove them complete)",
+                file=sys.stderr,
+            )
+    if monitor is not None:
+        monitor.close(prompt=died)
+    sup.close()
 
 
 def _one_line(exc):

@@ -299,3 +299,46 @@ def test_launch_restores_the_signal_handlers_it_installed(tmp_path, monkeypatch,
     assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
     assert seen["during"] != before  # the launch's own handlers while it ran
     assert capsys.readouterr().err == "cst-ros launch: error: no graph today\n"
+
+
+def test_the_parts_of_a_run_on_several_hosts_are_checked_before_anything_starts(tmp_path, capsys):
+    from cst_ros.launch import GROUPS, parse_args, parse_nodes
+
+    assert parse_nodes("models,source_fvi") == ["mapper", "source_fvi", "transfer"]
+    assert parse_nodes("simulators") == list(GROUPS["simulators"])
+    assert parse_args(["--nodes", "learners"]).distributed
+    assert not parse_args([]).distributed
+    for argv, says in (
+        (["--nodes", "mapper,planner"], "unknown process 'planner'"),
+        (["--join"], "--join needs --nodes"),
+        (["--join", "--nodes", "models", "--wait", "0"], "--wait must be > 0"),
+    ):
+        with pytest.raises(SystemExit):
+            parse_args(argv)
+        assert says in capsys.readouterr().err
+    # one domain for all hosts: a random one cannot be shared
+    env = {k: v for k, v in os.environ.items() if k != "ROS_DOMAIN_ID"}
+    done = subprocess.run(
+        CLI + ["launch", "--join", "--nodes", "models"],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert done.returncode == 1 and done.stderr.strip().endswith(
+        "give the same --domain-id (or ROS_DOMAIN_ID) on every host"
+    ), done.stderr
+    # a joiner with no lead on its domain gives up after --wait with the reason
+    done = subprocess.run(
+        CLI
+        + ["launch", "--join", "--nodes", "models", "--wait", "2"]
+        + ["--domain-id", str(pick_domain_id())],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert done.returncode == 1, done.stdout + done.stderr
+    assert "timed out after 2 s waiting for a lead's /cst_ros/experiment" in done.stderr
+    assert "Traceback" not in done.stderr

@@ -149,3 +149,23 @@ def test_services_name_their_topic_pairs():
     assert wire.PI_TR_RPC.topics("/pi_tr") == ("/pi_tr/request", "/pi_tr/reply")
     req, rep = wire.CHI_RPC.as_topics()
     assert (req.name, rep.name, req.qos, rep.qos) == ("chi/request", "chi/reply", "rpc", "rpc")
+
+
+def test_launch_status_round_trip_and_refusals():
+    msg = wire.encode_launch_status("run-1", "/_j", "join", "failed", "mapper died", ["mapper"])
+    assert wire.decode_launch_status(msg) == {
+        "run_id": "run-1",
+        "launch": "/_j",
+        "role": "join",
+        "state": "failed",
+        "reason": "mapper died",
+        "nodes": ["mapper"],
+    }
+    with pytest.raises(ValueError, match="state must be one of"):
+        wire.encode_launch_status("run-1", "/_j", "join", "crashed")
+    for bad in (
+        {"run_id": "r", "launch": "/l", "role": "boss", "state": "done", "reason": ""},
+        {"run_id": 3, "launch": "/l", "role": "lead", "state": "done", "reason": ""},
+    ):
+        with pytest.raises(ValueError, match="/cst_ros/launch_status"):
+            wire.decode_launch_status(String(data=json.dumps(bad)))

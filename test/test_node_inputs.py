@@ -577,7 +577,8 @@ STANDARD_SERVICES = (
     "set_parameters_atomically",
     "get_type_description",
 )
-LAUNCH_ONLY = {"/cst_ros/experiment"}  # published by the `cst-ros launch` monitor
+# published by `cst-ros launch` (the launch status only by a run on several hosts)
+LAUNCH_ONLY = {"/cst_ros/experiment", "/cst_ros/launch_status"}
 
 
 def documented_interfaces():

@@ -65,6 +65,7 @@ __all__ = [
     "PROGRESS",
     "RESULT",
     "EXPERIMENT",
+    "LAUNCH_STATUS",
     "SENT",
     "MODEL",
     "CHI_RPC",
@@ -313,6 +314,11 @@ RESULT = Topic("~/result", STRING, "latched(1)", (FVI,), (LAUNCH,), "topic_fvi_r
 EXPERIMENT = Topic(
     "/cst_ros/experiment", STRING, "latched(1)", (LAUNCH,), (), "topic_experiment.md"
 )
+# each `cst-ros launch` of a run (the lead and those that --join it from other hosts)
+LAUNCH_STATUS = Topic(
+    "/cst_ros/launch_status", STRING, "latched(1)", (LAUNCH,), (LAUNCH,),
+    "topic_launch_status.md",
+)  # fmt: skip
 # every cst_ros process reports its counts (cst_ros.ros.sent)
 SENT = Topic(
     SENT_TOPIC, DIAG, "latched(100)", (SIM, MAPPER, TRANSFER, FVI, LAUNCH), (LAUNCH,),
@@ -379,6 +385,7 @@ TOPICS: tuple[Topic, ...] = (
     PROGRESS,
     RESULT,
     EXPERIMENT,
+    LAUNCH_STATUS,
     SENT,
     *TRIGGERS,
 )
@@ -921,6 +928,41 @@ def decode_experiment(msg: String | str) -> dict:
     d = decode_json_object(msg, EXPERIMENT.name)
     if not isinstance(d.get("parameters"), dict):
         raise ValueError(f"{EXPERIMENT.name}: 'parameters' must be a JSON object")
+    return d
+
+
+LAUNCH_STATES = ("running", "done", "failed")
+
+
+def encode_launch_status(
+    run_id: str, launch: str, role: str, state: str, reason: str = "", nodes: Iterable[str] = ()
+) -> String:
+    """``/cst_ros/launch_status``: one launch's part of the run (``role`` lead or join)."""
+    if state not in LAUNCH_STATES:
+        raise ValueError(f"launch status: state must be one of {LAUNCH_STATES}, got {state!r}")
+    return encode_json(
+        {
+            "run_id": run_id,
+            "launch": launch,
+            "role": role,
+            "state": state,
+            "reason": reason,
+            "nodes": list(nodes),
+        }
+    )
+
+
+def decode_launch_status(msg: String | str) -> dict:
+    """The launch status message, its fields checked."""
+    d = decode_json_object(msg, LAUNCH_STATUS.name)
+    if d.get("state") not in LAUNCH_STATES or d.get("role") not in ("lead", "join"):
+        raise ValueError(
+            f"{LAUNCH_STATUS.name}: 'state' must be one of {LAUNCH_STATES} and 'role' lead "
+            f"or join, got {d.get('state')!r}, {d.get('role')!r}"
+        )
+    for key in ("run_id", "launch", "reason"):
+        if not isinstance(d.get(key), str):
+            raise ValueError(f"{LAUNCH_STATUS.name}: {key!r} must be a string")
     return d
 
 
