@@ -248,6 +248,7 @@ class _Monitor:
         self.reporter = SentReporter(self.node, run_id=run_id)
         self.matched = {}  # node name -> topic -> subscriptions its publishers matched
         self.final = set()  # node names whose final counts of this run arrived
+        self._graph_checked = 0.0  # when watch_graph last looked
         self.joined = {}  # launches that joined from other hosts: name -> last status
         self.status_pub = self.node.create_publisher(
             wire.LAUNCH_STATUS.msg_type, wire.LAUNCH_STATUS.name, wire.LAUNCH_STATUS.profile()
@@ -354,6 +355,25 @@ class _Monitor:
             )
         )
 
+    def watch_graph(self, names, every=1.0):
+        """Once every ``every`` s: a problem if one of ``names`` (nodes on other hosts) has
+        left the ROS graph, which DDS tells only when their participant's lease expires (a
+        host that went away) or when they end; False while all are there."""
+        now = time.monotonic()
+        if not names or now < self._graph_checked + every:
+            return False
+        self._graph_checked = now
+        present = {
+            f"{ns.rstrip('/')}/{name}" for name, ns in self.node.get_node_names_and_namespaces()
+        }
+        gone = [n for n in names if n not in present]
+        if gone:
+            self.problems.append(
+                f"{', '.join(gone)} left the ROS graph (their host is unreachable, or they "
+                f"ended without a word)"
+            )
+        return bool(gone)
+
     def wait_final(self, names, timeout):
         """Wait until the final counts of ``names`` arrived; the ones still missing."""
         deadline = time.monotonic() + timeout
@@ -385,7 +405,7 @@ class _Monitor:
                 return pending
             reason = abort() if abort else None
             if reason:
-                raise LaunchError(f"{reason} while starting")
+                raise LaunchError(reason)
             self.changed.wait(0.05)  # woken by every report; graph changes are polled
             self.changed.clear()
 
@@ -397,7 +417,7 @@ class _Monitor:
         def check():
             reason = abort() if abort else None
             if reason:
-                raise LaunchError(f"{reason} while starting")
+                raise LaunchError(reason)
 
         for name in _GATED.values():
             client = self.node.create_client(Trigger, name)
@@ -478,7 +498,8 @@ class _Joiner:
         self.notify = notify
         self.problems = []
         self.experiment = None  # the lead's latest /cst_ros/experiment
-        self.lead = None  # the lead's latest status of the adopted run
+        self.leads = {}  # run id -> the latest status of a lead
+        self._graph_checked = 0.0
         self.run_id = None
         self.reporter = None
         suffix = re.sub(r"\W", "_", f"{socket.gethostname()}_{os.getpid()}")
@@ -507,9 +528,14 @@ class _Joiner:
 
     def _on_status(self, msg):
         status = wire.decode_launch_status(msg)
-        if status["role"] == "lead" and self.run_id and status["run_id"] == self.run_id:
-            self.lead = status
+        if status["role"] == "lead":  # kept by run: it may come before this one adopts it
+            self.leads[status["run_id"]] = status
             self.notify()
+
+    @property
+    def lead(self):
+        """The lead's latest status of the adopted run (None before one came)."""
+        return self.leads.get(self.run_id)
 
     def adopt(self, run_id):
         """Take part in run ``run_id``: from now on this process reports its counts."""
@@ -517,6 +543,26 @@ class _Joiner:
 
         self.run_id = run_id
         self.reporter = SentReporter(self.node, run_id=run_id)
+
+    def watch_lead(self, every=1.0):
+        """Once every ``every`` s: a problem if the lead's node has left the ROS graph (its
+        host went away: DDS tells when the lease expires)."""
+        now = time.monotonic()
+        if now < self._graph_checked + every:
+            return False
+        self._graph_checked = now
+        if self.lead is None:
+            return False
+        present = {
+            f"{ns.rstrip('/')}/{name}" for name, ns in self.node.get_node_names_and_namespaces()
+        }
+        if self.lead["launch"] not in present:
+            self.problems.append(
+                f"the lead {self.lead['launch']} left the ROS graph (its host is unreachable, "
+                f"or it ended without a word)"
+            )
+            return True
+        return False
 
     def lead_ended(self):
         return self.lead is not None and self.lead["state"] != "running"
@@ -614,7 +660,7 @@ def _join(args, sup, stop):
                     ),
                 )
         sup.wait_until(
-            lambda: stop.is_set() or joiner.problems or joiner.lead_ended(),
+            lambda: stop.is_set() or joiner.problems or joiner.lead_ended() or joiner.watch_lead(),
             timeout=args.timeout,
             what="the lead's end of the run",
         )
@@ -747,9 +793,13 @@ def _start_graph(args, sup, record, bag, n, seed, run_id, holder):
     )
     holder.append(monitor)
 
+    def monitor_problem():
+        # a message the monitor could not handle, or a joined launch that failed
+        return monitor.problems[0] if monitor.problems else None
+
     def abort():
-        # a process that ended, or a message the monitor could not handle
-        return sup.ended() or (monitor.problems[0] if monitor.problems else None)
+        ended = sup.ended()
+        return f"{ended} while starting" if ended else monitor_problem()
 
     # several hosts: the other hosts' nodes wait for the gate too, so that nothing is sent
     # before every node of the run is up
@@ -781,7 +831,9 @@ def _start_graph(args, sup, record, bag, n, seed, run_id, holder):
             f"{args.experiment} --join --domain-id {sup.domain_id} --nodes ...` there)",
             flush=True,
         )
-    sup.wait_for_graph(nodes=everyone, timeout=args.wait if args.distributed else 60)
+    sup.wait_for_graph(
+        nodes=everyone, timeout=args.wait if args.distributed else 60, abort=monitor_problem
+    )
     if record:
         # the recorder discovers topics some time after they appear (DDS discovery, up to
         # seconds here): start the work only once it subscribed to all of them, so the
@@ -808,13 +860,19 @@ def _start_graph(args, sup, record, bag, n, seed, run_id, holder):
     return monitor
 
 
-def _wait_for_results(sup, monitor, stop, timeout):
-    """Wait for the three arms' results; (exit code 0, 1 or 130, the error line or '')."""
+def _wait_for_results(sup, monitor, stop, timeout, remote=()):
+    """Wait for the three arms' results; (exit code 0, 1 or 130, the error line or '').
+    ``remote``: the nodes on other hosts, watched in the graph."""
     from cst_ros.ros.supervisor import ProcessEnded
 
     try:
         sup.wait_until(
-            lambda: stop.is_set() or monitor.problems or all(k in monitor.results for k in ARMS),
+            lambda: (
+                stop.is_set()
+                or monitor.problems
+                or monitor.watch_graph(remote)
+                or all(k in monitor.results for k in ARMS)
+            ),
             timeout=timeout,
             what="the results",
         )
@@ -966,10 +1024,11 @@ def _main(argv: list[str] | None) -> int:
             except KeyboardInterrupt:
                 raise
             except Exception as exc:  # noqa: BLE001 - a node died, a start failed: one line
-                print(f"cst-ros launch: error: {_one_line(exc)}", file=sys.stderr)
+                reason = _one_line(exc)
+                print(f"cst-ros launch: error: {reason}", file=sys.stderr)
                 return 1
             started.set()
-            code, reason = _wait_for_results(sup, monitor, stop, args.timeout)
+            code, reason = _wait_for_results(sup, monitor, stop, args.timeout, _remote(args))
             if code == 130:
                 print("cst-ros launch: interrupted, stopping the nodes", file=sys.stderr)
             elif code:
@@ -1018,6 +1077,11 @@ def _main(argv: list[str] | None) -> int:
     return code
 
 
+def _remote(args):
+    """The graph's nodes that run on other hosts (``--nodes``)."""
+    return [f"{ns.rstrip('/')}/{n}" for proc, _, ns, n, _ in GRAPH if proc not in args.nodes]
+
+
 def _stop_lead(args, sup, holder, code, reason):
     """The lead's end: the nodes first, then the monitor's final report, then the
     recorder, which records the nodes' and the monitor's final /cst_ros/sent counts.
@@ -1032,9 +1096,9 @@ def _stop_lead(args, sup, holder, code, reason):
         monitor.publish_status("done" if code == 0 else "failed", reason, args.nodes)
     sup.stop([proc for proc, *_ in GRAPH if proc in sup.processes], prompt=died)
     if monitor is not None and args.distributed and monitor.context_ok():
-        remote = [
-            f"{ns.rstrip('/')}/{node}" for proc, _, ns, node, _ in GRAPH if proc not in args.nodes
-        ] + [name for name, st in monitor.joined.items() if st["state"] != "failed"]
+        remote = _remote(args) + [
+            name for name, st in monitor.joined.items() if st["state"] != "failed"
+        ]
         missing = monitor.wait_final(remote, timeout=15.0 if code == 0 else 3.0)
         if missing:
             print(

@@ -7,12 +7,19 @@ Not a conftest: imported by name (pytest puts test/ on sys.path).
 - :func:`small_params`: the mass-spring parameters, made small enough for a test graph.
 - :func:`tiny_config`: such parameters written as a ROS parameter file.
 - :func:`pip_install_prefix`: a (non-editable) install of the package into a prefix.
+- :func:`watch_sockets`: every socket of a process tree, sampled with ``ss`` while it runs.
+- :func:`small_recorded_run`: one recorded launch of small parameters (conftest's
+  session fixture of the same name shares it between test modules).
 """
 
 from __future__ import annotations
 
+import os
+import re
+import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import yaml
@@ -98,3 +105,88 @@ def pip_install_prefix(
         timeout=300,
         cwd=cwd,
     )
+
+
+_PID = re.compile(r"pid=(\d+),")
+
+
+def _family_tree(pid: int) -> set[int]:
+    """``pid`` and its descendants."""
+    out, todo = {pid}, [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            children = Path(f"/proc/{p}/task/{p}/children").read_text().split()
+        except OSError:
+            continue
+        for c in map(int, children):
+            if c not in out:
+                out.add(c)
+                todo.append(c)
+    return out
+
+
+def _sockets(pids: set[int]) -> dict[int, set[str]]:
+    """{pid: {local address:port}} of every TCP/UDP socket (any state) of ``pids``."""
+    text = subprocess.run(
+        ["ss", "-H", "-uatnp"], capture_output=True, text=True, timeout=10
+    ).stdout
+    found: dict[int, set[str]] = {}
+    for line in text.splitlines():
+        fields = line.split()
+        if len(fields) < 6:
+            continue
+        for pid in map(int, _PID.findall(line)):
+            if pid in pids:
+                found.setdefault(pid, set()).add(fields[4])
+    return found
+
+
+def watch_sockets(proc: subprocess.Popen, seconds: float, until=None) -> dict[int, set[str]]:
+    """{pid: local addresses} of ``proc`` and its descendants, sampled every 0.2 s until it
+    ends, ``seconds`` pass or ``until(seen)`` holds."""
+    seen: dict[int, set[str]] = {}
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline and proc.poll() is None:
+        for pid, addrs in _sockets(_family_tree(proc.pid)).items():
+            seen.setdefault(pid, set()).update(addrs)
+        if until is not None and until(seen):
+            break
+        time.sleep(0.2)
+    return seen
+
+
+def small_recorded_run(workdir: Path, domain_id: int) -> dict:
+    """A recorded `cst-ros launch` of small mass-spring parameters on the default network.
+
+    In ``workdir``: ``small.yaml`` (the parameters), ``result.json`` and the bag
+    ``runs/rec/rec.mcap``. Every socket of its processes is sampled while it runs (None
+    without ``ss``). Returns dict ``dir``, ``params``, ``bag``, ``json``, ``out``, ``seen``.
+    """
+    params = small_params(5, 400, fvi_samples=600, n_starts=100, max_outer=6)
+    cfg = write_params(workdir / "small.yaml", params)
+    env = {k: v for k, v in os.environ.items() if k != "CST_ROS_NETWORK"}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "cst_ros.cli", "launch", cfg, "--name", "rec", "--quiet"]
+        + ["--domain-id", str(domain_id), "--json", str(workdir / "result.json")],
+        cwd=workdir,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        seen = watch_sockets(proc, 240) if shutil.which("ss") else None
+        out, _ = proc.communicate(timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, out[-3000:]
+    return {
+        "dir": workdir,
+        "params": cfg,
+        "bag": str(workdir / "runs" / "rec" / "rec.mcap"),
+        "json": str(workdir / "result.json"),
+        "out": out,
+        "seen": seen,
+    }

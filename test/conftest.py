@@ -9,6 +9,8 @@ tests inherit it.
 import os
 import sys
 
+import pytest
+
 
 def pytest_configure(config):
     try:
@@ -25,3 +27,15 @@ def pytest_report_header(config):
         f"ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID')} "
         f"ROS_AUTOMATIC_DISCOVERY_RANGE={os.environ.get('ROS_AUTOMATIC_DISCOVERY_RANGE')}"
     )
+
+
+@pytest.fixture(scope="session")
+def small_recorded_run(tmp_path_factory):
+    """One recorded launch shared by the bag pipeline and the network tests (see
+    common_helpers.small_recorded_run): a graph run costs ~20 s."""
+    pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy) is not installed")
+    import common_helpers
+
+    from cst_ros.ros.supervisor import pick_domain_id
+
+    return common_helpers.small_recorded_run(tmp_path_factory.mktemp("run"), pick_domain_id())

@@ -50,28 +50,12 @@ def write_params(path, params):
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory):
-    d = tmp_path_factory.mktemp("run")
-    cfg = write_params(d / "small.yaml", small_params())
-    proc = subprocess.run(
-        CLI
-        + [
-            "launch",
-            cfg,
-            "--name",
-            "rec",
-            "--quiet",
-            "--domain-id",
-            str(pick_domain_id()),
-            "--json",
-            str(d / "result.json"),
-        ],
-        cwd=d,
-        capture_output=True,
-        text=True,
-        timeout=300,
+def run_dir(small_recorded_run):
+    # conftest's recorded launch of these parameters (shared with test_network.py)
+    d = small_recorded_run["dir"]
+    assert yaml.safe_load((d / "small.yaml").read_text())["/**"]["ros__parameters"] == (
+        small_params()
     )
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert (d / "runs" / "rec" / "rec.mcap").is_file()
     return d
 

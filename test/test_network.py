@@ -22,6 +22,7 @@ import json
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -29,7 +30,7 @@ import time
 from pathlib import Path
 
 import pytest
-from common_helpers import small_params, write_params
+from common_helpers import watch_sockets
 from netns_helpers import Hosts, cannot_make_namespaces
 
 pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy) is not installed")
@@ -39,39 +40,6 @@ if shutil.which("ss") is None:
     pytest.skip("`ss` (iproute2) is not installed", allow_module_level=True)
 
 ROOT = Path(__file__).resolve().parents[1]
-_PID = re.compile(r"pid=(\d+),")
-
-
-def _family_tree(pid):
-    """``pid`` and its descendants."""
-    out, todo = {pid}, [pid]
-    while todo:
-        p = todo.pop()
-        try:
-            children = Path(f"/proc/{p}/task/{p}/children").read_text().split()
-        except OSError:
-            continue
-        for c in map(int, children):
-            if c not in out:
-                out.add(c)
-                todo.append(c)
-    return out
-
-
-def _sockets(pids):
-    """{pid: {local address:port}} of every TCP/UDP socket (any state) of ``pids``."""
-    text = subprocess.run(
-        ["ss", "-H", "-uatnp"], capture_output=True, text=True, timeout=10
-    ).stdout
-    found = {}
-    for line in text.splitlines():
-        fields = line.split()
-        if len(fields) < 6:
-            continue
-        for pid in map(int, _PID.findall(line)):
-            if pid in pids:
-                found.setdefault(pid, set()).add(fields[4])
-    return found
 
 
 def _on_loopback(address):
@@ -79,55 +47,20 @@ def _on_loopback(address):
     return host.startswith("127.") or host == "::1" or host.startswith("239.")
 
 
-def _watch(proc, seconds, until=None):
-    seen = {}
-    deadline = time.monotonic() + seconds
-    while time.monotonic() < deadline and proc.poll() is None:
-        for pid, addrs in _sockets(_family_tree(proc.pid)).items():
-            seen.setdefault(pid, set()).update(addrs)
-        if until is not None and until(seen):
-            break
-        time.sleep(0.2)
-    return seen
+@pytest.fixture(scope="module")
+def one_host(small_recorded_run):
+    """The one-host reference: conftest's recorded default launch (loopback)."""
+    return small_recorded_run
 
 
 @pytest.fixture(scope="module")
-def experiment(tmp_path_factory):
-    """The parameter file of every run here: mass-spring, small enough for a test."""
-    params = small_params(5, 400, fvi_samples=600, n_starts=100, max_outer=6)
-    return write_params(tmp_path_factory.mktemp("params") / "small.yaml", params)
-
-
-@pytest.fixture(scope="module")
-def one_host(tmp_path_factory, experiment):
-    """A default launch (recorded, loopback), its sockets sampled while it runs."""
-    workdir = tmp_path_factory.mktemp("one_host")
-    env = {k: v for k, v in os.environ.items() if k != "CST_ROS_NETWORK"}
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "cst_ros.cli", "launch", experiment]
-        + ["--quiet", "--name", "net", "--json", "net.json"],
-        cwd=workdir,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-    try:
-        seen = _watch(proc, 240)
-        out, _ = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == 0, out[-3000:]
-    return {
-        "out": out,
-        "seen": seen,
-        "json": str(workdir / "net.json"),
-        "bag": str(workdir / "runs" / "net" / "net.mcap"),
-    }
+def experiment(small_recorded_run):
+    """The parameter file of every run here (mass-spring, small enough for a test)."""
+    return small_recorded_run["params"]
 
 
 def test_a_default_launch_binds_every_socket_to_loopback(one_host):
+    assert one_host["seen"] is not None, "the shared run was not sampled (no `ss`?)"
     assert "network loopback" in one_host["out"], one_host["out"][:500]
     # the launch itself, 8 nodes and the recorder had sockets while it ran
     seen = one_host["seen"]
@@ -146,7 +79,7 @@ def test_the_subnet_network_does_open_other_interfaces(tmp_path):
         stderr=subprocess.DEVNULL,
     )
     try:
-        seen = _watch(
+        seen = watch_sockets(
             proc,
             60,
             until=lambda s: any(not _on_loopback(a) for addrs in s.values() for a in addrs),
@@ -335,3 +268,37 @@ def test_the_models_host_away_for_5_s_mid_run_completes_or_fails_fast(
         assert r["rc"]["learners"] == 1
         assert err[0] - cut["down"] < 10.0, (err, cut)
         assert "Traceback" not in r["out"]["learners"].text()
+
+
+@needs_namespaces
+def test_a_node_killed_on_a_joined_host_ends_every_launch_with_one_line(
+    hosts, experiment, tmp_path
+):
+    killed = {}
+
+    def during(out):
+        deadline = time.monotonic() + 120
+        # mid-run: chi is learned, pi_tr is being built and the source FVI runs
+        while (m := out["models"].first(r"\[mapper\] started pid (\d+)")) is None or out[
+            "models"
+        ].first(r"\[mapper\].*chi learned") is None:
+            assert time.monotonic() < deadline, out["models"].text()[-3000:]
+            out["models"].event.wait(0.5)
+            out["models"].event.clear()
+        pid = int(re.search(r"started pid (\d+)", m[1]).group(1))
+        os.kill(pid, signal.SIGKILL)
+        killed.update(pid=pid, at=time.monotonic())
+
+    r = run_on_hosts(hosts, experiment, str(tmp_path), "kill", during=during)
+    assert killed, "the mapper never started"
+    assert r["rc"] == {"learners": 1, "simulators": 1, "models": 1}, r["rc"]
+    says = rf"mapper \(pid {killed['pid']}\) was killed by SIGKILL during the run"
+    for host, expected in (
+        ("models", rf"^{says}$"),
+        ("learners", rf"^/_cst_launch_join_\w+ \(running mapper, transfer\) failed: {says}"),
+        ("simulators", rf"^the lead ended the run: /_cst_launch_join_\w+ .*{says}"),
+    ):
+        errors = [(t, m.group(1)) for t, ln in r["out"][host].lines if (m := ERROR.match(ln))]
+        assert len(errors) == 1 and re.search(expected, errors[0][1]), (host, errors)
+        assert errors[0][0] - killed["at"] < 10.0, (host, errors[0][0] - killed["at"])
+        assert "Traceback" not in r["out"][host].text(), host

@@ -574,12 +574,16 @@ class Supervisor:
         topics: Iterable[str] = (),
         services: Iterable[str] = (),
         timeout: float = 10.0,
+        abort: Callable[[], str | None] | None = None,
     ) -> None:
-        """:func:`wait_for_graph` in the processes' domain; RuntimeError if one ends."""
+        """:func:`wait_for_graph` in the processes' domain; RuntimeError if one ends or
+        ``abort()`` returns a reason."""
 
         def dead() -> str | None:
             reason = self.ended()
-            return f"{reason} while starting" if reason else None
+            if reason:
+                return f"{reason} while starting"
+            return abort() if abort is not None else None
 
         wait_for_graph(
             nodes=nodes,
