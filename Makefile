@@ -24,8 +24,8 @@ test: $(STAMP)
 	$(VENV)/bin/python -m pytest -q test
 
 bench: $(STAMP)
-	# the launch soak (~7 min) and kill -9 rotation (~2 min) are run by hand
-	for b in bench/bench_*.py; do case $$b in *bench_launch_*) continue;; esac; \
+	# by hand: the launch soak (~7 min), the kill -9 rotation (~2 min), bench_hosts.py (root)
+	for b in bench/bench_*.py; do case $$b in *bench_launch_*|*bench_hosts*) continue;; esac; \
 		$(VENV)/bin/python $$b || exit 1; done
 
 clean:

@@ -5,8 +5,8 @@
 Two Linux network namespaces on one bridge stand for two hosts (test/netns_helpers.py;
 needs root). The graph without the target FVI arms runs on host "models" with
 `--network subnet` (what a host of a run on several hosts uses); the same query client
-then runs twice, as a process on host "models" (same host: Fast DDS takes shared memory)
-and on host "learners" (UDP over the veth pair and bridge), each timing single-state
+then runs twice, as a process on host "models" (same host as the nodes)
+and on host "learners" (UDP through the veth pairs and bridge), each timing single-state
 queries (p50/p99) and 10^4-state batches of /pi_tr/request. The ratio is across / same.
 The veth pair has no bandwidth or delay limit: this is the cost of the network stack and
 DDS's UDP path, not of a real cable.
@@ -17,6 +17,7 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 import time
 
 import numpy as np
@@ -87,7 +88,8 @@ def main():
     path = os.path.abspath(config_path("mass_spring"))
     figures = {}
     with Hosts(["models", "learners"]) as hosts:
-        sup = Supervisor(output=open(os.devnull, "w"), env=network_env("subnet"))
+        log = open(os.path.join(tempfile.gettempdir(), "bench_hosts_nodes.log"), "w")
+        sup = Supervisor(output=log, env=network_env("subnet"), discovery_range=None)
         try:
             for name, module, ns, node, extra in GRAPH:
                 if name in ("fvi_transfer", "fvi_no_transfer", "fvi_uniform"):
@@ -104,7 +106,8 @@ def main():
                     cmd, env=sup.env, capture_output=True, text=True, timeout=300, check=False
                 )
                 if done.returncode != 0:
-                    print(f"client on {where} failed:\n{done.stderr[-3000:]}")
+                    print(f"client on {where} failed (node output: {log.name}):")
+                    print(done.stderr[-3000:])
                     return 1
                 figures[where] = json.loads(done.stdout.strip().splitlines()[-1])
         finally:
@@ -116,7 +119,7 @@ def main():
     same, across = figures["models"], figures["learners"]
     print(f"pi_tr queries, {a.queries} single-state and 20 batches of 10^4 states")
     print(f"{'':<28} {'1 state p50':>12} {'p99':>8} {'10^4 p50':>10} {'p99':>8}  (ms)")
-    for label, f in (("same host (shared memory)", same), ("across hosts (UDP, veth)", across)):
+    for label, f in (("same host", same), ("across hosts (veth, bridge)", across)):
         print(
             f"{label:<28} {ms(f['one'], 50):>12.2f} {ms(f['one'], 99):>8.2f} "
             f"{ms(f['batch'], 50):>10.1f} {ms(f['batch'], 99):>8.1f}"

@@ -342,3 +342,39 @@ def test_the_parts_of_a_run_on_several_hosts_are_checked_before_anything_starts(
     assert done.returncode == 1, done.stdout + done.stderr
     assert "timed out after 2 s waiting for a lead's /cst_ros/experiment" in done.stderr
     assert "Traceback" not in done.stderr
+
+
+def test_a_joiner_with_another_experiment_file_is_refused_with_the_difference(tmp_path):
+    from common_helpers import Lines, small_params, write_params
+
+    from cst_ros.ros.supervisor import Supervisor
+
+    mine = small_params(5, 400, fvi_samples=600, n_starts=100, max_outer=6)
+    theirs = small_params(5, 400, fvi_samples=600, n_starts=100, max_outer=6)
+    theirs["mapping"]["beta1"] = 0.5
+    lead_file = write_params(tmp_path / "lead.yaml", mine)
+    join_file = write_params(tmp_path / "join.yaml", theirs)
+    out = Lines()
+    with Supervisor(output=out) as sup:
+        domain = str(sup.domain_id)
+        sup.start(
+            "lead",
+            CLI
+            + ["launch", lead_file, "--no-record", "--nodes", "learners", "--domain-id", domain],
+            cwd=tmp_path,
+        )
+        joiner = subprocess.run(
+            CLI + ["launch", join_file, "--join", "--nodes", "models", "--domain-id", domain],
+            cwd=tmp_path,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert sup.processes["lead"].poll() is None  # the lead still waits for its nodes
+    assert joiner.returncode == 1, joiner.stdout + joiner.stderr
+    assert joiner.stderr.strip().splitlines()[-1] == (
+        "cst-ros launch: error: "
+        f"{join_file} on this host differs from the lead's run: "
+        "mapping.beta1: here 0.5, the lead 0.9"
+    ), joiner.stderr
+    assert "started pid" not in joiner.stdout  # nothing started
