@@ -355,20 +355,23 @@ def test_a_joiner_with_another_experiment_file_is_refused_with_the_difference(tm
     lead_file = write_params(tmp_path / "lead.yaml", mine)
     join_file = write_params(tmp_path / "join.yaml", theirs)
     out = Lines()
+    domain = str(pick_domain_id())  # a fresh one: the lead refuses a busy domain
     with Supervisor(output=out) as sup:
-        domain = str(sup.domain_id)
         sup.start(
             "lead",
             CLI
             + ["launch", lead_file, "--no-record", "--nodes", "learners", "--domain-id", domain],
             cwd=tmp_path,
         )
+        assert out.wait_line("lead", "waiting up to", timeout=60), out.text()[-3000:]
         joiner = subprocess.run(
-            CLI + ["launch", join_file, "--join", "--nodes", "models", "--domain-id", domain],
+            CLI
+            + ["launch", join_file, "--join", "--nodes", "models", "--domain-id", domain]
+            + ["--wait", "30"],
             cwd=tmp_path,
             capture_output=True,
             text=True,
-            timeout=120,
+            timeout=90,
         )
         assert sup.processes["lead"].poll() is None  # the lead still waits for its nodes
     assert joiner.returncode == 1, joiner.stdout + joiner.stderr
