@@ -18,17 +18,19 @@ import os
 import subprocess
 import sys
 import tempfile
-import time
 
 import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 sys.path.insert(0, os.path.join(ROOT, "test"))
+sys.path.insert(0, os.path.join(ROOT, "bench"))
 
 
 def client(domain_id, n_queries):
     """Time queries of the running transfer node; prints one JSON line."""
+    from bench_nodes import time_queries
+
     from cst_ros.core.config import load_parameters
     from cst_ros.core.experiment import Setup
     from cst_ros.ros.rpc import ArrayRpcClient
@@ -38,28 +40,7 @@ def client(domain_id, n_queries):
     one = setup.target.sample_states(rng, 1)
     batch = setup.target.sample_states(rng, 10_000)
     with ArrayRpcClient("/pi_tr/request", "/pi_tr/reply", domain_id=domain_id) as c:
-        deadline = time.monotonic() + 120
-        while True:  # until pi_tr is built: 'not built yet' error replies before that
-            try:
-                c.query(one, timeout=10)
-                break
-            except Exception:  # noqa: BLE001 - RpcError while building
-                if time.monotonic() > deadline:
-                    raise
-                time.sleep(0.2)
-        for _ in range(50):
-            c.query(one)
-        t = []
-        for _ in range(n_queries):
-            t0 = time.perf_counter()
-            c.query(one)
-            t.append(time.perf_counter() - t0)
-        tb = []
-        for _ in range(20):
-            t0 = time.perf_counter()
-            out = c.query(batch, timeout=10)
-            tb.append(time.perf_counter() - t0)
-        assert out.shape == (10_000, 1)
+        t, tb = time_queries(c, one, batch, n_queries)
     print(json.dumps({"one": t, "batch": tb}))
 
 

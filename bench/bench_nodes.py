@@ -29,6 +29,34 @@ def percentile_ms(t, q):
     return 1e3 * float(np.percentile(t, q))
 
 
+def time_queries(client, one, batch, n_queries, batches=20):
+    """Seconds of ``n_queries`` single-state and ``batches`` batch queries of ``client``
+    (an ArrayRpcClient of /pi_tr), after waiting until pi_tr answers and 50 warm-ups."""
+    deadline = time.monotonic() + 120
+    while True:  # until pi_tr is built: 'not built yet' error replies before that
+        try:
+            client.query(one, timeout=10)
+            break
+        except Exception:  # noqa: BLE001 - RpcError while building
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
+    for _ in range(50):
+        client.query(one)
+    t = []
+    for _ in range(n_queries):
+        t0 = time.perf_counter()
+        client.query(one)
+        t.append(time.perf_counter() - t0)
+    tb = []
+    for _ in range(batches):
+        t0 = time.perf_counter()
+        out = client.query(batch, timeout=10)
+        tb.append(time.perf_counter() - t0)
+    assert out.shape == (len(batch), 1)
+    return t, tb
+
+
 def bench_queries(n_queries):
     params = load_parameters("mass_spring")
     seed, n = params["seed"], params["samples"]
@@ -57,28 +85,7 @@ def bench_queries(n_queries):
                 continue  # no competing load while we measure
             supervisor.start(name, node_command(module, ns, node, path, extra))
         with ArrayRpcClient("/pi_tr/request", "/pi_tr/reply", domain_id=supervisor.domain_id) as c:
-            deadline = time.monotonic() + 120
-            while True:  # until pi_tr is built: 'not built yet' error replies before that
-                try:
-                    c.query(one, timeout=10)
-                    break
-                except Exception:  # noqa: BLE001 - RpcError while building
-                    if time.monotonic() > deadline:
-                        raise
-                    time.sleep(0.2)
-            for _ in range(50):
-                c.query(one)
-            t = []
-            for _ in range(n_queries):
-                t0 = time.perf_counter()
-                c.query(one)
-                t.append(time.perf_counter() - t0)
-            tb = []
-            for _ in range(20):
-                t0 = time.perf_counter()
-                out = c.query(batch, timeout=10)
-                tb.append(time.perf_counter() - t0)
-            assert out.shape == (10_000, 1)
+            t, tb = time_queries(c, one, batch, n_queries)
             same = np.array_equal(c.query(batch)[:, 0], pi_tr.predict(batch))
     finally:
         supervisor.stop()

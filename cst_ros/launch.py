@@ -640,25 +640,8 @@ def _join(args, sup, stop):
             f"seed={params['seed']}); starting {', '.join(args.nodes)}",
             flush=True,
         )
-        for proc, module, ns, node, extra in GRAPH:
-            if proc in args.nodes:
-                if proc in _GATED:  # the lead opens the gate once every node is up
-                    extra = {**extra, "autostart": False}
-                sup.start(
-                    proc,
-                    node_command(
-                        module,
-                        ns,
-                        node,
-                        args.params_file,
-                        {
-                            **extra,
-                            "samples": params["samples"],
-                            "seed": params["seed"],
-                            "run_id": run_id,
-                        },
-                    ),
-                )
+        # the lead opens the gate once every node is up
+        _start_nodes(sup, args, params["samples"], params["seed"], run_id, gated=True)
         sup.wait_until(
             lambda: stop.is_set() or joiner.problems or joiner.lead_ended() or joiner.watch_lead(),
             timeout=args.timeout,
@@ -762,6 +745,18 @@ def format_results(results: dict, diagnostics: dict, experiment: str, n: int, se
     return "\n".join(lines)
 
 
+def _start_nodes(sup, args, n, seed, run_id, gated):
+    """Start this host's processes of GRAPH (``args.nodes``); ``gated``: the simulators and
+    the FVI nodes of ``_GATED`` wait for their start service (``autostart:=false``)."""
+    for proc, module, ns, node, extra in GRAPH:
+        if proc not in args.nodes:
+            continue
+        if gated and proc in _GATED:
+            extra = {**extra, "autostart": False}
+        params = {**extra, "samples": n, "seed": seed, "run_id": run_id}
+        sup.start(proc, node_command(module, ns, node, args.params_file, params))
+
+
 def _start_graph(args, sup, record, bag, n, seed, run_id, holder):
     """Start the recorder (if ``record``), the monitor and every node; the monitor goes
     into ``holder`` as soon as it exists, so that the caller closes it whatever fails
@@ -806,21 +801,7 @@ def _start_graph(args, sup, record, bag, n, seed, run_id, holder):
     gated = record or args.distributed
     if args.distributed:
         monitor.publish_status("running", nodes=args.nodes)
-    for proc, module, ns, node, extra in GRAPH:
-        if proc not in args.nodes:
-            continue
-        if gated and proc in _GATED:
-            extra = {**extra, "autostart": False}
-        sup.start(
-            proc,
-            node_command(
-                module,
-                ns,
-                node,
-                args.params_file,
-                {**extra, "samples": n, "seed": seed, "run_id": run_id},
-            ),
-        )
+    _start_nodes(sup, args, n, seed, run_id, gated)
     if not gated:
         return monitor
     everyone = reporters[1:]
