@@ -381,3 +381,33 @@ def test_a_joiner_with_another_experiment_file_is_refused_with_the_difference(tm
         "mapping.beta1: here 0.5, the lead 0.9"
     ), joiner.stderr
     assert "started pid" not in joiner.stdout  # nothing started
+
+
+def test_kill_9_of_the_launch_itself_leaves_no_process_and_a_finished_bag(tmp_path):
+    from common_helpers import Lines
+
+    from cst_ros.bag.counts import check
+    from cst_ros.ros.supervisor import Supervisor
+
+    out = Lines()
+    with Supervisor(output=out) as sup:
+        launch = sup.start(
+            "launch",
+            CLI + ["launch", "mass_spring", "--samples", "200", "--name", "k"],
+            cwd=tmp_path,
+        )
+        assert out.wait_text(lambda t: "outer iteration 1:" in t, timeout=120), out.text()[-3000:]
+        # the launch's own processes ("[launch] [mapper] started pid N"), not the launch
+        pids = {int(p) for p in re.findall(r"\] \[\w+\] started pid (\d+)", out.text())}
+        assert len(pids) == len(GRAPH) + 1  # the nodes and the recorder
+        os.kill(launch.pid, signal.SIGKILL)
+        gone_by = time.monotonic() + 10
+        while any(process_alive(p) for p in pids) and time.monotonic() < gone_by:
+            time.sleep(0.1)
+        left = [p for p in pids if process_alive(p)]
+        for p in left:  # a failing run must not leave them running on
+            os.kill(p, signal.SIGKILL)
+    assert not left, f"left behind after the launch was killed: {left}"
+    # the recorder got SIGTERM and finished its bag: readable, not cut
+    result = check(tmp_path / "runs" / "k" / "k.mcap")
+    assert not result["truncated"], result["problems"]

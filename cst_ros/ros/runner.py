@@ -43,8 +43,8 @@ _SHUTDOWN_LIMIT_S = 4.6
 
 
 def _exit_with_supervisor() -> None:
-    # Node processes run in their own session, so a supervisor that dies without stopping
-    # them (SIGKILL, crash) would leave them orphaned: ask Linux to send SIGTERM (a clean
+    # Node processes run in their own process group, so a supervisor that dies without
+    # stopping them (SIGKILL, crash) would leave them orphaned: ask Linux to send SIGTERM (a clean
     # rclpy shutdown) when the parent dies. Popped so that processes this node starts do
     # not inherit it.
     supervisor = os.environ.pop(SUPERVISOR_PID_ENV, None)
@@ -204,6 +204,9 @@ def ros_session(argv: Sequence[str]) -> Iterator[threading.Event]:
     For the processes that are no ``run_node`` node (the recorder, the player): they
     close their node inside the block, then this closes the context.
     """
+    # a recorder whose launch died (kill -9) must not record on forever: SIGTERM, as the
+    # nodes get it (measured: two orphaned recorders still running 74 min later)
+    _exit_with_supervisor()
     # the same one-line fatal errors as run_node's (SystemExit: message on stderr, code 1)
     name = os.path.basename(argv[0]) if argv else "cst_ros"
     problem = _params_file_problem(argv)
