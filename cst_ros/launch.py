@@ -8,6 +8,10 @@ then waits for source FVI -> chi -> pi_tr -> target FVI of the three arms (trans
 random-policy roll-outs, uniform states), prints the result table with the rounds and
 seconds to a near-optimal policy and the speed-ups, and stops every process (also on
 Ctrl-C).
+
+On several hosts (--network subnet, one --domain-id): `--nodes LIST` runs a part of the
+graph and leads the run (recorder, results); `--join --nodes LIST` on each other host
+runs its part in the lead's run. See README, "Several hosts".
 """
 
 from __future__ import annotations
