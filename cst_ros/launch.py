@@ -612,7 +612,7 @@ def _join(args, sup, stop):
     from cst_ros.ros.supervisor import ProcessEnded
 
     joiner = _Joiner(sup.notify)
-    code, reason, lead_failed = 1, "", False
+    code, reason, lead_failed = 1, "stopped by an unexpected error", False
     try:
         print(
             f"cst-ros launch --join: waiting up to {args.wait:g} s for a lead's "
@@ -626,7 +626,9 @@ def _join(args, sup, stop):
             f"host, with the same --domain-id and --network subnet on both?)",
         )
         if stop.is_set():
-            return 130
+            code, reason = 130, "interrupted"
+            print("cst-ros launch: interrupted while waiting for the lead", file=sys.stderr)
+            return code
         if joiner.problems:
             raise LaunchError(joiner.problems[0])
         experiment = joiner.experiment

@@ -9,6 +9,7 @@ are removed by the next one (:func:`remove_stale`). Needs root and ``ip`` (iprou
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
@@ -65,7 +66,8 @@ class Hosts:
         return f"{self.tag}{re.sub('[^a-z]', '', name)}"
 
     def _port(self, name: str) -> str:
-        return f"{self.tag[:8]}{self.names.index(name)}b"
+        # interface names have at most 15 characters: "cst" + pid (<= 7 digits) + 2
+        return f"{self.tag}{self.names.index(name)}b"
 
     def address(self, name: str) -> str:
         return f"{SUBNET}.{self.names.index(name) + 1}"
@@ -105,8 +107,6 @@ class Hosts:
     def traffic(self, name: str) -> int:
         """Bytes the bridge sent to host ``name`` so far."""
         stats = _ip("-n", self.switch, "-s", "-j", "link", "show", self._port(name)).stdout
-        import json
-
         return int(json.loads(stats)[0]["stats64"]["tx"]["bytes"])
 
     def routes(self, name: str) -> list[str]:

@@ -411,3 +411,24 @@ def test_kill_9_of_the_launch_itself_leaves_no_process_and_a_finished_bag(tmp_pa
     # the recorder got SIGTERM and finished its bag: readable, not cut
     result = check(tmp_path / "runs" / "k" / "k.mcap")
     assert not result["truncated"], result["problems"]
+
+
+def test_ctrl_c_of_a_joiner_waiting_for_its_lead_is_rc_130_without_an_error(tmp_path):
+    proc = subprocess.Popen(
+        CLI + ["launch", "--join", "--nodes", "models", "--domain-id", str(pick_domain_id())],
+        cwd=tmp_path,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        for line in proc.stdout:
+            if "waiting up to" in line:
+                break
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert err.strip() == "cst-ros launch: interrupted while waiting for the lead", err
