@@ -216,6 +216,35 @@ class _MonitorError(RuntimeError):
     """A monitor callback could not handle a message (names the topic)."""
 
 
+class _GraphWatch:
+    """Which of some nodes have left the ROS graph, looked up at most once per ``every`` s
+    (called from a wait's predicate, which runs every 0.1 s)."""
+
+    def __init__(self, node, every=1.0):
+        self.node, self.every, self.checked = node, every, 0.0
+
+    def gone(self, names):
+        now = time.monotonic()
+        if not names or now < self.checked + self.every:
+            return []
+        self.checked = now
+        present = {
+            f"{ns.rstrip('/')}/{name}" for name, ns in self.node.get_node_names_and_namespaces()
+        }
+        return [n for n in names if n not in present]
+
+
+def _report_final_and_close(background, reporter, prompt):
+    """Publish a launch node's final counts (the short wait after a death), then close it."""
+    from cst_ros.ros import sent
+
+    try:
+        if reporter is not None and background.context.ok():
+            reporter.final(sent.PROMPT_ACK_TIMEOUT if prompt else sent.FINAL_ACK_TIMEOUT)
+    finally:
+        background.close()
+
+
 def _guard(topic, callback):
     """``callback`` whose failure names the topic (BackgroundNode logs and reports it)."""
 
@@ -252,7 +281,7 @@ class _Monitor:
         self.reporter = SentReporter(self.node, run_id=run_id)
         self.matched = {}  # node name -> topic -> subscriptions its publishers matched
         self.final = set()  # node names whose final counts of this run arrived
-        self._graph_checked = 0.0  # when watch_graph last looked
+        self._graph = _GraphWatch(self.node)
         self.joined = {}  # launches that joined from other hosts: name -> last status
         self.status_pub = self.node.create_publisher(
             wire.LAUNCH_STATUS.msg_type, wire.LAUNCH_STATUS.name, wire.LAUNCH_STATUS.profile()
@@ -359,18 +388,11 @@ class _Monitor:
             )
         )
 
-    def watch_graph(self, names, every=1.0):
-        """Once every ``every`` s: a problem if one of ``names`` (nodes on other hosts) has
-        left the ROS graph, which DDS tells only when their participant's lease expires (a
-        host that went away) or when they end; False while all are there."""
-        now = time.monotonic()
-        if not names or now < self._graph_checked + every:
-            return False
-        self._graph_checked = now
-        present = {
-            f"{ns.rstrip('/')}/{name}" for name, ns in self.node.get_node_names_and_namespaces()
-        }
-        gone = [n for n in names if n not in present]
+    def watch_graph(self, names):
+        """A problem if one of ``names`` (nodes on other hosts) has left the ROS graph,
+        which DDS tells only when their participant's lease expires (a host that went away)
+        or when they end; looked at once a second; False while all are there."""
+        gone = self._graph.gone(names)
         if gone:
             self.problems.append(
                 f"{', '.join(gone)} left the ROS graph (their host is unreachable, or they "
@@ -475,13 +497,7 @@ class _Monitor:
         self._changed()
 
     def close(self, prompt=False):
-        from cst_ros.ros import sent
-
-        try:
-            if self.context_ok():
-                self.reporter.final(sent.PROMPT_ACK_TIMEOUT if prompt else sent.FINAL_ACK_TIMEOUT)
-        finally:
-            self.background.close()
+        _report_final_and_close(self.background, self.reporter, prompt)
 
     def context_ok(self):
         return self.background.context.ok()
@@ -503,12 +519,12 @@ class _Joiner:
         self.problems = []
         self.experiment = None  # the lead's latest /cst_ros/experiment
         self.leads = {}  # run id -> the latest status of a lead
-        self._graph_checked = 0.0
         self.run_id = None
         self.reporter = None
         suffix = re.sub(r"\W", "_", f"{socket.gethostname()}_{os.getpid()}")
         self.background = BackgroundNode(f"_cst_launch_join_{suffix}", on_error=self._on_error)
         self.node = self.background.node
+        self._graph = _GraphWatch(self.node)
         self.status_pub = self.node.create_publisher(
             wire.LAUNCH_STATUS.msg_type, wire.LAUNCH_STATUS.name, wire.LAUNCH_STATUS.profile()
         )
@@ -548,25 +564,16 @@ class _Joiner:
         self.run_id = run_id
         self.reporter = SentReporter(self.node, run_id=run_id)
 
-    def watch_lead(self, every=1.0):
-        """Once every ``every`` s: a problem if the lead's node has left the ROS graph (its
-        host went away: DDS tells when the lease expires)."""
-        now = time.monotonic()
-        if now < self._graph_checked + every:
+    def watch_lead(self):
+        """A problem if the lead's node has left the ROS graph (its host went away: DDS
+        tells when the lease expires); looked at once a second."""
+        if self.lead is None or not self._graph.gone([self.lead["launch"]]):
             return False
-        self._graph_checked = now
-        if self.lead is None:
-            return False
-        present = {
-            f"{ns.rstrip('/')}/{name}" for name, ns in self.node.get_node_names_and_namespaces()
-        }
-        if self.lead["launch"] not in present:
-            self.problems.append(
-                f"the lead {self.lead['launch']} left the ROS graph (its host is unreachable, "
-                f"or it ended without a word)"
-            )
-            return True
-        return False
+        self.problems.append(
+            f"the lead {self.lead['launch']} left the ROS graph (its host is unreachable, "
+            f"or it ended without a word)"
+        )
+        return True
 
     def lead_ended(self):
         return self.lead is not None and self.lead["state"] != "running"
@@ -580,13 +587,7 @@ class _Joiner:
         )  # fmt: skip
 
     def close(self, prompt=False):
-        from cst_ros.ros import sent
-
-        try:
-            if self.reporter is not None and self.background.context.ok():
-                self.reporter.final(sent.PROMPT_ACK_TIMEOUT if prompt else sent.FINAL_ACK_TIMEOUT)
-        finally:
-            self.background.close()
+        _report_final_and_close(self.background, self.reporter, prompt)
 
 
 def _differences(params_file, lead_parameters):

@@ -139,7 +139,7 @@ def computed(bag):
     return last
 
 
-class Lines:
+class TimedLines:
     """A process's output lines with the time each arrived."""
 
     def __init__(self):
@@ -163,7 +163,7 @@ def run_on_hosts(hosts, experiment, workdir, name, during=None, timeout=180.0):
     after ``timeout`` s, then stopped)."""
     with Supervisor(output=open(os.devnull, "w")) as sup:
         common = ["--domain-id", str(sup.domain_id), "--network", "subnet", "--wait", "90"]
-        out = {host: Lines() for host in PARTS}
+        out = {host: TimedLines() for host in PARTS}
         for host, nodes in PARTS.items():
             part = (
                 ["--name", name, "--json", f"{name}.json", "--nodes", nodes]
