@@ -103,7 +103,9 @@ class Probe:
         # A server can see a new client's request before its response writer has
         # matched the client's reader; that response is lost, so ask again.
         deadline = time.monotonic() + timeout
+        self.attempts = 0
         while True:
+            self.attempts += 1
             future = client.call_async(request)
             done = threading.Event()
             future.add_done_callback(lambda _f, ev=done: ev.set())
@@ -299,7 +301,9 @@ def test_autostart_false_logs_publishing_only_after_publishing(graph, params_fil
         ),
     )
     res = probe.call(Trigger, f"{ns}/simulator/publish_transitions", Trigger.Request())
-    assert res.success and "again" not in res.message, res.message
+    # a retried call (first response lost or late on a loaded machine) was served twice:
+    # only then may the node say "again"
+    assert res.success and ("again" not in res.message or probe.attempts > 1), res.message
     assert out.wait_line("autostart_probe", f"published all {N} transitions")
     lines = out.lines("autostart_probe")
     assert sum("published all" in ln for ln in lines) == 1, lines
