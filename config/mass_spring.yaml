@@ -60,6 +60,12 @@
     transfer:                     # Algorithm 3
       beta2: 1.5                  # successor distance, source-state units
       n_neighbors: 16
+    guard:                        # negative-transfer guard (core/transfer_guard.py)
+      enabled: false              # node graph: fvi_transfer falls back to random if refused
+      n_starts: 200               # random target start states of the paired roll-outs
+      horizon: 50                 # control steps per roll-out
+      threshold: 0.0              # unit-free score (reward gain lower bound / reward span)
+      confidence: 0.95            # one-sided lower bound of the per-step reward gain
     fvi:                          # Algorithms 1 and 4
       tol: 1.0e-4                 # max|dPsi| <= tol * max(1, max|Psi|)
       max_iter: 200                # backups per fit (inner loop)

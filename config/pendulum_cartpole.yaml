@@ -52,6 +52,12 @@
     transfer:
       beta2: 1.5
       n_neighbors: 16
+    guard:                        # negative-transfer guard (core/transfer_guard.py)
+      enabled: false              # node graph: fvi_transfer falls back to random if refused
+      n_starts: 200               # random target start states of the paired roll-outs
+      horizon: 50                 # control steps per roll-out
+      threshold: 0.0              # unit-free score (reward gain lower bound / reward span)
+      confidence: 0.95            # one-sided lower bound of the per-step reward gain
     fvi:
       tol: 1.0e-3                 # relative change of Psi that ends a fit (inner loop)
       max_iter: 200                # backups per fit (inner loop)

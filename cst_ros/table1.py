@@ -94,7 +94,7 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     p = argparse.ArgumentParser(
         prog="cst-ros table1",
         description="Reproduce Table 1 of the paper offline: both experiments, every arm "
-        "(transfer, no_transfer, uniform), several seeds, printed next to the "
+        "(transfer, no_transfer, uniform, guarded), several seeds, printed next to the "
         "paper's figures.",
     )
     add_grid_arguments(
@@ -168,6 +168,8 @@ def format_table(
                     else f"{'-':>5} | {'-':>4}"
                 )
                 pi_tr = _cell(e, "pi_tr_final_reward") if arm == "transfer" else "-"
+                if arm == "guarded":  # how often the guard let pi_tr seed Algorithm 4
+                    pi_tr = f"TL {e['guard_accepted']}/{e['seeds']}"
                 lines.append(
                     f"{n:>7} | {arm:<11} | {_cell(e, 'fixed_final_reward'):>12} | "
                     f"{_cell(e, 'alg4_final_reward'):>12} | "
@@ -179,13 +181,14 @@ def format_table(
                     f"{pi_tr:>11} | {pr} | {_reasons(e)}"
                 )
     if paired:
-        lines.append("\npaired differences transfer - baseline (mean ± 95% CI over seeds)")
+        lines.append("\npaired differences arm - baseline (mean ± 95% CI over seeds)")
         for d in paired:
             if d["mean"] is None:
                 continue
             ci = "" if d["ci95"] != d["ci95"] else f" ± {d['ci95']:.2f}"
             lines.append(
-                f"  {d['experiment']:<18} n={d['samples']:<6} vs {d['baseline']:<11} "
+                f"  {d['experiment']:<18} n={d['samples']:<6} {d['arm']:<8} "
+                f"vs {d['baseline']:<11} "
                 f"{d['metric']:<20} {d['mean']:+.2f}{ci}"
             )
     if speedup:
@@ -199,7 +202,9 @@ def format_table(
         "A4 = Algorithm 4 from them (Table 1's time). A4 s = the arm's seconds "
         "(prior sampling + rounds; transfer adds building chi and pi_tr). "
         "near-opt = runs whose greedy policy reached 0.95 x the best monitor reward "
-        "of any arm. Paper minutes are on a 2.2 GHz core, ours are seconds."
+        "of any arm. guarded = transfer where the negative-transfer guard accepted "
+        "pi_tr (TL k/n: in k of n seeds), else no_transfer; its seconds add the guard's. "
+        "Paper minutes are on a 2.2 GHz core, ours are seconds."
     )
     return "\n".join(lines)
 
@@ -219,7 +224,7 @@ def format_speedup(s: dict[str, Any]) -> str:
     )
 
 
-ARM_STYLES = {"transfer": "o-", "no_transfer": "s--", "uniform": "^:"}
+ARM_STYLES = {"transfer": "o-", "no_transfer": "s--", "uniform": "^:", "guarded": "d-."}
 
 
 def plot(summary: list[dict[str, Any]], path: str | os.PathLike) -> None:
@@ -269,6 +274,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     params, seeds, rows, wall = run
     summary, paired, speedup = summarize(rows), paired_differences(rows), speedups(rows)
+    # the guard's arm against both arms it chooses between
+    paired += paired_differences(rows, arm="guarded", baselines=("no_transfer", "transfer"))
     names = [r["experiment"] for r in rows]
     print(format_table(summary, list(dict.fromkeys(names)), paired, speedup))
     print(f"\ngrid wall time: {wall:.1f} s ({len(rows)} runs)")

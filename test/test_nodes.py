@@ -22,6 +22,7 @@ from rcl_interfaces.srv import SetParameters  # noqa: E402
 from std_msgs.msg import Float64MultiArray, String  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
 
+from cst_ros.core import experiment  # noqa: E402
 from cst_ros.core.experiment import run_seed  # noqa: E402
 from cst_ros.launch import GRAPH, RESULTS, node_command  # noqa: E402
 from cst_ros.ros.background import BackgroundNode  # noqa: E402
@@ -30,10 +31,15 @@ from cst_ros.ros.rpc import ArrayRpcClient, RpcError  # noqa: E402
 from cst_ros.ros.supervisor import Supervisor, pick_domain_id  # noqa: E402
 
 N, SEED = 300, 3
+LEARNED_RESULT = "/target/fvi_learned/result"
+LEARNED_OPTIONS = {"mode": "no_transfer", "model": "learned"}
 
 
 def small_params():
-    return shared_small_params(SEED, N, fvi_samples=600, n_starts=100, max_outer=6)
+    p = shared_small_params(SEED, N, fvi_samples=600, n_starts=100, max_outer=6)
+    p["guard"]["enabled"] = True  # the transfer node runs the guarded arm
+    p["mapping"]["subspace"] = "auto"  # the mapper finds the common subspace itself
+    return p
 
 
 class Probe:
@@ -83,13 +89,16 @@ def params_file(tmp_path_factory):
 def graph(params_file):
     supervisor = Supervisor(output=open("/dev/null", "w"))
     probe = Probe()
-    for topic in RESULTS.values():
+    # one more target FVI node: the no-transfer arm planning on a learned model
+    topics = {**RESULTS, "learned": LEARNED_RESULT}
+    for topic in topics.values():
         probe.latch(String, topic)
     probe.latch(Float64MultiArray, "/chi")
+    learned = ("fvi_learned", "fvi_node", "/target", "fvi_learned", LEARNED_OPTIONS)
     try:
-        for name, module, ns, node, extra in GRAPH:
+        for name, module, ns, node, extra in (*GRAPH, learned):
             supervisor.start(name, node_command(module, ns, node, params_file, extra))
-        results = {k: json.loads(probe.wait(t, 180).data) for k, t in RESULTS.items()}
+        results = {k: json.loads(probe.wait(t, 180).data) for k, t in topics.items()}
         yield supervisor, probe, results
     finally:
         probe.close()
@@ -100,8 +109,12 @@ def graph(params_file):
 def test_pipeline_reproduces_the_core_library(graph):
     _, _, results = graph
     core = {r["arm"]: r for r in run_seed(small_params(), SEED, [N])}
+    # with guard.enabled the graph's transfer arm is the library's guarded arm
+    graph_arm = {"transfer": "guarded", "no_transfer": "no_transfer", "uniform": "uniform"}
+    for key in ("guard_accepted", "guard_score", "guard_pi_tr_reward", "guard_chose"):
+        assert results["transfer"][key] == core["guarded"][key], key
     for arm in ("transfer", "no_transfer", "uniform"):
-        got, want = results[arm], core[arm]
+        got, want = results[arm], core[graph_arm[arm]]
         assert "error" not in got, got
         np.testing.assert_allclose(got["psi_alg4"], want["psi_alg4"], rtol=0, atol=1e-9)
         np.testing.assert_allclose(got["psi_fixed"], want["psi_fixed"], rtol=0, atol=1e-9)
@@ -118,11 +131,39 @@ def test_pipeline_reproduces_the_core_library(graph):
     for arm in ("transfer", "no_transfer", "uniform"):
         assert (
             graph_rows[arm]["alg4_rounds_to_near_optimal"]
-            == core[arm]["alg4_rounds_to_near_optimal"]
+            == core[graph_arm[arm]]["alg4_rounds_to_near_optimal"]
         ), arm
     assert results["source"]["source_final_reward"] == pytest.approx(
         core["transfer"]["source_final_reward"], abs=1e-9
     )
+
+
+def test_mapper_found_the_libraries_common_subspace(graph):
+    _, probe, _ = graph
+    core = run_seed(small_params(), SEED, [N], arms=("transfer",))[0]
+    tags = dict(d.label.split(":", 1) for d in probe.wait("/chi", 10).layout.dim[2:])
+    for role in ("source", "target"):
+        assert json.loads(tags[f"{role}_space"])["subspace"] == core[f"chi_{role}_subspace"]
+
+
+def test_fvi_on_a_learned_model_reproduces_the_library(graph):
+    _, _, results = graph
+    got = results["learned"]
+    assert "error" not in got, got
+    setup = experiment.Setup.from_config(small_params())
+    want = experiment.run_arm(
+        setup,
+        experiment.random_prior(setup, N, SEED),
+        N,
+        SEED,
+        setup.evaluation_starts(SEED),
+        model=experiment.learned_target(setup, N, SEED),
+    )
+    np.testing.assert_allclose(got["psi_alg4"], want["psi_alg4"], rtol=0, atol=1e-9)
+    for k in ("fixed_final_reward", "alg4_final_reward", "alg4_iterations"):
+        assert got[k] == pytest.approx(want[k], abs=1e-9), k
+    assert got["model"] == "learned" and results["no_transfer"]["model"] == "simulator"
+    assert got["model_diagnostics"]["n_transitions"] == N
 
 
 def test_fvi_runs_end_with_finite_psi_within_the_caps(graph):

@@ -41,7 +41,7 @@ def test_speedup_prints_and_writes_json_and_png(tiny_config, tmp_path, capsys):
     assert "speed-up to a near-optimal policy at 300 initial points" in text
     doc = json.loads(out_json.read_text())
     assert doc["command"] == "speedup" and doc["points"] == 300
-    assert len(doc["rows"]) == 3 * 3  # seeds x arms
+    assert len(doc["rows"]) == 3 * 4  # seeds x arms (transfer, no_transfer, uniform, guarded)
     assert {(s["baseline"], s["metric"]) for s in doc["speedup"]} == {
         (b, m) for b in ("no_transfer", "uniform") for m in ("rounds", "seconds")
     }

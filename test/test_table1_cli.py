@@ -43,8 +43,12 @@ def test_table1_prints_the_table_and_writes_json_and_png(tiny_config, tmp_path, 
     doc = json.loads(out_json.read_text())
     assert doc["schema_version"] == table1.SCHEMA_VERSION
     assert doc["seeds"] == [0, 1] and doc["samples"] == [200, 300]
-    assert len(doc["rows"]) == 2 * 2 * 3  # seeds x samples x arms
-    assert {r["arm"] for r in doc["rows"]} == {"transfer", "no_transfer", "uniform"}
+    assert len(doc["rows"]) == 2 * 2 * 4  # seeds x samples x arms
+    assert {r["arm"] for r in doc["rows"]} == {"transfer", "no_transfer", "uniform", "guarded"}
+    assert "guarded" in text and "TL " in text  # the guard's acceptance count
+    for r in doc["rows"]:
+        if r["arm"] == "guarded":
+            assert r["guard_chose"] in ("transfer", "no_transfer") and "guard_score" in r
     for r in doc["rows"]:
         assert {
             "alg4_rounds_to_near_optimal",
@@ -52,7 +56,12 @@ def test_table1_prints_the_table_and_writes_json_and_png(tiny_config, tmp_path, 
             "alg4_stop_reason",
             "pi_tr_seconds",
         } <= set(r)
-    assert {d["baseline"] for d in doc["paired"]} == {"no_transfer", "uniform"}
+    assert {(d["arm"], d["baseline"]) for d in doc["paired"]} == {
+        ("transfer", "no_transfer"),
+        ("transfer", "uniform"),
+        ("guarded", "no_transfer"),
+        ("guarded", "transfer"),
+    }
     assert {s["metric"] for s in doc["speedup"]} == {"rounds", "seconds"}
     entry = doc["summary"][0]
     assert set(entry) >= {

@@ -526,6 +526,12 @@ class MappingConfig(Section):
     scale_subspace: bool = setting(False, "divide patterns by their std before matching")
     use_successors: bool = setting(True, "train chi on matched successor pairs too")
     n_neighbors: int = setting(16, "LWR neighbours of chi", range=(1, 10_000))
+    subspace: str = setting(
+        "given",
+        "common subspace: the tasks' own subspace lists (given) or found from the "
+        "transitions by core/common_subspace.py (auto)",
+        choices=("given", "auto"),
+    )
 
 
 @dataclass(frozen=True)
@@ -537,6 +543,29 @@ class TransferConfig(Section):
         1.5, "Algorithm 3 successor distance threshold", unit="source units", range=POSITIVE
     )
     n_neighbors: int = setting(16, "LWR neighbours of pi_tr", range=(1, 10_000))
+
+
+@dataclass(frozen=True)
+class GuardConfig(Section):
+    """The negative-transfer guard (core/transfer_guard.py): pi_tr against the random prior
+    on the target model before Algorithm 4 is seeded from it."""
+
+    PREFIX: ClassVar[str] = "guard."
+    enabled: bool = setting(
+        False, "node graph: the transfer arm's FVI node falls back to random if refused"
+    )
+    n_starts: int = setting(
+        200, "random target start states of the paired roll-outs", range=(2, 10_000_000)
+    )
+    horizon: int = setting(50, "roll-out length", unit="control steps", range=(1, 1_000_000))
+    threshold: float = setting(
+        0.0,
+        "accept transfer when the score (lower bound of the reward gain / reward span) exceeds it",
+        range=(-1.0, 1.0),
+    )
+    confidence: float = setting(
+        0.95, "level of the one-sided lower bound of the reward gain", range=(0.5, 0.999999)
+    )
 
 
 @dataclass(frozen=True)
@@ -604,6 +633,7 @@ class ExperimentConfig(Section):
     target: TargetTaskConfig = section(TargetTaskConfig)
     mapping: MappingConfig = section(MappingConfig)
     transfer: TransferConfig = section(TransferConfig)
+    guard: GuardConfig = section(GuardConfig)
     fvi: FVIConfig = section(FVIConfig)
     evaluation: EvaluationConfig = section(EvaluationConfig)
 

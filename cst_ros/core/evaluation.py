@@ -28,16 +28,22 @@ if TYPE_CHECKING:
 
 
 def evaluate_policy(
-    system: System, policy: Policy, starts: ArrayLike, horizon: int
+    system: System,
+    policy: Policy,
+    starts: ArrayLike,
+    horizon: int,
+    rng: np.random.Generator | None = None,
 ) -> dict[str, Any]:
-    """Roll ``policy`` out from ``starts`` (n, d) for ``horizon`` steps.
+    """Roll ``policy`` out on ``system`` from ``starts`` (n, d) for ``horizon`` steps.
 
+    ``rng`` draws the process noise of a noisy system (needed then, unused otherwise);
+    the same seed for every policy compared gives them the same noise (paired runs).
     Returns a dict with ``final_reward`` and ``mean_reward`` (floats) and the
     per-start arrays ``final_rewards`` (n,) and ``mean_rewards`` (n,).
     """
     starts = as_batch("starts", starts, system.state_dim)
     horizon = positive_int("horizon", horizon)
-    states, _ = rollout(system, policy, starts, horizon)
+    states, _ = rollout(system, policy, starts, horizon, rng=rng)
     r = system.reward(states[1:].reshape(-1, system.state_dim)).reshape(horizon, -1)
     return {
         "final_reward": float(r[-1].mean()),
@@ -67,15 +73,33 @@ class Monitor:
     and returns (the final-state reward averaged over the states, the actions (n,) taken
     at the states themselves): the first is the learning curve, the second what the
     policy test compares between rounds.
+
+    On a noisy system ``rng`` (needed then) draws one noise seed at construction and
+    every call replays that noise realisation, so that rounds are compared on the same
+    noise (common random numbers); without noise ``rng`` is not touched.
     """
 
-    def __init__(self, system: System, states: ArrayLike, horizon: int):
+    def __init__(
+        self,
+        system: System,
+        states: ArrayLike,
+        horizon: int,
+        rng: np.random.Generator | None = None,
+    ):
         self.system = system
         self.states = as_batch("states", states, system.state_dim)
         self.horizon = positive_int("horizon", horizon)
+        self._noise_seed = None
+        if getattr(system, "noisy", False):
+            if rng is None:
+                raise ValueError(
+                    "rng: the monitor's system has process noise; a Generator is needed"
+                )
+            self._noise_seed = int(rng.integers(2**63))
 
     def __call__(self, policy: Policy) -> tuple[float, np.ndarray]:
-        states, actions = rollout(self.system, policy, self.states, self.horizon)
+        rng = None if self._noise_seed is None else np.random.default_rng(self._noise_seed)
+        states, actions = rollout(self.system, policy, self.states, self.horizon, rng=rng)
         return float(self.system.reward(states[-1]).mean()), actions[0]
 
 

@@ -30,7 +30,9 @@ from typing import Any
 import numpy as np
 
 from ._validation import positive_int
+from .common_subspace import SubspaceSearch
 from .config import ExperimentConfig
+from .dynamics_model import LearnedDynamics, LearnedSystem
 from .evaluation import (
     Monitor,
     confidence_interval,
@@ -43,6 +45,7 @@ from .fitted_value_iteration import FittedValueIteration, FittedValueIterationTr
 from .inter_state_mapping import InterStateMapping, StateSpace
 from .policies import Policy, RandomPolicy
 from .systems import System, make_system
+from .transfer_guard import NegativeTransferGuard
 from .transferred_policy import TransferredPolicy
 
 # Stage ids of the random streams (never reorder: results depend on them).
@@ -57,13 +60,25 @@ from .transferred_policy import TransferredPolicy
     _SOURCE_PRIOR,
     _UNIFORM,
     _MONITOR,
-) = range(10)
-ARMS = ("transfer", "no_transfer", "uniform")
+    _SOURCE_NOISE,
+    _ROLLOUT_NOISE,
+    _EVAL_NOISE,
+    _MONITOR_NOISE,
+    _GUARD,
+) = range(15)
+ARMS = ("transfer", "no_transfer", "uniform", "guarded")
 
 
 def stream(seed: int, n: int, stage: int) -> np.random.Generator:
     """The Generator of one stage of one run."""
     return np.random.default_rng(np.random.SeedSequence([int(seed), int(n), int(stage)]))
+
+
+def evaluation_noise(seed: int, n: int) -> np.random.Generator:
+    """A fresh Generator of the process noise of evaluation roll-outs at (seed, n); every
+    policy of a run is evaluated on the same noise (paired).  n = 0 for the source task.
+    Unused (nothing drawn) on a system without process noise."""
+    return stream(seed, n, _EVAL_NOISE)
 
 
 def chi_stream(seed: int, n: int, role: str) -> np.random.Generator:
@@ -150,14 +165,20 @@ class Setup:
         """The fixed monitor states of a run (the same for every arm and round)."""
         e = self.config.evaluation
         states = system.sample_states(stream(seed, 0, _MONITOR), e.monitor_starts)
-        return Monitor(system, states, e.horizon)
+        return Monitor(system, states, e.horizon, rng=stream(seed, 0, _MONITOR_NOISE))
 
-    def mapping(self) -> InterStateMapping:
-        """Algorithm 2's estimator with the ``mapping`` parameters."""
+    def mapping(self, subspace: tuple | None = None) -> InterStateMapping:
+        """Algorithm 2's estimator with the ``mapping`` parameters; ``subspace`` =
+        (source names, target names) replaces the configured common subspace."""
         m = self.config.mapping
+        spaces = (self.source_space, self.target_space)
+        if subspace is not None:
+            spaces = tuple(
+                StateSpace(sp.state_names, sp.angle_names, tuple(names))
+                for sp, names in zip(spaces, subspace)
+            )
         return InterStateMapping(
-            self.source_space,
-            self.target_space,
+            *spaces,
             beta1=m.beta1,
             scale_subspace=m.scale_subspace,
             use_successors=m.use_successors,
@@ -169,13 +190,27 @@ class Setup:
         t = self.config.transfer
         return TransferredPolicy(beta2=t.beta2, n_neighbors=t.n_neighbors)
 
+    def guard(self) -> NegativeTransferGuard:
+        """The negative-transfer guard with the ``guard`` parameters."""
+        g = self.config.guard
+        return NegativeTransferGuard(
+            n_starts=g.n_starts, horizon=g.horizon, threshold=g.threshold, confidence=g.confidence
+        )
+
     def evaluation_starts(self, seed: int) -> np.ndarray:
         """The run's evaluation start states in the target task."""
         return self.target.sample_states(stream(seed, 0, _EVAL), self.config.evaluation.n_starts)
 
-    def evaluate(self, system: System, policy: object, starts: np.ndarray) -> dict:
-        """``policy`` evaluated on ``system`` from ``starts`` over the evaluation horizon."""
-        return evaluate_policy(system, policy, starts, self.config.evaluation.horizon)
+    def evaluate(
+        self,
+        system: System,
+        policy: object,
+        starts: np.ndarray,
+        rng: np.random.Generator | None = None,
+    ) -> dict:
+        """``policy`` evaluated on ``system`` from ``starts`` over the evaluation horizon;
+        ``rng`` (e.g. ``evaluation_noise(seed, n)``) is needed if ``system`` is noisy."""
+        return evaluate_policy(system, policy, starts, self.config.evaluation.horizon, rng=rng)
 
 
 def learn_source_policy(
@@ -192,13 +227,14 @@ def learn_source_policy(
         rng=stream(seed, 0, _SOURCE),
         callback=callback,
         monitor=monitor,
+        noise_rng=stream(seed, 0, _SOURCE_NOISE),
     )
 
 
 def evaluate_source(setup: Setup, fvi: FittedValueIterationTransfer, seed: int) -> dict[str, Any]:
     """pi1* evaluated on the source task from the run's evaluation start states."""
     starts = setup.source.sample_states(stream(seed, 0, _EVAL), setup.config.evaluation.n_starts)
-    return setup.evaluate(setup.source, fvi.policy_, starts)
+    return setup.evaluate(setup.source, fvi.policy_, starts, rng=evaluation_noise(seed, 0))
 
 
 def random_prior(setup: Setup, n: int, seed: int) -> RandomPolicy:
@@ -216,7 +252,39 @@ def learn_chi(setup: Setup, n: int, seed: int) -> InterStateMapping:
     """chi from n random transitions of each task (Algorithm 2)."""
     S1, _, S1n = setup.source.sample_transitions(chi_stream(seed, n, "source"), n)
     S2, _, S2n = setup.target.sample_transitions(chi_stream(seed, n, "target"), n)
-    return setup.mapping().fit(S1, S1n, S2, S2n)
+    return fit_chi(setup, S1, S1n, S2, S2n, seed)
+
+
+def fit_chi(
+    setup: Setup,
+    S1: np.ndarray,
+    S1_next: np.ndarray,
+    S2: np.ndarray,
+    S2_next: np.ndarray,
+    seed: int,
+    source: object = None,
+    target: object = None,
+) -> InterStateMapping:
+    """Algorithm 2 on given transitions ((n1, d1) and (n2, d2) states and successors).
+
+    With ``mapping.subspace: auto`` the common subspace is first found from the same
+    transitions (``SubspaceSearch``, shuffles seeded by ``seed``); ``source`` / ``target``
+    are the tasks' descriptions or Systems (default: the setup's systems).  The search's
+    diagnostics are then in ``chi.subspace_search_`` and ``chi.diagnostics()``.
+    """
+    if setup.config.mapping.subspace != "auto":
+        return setup.mapping().fit(S1, S1_next, S2, S2_next)
+    search = SubspaceSearch(seed=seed).fit(
+        setup.source if source is None else source,
+        setup.target if target is None else target,
+        S1,
+        S1_next,
+        S2,
+        S2_next,
+    )
+    chi = setup.mapping(subspace=search.subspace_).fit(S1, S1_next, S2, S2_next)
+    chi.subspace_search_ = search.diagnostics()
+    return chi
 
 
 def learn_pi_tr(
@@ -225,6 +293,31 @@ def learn_pi_tr(
     """pi_tr from n random target states (Algorithm 3)."""
     states = setup.target.sample_states(stream(seed, n, _PI_TR), n)
     return setup.transferred_policy().fit(chi, source_policy, setup.source, setup.target, states)
+
+
+def learn_model(setup: Setup, S: np.ndarray, A: np.ndarray, S_next: np.ndarray) -> LearnedSystem:
+    """The target task with dynamics learned from transitions (n, d), (n,), (n, d): what
+    ``run_arm(model=...)`` plans on when the target is known only from data (the reward
+    and the action set stay the task's)."""
+    return LearnedSystem(setup.target, LearnedDynamics.for_system(setup.target).fit(S, A, S_next))
+
+
+def learned_target(setup: Setup, n: int, seed: int) -> LearnedSystem:
+    """``learn_model`` on the n transitions the target simulator publishes (and a bag of
+    the run holds): the ``chi_stream(seed, n, "target")`` ones."""
+    S, A, S_next = setup.target.sample_transitions(chi_stream(seed, n, "target"), n)
+    return learn_model(setup, S, A, S_next)
+
+
+def check_transfer(
+    setup: Setup, pi_tr: Policy, n: int, seed: int, model: System | None = None
+) -> NegativeTransferGuard:
+    """The negative-transfer guard's verdict on ``pi_tr`` against a random prior, rolled
+    out on ``model`` (default: the target's model; with process noise, its mean).  The
+    random policy has its own stream: the no-transfer arm's samples stay as they are."""
+    rng = stream(seed, n, _GUARD)
+    baseline = RandomPolicy(setup.target.actions, seed=rng.integers(2**63))
+    return setup.guard().fit(setup.target if model is None else model, pi_tr, baseline, rng)
 
 
 def run_arm(
@@ -236,31 +329,39 @@ def run_arm(
     callback: Callable[[int, int, float, np.ndarray], None] | None = None,
     initial_samples: np.ndarray | None = None,
     monitor: Monitor | None = None,
+    model: System | None = None,
 ) -> dict[str, Any]:
     """Algorithm 1 on the prior's n samples and Algorithm 4 from them; evaluated.
 
     ``prior`` is a policy whose roll-outs give the samples, or None with
-    ``initial_samples`` (the ``uniform`` arm).  ``monitor`` defaults to the run's.
+    ``initial_samples`` (the ``uniform`` arm).  ``model`` is the system Algorithms 1
+    and 4 plan on — backups, the prior's and the greedy roll-outs — (default: the true
+    ``setup.target``; e.g. a ``dynamics_model.LearnedSystem``); the policies are always
+    evaluated on the true ``setup.target``.  ``monitor`` defaults to the run's, on
+    ``model`` (what a learner without the real system can watch).  With process noise
+    the roll-outs draw from the (seed, n) noise streams, the same for every arm.
     """
+    planner = setup.target if model is None else model
     L = setup.config.fvi.rollout_length
     starts = setup.target.sample_states(stream(seed, n, _STARTS), -(-n // L))
-    monitor = setup.monitor(setup.target, seed) if monitor is None else monitor
+    monitor = setup.monitor(planner, seed) if monitor is None else monitor
     alg4 = setup.alg4("target")
     alg4.fit(
-        setup.target,
+        planner,
         prior,
         n,
         starts=starts,
         callback=callback,
         initial_samples=initial_samples,
         monitor=monitor,
+        noise_rng=stream(seed, n, _ROLLOUT_NOISE),
     )
     alg1 = FittedValueIteration(**setup.fvi_kwargs("target")).fit(
-        setup.target, alg4.prior_samples_, features=alg4.prior_features_
+        planner, alg4.prior_samples_, features=alg4.prior_features_
     )
     t0 = time.perf_counter()
-    e1 = setup.evaluate(setup.target, alg1.policy_, eval_starts)
-    e4 = setup.evaluate(setup.target, alg4.policy_, eval_starts)
+    e1 = setup.evaluate(setup.target, alg1.policy_, eval_starts, rng=evaluation_noise(seed, n))
+    e4 = setup.evaluate(setup.target, alg4.policy_, eval_starts, rng=evaluation_noise(seed, n))
     evaluation_seconds = time.perf_counter() - t0
     return {
         "fixed_final_reward": e1["final_reward"],
@@ -291,14 +392,19 @@ def add_near_optimal(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     and sample count, against the best monitor reward any of them reached.
 
     Seconds are the arm's whole cost up to that round: sampling by its prior and the
-    rounds, plus building chi and pi_tr (``pi_tr_seconds``) for the transfer arm.
+    rounds, plus building chi and pi_tr (``pi_tr_seconds``) for the transfer arm, and
+    also the guard's roll-outs (``guard_seconds``) for the guarded arm.
     """
     reference = near_optimal_reference([r["alg4_monitor_rewards"] for r in rows])
     for r in rows:
         rounds, seconds = time_to_near_optimal(
             r["alg4_monitor_rewards"], r["alg4_round_seconds"], reference
         )
-        extra = r.get("pi_tr_seconds", 0.0) if r["arm"] == "transfer" else 0.0
+        extra = 0.0
+        if r["arm"] == "transfer":
+            extra = r.get("pi_tr_seconds", 0.0)
+        elif r["arm"] == "guarded":  # chi, pi_tr and the guard are spent either way
+            extra = r.get("pi_tr_seconds", 0.0) + r.get("guard_seconds", 0.0)
         r["near_optimal_reference"] = reference
         r["alg4_rounds_to_near_optimal"] = rounds
         r["alg4_seconds_to_near_optimal"] = None if seconds is None else seconds + extra
@@ -336,7 +442,9 @@ def run_seed(
         chi = learn_chi(setup, n, seed)
         pi_tr = learn_pi_tr(setup, chi, src.policy_, n, seed)
         pi_tr_seconds = time.perf_counter() - t1
-        pi_tr_eval = setup.evaluate(setup.target, pi_tr, eval_starts)
+        pi_tr_eval = setup.evaluate(
+            setup.target, pi_tr, eval_starts, rng=evaluation_noise(seed, n)
+        )
         common = {
             "experiment": setup.name,
             "seed": int(seed),
@@ -344,6 +452,8 @@ def run_seed(
             **source_info,
             "chi_matched_fraction": chi.matched_fraction_,
             "chi_matched_distance_mean": chi.diagnostics()["matched_distance_mean"],
+            "chi_source_subspace": list(chi.source_space.subspace),
+            "chi_target_subspace": list(chi.target_space.subspace),
             "pi_tr_accepted_fraction": pi_tr.accepted_fraction_,
             "pi_tr_final_reward": pi_tr_eval["final_reward"],
             "pi_tr_mean_reward": pi_tr_eval["mean_reward"],
@@ -354,22 +464,23 @@ def run_seed(
             "no_transfer": (random_prior(setup, n, seed), None),
             "uniform": (None, uniform_samples(setup, n, seed)),
         }
-        arm_rows = [
-            {
-                **common,
-                "arm": arm,
-                **run_arm(
-                    setup,
-                    priors[arm][0],
-                    n,
-                    seed,
-                    eval_starts,
-                    initial_samples=priors[arm][1],
-                    monitor=monitor,
-                ),
-            }
-            for arm in arms
-        ]
+        results, arm_rows = {}, []
+        for arm in arms:
+            guard, runs = None, arm
+            if arm == "guarded":
+                # the guarded arm *is* the transfer or the no-transfer arm (same streams),
+                # so an arm already run is reused rather than run again
+                guard = check_transfer(setup, pi_tr, n, seed)
+                runs = "transfer" if guard.accepted_ else "no_transfer"
+            if runs not in results:
+                prior, initial = priors[runs]
+                results[runs] = run_arm(
+                    setup, prior, n, seed, eval_starts, initial_samples=initial, monitor=monitor
+                )
+            row = {**common, "arm": arm, **results[runs]}
+            if guard is not None:
+                row.update(guard.diagnostics(), guard_chose=runs)
+            arm_rows.append(row)
         rows += add_near_optimal(arm_rows)
     return rows
 
@@ -492,6 +603,9 @@ def summarize(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         entry["reached"] = sum(r.get(NEAR_OPTIMAL_METRICS[0]) is not None for r in rs)
         reasons = [r["alg4_stop_reason"] for r in rs]
         entry["stop_reasons"] = {k: reasons.count(k) for k in sorted(set(reasons))}
+        if arm == "guarded":
+            entry["guard_accepted"] = sum(bool(r["guard_accepted"]) for r in rs)
+            entry["guard_score"] = _stat([r["guard_score"] for r in rs])
         out.append(entry)
     return out
 

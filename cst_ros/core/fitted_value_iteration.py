@@ -10,6 +10,13 @@ from Psi = 0 until max|dPsi| <= tol * max(1, max|Psi|) or ``max_iter`` backups.
 policy (pi_tr, or a random policy for the no-transfer baseline) and re-samples f states
 by following the greedy policy of the fitted Psi.  The start states are drawn once, so
 the samples change only where the greedy policy changes.
+
+Process noise (``System.process_noise``): the backups use the model's mean successor
+P(s, a) = ``system.successors`` (certainty equivalence: deterministic, and what a learned
+regression model of the dynamics gives), not an average over sampled successors.  Only
+where the real system is sampled — Algorithm 4's roll-outs of the prior and of the greedy
+policies — is the noise drawn; its realisation is drawn once per run, like the start
+states, so that the samples still change only where the greedy policy changes.
 """
 
 from __future__ import annotations
@@ -263,6 +270,7 @@ class FittedValueIterationTransfer(FittedValueIteration):
         callback: Callable[[int, int, float, np.ndarray], None] | None = None,
         initial_samples: ArrayLike | None = None,
         monitor: Monitor | None = None,
+        noise_rng: np.random.Generator | None = None,
     ) -> FittedValueIterationTransfer:
         """Run Algorithm 4 on ``system`` starting from ``prior_policy``; returns self.
 
@@ -274,6 +282,10 @@ class FittedValueIterationTransfer(FittedValueIteration):
         policy on fixed states (its cost is not counted in the run's seconds).
         ``callback(outer, backups, delta, psi)``, if given, is called after every round
         (progress reports); ``delta`` is that round's max|dPsi|.
+        ``noise_rng`` (numpy Generator), needed only when ``system`` has process noise:
+        one seed drawn from it fixes the noise of every roll-out step (the same for the
+        prior's roll-outs and every round's greedy ones); without noise it is not touched.
+        The backups use the mean model ``system.successors`` (certainty equivalence).
         """
         if initial_samples is None and not hasattr(prior_policy, "predict"):
             raise ValueError("prior_policy: expected an object with predict(states)")
@@ -283,10 +295,25 @@ class FittedValueIterationTransfer(FittedValueIteration):
             raise ValueError("monitor: the policy test (policy_tol/reward_tol) needs a monitor")
         phi = self._phi(system)
         f = positive_int("n_samples", n_samples)
+        noise_seed = None
+        if getattr(system, "noisy", False):
+            if noise_rng is None:
+                raise ValueError(
+                    "noise_rng: the system has process noise; a numpy Generator is needed "
+                    "for the roll-outs"
+                )
+            noise_seed = int(noise_rng.integers(2**63))
+        self._noise_seed = noise_seed
         clock = _Clock()
         if initial_samples is None:
             S, starts = sample_by_policy(
-                system, prior_policy, f, self.rollout_length, rng=rng, starts=starts
+                system,
+                prior_policy,
+                f,
+                self.rollout_length,
+                rng=rng,
+                starts=starts,
+                noise_rng=self._noise(),
             )
         else:
             S = as_batch("initial_samples", initial_samples, system.state_dim)
@@ -386,6 +413,11 @@ class FittedValueIterationTransfer(FittedValueIteration):
         delta = float(np.max(np.abs(new - old)))
         return delta, delta <= self.outer_tol * max(1.0, float(np.max(np.abs(new))))
 
+    def _noise(self):
+        """A fresh Generator replaying the run's noise realisation (None without noise)."""
+        seed = getattr(self, "_noise_seed", None)
+        return None if seed is None else np.random.default_rng(seed)
+
     def _greedy_samples(self, system, phi, psi, starts, f):
         """f states visited by the greedy policy of psi, with Phi of them and of all their
         successors: S (f, d), Phi_next (A, f, p), Phi (f, p).
@@ -401,9 +433,13 @@ class FittedValueIterationTransfer(FittedValueIteration):
         S, Phi = np.empty((n, L, d)), np.empty((n, L, p))
         Phi_next = np.empty((A, n, L, p))
         S[:, 0], Phi[:, 0] = starts, phi(starts)
+        noise = self._noise()
         for t in range(L):
             actions, nxt, _ = pol.step(S[:, t], features_out=Phi_next[:, :, t])
-            if t + 1 < L:
+            if t + 1 < L and noise is not None:  # the visited state is a noisy sample
+                S[:, t + 1] = system.add_noise(nxt, noise)
+                Phi[:, t + 1] = phi(S[:, t + 1])
+            elif t + 1 < L:
                 S[:, t + 1] = nxt
                 Phi[:, t + 1] = Phi_next[np.searchsorted(system.actions, actions), np.arange(n), t]
         return (S.reshape(-1, d)[:f], Phi_next.reshape(A, -1, p)[:, :f], Phi.reshape(-1, p)[:f])

@@ -121,7 +121,11 @@ class InterStateMapping:
     distances_ : (n2,) nearest-pattern distance of every target transition.
     match_index_ : (n2,) index of the nearest source transition.
     n_pairs_ : number of training pairs of chi.
+    subspace_search_ : dict or None, the ``SubspaceSearch`` diagnostics when the common
+        subspace was found automatically (``experiment.fit_chi``), else None.
     """
+
+    subspace_search_ = None
 
     def __init__(
         self,
@@ -243,6 +247,9 @@ class InterStateMapping:
             "distance_p90": float(np.quantile(d, 0.9)),
             "distance_max": float(d.max()),
             "matched_distance_mean": float(d[ok].mean()),
+            "source_subspace": list(self.source_space.subspace),
+            "target_subspace": list(self.target_space.subspace),
+            **({"subspace_search": self.subspace_search_} if self.subspace_search_ else {}),
         }
 
 

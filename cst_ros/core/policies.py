@@ -72,9 +72,18 @@ class GreedyPolicy:
 
 
 def rollout(
-    system: System, policy: Policy, starts: ArrayLike, steps: int
+    system: System,
+    policy: Policy,
+    starts: ArrayLike,
+    steps: int,
+    rng: np.random.Generator | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Follow ``policy`` from ``starts`` (n, d) for ``steps`` steps.
+    """Follow ``policy`` from ``starts`` (n, d) for ``steps`` steps on ``system``.
+
+    A greedy policy whose own model is ``system`` gives its chosen successor directly;
+    any other policy (a greedy one planning on another model, e.g. a learned one) acts
+    and ``system`` steps.  With process noise every step is sampled
+    (``system.add_noise``, one (n, k) draw of ``rng`` per step; ``rng`` is then needed).
 
     Returns
     -------
@@ -83,16 +92,22 @@ def rollout(
     """
     s = as_batch("starts", starts, system.state_dim)
     steps = positive_int("steps", steps, minimum=0)
+    noisy = bool(getattr(system, "noisy", False))  # duck-typed systems: no noise
+    if noisy and rng is None and steps:
+        raise ValueError(
+            f"rng: {system.kind} has process noise; a numpy Generator is needed for roll-outs"
+        )
     states = np.empty((steps + 1,) + s.shape)
     actions = np.empty((steps, s.shape[0]))
     states[0] = s
-    greedy = hasattr(policy, "step")
+    greedy = hasattr(policy, "step") and getattr(policy, "system", None) is system
     for t in range(steps):
         if greedy:
-            actions[t], states[t + 1], _ = policy.step(states[t])
+            actions[t], nxt, _ = policy.step(states[t])
         else:
             actions[t] = policy.predict(states[t])
-            states[t + 1] = system.step(states[t], actions[t])
+            nxt = system.step(states[t], actions[t])
+        states[t + 1] = system.add_noise(nxt, rng) if noisy else nxt
     return states, actions
 
 
@@ -103,11 +118,13 @@ def sample_by_policy(
     rollout_length: int,
     rng: np.random.Generator | None = None,
     starts: ArrayLike | None = None,
+    noise_rng: np.random.Generator | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """f = ``n_samples`` states visited by ``policy`` from random start states.
 
     ceil(f / L) start states are drawn uniformly from the system's box (or given as
     ``starts``) and each is followed for L = ``rollout_length`` states (start included).
+    ``noise_rng`` draws the process noise of a noisy system (unused without noise).
 
     Returns
     -------
@@ -118,5 +135,5 @@ def sample_by_policy(
     L = positive_int("rollout_length", rollout_length)
     if starts is None:
         starts = system.sample_states(rng, -(-f // L))
-    states, _ = rollout(system, policy, starts, L - 1)
+    states, _ = rollout(system, policy, starts, L - 1, rng=noise_rng)
     return states.transpose(1, 0, 2).reshape(-1, system.state_dim)[:f], starts

@@ -19,6 +19,11 @@ cartpole           theta [rad], omega [rad/s], x [m], xdot [m/s]  force [N]   {-
 =================  ==========================================  ============  ==========
 
 Angles are wrapped to [-pi, pi) with theta = 0 upright.
+
+Process noise: every system has ``process_noise``, a Gaussian standard deviation per
+state variable in the state's units (default 0: the paper's deterministic tasks).  ``step``
+and ``successors`` stay the deterministic mean model P(s, a); ``sample_step``,
+``add_noise`` and ``sample_transitions`` sample the real system s' = P(s, a) + e.
 """
 
 from __future__ import annotations
@@ -66,6 +71,7 @@ class System:
         substeps: int,
         state_low: ArrayLike,
         state_high: ArrayLike,
+        process_noise: ArrayLike | None = None,
     ):
         self.actions = np.sort(as_vector("actions", actions))
         if np.unique(self.actions).size != self.actions.size:
@@ -77,6 +83,15 @@ class System:
         self.state_high = as_vector("state_high", state_high, d)
         if np.any(self.state_high <= self.state_low):
             raise ValueError("state_high: every entry must exceed state_low")
+        if process_noise is None:
+            process_noise = np.zeros(d)
+        self.process_noise = as_vector("process_noise", process_noise, d)
+        if np.any(self.process_noise < 0):
+            raise ValueError(
+                f"process_noise: every entry must be >= 0 (a standard deviation per state "
+                f"variable), got {self.process_noise.tolist()}"
+            )
+        self._noisy_cols = np.flatnonzero(self.process_noise > 0)
         self._angles = np.array([self.state_names.index(n) for n in self.angle_names], dtype=int)
 
     @property
@@ -86,6 +101,11 @@ class System:
     @property
     def n_actions(self) -> int:
         return self.actions.size
+
+    @property
+    def noisy(self) -> bool:
+        """Whether the system has process noise (any ``process_noise`` entry > 0)."""
+        return self._noisy_cols.size > 0
 
     def space(self, subspace: Sequence[str] = ()) -> StateSpace:
         """The StateSpace of this system with the given common-subspace variables."""
@@ -118,7 +138,8 @@ class System:
         return s
 
     def step(self, states: ArrayLike, actions: ArrayLike) -> np.ndarray:
-        """Successor states P(s, a).
+        """Successor states P(s, a): the deterministic (mean) model, without process noise
+        (``sample_step`` samples the noisy system).
 
         Parameters
         ----------
@@ -135,6 +156,37 @@ class System:
         if not np.all(np.isfinite(u)):
             raise ValueError("actions: contains NaN/inf")
         return self._integrate(s, u)
+
+    def add_noise(self, successors: ArrayLike, rng: np.random.Generator | None) -> np.ndarray:
+        """Mean successors P(s, a) (n, d) made samples of the real, noisy system: (n, d).
+
+        s' = P(s, a) + e, e ~ N(0, diag(process_noise^2)) in the state's units, then
+        the system's hard limits (the cart's track) and the angle wrap as in ``step``.
+        One draw of shape (n, k) from ``rng`` per call, k = the number of variables with
+        noise > 0; with no noise the input is returned unchanged and ``rng`` (may be
+        None) is not touched.
+        """
+        if not self.noisy:
+            return successors
+        if rng is None:
+            raise ValueError(
+                f"rng: {self.kind} has process_noise {self.process_noise.tolist()}; a numpy "
+                "Generator is needed to sample it"
+            )
+        s = as_batch("successors", successors, self.state_dim).copy()
+        cols = self._noisy_cols
+        s[:, cols] += rng.standard_normal((s.shape[0], cols.size)) * self.process_noise[cols]
+        x = self._constrain(np.ascontiguousarray(s.T))
+        return self._wrap(np.ascontiguousarray(x.T))
+
+    def sample_step(
+        self, states: ArrayLike, actions: ArrayLike, rng: np.random.Generator | None
+    ) -> np.ndarray:
+        """A sampled successor of the real system: ``add_noise(step(states, actions), rng)``.
+
+        (n, d) states and (n,) actions -> (n, d); equal to ``step`` without noise.
+        """
+        return self.add_noise(self.step(states, actions), rng)
 
     def _integrate(self, s, u):
         return self.rk4(s, u)
@@ -169,10 +221,15 @@ class System:
     def sample_transitions(
         self, rng: np.random.Generator, n: int
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``n`` random transitions <s, a, s'> with a uniform over ``actions``."""
+        """``n`` random transitions <s, a, s'> with a uniform over ``actions``.
+
+        s' is sampled from the real system: with process noise the noise is drawn from
+        ``rng`` after s and a (so without noise the draws are those of the mean model).
+        Returns s (n, d), a (n,), s' (n, d).
+        """
         s = self.sample_states(rng, n)
         a = self.actions[rng.integers(self.n_actions, size=s.shape[0])]
-        return s, a, self._integrate(s.copy(), a)
+        return s, a, self.add_noise(self._integrate(s.copy(), a), rng)
 
     def reward(self, states: ArrayLike) -> np.ndarray:
         raise NotImplementedError
@@ -277,8 +334,9 @@ class SingleMass(LinearSystem, _MassGoal):
         substeps: int = 4,
         state_low: ArrayLike = (-1.0, -3.0),
         state_high: ArrayLike = (3.0, 3.0),
+        process_noise: ArrayLike = (0.0, 0.0),
     ):
-        super().__init__(actions, dt, substeps, state_low, state_high)
+        super().__init__(actions, dt, substeps, state_low, state_high, process_noise)
         self.mass = positive("mass", mass)
         self.stiffness = positive("stiffness", stiffness)
         self.damping = positive("damping", damping, allow_zero=True)
@@ -334,8 +392,9 @@ class DoubleMass(LinearSystem, _MassGoal):
         substeps: int = 4,
         state_low: ArrayLike = (-1.0, -3.0, -1.0, -3.0),
         state_high: ArrayLike = (3.0, 3.0, 3.0, 3.0),
+        process_noise: ArrayLike = (0.0, 0.0, 0.0, 0.0),
     ):
-        super().__init__(actions, dt, substeps, state_low, state_high)
+        super().__init__(actions, dt, substeps, state_low, state_high, process_noise)
         self.mass1 = positive("mass1", mass1)
         self.mass2 = positive("mass2", mass2)
         self.stiffness1 = positive("stiffness1", stiffness1)
@@ -404,8 +463,9 @@ class InvertedPendulum(System):
         substeps: int = 5,
         state_low: ArrayLike = (-np.pi, -6.0),
         state_high: ArrayLike = (np.pi, 6.0),
+        process_noise: ArrayLike = (0.0, 0.0),
     ):
-        super().__init__(actions, dt, substeps, state_low, state_high)
+        super().__init__(actions, dt, substeps, state_low, state_high, process_noise)
         self.mass = positive("mass", mass)
         self.length = positive("length", length)
         self.damping = positive("damping", damping, allow_zero=True)
@@ -461,8 +521,9 @@ class CartPole(System):
         substeps: int = 5,
         state_low: ArrayLike = (-np.pi, -6.0, -2.4, -3.0),
         state_high: ArrayLike = (np.pi, 6.0, 2.4, 3.0),
+        process_noise: ArrayLike = (0.0, 0.0, 0.0, 0.0),
     ):
-        super().__init__(actions, dt, substeps, state_low, state_high)
+        super().__init__(actions, dt, substeps, state_low, state_high, process_noise)
         self.cart_mass = positive("cart_mass", cart_mass)
         self.pole_mass = positive("pole_mass", pole_mass)
         self.pole_half_length = positive("pole_half_length", pole_half_length)

@@ -22,6 +22,7 @@ from cst_ros.core.config import (
     EvaluationConfig,
     ExperimentConfig,
     FVIConfig,
+    GuardConfig,
     MappingConfig,
     Section,
     SourceTaskConfig,
@@ -50,6 +51,7 @@ SECTIONS = {
     "transfer": TransferConfig,
     "fvi": FVIConfig,
     "evaluation": EvaluationConfig,
+    "guard": GuardConfig,
 }
 RUN_FIELDS = ("experiment", "seed", "samples", "gamma")  # ExperimentConfig's own scalars
 
@@ -229,6 +231,9 @@ class RemoteSystem(System):
             description.get("substeps", 1),
             description["state_low"],
             description["state_high"],
+            # the simulator's noise, applied here as the library does (the model RPC is the
+            # mean model): roll-outs through this system match the library's bit for bit
+            (description.get("params") or {}).get("process_noise"),
         )
         self.client, self.timeout = client, timeout
 

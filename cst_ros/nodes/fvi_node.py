@@ -2,11 +2,16 @@
 
 mode=source       pi1*: Algorithm 4 from a random prior on the source task
 mode=transfer     Algorithm 4 on the target task from pi_tr's samples (queried from
-                  transfer_node), plus Algorithm 1 on those samples
+                  transfer_node), plus Algorithm 1 on those samples; with guard.enabled
+                  the negative-transfer guard first rolls pi_tr and a random policy out
+                  on the model and falls back to the random prior if pi_tr is no better
 mode=no_transfer  the same from a uniformly random prior (the baseline)
 mode=uniform      the same from n states uniform in the box (Algorithm 1, line 1)
 Run it in the task's namespace (/source or /target): it uses that simulator's
-task_description and model RPC.
+task_description and model RPC.  With model:=learned (target modes) Algorithms 1 and 4
+plan on a dynamics model learned from the task's `samples` transitions (~transitions, as
+the simulator or a bag replay publishes them); the policies are still evaluated on the
+simulator's model.
 Publishes:
   ~/psi       Float64MultiArray, latched: Psi (1 x p), tags features:<kind>, mode:<mode>
   ~/progress  std_msgs/String: JSON per outer iteration {outer, backups, delta, seconds}
@@ -45,6 +50,10 @@ from cst_ros.ros.messages import (
     RESULT,
     RUN,
     TASK_DESCRIPTION,
+    TRANSITIONS,
+    batch_key,
+    contiguous_rows,
+    ordered_rows,
     parse_description,
     same_task,
 )
@@ -53,6 +62,7 @@ from cst_ros.ros.rpc import client
 from cst_ros.ros.runner import run_node
 
 MODES = ("source", "transfer", "no_transfer", "uniform")
+MODELS = ("simulator", "learned")
 
 
 @dataclass(frozen=True)
@@ -62,6 +72,12 @@ class FviOptions(Section):
     mode: str = setting("source", "what to learn", choices=MODES)
     autostart: bool = setting(True, "start as soon as the inputs are there", read_only=False)
     pi_tr_prefix: str = setting("/" + PI_TR.name, "transfer_node's pi_tr topic prefix")
+    model: str = setting(
+        "simulator",
+        "what Algorithms 1 and 4 plan on (target modes): the simulator's model RPC, or a "
+        "model learned from the task's `samples` published transitions (learned)",
+        choices=MODELS,
+    )
 
 
 class FviNode(Node):
@@ -73,7 +89,8 @@ class FviNode(Node):
         # pi1*'s own Algorithm 4 options are source.* whatever the mode (as before)
         tasks = {"source": ("fvi_samples", "sample_handling", "stop")}
         tasks[self.role] = tasks.get(self.role, ()) + ("subspace", "features")
-        self.config, self.run_id = declare_experiment(self, ("fvi", "evaluation"), tasks)
+        sections = ("fvi", "evaluation") + (("guard",) if self.mode == "transfer" else ())
+        self.config, self.run_id = declare_experiment(self, sections, tasks)
         self.desc = None
         self.pi_tr_ready = False
         self.thread = None
@@ -86,6 +103,17 @@ class FviNode(Node):
             TASK_DESCRIPTION.profile(subscriber=True),
         )
         self.model = client(MODEL, self)
+        self.batches = None  # model learned: transitions by first row
+        if self.options.model == "learned":
+            if self.mode == "source":
+                raise ValueError("parameter 'model': learned is for the target modes only")
+            self.batches, self.early = {}, []
+            self.create_subscription(
+                TRANSITIONS.msg_type,
+                TRANSITIONS.name,
+                guarded(self, TRANSITIONS.name, self._on_transitions),
+                TRANSITIONS.profile(subscriber=True),
+            )
         self.policy_client = None
         if self.mode == "transfer":
             prefix = self.options.pi_tr_prefix
@@ -103,6 +131,8 @@ class FviNode(Node):
         self.result_pub = self.create_publisher(RESULT.msg_type, RESULT.name, RESULT.profile())
         introspect(self, self.create_service(RUN.msg_type, RUN.name, self._run_srv))
         waiting = "task description" + (" and pi_tr" if self.mode == "transfer" else "")
+        if self.batches is not None:
+            waiting += f" and {self.config.samples} transitions (model learned)"
         self.get_logger().info(f"mode {self.mode}: waiting for the {waiting}")
 
     def _on_desc(self, msg):
@@ -123,6 +153,10 @@ class FviNode(Node):
                 f"restart the node to change tasks"
             )
         self.desc = desc
+        if self.batches is not None:
+            early, self.early = self.early, []
+            for m in early:  # batches that overtook the description
+                guarded(self, TRANSITIONS.name, self._on_transitions)(m)
         self._maybe_start()
 
     def _on_pi_tr(self, msg):
@@ -132,10 +166,28 @@ class FviNode(Node):
         self.pi_tr_ready = True
         self._maybe_start()
 
+    def _on_transitions(self, msg):
+        if self.desc is None:  # decoded (validated) once the task is known
+            if len(self.early) >= 1000:
+                raise ValueError("1000 batches already wait for the task description; dropped")
+            self.early.append(msg)
+            return
+        rows, first = wire.decode_transitions(msg, self.desc)
+        with self.lock:
+            if contiguous_rows(self.batches) >= self.config.samples:
+                return
+            self.batches.setdefault(batch_key(first, len(self.batches)), np.array(rows))
+        self._maybe_start()
+
     def _ready(self):
         missing = []
         if self.desc is None:
             missing.append("task description")
+        if self.batches is not None:
+            with self.lock:
+                have = contiguous_rows(self.batches)
+            if have < self.config.samples:
+                missing.append(f"transitions ({have}/{self.config.samples})")
         if self.mode == "transfer" and not self.pi_tr_ready:
             missing.append("pi_tr")
         return missing
@@ -213,13 +265,28 @@ class FviNode(Node):
             }
         else:
             setup = make_setup(self.config, target=system)
-            initial = None
+            initial, guard = None, None
             if self.mode == "transfer":
                 prior = RemotePolicy(self.policy_client)
+                if self.config.guard.enabled:
+                    guard = experiment.check_transfer(setup, prior, n, seed)
+                    self.get_logger().info(guard.describe())
+                    if not guard.accepted_:
+                        prior = experiment.random_prior(setup, n, seed)
             elif self.mode == "no_transfer":
                 prior = experiment.random_prior(setup, n, seed)
             else:  # uniform states, no roll-out (Algorithm 1, line 1)
                 prior, initial = None, experiment.uniform_samples(setup, n, seed)
+            planner = None
+            if self.batches is not None:
+                with self.lock:
+                    rows = ordered_rows(self.batches)[:n]
+                d = system.state_dim
+                planner = experiment.learn_model(setup, rows[:, :d], rows[:, d], rows[:, d + 1 :])
+                self.get_logger().info(
+                    f"target model learned from {rows.shape[0]} transitions: Algorithms 1 and "
+                    f"4 plan on it, the policies are evaluated on the simulator"
+                )
             result = experiment.run_arm(
                 setup,
                 prior,
@@ -228,8 +295,15 @@ class FviNode(Node):
                 setup.evaluation_starts(seed),
                 callback=self._progress(t0),
                 initial_samples=initial,
+                model=planner,
             )
             psi = np.array(result["psi_alg4"])
+            result["model"] = self.options.model
+            if planner is not None:
+                result["model_diagnostics"] = planner.model.diagnostics()
+            if guard is not None:
+                result.update(guard.diagnostics())
+                result["guard_chose"] = "transfer" if guard.accepted_ else "no_transfer"
         self.psi_pub.publish(
             wire.encode_psi(psi, getattr(self.config, self.role).features, self.mode)
         )

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from rclpy.node import Node
 
+from cst_ros.core import experiment
 from cst_ros.core.config import Section, setting
 from cst_ros.core.inter_state_mapping import StateSpace
 from cst_ros.nodes.common import (
@@ -177,10 +178,28 @@ class MapperNode(Node):
         d1, d2 = (len(desc[r]["state_names"]) for r in ROLES)
         src, tgt = data["source"], data["target"]
         t0 = time.perf_counter()
-        chi = setup.mapping().fit(src[:, :d1], src[:, d1 + 1 :], tgt[:, :d2], tgt[:, d2 + 1 :])
+        chi = experiment.fit_chi(
+            setup,
+            src[:, :d1],
+            src[:, d1 + 1 :],
+            tgt[:, :d2],
+            tgt[:, d2 + 1 :],
+            self.config.seed,
+            source=desc["source"],
+            target=desc["target"],
+        )
         fit_seconds = time.perf_counter() - t0
         self.chi = chi
-        self.chi_pub.publish(wire.encode_chi(chi, desc["source"], desc["target"]))
+        # chi's own spaces: with mapping.subspace auto they carry the subspace it found
+        self.chi_pub.publish(wire.encode_chi(chi, chi.source_space, chi.target_space))
+        if chi.subspace_search_:
+            found = chi.subspace_search_
+            self.get_logger().info(
+                f"common subspace found: {found['subspace']['source']} <-> "
+                f"{found['subspace']['target']} (score {found['score']:.3f} nats, margin "
+                f"{found['margin'] if found['margin'] is None else round(found['margin'], 3)} "
+                f"over {found['n_candidates'] - 1} other candidates, {found['seconds']:.2f} s)"
+            )
         diag = {**chi.diagnostics(), "fit_seconds": fit_seconds}
         self.diagnostics.publish(f"chi learned from n1={src.shape[0]}, n2={tgt.shape[0]}", diag)
         self.get_logger().info(

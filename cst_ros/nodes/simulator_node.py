@@ -209,7 +209,7 @@ class SimulatorNode(Node):
         self.command = wire.decode_command(msg, self.system.actions)
 
     def _live_step(self):
-        self.state = self.system.step(self.state, self.command)
+        self.state = self.system.sample_step(self.state, self.command, self.live_rng)
         sysm = self.system
         names = [j[0] for j in sysm.joints]
         pos = [self.state[0, sysm.state_names.index(j[1])] for j in sysm.joints]

@@ -886,7 +886,8 @@ def decode_psi(msg: Float64MultiArray, *, validate: bool = True) -> tuple[str | 
 def encode_diagnostics(
     name: str, message: str, values: Mapping, stamp: Any = None, hardware_id: str = "cst_ros"
 ) -> Any:
-    """A ``DiagnosticArray`` with one OK status, ``values`` as key/value strings."""
+    """A ``DiagnosticArray`` with one OK status, ``values`` as key/value strings (lists
+    and dicts as JSON)."""
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
     status = DiagnosticStatus(
@@ -894,12 +895,18 @@ def encode_diagnostics(
         name=name,
         message=message,
         hardware_id=hardware_id,
-        values=[KeyValue(key=k, value=str(v)) for k, v in values.items()],
+        values=[KeyValue(key=k, value=_diagnostic_value(v)) for k, v in values.items()],
     )
     arr = DiagnosticArray(status=[status])
     if stamp is not None:
         arr.header.stamp = stamp
     return arr
+
+
+def _diagnostic_value(v: Any) -> str:
+    # lists and dicts (chi's subspaces, the subspace search's ranking) as JSON, which a
+    # reader can parse; scalars as str() as before
+    return json.dumps(v) if isinstance(v, (list, tuple, dict)) else str(v)
 
 
 def decode_diagnostics(msg: Any) -> dict[str, str] | None:
