@@ -27,6 +27,7 @@
         substeps: 4               # RK4 sub-steps per control step
         state_low: [-1.0, -3.0]   # m, m/s: box for random states
         state_high: [3.0, 3.0]
+        process_noise: [0.0, 0.0] # m, m/s per step: Gaussian std (0: deterministic, the paper)
       subspace: [x1, v1]          # common subspace S_c: mass 1 position and velocity
       features: quadratic         # paper: (x^2, x, v^2, v, 1)
       fvi_samples: 5000           # f of the source FVI (paper: 5000)
@@ -50,11 +51,13 @@
         substeps: 4
         state_low: [-1.0, -3.0, -1.0, -3.0]
         state_high: [3.0, 3.0, 3.0, 3.0]
+        process_noise: [0.0, 0.0, 0.0, 0.0]  # m, m/s, m, m/s per step: Gaussian std (0: deterministic, the paper)
       subspace: [x1, v1]
       features: quadratic         # (x1^2, x1, v1^2, v1, x2^2, x2, v2^2, v2, 1)
     mapping:                      # Algorithm 2
       beta1: 0.9                  # pattern distance, units of S_c (m, m/s)
       scale_subspace: false
+      subspace: given             # given: the tasks' lists above; auto: found from the transitions
       use_successors: true
       n_neighbors: 16
     transfer:                     # Algorithm 3

@@ -21,6 +21,7 @@
         substeps: 5
         state_low: [-3.141592653589793, -6.0]     # rad, rad/s
         state_high: [3.141592653589793, 6.0]
+        process_noise: [0.0, 0.0] # rad, rad/s per step: Gaussian std (0: deterministic, the paper)
       subspace: [theta, omega]
       features: angle             # quadratic in (cos theta, sin theta, omega); the paper's
                                   # 'quadratic' cannot hold the pendulum up (final reward < 0)
@@ -41,12 +42,14 @@
         substeps: 5
         state_low: [-3.141592653589793, -6.0, -2.4, -3.0]   # rad, rad/s, m, m/s: start box of
         state_high: [3.141592653589793, 6.0, 2.4, 3.0]      # sampling and evaluation; also tanh scales
+        process_noise: [0.0, 0.0, 0.0, 0.0]  # rad, rad/s, m, m/s per step: Gaussian std (0: deterministic, the paper)
       subspace: [theta, omega]
       features: squashed4         # degree-4 monomials of (cos th, sin th, tanh(v/scale)); bounded,
                                   # holds (E - E_top)^2; polynomial sets make FVI spin the pole
     mapping:
       beta1: 0.9                  # rad, rad/s
       scale_subspace: false
+      subspace: given             # given: the tasks' lists above; auto: found from the transitions
       use_successors: true
       n_neighbors: 16
     transfer:

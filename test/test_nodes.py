@@ -39,6 +39,9 @@ def small_params():
     p = shared_small_params(SEED, N, fvi_samples=600, n_starts=100, max_outer=6)
     p["guard"]["enabled"] = True  # the transfer node runs the guarded arm
     p["mapping"]["subspace"] = "auto"  # the mapper finds the common subspace itself
+    # process noise (0.25 % of the box per step): the simulator samples it, the FVI nodes'
+    # roll-outs draw it from the library's streams
+    p["target"]["system"]["process_noise"] = [0.01, 0.015, 0.01, 0.015]
     return p
 
 
