@@ -27,7 +27,10 @@ from cst_ros.core.evaluation import evaluate_policy
 from cst_ros.core.experiment import (
     Setup,
     add_near_optimal,
+    check_transfer,
     evaluate_source,
+    fit_chi,
+    learn_model,
     learn_pi_tr,
     learn_source_policy,
     random_prior,
@@ -48,6 +51,11 @@ DESCRIPTIONS = {r: wire.resolve(wire.TASK_DESCRIPTION.name, f"/{r}", "") for r i
 TRANSITIONS = {r: wire.resolve(wire.TRANSITIONS.name, f"/{r}", "") for r in wire.ROLES}
 PSI = {
     params["mode"]: wire.resolve(wire.PSI.name, ns, name)
+    for _, module, ns, name, params in GRAPH
+    if module == "fvi_node"
+}
+RESULT = {
+    params["mode"]: wire.resolve(wire.RESULT.name, ns, name)
     for _, module, ns, name, params in GRAPH
     if module == "fvi_node"
 }
@@ -73,6 +81,7 @@ def read_run(path: str | os.PathLike) -> tuple[dict[str, Any], dict[str, dict]]:
         **{t: wire.TASK_DESCRIPTION for t in DESCRIPTIONS.values()},
         **{t: wire.TRANSITIONS for t in TRANSITIONS.values()},
         **{t: wire.PSI for t in PSI.values()},
+        **{t: wire.RESULT for t in RESULT.values()},
     }
     latest, batches = {}, {r: {} for r in TRANSITIONS}
     for m in iter_raw(path, topics=list(wanted)):
@@ -132,12 +141,30 @@ def build_setup(latest: Mapping[str, Any], params_file: str | None = None) -> Se
 
 
 def _rows(batches, role, n, dim):
+    """States, actions and successors of the first n recorded transitions of ``role``."""
     if not batches[role]:
         raise MissingData(f"no {TRANSITIONS[role]} in the bag")
     rows = wire.ordered_rows(batches[role])
     if rows.shape[0] < n:
         raise MissingData(f"{TRANSITIONS[role]}: {rows.shape[0]} transitions recorded, {n} needed")
-    return rows[:n, :dim], rows[:n, dim + 1 :]
+    return rows[:n, :dim], rows[:n, dim], rows[:n, dim + 1 :]
+
+
+def recorded_models(latest: Mapping[str, Any]) -> dict[str, str]:
+    """Per target arm, what its FVI node planned on (its result's ``model``; results of
+    runs before that key, or none recorded: the simulator)."""
+    out = {}
+    for arm in ("transfer", "no_transfer", "uniform"):
+        model = "simulator"
+        if RESULT[arm] in latest:
+            try:
+                model = wire.decode_json_object(latest[RESULT[arm]], RESULT[arm]).get(
+                    "model", "simulator"
+                )
+            except ValueError:
+                pass  # an unreadable result: its Psi check says what is wrong
+        out[arm] = model
+    return out
 
 
 def _diff(a, b):
@@ -150,8 +177,17 @@ def evaluate(
     params_file: str | None = None,
     tolerance: float = 1e-9,
     fresh_starts: int = 1000,
+    model: str = "recorded",
 ) -> dict[str, Any]:
-    """Rebuild and compare; returns (report dict, list of mismatch strings)."""
+    """Rebuild and compare; returns (report dict, list of mismatch strings).
+
+    ``model``: what the rebuilt target arms plan on: ``recorded`` (each arm as its node
+    did: the simulator's model, here the system of the recorded description, or a model
+    learned from the recorded target transitions) or ``learned`` (every arm on the
+    learned model: the target learned from the bag alone; an arm recorded on the
+    simulator is then not compared, only evaluated)."""
+    if model not in ("recorded", "learned"):
+        raise ValueError(f"model: expected 'recorded' or 'learned', got {model!r}")
     t0 = time.perf_counter()
     latest, batches = read_run(path)
     setup, desc = build_setup(latest, params_file)
@@ -168,9 +204,9 @@ def evaluate(
         if not d <= tolerance:
             mismatches.append(f"{name}: rebuilt and recorded differ by {d:.3g} > {tolerance:g}")
 
-    S1, S1n = _rows(batches, "source", n, setup.source.state_dim)
-    S2, S2n = _rows(batches, "target", n, setup.target.state_dim)
-    chi = setup.mapping().fit(S1, S1n, S2, S2n)
+    S1, _, S1n = _rows(batches, "source", n, setup.source.state_dim)
+    S2, A2, S2n = _rows(batches, "target", n, setup.target.state_dim)
+    chi = fit_chi(setup, S1, S1n, S2, S2n, seed, source=desc["source"], target=desc["target"])
     check("chi training set", CHI, np.concatenate(chi.training_set(), axis=1), wire.chi_rows)
     src = learn_source_policy(setup, seed)
     check("pi1* Psi", PSI["source"], src.psi_, _psi)
@@ -187,36 +223,69 @@ def evaluate(
         lambda m: wire.decode_pi_tr(m, validate=False),
     )
     eval_starts = setup.evaluation_starts(seed)
+    recorded = recorded_models(latest)
+    planned = {arm: "learned" if model == "learned" else m for arm, m in recorded.items()}
+    learned = None
+    if "learned" in planned.values():  # the target's dynamics from the bag's transitions
+        learned = learn_model(setup, S2, A2, S2n)
+    prior, guard = pi_tr, None
+    if setup.config.guard.enabled:  # as fvi_transfer did: its guard on the simulator's model
+        guard = check_transfer(setup, pi_tr, n, seed)
+        prior = pi_tr if guard.accepted_ else random_prior(setup, n, seed)
+    priors = {
+        "transfer": (prior, None),
+        "no_transfer": (random_prior(setup, n, seed), None),
+        "uniform": (None, uniform_samples(setup, n, seed)),
+    }
     arms = {
-        "transfer": run_arm(setup, pi_tr, n, seed, eval_starts),
-        "no_transfer": run_arm(setup, random_prior(setup, n, seed), n, seed, eval_starts),
-        "uniform": run_arm(
-            setup, None, n, seed, eval_starts, initial_samples=uniform_samples(setup, n, seed)
-        ),
+        arm: run_arm(
+            setup,
+            pr,
+            n,
+            seed,
+            eval_starts,
+            initial_samples=initial,
+            model=learned if planned[arm] == "learned" else None,
+        )
+        for arm, (pr, initial) in priors.items()
     }
     for arm, row in arms.items():
         row["arm"] = arm
     add_near_optimal(list(arms.values()))  # rounds to near-optimal of the rebuilt runs
+    not_compared = []
     for arm, row in arms.items():
+        if planned[arm] != recorded[arm]:
+            not_compared.append(f"{arm} Psi (recorded on the {recorded[arm]}, rebuilt learned)")
+            continue
         check(f"{arm} Psi", PSI[arm], row["psi_alg4"], _psi)
 
     # the recorded policies on roll-outs from start states no stage of the run used
     fresh = setup.target.sample_states(stream(seed, n, _FRESH_EVAL_STAGE), fresh_starts)
     phi = Features.for_system(desc["target"]["features"], setup.target)
     horizon = setup.config.evaluation.horizon
+
+    def fresh_eval(psi):  # every policy on the same fresh starts and process noise
+        pol = GreedyPolicy(setup.target, phi, psi)
+        noise = stream(seed, n, _FRESH_EVAL_STAGE + 1)
+        return evaluate_policy(setup.target, pol, fresh, horizon, rng=noise)
+
     table = {}
     for arm in arms:
         if PSI[arm] in latest:
-            pol = GreedyPolicy(setup.target, phi, _psi(latest[PSI[arm]]))
-            ev = evaluate_policy(setup.target, pol, fresh, horizon)
+            ev = fresh_eval(_psi(latest[PSI[arm]]))
             table[arm] = {
                 "final_reward": ev["final_reward"],
                 "mean_reward": ev["mean_reward"],
+                "model": recorded[arm],
                 "alg4_iterations": arms[arm]["alg4_iterations"],
                 "alg4_stop_reason": arms[arm]["alg4_stop_reason"],
                 "alg4_rounds_to_near_optimal": arms[arm]["alg4_rounds_to_near_optimal"],
                 "alg4_seconds_rebuilt": arms[arm]["alg4_seconds"],
             }
+            if planned[arm] != recorded[arm]:  # the target learned from the bag alone
+                table[arm]["learned_final_reward"] = fresh_eval(arms[arm]["psi_alg4"])[
+                    "final_reward"
+                ]
     report = {
         "bag": str(path),
         "experiment": setup.name,
@@ -226,6 +295,10 @@ def evaluate(
         "chi_matched_fraction": chi.matched_fraction_,
         "pi_tr_accepted_fraction": pi_tr.accepted_fraction_,
         "checks": checks,
+        "not_compared": not_compared,
+        "models": {"recorded": recorded, "rebuilt": planned},
+        **({"model_diagnostics": learned.model.diagnostics()} if learned is not None else {}),
+        **(guard.diagnostics() if guard is not None else {}),
         "fresh_evaluation": table,
         "fresh_starts": fresh_starts,
         "seconds": time.perf_counter() - t0,
@@ -245,6 +318,19 @@ def format_report(report: dict[str, Any], mismatches: Sequence[str], tolerance: 
     for name, d in report["checks"].items():
         state = "missing" if d is None else f"{d:.3g}  {'ok' if d <= tolerance else 'MISMATCH'}"
         lines.append(f"{name:<22} | {state}")
+    for name in report.get("not_compared", ()):
+        lines.append(f"{name}: not compared")
+    if "guard_accepted" in report:
+        lines.append(
+            f"negative-transfer guard: {'accepted' if report['guard_accepted'] else 'refused'}"
+            f" (score {report['guard_score']:+.4f}, threshold {report['guard_threshold']:+.4f})"
+        )
+    if "model_diagnostics" in report:
+        rmse = report["model_diagnostics"].get("one_step_rmse")
+        lines.append(
+            f"target model learned from {report['model_diagnostics']['n_transitions']} "
+            f"recorded transitions" + (f", one-step RMSE {rmse}" if rmse else "")
+        )
     lines += [
         "",
         f"recorded policies on {report['fresh_starts']} fresh start states:",
@@ -253,10 +339,12 @@ def format_report(report: dict[str, Any], mismatches: Sequence[str], tolerance: 
     ]
     for arm, r in report["fresh_evaluation"].items():
         k = r.get("alg4_rounds_to_near_optimal")
+        learned = r.get("learned_final_reward")
         lines.append(
             f"{arm:<12} | {r['final_reward']:>12.3f} | {r['mean_reward']:>9.3f} | "
             f"{r['alg4_iterations']:>9} | {r.get('alg4_stop_reason', '-'):<11} | "
             f"{'not reached' if k is None else k}"
+            + ("" if learned is None else f" | learned from the bag: {learned:.3f}")
         )
     verdict = (
         "OK: every recorded model is reproduced"
@@ -298,6 +386,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=1000,
         help="start states of the fresh evaluation roll-outs (default 1000)",
     )
+    p.add_argument(
+        "--model",
+        choices=("recorded", "learned"),
+        default="recorded",
+        help="what the rebuilt target arms plan on: as each recorded node did (default), or "
+        "a model learned from the bag's target transitions (the target learned from the "
+        "bag alone; arms recorded on the simulator are then evaluated, not compared)",
+    )
     p.add_argument("--json", metavar="PATH", help="write the report as JSON")
     p.add_argument("--plot", metavar="PATH.png", help="bar chart of the fresh evaluation")
     p.add_argument(
@@ -316,7 +412,9 @@ def run(args: argparse.Namespace, _ros_args: Sequence[str] = ()) -> int:
     from cst_ros.bag.reader import BagError
 
     try:
-        report, mismatches = evaluate(args.bag, args.params, args.tolerance, args.fresh_starts)
+        report, mismatches = evaluate(
+            args.bag, args.params, args.tolerance, args.fresh_starts, args.model
+        )
     except BagError as exc:  # unreadable, truncated, not a ROS 2 bag: 2 as for missing data
         print(f"error: {exc}", file=sys.stderr)
         return 2

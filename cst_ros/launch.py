@@ -148,6 +148,14 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     )
     p.add_argument("--no-record", action="store_true", help="do not record a bag")
     p.add_argument(
+        "--model",
+        choices=("simulator", "learned"),
+        default="simulator",
+        help="what the target FVI nodes plan on: the simulator's model RPC (default) or a "
+        "model learned from the target's transitions (the policies are still evaluated "
+        "on the simulator); on several hosts give the same on every host",
+    )
+    p.add_argument(
         "--allow-loss",
         action="store_true",
         help="exit 0 even if the bag is not proven complete (lost messages)",
@@ -760,6 +768,8 @@ def _start_nodes(sup, args, n, seed, run_id, gated):
             continue
         if gated and proc in _GATED:
             extra = {**extra, "autostart": False}
+        if module == "fvi_node" and extra["mode"] != "source":
+            extra = {**extra, "model": args.model}
         params = {**extra, "samples": n, "seed": seed, "run_id": run_id}
         sup.start(proc, node_command(module, ns, node, args.params_file, params))
 

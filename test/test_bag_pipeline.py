@@ -122,6 +122,30 @@ def test_bag_evaluate_reproduces_every_recorded_model(run_dir, tmp_path):
     assert "recording: complete: 0 lost" in proc.stdout and report["recording"]["complete"]
 
 
+def test_bag_evaluate_learns_the_target_from_the_bag_alone(run_dir, tmp_path):
+    # the run planned on the simulator: the learned arms are evaluated, not compared
+    out = tmp_path / "learned.json"
+    proc = subprocess.run(
+        CLI
+        + ["bag", "evaluate", bag_of(run_dir), "--model", "learned", "--json", str(out)]
+        + ["--fresh-starts", "100"],
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    report = json.loads(out.read_text())
+    assert report["mismatches"] == []
+    assert set(report["checks"]) == {"chi training set", "pi1* Psi", "pi_tr pairs"}
+    assert len(report["not_compared"]) == 3
+    assert report["models"]["recorded"] == dict.fromkeys(report["models"]["rebuilt"], "simulator")
+    assert set(report["models"]["rebuilt"].values()) == {"learned"}
+    assert report["model_diagnostics"]["n_transitions"] == report["samples"]
+    for r in report["fresh_evaluation"].values():
+        assert -10.0 <= r["learned_final_reward"] <= 10.0
+    assert "learned from the bag" in proc.stdout and "not compared" in proc.stdout
+
+
 def test_every_sent_message_is_in_the_bag(run_dir):
     from cst_ros.bag.counts import check
 

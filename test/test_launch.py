@@ -432,3 +432,23 @@ def test_ctrl_c_of_a_joiner_waiting_for_its_lead_is_rc_130_without_an_error(tmp_
             proc.kill()
     assert proc.returncode == 130, err
     assert err.strip() == "cst-ros launch: interrupted while waiting for the lead", err
+
+
+def test_model_learned_goes_to_the_three_target_fvi_nodes_only():
+    from cst_ros import launch
+
+    class Recorder:
+        def __init__(self):
+            self.started = {}
+
+        def start(self, proc, cmd):
+            self.started[proc] = cmd
+
+    for model in ("simulator", "learned"):
+        args = launch.parse_args(["mass_spring", "--model", model])
+        args.params_file, args.nodes = "x.yaml", [proc for proc, *_ in GRAPH]
+        sup = Recorder()
+        launch._start_nodes(sup, args, 300, 1, "run-x", gated=False)
+        has = {p for p, cmd in sup.started.items() if f"model:={model}" in cmd}
+        assert has == {"fvi_transfer", "fvi_no_transfer", "fvi_uniform"}, (model, has)
+    assert launch.parse_args(["mass_spring"]).model == "simulator"

@@ -289,7 +289,7 @@ TASK_DESCRIPTION = Topic(
     "topic_task_description.md",
 )  # fmt: skip
 TRANSITIONS = Topic(
-    "transitions", F64, "latched(depth)", (SIM,), (MAPPER,), "topic_transitions.md",
+    "transitions", F64, "latched(depth)", (SIM,), (MAPPER, FVI), "topic_transitions.md",
     subscriber_qos="latched(1000)",
 )  # fmt: skip
 JOINT_STATES = Topic(
