@@ -21,7 +21,7 @@ speedup: $(STAMP)
 	$(VENV)/bin/cst-ros speedup --experiment all --seeds 10 --json runs/speedup.json --plot runs/speedup.png
 
 test: $(STAMP)
-	$(VENV)/bin/python -m pytest -q test
+	$(VENV)/bin/python -m pytest -q --durations=25 test
 
 bench: $(STAMP)
 	# by hand: the launch soak (~7 min), the kill -9 rotation (~2 min), bench_hosts.py (root)

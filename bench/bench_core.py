@@ -5,7 +5,8 @@
 1. Algorithm 2 matching: KD-tree vs naive all-pairs distances, 10^4 x 10^4 (same result).
 2. chi from 10^5 x 10^5 transitions (target <= 5 s).
 3. LWR batched predict vs one query at a time.
-4. The full Table 1 grid: 2 experiments x 3 sample counts x 3 arms x 10 seeds plus the
+4. The full Table 1 grid: 2 experiments x 3 sample counts x 4 arms (transfer, no_transfer,
+   uniform; guarded = the guard + a copy of one of the first two) x 10 seeds plus the
    source policies (target <= 60 s on 2 cores, goal 30 s), with the per-stage shares.
 """
 
@@ -99,6 +100,7 @@ STAGES = (
     ("target Alg. 4: monitor roll-outs", "alg4_monitor_seconds"),
     ("target Alg. 1 on the prior's samples", "fixed_seconds"),
     ("evaluations (A1 and A4, 1000 starts)", "evaluation_seconds"),
+    ("negative-transfer guard (guarded arm)", "guard_seconds"),
 )
 
 
@@ -114,6 +116,9 @@ def stage_shares(rows):
         if (r["experiment"], r["seed"], r["samples"]) not in seen_count:
             seen_count.add((r["experiment"], r["seed"], r["samples"]))
             totals["pi_tr_seconds"] += r["pi_tr_seconds"]
+        if r["arm"] == "guarded":  # its Algorithm 4 is a copy of another arm's run
+            totals["guard_seconds"] += r["guard_seconds"]
+            continue
         for k in (
             "alg4_prior_seconds",
             "alg4_monitor_seconds",
@@ -130,8 +135,9 @@ def bench_grid(seeds):
     rows = run_grid(list(EXPERIMENTS), range(seeds), [1000, 5000, 10000])
     wall = time.perf_counter() - t0
     print(
-        f"[grid] {len(rows)} runs ({seeds} seeds x 2 experiments x 3 counts x 3 arms, plus "
-        f"{2 * seeds} source policies) on {os.cpu_count()} cores: {wall:.1f} s "
+        f"[grid] {len(rows)} rows ({seeds} seeds x 2 experiments x 3 counts x 4 arms, the "
+        f"guarded one a copy of another plus its guard; {2 * seeds} source policies) on "
+        f"{os.cpu_count()} cores: {wall:.1f} s "
         f"(target <= 60 s: {'ok' if wall <= 60 else 'MISSED'}, goal 30 s; ratio "
         f"{60 / wall:.2f}x); the paper reports ~6 h for one seed: {6 * 3600 * seeds / wall:.0f}x"
     )

@@ -229,8 +229,9 @@ def evaluate(
     if "learned" in planned.values():  # the target's dynamics from the bag's transitions
         learned = learn_model(setup, S2, A2, S2n)
     prior, guard = pi_tr, None
-    if setup.config.guard.enabled:  # as fvi_transfer did: its guard on the simulator's model
-        guard = check_transfer(setup, pi_tr, n, seed)
+    if setup.config.guard.enabled:  # as fvi_transfer does: on what the arm plans on
+        guard_model = learned if planned["transfer"] == "learned" else None
+        guard = check_transfer(setup, pi_tr, n, seed, model=guard_model)
         prior = pi_tr if guard.accepted_ else random_prior(setup, n, seed)
     priors = {
         "transfer": (prior, None),

@@ -56,7 +56,9 @@ RESULTS = {
     for _, module, ns, name, params in GRAPH
     if module == "fvi_node"
 }
-ARMS = ("transfer", "no_transfer", "uniform")  # = cst_ros.core.experiment.ARMS (no scipy here)
+# the graph's target arms: cst_ros.core.experiment.ARMS without "guarded" (in the graph the
+# guard runs inside fvi_transfer with guard.enabled); no scipy import here
+ARMS = ("transfer", "no_transfer", "uniform")
 DIAGNOSTICS = {
     "chi": wire.launched_names(wire.CHI_DIAGNOSTICS, GRAPH)[0],
     "pi_tr": wire.launched_names(wire.PI_TR_DIAGNOSTICS, GRAPH)[0],
@@ -731,6 +733,12 @@ def format_results(results: dict, diagnostics: dict, experiment: str, n: int, se
         f"{'A4 rounds':>9} | {'stop':<11} | {'A4 s':>7} | {'rounds→near':>11} | {'s→near':>7}",
     ]
     rows = arm_rows(results, diagnostics)
+    if any(r.get("model") == "learned" for r in rows):
+        lines.insert(3, "target FVI planned on a model learned from /target/transitions")
+    guard = results.get("transfer", {})
+    if "guard_accepted" in guard:
+        verdict = "accepted" if guard["guard_accepted"] else "refused (random prior)"
+        lines.insert(3, f"negative-transfer guard: {verdict}, score {guard['guard_score']:+.4f}")
 
     def num(r, key, fmt):
         v = r.get(key)

@@ -44,7 +44,7 @@ def test_verdict_before_fit_and_bad_rng_are_errors():
 
 def test_random_against_random_is_accepted_at_about_the_stated_rate():
     # the score is a one-sided 95 % lower bound: two equal policies pass it in ~5 % of
-    # the draws; 4 or more of 40 would be a miscalibrated bound (p < 0.14 by chance)
+    # the draws; 5 or more of 40 would be a miscalibrated bound (p < 0.05 by chance)
     system = make_system("double_mass")
     accepted = 0
     for seed in range(40):

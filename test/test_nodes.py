@@ -285,3 +285,16 @@ def test_cst_ros_run_lists_nodes_and_rejects_unknown_ones():
         [sys.executable, "-m", "cst_ros.cli", "run", "nope"], capture_output=True, text=True
     )
     assert bad.returncode == 2 and "unknown node" in bad.stderr
+
+
+def test_remote_system_samples_the_simulators_noise_and_track_limits():
+    from cst_ros.core.systems import make_system
+    from cst_ros.nodes.common import RemoteSystem
+
+    cart = make_system("cartpole", process_noise=[0.0, 0.0, 0.05, 0.05])
+    remote = RemoteSystem(cart.describe(), client=None)  # no query: add_noise is local
+    near_the_end = cart.step(np.array([[0.1, 0.0, 2.39, 1.0]] * 50), np.full(50, 10.0))
+    want = cart.add_noise(near_the_end.copy(), np.random.default_rng(0))
+    got = remote.add_noise(near_the_end.copy(), np.random.default_rng(0))
+    np.testing.assert_array_equal(got, want)
+    assert np.all(np.abs(got[:, 2]) <= cart.x_limit)  # on the track, as the simulator's

@@ -91,7 +91,7 @@ class Monitor:
         self.horizon = positive_int("horizon", horizon)
         self._noise_seed = None
         if getattr(system, "noisy", False):
-            if rng is None:
+            if not isinstance(rng, np.random.Generator):
                 raise ValueError(
                     "rng: the monitor's system has process noise; a Generator is needed"
                 )

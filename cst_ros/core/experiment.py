@@ -8,6 +8,8 @@ For one experiment, seed and target sample count n:
 4. Three arms from the same start states, each with f = n initial samples:
    ``transfer`` (pi_tr roll-outs), ``no_transfer`` (roll-outs of a uniformly random
    policy) and ``uniform`` (uniform states in the box, Algorithm 1 line 1 literally);
+   and ``guarded``: the negative-transfer guard's verdict on pi_tr, then the transfer or
+   the no-transfer arm (the same run, not run twice);
    - "fixed": Algorithm 1 on those samples (the paper's Figure 3/4 reward);
    - "alg4": Algorithm 4 from them, re-sampling greedily (the Table 1 time), its greedy
      policy watched after every round on a fixed monitor set of states.
@@ -65,7 +67,8 @@ from .transferred_policy import TransferredPolicy
     _EVAL_NOISE,
     _MONITOR_NOISE,
     _GUARD,
-) = range(15)
+    _SUBSPACE,
+) = range(16)
 ARMS = ("transfer", "no_transfer", "uniform", "guarded")
 
 
@@ -268,13 +271,15 @@ def fit_chi(
     """Algorithm 2 on given transitions ((n1, d1) and (n2, d2) states and successors).
 
     With ``mapping.subspace: auto`` the common subspace is first found from the same
-    transitions (``SubspaceSearch``, shuffles seeded by ``seed``); ``source`` / ``target``
+    transitions (``SubspaceSearch``, its shuffles from the stream (seed, n2, subspace
+    stage), n2 = the target transitions given); ``source`` / ``target``
     are the tasks' descriptions or Systems (default: the setup's systems).  The search's
     diagnostics are then in ``chi.subspace_search_`` and ``chi.diagnostics()``.
     """
     if setup.config.mapping.subspace != "auto":
         return setup.mapping().fit(S1, S1_next, S2, S2_next)
-    search = SubspaceSearch(seed=seed).fit(
+    shuffle_seed = int(stream(seed, np.shape(S2)[0], _SUBSPACE).integers(2**31))
+    search = SubspaceSearch(seed=shuffle_seed).fit(
         setup.source if source is None else source,
         setup.target if target is None else target,
         S1,
@@ -313,8 +318,9 @@ def check_transfer(
     setup: Setup, pi_tr: Policy, n: int, seed: int, model: System | None = None
 ) -> NegativeTransferGuard:
     """The negative-transfer guard's verdict on ``pi_tr`` against a random prior, rolled
-    out on ``model`` (default: the target's model; with process noise, its mean).  The
-    random policy has its own stream: the no-transfer arm's samples stay as they are."""
+    out on ``model`` (default: the target; with process noise the roll-outs sample it, the
+    same noise for both policies; a learned model is noise-free).  The random policy has
+    its own stream: the no-transfer arm's samples stay as they are."""
     rng = stream(seed, n, _GUARD)
     baseline = RandomPolicy(setup.target.actions, seed=rng.integers(2**63))
     return setup.guard().fit(setup.target if model is None else model, pi_tr, baseline, rng)
@@ -393,7 +399,7 @@ def add_near_optimal(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
     Seconds are the arm's whole cost up to that round: sampling by its prior and the
     rounds, plus building chi and pi_tr (``pi_tr_seconds``) for the transfer arm, and
-    also the guard's roll-outs (``guard_seconds``) for the guarded arm.
+    the guard's roll-outs (``guard_seconds``) where a row has them (the guarded arm).
     """
     reference = near_optimal_reference([r["alg4_monitor_rewards"] for r in rows])
     for r in rows:
@@ -401,9 +407,9 @@ def add_near_optimal(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             r["alg4_monitor_rewards"], r["alg4_round_seconds"], reference
         )
         extra = 0.0
-        if r["arm"] == "transfer":
-            extra = r.get("pi_tr_seconds", 0.0)
-        elif r["arm"] == "guarded":  # chi, pi_tr and the guard are spent either way
+        if r["arm"] in ("transfer", "guarded"):
+            # chi, pi_tr and the guard (guarded arm; the graph's fvi_transfer with
+            # guard.enabled) are spent whether or not pi_tr is then used
             extra = r.get("pi_tr_seconds", 0.0) + r.get("guard_seconds", 0.0)
         r["near_optimal_reference"] = reference
         r["alg4_rounds_to_near_optimal"] = rounds

@@ -168,10 +168,10 @@ class System:
         """
         if not self.noisy:
             return successors
-        if rng is None:
+        if not isinstance(rng, np.random.Generator):
             raise ValueError(
                 f"rng: {self.kind} has process_noise {self.process_noise.tolist()}; a numpy "
-                "Generator is needed to sample it"
+                f"Generator is needed to sample it, got {type(rng).__name__}"
             )
         s = as_batch("successors", successors, self.state_dim).copy()
         cols = self._noisy_cols

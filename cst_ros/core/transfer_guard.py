@@ -5,7 +5,8 @@ random actions) are rolled out on the target's model from the same ``n_starts`` 
 start states for ``horizon`` control steps.  The score is the one-sided lower
 ``confidence`` bound (Student-t over the start states, paired) of the difference of their
 per-step mean rewards, divided by the span of the rewards seen (max - min over both
-roll-outs), so it is unit-free and lies in [-1, 1]:
+roll-outs), so it is unit-free and at most 1 (with few start states the lower bound can
+fall below -1):
 
     score = (mean(d) - t_{conf, m-1} sd(d) / sqrt(m)) / span,   d_i = r_tr,i - r_prior,i
 
@@ -65,7 +66,12 @@ class NegativeTransferGuard:
     ):
         self.n_starts = positive_int("n_starts", n_starts, minimum=2)
         self.horizon = positive_int("horizon", horizon)
-        threshold = float(threshold)
+        try:
+            threshold = float(threshold)
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"threshold: expected a number in [-1, 1], got {threshold!r}"
+            ) from None
         if not -1.0 <= threshold <= 1.0:
             raise ValueError(f"threshold: expected a value in [-1, 1], got {threshold}")
         self.threshold = threshold
@@ -82,6 +88,14 @@ class NegativeTransferGuard:
         """
         if not isinstance(rng, np.random.Generator):
             raise ValueError(f"rng: expected a numpy Generator, got {type(rng).__name__}")
+        for name, obj, attrs in (
+            ("system", system, ("sample_states", "step", "reward", "state_dim")),
+            ("pi_tr", pi_tr, ("predict",)),
+            ("prior", prior, ("predict",)),
+        ):
+            missing = [a for a in attrs if not hasattr(obj, a)]
+            if missing:
+                raise ValueError(f"{name}: {type(obj).__name__} has no {', '.join(missing)}")
         t0 = time.perf_counter()
         starts = system.sample_states(rng, self.n_starts)
         # a noisy system: both policies see the same noise (paired), drawn only then

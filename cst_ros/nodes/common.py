@@ -32,7 +32,7 @@ from cst_ros.core.config import (
 )
 from cst_ros.core.experiment import Setup
 from cst_ros.core.inter_state_mapping import StateSpace
-from cst_ros.core.systems import System
+from cst_ros.core.systems import System, make_system
 from cst_ros.ros import messages
 from cst_ros.ros.params import declare_section
 from cst_ros.ros.throttle import ThrottledLog
@@ -231,11 +231,23 @@ class RemoteSystem(System):
             description.get("substeps", 1),
             description["state_low"],
             description["state_high"],
-            # the simulator's noise, applied here as the library does (the model RPC is the
+            # the simulator's noise, sampled here as the library does (the model RPC is the
             # mean model): roll-outs through this system match the library's bit for bit
             (description.get("params") or {}).get("process_noise"),
         )
         self.client, self.timeout = client, timeout
+        # the noise, and the hard limits applied after it (the cart's track), are the
+        # simulator's system's: a local one of the same kind and parameters samples them
+        self.noise_model = None
+        if self.noisy:
+            self.noise_model = make_system(description["kind"], **description["params"])
+
+    def add_noise(self, successors: ArrayLike, rng: np.random.Generator | None) -> np.ndarray:
+        """Samples of the real system around mean successors (n, d): the simulator's noise
+        and limits, drawn here from ``rng`` exactly as the library does."""
+        if self.noise_model is None:
+            return super().add_noise(successors, rng)
+        return self.noise_model.add_noise(successors, rng)
 
     def _model(self, s, u):
         out = self.client.query(messages.encode_model_request(s, u), timeout=self.timeout)

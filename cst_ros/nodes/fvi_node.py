@@ -265,18 +265,6 @@ class FviNode(Node):
             }
         else:
             setup = make_setup(self.config, target=system)
-            initial, guard = None, None
-            if self.mode == "transfer":
-                prior = RemotePolicy(self.policy_client)
-                if self.config.guard.enabled:
-                    guard = experiment.check_transfer(setup, prior, n, seed)
-                    self.get_logger().info(guard.describe())
-                    if not guard.accepted_:
-                        prior = experiment.random_prior(setup, n, seed)
-            elif self.mode == "no_transfer":
-                prior = experiment.random_prior(setup, n, seed)
-            else:  # uniform states, no roll-out (Algorithm 1, line 1)
-                prior, initial = None, experiment.uniform_samples(setup, n, seed)
             planner = None
             if self.batches is not None:
                 with self.lock:
@@ -285,8 +273,20 @@ class FviNode(Node):
                 planner = experiment.learn_model(setup, rows[:, :d], rows[:, d], rows[:, d + 1 :])
                 self.get_logger().info(
                     f"target model learned from {rows.shape[0]} transitions: Algorithms 1 and "
-                    f"4 plan on it, the policies are evaluated on the simulator"
+                    f"4 (and the guard) plan on it, the policies are evaluated on the simulator"
                 )
+            initial, guard = None, None
+            if self.mode == "transfer":
+                prior = RemotePolicy(self.policy_client)
+                if self.config.guard.enabled:  # on what this node plans on
+                    guard = experiment.check_transfer(setup, prior, n, seed, model=planner)
+                    self.get_logger().info(guard.describe())
+                    if not guard.accepted_:
+                        prior = experiment.random_prior(setup, n, seed)
+            elif self.mode == "no_transfer":
+                prior = experiment.random_prior(setup, n, seed)
+            else:  # uniform states, no roll-out (Algorithm 1, line 1)
+                prior, initial = None, experiment.uniform_samples(setup, n, seed)
             result = experiment.run_arm(
                 setup,
                 prior,
