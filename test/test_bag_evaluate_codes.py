@@ -35,6 +35,7 @@ def _run(monkeypatch, checks, mismatches):
         json=None,
         plot=None,
         allow_loss=False,
+        model="recorded",
     )
     return bag_evaluate.run(args)
 
