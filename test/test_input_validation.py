@@ -70,6 +70,8 @@ def test_the_real_descriptions_pass():
         ("kind", ["cartpole"], "'kind' must be one of"),
         ("role", "source", "'role' is 'source' on the target topic"),
         ("substeps", 2.5, "'substeps' must be an integer"),
+        ("params", 1, "'params' must be a JSON object"),
+        ("params", {"process_noise": [0.1]}, "'params' do not build a cartpole"),
     ],
 )
 def test_each_field_is_checked(key, value, reason):

@@ -709,7 +709,23 @@ def parse_description(text: str | String, role: str | None = None) -> dict:
         v = d.get(key, 0)
         if not isinstance(v, int) or isinstance(v, bool) or v < 0:
             raise ValueError(f"{what}: '{key}' must be a non-negative integer, got {_short(v)}")
+    _check_params(d, what, SYSTEMS)
     return d
+
+
+def _check_params(d: dict, what: str, systems: Mapping) -> None:
+    """``params`` (optional): the system's constructor parameters, an object.  With them
+    the nodes rebuild the system to sample its process noise, so they must build one."""
+    if "params" not in d:
+        return
+    params = d["params"]
+    if not isinstance(params, dict):
+        raise ValueError(f"{what}: 'params' must be a JSON object, got {_short(params)}")
+    if "process_noise" in params:
+        try:
+            systems[d["kind"]](**params)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{what}: 'params' do not build a {d['kind']}: {exc}") from None
 
 
 def same_task(a: Mapping, b: Mapping) -> bool:
