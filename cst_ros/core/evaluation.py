@@ -16,7 +16,7 @@ import numpy as np
 from scipy import stats
 
 from ._validation import as_batch, positive_int
-from .policies import rollout
+from .policies import NoiseReplay, rollout
 
 if TYPE_CHECKING:
     from collections.abc import Iterable, Sequence
@@ -89,17 +89,12 @@ class Monitor:
         self.system = system
         self.states = as_batch("states", states, system.state_dim)
         self.horizon = positive_int("horizon", horizon)
-        self._noise_seed = None
-        if getattr(system, "noisy", False):
-            if not isinstance(rng, np.random.Generator):
-                raise ValueError(
-                    "rng: the monitor's system has process noise; a Generator is needed"
-                )
-            self._noise_seed = int(rng.integers(2**63))
+        self._noise = NoiseReplay(system, rng)
 
     def __call__(self, policy: Policy) -> tuple[float, np.ndarray]:
-        rng = None if self._noise_seed is None else np.random.default_rng(self._noise_seed)
-        states, actions = rollout(self.system, policy, self.states, self.horizon, rng=rng)
+        states, actions = rollout(
+            self.system, policy, self.states, self.horizon, rng=self._noise()
+        )
         return float(self.system.reward(states[-1]).mean()), actions[0]
 
 

@@ -38,7 +38,7 @@ from ._validation import (
 )
 from .config import SAMPLE_HANDLING, ExperimentConfig, FVIConfig, TaskConfig
 from .features import Features
-from .policies import GreedyPolicy, sample_by_policy
+from .policies import GreedyPolicy, NoiseReplay, sample_by_policy
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -295,15 +295,7 @@ class FittedValueIterationTransfer(FittedValueIteration):
             raise ValueError("monitor: the policy test (policy_tol/reward_tol) needs a monitor")
         phi = self._phi(system)
         f = positive_int("n_samples", n_samples)
-        noise_seed = None
-        if getattr(system, "noisy", False):
-            if noise_rng is None:
-                raise ValueError(
-                    "noise_rng: the system has process noise; a numpy Generator is needed "
-                    "for the roll-outs"
-                )
-            noise_seed = int(noise_rng.integers(2**63))
-        self._noise_seed = noise_seed
+        self._noise = NoiseReplay(system, noise_rng, "noise_rng")
         clock = _Clock()
         if initial_samples is None:
             S, starts = sample_by_policy(
@@ -412,11 +404,6 @@ class FittedValueIterationTransfer(FittedValueIteration):
     def _outer_converged(self, new, old):
         delta = float(np.max(np.abs(new - old)))
         return delta, delta <= self.outer_tol * max(1.0, float(np.max(np.abs(new))))
-
-    def _noise(self):
-        """A fresh Generator replaying the run's noise realisation (None without noise)."""
-        seed = getattr(self, "_noise_seed", None)
-        return None if seed is None else np.random.default_rng(seed)
 
     def _greedy_samples(self, system, phi, psi, starts, f):
         """f states visited by the greedy policy of psi, with Phi of them and of all their

@@ -93,10 +93,6 @@ def rollout(
     s = as_batch("starts", starts, system.state_dim)
     steps = positive_int("steps", steps, minimum=0)
     noisy = bool(getattr(system, "noisy", False))  # duck-typed systems: no noise
-    if noisy and rng is None and steps:
-        raise ValueError(
-            f"rng: {system.kind} has process noise; a numpy Generator is needed for roll-outs"
-        )
     states = np.empty((steps + 1,) + s.shape)
     actions = np.empty((steps, s.shape[0]))
     states[0] = s
@@ -109,6 +105,28 @@ def rollout(
             nxt = system.step(states[t], actions[t])
         states[t + 1] = system.add_noise(nxt, rng) if noisy else nxt
     return states, actions
+
+
+class NoiseReplay:
+    """One process-noise realisation of ``system``, replayed: every call gives a fresh
+    Generator on the same noise (common random numbers: runs compared on one noise).
+
+    One seed is drawn from ``rng`` (named ``name`` in errors) if ``system`` is noisy;
+    without noise ``rng`` is not touched (may be None) and calls give None.
+    """
+
+    def __init__(self, system: System, rng: np.random.Generator | None, name: str = "rng"):
+        self.seed = None
+        if getattr(system, "noisy", False):  # duck-typed systems: no noise
+            if not isinstance(rng, np.random.Generator):
+                raise ValueError(
+                    f"{name}: {system.kind} has process noise; a numpy Generator is needed "
+                    f"to sample it, got {type(rng).__name__}"
+                )
+            self.seed = int(rng.integers(2**63))
+
+    def __call__(self) -> np.random.Generator | None:
+        return None if self.seed is None else np.random.default_rng(self.seed)
 
 
 def sample_by_policy(

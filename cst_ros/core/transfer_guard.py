@@ -30,7 +30,7 @@ import numpy as np
 from scipy import stats
 
 from ._validation import check_fitted, in_unit_interval, positive_int
-from .policies import rollout
+from .policies import NoiseReplay, rollout
 
 if TYPE_CHECKING:
     from .policies import Policy
@@ -98,12 +98,10 @@ class NegativeTransferGuard:
                 raise ValueError(f"{name}: {type(obj).__name__} has no {', '.join(missing)}")
         t0 = time.perf_counter()
         starts = system.sample_states(rng, self.n_starts)
-        # a noisy system: both policies see the same noise (paired), drawn only then
-        noise_seed = rng.integers(2**63) if getattr(system, "noisy", False) else None
+        noise = NoiseReplay(system, rng)  # both policies on the same noise (paired)
         per_start, lo, hi = [], np.inf, -np.inf
         for policy in (pi_tr, prior):
-            noise = None if noise_seed is None else np.random.default_rng(noise_seed)
-            states, _ = rollout(system, policy, starts, self.horizon, rng=noise)
+            states, _ = rollout(system, policy, starts, self.horizon, rng=noise())
             r = system.reward(states[1:].reshape(-1, system.state_dim)).reshape(self.horizon, -1)
             if not np.all(np.isfinite(r)):
                 raise ValueError("system: the roll-outs gave non-finite rewards")

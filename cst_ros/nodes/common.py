@@ -184,6 +184,66 @@ def make_setup(
 # touches state; what fails is logged (throttled per topic) and the node keeps its last
 # good state.
 MAX_EARLY_BATCHES = 1000  # batches held while their task description is missing
+# Rows held beyond 2 n while waiting for a gap to close: stray publishers cannot grow a
+# node's memory without bound.
+SLACK_ROWS = 100_000
+
+
+class TransitionBuffer:
+    """One task's transition batches as they arrive, for a node that needs ``need`` rows.
+
+    Batches are kept by their ``first_row`` tag (untagged ones after, in arrival order),
+    so the rows come out in the sender's order; ``count`` is the gap-free rows held.  A
+    batch that arrives before the task description waits in ``early`` (the caller decodes
+    it once the task is known).  The caller holds its own lock around every call.
+    """
+
+    def __init__(self, role: str, need: int):
+        self.role, self.need = role, int(need)
+        self.batches: dict[int, np.ndarray] = {}
+        self.early: list = []
+        self.count = 0
+
+    def hold_early(self, msg: Any) -> None:
+        """Keep a batch that overtook the task description; ValueError when too many wait."""
+        if len(self.early) >= MAX_EARLY_BATCHES:
+            raise ValueError(
+                f"{MAX_EARLY_BATCHES} batches already wait for the "
+                f"{self.role} task description; batch dropped"
+            )
+        self.early.append(msg)
+
+    def take_early(self) -> list:
+        """The batches held by ``hold_early``, in arrival order; none are kept."""
+        early, self.early = self.early, []
+        return early
+
+    def add(self, rows: np.ndarray, first: int | None) -> None:
+        """A decoded batch (rows, its first_row tag or None); ignored once ``full``."""
+        if self.full:
+            return  # enough rows: later ones are never used, so memory stays bounded
+        held = sum(b.shape[0] for b in self.batches.values())
+        if held + rows.shape[0] > 2 * self.need + SLACK_ROWS:
+            raise ValueError(
+                f"already holding {held} {self.role} rows for n={self.need} "
+                f"without a gap-free sequence from first_row:0; batch dropped"
+            )
+        key = messages.batch_key(first, len(self.batches))  # untagged: in arrival order
+        self.batches.setdefault(key, np.array(rows))
+        self.count = messages.contiguous_rows(self.batches)
+
+    @property
+    def full(self) -> bool:
+        """Whether ``need`` gap-free rows are held."""
+        return self.count >= self.need
+
+    def rows(self) -> np.ndarray:
+        """The first ``need`` rows (fewer if not full) in the sender's order: (k, 2 d + 1)."""
+        return messages.ordered_rows(self.batches)[: self.need]
+
+    def progress(self) -> str:
+        """``"<role> <count>/<need>"`` for log lines."""
+        return f"{self.role} {self.count}/{self.need}"
 
 
 def guarded(node: Node, what: str, callback: Callable[[Any], None]) -> Callable[[Any], None]:

@@ -35,6 +35,7 @@ from cst_ros.core.config import Section, setting
 from cst_ros.nodes.common import (
     RemotePolicy,
     RemoteSystem,
+    TransitionBuffer,
     declare_experiment,
     guarded,
     introspect,
@@ -51,9 +52,6 @@ from cst_ros.ros.messages import (
     RUN,
     TASK_DESCRIPTION,
     TRANSITIONS,
-    batch_key,
-    contiguous_rows,
-    ordered_rows,
     parse_description,
     same_task,
 )
@@ -103,11 +101,11 @@ class FviNode(Node):
             TASK_DESCRIPTION.profile(subscriber=True),
         )
         self.model = client(MODEL, self)
-        self.batches = None  # model learned: transitions by first row
+        self.buffer = None  # model learned: the task's transitions
         if self.options.model == "learned":
             if self.mode == "source":
                 raise ValueError("parameter 'model': learned is for the target modes only")
-            self.batches, self.early = {}, []
+            self.buffer = TransitionBuffer(self.role, self.config.samples)
             self.create_subscription(
                 TRANSITIONS.msg_type,
                 TRANSITIONS.name,
@@ -131,7 +129,7 @@ class FviNode(Node):
         self.result_pub = self.create_publisher(RESULT.msg_type, RESULT.name, RESULT.profile())
         introspect(self, self.create_service(RUN.msg_type, RUN.name, self._run_srv))
         waiting = "task description" + (" and pi_tr" if self.mode == "transfer" else "")
-        if self.batches is not None:
+        if self.buffer is not None:
             waiting += f" and {self.config.samples} transitions (model learned)"
         self.get_logger().info(f"mode {self.mode}: waiting for the {waiting}")
 
@@ -153,9 +151,8 @@ class FviNode(Node):
                 f"restart the node to change tasks"
             )
         self.desc = desc
-        if self.batches is not None:
-            early, self.early = self.early, []
-            for m in early:  # batches that overtook the description
+        if self.buffer is not None:
+            for m in self.buffer.take_early():  # batches that overtook the description
                 guarded(self, TRANSITIONS.name, self._on_transitions)(m)
         self._maybe_start()
 
@@ -168,25 +165,21 @@ class FviNode(Node):
 
     def _on_transitions(self, msg):
         if self.desc is None:  # decoded (validated) once the task is known
-            if len(self.early) >= 1000:
-                raise ValueError("1000 batches already wait for the task description; dropped")
-            self.early.append(msg)
+            self.buffer.hold_early(msg)
             return
         rows, first = wire.decode_transitions(msg, self.desc)
         with self.lock:
-            if contiguous_rows(self.batches) >= self.config.samples:
-                return
-            self.batches.setdefault(batch_key(first, len(self.batches)), np.array(rows))
+            self.buffer.add(rows, first)
         self._maybe_start()
 
     def _ready(self):
         missing = []
         if self.desc is None:
             missing.append("task description")
-        if self.batches is not None:
+        if self.buffer is not None:
             with self.lock:
-                have = contiguous_rows(self.batches)
-            if have < self.config.samples:
+                full, have = self.buffer.full, self.buffer.count
+            if not full:
                 missing.append(f"transitions ({have}/{self.config.samples})")
         if self.mode == "transfer" and not self.pi_tr_ready:
             missing.append("pi_tr")
@@ -266,9 +259,9 @@ class FviNode(Node):
         else:
             setup = make_setup(self.config, target=system)
             planner = None
-            if self.batches is not None:
+            if self.buffer is not None:
                 with self.lock:
-                    rows = ordered_rows(self.batches)[:n]
+                    rows = self.buffer.rows()
                 d = system.state_dim
                 planner = experiment.learn_model(setup, rows[:, :d], rows[:, d], rows[:, d + 1 :])
                 self.get_logger().info(

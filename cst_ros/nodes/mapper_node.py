@@ -19,15 +19,14 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-import numpy as np
 from rclpy.node import Node
 
 from cst_ros.core import experiment
 from cst_ros.core.config import Section, setting
 from cst_ros.core.inter_state_mapping import StateSpace
 from cst_ros.nodes.common import (
-    MAX_EARLY_BATCHES,
     Diagnostics,
+    TransitionBuffer,
     declare_experiment,
     guarded,
     introspect,
@@ -42,9 +41,6 @@ from cst_ros.ros.messages import (
     LEARN,
     TASK_DESCRIPTION,
     TRANSITIONS,
-    batch_key,
-    contiguous_rows,
-    ordered_rows,
     parse_description,
     same_task,
 )
@@ -53,10 +49,6 @@ from cst_ros.ros.rpc import serve
 from cst_ros.ros.runner import run_node
 
 ROLES = ("source", "target")
-
-# Rows held beyond 2 n while waiting for a gap to close: stray publishers cannot grow
-# the mapper's memory without bound.
-_SLACK_ROWS = 100_000
 
 
 def space_of(desc: dict) -> StateSpace:
@@ -82,9 +74,7 @@ class MapperNode(Node):
         }
         self.lock = threading.Lock()
         self.desc = {r: None for r in ROLES}
-        self.batches = {r: {} for r in ROLES}  # first_row -> rows, so order is the sender's
-        self.early = {r: [] for r in ROLES}
-        self.count = {r: 0 for r in ROLES}
+        self.buffers = {r: TransitionBuffer(r, self.need[r]) for r in ROLES}
         self.chi = None
         self.last_error = None
         for r in ROLES:
@@ -123,7 +113,7 @@ class MapperNode(Node):
                     f"({old['kind']}); restart the mapper to change tasks"
                 )
             self.desc[role] = desc
-            early, self.early[role] = self.early[role], []
+            early = self.buffers[role].take_early()
         for m in early:  # batches that overtook the description on another topic
             guarded(
                 self, f"{role}/{TRANSITIONS.name}", lambda m, r=role: self._on_transitions(r, m)
@@ -133,27 +123,12 @@ class MapperNode(Node):
         with self.lock:
             d = self.desc[role]
             if d is None:
-                if len(self.early[role]) >= MAX_EARLY_BATCHES:
-                    raise ValueError(
-                        f"{MAX_EARLY_BATCHES} batches already wait for the "
-                        f"{role} task description; batch dropped"
-                    )
-                self.early[role].append(msg)
+                self.buffers[role].hold_early(msg)
                 return
         rows, first = wire.decode_transitions(msg, d)
         with self.lock:
-            if self.count[role] >= self.need[role]:
-                return  # enough rows: later ones are never used, so memory stays bounded
-            held = sum(b.shape[0] for b in self.batches[role].values())
-            if held + rows.shape[0] > 2 * self.need[role] + _SLACK_ROWS:
-                raise ValueError(
-                    f"already holding {held} {role} rows for n={self.need[role]} "
-                    f"without a gap-free sequence from first_row:0; batch dropped"
-                )
-            key = batch_key(first, len(self.batches[role]))  # untagged: in arrival order
-            self.batches[role].setdefault(key, np.array(rows))
-            self.count[role] = contiguous_rows(self.batches[role])
-            ready = all(self.count[r] >= self.need[r] for r in ROLES) and self.chi is None
+            self.buffers[role].add(rows, first)
+            ready = all(b.full for b in self.buffers.values()) and self.chi is None
         if ready:
             try:
                 self._learn()
@@ -163,12 +138,12 @@ class MapperNode(Node):
 
     def _learn(self):
         with self.lock:
-            if any(self.desc[r] is None or not self.batches[r] for r in ROLES):
+            if any(self.desc[r] is None or not self.buffers[r].batches for r in ROLES):
                 raise ValueError(
                     "no transitions of both tasks yet: "
-                    + ", ".join(f"{r} {self.count[r]}/{self.need[r]}" for r in ROLES)
+                    + ", ".join(b.progress() for b in self.buffers.values())
                 )
-            data = {r: ordered_rows(self.batches[r])[: self.need[r]] for r in ROLES}
+            data = {r: self.buffers[r].rows() for r in ROLES}
             desc = dict(self.desc)
         setup = make_setup(
             self.config,
@@ -219,7 +194,7 @@ class MapperNode(Node):
                 raise ValueError(f"chi is not learned: the last attempt failed: {self.last_error}")
             raise ValueError(
                 "chi is not learned yet: waiting for transitions ("
-                + ", ".join(f"{r} {self.count[r]}/{self.need[r]}" for r in ROLES)
+                + ", ".join(b.progress() for b in self.buffers.values())
                 + ")"
             )
         return chi.predict(states)
