@@ -161,8 +161,16 @@ def recorded_models(latest: Mapping[str, Any]) -> dict[str, str]:
                 model = wire.decode_json_object(latest[RESULT[arm]], RESULT[arm]).get(
                     "model", "simulator"
                 )
-            except ValueError:
-                pass  # an unreadable result: its Psi check says what is wrong
+            except ValueError as exc:
+                model = exc
+            if model not in ("simulator", "learned"):
+                # said, then rebuilt as on the simulator: its Psi check shows the rest
+                print(
+                    f"warning: {RESULT[arm]}: cannot tell what it planned on ({model}); "
+                    f"rebuilt as planned on the simulator",
+                    file=sys.stderr,
+                )
+                model = "simulator"
         out[arm] = model
     return out
 
