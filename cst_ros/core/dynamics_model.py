@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ._validation import as_batch, as_vector, check_fitted, positive, positive_int
+from .inter_state_mapping import wrap_angles
 from .lwr import LocallyWeightedRegression
 
 if TYPE_CHECKING:
@@ -79,9 +80,7 @@ class LearnedDynamics:
 
     # -- helpers --------------------------------------------------------------------
     def _wrap(self, s):
-        if self._angles.size:
-            s[..., self._angles] = (s[..., self._angles] + np.pi) % (2 * np.pi) - np.pi
-        return s
+        return wrap_angles(s, self._angles)
 
     def _codes(self, name, actions, n):
         """Index (n,) into ``self.actions`` of each action; ValueError naming a stranger."""

@@ -88,11 +88,14 @@ class StateSpace:
 
     def difference(self, a: ArrayLike, b: ArrayLike) -> np.ndarray:
         """a - b with angle columns wrapped to [-pi, pi): same shape as a."""
-        d = np.asarray(a, dtype=np.float64) - b
-        idx = self._idx(self.angle_names)
-        if idx:
-            d[..., idx] = (d[..., idx] + np.pi) % (2 * np.pi) - np.pi
-        return d
+        return wrap_angles(np.asarray(a, dtype=np.float64) - b, self._idx(self.angle_names))
+
+
+def wrap_angles(x: np.ndarray, columns: Sequence[int] | np.ndarray) -> np.ndarray:
+    """x (..., d) with its last-axis ``columns`` wrapped to [-pi, pi), in place; returns x."""
+    if len(columns):
+        x[..., columns] = (x[..., columns] + np.pi) % (2 * np.pi) - np.pi
+    return x
 
 
 def project_patterns(space: StateSpace, states: ArrayLike, next_states: ArrayLike) -> np.ndarray:

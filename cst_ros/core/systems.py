@@ -35,7 +35,7 @@ import numpy as np
 from scipy.linalg import expm
 
 from ._validation import as_batch, as_vector, positive, positive_int
-from .inter_state_mapping import StateSpace
+from .inter_state_mapping import StateSpace, wrap_angles
 
 if TYPE_CHECKING:
     from collections.abc import Sequence
@@ -133,9 +133,7 @@ class System:
         return x
 
     def _wrap(self, s):
-        if self._angles.size:
-            s[:, self._angles] = (s[:, self._angles] + np.pi) % (2 * np.pi) - np.pi
-        return s
+        return wrap_angles(s, self._angles)
 
     def step(self, states: ArrayLike, actions: ArrayLike) -> np.ndarray:
         """Successor states P(s, a): the deterministic (mean) model, without process noise
