@@ -287,6 +287,9 @@ class _Monitor:
         self.node = self.background.node
         self.results, self.diagnostics = {}, {}
         self.problems = []  # error results, results of other runs: the first one ends the run
+        # set once the first gated node was told to start: from then on the run is under way
+        # (a node may already be working while the other gates are still being opened)
+        self.run_begun = False
         self.changed = threading.Event()
         self.reporter = SentReporter(self.node, run_id=run_id)
         self.matched = {}  # node name -> topic -> subscriptions its publishers matched
@@ -463,6 +466,7 @@ class _Monitor:
                 if time.monotonic() > deadline:
                     raise LaunchError(f"service {name} did not appear within {timeout:g} s")
             done = threading.Event()
+            self.run_begun = True
             future = client.call_async(Trigger.Request())
             future.add_done_callback(lambda _f, ev=done: ev.set())
             while not done.wait(0.25):
@@ -819,7 +823,9 @@ def _start_graph(args, sup, record, bag, n, seed, run_id, holder):
 
     def abort():
         ended = sup.ended()
-        return f"{ended} while starting" if ended else monitor_problem()
+        if not ended:
+            return monitor_problem()
+        return f"{ended} {'during the run' if monitor.run_begun else 'while starting'}"
 
     # several hosts: the other hosts' nodes wait for the gate too, so that nothing is sent
     # before every node of the run is up
