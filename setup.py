@@ -41,7 +41,15 @@ setup(
     extras_require={
         # The ROS 2 Jazzy wheels for a plain venv; a ROS install provides rclpy from apt.
         "ros": ["ros-jazzy-rclpy[fastrtps]==7.1.6", "ros-jazzy-common-interfaces==5.3.6"],
-        "test": ["pytest", "mcap-ros2-support>=0.5", "hypothesis", "ruff==0.17.7"],
+        # gymnasium's classic-control envs as tasks (kind "gymnasium:<env id>"); no rendering
+        "gym": ["gymnasium>=1.0,<2"],
+        "test": [
+            "pytest",
+            "mcap-ros2-support>=0.5",
+            "hypothesis",
+            "ruff==0.17.7",
+            "gymnasium>=1.0,<2",
+        ],
         "plot": ["matplotlib"],
     },
     zip_safe=True,

@@ -43,7 +43,7 @@ from cst_ros.core.experiment import (
     run_arm,
     stream,
 )
-from cst_ros.core.systems import make_system
+from cst_ros.core.tasks import make_system
 
 HELD_OUT_STAGE = 1000  # this study's held-out transitions (not a stage of the library)
 HELD_OUT = 2000

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from cst_ros.core.config import ExperimentConfig, flatten, load_parameters
-from cst_ros.core.evaluation import evaluate_policy
+from cst_ros.core.evaluation import METRIC_LABEL, evaluate_policy
 from cst_ros.core.experiment import (
     Setup,
     add_near_optimal,
@@ -40,7 +40,7 @@ from cst_ros.core.experiment import (
 )
 from cst_ros.core.features import Features
 from cst_ros.core.policies import GreedyPolicy
-from cst_ros.core.systems import make_system
+from cst_ros.core.tasks import is_module_kind, kind_allowed, make_system
 from cst_ros.launch import GRAPH
 from cst_ros.plotting import pyplot
 from cst_ros.ros import messages as wire
@@ -99,14 +99,37 @@ def _psi(msg):
     return wire.decode_psi(msg, validate=False)[1]
 
 
-def build_setup(latest: Mapping[str, Any], params_file: str | None = None) -> Setup:
-    """Setup with local systems rebuilt from the recorded task descriptions."""
+def check_kinds(kinds: Mapping[str, object], allow: Sequence[str]) -> None:
+    """Refuse a recorded system kind that would import a module the user did not name:
+    a bag is data, and a node never imports a module because a message named it.
+    ``kinds``: {where: kind}; ``allow``: the ``package.module:Class`` kinds allowed."""
+    for where, kind in kinds.items():
+        problem = kind_allowed(kind, allow)
+        if problem:
+            hint = ""
+            if is_module_kind(kind):
+                hint = f"; pass --allow-kind {kind} (only for a bag you trust)"
+            raise ValueError(f"{where}: {problem}{hint}")
+
+
+def build_setup(
+    latest: Mapping[str, Any], params_file: str | None = None, allow: Sequence[str] = ()
+) -> Setup:
+    """Setup with local systems rebuilt from the recorded task descriptions.
+
+    ``allow``: the ``package.module:Class`` kinds that may be imported (``--allow-kind``);
+    those of ``params_file``, the user's own file, may be too."""
+    allow = tuple(allow)
     if params_file:
         config = ExperimentConfig.from_yaml(params_file)
+        allow += tuple(getattr(config, r).system["kind"] for r in wire.ROLES)
     elif EXPERIMENT in latest:
-        config = ExperimentConfig.from_parameters(
-            wire.decode_experiment(latest[EXPERIMENT])["parameters"]
+        parameters = wire.decode_experiment(latest[EXPERIMENT])["parameters"]
+        check_kinds(
+            {f"{EXPERIMENT}: {k}": v for k, v in parameters.items() if k.endswith("system.kind")},
+            allow,
         )
+        config = ExperimentConfig.from_parameters(parameters)
     else:
         raise MissingData(
             f"no {EXPERIMENT} in the bag (record with `cst-ros launch`) and no --params FILE given"
@@ -116,7 +139,10 @@ def build_setup(latest: Mapping[str, Any], params_file: str | None = None) -> Se
         if topic not in latest:
             raise MissingData(f"no {topic} in the bag")
         desc[role] = wire.decode_json_object(latest[topic], topic)
-    systems = {r: make_system(d["kind"], **d["params"]) for r, d in desc.items()}
+    check_kinds({f"{DESCRIPTIONS[r]}: kind": d.get("kind") for r, d in desc.items()}, allow)
+    systems = {
+        r: make_system(d["kind"], allow_modules=allow, **d["params"]) for r, d in desc.items()
+    }
     run = {}
     for key in ("seed", "samples"):  # the run's own values, also with --params
         if key in desc["target"]:
@@ -186,6 +212,7 @@ def evaluate(
     tolerance: float = 1e-9,
     fresh_starts: int = 1000,
     model: str = "recorded",
+    allow: Sequence[str] = (),
 ) -> dict[str, Any]:
     """Rebuild and compare; returns (report dict, list of mismatch strings).
 
@@ -193,12 +220,13 @@ def evaluate(
     did: the simulator's model, here the system of the recorded description, or a model
     learned from the recorded target transitions) or ``learned`` (every arm on the
     learned model: the target learned from the bag alone; an arm recorded on the
-    simulator is then not compared, only evaluated)."""
+    simulator is then not compared, only evaluated).  ``allow``: the
+    ``package.module:Class`` kinds the bag may name (they are imported)."""
     if model not in ("recorded", "learned"):
         raise ValueError(f"model: expected 'recorded' or 'learned', got {model!r}")
     t0 = time.perf_counter()
     latest, batches = read_run(path)
-    setup, desc = build_setup(latest, params_file)
+    setup, desc = build_setup(latest, params_file, allow)
     seed, n = setup.config.seed, setup.config.samples
     checks, mismatches = {}, []
 
@@ -221,7 +249,10 @@ def evaluate(
     # pi_tr from the recorded pi1*, so a pi1* mismatch does not hide a pi_tr check
     psi_src = _psi(latest[PSI["source"]]) if PSI["source"] in latest else src.psi_
     pi1 = GreedyPolicy(
-        setup.source, Features.for_system(desc["source"]["features"], setup.source), psi_src
+        setup.source,
+        Features.for_system(desc["source"]["features"], setup.source),
+        psi_src,
+        setup.config.gamma,
     )
     pi_tr = learn_pi_tr(setup, chi, pi1, n, seed)
     check(
@@ -269,12 +300,12 @@ def evaluate(
         check(f"{arm} Psi", PSI[arm], row["psi_alg4"], _psi)
 
     # the recorded policies on roll-outs from start states no stage of the run used
-    fresh = setup.target.sample_states(stream(seed, n, _FRESH_EVAL_STAGE), fresh_starts)
+    fresh = setup.target.sample_start_states(stream(seed, n, _FRESH_EVAL_STAGE), fresh_starts)
     phi = Features.for_system(desc["target"]["features"], setup.target)
-    horizon = setup.config.evaluation.horizon
+    horizon = setup.horizon(setup.target)
 
     def fresh_eval(psi):  # every policy on the same fresh starts and process noise
-        pol = GreedyPolicy(setup.target, phi, psi)
+        pol = GreedyPolicy(setup.target, phi, psi, setup.config.gamma)
         noise = stream(seed, n, _FRESH_EVAL_STAGE + 1)
         return evaluate_policy(setup.target, pol, fresh, horizon, rng=noise)
 
@@ -285,6 +316,8 @@ def evaluate(
             table[arm] = {
                 "final_reward": ev["final_reward"],
                 "mean_reward": ev["mean_reward"],
+                "return": ev["return"],
+                "score": ev["score"],
                 "model": recorded[arm],
                 "alg4_iterations": arms[arm]["alg4_iterations"],
                 "alg4_stop_reason": arms[arm]["alg4_stop_reason"],
@@ -292,15 +325,15 @@ def evaluate(
                 "alg4_seconds_rebuilt": arms[arm]["alg4_seconds"],
             }
             if planned[arm] != recorded[arm]:  # the target learned from the bag alone
-                table[arm]["learned_final_reward"] = fresh_eval(arms[arm]["psi_alg4"])[
-                    "final_reward"
-                ]
+                table[arm]["learned_score"] = fresh_eval(arms[arm]["psi_alg4"])["score"]
     report = {
         "bag": str(path),
         "experiment": setup.name,
         "seed": seed,
         "samples": n,
-        "source_final_reward": evaluate_source(setup, src, seed)["final_reward"],
+        "source_score": evaluate_source(setup, src, seed)["score"],
+        "source_score_metric": setup.source.score_metric,
+        "score_metric": setup.target.score_metric,
         "chi_matched_fraction": chi.matched_fraction_,
         "pi_tr_accepted_fraction": pi_tr.accepted_fraction_,
         "checks": checks,
@@ -319,8 +352,8 @@ def format_report(report: dict[str, Any], mismatches: Sequence[str], tolerance: 
     lines = [
         f"{report['bag']}: {report['experiment']}, seed {report['seed']}, n = {report['samples']}",
         f"chi matched fraction {report['chi_matched_fraction']:.3f}, pi_tr accepted "
-        f"fraction {report['pi_tr_accepted_fraction']:.3f}, pi1* final-state reward "
-        f"{report['source_final_reward']:.3f}",
+        f"fraction {report['pi_tr_accepted_fraction']:.3f}, pi1* "
+        f"{METRIC_LABEL[report['source_score_metric']]} {report['source_score']:.3f}",
         "",
         f"{'rebuilt vs recorded':<22} | max |difference|",
     ]
@@ -343,14 +376,15 @@ def format_report(report: dict[str, Any], mismatches: Sequence[str], tolerance: 
     lines += [
         "",
         f"recorded policies on {report['fresh_starts']} fresh start states:",
-        f"{'arm':<12} | {'final reward':>12} | {'per-step':>9} | {'A4 rounds':>9} | "
+        f"{'arm':<12} | {METRIC_LABEL[report['score_metric']]:>18} | {'per-step':>9} | "
+        f"{'A4 rounds':>9} | "
         f"{'stop':<11} | rounds to near-optimal (rebuilt)",
     ]
     for arm, r in report["fresh_evaluation"].items():
         k = r.get("alg4_rounds_to_near_optimal")
-        learned = r.get("learned_final_reward")
+        learned = r.get("learned_score")
         lines.append(
-            f"{arm:<12} | {r['final_reward']:>12.3f} | {r['mean_reward']:>9.3f} | "
+            f"{arm:<12} | {r['score']:>18.3f} | {r['mean_reward']:>9.3f} | "
             f"{r['alg4_iterations']:>9} | {r.get('alg4_stop_reason', '-'):<11} | "
             f"{'not reached' if k is None else k}"
             + ("" if learned is None else f" | learned from the bag: {learned:.3f}")
@@ -370,10 +404,10 @@ def plot(report: dict[str, Any], path: str | os.PathLike) -> None:
     fig, ax = plt.subplots(figsize=(5, 3.5))
     ax.bar(
         arms,
-        [report["fresh_evaluation"][a]["final_reward"] for a in arms],
+        [report["fresh_evaluation"][a]["score"] for a in arms],
         color=["tab:blue", "tab:gray"][: len(arms)],
     )
-    ax.set_ylabel("final-state reward (fresh roll-outs)")
+    ax.set_ylabel(f"{METRIC_LABEL[report['score_metric']]} (fresh roll-outs)")
     ax.set_title(f"{report['experiment']}, n = {report['samples']}, seed {report['seed']}")
     fig.tight_layout()
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
@@ -403,6 +437,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "a model learned from the bag's target transitions (the target learned from the "
         "bag alone; arms recorded on the simulator are then evaluated, not compared)",
     )
+    p.add_argument(
+        "--allow-kind",
+        action="append",
+        default=[],
+        metavar="KIND",
+        help="a package.module:Class system kind the bag may name and that may therefore be "
+        "imported (repeatable; built-in, gymnasium and installed entry-point kinds always "
+        "may; only for a bag you trust)",
+    )
     p.add_argument("--json", metavar="PATH", help="write the report as JSON")
     p.add_argument("--plot", metavar="PATH.png", help="bar chart of the fresh evaluation")
     p.add_argument(
@@ -422,7 +465,12 @@ def run(args: argparse.Namespace, _ros_args: Sequence[str] = ()) -> int:
 
     try:
         report, mismatches = evaluate(
-            args.bag, args.params, args.tolerance, args.fresh_starts, args.model
+            args.bag,
+            args.params,
+            args.tolerance,
+            args.fresh_starts,
+            args.model,
+            allow=getattr(args, "allow_kind", ()),
         )
     except BagError as exc:  # unreadable, truncated, not a ROS 2 bag: 2 as for missing data
         print(f"error: {exc}", file=sys.stderr)

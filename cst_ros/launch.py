@@ -26,7 +26,7 @@ import time
 # Only the standard library, cst_ros.core.config (PyYAML) and the wire protocol (numpy and
 # the message packages) at import time: the ros2 launch file imports GRAPH from here in
 # ros2cli's own Python, which has no scipy.
-from cst_ros.core.config import EXPERIMENTS, config_path
+from cst_ros.core.config import config_path, experiment_names
 from cst_ros.ros import messages as wire
 from cst_ros.ros.network import NETWORKS, PROFILE_ENV, default_network, network_env
 
@@ -120,7 +120,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         "experiment",
         nargs="?",
         default="mass_spring",
-        help=f"one of {', '.join(EXPERIMENTS)} or a parameter file (default mass_spring)",
+        help=f"an experiment under config/ ({', '.join(experiment_names())}) or the path of "
+        "an experiment file (default mass_spring)",
     )
     p.add_argument("--samples", type=int, help="n target samples (default: the file's 'samples')")
     p.add_argument("--seed", type=int, help="seed (default: the file's 'seed')")
@@ -727,8 +728,8 @@ def format_results(results: dict, diagnostics: dict, experiment: str, n: int, se
     src = results.get("source", {})
     lines = [
         f"\n{experiment}: seed {seed}, n = {n} target samples",
-        "pi1* (source FVI): final-state reward "
-        f"{src.get('source_final_reward', float('nan')):.3f}, "
+        f"pi1* (source FVI): {src.get('source_score_metric', 'final_reward').replace('_', ' ')} "
+        f"{src.get('source_score', src.get('source_final_reward', float('nan'))):.3f}, "
         f"{src.get('source_iterations', '-')} outer iterations, "
         f"{src.get('source_seconds', float('nan')):.2f} s",
         f"chi: matched fraction {diagnostics.get('chi', {}).get('matched_fraction', '-')}; "
@@ -748,10 +749,13 @@ def format_results(results: dict, diagnostics: dict, experiment: str, n: int, se
         v = r.get(key)
         return "-" if v is None else fmt.format(v)
 
+    metric = next((r["score_metric"] for r in rows if "score_metric" in r), "final_reward")
+    if metric != "final_reward":
+        lines.insert(3, f"reward = the target's {metric.replace('_', ' ')}")
     for r in rows:
         lines.append(
-            f"{r['arm']:<12} | {r.get('fixed_final_reward', float('nan')):>10.3f} | "
-            f"{r.get('alg4_final_reward', float('nan')):>10.3f} | "
+            f"{r['arm']:<12} | {r.get('fixed_' + metric, float('nan')):>10.3f} | "
+            f"{r.get('alg4_' + metric, float('nan')):>10.3f} | "
             f"{r.get('fixed_mean_reward', float('nan')):>11.3f} | "
             f"{r.get('alg4_iterations', '-'):>9} | {r.get('alg4_stop_reason', '-'):<11} | "
             f"{num(r, 'alg4_total_seconds', '{:.2f}'):>7} | "

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from .core.evaluation import METRIC_LABEL
 from .core.experiment import ARMS, speedups
 from .plotting import pyplot
 from .table1 import (
@@ -35,8 +36,12 @@ ROW_KEYS = (
     "seed",
     "samples",
     "arm",
+    "score_metric",
     "alg4_final_reward",
     "fixed_final_reward",
+    "alg4_mean_reward",
+    "alg4_return",
+    "fixed_return",
     "alg4_iterations",
     "alg4_stop_reason",
     "alg4_rounds_to_near_optimal",
@@ -84,7 +89,7 @@ def format_rows(rows: list[dict[str, Any]]) -> str:
         rn, sn = r["alg4_rounds_to_near_optimal"], r["alg4_seconds_to_near_optimal"]
         lines.append(
             f"{r['experiment']:<18} | {r['seed']:>4} | {r['arm']:<11} | "
-            f"{r['alg4_final_reward']:>9.2f} | {r['alg4_iterations']:>6} | "
+            f"{r['alg4_' + r['score_metric']]:>9.2f} | {r['alg4_iterations']:>6} | "
             f"{r['alg4_stop_reason']:<11} | {'-' if rn is None else rn:>11} | "
             f"{'-' if sn is None else f'{sn:.3f}':>8} | {r['alg4_total_seconds']:>8.3f}"
         )
@@ -135,7 +140,7 @@ def plot(rows: list[dict[str, Any]], path: str | os.PathLike) -> None:
         ax_t.set_xlabel("wall seconds (transfer: incl. building chi and pi_tr)")
         ax_k.set_xlabel("Algorithm 4 rounds")
         for ax in (ax_t, ax_k):
-            ax.set_ylabel("monitor final-state reward")
+            ax.set_ylabel(f"monitor {METRIC_LABEL[runs[0]['score_metric']]}")
             ax.set_title(exp)
             ax.grid(alpha=0.3)
             ax.legend(fontsize=8)

@@ -10,8 +10,17 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from .core.config import EXPERIMENTS, ExperimentConfig, apply_overrides
+from .core.evaluation import METRIC_LABEL
 from .core.experiment import ARMS, paired_differences, run_grid, speedups, summarize
 from .plotting import pyplot
+
+# what the reward columns of an experiment hold, by its target's score metric
+METRIC_TEXT = {
+    "final_reward": "final-state reward averaged over the evaluation start states",
+    "mean_reward": "per-step reward averaged over the horizon and the evaluation start states",
+    "return": "episode return (undiscounted, to a terminal state or the task's episode "
+    "length) averaged over the evaluation start states",
+}
 
 # Table 1 of the paper: reward and time [min] to converge, without and with transfer.
 PAPER_TABLE1 = {
@@ -34,7 +43,8 @@ def add_grid_arguments(p: argparse.ArgumentParser, json_help: str, plot_help: st
     p.add_argument(
         "--experiment",
         default="all",
-        help="mass_spring, pendulum_cartpole, all, or a parameter file path (default all)",
+        help="all (the paper's two experiments, the default), an experiment under config/ "
+        "(e.g. mass_spring), or the path of an experiment file",
     )
     p.add_argument("--seeds", type=int, default=10, help="number of seeds (default 10)")
     p.add_argument("--first-seed", type=int, default=0, help="first seed (default 0)")
@@ -146,10 +156,8 @@ def format_table(
             continue
         arms = [a for a in ARMS if (exp, counts[0], a) in by]
         seeds = by[(exp, counts[0], arms[0])]["seeds"]
-        lines.append(
-            f"\n{exp}  ({seeds} seeds, mean ± 95% CI; reward = final-state reward "
-            f"averaged over the evaluation start states)"
-        )
+        metric = by[(exp, counts[0], arms[0])].get("score_metric", "final_reward")
+        lines.append(f"\n{exp}  ({seeds} seeds, mean ± 95% CI; reward = {METRIC_TEXT[metric]})")
         head = (
             f"{'samples':>7} | {'arm':<11} | {'reward A1':>12} | {'reward A4':>12} | "
             f"{'A4 rounds':>9} | {'A4 s':>11} | {'near-opt':>8} | {'rounds→near':>11} | "
@@ -167,12 +175,12 @@ def format_table(
                     if paper and off is not None
                     else f"{'-':>5} | {'-':>4}"
                 )
-                pi_tr = _cell(e, "pi_tr_final_reward") if arm == "transfer" else "-"
+                pi_tr = _cell(e, f"pi_tr_{metric}") if arm == "transfer" else "-"
                 if arm == "guarded":  # how often the guard let pi_tr seed Algorithm 4
                     pi_tr = f"TL {e['guard_accepted']}/{e['seeds']}"
                 lines.append(
-                    f"{n:>7} | {arm:<11} | {_cell(e, 'fixed_final_reward'):>12} | "
-                    f"{_cell(e, 'alg4_final_reward'):>12} | "
+                    f"{n:>7} | {arm:<11} | {_cell(e, f'fixed_{metric}'):>12} | "
+                    f"{_cell(e, f'alg4_{metric}'):>12} | "
                     f"{_cell(e, 'alg4_iterations', '{:.1f}'):>9} | "
                     f"{_cell(e, 'alg4_total_seconds', '{:.3f}'):>11} | "
                     f"{e['reached']:>3}/{e['seeds']:<4} | "
@@ -240,10 +248,8 @@ def plot(summary: list[dict[str, Any]], path: str | os.PathLike) -> None:
             )
             if not es:
                 continue
-            for key, alpha, tag in (
-                ("fixed_final_reward", 1.0, "A1"),
-                ("alg4_final_reward", 0.5, "A4"),
-            ):
+            metric = es[0].get("score_metric", "final_reward")
+            for key, alpha, tag in ((f"fixed_{metric}", 1.0, "A1"), (f"alg4_{metric}", 0.5, "A4")):
                 ax.errorbar(
                     [e["samples"] for e in es],
                     [e[key]["mean"] for e in es],
@@ -255,7 +261,10 @@ def plot(summary: list[dict[str, Any]], path: str | os.PathLike) -> None:
                 )
         ax.set_title(exp)
         ax.set_xlabel("target samples")
-        ax.set_ylabel("final-state reward")
+        metric = next(
+            e.get("score_metric", "final_reward") for e in summary if e["experiment"] == exp
+        )
+        ax.set_ylabel(METRIC_LABEL[metric])
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     save(fig, path)

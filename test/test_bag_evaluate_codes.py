@@ -15,13 +15,15 @@ def _run(monkeypatch, checks, mismatches):
         "samples": 1,
         "chi_matched_fraction": 1.0,
         "pi_tr_accepted_fraction": 1.0,
-        "source_final_reward": 1.0,
+        "source_score": 1.0,
+        "source_score_metric": "final_reward",
+        "score_metric": "final_reward",
         "checks": checks,
         "fresh_evaluation": {},
         "fresh_starts": 1,
         "seconds": 0.0,
     }
-    monkeypatch.setattr(bag_evaluate, "evaluate", lambda *a: (report, mismatches))
+    monkeypatch.setattr(bag_evaluate, "evaluate", lambda *a, **k: (report, mismatches))
     # a complete recording: these cases are about the checks (test_bag_pipeline covers loss)
     from cst_ros.bag import counts
 

@@ -142,7 +142,7 @@ def test_bag_evaluate_learns_the_target_from_the_bag_alone(run_dir, tmp_path):
     assert set(report["models"]["rebuilt"].values()) == {"learned"}
     assert report["model_diagnostics"]["n_transitions"] == report["samples"]
     for r in report["fresh_evaluation"].values():
-        assert -10.0 <= r["learned_final_reward"] <= 10.0
+        assert -10.0 <= r["learned_score"] <= 10.0
     assert "learned from the bag" in proc.stdout and "not compared" in proc.stdout
 
 

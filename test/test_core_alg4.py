@@ -21,7 +21,7 @@ class Line(System):
     def __init__(self):
         super().__init__((-1.0, 1.0), 1.0, 1, (0.0,), (10.0,))
 
-    def _integrate(self, s, u):
+    def dynamics(self, s, u):
         return np.clip(s + u[:, None], 0.0, 10.0)
 
     def reward(self, states):

@@ -11,7 +11,8 @@ from cst_ros.core.fitted_value_iteration import (
     FittedValueIterationTransfer,
 )
 from cst_ros.core.policies import RandomPolicy, rollout
-from cst_ros.core.systems import SYSTEMS, make_system
+from cst_ros.core.systems import SYSTEMS
+from cst_ros.core.tasks import make_system
 
 
 def rng(seed=0):

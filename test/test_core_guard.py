@@ -14,7 +14,7 @@ from cst_ros.core.experiment import (
     summarize,
 )
 from cst_ros.core.policies import RandomPolicy
-from cst_ros.core.systems import make_system
+from cst_ros.core.tasks import make_system
 from cst_ros.core.transfer_guard import NegativeTransferGuard
 
 

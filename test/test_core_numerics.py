@@ -12,8 +12,8 @@ from cst_ros.core.systems import (
     InvertedPendulum,
     SingleMass,
     System,
-    make_system,
 )
+from cst_ros.core.tasks import make_system
 
 
 # -- LWR ---------------------------------------------------------------------------
@@ -177,7 +177,7 @@ class Chain(System):
     def __init__(self):
         super().__init__((-1.0, 1.0), 1.0, 1, (0.0,), (4.0,))
 
-    def _integrate(self, s, u):
+    def dynamics(self, s, u):
         return np.clip(s + u[:, None], 0.0, 4.0)
 
     def reward(self, states):

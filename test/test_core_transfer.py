@@ -10,7 +10,8 @@ from cst_ros.core.fitted_value_iteration import FittedValueIteration, FittedValu
 from cst_ros.core.inter_state_mapping import InterStateMapping, StateSpace, project_patterns
 from cst_ros.core.lwr import LocallyWeightedRegression
 from cst_ros.core.policies import RandomPolicy, sample_by_policy
-from cst_ros.core.systems import LinearSystem, SingleMass, make_system
+from cst_ros.core.systems import LinearSystem, SingleMass
+from cst_ros.core.tasks import make_system
 from cst_ros.core.transferred_policy import TransferredPolicy
 
 

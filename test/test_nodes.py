@@ -288,7 +288,7 @@ def test_cst_ros_run_lists_nodes_and_rejects_unknown_ones():
 
 
 def test_remote_system_samples_the_simulators_noise_and_track_limits():
-    from cst_ros.core.systems import make_system
+    from cst_ros.core.tasks import make_system
     from cst_ros.nodes.common import RemoteSystem
 
     cart = make_system("cartpole", process_noise=[0.0, 0.0, 0.05, 0.05])

@@ -306,7 +306,7 @@ def test_a_node_setup_takes_subspace_and_features_from_the_task_descriptions():
     # The transfer node declares neither subspace: its Setup must not carry the defaults
     # (x1, v1 of the mass-spring) for a pendulum -> cart-pole run.
     from cst_ros.core.config import ExperimentConfig
-    from cst_ros.core.systems import make_system
+    from cst_ros.core.tasks import make_system
     from cst_ros.nodes.common import make_setup
 
     class Described:

@@ -15,7 +15,6 @@ the flat ROS view and ``from_parameters`` reads it back.
 
 from __future__ import annotations
 
-import inspect
 import math
 import os
 import re
@@ -50,13 +49,26 @@ def config_dir() -> str:
     raise FileNotFoundError(f"cst_ros config directory not found; looked in {candidates}")
 
 
+def experiment_names() -> list[str]:
+    """The experiments shipped under ``config/`` (the paper's and the others), by name."""
+    try:
+        folder = config_dir()
+    except FileNotFoundError:
+        return list(EXPERIMENTS)
+    return sorted(f[: -len(".yaml")] for f in os.listdir(folder) if f.endswith(".yaml"))
+
+
 def config_path(name_or_path: str) -> str:
-    """Path of an experiment's file: an existing path, or a name in EXPERIMENTS."""
+    """Path of an experiment's file: an existing path, or the name of a file under
+    ``config/`` (``mass_spring`` is ``config/mass_spring.yaml``)."""
     if os.path.isfile(name_or_path):
         return name_or_path
-    if name_or_path in EXPERIMENTS:
+    names = experiment_names()
+    if name_or_path in names:
         return os.path.join(config_dir(), f"{name_or_path}.yaml")
-    raise ValueError(f"experiment: {name_or_path!r} is neither a file nor one of {EXPERIMENTS}")
+    raise ValueError(
+        f"experiment: {name_or_path!r} is neither a file nor one of {', '.join(names)}"
+    )
 
 
 def load_parameters(name_or_path: str, node_name: str | None = None) -> dict:
@@ -410,16 +422,11 @@ class Section:
 
 def system_defaults(kind: str) -> dict:
     """The constructor parameters of a system kind and their defaults (the systems'
-    constructors are the one home of the systems' parameters)."""
-    from .systems import SYSTEMS  # imported here: systems -> inter_state_mapping -> config
+    constructors are the one home of the systems' parameters; cst_ros.core.tasks says
+    what a kind may name)."""
+    from .tasks import system_defaults as defaults  # tasks -> systems -> ... -> config
 
-    if kind not in SYSTEMS:
-        raise ValueError(f"unknown system kind {kind!r}; expected one of {sorted(SYSTEMS)}")
-    return {
-        name: p.default
-        for name, p in inspect.signature(SYSTEMS[kind].__init__).parameters.items()
-        if name != "self" and p.default is not inspect.Parameter.empty
-    }
+    return defaults(kind)
 
 
 def system_field(kind: str) -> Any:
@@ -470,13 +477,9 @@ class TaskConfig(Section):
             )
         system = {"kind": kind}
         for name, default in defaults.items():
-            value = self.system.get(name, default)
-            if isinstance(value, list):
-                value = tuple(v.item() if hasattr(v, "item") else v for v in value)
-            problem = check_value(f"{where}.{name}", value, {}, default)
-            if problem:
-                raise ValueError(problem)
-            system[name] = value
+            system[name] = _system_value(
+                f"{where}.{name}", self.system.get(name, default), default
+            )
         object.__setattr__(self, "system", system)
         names = system_state_names(kind)
         bad = [v for v in self.subspace if v not in names]
@@ -487,11 +490,31 @@ class TaskConfig(Section):
             )
 
 
+def _system_value(name: str, value: Any, default: Any) -> Any:
+    """A system parameter's value checked against its default's type (lists as tuples);
+    a mapping default (a gymnasium kind's ``env_kwargs``) is checked key by key."""
+    if isinstance(default, Mapping):
+        if not isinstance(value, Mapping):
+            raise ValueError(f"parameter '{name}': expected a mapping, got {value!r}")
+        unknown = sorted(set(value) - set(default))
+        if unknown:
+            raise ValueError(
+                f"parameter '{name}': no parameter(s) {unknown}; its parameters: {sorted(default)}"
+            )
+        return {k: _system_value(f"{name}.{k}", value.get(k, d), d) for k, d in default.items()}
+    if isinstance(value, list):
+        value = tuple(v.item() if hasattr(v, "item") else v for v in value)
+    problem = check_value(name, value, {}, default)
+    if problem:
+        raise ValueError(problem)
+    return value
+
+
 def system_state_names(kind: str) -> tuple:
     """The state variable names of a system kind."""
-    from .systems import SYSTEMS
+    from .tasks import system_class
 
-    return tuple(SYSTEMS[kind].state_names)
+    return tuple(system_class(kind).state_names)
 
 
 @dataclass(frozen=True)

@@ -188,11 +188,12 @@ class LearnedDynamics:
 class LearnedSystem:
     """A known task whose dynamics are a learned model: a drop-in ``System`` for planning.
 
-    ``step`` and ``successors`` are ``model``'s predictions; the reward R(s), the action
-    set, the state names, units and box, ``sample_states``, ``space`` and the other
-    descriptive attributes are ``base_system``'s.  The reward function is given (the task
-    is known), only the dynamics are learned.  The model is a mean model: the system has
-    no process noise (``noisy`` is False), whatever the data's noise was.
+    ``step`` and ``successors`` are ``model``'s predictions; the reward (R(s) or r(s, a,
+    s')), the terminal test, the action set, the state names, units and box, the start
+    distributions, ``space`` and the other descriptive attributes are ``base_system``'s.
+    The reward function is given (the task is known), only the dynamics are learned.  The
+    model is a mean model: the system has no process noise (``noisy`` is False), whatever
+    the data's noise was.
 
     Parameters
     ----------
@@ -221,7 +222,14 @@ class LearnedSystem:
             "space",
             "index_of",
             "sample_states",
+            "sample_start_states",
             "reward",
+            "transition_reward",
+            "terminal",
+            "state_reward",
+            "episodic",
+            "score_metric",
+            "max_episode_steps",
             "energy",
             "params",
         )

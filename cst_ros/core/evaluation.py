@@ -1,11 +1,19 @@
 """Evaluating a policy: rewards of roll-outs from random start states, CIs over seeds.
 
-Two metrics are reported (see README, "Metrics"):
+The metrics (see README, "Metrics"), each averaged over the start states, from the H
+per-step rewards r_1..r_H of a roll-out — for the paper's tasks R(s_1)..R(s_H) of the
+states reached, for a task with a transition reward r(s_{t-1}, a_{t-1}, s_t), 0 after a
+terminal state:
 
-``final_reward``  R(s_H), the reward of the state reached after H control steps,
-                  averaged over the start states — what Table 1's near-maximal values
-                  suggest the paper reports (paper notes, item 1).
-``mean_reward``   the per-step reward averaged over the H steps s_1..s_H and the starts.
+``final_reward``       r_H: for the paper's tasks R(s_H), the reward of the state reached
+                       after H control steps — what Table 1's near-maximal values suggest
+                       the paper reports (paper notes, item 1).
+``mean_reward``        the per-step reward averaged over the H steps.
+``return``             the sum of the H rewards (undiscounted): gymnasium's episode return.
+``discounted_return``  sum_t gamma^(t-1) r_t (with ``gamma``), next to the return.
+
+A task's ``score_metric`` names the one reported first (``score``): final_reward for
+the paper's tasks, return for gymnasium's.
 """
 
 from __future__ import annotations
@@ -16,7 +24,14 @@ import numpy as np
 from scipy import stats
 
 from ._validation import as_batch, positive_int
-from .policies import NoiseReplay, rollout
+from .policies import NoiseReplay, paper_form, rollout
+
+# how a score metric is named in tables and plots
+METRIC_LABEL = {
+    "final_reward": "final-state reward",
+    "mean_reward": "mean per-step reward",
+    "return": "episode return",
+}
 
 if TYPE_CHECKING:
     from collections.abc import Iterable, Sequence
@@ -27,30 +42,63 @@ if TYPE_CHECKING:
     from .systems import System
 
 
+def step_rewards(system: System, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """The per-step rewards (H, n) of a roll-out's states (H + 1, n, d) and actions (H, n)
+    (``policies.rollout``): R(s_t) of the states reached for a task of the paper's form,
+    else r(s_{t-1}, a_{t-1}, s_t) of the steps taken, 0 once a start has ended."""
+    H, n, d = actions.shape[0], states.shape[1], system.state_dim
+    if paper_form(system):
+        return system.reward(states[1:].reshape(-1, d)).reshape(H, n)
+    s, nxt = states[:-1].reshape(-1, d), states[1:].reshape(-1, d)
+    taken = ~np.isnan(actions.ravel())  # NaN: the start had ended (rollout)
+    r = np.zeros(H * n)
+    if taken.any():
+        r[taken] = system.transition_reward(s[taken], actions.ravel()[taken], nxt[taken])
+    return r.reshape(H, n)
+
+
 def evaluate_policy(
     system: System,
     policy: Policy,
     starts: ArrayLike,
     horizon: int,
     rng: np.random.Generator | None = None,
+    gamma: float | None = None,
 ) -> dict[str, Any]:
     """Roll ``policy`` out on ``system`` from ``starts`` (n, d) for ``horizon`` steps.
 
     ``rng`` draws the process noise of a noisy system (needed then, unused otherwise);
-    the same seed for every policy compared gives them the same noise (paired runs).
-    Returns a dict with ``final_reward`` and ``mean_reward`` (floats) and the
-    per-start arrays ``final_rewards`` (n,) and ``mean_rewards`` (n,).
+    the same seed for every policy compared gives them the same noise (paired).
+    ``gamma``, if given, adds the discounted return.
+    Returns a dict with ``final_reward``, ``mean_reward``, ``return`` (floats; see the
+    module), ``score`` (the task's ``score_metric``), the per-start arrays
+    ``final_rewards``, ``mean_rewards`` and ``returns`` (n,), and with ``gamma``
+    ``discounted_return``.
     """
     starts = as_batch("starts", starts, system.state_dim)
     horizon = positive_int("horizon", horizon)
-    states, _ = rollout(system, policy, starts, horizon, rng=rng)
-    r = system.reward(states[1:].reshape(-1, system.state_dim)).reshape(horizon, -1)
-    return {
+    states, actions = rollout(system, policy, starts, horizon, rng=rng)
+    r = step_rewards(system, states, actions)
+    returns = r.sum(axis=0)
+    out = {
         "final_reward": float(r[-1].mean()),
         "mean_reward": float(r.mean()),
+        "return": float(returns.mean()),
         "final_rewards": r[-1],
         "mean_rewards": r.mean(axis=0),
+        "returns": returns,
     }
+    if gamma is not None:
+        out["discounted_return"] = float((float(gamma) ** np.arange(horizon) @ r).mean())
+    out["score"] = float(_per_start(r, getattr(system, "score_metric", "final_reward")).mean())
+    return out
+
+
+def _per_start(r, metric):
+    """The per-start values (n,) of a score metric from per-step rewards r (H, n)."""
+    if metric == "final_reward":
+        return r[-1]
+    return r.mean(axis=0) if metric == "mean_reward" else r.sum(axis=0)
 
 
 def confidence_interval(values: ArrayLike, level: float = 0.95) -> tuple[float, float]:
@@ -70,9 +118,9 @@ class Monitor:
     """Fixed states on which Algorithm 4 watches its greedy policy after every round.
 
     ``monitor(policy)`` rolls ``policy`` out from ``states`` (n, d) for ``horizon`` steps
-    and returns (the final-state reward averaged over the states, the actions (n,) taken
-    at the states themselves): the first is the learning curve, the second what the
-    policy test compares between rounds.
+    and returns (the task's score averaged over the states — the final-state reward for
+    the paper's tasks —, the actions (n,) taken at the states themselves): the first is
+    the learning curve, the second what the policy test compares between rounds.
 
     On a noisy system ``rng`` (needed then) draws one noise seed at construction and
     every call replays that noise realisation, so that rounds are compared on the same
@@ -95,7 +143,11 @@ class Monitor:
         states, actions = rollout(
             self.system, policy, self.states, self.horizon, rng=self._noise()
         )
-        return float(self.system.reward(states[-1]).mean()), actions[0]
+        metric = getattr(self.system, "score_metric", "final_reward")
+        if paper_form(self.system) and metric == "final_reward":
+            return float(self.system.reward(states[-1]).mean()), actions[0]
+        r = step_rewards(self.system, states, actions)
+        return float(_per_start(r, metric).mean()), actions[0]
 
 
 NEAR_OPTIMAL_FRACTION = 0.95

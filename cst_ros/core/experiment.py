@@ -46,7 +46,8 @@ from .features import Features
 from .fitted_value_iteration import FittedValueIteration, FittedValueIterationTransfer
 from .inter_state_mapping import InterStateMapping, StateSpace
 from .policies import Policy, RandomPolicy
-from .systems import System, make_system
+from .systems import System
+from .tasks import make_system
 from .transfer_guard import NegativeTransferGuard
 from .transferred_policy import TransferredPolicy
 
@@ -164,11 +165,18 @@ class Setup:
             **self.fvi_kwargs(task),
         )
 
+    def horizon(self, system: System) -> int:
+        """The evaluation (and monitor) horizon on ``system``: an episodic task's own
+        ``max_episode_steps`` (gymnasium's convention), else ``evaluation.horizon``."""
+        steps = getattr(system, "max_episode_steps", None)
+        return self.config.evaluation.horizon if steps is None else int(steps)
+
     def monitor(self, system: System, seed: int) -> Monitor:
-        """The fixed monitor states of a run (the same for every arm and round)."""
+        """The fixed monitor states of a run (the same for every arm and round), drawn
+        as evaluation start states are."""
         e = self.config.evaluation
-        states = system.sample_states(stream(seed, 0, _MONITOR), e.monitor_starts)
-        return Monitor(system, states, e.horizon, rng=stream(seed, 0, _MONITOR_NOISE))
+        states = system.sample_start_states(stream(seed, 0, _MONITOR), e.monitor_starts)
+        return Monitor(system, states, self.horizon(system), rng=stream(seed, 0, _MONITOR_NOISE))
 
     def mapping(self, subspace: tuple | None = None) -> InterStateMapping:
         """Algorithm 2's estimator with the ``mapping`` parameters; ``subspace`` =
@@ -201,8 +209,11 @@ class Setup:
         )
 
     def evaluation_starts(self, seed: int) -> np.ndarray:
-        """The run's evaluation start states in the target task."""
-        return self.target.sample_states(stream(seed, 0, _EVAL), self.config.evaluation.n_starts)
+        """The run's evaluation start states in the target task (uniform in its box, or
+        its own start distribution: a gymnasium env's ``reset()``)."""
+        return self.target.sample_start_states(
+            stream(seed, 0, _EVAL), self.config.evaluation.n_starts
+        )
 
     def evaluate(
         self,
@@ -211,9 +222,12 @@ class Setup:
         starts: np.ndarray,
         rng: np.random.Generator | None = None,
     ) -> dict:
-        """``policy`` evaluated on ``system`` from ``starts`` over the evaluation horizon;
-        ``rng`` (e.g. ``evaluation_noise(seed, n)``) is needed if ``system`` is noisy."""
-        return evaluate_policy(system, policy, starts, self.config.evaluation.horizon, rng=rng)
+        """``policy`` evaluated on ``system`` from ``starts`` over the evaluation horizon
+        (``horizon``), with the discounted return at ``gamma``; ``rng`` (e.g.
+        ``evaluation_noise(seed, n)``) is needed if ``system`` is noisy."""
+        return evaluate_policy(
+            system, policy, starts, self.horizon(system), rng=rng, gamma=self.config.gamma
+        )
 
 
 def learn_source_policy(
@@ -236,7 +250,9 @@ def learn_source_policy(
 
 def evaluate_source(setup: Setup, fvi: FittedValueIterationTransfer, seed: int) -> dict[str, Any]:
     """pi1* evaluated on the source task from the run's evaluation start states."""
-    starts = setup.source.sample_states(stream(seed, 0, _EVAL), setup.config.evaluation.n_starts)
+    starts = setup.source.sample_start_states(
+        stream(seed, 0, _EVAL), setup.config.evaluation.n_starts
+    )
     return setup.evaluate(setup.source, fvi.policy_, starts, rng=evaluation_noise(seed, 0))
 
 
@@ -363,19 +379,24 @@ def run_arm(
         noise_rng=stream(seed, n, _ROLLOUT_NOISE),
     )
     alg1 = FittedValueIteration(**setup.fvi_kwargs("target")).fit(
-        planner, alg4.prior_samples_, features=alg4.prior_features_
+        planner, alg4.prior_samples_, features=alg4.prior_features_, rewards=alg4.prior_rewards_
     )
     t0 = time.perf_counter()
     e1 = setup.evaluate(setup.target, alg1.policy_, eval_starts, rng=evaluation_noise(seed, n))
     e4 = setup.evaluate(setup.target, alg4.policy_, eval_starts, rng=evaluation_noise(seed, n))
     evaluation_seconds = time.perf_counter() - t0
     return {
+        "score_metric": setup.target.score_metric,
         "fixed_final_reward": e1["final_reward"],
         "fixed_mean_reward": e1["mean_reward"],
+        "fixed_return": e1["return"],
+        "fixed_discounted_return": e1["discounted_return"],
         "fixed_iterations": alg1.n_iter_,
         "fixed_seconds": alg1.fit_seconds_,
         "alg4_final_reward": e4["final_reward"],
         "alg4_mean_reward": e4["mean_reward"],
+        "alg4_return": e4["return"],
+        "alg4_discounted_return": e4["discounted_return"],
         "alg4_iterations": alg4.n_outer_,
         "alg4_backups": alg4.n_iter_,
         "alg4_seconds": alg4.fit_seconds_,
@@ -437,6 +458,8 @@ def run_seed(
     source_info = {
         "source_final_reward": src_eval["final_reward"],
         "source_mean_reward": src_eval["mean_reward"],
+        "source_return": src_eval["return"],
+        "source_score": src_eval["score"],
         "source_iterations": src.n_iter_,
         "source_seconds": time.perf_counter() - t0,
     }
@@ -463,6 +486,7 @@ def run_seed(
             "pi_tr_accepted_fraction": pi_tr.accepted_fraction_,
             "pi_tr_final_reward": pi_tr_eval["final_reward"],
             "pi_tr_mean_reward": pi_tr_eval["mean_reward"],
+            "pi_tr_return": pi_tr_eval["return"],
             "pi_tr_seconds": pi_tr_seconds,
         }
         priors = {
@@ -571,12 +595,18 @@ def _job_cost(config):
 METRICS = (
     "fixed_final_reward",
     "fixed_mean_reward",
+    "fixed_return",
+    "fixed_discounted_return",
     "alg4_final_reward",
     "alg4_mean_reward",
+    "alg4_return",
+    "alg4_discounted_return",
     "alg4_iterations",
     "alg4_seconds",
     "alg4_total_seconds",
     "pi_tr_final_reward",
+    "pi_tr_mean_reward",
+    "pi_tr_return",
     "chi_matched_fraction",
     "pi_tr_accepted_fraction",
     "pi_tr_seconds",
@@ -584,7 +614,17 @@ METRICS = (
 
 
 NEAR_OPTIMAL_METRICS = ("alg4_rounds_to_near_optimal", "alg4_seconds_to_near_optimal")
-PAIRED_METRICS = ("fixed_final_reward", "alg4_final_reward", "alg4_iterations")
+
+
+def score_metric(rows: Sequence[Mapping[str, Any]]) -> str:
+    """The target's score metric of an experiment's rows (``final_reward`` for the paper's
+    tasks and for rows written before the key existed)."""
+    return next((r["score_metric"] for r in rows if "score_metric" in r), "final_reward")
+
+
+def paired_metrics(metric: str) -> tuple[str, ...]:
+    """What ``paired_differences`` compares by default: A1's and A4's score and rounds."""
+    return (f"fixed_{metric}", f"alg4_{metric}", "alg4_iterations")
 
 
 def _stat(values):
@@ -601,9 +641,15 @@ def summarize(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         groups.setdefault((r["experiment"], r["samples"], r["arm"]), []).append(r)
     out = []
     for (exp, n, arm), rs in groups.items():
-        entry = {"experiment": exp, "samples": n, "arm": arm, "seeds": len(rs)}
+        entry = {
+            "experiment": exp,
+            "samples": n,
+            "arm": arm,
+            "seeds": len(rs),
+            "score_metric": score_metric(rs),
+        }
         for m in METRICS:
-            entry[m] = _stat([r[m] for r in rs])
+            entry[m] = _stat([r[m] for r in rs if m in r])
         for m in NEAR_OPTIMAL_METRICS:
             entry[m] = _stat([r[m] for r in rs if r.get(m) is not None])
         entry["reached"] = sum(r.get(NEAR_OPTIMAL_METRICS[0]) is not None for r in rs)
@@ -635,13 +681,17 @@ def paired_differences(
     rows: list[dict[str, Any]],
     arm: str = "transfer",
     baselines: Sequence[str] = ("no_transfer", "uniform"),
-    metrics: Sequence[str] = PAIRED_METRICS,
+    metrics: Sequence[str] | None = None,
 ) -> list[dict[str, Any]]:
     """Per experiment/samples/baseline/metric: mean and 95% CI of ``arm`` - baseline over
-    the seeds both have."""
+    the seeds both have; ``metrics`` default: ``paired_metrics`` of the experiment's
+    score metric."""
     out = []
     for exp, n, base, pairs in _paired_rows(rows, arm, baselines):
-        for m in metrics:
+        chosen = (
+            paired_metrics(score_metric([a for a, _ in pairs])) if metrics is None else metrics
+        )
+        for m in chosen:
             out.append(
                 {
                     "experiment": exp,

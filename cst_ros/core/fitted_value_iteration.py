@@ -11,6 +11,12 @@ policy (pi_tr, or a random policy for the no-transfer baseline) and re-samples f
 by following the greedy policy of the fitted Psi.  The start states are drawn once, so
 the samples change only where the greedy policy changes.
 
+A task with a transition reward r(s, a, s') or absorbing terminal states (a gymnasium
+env, a user's task) is backed up as y_i = max_a r(s_i, a, s'_ia) + gamma (1 - done(s'_ia))
+V(s'_ia), and its terminal states are left out of the fitted samples (their value is 0
+by definition, never looked up).  The paper's four tasks keep the expression above, so
+their numbers are unchanged bit for bit.
+
 Process noise (``System.process_noise``): the backups use the model's mean successor
 P(s, a) = ``system.successors`` (certainty equivalence: deterministic, and what a learned
 regression model of the dynamics gives), not an average over sampled successors.  Only
@@ -38,7 +44,14 @@ from ._validation import (
 )
 from .config import SAMPLE_HANDLING, ExperimentConfig, FVIConfig, TaskConfig
 from .features import Features
-from .policies import GreedyPolicy, NoiseReplay, sample_by_policy
+from .policies import (
+    GreedyPolicy,
+    NoiseReplay,
+    paper_form,
+    rollout,
+    sample_by_policy,
+    successor_rewards,
+)
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -108,6 +121,9 @@ class FittedValueIteration:
             return lambda y: P @ y
 
     def _backup(self, psi, R, Phi_next, solve):
+        if isinstance(R, _StepRewards):  # r(s, a, s'), no value after a terminal s'
+            V = np.where(R.alive, Phi_next @ psi, 0.0)
+            return solve(np.max(R.reward + self.gamma * V, axis=0))
         return solve(R + self.gamma * np.max(Phi_next @ psi, axis=0))
 
     def _converged(self, new, old):
@@ -131,16 +147,23 @@ class FittedValueIteration:
         system: System,
         states: ArrayLike,
         features: tuple[np.ndarray, np.ndarray] | None = None,
+        rewards: object = None,
     ) -> FittedValueIteration:
         """Run Algorithm 1 on ``states`` (m, d) of ``system``; returns self.
 
         ``features``, optional: (Phi (m, p), Phi_next (A, m, p)) of these states and their
-        successors when the caller has them already (Algorithm 4's first round does).
+        successors when the caller has them already (Algorithm 4's first round does), with
+        ``rewards`` their backup rewards (Algorithm 4's ``prior_rewards_``; needed with
+        ``features`` on a task with a transition reward or terminal states, which must not
+        be among ``states``).  Without ``features`` terminal states are left out.
         """
         S = as_batch("states", states, system.state_dim)
         phi = self._phi(system)
         if features is None:
-            Phi, Phi_next = phi(S), phi(system.successors(S))
+            S = _non_terminal(system, S, "states")
+            succ = system.successors(S)
+            Phi, Phi_next = phi(S), phi(succ)
+            R = _rewards(system, S, succ)
         else:
             Phi, Phi_next = features
             if (
@@ -151,7 +174,13 @@ class FittedValueIteration:
                     f"features: expected shapes ({S.shape[0]}, {phi.n_features}) "
                     f"and ({system.n_actions}, {S.shape[0]}, {phi.n_features})"
                 )
-        R, solve = system.reward(S), self._solver(Phi)
+            if rewards is None and not paper_form(system):
+                raise ValueError(
+                    f"rewards: {system.kind} has a transition reward or terminal states; "
+                    f"pass the rewards that go with the features"
+                )
+            R = system.reward(S) if rewards is None else rewards
+        solve = self._solver(Phi)
         deltas = []
         t0 = time.perf_counter()
         psi, converged = self._iterate(np.zeros(phi.n_features), R, Phi_next, solve, deltas)
@@ -169,7 +198,7 @@ class FittedValueIteration:
     def policy_(self) -> GreedyPolicy:
         """The greedy policy pi = argmax_a Psi^T Phi(P(s, a)) of the fitted Psi."""
         check_fitted(self, "psi_", type(self).__name__)
-        return GreedyPolicy(self.system_, self.phi_, self.psi_)
+        return GreedyPolicy(self.system_, self.phi_, self.psi_, self.gamma)
 
     def value(self, states: ArrayLike) -> np.ndarray:
         """V(s) = Psi^T Phi(s) for states (n, d): (n,)."""
@@ -313,9 +342,15 @@ class FittedValueIterationTransfer(FittedValueIteration):
                 starts = system.sample_states(rng, -(-S.shape[0] // self.rollout_length))
             f = S.shape[0]
         self.prior_seconds_ = clock.elapsed()
-        Phi, Phi_next = phi(S), phi(system.successors(S))
-        R = system.reward(S)
+        if paper_form(system):
+            Phi, Phi_next = phi(S), phi(system.successors(S))
+            R = system.reward(S)
+        else:
+            S = _non_terminal(system, S, "the prior's samples")
+            succ = system.successors(S)
+            Phi, Phi_next, R = phi(S), phi(succ), _rewards(system, S, succ)
         self.prior_samples_, self.prior_features_ = S, (Phi, Phi_next)
+        self.prior_rewards_ = R
         psi = np.zeros(phi.n_features)
         deltas, history, outer = [], [], 0
         seen, cycle = {_key(S): (1, S)}, 0  # replace: sample set -> (round that used it, S)
@@ -338,8 +373,10 @@ class FittedValueIterationTransfer(FittedValueIteration):
             }
             if monitor is not None:
                 with clock.paused():
-                    reward, actions = monitor(GreedyPolicy(system, phi, psi))
-                changed = 1.0 if last_actions is None else float(np.mean(actions != last_actions))
+                    reward, actions = monitor(GreedyPolicy(system, phi, psi, self.gamma))
+                changed = (
+                    1.0 if last_actions is None else float(np.mean(_differ(actions, last_actions)))
+                )
                 entry.update(monitor_reward=reward, changed_share=changed)
                 quiet = last_actions is not None and (
                     (self.policy_tol is not None and changed <= self.policy_tol)
@@ -361,7 +398,7 @@ class FittedValueIterationTransfer(FittedValueIteration):
                 reason = "max_outer"
             if reason:
                 break
-            S_new, Phi_next_new, Phi_new = self._greedy_samples(system, phi, psi, starts, f)
+            S_new, Phi_next_new, Phi_new, R_new = self._greedy_samples(system, phi, psi, starts, f)
             # the same samples again are a fixed point only if this round's fit converged:
             # otherwise the next round continues the backups on them
             if known is not None:
@@ -374,7 +411,10 @@ class FittedValueIterationTransfer(FittedValueIteration):
                 S = np.concatenate([S, S_new[fresh]])
                 Phi = np.concatenate([Phi, Phi_new[fresh]])
                 Phi_next = np.concatenate([Phi_next, Phi_next_new[:, fresh]], axis=1)
-                R = np.concatenate([R, system.reward(S_new[fresh])])
+                if R_new is None:  # the paper's form: R(s) of the fresh states
+                    R = np.concatenate([R, system.reward(S_new[fresh])])
+                else:
+                    R = R.join(R_new.take(fresh))
                 solve = None
                 continue
             key = _key(S_new)
@@ -384,7 +424,8 @@ class FittedValueIterationTransfer(FittedValueIteration):
                 cycle = outer + 1 - seen[key][0]
                 reason = "fixed_point" if cycle == 1 else "cycle"
                 break
-            S, Phi, Phi_next, R = S_new, Phi_new, Phi_next_new, system.reward(S_new)
+            R = system.reward(S_new) if R_new is None else R_new
+            S, Phi, Phi_next = S_new, Phi_new, Phi_next_new
             solve = None
             seen[key] = (outer + 1, S)
         self.n_outer_ = outer
@@ -407,11 +448,14 @@ class FittedValueIterationTransfer(FittedValueIteration):
 
     def _greedy_samples(self, system, phi, psi, starts, f):
         """f states visited by the greedy policy of psi, with Phi of them and of all their
-        successors: S (f, d), Phi_next (A, f, p), Phi (f, p).
+        successors and their backup rewards: S (f, d), Phi_next (A, f, p), Phi (f, p),
+        rewards (None for the paper's form: R(S) is computed where it is needed).
 
         The roll-out computes the successors' features to act greedily; they are what
         the next fit needs, and a visited state's features are its chosen successor's.
         """
+        if not paper_form(system):
+            return self._greedy_samples_general(system, phi, psi, starts, f)
         pol = GreedyPolicy(system, phi, psi)
         L, n, d, A = self.rollout_length, starts.shape[0], system.state_dim, system.n_actions
         p = phi.n_features
@@ -429,7 +473,63 @@ class FittedValueIterationTransfer(FittedValueIteration):
             elif t + 1 < L:
                 S[:, t + 1] = nxt
                 Phi[:, t + 1] = Phi_next[np.searchsorted(system.actions, actions), np.arange(n), t]
-        return (S.reshape(-1, d)[:f], Phi_next.reshape(A, -1, p)[:, :f], Phi.reshape(-1, p)[:f])
+        return (
+            S.reshape(-1, d)[:f],
+            Phi_next.reshape(A, -1, p)[:, :f],
+            Phi.reshape(-1, p)[:f],
+            None,
+        )
+
+    def _greedy_samples_general(self, system, phi, psi, starts, f):
+        # a roll-out that stops at terminal states, then the fit's terms of the f visited
+        # states that are not terminal (successors once more: simple, and a small cost
+        # against the backups)
+        pol = GreedyPolicy(system, phi, psi, self.gamma)
+        states, _ = rollout(system, pol, starts, self.rollout_length - 1, rng=self._noise())
+        S = states.transpose(1, 0, 2).reshape(-1, system.state_dim)[:f]
+        S = _non_terminal(system, S, "the greedy samples")
+        succ = system.successors(S)
+        return S, phi(succ), phi(S), _rewards(system, S, succ)
+
+
+class _StepRewards:
+    """The backup rewards of a task with a transition reward or terminal states:
+    r(s_i, a, s'_ia) and whether s'_ia is not terminal, both (A, m)."""
+
+    def __init__(self, reward, alive):
+        self.reward, self.alive = reward, alive
+
+    def take(self, mask):
+        return _StepRewards(self.reward[:, mask], self.alive[:, mask])
+
+    def join(self, other):
+        return _StepRewards(
+            np.concatenate([self.reward, other.reward], axis=1),
+            np.concatenate([self.alive, other.alive], axis=1),
+        )
+
+
+def _rewards(system, S, succ):
+    """The backup rewards of samples S (m, d) with successors (A, m, d): R(S) (m,) for the
+    paper's form, else a ``_StepRewards``."""
+    if paper_form(system):
+        return system.reward(S)
+    return _StepRewards(*successor_rewards(system, S, succ))
+
+
+def _non_terminal(system, S, what):
+    """The rows of S that are not terminal states (all of them for a task without)."""
+    if not getattr(system, "episodic", False):
+        return S
+    keep = ~np.asarray(system.terminal(S), dtype=bool)
+    if not keep.any():
+        raise ValueError(f"{what}: every one of the {S.shape[0]} states is terminal")
+    return S[keep]
+
+
+def _differ(a, b):
+    """Where two action arrays differ (NaN, no action after a terminal state, equals NaN)."""
+    return ~((a == b) | (np.isnan(a) & np.isnan(b)))
 
 
 class _Clock:

@@ -2,7 +2,11 @@
 
 A policy is any object with ``predict(states (n, d)) -> actions (n,)`` returning values
 from the system's action set.  ``GreedyPolicy`` is pi(s) = argmax_a Psi^T Phi(P(s, a))
-(Algorithm 4, lines 10 and 12).
+(Algorithm 4, lines 10 and 12); on a task with a transition reward r(s, a, s') or
+terminal states it is argmax_a r(s, a, s') + gamma V(s') with no value after a terminal
+s' (the paper's form is the special case where r = R(s) is the same for every action).
+A roll-out on a task with terminal states stops each start at its first terminal state:
+the state stays, no action is taken (NaN) and no reward is counted after it.
 """
 
 from __future__ import annotations
@@ -38,15 +42,51 @@ class RandomPolicy:
         return self.actions[self.rng.integers(self.actions.size, size=s.shape[0])]
 
 
-class GreedyPolicy:
-    """pi(s) = argmax_a V(P(s, a)) with V(s) = psi^T Phi(s), ties to the first action."""
+def paper_form(system: System) -> bool:
+    """Whether a task has the paper's form: a reward R(s) of the state alone and no
+    terminal states.  The algorithms then keep the paper's expressions as they were (bit
+    for bit); duck-typed systems without the attributes have it."""
+    return getattr(system, "state_reward", True) and not getattr(system, "episodic", False)
 
-    def __init__(self, system: System, features: FeatureMap, psi: ArrayLike):
+
+def successor_rewards(
+    system: System, states: np.ndarray, successors: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """r(s, a, s'_a) and whether s'_a is not terminal, for states (n, d) and their
+    successors for every action (A, n, d): two (A, n) arrays (float, bool)."""
+    A, n, d = successors.shape
+    flat = successors.reshape(A * n, d)
+    R = system.transition_reward(np.tile(states, (A, 1)), np.repeat(system.actions, n), flat)
+    if system.episodic:
+        alive = ~np.asarray(system.terminal(flat), dtype=bool)
+    else:
+        alive = np.ones(A * n, dtype=bool)
+    return np.asarray(R, dtype=np.float64).reshape(A, n), alive.reshape(A, n)
+
+
+class GreedyPolicy:
+    """pi(s) = argmax_a V(P(s, a)) with V(s) = psi^T Phi(s), ties to the first action.
+
+    ``gamma`` (the discount) is needed on a task with a transition reward or terminal
+    states, where pi(s) = argmax_a r(s, a, s') + gamma V(s'), V = 0 after a terminal s'.
+    """
+
+    def __init__(
+        self, system: System, features: FeatureMap, psi: ArrayLike, gamma: float | None = None
+    ):
         self.system = system
         self.features = features
         self.psi = np.asarray(psi, dtype=np.float64)
         if self.psi.shape != (features.n_features,):
             raise ValueError(f"psi: expected shape ({features.n_features},), got {self.psi.shape}")
+        self.gamma = None
+        if not paper_form(system):
+            if gamma is None:
+                raise ValueError(
+                    f"gamma: {system.kind} has a transition reward or terminal states; the "
+                    f"greedy policy needs the discount to weigh them against V"
+                )
+            self.gamma = float(gamma)
 
     def value(self, states: ArrayLike) -> np.ndarray:
         return self.features(states) @ self.psi
@@ -63,7 +103,11 @@ class GreedyPolicy:
         phi = self.features(succ)
         if features_out is not None:
             features_out[...] = phi
-        best = np.argmax(phi @ self.psi, axis=0)
+        values = phi @ self.psi
+        if self.gamma is not None:
+            R, alive = successor_rewards(self.system, np.asarray(states, dtype=float), succ)
+            values = R + self.gamma * np.where(alive, values, 0.0)
+        best = np.argmax(values, axis=0)
         nxt = succ[best, np.arange(succ.shape[1])]
         return self.system.actions[best], nxt, succ
 
@@ -83,7 +127,10 @@ def rollout(
     A greedy policy whose own model is ``system`` gives its chosen successor directly;
     any other policy (a greedy one planning on another model, e.g. a learned one) acts
     and ``system`` steps.  With process noise every step is sampled
-    (``system.add_noise``, one (n, k) draw of ``rng`` per step; ``rng`` is then needed).
+    (``system.add_noise``, one (k, c) draw of ``rng`` per step for the k starts still
+    going; ``rng`` is then needed).  On a task with terminal states a start ends at its
+    first terminal state: it stays there and its later actions are NaN (only the starts
+    still going are stepped).
 
     Returns
     -------
@@ -97,13 +144,27 @@ def rollout(
     actions = np.empty((steps, s.shape[0]))
     states[0] = s
     greedy = hasattr(policy, "step") and getattr(policy, "system", None) is system
-    for t in range(steps):
+
+    def act(x):
         if greedy:
-            actions[t], nxt, _ = policy.step(states[t])
+            a, nxt, _ = policy.step(x)
         else:
-            actions[t] = policy.predict(states[t])
-            nxt = system.step(states[t], actions[t])
-        states[t + 1] = system.add_noise(nxt, rng) if noisy else nxt
+            a = policy.predict(x)
+            nxt = system.step(x, a)
+        return a, (system.add_noise(nxt, rng) if noisy else nxt)
+
+    if not getattr(system, "episodic", False):
+        for t in range(steps):
+            actions[t], states[t + 1] = act(states[t])
+        return states, actions
+    going = np.flatnonzero(~system.terminal(s))
+    actions[:] = np.nan
+    for t in range(steps):
+        states[t + 1] = states[t]
+        if going.size == 0:
+            continue
+        actions[t, going], states[t + 1, going] = act(states[t, going])
+        going = going[~system.terminal(states[t + 1, going])]
     return states, actions
 
 

@@ -1,11 +1,17 @@
-"""The paper's four control tasks as deterministic, batched MDP models (Section 6).
+"""The task contract (``System``) and the paper's four control tasks (Section 6).
 
-Every system maps a batch of states (n, d) and forces (n,) to successors with a fixed
+``System`` is what every task is, in code: the paper's four below, a user's own subclass
+named by ``package.module:Class`` or an entry point, and a gymnasium environment
+(``cst_ros.core.gym_tasks``); ``cst_ros.core.tasks`` turns a ``system.kind`` into one and
+checks the contract (docs/tasks.md).
+
+Every system maps a batch of states (n, d) and actions (n,) to successors with a fixed
 control step ``dt`` [s]: the linear mass systems exactly (zero-order-hold matrix
 exponential), the pendulum and cart-pole by classical RK4 on ``substeps`` sub-steps.  The
-reward R(s) depends on the state only, as in the paper (Section 3.1).  Physical
-parameters come from ``config/*.yaml``; the defaults here are the documented choices
-(see README, "Systems").
+paper's reward R(s) depends on the state only (Section 3.1) and its tasks never end; a
+task may instead give a transition reward r(s, a, s') and absorbing terminal states.
+Physical parameters come from ``config/*.yaml``; the defaults here are the documented
+choices (see README, "Systems").
 
 State layouts (units):
 
@@ -44,13 +50,34 @@ if TYPE_CHECKING:
 
     from .inter_state_mapping import StateSpace
 
+# What evaluation reports as a task's headline ("score") metric (core/evaluation.py).
+SCORE_METRICS = ("final_reward", "mean_reward", "return")
+
 
 class System:
-    """Base class: RK4 stepping, successors for every action, sampling, description.
+    """The task contract: a batched, deterministic (mean) model with a reward.
 
-    Subclasses set ``kind``, ``state_names``, ``state_units``, ``action_name``,
-    ``action_unit`` and implement ``_derivatives(x, u)`` and ``reward(s)``.  Integration
-    works on the transposed state x (d, n), one contiguous row per variable.
+    Required of a subclass (docs/tasks.md has a worked example):
+
+    - ``state_names`` (class attribute): the d state variables, in the state's order;
+    - a constructor whose every parameter has a default of a ROS parameter type (bool,
+      int, float, str, or a non-empty list of one of them), that passes ``actions``,
+      ``dt``, ``substeps``, ``state_low``, ``state_high`` (and ``process_noise``) to
+      ``System.__init__`` and stores every other argument as an attribute of the same
+      name (``params()`` rebuilds the system from them);
+    - the dynamics: ``derivatives(x, u)`` (continuous time, integrated by RK4 over
+      ``substeps``) or ``dynamics(states, actions)`` (one control step);
+    - the reward: ``reward(states)`` (R(s), the paper's) or
+      ``transition_reward(states, actions, next_states)`` (r(s, a, s')).
+
+    Optional: ``state_units``, ``angle_names`` (wrapped to [-pi, pi) after an RK4 step,
+    seen as (cos, sin) by chi and the features), ``action_name``, ``action_unit``,
+    ``reward_text``, ``terminal(states)`` (absorbing states: no reward and no value after
+    one), ``constrain(x)`` (hard limits after every RK4 sub-step), ``joints`` and
+    ``actuated_joint`` (the sensor_msgs/JointState view), ``score_metric`` (what
+    evaluation reports first), ``max_episode_steps`` (an episodic task's evaluation
+    horizon) and ``sample_start_states(rng, n)`` (its evaluation start distribution;
+    default: uniform in the box).
     """
 
     kind = "system"
@@ -63,6 +90,8 @@ class System:
     # sensor_msgs/JointState view: (joint name, position variable, velocity variable)
     joints = ()
     actuated_joint = ""
+    score_metric = "final_reward"
+    max_episode_steps = None
 
     def __init__(
         self,
@@ -94,6 +123,16 @@ class System:
         self._noisy_cols = np.flatnonzero(self.process_noise > 0)
         self._angles = np.array([self.state_names.index(n) for n in self.angle_names], dtype=int)
 
+    @classmethod
+    def parameter_defaults(cls) -> dict[str, Any]:
+        """The constructor's parameters and their defaults: what a config's ``system``
+        section and the nodes' ``<role>.system.*`` parameters may set."""
+        return {
+            name: p.default
+            for name, p in inspect.signature(cls.__init__).parameters.items()
+            if name != "self" and p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)
+        }
+
     @property
     def state_dim(self) -> int:
         return len(self.state_names)
@@ -106,6 +145,17 @@ class System:
     def noisy(self) -> bool:
         """Whether the system has process noise (any ``process_noise`` entry > 0)."""
         return self._noisy_cols.size > 0
+
+    @property
+    def state_reward(self) -> bool:
+        """Whether the reward is R(s) of the state alone (the paper's tasks): then the
+        algorithms keep the paper's form y = R(s) + gamma max_a V(s'), bit for bit."""
+        return type(self).transition_reward is System.transition_reward
+
+    @property
+    def episodic(self) -> bool:
+        """Whether the task has terminal states (``terminal`` is overridden)."""
+        return type(self).terminal is not System.terminal
 
     def space(self, subspace: Sequence[str] = ()) -> StateSpace:
         """The StateSpace of this system with the given common-subspace variables."""
@@ -124,16 +174,25 @@ class System:
         return np.array(out, dtype=int)
 
     # -- dynamics -----------------------------------------------------------------
-    def _derivatives(self, x, u):
-        """dx/dt for transposed states x (d, n) and forces u (n,): (d, n)."""
-        raise NotImplementedError
+    def derivatives(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """dx/dt for transposed states x (d, n) (one row per variable) and actions u (n,):
+        (d, n).  The continuous-time hook, integrated by ``rk4``."""
+        raise NotImplementedError(
+            f"{type(self).__name__} implements neither derivatives nor dynamics"
+        )
 
-    def _constrain(self, x):
-        """Hook for hard limits (the cart's track) on x (d, n); after every sub-step."""
+    def constrain(self, x: np.ndarray) -> np.ndarray:
+        """Hard limits (the cart's track) on transposed states x (d, n), after every RK4
+        sub-step and after process noise; returns x (may be modified in place)."""
         return x
 
     def _wrap(self, s):
         return wrap_angles(s, self._angles)
+
+    def dynamics(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """One control step of the mean model for validated states (n, d) and actions
+        (n,): (n, d).  The discrete-time hook; by default RK4 of ``derivatives``."""
+        return self.rk4(states, actions)
 
     def step(self, states: ArrayLike, actions: ArrayLike) -> np.ndarray:
         """Successor states P(s, a): the deterministic (mean) model, without process noise
@@ -153,7 +212,7 @@ class System:
         u = np.broadcast_to(np.asarray(actions, dtype=np.float64), (s.shape[0],))
         if not np.all(np.isfinite(u)):
             raise ValueError("actions: contains NaN/inf")
-        return self._integrate(s, u)
+        return self.dynamics(s, u)
 
     def add_noise(self, successors: ArrayLike, rng: np.random.Generator | None) -> np.ndarray:
         """Mean successors P(s, a) (n, d) made samples of the real, noisy system: (n, d).
@@ -174,7 +233,7 @@ class System:
         s = as_batch("successors", successors, self.state_dim).copy()
         cols = self._noisy_cols
         s[:, cols] += rng.standard_normal((s.shape[0], cols.size)) * self.process_noise[cols]
-        x = self._constrain(np.ascontiguousarray(s.T))
+        x = self.constrain(np.ascontiguousarray(s.T))
         return self._wrap(np.ascontiguousarray(x.T))
 
     def sample_step(
@@ -186,20 +245,17 @@ class System:
         """
         return self.add_noise(self.step(states, actions), rng)
 
-    def _integrate(self, s, u):
-        return self.rk4(s, u)
-
     def rk4(self, s: ArrayLike, u: ArrayLike) -> np.ndarray:
         """Classical RK4 over ``substeps`` sub-steps of one control step: (n, d) -> (n, d)."""
         h = self.dt / self.substeps
-        f = self._derivatives
+        f = self.derivatives
         x = np.ascontiguousarray(s.T)
         for _ in range(self.substeps):
             k1 = f(x, u)
             k2 = f(x + 0.5 * h * k1, u)
             k3 = f(x + 0.5 * h * k2, u)
             k4 = f(x + h * k3, u)
-            x = self._constrain(x + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4))
+            x = self.constrain(x + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4))
         return self._wrap(np.ascontiguousarray(x.T))
 
     def successors(self, states: ArrayLike) -> np.ndarray:
@@ -208,13 +264,40 @@ class System:
         n = s.shape[0]
         tiled = np.tile(s, (self.n_actions, 1))
         u = np.repeat(self.actions, n)
-        return self._integrate(tiled, u).reshape(self.n_actions, n, self.state_dim)
+        return self.dynamics(tiled, u).reshape(self.n_actions, n, self.state_dim)
+
+    # -- reward and episode end -----------------------------------------------------
+    def reward(self, states: ArrayLike) -> np.ndarray:
+        """R(s) of states (n, d): (n,) (the paper's form; a task may instead give
+        ``transition_reward``)."""
+        raise NotImplementedError(
+            f"{type(self).__name__} implements neither reward nor transition_reward"
+        )
+
+    def transition_reward(
+        self, states: ArrayLike, actions: ArrayLike, next_states: ArrayLike
+    ) -> np.ndarray:
+        """r(s, a, s') of transitions (n, d), (n,), (n, d): (n,); by default R(s)."""
+        return self.reward(states)
+
+    def terminal(self, states: ArrayLike) -> np.ndarray:
+        """Which states (n, d) end an episode: (n,) bool.  A terminal state is absorbing:
+        no reward and no value after it.  By default none (the paper's tasks)."""
+        return np.zeros(np.shape(states)[0], dtype=bool)
+
+    def energy(self, states: ArrayLike) -> np.ndarray:
+        raise NotImplementedError
 
     # -- sampling and description -------------------------------------------------
     def sample_states(self, rng: np.random.Generator, n: int) -> np.ndarray:
         """``n`` states uniform in the box [state_low, state_high]: (n, d)."""
         n = positive_int("n", n)
         return rng.uniform(self.state_low, self.state_high, size=(n, self.state_dim))
+
+    def sample_start_states(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """``n`` start states of evaluation episodes: (n, d); by default ``sample_states``
+        (uniform in the box; a gymnasium task draws from its env's own ``reset()``)."""
+        return self.sample_states(rng, n)
 
     def sample_transitions(
         self, rng: np.random.Generator, n: int
@@ -227,27 +310,20 @@ class System:
         """
         s = self.sample_states(rng, n)
         a = self.actions[rng.integers(self.n_actions, size=s.shape[0])]
-        return s, a, self.add_noise(self._integrate(s.copy(), a), rng)
-
-    def reward(self, states: ArrayLike) -> np.ndarray:
-        raise NotImplementedError
-
-    def energy(self, states: ArrayLike) -> np.ndarray:
-        raise NotImplementedError
+        return s, a, self.add_noise(self.dynamics(s.copy(), a), rng)
 
     def params(self) -> dict[str, Any]:
         """Every constructor argument as a plain dict: ``make_system(kind, **params())``
         rebuilds the same system (task descriptions and bags carry it)."""
         out = {}
-        for name in inspect.signature(type(self).__init__).parameters:
-            if name != "self":
-                v = getattr(self, name)
-                out[name] = v.tolist() if isinstance(v, np.ndarray) else v
+        for name in type(self).parameter_defaults():
+            v = getattr(self, name)
+            out[name] = v.tolist() if isinstance(v, np.ndarray) else v
         return out
 
     def describe(self) -> dict[str, Any]:
         """A JSON-able task description (what the simulator node publishes latched)."""
-        return {
+        d = {
             "kind": self.kind,
             "state_names": list(self.state_names),
             "state_units": list(self.state_units),
@@ -264,13 +340,26 @@ class System:
             "reward": self.reward_text,
             "params": self.params(),
         }
+        # only where a task differs from the paper's form: the paper's descriptions (and
+        # the bags that hold them) stay as they were
+        if not self.state_reward:
+            d["transition_reward"] = True
+        if self.episodic:
+            d["terminal"] = True
+        if self.score_metric != System.score_metric:
+            d["score_metric"] = self.score_metric
+        if self.max_episode_steps is not None:
+            d["max_episode_steps"] = int(self.max_episode_steps)
+        if type(self).sample_start_states is not System.sample_start_states:
+            d["start_states"] = "own"
+        return d
 
 
 class LinearSystem(System):
     """A system with s' = A s + B u: stepped exactly by the zero-order-hold discretisation.
 
     ``expm([[A, B], [0, 0]] dt)`` gives (Ad, Bd) once; a step is then one matrix product,
-    exact for a force held over the control step.  ``_derivatives`` stays the reference.
+    exact for a force held over the control step.  ``derivatives`` stays the reference.
     """
 
     def _matrices(self):
@@ -284,11 +373,12 @@ class LinearSystem(System):
         E = expm(M * self.dt)
         self._Ad_T, self._Bd = E[:d, :d].T.copy(), E[:d, d].copy()
 
-    def _derivatives(self, x, u):
+    def derivatives(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         A, B = self._matrices()
         return A @ x + B[:, None] * u
 
-    def _integrate(self, s, u):
+    def dynamics(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        s, u = states, actions
         # column by column rather than a BLAS product: each row's result is then
         # independent of the batch size, so a batch answered by the simulator node is
         # bit-identical to the same rows stepped in-process
@@ -471,7 +561,7 @@ class InvertedPendulum(System):
         self.reward_scale = positive("reward_scale", reward_scale)
         self.reward_text = f"{self.reward_scale:g} cos(theta)"
 
-    def _derivatives(self, x, u):
+    def derivatives(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         ml2 = self.mass * self.length**2
         out = np.empty_like(x)
         out[0] = x[1]
@@ -530,7 +620,7 @@ class CartPole(System):
         self.reward_scale = positive("reward_scale", reward_scale)
         self.reward_text = f"{self.reward_scale:g} cos(theta)"
 
-    def _derivatives(self, x, u):
+    def derivatives(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         om = x[1]
         mt = self.cart_mass + self.pole_mass
         l, mp = self.pole_half_length, self.pole_mass
@@ -566,7 +656,7 @@ class CartPole(System):
             out[3, pinned] = 0.0
         return out
 
-    def _constrain(self, x):
+    def constrain(self, x: np.ndarray) -> np.ndarray:
         lim = self.x_limit
         out = np.abs(x[2]) > lim
         if out.any():
@@ -591,14 +681,5 @@ class CartPole(System):
         )
 
 
+# The built-in kinds (cst_ros.core.tasks resolves every other ``system.kind``).
 SYSTEMS = {cls.kind: cls for cls in (SingleMass, DoubleMass, InvertedPendulum, CartPole)}
-
-
-def make_system(kind: str, **params: float) -> System:
-    """Build a system by its ``kind`` name with keyword parameters (from config)."""
-    if kind not in SYSTEMS:
-        raise ValueError(f"kind: unknown system {kind!r}; expected one of {sorted(SYSTEMS)}")
-    try:
-        return SYSTEMS[kind](**params)
-    except TypeError as exc:
-        raise ValueError(f"parameters of {kind}: {exc}") from exc

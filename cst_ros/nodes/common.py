@@ -32,7 +32,8 @@ from cst_ros.core.config import (
 )
 from cst_ros.core.experiment import Setup
 from cst_ros.core.inter_state_mapping import StateSpace
-from cst_ros.core.systems import System, make_system
+from cst_ros.core.systems import System
+from cst_ros.core.tasks import is_module_kind, make_system
 from cst_ros.ros import messages
 from cst_ros.ros.params import declare_section
 from cst_ros.ros.throttle import ThrottledLog
@@ -93,6 +94,35 @@ def declare_experiment(
     for role, cls in TASK_CONFIGS.items():
         parts.setdefault(role, cls(system=None))
     return dataclasses.replace(top, **parts), run_id
+
+
+def declare_allowed_kinds(node: Node) -> tuple[str, ...]:
+    """Declare ``<role>.system.kind`` for both tasks (where not declared yet, as the
+    simulator does for its own) and return the ``package.module:Class`` kinds among them:
+    the only such kinds a task description on a topic may name here
+    (``messages.parse_description``; a node never imports a module because a message
+    named it)."""
+    from rcl_interfaces.msg import ParameterDescriptor
+
+    kinds = []
+    for role, cls in TASK_CONFIGS.items():
+        name = f"{role}.system.kind"
+        if not node.has_parameter(name):
+            node.declare_parameter(
+                name,
+                cls().system["kind"],
+                ParameterDescriptor(
+                    name=name,
+                    description=(
+                        f"the {role} system kind; a task description may name a "
+                        f"package.module:Class kind only if it is this one (built-in, "
+                        f"gymnasium and installed entry-point kinds always)"
+                    ),
+                    read_only=True,
+                ),
+            )
+        kinds.append(node.get_parameter(name).value)
+    return tuple(k for k in kinds if is_module_kind(k))
 
 
 def introspect(node: Node, service: Any) -> Any:
@@ -273,17 +303,31 @@ def guarded(node: Node, what: str, callback: Callable[[Any], None]) -> Callable[
 
 
 class RemoteSystem(System):
-    """A core System whose dynamics and reward are the simulator node's model RPC.
+    """A core System whose dynamics are the simulator node's model RPC.
 
     ``client`` is a ``cst_ros.ros.rpc.ArrayRpcClient`` on the simulator's
-    ``model/request`` -> ``model/reply``: rows [s, a] -> [s', R(s)].
+    ``model/request`` -> ``model/reply``: rows [s, a] -> [s', r(s, a, s')].  For the
+    paper's tasks the reward R(s) comes from the RPC too.  What a task has beyond the
+    paper's form — process noise, a transition reward r(s, a, s') of the actual s',
+    terminal states, its own start distribution — comes from a local system of the
+    description's kind and parameters, built as the library builds it (``allow``: the
+    ``package.module:Class`` kinds this node's own parameters name), so that roll-outs
+    through this system match the library's bit for bit.
     """
 
-    def __init__(self, description: Mapping, client: Any, timeout: float = RPC_TIMEOUT):
+    def __init__(
+        self,
+        description: Mapping,
+        client: Any,
+        timeout: float = RPC_TIMEOUT,
+        allow: tuple[str, ...] = (),
+    ):
         self.kind = description["kind"]
         self.state_names = tuple(description["state_names"])
         self.state_units = tuple(description.get("state_units", ()))
         self.angle_names = tuple(description["angle_names"])
+        self.score_metric = description.get("score_metric", System.score_metric)
+        self.max_episode_steps = description.get("max_episode_steps")
         self.description = description
         super().__init__(
             description["actions"],
@@ -296,27 +340,63 @@ class RemoteSystem(System):
             (description.get("params") or {}).get("process_noise"),
         )
         self.client, self.timeout = client, timeout
-        # the noise, and the hard limits applied after it (the cart's track), are the
-        # simulator's system's: a local one of the same kind and parameters samples them
-        self.noise_model = None
-        if self.noisy:
-            self.noise_model = make_system(description["kind"], **description["params"])
+        self._transition_reward = bool(description.get("transition_reward", False))
+        self._terminal = bool(description.get("terminal", False))
+        self._own_starts = description.get("start_states") == "own"
+        # the noise (and the hard limits applied after it, the cart's track), the
+        # transition reward, the terminal test and the start distribution are the
+        # simulator's system's: a local one of the same kind and parameters gives them
+        self.local = None
+        if self.noisy or self._transition_reward or self._terminal or self._own_starts:
+            self.local = make_system(
+                description["kind"], allow_modules=allow, **description["params"]
+            )
+
+    @property
+    def state_reward(self) -> bool:
+        return not self._transition_reward
+
+    @property
+    def episodic(self) -> bool:
+        return self._terminal
 
     def add_noise(self, successors: ArrayLike, rng: np.random.Generator | None) -> np.ndarray:
         """Samples of the real system around mean successors (n, d): the simulator's noise
         and limits, drawn here from ``rng`` exactly as the library does."""
-        if self.noise_model is None:
+        if not self.noisy:
             return super().add_noise(successors, rng)
-        return self.noise_model.add_noise(successors, rng)
+        return self.local.add_noise(successors, rng)
+
+    def transition_reward(
+        self, states: ArrayLike, actions: ArrayLike, next_states: ArrayLike
+    ) -> np.ndarray:
+        """r(s, a, s') of the task (the local system's); R(s) over the RPC for the paper's."""
+        if not self._transition_reward:
+            return self.reward(states)
+        return self.local.transition_reward(states, actions, next_states)
+
+    def terminal(self, states: ArrayLike) -> np.ndarray:
+        """The task's terminal test (the local system's); none for the paper's tasks."""
+        if not self._terminal:
+            return super().terminal(states)
+        return self.local.terminal(states)
+
+    def sample_start_states(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """The task's evaluation start states (its own distribution, or the box's)."""
+        if not self._own_starts:
+            return super().sample_start_states(rng, n)
+        return self.local.sample_start_states(rng, n)
 
     def _model(self, s, u):
         out = self.client.query(messages.encode_model_request(s, u), timeout=self.timeout)
         return messages.decode_model_reply(out)
 
-    def _integrate(self, s, u):
-        return self._wrap(np.array(self._model(s, u)[0]))
+    def dynamics(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        return self._wrap(np.array(self._model(states, actions)[0]))
 
     def reward(self, states: ArrayLike) -> np.ndarray:
+        if self._transition_reward:
+            raise ValueError(f"{self.kind}: the reward is r(s, a, s'), not R(s) of a state alone")
         s = np.asarray(states, dtype=np.float64)
         # R depends on the state only; the action must still be one of A, which the
         # model RPC insists on (the cart-pole's A = {-10, 10} has no 0)

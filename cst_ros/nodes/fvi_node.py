@@ -36,6 +36,7 @@ from cst_ros.nodes.common import (
     RemotePolicy,
     RemoteSystem,
     TransitionBuffer,
+    declare_allowed_kinds,
     declare_experiment,
     guarded,
     introspect,
@@ -89,6 +90,7 @@ class FviNode(Node):
         tasks[self.role] = tasks.get(self.role, ()) + ("subspace", "features")
         sections = ("fvi", "evaluation") + (("guard",) if self.mode == "transfer" else ())
         self.config, self.run_id = declare_experiment(self, sections, tasks)
+        self.allowed_kinds = declare_allowed_kinds(self)
         self.desc = None
         self.pi_tr_ready = False
         self.thread = None
@@ -134,7 +136,7 @@ class FviNode(Node):
         self.get_logger().info(f"mode {self.mode}: waiting for the {waiting}")
 
     def _on_desc(self, msg):
-        desc = parse_description(msg.data, self.role)
+        desc = parse_description(msg.data, self.role, self.allowed_kinds)
         for key in ("subspace", "features"):
             mine = getattr(getattr(self.config, self.role), key)
             mine = list(mine) if isinstance(mine, tuple) else mine
@@ -240,7 +242,7 @@ class FviNode(Node):
         return cb
 
     def _run(self):
-        system = RemoteSystem(self.desc, self.model)
+        system = RemoteSystem(self.desc, self.model, allow=self.allowed_kinds)
         seed, n = self.config.seed, self.config.samples
         t0 = time.perf_counter()
         if self.mode == "source":
@@ -251,6 +253,9 @@ class FviNode(Node):
             result = {
                 "source_final_reward": ev["final_reward"],
                 "source_mean_reward": ev["mean_reward"],
+                "source_return": ev["return"],
+                "source_score": ev["score"],
+                "source_score_metric": system.score_metric,
                 "source_iterations": fvi.n_outer_,
                 "source_backups": fvi.n_iter_,
                 "source_converged": fvi.converged_,
@@ -308,10 +313,12 @@ class FviNode(Node):
             wall_seconds=time.perf_counter() - t0,
         )
         self.result_pub.publish(wire.encode_json(result))
-        key = "source_final_reward" if self.mode == "source" else "alg4_final_reward"
+        metric = system.score_metric
+        key = "source_score" if self.mode == "source" else f"alg4_{metric}"
         self.get_logger().info(
-            f"{self.mode} done in {result['wall_seconds']:.2f} s: final-state "
-            f"reward {result[key]:.3f}"
+            f"{self.mode} done in {result['wall_seconds']:.2f} s: "
+            f"{'final-state reward' if metric == 'final_reward' else metric.replace('_', ' ')} "
+            f"{result[key]:.3f}"
         )
 
     def destroy_node(self) -> None:

@@ -27,6 +27,7 @@ from cst_ros.core.inter_state_mapping import StateSpace
 from cst_ros.nodes.common import (
     Diagnostics,
     TransitionBuffer,
+    declare_allowed_kinds,
     declare_experiment,
     guarded,
     introspect,
@@ -67,6 +68,7 @@ class MapperNode(Node):
     def __init__(self):
         super().__init__("mapper")
         self.config, self.run_id = declare_experiment(self, ("mapping",))
+        self.allowed_kinds = declare_allowed_kinds(self)
         self.options = declare_section(self, MapperOptions)
         self.need = {
             "source": self.options.n_source or self.config.samples,
@@ -101,7 +103,7 @@ class MapperNode(Node):
         )
 
     def _on_desc(self, role, msg):
-        desc = parse_description(msg.data, role)
+        desc = parse_description(msg.data, role, self.allowed_kinds)
         with self.lock:
             old = self.desc[role]
             if old is not None:

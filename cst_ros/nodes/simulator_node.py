@@ -8,7 +8,8 @@ Publishes (relative names, so run it in a namespace such as /source or /target):
 Subscribes:
   commands          std_msgs/Float64MultiArray, data = [force]: the live system's input
 Serves:
-  model/request -> model/reply   rows [s, a] -> [s', R(s)] (cst_ros.ros.rpc layout)
+  model/request -> model/reply   rows [s, a] -> [s', r(s, a, s')] (cst_ros.ros.rpc layout;
+                                 r = R(s) for the paper's tasks)
   ~/reset                        std_srvs/Trigger: new random live state
   ~/publish_transitions          std_srvs/Trigger: publish the transition set again
 """
@@ -23,7 +24,7 @@ from rclpy.node import Node
 
 from cst_ros.core import experiment
 from cst_ros.core.config import Section, setting
-from cst_ros.core.systems import make_system
+from cst_ros.core.tasks import make_system
 from cst_ros.nodes.common import (
     TASK_CONFIGS,
     declare_experiment,
@@ -126,7 +127,8 @@ class SimulatorNode(Node):
         )
 
         self.live_rng = np.random.default_rng(self.config.seed)  # resets are reproducible
-        self.state = self.system.sample_states(self.live_rng, 1)
+        self.state = self.system.sample_start_states(self.live_rng, 1)
+        self._ended = False  # the live system reached a terminal state (it stays there)
         self.command = 0.0
         # 100 (20 s at 5 Hz), not 10: while RPC batches flood the recorder a lost sample is
         # repaired only after a heartbeat; a keep-last 10 writer had replaced it by then
@@ -202,14 +204,22 @@ class SimulatorNode(Node):
         s, a = wire.decode_model_request(
             batch, {"state_names": self.system.state_names, "actions": self.system.actions}
         )
-        return wire.encode_model_reply(self.system.step(s, a), self.system.reward(s))
+        successors = self.system.step(s, a)
+        return wire.encode_model_reply(successors, self.system.transition_reward(s, a, successors))
 
     # -- live system (ros2_control conventions) ------------------------------------------
     def _on_command(self, msg):
         self.command = wire.decode_command(msg, self.system.actions)
 
     def _live_step(self):
+        if self._ended:
+            return  # a terminal state is absorbing: ~/reset starts a new episode
         self.state = self.system.sample_step(self.state, self.command, self.live_rng)
+        if self.system.episodic and self.system.terminal(self.state)[0]:
+            self._ended = True
+            self.get_logger().info(
+                "the live system reached a terminal state; it stays there until ~/reset"
+            )
         sysm = self.system
         names = [j[0] for j in sysm.joints]
         pos = [self.state[0, sysm.state_names.index(j[1])] for j in sysm.joints]
@@ -219,8 +229,9 @@ class SimulatorNode(Node):
         self.js_pub.publish(wire.encode_joint_state(names, pos, vel, eff, stamp))
 
     def _reset(self, _req, resp):
-        self.state = self.system.sample_states(self.live_rng, 1)
+        self.state = self.system.sample_start_states(self.live_rng, 1)
         self.command = 0.0
+        self._ended = False
         resp.success, resp.message = (
             True,
             f"state reset to {np.asarray(self.state, dtype=float).ravel().tolist()}",

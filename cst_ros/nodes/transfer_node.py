@@ -29,6 +29,7 @@ from cst_ros.core.policies import GreedyPolicy
 from cst_ros.nodes.common import (
     Diagnostics,
     RemoteSystem,
+    declare_allowed_kinds,
     declare_experiment,
     guarded,
     introspect,
@@ -96,6 +97,7 @@ class TransferNode(Node):
     def __init__(self):
         super().__init__("transfer")
         self.config, self.run_id = declare_experiment(self, ("transfer", "mapping"))
+        self.allowed_kinds = declare_allowed_kinds(self)
         self.options = declare_section(self, TransferOptions)
         self.lock = threading.Lock()
         self.inputs = {"source": None, "target": None, "chi": None, "psi": None}
@@ -128,7 +130,7 @@ class TransferNode(Node):
 
     # -- inputs -----------------------------------------------------------------------
     def _on_desc(self, role, msg):
-        desc = parse_description(msg.data, role)
+        desc = parse_description(msg.data, role, self.allowed_kinds)
         old = self.inputs[role]
         if old is not None:
             if same_task(old, desc):
@@ -168,10 +170,10 @@ class TransferNode(Node):
         missing = [k for k, v in inputs.items() if v is None]
         if missing:
             raise ValueError(f"cannot build pi_tr yet: waiting for {missing}")
-        source = RemoteSystem(inputs["source"], self.models["source"])
-        target = RemoteSystem(inputs["target"], self.models["target"])
+        source = RemoteSystem(inputs["source"], self.models["source"], allow=self.allowed_kinds)
+        target = RemoteSystem(inputs["target"], self.models["target"], allow=self.allowed_kinds)
         features, psi = inputs["psi"]
-        pi1 = GreedyPolicy(source, Features.for_system(features, source), psi)
+        pi1 = GreedyPolicy(source, Features.for_system(features, source), psi, self.config.gamma)
         setup = make_setup(self.config, source=source, target=target)
         c = self.config
         self.get_logger().info(

@@ -36,7 +36,7 @@ import numpy as np
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray, String
 
-from cst_ros.core.features import FEATURE_SETS
+from cst_ros.core.features import FEATURE_SETS, is_feature_set
 from cst_ros.ros.arrays import (
     MAX_ABS,
     MAX_ABS_PSI,
@@ -83,6 +83,7 @@ __all__ = [
     "MAX_STATE_DIM",
     "MAX_ACTIONS",
     "MAX_NAME_CHARS",
+    "MAX_KIND_CHARS",
     "MAX_DT",
     "MAX_SUBSTEPS",
     "MAX_FIRST_ROW",
@@ -446,6 +447,7 @@ MAX_DESCRIPTION_CHARS = 1 << 20  # a real description is ~1 kB
 MAX_STATE_DIM = 16  # the tasks have 2-4; polynomial features grow as d^4
 MAX_ACTIONS = 64
 MAX_NAME_CHARS = 64
+MAX_KIND_CHARS = 256  # 'package.module:Class' or 'gymnasium:<env id>'
 MAX_DT = 3600.0  # s
 MAX_SUBSTEPS = 10_000
 MAX_FIRST_ROW = 10**8  # the largest n_transitions a simulator accepts
@@ -643,15 +645,22 @@ _DESCRIPTION_KEYS = (
 )
 
 
-def parse_description(text: str | String, role: str | None = None) -> dict:
+def parse_description(
+    text: str | String, role: str | None = None, allow: Sequence[str] = ()
+) -> dict:
     """The JSON task description published by a simulator, validated field by field.
 
     Every field a node uses is checked for type, length and consistency (names of
     ``angle_names`` and ``subspace`` among ``state_names``, bounds per state, distinct
-    finite actions within ``MAX_ABS``); ``role``, if given, must match. Raises
+    finite actions within ``MAX_ABS``); ``role``, if given, must match. ``kind`` must be
+    one a node may build without importing what the message names: a built-in, a
+    gymnasium kind of the table, an installed entry point, or a ``package.module:Class``
+    in ``allow`` (the node's own ``<role>.system.kind`` parameters).  Raises
     ``ValueError`` naming the field.
     """
-    from cst_ros.core.systems import SYSTEMS  # scipy: not at import time (module docstring)
+    # scipy: not at import time (module docstring)
+    from cst_ros.core.systems import SCORE_METRICS
+    from cst_ros.core.tasks import kind_allowed
 
     what = "task description"
     d = _json(text if isinstance(text, str) else text.data, what)
@@ -664,8 +673,14 @@ def parse_description(text: str | String, role: str | None = None) -> dict:
         raise ValueError(f"{what}: 'role' must be one of {list(ROLES)}, got {_short(d['role'])}")
     if role is not None and d["role"] != role:
         raise ValueError(f"{what}: 'role' is {d['role']!r} on the {role} topic")
-    if not isinstance(d["kind"], str) or d["kind"] not in SYSTEMS:
-        raise ValueError(f"{what}: 'kind' must be one of {list(SYSTEMS)}, got {_short(d['kind'])}")
+    if not isinstance(d["kind"], str) or len(d["kind"]) > MAX_KIND_CHARS:
+        raise ValueError(
+            f"{what}: 'kind' must be a string of at most {MAX_KIND_CHARS} characters, "
+            f"got {_short(d['kind'])}"
+        )
+    problem = kind_allowed(d["kind"], allow)
+    if problem:
+        raise ValueError(f"{what}: 'kind': {problem}")
     names = _names(d, "state_names", what)
     if "state_units" in d:
         v = d["state_units"]
@@ -701,31 +716,59 @@ def parse_description(text: str | String, role: str | None = None) -> dict:
     high = _numbers(d, "state_high", what, length=len(names))
     if any(h <= lo for lo, h in zip(low, high)):
         raise ValueError(f"{what}: every 'state_high' entry must exceed 'state_low'")
-    if not isinstance(d["features"], str) or d["features"] not in FEATURE_SETS:
+    if not isinstance(d["features"], str) or not is_feature_set(d["features"]):
         raise ValueError(
-            f"{what}: 'features' must be one of {list(FEATURE_SETS)}, got {_short(d['features'])}"
+            f"{what}: 'features' must be one of {list(FEATURE_SETS)} or a grid name "
+            f"hat<k> / rbf<k>, got {_short(d['features'])}"
+        )
+    for key in ("transition_reward", "terminal"):
+        if not isinstance(d.get(key, False), bool):
+            raise ValueError(f"{what}: '{key}' must be true or false, got {_short(d[key])}")
+    if d.get("score_metric", SCORE_METRICS[0]) not in SCORE_METRICS:
+        raise ValueError(
+            f"{what}: 'score_metric' must be one of {list(SCORE_METRICS)}, "
+            f"got {_short(d['score_metric'])}"
+        )
+    steps = d.get("max_episode_steps", 1)
+    if not isinstance(steps, int) or isinstance(steps, bool) or not 1 <= steps <= MAX_FIRST_ROW:
+        raise ValueError(
+            f"{what}: 'max_episode_steps' must be an integer in [1, {MAX_FIRST_ROW}], "
+            f"got {_short(steps)}"
+        )
+    if d.get("start_states", "box") not in ("box", "own"):
+        raise ValueError(
+            f"{what}: 'start_states' must be 'box' or 'own', got {_short(d['start_states'])}"
         )
     for key in ("seed", "samples", "transitions"):
         v = d.get(key, 0)
         if not isinstance(v, int) or isinstance(v, bool) or v < 0:
             raise ValueError(f"{what}: '{key}' must be a non-negative integer, got {_short(v)}")
-    _check_params(d, what, SYSTEMS)
+    _check_params(d, what, allow)
     return d
 
 
-def _check_params(d: dict, what: str, systems: Mapping) -> None:
-    """``params`` (optional): the system's constructor parameters, an object.  With them
-    the nodes rebuild the system to sample its process noise, so they must build one."""
-    if "params" not in d:
-        return
-    params = d["params"]
+def _check_params(d: dict, what: str, allow: Sequence[str]) -> None:
+    """``params``: the system's constructor parameters, an object (optional for the
+    paper's tasks).  With them the nodes rebuild the system where its own parts are
+    needed (process noise, a transition reward, terminal states, its own start states),
+    so then they must build one."""
+    params = d.get("params", {})
     if not isinstance(params, dict):
         raise ValueError(f"{what}: 'params' must be a JSON object, got {_short(params)}")
-    if "process_noise" in params:
-        try:
-            systems[d["kind"]](**params)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"{what}: 'params' do not build a {d['kind']}: {exc}") from None
+    own = (
+        d.get("transition_reward")
+        or d.get("terminal")
+        or d.get("start_states") == "own"
+        or "process_noise" in params
+    )
+    if not own:
+        return
+    from cst_ros.core.tasks import make_system
+
+    try:
+        make_system(d["kind"], allow_modules=allow, **params)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{what}: 'params' do not build a {d['kind']}: {exc}") from None
 
 
 def same_task(a: Mapping, b: Mapping) -> bool:
@@ -893,8 +936,11 @@ def decode_psi(msg: Float64MultiArray, *, validate: bool = True) -> tuple[str | 
     features = tag_value(msg_tags(msg), "features")
     if not validate:
         return features, msg_to_batch(msg, check_finite=False, allow_empty=True)[0].copy()
-    if features not in FEATURE_SETS:
-        raise ValueError(f"expected a 'features:<kind>' tag with kind in {list(FEATURE_SETS)}")
+    if not is_feature_set(features):
+        raise ValueError(
+            f"expected a 'features:<kind>' tag with kind in {list(FEATURE_SETS)} or a grid "
+            f"name hat<k> / rbf<k>"
+        )
     return features, msg_to_batch(msg, rows=1, max_abs=MAX_ABS_PSI)[0].copy()
 
 

@@ -35,7 +35,6 @@ from cst_ros.core.config import (  # noqa: F401 - load_param_file: the one YAML 
     describe,
     load_param_file,
     parameter_fields,
-    system_defaults,
     value_kind,
 )
 
@@ -124,24 +123,36 @@ def declare_section(
 
 
 def declare_system(node: Node, prefix: str, default_kind: str) -> dict:
-    """Declare a task's system read-only: ``<prefix>kind`` (one of the core's SYSTEMS) and
+    """Declare a task's system read-only: ``<prefix>kind`` (any kind of
+    ``cst_ros.core.tasks``: built-in, ``gymnasium:<env id>``, an entry point, or
+    ``package.module:Class`` — this node's own parameter, so it may be imported) and
     ``<prefix><arg>`` for every constructor parameter of that kind (its defaults fix the
-    types); return ``{"kind": kind, arg: value, ...}``."""
+    types; a gymnasium kind's ``env_kwargs.<name>`` each); return
+    ``{"kind": kind, arg: value, ...}`` (``env_kwargs`` nested)."""
     from rcl_interfaces.msg import ParameterDescriptor
 
-    from cst_ros.core.systems import SYSTEMS
+    from cst_ros.core.config import flatten, unflatten
+    from cst_ros.core.tasks import known_kinds, system_defaults
 
     name = prefix + "kind"
-    meta = {"choices": tuple(SYSTEMS)}
     desc = ParameterDescriptor(
-        name=name, description=f"system kind (one of: {', '.join(SYSTEMS)})", read_only=True
+        name=name,
+        description=(
+            f"system kind: one of {', '.join(known_kinds())}, or package.module:Class "
+            f"(a cst_ros.core.systems.System subclass; docs/tasks.md)"
+        ),
+        read_only=True,
     )
     kind = _declare(node, name, default_kind, desc)
-    problem = check_value(name, kind, meta, default_kind)
+    problem = check_value(name, kind, {}, default_kind)
     if problem:
         raise ValueError(f"invalid start-up value: {problem}")
-    values = {"kind": kind}
-    for arg, default in system_defaults(kind).items():
+    try:
+        defaults = flatten(system_defaults(kind))
+    except ValueError as exc:
+        raise ValueError(f"invalid start-up value: parameter '{name}': {exc}") from None
+    values = {}
+    for arg, default in defaults.items():
         name = prefix + arg
         desc = ParameterDescriptor(
             name=name, description=f"{kind} parameter {arg}", read_only=True
@@ -150,7 +161,7 @@ def declare_system(node: Node, prefix: str, default_kind: str) -> dict:
         problem = check_value(name, values[arg], {}, default)
         if problem:
             raise ValueError(f"invalid start-up value: {problem}")
-    return values
+    return {"kind": kind, **unflatten(values)}
 
 
 def _guard(node: Node, new: dict) -> None:

@@ -1,0 +1,258 @@
+"""What a ``system.kind`` names, and the check that it meets the task contract.
+
+A kind is one of
+
+- a built-in name (``single_mass``, ``double_mass``, ``inverted_pendulum``, ``cartpole``);
+- ``gymnasium:<env id>``, a gymnasium environment with a table entry
+  (``cst_ros.core.gym_tasks``: the classic-control five);
+- a name registered under the entry-point group ``cst_ros.systems`` by an installed
+  package (``[project.entry-points."cst_ros.systems"] my_task = "pkg.mod:Class"``);
+- ``package.module:Class``, a ``System`` subclass, imported only where the caller allows
+  it (``allow_modules``): a configuration the user wrote does, a task description that
+  arrived on a topic does not, unless the node's own parameters name that very kind.
+
+Every kind is checked against the contract once, when it is first resolved
+(``check_task_class``): one ``ValueError`` that names every part that is missing or wrong.
+The contract is ``cst_ros.core.systems.System``; docs/tasks.md explains it with an example.
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+import re
+from collections.abc import Collection, Mapping
+from importlib import metadata
+from typing import Any
+
+import numpy as np
+
+from . import gym_tasks
+from .systems import SCORE_METRICS, SYSTEMS, System
+
+ENTRY_POINT_GROUP = "cst_ros.systems"
+_MODULE_KIND = re.compile(r"^[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*(\.[A-Za-z_]\w*)*$")
+_SCALARS = (bool, int, float, str)
+_checked: dict[str, type] = {}  # kind -> its class, once it passed the contract check
+
+
+def entry_point_kinds() -> dict[str, str]:
+    """The installed ``cst_ros.systems`` entry points: {name: "module:attribute"}."""
+    return {ep.name: ep.value for ep in metadata.entry_points(group=ENTRY_POINT_GROUP)}
+
+
+def is_module_kind(kind: str) -> bool:
+    """Whether ``kind`` has the form ``package.module:Class``."""
+    return isinstance(kind, str) and bool(_MODULE_KIND.match(kind))
+
+
+def known_kinds() -> list[str]:
+    """The kinds any caller may name: built-ins, gymnasium envs, entry points."""
+    return list(SYSTEMS) + gym_tasks.kinds() + sorted(entry_point_kinds())
+
+
+def kind_allowed(kind: object, allow: Collection[str] = ()) -> str | None:
+    """Why ``kind`` may not be resolved here, or None if it may (nothing is imported).
+
+    ``allow``: ``package.module:Class`` kinds the caller's own configuration names.
+    """
+    if not isinstance(kind, str) or not kind:
+        return f"expected a non-empty string, got {kind!r}"
+    if kind in SYSTEMS or kind in entry_point_kinds():
+        return None
+    if kind.startswith(gym_tasks.PREFIX):
+        return gym_tasks.check_kind(kind)
+    if is_module_kind(kind):
+        if kind in allow:
+            return None
+        return (
+            f"{kind!r} names a module to import, which only this process's own parameters "
+            f"may do (it is not a built-in, gymnasium or installed entry-point kind)"
+        )
+    return (
+        f"unknown system kind {kind!r}; expected one of {known_kinds()}, "
+        f"'gymnasium:<env id>' or 'package.module:Class'"
+    )
+
+
+def system_class(kind: str, allow_modules: bool | Collection[str] = True) -> type[System]:
+    """The ``System`` subclass a kind names, checked against the contract.
+
+    ``allow_modules``: True to import any ``package.module:Class`` (the caller's own
+    configuration), or the collection of such kinds that may be imported (a node: the
+    kinds its own parameters name).  Raises ValueError naming what is wrong.
+    """
+    allow = (kind,) if allow_modules is True else tuple(allow_modules or ())
+    problem = kind_allowed(kind, allow)  # before the cache: what may be named is per caller
+    if problem:
+        raise ValueError(problem)
+    if kind in _checked:
+        return _checked[kind]
+    if kind in SYSTEMS:
+        cls = SYSTEMS[kind]
+    elif kind.startswith(gym_tasks.PREFIX):
+        cls = gym_tasks.system_class(kind)
+    else:
+        target = entry_point_kinds().get(kind, kind)
+        cls = _load(kind, target)
+    check_task_class(cls, kind)
+    _checked[kind] = cls
+    return cls
+
+
+def _load(kind: str, target: str) -> Any:
+    module_name, _, attr = target.partition(":")
+    where = f"system kind {kind!r}" + (f" (entry point {target!r})" if target != kind else "")
+    try:
+        obj = importlib.import_module(module_name)
+    except Exception as exc:  # noqa: BLE001 - any failure inside the plugin is one line
+        raise ValueError(
+            f"{where}: importing {module_name} failed: {type(exc).__name__}: {exc}"
+        ) from None
+    for part in attr.split("."):
+        if not hasattr(obj, part):
+            raise ValueError(f"{where}: module {module_name} has no attribute {attr!r}")
+        obj = getattr(obj, part)
+    return obj
+
+
+def make_system(kind: str, allow_modules: bool | Collection[str] = True, **params: Any) -> System:
+    """Build a system by its ``kind`` with keyword parameters (from a config or a task
+    description's ``params``); ``allow_modules`` as in ``system_class``."""
+    cls = system_class(kind, allow_modules)
+    try:
+        system = cls(**params)
+    except TypeError as exc:
+        raise ValueError(f"parameters of {kind}: {exc}") from exc
+    if system.kind != kind:  # a plugin is known by the name it was built by (descriptions)
+        system.kind = kind
+    return system
+
+
+def system_defaults(kind: str, allow_modules: bool | Collection[str] = True) -> dict[str, Any]:
+    """The constructor parameters of a kind and their defaults (a gymnasium kind's
+    ``env_kwargs`` as a nested dict): what ``<role>.system.*`` may set."""
+    return dict(system_class(kind, allow_modules).parameter_defaults())
+
+
+def is_parameter_value(value: object) -> bool:
+    """Whether ``value`` has a ROS parameter type: bool, int, float, str or a non-empty
+    list/tuple of one of them, or (``env_kwargs``) a mapping of such values."""
+    if isinstance(value, Mapping):
+        return all(isinstance(k, str) and is_parameter_value(v) for k, v in value.items())
+    if isinstance(value, (list, tuple)):
+        return bool(value) and len({type(v) for v in value}) == 1 and type(value[0]) in _SCALARS
+    return type(value) in _SCALARS
+
+
+def check_task_class(cls: object, kind: str = "") -> None:
+    """Raise one ValueError naming every way ``cls`` breaks the task contract.
+
+    Checked: a ``System`` subclass; state names; a dynamics hook and a reward; every
+    constructor parameter with a default of a ROS parameter type; that the defaults build
+    an instance whose units, angles, joints, box and actions fit the state names, whose
+    ``params()`` rebuild it, and whose step, reward and terminal test give the right
+    shapes on two states of its box.
+    """
+    label = f"system kind {kind!r}" if kind else repr(cls)
+    if not (inspect.isclass(cls) and issubclass(cls, System)):
+        what = f"the class {cls.__name__}" if inspect.isclass(cls) else type(cls).__name__
+        raise ValueError(
+            f"{label}: is {what}, not a subclass of cst_ros.core.systems.System (docs/tasks.md)"
+        )
+    problems = _class_problems(cls)
+    if not problems:
+        problems = _instance_problems(cls)
+    if problems:
+        raise ValueError(
+            f"{label} ({cls.__module__}.{cls.__qualname__}) does not meet the task contract "
+            f"(docs/tasks.md): " + "; ".join(problems)
+        )
+
+
+def _class_problems(cls):
+    out = []
+    names = cls.state_names
+    if (
+        not isinstance(names, (tuple, list))
+        or not names
+        or not all(isinstance(n, str) and n for n in names)
+        or len(set(names)) != len(names)
+    ):
+        out.append(f"state_names: expected distinct non-empty strings, got {names!r}")
+    if cls.derivatives is System.derivatives and cls.dynamics is System.dynamics:
+        out.append("dynamics: implements neither derivatives(x, u) nor dynamics(states, actions)")
+    if cls.reward is System.reward and cls.transition_reward is System.transition_reward:
+        out.append(
+            "reward: implements neither reward(states) nor "
+            "transition_reward(states, actions, next_states)"
+        )
+    for name in ("derivatives", "dynamics", "reward", "transition_reward", "terminal"):
+        if not callable(getattr(cls, name, None)):
+            out.append(f"{name}: is not callable")
+    if cls.score_metric not in SCORE_METRICS:
+        out.append(f"score_metric: expected one of {SCORE_METRICS}, got {cls.score_metric!r}")
+    try:
+        defaults = cls.parameter_defaults()
+    except (TypeError, ValueError) as exc:
+        return out + [f"constructor: {exc}"]
+    for name, default in defaults.items():
+        if default is inspect.Parameter.empty:
+            out.append(f"constructor parameter {name!r} has no default")
+        elif not is_parameter_value(default):
+            out.append(
+                f"constructor parameter {name!r}: default {default!r} is not a ROS parameter "
+                f"type (bool, int, float, str or a non-empty list of one)"
+            )
+    return out
+
+
+def _instance_problems(cls):
+    try:
+        system = cls()
+    except Exception as exc:  # noqa: BLE001 - the plugin's own error, reported as a problem
+        return [f"the defaults do not build it: {type(exc).__name__}: {exc}"]
+    out = []
+    d = len(system.state_names)
+    for attr in ("state_units",):
+        v = getattr(system, attr)
+        if v and (len(v) != d or not all(isinstance(u, str) for u in v)):
+            out.append(f"{attr}: expected {d} strings (one per state variable), got {v!r}")
+    bad = [a for a in system.angle_names if a not in system.state_names]
+    if bad:
+        out.append(f"angle_names: {bad} are not state variables {list(system.state_names)}")
+    for joint in system.joints:
+        if len(joint) != 3 or any(v not in system.state_names for v in joint[1:]):
+            out.append(
+                f"joints: {joint!r} must be (joint name, position variable, velocity "
+                f"variable) of {list(system.state_names)}"
+            )
+    if system.joints and system.actuated_joint not in [j[0] for j in system.joints]:
+        out.append(f"actuated_joint: {system.actuated_joint!r} is not one of the joints")
+    steps = system.max_episode_steps
+    if steps is not None and (isinstance(steps, bool) or not isinstance(steps, int) or steps < 1):
+        out.append(f"max_episode_steps: expected None or an integer >= 1, got {steps!r}")
+    try:
+        system.params()
+    except AttributeError as exc:
+        out.append(
+            f"params(): {exc} (the constructor must store every argument under its own name)"
+        )
+    if out:
+        return out
+    try:
+        s = system.sample_states(np.random.default_rng(0), 2)
+        a = system.actions[:2] if system.n_actions > 1 else np.repeat(system.actions, 2)
+        nxt = system.step(s, a)
+        if np.shape(nxt) != (2, d) or not np.all(np.isfinite(nxt)):
+            out.append(f"step: expected finite successors of shape (2, {d}), got {np.shape(nxt)}")
+        else:
+            r = np.asarray(system.transition_reward(s, a, nxt))
+            if r.shape != (2,) or not np.all(np.isfinite(r)):
+                out.append(f"reward: expected 2 finite rewards for 2 states, got {r!r}")
+            t = np.asarray(system.terminal(nxt))
+            if t.shape != (2,) or t.dtype != bool:
+                out.append(f"terminal: expected a (2,) bool array for 2 states, got {t!r}")
+    except Exception as exc:  # noqa: BLE001 - the plugin's own error, reported as a problem
+        out.append(f"a step from its box failed: {type(exc).__name__}: {exc}")
+    return out
