@@ -63,7 +63,7 @@ if TYPE_CHECKING:
     from .policies import Policy
     from .systems import System
 
-STOP_REASONS = ("psi", "policy", "fixed_point", "cycle", "max_outer")
+STOP_REASONS = ("psi", "policy", "fixed_point", "cycle", "max_outer", "diverged")
 CONVERGED_REASONS = ("psi", "policy", "fixed_point")
 
 
@@ -82,6 +82,8 @@ class FittedValueIteration:
     Attributes (after ``fit``)
     --------------------------
     psi_ : (p,) fitted parameters.   n_iter_ : backups done.   converged_ : bool.
+    diverged_ : bool, the backups diverged: targets beyond 1e3 x r_max / (1 - gamma), or not
+                finite (``psi_`` is then the last one before).
     fit_seconds_ : wall time of the iterations [s].   delta_history_ : (n_iter_,) changes.
     """
 
@@ -115,16 +117,28 @@ class FittedValueIteration:
         G[np.diag_indices_from(G)] += self.ridge * Phi.shape[0]
         try:
             factor = cho_factor(G)
-            return lambda y: cho_solve(factor, Phi.T @ y)
+            # unchecked: _backup tests the fit, so a diverging run stops with its reason
+            return lambda y: cho_solve(factor, Phi.T @ y, check_finite=False)
         except np.linalg.LinAlgError:  # rank-deficient without ridge: minimum-norm fit
             P = np.linalg.pinv(Phi)
             return lambda y: P @ y
 
     def _backup(self, psi, R, Phi_next, solve):
-        if isinstance(R, _StepRewards):  # r(s, a, s'), no value after a terminal s'
-            V = np.where(R.alive, Phi_next @ psi, 0.0)
-            return solve(np.max(R.reward + self.gamma * V, axis=0))
-        return solve(R + self.gamma * np.max(Phi_next @ psi, axis=0))
+        """One backup, or None when it diverged: targets beyond any value or a non-finite fit."""
+        with np.errstate(over="ignore", invalid="ignore"):
+            if isinstance(R, _StepRewards):  # r(s, a, s'), no value after a terminal s'
+                V = np.where(R.alive, Phi_next @ psi, 0.0)
+                y = np.max(R.reward + self.gamma * V, axis=0)
+                r_max = np.max(np.abs(R.reward))
+            else:
+                y = R + self.gamma * np.max(Phi_next @ psi, axis=0)
+                r_max = np.max(np.abs(R))
+            # every policy's value lies within r_max / (1 - gamma); a fit's targets a thousand
+            # times beyond it only grow on (measured: 1e37 after 600 backups, finite)
+            if not np.max(np.abs(y)) <= 1e3 * (r_max / (1.0 - self.gamma) + 1.0):
+                return None
+            new = solve(y)
+        return new if np.all(np.isfinite(new)) else None
 
     def _converged(self, new, old):
         delta = float(np.max(np.abs(new - old)))
@@ -135,6 +149,11 @@ class FittedValueIteration:
         to ``deltas``.  Returns (psi, converged)."""
         for _ in range(self.max_iter):
             new = self._backup(psi, R, Phi_next, solve)
+            if new is None:
+                # least-squares FVI is no contraction: on some feature sets and samples the
+                # backups grow without bound; stop at the last sane Psi and say so
+                self.diverged_ = True
+                return psi, False
             delta, converged = self._converged(new, psi)
             psi = new
             deltas.append(delta)
@@ -182,6 +201,7 @@ class FittedValueIteration:
             R = system.reward(S) if rewards is None else rewards
         solve = self._solver(Phi)
         deltas = []
+        self.diverged_ = False
         t0 = time.perf_counter()
         psi, converged = self._iterate(np.zeros(phi.n_features), R, Phi_next, solve, deltas)
         self._finish(system, phi, psi, deltas, converged, time.perf_counter() - t0, S)
@@ -231,6 +251,9 @@ class FittedValueIterationTransfer(FittedValueIteration):
                      (``replace`` only; more rounds would only repeat them;
                      ``cycle_length_`` says how long);
     ``max_outer``    the cap on rounds.
+    ``diverged``     a round's backups diverged (least-squares FVI is no contraction;
+                     ``psi_`` is the last one before): more samples, other features or a
+                     smaller ``gamma`` are the usual cures.
 
     One backup per re-sample, the literal reading, makes Psi cycle with the samples on
     these tasks instead of converging (measured; see README).  On the cart-pole the greedy
@@ -357,6 +380,7 @@ class FittedValueIterationTransfer(FittedValueIteration):
         known = _RowSet(S) if self.sample_handling == "accumulate" else None
         settled, last_reward, last_actions, reason = 0, None, None, None
         solve = None  # the factorised fit of the current samples (kept while they stay)
+        self.diverged_ = False
         while True:
             outer += 1
             if solve is None:
@@ -390,7 +414,9 @@ class FittedValueIterationTransfer(FittedValueIteration):
             history.append(entry)
             if callback is not None:
                 callback(outer, len(deltas), outer_delta, psi)
-            if psi_settled:
+            if self.diverged_:
+                reason = "diverged"
+            elif psi_settled:
                 reason = "psi"
             elif settled >= self.patience:  # counts only while the policy test is on
                 reason = "policy"

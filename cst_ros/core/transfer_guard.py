@@ -30,6 +30,7 @@ import numpy as np
 from scipy import stats
 
 from ._validation import check_fitted, in_unit_interval, positive_int
+from .evaluation import step_rewards
 from .policies import NoiseReplay, rollout
 
 if TYPE_CHECKING:
@@ -89,7 +90,7 @@ class NegativeTransferGuard:
         if not isinstance(rng, np.random.Generator):
             raise ValueError(f"rng: expected a numpy Generator, got {type(rng).__name__}")
         for name, obj, attrs in (
-            ("system", system, ("sample_states", "step", "reward", "state_dim")),
+            ("system", system, ("sample_start_states", "step", "state_dim")),
             ("pi_tr", pi_tr, ("predict",)),
             ("prior", prior, ("predict",)),
         ):
@@ -97,12 +98,13 @@ class NegativeTransferGuard:
             if missing:
                 raise ValueError(f"{name}: {type(obj).__name__} has no {', '.join(missing)}")
         t0 = time.perf_counter()
-        starts = system.sample_states(rng, self.n_starts)
+        # the task's own start states (the box for the paper's systems)
+        starts = system.sample_start_states(rng, self.n_starts)
         noise = NoiseReplay(system, rng)  # both policies on the same noise (paired)
         per_start, lo, hi = [], np.inf, -np.inf
         for policy in (pi_tr, prior):
-            states, _ = rollout(system, policy, starts, self.horizon, rng=noise())
-            r = system.reward(states[1:].reshape(-1, system.state_dim)).reshape(self.horizon, -1)
+            states, actions = rollout(system, policy, starts, self.horizon, rng=noise())
+            r = step_rewards(system, states, actions)
             if not np.all(np.isfinite(r)):
                 raise ValueError("system: the roll-outs gave non-finite rewards")
             per_start.append(r.mean(axis=0))
