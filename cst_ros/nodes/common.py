@@ -392,7 +392,10 @@ class RemoteSystem(System):
         return messages.decode_model_reply(out)
 
     def dynamics(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        return self._wrap(np.array(self._model(states, actions)[0]))
+        # the simulator's successors as they are: its system wraps its angles where it
+        # does (RK4); wrapping again here changed their last bits, which a rank-deficient
+        # feature set (gymnasium:CartPole-v1 under 'angle') amplified to 1e-3 in Psi
+        return np.array(self._model(states, actions)[0])
 
     def reward(self, states: ArrayLike) -> np.ndarray:
         if self._transition_reward:
