@@ -252,7 +252,7 @@ def evaluate(
         setup.source,
         Features.for_system(desc["source"]["features"], setup.source),
         psi_src,
-        setup.config.gamma,
+        setup.gamma("source"),
     )
     pi_tr = learn_pi_tr(setup, chi, pi1, n, seed)
     check(

@@ -528,6 +528,11 @@ class SourceTaskConfig(TaskConfig):
         "replace", "pi1*'s Algorithm 4 sample handling", choices=SAMPLE_HANDLING
     )
     stop: str = setting("psi", "pi1*'s Algorithm 4 stop tests", choices=STOP_TESTS)
+    # a discount is per control step: a source task with another dt (or a longer task, as
+    # gymnasium's Pendulum-v1 is) may need its own
+    gamma: float = setting(
+        0.0, "discount of pi1*'s FVI (0: the experiment's gamma)", range=(0.0, 0.999999)
+    )
 
 
 @dataclass(frozen=True)

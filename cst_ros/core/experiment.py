@@ -137,11 +137,16 @@ class Setup:
         """The setup of ``config/<name>.yaml`` (or of a parameter file's path)."""
         return cls.from_config(ExperimentConfig.from_yaml(name_or_path))
 
+    def gamma(self, task: str) -> float:
+        """The discount of ``task``'s FVI: the experiment's, or ``source.gamma`` if set."""
+        own = getattr(getattr(self.config, task), "gamma", 0.0)
+        return own if own > 0 else self.config.gamma
+
     def fvi_kwargs(self, task: str) -> dict:
         """Algorithm 1's constructor arguments for ``task`` ('source' or 'target')."""
         c = self.config
         return dict(
-            gamma=c.gamma,
+            gamma=self.gamma(task),
             features=getattr(c, task).features,
             tol=c.fvi.tol,
             max_iter=c.fvi.max_iter,

@@ -86,7 +86,7 @@ class FviNode(Node):
         self.mode = self.options.mode
         self.role = "source" if self.mode == "source" else "target"
         # pi1*'s own Algorithm 4 options are source.* whatever the mode (as before)
-        tasks = {"source": ("fvi_samples", "sample_handling", "stop")}
+        tasks = {"source": ("fvi_samples", "sample_handling", "stop", "gamma")}
         tasks[self.role] = tasks.get(self.role, ()) + ("subspace", "features")
         sections = ("fvi", "evaluation") + (("guard",) if self.mode == "transfer" else ())
         self.config, self.run_id = declare_experiment(self, sections, tasks)
@@ -259,6 +259,7 @@ class FviNode(Node):
                 "source_iterations": fvi.n_outer_,
                 "source_backups": fvi.n_iter_,
                 "source_converged": fvi.converged_,
+                "source_stop_reason": fvi.stop_reason_,
                 "source_seconds": fvi.fit_seconds_,
             }
         else:
@@ -320,6 +321,11 @@ class FviNode(Node):
             f"{'final-state reward' if metric == 'final_reward' else metric.replace('_', ' ')} "
             f"{result[key]:.3f}"
         )
+        if result.get("source_stop_reason", result.get("alg4_stop_reason")) == "diverged":
+            self.get_logger().warning(
+                f"{self.mode}: the backups diverged (least-squares FVI is no contraction); "
+                f"Psi is the last one before: more samples, other features or a smaller gamma"
+            )
 
     def destroy_node(self) -> None:
         for c in (self.model, self.policy_client):

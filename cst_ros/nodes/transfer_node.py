@@ -96,7 +96,10 @@ class TransferOptions(Section):
 class TransferNode(Node):
     def __init__(self):
         super().__init__("transfer")
-        self.config, self.run_id = declare_experiment(self, ("transfer", "mapping"))
+        # source.gamma: pi1*'s own discount, for its greedy actions
+        self.config, self.run_id = declare_experiment(
+            self, ("transfer", "mapping"), {"source": ("gamma",)}
+        )
         self.allowed_kinds = declare_allowed_kinds(self)
         self.options = declare_section(self, TransferOptions)
         self.lock = threading.Lock()
@@ -173,8 +176,10 @@ class TransferNode(Node):
         source = RemoteSystem(inputs["source"], self.models["source"], allow=self.allowed_kinds)
         target = RemoteSystem(inputs["target"], self.models["target"], allow=self.allowed_kinds)
         features, psi = inputs["psi"]
-        pi1 = GreedyPolicy(source, Features.for_system(features, source), psi, self.config.gamma)
         setup = make_setup(self.config, source=source, target=target)
+        pi1 = GreedyPolicy(
+            source, Features.for_system(features, source), psi, setup.gamma("source")
+        )
         c = self.config
         self.get_logger().info(
             f"building pi_tr from m={c.samples} target states "
