@@ -62,7 +62,7 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
         prog="cst-ros speedup",
         description="The paper's speed-up experiment offline: Algorithm 4 from N initial "
         "points, transfer vs each baseline, rounds and seconds to a "
-        "near-optimal policy, paired geometric-mean speed-up with 95%% CI.",
+        "near-optimal policy, paired geometric-mean speed-up with 95 % CI.",
     )
     add_grid_arguments(
         p, "write the speed-ups and per-seed rows as JSON", "write reward vs seconds and vs rounds"
