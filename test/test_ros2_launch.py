@@ -21,7 +21,7 @@ import pytest
 
 pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy) is not installed")
 
-from common_helpers import pip_install_prefix  # noqa: E402
+from common_helpers import pip_install_prefix, ros2cli_venv  # noqa: E402
 
 from cst_ros.launch import GRAPH  # noqa: E402
 from cst_ros.ros.supervisor import LineBuffer, Supervisor, pick_domain_id, process_alive  # noqa: E402
@@ -34,29 +34,10 @@ RESULTS = (
 )
 
 
-def _ros2cli_venv():
-    for venv in (
-        os.environ.get("CST_ROS2CLI_VENV"),
-        os.path.join(ROOT, "..", "ros2venv"),
-        "/work/ros2venv",
-    ):
-        if (
-            venv
-            and os.path.isfile(os.path.join(venv, "env.sh"))
-            and os.access(os.path.join(venv, "bin", "ros2"), os.X_OK)
-        ):
-            return os.path.abspath(venv)
-    pytest.skip(
-        "the real ros2 CLI is not installed: run ../shared/tools/ros2cli/install VENV "
-        "and set CST_ROS2CLI_VENV=VENV (looked in $CST_ROS2CLI_VENV, ../ros2venv, "
-        "/work/ros2venv)"
-    )
-
-
 @pytest.fixture(scope="module")
 def installed(tmp_path_factory):
     """(ros2cli venv, install prefix, scratch dir) with cst_ros installed into the prefix."""
-    venv = _ros2cli_venv()
+    venv = str(ros2cli_venv())
     work = tmp_path_factory.mktemp("ros2_launch")
     src = work / "src"
     files = (

@@ -1,9 +1,9 @@
 """The package under the real ROS 2 command line: `ros2 run`, `ros2 topic echo`, `ros2 param set`.
 
-Needs the shared ros2cli venv (``/work/ros2venv`` or ``$CST_ROS2CLI_VENV``, made by
-``../shared/tools/ros2cli/install``); skipped otherwise. The package is installed with a
-plain (non-editable) ``pip install`` into a temporary prefix, which is what `ros2 run`
-finds through AMENT_PREFIX_PATH: the ament index entry and the per-node shims in
+Needs the real ROS 2 CLI's venv named by ``$CST_ROS2CLI_VENV`` (made by
+``../shared/tools/ros2cli/install``; `.ci/run` does both); skipped otherwise. The package
+is installed with a plain (non-editable) ``pip install`` into a temporary prefix, which is
+what `ros2 run` finds through AMENT_PREFIX_PATH: the ament index entry and the per-node shims in
 ``<prefix>/lib/cst_ros/`` (see setup.py). The node runs on this test run's ROS_DOMAIN_ID.
 """
 
@@ -14,17 +14,18 @@ import time
 from pathlib import Path
 
 import pytest
-from common_helpers import pip_install_prefix
+from common_helpers import pip_install_prefix, ros2cli_venv
 
 from cst_ros.ros.supervisor import LineBuffer, Supervisor
 
 REPO = Path(__file__).resolve().parents[1]
-VENV = Path(os.environ.get("CST_ROS2CLI_VENV", "/work/ros2venv"))
+VENV = Path()  # the ros2cli venv, set by _venv (a skip where there is none)
 
-pytestmark = pytest.mark.skipif(
-    not (VENV / "env.sh").is_file() or not (VENV / "bin" / "ros2").exists(),
-    reason=f"no ros2cli venv at {VENV} (set CST_ROS2CLI_VENV; ../shared/tools/ros2cli/install)",
-)
+
+@pytest.fixture(scope="module", autouse=True)
+def _venv():
+    global VENV
+    VENV = ros2cli_venv()
 
 
 def ros2_env(prefix, tmp):
