@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from .core.evaluation import METRIC_LABEL
-from .core.experiment import ARMS, speedups
+from .core.experiment import ARMS, speedups, transfer_overhead_seconds
 from .plotting import pyplot
 from .table1 import (
     ARM_STYLES,
@@ -50,6 +50,8 @@ ROW_KEYS = (
     "alg4_prior_seconds",
     "alg4_total_seconds",
     "pi_tr_seconds",
+    "guard_seconds",  # guarded arm only, as its guard_chose
+    "guard_chose",
     "near_optimal_reference",
     "alg4_monitor_rewards",
     "alg4_round_seconds",
@@ -98,10 +100,8 @@ def format_rows(rows: list[dict[str, Any]]) -> str:
 
 def _curve(row):
     """(seconds (k,), rounds (k,), rewards (k,)) of one run's greedy policy per round; the
-    transfer arm's seconds include building chi and pi_tr, as its time to near-optimal."""
-    t = np.asarray(row["alg4_round_seconds"]) + (
-        row["pi_tr_seconds"] if row["arm"] == "transfer" else 0.0
-    )
+    seconds count what its time to near-optimal counts (chi, pi_tr and the guard)."""
+    t = np.asarray(row["alg4_round_seconds"]) + transfer_overhead_seconds(row)
     return t, np.arange(1, t.size + 1), np.asarray(row["alg4_monitor_rewards"])
 
 
@@ -137,7 +137,7 @@ def plot(rows: list[dict[str, Any]], path: str | os.PathLike) -> None:
                     g[ok], med, style if axis else style[1:], label=arm, drawstyle="steps-post"
                 )
                 ax.fill_between(g[ok], lo, hi, alpha=0.2, color=line.get_color(), step="post")
-        ax_t.set_xlabel("wall seconds (transfer: incl. building chi and pi_tr)")
+        ax_t.set_xlabel("wall seconds (transfer, guarded: incl. chi, pi_tr and the guard)")
         ax_k.set_xlabel("Algorithm 4 rounds")
         for ax in (ax_t, ax_k):
             ax.set_ylabel(f"monitor {METRIC_LABEL[runs[0]['score_metric']]}")
@@ -153,7 +153,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if run is None:
         return 2
     params, seeds, rows, wall = run
-    rows = [{k: r[k] for k in ROW_KEYS} for r in rows]
+    rows = [{k: r[k] for k in ROW_KEYS if k in r} for r in rows]
     result = speedups(rows)
     print(format_rows(rows))
     print(

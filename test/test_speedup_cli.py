@@ -42,6 +42,16 @@ def test_speedup_prints_and_writes_json_and_png(tiny_config, tmp_path, capsys):
     doc = json.loads(out_json.read_text())
     assert doc["command"] == "speedup" and doc["points"] == 300
     assert len(doc["rows"]) == 3 * 4  # seeds x arms (transfer, no_transfer, uniform, guarded)
+    for r in doc["rows"]:
+        # the curve on the seconds axis counts what the arm's total seconds count: chi and
+        # pi_tr for transfer and guarded, and the guard's roll-outs for guarded
+        extra = {"transfer": r["pi_tr_seconds"], "guarded": r["pi_tr_seconds"]}.get(r["arm"], 0)
+        if r["arm"] == "guarded":
+            assert r["guard_seconds"] > 0 and r["guard_chose"] in ("transfer", "no_transfer")
+            extra += r["guard_seconds"]
+        assert r["alg4_total_seconds"] == pytest.approx(r["alg4_seconds"] + extra)
+        t = speedup._curve(r)[0]
+        assert t[-1] == pytest.approx(r["alg4_round_seconds"][-1] + extra)
     assert {(s["baseline"], s["metric"]) for s in doc["speedup"]} == {
         (b, m) for b in ("no_transfer", "uniform") for m in ("rounds", "seconds")
     }

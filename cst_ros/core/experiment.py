@@ -418,6 +418,16 @@ def run_arm(
     }
 
 
+def transfer_overhead_seconds(row: Mapping[str, Any]) -> float:
+    """Seconds an arm spends before its first Algorithm 4 round beyond its prior's
+    sampling: chi and pi_tr for the transfer and guarded arms, plus the guard's roll-outs
+    for the guarded one (the graph's fvi_transfer with guard.enabled); 0 for the others.
+    They are spent whether or not pi_tr is then used."""
+    if row["arm"] not in ("transfer", "guarded"):
+        return 0.0
+    return row.get("pi_tr_seconds", 0.0) + row.get("guard_seconds", 0.0)
+
+
 def add_near_optimal(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Fill ``alg4_rounds_to_near_optimal`` / ``alg4_seconds_to_near_optimal`` (None when
     never reached) and ``near_optimal_reference`` in the arm rows of one experiment, seed
@@ -432,11 +442,7 @@ def add_near_optimal(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         rounds, seconds = time_to_near_optimal(
             r["alg4_monitor_rewards"], r["alg4_round_seconds"], reference
         )
-        extra = 0.0
-        if r["arm"] in ("transfer", "guarded"):
-            # chi, pi_tr and the guard (guarded arm; the graph's fvi_transfer with
-            # guard.enabled) are spent whether or not pi_tr is then used
-            extra = r.get("pi_tr_seconds", 0.0) + r.get("guard_seconds", 0.0)
+        extra = transfer_overhead_seconds(r)
         r["near_optimal_reference"] = reference
         r["alg4_rounds_to_near_optimal"] = rounds
         r["alg4_seconds_to_near_optimal"] = None if seconds is None else seconds + extra
