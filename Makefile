@@ -3,7 +3,7 @@ PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: demo test table1 speedup bench clean
+.PHONY: demo test check table1 speedup bench clean
 
 $(STAMP): setup.py package.xml
 	$(PYTHON) -m venv $(VENV)
@@ -22,6 +22,14 @@ speedup: $(STAMP)
 
 test: $(STAMP)
 	$(VENV)/bin/python -m pytest -q --durations=25 test
+
+# what `make check` leaves out: the tests that start whole node graphs as processes or the
+# real ROS 2 CLI, and the Table 1 golden rows (13 s; run it after a change to core/)
+SLOW_TESTS := launch network bag_pipeline nodes node_inputs example_tasks ros2_launch \
+	ros2cli_smoke table1_golden
+
+check: $(STAMP)
+	$(VENV)/bin/python -m pytest -q $(foreach t,$(SLOW_TESTS),--ignore=test/test_$(t).py) test
 
 bench: $(STAMP)
 	# by hand: the launch soak (~7 min), the kill -9 rotation (~2 min), bench_hosts.py (root)

@@ -11,7 +11,7 @@ parameter:
                      at most one factor sin(theta) per angle (sin^2 = 1 - cos^2 would only
                      repeat a column).  Degree 4 contains the square of the pole energy,
                      (E - E_top)^2, whose shape gives an energy-pumping greedy policy
-                     (see /work/scratch/cartpole_report.md for why the cart-pole needs it).
+                     (the cart-pole swing-up needs it; docs/features.md compares the sets).
 ``squashed3``/``squashed4`` as ``angle3``/``angle4``, but every non-angle variable v enters
                      as tanh(v / scale_v).  The features are then bounded, so the greedy
                      look-ahead cannot chase the growth of a polynomial outside the sampled
