@@ -1,0 +1,87 @@
+"""Where the seconds of building chi and pi_tr (Algorithms 2 and 3) go.
+
+    python bench/bench_pi_tr.py [--points 7000] [--repeats 5]
+
+For each paper experiment this builds chi and pi_tr as `cst-ros table1` does (seed 0,
+``--points`` transitions and states) and prints the best-of-``repeats`` wall seconds,
+the part of it spent in the KD-tree's k-nearest-neighbour queries of the LWRs (timed
+inside the same builds), and the same queries again with the tree's ``workers=2``.  The
+queries are exact (k = 16 in the standardised, angle-embedded states) and their count is
+fixed by Algorithm 3: chi at the m states and at their successors under every target
+action.  Their seconds are therefore a floor of the build under scipy's cKDTree, which the
+ratio column compares against the build.
+"""
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+from cst_ros.core import experiment, lwr  # noqa: E402
+
+
+class _TimedTree:
+    """A cKDTree whose ``query`` calls are timed and remembered (for a re-run)."""
+
+    log: list = []
+
+    def __init__(self, data):
+        self._tree = cKDTree(data)
+        self.data = self._tree.data
+
+    def query(self, x, k=1, **kw):
+        t = time.perf_counter()
+        out = self._tree.query(x, k=k, **kw)
+        _TimedTree.log.append((self._tree, x, k, time.perf_counter() - t))
+        return out
+
+
+def build(setup, src_policy, n):
+    chi = experiment.learn_chi(setup, n, 0)
+    experiment.learn_pi_tr(setup, chi, src_policy, n, 0)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--points", type=int, default=7000, help="n (default 7000)")
+    parser.add_argument("--repeats", type=int, default=5, help="best of (default 5)")
+    args = parser.parse_args(argv)
+    print(f"chi + pi_tr at {args.points} points, best of {args.repeats}, seconds")
+    print(
+        f"{'experiment':<18} | {'build':>6} | {'kNN':>6} | {'share':>5} | {'kNN w2':>6} | queries"
+    )
+    for name in ("mass_spring", "pendulum_cartpole"):
+        setup = experiment.Setup.load(name)
+        src = experiment.learn_source_policy(setup, 0)
+        build(setup, src.policy_, args.points)  # warm-up
+        best, best_log = np.inf, None
+        for _ in range(args.repeats):
+            _TimedTree.log = []
+            lwr.cKDTree = _TimedTree
+            try:
+                t = time.perf_counter()
+                build(setup, src.policy_, args.points)
+                wall = time.perf_counter() - t
+            finally:
+                lwr.cKDTree = cKDTree
+            if wall < best:
+                best, best_log = wall, list(_TimedTree.log)
+        knn = sum(e[3] for e in best_log)
+        t = time.perf_counter()
+        for tree, x, k, _ in best_log:
+            tree.query(x, k=k, workers=2)
+        knn2 = time.perf_counter() - t
+        count = sum(len(e[1]) for e in best_log)
+        print(
+            f"{name:<18} | {best:6.3f} | {knn:6.3f} | {knn / best:5.0%} | {knn2:6.3f} | "
+            f"{count} (k = {best_log[0][2]})"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
