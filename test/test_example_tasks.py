@@ -126,7 +126,7 @@ def test_the_example_package_runs_through_the_node_graph(example_env, tmp_path):
 
 
 def test_a_gymnasium_kind_runs_through_the_node_graph(tmp_path):
-    # 2 rounds: each round's monitor is up to 500 steps, one model RPC each (issue 16)
+    # 2 rounds keep it short: the monitor is up to 500 env steps per start and round
     cfg = _small(
         REPO / "config" / "pendulum_gym_cartpole.yaml", tmp_path / "gym.yaml", max_outer=2
     )

@@ -252,6 +252,59 @@ def test_model_rpc_refuses_actions_outside_the_action_set(graph, u):
         assert c.query([[0.5, 0.0, 0.2, 0.0, 15.0]], timeout=20).shape == (1, 5)
 
 
+def _rollout_head(**change):
+    head = {"steps": 5, "features": "quadratic", "psi": [-1.0, 0.5, -0.2, 0.0, 0.3, 0.1, -0.4,
+            0.0, 2.0], "gamma": None, "reply": "states"}  # fmt: skip
+    head.update(change)
+    return ("rollout:" + json.dumps(head),)
+
+
+BAD_ROLLOUTS = [
+    ((), 4, "expected one 'rollout:<json>' tag, got 0"),
+    (("rollout:{not json",), 4, "is not JSON"),
+    (_rollout_head(features="cubic"), 4, "unknown feature set 'cubic'"),
+    (_rollout_head(psi=[1.0, 2.0]), 4, "psi: expected shape (9,), got (2,)"),
+    (_rollout_head(psi=[float("nan")] * 9), 4, "psi must be finite"),  # JSON NaN
+    (_rollout_head(steps=0), 4, "steps must be an integer"),
+    (_rollout_head(steps=True), 4, "steps must be an integer"),
+    (_rollout_head(gamma=1.5), 4, "gamma must be null or a number in [0, 1)"),
+    (_rollout_head(reply="everything"), 4, "reply must be 'states' or 'rewards'"),
+    (("rollout:" + json.dumps({"steps": 3}),), 4, "must be an object with steps"),
+    (_rollout_head(), 3, "expected start states of 4 columns, got 3"),
+]
+
+
+def test_the_rollout_rpc_equals_the_library_and_refuses_bad_requests(graph):
+    from cst_ros.core.evaluation import rollout_rewards
+    from cst_ros.core.features import Features
+    from cst_ros.core.policies import GreedyPolicy, rollout
+    from cst_ros.core.tasks import make_system
+
+    _, probe, _ = graph
+    desc = json.loads(real(probe, "/target/task_description").data)
+    system = make_system(desc["kind"], **desc["params"])
+    psi = np.random.default_rng(3).normal(size=9)
+    policy = GreedyPolicy(system, Features.for_system("quadratic", system), psi)
+    starts = system.sample_states(np.random.default_rng(4), 40)
+    states, actions = rollout(system, policy, starts, 7)
+    rewards, first = rollout_rewards(system, policy, starts, 7)
+    with ArrayRpcClient("/target/rollout/request", "/target/rollout/reply") as c:
+        rows = c.query(starts, 20, _rollout_head(steps=7, psi=psi.tolist()), reply_rows=None)
+        got = c.query(
+            starts, 20, _rollout_head(steps=7, psi=psi.tolist(), reply="rewards"), reply_rows=None
+        )
+        # bit for bit: the simulator runs the same core roll-out on the same system
+        assert rows.shape == (8 * 40, 6) and got.shape == (9, 40)
+        x = rows.reshape(8, 40, 6)
+        assert np.array_equal(x[:, :, :4], states) and np.array_equal(x[:7, :, 4], actions)
+        assert np.array_equal(got[2:], rewards) and np.array_equal(got[0], first)
+        for tags, width, reason in BAD_ROLLOUTS:
+            with pytest.raises(RpcError) as err:
+                c.query(np.zeros((2, width)), 20, tags, reply_rows=None)
+            assert reason in err.value.reason and "internal error" not in err.value.reason
+    assert_graph_healthy(graph)
+
+
 def test_one_param_set_gives_one_event_and_one_log_line(graph):
     _, probe, out = graph
     events = []

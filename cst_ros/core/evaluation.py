@@ -24,7 +24,7 @@ import numpy as np
 from scipy import stats
 
 from ._validation import as_batch, positive_int
-from .policies import NoiseReplay, paper_form, rollout
+from .policies import NoiseReplay, greedy_delegate, paper_form, rollout
 
 # how a score metric is named in tables and plots
 METRIC_LABEL = {
@@ -57,6 +57,27 @@ def step_rewards(system: System, states: np.ndarray, actions: np.ndarray) -> np.
     return r.reshape(H, n)
 
 
+def rollout_rewards(
+    system: System,
+    policy: Policy,
+    starts: np.ndarray,
+    steps: int,
+    rng: np.random.Generator | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The per-step rewards (steps, n) of ``policy``'s roll-out from ``starts`` (n, d)
+    and its actions at the starts (n,): ``step_rewards`` of ``policies.rollout``, what
+    evaluations and the monitor keep of a roll-out.  A system that rolls greedy policies
+    out itself (``rollout_greedy``, the graph's simulator) returns just these."""
+    starts = as_batch("starts", starts, system.state_dim)
+    delegate = greedy_delegate(system, policy, steps)
+    if delegate is not None:
+        out = delegate(policy, starts, steps, rewards=True)
+        if out is not None:
+            return out
+    states, actions = rollout(system, policy, starts, steps, rng=rng)
+    return step_rewards(system, states, actions), actions[0]
+
+
 def evaluate_policy(
     system: System,
     policy: Policy,
@@ -77,8 +98,7 @@ def evaluate_policy(
     """
     starts = as_batch("starts", starts, system.state_dim)
     horizon = positive_int("horizon", horizon)
-    states, actions = rollout(system, policy, starts, horizon, rng=rng)
-    r = step_rewards(system, states, actions)
+    r, _ = rollout_rewards(system, policy, starts, horizon, rng=rng)
     returns = r.sum(axis=0)
     out = {
         "final_reward": float(r[-1].mean()),
@@ -140,14 +160,11 @@ class Monitor:
         self._noise = NoiseReplay(system, rng)
 
     def __call__(self, policy: Policy) -> tuple[float, np.ndarray]:
-        states, actions = rollout(
+        r, first = rollout_rewards(
             self.system, policy, self.states, self.horizon, rng=self._noise()
         )
         metric = getattr(self.system, "score_metric", "final_reward")
-        if paper_form(self.system) and metric == "final_reward":
-            return float(self.system.reward(states[-1]).mean()), actions[0]
-        r = step_rewards(self.system, states, actions)
-        return float(_per_start(r, metric).mean()), actions[0]
+        return float(_per_start(r, metric).mean()), first
 
 
 NEAR_OPTIMAL_FRACTION = 0.95

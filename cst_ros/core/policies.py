@@ -18,6 +18,8 @@ import numpy as np
 from ._validation import as_batch, positive_int
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
     from numpy.typing import ArrayLike
 
     from .features import FeatureMap
@@ -115,6 +117,22 @@ class GreedyPolicy:
         return self.step(states)[0]
 
 
+def greedy_delegate(system: System, policy: Policy, steps: int) -> Callable | None:
+    """``system.rollout_greedy`` where ``system`` may roll ``policy`` out itself: a system
+    that holds its model elsewhere (the graph's simulator) rolls a greedy policy on it
+    out there, in one call, if it is noise-free (the noise is drawn by the caller)."""
+    delegate = getattr(system, "rollout_greedy", None)
+    if (
+        delegate is None
+        or steps <= 0
+        or getattr(system, "noisy", False)
+        or not hasattr(policy, "step")
+        or getattr(policy, "system", None) is not system
+    ):
+        return None
+    return delegate
+
+
 def rollout(
     system: System,
     policy: Policy,
@@ -130,7 +148,9 @@ def rollout(
     (``system.add_noise``, one (k, c) draw of ``rng`` per step for the k starts still
     going; ``rng`` is then needed).  On a task with terminal states a start ends at its
     first terminal state: it stays there and its later actions are NaN (only the starts
-    still going are stepped).
+    still going are stepped).  A noise-free system with a ``rollout_greedy(policy,
+    starts, steps)`` method may roll its own greedy policies out (the node graph's
+    simulator: one request, the same result); it returns None where it cannot.
 
     Returns
     -------
@@ -144,6 +164,11 @@ def rollout(
     actions = np.empty((steps, s.shape[0]))
     states[0] = s
     greedy = hasattr(policy, "step") and getattr(policy, "system", None) is system
+    delegate = greedy_delegate(system, policy, steps)
+    if delegate is not None:
+        out = delegate(policy, s, steps)
+        if out is not None:
+            return out
 
     def act(x):
         if greedy:

@@ -31,10 +31,12 @@ from cst_ros.core.config import (
     setting,
 )
 from cst_ros.core.experiment import Setup
+from cst_ros.core.features import Features
 from cst_ros.core.inter_state_mapping import StateSpace
 from cst_ros.core.systems import System
 from cst_ros.core.tasks import is_module_kind, make_system
 from cst_ros.ros import messages
+from cst_ros.ros.arrays import MAX_COLS, MAX_ROWS
 from cst_ros.ros.params import declare_section
 from cst_ros.ros.throttle import ThrottledLog
 
@@ -306,13 +308,17 @@ class RemoteSystem(System):
     """A core System whose dynamics are the simulator node's model RPC.
 
     ``client`` is a ``cst_ros.ros.rpc.ArrayRpcClient`` on the simulator's
-    ``model/request`` -> ``model/reply``: rows [s, a] -> [s', r(s, a, s')].  For the
-    paper's tasks the reward R(s) comes from the RPC too.  What a task has beyond the
-    paper's form — process noise, a transition reward r(s, a, s') of the actual s',
-    terminal states, its own start distribution — comes from a local system of the
-    description's kind and parameters, built as the library builds it (``allow``: the
-    ``package.module:Class`` kinds this node's own parameters name), so that roll-outs
-    through this system match the library's bit for bit.
+    ``model/request`` -> ``model/reply``: rows [s, a] -> [s', r(s, a, s')]: the dynamics.
+    The reward — R(s), or r(s, a, s') of the actual s' —, process noise, terminal states
+    and the start distribution come from a local system of the description's kind and
+    ``params`` (R(s) from the RPC where a description has no ``params``), built as the
+    library builds it (``allow``: the ``package.module:Class``
+    kinds this node's own parameters name), so that roll-outs through this system match
+    the library's bit for bit.
+
+    ``rollout_client`` (optional, on the simulator's ``rollout`` service) lets a greedy
+    policy's whole roll-out run on the simulator (``rollout_greedy``): one request
+    instead of one model query per step, the same states and actions.
     """
 
     def __init__(
@@ -321,6 +327,7 @@ class RemoteSystem(System):
         client: Any,
         timeout: float = RPC_TIMEOUT,
         allow: tuple[str, ...] = (),
+        rollout_client: Any = None,
     ):
         self.kind = description["kind"]
         self.state_names = tuple(description["state_names"])
@@ -340,16 +347,26 @@ class RemoteSystem(System):
             (description.get("params") or {}).get("process_noise"),
         )
         self.client, self.timeout = client, timeout
+        self.rollout_client = rollout_client
         self._transition_reward = bool(description.get("transition_reward", False))
         self._terminal = bool(description.get("terminal", False))
         self._own_starts = description.get("start_states") == "own"
         # the noise (and the hard limits applied after it, the cart's track), the
         # transition reward, the terminal test and the start distribution are the
         # simulator's system's: a local one of the same kind and parameters gives them
+        # the reward R(s) too where the description gives the parameters (the simulator's
+        # always do); without them R(s) is asked of the simulator, as it knows its own
+        self._local_reward = "params" in description
         self.local = None
-        if self.noisy or self._transition_reward or self._terminal or self._own_starts:
+        if (
+            self._local_reward
+            or self.noisy
+            or self._transition_reward
+            or self._terminal
+            or self._own_starts
+        ):
             self.local = make_system(
-                description["kind"], allow_modules=allow, **description["params"]
+                description["kind"], allow_modules=allow, **description.get("params", {})
             )
 
     @property
@@ -397,12 +414,42 @@ class RemoteSystem(System):
         # feature set (gymnasium:CartPole-v1 under 'angle') amplified to 1e-3 in Psi
         return np.array(self._model(states, actions)[0])
 
+    def rollout_greedy(
+        self, policy: Any, starts: np.ndarray, steps: int, rewards: bool = False
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """A greedy policy's roll-out on this system, run by the simulator (the core's
+        hook, ``policies.greedy_delegate``): ``policies.rollout``'s (states, actions), or
+        with ``rewards`` ``evaluation.rollout_rewards``' (rewards, first actions).  None
+        where it cannot be (no client, process noise — drawn here —, a feature map that
+        is not a named set, a reply too large): the core then steps it itself."""
+        n = starts.shape[0]
+        if (
+            self.rollout_client is None
+            or self.noisy
+            or not isinstance(policy.features, Features)
+            or (steps + 2) * n > MAX_ROWS
+            or (rewards and n > MAX_COLS)
+        ):
+            return None
+        rows, tags = messages.encode_rollout_request(
+            starts, steps, policy.features.kind, policy.psi, policy.gamma, rewards
+        )
+        if rewards:
+            out = self.rollout_client.query(rows, self.timeout, tags, reply_rows=steps + 2)
+            return messages.decode_rollout_rewards(out)
+        out = self.rollout_client.query(rows, self.timeout, tags, reply_rows=(steps + 1) * n)
+        return messages.decode_rollout_reply(out, n, steps)
+
     def reward(self, states: ArrayLike) -> np.ndarray:
         if self._transition_reward:
             raise ValueError(f"{self.kind}: the reward is r(s, a, s'), not R(s) of a state alone")
+        if self._local_reward:
+            # R(s) is a function of the state alone, the same code as the simulator's:
+            # asking the simulator sent every evaluated state over the wire (a bag's bulk)
+            return self.local.reward(states)
         s = np.asarray(states, dtype=np.float64)
-        # R depends on the state only; the action must still be one of A, which the
-        # model RPC insists on (the cart-pole's A = {-10, 10} has no 0)
+        # the action must still be one of A, which the model RPC insists on (the
+        # cart-pole's A = {-10, 10} has no 0)
         return np.array(self._model(s, np.full(s.shape[0], self.actions[0]))[1])
 
     def describe(self) -> dict:

@@ -50,6 +50,7 @@ from cst_ros.ros.messages import (
     PROGRESS,
     PSI,
     RESULT,
+    ROLLOUT,
     RUN,
     TASK_DESCRIPTION,
     TRANSITIONS,
@@ -103,6 +104,9 @@ class FviNode(Node):
             TASK_DESCRIPTION.profile(subscriber=True),
         )
         self.model = client(MODEL, self)
+        # a whole greedy roll-out per request: retried after 10 s, not 2, since a long one
+        # is still being computed (a retry would compute it again)
+        self.rollouts = client(ROLLOUT, self, retry=10.0)
         self.buffer = None  # model learned: the task's transitions
         if self.options.model == "learned":
             if self.mode == "source":
@@ -242,7 +246,9 @@ class FviNode(Node):
         return cb
 
     def _run(self):
-        system = RemoteSystem(self.desc, self.model, allow=self.allowed_kinds)
+        system = RemoteSystem(
+            self.desc, self.model, allow=self.allowed_kinds, rollout_client=self.rollouts
+        )
         seed, n = self.config.seed, self.config.samples
         t0 = time.perf_counter()
         if self.mode == "source":
@@ -328,7 +334,7 @@ class FviNode(Node):
             )
 
     def destroy_node(self) -> None:
-        for c in (self.model, self.policy_client):
+        for c in (self.model, self.rollouts, self.policy_client):
             if c is not None:
                 c.close()
         return super().destroy_node()

@@ -10,6 +10,9 @@ Subscribes:
 Serves:
   model/request -> model/reply   rows [s, a] -> [s', r(s, a, s')] (cst_ros.ros.rpc layout;
                                  r = R(s) for the paper's tasks)
+  rollout/request -> rollout/reply  a greedy policy's roll-out from start states, run
+                                 here where the model is (noise-free tasks; one request
+                                 instead of one model query per step)
   ~/reset                        std_srvs/Trigger: new random live state
   ~/publish_transitions          std_srvs/Trigger: publish the transition set again
 """
@@ -24,6 +27,9 @@ from rclpy.node import Node
 
 from cst_ros.core import experiment
 from cst_ros.core.config import Section, setting
+from cst_ros.core.evaluation import rollout_rewards
+from cst_ros.core.features import Features
+from cst_ros.core.policies import GreedyPolicy, rollout
 from cst_ros.core.tasks import make_system
 from cst_ros.nodes.common import (
     TASK_CONFIGS,
@@ -39,6 +45,7 @@ from cst_ros.ros.messages import (
     PUBLISH_TRANSITIONS,
     RESET,
     ROLES,
+    ROLLOUT,
     TASK_DESCRIPTION,
     TRANSITIONS,
 )
@@ -118,6 +125,8 @@ class SimulatorNode(Node):
 
         self.add_post_set_parameters_callback(self._on_params_set)
         self.model = serve(self, MODEL, self._model)
+        self._features = {}  # feature set name -> Features of this system (built once)
+        self.rollouts = serve(self, ROLLOUT, self._rollout, with_tags=True)
         introspect(self, self.create_service(RESET.msg_type, RESET.name, self._reset))
         introspect(
             self,
@@ -207,6 +216,28 @@ class SimulatorNode(Node):
         successors = self.system.step(s, a)
         return wire.encode_model_reply(successors, self.system.transition_reward(s, a, successors))
 
+    def _rollout(self, batch, tags):
+        # the greedy policy of the request's Psi, rolled out by the core exactly as the
+        # caller's library would (policies.rollout); only the noise-free model: a noisy
+        # roll-out draws from the caller's noise stream, so the caller steps it itself
+        if self.system.noisy:
+            raise ValueError(
+                "rollout: this task has process noise; its roll-outs are stepped through "
+                "model/request with the caller's noise stream"
+            )
+        starts, steps, kind, psi, gamma, rewards = wire.decode_rollout_request(
+            batch, tags, self.system.state_dim
+        )
+        phi = self._features.get(kind)
+        if phi is None:
+            phi = self._features[kind] = Features.for_system(kind, self.system)
+        policy = GreedyPolicy(self.system, phi, psi, gamma)  # checks len(psi), gamma
+        if rewards:
+            return wire.encode_rollout_rewards(
+                *rollout_rewards(self.system, policy, starts, steps)
+            )
+        return wire.encode_rollout_reply(*rollout(self.system, policy, starts, steps))
+
     # -- live system (ros2_control conventions) ------------------------------------------
     def _on_command(self, msg):
         self.command = wire.decode_command(msg, self.system.actions)
@@ -240,6 +271,7 @@ class SimulatorNode(Node):
 
     def destroy_node(self) -> None:
         self.model.destroy()
+        self.rollouts.destroy()
         return super().destroy_node()
 
 

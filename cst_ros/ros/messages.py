@@ -41,6 +41,7 @@ from cst_ros.ros.arrays import (
     MAX_ABS,
     MAX_ABS_PSI,
     MAX_COLS,
+    MAX_ROWS,
     batch_to_msg,
     joint_state_msg,
     msg_tags,
@@ -68,6 +69,7 @@ __all__ = [
     "LAUNCH_STATUS",
     "SENT",
     "MODEL",
+    "ROLLOUT",
     "CHI_RPC",
     "PI_TR_RPC",
     "SERVICES",
@@ -127,6 +129,14 @@ __all__ = [
     "decode_model_request",
     "encode_model_reply",
     "decode_model_reply",
+    "ROLLOUT_TAG",
+    "MAX_ROLLOUT_STEPS",
+    "encode_rollout_request",
+    "decode_rollout_request",
+    "encode_rollout_reply",
+    "decode_rollout_reply",
+    "encode_rollout_rewards",
+    "decode_rollout_rewards",
 ]
 
 # -- QoS ----------------------------------------------------------------------------------
@@ -334,6 +344,14 @@ MODEL = Service(
     (FVI, TRANSFER),
     ("topic_model_request.md", "topic_model_reply.md"),
 )
+ROLLOUT = Service(
+    "rollout",
+    "start states (n, d); tag 'rollout:' + JSON {steps, features, psi, gamma, reply}",
+    "reply states: rows [s_t (d), a_t, taken] for t = 0..steps; rewards: (steps + 2, n)",
+    (SIM,),
+    (FVI,),
+    ("topic_rollout_request.md", "topic_rollout_reply.md"),
+)
 CHI_RPC = Service(
     "chi",
     "target states (n, d2)",
@@ -350,7 +368,7 @@ PI_TR_RPC = Service(
     (FVI,),
     ("topic_pi_tr_request.md", "topic_pi_tr_reply.md"),
 )
-SERVICES = (MODEL, CHI_RPC, PI_TR_RPC)
+SERVICES = (MODEL, ROLLOUT, CHI_RPC, PI_TR_RPC)
 
 RESET = Topic("~/reset", TRIGGER, "service", (SIM,), (), "srv_simulator_reset.md")
 PUBLISH_TRANSITIONS = Topic(
@@ -373,6 +391,7 @@ TOPICS: tuple[Topic, ...] = (
     TASK_DESCRIPTION,
     TRANSITIONS,
     *MODEL.as_topics(),
+    *ROLLOUT.as_topics(),
     JOINT_STATES,
     COMMANDS,
     CHI,
@@ -749,17 +768,17 @@ def parse_description(
 
 def _check_params(d: dict, what: str, allow: Sequence[str]) -> None:
     """``params``: the system's constructor parameters, an object (optional for the
-    paper's tasks).  With them the nodes rebuild the system where its own parts are
-    needed (process noise, a transition reward, terminal states, its own start states),
-    so then they must build one."""
+    paper's tasks).  With them the nodes rebuild the system for its own parts (the
+    reward, process noise, terminal states, its own start states), so where they are
+    given, or such a part is needed, they must build one."""
     params = d.get("params", {})
     if not isinstance(params, dict):
         raise ValueError(f"{what}: 'params' must be a JSON object, got {_short(params)}")
     own = (
-        d.get("transition_reward")
+        "params" in d
+        or d.get("transition_reward")
         or d.get("terminal")
         or d.get("start_states") == "own"
-        or "process_noise" in params
     )
     if not own:
         return
@@ -1060,3 +1079,126 @@ def encode_model_reply(successors: np.ndarray, rewards: np.ndarray) -> np.ndarra
 def decode_model_reply(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(successors, rewards) of a model reply."""
     return rows[:, :-1], rows[:, -1]
+
+
+# -- greedy roll-outs on the simulator (Service ROLLOUT) ---------------------------------------
+ROLLOUT_TAG = "rollout:"
+MAX_ROLLOUT_STEPS = 100_000
+
+
+def encode_rollout_request(
+    starts: np.ndarray,
+    steps: int,
+    features: str,
+    psi: np.ndarray,
+    gamma: float | None,
+    rewards: bool = False,
+) -> tuple[np.ndarray, tuple[str, ...]]:
+    """(rows, tags) of a roll-out of the greedy policy of ``psi`` on ``features`` (and
+    ``gamma`` on a task with a transition reward or terminal states) from ``starts``;
+    ``rewards``: the reply is the per-step rewards and the first actions, not the states.
+    JSON's float text is the shortest that reads back to the same float: Psi arrives
+    bit for bit."""
+    head = {
+        "steps": int(steps),
+        "features": features,
+        "psi": [float(x) for x in np.asarray(psi, dtype=np.float64)],
+        "gamma": None if gamma is None else float(gamma),
+        "reply": "rewards" if rewards else "states",
+    }
+    return np.asarray(starts, dtype=np.float64), (ROLLOUT_TAG + json.dumps(head),)
+
+
+def decode_rollout_request(
+    batch: np.ndarray, tags: Sequence[str], state_dim: int
+) -> tuple[np.ndarray, int, str, np.ndarray, float | None, bool]:
+    """(starts, steps, features, psi, gamma, rewards) of a roll-out request, validated
+    (the length of psi is checked against the feature set by the caller, who builds it)."""
+    if batch.shape[1] != state_dim:
+        raise ValueError(
+            f"rollout: expected start states of {state_dim} columns, got {batch.shape[1]}"
+        )
+    heads = [t[len(ROLLOUT_TAG) :] for t in tags if t.startswith(ROLLOUT_TAG)]
+    if len(heads) != 1:
+        raise ValueError(f"rollout: expected one '{ROLLOUT_TAG}<json>' tag, got {len(heads)}")
+    try:
+        head = json.loads(heads[0])
+    except ValueError as exc:
+        raise ValueError(f"rollout: the '{ROLLOUT_TAG}' tag is not JSON: {exc}") from None
+    if not isinstance(head, dict) or set(head) != {"steps", "features", "psi", "gamma", "reply"}:
+        raise ValueError(
+            "rollout: the tag must be an object with steps, features, psi, gamma, reply"
+        )
+    if head["reply"] not in ("states", "rewards"):
+        raise ValueError(f"rollout: reply must be 'states' or 'rewards', got {head['reply']!r}")
+    steps = head["steps"]
+    if (
+        isinstance(steps, bool)
+        or not isinstance(steps, int)
+        or not 1 <= steps <= MAX_ROLLOUT_STEPS
+    ):
+        raise ValueError(f"rollout: steps must be an integer in [1, {MAX_ROLLOUT_STEPS}]")
+    if (steps + 1) * batch.shape[0] > MAX_ROWS:
+        raise ValueError(
+            f"rollout: (steps + 1) x starts = {(steps + 1) * batch.shape[0]} reply rows exceed "
+            f"{MAX_ROWS}; split the starts"
+        )
+    features = head["features"]
+    if not isinstance(features, str) or not is_feature_set(features):
+        raise ValueError(f"rollout: unknown feature set {features!r}")
+    psi = head["psi"]
+    if (
+        not isinstance(psi, list)
+        or not psi
+        or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in psi)
+    ):
+        raise ValueError("rollout: psi must be a non-empty list of numbers")
+    psi = np.asarray(psi, dtype=np.float64)
+    if not np.all(np.isfinite(psi)) or np.max(np.abs(psi)) > MAX_ABS_PSI:
+        raise ValueError(f"rollout: psi must be finite with |psi| <= {MAX_ABS_PSI:g}")
+    gamma = head["gamma"]
+    if gamma is not None and (
+        isinstance(gamma, bool) or not isinstance(gamma, (int, float)) or not 0 <= gamma < 1
+    ):
+        raise ValueError("rollout: gamma must be null or a number in [0, 1)")
+    rewards = head["reply"] == "rewards"
+    if rewards and batch.shape[0] > MAX_COLS:
+        raise ValueError(f"rollout: a rewards reply has one column per start, at most {MAX_COLS}")
+    gamma = None if gamma is None else float(gamma)
+    return batch, steps, features, psi, gamma, rewards
+
+
+def encode_rollout_reply(states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """Rows [s_t, a_t, taken] of a roll-out's states (H + 1, n, d) and actions (H, n)
+    (``policies.rollout``; NaN: the start had ended): a_t = 0 and taken = 0 where no action
+    was taken, and for t = H."""
+    H, n = actions.shape
+    a = np.zeros((H + 1, n))
+    a[:H] = actions
+    taken = np.zeros((H + 1, n))
+    taken[:H] = ~np.isnan(actions)
+    a[taken == 0] = 0.0
+    return np.concatenate([states, a[:, :, None], taken[:, :, None]], axis=2).reshape(
+        (H + 1) * n, -1
+    )
+
+
+def decode_rollout_reply(rows: np.ndarray, n: int, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """(states (steps + 1, n, d), actions (steps, n), NaN where none was taken) of a reply."""
+    x = rows.reshape(steps + 1, n, rows.shape[1])
+    actions = np.where(x[:steps, :, -1] > 0, x[:steps, :, -2], np.nan)
+    return np.ascontiguousarray(x[:, :, :-2]), actions
+
+
+def encode_rollout_rewards(rewards: np.ndarray, first_actions: np.ndarray) -> np.ndarray:
+    """Rows of a ``reply: rewards`` roll-out: (steps + 2, n) — the actions at the starts
+    (0 where none was taken), whether one was (1/0), then the per-step rewards (steps, n)."""
+    taken = ~np.isnan(first_actions)
+    return np.concatenate(
+        [np.where(taken, first_actions, 0.0)[None], taken[None].astype(float), rewards]
+    )
+
+
+def decode_rollout_rewards(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(rewards (steps, n), first actions (n,), NaN where none was taken) of that reply."""
+    return np.ascontiguousarray(rows[2:]), np.where(rows[1] > 0, rows[0], np.nan)

@@ -153,6 +153,10 @@ class ArrayRpcServer:
     max_abs : float or None
         Magnitude bound of every request value (default
         :data:`cst_ros.ros.arrays.MAX_ABS`); None: only finiteness.
+    with_tags : bool
+        Call ``handler(states, tags)`` with the request's tags other than its id (a
+        request's parameters, e.g. a roll-out's), and let the reply have any number of
+        rows; default: ``handler(states)``, one reply row per request row.
     """
 
     def __init__(
@@ -166,9 +170,11 @@ class ArrayRpcServer:
         depth: int = DEFAULT_DEPTH,
         queue_limit: int = QUEUE_LIMIT,
         max_abs: float | None = MAX_ABS,
+        with_tags: bool = False,
     ):
         self._node = node
         self._handler = handler
+        self._with_tags = with_tags
         self._log = node.get_logger()
         self._throttled = ThrottledLog(self._log)
         self._queue_limit = queue_limit
@@ -280,7 +286,11 @@ class ArrayRpcServer:
         except ValueError as exc:
             return self._reject(request_id, f"bad request: {exc}")
         try:
-            result = self._handler(states)
+            if self._with_tags:
+                tags = [t for t in msg_tags(msg) if not t.startswith(REQUEST_ID_PREFIX)]
+                result = self._handler(states, tags)
+            else:
+                result = self._handler(states)
         except ValueError as exc:
             return self._reject(request_id, str(exc))
         except Exception as exc:  # a handler bug must not kill the node
@@ -292,8 +302,9 @@ class ArrayRpcServer:
                 request_id, f"internal error: {type(exc).__name__}: {exc}", log=False
             )
         try:
+            rows = None if self._with_tags else states.shape[0]
             reply = batch_to_msg(
-                as_batch(result, rows=states.shape[0], name="handler result"), tags=[request_id]
+                as_batch(result, rows=rows, name="handler result"), tags=[request_id]
             )
         except ValueError as exc:
             self._log.error(
@@ -570,11 +581,19 @@ class ArrayRpcClient:
                 self._changed.wait(min(wait, deadline - now))
             return True
 
-    def query(self, states: ArrayLike, timeout: float = 5.0) -> np.ndarray:
+    def query(
+        self,
+        states: ArrayLike,
+        timeout: float = 5.0,
+        tags: tuple[str, ...] = (),
+        reply_rows: int | None = -1,
+    ) -> np.ndarray:
         """Send ``states`` (n, d) and return the server's result (n, k).
 
         Waits for the server first if it has not answered yet. ``timeout``
-        (seconds) covers both.
+        (seconds) covers both.  ``tags`` go with the request after its id (for a
+        server ``with_tags``); ``reply_rows`` is the number of rows the reply must
+        have (default -1: n; None: any).
 
         Raises
         ------
@@ -600,7 +619,7 @@ class ArrayRpcClient:
             if self._closed:
                 raise RpcError("client closed")
             self._pending[seq] = pending
-        msg = batch_to_msg(x, tags=[request_id], allow_empty=True, check_finite=False)
+        msg = batch_to_msg(x, tags=[request_id, *tags], allow_empty=True, check_finite=False)
         self._publisher.publish(msg)
         interval = self.retry
         while True:
@@ -630,7 +649,7 @@ class ArrayRpcClient:
         for tag in msg_tags(pending.reply):
             if tag.startswith(ERROR_PREFIX):
                 raise RpcError(tag[len(ERROR_PREFIX) :])
-        return msg_to_batch(pending.reply, rows=x.shape[0])
+        return msg_to_batch(pending.reply, rows=x.shape[0] if reply_rows == -1 else reply_rows)
 
     def close(self) -> None:
         """Stop the client thread and release its node (and the private context)."""
