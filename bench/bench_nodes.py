@@ -4,9 +4,10 @@
 
 1. pi_tr action query round trip over DDS: single state p50/p99 (target p99 < 5 ms) and a
    10^4-state batch (target < 50 ms), against pi_tr.predict in this process.
-2. `cst-ros launch mass_spring` end to end with recording (target < 60 s), and
-   `cst-ros bag evaluate` of its bag (target < 10 s), against the core library computing
-   the same seed and sample count in this process.
+2. `cst-ros launch mass_spring` end to end with recording (target < 60 s; issue 16's goal
+   <= 3x the library), its bag's size (goal <= 10 MB), and `cst-ros bag evaluate` of its
+   bag (target < 10 s), against the core library computing the same seed and sample
+   count in this process.
 """
 
 import argparse
@@ -122,12 +123,14 @@ def bench_launch():
         f"[cst-ros launch mass_spring] {t:.1f} s end to end incl. recording, exit "
         f"{rc} (target < 60 s: {'ok' if ok and t < 60 else 'MISSED'}); the same "
         f"seed in-process with the core library {t_core:.1f} s -> the node graph costs "
-        f"{t / t_core:.1f}x"
+        f"{t / t_core:.1f}x (issue 16's goal <= 3x: {'met' if t <= 3 * t_core else 'missed'})"
     )
     if not ok:
         print(out[-4000:])
         return False
     bag = os.path.join(work, "runs", "bench", "bench.mcap")
+    mb = os.path.getsize(bag) / 1e6
+    print(f"[bag of that run] {mb:.1f} MB (goal <= 10 MB: {'met' if mb <= 10 else 'missed'})")
     t0 = time.perf_counter()
     with Supervisor(output=open(os.devnull, "w")) as sup:
         code, _ = sup.run_to_end(
@@ -137,7 +140,7 @@ def bench_launch():
     verdict = "ok" if code == 0 and te < 10 else "MISSED"
     print(
         f"[cst-ros bag evaluate] {te:.1f} s for the default run "
-        f"({os.path.getsize(bag) / 1e6:.0f} MB bag), exit {code} "
+        f"({mb:.1f} MB bag), exit {code} "
         f"(target < 10 s: {verdict}); "
         f"{te / t_core:.1f}x the in-process computation it repeats"
     )
