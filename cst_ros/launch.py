@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import sys
 import threading
 import time
@@ -903,6 +904,107 @@ def _wait_for_results(sup, monitor, stop, timeout, remote=()):
     return 0, ""
 
 
+MAX_DOMAIN_ID = 232  # Fast DDS's ports (7400 + 250 d + ...) must stay below 65536
+
+
+def _domain_problem(value, source: str) -> str | None:
+    if isinstance(value, str):
+        try:
+            value = int(value.strip(), 10)
+        except ValueError:
+            return (
+                f"{source}={value!r}: expected an integer in [0, {MAX_DOMAIN_ID}] "
+                f"(unset ROS_DOMAIN_ID for a free one)"
+            )
+    if not 0 <= value <= MAX_DOMAIN_ID:
+        return (
+            f"{source}={value}: expected an integer in [0, {MAX_DOMAIN_ID}] (the DDS ports "
+            f"of a larger one do not exist; a negative one would be domain 0, shared)"
+        )
+    return None
+
+
+def _node_option_names() -> set[str]:
+    """Every parameter name a node has of its own (not the experiment's)."""
+    from dataclasses import fields
+
+    from cst_ros.nodes.common import RunLabel
+    from cst_ros.nodes.fvi_node import FviOptions
+    from cst_ros.nodes.mapper_node import MapperOptions
+    from cst_ros.nodes.simulator_node import SimulatorOptions
+    from cst_ros.nodes.transfer_node import TransferOptions
+
+    sections = (RunLabel, FviOptions, MapperOptions, SimulatorOptions, TransferOptions)
+    return {f.name for cls in sections for f in fields(cls)}
+
+
+def _memory_problem(config) -> str | None:
+    """A sample count whose Algorithm 4 cannot fit in this machine's available memory:
+    a lower bound, the three target FVI nodes' sample sets with their successors and
+    features (float64) in the rounds that must run (two when samples accumulate)."""
+    from cst_ros.core.features import Features
+    from cst_ros.core.tasks import make_system
+
+    try:
+        with open("/proc/meminfo", encoding="ascii") as f:
+            info = dict(line.split(":", 1) for line in f)
+        available = int(info["MemAvailable"].split()[0]) * 1024
+    except (OSError, KeyError, ValueError):
+        return None  # not Linux: not checked
+    target = make_system(**config.target.system)
+    p = Features.for_system(config.target.features, target).n_features
+    A, d, n = target.n_actions, target.state_dim, config.samples
+    rounds = 2 if config.fvi.sample_handling == "accumulate" else 1
+    need = 3 * 8 * rounds * n * (A + 1) * (p + d)
+    if need <= available:
+        return None
+    return (
+        f"samples={n}: the three target FVI nodes need at least {need / 2**30:.1f} GiB "
+        f"({rounds} round(s) of n x (|A2| + 1) = {A + 1} states and their {p} features, "
+        f"float64, each), more than the {available / 2**30:.1f} GiB available here"
+    )
+
+
+def check_inputs(args) -> str | None:
+    """What `cst-ros launch` refuses before it starts a process: the experiment file (YAML,
+    its structure, unknown keys, every value, the kinds), --samples/--seed, the domain
+    ($ROS_DOMAIN_ID; argparse checks --domain-id) and a sample count too large for this
+    machine.  The
+    reason as one line, or None."""
+    from cst_ros.core.config import ExperimentConfig, did_you_mean, flatten, load_parameters
+
+    env_domain = os.environ.get("ROS_DOMAIN_ID")
+    if env_domain:
+        problem = _domain_problem(env_domain, "ROS_DOMAIN_ID")
+        if problem:
+            return problem
+    own: set[str] = set()
+    try:
+        flat = flatten(load_parameters(args.params_file))
+        try:
+            config = ExperimentConfig.from_parameters(flat)
+        except ValueError as exc:
+            if "unknown parameter" not in str(exc):
+                raise
+            # a node's own option in the file (imports the nodes, rclpy: only then)
+            own = _node_option_names()
+            config = ExperimentConfig.from_parameters(
+                {k: v for k, v in flat.items() if k not in own}
+            )
+        overrides = {"samples": args.samples} if args.samples else {}
+        if args.seed is not None:
+            overrides["seed"] = args.seed
+        config = config.with_values(overrides)
+    except ValueError as exc:
+        text = str(exc)
+        if "unknown parameter" in text and "did you mean" not in text:
+            unknown = re.findall(r"'([\w.]+)'", text.split(";")[0])
+            known = list(ExperimentConfig().to_parameters()) + sorted(own)
+            text += did_you_mean(unknown, known)
+        return f"{args.params_file}: {text}" if args.params_file not in text else text
+    return _memory_problem(config)
+
+
 def _check_domain(args, env_domain):
     """Refuse a domain that already has participants on this host (unless --share-domain)."""
     from cst_ros.ros.supervisor import domain_in_use
@@ -968,8 +1070,13 @@ def _main(argv: list[str] | None) -> int:
     from cst_ros.ros.early_signals import stop_on_signals
     from cst_ros.ros.supervisor import Supervisor
 
-    # Not validated here: every node validates the parameters it declares and a refusal
-    # ends the launch with that node's one line (see README, "Running nodes").
+    # Checked here, before any process starts (each node checks them again as it declares
+    # them): a bad file, key, value, domain or size is one line in well under a second,
+    # not a refusal after every process has started
+    problem = check_inputs(args)
+    if problem:
+        print(f"cst-ros launch: error: {problem}", file=sys.stderr)
+        return 1
     file_params = load_parameters(args.params_file)
     n = args.samples or file_params.get("samples", ExperimentConfig.samples)
     seed = file_params.get("seed", ExperimentConfig.seed) if args.seed is None else args.seed

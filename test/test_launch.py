@@ -182,7 +182,9 @@ def test_a_start_up_failure_is_one_line_and_rc_1(tmp_path):
     from cst_ros.core.config import load_parameters
 
     params = load_parameters("mass_spring")
-    params["mapping"]["beta1"] = -1.0  # out of range: the mapper refuses to start
+    # a node's own option out of range: the simulators refuse to start (a bad experiment
+    # parameter is refused before any process starts: test_launch_inputs)
+    params["batch_size"] = 0
     cfg = tmp_path / "bad.yaml"
     cfg.write_text(yaml.safe_dump({"/**": {"ros__parameters": params}}))
     proc = subprocess.run(
@@ -194,10 +196,9 @@ def test_a_start_up_failure_is_one_line_and_rc_1(tmp_path):
     )
     assert proc.returncode == 1, proc.stdout + proc.stderr  # not 134 (SIGABRT)
     errors = [ln for ln in proc.stderr.splitlines() if ln.startswith("cst-ros launch: error:")]
-    # mapper and transfer both declare mapping.beta1: whichever exits first is reported
+    # both simulators declare batch_size: whichever exits first is reported
     assert len(errors) == 1 and re.search(
-        r"error: (mapper|transfer) \(pid \d+\) exited with "
-        r"code 1: .*mapping\.beta1",
+        r"error: (source|target)_simulator \(pid \d+\) exited with code 1: .*batch_size",
         errors[0],
     ), proc.stderr
     assert "Traceback" not in proc.stdout + proc.stderr

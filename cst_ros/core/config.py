@@ -15,11 +15,12 @@ the flat ROS view and ``from_parameters`` reads it back.
 
 from __future__ import annotations
 
+import difflib
 import math
 import os
 import re
 import sys
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, ClassVar
@@ -191,7 +192,13 @@ def load_param_file(path: str | Path, node: str | None = None) -> dict[str, Any]
     """
     where = str(path)
     with open(path, encoding="utf-8") as f:
-        tree = yaml.load(f, Loader=_RosYamlLoader)
+        try:
+            tree = yaml.load(f, Loader=_RosYamlLoader)
+        except yaml.YAMLError as exc:
+            mark = getattr(exc, "problem_mark", None)
+            at = f" (line {mark.line + 1}, column {mark.column + 1})" if mark else ""
+            what = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+            raise ValueError(f"{where}: not valid YAML: {what}{at}") from None
     if tree is None:
         return {}
     if not isinstance(tree, dict):
@@ -394,8 +401,9 @@ class Section:
         unknown = [cls.PREFIX + k for k in data if k not in known]
         if unknown:
             raise ValueError(
-                f"{where}unknown parameter(s) {unknown}; the known ones of "
-                f"{cls.__name__}: {[cls.PREFIX + k for k in known]}"
+                f"{where}unknown parameter(s) {unknown}"
+                f"{did_you_mean(unknown, [cls.PREFIX + k for k in known])}; the known ones "
+                f"of {cls.__name__}: {[cls.PREFIX + k for k in known]}"
             )
         kwargs = {}
         for name, value in data.items():
@@ -416,8 +424,20 @@ class Section:
         current = self.to_parameters()
         unknown = [k for k in flat if k not in current]
         if unknown:
-            raise ValueError(f"unknown parameter(s) {unknown}")
+            raise ValueError(f"unknown parameter(s) {unknown}{did_you_mean(unknown, current)}")
         return type(self).from_parameters({**current, **flat})
+
+
+def did_you_mean(unknown: Sequence[str], known: Iterable[str]) -> str:
+    """'; did you mean ...?' naming the closest known name of each unknown one (a
+    misspelt key), or '' where none is close."""
+    known = list(known)
+    hints = []
+    for name in unknown:
+        close = difflib.get_close_matches(name, known, n=1, cutoff=0.75)
+        if close:
+            hints.append(f"{close[0]!r} for {name!r}")
+    return f"; did you mean {', '.join(hints)}?" if hints else ""
 
 
 def system_defaults(kind: str) -> dict:
@@ -472,8 +492,8 @@ class TaskConfig(Section):
         unknown = [k for k in self.system if k != "kind" and k not in defaults]
         if unknown:
             raise ValueError(
-                f"parameter '{where}': {kind} has no parameter(s) {unknown}; "
-                f"its parameters: {sorted(defaults)}"
+                f"parameter '{where}': {kind} has no parameter(s) {unknown}"
+                f"{did_you_mean(unknown, defaults)}; its parameters: {sorted(defaults)}"
             )
         system = {"kind": kind}
         for name, default in defaults.items():
@@ -683,7 +703,7 @@ def apply_overrides(config: Section, assignments: Sequence[str]) -> Section:
         if not sep or not name:
             raise ValueError(f"--set: expected KEY=VALUE, got {a!r}")
         if name not in known:
-            raise ValueError(f"--set: unknown parameter {name!r}")
+            raise ValueError(f"--set: unknown parameter {name!r}{did_you_mean([name], known)}")
         changes[name] = yaml.load(text, Loader=_RosYamlLoader)
     try:
         return config.with_values(changes)

@@ -1,0 +1,107 @@
+"""`cst-ros launch` refuses bad input with one line before it starts any process (issue 17):
+a misspelt key (with the key it was probably meant to be), broken or empty YAML, a bad
+value, a ROS_DOMAIN_ID out of range or not a number, and a sample count that cannot fit
+in this machine's memory."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from cst_ros.core.config import load_parameters
+
+CLI = [sys.executable, "-m", "cst_ros.cli", "launch"]
+
+
+def _file(tmp_path: Path, change=None, text: str | None = None) -> str:
+    path = tmp_path / "exp.yaml"
+    if text is not None:
+        path.write_text(text)
+        return str(path)
+    params = load_parameters("mass_spring")
+    if change:
+        change(params)
+    path.write_text(yaml.safe_dump({"/**": {"ros__parameters": params}}))
+    return str(path)
+
+
+def _typo(p):
+    p["mapping"]["betta1"] = p["mapping"].pop("beta1")
+
+
+def _bad_value(p):
+    p["mapping"]["beta1"] = -1.0
+
+
+def _rbf(p):
+    p["target"]["features"] = "rbf5"  # 625 features: beyond any machine at n = 10^7
+
+
+CASES = {
+    "misspelt key": (
+        dict(change=_typo),
+        [],
+        {},
+        ["unknown parameter(s) ['mapping.betta1']", "did you mean 'mapping.beta1'"],
+    ),
+    "broken yaml": (
+        dict(text="/**:\n  ros__parameters: [1,\n"),
+        [],
+        {},
+        ["not valid YAML", "line 3, column 1"],
+    ),
+    "empty yaml": (dict(text=""), [], {}, ["no ros__parameters"]),
+    "bad value": (
+        dict(change=_bad_value),
+        [],
+        {},
+        ["parameter 'mapping.beta1': -1.0 out of range"],
+    ),
+    "domain 300": (
+        dict(),
+        [],
+        {"ROS_DOMAIN_ID": "300"},
+        ["ROS_DOMAIN_ID=300: expected an integer"],
+    ),
+    "domain abc": (dict(), [], {"ROS_DOMAIN_ID": "abc"}, ["ROS_DOMAIN_ID='abc'"]),
+    "domain -1": (dict(), [], {"ROS_DOMAIN_ID": "-1"}, ["ROS_DOMAIN_ID=-1", "domain 0, shared"]),
+    "samples beyond memory": (
+        dict(change=_rbf),
+        ["--samples", "10000000"],
+        {},
+        ["samples=10000000: the three target FVI nodes need at least", "GiB available here"],
+    ),
+}
+
+
+@pytest.mark.parametrize("case", CASES, ids=list(CASES))
+def test_bad_input_is_one_line_before_any_process_starts(tmp_path, case):
+    file_kw, args, env_change, needles = CASES[case]
+    env = {k: v for k, v in os.environ.items() if k != "ROS_DOMAIN_ID"}
+    env.update(env_change)
+    proc = subprocess.run(
+        CLI + [_file(tmp_path, **file_kw), *args],  # not --quiet: a started process says so
+        env=env,
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 1, proc.stdout[-2000:] + proc.stderr[-2000:]
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("cst-ros launch: error: "), proc.stderr
+    for needle in needles:
+        assert needle in lines[0], lines[0]
+    assert "started pid" not in proc.stdout and "Traceback" not in proc.stderr
+    assert not (tmp_path / "runs").exists()  # no bag, nothing recorded
+
+
+def test_a_node_option_in_the_file_is_not_an_unknown_key(tmp_path):
+    # batch_size is the simulator's own parameter: the file may set it for the nodes
+    path = _file(tmp_path, change=lambda p: p.update(batch_size=100, mapping={"betta1": 1}))
+    proc = subprocess.run(CLI + [path], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1
+    assert "'mapping.betta1'" in proc.stderr and "batch_size" not in proc.stderr
