@@ -965,7 +965,7 @@ def _memory_problem(config) -> str | None:
     )
 
 
-def check_inputs(args) -> str | None:
+def check_inputs(args: argparse.Namespace) -> str | None:
     """What `cst-ros launch` refuses before it starts a process: the experiment file (YAML,
     its structure, unknown keys, every value, the kinds), --samples/--seed, the domain
     ($ROS_DOMAIN_ID; argparse checks --domain-id) and a sample count too large for this

@@ -105,3 +105,22 @@ def test_a_node_option_in_the_file_is_not_an_unknown_key(tmp_path):
     proc = subprocess.run(CLI + [path], cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 1
     assert "'mapping.betta1'" in proc.stderr and "batch_size" not in proc.stderr
+
+
+@pytest.mark.parametrize("module", ["simulator_node", "mapper_node", "transfer_node", "fvi_node"])
+def test_a_misspelt_p_override_stops_a_node_with_one_line(tmp_path, module):
+    # every node gets the whole experiment file, so a name counts if any node has it
+    proc = subprocess.run(
+        [sys.executable, "-m", f"cst_ros.nodes.{module}", "--ros-args"]
+        + ["--params-file", str(Path(_file(tmp_path)))]
+        + ["-p", "mapping.beta:=0.5", "-p", "batch_size:=100"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 1, proc.stdout[-2000:] + proc.stderr[-2000:]
+    fatal = [ln for ln in proc.stderr.splitlines() if "cannot start" in ln]
+    assert len(fatal) == 1 and "unknown parameter(s) ['mapping.beta']" in fatal[0], proc.stderr
+    assert "did you mean 'mapping.beta1'" in fatal[0] and "batch_size" not in fatal[0]
+    assert "Traceback" not in proc.stderr

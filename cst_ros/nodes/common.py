@@ -85,6 +85,7 @@ def declare_experiment(
     systems : ``{role: system dict}`` where the node hosts the system (the simulator);
         elsewhere a task's ``system`` is None: the node learns it from the task description.
     """
+    check_overrides(node)
     top = declare_section(node, ExperimentConfig, names=RUN_FIELDS)
     run_id = declare_section(node, RunLabel).run_id
     parts = {name: declare_section(node, SECTIONS[name]) for name in sections}
@@ -96,6 +97,42 @@ def declare_experiment(
     for role, cls in TASK_CONFIGS.items():
         parts.setdefault(role, cls(system=None))
     return dataclasses.replace(top, **parts), run_id
+
+
+# prefixes whose names are checked elsewhere: a system's parameters against its kind
+# (declare_system), rclpy's own QoS overrides
+_CHECKED_ELSEWHERE = ("source.system.", "target.system.", "qos_overrides.")
+_ROS_OWN = ("use_sim_time", "start_type_description_service")
+
+
+def check_overrides(node: Node) -> None:
+    """Refuse a parameter the node was given (a params file's entry for it, ``-p``) that
+    no cst_ros node has: a misspelt key would otherwise be ignored and the default used.
+    Every node gets the whole experiment file, so the names of every node count."""
+    from dataclasses import fields
+
+    # the nodes' own option sections live in their modules (imported here: ~0.1 s more)
+    import cst_ros.nodes.fvi_node as fvi
+    import cst_ros.nodes.mapper_node as mapper
+    import cst_ros.nodes.simulator_node as simulator
+    import cst_ros.nodes.transfer_node as transfer
+    from cst_ros.core.config import did_you_mean
+
+    options = (
+        fvi.FviOptions,
+        mapper.MapperOptions,
+        simulator.SimulatorOptions,
+        transfer.TransferOptions,
+        RunLabel,
+    )
+    known = set(ExperimentConfig().to_parameters()) | set(_ROS_OWN)
+    known |= {f.name for cls in options for f in fields(cls)}
+    given = getattr(node, "_parameter_overrides", {})  # rclpy: file entries and -p
+    unknown = sorted(n for n in given if n not in known and not n.startswith(_CHECKED_ELSEWHERE))
+    if unknown:
+        raise ValueError(
+            f"unknown parameter(s) {unknown} (params file or -p){did_you_mean(unknown, known)}"
+        )
 
 
 def declare_allowed_kinds(node: Node) -> tuple[str, ...]:
