@@ -122,6 +122,10 @@ def _info(args: argparse.Namespace, _ros_args: list[str]) -> int:
         print(json.dumps(info, indent=2))
         return 0
     print(format_info(info))
+    print(
+        "CRCs:              not checked (info reads the summary only; `cst-ros bag check` "
+        "reads and verifies every chunk)"
+    )
     rec = recorder_metadata(info)
     if rec is None:
         print(
@@ -230,6 +234,11 @@ def _recover(args: argparse.Namespace, _ros_args: list[str]) -> int:
         else "complete"
     )
     print(f"{report['src']}: {state}")
+    for skip in report["skipped_chunks"]:
+        print(
+            f"skipped a corrupt chunk at byte {skip['offset']} ({skip['bytes']} bytes, its "
+            f"messages lost): {skip['reason']}; the later chunks are kept"
+        )
     print(
         f"wrote {report['dst']}: {report['messages']} messages from {report['chunks']} "
         f"chunks on {len(report['topics'])} topics"
@@ -248,7 +257,11 @@ SUBCOMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Han
         _record_arguments,
         _record,
     ),
-    "recover": ("rewrite a truncated bag into a valid one", _recover_arguments, _recover),
+    "recover": (
+        "rewrite a truncated (or corrupt) bag into a valid one",
+        _recover_arguments,
+        _recover,
+    ),
     "check": (
         "compare the sent counts of every cst_ros publisher with the bag (exit 1 "
         "unless proven complete)",

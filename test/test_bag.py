@@ -572,6 +572,49 @@ def test_corrupt_chunk_is_not_recovered(tmp_path):
     assert report["messages"] == result.messages
 
 
+def _chunk_offsets(data):
+    offsets, pos = [], 8
+    while pos < len(data):
+        opcode, length = struct.unpack_from("<BQ", data, pos)
+        if opcode == 0x06:
+            offsets.append(pos)
+        if opcode == 0x0F:  # data end
+            break
+        pos += 9 + length
+    return offsets
+
+
+def test_recover_skips_a_corrupt_chunk_and_keeps_every_later_one(tmp_path, capsys):
+    from mcap.records import Message
+    from mcap.stream_reader import StreamReader, breakup_chunk
+
+    full = _write_sample_bag(tmp_path / "full.mcap")
+    data = bytearray(full.read_bytes())
+    offsets = _chunk_offsets(data)
+    assert len(offsets) >= 4
+    # the messages of the chunk that gets damaged, from the intact file
+    records = StreamReader(open(full, "rb"), emit_chunks=True).records
+    chunks = [r for r in records if type(r).__name__ == "Chunk"]
+    in_second = sum(isinstance(x, Message) for x in breakup_chunk(chunks[1]))
+    total = reader.scan(full).messages
+    data[offsets[1] + 9 + 60 : offsets[1] + 9 + 124] = bytes(64)  # 64 bytes inside chunk 2
+    path = tmp_path / "flipped.mcap"
+    path.write_bytes(bytes(data))
+    assert "corrupt" in reader.scan(path).stop_reason  # a plain scan stops there
+    report = reader.recover(path, tmp_path / "fixed.mcap")
+    assert [s["offset"] for s in report["skipped_chunks"]] == [offsets[1]]
+    assert report["messages"] == total - in_second and report["chunks"] == len(chunks) - 1
+    fixed = reader.scan(tmp_path / "fixed.mcap")
+    assert fixed.complete and fixed.messages == total - in_second
+    assert cli.main(["recover", str(path), str(tmp_path / "cli.mcap")]) == 0
+    assert "skipped a corrupt chunk at byte" in capsys.readouterr().out
+
+
+def test_info_says_it_did_not_check_the_crcs(tmp_path, capsys):
+    assert cli.main(["info", str(_write_sample_bag(tmp_path / "b.mcap"))]) == 0
+    assert "CRCs:              not checked" in capsys.readouterr().out
+
+
 def test_cli_prints_errors_without_traceback(tmp_path, capsys):
     empty = tmp_path / "empty.mcap"
     empty.write_bytes(b"")

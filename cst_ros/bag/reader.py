@@ -85,6 +85,7 @@ class ScanResult:
     channel_counts: dict[int, int] = field(default_factory=dict)
     start_ns: int | None = None
     end_ns: int | None = None
+    skipped: list = field(default_factory=list)  # (offset, bytes, reason) of skipped chunks
 
 
 class TruncatedBagError(BagError):
@@ -143,14 +144,18 @@ def _stop_reason(handle: Any, offset: int, size: int, err: Exception) -> str:
     return f"the record at byte {offset} is corrupt ({type(err).__name__}: {err})"
 
 
-def _records(path: Path, result: ScanResult) -> Iterator[Any]:
-    """Yield the data-section records of ``path`` (chunks expanded) while filling ``result``."""
+def _records(path: Path, result: ScanResult, skip_corrupt: bool = False) -> Iterator[Any]:
+    """Yield the data-section records of ``path`` (chunks expanded) while filling ``result``;
+    ``skip_corrupt``: a chunk that was read whole but does not decompress or fails its CRC
+    is passed over (noted in ``result.skipped``), not the end of the scan."""
     with open(path, "rb") as handle:
         records = StreamReader(handle, emit_chunks=True, validate_crcs=True).records
         offset, data_section = len(_MAGIC), True
         while True:
+            whole = False  # the record was read to its end (its framing is intact)
             try:
                 record = next(records)
+                whole = True
                 # a torn chunk fails here (decompression or CRC) and is not counted
                 items = (
                     breakup_chunk(record, validate_crc=True)
@@ -160,6 +165,12 @@ def _records(path: Path, result: ScanResult) -> Iterator[Any]:
             except StopIteration:
                 break
             except _DECODE_ERRORS as err:
+                if skip_corrupt and whole and isinstance(record, Chunk) and data_section:
+                    # MCAP chunks are independent: only this one's content is damaged
+                    end = handle.tell()
+                    result.skipped.append((offset, end - offset, f"{type(err).__name__}: {err}"))
+                    offset = end
+                    continue
                 if result.complete:
                     result.complete = False
                     result.stop_reason = "the footer is not followed by the closing magic"
@@ -198,8 +209,13 @@ def _records(path: Path, result: ScanResult) -> Iterator[Any]:
                     yield item
 
 
-def scan(path: PathLike, on_record: Callable[[Any], None] | None = None) -> ScanResult:
-    """Read an MCAP file record by record up to its first incomplete or corrupt record.
+def scan(
+    path: PathLike,
+    on_record: Callable[[Any], None] | None = None,
+    skip_corrupt: bool = False,
+) -> ScanResult:
+    """Read an MCAP file record by record up to its first incomplete or corrupt record
+    (``skip_corrupt``: a corrupt but whole chunk is passed over, ``result.skipped``).
 
     ``on_record`` is called with every Schema, Channel, Message and Metadata record of the
     data section, in file order. Raises :class:`BagError` for files that are empty, not
@@ -207,7 +223,7 @@ def scan(path: PathLike, on_record: Callable[[Any], None] | None = None) -> Scan
     """
     path = Path(path)
     result = ScanResult(size=_check_file(path))
-    for record in _records(path, result):
+    for record in _records(path, result, skip_corrupt):
         if on_record is not None:
             on_record(record)
     return result
@@ -387,11 +403,15 @@ def recover(src: PathLike, dst: PathLike, overwrite: bool = False) -> dict[str, 
     messages with their times and sequence numbers, the other metadata records (the
     ``rosbag2`` one is rebuilt, keeping its ``custom_data`` and ``ros_distro``).
 
+    A chunk that is whole but corrupt (CRC, decompression) is skipped and every later one
+    kept (MCAP chunks are independent); its messages are lost, said in
+    ``skipped_chunks``.
+
     Returns
     -------
     dict
         ``src``, ``dst``, ``truncated``, ``reason``, ``messages``, ``chunks``, ``topics``
-        (name -> count), ``lost_bytes``.
+        (name -> count), ``lost_bytes``, ``skipped_chunks`` (offset, bytes, reason).
     """
     src, dst = Path(src), Path(dst)
     if src.resolve() == dst.resolve():
@@ -445,8 +465,18 @@ def recover(src: PathLike, dst: PathLike, overwrite: bool = False) -> dict[str, 
             )
             counts[topic] += 1
 
+    # schemas and channels defined in a chunk that is then skipped as corrupt are also in
+    # the summary of a finished file: with them, the later chunks' messages are kept
     try:
-        result = scan(src, on_record)
+        with open(src, "rb") as handle:
+            summary = SeekingReader(handle, validate_crcs=True).get_summary()
+    except (*_DECODE_ERRORS, OSError):
+        summary = None
+    if summary is not None:
+        schemas.update(summary.schemas)
+        channels.update(summary.channels)
+    try:
+        result = scan(src, on_record, skip_corrupt=True)
         for channel in channels.values():  # topics without a message belong to the recording
             if channel.schema_id in schemas:
                 add(channel)
@@ -464,5 +494,10 @@ def recover(src: PathLike, dst: PathLike, overwrite: bool = False) -> dict[str, 
         "messages": result.messages,
         "chunks": result.chunks,
         "topics": counts,
-        "lost_bytes": 0 if result.complete else result.size - result.valid_until,
+        "lost_bytes": (0 if result.complete else result.size - result.valid_until)
+        + sum(size for _, size, _ in result.skipped),
+        "skipped_chunks": [
+            {"offset": offset, "bytes": size, "reason": reason}
+            for offset, size, reason in result.skipped
+        ],
     }
