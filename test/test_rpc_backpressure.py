@@ -154,3 +154,39 @@ def test_requests_without_an_id_log_one_throttled_line(server):
     peer.handshake("after-flood")  # the intake has taken all 300 by now
     assert out.wait_for("dropped a request without")
     assert out.text.count("dropped a request without") == 1
+
+
+def test_one_clients_flood_does_not_starve_another_client(server):
+    _, peer, _ = server
+    peer.send([[-555.0, 1.0, 0.0, 0.0]], "request_id:hog:slow")  # the handler sleeps 1 s
+    flood = [f"request_id:hog:{i}" for i in range(100)]
+    for rid in flood:
+        peer.send([[1.0, 2.0, 3.0, 4.0]], rid)
+    peer.send([[1.0, 1.0, 1.0, 1.0]], "request_id:other:0")
+    replies = peer.wait_replies(["request_id:other:0", *flood, "request_id:hog:slow"], 30)
+    other = next((at, tags) for at, tags in replies if tags[0] == "request_id:other:0")
+    assert len(other[1]) == 1, other  # a result, not 'busy'
+    served = sorted(at for at, tags in replies if tags[0] in flood and len(tags) == 1)
+    # served in turn: behind at most one request of the flooding client
+    assert len(served) >= QUEUE_LIMIT - 1 and other[0] <= served[1], (other[0], served[:3])
+
+
+def test_a_client_with_retry_busy_waits_out_a_full_server(server):
+    from cst_ros.ros.rpc import ALL_QUEUES, ArrayRpcClient, RpcError
+
+    _, peer, _ = server
+    many = ALL_QUEUES * QUEUE_LIMIT + 20  # one request from each of many callers: all full
+    with ArrayRpcClient(f"{NS}/query", f"{NS}/reply", retry_busy=True) as patient:
+        with ArrayRpcClient(f"{NS}/query", f"{NS}/reply") as impatient:
+            patient.wait_for_server(20)
+            impatient.wait_for_server(20)
+            peer.send([[-555.0, 5.0, 0.0, 0.0]], "request_id:crowd:slow")  # 5 s: all full
+            ids = [f"request_id:crowd{i}:0" for i in range(many)]
+            for rid in ids:
+                peer.send([[1.0, 2.0, 3.0, 4.0]], rid)
+            peer.handshake("crowded")  # the intake has taken the crowd: every queue is full
+            with pytest.raises(RpcError, match="busy"):
+                impatient.query([[1.0, 0.0, 0.0, 0.0]], timeout=10)
+            out = patient.query([[1.0, 0.0, 0.0, 0.0]], timeout=30)
+            assert out.shape == (1, 5) and patient.busy_retries >= 1
+            peer.wait_replies(ids, timeout=30)

@@ -103,10 +103,11 @@ class FviNode(Node):
             guarded(self, TASK_DESCRIPTION.name, self._on_desc),
             TASK_DESCRIPTION.profile(subscriber=True),
         )
-        self.model = client(MODEL, self)
+        # the graph's own clients wait out another client's flood ('busy'), see rpc.py
+        self.model = client(MODEL, self, retry_busy=True)
         # a whole greedy roll-out per request: retried after 10 s, not 2, since a long one
         # is still being computed (a retry would compute it again)
-        self.rollouts = client(ROLLOUT, self, retry=10.0)
+        self.rollouts = client(ROLLOUT, self, retry=10.0, retry_busy=True)
         self.buffer = None  # model learned: the task's transitions
         if self.options.model == "learned":
             if self.mode == "source":
@@ -124,7 +125,7 @@ class FviNode(Node):
             self.create_subscription(
                 PI_TR.msg_type, prefix, guarded(self, prefix, self._on_pi_tr), PI_TR.profile()
             )
-            self.policy_client = client(PI_TR_RPC, self, prefix=prefix)
+            self.policy_client = client(PI_TR_RPC, self, prefix=prefix, retry_busy=True)
         self.psi_pub = self.create_publisher(PSI.msg_type, PSI.name, PSI.profile())
         # progress is latched(100): a writer can match the recorder's reader later than the
         # launch's start gate sees that reader (measured: 12 of 17 progress messages missing

@@ -121,7 +121,9 @@ class TransferNode(Node):
         self.create_subscription(
             PSI.msg_type, psi_topic, guarded(self, psi_topic, self._on_psi), PSI.profile()
         )
-        self.models = {r: client(MODEL, self, prefix=f"{r}/{MODEL.name}") for r in ROLES}
+        self.models = {
+            r: client(MODEL, self, prefix=f"{r}/{MODEL.name}", retry_busy=True) for r in ROLES
+        }
         self.pi_pub = self.create_publisher(PI_TR.msg_type, PI_TR.name, PI_TR.profile())
         self.diagnostics = Diagnostics(self, PI_TR_DIAGNOSTICS, "cst_ros/transfer/pi_tr")
         self.server = serve(self, PI_TR_RPC, self._query)

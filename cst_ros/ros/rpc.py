@@ -30,6 +30,7 @@ from __future__ import annotations
 import atexit
 import collections
 import itertools
+import random
 import threading
 import time
 import traceback
@@ -65,6 +66,8 @@ DEFAULT_DEPTH = RPC_DEPTH
 # History of a server's request subscription when a keep-last depth is asked
 # for (see ArrayRpcServer).
 INTAKE_DEPTH = 1024
+# Requests that may wait for all clients together, in queue_limit's: a bound on memory
+ALL_QUEUES = 4
 _MAX_REASON = 1000
 # While matched but not yet answered, a ping is repeated this often: a reader
 # can see the server's writer before that writer has matched it, so the
@@ -79,6 +82,9 @@ _RECHECK_S = 0.25
 # caller's whole timeout. Servers are pure functions of the request, so answering a
 # repeated id again is harmless; the client keeps the first reply and drops the rest.
 DEFAULT_RETRY_S = 2.0
+# A client with retry_busy asks again after a 'busy' reply this long after it, doubling up
+# to _BUSY_MAX_S (randomised by 0.5-1x so that clients told at once do not return at once)
+_BUSY_FIRST_S, _BUSY_MAX_S = 0.05, 1.0
 
 # Set by begin_shutdown(): the process is stopping (see cst_ros.ros.runner).
 _shutting_down = threading.Event()
@@ -125,7 +131,8 @@ class ArrayRpcServer:
     Requests are taken off the wire by a small hidden intake node
     (``_cst_rpc_server_<hex>``, same context and participant as ``node``) spun
     on a thread of its own, so they are drained even while ``node``'s executor
-    is busy: up to ``queue_limit`` requests wait in the server's own queue, and a
+    is busy: up to ``queue_limit`` requests per client wait in the server's own queues
+    (served in turn, one request of each client at a time), and a
     request that finds the queue full is answered at once with the error
     ``busy: ...`` instead of being dropped silently by DDS's keep-last
     history. The handler itself runs in ``node``'s executor (a guard
@@ -179,7 +186,11 @@ class ArrayRpcServer:
         self._throttled = ThrottledLog(self._log)
         self._queue_limit = queue_limit
         self._max_abs = max_abs
-        self._queue: collections.deque = collections.deque()
+        # one queue per client (the <uuid> of its request ids), served in turn: a client
+        # that floods the server fills its own queue and is told 'busy', while another
+        # client's request waits behind at most one request of each other client
+        self._queues: dict[str, collections.deque] = {}
+        self._turns: collections.deque = collections.deque()  # clients with requests waiting
         self._lock = threading.Lock()
         self._closed = False
         self.served = 0
@@ -246,10 +257,19 @@ class ArrayRpcServer:
         if PING_TAG in msg_tags(msg):
             self._publish(_status_msg(request_id, PONG_TAG))
             return
+        caller = request_id[len(REQUEST_ID_PREFIX) :].rsplit(":", 1)[0]
         with self._lock:
-            full = len(self._queue) >= self._queue_limit
+            queue = self._queues.get(caller)
+            waiting = sum(len(q) for q in self._queues.values())
+            # per client, and for all clients together (memory)
+            full = (queue is not None and len(queue) >= self._queue_limit) or (
+                waiting >= ALL_QUEUES * self._queue_limit
+            )
             if not full:
-                self._queue.append((request_id, msg))
+                if queue is None:
+                    queue = self._queues[caller] = collections.deque()
+                    self._turns.append(caller)
+                queue.append((request_id, msg))
         if full:
             self.busy += 1
             reason = (
@@ -265,10 +285,16 @@ class ArrayRpcServer:
     # -- node's executor ---------------------------------------------------
     def _process(self) -> None:
         with self._lock:
-            if not self._queue:
+            if not self._turns:
                 return
-            request_id, msg = self._queue.popleft()
-            more = bool(self._queue)
+            caller = self._turns.popleft()
+            queue = self._queues[caller]
+            request_id, msg = queue.popleft()
+            if queue:
+                self._turns.append(caller)  # its next request after the other clients'
+            else:
+                del self._queues[caller]
+            more = bool(self._turns)
         if more:  # one request per wake-up, so the node's other callbacks interleave
             self._work.trigger()
         try:
@@ -336,7 +362,8 @@ class ArrayRpcServer:
             if self._closed:
                 return
             self._closed = True
-            self._queue.clear()
+            self._queues.clear()
+            self._turns.clear()
         _live_servers.discard(self)
         try:
             self._wake.trigger()
@@ -443,6 +470,9 @@ class ArrayRpcClient:
     retry : float
         Seconds after which an unanswered request is sent again, same request id
         (doubling each time); 0 = never.
+    retry_busy : bool
+        Ask again after a ``busy`` reply (a full server queue), after 0.05 s, doubling
+        up to 1 s, randomised, until the query's timeout; default: raise ``RpcError``.
     """
 
     def __init__(
@@ -454,9 +484,12 @@ class ArrayRpcClient:
         depth: int = DEFAULT_DEPTH,
         domain_id: int | None = None,
         retry: float = DEFAULT_RETRY_S,
+        retry_busy: bool = False,
     ):
         self.retry = retry
         self.retries = 0  # requests sent again so far
+        self.retry_busy = retry_busy
+        self.busy_retries = 0  # 'busy' replies asked again so far
         self._uuid = uuid.uuid4().hex
         self._prefix = f"{REQUEST_ID_PREFIX}{self._uuid}:"
         self._seq = itertools.count()
@@ -600,7 +633,8 @@ class ArrayRpcClient:
         ValueError
             ``states`` is not 2-D (contents are validated by the server).
         RpcError
-            The server's error reply (reason in ``.reason``) or client closed.
+            The server's error reply (reason in ``.reason``) or client closed; with
+            ``retry_busy`` a ``busy`` reply is retried until ``timeout``.
         TimeoutError
             No server, or no reply within ``timeout``.
         """
@@ -608,6 +642,20 @@ class ArrayRpcClient:
         if _shutting_down.is_set():
             _park()
         deadline = time.monotonic() + timeout
+        backoff = _BUSY_FIRST_S
+        while True:
+            try:
+                return self._query_once(x, timeout, deadline, tags, reply_rows)
+            except RpcError as exc:
+                left = deadline - time.monotonic()
+                if not (self.retry_busy and exc.reason.startswith("busy:")) or left <= 0:
+                    raise
+            # the server was full (another client's flood): ask again, later and later
+            self.busy_retries += 1
+            time.sleep(min(left, backoff * random.uniform(0.5, 1.0)))
+            backoff = min(2 * backoff, _BUSY_MAX_S)
+
+    def _query_once(self, x, timeout, deadline, tags, reply_rows) -> np.ndarray:
         if not self._connected and not self.wait_for_server(timeout):
             raise TimeoutError(
                 f"no ArrayRpcServer answered on {self.request_topic} -> "
