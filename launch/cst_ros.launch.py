@@ -1,31 +1,55 @@
 """`ros2 launch cst_ros cst_ros.launch.py [experiment:=mass_spring] [samples:=1000] [seed:=0]`
 
 The same graph as `cst-ros launch` (cst_ros.launch.GRAPH): two simulators, the mapper,
-the transfer node and four FVI learners, all reading config/<experiment>.yaml.
+the transfer node and four FVI learners, all reading config/<experiment>.yaml (or
+``experiment:=/path/to/file.yaml``).
 Unlike `cst-ros launch` it does not record, print the result table or stop by itself:
 echo /target/fvi_transfer/result, /target/fvi_no_transfer/result and
-/target/fvi_uniform/result, then Ctrl-C.
+/target/fvi_uniform/result, then Ctrl-C.  An experiment without a file ends the launch
+at once, and a node that exits with an error ends it with exit code 1 (one line each:
+"Caught exception in launch ...: <reason>").
 """
 
-from launch.actions import DeclareLaunchArgument
-from launch.substitutions import LaunchConfiguration, PathJoinSubstitution
+import os
+
+from ament_index_python.packages import get_package_share_directory
+from launch.actions import DeclareLaunchArgument, OpaqueFunction, RegisterEventHandler
+from launch.event_handlers import OnProcessExit
+from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 from launch_ros.parameter_descriptions import ParameterValue
-from launch_ros.substitutions import FindPackageShare
 
 from cst_ros.launch import GRAPH
 from launch import LaunchDescription
 
 
-def generate_launch_description():
-    # launch 3.4 cannot normalize a nested list inside PathJoinSubstitution ("Failed to
-    # normalize given item of type list"): the ".yaml" suffix is concatenated outside it.
-    params_file = [
-        PathJoinSubstitution(
-            [FindPackageShare("cst_ros"), "config", LaunchConfiguration("experiment")]
-        ),
-        ".yaml",
-    ]
+def _params_file(experiment: str) -> str:
+    """The experiment's file: a path, or a name under the package's config/."""
+    if experiment.endswith(".yaml") and os.path.isfile(experiment):
+        return os.path.abspath(experiment)
+    config = os.path.join(get_package_share_directory("cst_ros"), "config")
+    path = os.path.join(config, f"{experiment}.yaml")
+    if not os.path.isfile(path):
+        names = sorted(f[:-5] for f in os.listdir(config) if f.endswith(".yaml"))
+        raise RuntimeError(
+            f"experiment:={experiment}: no such experiment file; one of {', '.join(names)} "
+            f"or the path of a .yaml file"
+        )
+    return path
+
+
+def _on_exit(event, context):
+    # a node that fails (not one stopped by the launch's own shutdown) ends the launch
+    # with a non-zero exit code: launch returns 1 for an exception raised here
+    if event.returncode not in (0, None) and not context.is_shutdown:
+        raise RuntimeError(
+            f"{event.action.name} (pid {event.pid}) exited with code {event.returncode}; "
+            f"its last log line says why"
+        )
+
+
+def _graph(context):
+    params_file = _params_file(LaunchConfiguration("experiment").perform(context))
     overrides = {
         "samples": ParameterValue(LaunchConfiguration("samples"), value_type=int),
         "seed": ParameterValue(LaunchConfiguration("seed"), value_type=int),
@@ -42,12 +66,16 @@ def generate_launch_description():
         )
         for _, module, ns, name, extra in GRAPH
     ]
+    return [*nodes, RegisterEventHandler(OnProcessExit(on_exit=_on_exit))]
+
+
+def generate_launch_description():
     return LaunchDescription(
         [
             DeclareLaunchArgument(
                 "experiment",
                 default_value="mass_spring",
-                description="mass_spring or pendulum_cartpole",
+                description="an experiment under config/ (e.g. mass_spring) or a .yaml path",
             ),
             DeclareLaunchArgument("samples", default_value="1000", description="n target samples"),
             DeclareLaunchArgument("seed", default_value="0", description="seed of the run"),
@@ -56,6 +84,6 @@ def generate_launch_description():
                 default_value="ros2-launch",
                 description="run id copied into every result JSON",
             ),
-            *nodes,
+            OpaqueFunction(function=_graph),
         ]
     )

@@ -97,21 +97,52 @@ class _Results:
         self.background.close()
 
 
-@pytest.mark.parametrize("experiment", ["mass_spring", "pendulum_cartpole"])
-def test_ros2_launch_runs_the_graph_and_stops_cleanly_on_sigint(installed, experiment):
+def _ros2_launch(installed, label, domain, arguments):
+    """(bash script, environment) of `ros2 launch cst_ros cst_ros.launch.py <arguments>`."""
     venv, prefix, work = installed
-    domain = pick_domain_id()
     site = prefix / "lib" / f"python{sys.version_info[0]}.{sys.version_info[1]}" / "site-packages"
-    scratch = work / f"tmp_{experiment}"
+    scratch = work / f"tmp_{label}"
     scratch.mkdir()
     script = (
         f". {venv}/env.sh && export ROS_DOMAIN_ID={domain} ROS_HOME={scratch} "
         f"ROS_LOG_DIR={scratch}/log TMPDIR={scratch} && "
-        f"exec ros2 launch cst_ros cst_ros.launch.py experiment:={experiment} "
-        f"samples:=200 run_id:=test-{experiment}"
+        f"exec ros2 launch cst_ros cst_ros.launch.py {arguments}"
     )
     env = {k: v for k, v in os.environ.items() if not k.startswith(("ROS_", "AMENT_"))}
     env.update(AMENT_PREFIX_PATH=str(prefix), PYTHONPATH=str(site), PYTHONUNBUFFERED="1")
+    return script, env
+
+
+@pytest.mark.parametrize(
+    "arguments, needle",
+    [
+        ("experiment:=nonexistent", "experiment:=nonexistent: no such experiment file"),
+        ("samples:=0", "exited with code 1"),  # every node refuses n = 0
+    ],
+)
+def test_ros2_launch_says_when_it_failed_and_exits_non_zero(installed, arguments, needle):
+    label = arguments.split(":=")[0]
+    script, env = _ros2_launch(installed, label, pick_domain_id(), arguments)
+    sup = Supervisor(env=env, discovery_range=None, output=LineBuffer(), sigint_timeout=30.0)
+    try:
+        rc, out = sup.run_to_end("ros2_launch", ["bash", "-c", script], timeout=120)
+    finally:
+        sup.close()
+    assert rc == 1, out[-3000:]
+    assert "Caught exception in launch" in out and needle in out, out[-3000:]
+    if label == "experiment":  # refused before any node starts
+        assert "process started with pid" not in out, out[-3000:]
+
+
+@pytest.mark.parametrize("experiment", ["mass_spring", "pendulum_cartpole"])
+def test_ros2_launch_runs_the_graph_and_stops_cleanly_on_sigint(installed, experiment):
+    domain = pick_domain_id()
+    script, env = _ros2_launch(
+        installed,
+        experiment,
+        domain,
+        f"experiment:={experiment} samples:=200 run_id:=test-{experiment}",
+    )
     probe = _Results(domain)
     lines = LineBuffer()
     # SIGINT to the process group: the terminal's Ctrl-C; ros2 launch gets 30 s to stop
