@@ -1,4 +1,4 @@
-"""kill -9 of one process during `cst-ros launch`, each node and the recorder in turn.
+"""kill -9 (or SIGSTOP) of one process during `cst-ros launch`, each in turn.
 
 For each process: start a recorded launch, wait until the run is under way (the source
 FVI's first outer iteration is in the output), SIGKILL that process, and measure what the
@@ -8,6 +8,7 @@ killed with -9 leaves a cut file: the launch recovers it next to the original).
 
     python bench/bench_launch_kill.py                      # all 8 processes, mass_spring
     python bench/bench_launch_kill.py --only mapper bag_recorder
+    python bench/bench_launch_kill.py --signal STOP         # frozen, not dead: named
 """
 
 import argparse
@@ -31,8 +32,11 @@ _STARTED = re.compile(r"^\[(\w+)\] started pid (\d+)")
 _UNDER_WAY = re.compile(r"^\[source_fvi\] .*outer iteration 1:")
 
 
-def kill_run(victim, workdir, experiment="mass_spring", samples=None, timeout=120.0):
-    """One launch with ``victim`` SIGKILLed once the run is under way; a dict of figures."""
+def kill_run(
+    victim, workdir, experiment="mass_spring", samples=None, timeout=120.0, sig=signal.SIGKILL
+):
+    """One launch with ``victim`` sent ``sig`` (SIGKILL; SIGSTOP: frozen) once the run is
+    under way; a dict of figures."""
     from cst_ros.bag.counts import check
     from cst_ros.bag.reader import BagError
 
@@ -40,11 +44,13 @@ def kill_run(victim, workdir, experiment="mass_spring", samples=None, timeout=12
     cmd = [sys.executable, "-m", "cst_ros.cli", "launch", experiment, "--name", name]
     if samples:
         cmd += ["--samples", str(samples)]
-    pids, lines, killed_at = {}, [], None
+    pids, lines, killed_at, named_at = {}, [], None, []
     under_way = threading.Event()
 
     def on_line(line):
         lines.append(line + "\n")
+        if line.startswith("cst-ros launch: error:") and not named_at:
+            named_at.append(time.monotonic())
         m = _STARTED.match(line)
         if m:
             pids[m.group(1)] = int(m.group(2))
@@ -56,7 +62,7 @@ def kill_run(victim, workdir, experiment="mass_spring", samples=None, timeout=12
     with Supervisor(output=open(os.devnull, "w")) as sup:
         proc = sup.start("launch", cmd, cwd=workdir, output=LineBuffer(on_line))
         if under_way.wait(timeout) and victim in pids and proc.poll() is None:
-            os.kill(pids[victim], signal.SIGKILL)
+            os.kill(pids[victim], sig)
             killed_at = time.monotonic()
         with contextlib.suppress(TimeoutError):  # rc None: the launch did not end
             sup.wait_until(lambda: proc.poll() is not None, timeout=timeout)
@@ -77,6 +83,8 @@ def kill_run(victim, workdir, experiment="mass_spring", samples=None, timeout=12
         "killed": killed_at is not None,
         "rc": rc,
         "seconds": None if killed_at is None else ended_at - killed_at,
+        # from the signal to the error line that names the process
+        "named_seconds": None if killed_at is None or not named_at else named_at[0] - killed_at,
         "errors": errors,
         "left": left,
         "bag": readable,
@@ -93,21 +101,29 @@ def main(argv=None):
     p.add_argument("--only", nargs="+", choices=PROCESSES, default=PROCESSES)
     p.add_argument("--experiment", default="mass_spring")
     p.add_argument("--dir", help="where runs/ goes (default: a temporary directory)")
+    p.add_argument(
+        "--signal",
+        choices=("KILL", "STOP"),
+        default="KILL",
+        help="SIGKILL (dead) or SIGSTOP (frozen: named within 10 s) (default KILL)",
+    )
     a = p.parse_args(argv)
+    sig = getattr(signal, f"SIG{a.signal}")
     workdir = a.dir or tempfile.mkdtemp(prefix="cst_kill_")
     os.makedirs(workdir, exist_ok=True)
-    print(f"kill -9 during `cst-ros launch {a.experiment}`, in {workdir}")
+    print(f"SIG{a.signal} during `cst-ros launch {a.experiment}`, in {workdir}")
     print(
         f"{'killed':<18} {'rc':>3} {'s to exit':>9} {'left':>5} {'tracebacks':>10}  bag; "
         f"error line"
     )
     bad = 0
     for victim in a.only:
-        r = kill_run(victim, workdir, a.experiment)
+        r = kill_run(victim, workdir, a.experiment, sig=sig)
         ok = (
             r["killed"]
             and r["rc"] == 1
-            and r["seconds"] < 10
+            and r["seconds"] < (10 if a.signal == "KILL" else 25)
+            and (r["named_seconds"] or 99) < 10
             and not r["left"]
             and len(r["errors"]) == 1
             and not r["bag"].startswith("unreadable")

@@ -827,7 +827,7 @@ def _start_graph(args, sup, record, bag, n, seed, run_id, holder):
         return monitor.problems[0] if monitor.problems else None
 
     def abort():
-        ended = sup.ended()
+        ended = sup.ended() or (sup.frozen() or (None, None))[1]
         if not ended:
             return monitor_problem()
         return f"{ended} {'during the run' if monitor.run_begun else 'while starting'}"

@@ -96,6 +96,24 @@ def test_kill_9_of_one_process_ends_the_launch_with_one_line_fast(tmp_path, vict
     assert r["tracebacks"] == 0, r["output"][-3000:]
 
 
+def test_a_frozen_process_is_named_and_the_launch_ends_with_one_line(tmp_path):
+    # SIGSTOP, not a death: nothing ends, its peers' RPCs would only time out; the
+    # supervisor sees it stopped (/proc) and names it (the rotation over every process
+    # kind: bench/bench_launch_kill.py --signal STOP)
+    import signal
+
+    r = _kill_run()("source_fvi", str(tmp_path), sig=signal.SIGSTOP)
+    assert r["killed"], r["output"][-3000:]
+    assert r["rc"] == 1 and r["named_seconds"] < 10, (r["rc"], r, r["output"][-3000:])
+    assert len(r["errors"]) == 1 and re.fullmatch(
+        r"cst-ros launch: error: source_fvi \(pid \d+\) stopped responding \(stopped by a "
+        r"signal, e\.g\. SIGSTOP, for \d+ s\) during the run",
+        r["errors"][0],
+    ), r["errors"]
+    assert not r["left"], f"left behind: {r['left']}"  # continued and stopped, or killed
+    assert r["tracebacks"] == 0, r["output"][-3000:]
+
+
 def _publish_latched(domain_id, topic, data):
     from std_msgs.msg import String
 

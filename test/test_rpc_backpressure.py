@@ -190,3 +190,39 @@ def test_a_client_with_retry_busy_waits_out_a_full_server(server):
             out = patient.query([[1.0, 0.0, 0.0, 0.0]], timeout=30)
             assert out.shape == (1, 5) and patient.busy_retries >= 1
             peer.wait_replies(ids, timeout=30)
+
+
+def test_a_client_stopped_while_it_waits_does_not_blame_the_server(server, tmp_path):
+    # the client's own process is frozen (SIGSTOP) past its timeout while the server
+    # answers; after SIGCONT it takes the reply instead of timing out on a healthy server
+    import signal
+    import subprocess
+
+    script = tmp_path / "client.py"
+    script.write_text(
+        "import sys\n"
+        "from cst_ros.ros.rpc import ArrayRpcClient\n"
+        f"with ArrayRpcClient('{NS}/query', '{NS}/reply') as c:\n"
+        "    c.wait_for_server(20)\n"
+        "    print('asking', flush=True)\n"
+        "    out = c.query([[-555.0, 1.0, 0.0, 0.0]], timeout=3.0)\n"  # the handler: 1 s
+        "    print('answered', out.shape, flush=True)\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    proc = subprocess.Popen(
+        [sys.executable, str(script)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=env,
+    )
+    try:
+        assert proc.stdout.readline().strip() == "asking"
+        proc.send_signal(signal.SIGSTOP)
+        time.sleep(5.0)  # past the query's 3 s timeout; the reply arrives meanwhile
+        proc.send_signal(signal.SIGCONT)
+        out, _ = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0 and "answered (1, 5)" in out, out

@@ -46,6 +46,26 @@ def test_wait_until_ends_with_one_line_when_a_process_ends():
         assert sup.returncodes()["sleeper"] is None
 
 
+def test_a_stopped_process_is_named_and_a_stop_still_stops_it():
+    from cst_ros.ros.supervisor import FROZEN_AFTER_S
+
+    with Supervisor(output=Lines()) as sup:
+        frozen = sup.start("frozen", SLEEPER)
+        sup.start("fine", SLEEPER)
+        os.kill(frozen.pid, signal.SIGSTOP)
+        t0 = time.monotonic()
+        with pytest.raises(ProcessEnded) as info:
+            sup.wait_until(lambda: False, timeout=30)
+        assert FROZEN_AFTER_S <= time.monotonic() - t0 < FROZEN_AFTER_S + 3
+        assert info.value.names == ["frozen"]
+        assert str(info.value).startswith(f"frozen (pid {frozen.pid}) stopped responding")
+        t1 = time.monotonic()
+        # SIGINT alone waits for a SIGCONT; the stop sends one: no SIGKILL needed
+        assert sup.stop() == {"frozen": -signal.SIGINT, "fine": -signal.SIGINT}
+        assert time.monotonic() - t1 < sup.sigint_timeout
+    assert not process_alive(frozen.pid)
+
+
 def test_stop_of_some_processes_first_keeps_the_others_running():
     with Supervisor(output=Lines()) as sup:
         first = sup.start("first", SLEEPER)

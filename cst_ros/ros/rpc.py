@@ -85,6 +85,8 @@ DEFAULT_RETRY_S = 2.0
 # A client with retry_busy asks again after a 'busy' reply this long after it, doubling up
 # to _BUSY_MAX_S (randomised by 0.5-1x so that clients told at once do not return at once)
 _BUSY_FIRST_S, _BUSY_MAX_S = 0.05, 1.0
+# A wait that ends this much later than asked: the client's own process was stopped
+_OVERSLEPT_S = 1.0
 
 # Set by begin_shutdown(): the process is stopping (see cst_ros.ros.runner).
 _shutting_down = threading.Event()
@@ -672,9 +674,18 @@ class ArrayRpcClient:
         interval = self.retry
         while True:
             remaining = deadline - time.monotonic()
-            wait = remaining if interval <= 0 else min(remaining, interval)
-            if pending.event.wait(max(0.0, wait)):
+            wait = max(0.0, remaining if interval <= 0 else min(remaining, interval))
+            before = time.monotonic()
+            if pending.event.wait(wait):
                 break
+            waited = time.monotonic() - before
+            if waited - wait > _OVERSLEPT_S:
+                # this process was stopped (SIGSTOP, a debugger) while it waited, from
+                # some moment on: that time is not the server's (whose reply may be on
+                # its way), so the whole wait is given back to the query
+                deadline += waited
+                if pending.event.is_set():
+                    break
             if _shutting_down.is_set():
                 _park()
             if time.monotonic() >= deadline:

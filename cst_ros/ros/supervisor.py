@@ -221,6 +221,20 @@ def wait_for_graph(
         context.try_shutdown()
 
 
+# A process stopped by a signal (SIGSTOP, SIGTSTP; a debugger's stop) this long is named
+# as frozen: it cannot answer, and nothing tells its peers (their RPCs only time out)
+FROZEN_AFTER_S = 5.0
+
+
+def process_state(pid: int) -> str | None:
+    """The state letter of process ``pid`` (``R``, ``S``, ``T`` stopped, ``Z``...), or None."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return None
+
+
 def process_alive(pid: int) -> bool:
     """Whether process ``pid`` exists and is not a zombie (dead, not yet reaped)."""
     try:
@@ -394,6 +408,7 @@ class Supervisor:
         self._output = output or sys.stdout
         self._out_lock = threading.Lock()
         self._procs: dict[str, _Proc] = {}
+        self._stopped_since: dict[str, float] = {}  # name -> when first seen stopped
         # set by the reaper threads and by notify(): wakes wait_until()
         self._changed = threading.Event()
 
@@ -497,6 +512,23 @@ class Supervisor:
         gone = [name for name, code in self.returncodes().items() if code is not None]
         return "; ".join(self.exit_reason(name) for name in gone) or None
 
+    def frozen(self) -> tuple[str, str] | None:
+        """(name, one line) of a process stopped by a signal for ``FROZEN_AFTER_S`` s or
+        more (``/proc``: state T or t), or None.  Checked with every ``wait_until`` poll."""
+        now = time.monotonic()
+        for name, proc in self._procs.items():
+            state = process_state(proc.popen.pid) if proc.popen.poll() is None else None
+            if state not in ("T", "t"):
+                self._stopped_since.pop(name, None)
+                continue
+            since = self._stopped_since.setdefault(name, now)
+            if now - since >= FROZEN_AFTER_S:
+                return name, (
+                    f"{name} (pid {proc.popen.pid}) stopped responding (stopped by a signal, "
+                    f"e.g. SIGSTOP, for {now - since:.0f} s)"
+                )
+        return None
+
     # -- waiting -------------------------------------------------------------
     def notify(self) -> None:
         """Wake :meth:`wait_until` to check its predicate again (from any thread)."""
@@ -537,6 +569,9 @@ class Supervisor:
             if reason:
                 gone = [n for n, c in self.returncodes().items() if c is not None]
                 raise ProcessEnded(reason, gone)
+            frozen = self.frozen()
+            if frozen:
+                raise ProcessEnded(frozen[1], [frozen[0]])
             remaining = poll if deadline is None else min(poll, deadline - time.monotonic())
             if remaining <= 0:
                 raise TimeoutError(f"timed out after {timeout:g} s waiting for {what}")
@@ -580,7 +615,7 @@ class Supervisor:
         ``abort()`` returns a reason."""
 
         def dead() -> str | None:
-            reason = self.ended()
+            reason = self.ended() or (self.frozen() or (None, None))[1]
             if reason:
                 return f"{reason} while starting"
             return abort() if abort is not None else None
@@ -628,6 +663,8 @@ class Supervisor:
                 still = ", ".join(p.name for p in alive)
                 self._print("launch", f"{still} still running: sending {signal.Signals(sig).name}")
             self._signal_groups(alive, sig)
+            # a stopped (frozen) process takes no signal but SIGKILL until it continues
+            self._signal_groups(alive, signal.SIGCONT)
             alive = self._wait_all(alive, timeout)
         # Children a process left behind keep its group alive after it exited (so the
         # group id cannot have been reused): kill them too.
