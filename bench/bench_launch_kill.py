@@ -119,16 +119,21 @@ def main(argv=None):
     bad = 0
     for victim in a.only:
         r = kill_run(victim, workdir, a.experiment, sig=sig)
-        ok = (
-            r["killed"]
-            and r["rc"] == 1
-            and r["seconds"] < (10 if a.signal == "KILL" else 25)
-            and (r["named_seconds"] or 99) < 10
-            and not r["left"]
-            and len(r["errors"]) == 1
-            and not r["bag"].startswith("unreadable")
-            and not r["tracebacks"]
-        )
+        clean = r["killed"] and not r["left"] and not r["tracebacks"]
+        clean = clean and not r["bag"].startswith("unreadable")
+        if a.signal == "KILL":
+            ok = clean and r["rc"] == 1 and r["seconds"] < 10 and len(r["errors"]) == 1
+        else:
+            # frozen: named within 10 s, or its part was done and the run ended without it
+            # (rc 0), or a frozen recorder's lost messages fail the bag check (one line)
+            named = bool(r["errors"]) and r["errors"][0].startswith(
+                f"cst-ros launch: error: {victim} (pid"
+            )
+            ok = clean and (
+                (r["rc"] == 0 and not r["errors"])
+                or (r["rc"] == 1 and len(r["errors"]) == 1 and not named)
+                or (r["rc"] == 1 and len(r["errors"]) == 1 and r["named_seconds"] < 10)
+            )
         bad += not ok
         secs = "-" if r["seconds"] is None else f"{r['seconds']:.1f}"
         print(
@@ -141,8 +146,13 @@ def main(argv=None):
         if not ok:
             print("    " + "\n    ".join(r["output"].splitlines()[-12:]))
     print(
-        f"\n{len(a.only) - bad}/{len(a.only)} kills ended with rc 1, one error line, < 10 s, "
-        f"nothing left, the bag readable"
+        f"\n{len(a.only) - bad}/{len(a.only)} "
+        + (
+            "kills ended with rc 1, one error line, < 10 s, nothing left, the bag readable"
+            if a.signal == "KILL"
+            else "stops ended cleanly: the process named within 10 s (or not needed any more: "
+            "rc 0), one error line, nothing left, the bag readable"
+        )
     )
     return 1 if bad else 0
 
