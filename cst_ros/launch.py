@@ -965,6 +965,25 @@ def _memory_problem(config) -> str | None:
     )
 
 
+# The bag's size, estimated from the default run (mass_spring, n = 1000: 7.6 MB) with a
+# margin: a fixed part (descriptions, the source task, the models) and one per sample
+BAG_BASE_BYTES, BAG_BYTES_PER_SAMPLE = 5_000_000, 8_000
+
+
+def _disk_problem(samples: int) -> str | None:
+    """A disk too small for the run's bag under runs/, or None."""
+    from cst_ros.bag.writer import disk_of, disk_text
+
+    need = BAG_BASE_BYTES + BAG_BYTES_PER_SAMPLE * samples
+    _, free, _ = disk_of("runs")
+    if free >= need:
+        return None
+    return (
+        f"runs/: the bag needs about {need / 1e6:.0f} MB (estimate: 5 MB + 8 kB per sample, "
+        f"n = {samples}), {disk_text('runs')}; free space, run elsewhere or --no-record"
+    )
+
+
 def check_inputs(args: argparse.Namespace) -> str | None:
     """What `cst-ros launch` refuses before it starts a process: the experiment file (YAML,
     its structure, unknown keys, every value, the kinds), --samples/--seed, the domain
@@ -995,6 +1014,10 @@ def check_inputs(args: argparse.Namespace) -> str | None:
         if args.seed is not None:
             overrides["seed"] = args.seed
         config = config.with_values(overrides)
+        if not args.no_record:
+            problem = _disk_problem(config.samples)
+            if problem:
+                return problem
     except ValueError as exc:
         text = str(exc)
         if "unknown parameter" in text and "did you mean" not in text:
@@ -1042,6 +1065,14 @@ def _check_bag(bag, run_id, allow_loss):
         except BagError as exc:
             print(
                 f"cst-ros launch: bag {bag} was cut and cannot be recovered: {exc}",
+                file=sys.stderr,
+            )
+        except OSError as exc:  # a full disk: the cut bag stays, for `bag recover` elsewhere
+            from cst_ros.bag.writer import disk_text
+
+            print(
+                f"cst-ros launch: bag {bag} was cut and cannot be recovered next to it: "
+                f"{exc.strerror} ({disk_text(bag)}); `cst-ros bag recover` it elsewhere",
                 file=sys.stderr,
             )
     line = (
@@ -1165,6 +1196,17 @@ def _main(argv: list[str] | None) -> int:
             started.set()  # a second Ctrl-C while stopping must not raise in the middle of it
             _stop_lead(args, sup, holder, code, reason)
     monitor = holder[0] if holder else None
+    complete = monitor is not None and code == 0
+    # the results first (the JSON is small): a bag that then fails its check, or a full
+    # disk, does not take complete results with it
+    if complete and args.json and not _write_json(args, monitor, n, seed, run_id):
+        code = 1
+    if complete:
+        print(format_results(monitor.results, monitor.diagnostics, args.experiment, n, seed))
+        print(
+            f"\npipeline wall time: {time.perf_counter() - t0:.1f} s "
+            f"({len(GRAPH)} node processes, all stopped)"
+        )
     if record and os.path.exists(bag):
         if not _check_bag(bag, run_id, args.allow_loss) and code == 0:
             print(
@@ -1173,31 +1215,43 @@ def _main(argv: list[str] | None) -> int:
                 file=sys.stderr,
             )
             code = 1
-    if monitor is not None and code == 0:
-        print(format_results(monitor.results, monitor.diagnostics, args.experiment, n, seed))
-        print(
-            f"\npipeline wall time: {time.perf_counter() - t0:.1f} s "
-            f"({len(GRAPH)} node processes, all stopped)"
-        )
-        if record:
+        elif complete:
             print(f"bag: {bag}  (cst-ros bag info / evaluate {os.path.relpath(bag)})")
-        if args.json:
-            os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-            with open(args.json, "w") as f:
-                json.dump(
-                    {
-                        "experiment": args.experiment,
-                        "samples": n,
-                        "seed": seed,
-                        "run_id": run_id,
-                        "results": monitor.results,
-                        "arms": arm_rows(monitor.results, monitor.diagnostics),
-                        "diagnostics": monitor.diagnostics,
-                    },
-                    f,
-                    indent=1,
-                )
     return code
+
+
+def _write_json(args, monitor, n, seed, run_id) -> bool:
+    """Write the run's results to ``--json``; False (and one line) if it cannot be."""
+    doc = {
+        "experiment": args.experiment,
+        "samples": n,
+        "seed": seed,
+        "run_id": run_id,
+        "results": monitor.results,
+        "arms": arm_rows(monitor.results, monitor.diagnostics),
+        "diagnostics": monitor.diagnostics,
+    }
+    path = os.path.abspath(args.json)
+    try:
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        text = json.dumps(doc, indent=1)
+        with open(path + ".partial", "w") as f:
+            f.write(text)
+        os.replace(path + ".partial", path)
+        return True
+    except OSError as exc:
+        from contextlib import suppress
+
+        from cst_ros.bag.writer import disk_text
+
+        with suppress(OSError):
+            os.unlink(path + ".partial")
+        print(
+            f"cst-ros launch: error: could not write {args.json}: {exc.strerror} "
+            f"({disk_text(path)})",
+            file=sys.stderr,
+        )
+        return False
 
 
 def _remote(args):

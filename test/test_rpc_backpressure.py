@@ -205,8 +205,8 @@ def test_a_client_stopped_while_it_waits_does_not_blame_the_server(server, tmp_p
         f"with ArrayRpcClient('{NS}/query', '{NS}/reply') as c:\n"
         "    c.wait_for_server(20)\n"
         "    print('asking', flush=True)\n"
-        "    out = c.query([[-555.0, 1.0, 0.0, 0.0]], timeout=3.0)\n"  # the handler: 1 s
-        "    print('answered', out.shape, flush=True)\n"
+        "    out = c.query([[-555.0, 1.0, 0.0, 0.0]], timeout=8.0)\n"  # the handler: 1 s
+        "    print('answered', out.shape, c.retries, flush=True)\n"
     )
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     proc = subprocess.Popen(
@@ -219,7 +219,7 @@ def test_a_client_stopped_while_it_waits_does_not_blame_the_server(server, tmp_p
     try:
         assert proc.stdout.readline().strip() == "asking"
         proc.send_signal(signal.SIGSTOP)
-        time.sleep(5.0)  # past the query's 3 s timeout; the reply arrives meanwhile
+        time.sleep(10.0)  # past the query's 8 s timeout; the reply arrives meanwhile
         proc.send_signal(signal.SIGCONT)
         out, _ = proc.communicate(timeout=30)
     finally:

@@ -420,7 +420,11 @@ def recover(src: PathLike, dst: PathLike, overwrite: bool = False) -> dict[str, 
         raise BagError(f"{dst} already exists; choose another output or pass overwrite")
     _check_file(src)
     temp = dst.with_name(dst.name + ".partial")
-    writer = BagWriter(temp, flush_interval=0, overwrite=True)
+    try:
+        writer = BagWriter(temp, flush_interval=0, overwrite=True)
+    except BaseException:  # e.g. a full disk: not even a 0-byte file is left
+        temp.unlink(missing_ok=True)
+        raise
     channels: dict[int, Channel] = {}
     schemas: dict[int, Schema] = {}
     counts: dict[str, int] = {}

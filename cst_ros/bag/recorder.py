@@ -30,6 +30,7 @@ from __future__ import annotations
 from cst_ros.ros import early_signals  # noqa: F401
 # isort: on
 
+import errno
 import importlib
 import json
 import queue
@@ -55,7 +56,7 @@ from cst_ros.ros.runner import ros_session, spin_until_stopped
 from .counts import RECORDER_METADATA
 from .reader import SERVICE_EVENT_SUFFIX
 from .schema import type_hash as installed_type_hash
-from .writer import DEFAULT_CHUNK_SIZE, BagError, BagWriter
+from .writer import DEFAULT_CHUNK_SIZE, BagError, BagWriter, disk_text
 
 __all__ = ["BagRecorder", "default_output", "main", "message_class", "subscription_qos"]
 
@@ -179,6 +180,7 @@ class BagRecorder(Node):
         self._subscribed_ns: dict[str, int] = {}
         self._matched_ns: dict[str, int] = {}
         self._write_error: str | None = None
+        self.write_failed = threading.Event()
         self._closed = False
         self._writer = threading.Thread(target=self._write_loop, name="bag_writer", daemon=True)
         self._writer.start()
@@ -371,7 +373,12 @@ class BagRecorder(Node):
                     item()  # a topic to add
             except (OSError, BagError) as err:
                 self._write_error = str(err)
-                self.get_logger().error(f"Writing {self.path} failed, recording stopped: {err}")
+                if isinstance(err, OSError) and err.errno == errno.ENOSPC:
+                    self._write_error += f" ({disk_text(self.path)})"
+                self.get_logger().error(
+                    f"Writing {self.path} failed, recording stopped: {self._write_error}"
+                )
+                self.write_failed.set()  # the recorder ends: a run is not recorded blind
 
     @property
     def message_count(self) -> int:
@@ -465,7 +472,9 @@ def main(argv: Sequence[str] | None = None, params: dict[str, Any] | None = None
                 return 1
             executor = SingleThreadedExecutor()
             executor.add_node(node)
-            spin_until_stopped(executor, stop, 0.1)
+            spin_until_stopped(executor, stop, 0.1, until=node.write_failed.is_set)
+            if node.write_failed.is_set():
+                return 1  # the one line is the last one, after close() (finally)
             node.get_logger().info("Stop requested; taking the messages already delivered")
             node.take_pending(executor)
             return 0
@@ -473,6 +482,12 @@ def main(argv: Sequence[str] | None = None, params: dict[str, Any] | None = None
             if node is not None:
                 node.close()
                 node.destroy_node()
+                if node.write_failed.is_set():
+                    print(
+                        f"bag_recorder: writing {node.path} failed: {node._write_error}",
+                        file=sys.stderr,
+                        flush=True,
+                    )
 
 
 if __name__ == "__main__":

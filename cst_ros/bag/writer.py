@@ -134,6 +134,25 @@ class _RawFile:
             os.fsync(self.fd)
 
 
+def disk_of(path: str | os.PathLike) -> tuple[str, int, int]:
+    """(mount point, free bytes, size in bytes) of the file system that holds ``path``
+    (its nearest existing directory)."""
+    where = os.path.abspath(path)
+    while not os.path.isdir(where):
+        where = os.path.dirname(where)
+    st = os.statvfs(where)
+    mount = where
+    while not os.path.ismount(mount):
+        mount = os.path.dirname(mount)
+    return mount, st.f_bavail * st.f_frsize, st.f_blocks * st.f_frsize
+
+
+def disk_text(path: str | os.PathLike) -> str:
+    """'the disk of /mnt: 0.0 MB free of 3.1 MB': where ``path`` is written."""
+    mount, free, size = disk_of(path)
+    return f"the disk of {mount}: {free / 1e6:.1f} MB free of {size / 1e6:.1f} MB"
+
+
 class BagWriter:
     """Write one ROS 2 MCAP bag file (thread-safe).
 

@@ -663,6 +663,10 @@ class ArrayRpcClient:
                 f"no ArrayRpcServer answered on {self.request_topic} -> "
                 f"{self.reply_topic} within {timeout:g} s"
             )
+        # from here on every step is quick but the waits: time beyond them means this
+        # process was stopped (SIGSTOP, a debugger), from some moment on; that time is not
+        # the server's (whose reply may be on its way), so it is given back to the query
+        mark, expected = time.monotonic(), 0.0
         seq, request_id = self._request_id()
         pending = _Pending()
         with self._lock:
@@ -673,19 +677,22 @@ class ArrayRpcClient:
         self._publisher.publish(msg)
         interval = self.retry
         while True:
-            remaining = deadline - time.monotonic()
-            wait = max(0.0, remaining if interval <= 0 else min(remaining, interval))
-            before = time.monotonic()
-            if pending.event.wait(wait):
-                break
-            waited = time.monotonic() - before
-            if waited - wait > _OVERSLEPT_S:
-                # this process was stopped (SIGSTOP, a debugger) while it waited, from
-                # some moment on: that time is not the server's (whose reply may be on
-                # its way), so the whole wait is given back to the query
-                deadline += waited
+            now = time.monotonic()
+            if now - mark - expected > _OVERSLEPT_S:
+                deadline += now - mark  # the whole step: when the stop began is not known
                 if pending.event.is_set():
                     break
+            remaining = deadline - now
+            wait = max(0.0, remaining if interval <= 0 else min(remaining, interval))
+            mark, expected = time.monotonic(), wait
+            if pending.event.wait(wait):
+                break
+            now = time.monotonic()
+            if now - mark - expected > _OVERSLEPT_S:
+                deadline += now - mark
+                if pending.event.is_set():
+                    break
+            mark, expected = now, 0.0
             if _shutting_down.is_set():
                 _park()
             if time.monotonic() >= deadline:
