@@ -24,9 +24,10 @@ test: $(STAMP)
 	$(VENV)/bin/python -m pytest -q --durations=25 test
 
 # what `make check` leaves out: the tests that start whole node graphs as processes or the
-# real ROS 2 CLI, and the Table 1 golden rows (13 s; run it after a change to core/)
+# real ROS 2 CLI, those that wait out frozen clients, full servers or disks, and the Table 1
+# golden rows (13 s; run it after a change to core/)
 SLOW_TESTS := launch network bag_pipeline nodes node_inputs example_tasks ros2_launch \
-	ros2cli_smoke table1_golden
+	ros2cli_smoke rpc_backpressure disk_full table1_golden
 
 check: $(STAMP)
 	$(VENV)/bin/python -m pytest -q $(foreach t,$(SLOW_TESTS),--ignore=test/test_$(t).py) test

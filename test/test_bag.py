@@ -549,30 +549,8 @@ def test_open_chunk_is_closed_after_flush_interval(tmp_path):
     assert found.messages == 3
 
 
-def test_corrupt_chunk_is_not_recovered(tmp_path):
-    full = _write_sample_bag(tmp_path / "full.mcap")
-    data = bytearray(full.read_bytes())
-    # Damage the compressed bytes of the second chunk: its CRC/decompression must fail.
-    offsets = []
-    pos = 8
-    while pos < len(data):
-        opcode, length = struct.unpack_from("<BQ", data, pos)
-        if opcode == 0x06:
-            offsets.append(pos)
-        if opcode == 0x0F:  # data end
-            break
-        pos += 9 + length
-    data[offsets[1] + 9 + 60 : offsets[1] + 9 + 80] = b"\xff" * 20
-    del data[offsets[2] :]
-    path = tmp_path / "corrupt.mcap"
-    path.write_bytes(bytes(data))
-    result = reader.scan(path)
-    assert result.chunks == 1 and "corrupt" in result.stop_reason
-    report = reader.recover(path, tmp_path / "fixed.mcap")
-    assert report["messages"] == result.messages
-
-
 def _chunk_offsets(data):
+    """Byte offsets of the Chunk records of an MCAP file's data section."""
     offsets, pos = [], 8
     while pos < len(data):
         opcode, length = struct.unpack_from("<BQ", data, pos)
@@ -582,6 +560,21 @@ def _chunk_offsets(data):
             break
         pos += 9 + length
     return offsets
+
+
+def test_corrupt_chunk_is_not_recovered(tmp_path):
+    full = _write_sample_bag(tmp_path / "full.mcap")
+    data = bytearray(full.read_bytes())
+    # Damage the compressed bytes of the second chunk: its CRC/decompression must fail.
+    offsets = _chunk_offsets(data)
+    data[offsets[1] + 9 + 60 : offsets[1] + 9 + 80] = b"\xff" * 20
+    del data[offsets[2] :]
+    path = tmp_path / "corrupt.mcap"
+    path.write_bytes(bytes(data))
+    result = reader.scan(path)
+    assert result.chunks == 1 and "corrupt" in result.stop_reason
+    report = reader.recover(path, tmp_path / "fixed.mcap")
+    assert report["messages"] == result.messages
 
 
 def test_recover_skips_a_corrupt_chunk_and_keeps_every_later_one(tmp_path, capsys):
