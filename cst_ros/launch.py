@@ -924,20 +924,6 @@ def _domain_problem(value, source: str) -> str | None:
     return None
 
 
-def _node_option_names() -> set[str]:
-    """Every parameter name a node has of its own (not the experiment's)."""
-    from dataclasses import fields
-
-    from cst_ros.nodes.common import RunLabel
-    from cst_ros.nodes.fvi_node import FviOptions
-    from cst_ros.nodes.mapper_node import MapperOptions
-    from cst_ros.nodes.simulator_node import SimulatorOptions
-    from cst_ros.nodes.transfer_node import TransferOptions
-
-    sections = (RunLabel, FviOptions, MapperOptions, SimulatorOptions, TransferOptions)
-    return {f.name for cls in sections for f in fields(cls)}
-
-
 def _memory_problem(config) -> str | None:
     """A sample count whose Algorithm 4 cannot fit in this machine's available memory:
     a lower bound, the three target FVI nodes' sample sets with their successors and
@@ -987,9 +973,8 @@ def _disk_problem(samples: int) -> str | None:
 def check_inputs(args: argparse.Namespace) -> str | None:
     """What `cst-ros launch` refuses before it starts a process: the experiment file (YAML,
     its structure, unknown keys, every value, the kinds), --samples/--seed, the domain
-    ($ROS_DOMAIN_ID; argparse checks --domain-id) and a sample count too large for this
-    machine.  The
-    reason as one line, or None."""
+    ($ROS_DOMAIN_ID; argparse checks --domain-id), a sample count too large for this
+    machine's memory and a bag too large for its disk.  The reason as one line, or None."""
     from cst_ros.core.config import ExperimentConfig, did_you_mean, flatten, load_parameters
 
     env_domain = os.environ.get("ROS_DOMAIN_ID")
@@ -1006,7 +991,9 @@ def check_inputs(args: argparse.Namespace) -> str | None:
             if "unknown parameter" not in str(exc):
                 raise
             # a node's own option in the file (imports the nodes, rclpy: only then)
-            own = _node_option_names()
+            from cst_ros.nodes.common import node_option_names
+
+            own = node_option_names()
             config = ExperimentConfig.from_parameters(
                 {k: v for k, v in flat.items() if k not in own}
             )

@@ -105,10 +105,8 @@ _CHECKED_ELSEWHERE = ("source.system.", "target.system.", "qos_overrides.")
 _ROS_OWN = ("use_sim_time", "start_type_description_service")
 
 
-def check_overrides(node: Node) -> None:
-    """Refuse a parameter the node was given (a params file's entry for it, ``-p``) that
-    no cst_ros node has: a misspelt key would otherwise be ignored and the default used.
-    Every node gets the whole experiment file, so the names of every node count."""
+def node_option_names() -> set[str]:
+    """Every parameter name a cst_ros node has of its own (not the experiment's)."""
     from dataclasses import fields
 
     # the nodes' own option sections live in their modules (imported here: ~0.1 s more)
@@ -116,7 +114,6 @@ def check_overrides(node: Node) -> None:
     import cst_ros.nodes.mapper_node as mapper
     import cst_ros.nodes.simulator_node as simulator
     import cst_ros.nodes.transfer_node as transfer
-    from cst_ros.core.config import did_you_mean
 
     options = (
         fvi.FviOptions,
@@ -125,8 +122,16 @@ def check_overrides(node: Node) -> None:
         transfer.TransferOptions,
         RunLabel,
     )
-    known = set(ExperimentConfig().to_parameters()) | set(_ROS_OWN)
-    known |= {f.name for cls in options for f in fields(cls)}
+    return {f.name for cls in options for f in fields(cls)}
+
+
+def check_overrides(node: Node) -> None:
+    """Refuse a parameter the node was given (a params file's entry for it, ``-p``) that
+    no cst_ros node has: a misspelt key would otherwise be ignored and the default used.
+    Every node gets the whole experiment file, so the names of every node count."""
+    from cst_ros.core.config import did_you_mean
+
+    known = set(ExperimentConfig().to_parameters()) | set(_ROS_OWN) | node_option_names()
     given = getattr(node, "_parameter_overrides", {})  # rclpy: file entries and -p
     unknown = sorted(n for n in given if n not in known and not n.startswith(_CHECKED_ELSEWHERE))
     if unknown:

@@ -676,23 +676,27 @@ class ArrayRpcClient:
         msg = batch_to_msg(x, tags=[request_id, *tags], allow_empty=True, check_finite=False)
         self._publisher.publish(msg)
         interval = self.retry
-        while True:
-            now = time.monotonic()
-            if now - mark - expected > _OVERSLEPT_S:
-                deadline += now - mark  # the whole step: when the stop began is not known
-                if pending.event.is_set():
-                    break
-            remaining = deadline - now
-            wait = max(0.0, remaining if interval <= 0 else min(remaining, interval))
-            mark, expected = time.monotonic(), wait
-            if pending.event.wait(wait):
-                break
+
+        def stopped_since_mark() -> bool:
+            """Give the time since ``mark`` back to the query if this process was stopped
+            during it (when the stop began is not known); True if the reply came."""
+            nonlocal deadline, mark, expected
             now = time.monotonic()
             if now - mark - expected > _OVERSLEPT_S:
                 deadline += now - mark
                 if pending.event.is_set():
-                    break
+                    return True
             mark, expected = now, 0.0
+            return False
+
+        while True:
+            if stopped_since_mark():
+                break
+            remaining = deadline - time.monotonic()
+            wait = max(0.0, remaining if interval <= 0 else min(remaining, interval))
+            mark, expected = time.monotonic(), wait
+            if pending.event.wait(wait) or stopped_since_mark():
+                break
             if _shutting_down.is_set():
                 _park()
             if time.monotonic() >= deadline:

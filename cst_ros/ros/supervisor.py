@@ -237,11 +237,7 @@ def process_state(pid: int) -> str | None:
 
 def process_alive(pid: int) -> bool:
     """Whether process ``pid`` exists and is not a zombie (dead, not yet reaped)."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except (OSError, IndexError):
-        return False
+    return process_state(pid) not in (None, "Z")
 
 
 def _group_members(pgid: int) -> list[int] | None:
