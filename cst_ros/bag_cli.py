@@ -100,6 +100,11 @@ def format_check(result: dict[str, Any]) -> str:
             else "  <--"
         )
         lines.append(f"{topic:<44} {row['sent']:>8} {row['recorded']:>9}{flag}{note}")
+    for topic, f in sorted((result.get("foreign") or {}).items()):
+        lines.append(
+            f"foreign: {topic}: {f['messages']} more recorded from {f['clients']} client(s) "
+            f"not of this run ({f['unrecorded']} answered but not recorded); not counted above"
+        )
     for p in result["problems"]:
         lines.append(f"problem: {p}")
     return "\n".join(lines)

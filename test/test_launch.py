@@ -471,3 +471,59 @@ def test_model_learned_goes_to_the_three_target_fvi_nodes_only():
         has = {p for p, cmd in sup.started.items() if f"model:={model}" in cmd}
         assert has == {"fvi_transfer", "fvi_no_transfer", "fvi_uniform"}, (model, has)
     assert launch.parse_args(["mass_spring"]).model == "simulator"
+
+
+def test_a_client_outside_the_run_is_served_and_its_requests_are_reported_as_foreign(
+    tmp_path,
+):
+    # the msg_docs invite users to query the live pi_tr: a second client sending batches
+    # as fast as it is answered, during the whole run, must not fail it or withhold its
+    # results, and the bag check counts its requests apart from the run's own
+    import threading
+
+    import numpy as np
+
+    from cst_ros.ros.rpc import ArrayRpcClient, RpcError
+
+    domain = pick_domain_id()
+    done = threading.Event()
+    answered = []
+
+    def flood():
+        with ArrayRpcClient("/pi_tr/request", "/pi_tr/reply", domain_id=domain) as c:
+            while not done.is_set():
+                if not c.wait_for_server(0.5):
+                    continue
+                try:
+                    c.query(np.zeros((200, 4)), timeout=5)
+                    answered.append(1)
+                except (RpcError, TimeoutError):
+                    pass  # "no pi_tr yet" before it is built; gone at the end
+
+    thread = threading.Thread(target=flood, daemon=True)
+    thread.start()
+    try:
+        run = subprocess.run(
+            CLI
+            + ["launch", "--share-domain", "--domain-id", str(domain), "--samples", "400"]
+            + ["--json", "r.json"],
+            cwd=tmp_path,
+            capture_output=True,
+            text=True,
+            timeout=180,
+        )
+    finally:
+        done.set()
+        thread.join(10)
+    out = run.stdout + run.stderr
+    assert run.returncode == 0, out[-3000:]
+    assert answered, "the outside client was never answered"
+    line = next(x for x in run.stdout.splitlines() if x.startswith("bag check: "))
+    m = re.search(
+        r"complete: 0 lost, .*; foreign traffic, not of this run: (\d+) message\(s\) from "
+        r"1 client\(s\) on /pi_tr/request",
+        line,
+    )
+    assert m and int(m.group(1)) >= len(answered), line
+    assert json.loads((tmp_path / "r.json").read_text())["arms"], "results withheld"
+    assert "Traceback" not in out

@@ -33,7 +33,7 @@ def recorder_metadata(info: dict[str, Any]) -> dict[str, Any] | None:
         return None
     out: dict[str, Any] = {}
     for key, value in raw.items():
-        if key in ("lost_by_topic", "subscribed_ns", "matched_ns"):
+        if key in ("lost_by_topic", "subscribed_ns", "matched_ns", "publishers"):
             out[key] = json.loads(value)
         elif key.startswith("messages_"):
             out[key] = int(value)
@@ -50,15 +50,79 @@ def _reports(path, allow_truncated):
     for m in iter_raw(path, topics=[SENT_TOPIC], allow_truncated=allow_truncated):
         for status in deserialize_message(m.data, DiagnosticArray).status:
             key = f"{status.name} ({status.hardware_id})"
-            values = {
-                kv.key: kv.value for kv in status.values if not kv.key.startswith("matched ")
-            }
+            values, clients = {}, {}
+            for kv in status.values:
+                if kv.key.startswith("clients "):
+                    clients[kv.key[len("clients ") :]] = set(kv.value.split())
+                elif not kv.key.startswith("matched "):
+                    values[kv.key] = kv.value
             last[key] = {
                 "final": status.message == "final",
                 "run_id": values.pop("run_id", ""),
                 "topics": {t: tuple(int(x) for x in v.split()) for t, v in values.items()},
+                "clients": clients,
             }
     return last
+
+
+def _request_ids(path, topics, allow_truncated) -> dict[str, list[str]]:
+    """topic -> the request id of every message on it ('' where it has none)."""
+    from rclpy.serialization import deserialize_message
+    from std_msgs.msg import Float64MultiArray
+
+    from cst_ros.ros.rpc import REQUEST_ID_PREFIX
+
+    out: dict[str, list[str]] = {t: [] for t in topics}
+    for m in iter_raw(path, topics=list(topics), allow_truncated=allow_truncated):
+        try:
+            dims = deserialize_message(m.data, Float64MultiArray).layout.dim
+        except Exception:  # noqa: BLE001 - not a batch at all: nobody's request
+            dims = []
+        rid = next((d.label for d in dims if d.label.startswith(REQUEST_ID_PREFIX)), "")
+        out[m.topic].append(rid)
+    return out
+
+
+def _client(request_id: str) -> str:
+    # request_id:<uuid>:<seq> -> <uuid>
+    parts = request_id.split(":")
+    return parts[1] if len(parts) == 3 else ""
+
+
+def _foreign_requests(path, counts, ours, allow_truncated) -> dict[str, dict[str, int]]:
+    """Per RPC request topic, the requests of clients this run did not report.
+
+    Every cst_ros process reports its RPC clients' uuids (``clients <topic>``); a request
+    whose uuid is not among them came from outside the run: recorded, but not part of
+    what the run's processes sent.  Its replies are the run's (the server sent them).  A
+    foreign request can reach the server before the recorder has matched its new client
+    (volatile QoS): then only the reply is in the bag, counted as ``unrecorded``."""
+    topics = [t for t in counts if t.endswith("/request")]
+    mine: dict[str, set] = {}
+    for r in ours.values():
+        for topic, uuids in r["clients"].items():
+            mine.setdefault(topic, set()).update(uuids)
+    topics = [t for t in topics if t in mine]  # an old bag without client ids: no split
+    if not topics:
+        return {}
+    replies = {t: t[: -len("request")] + "reply" for t in topics}
+    ids = _request_ids(
+        path, topics + [r for r in replies.values() if r in counts], allow_truncated
+    )
+    out = {}
+    for topic in topics:
+        foreign = [rid for rid in ids[topic] if _client(rid) not in mine[topic]]
+        answered = {
+            rid for rid in ids.get(replies[topic], []) if rid and _client(rid) not in mine[topic]
+        }
+        unrecorded = len(answered - set(foreign))
+        if foreign or unrecorded:
+            out[topic] = {
+                "messages": len(foreign),
+                "clients": len({_client(rid) for rid in foreign} | {_client(r) for r in answered}),
+                "unrecorded": unrecorded,
+            }
+    return out
 
 
 def _experiment(path, allow_truncated):
@@ -88,7 +152,9 @@ def check(path: str | os.PathLike, run_id: str | None = None) -> dict[str, Any]:
     dict
         ``truncated`` (bool), ``recorder`` (its metadata or None), ``lost`` (messages the
         middleware reported lost, None if unknown), ``reporters``, ``final_reporters``,
-        ``foreign_reporters`` (reports of another run id), ``topics`` (topic ->
+        ``foreign_reporters`` (reports of another run id), ``foreign`` (request topic ->
+        ``{messages, clients, unrecorded}``: requests of RPC clients outside the run, not
+        counted against what the run sent; see :func:`_foreign_requests`), ``topics`` (topic ->
         ``{sent, recorded, early}``), ``missing`` / ``extra`` (topics with fewer / more
         messages than sent; early topics only count if more), ``rpc`` (request topic ->
         ``[requests, replies]``), ``problems`` (list of one-line texts; empty = proven
@@ -110,7 +176,7 @@ def check(path: str | os.PathLike, run_id: str | None = None) -> dict[str, Any]:
     if run_id is None:
         run_id = next((r["run_id"] for r in reports.values() if r["run_id"]), "")
     ours = {k: r for k, r in reports.items() if r["run_id"] == run_id}
-    foreign = sorted(k for k in reports if k not in ours)
+    foreign_reporters = sorted(k for k in reports if k not in ours)
     sent: dict[str, list] = {}
     for r in ours.values():
         for topic, (n, first) in r["topics"].items():
@@ -127,9 +193,10 @@ def check(path: str | os.PathLike, run_id: str | None = None) -> dict[str, Any]:
         subscribed[topic] = max(ns, subscribed.get(topic, 0))
     if started is not None:
         subscribed = {t: started for t in sent}
+    foreign = _foreign_requests(path, counts, ours, truncated)
     topics, missing, extra = {}, [], []
     for topic, (n, first) in sorted(sent.items()):
-        recorded = counts.get(topic, 0)
+        recorded = counts.get(topic, 0) - foreign.get(topic, {}).get("messages", 0)
         sub = subscribed.get(topic)
         early = sub is not None and first < sub
         topics[topic] = {"sent": n, "recorded": recorded, "early": early}
@@ -179,10 +246,21 @@ def check(path: str | os.PathLike, run_id: str | None = None) -> dict[str, Any]:
         )
     for t in missing:
         problems.append(f"{t}: sent {topics[t]['sent']}, recorded {topics[t]['recorded']}")
+    run_nodes = {k.split(" (")[0] for k in ours}
     for t in extra:
+        outside = [
+            n
+            for n in (recorder or {}).get("publishers", {}).get(t, [])
+            if n not in run_nodes and not n.startswith("/_cst_rpc_")
+        ]
+        who = (
+            f"publisher(s) not of this run: {', '.join(outside)}"
+            if outside
+            else "a publisher that does not report?"
+        )
         problems.append(
             f"{t}: recorded {topics[t]['recorded']}, more than the "
-            f"{topics[t]['sent']} reported sent (a publisher that does not report?)"
+            f"{topics[t]['sent']} reported sent ({who})"
         )
     return {
         "path": str(path),
@@ -192,7 +270,8 @@ def check(path: str | os.PathLike, run_id: str | None = None) -> dict[str, Any]:
         "run_id": run_id,
         "reporters": len(ours),
         "final_reporters": len(ours) - len(not_final),
-        "foreign_reporters": foreign,
+        "foreign_reporters": foreign_reporters,
+        "foreign": foreign,
         "topics": topics,
         "missing": missing,
         "extra": extra,
@@ -208,14 +287,29 @@ def summary_line(result: dict[str, Any]) -> str:
     if not result["problems"]:
         return (
             f"complete: 0 lost, sent == recorded on {checked} topic(s) from "
-            f"{result['reporters']} process(es)"
+            f"{result['reporters']} process(es)" + foreign_text(result)
         )
     more = len(result["problems"]) - 1
     return f"NOT PROVEN COMPLETE: {result['problems'][0]}" + (f" (+{more} more)" if more else "")
 
 
+def foreign_text(result: dict[str, Any]) -> str:
+    """'; foreign traffic: ...' for the requests of clients outside the run, or ''."""
+    foreign = result.get("foreign") or {}
+    if not foreign:
+        return ""
+    parts = []
+    for topic, f in sorted(foreign.items()):
+        text = f"{f['messages']} message(s) from {f['clients']} client(s) on {topic}"
+        if f["unrecorded"]:
+            text += f" (+{f['unrecorded']} answered but not recorded)"
+        parts.append(text)
+    return "; foreign traffic, not of this run: " + ", ".join(parts)
+
+
 __all__ = [
     "BagError",
+    "foreign_text",
     "RECORDER_METADATA",
     "check",
     "recorder_metadata",

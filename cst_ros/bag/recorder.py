@@ -179,6 +179,7 @@ class BagRecorder(Node):
         self._lost_by_topic: dict[str, int] = {}
         self._subscribed_ns: dict[str, int] = {}
         self._matched_ns: dict[str, int] = {}
+        self._publishers_seen: dict[str, set] = {}  # topic -> publishing nodes' full names
         self._write_error: str | None = None
         self.write_failed = threading.Event()
         self._closed = False
@@ -235,6 +236,7 @@ class BagRecorder(Node):
                 f"Not recording {topic}: type {type_name} is not installed here ({err})"
             )
             return
+        self._note_publishers(topic, infos)
         profiles = [info.qos_profile for info in infos]
         qos = subscription_qos(profiles, self._depth)
         hashes = {str(info.topic_type_hash) for info in infos} - {"INVALID"}
@@ -261,6 +263,14 @@ class BagRecorder(Node):
             f"({qos.reliability.name.lower()}, {qos.durability.name.lower()}, "
             f"{len(infos)} publisher(s))"
         )
+
+    def _note_publishers(self, topic: str, infos) -> None:
+        # which nodes published: a bag check names those that are not of the run (rclpy
+        # gives no publisher id with a message, so this is per topic, as polled)
+        seen = self._publishers_seen.setdefault(topic, set())
+        for info in infos:
+            ns = info.node_namespace.rstrip("/")
+            seen.add(f"{ns}/{info.node_name}")
 
     def _drain(self, sub: Any, topic: str, type_name: str, limit: int | None) -> None:
         """Queue what the subscription holds (at most ``limit`` messages)."""
@@ -328,6 +338,7 @@ class BagRecorder(Node):
             return
         self._pub_counts[topic] = count
         infos = self.get_publishers_info_by_topic(topic)
+        self._note_publishers(topic, infos)
         current = self._sub_qos[topic]
         if all(_compatible(current, info.qos_profile) for info in infos):
             return
@@ -427,6 +438,9 @@ class BagRecorder(Node):
                     "lost_by_topic": json.dumps(self._lost_by_topic, sort_keys=True),
                     "subscribed_ns": json.dumps(self._subscribed_ns, sort_keys=True),
                     "matched_ns": json.dumps(self._matched_ns, sort_keys=True),
+                    "publishers": json.dumps(
+                        {t: sorted(n) for t, n in self._publishers_seen.items()}, sort_keys=True
+                    ),
                     "write_error": self._write_error or "",
                 },
             )

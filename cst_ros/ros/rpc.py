@@ -49,6 +49,7 @@ from rclpy.executors import ExternalShutdownException, ShutdownException, Single
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
+from cst_ros.ros import sent
 from cst_ros.ros.arrays import MAX_ABS, as_batch, batch_to_msg, msg_tags, msg_to_batch
 from cst_ros.ros.messages import RPC_DEPTH, Service, rpc_qos
 from cst_ros.ros.throttle import ThrottledLog
@@ -532,6 +533,8 @@ class ArrayRpcClient:
             )
             self.request_topic = self._publisher.topic_name
             self.reply_topic = self._subscription.topic_name
+            # before the first request: the bag check tells this run's requests by it
+            sent.note_client(self.request_topic, self._uuid)
             self._wake = self._node.create_guard_condition(lambda: None)
             self._executor = SingleThreadedExecutor(context=context)
             self._executor.add_node(self._node)

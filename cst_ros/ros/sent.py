@@ -12,7 +12,10 @@ sent, and reports the counts as one ``diagnostic_msgs/DiagnosticStatus``:
   ``<count> <first publish time, ns since the epoch>``, and per topic of the process's
   publishers key ``matched <topic>``, value = the fewest subscriptions one of them has
   matched (the launch's start gate waits until that is every subscription in the graph:
-  a writer that has not matched the recorder's reader sends it nothing).
+  a writer that has not matched the recorder's reader sends it nothing), and per RPC
+  request topic key ``clients <topic>``, value = the request-id uuids of the process's
+  RPC clients on it (:mod:`cst_ros.ros.rpc`), so that a bag check can tell the run's
+  requests from those of a client outside the run.
 
 Counted is every ``rclpy.publisher.Publisher.publish`` of the process, i.e. also the
 RPC clients' helper nodes. Not counted: ``/cst_ros/sent`` itself, ``/rosout`` (written
@@ -34,6 +37,7 @@ _NOT_COUNTED = frozenset({SENT_TOPIC, "/rosout", "/parameter_events"})
 _lock = threading.Lock()
 _counts: dict[str, list] = {}  # topic -> [count, first publish ns]
 _publishers: weakref.WeakSet = weakref.WeakSet()
+_clients: dict[str, set] = {}  # request topic -> uuids of this process's RPC clients
 _installed = False
 
 
@@ -81,6 +85,18 @@ def counts() -> dict[str, tuple[int, int]]:
         return {t: (c, first) for t, (c, first) in _counts.items()}
 
 
+def note_client(request_topic: str, client_uuid: str) -> None:
+    """Report ``client_uuid`` (an RPC client's request-id uuid) as this process's."""
+    with _lock:
+        _clients.setdefault(request_topic, set()).add(client_uuid)
+
+
+def clients() -> dict[str, str]:
+    """request topic -> this process's RPC client uuids on it, space-separated, sorted."""
+    with _lock:
+        return {t: " ".join(sorted(u)) for t, u in _clients.items()}
+
+
 def matched() -> dict[str, int]:
     """topic -> the fewest subscriptions matched by one of this process's publishers."""
     out: dict[str, int] = {}
@@ -125,6 +141,7 @@ class SentReporter:
         values = {"run_id": self.run_id}
         values.update((t, f"{c} {first}") for t, (c, first) in sorted(counts().items()))
         values.update((f"matched {t}", str(n)) for t, n in sorted(matched().items()))
+        values.update((f"clients {t}", u) for t, u in sorted(clients().items()))
         return encode_diagnostics(
             self.node.get_fully_qualified_name(),
             "final" if final else "running",
@@ -137,7 +154,7 @@ class SentReporter:
         """Publish the counts if they changed since the last report."""
         if self._final:
             return
-        now = (counts(), matched())
+        now = (counts(), matched(), clients())
         if now == self._last:
             return
         self._last = now
