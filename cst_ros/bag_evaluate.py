@@ -326,9 +326,24 @@ def evaluate(
             }
             if planned[arm] != recorded[arm]:  # the target learned from the bag alone
                 table[arm]["learned_score"] = fresh_eval(arms[arm]["psi_alg4"])["score"]
+    # a drive (--drive): the recorded closed loop against the library's roll-out
+    from cst_ros.bag_drive import check_drives
+
+    drives = check_drives(path, setup)
+    for leg in drives:
+        name = f"drive {leg['policy'].removeprefix('fvi:/target/')}"
+        checks[name] = leg["state_difference"]
+        if not leg["state_difference"] <= tolerance or leg["commands_differ"]:
+            mismatches.append(
+                f"{name}: recorded and library roll-out differ by "
+                f"{leg['state_difference']:.3g}, {leg['commands_differ']} command(s) differ"
+            )
     report = {
         "bag": str(path),
         "experiment": setup.name,
+        "closed_loop": [
+            {k: v for k, v in leg.items() if k not in ("states", "applied")} for leg in drives
+        ],
         "seed": seed,
         "samples": n,
         "source_score": evaluate_source(setup, src, seed)["score"],

@@ -42,6 +42,10 @@ GRAPH = [
     ("fvi_no_transfer", "fvi_node", "/target", "fvi_no_transfer", {"mode": "no_transfer"}),
     ("fvi_uniform", "fvi_node", "/target", "fvi_uniform", {"mode": "uniform"}),
 ]
+# started with --drive only: drives the target's live system with the best policy
+CONTROLLER = ("controller", "controller_node", "/target", "controller", {"role": "target"})
+LAUNCHABLE = [*GRAPH, CONTROLLER]  # every process a launch may start (msg_docs' names)
+DRIVE_TOPIC = wire.resolve(wire.DRIVE.name, CONTROLLER[2], CONTROLLER[3])
 # with recording, these wait for the recorder: their ~/publish_transitions or ~/run starts them
 # (fvi_transfer needs pi_tr, which comes only after the gate)
 _GATED = {
@@ -164,6 +168,14 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         action="store_true",
         help="exit 0 even if the bag is not proven complete (lost messages)",
     )
+    p.add_argument(
+        "--drive",
+        type=float,
+        default=0.0,
+        metavar="SECONDS",
+        help="after the target arms end, drive the target's live system this long from a "
+        "reset with the best policy (controller_node; prints a 'closed loop:' line)",
+    )
     p.add_argument("--quiet", action="store_true", help="do not echo the nodes' log lines")
     hosts = p.add_argument_group(
         "several hosts",
@@ -209,6 +221,13 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
             p.error(str(exc))
     if a.samples is not None and a.samples < 1:
         p.error("--samples must be >= 1")
+    if not 0 <= a.drive <= 3600:
+        p.error("--drive must be in [0, 3600] seconds")
+    if a.drive and a.distributed:
+        p.error("--drive runs on one host only (the controller would need the lead's graph)")
+    a.graph = [*GRAPH, CONTROLLER] if a.drive else list(GRAPH)
+    if a.drive:
+        a.nodes = [*a.nodes, CONTROLLER[0]]
     if a.seed is not None and not 0 <= a.seed < 2**31:
         p.error("--seed must be in [0, 2^31)")
     if a.domain_id is not None and not 0 <= a.domain_id <= 232:
@@ -288,6 +307,7 @@ class _Monitor:
         self.background = BackgroundNode("_cst_launch_monitor", on_error=self._on_error)
         self.node = self.background.node
         self.results, self.diagnostics = {}, {}
+        self.drive = None  # the controller's ~/drive result (--drive)
         self.problems = []  # error results, results of other runs: the first one ends the run
         # set once the first gated node was told to start: from then on the run is under way
         # (a node may already be working while the other gates are still being opened)
@@ -320,6 +340,12 @@ class _Monitor:
                 self._guarded(topic, lambda m, k=key, t=topic: self._on_result(k, t, m)),
                 wire.RESULT.profile(),
             )
+        self.node.create_subscription(
+            wire.DRIVE.msg_type,
+            DRIVE_TOPIC,
+            self._guarded(DRIVE_TOPIC, self._on_drive),
+            wire.DRIVE.profile(),
+        )
         for key, topic in DIAGNOSTICS.items():
             self.node.create_subscription(
                 wire.CHI_DIAGNOSTICS.msg_type,
@@ -497,6 +523,18 @@ class _Monitor:
                 self.problems.append(f"{topic}: the run failed: {result['error']}")
             else:
                 self.results[key] = result
+        self._changed()
+
+    def _on_drive(self, msg):
+        result = wire.decode_json_object(msg, "drive")
+        if result.get("run_id") != self.run_id:
+            self.problems.append(
+                f"{DRIVE_TOPIC}: a drive of run {result.get('run_id')!r}, not of this run"
+            )
+        elif "error" in result:
+            self.problems.append(f"{DRIVE_TOPIC}: the drive failed: {result['error']}")
+        else:
+            self.drive = result
         self._changed()
 
     def _on_diag(self, key, topic, msg):
@@ -780,9 +818,11 @@ def format_results(results: dict, diagnostics: dict, experiment: str, n: int, se
 def _start_nodes(sup, args, n, seed, run_id, gated):
     """Start this host's processes of GRAPH (``args.nodes``); ``gated``: the simulators and
     the FVI nodes of ``_GATED`` wait for their start service (``autostart:=false``)."""
-    for proc, module, ns, node, extra in GRAPH:
+    for proc, module, ns, node, extra in args.graph:
         if proc not in args.nodes:
             continue
+        if module == "controller_node":
+            extra = {**extra, "drive_seconds": float(args.drive)}
         if gated and proc in _GATED:
             extra = {**extra, "autostart": False}
         if module == "fvi_node" and extra["mode"] != "source":
@@ -811,7 +851,7 @@ def _start_graph(args, sup, record, bag, n, seed, run_id, holder):
         )
         sup.wait_for_graph(nodes=["/bag_recorder"], timeout=30)
     reporters = ["/_cst_launch_monitor"] + [
-        f"{ns.rstrip('/')}/{node}" for _, _, ns, node, _ in GRAPH
+        f"{ns.rstrip('/')}/{node}" for _, _, ns, node, _ in args.graph
     ]
     monitor = _Monitor(
         experiment_message_data(
@@ -902,6 +942,47 @@ def _wait_for_results(sup, monitor, stop, timeout, remote=()):
     if monitor.problems:
         return 1, monitor.problems[0]
     return 0, ""
+
+
+def _wait_for_drive(sup, monitor, stop, timeout):
+    """After the arms: wait for the controller's drive; (exit code, error line or '')."""
+    from cst_ros.ros.supervisor import ProcessEnded
+
+    try:
+        sup.wait_until(
+            lambda: stop.is_set() or monitor.problems or monitor.drive is not None,
+            timeout=timeout,
+            what="the drive",
+        )
+    except ProcessEnded as exc:
+        return 1, f"{exc} during the drive"
+    except TimeoutError:
+        return 1, f"no closed-loop drive after {timeout:g} s ({DRIVE_TOPIC})"
+    if stop.is_set():
+        return 130, "interrupted"
+    if monitor.problems:
+        return 1, monitor.problems[0]
+    return 0, ""
+
+
+def closed_loop_line(drive: dict) -> str:
+    """The launch's one line on the drive: the final policy's leg, then pi_tr's."""
+
+    def leg(d):
+        late = d.get("applied_late", 0) + d.get("not_commanded", 0)
+        return (
+            f"{d['steps']} steps ({d['seconds']:g} s) with {d['policy']} from "
+            f"{[round(x, 3) for x in d['start']]}: return {d['return']:.4g}, final-state "
+            f"reward {d['final_reward']:.4g}"
+            + (f", {late} step(s) not under the policy's command" if late else "")
+        )
+
+    others = [d for d in drive.get("legs", [])[:-1]]
+    return (
+        f"closed loop: {leg(drive)}; latency p50 {drive['latency_p50_ms']:.2f} ms, p99 "
+        f"{drive['latency_p99_ms']:.2f} ms, {drive['misses']} missed period(s)"
+        + "".join(f"; before it {leg(d)}" for d in others)
+    )
 
 
 MAX_DOMAIN_ID = 232  # Fast DDS's ports (7400 + 250 d + ...) must stay below 65536
@@ -1170,6 +1251,8 @@ def _main(argv: list[str] | None) -> int:
                 return 1
             started.set()
             code, reason = _wait_for_results(sup, monitor, stop, args.timeout, _remote(args))
+            if code == 0 and args.drive:
+                code, reason = _wait_for_drive(sup, monitor, stop, args.drive + 60.0)
             if code == 130:
                 print("cst-ros launch: interrupted, stopping the nodes", file=sys.stderr)
             elif code:
@@ -1190,9 +1273,11 @@ def _main(argv: list[str] | None) -> int:
         code = 1
     if complete:
         print(format_results(monitor.results, monitor.diagnostics, args.experiment, n, seed))
+        if monitor.drive is not None:
+            print(closed_loop_line(monitor.drive))
         print(
             f"\npipeline wall time: {time.perf_counter() - t0:.1f} s "
-            f"({len(GRAPH)} node processes, all stopped)"
+            f"({len(args.graph)} node processes, all stopped)"
         )
     if record and os.path.exists(bag):
         if not _check_bag(bag, run_id, args.allow_loss) and code == 0:
@@ -1218,6 +1303,8 @@ def _write_json(args, monitor, n, seed, run_id) -> bool:
         "arms": arm_rows(monitor.results, monitor.diagnostics),
         "diagnostics": monitor.diagnostics,
     }
+    if monitor.drive is not None:
+        doc["closed_loop"] = monitor.drive
     path = os.path.abspath(args.json)
     try:
         os.makedirs(os.path.dirname(path), exist_ok=True)
@@ -1258,7 +1345,7 @@ def _stop_lead(args, sup, holder, code, reason):
     died = any(p.poll() is not None for p in sup.processes.values())
     if monitor is not None and args.distributed and monitor.context_ok():
         monitor.publish_status("done" if code == 0 else "failed", reason, args.nodes)
-    sup.stop([proc for proc, *_ in GRAPH if proc in sup.processes], prompt=died)
+    sup.stop([proc for proc, *_ in args.graph if proc in sup.processes], prompt=died)
     if monitor is not None and args.distributed and monitor.context_ok():
         remote = _remote(args) + [
             name for name, st in monitor.joined.items() if st["state"] != "failed"

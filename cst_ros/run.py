@@ -15,6 +15,7 @@ NODES = {
     "mapper_node": "cst_ros.nodes.mapper_node:main",
     "transfer_node": "cst_ros.nodes.transfer_node:main",
     "fvi_node": "cst_ros.nodes.fvi_node:main",
+    "controller_node": "cst_ros.nodes.controller_node:main",
     "bag_recorder": "cst_ros.bag.recorder:main",
     "bag_player": "cst_ros.bag.player:main",
 }

@@ -7,7 +7,10 @@ Unlike `cst-ros launch` it does not record, print the result table or stop by it
 echo /target/fvi_transfer/result, /target/fvi_no_transfer/result and
 /target/fvi_uniform/result, then Ctrl-C.  An experiment without a file ends the launch
 at once, and a node that exits with an error ends it with exit code 1 (one line each:
-"Caught exception in launch ...: <reason>").
+"Caught exception in launch ...: <reason>").  ``drive:=SECONDS`` adds the controller
+(controller_node): after the target arms it drives the target's live system for SECONDS
+from a reset, with pi_tr and then the best policy, and latches the result on
+/target/controller/drive.
 """
 
 import os
@@ -19,7 +22,7 @@ from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 from launch_ros.parameter_descriptions import ParameterValue
 
-from cst_ros.launch import GRAPH
+from cst_ros.launch import CONTROLLER, GRAPH
 from launch import LaunchDescription
 
 
@@ -55,16 +58,28 @@ def _graph(context):
         "seed": ParameterValue(LaunchConfiguration("seed"), value_type=int),
         "run_id": LaunchConfiguration("run_id"),
     }
+    drive = LaunchConfiguration("drive").perform(context)
+    try:
+        drive_seconds = float(drive)
+    except ValueError:
+        raise RuntimeError(f"drive:={drive}: expected seconds (a number >= 0)") from None
+    if not 0 <= drive_seconds <= 3600:
+        raise RuntimeError(f"drive:={drive}: expected seconds in [0, 3600]")
+    graph = [*GRAPH, CONTROLLER] if drive_seconds else GRAPH
     nodes = [
         Node(
             package="cst_ros",
             executable=module,
             namespace=ns.strip("/") or None,
             name=name,
-            parameters=[params_file, {**extra, **overrides}],
+            parameters=[
+                params_file,
+                {**extra, **overrides}
+                | ({"drive_seconds": drive_seconds} if module == "controller_node" else {}),
+            ],
             output="screen",
         )
-        for _, module, ns, name, extra in GRAPH
+        for _, module, ns, name, extra in graph
     ]
     return [*nodes, RegisterEventHandler(OnProcessExit(on_exit=_on_exit))]
 
@@ -83,6 +98,13 @@ def generate_launch_description():
                 "run_id",
                 default_value="ros2-launch",
                 description="run id copied into every result JSON",
+            ),
+            DeclareLaunchArgument(
+                "drive",
+                default_value="0",
+                description="seconds: after the target arms, the controller drives the "
+                "target's live system from a reset (pi_tr, then the best policy); 0: no "
+                "controller",
             ),
             OpaqueFunction(function=_graph),
         ]

@@ -176,19 +176,24 @@ def watch_sockets(proc: subprocess.Popen, seconds: float, until=None) -> dict[in
     return seen
 
 
-def small_recorded_run(workdir: Path, domain_id: int) -> dict:
-    """A recorded `cst-ros launch` of small mass-spring parameters on the default network.
+def small_recorded_run(
+    workdir: Path, domain_id: int, experiment: str = "mass_spring", drive: float = 2.0
+) -> dict:
+    """A recorded `cst-ros launch --drive` of small parameters on the default network.
 
     In ``workdir``: ``small.yaml`` (the parameters), ``result.json`` and the bag
     ``runs/rec/rec.mcap``. Every socket of its processes is sampled while it runs (None
     without ``ss``). Returns dict ``dir``, ``params``, ``bag``, ``json``, ``out``, ``seen``.
     """
-    params = small_params(5, 400, fvi_samples=600, n_starts=100, max_outer=6)
+    params = small_params(
+        5, 400, fvi_samples=600, n_starts=100, max_outer=6, experiment=experiment
+    )
     cfg = write_params(workdir / "small.yaml", params)
     env = {k: v for k, v in os.environ.items() if k != "CST_ROS_NETWORK"}
     proc = subprocess.Popen(
         [sys.executable, "-m", "cst_ros.cli", "launch", cfg, "--name", "rec", "--quiet"]
-        + ["--domain-id", str(domain_id), "--json", str(workdir / "result.json")],
+        + ["--domain-id", str(domain_id), "--json", str(workdir / "result.json")]
+        + ["--drive", str(drive)],
         cwd=workdir,
         env=env,
         stdout=subprocess.PIPE,

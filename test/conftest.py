@@ -39,3 +39,16 @@ def small_recorded_run(tmp_path_factory):
     from cst_ros.ros.supervisor import pick_domain_id
 
     return common_helpers.small_recorded_run(tmp_path_factory.mktemp("run"), pick_domain_id())
+
+
+@pytest.fixture(scope="session")
+def cartpole_drive_run(tmp_path_factory):
+    """A recorded small pendulum -> cart-pole launch with a drive (test_controller.py)."""
+    pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy) is not installed")
+    import common_helpers
+
+    from cst_ros.ros.supervisor import pick_domain_id
+
+    return common_helpers.small_recorded_run(
+        tmp_path_factory.mktemp("cartpole"), pick_domain_id(), experiment="pendulum_cartpole"
+    )

@@ -106,14 +106,22 @@ def test_bag_evaluate_reproduces_every_recorded_model(run_dir, tmp_path):
     assert proc.returncode == 0, proc.stdout + proc.stderr
     report = json.loads(out.read_text())
     assert report["mismatches"] == []
-    assert set(report["checks"]) == {
-        "chi training set",
-        "pi1* Psi",
-        "pi_tr pairs",
-        "transfer Psi",
-        "no_transfer Psi",
-        "uniform Psi",
+    drives = {
+        f"drive {leg['policy'].removeprefix('fvi:/target/')}" for leg in report["closed_loop"]
     }
+    assert len(drives) == 2 and "drive pi_tr" in drives  # the run's --drive: its two legs
+    assert (
+        set(report["checks"])
+        == {
+            "chi training set",
+            "pi1* Psi",
+            "pi_tr pairs",
+            "transfer Psi",
+            "no_transfer Psi",
+            "uniform Psi",
+        }
+        | drives
+    )
     assert all(d is not None and d <= 1e-9 for d in report["checks"].values())
     assert set(report["fresh_evaluation"]) == {"transfer", "no_transfer", "uniform"}
     for r in report["fresh_evaluation"].values():
@@ -136,7 +144,12 @@ def test_bag_evaluate_learns_the_target_from_the_bag_alone(run_dir, tmp_path):
     assert proc.returncode == 0, proc.stdout + proc.stderr
     report = json.loads(out.read_text())
     assert report["mismatches"] == []
-    assert set(report["checks"]) == {"chi training set", "pi1* Psi", "pi_tr pairs"}
+    # the drive is checked against the recorded policies, whatever the arms are rebuilt on
+    assert set(report["checks"]) - {c for c in report["checks"] if c.startswith("drive ")} == {
+        "chi training set",
+        "pi1* Psi",
+        "pi_tr pairs",
+    }
     assert len(report["not_compared"]) == 3
     assert report["models"]["recorded"] == dict.fromkeys(report["models"]["rebuilt"], "simulator")
     assert set(report["models"]["rebuilt"].values()) == {"learned"}
@@ -151,7 +164,9 @@ def test_every_sent_message_is_in_the_bag(run_dir):
 
     result = check(bag_of(run_dir))
     assert result["problems"] == [] and result["lost"] == 0
-    assert result["reporters"] == result["final_reporters"] == len(GRAPH) + 1  # + the monitor
+    assert (
+        result["reporters"] == result["final_reporters"] == len(GRAPH) + 2
+    )  # + the controller (--drive), the monitor
     for topic in (
         "/source/model/request",
         "/source/model/reply",

@@ -110,12 +110,14 @@ def node_option_names() -> set[str]:
     from dataclasses import fields
 
     # the nodes' own option sections live in their modules (imported here: ~0.1 s more)
+    import cst_ros.nodes.controller_node as controller
     import cst_ros.nodes.fvi_node as fvi
     import cst_ros.nodes.mapper_node as mapper
     import cst_ros.nodes.simulator_node as simulator
     import cst_ros.nodes.transfer_node as transfer
 
     options = (
+        controller.ControllerOptions,
         fvi.FviOptions,
         mapper.MapperOptions,
         simulator.SimulatorOptions,

@@ -13,7 +13,8 @@ Serves:
   rollout/request -> rollout/reply  a greedy policy's roll-out from start states, run
                                  here where the model is (noise-free tasks; one request
                                  instead of one model query per step)
-  ~/reset                        std_srvs/Trigger: new random live state
+  ~/reset                        std_srvs/Trigger: new random live state, published on
+                                 joint_states at once; the next step a period later
   ~/publish_transitions          std_srvs/Trigger: publish the transition set again
 """
 
@@ -150,8 +151,7 @@ class SimulatorNode(Node):
             guarded(self, COMMANDS.name, self._on_command),
             COMMANDS.profile(),
         )
-        if o.live:
-            self.create_timer(self.system.dt, self._live_step)
+        self.live_timer = self.create_timer(self.system.dt, self._live_step) if o.live else None
         self.get_logger().info(
             f"{role} task {kind}: d={self.system.state_dim}, A={self.system.actions.tolist()}, "
             f"dt={self.system.dt:g} s; publishing {n} transitions in batches of {bs} "
@@ -251,6 +251,10 @@ class SimulatorNode(Node):
             self.get_logger().info(
                 "the live system reached a terminal state; it stays there until ~/reset"
             )
+        self._publish_state()
+
+    def _publish_state(self):
+        # effort: the command the step into this state applied (0 after a reset)
         sysm = self.system
         names = [j[0] for j in sysm.joints]
         pos = [self.state[0, sysm.state_names.index(j[1])] for j in sysm.joints]
@@ -263,6 +267,11 @@ class SimulatorNode(Node):
         self.state = self.system.sample_start_states(self.live_rng, 1)
         self.command = 0.0
         self._ended = False
+        if self.live_timer is not None:
+            # the start state goes out now and the next step comes a full period later:
+            # a controller has that period to answer it (its first command is then applied)
+            self.live_timer.reset()
+            self._publish_state()
         resp.success, resp.message = (
             True,
             f"state reset to {np.asarray(self.state, dtype=float).ravel().tolist()}",

@@ -62,6 +62,8 @@ __all__ = [
     "PI_TR",
     "PI_TR_DIAGNOSTICS",
     "DIAGNOSTICS",
+    "CONTROLLER_DIAGNOSTICS",
+    "DRIVE",
     "PSI",
     "PROGRESS",
     "RESULT",
@@ -285,11 +287,12 @@ class Service:
 
 
 # who publishes / subscribes: the node executables, and `cst-ros launch`'s monitor
-SIM, MAPPER, TRANSFER, FVI, LAUNCH = (
+SIM, MAPPER, TRANSFER, FVI, CONTROLLER, LAUNCH = (
     "simulator_node",
     "mapper_node",
     "transfer_node",
     "fvi_node",
+    "controller_node",
     "launch",
 )
 F64, STRING = "std_msgs/msg/Float64MultiArray", "std_msgs/msg/String"
@@ -304,24 +307,37 @@ TRANSITIONS = Topic(
     subscriber_qos="latched(1000)",
 )  # fmt: skip
 JOINT_STATES = Topic(
-    "joint_states", "sensor_msgs/msg/JointState", "reliable(100)", (SIM,), (),
+    "joint_states", "sensor_msgs/msg/JointState", "reliable(100)", (SIM,), (CONTROLLER,),
     "topic_joint_states.md",
 )  # fmt: skip
-COMMANDS = Topic("commands", F64, "reliable(10)", (), (SIM,), "topic_commands.md")
+# named by the simulators that take them (a controller drives one of them)
+COMMANDS = Topic(
+    "commands", F64, "reliable(10)", (CONTROLLER,), (SIM,), "topic_commands.md",
+    named_by_subscribers=True,
+)  # fmt: skip
 CHI = Topic("chi", F64, "latched(1)", (MAPPER,), (TRANSFER,), "topic_chi.md")
 CHI_DIAGNOSTICS = Topic(
     "chi/diagnostics", DIAG, "latched(1)", (MAPPER,), (LAUNCH,), "topic_chi_diagnostics.md"
 )
-PI_TR = Topic("pi_tr", F64, "latched(1)", (TRANSFER,), (FVI,), "topic_pi_tr.md")
+PI_TR = Topic("pi_tr", F64, "latched(1)", (TRANSFER,), (FVI, CONTROLLER), "topic_pi_tr.md")
 PI_TR_DIAGNOSTICS = Topic(
     "pi_tr/diagnostics", DIAG, "latched(1)", (TRANSFER,), (LAUNCH,), "topic_pi_tr_diagnostics.md"
 )
 DIAGNOSTICS = Topic(
-    "/diagnostics", DIAG, "reliable(100)", (MAPPER, TRANSFER), (), "topic_diagnostics.md"
-)
-PSI = Topic("~/psi", F64, "latched(1)", (FVI,), (TRANSFER,), "topic_fvi_psi.md")
+    "/diagnostics", DIAG, "reliable(100)", (MAPPER, TRANSFER, CONTROLLER), (),
+    "topic_diagnostics.md",
+)  # fmt: skip
+PSI = Topic("~/psi", F64, "latched(1)", (FVI,), (TRANSFER, CONTROLLER), "topic_fvi_psi.md")
 PROGRESS = Topic("~/progress", STRING, "latched(100)", (FVI,), (), "topic_fvi_progress.md")
-RESULT = Topic("~/result", STRING, "latched(1)", (FVI,), (LAUNCH,), "topic_fvi_result.md")
+RESULT = Topic(
+    "~/result", STRING, "latched(1)", (FVI,), (LAUNCH, CONTROLLER), "topic_fvi_result.md"
+)
+CONTROLLER_DIAGNOSTICS = Topic(
+    "~/diagnostics", DIAG, "latched(1)", (CONTROLLER,), (), "topic_controller_diagnostics.md"
+)
+DRIVE = Topic(
+    "~/drive", STRING, "latched(1)", (CONTROLLER,), (LAUNCH,), "topic_controller_drive.md"
+)
 EXPERIMENT = Topic(
     "/cst_ros/experiment", STRING, "latched(1)", (LAUNCH,), (), "topic_experiment.md"
 )
@@ -332,7 +348,7 @@ LAUNCH_STATUS = Topic(
 )  # fmt: skip
 # every cst_ros process reports its counts (cst_ros.ros.sent)
 SENT = Topic(
-    SENT_TOPIC, DIAG, "latched(100)", (SIM, MAPPER, TRANSFER, FVI, LAUNCH), (LAUNCH,),
+    SENT_TOPIC, DIAG, "latched(100)", (SIM, MAPPER, TRANSFER, FVI, CONTROLLER, LAUNCH), (LAUNCH,),
     "README.md#sent-counts",
 )  # fmt: skip
 
@@ -370,7 +386,7 @@ PI_TR_RPC = Service(
 )
 SERVICES = (MODEL, ROLLOUT, CHI_RPC, PI_TR_RPC)
 
-RESET = Topic("~/reset", TRIGGER, "service", (SIM,), (), "srv_simulator_reset.md")
+RESET = Topic("~/reset", TRIGGER, "service", (SIM,), (CONTROLLER,), "srv_simulator_reset.md")
 PUBLISH_TRANSITIONS = Topic(
     "~/publish_transitions", TRIGGER, "service", (SIM,), (LAUNCH,),
     "srv_simulator_publish_transitions.md",
@@ -404,6 +420,8 @@ TOPICS: tuple[Topic, ...] = (
     PSI,
     PROGRESS,
     RESULT,
+    CONTROLLER_DIAGNOSTICS,
+    DRIVE,
     EXPERIMENT,
     LAUNCH_STATUS,
     SENT,

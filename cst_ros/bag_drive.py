@@ -1,0 +1,114 @@
+"""The closed-loop drives of a recorded run (``cst-ros launch --drive``), read from its bag
+and compared with the library.
+
+Each leg of the controller's ``~/drive`` report names its policy, its start state and the
+stamp of the start's ``joint_states`` message.  :func:`check_drives` takes the recorded
+``joint_states`` from that one on, rebuilds the policy from the bag (pi_tr from the
+recorded ``/pi_tr`` pairs, an FVI policy from the recorded ``<node>/psi``) and rolls it out
+with the library (``core.policies.rollout``) on the system of the recorded task
+description from the same start: with no process noise the states and the commands the
+plant applied must be the same, bit for bit.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import numpy as np
+
+from cst_ros.core.closed_loop import state_from_joints
+from cst_ros.core.features import Features
+from cst_ros.core.policies import GreedyPolicy, rollout
+from cst_ros.launch import DRIVE_TOPIC
+from cst_ros.ros import messages as wire
+
+JOINT_STATES = "/target/joint_states"
+
+
+def read_drives(path: str | os.PathLike) -> tuple[dict | None, list, dict[str, Any]]:
+    """(the last ~/drive report or None, the target's joint_states as (stamp, msg), the
+    last message of every /pi_tr and */psi topic)."""
+    from rclpy.serialization import deserialize_message
+
+    from cst_ros.bag.reader import bag_info, iter_raw
+
+    topics = [t["name"] for t in bag_info(path)["topics"]]
+    wanted = {DRIVE_TOPIC: wire.DRIVE, JOINT_STATES: wire.JOINT_STATES, "/pi_tr": wire.PI_TR}
+    wanted.update({t: wire.PSI for t in topics if t.endswith("/psi")})
+    drive, states, latest = None, [], {}
+    for m in iter_raw(path, topics=[t for t in wanted if t in topics]):
+        msg = deserialize_message(m.data, wanted[m.topic].msg_type)
+        if m.topic == DRIVE_TOPIC:
+            drive = wire.decode_json_object(msg, DRIVE_TOPIC)
+        elif m.topic == JOINT_STATES:
+            states.append(((msg.header.stamp.sec, msg.header.stamp.nanosec), msg))
+        else:
+            latest[m.topic] = msg
+    return drive, states, latest
+
+
+def leg_trajectory(system, leg: dict, joint_states: list) -> tuple[np.ndarray, np.ndarray]:
+    """The recorded states (T + 1, d) of a leg from its start message on, and the
+    commands the plant applied (T,) (each message's effort: the step into it)."""
+    stamps = [s for s, _ in joint_states]
+    start = tuple(leg["start_stamp"])
+    if start not in stamps:
+        raise ValueError(f"{leg['policy']}: no joint_states with the start stamp {start}")
+    i = stamps.index(start)
+    msgs = [m for _, m in joint_states[i : i + leg["steps"] + 1]]
+    if len(msgs) < leg["steps"] + 1:
+        raise ValueError(f"{leg['policy']}: {len(msgs) - 1} of {leg['steps']} steps in the bag")
+    states = np.array([state_from_joints(system, m.name, m.position, m.velocity) for m in msgs])
+    joint = system.actuated_joint
+    applied = np.array([m.effort[list(m.name).index(joint)] for m in msgs[1:]])
+    return states, applied
+
+
+def leg_policy(setup, leg: dict, latest: dict):
+    """The leg's policy rebuilt from the bag as the controller built it."""
+    target = setup.target
+    name = leg["policy"]
+    if name == "pi_tr":
+        rows = wire.decode_pi_tr(latest["/pi_tr"], validate=False)
+        d = target.state_dim
+        return setup.transferred_policy().fit_pairs(
+            rows[:, :d], rows[:, d], target.actions, target.space()
+        )
+    node = name.removeprefix("fvi:")
+    features, psi = wire.decode_psi(latest[f"{node}/psi"], validate=False)
+    return GreedyPolicy(target, Features.for_system(features, target), psi, setup.config.gamma)
+
+
+def check_drives(path: str | os.PathLike, setup) -> list[dict[str, Any]]:
+    """Every leg of the bag's drive against the library's roll-out; one dict per leg:
+    ``policy``, ``steps``, ``state_difference`` (max |recorded - library|),
+    ``commands_differ`` (steps where the applied command is not the library's action),
+    ``return`` / ``final_reward`` (as the controller reported them).  [] without a drive."""
+    drive, joint_states, latest = read_drives(path)
+    if drive is None:
+        return []
+    if "error" in drive:
+        raise ValueError(f"{DRIVE_TOPIC}: the drive failed: {drive['error']}")
+    out = []
+    for leg in drive.get("legs", []):
+        states, applied = leg_trajectory(setup.target, leg, joint_states)
+        policy = leg_policy(setup, leg, latest)
+        lib_states, lib_actions = rollout(setup.target, policy, states[:1], leg["steps"])
+        out.append(
+            {
+                "policy": leg["policy"],
+                "steps": leg["steps"],
+                "start": states[0].tolist(),
+                "state_difference": float(np.max(np.abs(states - lib_states[:, 0]))),
+                "commands_differ": int(np.sum(applied != lib_actions[:, 0])),
+                "return": leg["return"],
+                "final_reward": leg["final_reward"],
+                "states": states,
+                "applied": applied,
+            }
+        )
+    return out
+
+
+__all__ = ["check_drives", "leg_policy", "leg_trajectory", "read_drives"]

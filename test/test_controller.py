@@ -1,0 +1,333 @@
+"""controller_node as a process, driven from outside like a robot would: joint_states in,
+commands out.
+
+The core's pieces (policy switch, deadlines, the state view, the summary) are tested
+in-process; one controller process per test is fed states and policies by a probe node
+and watched through its commands, diagnostics and log lines: no policy -> no command
+(said once); pi_tr at once, then a better FVI policy, swapped between two states; stale
+states stop the commands (one line) until states come back; a state far outside the box,
+a repeated stamp and a pi_tr with an action outside the set are refused, the node keeps
+running, and no command outside the action set is ever sent.
+"""
+
+import json
+import math
+import threading
+
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy) is not installed")
+
+from bag_helpers.fixtures import wait_for  # noqa: E402
+from common_helpers import Lines, small_params, write_params  # noqa: E402
+from std_msgs.msg import Float64MultiArray, String  # noqa: E402
+
+from cst_ros.core.closed_loop import (  # noqa: E402
+    Candidate,
+    Deadlines,
+    PolicySwitch,
+    act,
+    check_box,
+    closed_loop_summary,
+    state_from_joints,
+)
+from cst_ros.core.config import ExperimentConfig  # noqa: E402
+from cst_ros.core.tasks import make_system  # noqa: E402
+from cst_ros.launch import node_command  # noqa: E402
+from cst_ros.ros.background import BackgroundNode  # noqa: E402
+from cst_ros.ros.messages import (  # noqa: E402
+    COMMANDS,
+    JOINT_STATES,
+    PI_TR,
+    encode_joint_state,
+    encode_json,
+    encode_psi,
+    latched_qos,
+)
+from cst_ros.ros.supervisor import Supervisor, pick_domain_id  # noqa: E402
+
+
+def target_system():
+    return make_system(**ExperimentConfig.from_yaml("config/mass_spring.yaml").target.system)
+
+
+# -- the core, in-process ---------------------------------------------------------------
+class Const:
+    def __init__(self, a):
+        self.a = a
+
+    def predict(self, s):
+        return np.full(len(s), self.a)
+
+
+def test_best_takes_pi_tr_then_only_better_fvi_policies():
+    sw = PolicySwitch("best")
+    assert sw.offer(Candidate("pi_tr", Const(0.0)))
+    assert sw.offer(Candidate("fvi:/a", Const(1.0), 5.0))  # any scored FVI beats pi_tr
+    assert not sw.offer(Candidate("fvi:/b", Const(1.0), 4.0))
+    assert not sw.offer(Candidate("pi_tr", Const(0.0)))  # a rebuilt pi_tr: no score
+    assert sw.offer(Candidate("fvi:/c", Const(1.0), 6.0))
+    assert sw.current.name == "fvi:/c" and sw.swaps == 2
+    assert set(sw.seen) == {"pi_tr", "fvi:/a", "fvi:/b", "fvi:/c"}
+
+
+def test_a_fixed_mode_takes_only_its_policy():
+    sw = PolicySwitch("fvi:/a")
+    assert not sw.offer(Candidate("pi_tr", Const(0.0)))
+    assert not sw.offer(Candidate("fvi:/b", Const(0.0), 9.0))
+    assert sw.offer(Candidate("fvi:/a", Const(0.0), 1.0))
+    with pytest.raises(ValueError, match="expected 'best', 'pi_tr' or 'fvi:<node>'"):
+        PolicySwitch("fvi:")
+
+
+def test_deadlines_count_late_commands_and_give_percentiles():
+    d = Deadlines(period=0.1)
+    assert math.isnan(d.summary()["latency_p99_ms"])
+    for x in [0.001] * 98 + [0.05, 0.2]:
+        d.add(x)
+    s = d.summary()
+    assert s["commands"] == 100 and s["misses"] == 1
+    assert s["latency_p50_ms"] == pytest.approx(1.0) and s["latency_max_ms"] == pytest.approx(200)
+
+
+def test_the_state_view_is_read_by_joint_name_and_checked():
+    sys_ = target_system()  # joints mass1 (x1, v1), mass2 (x2, v2)
+    s = state_from_joints(sys_, ["mass2", "mass1"], [0.3, 0.1], [0.4, 0.2])
+    assert s.tolist() == [0.1, 0.2, 0.3, 0.4]
+    with pytest.raises(ValueError, match=r"joint\(s\) \['mass2'\] missing"):
+        state_from_joints(sys_, ["mass1"], [0.0], [0.0])
+    with pytest.raises(ValueError, match="non-finite"):
+        state_from_joints(sys_, ["mass1", "mass2"], [np.nan, 0.0], [0.0, 0.0])
+    check_box(sys_, np.array([3.0 + 3 * 4.0, 0.0, 0.0, 0.0]))  # exactly at the margin
+    with pytest.raises(ValueError, match="x1 = .* beyond the task's box by more than 3 box"):
+        check_box(sys_, np.array([3.0 + 3 * 4.0 + 1e-9, 0.0, 0.0, 0.0]))
+
+
+def test_an_action_outside_the_action_set_is_never_returned():
+    sys_ = target_system()
+    assert act(Const(10.0), sys_, np.zeros(4)) == 10.0
+    with pytest.raises(ValueError, match="not in the action set"):
+        act(Const(3.0), sys_, np.zeros(4))
+
+
+def test_the_summary_scores_a_trajectory_as_evaluation_does():
+    from cst_ros.core.evaluation import evaluate_policy
+
+    sys_ = target_system()
+    from cst_ros.core.policies import rollout
+
+    start = np.array([[1.0, 0.0, 2.0, 0.0]])
+    S, A = rollout(sys_, Const(10.0), start, 50)
+    got = closed_loop_summary(sys_, S[:, 0], A[:, 0])
+    ev = evaluate_policy(sys_, Const(10.0), start, 50)
+    assert got["steps"] == 50
+    assert got["return"] == pytest.approx(ev["return"], abs=1e-12)
+    assert got["final_reward"] == pytest.approx(ev["final_reward"], abs=1e-12)
+
+
+# -- the node, as a process -----------------------------------------------------------
+class Plant:
+    """The test's side: publishes joint_states and policies, records commands."""
+
+    def __init__(self, domain_id):
+        self.bg = BackgroundNode("_test_plant", domain_id=domain_id)
+        n = self.bg.node
+        self.js = n.create_publisher(
+            JOINT_STATES.msg_type, "/target/joint_states", JOINT_STATES.profile()
+        )
+        self.pi_tr = n.create_publisher(PI_TR.msg_type, "/pi_tr", latched_qos())
+        self.psi = {}
+        self.result = {}
+        self.commands, self.cv = [], threading.Condition()
+        self.t = 0
+        n.create_subscription(COMMANDS.msg_type, "/target/commands", self._on_cmd, 100)
+
+    def _on_cmd(self, msg):
+        with self.cv:
+            self.commands.append(list(msg.data))
+            self.cv.notify_all()
+
+    def state(self, x, stamp_step=1, **kw):
+        self.t += stamp_step
+        stamp = rclpy.time.Time(seconds=1000 + self.t * 0.2).to_msg()
+        x = list(x)
+        self.js.publish(
+            encode_joint_state(["mass1", "mass2"], [x[0], x[2]], [x[1], x[3]], [0.0, 0.0], stamp)
+        )
+
+    def wait_commands(self, n, timeout=20.0):
+        with self.cv:
+            self.cv.wait_for(lambda: len(self.commands) >= n, timeout)
+            return list(self.commands)
+
+    def fvi(self, node, psi, score, run_id="run-test"):
+        n = self.bg.node
+        if node not in self.psi:
+            self.psi[node] = n.create_publisher(Float64MultiArray, f"{node}/psi", latched_qos())
+            self.result[node] = n.create_publisher(String, f"{node}/result", latched_qos())
+        self.psi[node].publish(encode_psi(np.asarray(psi), "quadratic", "transfer"))
+        self.result[node].publish(
+            encode_json(
+                {
+                    "mode": "transfer",
+                    "psi_alg4": list(psi),
+                    "alg4_final_reward": score,
+                    "run_id": run_id,
+                }
+            )
+        )
+
+    def close(self):
+        self.bg.close()
+
+
+def pi_tr_msg(actions=(10.0,)):
+    """pi_tr pairs: a few states, each with an action of ``actions`` (cycled)."""
+    from cst_ros.ros.arrays import batch_to_msg
+
+    rng = np.random.default_rng(0)
+    S = rng.uniform(-1, 3, (40, 4))
+    a = np.resize(np.asarray(actions, dtype=float), 40)
+    return batch_to_msg(np.column_stack([S, a]), tags=["action_set:[-15, -10, 0, 10, 15]"])
+
+
+@pytest.fixture
+def controller(tmp_path):
+    params = write_params(
+        tmp_path / "p.yaml", small_params(0, 200, fvi_samples=300, n_starts=20, max_outer=3)
+    )
+    domain = pick_domain_id()
+    out = Lines()
+    sup = Supervisor(domain_id=domain, output=out)
+    plant = Plant(domain)
+
+    def start(**extra):
+        sup.start(
+            "controller",
+            node_command(
+                "controller_node", "/target", "controller", params, {"role": "target", **extra}
+            ),
+        )
+        sup.wait_for_graph(nodes=["/target/controller"], timeout=30)
+        # its subscription matched our publisher: a state now reaches it
+        wait_for(
+            lambda: plant.js.get_subscription_count() > 0, 20, "the controller's subscription"
+        )
+        return out
+
+    try:
+        yield start, plant, out, sup
+    finally:
+        plant.close()
+        sup.stop()
+        sup.close()
+
+
+def _local_pi_tr(msg):
+    from cst_ros.core.transferred_policy import TransferredPolicy
+    from cst_ros.ros.arrays import msg_to_batch
+
+    rows = msg_to_batch(msg)
+    sys_ = target_system()
+    t = ExperimentConfig.from_yaml("config/mass_spring.yaml").transfer
+    pol = TransferredPolicy(beta2=t.beta2, n_neighbors=t.n_neighbors)
+    return pol.fit_pairs(rows[:, :4], rows[:, 4], sys_.actions, sys_.space())
+
+
+PSI = [0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 3.0]  # quadratic, 9 features
+
+
+def _greedy_action(psi, state):
+    from cst_ros.core.features import Features
+    from cst_ros.core.policies import GreedyPolicy
+
+    sys_ = target_system()
+    pol = GreedyPolicy(sys_, Features.for_system("quadratic", sys_), np.array(psi), 0.8)
+    return float(pol.predict(np.asarray(state)[None])[0])
+
+
+STATES = [[0.5, 0.1, 1.0, -0.2], [1.5, -0.4, 0.2, 0.3], [2.5, 1.0, -0.5, 0.0]]
+
+
+def test_no_policy_no_command_then_pi_tr_then_a_better_fvi_policy(controller):
+    start, plant, out, _ = controller
+    start(run_id="run-test")
+    for x in STATES:
+        plant.state(x)
+    assert out.wait_line("controller", "no policy yet: not commanding")
+    msg = pi_tr_msg(actions=(10.0, -10.0, 0.0))
+    plant.pi_tr.publish(msg)
+    assert out.wait_line("controller", "policy: none -> pi_tr")
+    plant.state(STATES[0])
+    cmds = plant.wait_commands(1)
+    # nothing for the states before the policy; pi_tr's action equals the library's
+    assert cmds == [[float(_local_pi_tr(msg).predict(np.array([STATES[0]]))[0])]]
+    plant.fvi("/target/fvi_no_transfer", PSI, 5.0)
+    assert out.wait_line("controller", "policy: pi_tr -> fvi:/target/fvi_no_transfer (score 5)")
+    plant.fvi("/target/fvi_uniform", [0.5 * p for p in PSI], 4.0)  # worse: not taken
+    plant.fvi("/target/fvi_transfer", PSI, 9.0, run_id="run-other")  # another run: refused
+    assert out.wait_line("controller", "/target/fvi_transfer/result: rejected: a result of run")
+    for x in STATES[1:]:
+        plant.state(x)
+    cmds = plant.wait_commands(3)
+    assert cmds[1:] == [[_greedy_action(PSI, x)] for x in STATES[1:]]
+    assert len(cmds) == 3  # one command per state, none twice
+    text = "\n".join(out.lines("controller"))
+    assert text.count("no policy yet") == 1 and "fvi_uniform (score 4)" not in text
+
+
+def test_stale_states_stop_the_commands_until_they_come_back(controller):
+    start, plant, out, _ = controller
+    start(stale_periods=3.0)
+    plant.pi_tr.publish(pi_tr_msg())
+    assert out.wait_line("controller", "policy: none -> pi_tr")
+    plant.state(STATES[0])
+    plant.wait_commands(1)
+    # no state for 3 periods (0.6 s): one line, however long it stays so
+    assert out.wait_line("controller", "joint_states stale for more than 3 periods (0.6 s)")
+    plant.state(STATES[1])
+    assert out.wait_line("controller", "joint_states are back: commanding again")
+    assert len(plant.wait_commands(2)) == 2
+    assert "\n".join(out.lines("controller")).count("stale for more") == 1
+
+
+def test_bad_states_and_a_bad_pi_tr_are_refused_and_the_node_keeps_running(controller):
+    start, plant, out, sup = controller
+    start()
+    plant.pi_tr.publish(pi_tr_msg(actions=(3.0,)))  # 3 N is not in the action set
+    assert out.wait_line("controller", "/pi_tr: rejected: column a2")
+    plant.pi_tr.publish(pi_tr_msg(actions=(15.0,)))
+    assert out.wait_line("controller", "policy: none -> pi_tr")
+    plant.state([100.0, 0.0, 0.0, 0.0])  # 24 box widths beyond
+    assert out.wait_line("controller", "x1 = [100.0] beyond the task's box by more than 3")
+    plant.state(STATES[0], stamp_step=0)  # the same stamp again
+    assert out.wait_line("controller", "(a repeat?); no command")
+    plant.state(STATES[1])
+    cmds = plant.wait_commands(1)
+    assert cmds == [[15.0]] and sup.processes["controller"].poll() is None
+
+
+# -- closed loop, recorded by a real launch: the bag's trajectory is the library's -------
+@pytest.mark.parametrize("run", ["small_recorded_run", "cartpole_drive_run"])
+def test_the_recorded_closed_loop_equals_the_library_roll_out(run, request):
+    from cst_ros import bag_evaluate
+    from cst_ros.bag_drive import check_drives
+
+    r = request.getfixturevalue(run)
+    latest, _ = bag_evaluate.read_run(r["bag"])
+    setup, _ = bag_evaluate.build_setup(latest)
+    legs = check_drives(r["bag"], setup)
+    # best: pi_tr first, then the best FVI policy, each from its own reset
+    assert [leg["policy"] for leg in legs][:1] == ["pi_tr"] and len(legs) == 2, legs
+    assert legs[1]["policy"].startswith("fvi:/target/fvi_")
+    steps = round(2.0 / setup.target.dt)
+    for leg in legs:
+        # no process noise: every state and every applied command, bit for bit
+        assert leg["steps"] == steps and leg["state_difference"] == 0.0, leg["policy"]
+        assert leg["commands_differ"] == 0, leg["policy"]
+    drive = json.loads(open(r["json"]).read())["closed_loop"]
+    assert drive["policy"] == legs[1]["policy"] and drive["applied_late"] == 0
+    line = next(ln for ln in r["out"].splitlines() if ln.startswith("closed loop: "))
+    assert f"{steps} steps" in line and f"with {legs[1]['policy']}" in line
+    assert "before it" in line and "with pi_tr" in line
