@@ -12,7 +12,7 @@ $(STAMP): setup.py package.xml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/cst-ros launch mass_spring --json runs/demo/result.json
+	$(VENV)/bin/cst-ros launch mass_spring --drive 8 --plot --json runs/demo/result.json
 
 table1: $(STAMP)
 	$(VENV)/bin/cst-ros table1 --experiment all --seeds 10 --json runs/table1.json --plot runs/table1.png

@@ -278,7 +278,18 @@ SUBCOMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Han
         lambda parser: _evaluate_module().add_arguments(parser),
         lambda args, ros_args: _evaluate_module().run(args, ros_args),
     ),
+    "plot": (
+        "draw a recorded run: the closed-loop drive, the arms' monitor rewards, chi and pi_tr",
+        lambda parser: _plot_module().add_arguments(parser),
+        lambda args, ros_args: _plot_module().run(args, ros_args),
+    ),
 }
+
+
+def _plot_module():
+    from cst_ros import bag_plot  # matplotlib and the core: imported only for `plot`
+
+    return bag_plot
 
 
 def _evaluate_module():

@@ -176,6 +176,11 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         help="after the target arms end, drive the target's live system this long from a "
         "reset with the best policy (controller_node; prints a 'closed loop:' line)",
     )
+    p.add_argument(
+        "--plot",
+        action="store_true",
+        help="after the run, draw the bag's pictures next to it (`cst-ros bag plot`)",
+    )
     p.add_argument("--quiet", action="store_true", help="do not echo the nodes' log lines")
     hosts = p.add_argument_group(
         "several hosts",
@@ -223,6 +228,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         p.error("--samples must be >= 1")
     if not 0 <= a.drive <= 3600:
         p.error("--drive must be in [0, 3600] seconds")
+    if a.plot and a.no_record:
+        p.error("--plot draws the bag: it needs recording (drop --no-record)")
     if a.drive and a.distributed:
         p.error("--drive runs on one host only (the controller would need the lead's graph)")
     a.graph = [*GRAPH, CONTROLLER] if a.drive else list(GRAPH)
@@ -1289,7 +1296,22 @@ def _main(argv: list[str] | None) -> int:
             code = 1
         elif complete:
             print(f"bag: {bag}  (cst-ros bag info / evaluate {os.path.relpath(bag)})")
+            if args.plot:
+                _plot(bag)
     return code
+
+
+def _plot(bag):
+    """The bag's pictures next to it, one line each; a failure is a line, not the run's."""
+    try:
+        from cst_ros.bag_plot import plot_bag
+
+        files = plot_bag(bag, os.path.dirname(bag))
+    except (SystemExit, Exception) as exc:  # noqa: BLE001 - the run is done and recorded
+        print(f"cst-ros launch: could not draw {bag}: {_one_line(exc)}", file=sys.stderr)
+        return
+    drawn = [os.path.relpath(f) for f in files.values() if f]
+    print(f"pictures: {', '.join(drawn)}")
 
 
 def _write_json(args, monitor, n, seed, run_id) -> bool:

@@ -331,3 +331,21 @@ def test_the_recorded_closed_loop_equals_the_library_roll_out(run, request):
     line = next(ln for ln in r["out"].splitlines() if ln.startswith("closed loop: "))
     assert f"{steps} steps" in line and f"with {legs[1]['policy']}" in line
     assert "before it" in line and "with pi_tr" in line
+
+
+def test_bag_plot_draws_the_drive_the_arms_and_the_transfer(small_recorded_run, tmp_path):
+    import subprocess
+    import sys
+
+    proc = subprocess.run(
+        [sys.executable, "-m", "cst_ros.cli", "bag", "plot", small_recorded_run["bag"]]
+        + ["--out", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    for name in ("drive", "monitor", "transfer"):
+        png = tmp_path / f"{name}.png"
+        assert f"{name}: {png}" in proc.stdout
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
