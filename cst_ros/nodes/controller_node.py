@@ -19,6 +19,7 @@ policy with the highest evaluation score so far (``cst_ros.core.closed_loop``). 
 policies are built off the executor thread and swapped in between two states.
 """
 
+import gc
 import json
 import sys
 import threading
@@ -131,6 +132,7 @@ class ControllerNode(Node):
         self._pi_tr_candidate = None
 
         self.cmd_pub = self.create_publisher(COMMANDS.msg_type, COMMANDS.name, COMMANDS.profile())
+        self._command = COMMANDS.msg_type(data=[0.0])
         self.drive_pub = self.create_publisher(DRIVE.msg_type, DRIVE.name, DRIVE.profile())
         self.diag = Diagnostics(self, CONTROLLER_DIAGNOSTICS, self.get_fully_qualified_name())
         self.create_subscription(
@@ -163,6 +165,9 @@ class ControllerNode(Node):
         self.reset_client = self.create_client(RESET.msg_type, o.reset_service)
         self.create_timer(self.system.dt, self._watch)
         self.create_timer(1.0, self._publish_diagnostics)
+        # what exists now lives as long as the node: out of the cyclic collector's way, so
+        # that a full collection does not stall a control period (tens of ms otherwise)
+        gc.freeze()
         self.get_logger().info(
             f"controller for the {role} task {system['kind']}: policy {o.policy}, "
             f"{1 / self.system.dt:g} Hz, commands on {self.cmd_pub.topic_name}"
@@ -232,6 +237,7 @@ class ControllerNode(Node):
                 if name == "pi_tr":
                     self._pi_tr_candidate = candidate  # a drive's first leg in best mode
                 taken = self.switch.offer(candidate)
+            gc.freeze()  # the new policy's arrays too
             if taken:
                 was = before.name if before is not None else "none"
                 scored = f" (score {score:.4g})" if score is not None else ""
@@ -251,9 +257,11 @@ class ControllerNode(Node):
         return all(f"fvi:{n}" in self.switch.seen for n in self.fvi_nodes)
 
     # -- control --------------------------------------------------------------------------
-    def _on_state(self, msg):
-        received = time.monotonic()
-        self._last_state_at = received  # staleness is about states arriving at all
+    def _on_state(self, msg, info):
+        # latency counts from the middleware's reception (the executor's wait included),
+        # on the system clock as the middleware stamps it
+        received_ns = info["received_timestamp"] or time.time_ns()
+        self._last_state_at = time.monotonic()  # staleness is about states arriving at all
         if self._stale:
             self._stale = False
             self.get_logger().info("joint_states are back: commanding again")
@@ -290,8 +298,9 @@ class ControllerNode(Node):
             except ValueError as exc:
                 self.log.error("action", f"{current.name}: {exc}; no command")
             else:
-                self.cmd_pub.publish(COMMANDS.msg_type(data=[action]))
-                latency = time.monotonic() - received
+                self._command.data[0] = action  # one message, reused: less to allocate
+                self.cmd_pub.publish(self._command)
+                latency = (time.time_ns() - received_ns) * 1e-9
                 self.deadlines.add(latency)
         elif current is None and not self._said_no_policy:
             self._said_no_policy = True
