@@ -74,7 +74,7 @@ def installed(tmp_path_factory):
 class _Results:
     """Latched results of one domain, seen from this process."""
 
-    def __init__(self, domain_id):
+    def __init__(self, domain_id, topics=RESULTS):
         from std_msgs.msg import String
 
         from cst_ros.ros.background import BackgroundNode
@@ -82,15 +82,16 @@ class _Results:
 
         self.background = BackgroundNode("_test_ros2_launch_probe", domain_id=domain_id)
         self.results = {}
+        self.topics = topics
         self.done = threading.Event()
-        for topic in RESULTS:
+        for topic in topics:
             self.background.node.create_subscription(
                 String, topic, lambda m, t=topic: self._on(t, m), latched_qos()
             )
 
     def _on(self, topic, msg):
         self.results[topic] = json.loads(msg.data)
-        if all(t in self.results for t in RESULTS):
+        if all(t in self.results for t in self.topics):
             self.done.set()
 
     def close(self):
@@ -134,16 +135,18 @@ def test_ros2_launch_says_when_it_failed_and_exits_non_zero(installed, arguments
         assert "process started with pid" not in out, out[-3000:]
 
 
-@pytest.mark.parametrize("experiment", ["mass_spring", "pendulum_cartpole"])
-def test_ros2_launch_runs_the_graph_and_stops_cleanly_on_sigint(installed, experiment):
+# the cart-pole run also drives: drive:= adds the controller, which drives after the arms
+@pytest.mark.parametrize("experiment, drive", [("mass_spring", 0), ("pendulum_cartpole", 1)])
+def test_ros2_launch_runs_the_graph_and_stops_cleanly_on_sigint(installed, experiment, drive):
     domain = pick_domain_id()
     script, env = _ros2_launch(
         installed,
         experiment,
         domain,
-        f"experiment:={experiment} samples:=200 run_id:=test-{experiment}",
+        f"experiment:={experiment} samples:=200 run_id:=test-{experiment} drive:={drive}",
     )
-    probe = _Results(domain)
+    drive_topic = "/target/controller/drive"
+    probe = _Results(domain, RESULTS + ((drive_topic,) if drive else ()))
     lines = LineBuffer()
     # SIGINT to the process group: the terminal's Ctrl-C; ros2 launch gets 30 s to stop
     sup = Supervisor(env=env, discovery_range=None, output=lines, sigint_timeout=30.0)
@@ -158,7 +161,11 @@ def test_ros2_launch_runs_the_graph_and_stops_cleanly_on_sigint(installed, exper
     out = lines.text()
     assert finished and running, out[-3000:]
     pids = [int(p) for p in re.findall(r"process started with pid \[(\d+)\]", out)]
-    assert len(pids) == len(GRAPH), out[-3000:]
+    assert len(pids) == len(GRAPH) + (1 if drive else 0), out[-3000:]
+    if drive:
+        d = probe.results[drive_topic]
+        assert "error" not in d and d["run_id"] == f"test-{experiment}", d
+        assert [leg["policy"] for leg in d["legs"]][0] == "pi_tr" and d["steps"] == 10, d
     for topic in RESULTS:
         r = probe.results[topic]
         assert "error" not in r and r["samples"] == 200 and r["run_id"] == f"test-{experiment}", r
