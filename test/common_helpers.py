@@ -176,15 +176,45 @@ def watch_sockets(proc: subprocess.Popen, seconds: float, until=None) -> dict[in
     return seen
 
 
+def _flood(domain_id: int, done, answered: list) -> None:
+    """A client outside the run: pi_tr queries of 200 states, as fast as answered."""
+    import numpy as np
+
+    from cst_ros.ros.rpc import ArrayRpcClient, RpcError
+
+    with ArrayRpcClient("/pi_tr/request", "/pi_tr/reply", domain_id=domain_id) as c:
+        while not done.is_set():
+            if not c.wait_for_server(0.5):
+                continue
+            try:
+                c.query(np.zeros((200, 4)), timeout=5)
+                answered.append(1)
+            except (RpcError, TimeoutError):
+                pass  # "no pi_tr yet" before it is built; gone at the end
+
+
 def small_recorded_run(
-    workdir: Path, domain_id: int, experiment: str = "mass_spring", drive: float = 2.0
+    workdir: Path,
+    domain_id: int,
+    experiment: str = "mass_spring",
+    drive: float = 2.0,
+    flood: bool = False,
 ) -> dict:
     """A recorded `cst-ros launch --drive` of small parameters on the default network.
 
     In ``workdir``: ``small.yaml`` (the parameters), ``result.json`` and the bag
     ``runs/rec/rec.mcap``. Every socket of its processes is sampled while it runs (None
-    without ``ss``). Returns dict ``dir``, ``params``, ``bag``, ``json``, ``out``, ``seen``.
+    without ``ss``). ``flood``: a client outside the run queries ``/pi_tr/request`` all
+    along (``answered``: how many of its queries were answered). Returns dict ``dir``,
+    ``params``, ``bag``, ``json``, ``out``, ``seen``, ``answered``.
     """
+    import threading
+
+    answered: list = []
+    done = threading.Event()
+    flooder = threading.Thread(target=_flood, args=(domain_id, done, answered), daemon=True)
+    if flood:
+        flooder.start()
     params = small_params(
         5, 400, fvi_samples=600, n_starts=100, max_outer=6, experiment=experiment
     )
@@ -193,7 +223,8 @@ def small_recorded_run(
     proc = subprocess.Popen(
         [sys.executable, "-m", "cst_ros.cli", "launch", cfg, "--name", "rec", "--quiet"]
         + ["--domain-id", str(domain_id), "--json", str(workdir / "result.json")]
-        + ["--drive", str(drive)],
+        + ["--drive", str(drive)]
+        + (["--share-domain"] if flood else []),  # the flooding client is already there
         cwd=workdir,
         env=env,
         stdout=subprocess.PIPE,
@@ -206,6 +237,9 @@ def small_recorded_run(
     finally:
         if proc.poll() is None:
             proc.kill()
+        done.set()
+        if flood:
+            flooder.join(10)
     assert proc.returncode == 0, out[-3000:]
     return {
         "dir": workdir,
@@ -214,4 +248,5 @@ def small_recorded_run(
         "json": str(workdir / "result.json"),
         "out": out,
         "seen": seen,
+        "answered": len(answered),
     }

@@ -43,12 +43,16 @@ def small_recorded_run(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def cartpole_drive_run(tmp_path_factory):
-    """A recorded small pendulum -> cart-pole launch with a drive (test_controller.py)."""
+    """A recorded small pendulum -> cart-pole launch with a drive (test_controller.py),
+    flooded with pi_tr queries from a client outside the run (test_launch.py)."""
     pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy) is not installed")
     import common_helpers
 
     from cst_ros.ros.supervisor import pick_domain_id
 
     return common_helpers.small_recorded_run(
-        tmp_path_factory.mktemp("cartpole"), pick_domain_id(), experiment="pendulum_cartpole"
+        tmp_path_factory.mktemp("cartpole"),
+        pick_domain_id(),
+        experiment="pendulum_cartpole",
+        flood=True,
     )

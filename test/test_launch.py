@@ -474,56 +474,20 @@ def test_model_learned_goes_to_the_three_target_fvi_nodes_only():
 
 
 def test_a_client_outside_the_run_is_served_and_its_requests_are_reported_as_foreign(
-    tmp_path,
+    cartpole_drive_run,
 ):
     # the msg_docs invite users to query the live pi_tr: a second client sending batches
-    # as fast as it is answered, during the whole run, must not fail it or withhold its
-    # results, and the bag check counts its requests apart from the run's own
-    import threading
-
-    import numpy as np
-
-    from cst_ros.ros.rpc import ArrayRpcClient, RpcError
-
-    domain = pick_domain_id()
-    done = threading.Event()
-    answered = []
-
-    def flood():
-        with ArrayRpcClient("/pi_tr/request", "/pi_tr/reply", domain_id=domain) as c:
-            while not done.is_set():
-                if not c.wait_for_server(0.5):
-                    continue
-                try:
-                    c.query(np.zeros((200, 4)), timeout=5)
-                    answered.append(1)
-                except (RpcError, TimeoutError):
-                    pass  # "no pi_tr yet" before it is built; gone at the end
-
-    thread = threading.Thread(target=flood, daemon=True)
-    thread.start()
-    try:
-        run = subprocess.run(
-            CLI
-            + ["launch", "--share-domain", "--domain-id", str(domain), "--samples", "400"]
-            + ["--json", "r.json"],
-            cwd=tmp_path,
-            capture_output=True,
-            text=True,
-            timeout=180,
-        )
-    finally:
-        done.set()
-        thread.join(10)
-    out = run.stdout + run.stderr
-    assert run.returncode == 0, out[-3000:]
-    assert answered, "the outside client was never answered"
-    line = next(x for x in run.stdout.splitlines() if x.startswith("bag check: "))
+    # as fast as it is answered, during the whole run (conftest's flooded cart-pole
+    # launch), must not fail it or withhold its results, and the bag check counts its
+    # requests apart from the run's own
+    r = cartpole_drive_run
+    assert r["answered"], "the outside client was never answered"
+    line = next(x for x in r["out"].splitlines() if x.startswith("bag check: "))
     m = re.search(
         r"complete: 0 lost, .*; foreign traffic, not of this run: (\d+) message\(s\) from "
         r"1 client\(s\) on /pi_tr/request",
         line,
     )
-    assert m and int(m.group(1)) >= len(answered), line
-    assert json.loads((tmp_path / "r.json").read_text())["arms"], "results withheld"
-    assert "Traceback" not in out
+    assert m and int(m.group(1)) >= r["answered"], line
+    assert json.loads(open(r["json"]).read())["arms"], "results withheld"
+    assert "Traceback" not in r["out"]
