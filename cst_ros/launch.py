@@ -29,7 +29,13 @@ import time
 # ros2cli's own Python, which has no scipy.
 from cst_ros.core.config import config_path, experiment_names
 from cst_ros.ros import messages as wire
-from cst_ros.ros.network import NETWORKS, PROFILE_ENV, default_network, network_env
+from cst_ros.ros.network import (
+    LEASE_SECONDS,
+    NETWORKS,
+    PROFILE_ENV,
+    default_network,
+    network_env,
+)
 
 # (process name, module, namespace, node name, extra parameters)
 GRAPH = [
@@ -438,13 +444,14 @@ class _Monitor:
 
     def watch_graph(self, names):
         """A problem if one of ``names`` (nodes on other hosts) has left the ROS graph,
-        which DDS tells only when their participant's lease expires (a host that went away)
-        or when they end; looked at once a second; False while all are there."""
+        which DDS tells when they end or when their participant's lease expires (a frozen
+        process, a host gone: 6 s, ``network.LEASE_SECONDS``); looked at once a second;
+        False while all are there."""
         gone = self._graph.gone(names)
         if gone:
             self.problems.append(
-                f"{', '.join(gone)} left the ROS graph (their host is unreachable, or they "
-                f"ended without a word)"
+                f"{', '.join(gone)} left the ROS graph (no DDS announcement for "
+                f"{LEASE_SECONDS} s: frozen, their host unreachable, or ended without a word)"
             )
         return bool(gone)
 

@@ -2,6 +2,7 @@
 killed process, an error result, a result of another run, a busy domain or a start-up
 failure ends it with one line and rc 1."""
 
+import contextlib
 import json
 import os
 import re
@@ -491,3 +492,53 @@ def test_a_client_outside_the_run_is_served_and_its_requests_are_reported_as_for
     assert m and int(m.group(1)) >= r["answered"], line
     assert json.loads(open(r["json"]).read())["arms"], "results withheld"
     assert "Traceback" not in r["out"]
+
+
+def test_a_frozen_host_is_named_by_the_lead_within_10_s(tmp_path):
+    # the joiner's launch and its nodes all stopped (a host frozen): nothing on that host
+    # can say so, the lead's /proc watch does not see them; their participants stop
+    # announcing and the 6 s lease ends them in the lead's graph
+    from common_helpers import Lines, _family_tree, small_params, write_params
+
+    from cst_ros.ros.supervisor import Supervisor
+
+    params = write_params(
+        tmp_path / "p.yaml", small_params(5, 400, fvi_samples=600, n_starts=100, max_outer=6)
+    )
+    out = Lines()
+    domain = str(pick_domain_id())
+    frozen = set()
+    with Supervisor(output=out) as sup:
+        try:
+            sup.start(
+                "lead",
+                CLI + ["launch", params, "--no-record", "--nodes", "learners"]
+                + ["--domain-id", domain, "--wait", "60"],
+                cwd=tmp_path,
+            )  # fmt: skip
+            assert out.wait_line("lead", "waiting up to", timeout=60), out.text()[-3000:]
+            joiner = sup.start(
+                "joiner",
+                CLI + ["launch", params, "--join", "--nodes", "models,simulators"]
+                + ["--domain-id", domain],
+                cwd=tmp_path,
+            )  # fmt: skip
+            # the run is under way: the lead's source FVI works (the joiner's nodes are up)
+            assert out.wait_line("lead", "outer iteration 1:", timeout=90), out.text()[-3000:]
+            frozen = _family_tree(joiner.pid)
+            for pid in frozen:
+                os.kill(pid, signal.SIGSTOP)
+            t0 = time.monotonic()
+            assert out.wait_line("lead", "cst-ros launch: error:", timeout=30), out.text()[-3000:]
+            named_after = time.monotonic() - t0
+            rc = sup.processes["lead"].wait(timeout=30)  # then it stops its own nodes
+        finally:
+            for pid in frozen:
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(pid, signal.SIGKILL)
+    errors = [ln for ln in out.lines("lead") if "cst-ros launch: error:" in ln]
+    assert rc == 1 and len(errors) == 1, out.text()[-3000:]
+    assert "left the ROS graph (no DDS announcement for 6 s: frozen" in errors[0], errors
+    for node in ("/source/simulator", "/target/simulator", "/mapper", "/transfer"):
+        assert node in errors[0], errors
+    assert named_after < 10, named_after

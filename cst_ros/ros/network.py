@@ -11,8 +11,9 @@ discovery multicast group, which is joined on ``lo`` only; with the range LOCALH
 rmw adds send sockets on 0.0.0.0 and on the external address, so this mode sets SUBNET
 (on loopback only, that is this host).
 
-``subnet`` is what ROS 2 does by default (every interface, multicast discovery); it keeps
-a ``FASTRTPS_DEFAULT_PROFILES_FILE`` of the user's own.  Other RMW implementations ignore
+``subnet`` is what ROS 2 does by default (every interface, multicast discovery) with only
+the participant lease of ours (6 s instead of 20 s, see ``LEASE_SECONDS``); it keeps a
+``FASTRTPS_DEFAULT_PROFILES_FILE`` of the user's own.  Other RMW implementations ignore
 the profile.
 """
 
@@ -46,6 +47,7 @@ LOOPBACK_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
     </transport_descriptors>
     <participant profile_name="cst_ros_loopback" is_default_profile="true">
       <rtps>
+@LEASE@
         <userTransports>
           <transport_id>cst_ros_shm</transport_id>
           <transport_id>cst_ros_loopback_udp</transport_id>
@@ -58,6 +60,34 @@ LOOPBACK_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
 """
 
 
+# A participant that stops announcing itself (a frozen process, a host gone) is dropped by
+# the others when its lease ends: 6 s instead of Fast DDS's 20 s, announced every 2 s (three
+# chances), so that a frozen node on another host leaves the graph in time for the lead to
+# name it within 10 s (its own host's launch sees it in /proc after 5 s)
+LEASE_SECONDS, ANNOUNCEMENT_SECONDS = 6, 2
+_LEASE = f"""        <builtin>
+          <discovery_config>
+            <leaseDuration><sec>{LEASE_SECONDS}</sec></leaseDuration>
+            <leaseAnnouncement><sec>{ANNOUNCEMENT_SECONDS}</sec></leaseAnnouncement>
+          </discovery_config>
+        </builtin>"""
+LOOPBACK_PROFILE = LOOPBACK_PROFILE.replace("@LEASE@", _LEASE)
+# subnet: every interface, as ROS 2 by default; only the lease is ours
+SUBNET_PROFILE = f"""<?xml version="1.0" encoding="UTF-8" ?>
+<!-- cst_ros: DDS on every interface (Fast DDS's default transports), a 6 s lease -->
+<dds xmlns="http://www.eprosima.com">
+  <profiles>
+    <participant profile_name="cst_ros_subnet" is_default_profile="true">
+      <rtps>
+{_LEASE}
+      </rtps>
+    </participant>
+  </profiles>
+</dds>
+"""
+_OURS = "cst_ros_fastdds_"
+
+
 def default_network(environ: Mapping[str, str] | None = None) -> str:
     """``$CST_ROS_NETWORK`` or ``loopback``; ValueError for another value."""
     value = (os.environ if environ is None else environ).get(NETWORK_ENV) or "loopback"
@@ -66,17 +96,26 @@ def default_network(environ: Mapping[str, str] | None = None) -> str:
     return value
 
 
-def loopback_profile() -> str:
-    """Path of the loopback profile file (written once per content, atomically)."""
-    digest = hashlib.sha256(LOOPBACK_PROFILE.encode()).hexdigest()[:12]
-    path = os.path.join(tempfile.gettempdir(), f"cst_ros_fastdds_loopback_{digest}.xml")
-    if not os.path.isfile(path):
+def _profile_file(name: str, text: str) -> str:
+    digest = hashlib.sha256(text.encode()).hexdigest()[:12]
+    path = os.path.join(tempfile.gettempdir(), f"{_OURS}{name}_{digest}.xml")
+    if not os.path.isfile(path):  # written once per content, atomically
         fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path), suffix=".xml")
         with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(LOOPBACK_PROFILE)
+            f.write(text)
         os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     return path
+
+
+def loopback_profile() -> str:
+    """Path of the loopback profile file."""
+    return _profile_file("loopback", LOOPBACK_PROFILE)
+
+
+def subnet_profile() -> str:
+    """Path of the subnet profile file (Fast DDS's transports, our lease)."""
+    return _profile_file("subnet", SUBNET_PROFILE)
 
 
 def network_env(network: str, base: Mapping[str, str] | None = None) -> dict[str, str]:
@@ -89,6 +128,6 @@ def network_env(network: str, base: Mapping[str, str] | None = None) -> dict[str
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SUBNET"
     if network == "loopback":
         env[PROFILE_ENV] = loopback_profile()
-    elif os.path.basename(env.get(PROFILE_ENV, "")).startswith("cst_ros_fastdds_loopback_"):
-        del env[PROFILE_ENV]
+    elif not env.get(PROFILE_ENV) or os.path.basename(env[PROFILE_ENV]).startswith(_OURS):
+        env[PROFILE_ENV] = subnet_profile()  # a user's own profile stays
     return env
