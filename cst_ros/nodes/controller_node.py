@@ -163,7 +163,8 @@ class ControllerNode(Node):
                 RESULT.profile(),
             )
         self.reset_client = self.create_client(RESET.msg_type, o.reset_service)
-        self.create_timer(self.system.dt, self._watch)
+        # twice per stale limit: enough to say it within half a limit, not a timer per period
+        self.create_timer(o.stale_periods * self.system.dt / 2, self._watch)
         self.create_timer(1.0, self._publish_diagnostics)
         # what exists now lives as long as the node: out of the cyclic collector's way, so
         # that a full collection does not stall a control period (tens of ms otherwise)
@@ -386,7 +387,13 @@ class ControllerNode(Node):
         if resp is None or not resp.success:
             self._end_drive(error=f"reset failed: {getattr(resp, 'message', 'no reply')}")
             return
-        start = np.array(json.loads(resp.message.removeprefix("state reset to ")), dtype=float)
+        try:  # "state reset to [x1, ...]" (the simulator's reply: the exact floats)
+            start = np.array(json.loads(resp.message.removeprefix("state reset to ")), float)
+            if start.shape != (self.system.state_dim,):
+                raise ValueError(f"{self.system.state_dim} values expected")
+        except ValueError as exc:
+            self._end_drive(error=f"reset reply {resp.message[:80]!r}: no start state ({exc})")
+            return
         with self._lock:
             leg = self._drive["leg"]
             leg["start"] = start.ravel()
