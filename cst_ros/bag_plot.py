@@ -45,6 +45,14 @@ def _diagnostics(path) -> dict[str, dict[str, str]]:
     return out
 
 
+def _save(plt, fig, out_dir, name) -> str:
+    fig.tight_layout()
+    file = os.path.join(out_dir, f"{name}.png")
+    fig.savefig(file, dpi=90)
+    plt.close(fig)
+    return file
+
+
 def plot_drive(plt, setup, path, out_dir) -> str | None:
     drive, joint_states, _ = read_drives(path)
     if drive is None or not drive.get("legs"):
@@ -78,11 +86,7 @@ def plot_drive(plt, setup, path, out_dir) -> str | None:
             fontsize=9,
         )
     fig.suptitle(f"{setup.name}: closed loop on the live target", fontsize=10)
-    fig.tight_layout()
-    file = os.path.join(out_dir, "drive.png")
-    fig.savefig(file, dpi=90)
-    plt.close(fig)
-    return file
+    return _save(plt, fig, out_dir, "drive")
 
 
 def plot_monitor(plt, setup, latest, out_dir) -> str | None:
@@ -107,11 +111,7 @@ def plot_monitor(plt, setup, latest, out_dir) -> str | None:
     ax.set_title(f"{setup.name}: target arms", fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend()
-    fig.tight_layout()
-    file = os.path.join(out_dir, "monitor.png")
-    fig.savefig(file, dpi=90)
-    plt.close(fig)
-    return file
+    return _save(plt, fig, out_dir, "monitor")
 
 
 def plot_transfer(plt, setup, path, out_dir) -> str | None:
@@ -130,11 +130,7 @@ def plot_transfer(plt, setup, path, out_dir) -> str | None:
     ax.set_ylim(0, 1.1)
     ax.set_ylabel("fraction")
     ax.set_title(f"{setup.name}: Algorithms 2 and 3", fontsize=10)
-    fig.tight_layout()
-    file = os.path.join(out_dir, "transfer.png")
-    fig.savefig(file, dpi=90)
-    plt.close(fig)
-    return file
+    return _save(plt, fig, out_dir, "transfer")
 
 
 def plot_bag(path: str | os.PathLike, out_dir: str | os.PathLike, allow=()) -> dict[str, Any]:

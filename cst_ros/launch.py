@@ -934,44 +934,45 @@ def _start_graph(args, sup, record, bag, n, seed, run_id, holder):
 def _wait_for_results(sup, monitor, stop, timeout, remote=()):
     """Wait for the three arms' results; (exit code 0, 1 or 130, the error line or '').
     ``remote``: the nodes on other hosts, watched in the graph."""
-    from cst_ros.ros.supervisor import ProcessEnded
-
-    try:
-        sup.wait_until(
-            lambda: (
-                stop.is_set()
-                or monitor.problems
-                or monitor.watch_graph(remote)
-                or all(k in monitor.results for k in ARMS)
-            ),
-            timeout=timeout,
-            what="the results",
-        )
-    except ProcessEnded as exc:
-        return 1, f"{exc} during the run"
-    except TimeoutError:
-        return 1, f"timed out after {timeout:g} s; have results {sorted(monitor.results)}"
-    if stop.is_set():
-        return 130, "interrupted"
-    if monitor.problems:
-        return 1, monitor.problems[0]
-    return 0, ""
+    return _wait_for(
+        sup,
+        monitor,
+        stop,
+        timeout,
+        lambda: monitor.watch_graph(remote) or all(k in monitor.results for k in ARMS),
+        "the run",
+        lambda: f"timed out after {timeout:g} s; have results {sorted(monitor.results)}",
+    )
 
 
 def _wait_for_drive(sup, monitor, stop, timeout):
     """After the arms: wait for the controller's drive; (exit code, error line or '')."""
+    return _wait_for(
+        sup,
+        monitor,
+        stop,
+        timeout,
+        lambda: monitor.drive is not None,
+        "the drive",
+        lambda: f"no closed-loop drive after {timeout:g} s ({DRIVE_TOPIC})",
+    )
+
+
+def _wait_for(sup, monitor, stop, timeout, done, during, timed_out):
+    """Until ``done()``, a stop, a problem of the monitor or a process's end; (exit code
+    0, 1 or 130, the error line or '')."""
     from cst_ros.ros.supervisor import ProcessEnded
 
     try:
         sup.wait_until(
-            lambda: stop.is_set() or monitor.problems or monitor.drive is not None,
+            lambda: stop.is_set() or monitor.problems or done(),
             timeout=timeout,
-            what="the drive",
+            what=during,
         )
     except ProcessEnded as exc:
-        return 1, f"{exc} during the drive"
+        return 1, f"{exc} during {during}"
     except TimeoutError:
-        return 1, f"no closed-loop drive after {timeout:g} s ({DRIVE_TOPIC})"
+        return 1, timed_out()
     if stop.is_set():
         return 130, "interrupted"
     if monitor.problems:
