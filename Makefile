@@ -5,7 +5,7 @@ STAMP := $(VENV)/.installed-stamp
 
 .PHONY: demo test check table1 speedup bench clean
 
-$(STAMP): setup.py package.xml
+$(STAMP): setup.py package.xml cst_ros/run.py
 	$(PYTHON) -m venv $(VENV)
 	$(VENV)/bin/pip install -q --upgrade pip
 	$(VENV)/bin/pip install -q -e ".[ros,test,plot]"

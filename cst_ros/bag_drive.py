@@ -13,7 +13,7 @@ plant applied must be the same, bit for bit.
 from __future__ import annotations
 
 import os
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -22,6 +22,11 @@ from cst_ros.core.features import Features
 from cst_ros.core.policies import GreedyPolicy, rollout
 from cst_ros.launch import DRIVE_TOPIC
 from cst_ros.ros import messages as wire
+
+if TYPE_CHECKING:
+    from cst_ros.core.experiment import Setup
+    from cst_ros.core.policies import Policy
+    from cst_ros.core.systems import System
 
 JOINT_STATES = "/target/joint_states"
 
@@ -48,7 +53,7 @@ def read_drives(path: str | os.PathLike) -> tuple[dict | None, list, dict[str, A
     return drive, states, latest
 
 
-def leg_trajectory(system, leg: dict, joint_states: list) -> tuple[np.ndarray, np.ndarray]:
+def leg_trajectory(system: System, leg: dict, joint_states: list) -> tuple[np.ndarray, np.ndarray]:
     """The recorded states (T + 1, d) of a leg from its start message on, and the
     commands the plant applied (T,) (each message's effort: the step into it)."""
     stamps = [s for s, _ in joint_states]
@@ -65,7 +70,7 @@ def leg_trajectory(system, leg: dict, joint_states: list) -> tuple[np.ndarray, n
     return states, applied
 
 
-def leg_policy(setup, leg: dict, latest: dict):
+def leg_policy(setup: Setup, leg: dict, latest: dict) -> Policy:
     """The leg's policy rebuilt from the bag as the controller built it."""
     target = setup.target
     name = leg["policy"]
@@ -80,7 +85,7 @@ def leg_policy(setup, leg: dict, latest: dict):
     return GreedyPolicy(target, Features.for_system(features, target), psi, setup.config.gamma)
 
 
-def check_drives(path: str | os.PathLike, setup) -> list[dict[str, Any]]:
+def check_drives(path: str | os.PathLike, setup: Setup) -> list[dict[str, Any]]:
     """Every leg of the bag's drive against the library's roll-out; one dict per leg:
     ``policy``, ``steps``, ``state_difference`` (max |recorded - library|),
     ``commands_differ`` (steps where the applied command is not the library's action),

@@ -53,7 +53,7 @@ def _save(plt, fig, out_dir, name) -> str:
     return file
 
 
-def plot_drive(plt, setup, path, out_dir) -> str | None:
+def _plot_drive(plt, setup, path, out_dir) -> str | None:
     drive, joint_states, _ = read_drives(path)
     if drive is None or not drive.get("legs"):
         return None
@@ -89,7 +89,7 @@ def plot_drive(plt, setup, path, out_dir) -> str | None:
     return _save(plt, fig, out_dir, "drive")
 
 
-def plot_monitor(plt, setup, latest, out_dir) -> str | None:
+def _plot_monitor(plt, setup, latest, out_dir) -> str | None:
     curves = {}
     for mode, topic in bag_evaluate.RESULT.items():
         msg = latest.get(topic)
@@ -114,7 +114,7 @@ def plot_monitor(plt, setup, latest, out_dir) -> str | None:
     return _save(plt, fig, out_dir, "monitor")
 
 
-def plot_transfer(plt, setup, path, out_dir) -> str | None:
+def _plot_transfer(plt, setup, path, out_dir) -> str | None:
     diag = _diagnostics(path)
     values = {
         "chi matched": diag.get("chi", {}).get("matched_fraction"),
@@ -133,16 +133,18 @@ def plot_transfer(plt, setup, path, out_dir) -> str | None:
     return _save(plt, fig, out_dir, "transfer")
 
 
-def plot_bag(path: str | os.PathLike, out_dir: str | os.PathLike, allow=()) -> dict[str, Any]:
+def plot_bag(
+    path: str | os.PathLike, out_dir: str | os.PathLike, allow: Sequence[str] = ()
+) -> dict[str, Any]:
     """Write the pictures; {picture: file or None (no data)}."""
     plt = pyplot()
     latest, _ = bag_evaluate.read_run(path)
     setup, _ = bag_evaluate.build_setup(latest, allow=allow)
     os.makedirs(out_dir, exist_ok=True)
     return {
-        "drive": plot_drive(plt, setup, path, out_dir),
-        "monitor": plot_monitor(plt, setup, latest, out_dir),
-        "transfer": plot_transfer(plt, setup, path, out_dir),
+        "drive": _plot_drive(plt, setup, path, out_dir),
+        "monitor": _plot_monitor(plt, setup, latest, out_dir),
+        "transfer": _plot_transfer(plt, setup, path, out_dir),
     }
 
 
