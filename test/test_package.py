@@ -59,7 +59,10 @@ def test_console_scripts_import_and_every_node_has_a_ros2_run_shim():
 
 def test_the_ros2_launch_file_describes_the_same_graph():
     text = open(os.path.join(ROOT, "launch", "cst_ros.launch.py")).read()
-    assert "def generate_launch_description" in text and "from cst_ros.launch import CONTROLLER, GRAPH" in text
+    assert (
+        "def generate_launch_description" in text
+        and "from cst_ros.launch import CONTROLLER, GRAPH" in text
+    )
     from cst_ros.launch import GRAPH
 
     assert {g[1] for g in GRAPH} <= set(_setup_entry_points())
