@@ -12,6 +12,8 @@ from typing import Any
 from .core.config import EXPERIMENTS, ExperimentConfig, apply_overrides
 from .core.evaluation import METRIC_LABEL
 from .core.experiment import ARMS, paired_differences, run_grid, speedups, summarize
+from .core.reference import add_reference, reference_rewards
+from .core.time_to_event import arm_time_to_event, rmst_speedups
 from .plotting import pyplot
 
 # what the reward columns of an experiment hold, by its target's score metric
@@ -35,7 +37,7 @@ PAPER_TABLE1 = {
         10000: (9.9, 160, 9.9, 27),
     },
 }
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 
 def add_grid_arguments(p: argparse.ArgumentParser, json_help: str, plot_help: str) -> None:
@@ -70,13 +72,13 @@ def check_grid_arguments(p: argparse.ArgumentParser, args: argparse.Namespace) -
     args.experiments = list(EXPERIMENTS) if args.experiment == "all" else [args.experiment]
 
 
-def run_rows(
-    args: argparse.Namespace, prog: str, sample_counts: Sequence[int]
-) -> list[dict[str, Any]]:
-    """Load the experiments (with ``--set``) and run the grid, printing progress.
+def run_rows(args: argparse.Namespace, prog: str, sample_counts: Sequence[int]) -> tuple | None:
+    """Load the experiments (with ``--set``), run the grid and the reference controllers,
+    printing progress; the rows get the reference fields (``reference.add_reference``).
 
-    Returns (ExperimentConfig list, seeds, rows, wall seconds), or None after printing why
-    the parameters could not be loaded (the command then exits 2).
+    Returns (ExperimentConfig list, seeds, rows, grid wall seconds, references: the
+    ``reference.reference_rewards`` of each experiment by name), or None after printing
+    why the parameters could not be loaded (the command then exits 2).
     """
     try:
         params = [
@@ -97,7 +99,42 @@ def run_rows(
             )
 
     rows = run_grid(params, seeds, sample_counts, workers=args.workers or None, progress=progress)
-    return params, seeds, rows, time.perf_counter() - t0
+    wall = time.perf_counter() - t0
+
+    def say(message):
+        if not args.quiet:
+            print(message, file=sys.stderr, flush=True)
+
+    references = {p.experiment: reference_rewards(p, seeds, progress=say) for p in params}
+    for ref in references.values():
+        say(
+            f"{ref['experiment']}: R_ref ({ref['reference_kind']}) {ref['monitor_mean']:.3f} "
+            f"({ref['cached']} of {2 * len(seeds)} cached, {ref['seconds']:.1f} s)"
+        )
+    add_reference(rows, references)
+    return params, seeds, rows, wall, references
+
+
+def speedup_entries(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Every speed-up entry of ``rows``: the paired ratio over both-reached seeds against
+    the best arm (as before) and against the reference controller, and the restricted
+    mean time ratios (``metric`` ``rmst_rounds`` / ``rmst_seconds``)."""
+    return speedups(rows) + speedups(rows, near_optimal="reference") + rmst_speedups(rows)
+
+
+def add_time_to_event(summary: list[dict[str, Any]], rows: list[dict[str, Any]]) -> None:
+    """Per summary entry (experiment x samples x arm): ``reference_kind``,
+    ``reached_reference`` (runs that reached 0.95 x R_ref), ``rmst_rounds`` /
+    ``rmst_seconds`` and their ``budget_rounds`` / ``budget_seconds``."""
+    by = {(e["experiment"], e["samples"], e["arm"]): e for e in arm_time_to_event(rows)}
+    for entry in summary:
+        t = by.get((entry["experiment"], entry["samples"], entry["arm"]))
+        if t is not None:
+            entry["reference_kind"] = t["reference_kind"]
+            entry["reached_reference"] = t["reached"]
+            for m in ("rounds", "seconds"):
+                entry[f"rmst_{m}"] = t[f"rmst_{m}"]
+                entry[f"budget_{m}"] = t[f"budget_{m}"]
 
 
 def parse_args(argv: Sequence[str]) -> argparse.Namespace:
@@ -161,7 +198,8 @@ def format_table(
         head = (
             f"{'samples':>7} | {'arm':<11} | {'reward A1':>12} | {'reward A4':>12} | "
             f"{'A4 rounds':>9} | {'A4 s':>11} | {'near-opt':>8} | {'rounds→near':>11} | "
-            f"{'s→near':>11} | {'pi_tr':>11} | {'paper':>5} | {'min':>4} | stops"
+            f"{'s→near':>11} | {'near-ref':>8} | {'RMST rds':>9} | {'pi_tr':>11} | "
+            f"{'paper':>5} | {'min':>4} | stops"
         )
         lines.append(head)
         lines.append("-" * len(head))
@@ -178,6 +216,10 @@ def format_table(
                 pi_tr = _cell(e, f"pi_tr_{metric}") if arm == "transfer" else "-"
                 if arm == "guarded":  # how often the guard let pi_tr seed Algorithm 4
                     pi_tr = f"TL {e['guard_accepted']}/{e['seeds']}"
+                near_ref, rmst = "-", "-"
+                if "reached_reference" in e:
+                    near_ref = f"{e['reached_reference']:>3}/{e['seeds']:<4}"
+                    rmst = f"{e['rmst_rounds']:.1f}/{e['budget_rounds']}"
                 lines.append(
                     f"{n:>7} | {arm:<11} | {_cell(e, f'fixed_{metric}'):>12} | "
                     f"{_cell(e, f'alg4_{metric}'):>12} | "
@@ -186,7 +228,7 @@ def format_table(
                     f"{e['reached']:>3}/{e['seeds']:<4} | "
                     f"{_cell(e, 'alg4_rounds_to_near_optimal', '{:.1f}'):>11} | "
                     f"{_cell(e, 'alg4_seconds_to_near_optimal', '{:.3f}'):>11} | "
-                    f"{pi_tr:>11} | {pr} | {_reasons(e)}"
+                    f"{near_ref:>8} | {rmst:>9} | {pi_tr:>11} | {pr} | {_reasons(e)}"
                 )
     if paired:
         lines.append("\npaired differences arm - baseline (mean ± 95% CI over seeds)")
@@ -200,19 +242,17 @@ def format_table(
                 f"{d['metric']:<20} {d['mean']:+.2f}{ci}"
             )
     if speedup:
-        lines.append(
-            "\nspeed-up to a near-optimal policy, baseline / transfer (paired geometric "
-            "mean, 95% CI, over seeds where both reached it)"
-        )
-        lines += ["  " + format_speedup(s) for s in speedup]
+        lines += format_speedups(speedup)
     lines.append(
         "\nA1 = Algorithm 1 on the prior's samples (the paper's Figures 3-4); "
         "A4 = Algorithm 4 from them (Table 1's time). A4 s = the arm's seconds "
         "(prior sampling + rounds; transfer adds building chi and pi_tr). "
         "near-opt = runs whose greedy policy reached 0.95 x the best monitor reward "
-        "of any arm. guarded = transfer where the negative-transfer guard accepted "
-        "pi_tr (TL k/n: in k of n seeds), else no_transfer; its seconds add the guard's. "
-        "Paper minutes are on a 2.2 GHz core, ours are seconds."
+        "of any arm; near-ref = 0.95 x R_ref, the reference controller's monitor reward; "
+        "RMST rds = restricted mean rounds to near-ref / the round cap (a run that never "
+        "gets there counts as the cap). guarded = transfer where the negative-transfer "
+        "guard accepted pi_tr (TL k/n: in k of n seeds), else no_transfer; its seconds "
+        "add the guard's. Paper minutes are on a 2.2 GHz core, ours are seconds."
     )
     return "\n".join(lines)
 
@@ -225,11 +265,78 @@ def format_speedup(s: dict[str, Any]) -> str:
         value = f"{s['geomean']:.2f}x"
     else:
         value = f"{s['geomean']:.2f}x [{s['ci95_low']:.2f}, {s['ci95_high']:.2f}]"
+    extra = ""
+    if s["metric"].startswith("rmst_"):
+        budget = (
+            f"{s['budget']:g} rounds" if s["metric"] == "rmst_rounds" else f"{s['budget']:.2f} s"
+        )
+        extra = f"budget {budget}, p={s['p_value']:.2g}; "
+    elif "both_reached" in s:
+        extra = f"both reached {s['both_reached']}; "
     return (
         f"{s['experiment']:<18} n={s['samples']:<6} vs {s['baseline']:<11} "
-        f"{s['metric']:<7} {value:<22} reached: transfer {s['reached_tl']}/{s['seeds']}, "
-        f"{s['baseline']} {s['reached_baseline']}/{s['seeds']}"
+        f"{s['metric']:<12} {value:<22} {extra}reached: transfer {s['reached_tl']}/"
+        f"{s['seeds']}, {s['baseline']} {s['reached_baseline']}/{s['seeds']}"
     )
+
+
+SPEEDUP_SECTIONS = (
+    (
+        "reference",
+        ("rmst_rounds", "rmst_seconds"),
+        "restricted mean time to near-optimal (0.95 x R_ref; a run that never gets there "
+        "counts at the budget), ratio baseline / transfer: geometric mean of the per-seed "
+        "ratios, 95% CI (Student-t on the log ratios), p = one-sided paired sign-flip test",
+    ),
+    (
+        "reference",
+        ("rounds", "seconds"),
+        "speed-up to near-optimal (0.95 x R_ref), baseline / transfer: paired geometric "
+        "mean, 95% CI, over the seeds where both reached it",
+    ),
+    (
+        "best_arm",
+        ("rounds", "seconds"),
+        "as before: near-optimal = 0.95 x the best monitor reward any arm of the seed "
+        "reached, over the seeds where both reached it",
+    ),
+)
+
+
+def format_speedups(entries: Sequence[dict[str, Any]], paper: dict | None = None) -> list[str]:
+    """The speed-up entries as text, a block per kind (``SPEEDUP_SECTIONS``); ``paper``:
+    the paper's speed-up by experiment, printed alongside."""
+    lines = []
+    for near, metrics, title in SPEEDUP_SECTIONS:
+        mine = [
+            s
+            for s in entries
+            if s.get("near_optimal", "best_arm") == near and s["metric"] in metrics
+        ]
+        if not mine:
+            continue
+        lines.append(f"\n{title}:")
+        for s in mine:
+            ref = (paper or {}).get(s["experiment"])
+            lines.append("  " + format_speedup(s) + (f"   (paper: {ref}x)" if ref else ""))
+    return lines
+
+
+def format_references(references: dict[str, dict[str, Any]]) -> str:
+    """R_ref of each experiment: the reference controller, its mean monitor and evaluation
+    reward over the seeds, and what it cost."""
+    lines = ["reference controller (near-optimal = monitor reward >= 0.95 x R_ref):"]
+    for name, ref in references.items():
+        c = ref.get("controller") or {}
+        grid = f", grid {'x'.join(map(str, c['spec']['counts']))}" if c.get("nodes") else ""
+        lines.append(
+            f"  {name:<18} {ref['reference_kind']:<18} depth {c.get('spec', {}).get('depth')}"
+            f"{grid}: R_ref {ref['monitor_mean']:.3f} on the monitor states, "
+            f"{ref['evaluation_mean']:.3f} on the evaluation starts (mean of "
+            f"{len(ref['per_seed'])} seeds; {ref['seconds']:.1f} s, {ref['cached']} "
+            f"of {2 * len(ref['per_seed'])} from the cache)"
+        )
+    return "\n".join(lines)
 
 
 ARM_STYLES = {"transfer": "o-", "no_transfer": "s--", "uniform": "^:", "guarded": "d-."}
@@ -281,13 +388,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     run = run_rows(args, "table1", args.samples)
     if run is None:
         return 2
-    params, seeds, rows, wall = run
-    summary, paired, speedup = summarize(rows), paired_differences(rows), speedups(rows)
+    params, seeds, rows, wall, references = run
+    summary, paired, speedup = summarize(rows), paired_differences(rows), speedup_entries(rows)
+    add_time_to_event(summary, rows)
     # the guard's arm against both arms it chooses between
     paired += paired_differences(rows, arm="guarded", baselines=("no_transfer", "transfer"))
     names = [r["experiment"] for r in rows]
     print(format_table(summary, list(dict.fromkeys(names)), paired, speedup))
     print(f"\ngrid wall time: {wall:.1f} s ({len(rows)} runs)")
+    print(format_references(references))
     doc = {
         "schema_version": SCHEMA_VERSION,
         "command": "table1",
@@ -296,6 +405,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "seeds": list(seeds),
         "samples": args.samples,
         "wall_seconds": wall,
+        "reference_seconds": sum(r["seconds"] for r in references.values()),
         "machine": {"python": platform.python_version(), "cpus": os.cpu_count()},
         "paper_table1": {
             e: {
@@ -304,6 +414,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             }
             for e, t in PAPER_TABLE1.items()
         },
+        "references": references,
         "summary": summary,
         "paired": paired,
         "speedup": speedup,

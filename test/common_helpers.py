@@ -6,6 +6,7 @@ Not a conftest: imported by name (pytest puts test/ on sys.path).
   process's lines: a test waits for a line to appear instead of sleeping.
 - :func:`small_params`: the mass-spring parameters, made small enough for a test graph.
 - :func:`tiny_config`: such parameters written as a ROS parameter file.
+- :func:`small_reference`: a coarse reference controller and a private cache for them.
 - :func:`pip_install_prefix`: a (non-editable) install of the package into a prefix.
 - :func:`watch_sockets`: every socket of a process tree, sampled with ``ss`` while it runs.
 - :func:`small_recorded_run`: one recorded launch of small parameters (conftest's
@@ -78,6 +79,21 @@ def tiny_config(tmp_path: Path, **sizes: int) -> str:
     """A parameter file of a tiny mass-spring run in ``tmp_path`` (the CLI tests' grid)."""
     params = small_params(None, None, **{"fvi_samples": 300, "n_starts": 40, **sizes})
     return write_params(tmp_path / "tiny.yaml", params)
+
+
+def small_reference(monkeypatch, tmp_path: Path) -> None:
+    """Reference controllers for tiny in-process runs: coarse grids (the real mass one,
+    2.2 M nodes, takes a minute and 3 GB; the cart-pole's look-ahead ~20 s) and the cache
+    in ``tmp_path``."""
+    from cst_ros.core import reference
+
+    monkeypatch.setenv("CST_ROS_CACHE_DIR", str(tmp_path / "reference_cache"))
+    box = ((-1.5, 3.5), (-4.5, 4.5)) * 2
+    spec = reference.ReferenceSpec(depth=1, box=box, counts=(11, 9, 5, 5))
+    monkeypatch.setitem(reference.REFERENCE_SPECS, "double_mass", spec)
+    box = (None, (-10.0, 10.0), (-2.5, 2.5), (-5.0, 5.0))
+    spec = reference.ReferenceSpec(depth=1, box=box, counts=(12, 9, 5, 5))
+    monkeypatch.setitem(reference.REFERENCE_SPECS, "cartpole", spec)
 
 
 def pip_install_prefix(

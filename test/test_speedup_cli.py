@@ -11,7 +11,8 @@ from cst_ros import speedup
 
 
 @pytest.fixture()
-def tiny_config(tmp_path):
+def tiny_config(tmp_path, monkeypatch):
+    common_helpers.small_reference(monkeypatch, tmp_path)
     return common_helpers.tiny_config(tmp_path, monitor_starts=30, max_outer=4)
 
 
@@ -52,9 +53,15 @@ def test_speedup_prints_and_writes_json_and_png(tiny_config, tmp_path, capsys):
         assert r["alg4_total_seconds"] == pytest.approx(r["alg4_seconds"] + extra)
         t = speedup._curve(r)[0]
         assert t[-1] == pytest.approx(r["alg4_round_seconds"][-1] + extra)
-    assert {(s["baseline"], s["metric"]) for s in doc["speedup"]} == {
-        (b, m) for b in ("no_transfer", "uniform") for m in ("rounds", "seconds")
+    assert doc["schema_version"] == speedup.SCHEMA_VERSION == 2
+    kinds = {"rounds", "seconds"}
+    assert {(s["baseline"], s["metric"], s["near_optimal"]) for s in doc["speedup"]} == {
+        (b, m, near)
+        for b in ("no_transfer", "uniform")
+        for m, near in [(m, n) for m in kinds for n in ("best_arm", "reference")]
+        + [("rmst_rounds", "reference"), ("rmst_seconds", "reference")]
     }
+    longest = max(r["alg4_total_seconds"] for r in doc["rows"])
     for s in doc["speedup"]:
         assert set(s) >= {
             "experiment",
@@ -66,9 +73,37 @@ def test_speedup_prints_and_writes_json_and_png(tiny_config, tmp_path, capsys):
             "reached_tl",
             "reached_baseline",
         }
-        assert 0 <= s["both_reached"] <= min(s["reached_tl"], s["reached_baseline"]) <= 3
+        if s["metric"] in kinds:
+            assert 0 <= s["both_reached"] <= min(s["reached_tl"], s["reached_baseline"]) <= 3
+        else:  # restricted mean times: every seed counts, never reached = the budget
+            assert {"budget", "p_value", "rmst_transfer", "rmst_baseline"} <= set(s)
+            assert s["budget"] == (4 if s["metric"] == "rmst_rounds" else longest)
+            assert s["geomean"] is not None and 0 < s["p_value"] <= 1
+            assert s["seeds"] == 3 and s["reference_kind"] == "grid_vi"
         if s["geomean"] is not None and s["ci95_low"] is not None:
             assert s["ci95_low"] <= s["geomean"] <= s["ci95_high"]
+    assert {s["budget_factor"] for s in doc["budget_sensitivity"]} == {0.5, 2.0}
+    assert {s["budget"] for s in doc["budget_sensitivity"] if s["metric"] == "rmst_rounds"} == {
+        2,
+        8,
+    }
+    (ref,) = doc["references"].values()
+    assert ref["reference_kind"] == "grid_vi" and set(ref["per_seed"]) == {"0", "1", "2"}
+    for r in doc["rows"]:
+        assert r["near_optimal_reference_kind"] == "best_arm"
+        assert r["reference_kind"] == "grid_vi" and r["alg4_max_outer"] == 4
+        assert r["reference_reward"] == ref["per_seed"][str(r["seed"])]["monitor"]
+        k = r["alg4_rounds_to_reference"]
+        if k is None:
+            assert max(r["alg4_monitor_rewards"]) < 0.95 * r["reference_reward"]
+        else:
+            assert r["alg4_monitor_rewards"][k - 1] >= 0.95 * r["reference_reward"]
+    for e in doc["time_to_event"]:
+        runs = [r for r in doc["rows"] if r["arm"] == e["arm"]]
+        assert e["reached"] == sum(r["alg4_rounds_to_reference"] is not None for r in runs)
+        heights = [round(f * e["runs"], 9) for f in e["curve_rounds"]["fraction"]]
+        assert all(h == int(h) for h in heights) and heights[-1] == e["reached"]
+    assert "restricted mean time to near-optimal" in text and "budget sensitivity" in text
     assert out_png.stat().st_size > 1000
 
 

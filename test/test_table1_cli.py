@@ -11,7 +11,8 @@ from cst_ros import table1
 
 
 @pytest.fixture()
-def tiny_config(tmp_path):
+def tiny_config(tmp_path, monkeypatch):
+    common_helpers.small_reference(monkeypatch, tmp_path)
     return common_helpers.tiny_config(tmp_path, max_outer=3)
 
 
@@ -62,7 +63,21 @@ def test_table1_prints_the_table_and_writes_json_and_png(tiny_config, tmp_path, 
         ("guarded", "no_transfer"),
         ("guarded", "transfer"),
     }
-    assert {s["metric"] for s in doc["speedup"]} == {"rounds", "seconds"}
+    assert {s["metric"] for s in doc["speedup"]} == {
+        "rounds",
+        "seconds",
+        "rmst_rounds",
+        "rmst_seconds",
+    }
+    assert {s["near_optimal"] for s in doc["speedup"]} == {"best_arm", "reference"}
+    assert {
+        (s["samples"], s["budget"]) for s in doc["speedup"] if s["metric"] == "rmst_rounds"
+    } == {
+        (200, 3),
+        (300, 3),
+    }
+    assert set(doc["references"]) == {"mass_spring"}
+    assert "near-ref" in text and "RMST rds" in text and "R_ref" in text
     entry = doc["summary"][0]
     assert set(entry) >= {
         "experiment",
@@ -74,6 +89,13 @@ def test_table1_prints_the_table_and_writes_json_and_png(tiny_config, tmp_path, 
         "alg4_seconds",
     }
     assert set(entry["fixed_final_reward"]) == {"mean", "ci95"}
+    for e in doc["summary"]:  # the A4 part's time to 0.95 x R_ref
+        mine = [r for r in doc["rows"] if (r["samples"], r["arm"]) == (e["samples"], e["arm"])]
+        assert e["reached_reference"] == sum(
+            r["alg4_rounds_to_reference"] is not None for r in mine
+        )
+        assert e["budget_rounds"] == 3 and 1 <= e["rmst_rounds"] <= 3
+        assert e["reference_kind"] == "grid_vi"
     assert out_png.stat().st_size > 1000
 
 

@@ -16,7 +16,12 @@ from cst_ros import table1
 DATA = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "table1_seeds2.json")
 
 
-def test_table1_rows_with_two_seeds_equal_the_recorded_ones(tmp_path, capsys):
+def test_table1_rows_with_two_seeds_equal_the_recorded_ones(tmp_path, capsys, monkeypatch):
+    # the reference controllers (issue 19) add fields the digests do not cover: a coarse
+    # one does (the real mass grid takes ~45 s and 3 GB on a cold cache)
+    import common_helpers
+
+    common_helpers.small_reference(monkeypatch, tmp_path)
     with open(DATA, encoding="utf-8") as f:
         golden = json.load(f)
     out = tmp_path / "t.json"

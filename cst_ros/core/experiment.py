@@ -717,22 +717,38 @@ def paired_differences(
     return out
 
 
+# the row fields of the time to near-optimal, by what near-optimal is measured against:
+# 0.95 x the best monitor reward any arm of the seed reached (``add_near_optimal``) or
+# 0.95 x the reference controller's (``reference.add_reference``)
+NEAR_OPTIMAL_KEYS = {
+    "best_arm": ("alg4_rounds_to_near_optimal", "alg4_seconds_to_near_optimal"),
+    "reference": ("alg4_rounds_to_reference", "alg4_seconds_to_reference"),
+}
+
+
 def speedups(
     rows: list[dict[str, Any]],
     arm: str = "transfer",
     baselines: Sequence[str] = ("no_transfer", "uniform"),
+    near_optimal: str = "best_arm",
 ) -> list[dict[str, Any]]:
     """The paired geometric-mean speed-up baseline time / ``arm`` time to a near-optimal
     policy, per experiment/samples/baseline, in rounds and in seconds, with its 95% CI
     (Student-t on the log ratios).  Only seeds where both runs reached a near-optimal
     policy enter the mean; ``reached_tl`` / ``reached_baseline`` count the seeds each
-    reached it in (a run that never does is not counted as the cap)."""
+    reached it in (a run that never does is not counted as the cap; the restricted mean
+    times of ``time_to_event.rmst_speedups`` count it at the budget).  ``near_optimal``:
+    "best_arm" or "reference" (``NEAR_OPTIMAL_KEYS``; rows without those fields are left
+    out), named in each entry."""
+    if near_optimal not in NEAR_OPTIMAL_KEYS:
+        raise ValueError(
+            f"near_optimal: expected one of {list(NEAR_OPTIMAL_KEYS)}, got {near_optimal!r}"
+        )
+    keys = NEAR_OPTIMAL_KEYS[near_optimal]
+    rows = [r for r in rows if keys[0] in r]
     out = []
     for exp, n, base, pairs in _paired_rows(rows, arm, baselines):
-        for metric, key in (
-            ("rounds", "alg4_rounds_to_near_optimal"),
-            ("seconds", "alg4_seconds_to_near_optimal"),
-        ):
+        for metric, key in zip(("rounds", "seconds"), keys):
             logs = [
                 np.log(b[key] / a[key])
                 for a, b in pairs
@@ -743,6 +759,7 @@ def speedups(
                 "samples": n,
                 "baseline": base,
                 "metric": metric,
+                "near_optimal": near_optimal,
                 "seeds": len(pairs),
                 "both_reached": len(logs),
                 "reached_tl": sum(a[key] is not None for a, _ in pairs),
