@@ -14,6 +14,7 @@ global arguments of the default context.
 from __future__ import annotations
 
 import contextlib
+import faulthandler
 import os
 import signal
 import sys
@@ -39,7 +40,10 @@ from cst_ros.ros.early_signals import stop_on_signals
 SUPERVISOR_PID_ENV = "CST_ROS_SUPERVISOR_PID"
 _SPIN_PERIOD_S = 0.2
 # the whole ordered shutdown, final acknowledgements (sent.FINAL_ACK_TIMEOUT) included
-_SHUTDOWN_LIMIT_S = 4.6
+_SHUTDOWN_LIMIT_S = 4.4
+# the same bound for a shutdown stuck in C with the GIL held (see _shutdown): + the spin
+# period before the shutdown starts, still under `ros2 launch`'s SIGINT grace (5 s)
+_HARD_LIMIT_S = 4.6
 
 
 def _exit_with_supervisor() -> None:
@@ -239,6 +243,14 @@ def _shutdown(node, executor, reporter, prompt=False) -> None:
     watchdog = threading.Timer(_SHUTDOWN_LIMIT_S, _leave_stuck_shutdown)
     watchdog.daemon = True
     watchdog.start()
+    # That timer needs the GIL, and the hang that was seen holds it: destroying the last
+    # node deletes the DDS participant, and Fast DDS 2.14 (DomainParticipantImpl::
+    # set_listener, eProsima/Fast-DDS#6513) then busy-waits, holding the lock that a
+    # discovery callback of a departing peer needs to finish, for as long as the callback
+    # is starved: measured 100 % CPU in destroy_node (rcl_node_fini -> destroy_participant)
+    # until SIGKILL, 1 in ~60 stops of the graph. faulthandler's timer is a C thread: it
+    # prints every thread's stack and leaves with exit code 1.
+    hard_limit = _arm_hard_limit(_HARD_LIMIT_S)
     if reporter is not None and rclpy.ok():
         try:
             reporter.final(sent.PROMPT_ACK_TIMEOUT if prompt else sent.FINAL_ACK_TIMEOUT)
@@ -254,6 +266,20 @@ def _shutdown(node, executor, reporter, prompt=False) -> None:
         node.destroy_node()
     rclpy.try_shutdown()
     watchdog.cancel()
+    if hard_limit:
+        faulthandler.cancel_dump_traceback_later()
+
+
+def _arm_hard_limit(seconds: float) -> bool:
+    """faulthandler's exit after ``seconds`` (stacks on stderr); False if no stderr has a
+    file descriptor to write them to."""
+    for stream in (sys.stderr, sys.__stderr__):
+        try:
+            faulthandler.dump_traceback_later(seconds, exit=True, file=stream)
+            return True
+        except (AttributeError, ValueError, OSError):  # no fileno (a replaced stderr)
+            continue
+    return False
 
 
 def _leave_stuck_shutdown() -> None:
