@@ -15,7 +15,6 @@ The controller node (``cst_ros/nodes/controller_node.py``) is a thin shell over 
 
 from __future__ import annotations
 
-from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -89,23 +88,31 @@ class Deadlines:
     """State-to-command latencies [s] and missed control periods.
 
     A period is missed when its command goes out later than ``period`` seconds after its
-    state was received (the next state, and the plant's next step, come then)."""
+    state was received (the next state, and the plant's next step, come then).  The
+    percentiles are over the last ``keep`` commands (a ring buffer: a summary costs the
+    same after an hour as after a minute)."""
 
-    def __init__(self, period: float, keep: int = 100_000):
+    def __init__(self, period: float, keep: int = 6000):
         self.period = float(period)
-        self.latencies: deque = deque(maxlen=keep)
+        self._ring = np.empty(int(keep))
         self.misses = 0
         self.commands = 0
 
     def add(self, latency: float) -> None:
+        self._ring[self.commands % self._ring.size] = latency
         self.commands += 1
-        self.latencies.append(latency)
         if latency > self.period:
             self.misses += 1
 
+    @property
+    def latencies(self) -> np.ndarray:
+        """The kept latencies [s], oldest first."""
+        n, k = self.commands, self._ring.size
+        return self._ring[:n].copy() if n <= k else np.roll(self._ring, -(n % k))
+
     def summary(self) -> dict[str, float | int]:
         """commands, misses and p50 / p99 / max latency in ms (NaN before a command)."""
-        lat = np.asarray(self.latencies, dtype=float) * 1e3
+        lat = self._ring[: min(self.commands, self._ring.size)] * 1e3
         p50, p99, top = (
             (float(np.percentile(lat, 50)), float(np.percentile(lat, 99)), float(lat.max()))
             if lat.size

@@ -29,6 +29,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from rclpy.executors import ExternalShutdownException, ShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 
 from cst_ros.core.closed_loop import (
@@ -130,14 +131,38 @@ class ControllerNode(Node):
         self._recent: deque = deque(maxlen=_RECENT)  # (state, action or None, effort, stamp)
         self._drive = None  # the drive under way: dict, or "done"
         self._pi_tr_candidate = None
+        self._control_stop = threading.Event()
 
-        self.cmd_pub = self.create_publisher(COMMANDS.msg_type, COMMANDS.name, COMMANDS.profile())
+        # The control loop (joint_states in, commands out) has a hidden node and executor
+        # of its own, on its own thread: a wait set of one subscription wakes faster than
+        # the node's ~20 entities (parameter services, policy topics, timers). Names are
+        # resolved here, remaps included; the hidden node takes no global arguments (a
+        # `-r __node:=...` would rename it too).
+        self._control = Node(
+            f"_{self.get_name()}_control",
+            namespace=self.get_namespace(),
+            context=self.context,
+            use_global_arguments=False,
+            start_parameter_services=False,
+        )
+        self.cmd_pub = self._control.create_publisher(
+            COMMANDS.msg_type, self.resolve_topic_name(COMMANDS.name), COMMANDS.profile()
+        )
         self._command = COMMANDS.msg_type(data=[0.0])
         self.drive_pub = self.create_publisher(DRIVE.msg_type, DRIVE.name, DRIVE.profile())
         self.diag = Diagnostics(self, CONTROLLER_DIAGNOSTICS, self.get_fully_qualified_name())
-        self.create_subscription(
-            JOINT_STATES.msg_type, JOINT_STATES.name, self._on_state, JOINT_STATES.profile()
+        self._control.create_subscription(
+            JOINT_STATES.msg_type,
+            self.resolve_topic_name(JOINT_STATES.name),
+            self._on_state,
+            JOINT_STATES.profile(),
         )
+        self._control_executor = SingleThreadedExecutor(context=self.context)
+        self._control_executor.add_node(self._control)
+        self._control_thread = threading.Thread(
+            target=self._spin_control, name="control", daemon=True
+        )
+        self._control_thread.start()
         if self.switch.wants("pi_tr"):
             self.create_subscription(
                 PI_TR.msg_type,
@@ -229,6 +254,11 @@ class ControllerNode(Node):
         def work():
             try:
                 policy = make()
+                # first calls are slow (lazy imports, KD-tree and BLAS set-up: up to tens
+                # of ms, measured as missed periods): make them here, not in a period
+                centre = (self.system.state_low + self.system.state_high) / 2
+                for _ in range(3):
+                    act(policy, self.system, centre)
             except Exception as exc:  # noqa: BLE001 - a bad input is one line, not a crash
                 self.log.error(name, f"{name}: cannot build the policy: {exc}")
                 return
@@ -482,6 +512,20 @@ class ControllerNode(Node):
                 **self.deadlines.summary(),
             }
         self.diag.publish(message, values)
+
+    def _spin_control(self):
+        try:
+            while self.context.ok() and not self._control_stop.is_set():
+                self._control_executor.spin_once(timeout_sec=0.1)
+        except (ExternalShutdownException, ShutdownException):
+            pass  # the context went away: the node is stopping
+
+    def destroy_node(self) -> None:
+        self._control_stop.set()
+        self._control_thread.join(timeout=1.0)
+        self._control_executor.shutdown(timeout_sec=0.5)
+        self._control.destroy_node()
+        return super().destroy_node()
 
 
 def main(argv: Sequence[str] | None = None) -> int:
