@@ -34,7 +34,6 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
-from scipy import sparse  # noqa: E402
 
 from cst_ros.core.evaluation import confidence_interval  # noqa: E402
 from cst_ros.core.experiment import (  # noqa: E402
@@ -49,6 +48,7 @@ from cst_ros.core.experiment import (  # noqa: E402
 from cst_ros.core.features import Features  # noqa: E402
 from cst_ros.core.fitted_value_iteration import FittedValueIteration  # noqa: E402
 from cst_ros.core.policies import GreedyPolicy, sample_by_policy  # noqa: E402
+from cst_ros.core.reference import TensorGrid  # noqa: E402  (the multilinear grid)
 
 OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "runs", "feature_study")
 # a stage id for uniform-state samples that the project's experiment.py does not use (0-7)
@@ -74,50 +74,6 @@ GRIDS = {
 
 
 # -- reference V* ---------------------------------------------------------------------------
-class Grid:
-    """A tensor grid with multilinear interpolation (periodic for angles)."""
-
-    def __init__(self, box, counts):
-        self.box, self.counts = box, tuple(counts)
-        self.axes = []
-        for b, k in zip(box, counts):
-            self.axes.append(
-                -np.pi + 2 * np.pi * np.arange(k) / k if b is None else np.linspace(b[0], b[1], k)
-            )
-        self.size = int(np.prod(counts))
-        self.strides = np.array([int(np.prod(counts[i + 1 :])) for i in range(len(counts))])
-
-    def nodes(self):
-        mesh = np.meshgrid(*self.axes, indexing="ij")
-        return np.stack([m.ravel() for m in mesh], axis=1)
-
-    def matrix(self, X):
-        """Sparse (N, size) interpolation matrix of the points X (N, d)."""
-        N, d = X.shape
-        base, frac = np.empty((N, d), dtype=np.int64), np.empty((N, d))
-        for i, (b, k) in enumerate(zip(self.box, self.counts)):
-            if b is None:
-                h = 2 * np.pi / k
-                u = ((X[:, i] + np.pi) % (2 * np.pi)) / h
-            else:
-                h = (b[1] - b[0]) / (k - 1)
-                u = (np.clip(X[:, i], b[0], b[1]) - b[0]) / h
-            j = np.minimum(np.floor(u).astype(np.int64), k - 1 if b is None else k - 2)
-            base[:, i], frac[:, i] = j, u - j
-        rows = np.repeat(np.arange(N), 2**d)
-        cols = np.zeros((N, 2**d), dtype=np.int64)
-        w = np.ones((N, 2**d))
-        for c in range(2**d):
-            for i, k in enumerate(self.counts):
-                bit = (c >> (d - 1 - i)) & 1
-                j = base[:, i] + bit
-                if self.box[i] is None:
-                    j %= k
-                cols[:, c] += j * self.strides[i]
-                w[:, c] *= frac[:, i] if bit else 1.0 - frac[:, i]
-        return sparse.csr_matrix((w.ravel(), (rows, cols.ravel())), shape=(N, self.size))
-
-
 class ReferenceValue:
     """V* from a grid W: value(s) = R(s) + gamma W~(s); greedy policy predict(s)."""
 
@@ -126,7 +82,7 @@ class ReferenceValue:
 
     def value(self, states):
         s = np.asarray(states, dtype=np.float64)
-        return self.system.reward(s) + self.gamma * (self.grid.matrix(s) @ self.W)
+        return self.system.reward(s) + self.gamma * (self.grid.interpolation(s) @ self.W)
 
     def predict(self, states):
         s = np.asarray(states, dtype=np.float64)
@@ -140,7 +96,7 @@ def value_iteration(system, gamma, grid, tol=1e-6, max_iter=500):
     g = grid.nodes()
     succ = system.successors(g)  # (A, G, d)
     R = [system.reward(s) for s in succ]
-    M = [grid.matrix(s) for s in succ]
+    M = [grid.interpolation(s) for s in succ]
     W = np.zeros(grid.size)
     for it in range(1, max_iter + 1):  # noqa: B007 (returned)
         new = np.max([r + gamma * (m @ W) for r, m in zip(R, M)], axis=0)
@@ -155,7 +111,7 @@ def reference(exp, res, setup=None):
     """The reference V* of experiment ``exp`` at resolution ``res`` (cached on disk)."""
     setup = setup or Setup.load(exp)
     spec = GRIDS[exp]
-    grid = Grid(spec["box"], spec[res])
+    grid = TensorGrid(spec["box"], spec[res])
     path = os.path.join(OUT, f"ref_{exp}_{res}.npz")
     if os.path.exists(path):
         W = np.load(path)["W"]
@@ -180,7 +136,7 @@ def cmd_reference(args):
     refs = {}
     for res in ("coarse", "fine"):
         spec = GRIDS[args.experiment]
-        grid = Grid(spec["box"], spec[res])
+        grid = TensorGrid(spec["box"], spec[res])
         t0 = time.perf_counter()
         W, it, delta = value_iteration(setup.target, setup.config.gamma, grid)
         secs = time.perf_counter() - t0
