@@ -22,6 +22,22 @@ def pytest_configure(config):
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 
 
+# The longest test takes ~2 min; one stuck for this long is a hang, not a slow machine.
+# faulthandler's timer is a C thread: it fires also while a thread holds the GIL in C (Fast
+# DDS 2.14's participant deletion can busy-wait so, eProsima/Fast-DDS#6513), prints every
+# thread's stack and ends the run, instead of CI waiting out its 90 minutes.
+HUNG_TEST_S = 600
+
+
+@pytest.fixture(autouse=True)
+def _end_a_hung_test():
+    import faulthandler
+
+    faulthandler.dump_traceback_later(HUNG_TEST_S, exit=True, file=sys.__stderr__)
+    yield
+    faulthandler.cancel_dump_traceback_later()
+
+
 def pytest_report_header(config):
     return (
         f"ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID')} "

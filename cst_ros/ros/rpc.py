@@ -401,8 +401,13 @@ def _close_live_servers() -> None:
 # Standalone clients of one process share one private context, i.e. one DDS
 # participant: a new participant can take up to one Fast DDS announcement
 # period (3 s) to discover the others, an extra node in a known one does not.
+# The context and an idle anchor node in it stay for the life of the process: rmw_fastrtps
+# deletes the participant with the last node of a context, and Fast DDS 2.14 can busy-wait
+# in that deletion for ever with the GIL held (eProsima/Fast-DDS#6513; a test process hung
+# so in a client's close, as a node's stop did in cst_ros.ros.runner): a process that
+# opens and closes many clients now deletes its participant once, at exit.
 _contexts_lock = threading.Lock()
-_contexts: dict = {}  # domain_id -> [Context, number of clients]
+_contexts: dict = {}  # domain_id -> [Context, number of clients, anchor node]
 _live_clients: weakref.WeakSet[ArrayRpcClient] = weakref.WeakSet()
 
 
@@ -412,20 +417,22 @@ def _acquire_context(domain_id: int | None) -> Context:
         if entry is None or not entry[0].ok():
             context = Context()
             rclpy.init(args=[], context=context, domain_id=domain_id)
-            entry = _contexts[domain_id] = [context, 0]
+            anchor = Node(
+                f"_cst_rpc_anchor_{uuid.uuid4().hex[:12]}",
+                context=context,
+                use_global_arguments=False,
+                start_parameter_services=False,
+            )
+            entry = _contexts[domain_id] = [context, 0, anchor]
         entry[1] += 1
         return entry[0]
 
 
 def _release_context(context: Context) -> None:
     with _contexts_lock:
-        for key, entry in list(_contexts.items()):
+        for entry in _contexts.values():
             if entry[0] is context:
-                entry[1] -= 1
-                if entry[1] > 0:
-                    return
-                del _contexts[key]
-        context.try_shutdown()
+                entry[1] -= 1  # the context stays (see above)
 
 
 @atexit.register
