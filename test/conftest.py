@@ -19,6 +19,13 @@ def pytest_configure(config):
         sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
         from cst_ros.ros.supervisor import pick_domain_id
     os.environ["ROS_DOMAIN_ID"] = str(pick_domain_id())
+    # started as a background job of a shell without job control, pytest inherits SIGINT
+    # ignored, and so would every process a test starts: the SIGINT-first stops under test
+    # would then wait for SIGTERM. A handled signal is reset to the default at exec.
+    import signal
+
+    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 
 

@@ -497,7 +497,7 @@ def test_a_client_outside_the_run_is_served_and_its_requests_are_reported_as_for
 def test_a_frozen_host_is_named_by_the_lead_within_10_s(tmp_path):
     # the joiner's launch and its nodes all stopped (a host frozen): nothing on that host
     # can say so, the lead's /proc watch does not see them; their participants stop
-    # announcing and the 6 s lease ends them in the lead's graph
+    # announcing and the 7 s lease ends them in the lead's graph
     from common_helpers import Lines, _family_tree, small_params, write_params
 
     from cst_ros.ros.supervisor import Supervisor
@@ -538,7 +538,7 @@ def test_a_frozen_host_is_named_by_the_lead_within_10_s(tmp_path):
                     os.kill(pid, signal.SIGKILL)
     errors = [ln for ln in out.lines("lead") if "cst-ros launch: error:" in ln]
     assert rc == 1 and len(errors) == 1, out.text()[-3000:]
-    assert "left the ROS graph (no DDS announcement for 6 s: frozen" in errors[0], errors
+    assert "left the ROS graph (no DDS announcement for 7 s: frozen" in errors[0], errors
     for node in ("/source/simulator", "/target/simulator", "/mapper", "/transfer"):
         assert node in errors[0], errors
     assert named_after < 10, named_after

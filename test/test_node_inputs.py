@@ -635,7 +635,13 @@ STANDARD_SERVICES = (
     "get_type_description",
 )
 # published by `cst-ros launch` (the launch status only by a run on several hosts)
-LAUNCH_ONLY = {"/cst_ros/experiment", "/cst_ros/launch_status"}
+# not in this graph: the launch monitor's, and the controller's (started with --drive only)
+LAUNCH_ONLY = {
+    "/cst_ros/experiment",
+    "/cst_ros/launch_status",
+    "/target/controller/diagnostics",
+    "/target/controller/drive",
+}
 
 
 def documented_interfaces():

@@ -12,7 +12,7 @@ rmw adds send sockets on 0.0.0.0 and on the external address, so this mode sets 
 (on loopback only, that is this host).
 
 ``subnet`` is what ROS 2 does by default (every interface, multicast discovery) with only
-the participant lease of ours (6 s instead of 20 s, see ``LEASE_SECONDS``); it keeps a
+the participant lease of ours (7 s instead of 20 s, see ``LEASE_SECONDS``); it keeps a
 ``FASTRTPS_DEFAULT_PROFILES_FILE`` of the user's own.  Other RMW implementations ignore
 the profile.
 """
@@ -61,10 +61,12 @@ LOOPBACK_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
 
 
 # A participant that stops announcing itself (a frozen process, a host gone) is dropped by
-# the others when its lease ends: 6 s instead of Fast DDS's 20 s, announced every 2 s (three
-# chances), so that a frozen node on another host leaves the graph in time for the lead to
-# name it within 10 s (its own host's launch sees it in /proc after 5 s)
-LEASE_SECONDS, ANNOUNCEMENT_SECONDS = 6, 2
+# the others when its lease ends: 7 s instead of Fast DDS's 20 s, so that a frozen node on
+# another host leaves the graph in time for the lead to name it within 10 s (its own host's
+# launch sees it in /proc after 5 s).  Announced every second, a network cut of 5 s stays
+# shorter than any lease (a 6 s lease announced every 2 s dropped the participants of a
+# host cut for 5 s, test_network.py, and the run lost messages)
+LEASE_SECONDS, ANNOUNCEMENT_SECONDS = 7, 1
 _LEASE = f"""        <builtin>
           <discovery_config>
             <leaseDuration><sec>{LEASE_SECONDS}</sec></leaseDuration>
@@ -74,7 +76,7 @@ _LEASE = f"""        <builtin>
 LOOPBACK_PROFILE = LOOPBACK_PROFILE.replace("@LEASE@", _LEASE)
 # subnet: every interface, as ROS 2 by default; only the lease is ours
 SUBNET_PROFILE = f"""<?xml version="1.0" encoding="UTF-8" ?>
-<!-- cst_ros: DDS on every interface (Fast DDS's default transports), a 6 s lease -->
+<!-- cst_ros: DDS on every interface (Fast DDS's default transports), our lease -->
 <dds xmlns="http://www.eprosima.com">
   <profiles>
     <participant profile_name="cst_ros_subnet" is_default_profile="true">
