@@ -104,12 +104,6 @@ class Deadlines:
         if latency > self.period:
             self.misses += 1
 
-    @property
-    def latencies(self) -> np.ndarray:
-        """The kept latencies [s], oldest first."""
-        n, k = self.commands, self._ring.size
-        return self._ring[:n].copy() if n <= k else np.roll(self._ring, -(n % k))
-
     def summary(self) -> dict[str, float | int]:
         """commands, misses and p50 / p99 / max latency in ms (NaN before a command)."""
         lat = self._ring[: min(self.commands, self._ring.size)] * 1e3

@@ -203,8 +203,7 @@ class Setup:
 
     def transferred_policy(self) -> TransferredPolicy:
         """Algorithm 3's estimator with the ``transfer`` parameters."""
-        t = self.config.transfer
-        return TransferredPolicy(beta2=t.beta2, n_neighbors=t.n_neighbors)
+        return transferred_policy(self.config)
 
     def guard(self) -> NegativeTransferGuard:
         """The negative-transfer guard with the ``guard`` parameters."""
@@ -311,6 +310,13 @@ def fit_chi(
     chi = setup.mapping(subspace=search.subspace_).fit(S1, S1_next, S2, S2_next)
     chi.subspace_search_ = search.diagnostics()
     return chi
+
+
+def transferred_policy(config: ExperimentConfig) -> TransferredPolicy:
+    """Algorithm 3's estimator with ``config.transfer``'s parameters (unfitted): also what
+    rebuilds pi_tr from its published pairs (``fit_pairs``) with the same predictions."""
+    t = config.transfer
+    return TransferredPolicy(beta2=t.beta2, n_neighbors=t.n_neighbors)
 
 
 def learn_pi_tr(

@@ -42,10 +42,10 @@ from cst_ros.core.closed_loop import (
     state_from_joints,
 )
 from cst_ros.core.config import Section, setting
+from cst_ros.core.experiment import transferred_policy
 from cst_ros.core.features import Features
 from cst_ros.core.policies import GreedyPolicy
 from cst_ros.core.tasks import make_system
-from cst_ros.core.transferred_policy import TransferredPolicy
 from cst_ros.nodes.common import (
     TASK_CONFIGS,
     Diagnostics,
@@ -209,11 +209,10 @@ class ControllerNode(Node):
         self._build("pi_tr", None, lambda: self._pi_tr(rows[:, :d], rows[:, d]))
 
     def _pi_tr(self, S, a):
-        # the transfer node's estimator (experiment.Setup.transferred_policy) on its pairs:
-        # the same LWR, so the same actions
-        t = self.config.transfer
-        pi_tr = TransferredPolicy(beta2=t.beta2, n_neighbors=t.n_neighbors)
-        return pi_tr.fit_pairs(S, a, self.system.actions, self.system.space())
+        # the transfer node's estimator on its pairs: the same LWR, so the same actions
+        return transferred_policy(self.config).fit_pairs(
+            S, a, self.system.actions, self.system.space()
+        )
 
     def _on_psi(self, node, msg):
         features, psi = wire.decode_psi(msg)
@@ -308,15 +307,17 @@ class ControllerNode(Node):
         self._last_stamp = stamp
         try:
             state = state_from_joints(self.system, msg.name, msg.position, msg.velocity)
-            self._check_box(state)
-            refused = None
-        except ValueError as exc:
+        except ValueError as exc:  # not a state of the task at all
+            self.refused += 1
+            self.log.error("joint_states", f"joint_states: rejected: {exc}; no command")
+            return
+        refused = None
+        try:
+            check_box(self.system, state, self.options.box_margin)
+        except ValueError as exc:  # a real state, refused: a drive still records it
             refused = str(exc)
             self.refused += 1
             self.log.error("joint_states", f"joint_states: rejected: {exc}; no command")
-            state = getattr(exc, "state", None)
-            if state is None:
-                return  # not a state at all
         effort = self._effort(msg)
         with self._lock:
             drive = self._drive
@@ -340,13 +341,6 @@ class ControllerNode(Node):
             self._recent.append((state, action, effort, stamp, latency))
             if leg is not None and leg["started"]:
                 self._drive_step(leg, state, action, effort, stamp, latency)
-
-    def _check_box(self, state):
-        try:
-            check_box(self.system, state, self.options.box_margin)
-        except ValueError as exc:
-            exc.state = state  # a real state, refused: a drive still records it
-            raise
 
     def _effort(self, msg):
         # the command the plant applied in the step that led to this state

@@ -407,7 +407,7 @@ def _close_live_servers() -> None:
 # so in a client's close, as a node's stop did in cst_ros.ros.runner): a process that
 # opens and closes many clients now deletes its participant once, at exit.
 _contexts_lock = threading.Lock()
-_contexts: dict = {}  # domain_id -> [Context, number of clients, anchor node]
+_contexts: dict = {}  # domain_id -> (Context, anchor node)
 _live_clients: weakref.WeakSet[ArrayRpcClient] = weakref.WeakSet()
 
 
@@ -423,16 +423,8 @@ def _acquire_context(domain_id: int | None) -> Context:
                 use_global_arguments=False,
                 start_parameter_services=False,
             )
-            entry = _contexts[domain_id] = [context, 0, anchor]
-        entry[1] += 1
+            entry = _contexts[domain_id] = (context, anchor)
         return entry[0]
-
-
-def _release_context(context: Context) -> None:
-    with _contexts_lock:
-        for entry in _contexts.values():
-            if entry[0] is context:
-                entry[1] -= 1  # the context stays (see above)
 
 
 @atexit.register
@@ -509,46 +501,39 @@ class ArrayRpcClient:
         self._connected = False
         self._closed = False
         if node is None:
-            self._shared_context = _acquire_context(domain_id)
-            context = self._shared_context
+            context = _acquire_context(domain_id)
         else:
-            self._shared_context = None
             context = node.context
             request_topic = node.resolve_topic_name(request_topic)
             reply_topic = node.resolve_topic_name(reply_topic)
-        try:
-            # use_global_arguments=False: names are already resolved, command
-            # line remaps must not be applied a second time.
-            self._node = Node(
-                f"_cst_rpc_client_{self._uuid[:12]}",
-                context=context,
-                use_global_arguments=False,
-                start_parameter_services=False,
-            )
-            self._publisher = self._node.create_publisher(
-                Float64MultiArray,
-                request_topic,
-                rpc_qos(depth),
-                event_callbacks=PublisherEventCallbacks(matched=self._on_matched),
-            )
-            self._subscription = self._node.create_subscription(
-                Float64MultiArray,
-                reply_topic,
-                self._on_reply,
-                rpc_qos(depth),
-                event_callbacks=SubscriptionEventCallbacks(matched=self._on_matched),
-            )
-            self.request_topic = self._publisher.topic_name
-            self.reply_topic = self._subscription.topic_name
-            # before the first request: the bag check tells this run's requests by it
-            sent.note_client(self.request_topic, self._uuid)
-            self._wake = self._node.create_guard_condition(lambda: None)
-            self._executor = SingleThreadedExecutor(context=context)
-            self._executor.add_node(self._node)
-        except Exception:
-            if self._shared_context is not None:
-                _release_context(self._shared_context)
-            raise
+        # use_global_arguments=False: names are already resolved, command
+        # line remaps must not be applied a second time.
+        self._node = Node(
+            f"_cst_rpc_client_{self._uuid[:12]}",
+            context=context,
+            use_global_arguments=False,
+            start_parameter_services=False,
+        )
+        self._publisher = self._node.create_publisher(
+            Float64MultiArray,
+            request_topic,
+            rpc_qos(depth),
+            event_callbacks=PublisherEventCallbacks(matched=self._on_matched),
+        )
+        self._subscription = self._node.create_subscription(
+            Float64MultiArray,
+            reply_topic,
+            self._on_reply,
+            rpc_qos(depth),
+            event_callbacks=SubscriptionEventCallbacks(matched=self._on_matched),
+        )
+        self.request_topic = self._publisher.topic_name
+        self.reply_topic = self._subscription.topic_name
+        # before the first request: the bag check tells this run's requests by it
+        sent.note_client(self.request_topic, self._uuid)
+        self._wake = self._node.create_guard_condition(lambda: None)
+        self._executor = SingleThreadedExecutor(context=context)
+        self._executor.add_node(self._node)
         self._thread = threading.Thread(
             target=self._spin, daemon=True, name=f"rpc-client-{self._uuid[:8]}"
         )
@@ -732,7 +717,8 @@ class ArrayRpcClient:
         return msg_to_batch(pending.reply, rows=x.shape[0] if reply_rows == -1 else reply_rows)
 
     def close(self) -> None:
-        """Stop the client thread and release its node (and the private context)."""
+        """Stop the client thread and destroy its node (a standalone client's shared context
+        stays for the process: see ``_acquire_context``)."""
         with self._lock:
             if self._closed:
                 return
@@ -749,8 +735,6 @@ class ArrayRpcClient:
         self._thread.join()
         self._executor.shutdown()
         self._node.destroy_node()
-        if self._shared_context is not None:
-            _release_context(self._shared_context)
         _live_clients.discard(self)
 
     def __enter__(self) -> ArrayRpcClient:
