@@ -21,7 +21,6 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from scipy import stats
 
 from ._validation import as_batch, positive_int
 from .policies import NoiseReplay, greedy_delegate, paper_form, rollout
@@ -130,6 +129,8 @@ def confidence_interval(values: ArrayLike, level: float = 0.95) -> tuple[float, 
         raise ValueError("values: contains NaN/inf")
     if v.size == 1:
         return float(v[0]), float("nan")
+    from scipy import stats  # here, not at the top: it is 0.4 s of every node's start-up
+
     half = stats.t.ppf(0.5 + level / 2, v.size - 1) * v.std(ddof=1) / np.sqrt(v.size)
     return float(v.mean()), float(half)
 

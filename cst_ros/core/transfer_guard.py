@@ -27,7 +27,6 @@ import time
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from scipy import stats
 
 from ._validation import check_fitted, in_unit_interval, positive_int
 from .evaluation import step_rewards
@@ -109,6 +108,8 @@ class NegativeTransferGuard:
                 raise ValueError("system: the roll-outs gave non-finite rewards")
             per_start.append(r.mean(axis=0))
             lo, hi = min(lo, float(r.min())), max(hi, float(r.max()))
+        from scipy import stats  # here, not at the top: it is 0.4 s of every node's start-up
+
         d = per_start[0] - per_start[1]
         m = d.size
         sd = float(d.std(ddof=1))
