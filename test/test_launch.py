@@ -418,7 +418,10 @@ def test_kill_9_of_the_launch_itself_leaves_no_process_and_a_finished_bag(tmp_pa
         )
         assert out.wait_text(lambda t: "outer iteration 1:" in t, timeout=120), out.text()[-3000:]
         # the launch's own processes ("[launch] [mapper] started pid N"), not the launch
-        pids = {int(p) for p in re.findall(r"\] \[\w+\] started pid (\d+)", out.text())}
+        names = {
+            int(p): n for n, p in re.findall(r"\] \[(\w+)\] started pid (\d+)", out.text())
+        }
+        pids = set(names)
         assert len(pids) == len(GRAPH) + 1  # the nodes and the recorder
         os.kill(launch.pid, signal.SIGKILL)
         gone_by = time.monotonic() + 10
@@ -427,7 +430,10 @@ def test_kill_9_of_the_launch_itself_leaves_no_process_and_a_finished_bag(tmp_pa
         left = [p for p in pids if process_alive(p)]
         for p in left:  # a failing run must not leave them running on
             os.kill(p, signal.SIGKILL)
-    assert not left, f"left behind after the launch was killed: {left}"
+    assert not left, (
+        f"left behind after the launch was killed: {[names[p] for p in left]}\n"
+        + out.text()[-4000:]
+    )
     # the recorder got SIGTERM and finished its bag: readable, not cut
     result = check(tmp_path / "runs" / "k" / "k.mcap")
     assert not result["truncated"], result["problems"]

@@ -33,7 +33,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from cst_ros.ros.runner import ros_session, spin_until_stopped
+from cst_ros.ros.runner import limit_teardown, ros_session, spin_until_stopped
 
 from .reader import SERVICE_EVENT_SUFFIX, BagError, RawMessage, bag_info, iter_raw
 from .recorder import message_class
@@ -284,6 +284,7 @@ def run(args: argparse.Namespace, ros_args: Sequence[str] = ()) -> int:
         finally:
             if node is not None:
                 node.stop()
+                limit_teardown()
                 node.destroy_node()
 
 

@@ -51,7 +51,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from cst_ros.ros.runner import ros_session, spin_until_stopped
+from cst_ros.ros.runner import limit_teardown, ros_session, spin_until_stopped
 
 from .counts import RECORDER_METADATA
 from .reader import SERVICE_EVENT_SUFFIX
@@ -363,7 +363,8 @@ class BagRecorder(Node):
             try:
                 item = get(timeout=0.1)
             except queue.Empty:
-                bag.flush_if_stale()
+                # a stale chunk's flush writes too: it can be the write that fills the disk
+                self._guarded(bag.flush_if_stale)
                 continue
             if time.monotonic() >= next_check:
                 # A growing backlog means the disk (or compression) is slower than the data.
@@ -375,21 +376,26 @@ class BagRecorder(Node):
                     )
             if item is _STOP:
                 return
-            if self._write_error is not None:
-                continue  # keep draining so memory does not grow; the error was logged
-            try:
-                if type(item) is tuple:
-                    bag.write(*item)
-                else:
-                    item()  # a topic to add
-            except (OSError, BagError) as err:
-                self._write_error = str(err)
-                if isinstance(err, OSError) and err.errno == errno.ENOSPC:
-                    self._write_error += f" ({disk_text(self.path)})"
-                self.get_logger().error(
-                    f"Writing {self.path} failed, recording stopped: {self._write_error}"
-                )
-                self.write_failed.set()  # the recorder ends: a run is not recorded blind
+            if type(item) is tuple:
+                self._guarded(bag.write, *item)
+            else:
+                self._guarded(item)  # a topic to add
+
+    def _guarded(self, write, *args) -> None:
+        """``write(*args)`` unless writing already failed; a failure is logged once and
+        ends the recording (the recorder ends: a run is not recorded blind)."""
+        if self._write_error is not None:
+            return  # keep draining so memory does not grow; the error was logged
+        try:
+            write(*args)
+        except (OSError, BagError) as err:
+            self._write_error = str(err)
+            if isinstance(err, OSError) and err.errno == errno.ENOSPC:
+                self._write_error += f" ({disk_text(self.path)})"
+            self.get_logger().error(
+                f"Writing {self.path} failed, recording stopped: {self._write_error}"
+            )
+            self.write_failed.set()
 
     @property
     def message_count(self) -> int:
@@ -495,6 +501,7 @@ def main(argv: Sequence[str] | None = None, params: dict[str, Any] | None = None
         finally:
             if node is not None:
                 node.close()
+                limit_teardown()  # the bag is finished: nothing is lost by a hard exit now
                 node.destroy_node()
                 if node.write_failed.is_set():
                     print(

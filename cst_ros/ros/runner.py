@@ -225,6 +225,24 @@ def ros_session(argv: Sequence[str]) -> Iterator[threading.Event]:
             yield stop
         finally:
             rclpy.try_shutdown()
+            if _teardown_limited:
+                faulthandler.cancel_dump_traceback_later()
+
+
+_teardown_limited = False
+
+
+def limit_teardown() -> None:
+    """Bound what is left of a :func:`ros_session` process's stop (its node's and the
+    context's destruction) by the run_node nodes' hard limit.
+
+    Call it once the work is saved (the recorder: after its bag is finished). Fast DDS's
+    participant deletion can busy-wait with the GIL held (see :func:`_shutdown`); with no
+    supervisor left to SIGKILL it (the launch killed -9), a recorder hung there for good
+    (a fresh-clone run: still alive 10 s after the launch died).
+    """
+    global _teardown_limited
+    _teardown_limited = _arm_hard_limit(_HARD_LIMIT_S) or _teardown_limited
 
 
 def _shutdown(node, executor, reporter, prompt=False) -> None:
