@@ -20,8 +20,12 @@ table1: $(STAMP)
 speedup: $(STAMP)
 	$(VENV)/bin/cst-ros speedup --experiment all --seeds 10 --json runs/speedup.json --plot runs/speedup.png
 
+# pytest-xdist workers: most whole-graph tests wait (discovery, leases, stops), so three
+# share two cores well; the tests of one shared graph run go to one worker (conftest.py)
+TEST_WORKERS ?= 3
+
 test: $(STAMP)
-	$(VENV)/bin/python -m pytest -q --durations=25 test
+	$(VENV)/bin/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup --durations=25 test
 
 # what `make check` leaves out: the tests that start whole node graphs as processes or the
 # real ROS 2 CLI, those that wait out frozen clients, full servers or disks, and the Table 1
@@ -30,7 +34,8 @@ SLOW_TESTS := launch network bag_pipeline nodes node_inputs controller example_t
 	ros2cli_smoke rpc_backpressure disk_full table1_golden
 
 check: $(STAMP)
-	$(VENV)/bin/python -m pytest -q $(foreach t,$(SLOW_TESTS),--ignore=test/test_$(t).py) test
+	$(VENV)/bin/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup \
+		$(foreach t,$(SLOW_TESTS),--ignore=test/test_$(t).py) test
 
 bench: $(STAMP)
 	# by hand: the launch soak (~7 min), the kill -9 rotation (~2 min), bench_hosts.py (root)

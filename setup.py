@@ -45,6 +45,7 @@ setup(
         "gym": ["gymnasium>=1.0,<2"],
         "test": [
             "pytest",
+            "pytest-xdist>=3.5,<4",  # make test's workers (the graph tests mostly wait)
             "mcap-ros2-support>=0.5",
             "hypothesis",
             "ruff==0.17.7",

@@ -1097,10 +1097,12 @@ def check_inputs(args: argparse.Namespace) -> str | None:
         if args.seed is not None:
             overrides["seed"] = args.seed
         config = config.with_values(overrides)
-        if not args.no_record:
+        # memory first: a run that cannot fit fails wherever it records (and the disk's
+        # free space is the one that changes from machine to machine)
+        problem = _memory_problem(config)
+        if problem is None and not args.no_record:
             problem = _disk_problem(config.samples)
-            if problem:
-                return problem
+        return problem
     except ValueError as exc:
         text = str(exc)
         if "unknown parameter" in text and "did you mean" not in text:
@@ -1108,7 +1110,6 @@ def check_inputs(args: argparse.Namespace) -> str | None:
             known = list(ExperimentConfig().to_parameters()) + sorted(own)
             text += did_you_mean(unknown, known)
         return f"{args.params_file}: {text}" if args.params_file not in text else text
-    return _memory_problem(config)
 
 
 def _check_domain(args, env_domain):

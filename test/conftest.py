@@ -45,6 +45,20 @@ def _end_a_hung_test():
     faulthandler.cancel_dump_traceback_later()
 
 
+# The session fixtures below are whole graph runs (~20 s each): under pytest-xdist every
+# test that uses one goes to the same worker, so that each run happens once.
+SHARED_RUNS = ("small_recorded_run", "cartpole_drive_run")
+
+
+def pytest_collection_modifyitems(config, items):
+    if not config.pluginmanager.hasplugin("xdist"):
+        return
+    for item in items:
+        runs = [f for f in SHARED_RUNS if f in getattr(item, "fixturenames", ())]
+        if runs:
+            item.add_marker(pytest.mark.xdist_group("+".join(runs)))
+
+
 def pytest_report_header(config):
     return (
         f"ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID')} "

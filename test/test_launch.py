@@ -418,9 +418,7 @@ def test_kill_9_of_the_launch_itself_leaves_no_process_and_a_finished_bag(tmp_pa
         )
         assert out.wait_text(lambda t: "outer iteration 1:" in t, timeout=120), out.text()[-3000:]
         # the launch's own processes ("[launch] [mapper] started pid N"), not the launch
-        names = {
-            int(p): n for n, p in re.findall(r"\] \[(\w+)\] started pid (\d+)", out.text())
-        }
+        names = {int(p): n for n, p in re.findall(r"\] \[(\w+)\] started pid (\d+)", out.text())}
         pids = set(names)
         assert len(pids) == len(GRAPH) + 1  # the nodes and the recorder
         os.kill(launch.pid, signal.SIGKILL)
