@@ -1,6 +1,6 @@
 """Evaluating a policy: rewards of roll-outs from random start states, CIs over seeds.
 
-The metrics (see README, "Metrics"), each averaged over the start states, from the H
+The metrics (docs/decisions.md, "Reward reported"), each averaged over the start states, from the H
 per-step rewards r_1..r_H of a roll-out — for the paper's tasks R(s_1)..R(s_H) of the
 states reached, for a task with a transition reward r(s_{t-1}, a_{t-1}, s_t), 0 after a
 terminal state:

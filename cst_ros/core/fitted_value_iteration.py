@@ -256,10 +256,10 @@ class FittedValueIterationTransfer(FittedValueIteration):
                      smaller ``gamma`` are the usual cures.
 
     One backup per re-sample, the literal reading, makes Psi cycle with the samples on
-    these tasks instead of converging (measured; see README).  On the cart-pole the greedy
-    policy settles in 2-3 rounds while Psi keeps jittering by a few per cent (a few
-    bang-bang flips move many roll-outs), so the Psi test alone never fires there: the
-    policy test stops on what matters, the policy.
+    these tasks instead of converging (measured; docs/decisions.md, "Algorithm 4's loop").
+    On the cart-pole the greedy policy settles in 2-3 rounds while Psi keeps jittering by a
+    few per cent (a few bang-bang flips move many roll-outs), so the Psi test alone never
+    fires there: the policy test stops on what matters, the policy.
 
     Parameters are those of ``FittedValueIteration`` plus
     rollout_length : int, L states per roll-out when sampling by a policy.

@@ -11,7 +11,7 @@ exponential), the pendulum and cart-pole by classical RK4 on ``substeps`` sub-st
 paper's reward R(s) depends on the state only (Section 3.1) and its tasks never end; a
 task may instead give a transition reward r(s, a, s') and absorbing terminal states.
 Physical parameters come from ``config/*.yaml``; the defaults here are the documented
-choices (see README, "Systems").
+choices (docs/decisions.md, "Physical parameters").
 
 State layouts (units):
 
