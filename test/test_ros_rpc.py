@@ -24,10 +24,11 @@ from rclpy.context import Context  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 
+from cst_ros.core._validation import as_batch  # noqa: E402
+from cst_ros.core.closed_loop import state_from_joints  # noqa: E402
+from cst_ros.core.tasks import make_system  # noqa: E402
 from cst_ros.ros.arrays import (  # noqa: E402
-    as_batch,
     batch_to_msg,
-    joint_state_arrays,
     joint_state_msg,
     msg_tags,
     msg_to_batch,
@@ -113,26 +114,28 @@ def test_batch_layout_round_trip():
 
 def test_batch_validation_messages():
     with pytest.raises(ValueError, match=r"expected shape \(n, 4\), got \(2, 3\)"):
-        as_batch(np.zeros((2, 3)), dim=4)
+        as_batch("states", np.zeros((2, 3)), 4)
     with pytest.raises(ValueError, match=r"single state"):
-        as_batch(np.zeros(4))
+        as_batch("states", np.zeros(4))
     with pytest.raises(ValueError, match=r"rows 1\b.*finite"):
         batch_to_msg([[0.0, 1.0], [np.nan, 2.0]])
     with pytest.raises(ValueError, match="empty batch"):
-        as_batch(np.zeros((0, 4)))
+        as_batch("states", np.zeros((0, 4)))
     msg = batch_to_msg(np.zeros((2, 2)))
     msg.layout.dim[0].size = 3
     with pytest.raises(ValueError, match=r"expected strides \(6, 2\)"):
         msg_to_batch(msg)
 
 
-def test_joint_state_helpers():
-    msg = joint_state_msg(["cart", "pole"], [0.1, 3.0], [0.0, -1.0])
-    pos, vel = joint_state_arrays(msg, ["pole", "cart"])
-    np.testing.assert_array_equal(pos, [3.0, 0.1])
-    np.testing.assert_array_equal(vel, [-1.0, 0.0])
-    with pytest.raises(ValueError, match=r"missing \['slider'\]"):
-        joint_state_arrays(msg, ["slider"])
+def test_a_joint_state_reads_back_as_the_controller_reads_it():
+    # the simulator builds it with joint_state_msg, the controller reads it with
+    # state_from_joints: joints by name, in any order
+    system = make_system("double_mass")  # joints mass1 (x1, v1), mass2 (x2, v2)
+    msg = joint_state_msg(["mass2", "mass1"], [0.3, 0.1], [0.4, 0.2])
+    state = state_from_joints(system, msg.name, msg.position, msg.velocity)
+    assert state.tolist() == [0.1, 0.2, 0.3, 0.4]
+    with pytest.raises(ValueError, match=r"joint\(s\) \['mass2'\] missing"):
+        state_from_joints(system, ["mass1"], msg.position[:1], msg.velocity[:1])
     with pytest.raises(ValueError, match=r"expected shape \(2,\)"):
         joint_state_msg(["cart", "pole"], [0.0])
 

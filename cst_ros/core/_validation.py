@@ -10,11 +10,19 @@ import numpy as np
 
 
 def as_batch(
-    name: str, value: object, dim: int | None = None, allow_empty: bool = False
+    name: str,
+    value: object,
+    dim: int | None = None,
+    allow_empty: bool = False,
+    *,
+    rows: int | None = None,
+    check_finite: bool = True,
+    max_abs: float | None = None,
 ) -> np.ndarray:
-    """Return ``value`` as a finite float64 array of shape (n, dim).
+    """Return ``value`` as a float64 array of shape (n, dim), finite unless told not.
 
-    A 1-D input of length ``dim`` is accepted as a batch of one.
+    A 1-D input of length ``dim`` is accepted as a batch of one. ``rows`` requires n,
+    ``max_abs`` bounds |x| (the limits a node applies to what it receives).
     """
     try:
         arr = np.asarray(value, dtype=np.float64)
@@ -22,17 +30,34 @@ def as_batch(
         raise ValueError(f"{name}: expected a numeric array, got {type(value).__name__}") from exc
     if arr.ndim == 1 and dim is not None and arr.shape[0] == dim:
         arr = arr[None, :]
+    want = f"({'n' if rows is None else rows}, {'d' if dim is None else dim})"
     if arr.ndim != 2:
-        want = f"(n, {dim})" if dim is not None else "(n, d)"
-        raise ValueError(f"{name}: expected shape {want}, got {arr.shape}")
+        hint = " (use x[None, :] for a single state)" if arr.ndim == 1 else ""
+        raise ValueError(f"{name}: expected shape {want}, got {arr.shape}{hint}")
     if dim is not None and arr.shape[1] != dim:
-        raise ValueError(f"{name}: expected {dim} columns, got shape {arr.shape}")
+        raise ValueError(
+            f"{name}: expected shape {want}, got {arr.shape}: {dim} columns, not {arr.shape[1]}"
+        )
+    if rows is not None and arr.shape[0] != rows:
+        raise ValueError(f"{name}: expected shape {want}, got {arr.shape}")
     if arr.shape[0] == 0 and not allow_empty:
-        raise ValueError(f"{name}: empty batch (shape {arr.shape}); at least one row is needed")
-    if not np.all(np.isfinite(arr)):
-        bad = int(np.count_nonzero(~np.isfinite(arr)))
-        raise ValueError(f"{name}: contains {bad} NaN/inf value(s)")
+        raise ValueError(f"{name}: empty batch, expected shape {want} with n >= 1")
+    if check_finite and not np.isfinite(arr).all():
+        raise ValueError(f"{name}: {_describe_bad_rows(arr)}, expected finite values")
+    if max_abs is not None and arr.size and np.abs(arr).max() > max_abs:
+        big = np.flatnonzero((np.abs(arr) > max_abs).any(axis=1))
+        raise ValueError(
+            f"{name}: {big.size} row(s) exceed the magnitude bound |x| <= "
+            f"{max_abs:g} (first: row {big[0]}, max |x| = {np.abs(arr).max():.3g})"
+        )
     return arr
+
+
+def _describe_bad_rows(x: np.ndarray) -> str:
+    bad_rows = np.flatnonzero(~np.isfinite(x).all(axis=1))
+    shown = ", ".join(str(i) for i in bad_rows[:5])
+    more = f" (+{bad_rows.size - 5} more)" if bad_rows.size > 5 else ""
+    return f"{bad_rows.size} row(s) contain NaN/inf (rows {shown}{more})"
 
 
 def as_vector(name: str, value: object, length: int | None = None) -> np.ndarray:

@@ -31,6 +31,8 @@ from numpy.typing import ArrayLike
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
+from cst_ros.core._validation import as_batch
+
 BATCH_LABEL = "batch"
 DIM_LABEL = "dim"
 
@@ -48,71 +50,6 @@ MAX_ROWS = 1_000_000
 # a Psi beyond 1e12 comes from a diverged fit or a wrong sender.
 MAX_ABS_PSI = 1e12
 MAX_COLS = 4096  # Psi of the 105 squashed4 features is the widest row in the graph
-
-
-def _describe_bad_values(x: np.ndarray) -> str:
-    bad_rows = np.flatnonzero(~np.isfinite(x).all(axis=1))
-    shown = ", ".join(str(i) for i in bad_rows[:5])
-    more = f" (+{bad_rows.size - 5} more)" if bad_rows.size > 5 else ""
-    return f"{bad_rows.size} row(s) contain NaN/inf (rows {shown}{more})"
-
-
-def as_batch(
-    states: ArrayLike,
-    *,
-    dim: int | None = None,
-    rows: int | None = None,
-    name: str = "states",
-    allow_empty: bool = False,
-    check_finite: bool = True,
-    max_abs: float | None = None,
-) -> np.ndarray:
-    """Validate and return ``states`` as a C-contiguous float64 ``(n, d)`` array.
-
-    Parameters
-    ----------
-    states : array_like, shape (n, d)
-    dim : int, optional
-        Required number of columns ``d``.
-    rows : int, optional
-        Required number of rows ``n``.
-    name : str
-        Used in error messages.
-    allow_empty : bool
-        Accept ``n == 0``.
-    check_finite : bool
-        Reject NaN and inf.
-    max_abs : float, optional
-        Reject values with ``|x| > max_abs`` (e.g. :data:`MAX_ABS`).
-
-    Raises
-    ------
-    ValueError
-        With a message naming the expected and the actual shape or values.
-    """
-    try:
-        x = np.ascontiguousarray(states, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name}: expected a numeric (n, d) array ({exc})") from None
-    want = f"({'n' if rows is None else rows}, {'d' if dim is None else dim})"
-    if x.ndim != 2:
-        hint = " (use x[None, :] for a single state)" if x.ndim == 1 else ""
-        raise ValueError(f"{name}: expected shape {want}, got {x.shape}{hint}")
-    if dim is not None and x.shape[1] != dim:
-        raise ValueError(f"{name}: expected shape {want}, got {x.shape}")
-    if rows is not None and x.shape[0] != rows:
-        raise ValueError(f"{name}: expected shape {want}, got {x.shape}")
-    if not allow_empty and x.shape[0] == 0:
-        raise ValueError(f"{name}: empty batch, expected shape {want} with n >= 1")
-    if check_finite and not np.isfinite(x).all():
-        raise ValueError(f"{name}: {_describe_bad_values(x)}, expected finite values")
-    if max_abs is not None and x.size and np.abs(x).max() > max_abs:
-        big = np.flatnonzero((np.abs(x) > max_abs).any(axis=1))
-        raise ValueError(
-            f"{name}: {big.size} row(s) exceed the magnitude bound |x| <= "
-            f"{max_abs:g} (first: row {big[0]}, max |x| = {np.abs(x).max():.3g})"
-        )
-    return x
 
 
 def _to_double_array(values: np.ndarray) -> array.array:
@@ -142,11 +79,11 @@ def batch_to_msg(
     tags : iterable of str
         Labels of extra size-1 dimensions appended after ``batch`` and ``dim``.
     dim, allow_empty, check_finite
-        As in :func:`as_batch`.
+        As in :func:`cst_ros.core._validation.as_batch`.
     msg : Float64MultiArray, optional
         Message to fill in place (saves an allocation in publish loops).
     """
-    x = as_batch(states, dim=dim, allow_empty=allow_empty, check_finite=check_finite)
+    x = as_batch("states", states, dim, allow_empty, check_finite=check_finite)
     n, d = x.shape
     msg = Float64MultiArray() if msg is None else msg
     msg.layout.data_offset = 0
@@ -213,7 +150,7 @@ def msg_to_batch(
         )
     x = np.frombuffer(msg.data, dtype=np.float64).reshape(n, d) if n * d else np.empty((n, d))
     return as_batch(
-        x, dim=dim, rows=rows, allow_empty=allow_empty, check_finite=check_finite, max_abs=max_abs
+        "states", x, dim, allow_empty, rows=rows, check_finite=check_finite, max_abs=max_abs
     )
 
 
@@ -253,55 +190,3 @@ def joint_state_msg(
             raise ValueError(f"joint state {field}: expected finite values, got {v.tolist()}")
         setattr(msg, field, _to_double_array(v))
     return msg
-
-
-def joint_state_arrays(
-    msg: JointState, names: Sequence[str] | None = None, *, require_velocity: bool = True
-) -> tuple[np.ndarray, np.ndarray | None]:
-    """Positions and velocities of a ``JointState``, optionally reordered.
-
-    Parameters
-    ----------
-    msg : JointState
-    names : sequence of str, optional
-        Joint order wanted; the message may list the joints in any order (as
-        ros2_control's joint_state_broadcaster does) but must contain them all.
-    require_velocity : bool
-        If False, a message without velocities yields ``velocity = None``.
-
-    Returns
-    -------
-    position, velocity : ndarray, shape (J,)
-    """
-    have = list(msg.name)
-    if names is None:
-        index = np.arange(len(have))
-        names = have
-    else:
-        missing = [n for n in names if n not in have]
-        if missing:
-            raise ValueError(
-                f"joint state: expected joints {list(names)}, missing {missing} "
-                f"(message has {have})"
-            )
-        index = np.array([have.index(n) for n in names], dtype=np.intp)
-    out = []
-    for field in ("position", "velocity"):
-        values = (
-            np.frombuffer(getattr(msg, field), dtype=np.float64)
-            if len(getattr(msg, field))
-            else np.empty(0)
-        )
-        if field == "velocity" and values.size == 0 and not require_velocity:
-            out.append(None)
-            continue
-        if values.size != len(have):
-            raise ValueError(
-                f"joint state {field}: expected {len(have)} values for joints "
-                f"{have}, got {values.size}"
-            )
-        v = values[index]
-        if not np.isfinite(v).all():
-            raise ValueError(f"joint state {field}: expected finite values, got {v.tolist()}")
-        out.append(v)
-    return out[0], out[1]

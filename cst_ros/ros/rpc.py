@@ -49,8 +49,9 @@ from rclpy.executors import ExternalShutdownException, ShutdownException, Single
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
+from cst_ros.core._validation import as_batch
 from cst_ros.ros import sent
-from cst_ros.ros.arrays import MAX_ABS, as_batch, batch_to_msg, msg_tags, msg_to_batch
+from cst_ros.ros.arrays import MAX_ABS, batch_to_msg, msg_tags, msg_to_batch
 from cst_ros.ros.messages import RPC_DEPTH, Service, rpc_qos
 from cst_ros.ros.throttle import ThrottledLog
 
@@ -332,9 +333,7 @@ class ArrayRpcServer:
             )
         try:
             rows = None if self._with_tags else states.shape[0]
-            reply = batch_to_msg(
-                as_batch(result, rows=rows, name="handler result"), tags=[request_id]
-            )
+            reply = batch_to_msg(as_batch("handler result", result, rows=rows), tags=[request_id])
         except ValueError as exc:
             self._log.error(
                 f"{self.request_topic}: handler returned a bad result for "
@@ -635,7 +634,7 @@ class ArrayRpcClient:
         TimeoutError
             No server, or no reply within ``timeout``.
         """
-        x = as_batch(states, allow_empty=True, check_finite=False)
+        x = as_batch("states", states, allow_empty=True, check_finite=False)
         if _shutting_down.is_set():
             _park()
         deadline = time.monotonic() + timeout

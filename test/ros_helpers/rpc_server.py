@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 from rclpy.node import Node
 
+from cst_ros.core._validation import as_batch
 from cst_ros.core.config import Section, setting
-from cst_ros.ros.arrays import as_batch
 from cst_ros.ros.params import declare_section
 from cst_ros.ros.rpc import ArrayRpcServer
 from cst_ros.ros.runner import run_node
@@ -36,7 +36,7 @@ class RpcTestServer(Node):
         self.get_logger().info(f"serving {self.server.request_topic} -> {self.server.reply_topic}")
 
     def on_states(self, states: np.ndarray) -> np.ndarray:
-        x = as_batch(states, dim=self.get_parameter("dim").value)
+        x = as_batch("states", states, self.get_parameter("dim").value)
         if x[0, 0] == -999:
             raise RuntimeError("simulated handler bug")
         if x[0, 0] == -555:
