@@ -72,8 +72,6 @@ from scipy.spatial import cKDTree
 from ._validation import as_batch, check_fitted, positive_int
 
 if TYPE_CHECKING:
-    from collections.abc import Mapping, Sequence
-
     from numpy.typing import ArrayLike
 
 _TINY = 1e-10  # floor of a pattern distance (standardised units): duplicate rows
@@ -312,16 +310,3 @@ class SubspaceSearch:
             "seed": self.seed,
             "seconds": self.seconds_,
         }
-
-
-def find_common_subspace(
-    source: object | Mapping[str, Any],
-    target: object | Mapping[str, Any],
-    S1: ArrayLike,
-    S1_next: ArrayLike,
-    S2: ArrayLike,
-    S2_next: ArrayLike,
-    **params: Any,
-) -> tuple[Sequence[str], Sequence[str]]:
-    """``SubspaceSearch(**params).fit(...).subspace_``: (source names, target names)."""
-    return SubspaceSearch(**params).fit(source, target, S1, S1_next, S2, S2_next).subspace_
