@@ -7,9 +7,10 @@ from scipy.spatial.distance import cdist
 from cst_ros.core.evaluation import confidence_interval, evaluate_policy
 from cst_ros.core.experiment import Setup, learn_source_policy, run_seed
 from cst_ros.core.fitted_value_iteration import FittedValueIteration, FittedValueIterationTransfer
-from cst_ros.core.inter_state_mapping import InterStateMapping, StateSpace, project_patterns
+from cst_ros.core.inter_state_mapping import InterStateMapping, project_patterns
 from cst_ros.core.lwr import LocallyWeightedRegression
 from cst_ros.core.policies import RandomPolicy, sample_by_policy
+from cst_ros.core.state_space import StateSpace
 from cst_ros.core.systems import LinearSystem, SingleMass
 from cst_ros.core.tasks import make_system
 from cst_ros.core.transferred_policy import TransferredPolicy

@@ -15,7 +15,7 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension  # noqa: E402
 
 from cst_ros.core.experiment import Setup  # noqa: E402
 from cst_ros.core.features import Features  # noqa: E402
-from cst_ros.core.inter_state_mapping import StateSpace  # noqa: E402
+from cst_ros.core.state_space import StateSpace  # noqa: E402
 from cst_ros.nodes.common import RemoteSystem  # noqa: E402
 from cst_ros.ros.arrays import MAX_ABS, batch_to_msg, msg_to_batch  # noqa: E402
 from cst_ros.ros.messages import check_actions, decode_chi, parse_description, space_from_json  # noqa: E402

@@ -134,6 +134,71 @@ def test_no_module_uses_another_modules_private_names():
     assert not wrong, "\n".join(wrong)
 
 
+def import_graph():
+    """{module: the package modules it imports}, every import counted: at the top, in a
+    function or under TYPE_CHECKING (a cycle through any of them is still a cycle)."""
+    modules = {".".join(p.relative_to(ROOT).with_suffix("").parts): p for p in package_modules()}
+    modules = {m.removesuffix(".__init__"): p for m, p in modules.items()}
+
+    def resolve(name):  # the module `name` is, or the one it is an attribute of
+        while name and name not in modules:
+            name = name.rpartition(".")[0]
+        return name
+
+    graph = {}
+    for module, path in modules.items():
+        deps = set()
+        for name, names, _ in imports(path):
+            for target in [name, *(f"{name}.{n}" for n in names)]:
+                dep = resolve(target)
+                if dep and dep != module:
+                    deps.add(dep)
+        graph[module] = deps
+    return graph
+
+
+def import_cycles(graph):
+    """The strongly connected components of more than one module (Tarjan), sorted."""
+    index, low, stack, on_stack, out = {}, {}, [], set(), []
+
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                out.append(sorted(component))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return sorted(out)
+
+
+def test_the_core_has_no_import_cycles():
+    # layers are only real without cycles; the rest of the package is printed (-s) until it
+    # is cycle-free too, then this asserts for it as well
+    cycles = import_cycles(import_graph())
+    core = [c for c in cycles if any(m.startswith("cst_ros.core.") for m in c)]
+    for c in cycles:
+        if c not in core:
+            print("import cycle outside core:", " <-> ".join(c))
+    assert not core, "\n".join(" <-> ".join(c) for c in core)
+
+
 def test_every_public_function_has_type_hints():
     missing = [m for path in package_modules() for m in missing_hints(path)]
     assert not missing, "\n".join(missing)

@@ -444,7 +444,9 @@ def system_defaults(kind: str) -> dict:
     """The constructor parameters of a system kind and their defaults (the systems'
     constructors are the one home of the systems' parameters; cst_ros.core.tasks says
     what a kind may name)."""
-    from .tasks import system_defaults as defaults  # tasks -> systems -> ... -> config
+    # tasks imports the systems and so scipy, which the ROS 2 launch file (importing
+    # this module through cst_ros.launch, in ros2cli's Python) does not have
+    from .tasks import system_defaults as defaults
 
     return defaults(kind)
 

@@ -23,13 +23,13 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ._validation import as_batch, as_vector, check_fitted, positive, positive_int
-from .inter_state_mapping import wrap_angles
 from .lwr import LocallyWeightedRegression
+from .state_space import wrap_angles
 
 if TYPE_CHECKING:
     from numpy.typing import ArrayLike
 
-    from .inter_state_mapping import StateSpace
+    from .state_space import StateSpace
     from .systems import System
 
 _ACTION_ATOL = 1e-9  # recorded actions must be values of the action set up to rounding

@@ -44,8 +44,9 @@ from .evaluation import (
 )
 from .features import Features
 from .fitted_value_iteration import FittedValueIteration, FittedValueIterationTransfer
-from .inter_state_mapping import InterStateMapping, StateSpace
+from .inter_state_mapping import InterStateMapping
 from .policies import Policy, RandomPolicy
+from .state_space import StateSpace
 from .systems import System
 from .tasks import make_system
 from .transfer_guard import NegativeTransferGuard

@@ -41,14 +41,12 @@ import numpy as np
 from scipy.linalg import expm
 
 from ._validation import as_batch, as_vector, positive, positive_int
-from .inter_state_mapping import StateSpace, wrap_angles
+from .state_space import StateSpace, wrap_angles
 
 if TYPE_CHECKING:
     from collections.abc import Sequence
 
     from numpy.typing import ArrayLike
-
-    from .inter_state_mapping import StateSpace
 
 # What evaluation reports as a task's headline ("score") metric (core/evaluation.py).
 SCORE_METRICS = ("final_reward", "mean_reward", "return")

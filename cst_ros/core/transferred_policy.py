@@ -21,8 +21,9 @@ from .lwr import LocallyWeightedRegression
 if TYPE_CHECKING:
     from numpy.typing import ArrayLike
 
-    from .inter_state_mapping import InterStateMapping, StateSpace
+    from .inter_state_mapping import InterStateMapping
     from .policies import Policy
+    from .state_space import StateSpace
     from .systems import System
 
 
