@@ -13,11 +13,12 @@ from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as st
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension  # noqa: E402
 
+from cst_ros.core._validation import MAX_ABS  # noqa: E402
 from cst_ros.core.experiment import Setup  # noqa: E402
 from cst_ros.core.features import Features  # noqa: E402
 from cst_ros.core.state_space import StateSpace  # noqa: E402
 from cst_ros.nodes.common import RemoteSystem  # noqa: E402
-from cst_ros.ros.arrays import MAX_ABS, batch_to_msg, msg_to_batch  # noqa: E402
+from cst_ros.ros.arrays import batch_to_msg, msg_to_batch  # noqa: E402
 from cst_ros.ros.messages import check_actions, decode_chi, parse_description, space_from_json  # noqa: E402
 from cst_ros.ros.messages import encode_chi as chi_msg  # noqa: E402
 from cst_ros.ros.throttle import ThrottledLog  # noqa: E402

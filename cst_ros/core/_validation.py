@@ -1,12 +1,25 @@
 """Input checks shared by the core: every public function validates at its boundary.
 
 All checks raise ``ValueError`` naming the argument and what was expected, so a node
-can turn them into an error reply verbatim.
+can turn them into an error reply verbatim. Arrays and numbers are coerced (``as_batch``,
+``positive``, ...: "name: expected ..."); values decoded from JSON, where a bool is no
+number and a string no list, are taken only as they are (``json_names``, ``json_numbers``,
+...: "name must be ...").
 """
 
 from __future__ import annotations
 
+import json
+import math
+from collections.abc import Collection, Sequence
+
 import numpy as np
+
+# The magnitude bound of what a node accepts (msg_docs/README.md, "Limits"): states,
+# actions and model inputs are physical quantities of order 1-100 (m, rad, m/s, N); 1e6
+# keeps squared distances, RK4 stages and LWR kernels far from overflow, which at 1e308
+# turned into IndexErrors deep in the KD-tree instead of a reason the sender can act on.
+MAX_ABS = 1e6
 
 
 def as_batch(
@@ -127,3 +140,86 @@ def check_fitted(obj: object, attr: str, what: str) -> None:
     """Raise a ValueError if ``obj`` has not been fitted yet."""
     if getattr(obj, attr, None) is None:
         raise ValueError(f"{what}: not fitted yet; call fit(...) first")
+
+
+# -- values decoded from JSON ----------------------------------------------------------------
+def shown(value: object) -> str:
+    """``value`` as an error text quotes it: JSON, at most 80 characters."""
+    text = json.dumps(value) if not isinstance(value, str) else repr(value)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+def is_json_number(value: object) -> bool:
+    """A finite int or float, not a bool."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def json_names(
+    name: str,
+    value: object,
+    *,
+    max_count: int,
+    max_chars: int,
+    allow_empty: bool = False,
+    within: Sequence[str] | None = None,
+    within_name: str = "",
+) -> list:
+    """``value`` as a list of distinct non-empty strings (of ``within`` if given)."""
+    v = value
+    if not isinstance(v, list) or not all(isinstance(n, str) for n in v):
+        raise ValueError(f"{name} must be a list of strings, got {shown(v)}")
+    if not allow_empty and not v:
+        raise ValueError(f"{name} must not be empty")
+    if len(v) > max_count:
+        raise ValueError(f"{name} has {len(v)} entries, at most {max_count}")
+    if any(not n or len(n) > max_chars for n in v):
+        raise ValueError(f"{name} entries must be 1-{max_chars} characters")
+    if within is None and len(set(v)) != len(v):
+        raise ValueError(f"{name} has duplicate names {v}")
+    if within is not None and (any(n not in within for n in v) or len(set(v)) != len(v)):
+        raise ValueError(f"{name} must be distinct names of {within_name} {list(within)}, got {v}")
+    return v
+
+
+def json_numbers(
+    name: str, value: object, *, bound: float = MAX_ABS, length: int | None = None
+) -> list:
+    """``value`` as a non-empty list of finite numbers with |x| <= ``bound``."""
+    v = value
+    if not isinstance(v, list) or not v or not all(is_json_number(x) for x in v):
+        raise ValueError(f"{name} must be a non-empty list of finite numbers, got {shown(v)}")
+    if length is not None and len(v) != length:
+        raise ValueError(f"{name} has {len(v)} entries, expected {length}")
+    if any(abs(x) > bound for x in v):
+        raise ValueError(f"{name} exceeds the magnitude bound {bound:g}")
+    return v
+
+
+def json_integer(name: str, value: object, low: int = 0, high: int | None = None) -> int:
+    """``value`` as an int (not a bool) in [low, high]."""
+    ok = isinstance(value, int) and not isinstance(value, bool)
+    if not ok or value < low or (high is not None and value > high):
+        want = (
+            "a non-negative integer"
+            if low == 0 and high is None
+            else f"an integer in [{low}, {high}]"
+            if high is not None
+            else f"an integer >= {low}"
+        )
+        raise ValueError(f"{name} must be {want}, got {shown(value)}")
+    return value
+
+
+def json_bool(name: str, value: object) -> bool:
+    """``value`` as a JSON true or false."""
+    if not isinstance(value, bool):
+        raise ValueError(f"{name} must be true or false, got {shown(value)}")
+    return value
+
+
+def json_choice(name: str, value: object, choices: Collection[str], want: str = "") -> str:
+    """``value`` as one of ``choices`` (``want``: how the error names them)."""
+    if not isinstance(value, str) or value not in choices:
+        want = want or f"one of {list(choices)}"
+        raise ValueError(f"{name} must be {want}, got {shown(value)}")
+    return value

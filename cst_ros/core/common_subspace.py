@@ -64,6 +64,7 @@ from __future__ import annotations
 
 import itertools
 import time
+from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -81,7 +82,7 @@ class TaskVariables:
     """What the search needs of a task: state names, units ("" = not given), angles."""
 
     def __init__(self, name: str, task: object):
-        if isinstance(task, dict):
+        if isinstance(task, Mapping):  # a task description (core.task_description)
             if "state_names" not in task:
                 raise ValueError(f"{name}: task description needs 'state_names'")
             names = task["state_names"]

@@ -37,11 +37,8 @@ BATCH_LABEL = "batch"
 DIM_LABEL = "dim"
 
 # Limits every cst_ros node applies to the batches it receives (msg_docs/README.md,
-# "Limits"). MAX_ABS: states, actions and model inputs are physical quantities of
-# order 1-100 (m, rad, m/s, N); 1e6 keeps squared distances, RK4 stages and LWR
-# kernels far from overflow, which at 1e308 turned into IndexErrors deep in the
-# KD-tree instead of a reason the sender can act on.
-MAX_ABS = 1e6
+# "Limits"); the magnitude bound MAX_ABS is the core's (core/_validation.py), which
+# checks task descriptions against it too.
 # 10^6 rows of 5 columns is a 40 MB message: the largest batch the graph sends is
 # |A| * samples model rows (5 * 10^4 at n = 10^4), so this leaves 20x headroom
 # while refusing sizes that would only exhaust memory.

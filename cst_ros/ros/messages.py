@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import importlib
 import json
-import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -36,9 +35,23 @@ import numpy as np
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray, String
 
+from cst_ros.core._validation import MAX_ABS, shown
 from cst_ros.core.features import FEATURE_SETS, is_feature_set
+from cst_ros.core.state_space import StateSpace
+from cst_ros.core.task_description import (
+    MAX_ACTIONS,
+    MAX_DT,
+    MAX_KIND_CHARS,
+    MAX_NAME_CHARS,
+    MAX_STATE_DIM,
+    MAX_SUBSTEPS,
+    MAX_TRANSITIONS,
+    ROLES,
+    WHAT,
+    TaskDescription,
+    check_space,
+)
 from cst_ros.ros.arrays import (
-    MAX_ABS,
     MAX_ABS_PSI,
     MAX_COLS,
     MAX_ROWS,
@@ -479,16 +492,10 @@ def tag_int(tags: Iterable[str], key: str, default: Any, low: int, high: int) ->
 
 
 # -- limits on what a node accepts (msg_docs/README.md, "Limits") --------------------------
-# Bounds on batches are in cst_ros.ros.arrays (MAX_ABS, MAX_ROWS, MAX_COLS).
+# Bounds on batches are in cst_ros.ros.arrays (MAX_ROWS, MAX_COLS) and core/_validation (MAX_ABS).
+# Those of the task description are in cst_ros.core.task_description.
 MAX_DESCRIPTION_CHARS = 1 << 20  # a real description is ~1 kB
-MAX_STATE_DIM = 16  # the tasks have 2-4; polynomial features grow as d^4
-MAX_ACTIONS = 64
-MAX_NAME_CHARS = 64
-MAX_KIND_CHARS = 256  # 'package.module:Class' or 'gymnasium:<env id>'
-MAX_DT = 3600.0  # s
-MAX_SUBSTEPS = 10_000
-MAX_FIRST_ROW = 10**8  # the largest n_transitions a simulator accepts
-ROLES = ("source", "target")
+MAX_FIRST_ROW = MAX_TRANSITIONS
 
 
 # -- transitions --------------------------------------------------------------------------
@@ -597,11 +604,6 @@ def _json(text: Any, what: str) -> Any:
         raise ValueError(f"{what}: not valid JSON ({str(exc)[:200]})") from None
 
 
-def _short(v: Any) -> str:
-    text = json.dumps(v) if not isinstance(v, str) else repr(v)
-    return text if len(text) <= 80 else text[:77] + "..."
-
-
 def encode_json(obj: Mapping) -> String:
     """A JSON object as ``std_msgs/String`` (progress, result)."""
     return String(data=json.dumps(obj))
@@ -627,190 +629,26 @@ def decode_json_object(msg: String | str, what: str) -> dict:
 # -- task description -------------------------------------------------------------------------
 def encode_task_description(description: Mapping) -> String:
     """The simulator's task description (``System.describe()`` plus role, subspace, ...)."""
-    return String(data=json.dumps(description))
-
-
-def _names(d, key, what, *, allow_empty=False, within=None):
-    v = d.get(key)
-    if not isinstance(v, list) or not all(isinstance(n, str) for n in v):
-        raise ValueError(f"{what}: '{key}' must be a list of strings, got {_short(v)}")
-    if not allow_empty and not v:
-        raise ValueError(f"{what}: '{key}' must not be empty")
-    if len(v) > MAX_STATE_DIM:
-        raise ValueError(f"{what}: '{key}' has {len(v)} entries, at most {MAX_STATE_DIM}")
-    if any(not n or len(n) > MAX_NAME_CHARS for n in v):
-        raise ValueError(f"{what}: '{key}' entries must be 1-{MAX_NAME_CHARS} characters")
-    if within is None and len(set(v)) != len(v):
-        raise ValueError(f"{what}: '{key}' has duplicate names {v}")
-    if within is not None:
-        unknown = [n for n in v if n not in within]
-        if unknown or len(set(v)) != len(v):
-            raise ValueError(
-                f"{what}: '{key}' must be distinct names of state_names {list(within)}, got {v}"
-            )
-    return v
-
-
-def _number(v):
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
-
-def _numbers(d, key, what, *, length=None, bound=MAX_ABS):
-    v = d.get(key)
-    if not isinstance(v, list) or not v or not all(_number(x) for x in v):
-        raise ValueError(
-            f"{what}: '{key}' must be a non-empty list of finite numbers, got {_short(v)}"
-        )
-    if length is not None and len(v) != length:
-        raise ValueError(f"{what}: '{key}' has {len(v)} entries, expected {length}")
-    if any(abs(x) > bound for x in v):
-        raise ValueError(f"{what}: '{key}' exceeds the magnitude bound {bound:g}")
-    return v
-
-
-_DESCRIPTION_KEYS = (
-    "role",
-    "kind",
-    "state_names",
-    "angle_names",
-    "actions",
-    "dt",
-    "state_low",
-    "state_high",
-    "subspace",
-    "features",
-)
+    return String(data=json.dumps(dict(description)))
 
 
 def parse_description(
     text: str | String, role: str | None = None, allow: Sequence[str] = ()
-) -> dict:
-    """The JSON task description published by a simulator, validated field by field.
-
-    Every field a node uses is checked for type, length and consistency (names of
-    ``angle_names`` and ``subspace`` among ``state_names``, bounds per state, distinct
-    finite actions within ``MAX_ABS``); ``role``, if given, must match. ``kind`` must be
-    one a node may build without importing what the message names: a built-in, a
-    gymnasium kind of the table, an installed entry point, or a ``package.module:Class``
-    in ``allow`` (the node's own ``<role>.system.kind`` parameters).  Raises
-    ``ValueError`` naming the field.
+) -> TaskDescription:
+    """The JSON task description published by a simulator, validated field by field
+    (:class:`cst_ros.core.task_description.TaskDescription`); ``role``, if given, must
+    match. ``kind`` must be one a node may build without importing what the message
+    names: a built-in, a gymnasium kind of the table, an installed entry point, or a
+    ``package.module:Class`` in ``allow`` (the node's own ``<role>.system.kind``
+    parameters).  Raises ``ValueError`` naming the field.
     """
-    # scipy: not at import time (module docstring)
-    from cst_ros.core.systems import SCORE_METRICS
-    from cst_ros.core.tasks import kind_allowed
-
-    what = "task description"
-    d = _json(text if isinstance(text, str) else text.data, what)
-    if not isinstance(d, dict):
-        raise ValueError(f"{what}: expected a JSON object, got {type(d).__name__}")
-    missing = [k for k in _DESCRIPTION_KEYS if k not in d]
-    if missing:
-        raise ValueError(f"{what}: missing keys {missing}")
-    if not isinstance(d["role"], str) or d["role"] not in ROLES:
-        raise ValueError(f"{what}: 'role' must be one of {list(ROLES)}, got {_short(d['role'])}")
-    if role is not None and d["role"] != role:
-        raise ValueError(f"{what}: 'role' is {d['role']!r} on the {role} topic")
-    if not isinstance(d["kind"], str) or len(d["kind"]) > MAX_KIND_CHARS:
-        raise ValueError(
-            f"{what}: 'kind' must be a string of at most {MAX_KIND_CHARS} characters, "
-            f"got {_short(d['kind'])}"
-        )
-    problem = kind_allowed(d["kind"], allow)
-    if problem:
-        raise ValueError(f"{what}: 'kind': {problem}")
-    names = _names(d, "state_names", what)
-    if "state_units" in d:
-        v = d["state_units"]
-        if (
-            not isinstance(v, list)
-            or len(v) != len(names)
-            or not all(isinstance(u, str) for u in v)
-        ):
-            raise ValueError(
-                f"{what}: 'state_units' must be a list of {len(names)} strings, got {_short(v)}"
-            )
-    _names(d, "angle_names", what, allow_empty=True, within=names)
-    _names(d, "subspace", what, within=names)
-    actions = _numbers(d, "actions", what)
-    if len(actions) > MAX_ACTIONS or len(set(actions)) != len(actions):
-        raise ValueError(
-            f"{what}: 'actions' must be 1-{MAX_ACTIONS} distinct values, got {_short(actions)}"
-        )
-    if not _number(d["dt"]) or not 0 < d["dt"] <= MAX_DT:
-        raise ValueError(
-            f"{what}: 'dt' must be a number in (0, {MAX_DT:g}] s, got {_short(d['dt'])}"
-        )
-    substeps = d.get("substeps", 1)
-    if (
-        not isinstance(substeps, int)
-        or isinstance(substeps, bool)
-        or not 1 <= substeps <= MAX_SUBSTEPS
-    ):
-        raise ValueError(
-            f"{what}: 'substeps' must be an integer in [1, {MAX_SUBSTEPS}], got {_short(substeps)}"
-        )
-    low = _numbers(d, "state_low", what, length=len(names))
-    high = _numbers(d, "state_high", what, length=len(names))
-    if any(h <= lo for lo, h in zip(low, high)):
-        raise ValueError(f"{what}: every 'state_high' entry must exceed 'state_low'")
-    if not isinstance(d["features"], str) or not is_feature_set(d["features"]):
-        raise ValueError(
-            f"{what}: 'features' must be one of {list(FEATURE_SETS)} or a grid name "
-            f"hat<k> / rbf<k>, got {_short(d['features'])}"
-        )
-    for key in ("transition_reward", "terminal"):
-        if not isinstance(d.get(key, False), bool):
-            raise ValueError(f"{what}: '{key}' must be true or false, got {_short(d[key])}")
-    if d.get("score_metric", SCORE_METRICS[0]) not in SCORE_METRICS:
-        raise ValueError(
-            f"{what}: 'score_metric' must be one of {list(SCORE_METRICS)}, "
-            f"got {_short(d['score_metric'])}"
-        )
-    steps = d.get("max_episode_steps", 1)
-    if not isinstance(steps, int) or isinstance(steps, bool) or not 1 <= steps <= MAX_FIRST_ROW:
-        raise ValueError(
-            f"{what}: 'max_episode_steps' must be an integer in [1, {MAX_FIRST_ROW}], "
-            f"got {_short(steps)}"
-        )
-    if d.get("start_states", "box") not in ("box", "own"):
-        raise ValueError(
-            f"{what}: 'start_states' must be 'box' or 'own', got {_short(d['start_states'])}"
-        )
-    for key in ("seed", "samples", "transitions"):
-        v = d.get(key, 0)
-        if not isinstance(v, int) or isinstance(v, bool) or v < 0:
-            raise ValueError(f"{what}: '{key}' must be a non-negative integer, got {_short(v)}")
-    _check_params(d, what, allow)
-    return d
-
-
-def _check_params(d: dict, what: str, allow: Sequence[str]) -> None:
-    """``params``: the system's constructor parameters, an object (optional for the
-    paper's tasks).  With them the nodes rebuild the system for its own parts (the
-    reward, process noise, terminal states, its own start states), so where they are
-    given, or such a part is needed, they must build one."""
-    params = d.get("params", {})
-    if not isinstance(params, dict):
-        raise ValueError(f"{what}: 'params' must be a JSON object, got {_short(params)}")
-    own = (
-        "params" in d
-        or d.get("transition_reward")
-        or d.get("terminal")
-        or d.get("start_states") == "own"
-    )
-    if not own:
-        return
-    from cst_ros.core.tasks import make_system
-
-    try:
-        make_system(d["kind"], allow_modules=allow, **params)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{what}: 'params' do not build a {d['kind']}: {exc}") from None
+    d = _json(text if isinstance(text, str) else text.data, WHAT)
+    return TaskDescription.from_dict(d, role, allow)
 
 
 def same_task(a: Mapping, b: Mapping) -> bool:
     """Whether two validated descriptions describe the same task (ignoring key order)."""
-    return json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
+    return json.dumps(dict(a), sort_keys=True) == json.dumps(dict(b), sort_keys=True)
 
 
 def space_dict(space: Any) -> dict:
@@ -821,18 +659,13 @@ def space_dict(space: Any) -> dict:
 
 def space_from_json(text: str, what: str) -> Any:
     """A StateSpace from the JSON object ``{"state_names", "angle_names", "subspace"}``."""
-    from cst_ros.core.inter_state_mapping import StateSpace
-
     d = _json(text, what)
     if not isinstance(d, dict) or set(d) != {"state_names", "angle_names", "subspace"}:
         raise ValueError(
             f"{what}: expected an object with exactly state_names, angle_names, "
-            f"subspace, got {_short(d)}"
+            f"subspace, got {shown(d)}"
         )
-    names = _names(d, "state_names", what)
-    _names(d, "angle_names", what, allow_empty=True, within=names)
-    _names(d, "subspace", what, within=names)
-    return StateSpace(d["state_names"], d["angle_names"], d["subspace"])
+    return StateSpace(*check_space(what, d))
 
 
 def space_matches(space: Any, desc: Mapping) -> bool:

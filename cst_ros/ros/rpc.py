@@ -49,9 +49,9 @@ from rclpy.executors import ExternalShutdownException, ShutdownException, Single
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
-from cst_ros.core._validation import as_batch
+from cst_ros.core._validation import MAX_ABS, as_batch
 from cst_ros.ros import sent
-from cst_ros.ros.arrays import MAX_ABS, batch_to_msg, msg_tags, msg_to_batch
+from cst_ros.ros.arrays import batch_to_msg, msg_tags, msg_to_batch
 from cst_ros.ros.messages import RPC_DEPTH, Service, rpc_qos
 from cst_ros.ros.throttle import ThrottledLog
 
