@@ -48,9 +48,7 @@ def as_batch(
         hint = " (use x[None, :] for a single state)" if arr.ndim == 1 else ""
         raise ValueError(f"{name}: expected shape {want}, got {arr.shape}{hint}")
     if dim is not None and arr.shape[1] != dim:
-        raise ValueError(
-            f"{name}: expected shape {want}, got {arr.shape}: {dim} columns, not {arr.shape[1]}"
-        )
+        raise ValueError(f"{name}: expected {dim} columns, got shape {arr.shape}")
     if rows is not None and arr.shape[0] != rows:
         raise ValueError(f"{name}: expected shape {want}, got {arr.shape}")
     if arr.shape[0] == 0 and not allow_empty:
@@ -70,7 +68,7 @@ def _describe_bad_rows(x: np.ndarray) -> str:
     bad_rows = np.flatnonzero(~np.isfinite(x).all(axis=1))
     shown = ", ".join(str(i) for i in bad_rows[:5])
     more = f" (+{bad_rows.size - 5} more)" if bad_rows.size > 5 else ""
-    return f"{bad_rows.size} row(s) contain NaN/inf (rows {shown}{more})"
+    return f"contains NaN/inf in {bad_rows.size} row(s) (rows {shown}{more})"
 
 
 def as_vector(name: str, value: object, length: int | None = None) -> np.ndarray:
