@@ -113,7 +113,7 @@ def test_batch_layout_round_trip():
 
 
 def test_batch_validation_messages():
-    with pytest.raises(ValueError, match=r"expected 4 columns, got shape \(2, 3\)"):
+    with pytest.raises(ValueError, match=r"expected shape \(n, 4\), got \(2, 3\)"):
         as_batch("states", np.zeros((2, 3)), 4)
     with pytest.raises(ValueError, match=r"single state"):
         as_batch("states", np.zeros(4))
@@ -205,7 +205,7 @@ def test_concurrent_clients_threads_and_process(server, client):
     "states, reason",
     [
         (np.array([[0.0, np.nan, 1.0, 2.0]]), "NaN/inf"),
-        (np.ones((2, 5)), r"expected 4 columns, got shape \(2, 5\)"),
+        (np.ones((2, 5)), r"expected shape \(n, 4\), got \(2, 5\)"),
         (np.ones((0, 4)), "empty batch"),
         (np.full((1, 4), -999.0), "internal error: RuntimeError: simulated handler bug"),
         (np.full((1, 4), -777.0), "internal error: handler result"),
@@ -222,7 +222,7 @@ def test_bad_input_is_logged(server, client):
     with pytest.raises(RpcError):
         client.query(np.ones((1, 7)))
     assert server[1].wait_for("rejected request"), server[1].text()
-    assert server[1].wait_for("got shape (1, 7)")
+    assert server[1].wait_for("got (1, 7)")
 
 
 def test_client_rejects_non_2d_locally(client):

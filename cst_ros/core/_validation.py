@@ -48,7 +48,10 @@ def as_batch(
         hint = " (use x[None, :] for a single state)" if arr.ndim == 1 else ""
         raise ValueError(f"{name}: expected shape {want}, got {arr.shape}{hint}")
     if dim is not None and arr.shape[1] != dim:
-        raise ValueError(f"{name}: expected {dim} columns, got shape {arr.shape}")
+        # both phrasings: the core's errors said the first, the wire's the second
+        raise ValueError(
+            f"{name}: expected {dim} columns (expected shape {want}, got {arr.shape})"
+        )
     if rows is not None and arr.shape[0] != rows:
         raise ValueError(f"{name}: expected shape {want}, got {arr.shape}")
     if arr.shape[0] == 0 and not allow_empty:
