@@ -35,7 +35,7 @@ def test_bad_hyper_parameters_name_themselves(kwargs, where):
 def test_verdict_before_fit_and_bad_rng_are_errors():
     guard = NegativeTransferGuard()
     with pytest.raises(ValueError, match="fit"):
-        guard.choose(None, None)
+        guard.diagnostics()
     system = make_system("single_mass")
     policy = RandomPolicy(system.actions, seed=0)
     with pytest.raises(ValueError, match="rng"):

@@ -149,6 +149,13 @@ def test_mapper_found_the_libraries_common_subspace(graph):
         assert json.loads(tags[f"{role}_space"])["subspace"] == core[f"chi_{role}_subspace"]
 
 
+def learned_target(setup, n, seed):
+    """``learn_model`` on the n transitions the target simulator publishes: the
+    ``chi_stream(seed, n, "target")`` ones."""
+    S, A, S_next = setup.target.sample_transitions(experiment.chi_stream(seed, n, "target"), n)
+    return experiment.learn_model(setup, S, A, S_next)
+
+
 def test_fvi_on_a_learned_model_reproduces_the_library(graph):
     _, _, results = graph
     got = results["learned"]
@@ -160,7 +167,7 @@ def test_fvi_on_a_learned_model_reproduces_the_library(graph):
         N,
         SEED,
         setup.evaluation_starts(SEED),
-        model=experiment.learned_target(setup, N, SEED),
+        model=learned_target(setup, N, SEED),
     )
     np.testing.assert_allclose(got["psi_alg4"], want["psi_alg4"], rtol=0, atol=1e-9)
     for k in ("fixed_final_reward", "alg4_final_reward", "alg4_iterations"):

@@ -335,13 +335,6 @@ def learn_model(setup: Setup, S: np.ndarray, A: np.ndarray, S_next: np.ndarray) 
     return LearnedSystem(setup.target, LearnedDynamics.for_system(setup.target).fit(S, A, S_next))
 
 
-def learned_target(setup: Setup, n: int, seed: int) -> LearnedSystem:
-    """``learn_model`` on the n transitions the target simulator publishes (and a bag of
-    the run holds): the ``chi_stream(seed, n, "target")`` ones."""
-    S, A, S_next = setup.target.sample_transitions(chi_stream(seed, n, "target"), n)
-    return learn_model(setup, S, A, S_next)
-
-
 def check_transfer(
     setup: Setup, pi_tr: Policy, n: int, seed: int, model: System | None = None
 ) -> NegativeTransferGuard:

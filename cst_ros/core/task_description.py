@@ -224,10 +224,6 @@ class TaskDescription(Mapping):
     def __len__(self) -> int:
         return len(self._items)
 
-    def as_dict(self) -> dict:
-        """The JSON object (what a simulator publishes)."""
-        return dict(self._items)
-
 
 _FIELD_LIST = [f for f in fields(TaskDescription) if f.name != "extra"]
 _FIELDS = {f.name for f in _FIELD_LIST}

@@ -126,11 +126,6 @@ class NegativeTransferGuard:
         self.seconds_ = time.perf_counter() - t0
         return self
 
-    def choose(self, pi_tr: Policy, prior: Policy) -> Policy:
-        """``pi_tr`` if transfer was accepted, else ``prior``."""
-        check_fitted(self, "score_", "NegativeTransferGuard")
-        return pi_tr if self.accepted_ else prior
-
     def diagnostics(self) -> dict[str, Any]:
         """The verdict and what it rests on, as a JSON-able dict."""
         check_fitted(self, "score_", "NegativeTransferGuard")
