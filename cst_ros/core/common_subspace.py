@@ -64,6 +64,7 @@ from __future__ import annotations
 
 import itertools
 import time
+from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -72,8 +73,6 @@ from scipy.spatial import cKDTree
 from ._validation import as_batch, check_fitted, positive_int
 
 if TYPE_CHECKING:
-    from collections.abc import Mapping, Sequence
-
     from numpy.typing import ArrayLike
 
 _TINY = 1e-10  # floor of a pattern distance (standardised units): duplicate rows
@@ -83,7 +82,7 @@ class TaskVariables:
     """What the search needs of a task: state names, units ("" = not given), angles."""
 
     def __init__(self, name: str, task: object):
-        if isinstance(task, dict):
+        if isinstance(task, Mapping):  # a task description (core.task_description)
             if "state_names" not in task:
                 raise ValueError(f"{name}: task description needs 'state_names'")
             names = task["state_names"]
@@ -312,16 +311,3 @@ class SubspaceSearch:
             "seed": self.seed,
             "seconds": self.seconds_,
         }
-
-
-def find_common_subspace(
-    source: object | Mapping[str, Any],
-    target: object | Mapping[str, Any],
-    S1: ArrayLike,
-    S1_next: ArrayLike,
-    S2: ArrayLike,
-    S2_next: ArrayLike,
-    **params: Any,
-) -> tuple[Sequence[str], Sequence[str]]:
-    """``SubspaceSearch(**params).fit(...).subspace_``: (source names, target names)."""
-    return SubspaceSearch(**params).fit(source, target, S1, S1_next, S2, S2_next).subspace_

@@ -44,8 +44,9 @@ from .evaluation import (
 )
 from .features import Features
 from .fitted_value_iteration import FittedValueIteration, FittedValueIterationTransfer
-from .inter_state_mapping import InterStateMapping, StateSpace
+from .inter_state_mapping import InterStateMapping
 from .policies import Policy, RandomPolicy
+from .state_space import StateSpace
 from .systems import System
 from .tasks import make_system
 from .transfer_guard import NegativeTransferGuard
@@ -332,13 +333,6 @@ def learn_model(setup: Setup, S: np.ndarray, A: np.ndarray, S_next: np.ndarray) 
     ``run_arm(model=...)`` plans on when the target is known only from data (the reward
     and the action set stay the task's)."""
     return LearnedSystem(setup.target, LearnedDynamics.for_system(setup.target).fit(S, A, S_next))
-
-
-def learned_target(setup: Setup, n: int, seed: int) -> LearnedSystem:
-    """``learn_model`` on the n transitions the target simulator publishes (and a bag of
-    the run holds): the ``chi_stream(seed, n, "target")`` ones."""
-    S, A, S_next = setup.target.sample_transitions(chi_stream(seed, n, "target"), n)
-    return learn_model(setup, S, A, S_next)
 
 
 def check_transfer(
