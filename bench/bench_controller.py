@@ -31,7 +31,7 @@ from cst_ros.core.closed_loop import act  # noqa: E402
 from cst_ros.core.config import ExperimentConfig, config_path, load_parameters  # noqa: E402
 from cst_ros.core.features import Features  # noqa: E402
 from cst_ros.core.policies import GreedyPolicy  # noqa: E402
-from cst_ros.launch import node_command  # noqa: E402
+from cst_ros.launch.graph import node_command  # noqa: E402
 from cst_ros.ros.supervisor import Supervisor, pick_domain_id  # noqa: E402
 
 FVI_NODE = "/bench/fvi"

@@ -58,7 +58,7 @@ def main():
     from netns_helpers import Hosts, cannot_make_namespaces
 
     from cst_ros.core.config import config_path
-    from cst_ros.launch import GRAPH, node_command
+    from cst_ros.launch.graph import GRAPH, node_command
     from cst_ros.ros.network import network_env
     from cst_ros.ros.supervisor import Supervisor
 

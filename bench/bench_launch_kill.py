@@ -12,86 +12,20 @@ killed with -9 leaves a cut file: the launch recovers it next to the original).
 """
 
 import argparse
-import contextlib
 import os
-import re
 import signal
 import sys
 import tempfile
-import threading
-import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
+sys.path.insert(0, os.path.join(ROOT, "test"))
 
-from cst_ros.launch import GRAPH  # noqa: E402  (standard library + PyYAML only)
-from cst_ros.ros.supervisor import LineBuffer, Supervisor, process_alive  # noqa: E402
+from common_helpers import kill_run  # noqa: E402  (test_launch.py uses it too)
 
-PROCESSES = [name for name, *_ in GRAPH] + ["bag_recorder"]
-_STARTED = re.compile(r"^\[(\w+)\] started pid (\d+)")
-_UNDER_WAY = re.compile(r"^\[source_fvi\] .*outer iteration 1:")
+from cst_ros.launch.graph import GRAPH, RECORDER  # noqa: E402  (standard library only)
 
-
-def kill_run(
-    victim, workdir, experiment="mass_spring", samples=None, timeout=120.0, sig=signal.SIGKILL
-):
-    """One launch with ``victim`` sent ``sig`` (SIGKILL; SIGSTOP: frozen) once the run is
-    under way; a dict of figures."""
-    from cst_ros.bag.counts import check
-    from cst_ros.bag.reader import BagError
-
-    name = f"kill_{victim}_{time.strftime('%H%M%S')}"
-    cmd = [sys.executable, "-m", "cst_ros.cli", "launch", experiment, "--name", name]
-    if samples:
-        cmd += ["--samples", str(samples)]
-    pids, lines, killed_at, named_at = {}, [], None, []
-    under_way = threading.Event()
-
-    def on_line(line):
-        lines.append(line + "\n")
-        if line.startswith("cst-ros launch: error:") and not named_at:
-            named_at.append(time.monotonic())
-        m = _STARTED.match(line)
-        if m:
-            pids[m.group(1)] = int(m.group(2))
-        if _UNDER_WAY.match(line):
-            under_way.set()
-
-    # the launch under the one supervisor: its own process group, stopped with SIGINT,
-    # SIGTERM, SIGKILL if it outlives the wait; the supervisor's ROS_DOMAIN_ID is a free one
-    with Supervisor(output=open(os.devnull, "w")) as sup:
-        proc = sup.start("launch", cmd, cwd=workdir, output=LineBuffer(on_line))
-        if under_way.wait(timeout) and victim in pids and proc.poll() is None:
-            os.kill(pids[victim], sig)
-            killed_at = time.monotonic()
-        with contextlib.suppress(TimeoutError):  # rc None: the launch did not end
-            sup.wait_until(lambda: proc.poll() is not None, timeout=timeout)
-        ended_at = time.monotonic()
-        rc = proc.poll()
-    errors = [ln.rstrip() for ln in lines if ln.startswith("cst-ros launch: error:")]
-    left = {n: p for n, p in pids.items() if process_alive(p)}
-    bag = os.path.join(workdir, "runs", name, f"{name}.mcap")
-    recovered = bag[: -len(".mcap")] + ".recovered.mcap"
-    readable = None
-    try:
-        result = check(recovered if os.path.exists(recovered) else bag)
-        readable = f"{sum(result['counts'].values())} messages"
-    except (BagError, OSError) as exc:
-        readable = f"unreadable: {exc}"
-    return {
-        "victim": victim,
-        "killed": killed_at is not None,
-        "rc": rc,
-        "seconds": None if killed_at is None else ended_at - killed_at,
-        # from the signal to the error line that names the process
-        "named_seconds": None if killed_at is None or not named_at else named_at[0] - killed_at,
-        "errors": errors,
-        "left": left,
-        "bag": readable,
-        "recovered": os.path.exists(recovered),
-        "tracebacks": sum("Traceback (most recent call last)" in ln for ln in lines),
-        "output": "".join(lines),
-    }
+PROCESSES = [name for name, *_ in GRAPH] + [RECORDER]
 
 
 def main(argv=None):

@@ -22,7 +22,7 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from cst_ros.core.config import config_path, load_parameters  # noqa: E402
 from cst_ros.core.experiment import Setup, learn_chi, learn_pi_tr, learn_source_policy, run_seed  # noqa: E402
-from cst_ros.launch import GRAPH, node_command  # noqa: E402
+from cst_ros.launch.graph import GRAPH, node_command  # noqa: E402
 from cst_ros.ros.supervisor import Supervisor  # noqa: E402
 
 

@@ -40,7 +40,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 sys.path.insert(0, os.path.join(ROOT, "test"))
 
-from cst_ros.launch import GRAPH  # noqa: E402
+from cst_ros.launch.graph import GRAPH  # noqa: E402
 from cst_ros.ros.supervisor import (  # noqa: E402
     LineBuffer,
     Supervisor,

@@ -20,7 +20,7 @@ import numpy as np
 from cst_ros.core.closed_loop import state_from_joints
 from cst_ros.core.features import Features
 from cst_ros.core.policies import GreedyPolicy, rollout
-from cst_ros.launch import DRIVE_TOPIC
+from cst_ros.launch.graph import DRIVE_TOPIC
 from cst_ros.ros import messages as wire
 
 if TYPE_CHECKING:

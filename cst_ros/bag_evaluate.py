@@ -17,12 +17,12 @@ import json
 import os
 import sys
 import time
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
-from cst_ros.core.config import ExperimentConfig, flatten, load_parameters
+from cst_ros.core.config import ExperimentConfig
 from cst_ros.core.evaluation import METRIC_LABEL, evaluate_policy
 from cst_ros.core.experiment import (
     Setup,
@@ -41,7 +41,7 @@ from cst_ros.core.experiment import (
 from cst_ros.core.features import Features
 from cst_ros.core.policies import GreedyPolicy
 from cst_ros.core.tasks import is_module_kind, kind_allowed, make_system
-from cst_ros.launch import GRAPH
+from cst_ros.launch.graph import GRAPH, RESULTS
 from cst_ros.plotting import pyplot
 from cst_ros.ros import messages as wire
 
@@ -51,11 +51,6 @@ DESCRIPTIONS = {r: wire.resolve(wire.TASK_DESCRIPTION.name, f"/{r}", "") for r i
 TRANSITIONS = {r: wire.resolve(wire.TRANSITIONS.name, f"/{r}", "") for r in wire.ROLES}
 PSI = {
     params["mode"]: wire.resolve(wire.PSI.name, ns, name)
-    for _, module, ns, name, params in GRAPH
-    if module == "fvi_node"
-}
-RESULT = {
-    params["mode"]: wire.resolve(wire.RESULT.name, ns, name)
     for _, module, ns, name, params in GRAPH
     if module == "fvi_node"
 }
@@ -81,7 +76,7 @@ def read_run(path: str | os.PathLike) -> tuple[dict[str, Any], dict[str, dict]]:
         **{t: wire.TASK_DESCRIPTION for t in DESCRIPTIONS.values()},
         **{t: wire.TRANSITIONS for t in TRANSITIONS.values()},
         **{t: wire.PSI for t in PSI.values()},
-        **{t: wire.RESULT for t in RESULT.values()},
+        **{t: wire.RESULT for t in RESULTS.values()},
     }
     latest, batches = {}, {r: {} for r in TRANSITIONS}
     for m in iter_raw(path, topics=list(wanted)):
@@ -182,9 +177,9 @@ def recorded_models(latest: Mapping[str, Any]) -> dict[str, str]:
     out = {}
     for arm in ("transfer", "no_transfer", "uniform"):
         model = "simulator"
-        if RESULT[arm] in latest:
+        if RESULTS[arm] in latest:
             try:
-                model = wire.decode_json_object(latest[RESULT[arm]], RESULT[arm]).get(
+                model = wire.decode_json_object(latest[RESULTS[arm]], RESULTS[arm]).get(
                     "model", "simulator"
                 )
             except ValueError as exc:
@@ -192,7 +187,7 @@ def recorded_models(latest: Mapping[str, Any]) -> dict[str, str]:
             if model not in ("simulator", "learned"):
                 # said, then rebuilt as on the simulator: its Psi check shows the rest
                 print(
-                    f"warning: {RESULT[arm]}: cannot tell what it planned on ({model}); "
+                    f"warning: {RESULTS[arm]}: cannot tell what it planned on ({model}); "
                     f"rebuilt as planned on the simulator",
                     file=sys.stderr,
                 )
@@ -515,20 +510,6 @@ def run(args: argparse.Namespace, _ros_args: Sequence[str] = ()) -> int:
     if any(d is None for d in report["checks"].values()):
         return 2  # a recorded output is missing: nothing to compare, not a mismatch
     return 1 if mismatches or (loss and not args.allow_loss) else 0
-
-
-def experiment_message_data(
-    params_file: str, overrides: Mapping[str, Any], run_id: str = "", reporters: Iterable[str] = ()
-) -> str:
-    """The JSON that `cst-ros launch` publishes latched on /cst_ros/experiment;
-    ``reporters``: the node names whose /cst_ros/sent counts the bag must hold."""
-    try:  # the file's values over the defaults
-        flat = ExperimentConfig.from_yaml(params_file).with_values(overrides).to_parameters()
-    except ValueError:
-        # the nodes refuse such a file, each with one line that ends the launch; until then
-        # the message carries the file as written
-        flat = {**flatten(load_parameters(params_file)), **overrides}
-    return wire.encode_experiment(os.path.abspath(params_file), flat, run_id, reporters)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -22,6 +22,7 @@ import numpy as np
 
 from cst_ros import bag_evaluate
 from cst_ros.bag_drive import leg_trajectory, read_drives
+from cst_ros.launch.graph import DIAGNOSTICS, RESULTS
 from cst_ros.plotting import pyplot
 from cst_ros.ros import messages as wire
 
@@ -32,7 +33,6 @@ def _diagnostics(path) -> dict[str, dict[str, str]]:
     from rclpy.serialization import deserialize_message
 
     from cst_ros.bag.reader import iter_raw
-    from cst_ros.launch import DIAGNOSTICS
 
     out = {}
     topics = {t: k for k, t in DIAGNOSTICS.items()}
@@ -91,7 +91,7 @@ def _plot_drive(plt, setup, path, out_dir) -> str | None:
 
 def _plot_monitor(plt, setup, latest, out_dir) -> str | None:
     curves = {}
-    for mode, topic in bag_evaluate.RESULT.items():
+    for mode, topic in RESULTS.items():
         msg = latest.get(topic)
         if msg is None or mode == "source":
             continue

@@ -12,7 +12,10 @@ COMMANDS = {
         "cst_ros.speedup",
         "the paper's speed-up experiment: time to a near-optimal policy",
     ),
-    "launch": ("cst_ros.launch", "run the whole pipeline as node processes (like ros2 launch)"),
+    "launch": (
+        "cst_ros.launch.main",
+        "run the whole pipeline as node processes (like ros2 launch)",
+    ),
     "run": ("cst_ros.run", "run one node, like `ros2 run cst_ros <node> [--ros-args ...]`"),
     "bag": ("cst_ros.bag_cli", "info / play / record / recover / evaluate MCAP bags"),
 }

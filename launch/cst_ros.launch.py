@@ -1,6 +1,6 @@
 """`ros2 launch cst_ros cst_ros.launch.py [experiment:=mass_spring] [samples:=1000] [seed:=0]`
 
-The same graph as `cst-ros launch` (cst_ros.launch.GRAPH): two simulators, the mapper,
+The same graph as `cst-ros launch` (cst_ros.launch.graph.GRAPH): two simulators, the mapper,
 the transfer node and four FVI learners, all reading config/<experiment>.yaml (or
 ``experiment:=/path/to/file.yaml``).
 Unlike `cst-ros launch` it does not record, print the result table or stop by itself:
@@ -22,7 +22,7 @@ from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 from launch_ros.parameter_descriptions import ParameterValue
 
-from cst_ros.launch import CONTROLLER, GRAPH
+from cst_ros.launch.graph import CONTROLLER, GRAPH
 from launch import LaunchDescription
 
 

@@ -11,6 +11,8 @@ Not a conftest: imported by name (pytest puts test/ on sys.path).
 - :func:`watch_sockets`: every socket of a process tree, sampled with ``ss`` while it runs.
 - :func:`small_recorded_run`: one recorded launch of small parameters (conftest's
   session fixture of the same name shares it between test modules).
+- :func:`kill_run`: a recorded launch with one of its processes killed or frozen
+  (test_launch.py, and bench/bench_launch_kill.py's rotation over every process).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from __future__ import annotations
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -26,7 +29,7 @@ from pathlib import Path
 import yaml
 
 from cst_ros.core.config import load_parameters
-from cst_ros.ros.supervisor import LineBuffer
+from cst_ros.ros.supervisor import LineBuffer, Supervisor, process_alive
 
 
 class Lines(LineBuffer):
@@ -265,4 +268,81 @@ def small_recorded_run(
         "out": out,
         "seen": seen,
         "answered": len(answered),
+    }
+
+
+_STARTED = re.compile(r"^\[(\w+)\] started pid (\d+)")
+_UNDER_WAY = re.compile(r"^\[source_fvi\] .*outer iteration 1:")
+
+
+def kill_run(
+    victim: str,
+    workdir: str,
+    experiment: str = "mass_spring",
+    samples: int | None = None,
+    timeout: float = 120.0,
+    sig: int = signal.SIGKILL,
+) -> dict:
+    """One recorded launch with ``victim`` sent ``sig`` (SIGKILL; SIGSTOP: frozen) once the
+    run is under way (the source FVI's first outer iteration is in the output); a dict of
+    figures: exit code, seconds to the exit and to the error line that names the process,
+    the error lines, processes left, whether the bag is readable or was recovered.
+    (test_launch.py; the rotation over every process: bench/bench_launch_kill.py)"""
+    import contextlib
+    import threading
+
+    from cst_ros.bag.counts import check
+    from cst_ros.bag.reader import BagError
+
+    name = f"kill_{victim}_{time.strftime('%H%M%S')}"
+    cmd = [sys.executable, "-m", "cst_ros.cli", "launch", experiment, "--name", name]
+    if samples:
+        cmd += ["--samples", str(samples)]
+    pids, lines, killed_at, named_at = {}, [], None, []
+    under_way = threading.Event()
+
+    def on_line(line):
+        lines.append(line + "\n")
+        if line.startswith("cst-ros launch: error:") and not named_at:
+            named_at.append(time.monotonic())
+        m = _STARTED.match(line)
+        if m:
+            pids[m.group(1)] = int(m.group(2))
+        if _UNDER_WAY.match(line):
+            under_way.set()
+
+    # the launch under the one supervisor: its own process group, stopped with SIGINT,
+    # SIGTERM, SIGKILL if it outlives the wait; the supervisor's ROS_DOMAIN_ID is a free one
+    with Supervisor(output=open(os.devnull, "w")) as sup:
+        proc = sup.start("launch", cmd, cwd=workdir, output=LineBuffer(on_line))
+        if under_way.wait(timeout) and victim in pids and proc.poll() is None:
+            os.kill(pids[victim], sig)
+            killed_at = time.monotonic()
+        with contextlib.suppress(TimeoutError):  # rc None: the launch did not end
+            sup.wait_until(lambda: proc.poll() is not None, timeout=timeout)
+        ended_at = time.monotonic()
+        rc = proc.poll()
+    errors = [ln.rstrip() for ln in lines if ln.startswith("cst-ros launch: error:")]
+    left = {n: p for n, p in pids.items() if process_alive(p)}
+    bag = os.path.join(workdir, "runs", name, f"{name}.mcap")
+    recovered = bag[: -len(".mcap")] + ".recovered.mcap"
+    readable = None
+    try:
+        result = check(recovered if os.path.exists(recovered) else bag)
+        readable = f"{sum(result['counts'].values())} messages"
+    except (BagError, OSError) as exc:
+        readable = f"unreadable: {exc}"
+    return {
+        "victim": victim,
+        "killed": killed_at is not None,
+        "rc": rc,
+        "seconds": None if killed_at is None else ended_at - killed_at,
+        # from the signal to the error line that names the process
+        "named_seconds": None if killed_at is None or not named_at else named_at[0] - killed_at,
+        "errors": errors,
+        "left": left,
+        "bag": readable,
+        "recovered": os.path.exists(recovered),
+        "tracebacks": sum("Traceback (most recent call last)" in ln for ln in lines),
+        "output": "".join(lines),
     }

@@ -25,7 +25,7 @@ from std_msgs.msg import Float64MultiArray  # noqa: E402
 
 from cst_ros import bag_evaluate  # noqa: E402
 from cst_ros.core.config import load_parameters  # noqa: E402
-from cst_ros.launch import GRAPH, node_command  # noqa: E402
+from cst_ros.launch.graph import GRAPH, node_command  # noqa: E402
 from cst_ros.ros.background import BackgroundNode  # noqa: E402
 from cst_ros.ros.messages import latched_qos  # noqa: E402
 from cst_ros.ros.supervisor import Supervisor, pick_domain_id  # noqa: E402

@@ -23,7 +23,7 @@ from std_msgs.msg import Float64MultiArray, String  # noqa: E402
 
 from cst_ros.core.config import ExperimentConfig, config_path  # noqa: E402
 from cst_ros.core.tasks import make_system  # noqa: E402
-from cst_ros.launch import node_command  # noqa: E402
+from cst_ros.launch.graph import node_command  # noqa: E402
 from cst_ros.ros.background import BackgroundNode  # noqa: E402
 from cst_ros.ros.messages import (  # noqa: E402
     COMMANDS,

@@ -15,7 +15,9 @@ import pytest
 
 pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy) is not installed")
 
-from cst_ros.launch import GRAPH  # noqa: E402
+from common_helpers import kill_run  # noqa: E402
+
+from cst_ros.launch.graph import GRAPH  # noqa: E402
 from cst_ros.ros.supervisor import pick_domain_id, process_alive  # noqa: E402
 
 
@@ -67,24 +69,10 @@ def test_ctrl_c_stops_every_node_and_leaves_no_orphans():
 CLI = [sys.executable, "-m", "cst_ros.cli"]
 
 
-def _kill_run():
-    import importlib.util
-
-    path = os.path.join(
-        os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
-        "bench",
-        "bench_launch_kill.py",
-    )
-    spec = importlib.util.spec_from_file_location("bench_launch_kill", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module.kill_run
-
-
 @pytest.mark.parametrize("victim", ["mapper", "bag_recorder"])
 def test_kill_9_of_one_process_ends_the_launch_with_one_line_fast(tmp_path, victim):
     # the full rotation over all eight processes: bench/bench_launch_kill.py
-    r = _kill_run()(victim, str(tmp_path))
+    r = kill_run(victim, str(tmp_path))
     assert r["killed"], r["output"][-3000:]
     assert r["rc"] == 1 and r["seconds"] < 10, (r["rc"], r["seconds"], r["output"][-3000:])
     assert len(r["errors"]) == 1 and re.fullmatch(
@@ -103,7 +91,7 @@ def test_a_frozen_process_is_named_and_the_launch_ends_with_one_line(tmp_path):
     # kind: bench/bench_launch_kill.py --signal STOP)
     import signal
 
-    r = _kill_run()("source_fvi", str(tmp_path), sig=signal.SIGSTOP)
+    r = kill_run("source_fvi", str(tmp_path), sig=signal.SIGSTOP)
     assert r["killed"], r["output"][-3000:]
     assert r["rc"] == 1 and r["named_seconds"] < 10, (r["rc"], r, r["output"][-3000:])
     assert len(r["errors"]) == 1 and re.fullmatch(
@@ -304,7 +292,7 @@ def test_a_message_the_monitor_cannot_handle_is_logged_and_ends_the_launch_at_on
 def test_launch_restores_the_signal_handlers_it_installed(tmp_path, monkeypatch, capsys):
     # cst-ros launch run in-process (as `cst_ros.cli` does) with a start-up that fails at
     # once: one error line, rc 1, and the caller's SIGINT/SIGTERM handlers are back
-    from cst_ros import launch
+    from cst_ros.launch import main as launch
 
     seen = {}
 
@@ -313,7 +301,7 @@ def test_launch_restores_the_signal_handlers_it_installed(tmp_path, monkeypatch,
         raise RuntimeError("no graph today")
 
     monkeypatch.chdir(tmp_path)
-    monkeypatch.setattr(launch, "_start_graph", failing_start)
+    monkeypatch.setattr(launch, "start_graph", failing_start)
     before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     assert launch.main(["--no-record", "--domain-id", str(pick_domain_id())]) == 1
     assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
@@ -322,7 +310,8 @@ def test_launch_restores_the_signal_handlers_it_installed(tmp_path, monkeypatch,
 
 
 def test_the_parts_of_a_run_on_several_hosts_are_checked_before_anything_starts(tmp_path, capsys):
-    from cst_ros.launch import GROUPS, parse_args, parse_nodes
+    from cst_ros.launch.args import parse_args
+    from cst_ros.launch.graph import GROUPS, parse_nodes
 
     assert parse_nodes("models,source_fvi") == ["mapper", "source_fvi", "transfer"]
     assert parse_nodes("simulators") == list(GROUPS["simulators"])
@@ -455,7 +444,8 @@ def test_ctrl_c_of_a_joiner_waiting_for_its_lead_is_rc_130_without_an_error(tmp_
 
 
 def test_model_learned_goes_to_the_three_target_fvi_nodes_only():
-    from cst_ros import launch
+    from cst_ros.launch.args import parse_args
+    from cst_ros.launch.graph import start_nodes
 
     class Recorder:
         def __init__(self):
@@ -465,13 +455,13 @@ def test_model_learned_goes_to_the_three_target_fvi_nodes_only():
             self.started[proc] = cmd
 
     for model in ("simulator", "learned"):
-        args = launch.parse_args(["mass_spring", "--model", model])
+        args = parse_args(["mass_spring", "--model", model])
         args.params_file, args.nodes = "x.yaml", [proc for proc, *_ in GRAPH]
         sup = Recorder()
-        launch._start_nodes(sup, args, 300, 1, "run-x", gated=False)
+        start_nodes(sup, args, 300, 1, "run-x", gated=False)
         has = {p for p, cmd in sup.started.items() if f"model:={model}" in cmd}
         assert has == {"fvi_transfer", "fvi_no_transfer", "fvi_uniform"}, (model, has)
-    assert launch.parse_args(["mass_spring"]).model == "simulator"
+    assert parse_args(["mass_spring"]).model == "simulator"
 
 
 def test_a_client_outside_the_run_is_served_and_its_requests_are_reported_as_foreign(

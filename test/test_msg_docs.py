@@ -12,7 +12,7 @@ import pytest
 
 pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy) is not installed")
 
-from cst_ros.launch import LAUNCHABLE as GRAPH  # noqa: E402  (every process a launch may start)
+from cst_ros.launch.graph import LAUNCHABLE as GRAPH  # noqa: E402  (every process a launch may start)
 from cst_ros.ros import messages  # noqa: E402
 
 DOCS = Path(__file__).resolve().parents[1] / "msg_docs"

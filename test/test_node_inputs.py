@@ -33,7 +33,7 @@ from rclpy.qos import qos_profile_parameter_events  # noqa: E402
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
 
-from cst_ros.launch import GRAPH, RESULTS, node_command  # noqa: E402
+from cst_ros.launch.graph import GRAPH, RESULTS, node_command  # noqa: E402
 from cst_ros.ros.arrays import batch_to_msg  # noqa: E402
 from cst_ros.ros.background import BackgroundNode  # noqa: E402
 from cst_ros.ros.messages import latched_qos, reliable_qos  # noqa: E402

@@ -24,7 +24,7 @@ from std_srvs.srv import Trigger  # noqa: E402
 
 from cst_ros.core import experiment  # noqa: E402
 from cst_ros.core.experiment import run_seed  # noqa: E402
-from cst_ros.launch import GRAPH, RESULTS, node_command  # noqa: E402
+from cst_ros.launch.graph import GRAPH, RESULTS, node_command  # noqa: E402
 from cst_ros.ros.background import BackgroundNode  # noqa: E402
 from cst_ros.ros.messages import latched_qos  # noqa: E402
 from cst_ros.ros.rpc import ArrayRpcClient, RpcError  # noqa: E402
@@ -128,7 +128,7 @@ def test_pipeline_reproduces_the_core_library(graph):
             assert got[k] == pytest.approx(want[k], abs=1e-9), (arm, k)
         assert got["alg4_stop_reason"] == want["alg4_stop_reason"]
     # the launch's near-optimal rounds are the library's (seconds are wall times)
-    from cst_ros.launch import arm_rows
+    from cst_ros.launch.report import arm_rows
 
     graph_rows = {r["arm"]: r for r in arm_rows(results, {})}
     for arm in ("transfer", "no_transfer", "uniform"):

@@ -61,8 +61,8 @@ def test_the_ros2_launch_file_describes_the_same_graph():
     text = open(os.path.join(ROOT, "launch", "cst_ros.launch.py")).read()
     assert (
         "def generate_launch_description" in text
-        and "from cst_ros.launch import CONTROLLER, GRAPH" in text
+        and "from cst_ros.launch.graph import CONTROLLER, GRAPH" in text
     )
-    from cst_ros.launch import GRAPH
+    from cst_ros.launch.graph import GRAPH
 
     assert {g[1] for g in GRAPH} <= set(_setup_entry_points())

@@ -23,7 +23,7 @@ pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy) is not installed")
 
 from common_helpers import pip_install_prefix, ros2cli_venv  # noqa: E402
 
-from cst_ros.launch import GRAPH  # noqa: E402
+from cst_ros.launch.graph import GRAPH  # noqa: E402
 from cst_ros.ros.supervisor import LineBuffer, Supervisor, pick_domain_id, process_alive  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

@@ -334,7 +334,7 @@ def test_a_node_setup_takes_subspace_and_features_from_the_task_descriptions():
 @needs_rclpy
 def test_the_launch_graph_passes_only_declared_valid_node_parameters():
     from cst_ros.core.config import parameter_fields
-    from cst_ros.launch import GRAPH
+    from cst_ros.launch.graph import GRAPH
     from cst_ros.nodes.fvi_node import FviOptions
     from cst_ros.nodes.mapper_node import MapperOptions
     from cst_ros.nodes.simulator_node import SimulatorOptions

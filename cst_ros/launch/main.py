@@ -1,0 +1,171 @@
+"""`cst-ros launch`'s entry point: the arguments and inputs checked, then the lead's run
+(:mod:`cst_ros.launch.lead`) or a joined host's part (:mod:`cst_ros.launch.hosts`), then
+the report (:mod:`cst_ros.launch.report`)."""
+
+from __future__ import annotations
+
+import os
+import sys
+import threading
+import time
+import uuid
+
+from cst_ros.launch import report
+from cst_ros.launch.args import parse_args
+from cst_ros.launch.errors import LaunchError, one_line
+from cst_ros.launch.hosts import join
+from cst_ros.launch.inputs import check_domain, check_inputs
+from cst_ros.launch.lead import (
+    remote_nodes,
+    start_graph,
+    stop_lead,
+    wait_for_drive,
+    wait_for_results,
+)
+from cst_ros.ros.early_signals import stop_on_signals
+from cst_ros.ros.network import PROFILE_ENV, network_env
+from cst_ros.ros.supervisor import Supervisor
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`cst-ros launch ARGV`; the exit code (0, 1 on an error, 130 when interrupted)."""
+    # the launch sets the run's ROS_* and DDS profile variables for its own monitor node;
+    # a caller in the same process (tests, tools) gets its environment back
+    saved = dict(os.environ)
+    try:
+        return _main(argv)
+    finally:
+        os.environ.clear()
+        os.environ.update(saved)
+
+
+def _main(argv: list[str] | None) -> int:
+    args = parse_args(sys.argv[1:] if argv is None else argv)
+    # Checked here, before any process starts (each node checks them again as it declares
+    # them): a bad file, key, value, domain or size is one line in well under a second,
+    # not a refusal after every process has started
+    try:
+        config = check_inputs(args)
+    except LaunchError as exc:
+        print(f"cst-ros launch: error: {exc}", file=sys.stderr)
+        return 1
+    n, seed = config.samples, config.seed
+    env_domain = os.environ.get("ROS_DOMAIN_ID")
+    if args.distributed and args.domain_id is None and not env_domain:
+        print(
+            "cst-ros launch: error: a run on several hosts needs one domain: give the same "
+            "--domain-id (or ROS_DOMAIN_ID) on every host",
+            file=sys.stderr,
+        )
+        return 1
+    # a joiner shares the lead's domain by design
+    problem = None if args.join else check_domain(args, int(env_domain) if env_domain else None)
+    if problem:
+        print(f"cst-ros launch: error: {problem}", file=sys.stderr)
+        return 1
+    out = open(os.devnull, "w") if args.quiet else sys.stdout
+    sup = Supervisor(
+        domain_id=args.domain_id,
+        output=out,
+        env=network_env(args.network),
+        discovery_range=None,  # network_env's
+    )
+    record = not args.no_record
+    name = args.name or time.strftime(
+        f"{os.path.splitext(os.path.basename(args.experiment))[0]}_%Y_%m_%d-%H_%M_%S"
+    )
+    bag = os.path.abspath(os.path.join("runs", name, f"{name}.mcap"))
+    run_id = f"run-{uuid.uuid4().hex[:12]}"  # "run-": a YAML string whatever the digits
+    # this process's monitor node must join the same isolated domain
+    os.environ.update({k: v for k, v in sup.env.items() if k.startswith("ROS_")})
+    os.environ.pop(PROFILE_ENV, None)
+    if PROFILE_ENV in sup.env:
+        os.environ[PROFILE_ENV] = sup.env[PROFILE_ENV]
+    here = f", here: {', '.join(args.nodes)}" if args.distributed else ""
+    if args.join:
+        print(
+            f"cst-ros launch {args.experiment} --join: ROS_DOMAIN_ID={sup.domain_id}, "
+            f"network {args.network}{here}",
+            flush=True,
+        )
+        with stop_on_signals(lambda _signum: sup.notify()) as stop:
+            return join(args, config, sup, stop)
+    print(
+        f"cst-ros launch {args.experiment}: ROS_DOMAIN_ID={sup.domain_id}, "
+        f"network {args.network}, n={n}, seed={seed}, "
+        f"run id {run_id}{here}",
+        flush=True,
+    )
+    t0 = time.perf_counter()
+    holder = []
+    code, reason = 1, "did not start"
+    if record and os.path.exists(bag):
+        print(f"cst-ros launch: error: {bag} exists; choose another --name", file=sys.stderr)
+        return 1
+    started = threading.Event()
+
+    def on_signal(_signum):
+        if not started.is_set():
+            raise KeyboardInterrupt  # interrupts the start-up wherever it waits
+        sup.notify()
+
+    # the one shutdown path (cst_ros.ros.early_signals); the old handlers come back after
+    with stop_on_signals(on_signal) as stop:
+        try:
+            try:
+                monitor = start_graph(args, config, sup, record, bag, run_id, holder)
+            except KeyboardInterrupt:
+                raise
+            except Exception as exc:  # noqa: BLE001 - a node died, a start failed: one line
+                reason = one_line(exc)
+                print(f"cst-ros launch: error: {reason}", file=sys.stderr)
+                return 1
+            started.set()
+            code, reason = wait_for_results(sup, monitor, stop, args.timeout, remote_nodes(args))
+            if code == 0 and args.drive:
+                code, reason = wait_for_drive(sup, monitor, stop, args.drive + 60.0)
+            if code == 130:
+                print("cst-ros launch: interrupted, stopping the nodes", file=sys.stderr)
+            elif code:
+                print(f"cst-ros launch: error: {reason}", file=sys.stderr)
+        except KeyboardInterrupt:
+            print(
+                "cst-ros launch: interrupted while starting, stopping the nodes", file=sys.stderr
+            )
+            code, reason = 130, "interrupted while starting"
+        finally:
+            started.set()  # a second Ctrl-C while stopping must not raise in the middle of it
+            stop_lead(args, sup, holder, code, reason)
+    monitor = holder[0] if holder else None
+    complete = monitor is not None and code == 0
+    # the results first (the JSON is small): a bag that then fails its check, or a full
+    # disk, does not take complete results with it
+    if (
+        complete
+        and args.json
+        and not report.write_json(args.json, monitor, args.experiment, n, seed, run_id)
+    ):
+        code = 1
+    if complete:
+        print(
+            report.format_results(monitor.results, monitor.diagnostics, args.experiment, n, seed)
+        )
+        if monitor.drive is not None:
+            print(report.closed_loop_line(monitor.drive))
+        print(
+            f"\npipeline wall time: {time.perf_counter() - t0:.1f} s "
+            f"({len(args.graph)} node processes, all stopped)"
+        )
+    if record and os.path.exists(bag):
+        if not report.check_bag(bag, run_id, args.allow_loss) and code == 0:
+            print(
+                "cst-ros launch: error: the bag is not proven complete (--allow-loss to "
+                "accept that)",
+                file=sys.stderr,
+            )
+            code = 1
+        elif complete:
+            print(f"bag: {bag}  (cst-ros bag info / evaluate {os.path.relpath(bag)})")
+            if args.plot:
+                report.plot(bag)
+    return code

@@ -1,0 +1,359 @@
+"""The launch's own ROS node: it watches the run from inside the `cst-ros launch` process.
+
+:class:`Monitor` (the lead's) collects the latched results and diagnostics, publishes
+the run's parameters on /cst_ros/experiment, opens the start gate and sees other hosts'
+launches on /cst_ros/launch_status; :class:`GraphWatch` and :func:`guard` are shared
+with the joiner's node (:mod:`cst_ros.launch.hosts`).
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from collections.abc import Callable, Iterable
+from typing import TYPE_CHECKING
+
+from cst_ros.launch.errors import LaunchError
+from cst_ros.launch.graph import (
+    DIAGNOSTICS,
+    DRIVE_TOPIC,
+    GATED,
+    GRAPH,
+    RECORDER,
+    RESULTS,
+    node_name,
+)
+from cst_ros.ros import messages as wire
+from cst_ros.ros.network import LEASE_SECONDS
+
+if TYPE_CHECKING:
+    from rclpy.node import Node
+
+    from cst_ros.ros.background import BackgroundNode
+    from cst_ros.ros.sent import SentReporter
+
+# the start services of the gated nodes, in GRAPH order
+GATE_SERVICES = [
+    wire.resolve(
+        (wire.PUBLISH_TRANSITIONS if module == "simulator_node" else wire.RUN).name, ns, name
+    )
+    for proc, module, ns, name, _ in GRAPH
+    if proc in GATED
+]
+
+
+class MonitorError(RuntimeError):
+    """A monitor callback could not handle a message (names the topic)."""
+
+
+class GraphWatch:
+    """Which of some nodes have left the ROS graph, looked up at most once per ``every`` s
+    (called from a wait's predicate, which runs every 0.1 s)."""
+
+    def __init__(self, node: Node, every: float = 1.0):
+        self.node, self.every, self.checked = node, every, 0.0
+
+    def gone(self, names: Iterable[str]) -> list[str]:
+        now = time.monotonic()
+        if not names or now < self.checked + self.every:
+            return []
+        self.checked = now
+        present = {node_name(ns, name) for name, ns in self.node.get_node_names_and_namespaces()}
+        return [n for n in names if n not in present]
+
+
+def report_final_and_close(
+    background: BackgroundNode, reporter: SentReporter | None, prompt: bool
+) -> None:
+    """Publish a launch node's final counts (the short wait after a death), then close it."""
+    from cst_ros.ros import sent
+
+    try:
+        if reporter is not None and background.context.ok():
+            reporter.final(sent.PROMPT_ACK_TIMEOUT if prompt else sent.FINAL_ACK_TIMEOUT)
+    finally:
+        background.close()
+
+
+def guard(topic: str, callback: Callable) -> Callable:
+    """``callback`` whose failure names the topic (BackgroundNode logs and reports it)."""
+
+    def run(msg):
+        try:
+            callback(msg)
+        except Exception as exc:
+            raise MonitorError(
+                f"{topic}: cannot handle a message: {type(exc).__name__}: {exc}"
+            ) from exc
+
+    return run
+
+
+class Monitor:
+    """Collects the latched results and diagnostics of the run in this process and
+    publishes the run's parameters, latched, on /cst_ros/experiment (for bag evaluate).
+
+    A message a callback cannot handle is logged (one line) and becomes a problem that
+    ends the launch at once, instead of a result that never arrives; ``notify`` (the
+    supervisor's) is called on every change so that the launch's wait wakes up."""
+
+    def __init__(self, experiment_json: str, run_id: str, notify: Callable | None = None):
+        from cst_ros.ros.background import BackgroundNode
+        from cst_ros.ros.sent import SentReporter
+
+        self.run_id = run_id
+        self.notify = notify
+        self.background = BackgroundNode("_cst_launch_monitor", on_error=self._on_error)
+        self.node = self.background.node
+        self.results, self.diagnostics = {}, {}
+        self.drive = None  # the controller's ~/drive result (--drive)
+        self.problems = []  # error results, results of other runs: the first one ends the run
+        # set once the first gated node was told to start: from then on the run is under way
+        # (a node may already be working while the other gates are still being opened)
+        self.run_begun = False
+        self.changed = threading.Event()
+        self.reporter = SentReporter(self.node, run_id=run_id)
+        self.matched = {}  # node name -> topic -> subscriptions its publishers matched
+        self.final = set()  # node names whose final counts of this run arrived
+        self._graph = GraphWatch(self.node)
+        self.joined = {}  # launches that joined from other hosts: name -> last status
+        self.status_pub = self.node.create_publisher(
+            wire.LAUNCH_STATUS.msg_type, wire.LAUNCH_STATUS.name, wire.LAUNCH_STATUS.profile()
+        )
+        self.node.create_subscription(
+            wire.LAUNCH_STATUS.msg_type,
+            wire.LAUNCH_STATUS.name,
+            guard(wire.LAUNCH_STATUS.name, self._on_status),
+            wire.LAUNCH_STATUS.profile(),
+        )
+        self.node.create_subscription(
+            wire.SENT.msg_type,
+            wire.SENT.name,
+            guard(wire.SENT.name, self._on_sent),
+            wire.SENT.profile(),
+        )
+        for key, topic in RESULTS.items():
+            self.node.create_subscription(
+                wire.RESULT.msg_type,
+                topic,
+                guard(topic, lambda m, k=key, t=topic: self._on_result(k, t, m)),
+                wire.RESULT.profile(),
+            )
+        self.node.create_subscription(
+            wire.DRIVE.msg_type,
+            DRIVE_TOPIC,
+            guard(DRIVE_TOPIC, self._on_drive),
+            wire.DRIVE.profile(),
+        )
+        for key, topic in DIAGNOSTICS.items():
+            self.node.create_subscription(
+                wire.CHI_DIAGNOSTICS.msg_type,
+                topic,
+                guard(topic, lambda m, k=key, t=topic: self._on_diag(k, t, m)),
+                wire.CHI_DIAGNOSTICS.profile(),
+            )
+        self.experiment_json = experiment_json
+        self.experiment_pub = self.node.create_publisher(
+            wire.EXPERIMENT.msg_type, wire.EXPERIMENT.name, wire.EXPERIMENT.profile()
+        )
+        self.experiment_pub.publish(wire.EXPERIMENT.msg_type(data=experiment_json))
+
+    def _on_error(self, exc):
+        # after BackgroundNode's log line: end the launch with it (one line)
+        self.problems.append(f"the launch monitor failed: {exc}")
+        self._changed()
+
+    def _changed(self):
+        self.changed.set()
+        if self.notify is not None:
+            self.notify()
+
+    def publish_gate(self, started_ns: int) -> None:
+        """Publish /cst_ros/experiment again with the start gate's time: what a publisher
+        sent before it (a joint_states stream) cannot be expected in the bag in full."""
+        data = wire.decode_experiment(self.experiment_json)
+        data["started_ns"] = started_ns
+        self.experiment_pub.publish(wire.encode_json(data))
+
+    def wait_recorded(
+        self, timeout: float, recorder: str = RECORDER, abort: Callable | None = None
+    ) -> list[str]:
+        """Wait until the recorder subscribes to every published topic; the ones it misses."""
+        deadline = time.monotonic() + timeout
+        while True:
+            missing = [
+                t
+                for t, _ in self.node.get_topic_names_and_types()
+                if self.node.count_publishers(t)
+                and recorder
+                not in {i.node_name for i in self.node.get_subscriptions_info_by_topic(t)}
+            ]
+            if not missing or time.monotonic() > deadline:
+                return missing
+            reason = abort() if abort else None
+            if reason:
+                raise LaunchError(reason)
+            time.sleep(0.05)  # rclpy offers no graph-change wait; the recorder polls at 0.1 s
+
+    def _on_sent(self, msg):
+        self._changed()
+        for status in msg.status:
+            self.matched[status.name] = {
+                kv.key[len("matched ") :]: int(kv.value)
+                for kv in status.values
+                if kv.key.startswith("matched ")
+            }
+            ours = any(kv.key == "run_id" and kv.value == self.run_id for kv in status.values)
+            if status.message == "final" and ours:
+                self.final.add(status.name)
+
+    def _on_status(self, msg):
+        status = wire.decode_launch_status(msg)
+        if status["run_id"] != self.run_id or status["role"] != "join":
+            return
+        self.joined[status["launch"]] = status
+        if status["state"] == "failed":
+            self.problems.append(
+                f"{status['launch']} (running {', '.join(status['nodes']) or 'nothing'}) "
+                f"failed: {status['reason']}"
+            )
+        self._changed()
+
+    def publish_status(self, state: str, reason: str = "", nodes: Iterable[str] = ()) -> None:
+        """This launch's part of the run on /cst_ros/launch_status (several hosts)."""
+        self.status_pub.publish(
+            wire.encode_launch_status(
+                self.run_id, self.node.get_fully_qualified_name(), "lead", state, reason, nodes
+            )
+        )
+
+    def watch_graph(self, names: Iterable[str]) -> bool:
+        """A problem if one of ``names`` (nodes on other hosts) has left the ROS graph,
+        which DDS tells when they end or when their participant's lease expires (a frozen
+        process, a host gone: 6 s, ``network.LEASE_SECONDS``); looked at once a second;
+        False while all are there."""
+        gone = self._graph.gone(names)
+        if gone:
+            self.problems.append(
+                f"{', '.join(gone)} left the ROS graph (no DDS announcement for "
+                f"{LEASE_SECONDS} s: frozen, their host unreachable, or ended without a word)"
+            )
+        return bool(gone)
+
+    def wait_final(self, names: Iterable[str], timeout: float) -> list[str]:
+        """Wait until the final counts of ``names`` arrived; the ones still missing."""
+        deadline = time.monotonic() + timeout
+        while True:
+            missing = sorted(set(names) - self.final)
+            if not missing or time.monotonic() > deadline:
+                return missing
+            self.changed.wait(0.05)
+            self.changed.clear()
+
+    def wait_matched(
+        self, nodes: Iterable[str], timeout: float, abort: Callable | None = None
+    ) -> list[str]:
+        """Wait until every publisher of ``nodes`` has matched every subscription of its
+        topic in the graph (the nodes report it on /cst_ros/sent): a volatile writer sends
+        nothing to a reader it has not matched, even if that reader matched the writer.
+        Returns what is still unmatched after ``timeout``."""
+        deadline = time.monotonic() + timeout
+        while True:
+            pending = []
+            for name in nodes:
+                topics = self.matched.get(name)
+                if topics is None:
+                    pending.append(f"{name}: no report yet")
+                    continue
+                for topic, n in topics.items():
+                    need = self.node.count_subscribers(topic)
+                    if n < need:
+                        pending.append(f"{topic} ({name}: {n} of {need})")
+            if not pending or time.monotonic() > deadline:
+                return pending
+            reason = abort() if abort else None
+            if reason:
+                raise LaunchError(reason)
+            self.changed.wait(0.05)  # woken by every report; graph changes are polled
+            self.changed.clear()
+
+    def start_run(self, timeout: float = 30.0, abort: Callable | None = None) -> None:
+        """Call the gated nodes' start services (std_srvs/Trigger); ``abort()`` (a reason
+        or None) is checked while waiting, so a process that dies ends the wait at once."""
+        Trigger = wire.RUN.msg_type  # noqa: N806 - the service class
+
+        def check():
+            reason = abort() if abort else None
+            if reason:
+                raise LaunchError(reason)
+
+        for name in GATE_SERVICES:
+            client = self.node.create_client(Trigger, name)
+            deadline = time.monotonic() + timeout
+            while not client.wait_for_service(timeout_sec=0.25):
+                check()
+                if time.monotonic() > deadline:
+                    raise LaunchError(f"service {name} did not appear within {timeout:g} s")
+            done = threading.Event()
+            self.run_begun = True
+            future = client.call_async(Trigger.Request())
+            future.add_done_callback(lambda _f, ev=done: ev.set())
+            while not done.wait(0.25):
+                check()
+                if time.monotonic() > deadline:
+                    break
+            if not done.is_set() or not future.result().success:
+                raise LaunchError(
+                    f"{name} did not start: "
+                    f"{future.result().message if future.done() else 'no reply'}"
+                )
+
+    def _on_result(self, key, topic, msg):
+        try:
+            result = wire.decode_json_object(msg, "result")
+        except ValueError as exc:
+            self.problems.append(f"{topic}: unreadable result ({exc})")
+        else:
+            if result.get("run_id") != self.run_id:
+                self.problems.append(
+                    f"{topic}: a result of run {result.get('run_id')!r}, not of this run "
+                    f"{self.run_id!r}: another launch shares ROS_DOMAIN_ID "
+                    f"{os.environ.get('ROS_DOMAIN_ID')}"
+                )
+            elif "error" in result:
+                self.problems.append(f"{topic}: the run failed: {result['error']}")
+            else:
+                self.results[key] = result
+        self._changed()
+
+    def _on_drive(self, msg):
+        result = wire.decode_json_object(msg, "drive")
+        if result.get("run_id") != self.run_id:
+            self.problems.append(
+                f"{DRIVE_TOPIC}: a drive of run {result.get('run_id')!r}, not of this run"
+            )
+        elif "error" in result:
+            self.problems.append(f"{DRIVE_TOPIC}: the drive failed: {result['error']}")
+        else:
+            self.drive = result
+        self._changed()
+
+    def _on_diag(self, key, topic, msg):
+        values = wire.decode_diagnostics(msg)
+        if values is not None:
+            if values.get("run_id", self.run_id) != self.run_id:
+                self.problems.append(
+                    f"{topic}: diagnostics of run {values.get('run_id')!r}, "
+                    f"not of this run {self.run_id!r}: another launch shares "
+                    f"ROS_DOMAIN_ID {os.environ.get('ROS_DOMAIN_ID')}"
+                )
+            else:
+                self.diagnostics[key] = values
+        self._changed()
+
+    def close(self, prompt: bool = False) -> None:
+        report_final_and_close(self.background, self.reporter, prompt)
+
+    def context_ok(self) -> bool:
+        return self.background.context.ok()
