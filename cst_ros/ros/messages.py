@@ -5,7 +5,7 @@ This module is the one home of
 * the **topic table** (:data:`TOPICS`): for every topic and service the name the nodes
   use (relative or private, so that namespaces and remaps apply), the type, the QoS and
   which executables publish / subscribe (serve / call). The names as launched follow
-  from it and :data:`cst_ros.launch.GRAPH` (:func:`launched_names`); ``msg_docs/`` is
+  from it and :data:`cst_ros.launch.graph.GRAPH` (:func:`launched_names`); ``msg_docs/`` is
   checked against this table by ``test/test_msg_docs.py``;
 * the **RPC specs** (:class:`Service`): request/response of float batches, served and
   called through :func:`cst_ros.ros.rpc.serve` / :func:`cst_ros.ros.rpc.client`;
@@ -441,7 +441,7 @@ def resolve(name: str, namespace: str, node: str) -> str:
 
 def launched_names(topic: Topic, graph: Iterable[Sequence]) -> list[str]:
     """Names of ``topic`` in a launched graph (rows ``(process, module, namespace, node,
-    params)`` as :data:`cst_ros.launch.GRAPH`), resolved for every publisher (server), or
+    params)`` as :data:`cst_ros.launch.graph.GRAPH`), resolved for every publisher (server), or
     for every subscriber if no node of the graph publishes it (or ``named_by_subscribers``)."""
     graph = list(graph)
     sides = (topic.publishers, topic.subscribers)
