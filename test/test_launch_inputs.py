@@ -70,7 +70,9 @@ CASES = {
     "domain -1": (dict(), [], {"ROS_DOMAIN_ID": "-1"}, ["ROS_DOMAIN_ID=-1", "domain 0, shared"]),
     "samples beyond memory": (
         dict(change=_rbf),
-        ["--samples", "10000000"],
+        # --no-record: the bag's disk check (80 GB at this n) comes first and depends on
+        # the free space of the test machine's disk, not on its memory
+        ["--samples", "10000000", "--no-record"],
         {},
         ["samples=10000000: the three target FVI nodes need at least", "GiB available here"],
     ),
