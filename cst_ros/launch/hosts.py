@@ -20,7 +20,7 @@ from threading import Event
 from cst_ros.core.config import ExperimentConfig
 from cst_ros.launch.errors import LaunchError, one_line
 from cst_ros.launch.graph import start_nodes
-from cst_ros.launch.monitor import GraphWatch, guard, report_final_and_close
+from cst_ros.launch.monitor import GraphWatch, report_final_and_close, subscribe
 from cst_ros.ros import messages as wire
 from cst_ros.ros.supervisor import ProcessEnded, Supervisor
 
@@ -47,13 +47,8 @@ class Joiner:
         self.status_pub = self.node.create_publisher(
             wire.LAUNCH_STATUS.msg_type, wire.LAUNCH_STATUS.name, wire.LAUNCH_STATUS.profile()
         )
-        for topic, callback in (
-            (wire.EXPERIMENT, self._on_experiment),
-            (wire.LAUNCH_STATUS, self._on_status),
-        ):
-            self.node.create_subscription(
-                topic.msg_type, topic.name, guard(topic.name, callback), topic.profile()
-            )
+        subscribe(self.node, wire.EXPERIMENT, self._on_experiment)
+        subscribe(self.node, wire.LAUNCH_STATUS, self._on_status)
 
     def _on_error(self, exc):
         self.problems.append(f"the launch monitor failed: {exc}")

@@ -2,7 +2,7 @@
 
 :class:`Monitor` (the lead's) collects the latched results and diagnostics, publishes
 the run's parameters on /cst_ros/experiment, opens the start gate and sees other hosts'
-launches on /cst_ros/launch_status; :class:`GraphWatch` and :func:`guard` are shared
+launches on /cst_ros/launch_status; :class:`GraphWatch` and :func:`subscribe` are shared
 with the joiner's node (:mod:`cst_ros.launch.hosts`).
 """
 
@@ -12,6 +12,7 @@ import os
 import threading
 import time
 from collections.abc import Callable, Iterable
+from functools import partial
 from typing import TYPE_CHECKING
 
 from cst_ros.launch.errors import LaunchError
@@ -76,18 +77,20 @@ def report_final_and_close(
         background.close()
 
 
-def guard(topic: str, callback: Callable) -> Callable:
-    """``callback`` whose failure names the topic (BackgroundNode logs and reports it)."""
+def subscribe(node: Node, topic: wire.Topic, callback: Callable, name: str | None = None) -> None:
+    """Subscribe ``callback`` to ``topic`` (its type and QoS) under ``name`` (default: its
+    own); a failure of the callback names the topic (BackgroundNode logs and reports it)."""
+    name = name or topic.name
 
     def run(msg):
         try:
             callback(msg)
         except Exception as exc:
             raise MonitorError(
-                f"{topic}: cannot handle a message: {type(exc).__name__}: {exc}"
+                f"{name}: cannot handle a message: {type(exc).__name__}: {exc}"
             ) from exc
 
-    return run
+    node.create_subscription(topic.msg_type, name, run, topic.profile())
 
 
 class Monitor:
@@ -121,38 +124,14 @@ class Monitor:
         self.status_pub = self.node.create_publisher(
             wire.LAUNCH_STATUS.msg_type, wire.LAUNCH_STATUS.name, wire.LAUNCH_STATUS.profile()
         )
-        self.node.create_subscription(
-            wire.LAUNCH_STATUS.msg_type,
-            wire.LAUNCH_STATUS.name,
-            guard(wire.LAUNCH_STATUS.name, self._on_status),
-            wire.LAUNCH_STATUS.profile(),
-        )
-        self.node.create_subscription(
-            wire.SENT.msg_type,
-            wire.SENT.name,
-            guard(wire.SENT.name, self._on_sent),
-            wire.SENT.profile(),
-        )
+        subscribe(self.node, wire.LAUNCH_STATUS, self._on_status)
+        subscribe(self.node, wire.SENT, self._on_sent)
         for key, topic in RESULTS.items():
-            self.node.create_subscription(
-                wire.RESULT.msg_type,
-                topic,
-                guard(topic, lambda m, k=key, t=topic: self._on_result(k, t, m)),
-                wire.RESULT.profile(),
-            )
-        self.node.create_subscription(
-            wire.DRIVE.msg_type,
-            DRIVE_TOPIC,
-            guard(DRIVE_TOPIC, self._on_drive),
-            wire.DRIVE.profile(),
-        )
+            subscribe(self.node, wire.RESULT, partial(self._on_result, key, topic), name=topic)
+        subscribe(self.node, wire.DRIVE, self._on_drive, name=DRIVE_TOPIC)
         for key, topic in DIAGNOSTICS.items():
-            self.node.create_subscription(
-                wire.CHI_DIAGNOSTICS.msg_type,
-                topic,
-                guard(topic, lambda m, k=key, t=topic: self._on_diag(k, t, m)),
-                wire.CHI_DIAGNOSTICS.profile(),
-            )
+            on_diag = partial(self._on_diag, key, topic)
+            subscribe(self.node, wire.CHI_DIAGNOSTICS, on_diag, name=topic)
         self.experiment_json = experiment_json
         self.experiment_pub = self.node.create_publisher(
             wire.EXPERIMENT.msg_type, wire.EXPERIMENT.name, wire.EXPERIMENT.profile()
