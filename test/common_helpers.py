@@ -240,7 +240,7 @@ def small_recorded_run(
     cfg = write_params(workdir / "small.yaml", params)
     env = {k: v for k, v in os.environ.items() if k != "CST_ROS_NETWORK"}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "cst_ros.cli", "launch", cfg, "--name", "rec", "--quiet"]
+        [sys.executable, "-m", "cst_ros.cli", "launch", cfg, "--name", "rec"]  # concise
         + ["--domain-id", str(domain_id), "--json", str(workdir / "result.json")]
         + ["--drive", str(drive)]
         + (["--share-domain"] if flood else []),  # the flooding client is already there
@@ -295,7 +295,7 @@ def kill_run(
     from cst_ros.bag.reader import BagError
 
     name = f"kill_{victim}_{time.strftime('%H%M%S')}"
-    cmd = [sys.executable, "-m", "cst_ros.cli", "launch", experiment, "--name", name]
+    cmd = [sys.executable, "-m", "cst_ros.cli", "launch", experiment, "--name", name, "--verbose"]
     if samples:
         cmd += ["--samples", str(samples)]
     pids, lines, killed_at, named_at = {}, [], None, []

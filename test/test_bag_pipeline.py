@@ -60,6 +60,28 @@ def run_dir(small_recorded_run):
     return d
 
 
+def test_the_launch_shows_its_progress_and_keeps_the_nodes_logs_in_the_run_folder(
+    small_recorded_run,
+):
+    # the shared run is a default (neither --verbose nor --quiet) launch
+    out, d = small_recorded_run["out"], small_recorded_run["dir"]
+    lines = out.splitlines()
+    assert not [ln for ln in lines if "[INFO]" in ln], out[:3000]  # no node's routine line
+    for stage in ("recording to runs/rec/rec.mcap", "started 8 node processes", "the run starts"):
+        assert any(ln.startswith(stage) or stage in ln for ln in lines), (stage, out[:3000])
+    assert any(ln.startswith("chi (Algorithm 2) learned: matched fraction") for ln in lines)
+    assert any(ln.startswith("pi_tr (Algorithm 3) built: accepted fraction") for ln in lines)
+    for arm in ("source", "transfer", "no_transfer", "uniform"):
+        assert any(ln.split()[:3] == [arm, "round", "1:"] for ln in lines), (arm, out[:3000])
+        assert any(ln.split() == [arm, "done"] for ln in lines), (arm, out[:3000])
+    logs = d / "runs" / "rec" / "logs"
+    mapper = (logs / "mapper.log").read_text()
+    assert "[mapper] started pid" in mapper and "[mapper] [INFO]" in mapper
+    assert "chi learned" in mapper and "[mapper] exited with code 0" in mapper
+    every = (logs / "launch.log").read_text()
+    assert "[fvi_transfer] [INFO]" in every and "transfer     round 1:" in every
+
+
 def bag_of(run_dir):
     return str(run_dir / "runs" / "rec" / "rec.mcap")
 

@@ -49,7 +49,7 @@ def test_a_disk_too_small_for_the_bag_is_refused_before_the_start(small_disk):
 def test_a_disk_that_fills_up_during_the_run_ends_it_with_one_line(small_disk):
     disk = small_disk(20)
     proc = subprocess.Popen(
-        CLI + ["mass_spring", "--name", "full", "--json", "runs/full/result.json"],
+        CLI + ["mass_spring", "--name", "full", "--verbose", "--json", "runs/full/result.json"],
         cwd=disk,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,

@@ -29,6 +29,7 @@ def test_ctrl_c_stops_every_node_and_leaves_no_orphans():
             "cst_ros.cli",
             "launch",
             "mass_spring",
+            "--verbose",  # the node lines: started pids, the mapper collecting
             "--no-record",
             "--samples",
             "100000",
@@ -402,7 +403,7 @@ def test_kill_9_of_the_launch_itself_leaves_no_process_and_a_finished_bag(tmp_pa
     with Supervisor(output=out) as sup:
         launch = sup.start(
             "launch",
-            CLI + ["launch", "mass_spring", "--samples", "200", "--name", "k"],
+            CLI + ["launch", "mass_spring", "--samples", "200", "--name", "k", "--verbose"],
             cwd=tmp_path,
         )
         assert out.wait_text(lambda t: "outer iteration 1:" in t, timeout=120), out.text()[-3000:]
@@ -513,8 +514,9 @@ def test_a_frozen_host_is_named_by_the_lead_within_10_s(tmp_path):
                 + ["--domain-id", domain],
                 cwd=tmp_path,
             )  # fmt: skip
-            # the run is under way: the lead's source FVI works (the joiner's nodes are up)
-            assert out.wait_line("lead", "outer iteration 1:", timeout=90), out.text()[-3000:]
+            # the run is under way: the lead's source FVI works (the joiner's nodes are up);
+            # the launch's own progress line of its first round
+            assert out.wait_line("lead", "source       round 1:", timeout=90), out.text()[-3000:]
             frozen = _family_tree(joiner.pid)
             for pid in frozen:
                 os.kill(pid, signal.SIGSTOP)

@@ -113,7 +113,8 @@ ERROR = re.compile(r"^cst-ros launch: error: (.+)$")
 
 
 def launch(experiment, *args):
-    return [sys.executable, "-m", "cst_ros.cli", "launch", experiment, *args]
+    # --verbose: the tests read the nodes' lines (started pids, errors) of every host
+    return [sys.executable, "-m", "cst_ros.cli", "launch", experiment, "--verbose", *args]
 
 
 def numbers(run_json):

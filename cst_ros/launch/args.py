@@ -91,7 +91,17 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         action="store_true",
         help="after the run, draw the bag's pictures next to it (`cst-ros bag plot`)",
     )
-    p.add_argument("--quiet", action="store_true", help="do not echo the nodes' log lines")
+    shown = p.add_mutually_exclusive_group()
+    shown.add_argument(
+        "--verbose",
+        action="store_true",
+        help="echo every line of every node (by default: the launch's progress, one line "
+        "per stage and per Algorithm 4 round, and the nodes' warnings and errors; their "
+        "full logs are in runs/<name>/logs/ either way)",
+    )
+    shown.add_argument(
+        "--quiet", action="store_true", help="echo no line of the nodes, not even errors"
+    )
     hosts = p.add_argument_group(
         "several hosts",
         "one `cst-ros launch` per host, all with the same experiment, --domain-id and "

@@ -3,7 +3,7 @@
 `cst-ros launch`, the ros2 launch file (launch/cst_ros.launch.py), the benches and the
 bag tools read it. Importing it needs only the standard library: the ros2 launch file
 imports it in ros2cli's own Python. The launched names of the graph's topics
-(``RESULTS``, ``DIAGNOSTICS``, ``DRIVE_TOPIC``) come from the wire table
+(``RESULTS``, ``PROGRESS``, ``DIAGNOSTICS``, ``DRIVE_TOPIC``) come from the wire table
 (:mod:`cst_ros.ros.messages`, which imports rclpy) and are computed on first use.
 """
 
@@ -127,6 +127,12 @@ def _launched_topics() -> dict:
             for _, module, ns, name, params in GRAPH
             if module == "fvi_node"
         },
+        # mode -> the FVI node's per-round progress topic (the launch's progress lines)
+        "PROGRESS": {
+            params["mode"]: wire.resolve(wire.PROGRESS.name, ns, name)
+            for _, module, ns, name, params in GRAPH
+            if module == "fvi_node"
+        },
         "DIAGNOSTICS": {
             "chi": wire.launched_names(wire.CHI_DIAGNOSTICS, GRAPH)[0],
             "pi_tr": wire.launched_names(wire.PI_TR_DIAGNOSTICS, GRAPH)[0],
@@ -136,9 +142,9 @@ def _launched_topics() -> dict:
 
 
 def __getattr__(name: str) -> object:
-    # PEP 562: RESULTS, DIAGNOSTICS and DRIVE_TOPIC are built from the wire table (rclpy)
+    # PEP 562: RESULTS, PROGRESS, DIAGNOSTICS and DRIVE_TOPIC are built from the wire table (rclpy)
     # on first use, so that GRAPH alone costs no rclpy import
-    if name in ("RESULTS", "DIAGNOSTICS", "DRIVE_TOPIC"):
+    if name in ("RESULTS", "PROGRESS", "DIAGNOSTICS", "DRIVE_TOPIC"):
         globals().update(_launched_topics())
         return globals()[name]
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -4,6 +4,7 @@ nodes, open the start gate, wait for the results (and the drive), and stop in or
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -24,6 +25,7 @@ def start_graph(
     bag: str,
     run_id: str,
     holder: list,
+    say: Callable[[str], None] = print,
 ) -> Monitor:
     """Start the recorder (if ``record``), the monitor and every node of the run of
     ``config`` (the experiment file with --samples/--seed); the monitor goes into
@@ -41,6 +43,7 @@ def start_graph(
             ],
         )
         sup.wait_for_graph(nodes=["/bag_recorder"], timeout=30)
+        say(f"recording to {os.path.relpath(bag)}")
     reporters = ["/_cst_launch_monitor"] + [
         node_name(ns, node) for _, _, ns, node, _ in args.graph
     ]
@@ -48,7 +51,7 @@ def start_graph(
     experiment = wire.encode_experiment(
         args.params_file, config.to_parameters(), run_id, reporters
     )
-    monitor = Monitor(experiment, run_id, notify=sup.notify)
+    monitor = Monitor(experiment, run_id, notify=sup.notify, say=say)
     holder.append(monitor)
 
     def monitor_problem():
@@ -67,6 +70,8 @@ def start_graph(
     if args.distributed:
         monitor.publish_status("running", nodes=args.nodes)
     start_nodes(sup, args, config.samples, config.seed, run_id, gated)
+    here = [p for p, *_ in args.graph if p in args.nodes]
+    say(f"started {len(here)} node processes: {', '.join(here)}")
     if not gated:
         return monitor
     everyone = reporters[1:]
@@ -100,6 +105,7 @@ def start_graph(
             + (" from the bag" if record else ""),
             file=sys.stderr,
         )
+    say("every node is up and matched: the run starts")
     started_ns = time.time_ns()
     monitor.start_run(abort=abort)
     monitor.publish_gate(started_ns)

@@ -12,6 +12,7 @@ import uuid
 
 from cst_ros.launch import report
 from cst_ros.launch.args import parse_args
+from cst_ros.launch.console import RunLog
 from cst_ros.launch.errors import LaunchError, one_line
 from cst_ros.launch.hosts import join
 from cst_ros.launch.inputs import check_domain, check_inputs
@@ -49,7 +50,6 @@ def _main(argv: list[str] | None) -> int:
     except LaunchError as exc:
         print(f"cst-ros launch: error: {exc}", file=sys.stderr)
         return 1
-    n, seed = config.samples, config.seed
     env_domain = os.environ.get("ROS_DOMAIN_ID")
     if args.distributed and args.domain_id is None and not env_domain:
         print(
@@ -63,16 +63,28 @@ def _main(argv: list[str] | None) -> int:
     if problem:
         print(f"cst-ros launch: error: {problem}", file=sys.stderr)
         return 1
-    out = open(os.devnull, "w") if args.quiet else sys.stdout
-    sup = Supervisor(
-        domain_id=args.domain_id,
-        output=out,
-        env=network_env(args.network),
-        discovery_range=None,  # network_env's
-    )
     record = not args.no_record
     name = args.name or time.strftime(
         f"{os.path.splitext(os.path.basename(args.experiment))[0]}_%Y_%m_%d-%H_%M_%S"
+    )
+    log = RunLog(
+        os.path.abspath(os.path.join("runs", name, "logs")),
+        verbose=args.verbose,
+        console=open(os.devnull, "w") if args.quiet else sys.stdout,
+    )
+    try:
+        return _run(args, config, log, record, name)
+    finally:
+        log.close()
+
+
+def _run(args, config, log, record, name) -> int:
+    n, seed = config.samples, config.seed
+    sup = Supervisor(
+        domain_id=args.domain_id,
+        output=log,
+        env=network_env(args.network),
+        discovery_range=None,  # network_env's
     )
     bag = os.path.abspath(os.path.join("runs", name, f"{name}.mcap"))
     run_id = f"run-{uuid.uuid4().hex[:12]}"  # "run-": a YAML string whatever the digits
@@ -113,7 +125,7 @@ def _main(argv: list[str] | None) -> int:
     with stop_on_signals(on_signal) as stop:
         try:
             try:
-                monitor = start_graph(args, config, sup, record, bag, run_id, holder)
+                monitor = start_graph(args, config, sup, record, bag, run_id, holder, log.say)
             except KeyboardInterrupt:
                 raise
             except Exception as exc:  # noqa: BLE001 - a node died, a start failed: one line

@@ -21,6 +21,7 @@ from cst_ros.launch.graph import (
     DRIVE_TOPIC,
     GATED,
     GRAPH,
+    PROGRESS,
     RECORDER,
     RESULTS,
     node_name,
@@ -101,12 +102,19 @@ class Monitor:
     ends the launch at once, instead of a result that never arrives; ``notify`` (the
     supervisor's) is called on every change so that the launch's wait wakes up."""
 
-    def __init__(self, experiment_json: str, run_id: str, notify: Callable | None = None):
+    def __init__(
+        self,
+        experiment_json: str,
+        run_id: str,
+        notify: Callable | None = None,
+        say: Callable[[str], None] | None = None,
+    ):
         from cst_ros.ros.background import BackgroundNode
         from cst_ros.ros.sent import SentReporter
 
         self.run_id = run_id
         self.notify = notify
+        self.say = say or (lambda _text: None)  # the launch's progress lines
         self.background = BackgroundNode("_cst_launch_monitor", on_error=self._on_error)
         self.node = self.background.node
         self.results, self.diagnostics = {}, {}
@@ -128,6 +136,8 @@ class Monitor:
         subscribe(self.node, wire.SENT, self._on_sent)
         for key, topic in RESULTS.items():
             subscribe(self.node, wire.RESULT, partial(self._on_result, key, topic), name=topic)
+        for mode, topic in PROGRESS.items():
+            subscribe(self.node, wire.PROGRESS, partial(self._on_progress, mode), name=topic)
         subscribe(self.node, wire.DRIVE, self._on_drive, name=DRIVE_TOPIC)
         for key, topic in DIAGNOSTICS.items():
             on_diag = partial(self._on_diag, key, topic)
@@ -304,7 +314,21 @@ class Monitor:
                 self.problems.append(f"{topic}: the run failed: {result['error']}")
             else:
                 self.results[key] = result
+                self.say(f"  {key:<12} done")
         self._changed()
+
+    def _on_progress(self, mode, msg):
+        # one line per Algorithm 4 round of each arm; a malformed one is not the run's
+        # problem (the node's own record of it is in the bag), so it is only skipped
+        try:
+            p = wire.decode_json_object(msg, "progress")
+            line = (
+                f"  {mode:<12} round {int(p['outer'])}: {int(p['backups'])} backups, "
+                f"max|dPsi| {float(p['delta']):.3g}, {float(p['seconds']):.1f} s"
+            )
+        except (ValueError, KeyError, TypeError):
+            return
+        self.say(line)
 
     def _on_drive(self, msg):
         result = wire.decode_json_object(msg, "drive")
@@ -328,7 +352,10 @@ class Monitor:
                     f"ROS_DOMAIN_ID {os.environ.get('ROS_DOMAIN_ID')}"
                 )
             else:
+                first = key not in self.diagnostics
                 self.diagnostics[key] = values
+                if first:
+                    self.say(_stage_line(key, values))
         self._changed()
 
     def close(self, prompt: bool = False) -> None:
@@ -336,3 +363,10 @@ class Monitor:
 
     def context_ok(self) -> bool:
         return self.background.context.ok()
+
+
+def _stage_line(key: str, values: dict) -> str:
+    """The progress line of the mapper's (chi) or the transfer node's (pi_tr) diagnostics."""
+    if key == "chi":
+        return f"chi (Algorithm 2) learned: matched fraction {values.get('matched_fraction', '-')}"
+    return f"pi_tr (Algorithm 3) built: accepted fraction {values.get('accepted_fraction', '-')}"

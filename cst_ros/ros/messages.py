@@ -328,7 +328,7 @@ DIAGNOSTICS = Topic(
     "topic_diagnostics.md",
 )  # fmt: skip
 PSI = Topic("~/psi", F64, "latched(1)", (FVI,), (TRANSFER, CONTROLLER), "topic_fvi_psi.md")
-PROGRESS = Topic("~/progress", STRING, "latched(100)", (FVI,), (), "topic_fvi_progress.md")
+PROGRESS = Topic("~/progress", STRING, "latched(100)", (FVI,), (LAUNCH,), "topic_fvi_progress.md")
 RESULT = Topic(
     "~/result", STRING, "latched(1)", (FVI,), (LAUNCH, CONTROLLER), "topic_fvi_result.md"
 )
