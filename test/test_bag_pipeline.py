@@ -67,8 +67,8 @@ def test_the_launch_shows_its_progress_and_keeps_the_nodes_logs_in_the_run_folde
     out, d = small_recorded_run["out"], small_recorded_run["dir"]
     lines = out.splitlines()
     assert not [ln for ln in lines if "[INFO]" in ln], out[:3000]  # no node's routine line
-    for stage in ("recording to runs/rec/rec.mcap", "started 8 node processes", "the run starts"):
-        assert any(ln.startswith(stage) or stage in ln for ln in lines), (stage, out[:3000])
+    for stage in ("recording to runs/rec/rec.mcap", "started 9 node processes", "the run starts"):
+        assert any(stage in ln for ln in lines), (stage, out[:3000])  # 9: with the controller
     assert any(ln.startswith("chi (Algorithm 2) learned: matched fraction") for ln in lines)
     assert any(ln.startswith("pi_tr (Algorithm 3) built: accepted fraction") for ln in lines)
     for arm in ("source", "transfer", "no_transfer", "uniform"):
