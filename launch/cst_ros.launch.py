@@ -23,6 +23,7 @@ from launch_ros.actions import Node
 from launch_ros.parameter_descriptions import ParameterValue
 
 from cst_ros.launch import CONTROLLER, GRAPH
+from cst_ros.ros.shutdown import SIGINT_GRACE_S
 from launch import LaunchDescription
 
 
@@ -78,6 +79,8 @@ def _graph(context):
                 | ({"drive_seconds": drive_seconds} if module == "controller_node" else {}),
             ],
             output="screen",
+            # a node's whole stop is bounded to fit in it (cst_ros.ros.shutdown)
+            sigterm_timeout=str(SIGINT_GRACE_S),
         )
         for _, module, ns, name, extra in graph
     ]

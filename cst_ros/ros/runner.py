@@ -35,15 +35,16 @@ from rclpy.signals import SignalHandlerOptions
 
 from cst_ros.ros import sent
 from cst_ros.ros.early_signals import stop_on_signals
+from cst_ros.ros.shutdown import (
+    FINAL_ACK_S,
+    HARD_LIMIT_S,
+    PROMPT_ACK_S,
+    SPIN_PERIOD_S,
+    WATCHDOG_S,
+)
 
 #: Set by :class:`cst_ros.ros.supervisor.Supervisor` in each process's environment.
 SUPERVISOR_PID_ENV = "CST_ROS_SUPERVISOR_PID"
-_SPIN_PERIOD_S = 0.2
-# the whole ordered shutdown, final acknowledgements (sent.FINAL_ACK_TIMEOUT) included
-_SHUTDOWN_LIMIT_S = 4.4
-# the same bound for a shutdown stuck in C with the GIL held (see _shutdown): + the spin
-# period before the shutdown starts, still under `ros2 launch`'s SIGINT grace (5 s)
-_HARD_LIMIT_S = 4.6
 
 
 def _exit_with_supervisor() -> None:
@@ -109,8 +110,9 @@ def run_node(
     Notes
     -----
     SIGINT and SIGTERM both stop the node in order; the final ``/cst_ros/sent`` counts
-    wait up to ``sent.FINAL_ACK_TIMEOUT`` (3.5 s) for the subscribers' acknowledgements
-    after SIGINT, up to ``sent.PROMPT_ACK_TIMEOUT`` (0.5 s) after SIGTERM.
+    wait up to ``shutdown.FINAL_ACK_S`` (3.5 s) for the subscribers' acknowledgements
+    after SIGINT, up to ``shutdown.PROMPT_ACK_S`` (0.5 s) after SIGTERM; the whole stop
+    stays under the SIGINT grace of whoever stopped the node (:mod:`cst_ros.ros.shutdown`).
 
     Returns
     -------
@@ -177,7 +179,7 @@ def _run(
             else SingleThreadedExecutor()
         )
         executor.add_node(node)
-        spin_until_stopped(executor, stop, _SPIN_PERIOD_S)
+        spin_until_stopped(executor, stop, SPIN_PERIOD_S)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass  # a signal arrived outside spin() or rclpy re-raised it: a stop, not an error
     finally:
@@ -239,8 +241,8 @@ def _shutdown(node, executor, reporter, prompt=False) -> None:
     rpc.begin_shutdown()
     threading.excepthook = _quiet_excepthook
     # a stop that hangs (seen once in a real `ros2 launch`: a node still there 15 s after
-    # SIGINT, then SIGKILLed) must not outlive the supervisor's SIGINT grace (5 s)
-    watchdog = threading.Timer(_SHUTDOWN_LIMIT_S, _leave_stuck_shutdown)
+    # SIGINT, then SIGKILLed) must not outlive the SIGINT grace (shutdown.SIGINT_GRACE_S)
+    watchdog = threading.Timer(WATCHDOG_S, _leave_stuck_shutdown)
     watchdog.daemon = True
     watchdog.start()
     # That timer needs the GIL, and the hang that was seen holds it: destroying the last
@@ -250,10 +252,10 @@ def _shutdown(node, executor, reporter, prompt=False) -> None:
     # is starved: measured 100 % CPU in destroy_node (rcl_node_fini -> destroy_participant)
     # until SIGKILL, 1 in ~60 stops of the graph. faulthandler's timer is a C thread: it
     # prints every thread's stack and leaves with exit code 1.
-    hard_limit = _arm_hard_limit(_HARD_LIMIT_S)
+    hard_limit = _arm_hard_limit(HARD_LIMIT_S)
     if reporter is not None and rclpy.ok():
         try:
-            reporter.final(sent.PROMPT_ACK_TIMEOUT if prompt else sent.FINAL_ACK_TIMEOUT)
+            reporter.final(PROMPT_ACK_S if prompt else FINAL_ACK_S)
         except Exception as exc:  # noqa: BLE001 - the counts are a report, not the job
             print(
                 f"could not publish the final sent counts: {_one_line(exc)}",
@@ -284,7 +286,7 @@ def _arm_hard_limit(seconds: float) -> bool:
 
 def _leave_stuck_shutdown() -> None:
     print(
-        f"shutdown did not finish within {_SHUTDOWN_LIMIT_S:g} s; leaving now",
+        f"shutdown did not finish within {WATCHDOG_S:g} s; leaving now",
         file=sys.stderr,
         flush=True,
     )

@@ -31,6 +31,8 @@ import time
 import weakref
 from typing import Any
 
+from cst_ros.ros.shutdown import FINAL_ACK_S, PROMPT_ACK_S
+
 SENT_TOPIC = "/cst_ros/sent"  # the table entry is cst_ros.ros.messages.SENT
 _NOT_COUNTED = frozenset({SENT_TOPIC, "/rosout", "/parameter_events"})
 
@@ -110,11 +112,8 @@ def matched() -> dict[str, int]:
     return out
 
 
-# > Fast DDS's default heartbeat period (3 s), < the supervisor's SIGINT grace (5 s)
-FINAL_ACK_TIMEOUT = 3.5
-# after SIGTERM (a prompt stop: a process of the run died, so one reader may never ack):
-# enough for what is queued to leave over shared memory, not for a repair round
-PROMPT_ACK_TIMEOUT = 0.5
+# cst_ros.launch's monitor reads the timeouts here (the one home is cst_ros.ros.shutdown)
+FINAL_ACK_TIMEOUT, PROMPT_ACK_TIMEOUT = FINAL_ACK_S, PROMPT_ACK_S
 
 
 class SentReporter:
@@ -160,7 +159,7 @@ class SentReporter:
         self._last = now
         self._pub.publish(self.message())
 
-    def final(self, timeout: float = FINAL_ACK_TIMEOUT) -> bool:
+    def final(self, timeout: float = FINAL_ACK_S) -> bool:
         """Publish the final counts and wait until every subscriber (the recorder) has
         acknowledged them and everything else this process's publishers sent; False if
         that took longer than ``timeout`` seconds in all (a dead reader never acks).

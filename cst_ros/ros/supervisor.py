@@ -34,6 +34,8 @@ import uuid
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import TextIO
 
+from cst_ros.ros.shutdown import SIGINT_GRACE_S
+
 # ROS 2 documents 0..101 as safe on every OS (higher ids collide with the
 # ephemeral port range on some); 0 is everybody's default, so skip it.
 DOMAIN_ID_RANGE = (1, 101)
@@ -375,7 +377,8 @@ class Supervisor:
     output : text stream, optional
         Where prefixed lines go (default ``sys.stdout``).
     sigint_timeout, sigterm_timeout : float
-        Seconds to wait after SIGINT, then after SIGTERM, before escalating.
+        Seconds to wait after SIGINT, then after SIGTERM, before escalating (the SIGINT
+        grace bounds a node's whole stop: :mod:`cst_ros.ros.shutdown`).
 
     Examples
     --------
@@ -394,7 +397,7 @@ class Supervisor:
         discovery_range: str | None = DEFAULT_DISCOVERY_RANGE,
         env: Mapping[str, str] | None = None,
         output: TextIO | None = None,
-        sigint_timeout: float = 5.0,
+        sigint_timeout: float = SIGINT_GRACE_S,
         sigterm_timeout: float = 3.0,
     ):
         self.env = ros_env(env, domain_id=domain_id, discovery_range=discovery_range)
