@@ -331,45 +331,25 @@ class _Monitor:
         self.final = set()  # node names whose final counts of this run arrived
         self._graph = _GraphWatch(self.node)
         self.joined = {}  # launches that joined from other hosts: name -> last status
-        self.status_pub = self.node.create_publisher(
-            wire.LAUNCH_STATUS.msg_type, wire.LAUNCH_STATUS.name, wire.LAUNCH_STATUS.profile()
-        )
-        self.node.create_subscription(
-            wire.LAUNCH_STATUS.msg_type,
-            wire.LAUNCH_STATUS.name,
-            self._guarded(wire.LAUNCH_STATUS.name, self._on_status),
-            wire.LAUNCH_STATUS.profile(),
-        )
-        self.node.create_subscription(
-            wire.SENT.msg_type,
-            wire.SENT.name,
-            self._guarded(wire.SENT.name, self._on_sent),
-            wire.SENT.profile(),
-        )
-        for key, topic in RESULTS.items():
-            self.node.create_subscription(
-                wire.RESULT.msg_type,
-                topic,
-                self._guarded(topic, lambda m, k=key, t=topic: self._on_result(k, t, m)),
-                wire.RESULT.profile(),
-            )
-        self.node.create_subscription(
-            wire.DRIVE.msg_type,
-            DRIVE_TOPIC,
-            self._guarded(DRIVE_TOPIC, self._on_drive),
-            wire.DRIVE.profile(),
-        )
-        for key, topic in DIAGNOSTICS.items():
-            self.node.create_subscription(
-                wire.CHI_DIAGNOSTICS.msg_type,
-                topic,
-                self._guarded(topic, lambda m, k=key, t=topic: self._on_diag(k, t, m)),
-                wire.CHI_DIAGNOSTICS.profile(),
-            )
+        self.status_pub = self.node.publish_on(wire.LAUNCH_STATUS)
+        # a message the monitor cannot handle ends the launch (_guarded), not a log line
+        inputs = [
+            (wire.LAUNCH_STATUS, self._on_status, wire.LAUNCH_STATUS.name),
+            (wire.SENT, self._on_sent, wire.SENT.name),
+            (wire.DRIVE, self._on_drive, DRIVE_TOPIC),
+        ]
+        inputs += [
+            (wire.RESULT, lambda m, k=key, t=topic: self._on_result(k, t, m), topic)
+            for key, topic in RESULTS.items()
+        ]
+        inputs += [
+            (wire.CHI_DIAGNOSTICS, lambda m, k=key, t=topic: self._on_diag(k, t, m), topic)
+            for key, topic in DIAGNOSTICS.items()
+        ]
+        for entry, callback, topic in inputs:
+            self.node.subscribe(entry, self._guarded(topic, callback), topic, guarded=False)
         self.experiment_json = experiment_json
-        self.experiment_pub = self.node.create_publisher(
-            wire.EXPERIMENT.msg_type, wire.EXPERIMENT.name, wire.EXPERIMENT.profile()
-        )
+        self.experiment_pub = self.node.publish_on(wire.EXPERIMENT)
         self.experiment_pub.publish(wire.EXPERIMENT.msg_type(data=experiment_json))
 
     def _guarded(self, topic, callback):
@@ -593,16 +573,12 @@ class _Joiner:
         self.background = BackgroundNode(f"_cst_launch_join_{suffix}", on_error=self._on_error)
         self.node = self.background.node
         self._graph = _GraphWatch(self.node)
-        self.status_pub = self.node.create_publisher(
-            wire.LAUNCH_STATUS.msg_type, wire.LAUNCH_STATUS.name, wire.LAUNCH_STATUS.profile()
-        )
+        self.status_pub = self.node.publish_on(wire.LAUNCH_STATUS)
         for topic, callback in (
             (wire.EXPERIMENT, self._on_experiment),
             (wire.LAUNCH_STATUS, self._on_status),
         ):
-            self.node.create_subscription(
-                topic.msg_type, topic.name, _guard(topic.name, callback), topic.profile()
-            )
+            self.node.subscribe(topic, _guard(topic.name, callback), guarded=False)
 
     def _on_error(self, exc):
         self.problems.append(f"the launch monitor failed: {exc}")

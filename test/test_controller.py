@@ -24,12 +24,12 @@ from std_msgs.msg import Float64MultiArray, String  # noqa: E402
 from cst_ros.core.config import ExperimentConfig, config_path  # noqa: E402
 from cst_ros.core.tasks import make_system  # noqa: E402
 from cst_ros.launch import node_command  # noqa: E402
+from cst_ros.ros.arrays import joint_state_msg  # noqa: E402
 from cst_ros.ros.background import BackgroundNode  # noqa: E402
 from cst_ros.ros.messages import (  # noqa: E402
     COMMANDS,
     JOINT_STATES,
     PI_TR,
-    encode_joint_state,
     encode_json,
     encode_psi,
     latched_qos,
@@ -68,7 +68,7 @@ class Plant:
         stamp = rclpy.time.Time(seconds=1000 + self.t * 0.2).to_msg()
         x = list(x)
         self.js.publish(
-            encode_joint_state(["mass1", "mass2"], [x[0], x[2]], [x[1], x[3]], [0.0, 0.0], stamp)
+            joint_state_msg(["mass1", "mass2"], [x[0], x[2]], [x[1], x[3]], [0.0, 0.0], stamp)
         )
 
     def wait_commands(self, n, timeout=20.0):

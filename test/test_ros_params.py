@@ -16,8 +16,9 @@ from cst_ros.ros.params import load_param_file
 try:
     import rclpy
     from rclpy.context import Context
-    from rclpy.node import Node
     from rclpy.parameter import Parameter
+
+    from cst_ros.ros.node import CstNode
 
     _NO_RCLPY = None
 except ImportError as exc:  # pragma: no cover - depends on the machine
@@ -218,7 +219,7 @@ def make_node():
     def make(cli_args=()):
         context = Context()
         rclpy.init(args=[], context=context)
-        node = Node(
+        node = CstNode(
             "params_test",
             context=context,
             cli_args=["--ros-args", *cli_args] if cli_args else None,

@@ -134,6 +134,33 @@ def test_no_module_uses_another_modules_private_names():
     assert not wrong, "\n".join(wrong)
 
 
+def test_ros_and_bag_have_no_import_cycle():
+    """Imports inside functions count: a cycle there is a cycle all the same (the wire
+    table and the sent counts were one, cst_ros.ros.messages <-> cst_ros.ros.sent)."""
+    modules = {
+        ".".join(p.relative_to(ROOT).with_suffix("").parts): p
+        for p in package_modules()
+        if layer_of(".".join(p.relative_to(ROOT).with_suffix("").parts)) in ("ros", "bag")
+    }
+    graph = {}
+    for module, path in modules.items():
+        deps = set()
+        for name, names, _ in imports(path):
+            for target in (name, *(f"{name}.{n}" for n in names)):
+                if target in modules and target != module:
+                    deps.add(target)
+        graph[module] = deps
+
+    def reaches(start, goal, seen):
+        for nxt in graph[start]:
+            if nxt == goal or (nxt not in seen and not seen.add(nxt) and reaches(nxt, goal, seen)):
+                return True
+        return False
+
+    cycles = sorted(m for m in graph if reaches(m, m, set()))
+    assert not cycles, f"modules on an import cycle: {cycles}"
+
+
 def test_every_public_function_has_type_hints():
     missing = [m for path in package_modules() for m in missing_hints(path)]
     assert not missing, "\n".join(missing)

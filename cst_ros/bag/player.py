@@ -30,9 +30,9 @@ from typing import Any
 
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
-from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+from cst_ros.ros.node import CstNode
 from cst_ros.ros.runner import ros_session, spin_until_stopped
 
 from .reader import SERVICE_EVENT_SUFFIX, BagError, RawMessage, bag_info, iter_raw
@@ -90,7 +90,7 @@ def schedule(
         yield start + (message.log_time - first) / 1e9 / rate, message
 
 
-class BagPlayer(Node):
+class BagPlayer(CstNode):
     """Publish the messages of a bag with their recorded timing.
 
     Parameters
@@ -155,7 +155,7 @@ class BagPlayer(Node):
                 )
                 continue
             qos = playback_qos(topic["offered_qos_profiles"])
-            self._pubs[name] = self.create_publisher(cls, name, qos)
+            self._pubs[name] = self.counted_publisher(cls, name, qos)
             self.get_logger().info(
                 f"Publishing {name} [{topic['type']}] ({qos.reliability.name.lower()}, "
                 f"{qos.durability.name.lower()}, depth {qos.depth})"

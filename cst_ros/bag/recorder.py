@@ -47,10 +47,10 @@ from typing import Any
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.event_handler import SubscriptionEventCallbacks, UnsupportedEventTypeError
 from rclpy.executors import Executor, SingleThreadedExecutor
-from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+from cst_ros.ros.node import CstNode
 from cst_ros.ros.runner import ros_session, spin_until_stopped
 
 from .counts import RECORDER_METADATA
@@ -122,7 +122,7 @@ def _compatible(sub: QoSProfile, pub: QoSProfile) -> bool:
     )
 
 
-class BagRecorder(Node):
+class BagRecorder(CstNode):
     """Record all (selected) topics of the graph to an MCAP bag.
 
     Parameters
@@ -133,7 +133,7 @@ class BagRecorder(Node):
         typed overrides, so a regex is never re-parsed as YAML the way a
         ``-p name:=value`` argument is.
     **node_kwargs
-        Passed to :class:`rclpy.node.Node`.
+        Passed to :class:`cst_ros.ros.node.CstNode`.
     """
 
     def __init__(self, params: dict[str, Any] | None = None, **node_kwargs: Any):

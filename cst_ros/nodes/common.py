@@ -8,9 +8,7 @@ for the same seed and parameters.
 """
 
 import dataclasses
-import json
-import traceback
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -38,7 +36,6 @@ from cst_ros.core.tasks import is_module_kind, make_system
 from cst_ros.ros import messages
 from cst_ros.ros.arrays import MAX_COLS, MAX_ROWS
 from cst_ros.ros.params import declare_section
-from cst_ros.ros.throttle import ThrottledLog
 
 # Topic names, types and QoS are in cst_ros.ros.messages (the wire protocol).
 RPC_TIMEOUT = 30.0  # s; a batch of 10^5 model steps stays far below it
@@ -171,55 +168,6 @@ def declare_allowed_kinds(node: Node) -> tuple[str, ...]:
     return tuple(k for k in kinds if is_module_kind(k))
 
 
-def introspect(node: Node, service: Any) -> Any:
-    """Publish the service's requests and responses on <service>/_service_event, so a bag
-    records service traffic too (rcl service introspection, Jazzy)."""
-    from rclpy.service_introspection import ServiceIntrospectionState
-
-    service.configure_introspection(
-        node.get_clock(),
-        messages.SERVICE_EVENT.profile(),
-        ServiceIntrospectionState.CONTENTS,
-    )
-    return service
-
-
-class Diagnostics:
-    """One diagnostic status, latched on ``topic`` (a :mod:`cst_ros.ros.messages` Topic)
-    and also sent on /diagnostics."""
-
-    def __init__(self, node: Node, topic: messages.Topic, name: str):
-        self.node, self.name = node, name
-        self.latched = node.create_publisher(topic.msg_type, topic.name, topic.profile())
-        self.aggregate = node.create_publisher(
-            messages.DIAGNOSTICS.msg_type,
-            messages.DIAGNOSTICS.name,
-            messages.DIAGNOSTICS.profile(),
-        )
-
-    def publish(self, message: str, values: Mapping[str, Any]) -> None:
-        """An OK status with ``values`` (dict) as key/value strings."""
-        if self.node.has_parameter("run_id"):
-            values = {**values, "run_id": self.node.get_parameter("run_id").value}
-        arr = messages.encode_diagnostics(
-            self.name, message, values, stamp=self.node.get_clock().now().to_msg()
-        )
-        self.latched.publish(arr)
-        self.aggregate.publish(arr)
-
-
-def trigger_reply(node: Node, what: str, action: Callable[[], dict], resp: Any) -> Any:
-    """Fill a std_srvs/Trigger response from ``action()`` (a dict, sent as JSON); a failure
-    is a reply with the reason and a log line, never a crash of the node."""
-    try:
-        resp.message = json.dumps(action())
-        resp.success = True
-    except Exception as exc:  # noqa: BLE001 - any failure becomes the reply's reason
-        node.get_logger().warning(f"{what}: {exc}")
-        resp.success, resp.message = False, str(exc)
-    return resp
-
-
 def make_setup(
     config: ExperimentConfig,
     source: System | None = None,
@@ -257,8 +205,8 @@ def make_setup(
 
 # -- what a node receives ----------------------------------------------------------------
 # A callback validates the whole message (the decoders of cst_ros.ros.messages) before it
-# touches state; what fails is logged (throttled per topic) and the node keeps its last
-# good state.
+# touches state; what fails is logged (throttled per topic, CstNode.guarded) and the node
+# keeps its last good state.
 MAX_EARLY_BATCHES = 1000  # batches held while their task description is missing
 # Rows held beyond 2 n while waiting for a gap to close: stray publishers cannot grow a
 # node's memory without bound.
@@ -320,32 +268,6 @@ class TransitionBuffer:
     def progress(self) -> str:
         """``"<role> <count>/<need>"`` for log lines."""
         return f"{self.role} {self.count}/{self.need}"
-
-
-def guarded(node: Node, what: str, callback: Callable[[Any], None]) -> Callable[[Any], None]:
-    """``callback(msg)`` behind the node's last line of defence.
-
-    Callbacks validate explicitly and raise ``ValueError`` with a reason; that becomes
-    one log line per ``what`` and period (cst_ros.ros.throttle). Any other exception is
-    a bug, logged with its traceback the same way: the executor would otherwise stop the
-    node (run_node lets callback exceptions propagate).
-    """
-    log = getattr(node, "_cst_input_log", None)
-    if log is None:
-        log = node._cst_input_log = ThrottledLog(node.get_logger())
-
-    def cb(msg):
-        try:
-            callback(msg)
-        except ValueError as exc:
-            log.error(what, f"{what}: rejected: {exc}")
-        except Exception:  # noqa: BLE001 - last line of defence, see the docstring
-            log.error(
-                what + "#bug",
-                f"{what}: unexpected error, message ignored:\n{traceback.format_exc().rstrip()}",
-            )
-
-    return cb
 
 
 class RemoteSystem(System):

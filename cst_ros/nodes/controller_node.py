@@ -30,7 +30,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from rclpy.executors import ExternalShutdownException, ShutdownException, SingleThreadedExecutor
-from rclpy.node import Node
 
 from cst_ros.core.closed_loop import (
     Candidate,
@@ -46,12 +45,7 @@ from cst_ros.core.experiment import transferred_policy
 from cst_ros.core.features import Features
 from cst_ros.core.policies import GreedyPolicy
 from cst_ros.core.tasks import make_system
-from cst_ros.nodes.common import (
-    TASK_CONFIGS,
-    Diagnostics,
-    declare_experiment,
-    guarded,
-)
+from cst_ros.nodes.common import TASK_CONFIGS, declare_experiment
 from cst_ros.ros import messages as wire
 from cst_ros.ros.messages import (
     COMMANDS,
@@ -64,6 +58,7 @@ from cst_ros.ros.messages import (
     RESULT,
     ROLES,
 )
+from cst_ros.ros.node import CstNode
 from cst_ros.ros.params import declare_section, declare_system
 from cst_ros.ros.runner import run_node
 from cst_ros.ros.throttle import ThrottledLog
@@ -107,7 +102,7 @@ class ControllerOptions(Section):
     reset_service: str = setting("simulator/reset", "Trigger that gives a drive's start state")
 
 
-class ControllerNode(Node):
+class ControllerNode(CstNode):
     def __init__(self):
         super().__init__("controller")
         self.options = o = declare_section(self, ControllerOptions)
@@ -138,24 +133,23 @@ class ControllerNode(Node):
         # the node's ~20 entities (parameter services, policy topics, timers). Names are
         # resolved here, remaps included; the hidden node takes no global arguments (a
         # `-r __node:=...` would rename it too).
-        self._control = Node(
+        self._control = CstNode(
             f"_{self.get_name()}_control",
             namespace=self.get_namespace(),
             context=self.context,
             use_global_arguments=False,
             start_parameter_services=False,
         )
-        self.cmd_pub = self._control.create_publisher(
-            COMMANDS.msg_type, self.resolve_topic_name(COMMANDS.name), COMMANDS.profile()
-        )
+        self.cmd_pub = self._control.publish_on(COMMANDS, self.resolve_topic_name(COMMANDS.name))
         self._command = COMMANDS.msg_type(data=[0.0])
-        self.drive_pub = self.create_publisher(DRIVE.msg_type, DRIVE.name, DRIVE.profile())
-        self.diag = Diagnostics(self, CONTROLLER_DIAGNOSTICS, self.get_fully_qualified_name())
+        self.drive_pub = self.publish_on(DRIVE)
+        self.diag = self.diagnostics_on(CONTROLLER_DIAGNOSTICS, self.get_fully_qualified_name())
+        # not subscribe(): _on_state takes the message info too, and checks what it gets
         self._control.create_subscription(
             JOINT_STATES.msg_type,
             self.resolve_topic_name(JOINT_STATES.name),
             self._on_state,
-            JOINT_STATES.profile(),
+            JOINT_STATES.profile(subscriber=True),
         )
         self._control_executor = SingleThreadedExecutor(context=self.context)
         self._control_executor.add_node(self._control)
@@ -164,29 +158,14 @@ class ControllerNode(Node):
         )
         self._control_thread.start()
         if self.switch.wants("pi_tr"):
-            self.create_subscription(
-                PI_TR.msg_type,
-                o.pi_tr_topic,
-                guarded(self, o.pi_tr_topic, self._on_pi_tr),
-                PI_TR.profile(),
-            )
+            self.subscribe(PI_TR, self._on_pi_tr, o.pi_tr_topic)
         self.fvi_nodes = [n for n in o.candidates if self.switch.wants(f"fvi:{n}")]
         if o.policy.startswith("fvi:") and o.policy[4:] not in self.fvi_nodes:
             self.fvi_nodes.append(o.policy[4:])
         for node in self.fvi_nodes:
             psi_topic, result_topic = f"{node}/psi", f"{node}/result"
-            self.create_subscription(
-                PSI.msg_type,
-                psi_topic,
-                guarded(self, psi_topic, lambda m, n=node: self._on_psi(n, m)),
-                PSI.profile(),
-            )
-            self.create_subscription(
-                RESULT.msg_type,
-                result_topic,
-                guarded(self, result_topic, lambda m, n=node: self._on_result(n, m)),
-                RESULT.profile(),
-            )
+            self.subscribe(PSI, lambda m, n=node: self._on_psi(n, m), psi_topic)
+            self.subscribe(RESULT, lambda m, n=node: self._on_result(n, m), result_topic)
         self.reset_client = self.create_client(RESET.msg_type, o.reset_service)
         # twice per stale limit: enough to say it within half a limit, not a timer per period
         self.create_timer(o.stale_periods * self.system.dt / 2, self._watch)

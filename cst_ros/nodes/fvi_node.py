@@ -28,7 +28,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from rclpy.node import Node
 
 from cst_ros.core import experiment
 from cst_ros.core.config import Section, setting
@@ -38,8 +37,6 @@ from cst_ros.nodes.common import (
     TransitionBuffer,
     declare_allowed_kinds,
     declare_experiment,
-    guarded,
-    introspect,
     make_setup,
 )
 from cst_ros.ros import messages as wire
@@ -57,6 +54,7 @@ from cst_ros.ros.messages import (
     parse_description,
     same_task,
 )
+from cst_ros.ros.node import CstNode
 from cst_ros.ros.params import declare_section
 from cst_ros.ros.rpc import client
 from cst_ros.ros.runner import run_node
@@ -80,7 +78,7 @@ class FviOptions(Section):
     )
 
 
-class FviNode(Node):
+class FviNode(CstNode):
     def __init__(self):
         super().__init__("fvi")
         self.options = declare_section(self, FviOptions)
@@ -97,12 +95,7 @@ class FviNode(Node):
         self.thread = None
         self.armed = False  # ~/run was called before the inputs arrived
         self.lock = threading.Lock()
-        self.create_subscription(
-            TASK_DESCRIPTION.msg_type,
-            TASK_DESCRIPTION.name,
-            guarded(self, TASK_DESCRIPTION.name, self._on_desc),
-            TASK_DESCRIPTION.profile(subscriber=True),
-        )
+        self.subscribe(TASK_DESCRIPTION, self._on_desc)
         # the graph's own clients wait out another client's flood ('busy'), see rpc.py
         self.model = client(MODEL, self, retry_busy=True)
         # a whole greedy roll-out per request: retried after 10 s, not 2, since a long one
@@ -113,28 +106,19 @@ class FviNode(Node):
             if self.mode == "source":
                 raise ValueError("parameter 'model': learned is for the target modes only")
             self.buffer = TransitionBuffer(self.role, self.config.samples)
-            self.create_subscription(
-                TRANSITIONS.msg_type,
-                TRANSITIONS.name,
-                guarded(self, TRANSITIONS.name, self._on_transitions),
-                TRANSITIONS.profile(subscriber=True),
-            )
+            self.subscribe(TRANSITIONS, self._on_transitions)
         self.policy_client = None
         if self.mode == "transfer":
             prefix = self.options.pi_tr_prefix
-            self.create_subscription(
-                PI_TR.msg_type, prefix, guarded(self, prefix, self._on_pi_tr), PI_TR.profile()
-            )
+            self.subscribe(PI_TR, self._on_pi_tr, prefix)
             self.policy_client = client(PI_TR_RPC, self, prefix=prefix, retry_busy=True)
-        self.psi_pub = self.create_publisher(PSI.msg_type, PSI.name, PSI.profile())
+        self.psi_pub = self.publish_on(PSI)
         # progress is latched(100): a writer can match the recorder's reader later than the
         # launch's start gate sees that reader (measured: 12 of 17 progress messages missing
         # in 1 of 20 soak runs, no loss event); its history then still reaches the recorder
-        self.progress_pub = self.create_publisher(
-            PROGRESS.msg_type, PROGRESS.name, PROGRESS.profile()
-        )
-        self.result_pub = self.create_publisher(RESULT.msg_type, RESULT.name, RESULT.profile())
-        introspect(self, self.create_service(RUN.msg_type, RUN.name, self._run_srv))
+        self.progress_pub = self.publish_on(PROGRESS)
+        self.result_pub = self.publish_on(RESULT)
+        self.trigger(RUN, self._run_srv)
         waiting = "task description" + (" and pi_tr" if self.mode == "transfer" else "")
         if self.buffer is not None:
             waiting += f" and {self.config.samples} transitions (model learned)"
@@ -160,7 +144,7 @@ class FviNode(Node):
         self.desc = desc
         if self.buffer is not None:
             for m in self.buffer.take_early():  # batches that overtook the description
-                guarded(self, TRANSITIONS.name, self._on_transitions)(m)
+                self.guarded(TRANSITIONS.name, self._on_transitions)(m)
         self._maybe_start()
 
     def _on_pi_tr(self, msg):

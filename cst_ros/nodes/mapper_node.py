@@ -19,20 +19,14 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from rclpy.node import Node
-
 from cst_ros.core import experiment
 from cst_ros.core.config import Section, setting
 from cst_ros.core.inter_state_mapping import StateSpace
 from cst_ros.nodes.common import (
-    Diagnostics,
     TransitionBuffer,
     declare_allowed_kinds,
     declare_experiment,
-    guarded,
-    introspect,
     make_setup,
-    trigger_reply,
 )
 from cst_ros.ros import messages as wire
 from cst_ros.ros.messages import (
@@ -45,6 +39,7 @@ from cst_ros.ros.messages import (
     parse_description,
     same_task,
 )
+from cst_ros.ros.node import CstNode
 from cst_ros.ros.params import declare_section
 from cst_ros.ros.rpc import serve
 from cst_ros.ros.runner import run_node
@@ -64,7 +59,7 @@ class MapperOptions(Section):
     n_target: int = setting(0, "n2: target transitions to use (0: 'samples')", range=(0, 10**8))
 
 
-class MapperNode(Node):
+class MapperNode(CstNode):
     def __init__(self):
         super().__init__("mapper")
         self.config, self.run_id = declare_experiment(self, ("mapping",))
@@ -81,22 +76,12 @@ class MapperNode(Node):
         self.last_error = None
         for r in ROLES:
             desc_topic, trans_topic = f"{r}/{TASK_DESCRIPTION.name}", f"{r}/{TRANSITIONS.name}"
-            self.create_subscription(
-                TASK_DESCRIPTION.msg_type,
-                desc_topic,
-                guarded(self, desc_topic, lambda m, r=r: self._on_desc(r, m)),
-                TASK_DESCRIPTION.profile(subscriber=True),
-            )
-            self.create_subscription(
-                TRANSITIONS.msg_type,
-                trans_topic,
-                guarded(self, trans_topic, lambda m, r=r: self._on_transitions(r, m)),
-                TRANSITIONS.profile(subscriber=True),
-            )
-        self.chi_pub = self.create_publisher(CHI.msg_type, CHI.name, CHI.profile())
-        self.diagnostics = Diagnostics(self, CHI_DIAGNOSTICS, "cst_ros/mapper/chi")
+            self.subscribe(TASK_DESCRIPTION, lambda m, r=r: self._on_desc(r, m), desc_topic)
+            self.subscribe(TRANSITIONS, lambda m, r=r: self._on_transitions(r, m), trans_topic)
+        self.chi_pub = self.publish_on(CHI)
+        self.diagnostics = self.diagnostics_on(CHI_DIAGNOSTICS, "cst_ros/mapper/chi")
         self.server = serve(self, CHI_RPC, self._query)
-        introspect(self, self.create_service(LEARN.msg_type, LEARN.name, self._learn_srv))
+        self.trigger(LEARN, self._learn_srv)
         self.get_logger().info(
             f"waiting for {self.need['source']} source and "
             f"{self.need['target']} target transitions"
@@ -117,8 +102,8 @@ class MapperNode(Node):
             self.desc[role] = desc
             early = self.buffers[role].take_early()
         for m in early:  # batches that overtook the description on another topic
-            guarded(
-                self, f"{role}/{TRANSITIONS.name}", lambda m, r=role: self._on_transitions(r, m)
+            self.guarded(
+                f"{role}/{TRANSITIONS.name}", lambda m, r=role: self._on_transitions(r, m)
             )(m)
 
     def _on_transitions(self, role, msg):
@@ -187,7 +172,7 @@ class MapperNode(Node):
         return diag
 
     def _learn_srv(self, _req, resp):
-        return trigger_reply(self, "learn", self._learn, resp)
+        return self.trigger_reply("learn", self._learn, resp)
 
     def _query(self, states):
         chi = self.chi

@@ -24,7 +24,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from rclpy.node import Node
 
 from cst_ros.core import experiment
 from cst_ros.core.config import Section, setting
@@ -32,13 +31,9 @@ from cst_ros.core.evaluation import rollout_rewards
 from cst_ros.core.features import Features
 from cst_ros.core.policies import GreedyPolicy, rollout
 from cst_ros.core.tasks import make_system
-from cst_ros.nodes.common import (
-    TASK_CONFIGS,
-    declare_experiment,
-    guarded,
-    introspect,
-)
+from cst_ros.nodes.common import TASK_CONFIGS, declare_experiment
 from cst_ros.ros import messages as wire
+from cst_ros.ros.arrays import joint_state_msg
 from cst_ros.ros.messages import (
     COMMANDS,
     JOINT_STATES,
@@ -50,6 +45,7 @@ from cst_ros.ros.messages import (
     TASK_DESCRIPTION,
     TRANSITIONS,
 )
+from cst_ros.ros.node import CstNode
 from cst_ros.ros.params import declare_section, declare_system
 from cst_ros.ros.rpc import serve
 from cst_ros.ros.runner import run_node
@@ -83,7 +79,7 @@ class SimulatorOptions(Section):
     )
 
 
-class SimulatorNode(Node):
+class SimulatorNode(CstNode):
     def __init__(self):
         super().__init__("simulator")
         self.options = declare_section(self, SimulatorOptions)
@@ -98,9 +94,7 @@ class SimulatorNode(Node):
         self.task = getattr(self.config, role)
         self.space = self.system.space(self.task.subspace)  # validates names
 
-        self.desc_pub = self.create_publisher(
-            TASK_DESCRIPTION.msg_type, TASK_DESCRIPTION.name, TASK_DESCRIPTION.profile()
-        )
+        self.desc_pub = self.publish_on(TASK_DESCRIPTION)
         self.desc_pub.publish(wire.encode_task_description(self.description()))
 
         n = o.n_transitions or self.config.samples
@@ -116,9 +110,7 @@ class SimulatorNode(Node):
                 f"subscriber that joins late misses the first ones; raise batch_size"
             )
             depth = _MAX_BATCHES
-        self.trans_pub = self.create_publisher(
-            TRANSITIONS.msg_type, TRANSITIONS.name, TRANSITIONS.profile(depth)
-        )
+        self.trans_pub = self.publish_on(TRANSITIONS, depth=depth)
         started = o.publish_transitions and o.autostart
         self._next_row = 0 if started else n
         self._published = started
@@ -128,13 +120,8 @@ class SimulatorNode(Node):
         self.model = serve(self, MODEL, self._model)
         self._features = {}  # feature set name -> Features of this system (built once)
         self.rollouts = serve(self, ROLLOUT, self._rollout, with_tags=True)
-        introspect(self, self.create_service(RESET.msg_type, RESET.name, self._reset))
-        introspect(
-            self,
-            self.create_service(
-                PUBLISH_TRANSITIONS.msg_type, PUBLISH_TRANSITIONS.name, self._republish
-            ),
-        )
+        self.trigger(RESET, self._reset)
+        self.trigger(PUBLISH_TRANSITIONS, self._republish)
 
         self.live_rng = np.random.default_rng(self.config.seed)  # resets are reproducible
         self.state = self.system.sample_start_states(self.live_rng, 1)
@@ -142,15 +129,8 @@ class SimulatorNode(Node):
         self.command = 0.0
         # 100 (20 s at 5 Hz), not 10: while RPC batches flood the recorder a lost sample is
         # repaired only after a heartbeat; a keep-last 10 writer had replaced it by then
-        self.js_pub = self.create_publisher(
-            JOINT_STATES.msg_type, JOINT_STATES.name, JOINT_STATES.profile()
-        )
-        self.create_subscription(
-            COMMANDS.msg_type,
-            COMMANDS.name,
-            guarded(self, COMMANDS.name, self._on_command),
-            COMMANDS.profile(),
-        )
+        self.js_pub = self.publish_on(JOINT_STATES)
+        self.subscribe(COMMANDS, self._on_command)
         self.live_timer = self.create_timer(self.system.dt, self._live_step) if o.live else None
         self.get_logger().info(
             f"{role} task {kind}: d={self.system.state_dim}, A={self.system.actions.tolist()}, "
@@ -261,7 +241,7 @@ class SimulatorNode(Node):
         vel = [self.state[0, sysm.state_names.index(j[2])] for j in sysm.joints]
         eff = [self.command if j[0] == sysm.actuated_joint else 0.0 for j in sysm.joints]
         stamp = self.get_clock().now().to_msg()
-        self.js_pub.publish(wire.encode_joint_state(names, pos, vel, eff, stamp))
+        self.js_pub.publish(joint_state_msg(names, pos, vel, eff, stamp))
 
     def _reset(self, _req, resp):
         self.state = self.system.sample_start_states(self.live_rng, 1)

@@ -20,21 +20,16 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from rclpy.node import Node
 
 from cst_ros.core.config import Section, setting
 from cst_ros.core.experiment import learn_pi_tr
 from cst_ros.core.features import Features
 from cst_ros.core.policies import GreedyPolicy
 from cst_ros.nodes.common import (
-    Diagnostics,
     RemoteSystem,
     declare_allowed_kinds,
     declare_experiment,
-    guarded,
-    introspect,
     make_setup,
-    trigger_reply,
 )
 from cst_ros.ros import messages as wire
 from cst_ros.ros.messages import (
@@ -50,6 +45,7 @@ from cst_ros.ros.messages import (
     same_task,
     space_matches,
 )
+from cst_ros.ros.node import CstNode
 from cst_ros.ros.params import declare_section
 from cst_ros.ros.rpc import client, serve
 from cst_ros.ros.runner import run_node
@@ -93,7 +89,7 @@ class TransferOptions(Section):
     )
 
 
-class TransferNode(Node):
+class TransferNode(CstNode):
     def __init__(self):
         super().__init__("transfer")
         # source.gamma: pi1*'s own discount, for its greedy actions
@@ -108,26 +104,16 @@ class TransferNode(Node):
         # one executor thread (run_node): a build delays queries instead of racing them
         for r in ROLES:
             topic = f"{r}/{TASK_DESCRIPTION.name}"
-            self.create_subscription(
-                TASK_DESCRIPTION.msg_type,
-                topic,
-                guarded(self, topic, lambda m, r=r: self._on_desc(r, m)),
-                TASK_DESCRIPTION.profile(subscriber=True),
-            )
-        self.create_subscription(
-            CHI.msg_type, CHI.name, guarded(self, CHI.name, self._on_chi), CHI.profile()
-        )
-        psi_topic = self.options.source_psi_topic
-        self.create_subscription(
-            PSI.msg_type, psi_topic, guarded(self, psi_topic, self._on_psi), PSI.profile()
-        )
+            self.subscribe(TASK_DESCRIPTION, lambda m, r=r: self._on_desc(r, m), topic)
+        self.subscribe(CHI, self._on_chi)
+        self.subscribe(PSI, self._on_psi, self.options.source_psi_topic)
         self.models = {
             r: client(MODEL, self, prefix=f"{r}/{MODEL.name}", retry_busy=True) for r in ROLES
         }
-        self.pi_pub = self.create_publisher(PI_TR.msg_type, PI_TR.name, PI_TR.profile())
-        self.diagnostics = Diagnostics(self, PI_TR_DIAGNOSTICS, "cst_ros/transfer/pi_tr")
+        self.pi_pub = self.publish_on(PI_TR)
+        self.diagnostics = self.diagnostics_on(PI_TR_DIAGNOSTICS, "cst_ros/transfer/pi_tr")
         self.server = serve(self, PI_TR_RPC, self._query)
-        introspect(self, self.create_service(REBUILD.msg_type, REBUILD.name, self._rebuild_srv))
+        self.trigger(REBUILD, self._rebuild_srv)
         self.get_logger().info(
             "waiting for chi, pi1* (Psi on "
             f"{self.options.source_psi_topic}) and both task descriptions"
@@ -211,7 +197,7 @@ class TransferNode(Node):
         return diag
 
     def _rebuild_srv(self, _req, resp):
-        return trigger_reply(self, "rebuild", self._build, resp)
+        return self.trigger_reply("rebuild", self._build, resp)
 
     def _query(self, states):
         pi_tr = self.pi_tr

@@ -9,9 +9,12 @@ from collections.abc import Callable
 import rclpy
 from rclpy.executors import ExternalShutdownException, ShutdownException, SingleThreadedExecutor
 
+from cst_ros.ros.node import CstNode
+
 
 class BackgroundNode:
-    """``rclpy`` node in its own context, spun by a daemon thread until ``close()``.
+    """A :class:`~cst_ros.ros.node.CstNode` (``node``) in its own context, spun by a daemon
+    thread until ``close()``.
 
     Parameters
     ----------
@@ -41,9 +44,7 @@ class BackgroundNode:
         self.context = rclpy.Context()
         rclpy.init(args=[], context=self.context, domain_id=domain_id)
         try:
-            self.node = rclpy.create_node(
-                name, context=self.context, start_parameter_services=False
-            )
+            self.node = CstNode(name, context=self.context, start_parameter_services=False)
             self.executor = SingleThreadedExecutor(context=self.context)
             self.executor.add_node(self.node)
         except Exception:

@@ -7,7 +7,7 @@ This module is the one home of
   which executables publish / subscribe (serve / call). The names as launched follow
   from it and :data:`cst_ros.launch.GRAPH` (:func:`launched_names`); ``msg_docs/`` is
   checked against this table by ``test/test_msg_docs.py``;
-* the **RPC specs** (:class:`Service`): request/response of float batches, served and
+* the **RPC specs** (:class:`ArrayRpc`): request/reply of float batches, served and
   called through :func:`cst_ros.ros.rpc.serve` / :func:`cst_ros.ros.rpc.client`;
 * an **encode/decode pair per message kind** (transitions, task description, chi, pi_tr,
   Psi, progress, result, diagnostics, experiment, model queries). Every decoder is also
@@ -43,103 +43,9 @@ from cst_ros.ros.arrays import (
     MAX_COLS,
     MAX_ROWS,
     batch_to_msg,
-    joint_state_msg,
     msg_tags,
     msg_to_batch,
 )
-from cst_ros.ros.sent import SENT_TOPIC
-
-__all__ = [
-    "Topic",
-    "Service",
-    "RPC_DEPTH",
-    "TASK_DESCRIPTION",
-    "TRANSITIONS",
-    "JOINT_STATES",
-    "COMMANDS",
-    "CHI",
-    "CHI_DIAGNOSTICS",
-    "PI_TR",
-    "PI_TR_DIAGNOSTICS",
-    "DIAGNOSTICS",
-    "CONTROLLER_DIAGNOSTICS",
-    "DRIVE",
-    "PSI",
-    "PROGRESS",
-    "RESULT",
-    "EXPERIMENT",
-    "LAUNCH_STATUS",
-    "SENT",
-    "MODEL",
-    "ROLLOUT",
-    "CHI_RPC",
-    "PI_TR_RPC",
-    "SERVICES",
-    "RESET",
-    "PUBLISH_TRANSITIONS",
-    "LEARN",
-    "REBUILD",
-    "RUN",
-    "TRIGGERS",
-    "SERVICE_EVENT",
-    "TOPICS",
-    "MAX_DESCRIPTION_CHARS",
-    "MAX_STATE_DIM",
-    "MAX_ACTIONS",
-    "MAX_NAME_CHARS",
-    "MAX_KIND_CHARS",
-    "MAX_DT",
-    "MAX_SUBSTEPS",
-    "MAX_FIRST_ROW",
-    "ROLES",
-    "UNTAGGED",
-    "latched_qos",
-    "reliable_qos",
-    "rpc_qos",
-    "resolve",
-    "launched_names",
-    "tag_value",
-    "tag_int",
-    "batch_key",
-    "contiguous_rows",
-    "ordered_rows",
-    "encode_transitions",
-    "decode_transitions",
-    "check_actions",
-    "encode_joint_state",
-    "decode_command",
-    "encode_json",
-    "decode_json_object",
-    "encode_task_description",
-    "parse_description",
-    "same_task",
-    "space_dict",
-    "space_from_json",
-    "space_matches",
-    "encode_chi",
-    "chi_rows",
-    "decode_chi",
-    "encode_pi_tr",
-    "decode_pi_tr",
-    "encode_psi",
-    "decode_psi",
-    "encode_diagnostics",
-    "decode_diagnostics",
-    "encode_experiment",
-    "decode_experiment",
-    "encode_model_request",
-    "decode_model_request",
-    "encode_model_reply",
-    "decode_model_reply",
-    "ROLLOUT_TAG",
-    "MAX_ROLLOUT_STEPS",
-    "encode_rollout_request",
-    "decode_rollout_request",
-    "encode_rollout_reply",
-    "decode_rollout_reply",
-    "encode_rollout_rewards",
-    "decode_rollout_rewards",
-]
 
 # -- QoS ----------------------------------------------------------------------------------
 # RPC topics keep all: a reliable reader that is not the peer (the bag recorder) must get
@@ -183,10 +89,15 @@ def rpc_qos(depth: int = RPC_DEPTH) -> QoSProfile:
 _QOS = {"latched": latched_qos, "reliable": reliable_qos, "rpc": rpc_qos}
 
 
+def _import_type(name: str) -> type:
+    pkg, kind, cls = name.split("/")
+    return getattr(importlib.import_module(f"{pkg}.{kind}"), cls)
+
+
 # -- the topic table ------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Topic:
-    """One topic (or service, ``qos == 'service'``) of the graph.
+    """One topic of the graph.
 
     Parameters
     ----------
@@ -194,13 +105,13 @@ class Topic:
         As the node creates it: relative (``task_description``), private (``~/psi``) or
         absolute (``/diagnostics``).
     type : str
-        ``pkg/msg/Type`` or ``pkg/srv/Type``.
+        ``pkg/msg/Type``.
     qos : str
-        ``latched(d)``, ``reliable(d)``, ``rpc`` or ``service``, as in msg_docs/README.md;
+        ``latched(d)``, ``reliable(d)`` or ``rpc``, as in msg_docs/README.md;
         ``latched(depth)`` where the publisher sizes its history at run time.
     publishers, subscribers : tuple of str
         Executables (``simulator_node``, ...) or ``launch`` (the ``cst-ros launch``
-        monitor) that publish / subscribe; for a service: servers / clients.
+        monitor) that publish / subscribe.
     page : str
         The msg_docs page (``topic_chi.md``), or ``README.md#...``.
     subscriber_qos : str, optional
@@ -219,15 +130,12 @@ class Topic:
     subscriber_qos: str | None = None
     named_by_subscribers: bool = False
 
-    @property
-    def is_service(self) -> bool:
-        return self.qos == "service"
+    is_service = False
 
     @property
     def msg_type(self) -> type:
-        """The Python message (or service) class, imported on first use."""
-        pkg, kind, cls = self.type.split("/")
-        return getattr(importlib.import_module(f"{pkg}.{kind}"), cls)
+        """The Python message class, imported on first use."""
+        return _import_type(self.type)
 
     def profile(self, depth: int | None = None, *, subscriber: bool = False) -> QoSProfile:
         """The rclpy QoS; ``depth`` for the run-time sized ``latched(depth)``."""
@@ -244,8 +152,43 @@ class Topic:
 
 
 @dataclass(frozen=True)
-class Service:
-    """A request/response of float batches (the graph's RPCs, see :mod:`cst_ros.ros.rpc`).
+class TriggerService:
+    """A ``std_srvs/srv/Trigger`` service of the graph (:meth:`cst_ros.ros.node.CstNode.trigger`).
+
+    ``name`` as the server creates it (``~/run``); ``servers`` / ``clients``: executables or
+    ``launch``; ``page``: its msg_docs page.  In the table beside the topics, so
+    ``publishers`` / ``subscribers`` are its servers / clients.
+    """
+
+    name: str
+    servers: tuple[str, ...]
+    clients: tuple[str, ...] = ()
+    page: str = ""
+
+    type = "std_srvs/srv/Trigger"
+    qos = "service"
+    is_service = True
+    named_by_subscribers = False
+    subscriber_qos = None
+
+    @property
+    def publishers(self) -> tuple[str, ...]:
+        return self.servers
+
+    @property
+    def subscribers(self) -> tuple[str, ...]:
+        return self.clients
+
+    @property
+    def msg_type(self) -> type:
+        """The Python service class, imported on first use."""
+        return _import_type(self.type)
+
+
+@dataclass(frozen=True)
+class ArrayRpc:
+    """A request/reply of float batches: the graph's RPCs (:mod:`cst_ros.ros.rpc`), no ROS
+    service but a pair of topics.
 
     It travels as two ``Float64MultiArray`` topics ``<name>/request`` and
     ``<name>/reply`` (QoS ``rpc``). With a full ROS install a ``.srv`` with the same
@@ -296,7 +239,7 @@ SIM, MAPPER, TRANSFER, FVI, CONTROLLER, LAUNCH = (
     "launch",
 )
 F64, STRING = "std_msgs/msg/Float64MultiArray", "std_msgs/msg/String"
-DIAG, TRIGGER = "diagnostic_msgs/msg/DiagnosticArray", "std_srvs/srv/Trigger"
+DIAG = "diagnostic_msgs/msg/DiagnosticArray"
 
 TASK_DESCRIPTION = Topic(
     "task_description", STRING, "latched(1)", (SIM,), (MAPPER, TRANSFER, FVI),
@@ -348,11 +291,11 @@ LAUNCH_STATUS = Topic(
 )  # fmt: skip
 # every cst_ros process reports its counts (cst_ros.ros.sent)
 SENT = Topic(
-    SENT_TOPIC, DIAG, "latched(100)", (SIM, MAPPER, TRANSFER, FVI, CONTROLLER, LAUNCH), (LAUNCH,),
-    "README.md#sent-counts",
+    "/cst_ros/sent", DIAG, "latched(100)", (SIM, MAPPER, TRANSFER, FVI, CONTROLLER, LAUNCH),
+    (LAUNCH,), "README.md#sent-counts",
 )  # fmt: skip
 
-MODEL = Service(
+MODEL = ArrayRpc(
     "model",
     "rows [s (d), a (1)], a in the action set",
     "rows [s' (d), R(s) (1)]",
@@ -360,7 +303,7 @@ MODEL = Service(
     (FVI, TRANSFER),
     ("topic_model_request.md", "topic_model_reply.md"),
 )
-ROLLOUT = Service(
+ROLLOUT = ArrayRpc(
     "rollout",
     "start states (n, d); tag 'rollout:' + JSON {steps, features, psi, gamma, reply}",
     "reply states: rows [s_t (d), a_t, taken] for t = 0..steps; rewards: (steps + 2, n)",
@@ -368,7 +311,7 @@ ROLLOUT = Service(
     (FVI,),
     ("topic_rollout_request.md", "topic_rollout_reply.md"),
 )
-CHI_RPC = Service(
+CHI_RPC = ArrayRpc(
     "chi",
     "target states (n, d2)",
     "chi(s2) (n, d1)",
@@ -376,7 +319,7 @@ CHI_RPC = Service(
     (),
     ("topic_chi_request.md", "topic_chi_reply.md"),
 )
-PI_TR_RPC = Service(
+PI_TR_RPC = ArrayRpc(
     "pi_tr",
     "target states (n, d2)",
     "actions (n, 1) in A2",
@@ -386,24 +329,23 @@ PI_TR_RPC = Service(
 )
 SERVICES = (MODEL, ROLLOUT, CHI_RPC, PI_TR_RPC)
 
-RESET = Topic("~/reset", TRIGGER, "service", (SIM,), (CONTROLLER,), "srv_simulator_reset.md")
-PUBLISH_TRANSITIONS = Topic(
-    "~/publish_transitions", TRIGGER, "service", (SIM,), (LAUNCH,),
-    "srv_simulator_publish_transitions.md",
-)  # fmt: skip
-LEARN = Topic("~/learn", TRIGGER, "service", (MAPPER,), (), "srv_mapper_learn.md")
-REBUILD = Topic("~/rebuild", TRIGGER, "service", (TRANSFER,), (), "srv_transfer_rebuild.md")
-RUN = Topic("~/run", TRIGGER, "service", (FVI,), (LAUNCH,), "srv_fvi_run.md")
+RESET = TriggerService("~/reset", (SIM,), (CONTROLLER,), "srv_simulator_reset.md")
+PUBLISH_TRANSITIONS = TriggerService(
+    "~/publish_transitions", (SIM,), (LAUNCH,), "srv_simulator_publish_transitions.md"
+)
+LEARN = TriggerService("~/learn", (MAPPER,), (), "srv_mapper_learn.md")
+REBUILD = TriggerService("~/rebuild", (TRANSFER,), (), "srv_transfer_rebuild.md")
+RUN = TriggerService("~/run", (FVI,), (LAUNCH,), "srv_fvi_run.md")
 TRIGGERS = (RESET, PUBLISH_TRANSITIONS, LEARN, REBUILD, RUN)
 # every Trigger service publishes its events on <service>/_service_event (rcl service
-# introspection, cst_ros.nodes.common.introspect); not in TOPICS: one per service
+# introspection, cst_ros.ros.node.CstNode.trigger); not in TOPICS: one per service
 SERVICE_EVENT = Topic(
     "<service>/_service_event", "std_srvs/srv/Trigger_Event", "reliable(100)",
     tuple(sorted({s for t in TRIGGERS for s in t.publishers})), (),
     "README.md#service-introspection",
 )  # fmt: skip
 
-TOPICS: tuple[Topic, ...] = (
+TOPICS: tuple[Topic | TriggerService, ...] = (
     TASK_DESCRIPTION,
     TRANSITIONS,
     *MODEL.as_topics(),
@@ -553,18 +495,6 @@ def check_actions(values: Any, actions: Sequence[float], what: str) -> None:
             f"{what}: {bad.size} action(s) not in the action set "
             f"{actions.tolist()} (first: {bad.ravel()[0]:g})"
         )
-
-
-def encode_joint_state(
-    names: Sequence[str],
-    position: Sequence[float],
-    velocity: Sequence[float],
-    effort: Sequence[float],
-    stamp: Any = None,
-) -> Any:
-    """The live system's ``sensor_msgs/JointState`` (ros2_control style, see
-    :func:`cst_ros.ros.arrays.joint_state_msg`)."""
-    return joint_state_msg(names, position, velocity, effort, stamp)
 
 
 def decode_command(msg: Float64MultiArray, actions: Sequence[float]) -> float:
@@ -1072,7 +1002,7 @@ def decode_launch_status(msg: String | str) -> dict:
     return d
 
 
-# -- model queries (Service MODEL) -------------------------------------------------------------
+# -- model queries (ArrayRpc MODEL) -------------------------------------------------------------
 def encode_model_request(states: np.ndarray, actions: np.ndarray) -> np.ndarray:
     """The request rows ``[s, a]`` of a model query."""
     return np.concatenate([states, np.asarray(actions, dtype=np.float64)[:, None]], axis=1)
@@ -1099,7 +1029,7 @@ def decode_model_reply(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return rows[:, :-1], rows[:, -1]
 
 
-# -- greedy roll-outs on the simulator (Service ROLLOUT) ---------------------------------------
+# -- greedy roll-outs on the simulator (ArrayRpc ROLLOUT) ---------------------------------------
 ROLLOUT_TAG = "rollout:"
 MAX_ROLLOUT_STEPS = 100_000
 

@@ -41,8 +41,6 @@ from cst_ros.core.config import (  # noqa: F401 - load_param_file: the one YAML 
 if TYPE_CHECKING:  # rclpy only for the hints: this module imports without ROS
     from rclpy.node import Node
 
-__all__ = ["declare_section", "declare_system", "descriptor", "load_param_file", "plain"]
-
 
 def descriptor(name: str, f: dataclasses.Field) -> Any:
     """The ``ParameterDescriptor`` of the config field ``f`` declared as ``name``."""
@@ -92,7 +90,8 @@ def declare_section(
 
     Parameters
     ----------
-    node : rclpy.node.Node
+    node : cst_ros.ros.node.CstNode
+        Its ``parameter_guard`` checks later changes of the values.
     cls : a ``Section`` subclass
     prefix : str, optional
         Dotted prefix of the names (default ``cls.PREFIX``, e.g. ``"mapping."``).
@@ -118,7 +117,7 @@ def declare_section(
         instance = cls(**values, **extra)
     except ValueError as exc:
         raise ValueError(f"invalid start-up value: {exc}") from None
-    _guard(node, {prefix + f.name: (cls, prefix, f, extra) for f in chosen})
+    node.parameter_guard.add({prefix + f.name: (cls, prefix, f, extra) for f in chosen})
     return instance
 
 
@@ -164,32 +163,36 @@ def declare_system(node: Node, prefix: str, default_kind: str) -> dict:
     return {"kind": kind, **unflatten(values)}
 
 
-def _guard(node: Node, new: dict) -> None:
-    """Check later changes of the parameters in ``new`` by their dataclass.
+class ParameterGuard:
+    """Checks later changes of a node's declared parameters by their dataclass
+    (``CstNode.parameter_guard``; :func:`declare_section` adds to it).
 
     One pair of callbacks per node, however many sections are declared: rclpy
     concatenates what every pre-set callback returns, so a second pair made each change
     arrive twice (4 calls: 4 copies in /parameter_events, 4 log lines).
     """
-    from rcl_interfaces.msg import SetParametersResult
 
-    fields = getattr(node, "_cst_param_fields", None)
-    first_call = fields is None
-    if first_call:
-        fields = node._cst_param_fields = {}
-    fields.update(new)
-    if not first_call:
-        return
-    log = node.get_logger()
+    def __init__(self, node: Node):
+        self.node = node
+        self.fields: dict = {}  # name -> (section class, prefix, field, extra)
+        self._installed = False
 
-    def problem(q) -> str | None:
-        cls, prefix, f, extra = fields[q.name]
+    def add(self, new: dict) -> None:
+        """Guard the parameters of ``new`` too (``{name: (cls, prefix, field, extra)}``)."""
+        self.fields.update(new)
+        if not self._installed:
+            self._installed = True
+            self.node.add_pre_set_parameters_callback(self._pre_set)
+            self.node.add_on_set_parameters_callback(self._on_set)
+
+    def _problem(self, q) -> str | None:
+        cls, prefix, f, extra = self.fields[q.name]
         found = check_value(q.name, plain(q.value), f.metadata, f.default)
         if found is None:  # the cross-field checks of the section with the new value
             current = {
-                g.name: plain(node.get_parameter(prefix + g.name).value)
+                g.name: plain(self.node.get_parameter(prefix + g.name).value)
                 for g in parameter_fields(cls)
-                if prefix + g.name in fields and node.has_parameter(prefix + g.name)
+                if prefix + g.name in self.fields and self.node.has_parameter(prefix + g.name)
             }
             try:
                 cls(**{**current, **extra, f.name: plain(q.value)})
@@ -197,28 +200,27 @@ def _guard(node: Node, new: dict) -> None:
                 found = str(exc)
         return found
 
-    def pre_set(parameters):
+    def _pre_set(self, parameters):
         # rclpy applies the descriptor (range, read-only, type) after this callback and
         # before the on-set ones, and does not log its refusals: this logs every refused
         # change with one line.
         for q in parameters:
-            if q.name not in fields:
+            if q.name not in self.fields:
                 continue
             found = (
                 f"parameter '{q.name}' is read-only"
-                if fields[q.name][2].metadata["read_only"]
-                else problem(q)
+                if self.fields[q.name][2].metadata["read_only"]
+                else self._problem(q)
             )
             if found:
-                log.warning(f"rejected parameter change: {found}")
+                self.node.get_logger().warning(f"rejected parameter change: {found}")
         return parameters
 
-    def on_set(parameters):
+    def _on_set(self, parameters):
+        from rcl_interfaces.msg import SetParametersResult
+
         # only what the descriptor cannot say: choices, list elements, finiteness
-        found = [p for p in (problem(q) for q in parameters if q.name in fields) if p]
+        found = [p for p in (self._problem(q) for q in parameters if q.name in self.fields) if p]
         if found:
             return SetParametersResult(successful=False, reason="; ".join(found))
         return SetParametersResult(successful=True)
-
-    node.add_pre_set_parameters_callback(pre_set)
-    node.add_on_set_parameters_callback(on_set)

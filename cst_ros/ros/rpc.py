@@ -13,7 +13,7 @@ error     shape (0, 0), no data;  tags ``['request_id:<uuid>:<seq>', 'error:<rea
 ping      shape (0, 0), no data;  tags ``['request_id:<uuid>:<seq>', 'ping']``
 pong      shape (0, 0), no data;  tags ``['request_id:<uuid>:<seq>', 'pong']``
 
-Nodes use it through a :class:`cst_ros.ros.messages.Service` spec
+Nodes use it through a :class:`cst_ros.ros.messages.ArrayRpc` spec
 (:func:`serve`, :func:`client`): the spec names the pair and documents the rows, so a
 real ``.srv`` could replace the topic pair without touching the nodes.
 
@@ -51,7 +51,8 @@ from std_msgs.msg import Float64MultiArray
 
 from cst_ros.ros import sent
 from cst_ros.ros.arrays import MAX_ABS, as_batch, batch_to_msg, msg_tags, msg_to_batch
-from cst_ros.ros.messages import RPC_DEPTH, Service, rpc_qos
+from cst_ros.ros.messages import RPC_DEPTH, ArrayRpc, rpc_qos
+from cst_ros.ros.node import CstNode
 from cst_ros.ros.throttle import ThrottledLog
 
 REQUEST_ID_PREFIX = "request_id:"
@@ -199,15 +200,18 @@ class ArrayRpcServer:
         self.served = 0
         self.rejected = 0
         self.busy = 0
-        self._publisher = node.create_publisher(
-            Float64MultiArray, reply_topic, rpc_qos(depth), callback_group=callback_group
+        # counted as a CstNode's are, whatever node serves (cst_ros.ros.sent)
+        self._publisher = sent.counted(
+            node.create_publisher(
+                Float64MultiArray, reply_topic, rpc_qos(depth), callback_group=callback_group
+            )
         )
         self._work = node.create_guard_condition(self._process, callback_group=callback_group)
         self.reply_topic = self._publisher.topic_name
         self.request_topic = node.resolve_topic_name(request_topic)
         # use_global_arguments=False: the name is resolved already, command-line
         # remaps must not apply twice.
-        self._intake = Node(
+        self._intake = CstNode(
             f"_cst_rpc_server_{uuid.uuid4().hex[:12]}",
             context=node.context,
             use_global_arguments=False,
@@ -378,7 +382,7 @@ class ArrayRpcServer:
             self._executor.shutdown,
             self._intake.destroy_node,
             lambda: self._node.destroy_guard_condition(self._work),
-            lambda: self._node.destroy_publisher(self._publisher),
+            lambda: self._node.destroy_publisher(self._publisher.publisher),
         ):
             try:
                 step()
@@ -417,7 +421,7 @@ def _acquire_context(domain_id: int | None) -> Context:
         if entry is None or not entry[0].ok():
             context = Context()
             rclpy.init(args=[], context=context, domain_id=domain_id)
-            anchor = Node(
+            anchor = CstNode(
                 f"_cst_rpc_anchor_{uuid.uuid4().hex[:12]}",
                 context=context,
                 use_global_arguments=False,
@@ -508,13 +512,13 @@ class ArrayRpcClient:
             reply_topic = node.resolve_topic_name(reply_topic)
         # use_global_arguments=False: names are already resolved, command
         # line remaps must not be applied a second time.
-        self._node = Node(
+        self._node = CstNode(
             f"_cst_rpc_client_{self._uuid[:12]}",
             context=context,
             use_global_arguments=False,
             start_parameter_services=False,
         )
-        self._publisher = self._node.create_publisher(
+        self._publisher = self._node.counted_publisher(
             Float64MultiArray,
             request_topic,
             rpc_qos(depth),
@@ -744,12 +748,12 @@ class ArrayRpcClient:
         self.close()
 
 
-# -- the interface the nodes use: a Service spec of cst_ros.ros.messages ----------------------
+# -- the interface the nodes use: an ArrayRpc spec of cst_ros.ros.messages ---------------------
 # Nodes call only these two, so that a real .srv (rclpy create_service / create_client with
 # a request and response built from the same spec) could replace the topic pair.
 def serve(
     node: Node,
-    spec: Service,
+    spec: ArrayRpc,
     handler: Callable[[np.ndarray], np.ndarray],
     *,
     prefix: str | None = None,
@@ -762,7 +766,7 @@ def serve(
 
 
 def client(
-    spec: Service, node: Node | None = None, *, prefix: str | None = None, **kwargs: Any
+    spec: ArrayRpc, node: Node | None = None, *, prefix: str | None = None, **kwargs: Any
 ) -> ArrayRpcClient:
     """A blocking client of ``spec`` (topics under ``prefix`` instead of ``spec.name``, e.g.
     ``source/model``); ``kwargs`` as for :class:`ArrayRpcClient`."""

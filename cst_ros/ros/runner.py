@@ -162,7 +162,6 @@ def _run(
         except Exception as exc:  # noqa: BLE001 - rcl's argument/params-file errors
             print(f"{name}: cannot start: {_one_line(exc)}", file=sys.stderr, flush=True)
             return 1
-        sent.install()  # before the node: its publishers are tracked from creation on
         if stop.is_set():
             return 0
         try:

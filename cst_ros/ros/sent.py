@@ -17,10 +17,13 @@ sent, and reports the counts as one ``diagnostic_msgs/DiagnosticStatus``:
   RPC clients on it (:mod:`cst_ros.ros.rpc`), so that a bag check can tell the run's
   requests from those of a client outside the run.
 
-Counted is every ``rclpy.publisher.Publisher.publish`` of the process, i.e. also the
-RPC clients' helper nodes. Not counted: ``/cst_ros/sent`` itself, ``/rosout`` (written
-by rcl, not by a Python publisher), ``/parameter_events`` (per-node bookkeeping sent
-while a node is still being discovered) and service introspection events (rcl).
+Counted is every publish through a :class:`CountedPublisher`: the publishers of
+:meth:`cst_ros.ros.node.CstNode.publish_on` and of the RPC helpers (:mod:`cst_ros.ros.rpc`)
+are made by :func:`counted`; rclpy itself is left as it is.  Not counted: ``/cst_ros/sent``
+itself, ``/rosout`` (written by rcl, not by a Python publisher), ``/parameter_events``
+(per-node bookkeeping sent while a node is still being discovered) and service
+introspection events (rcl).  A publisher made with plain ``create_publisher`` is not
+counted, and a bag check then finds more recorded than sent on its topic.
 """
 
 from __future__ import annotations
@@ -31,54 +34,47 @@ import time
 import weakref
 from typing import Any
 
+from cst_ros.ros.messages import SENT, encode_diagnostics
 from cst_ros.ros.shutdown import FINAL_ACK_S, PROMPT_ACK_S
 
-SENT_TOPIC = "/cst_ros/sent"  # the table entry is cst_ros.ros.messages.SENT
-_NOT_COUNTED = frozenset({SENT_TOPIC, "/rosout", "/parameter_events"})
+# cst_ros.launch's monitor reads the timeouts here (the one home is cst_ros.ros.shutdown)
+FINAL_ACK_TIMEOUT, PROMPT_ACK_TIMEOUT = FINAL_ACK_S, PROMPT_ACK_S
 
 _lock = threading.Lock()
 _counts: dict[str, list] = {}  # topic -> [count, first publish ns]
-_publishers: weakref.WeakSet = weakref.WeakSet()
+_publishers: weakref.WeakSet = weakref.WeakSet()  # the rclpy publishers behind the counted
 _clients: dict[str, set] = {}  # request topic -> uuids of this process's RPC clients
-_installed = False
 
 
-def install() -> None:
-    """Count every publish of this process from now on, and keep track of the publishers
-    created from now on (idempotent; call it before the nodes are created)."""
-    global _installed
-    with _lock:
-        if _installed:
-            return
-        from rclpy.node import Node
-        from rclpy.publisher import Publisher
+class CountedPublisher:
+    """An rclpy publisher whose ``publish`` is counted; everything else is the publisher's
+    (``topic_name``, ``get_subscription_count``, ...).  ``publisher``: the rclpy one."""
 
-        original = Publisher.publish
-        original_create = Node.create_publisher
+    __slots__ = ("publisher", "topic_name")
 
-        def create_publisher(self, *args, **kwargs):
-            publisher = original_create(self, *args, **kwargs)
-            _publishers.add(publisher)
-            return publisher
+    def __init__(self, publisher: Any):
+        self.publisher = publisher
+        self.topic_name = publisher.topic_name  # resolved once: the key of its counts
 
-        create_publisher.__doc__ = original_create.__doc__
-        Node.create_publisher = create_publisher
+    def publish(self, msg: Any) -> None:
+        """Publish ``msg``; counted only once it was handed to the middleware."""
+        self.publisher.publish(msg)
+        with _lock:
+            entry = _counts.get(self.topic_name)
+            if entry is None:
+                _counts[self.topic_name] = [1, time.time_ns()]
+            else:
+                entry[0] += 1
 
-        def publish(self, msg):
-            original(self, msg)  # counted only once it was handed to the middleware
-            topic = self.topic_name
-            if topic in _NOT_COUNTED:
-                return
-            with _lock:
-                entry = _counts.get(topic)
-                if entry is None:
-                    _counts[topic] = [1, time.time_ns()]
-                else:
-                    entry[0] += 1
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.publisher, name)
 
-        publish.__doc__ = original.__doc__
-        Publisher.publish = publish
-        _installed = True
+
+def counted(publisher: Any) -> CountedPublisher:
+    """``publisher`` (rclpy) with its publishes counted, and its matched subscriptions and
+    acknowledgements part of this process's reports."""
+    _publishers.add(publisher)
+    return CountedPublisher(publisher)
 
 
 def counts() -> dict[str, tuple[int, int]]:
@@ -107,36 +103,27 @@ def matched() -> dict[str, int]:
             topic, n = publisher.topic_name, publisher.get_subscription_count()
         except Exception:  # noqa: BLE001 - destroyed meanwhile: no longer ours to report
             continue
-        if topic not in _NOT_COUNTED:
-            out[topic] = min(n, out.get(topic, n))
+        out[topic] = min(n, out.get(topic, n))
     return out
-
-
-# cst_ros.launch's monitor reads the timeouts here (the one home is cst_ros.ros.shutdown)
-FINAL_ACK_TIMEOUT, PROMPT_ACK_TIMEOUT = FINAL_ACK_S, PROMPT_ACK_S
 
 
 class SentReporter:
     """Publishes this process's counts on ``/cst_ros/sent`` (latched, one per process)."""
 
     def __init__(self, node: Any, period: float = 0.25, run_id: str | None = None):
-        from cst_ros.ros.messages import SENT
-
-        install()
         self.node = node
         if run_id is None:
             run_id = node.get_parameter("run_id").value if node.has_parameter("run_id") else ""
         self.run_id = str(run_id)
         # latched(100): keep-last 1 would replace a report the recorder has not acknowledged
-        # yet, which the recorder counts as a lost message; 100 covers any backlog here
+        # yet, which the recorder counts as a lost message; 100 covers any backlog here.
+        # Not counted: the counts do not count themselves
         self._pub = node.create_publisher(SENT.msg_type, SENT.name, SENT.profile())
         self._last = None
         self._final = False
         self._timer = node.create_timer(period, self.publish)
 
     def message(self, final: bool = False) -> Any:
-        from cst_ros.ros.messages import encode_diagnostics
-
         values = {"run_id": self.run_id}
         values.update((t, f"{c} {first}") for t, (c, first) in sorted(counts().items()))
         values.update((f"matched {t}", str(n)) for t, n in sorted(matched().items()))

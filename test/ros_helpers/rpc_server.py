@@ -11,10 +11,10 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from rclpy.node import Node
 
 from cst_ros.core.config import Section, setting
 from cst_ros.ros.arrays import as_batch
+from cst_ros.ros.node import CstNode
 from cst_ros.ros.params import declare_section
 from cst_ros.ros.rpc import ArrayRpcServer
 from cst_ros.ros.runner import run_node
@@ -28,7 +28,7 @@ class Specs(Section):
     label: str = setting("fixed", "cannot change at run time")
 
 
-class RpcTestServer(Node):
+class RpcTestServer(CstNode):
     def __init__(self):
         super().__init__("rpc_test_server")
         declare_section(self, Specs)
