@@ -42,8 +42,10 @@ from cst_ros.core.features import Features
 from cst_ros.core.policies import GreedyPolicy
 from cst_ros.core.tasks import is_module_kind, kind_allowed, make_system
 from cst_ros.launch import GRAPH
+from cst_ros.nodes.common import TransitionBuffer
 from cst_ros.plotting import pyplot
 from cst_ros.ros import messages as wire
+from cst_ros.ros.messages import MAX_FIRST_ROW
 
 # the topics as `cst-ros launch` names them (the wire protocol's names in GRAPH)
 EXPERIMENT = wire.EXPERIMENT.name
@@ -68,8 +70,9 @@ class MissingData(Exception):
     """The bag lacks a topic the evaluation needs."""
 
 
-def read_run(path: str | os.PathLike) -> tuple[dict[str, Any], dict[str, dict]]:
-    """The messages of a run that the evaluation uses, decoded."""
+def read_run(path: str | os.PathLike) -> tuple[dict[str, Any], dict[str, TransitionBuffer]]:
+    """The messages of a run that the evaluation uses, decoded, and per role every
+    recorded transition batch (in a TransitionBuffer)."""
     from rclpy.serialization import deserialize_message
 
     from cst_ros.bag.reader import iter_raw
@@ -83,7 +86,8 @@ def read_run(path: str | os.PathLike) -> tuple[dict[str, Any], dict[str, dict]]:
         **{t: wire.PSI for t in PSI.values()},
         **{t: wire.RESULT for t in RESULT.values()},
     }
-    latest, batches = {}, {r: {} for r in TRANSITIONS}
+    # every recorded row is kept: the run's n is known only from the experiment message
+    latest, batches = {}, {r: TransitionBuffer(r, MAX_FIRST_ROW) for r in TRANSITIONS}
     for m in iter_raw(path, topics=list(wanted)):
         msg = deserialize_message(m.data, wanted[m.topic].msg_type)
         role = next((r for r, t in TRANSITIONS.items() if t == m.topic), None)
@@ -91,7 +95,7 @@ def read_run(path: str | os.PathLike) -> tuple[dict[str, Any], dict[str, dict]]:
             latest[m.topic] = msg
             continue
         rows, first = wire.decode_transitions(msg, validate=False)  # the rows as recorded
-        batches[role].setdefault(wire.batch_key(first, len(batches[role])), rows)
+        batches[role].add(rows, first)
     return latest, batches
 
 
@@ -168,9 +172,9 @@ def build_setup(
 
 def _rows(batches, role, n, dim):
     """States, actions and successors of the first n recorded transitions of ``role``."""
-    if not batches[role]:
+    if not batches[role].batches:
         raise MissingData(f"no {TRANSITIONS[role]} in the bag")
-    rows = wire.ordered_rows(batches[role])
+    rows = batches[role].rows()
     if rows.shape[0] < n:
         raise MissingData(f"{TRANSITIONS[role]}: {rows.shape[0]} transitions recorded, {n} needed")
     return rows[:n, :dim], rows[:n, dim], rows[:n, dim + 1 :]

@@ -134,11 +134,15 @@ def test_profiles_follow_the_table():
 def test_one_rule_for_untagged_batches():
     import numpy as np
 
-    batches = {}
+    from cst_ros.nodes.common import TransitionBuffer
+
+    buffer = TransitionBuffer("source", 100)
     for first, n in ((None, 2), (0, 3), (None, 1), (3, 2)):
-        batches.setdefault(messages.batch_key(first, len(batches)), np.full((n, 1), n))
-    assert messages.contiguous_rows(batches) == 8
+        buffer.add(np.full((n, 1), n), first)
+    assert buffer.count == 8
     # tagged in row order first, then the untagged in arrival order
-    np.testing.assert_array_equal(messages.ordered_rows(batches)[:, 0], [3, 3, 3, 2, 2, 2, 2, 1])
-    del batches[0]  # a gap at row 0: only the untagged rows count
-    assert messages.contiguous_rows(batches) == 3
+    np.testing.assert_array_equal(buffer.rows()[:, 0], [3, 3, 3, 2, 2, 2, 2, 1])
+    gap = TransitionBuffer("source", 100)  # a gap at row 0: only the untagged rows count
+    for first, n in ((None, 2), (None, 1), (3, 2)):
+        gap.add(np.full((n, 1), n), first)
+    assert gap.count == 3

@@ -211,6 +211,9 @@ MAX_EARLY_BATCHES = 1000  # batches held while their task description is missing
 # Rows held beyond 2 n while waiting for a gap to close: stray publishers cannot grow a
 # node's memory without bound.
 SLACK_ROWS = 100_000
+# Keys of batches without a first_row tag (another publisher's): after every tagged one, in
+# arrival order.
+UNTAGGED = 1 << 62
 
 
 class TransitionBuffer:
@@ -219,7 +222,9 @@ class TransitionBuffer:
     Batches are kept by their ``first_row`` tag (untagged ones after, in arrival order),
     so the rows come out in the sender's order; ``count`` is the gap-free rows held.  A
     batch that arrives before the task description waits in ``early`` (the caller decodes
-    it once the task is known).  The caller holds its own lock around every call.
+    it once the task is known).  The caller holds its own lock around every call.  The one
+    rule that orders transitions: the mapper's, the FVI node's (model learned) and
+    ``cst-ros bag evaluate``'s.
     """
 
     def __init__(self, role: str, need: int):
@@ -252,9 +257,18 @@ class TransitionBuffer:
                 f"already holding {held} {self.role} rows for n={self.need} "
                 f"without a gap-free sequence from first_row:0; batch dropped"
             )
-        key = messages.batch_key(first, len(self.batches))  # untagged: in arrival order
+        key = UNTAGGED + len(self.batches) if first is None else first
         self.batches.setdefault(key, np.array(rows))
-        self.count = messages.contiguous_rows(self.batches)
+        self.count = self._contiguous_rows()
+
+    def _contiguous_rows(self) -> int:
+        # tagged rows from row 0 up to the first gap, plus every untagged row
+        n = 0
+        for first in sorted(k for k in self.batches if k < UNTAGGED):
+            if first != n:
+                break
+            n += self.batches[first].shape[0]
+        return n + sum(b.shape[0] for k, b in self.batches.items() if k >= UNTAGGED)
 
     @property
     def full(self) -> bool:
@@ -263,7 +277,9 @@ class TransitionBuffer:
 
     def rows(self) -> np.ndarray:
         """The first ``need`` rows (fewer if not full) in the sender's order: (k, 2 d + 1)."""
-        return messages.ordered_rows(self.batches)[: self.need]
+        if not self.batches:
+            return np.empty((0, 0))
+        return np.concatenate([self.batches[k] for k in sorted(self.batches)])[: self.need]
 
     def progress(self) -> str:
         """``"<role> <count>/<need>"`` for log lines."""

@@ -13,7 +13,6 @@ This module is the one home of
   Psi, progress, result, diagnostics, experiment, model queries). Every decoder is also
   the message's validator: it returns values a node can use as they are or raises
   ``ValueError`` with a message that names the field and what was expected;
-* the one rule that orders transition batches (:func:`batch_key`).
 
 The byte layout is that of ``std_msgs/Float64MultiArray`` batches
 (:mod:`cst_ros.ros.arrays`) with ``key:value`` tags, and JSON in ``std_msgs/String``.
@@ -434,32 +433,7 @@ ROLES = ("source", "target")
 
 
 # -- transitions --------------------------------------------------------------------------
-# Keys of batches without a first_row tag (another publisher's): after every tagged one, in
-# arrival order. The one rule for the mapper and `cst-ros bag evaluate`.
-UNTAGGED = 1 << 62
-
-
-def batch_key(first_row: int | None, arrival: int) -> int:
-    """Where a batch goes in the row order: its ``first_row`` tag, or (untagged)
-    ``UNTAGGED + arrival`` with ``arrival`` the number of batches held before it."""
-    return UNTAGGED + arrival if first_row is None else first_row
-
-
-def contiguous_rows(batches: Mapping[int, np.ndarray]) -> int:
-    """Rows usable in the sender's order: tagged ones from row 0 up to a gap, plus untagged."""
-    n = 0
-    for first in sorted(k for k in batches if k < UNTAGGED):
-        if first != n:
-            break
-        n += batches[first].shape[0]
-    return n + sum(b.shape[0] for k, b in batches.items() if k >= UNTAGGED)
-
-
-def ordered_rows(batches: Mapping[int, np.ndarray]) -> np.ndarray:
-    """All rows held, in the order of their keys (:func:`batch_key`)."""
-    return np.concatenate([batches[k] for k in sorted(batches)])
-
-
+# Their order is cst_ros.nodes.common.TransitionBuffer's (first_row tags, then arrival).
 def encode_transitions(rows: np.ndarray, first_row: int, total: int) -> Float64MultiArray:
     """A batch of transitions, rows ``[s (d), a (1), s' (d)]``, tagged with its position."""
     return batch_to_msg(rows, tags=[f"first_row:{first_row}", f"total:{total}"])
