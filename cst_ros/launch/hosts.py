@@ -44,9 +44,7 @@ class Joiner:
         self.background = BackgroundNode(f"_cst_launch_join_{suffix}", on_error=self._on_error)
         self.node = self.background.node
         self._graph = GraphWatch(self.node)
-        self.status_pub = self.node.create_publisher(
-            wire.LAUNCH_STATUS.msg_type, wire.LAUNCH_STATUS.name, wire.LAUNCH_STATUS.profile()
-        )
+        self.status_pub = self.node.publish_on(wire.LAUNCH_STATUS)
         subscribe(self.node, wire.EXPERIMENT, self._on_experiment)
         subscribe(self.node, wire.LAUNCH_STATUS, self._on_status)
 

@@ -33,6 +33,7 @@ if TYPE_CHECKING:
     from rclpy.node import Node
 
     from cst_ros.ros.background import BackgroundNode
+    from cst_ros.ros.node import CstNode
     from cst_ros.ros.sent import SentReporter
 
 # the start services of the gated nodes, in GRAPH order
@@ -69,16 +70,18 @@ def report_final_and_close(
     background: BackgroundNode, reporter: SentReporter | None, prompt: bool
 ) -> None:
     """Publish a launch node's final counts (the short wait after a death), then close it."""
-    from cst_ros.ros import sent
+    from cst_ros.ros import shutdown
 
     try:
         if reporter is not None and background.context.ok():
-            reporter.final(sent.PROMPT_ACK_TIMEOUT if prompt else sent.FINAL_ACK_TIMEOUT)
+            reporter.final(shutdown.PROMPT_ACK_S if prompt else shutdown.FINAL_ACK_S)
     finally:
         background.close()
 
 
-def subscribe(node: Node, topic: wire.Topic, callback: Callable, name: str | None = None) -> None:
+def subscribe(
+    node: CstNode, topic: wire.Topic, callback: Callable, name: str | None = None
+) -> None:
     """Subscribe ``callback`` to ``topic`` (its type and QoS) under ``name`` (default: its
     own); a failure of the callback names the topic (BackgroundNode logs and reports it)."""
     name = name or topic.name
@@ -91,7 +94,7 @@ def subscribe(node: Node, topic: wire.Topic, callback: Callable, name: str | Non
                 f"{name}: cannot handle a message: {type(exc).__name__}: {exc}"
             ) from exc
 
-    node.create_subscription(topic.msg_type, name, run, topic.profile())
+    node.subscribe(topic, run, name, guarded=False)  # a failure ends the launch, not one line
 
 
 class Monitor:
@@ -129,9 +132,7 @@ class Monitor:
         self.final = set()  # node names whose final counts of this run arrived
         self._graph = GraphWatch(self.node)
         self.joined = {}  # launches that joined from other hosts: name -> last status
-        self.status_pub = self.node.create_publisher(
-            wire.LAUNCH_STATUS.msg_type, wire.LAUNCH_STATUS.name, wire.LAUNCH_STATUS.profile()
-        )
+        self.status_pub = self.node.publish_on(wire.LAUNCH_STATUS)
         subscribe(self.node, wire.LAUNCH_STATUS, self._on_status)
         subscribe(self.node, wire.SENT, self._on_sent)
         for key, topic in RESULTS.items():
@@ -143,9 +144,7 @@ class Monitor:
             on_diag = partial(self._on_diag, key, topic)
             subscribe(self.node, wire.CHI_DIAGNOSTICS, on_diag, name=topic)
         self.experiment_json = experiment_json
-        self.experiment_pub = self.node.create_publisher(
-            wire.EXPERIMENT.msg_type, wire.EXPERIMENT.name, wire.EXPERIMENT.profile()
-        )
+        self.experiment_pub = self.node.publish_on(wire.EXPERIMENT)
         self.experiment_pub.publish(wire.EXPERIMENT.msg_type(data=experiment_json))
 
     def _on_error(self, exc):
