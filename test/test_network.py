@@ -221,7 +221,9 @@ def test_the_graph_on_three_hosts_equals_the_one_host_run_bit_for_bit(
     before = {h: hosts.traffic(h) for h in PARTS}
     r = run_on_hosts(hosts, experiment, str(tmp_path), "three_hosts")
     for host in PARTS:
-        assert r["rc"][host] == 0, (host, r["out"][host].text()[-3000:])
+        text = r["out"][host].text()
+        said = [ln for ln in text.splitlines() if "error" in ln.lower() or "bag check" in ln]
+        assert r["rc"][host] == 0, (host, said[-20:], text[-3000:])
     assert "the lead finished the run" in r["out"]["models"].text()
     assert_same_numbers(r, one_host)
     assert_bag_complete(r)

@@ -27,7 +27,7 @@ from cst_ros.launch.graph import (
     node_name,
 )
 from cst_ros.ros import messages as wire
-from cst_ros.ros.network import LEASE_SECONDS
+from cst_ros.ros.network import ANNOUNCEMENT_SECONDS, LEASE_SECONDS
 
 if TYPE_CHECKING:
     from rclpy.node import Node
@@ -52,18 +52,36 @@ class MonitorError(RuntimeError):
 
 class GraphWatch:
     """Which of some nodes have left the ROS graph, looked up at most once per ``every`` s
-    (called from a wait's predicate, which runs every 0.1 s)."""
+    (called from a wait's predicate, which runs every 0.1 s).
 
-    def __init__(self, node: Node, every: float = 1.0):
-        self.node, self.every, self.checked = node, every, 0.0
+    Nodes that stopped together (a frozen host) leave one by one, as each participant's
+    lease ends: within one announcement period of each other. The first departure is
+    therefore looked at again ``settle`` s later, and only then reported, with all that
+    left by then (a test saw a frozen host's /mapper and /transfer named without its two
+    simulators, which left a moment later).
+    """
+
+    def __init__(self, node: Node, every: float = 1.0, settle: float = ANNOUNCEMENT_SECONDS):
+        self.node, self.every, self.settle, self.checked = node, every, settle, 0.0
+        self.first_gone = None  # when a departure was first seen
 
     def gone(self, names: Iterable[str]) -> list[str]:
         now = time.monotonic()
-        if not names or now < self.checked + self.every:
+        if not names:
+            return []
+        if self.first_gone is not None:
+            if now < self.first_gone + self.settle:
+                return []
+        elif now < self.checked + self.every:
             return []
         self.checked = now
         present = {node_name(ns, name) for name, ns in self.node.get_node_names_and_namespaces()}
-        return [n for n in names if n not in present]
+        gone = [n for n in names if n not in present]
+        if gone and self.first_gone is None:
+            self.first_gone = now
+            return []
+        self.first_gone = None
+        return gone
 
 
 def report_final_and_close(
@@ -219,7 +237,7 @@ class Monitor:
     def watch_graph(self, names: Iterable[str]) -> bool:
         """A problem if one of ``names`` (nodes on other hosts) has left the ROS graph,
         which DDS tells when they end or when their participant's lease expires (a frozen
-        process, a host gone: 6 s, ``network.LEASE_SECONDS``); looked at once a second;
+        process, a host gone: ``network.LEASE_SECONDS``); looked at once a second;
         False while all are there."""
         gone = self._graph.gone(names)
         if gone:
