@@ -136,3 +136,29 @@ def test_a_failing_callback_of_a_background_node_is_logged_reported_and_spinning
         bg.close()
     err = capfd.readouterr().err
     assert "_test_failing_callback: a callback failed: ValueError: cannot read 'bad'" in err
+
+
+def test_two_processes_picking_at_once_get_different_domains():
+    # a pick is reserved on the host for a while: a second process does not get it before
+    # the first has started a participant there (parallel test workers collided so)
+    import subprocess
+    import sys
+
+    # the same random order in every process: without the reservation all six would pick
+    # the same domain
+    code = (
+        "import random, sys; from cst_ros.ros.supervisor import pick_domain_id; "
+        "print(pick_domain_id(random.Random(0)), flush=True); sys.stdin.readline()"
+    )
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+        )
+        for _ in range(6)
+    ]
+    try:
+        picked = [int(p.stdout.readline()) for p in procs]
+    finally:
+        for p in procs:
+            p.communicate("\n", timeout=30)
+    assert len(set(picked)) == len(picked), picked

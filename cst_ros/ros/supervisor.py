@@ -69,14 +69,64 @@ def _domain_in_use(domain_id: int, participants: int = 4) -> bool:
 
 
 def pick_domain_id(rng: random.Random | None = None) -> int:
-    """A random ROS_DOMAIN_ID in :data:`DOMAIN_ID_RANGE` with no local participant."""
+    """A random ROS_DOMAIN_ID in :data:`DOMAIN_ID_RANGE` with no local participant.
+
+    The pick is reserved on this host for :data:`RESERVE_S` seconds (a lock file), so that
+    two processes picking at the same moment (parallel test workers, two launches) do not
+    both take a domain that neither has started a participant in yet: a pytest-xdist run
+    lost a test so ("ROS_DOMAIN_ID 47 already has participants").
+    """
     rng = rng or random.SystemRandom()
     candidates = list(range(DOMAIN_ID_RANGE[0], DOMAIN_ID_RANGE[1] + 1))
     rng.shuffle(candidates)
+    _release_old_reservations()
     for domain_id in candidates:
+        if not _reserve(domain_id):
+            continue
         if not _domain_in_use(domain_id):
             return domain_id
+        _release(domain_id)
     raise RuntimeError(f"every ROS_DOMAIN_ID in {DOMAIN_ID_RANGE} is in use on this host")
+
+
+# long enough for the picker to start its first participant, whose port then shows the
+# domain in use; short enough that a process picking many (a test worker) does not hold
+# the whole range
+RESERVE_S = 60.0
+_reserved: dict[int, tuple[int, float]] = {}  # domain -> (locked fd, when)
+
+
+def _reserve(domain_id: int) -> bool:
+    """Lock ``domain_id``'s reservation file; False if another pick holds it."""
+    import fcntl
+    import tempfile
+
+    directory = os.path.join(tempfile.gettempdir(), "cst_ros_domains")
+    try:
+        os.makedirs(directory, exist_ok=True)
+        fd = os.open(os.path.join(directory, f"{domain_id}.lock"), os.O_RDWR | os.O_CREAT, 0o666)
+    except OSError:
+        return True  # no place for reservations: the port check alone decides
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        return False
+    _reserved[domain_id] = (fd, time.monotonic())
+    return True
+
+
+def _release(domain_id: int) -> None:
+    entry = _reserved.pop(domain_id, None)
+    if entry is not None:
+        os.close(entry[0])  # closing the last descriptor drops the lock
+
+
+def _release_old_reservations() -> None:
+    now = time.monotonic()
+    for domain_id, (_fd, when) in list(_reserved.items()):
+        if now - when > RESERVE_S:
+            _release(domain_id)
 
 
 def ros_env(
