@@ -68,7 +68,6 @@ from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from ._validation import as_batch, check_fitted, positive_int
 
@@ -178,6 +177,8 @@ def _pair_columns(
 
 def _mean_log_nn(ref: np.ndarray, query: np.ndarray, k: int) -> float:
     """Mean log distance of each query row to its k-th nearest ref row."""
+    from scipy.spatial import cKDTree  # here: scipy.spatial is 0.2 s of a node's start
+
     d, _ = cKDTree(ref).query(query, k=[k])
     return float(np.log(np.maximum(d[:, 0], _TINY)).mean())
 

@@ -19,7 +19,6 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from ._validation import as_batch, check_fitted, positive, positive_int
 from .config import MappingConfig
@@ -119,6 +118,8 @@ class InterStateMapping:
             scale = np.concatenate([P1, P2]).std(axis=0)
             scale[scale < 1e-12] = 1.0
             P1, P2 = P1 / scale, P2 / scale
+        from scipy.spatial import cKDTree  # here: scipy.spatial is 0.2 s of a node's start
+
         dist, idx = cKDTree(P1).query(P2, k=1)
         ok = dist <= self.beta1
         self.distances_, self.match_index_ = dist, idx

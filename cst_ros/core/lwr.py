@@ -13,7 +13,6 @@ from concurrent.futures import ThreadPoolExecutor
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from ._validation import as_batch, check_fitted, positive, positive_int
 
@@ -65,6 +64,8 @@ class LocallyWeightedRegression:
         scale = X.std(axis=0) if self.standardize else np.ones(X.shape[1])
         scale[scale < 1e-12] = 1.0
         self.X_, self.Y_, self.scale_ = X, Y, scale
+        from scipy.spatial import cKDTree  # here: scipy.spatial is 0.2 s of a node's start
+
         self.tree_ = cKDTree(X / scale)
         return self
 
