@@ -188,15 +188,11 @@ def import_cycles(graph):
     return sorted(out)
 
 
-def test_the_core_has_no_import_cycles():
-    # layers are only real without cycles; the rest of the package is printed (-s) until it
-    # is cycle-free too, then this asserts for it as well
+def test_no_package_module_is_on_an_import_cycle():
+    # layers are only real without cycles (imports inside functions count: the nodes'
+    # option check imported every node module from nodes.common, which they all import)
     cycles = import_cycles(import_graph())
-    core = [c for c in cycles if any(m.startswith("cst_ros.core.") for m in c)]
-    for c in cycles:
-        if c not in core:
-            print("import cycle outside core:", " <-> ".join(c))
-    assert not core, "\n".join(" <-> ".join(c) for c in core)
+    assert not cycles, "\n".join(" <-> ".join(c) for c in cycles)
 
 
 def test_every_public_function_has_type_hints():

@@ -106,22 +106,17 @@ def node_option_names() -> set[str]:
     """Every parameter name a cst_ros node has of its own (not the experiment's)."""
     from dataclasses import fields
 
-    # the nodes' own option sections live in their modules (imported here: ~0.1 s more)
-    import cst_ros.nodes.controller_node as controller
-    import cst_ros.nodes.fvi_node as fvi
-    import cst_ros.nodes.mapper_node as mapper
-    import cst_ros.nodes.simulator_node as simulator
-    import cst_ros.nodes.transfer_node as transfer
+    from cst_ros.nodes import options as o
 
-    options = (
-        controller.ControllerOptions,
-        fvi.FviOptions,
-        mapper.MapperOptions,
-        simulator.SimulatorOptions,
-        transfer.TransferOptions,
+    sections = (
+        o.ControllerOptions,
+        o.FviOptions,
+        o.MapperOptions,
+        o.SimulatorOptions,
+        o.TransferOptions,
         RunLabel,
     )
-    return {f.name for cls in options for f in fields(cls)}
+    return {f.name for cls in sections for f in fields(cls)}
 
 
 def check_overrides(node: Node) -> None:

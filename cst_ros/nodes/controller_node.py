@@ -26,7 +26,6 @@ import threading
 import time
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import numpy as np
 from rclpy.executors import ExternalShutdownException, ShutdownException, SingleThreadedExecutor
@@ -40,13 +39,12 @@ from cst_ros.core.closed_loop import (
     closed_loop_summary,
     state_from_joints,
 )
-from cst_ros.core.config import Section, setting
 from cst_ros.core.experiment import transferred_policy
 from cst_ros.core.features import Features
 from cst_ros.core.policies import GreedyPolicy
-from cst_ros.core.task_description import ROLES
 from cst_ros.core.tasks import make_system
 from cst_ros.nodes.common import TASK_CONFIGS, declare_experiment
+from cst_ros.nodes.options import ControllerOptions
 from cst_ros.ros import messages as wire
 from cst_ros.ros.messages import (
     COMMANDS,
@@ -63,43 +61,7 @@ from cst_ros.ros.params import declare_section, declare_system
 from cst_ros.ros.runner import run_node
 from cst_ros.ros.throttle import ThrottledLog
 
-TARGET_ARMS = ("/target/fvi_transfer", "/target/fvi_no_transfer", "/target/fvi_uniform")
 _RECENT = 50  # states (with their commands) kept to find a drive's start among them
-
-
-@dataclass(frozen=True)
-class ControllerOptions(Section):
-    """The controller's own parameters (the experiment's are in ``self.config``)."""
-
-    role: str = setting("target", "which task of the experiment it drives", choices=ROLES)
-    policy: str = setting(
-        "best",
-        "pi_tr | fvi:<FVI node, e.g. /target/fvi_transfer> | best (pi_tr at once, then each "
-        "FVI policy whose result scores higher than the acting one)",
-    )
-    pi_tr_topic: str = setting("/pi_tr", "the latched pi_tr pairs (transfer node)")
-    candidates: tuple[str, ...] = setting(
-        TARGET_ARMS, "FVI nodes whose <node>/psi and <node>/result 'best' weighs"
-    )
-    stale_periods: float = setting(
-        3.0, "stop commanding after this many control periods without a state", range=(1.0, 1e4)
-    )
-    # the library's own roll-outs of pi_tr and the FVI policies leave the box by up to
-    # 1.75 box widths (mass_spring velocities; seeds 100-101, both experiments, 100 steps)
-    box_margin: float = setting(
-        3.0,
-        "refuse a state beyond the task's box by more than this many box widths",
-        range=(0.0, 100.0),
-    )
-    drive_seconds: float = setting(
-        0.0,
-        "0: command whenever a policy acts; > 0: once the final policy acts (best: every "
-        "candidate has a result), reset the system and drive it this long, then stop and "
-        "publish ~/drive",
-        unit="s",
-        range=(0.0, 86400.0),
-    )
-    reset_service: str = setting("simulator/reset", "Trigger that gives a drive's start state")
 
 
 class ControllerNode(CstNode):

@@ -25,12 +25,10 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import numpy as np
 
 from cst_ros.core import experiment
-from cst_ros.core.config import Section, setting
 from cst_ros.nodes.common import (
     RemotePolicy,
     RemoteSystem,
@@ -39,6 +37,7 @@ from cst_ros.nodes.common import (
     declare_experiment,
     make_setup,
 )
+from cst_ros.nodes.options import FviOptions
 from cst_ros.ros import messages as wire
 from cst_ros.ros.messages import (
     MODEL,
@@ -58,24 +57,6 @@ from cst_ros.ros.node import CstNode
 from cst_ros.ros.params import declare_section
 from cst_ros.ros.rpc import client
 from cst_ros.ros.runner import run_node
-
-MODES = ("source", "transfer", "no_transfer", "uniform")
-MODELS = ("simulator", "learned")
-
-
-@dataclass(frozen=True)
-class FviOptions(Section):
-    """The fvi node's own parameters (the experiment's are in ``self.config``)."""
-
-    mode: str = setting("source", "what to learn", choices=MODES)
-    autostart: bool = setting(True, "start as soon as the inputs are there", read_only=False)
-    pi_tr_prefix: str = setting("/" + PI_TR.name, "transfer_node's pi_tr topic prefix")
-    model: str = setting(
-        "simulator",
-        "what Algorithms 1 and 4 plan on (target modes): the simulator's model RPC, or a "
-        "model learned from the task's `samples` published transitions (learned)",
-        choices=MODELS,
-    )
 
 
 class FviNode(CstNode):

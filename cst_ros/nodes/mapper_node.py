@@ -17,10 +17,8 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 from cst_ros.core import experiment
-from cst_ros.core.config import Section, setting
 from cst_ros.core.inter_state_mapping import StateSpace
 from cst_ros.nodes.common import (
     TransitionBuffer,
@@ -28,6 +26,7 @@ from cst_ros.nodes.common import (
     declare_experiment,
     make_setup,
 )
+from cst_ros.nodes.options import MapperOptions
 from cst_ros.ros import messages as wire
 from cst_ros.ros.messages import (
     CHI,
@@ -49,14 +48,6 @@ ROLES = ("source", "target")
 
 def space_of(desc: dict) -> StateSpace:
     return StateSpace(desc["state_names"], desc["angle_names"], desc["subspace"])
-
-
-@dataclass(frozen=True)
-class MapperOptions(Section):
-    """The mapper's own parameters (the experiment's are in ``self.config``)."""
-
-    n_source: int = setting(0, "n1: source transitions to use (0: 'samples')", range=(0, 10**8))
-    n_target: int = setting(0, "n2: target transitions to use (0: 'samples')", range=(0, 10**8))
 
 
 class MapperNode(CstNode):

@@ -21,18 +21,16 @@ Serves:
 import dataclasses
 import sys
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import numpy as np
 
 from cst_ros.core import experiment
-from cst_ros.core.config import Section, setting
 from cst_ros.core.evaluation import rollout_rewards
 from cst_ros.core.features import Features
 from cst_ros.core.policies import GreedyPolicy, rollout
-from cst_ros.core.task_description import ROLES
 from cst_ros.core.tasks import make_system
 from cst_ros.nodes.common import TASK_CONFIGS, declare_experiment
+from cst_ros.nodes.options import SimulatorOptions
 from cst_ros.ros import messages as wire
 from cst_ros.ros.arrays import joint_state_msg
 from cst_ros.ros.messages import (
@@ -51,32 +49,6 @@ from cst_ros.ros.rpc import serve
 from cst_ros.ros.runner import run_node
 
 _MAX_BATCHES = 1000  # transient-local history: every batch of a run reaches late joiners
-
-
-@dataclass(frozen=True)
-class SimulatorOptions(Section):
-    """The simulator's own parameters (the experiment's are in ``self.config``)."""
-
-    role: str = setting("source", "which task of the experiment", choices=ROLES)
-    n_transitions: int = setting(
-        0, "transitions to publish (0: the 'samples' parameter)", range=(0, 100_000_000)
-    )
-    batch_size: int = setting(500, "transition rows per message", range=(1, 1_000_000))
-    publish_rate: float = setting(
-        50.0,
-        "transition messages per second",
-        unit="Hz",
-        range=(0.01, 10_000.0),
-        read_only=False,
-    )
-    live: bool = setting(True, "step a live system at 1/dt Hz and publish joint_states")
-    publish_transitions: bool = setting(
-        True, "publish the transition set (off when a bag replay provides it)"
-    )
-    autostart: bool = setting(
-        True,
-        "publish the transitions at start-up; if false, on the first ~/publish_transitions call",
-    )
 
 
 class SimulatorNode(CstNode):

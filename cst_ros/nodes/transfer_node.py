@@ -17,11 +17,9 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import numpy as np
 
-from cst_ros.core.config import Section, setting
 from cst_ros.core.experiment import learn_pi_tr
 from cst_ros.core.features import Features
 from cst_ros.core.policies import GreedyPolicy
@@ -31,6 +29,7 @@ from cst_ros.nodes.common import (
     declare_experiment,
     make_setup,
 )
+from cst_ros.nodes.options import TransferOptions
 from cst_ros.ros import messages as wire
 from cst_ros.ros.messages import (
     CHI,
@@ -77,16 +76,6 @@ def consistency_problem(inputs: dict) -> str | None:
                 f"Psi has {weights.size} weights, the source task's {features} features are {want}"
             )
     return None
-
-
-@dataclass(frozen=True)
-class TransferOptions(Section):
-    """The transfer node's own parameters (the experiment's are in ``self.config``)."""
-
-    source_psi_topic: str = setting("source/fvi/psi", "where pi1*'s Psi is published")
-    query_threads: int = setting(
-        -1, "KD-tree threads per action query (-1: all cores, 0 or 1: one)", range=(-1, 256)
-    )
 
 
 class TransferNode(CstNode):
