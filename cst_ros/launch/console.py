@@ -82,12 +82,11 @@ class RunLog:
                 f.write(line + "\n")
         except OSError as exc:  # a full disk must not cost the run its console
             self._failed = f"{type(exc).__name__}: {exc.strerror or exc}"
+            note = f"the nodes' logs cannot be written to {self.directory} ({self._failed})"
             print(
-                f"cst-ros launch: the nodes' logs cannot be written to {self.directory} "
-                f"({self._failed}); every line is shown here from now on",
-                file=self.console,
-                flush=True,
+                f"cst-ros launch: {note}; every line is shown here from now on", file=self.console
             )
+            self.console.flush()
 
     def close(self) -> None:
         with self._lock:

@@ -59,35 +59,29 @@ from cst_ros.ros.arrays import (
 RPC_DEPTH = 0
 
 
-def latched_qos(depth: int = 1) -> QoSProfile:
-    """Reliable + transient local: late subscribers get the last ``depth`` messages."""
+def _reliable(depth: int, durability: DurabilityPolicy, keep_all: bool = False) -> QoSProfile:
     return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST,
+        history=HistoryPolicy.KEEP_ALL if keep_all else HistoryPolicy.KEEP_LAST,
         depth=depth,
         reliability=ReliabilityPolicy.RELIABLE,
-        durability=DurabilityPolicy.TRANSIENT_LOCAL,
+        durability=durability,
     )
+
+
+def latched_qos(depth: int = 1) -> QoSProfile:
+    """Reliable + transient local: late subscribers get the last ``depth`` messages."""
+    return _reliable(depth, DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 def reliable_qos(depth: int = 100) -> QoSProfile:
     """Reliable + volatile, keep last ``depth``."""
-    return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST,
-        depth=depth,
-        reliability=ReliabilityPolicy.RELIABLE,
-        durability=DurabilityPolicy.VOLATILE,
-    )
+    return _reliable(depth, DurabilityPolicy.VOLATILE)
 
 
 def rpc_qos(depth: int = RPC_DEPTH) -> QoSProfile:
     """QoS of both RPC topics: reliable, volatile, keep last ``depth`` (0: keep all)."""
     if depth == 0:
-        return QoSProfile(
-            history=HistoryPolicy.KEEP_ALL,
-            depth=1,
-            reliability=ReliabilityPolicy.RELIABLE,
-            durability=DurabilityPolicy.VOLATILE,
-        )
+        return _reliable(1, DurabilityPolicy.VOLATILE, keep_all=True)
     return reliable_qos(depth)
 
 
