@@ -27,7 +27,9 @@ from cst_ros.ros.supervisor import Supervisor  # noqa: E402
 def one_run(experiment, name, workdir, extra):
     t0 = time.perf_counter()
     with Supervisor(output=open(os.devnull, "w")) as sup:  # the one supervisor
+        # --verbose: every node line in the output, where the tracebacks are counted
         cmd = [sys.executable, "-m", "cst_ros.cli", "launch", experiment, "--name", name]
+        cmd.append("--verbose")
         rc, out = sup.run_to_end("launch", [*cmd, *extra], cwd=workdir)
     wall = time.perf_counter() - t0
     row = {
