@@ -10,5 +10,8 @@ Where each job lives:
 - :mod:`~cst_ros.launch.lead` and :mod:`~cst_ros.launch.hosts`: the lead's run, and a
   host that joins it (``--join``);
 - :mod:`~cst_ros.launch.report`: the result table, ``--json``, the bag's check;
-- :mod:`~cst_ros.launch.main`: ``main(argv)``, the entry point.
+- :mod:`~cst_ros.launch.console`: what the console shows (``--verbose`` / ``--quiet``), the
+  nodes' logs in ``runs/<name>/logs/``;
+- :mod:`~cst_ros.launch.main`: ``main(argv)``, the entry point; :mod:`~cst_ros.launch.errors`:
+  the one-line error and exit code 1.
 """

@@ -1,4 +1,4 @@
-"""What the cst_ros nodes share: the experiment's parameters, the input guard, remote models.
+"""What the cst_ros nodes share: the parameters, the transition buffer, remote models.
 
 The nodes hold no physics of their own except the simulator: every other node sees a
 task through ``RemoteSystem``, a core ``System`` whose one-step integration and reward
