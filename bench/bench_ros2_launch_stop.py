@@ -372,9 +372,8 @@ def main(argv=None):
     venv = Path(a.ros2cli).resolve()
     if not (venv / "env.sh").is_file() or not os.access(venv / "bin" / "ros2", os.X_OK):
         print(
-            f"no ros2cli venv at {a.ros2cli} (env.sh and bin/ros2): install it with "
-            "../shared/tools/ros2cli/install VENV and pass --ros2cli VENV or set "
-            "CST_ROS2CLI_VENV=VENV",
+            f"no ros2cli venv at {a.ros2cli} (env.sh and bin/ros2): see docs/ros2.md, then "
+            "pass --ros2cli VENV or set CST_ROS2CLI_VENV=VENV",
             file=sys.stderr,
         )
         return 2

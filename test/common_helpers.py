@@ -130,15 +130,15 @@ def ros2cli_venv() -> Path:
     """The real ROS 2 CLI's venv named by ``$CST_ROS2CLI_VENV``, or a skip with the reason.
 
     Only the variable: a machine path here would skip on every other machine, and `.ci/run`
-    installs the CLI (../shared/tools/ros2cli/install) and sets it.
+    installs the CLI and sets it (docs/ros2.md).
     """
     import pytest
 
     where = os.environ.get("CST_ROS2CLI_VENV")
     if not where:
         pytest.skip(
-            "the real ros2 CLI is not installed: run ../shared/tools/ros2cli/install VENV "
-            "and set CST_ROS2CLI_VENV=VENV (.ci/run does both)"
+            "the real ros2 CLI is not installed: set CST_ROS2CLI_VENV to a venv with the "
+            "Jazzy ros2cli, its bin/ros2 and an env.sh (docs/ros2.md; .ci/run makes one)"
         )
     venv = Path(where).resolve()
     if not (venv / "env.sh").is_file() or not os.access(venv / "bin" / "ros2", os.X_OK):

@@ -1,4 +1,4 @@
-"""The shipped launch file under the real `ros2 launch` (ros2cli from ../shared/tools/ros2cli).
+"""The shipped launch file under the real `ros2 launch` ($CST_ROS2CLI_VENV, docs/ros2.md).
 
 The package is built into a wheel and installed (non-editable) into a temporary prefix, as
 ros2-facts describes: `ros2 launch` finds `share/cst_ros/launch/` and the `lib/cst_ros/`

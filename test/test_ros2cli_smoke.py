@@ -1,7 +1,7 @@
 """The package under the real ROS 2 command line: `ros2 run`, `ros2 topic echo`, `ros2 param set`.
 
-Needs the real ROS 2 CLI's venv named by ``$CST_ROS2CLI_VENV`` (made by
-``../shared/tools/ros2cli/install``; `.ci/run` does both); skipped otherwise. The package
+Needs the real ROS 2 CLI's venv named by ``$CST_ROS2CLI_VENV`` (docs/ros2.md; `.ci/run`
+makes one and sets it); skipped otherwise. The package
 is installed with a plain (non-editable) ``pip install`` into a temporary prefix, which is
 what `ros2 run` finds through AMENT_PREFIX_PATH: the ament index entry and the per-node shims in
 ``<prefix>/lib/cst_ros/`` (see setup.py). The node runs on this test run's ROS_DOMAIN_ID.

@@ -30,7 +30,7 @@ from cst_ros.core.config import (
 )
 from cst_ros.core.experiment import Setup
 from cst_ros.core.features import Features
-from cst_ros.core.inter_state_mapping import StateSpace
+from cst_ros.core.state_space import StateSpace
 from cst_ros.core.systems import System
 from cst_ros.core.tasks import is_module_kind, make_system
 from cst_ros.ros import messages

@@ -19,7 +19,7 @@ import time
 from collections.abc import Sequence
 
 from cst_ros.core import experiment
-from cst_ros.core.inter_state_mapping import StateSpace
+from cst_ros.core.state_space import StateSpace
 from cst_ros.nodes.common import (
     TransitionBuffer,
     declare_allowed_kinds,
