@@ -30,10 +30,10 @@ from .core.time_to_event import RMST_ESTIMATOR, arm_time_to_event, rmst_speedups
 from .plotting import pyplot
 from .table1 import (
     ARM_STYLES,
-    add_grid_arguments,
     check_grid_arguments,
     format_references,
     format_speedups,
+    grid_parser,
     run_rows,
     save,
     speedup_entries,
@@ -79,14 +79,13 @@ ROW_KEYS = (
 
 
 def parse_args(argv: Sequence[str]) -> argparse.Namespace:
-    p = argparse.ArgumentParser(
-        prog="cst-ros speedup",
-        description="The paper's speed-up experiment offline: Algorithm 4 from N initial "
-        "points, transfer vs each baseline, rounds and seconds to a "
-        "near-optimal policy, paired geometric-mean speed-up with 95 % CI.",
-    )
-    add_grid_arguments(
-        p, "write the speed-ups and per-seed rows as JSON", "write reward vs seconds and vs rounds"
+    p = grid_parser(
+        "cst-ros speedup",
+        "The paper's speed-up experiment offline: Algorithm 4 from N initial points, transfer "
+        "vs each baseline, rounds and seconds to a near-optimal policy, paired geometric-mean "
+        "speed-up with 95 % CI.",
+        "write the speed-ups and per-seed rows as JSON",
+        "write reward vs seconds and vs rounds",
     )
     p.add_argument(
         "--points",

@@ -40,8 +40,12 @@ PAPER_TABLE1 = {
 SCHEMA_VERSION = 3
 
 
-def add_grid_arguments(p: argparse.ArgumentParser, json_help: str, plot_help: str) -> None:
-    """The options ``table1`` and ``speedup`` share (experiments, seeds, workers, output)."""
+def grid_parser(
+    prog: str, description: str, json_help: str, plot_help: str
+) -> argparse.ArgumentParser:
+    """The parser of ``table1`` or ``speedup`` with the options they share (experiments,
+    seeds, workers, output)."""
+    p = argparse.ArgumentParser(prog=prog, description=description)
     p.add_argument(
         "--experiment",
         default="all",
@@ -64,6 +68,7 @@ def add_grid_arguments(p: argparse.ArgumentParser, json_help: str, plot_help: st
         "or fvi.sample_handling=replace (repeatable)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    return p
 
 
 def check_grid_arguments(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
@@ -138,14 +143,10 @@ def add_time_to_event(summary: list[dict[str, Any]], rows: list[dict[str, Any]])
 
 
 def parse_args(argv: Sequence[str]) -> argparse.Namespace:
-    p = argparse.ArgumentParser(
-        prog="cst-ros table1",
-        description="Reproduce Table 1 of the paper offline: both experiments, every arm "
-        "(transfer, no_transfer, uniform, guarded), several seeds, printed next to the "
-        "paper's figures.",
-    )
-    add_grid_arguments(
-        p,
+    p = grid_parser(
+        "cst-ros table1",
+        "Reproduce Table 1 of the paper offline: both experiments, every arm (transfer, "
+        "no_transfer, uniform, guarded), several seeds, printed next to the paper's figures.",
         "write all rows, the summary, paired differences and speed-ups as JSON",
         "write reward vs samples",
     )
