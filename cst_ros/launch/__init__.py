@@ -7,6 +7,7 @@ Where each job lives:
 - :mod:`~cst_ros.launch.args` and :mod:`~cst_ros.launch.inputs`: the command line, and
   what is refused before any process starts (the experiment file is read there, once);
 - :mod:`~cst_ros.launch.monitor`: the launch's own ROS node, which watches the run;
+  :mod:`~cst_ros.launch.watch`: what it shares with a joined host's node;
 - :mod:`~cst_ros.launch.lead` and :mod:`~cst_ros.launch.hosts`: the lead's run, and a
   host that joins it (``--join``);
 - :mod:`~cst_ros.launch.report`: the result table, ``--json``, the bag's check;

@@ -20,7 +20,7 @@ from threading import Event
 from cst_ros.core.config import ExperimentConfig
 from cst_ros.launch.errors import LaunchError, one_line
 from cst_ros.launch.graph import start_nodes
-from cst_ros.launch.monitor import GraphWatch, report_final_and_close, subscribe
+from cst_ros.launch.watch import GraphWatch, report_final_and_close, subscribe
 from cst_ros.ros import messages as wire
 from cst_ros.ros.supervisor import ProcessEnded, Supervisor
 
