@@ -16,7 +16,6 @@ The paper reports 4.5x (double mass) and 6.3x (cart-pole).
 
 import argparse
 import os
-import platform
 import sys
 import time
 from collections.abc import Sequence
@@ -33,6 +32,7 @@ from .table1 import (
     check_grid_arguments,
     format_references,
     format_speedups,
+    grid_document,
     grid_parser,
     run_rows,
     save,
@@ -293,28 +293,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"\nwall time: {wall:.1f} s ({len(rows)} runs), reference controllers "
         f"{sum(r['seconds'] for r in references.values()):.1f} s, command {total:.1f} s"
     )
-    doc = {
-        "schema_version": SCHEMA_VERSION,
-        "command": "speedup",
-        "experiments": {p.experiment: p.to_dict() for p in params},
-        "overrides": args.set,
-        "seeds": list(seeds),
-        "points": args.points,
-        "arms": list(ARMS),
-        "wall_seconds": wall,
-        "reference_seconds": sum(r["seconds"] for r in references.values()),
-        "paper_speedup": PAPER_SPEEDUP,
-        "machine": {"python": platform.python_version(), "cpus": os.cpu_count()},
-        "near_optimal": {
+    doc = grid_document(
+        "speedup",
+        SCHEMA_VERSION,
+        args,
+        run,
+        points=args.points,
+        arms=list(ARMS),
+        paper_speedup=PAPER_SPEEDUP,
+        near_optimal={
             "fraction": NEAR_OPTIMAL_FRACTION,
             "reference": "reference_reward: the reference controller's monitor reward",
             "rmst_estimator": RMST_ESTIMATOR,
         },
-        "references": references,
-        "speedup": result,
-        "budget_sensitivity": sensitivity,
-        "time_to_event": tte,
-        "rows": rows,
-    }
+        speedup=result,
+        budget_sensitivity=sensitivity,
+        time_to_event=tte,
+        rows=rows,
+    )
     write_outputs(args, doc, lambda path: plot(rows, path, tte))
     return 0

@@ -71,6 +71,27 @@ def grid_parser(
     return p
 
 
+def grid_document(
+    command: str, schema: int, args: argparse.Namespace, run: tuple, **fields: Any
+) -> dict:
+    """The JSON document of ``table1`` or ``speedup`` for ``run`` (what :func:`run_rows`
+    returns): what both record (the schema, the experiments and overrides, seeds,
+    timings, machine, references), then ``fields``."""
+    params, seeds, _rows, wall, references = run
+    return {
+        "schema_version": schema,
+        "command": command,
+        "experiments": {p.experiment: p.to_dict() for p in params},
+        "overrides": args.set,
+        "seeds": list(seeds),
+        "wall_seconds": wall,
+        "reference_seconds": sum(r["seconds"] for r in references.values()),
+        "machine": {"python": platform.python_version(), "cpus": os.cpu_count()},
+        "references": references,
+        **fields,
+    }
+
+
 def check_grid_arguments(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     if args.seeds < 1:
         p.error("--seeds must be >= 1")
@@ -398,29 +419,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(format_table(summary, list(dict.fromkeys(names)), paired, speedup))
     print(f"\ngrid wall time: {wall:.1f} s ({len(rows)} runs)")
     print(format_references(references))
-    doc = {
-        "schema_version": SCHEMA_VERSION,
-        "command": "table1",
-        "experiments": {p.experiment: p.to_dict() for p in params},
-        "overrides": args.set,
-        "seeds": list(seeds),
-        "samples": args.samples,
-        "wall_seconds": wall,
-        "reference_seconds": sum(r["seconds"] for r in references.values()),
-        "machine": {"python": platform.python_version(), "cpus": os.cpu_count()},
-        "paper_table1": {
+    doc = grid_document(
+        "table1",
+        SCHEMA_VERSION,
+        args,
+        run,
+        samples=args.samples,
+        paper_table1={
             e: {
                 str(n): dict(zip(("no_tl_reward", "no_tl_minutes", "tl_reward", "tl_minutes"), v))
                 for n, v in t.items()
             }
             for e, t in PAPER_TABLE1.items()
         },
-        "references": references,
-        "summary": summary,
-        "paired": paired,
-        "speedup": speedup,
-        "rows": rows,
-    }
+        summary=summary,
+        paired=paired,
+        speedup=speedup,
+        rows=rows,
+    )
     write_outputs(args, doc, lambda path: plot(summary, path))
     return 0
 

@@ -57,27 +57,6 @@ class TransferredPolicy:
         LocallyWeightedRegression(n_neighbors, bandwidth, ridge, n_jobs=n_jobs)  # validates early
         self.lwr_ = None
 
-    def collect(
-        self,
-        chi: InterStateMapping,
-        source_policy: Policy,
-        source_system: System,
-        target_system: System,
-        states: ArrayLike,
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Lines 2-15 of Algorithm 3: the (s2, a2) pairs, distances and the accept mask."""
-        S2 = as_batch("states", states, target_system.state_dim)
-        S1 = chi.predict(S2)
-        S1_next = source_system.step(S1, source_policy.predict(S1))
-        succ2 = target_system.successors(S2)  # (A2, m, d2)
-        A2, m = succ2.shape[0], S2.shape[0]
-        mapped = chi.predict(succ2.reshape(A2 * m, -1)).reshape(A2, m, -1)
-        diff = source_system.space().difference(mapped, S1_next[None])
-        dist = np.linalg.norm(diff, axis=2)  # (A2, m)
-        best = np.argmin(dist, axis=0)
-        d_best = dist[best, np.arange(m)]
-        return S2, target_system.actions[best], d_best, d_best <= self.beta2
-
     def fit(
         self,
         chi: InterStateMapping,
@@ -92,9 +71,18 @@ class TransferredPolicy:
         source_policy : pi1*, an object with predict(S1) -> A1 values.
         source_system, target_system : the models P1 and P2.
         """
-        S2, a2, d_best, keep = self.collect(
-            chi, source_policy, source_system, target_system, states
-        )
+        # lines 2-15 of Algorithm 3: the (s2, a2) pairs, their distances, the accept mask
+        S2 = as_batch("states", states, target_system.state_dim)
+        S1 = chi.predict(S2)
+        S1_next = source_system.step(S1, source_policy.predict(S1))
+        succ2 = target_system.successors(S2)  # (A2, m, d2)
+        A2, m = succ2.shape[0], S2.shape[0]
+        mapped = chi.predict(succ2.reshape(A2 * m, -1)).reshape(A2, m, -1)
+        diff = source_system.space().difference(mapped, S1_next[None])
+        dist = np.linalg.norm(diff, axis=2)  # (A2, m)
+        best = np.argmin(dist, axis=0)
+        d_best = dist[best, np.arange(m)]
+        a2, keep = target_system.actions[best], d_best <= self.beta2
         self.distances_ = d_best
         self.accepted_fraction_ = float(keep.mean())
         if not keep.any():
