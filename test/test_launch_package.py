@@ -1,6 +1,5 @@
 """The launch package's shape (issue 20): the node table costs no ROS import, one list
-of arms, no import cycle through the launch and the bag tools that read its table, and
-no test that loads a bench."""
+of arms, and no test that loads a bench (no import cycle: test_style)."""
 
 import ast
 import re
@@ -10,8 +9,6 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "cst_ros"
-# the modules the launch's split touched: none of them may be on an import cycle
-ACYCLIC = ("cst_ros.launch", "cst_ros.bag_evaluate", "cst_ros.bag_plot", "cst_ros.bag_drive")
 
 
 def test_the_node_table_imports_only_the_standard_library():
@@ -35,72 +32,8 @@ def test_the_graph_arms_are_the_core_arms_that_are_fvi_nodes():
     assert modes == {"source", *GRAPH_ARMS}
 
 
-def _module_name(path: Path) -> str:
-    parts = path.relative_to(ROOT).with_suffix("").parts
-    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
-
-
-def _imports(path: Path, module: str, modules: set[str]):
-    """The package modules that ``path`` imports anywhere (function-level imports too,
-    not those under ``if TYPE_CHECKING:``, which never run)."""
-    tree = ast.parse(path.read_text(), str(path))
-    skipped = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
-            skipped.update(id(n) for stmt in node.body for n in ast.walk(stmt))
-    package = module if path.name == "__init__.py" else module.rpartition(".")[0]
-    for node in ast.walk(tree):
-        if id(node) in skipped:
-            continue
-        if isinstance(node, ast.Import):
-            names = [a.name for a in node.names]
-        elif isinstance(node, ast.ImportFrom):
-            base = node.module or ""
-            if node.level:
-                up = package.split(".")[: len(package.split(".")) - node.level + 1]
-                base = ".".join(up + ([node.module] if node.module else []))
-            # `from a import b`: the module a.b if there is one, else a
-            names = [
-                f"{base}.{a.name}" if f"{base}.{a.name}" in modules else base for a in node.names
-            ]
-        else:
-            continue
-        yield from (n for n in names if n in modules and n != module)
-
-
-def test_no_import_cycle_runs_through_the_launch_or_the_bag_tools():
-    paths = {_module_name(p): p for p in PACKAGE.rglob("*.py")}
-    graph = {m: set(_imports(p, m, set(paths))) for m, p in paths.items()}
-    # Tarjan's strongly connected components
-    index, low, stack, on, cycles = {}, {}, [], set(), []
-
-    def visit(v):
-        index[v] = low[v] = len(index)
-        stack.append(v)
-        on.add(v)
-        for w in graph[v]:
-            if w not in index:
-                visit(w)
-                low[v] = min(low[v], low[w])
-            elif w in on:
-                low[v] = min(low[v], index[w])
-        if low[v] == index[v]:
-            component = []
-            while True:
-                w = stack.pop()
-                on.discard(w)
-                component.append(w)
-                if w == v:
-                    break
-            if len(component) > 1:
-                cycles.append(sorted(component))
-
-    sys.setrecursionlimit(10_000)
-    for v in graph:
-        if v not in index:
-            visit(v)
-    ours = [c for c in cycles if any(m.startswith(ACYCLIC) for m in c)]
-    assert not ours, ours
+# (that no import cycle runs through the launch or the bag tools is test_style's
+# test_no_package_module_is_on_an_import_cycle, for the whole package)
 
 
 def test_no_test_loads_a_bench():
