@@ -10,6 +10,7 @@ printed outside rclpy's logger (a traceback, a one-line fatal error), a non-zero
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import sys
@@ -84,15 +85,14 @@ class RunLog:
             self._failed = f"{type(exc).__name__}: {exc.strerror or exc}"
             note = f"the nodes' logs cannot be written to {self.directory} ({self._failed})"
             print(
-                f"cst-ros launch: {note}; every line is shown here from now on", file=self.console
+                f"cst-ros launch: {note}; every line is shown here from now on",
+                file=self.console,
+                flush=True,
             )
-            self.console.flush()
 
     def close(self) -> None:
         with self._lock:
             for f in self._files.values():
-                try:
+                with contextlib.suppress(OSError):
                     f.close()
-                except OSError:
-                    pass
             self._files.clear()

@@ -117,22 +117,25 @@ def node_name(namespace: str, node: str) -> str:
     return f"{namespace.rstrip('/')}/{node}"
 
 
+def _fvi_topics(private_name: str) -> dict:
+    """mode -> the launched name of an FVI node's ``~/...`` topic."""
+    from cst_ros.ros import messages as wire
+
+    return {
+        params["mode"]: wire.resolve(private_name, ns, name)
+        for _, module, ns, name, params in GRAPH
+        if module == "fvi_node"
+    }
+
+
 def _launched_topics() -> dict:
     from cst_ros.ros import messages as wire
 
     return {
-        # mode -> the FVI node's result topic
-        "RESULTS": {
-            params["mode"]: wire.resolve(wire.RESULT.name, ns, name)
-            for _, module, ns, name, params in GRAPH
-            if module == "fvi_node"
-        },
-        # mode -> the FVI node's per-round progress topic (the launch's progress lines)
-        "PROGRESS": {
-            params["mode"]: wire.resolve(wire.PROGRESS.name, ns, name)
-            for _, module, ns, name, params in GRAPH
-            if module == "fvi_node"
-        },
+        # mode -> the FVI node's result topic, and its per-round progress (the launch's
+        # progress lines)
+        "RESULTS": _fvi_topics(wire.RESULT.name),
+        "PROGRESS": _fvi_topics(wire.PROGRESS.name),
         "DIAGNOSTICS": {
             "chi": wire.launched_names(wire.CHI_DIAGNOSTICS, GRAPH)[0],
             "pi_tr": wire.launched_names(wire.PI_TR_DIAGNOSTICS, GRAPH)[0],

@@ -2,8 +2,8 @@
 
 :class:`Monitor` (the lead's) collects the latched results and diagnostics, publishes
 the run's parameters on /cst_ros/experiment, opens the start gate and sees other hosts'
-launches on /cst_ros/launch_status; :class:`GraphWatch` and :func:`subscribe` are shared
-with the joiner's node (:mod:`cst_ros.launch.hosts`).
+launches on /cst_ros/launch_status; what it shares with the joiner's node is in
+:mod:`cst_ros.launch.watch`.
 """
 
 from __future__ import annotations
@@ -13,7 +13,6 @@ import threading
 import time
 from collections.abc import Callable, Iterable
 from functools import partial
-from typing import TYPE_CHECKING
 
 from cst_ros.launch.errors import LaunchError
 from cst_ros.launch.graph import (
@@ -28,9 +27,6 @@ from cst_ros.launch.graph import (
 from cst_ros.launch.watch import GraphWatch, report_final_and_close, subscribe
 from cst_ros.ros import messages as wire
 from cst_ros.ros.network import LEASE_SECONDS
-
-if TYPE_CHECKING:
-    pass
 
 # the start services of the gated nodes, in GRAPH order
 GATE_SERVICES = [
