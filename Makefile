@@ -25,7 +25,7 @@ speedup: $(STAMP)
 TEST_WORKERS ?= 3
 
 test: $(STAMP)
-	$(VENV)/bin/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup --durations=25 test
+	$(VENV)/bin/python -m pytest -q -n $(TEST_WORKERS) --dist worksteal --durations=25 test
 
 # what `make check` leaves out: the tests that start whole node graphs as processes or the
 # real ROS 2 CLI, those that wait out frozen clients, full servers or disks, and the Table 1
@@ -34,7 +34,7 @@ SLOW_TESTS := launch network bag_pipeline nodes node_inputs controller example_t
 	ros2cli_smoke rpc_backpressure disk_full table1_golden
 
 check: $(STAMP)
-	$(VENV)/bin/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup \
+	$(VENV)/bin/python -m pytest -q -n $(TEST_WORKERS) --dist worksteal \
 		$(foreach t,$(SLOW_TESTS),--ignore=test/test_$(t).py) test
 
 bench: $(STAMP)

@@ -8,6 +8,7 @@ tests inherit it.
 
 import os
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -45,37 +46,65 @@ def _end_a_hung_test():
     faulthandler.cancel_dump_traceback_later()
 
 
-# The session fixtures below are whole graph runs (~20 s each): under pytest-xdist every
-# test that uses one goes to the same worker, so that each run happens once.
-SHARED_RUNS = ("small_recorded_run", "cartpole_drive_run")
+# The session fixtures below are whole graph runs (~20 s each). Under pytest-xdist each is
+# made once for all workers: the first worker that needs it runs it under a lock file in
+# the session's shared temporary directory and leaves its result there as JSON; the other
+# workers wait on the lock and read it. The tests that use a run can so go to any worker
+# (grouping them on one worker made a serial tail of ~200 s, and a test that took its run
+# by request.getfixturevalue escaped the group and ran it a second time).
+def _shared_run(tmp_path_factory, name, make):
+    import fcntl
+    import json
+
+    root = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = root.parent  # pytest-N/, shared by the workers' popen-gwK/
+    done, failed = root / f"{name}.json", root / f"{name}.failed"
+    with open(root / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        if done.exists():
+            return _from_json(json.loads(done.read_text()))
+        if failed.exists():
+            pytest.fail(f"the shared run {name} failed on another worker:\n{failed.read_text()}")
+        workdir = root / name
+        workdir.mkdir()
+        try:
+            result = make(workdir)
+        except BaseException as exc:
+            failed.write_text(f"{type(exc).__name__}: {exc}"[-6000:])
+            raise
+        done.write_text(json.dumps(_to_json(result)))
+        return result
 
 
-def pytest_collection_modifyitems(config, items):
-    if not config.pluginmanager.hasplugin("xdist"):
-        return
-    for item in items:
-        runs = [f for f in SHARED_RUNS if f in getattr(item, "fixturenames", ())]
-        if runs:
-            item.add_marker(pytest.mark.xdist_group("+".join(runs)))
+def _to_json(result):
+    out = {k: str(v) if isinstance(v, Path) else v for k, v in result.items()}
+    if result.get("seen") is not None:
+        out["seen"] = {str(pid): sorted(addrs) for pid, addrs in result["seen"].items()}
+    return out
 
 
-def pytest_report_header(config):
-    return (
-        f"ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID')} "
-        f"ROS_AUTOMATIC_DISCOVERY_RANGE={os.environ.get('ROS_AUTOMATIC_DISCOVERY_RANGE')}"
-    )
+def _from_json(data):
+    data["dir"] = Path(data["dir"])
+    if data.get("seen") is not None:
+        data["seen"] = {int(pid): set(addrs) for pid, addrs in data["seen"].items()}
+    return data
 
 
 @pytest.fixture(scope="session")
 def small_recorded_run(tmp_path_factory):
     """One recorded launch shared by the bag pipeline and the network tests (see
-    common_helpers.small_recorded_run): a graph run costs ~20 s."""
+    common_helpers.small_recorded_run)."""
     pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy) is not installed")
     import common_helpers
 
     from cst_ros.ros.supervisor import pick_domain_id
 
-    return common_helpers.small_recorded_run(tmp_path_factory.mktemp("run"), pick_domain_id())
+    return _shared_run(
+        tmp_path_factory,
+        "small_recorded_run",
+        lambda d: common_helpers.small_recorded_run(d, pick_domain_id()),
+    )
 
 
 @pytest.fixture(scope="session")
@@ -87,9 +116,10 @@ def cartpole_drive_run(tmp_path_factory):
 
     from cst_ros.ros.supervisor import pick_domain_id
 
-    return common_helpers.small_recorded_run(
-        tmp_path_factory.mktemp("cartpole"),
-        pick_domain_id(),
-        experiment="pendulum_cartpole",
-        flood=True,
+    return _shared_run(
+        tmp_path_factory,
+        "cartpole_drive_run",
+        lambda d: common_helpers.small_recorded_run(
+            d, pick_domain_id(), experiment="pendulum_cartpole", flood=True
+        ),
     )

@@ -269,7 +269,7 @@ def test_the_models_host_away_for_5_s_mid_run_completes_or_fails_fast(
         err = r["out"]["learners"].first(ERROR.pattern)
         assert err is not None, r["out"]["learners"].text()[-3000:]
         assert r["rc"]["learners"] == 1
-        assert err[0] - cut["down"] < 10.0, (err, cut)
+        assert err[0] - cut["down"] < 10.0, (err, cut, r["out"]["learners"].text()[-3000:])
         assert "Traceback" not in r["out"]["learners"].text()
 
 

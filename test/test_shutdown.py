@@ -89,3 +89,31 @@ def test_ros2_launch_default_grace_is_the_same_where_installed():
             assert float(m.group(1)) == shutdown.SIGINT_GRACE_S
             return
     pytest.skip("launch's execute_local.py not found in the ROS 2 CLI's venv")
+
+
+# -- the DDS teardown's known hang ends the process with code 0, a hang before it with 1 ----
+@pytest.mark.parametrize(
+    "where, code, said",
+    [
+        ("teardown", 0, "the DDS teardown did not end within"),
+        ("before", 1, "most recent call first"),  # faulthandler's stacks
+    ],
+)
+def test_a_stop_stuck_in_c_ends_within_the_hard_limit(where, code, said):
+    pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy) is not installed")
+    import sys
+
+    from common_helpers import Lines
+
+    from cst_ros.ros.supervisor import Supervisor
+
+    node = ROOT / "test" / "ros_helpers" / "hung_teardown_node.py"
+    out = Lines()
+    with Supervisor(output=out) as sup:
+        extra = ["--before"] if where == "before" else []
+        sup.start("hung", [sys.executable, str(node), *extra])
+        assert out.wait_line("hung", "up", timeout=60), out.text()
+        # SIGINT, and SIGTERM only after the grace: the process must leave on its own
+        codes = sup.stop(["hung"])
+    assert codes == {"hung": code}, out.text()
+    assert said in out.text(), out.text()

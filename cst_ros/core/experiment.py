@@ -24,9 +24,7 @@ gives the same numbers in any process and in any order of runs.
 import os
 import time
 from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
-from multiprocessing import get_context
 from typing import Any
 
 import numpy as np
@@ -565,6 +563,10 @@ def run_grid(
         for i, job in enumerate(jobs):
             finished(i, _run_job(job), i + 1)
         return [row for res in results for row in res]
+    # imported here: a node process (every one imports this module) never runs a pool
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from multiprocessing import get_context
+
     # the costliest experiment's jobs first, so that the cheap ones fill the gaps at the end
     order = sorted(range(len(jobs)), key=lambda i: -_job_cost(jobs[i][0]))
     # one BLAS thread per worker: with a process per core, OpenBLAS's own threads only

@@ -32,7 +32,6 @@ from contextlib import contextmanager
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve
 
 from ._validation import (
     as_batch,
@@ -113,6 +112,10 @@ class FittedValueIteration:
 
     def _solver(self, Phi):
         """y -> Psi, the ridge least-squares fit on features Phi (m, p), by Cholesky."""
+        # imported here: scipy.linalg costs ~0.2 s at start-up, and of a launch's processes
+        # only the FVI nodes solve
+        from scipy.linalg import cho_factor, cho_solve
+
         G = Phi.T @ Phi
         G[np.diag_indices_from(G)] += self.ridge * Phi.shape[0]
         try:

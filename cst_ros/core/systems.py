@@ -38,7 +38,6 @@ import inspect
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from scipy.linalg import expm
 
 from ._validation import as_batch, as_vector, positive, positive_int
 from .state_space import StateSpace, wrap_angles
@@ -364,6 +363,8 @@ class LinearSystem(System):
         raise NotImplementedError
 
     def _discretise(self):
+        from scipy.linalg import expm  # here: scipy.linalg is ~0.2 s of a process's start-up
+
         A, B = self._matrices()
         d = A.shape[0]
         M = np.zeros((d + 1, d + 1))

@@ -84,6 +84,14 @@ class Monitor:
         for key, topic in DIAGNOSTICS.items():
             on_diag = partial(self._on_diag, key, topic)
             subscribe(self.node, wire.CHI_DIAGNOSTICS, on_diag, name=topic)
+        # The start gates' clients exist from the start: a Fast DDS server drops a reply
+        # (rclpy warns "failed to send response (timeout)") when it has not matched the
+        # client's reply reader within 100 ms of the request, and a client created just
+        # before its call loses that race on a loaded machine (CI: /source/fvi/run, no
+        # reply in 30 s). Created here, they are discovered while the graph comes up.
+        self.gates = {
+            name: self.node.create_client(wire.RUN.msg_type, name) for name in GATE_SERVICES
+        }
         self.experiment_json = experiment_json
         self.experiment_pub = self.node.publish_on(wire.EXPERIMENT)
         self.experiment_pub.publish(wire.EXPERIMENT.msg_type(data=experiment_json))
@@ -217,8 +225,7 @@ class Monitor:
             if reason:
                 raise LaunchError(reason)
 
-        for name in GATE_SERVICES:
-            client = self.node.create_client(Trigger, name)
+        for name, client in self.gates.items():
             deadline = time.monotonic() + timeout
             while not client.wait_for_service(timeout_sec=0.25):
                 check()
@@ -232,11 +239,10 @@ class Monitor:
                 check()
                 if time.monotonic() > deadline:
                     break
-            if not done.is_set() or not future.result().success:
-                raise LaunchError(
-                    f"{name} did not start: "
-                    f"{future.result().message if future.done() else 'no reply'}"
-                )
+            if not done.is_set():
+                raise LaunchError(f"{name} did not start: no reply within {timeout:g} s")
+            if not future.result().success:
+                raise LaunchError(f"{name} did not start: {future.result().message}")
 
     def _on_result(self, key, topic, msg):
         try:

@@ -19,6 +19,7 @@ import os
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable, Iterator, Sequence
 
 import rclpy
@@ -226,11 +227,11 @@ def ros_session(argv: Sequence[str]) -> Iterator[threading.Event]:
             yield stop
         finally:
             rclpy.try_shutdown()
-            if _teardown_limited:
-                faulthandler.cancel_dump_traceback_later()
+            if _teardown_limit is not None:
+                _teardown_limit.cancel()
 
 
-_teardown_limited = False
+_teardown_limit = None  # what limit_teardown() armed
 
 
 def limit_teardown() -> None:
@@ -242,8 +243,11 @@ def limit_teardown() -> None:
     supervisor left to SIGKILL it (the launch killed -9), a recorder hung there for good
     (a fresh-clone run: still alive 10 s after the launch died).
     """
-    global _teardown_limited
-    _teardown_limited = _arm_hard_limit(HARD_LIMIT_S) or _teardown_limited
+    global _teardown_limit
+    if _teardown_limit is None:
+        name = os.path.basename(sys.argv[0]) if sys.argv else "cst_ros"
+        _teardown_limit = _TeardownLimit(time.monotonic() + HARD_LIMIT_S, name)
+        _teardown_limit.begin()
 
 
 def _shutdown(node, executor, reporter, prompt=False) -> None:
@@ -267,9 +271,10 @@ def _shutdown(node, executor, reporter, prompt=False) -> None:
     # set_listener, eProsima/Fast-DDS#6513) then busy-waits, holding the lock that a
     # discovery callback of a departing peer needs to finish, for as long as the callback
     # is starved: measured 100 % CPU in destroy_node (rcl_node_fini -> destroy_participant)
-    # until SIGKILL, 1 in ~60 stops of the graph. faulthandler's timer is a C thread: it
-    # prints every thread's stack and leaves with exit code 1.
-    hard_limit = _arm_hard_limit(HARD_LIMIT_S)
+    # until SIGKILL, 1 in ~60 stops of the graph. So the hard limit is a C timer:
+    # faulthandler's until the work is done, then one that leaves with code 0 (a node that
+    # finished its work has not failed, and `ros2 launch` said "process has died").
+    limit = _TeardownLimit(time.monotonic() + HARD_LIMIT_S, _node_name(node))
     if reporter is not None and rclpy.ok():
         try:
             reporter.final(PROMPT_ACK_S if prompt else FINAL_ACK_S)
@@ -281,12 +286,57 @@ def _shutdown(node, executor, reporter, prompt=False) -> None:
             )
     if executor is not None:
         executor.shutdown(timeout_sec=1.0)
+    limit.begin()  # the work is done: from here a hang of the teardown ends with code 0
     if node is not None:
         node.destroy_node()
     rclpy.try_shutdown()
     watchdog.cancel()
-    if hard_limit:
-        faulthandler.cancel_dump_traceback_later()
+    limit.cancel()
+
+
+def _node_name(node) -> str:
+    try:
+        return node.get_fully_qualified_name() if node is not None else "node"
+    except Exception:  # noqa: BLE001 - only a name for a line
+        return "node"
+
+
+class _TeardownLimit:
+    """The hard limit of a stop, ``deadline`` on the monotonic clock.
+
+    Until :meth:`begin`, faulthandler's C timer: a stop stuck in C with the GIL held
+    before the work is done is a bug, and its stacks say where. From :meth:`begin` on (the
+    final counts are acknowledged, or the bag is finished), the DDS teardown is all that is
+    left, and its known hang (Fast DDS 2.14, eProsima/Fast-DDS#6513) is no failure of the
+    node: a C timer of :mod:`cst_ros.ros.exit_timer` says so in one line and leaves with
+    code 0. Where there is no such timer, faulthandler stays."""
+
+    def __init__(self, deadline: float, name: str):
+        self.deadline, self.name = deadline, name
+        self.faulthandler = _arm_hard_limit(max(deadline - time.monotonic(), 0.1))
+        self.exit_timer = None
+
+    def begin(self) -> None:
+        from cst_ros.ros import exit_timer
+
+        left = max(self.deadline - time.monotonic(), 0.1)
+        self.exit_timer = exit_timer.arm(
+            left,
+            f"{self.name}: the DDS teardown did not end within {HARD_LIMIT_S:g} s of the stop "
+            f"(Fast DDS 2.14's participant deletion, eProsima/Fast-DDS#6513); the work was "
+            f"done: leaving with exit code 0",
+        )
+        if self.exit_timer is not None and self.faulthandler:
+            faulthandler.cancel_dump_traceback_later()
+            self.faulthandler = False
+        elif not self.faulthandler:
+            self.faulthandler = _arm_hard_limit(left)
+
+    def cancel(self) -> None:
+        if self.exit_timer is not None:
+            self.exit_timer.cancel()
+        if self.faulthandler:
+            faulthandler.cancel_dump_traceback_later()
 
 
 def _arm_hard_limit(seconds: float) -> bool:

@@ -26,8 +26,9 @@ FINAL_ACK_S = 3.5
 PROMPT_ACK_S = 0.5
 # the whole ordered shutdown, final acknowledgements included (a Python timer)
 WATCHDOG_S = 4.4
-# faulthandler's C timer, for a shutdown stuck in C with the GIL held (Fast DDS 2.14
-# busy-waiting in the participant's deletion, eProsima/Fast-DDS#6513)
+# a C timer, for a shutdown stuck in C with the GIL held: faulthandler's (stacks, exit 1)
+# until the work is done, then exit_timer's (one line, exit 0) for the DDS teardown, where
+# Fast DDS 2.14 busy-waits in the participant's deletion (eProsima/Fast-DDS#6513)
 HARD_LIMIT_S = 4.6
 # the spin loop's wait: a signal is seen at most this late, before any bound above starts
 SPIN_PERIOD_S = 0.2
