@@ -12,7 +12,8 @@ rmw adds send sockets on 0.0.0.0 and on the external address, so this mode sets 
 (on loopback only, that is this host).
 
 ``subnet`` is what ROS 2 does by default (every interface, multicast discovery) with only
-the participant lease of ours (7 s instead of 20 s, see ``LEASE_SECONDS``); it keeps a
+the participant lease (7 s instead of 20 s, see ``LEASE_SECONDS``) and the writers'
+heartbeat period (``HEARTBEAT_PERIOD_NS``) of ours; it keeps a
 ``FASTRTPS_DEFAULT_PROFILES_FILE`` of the user's own.  Other RMW implementations ignore
 the profile.
 """
@@ -55,6 +56,7 @@ LOOPBACK_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
         <useBuiltinTransports>false</useBuiltinTransports>
       </rtps>
     </participant>
+@WRITER@
   </profiles>
 </dds>
 """
@@ -73,7 +75,19 @@ _LEASE = f"""        <builtin>
             <leaseAnnouncement><sec>{ANNOUNCEMENT_SECONDS}</sec></leaseAnnouncement>
           </discovery_config>
         </builtin>"""
-LOOPBACK_PROFILE = LOOPBACK_PROFILE.replace("@LEASE@", _LEASE)
+# A reliable reader acknowledges what it got when the writer's heartbeat asks, every 3 s
+# by Fast DDS's default: a node's stop waited for the acknowledgement of its final counts
+# (up to shutdown.FINAL_ACK_S) and the launch's monitor did again after it, so a launch
+# spent ~6 s of its 14 s in stopping.  Every 0.1 s (rmw_fastrtps starts a writer's QoS
+# from the default profile's): the stop took ~1 s, a launch 8 s, and a sample lost on
+# the wire is repaired 30x sooner; a writer with nothing unacknowledged sends none.
+HEARTBEAT_PERIOD_NS = 100_000_000
+_WRITER = f"""    <data_writer profile_name="cst_ros_writer" is_default_profile="true">
+      <times>
+        <heartbeatPeriod><sec>0</sec><nanosec>{HEARTBEAT_PERIOD_NS}</nanosec></heartbeatPeriod>
+      </times>
+    </data_writer>"""
+LOOPBACK_PROFILE = LOOPBACK_PROFILE.replace("@LEASE@", _LEASE).replace("@WRITER@", _WRITER)
 # subnet: every interface, as ROS 2 by default; only the lease is ours
 SUBNET_PROFILE = f"""<?xml version="1.0" encoding="UTF-8" ?>
 <!-- cst_ros: DDS on every interface (Fast DDS's default transports), our lease -->
@@ -84,6 +98,7 @@ SUBNET_PROFILE = f"""<?xml version="1.0" encoding="UTF-8" ?>
 {_LEASE}
       </rtps>
     </participant>
+{_WRITER}
   </profiles>
 </dds>
 """

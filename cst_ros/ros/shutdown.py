@@ -16,8 +16,9 @@ which bound it broke.
 from __future__ import annotations
 
 # Fast DDS's default heartbeat period: a sample lost on the wire is resent only after the
-# writer's next heartbeat, so the final wait must outlast one (with 2 s, 2 of 20 soak runs
-# ended without a simulator's final report)
+# writer's next heartbeat, so the final wait must outlast one (cst-ros launch's profiles set
+# 0.1 s, network.HEARTBEAT_PERIOD_NS; the default is what `ros2 launch` and a user's own
+# profile get; with a 2 s wait, 2 of 20 soak runs ended without a simulator's final report)
 HEARTBEAT_S = 3.0
 # the wait for the final counts' acknowledgements after SIGINT
 FINAL_ACK_S = 3.5
