@@ -7,7 +7,13 @@ stamp of the start's ``joint_states`` message.  :func:`check_drives` takes the r
 recorded ``/pi_tr`` pairs, an FVI policy from the recorded ``<node>/psi``) and rolls it out
 with the library (``core.policies.rollout``) on the system of the recorded task
 description from the same start: with no process noise the states and the commands the
-plant applied must be the same, bit for bit.
+plant applied must be the same, bit for bit, as long as every command came in time.
+
+A command that came after the plant's step (the controller counts them, ``applied_late``)
+leaves the previous one applied for that step, and the trajectory then leaves the
+library's.  So each leg is also checked step by step: the plant's step from every recorded
+state with the command it applied gives the next recorded state, and every applied
+command is the policy's action at its state or, late, the command in force before.
 """
 
 from __future__ import annotations
@@ -89,6 +95,10 @@ def check_drives(path: str | os.PathLike, setup: Setup) -> list[dict[str, Any]]:
     """Every leg of the bag's drive against the library's roll-out; one dict per leg:
     ``policy``, ``steps``, ``state_difference`` (max |recorded - library|),
     ``commands_differ`` (steps where the applied command is not the library's action),
+    ``replay_difference`` (max |next recorded state - the plant's step from the recorded
+    state with the applied command|), ``late`` (steps whose command was the previous one,
+    not the policy's: it came late), ``reported_late`` (the controller's count of them),
+    ``unexplained`` (steps whose command is neither the policy's nor the previous one),
     ``return`` / ``final_reward`` (as the controller reported them).  [] without a drive."""
     drive, joint_states, latest = read_drives(path)
     if drive is None:
@@ -107,6 +117,8 @@ def check_drives(path: str | os.PathLike, setup: Setup) -> list[dict[str, Any]]:
                 "start": states[0].tolist(),
                 "state_difference": float(np.max(np.abs(states - lib_states[:, 0]))),
                 "commands_differ": int(np.sum(applied != lib_actions[:, 0])),
+                **step_checks(setup.target, policy, states, applied),
+                "reported_late": leg.get("applied_late", 0),
                 "return": leg["return"],
                 "final_reward": leg["final_reward"],
                 "states": states,
@@ -116,4 +128,21 @@ def check_drives(path: str | os.PathLike, setup: Setup) -> list[dict[str, Any]]:
     return out
 
 
-__all__ = ["check_drives", "leg_policy", "leg_trajectory", "read_drives"]
+def step_checks(
+    system: System, policy: Policy, states: np.ndarray, applied: np.ndarray
+) -> dict[str, float | int]:
+    """A leg step by step: ``replay_difference``, max |states[t + 1] - the plant's step
+    from states[t] with applied[t]|; ``late``, the steps whose command is the one in force
+    before (0 after the reset) and not the policy's action at states[t]; ``unexplained``,
+    those whose command is neither.  ``states`` (T + 1, d), ``applied`` (T,)."""
+    replayed = system.step(states[:-1], applied)
+    other = applied != policy.predict(states[:-1])
+    before = np.r_[0.0, applied[:-1]]
+    return {
+        "replay_difference": float(np.max(np.abs(states[1:] - replayed), initial=0.0)),
+        "late": int(np.sum(other & (applied == before))),
+        "unexplained": int(np.sum(other & (applied != before))),
+    }
+
+
+__all__ = ["check_drives", "leg_policy", "leg_trajectory", "read_drives", "step_checks"]

@@ -326,17 +326,31 @@ def evaluate(
             }
             if planned[arm] != recorded[arm]:  # the target learned from the bag alone
                 table[arm]["learned_score"] = fresh_eval(arms[arm]["psi_alg4"])["score"]
-    # a drive (--drive): the recorded closed loop against the library's roll-out
+    # a drive (--drive): the recorded closed loop against the library's roll-out; a late
+    # command (the controller reports each) takes the trajectory off the library's, so then
+    # the steps are checked one by one (bag_drive)
     from cst_ros.bag_drive import check_drives
 
     drives = check_drives(path, setup)
     for leg in drives:
         name = f"drive {leg['policy'].removeprefix('fvi:/target/')}"
         checks[name] = leg["state_difference"]
-        if not leg["state_difference"] <= tolerance or leg["commands_differ"]:
+        if leg["reported_late"] == 0 and (
+            not leg["state_difference"] <= tolerance or leg["commands_differ"]
+        ):
             mismatches.append(
                 f"{name}: recorded and library roll-out differ by "
                 f"{leg['state_difference']:.3g}, {leg['commands_differ']} command(s) differ"
+            )
+        if (
+            not leg["replay_difference"] <= tolerance
+            or leg["unexplained"]
+            or leg["late"] != leg["reported_late"]
+        ):
+            mismatches.append(
+                f"{name}: the plant's steps differ by {leg['replay_difference']:.3g}; "
+                f"{leg['unexplained']} command(s) neither the policy's nor the one before; "
+                f"{leg['late']} late against {leg['reported_late']} the controller counted"
             )
     report = {
         "bag": str(path),

@@ -238,11 +238,18 @@ def test_the_recorded_closed_loop_equals_the_library_roll_out(run, request):
     assert legs[1]["policy"].startswith("fvi:/target/fvi_")
     steps = round(2.0 / setup.target.dt)
     for leg in legs:
-        # no process noise: every state and every applied command, bit for bit
-        assert leg["steps"] == steps and leg["state_difference"] == 0.0, leg["policy"]
-        assert leg["commands_differ"] == 0, leg["policy"]
+        # no process noise: every step of the plant from its recorded state with the command
+        # it applied gives the next recorded state, bit for bit
+        assert leg["steps"] == steps and leg["replay_difference"] == 0.0, leg["policy"]
+        # every command is the policy's action at its state, or one that came after the
+        # plant's step (the previous one applied), as many as the controller counted; on a
+        # loaded machine a 10 Hz loop misses few (CI: 1 of 20 once, latency p99 63 ms)
+        assert leg["unexplained"] == 0 and leg["late"] == leg["reported_late"], leg
+        assert leg["late"] <= steps // 4, leg
+        if leg["late"] == 0:  # then the whole trajectory is the library's own roll-out
+            assert leg["state_difference"] == 0.0 and leg["commands_differ"] == 0, leg
     drive = json.loads(open(r["json"]).read())["closed_loop"]
-    assert drive["policy"] == legs[1]["policy"] and drive["applied_late"] == 0
+    assert drive["policy"] == legs[1]["policy"] and drive["applied_late"] == legs[1]["late"]
     line = next(ln for ln in r["out"].splitlines() if ln.startswith("closed loop: "))
     assert f"{steps} steps" in line and f"with {legs[1]['policy']}" in line
     assert "before it" in line and "with pi_tr" in line
@@ -264,3 +271,29 @@ def test_bag_plot_draws_the_drive_the_arms_and_the_transfer(small_recorded_run, 
         png = tmp_path / f"{name}.png"
         assert f"{name}: {png}" in proc.stdout
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+
+
+def test_the_step_checks_find_a_wrong_command_and_a_wrong_state(small_recorded_run):
+    # the drive check of the bag tools must see what it is there to see: on the recorded
+    # leg, one command changed to one neither the policy's nor the one before it, and one
+    # state moved
+    from cst_ros import bag_evaluate
+    from cst_ros.bag_drive import leg_policy, leg_trajectory, read_drives, step_checks
+
+    drive, joint_states, latest = read_drives(small_recorded_run["bag"])
+    setup, _ = bag_evaluate.build_setup(bag_evaluate.read_run(small_recorded_run["bag"])[0])
+    leg = drive["legs"][-1]
+    states, applied = leg_trajectory(setup.target, leg, joint_states)
+    policy = leg_policy(setup, leg, latest)
+    clean = step_checks(setup.target, policy, states, applied)
+    assert clean["replay_difference"] == 0.0 and clean["unexplained"] == 0, clean
+    t = 5
+    wanted = policy.predict(states[t : t + 1])[0]
+    wrong = next(a for a in setup.target.actions if a not in (applied[t - 1], wanted))
+    changed = applied.copy()
+    changed[t] = wrong
+    found = step_checks(setup.target, policy, states, changed)
+    assert found["unexplained"] == 1 and found["replay_difference"] > 0, found
+    moved = states.copy()
+    moved[t + 1] += 1e-9
+    assert step_checks(setup.target, policy, moved, applied)["replay_difference"] > 0
