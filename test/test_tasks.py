@@ -195,7 +195,8 @@ def test_a_plugin_runs_through_the_library(plugin):
 
 
 def test_the_contract_in_code_is_the_system_base_class():
-    # every built-in meets it, and the base class alone does not
+    # every built-in meets it (system_class trusts them: this is their check), and the
+    # base class alone does not
     for kind in ("single_mass", "double_mass", "inverted_pendulum", "cartpole"):
         tasks.check_task_class(tasks.system_class(kind), kind)
     with pytest.raises(ValueError, match="state_names: expected distinct non-empty strings"):

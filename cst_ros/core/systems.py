@@ -362,6 +362,8 @@ class LinearSystem(System):
     def _matrices(self):
         raise NotImplementedError
 
+    _Ad_T = _Bd = None  # by _discretise, at the first step
+
     def _discretise(self):
         from scipy.linalg import expm  # here: scipy.linalg is ~0.2 s of a process's start-up
 
@@ -378,6 +380,10 @@ class LinearSystem(System):
 
     def dynamics(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
         s, u = states, actions
+        if self._Ad_T is None:
+            # at the first step, not in __init__: a process that only checks a task (the
+            # launch, a node's parameter check) never loads scipy.linalg
+            self._discretise()
         # column by column rather than a BLAS product: each row's result is then
         # independent of the batch size, so a batch answered by the simulator node is
         # bit-identical to the same rows stepped in-process
@@ -435,7 +441,6 @@ class SingleMass(LinearSystem, _MassGoal):
             f"+{self.goal_reward:g} if |x1-{self.goal_position:g}| <= "
             f"{self.position_tolerance:g} m else -{self.goal_reward:g}"
         )
-        self._discretise()
 
     def _matrices(self):
         m, k, c = self.mass, self.stiffness, self.damping
@@ -497,7 +502,6 @@ class DoubleMass(LinearSystem, _MassGoal):
             f"{self.position_tolerance:g} m and |v1| <= "
             f"{self.velocity_tolerance:g} m/s else -{self.goal_reward:g}"
         )
-        self._discretise()
 
     def _matrices(self):
         m1, m2 = self.mass1, self.mass2

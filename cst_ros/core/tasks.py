@@ -89,8 +89,11 @@ def system_class(kind: str, allow_modules: bool | Collection[str] = True) -> typ
     if kind in _checked:
         return _checked[kind]
     if kind in SYSTEMS:
-        cls = SYSTEMS[kind]
-    elif kind.startswith(gym_tasks.PREFIX):
+        # ours: test_tasks checks each against the contract; checked here too, every node
+        # and launch would step one at start-up (and load scipy.linalg for a linear one)
+        _checked[kind] = SYSTEMS[kind]
+        return SYSTEMS[kind]
+    if kind.startswith(gym_tasks.PREFIX):
         cls = gym_tasks.system_class(kind)
     else:
         target = entry_point_kinds().get(kind, kind)
