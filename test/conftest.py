@@ -46,6 +46,13 @@ def _end_a_hung_test():
     faulthandler.cancel_dump_traceback_later()
 
 
+def pytest_report_header(config):
+    return (
+        f"ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID')} "
+        f"ROS_AUTOMATIC_DISCOVERY_RANGE={os.environ.get('ROS_AUTOMATIC_DISCOVERY_RANGE')}"
+    )
+
+
 # The session fixtures below are whole graph runs (~20 s each). Under pytest-xdist each is
 # made once for all workers: the first worker that needs it runs it under a lock file in
 # the session's shared temporary directory and leaves its result there as JSON; the other

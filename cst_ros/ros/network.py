@@ -88,9 +88,9 @@ _WRITER = f"""    <data_writer profile_name="cst_ros_writer" is_default_profile=
       </times>
     </data_writer>"""
 LOOPBACK_PROFILE = LOOPBACK_PROFILE.replace("@LEASE@", _LEASE).replace("@WRITER@", _WRITER)
-# subnet: every interface, as ROS 2 by default; only the lease is ours
+# subnet: every interface, as ROS 2 by default; only the lease and the heartbeat are ours
 SUBNET_PROFILE = f"""<?xml version="1.0" encoding="UTF-8" ?>
-<!-- cst_ros: DDS on every interface (Fast DDS's default transports), our lease -->
+<!-- cst_ros: DDS on every interface (Fast DDS's default transports), our lease and heartbeat -->
 <dds xmlns="http://www.eprosima.com">
   <profiles>
     <participant profile_name="cst_ros_subnet" is_default_profile="true">
@@ -131,7 +131,7 @@ def loopback_profile() -> str:
 
 
 def subnet_profile() -> str:
-    """Path of the subnet profile file (Fast DDS's transports, our lease)."""
+    """Path of the subnet profile file (Fast DDS's transports, our lease and heartbeat)."""
     return _profile_file("subnet", SUBNET_PROFILE)
 
 
