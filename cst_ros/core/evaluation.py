@@ -129,10 +129,18 @@ def confidence_interval(values: ArrayLike, level: float = 0.95) -> tuple[float, 
         raise ValueError("values: contains NaN/inf")
     if v.size == 1:
         return float(v[0]), float("nan")
-    from scipy import stats  # here, not at the top: it is 0.4 s of every node's start-up
-
-    half = stats.t.ppf(0.5 + level / 2, v.size - 1) * v.std(ddof=1) / np.sqrt(v.size)
+    half = t_quantile(0.5 + level / 2, v.size - 1) * v.std(ddof=1) / np.sqrt(v.size)
     return float(v.mean()), float(half)
+
+
+def t_quantile(p: float, df: int) -> float:
+    """The p-quantile of Student's t with ``df`` degrees of freedom (``scipy.stats.t.ppf``,
+    the same value: scipy computes it with this function)."""
+    # scipy.special, not scipy.stats: importing stats costs 0.8 s (special 0.27 s) of
+    # every process that needs one interval (a grid worker, a node with the guard)
+    from scipy.special import stdtrit
+
+    return float(stdtrit(df, p))
 
 
 class Monitor:

@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ._validation import check_fitted, in_unit_interval, positive_int
-from .evaluation import step_rewards
+from .evaluation import step_rewards, t_quantile
 from .policies import NoiseReplay, rollout
 
 if TYPE_CHECKING:
@@ -108,14 +108,12 @@ class NegativeTransferGuard:
                 raise ValueError("system: the roll-outs gave non-finite rewards")
             per_start.append(r.mean(axis=0))
             lo, hi = min(lo, float(r.min())), max(hi, float(r.max()))
-        from scipy import stats  # here, not at the top: it is 0.4 s of every node's start-up
-
         d = per_start[0] - per_start[1]
         m = d.size
         sd = float(d.std(ddof=1))
         self.difference_ = float(d.mean())
         self.difference_lower_ = self.difference_ - float(
-            stats.t.ppf(self.confidence, m - 1) * sd / np.sqrt(m)
+            t_quantile(self.confidence, m - 1) * sd / np.sqrt(m)
         )
         self.reward_span_ = hi - lo
         # a constant reward tells nothing apart: the score is 0, which refuses at threshold 0
