@@ -52,6 +52,7 @@ class Probe:
         self.background = BackgroundNode("_test_probe")
         self.node = self.background.node
         self.latest, self.cv = {}, threading.Condition()
+        self.clients = {}
 
     def latch(self, msg_type, topic):
         def cb(msg):
@@ -68,8 +69,17 @@ class Probe:
             )
             return self.latest[topic]
 
+    def client(self, srv_type, name):
+        """The probe's client of ``name``, made once.  Made when the graph starts, not just
+        before the call: a server drops its reply if it has not matched a brand-new
+        client's reply reader within 100 ms (rmw_fastrtps), which a loaded machine misses
+        (the launch monitor's start gate lost one so)."""
+        if name not in self.clients:
+            self.clients[name] = self.node.create_client(srv_type, name)
+        return self.clients[name]
+
     def call(self, srv_type, name, request, timeout=10.0):
-        client = self.node.create_client(srv_type, name)
+        client = self.client(srv_type, name)
         assert client.wait_for_service(timeout_sec=timeout), f"service {name} not available"
         future = client.call_async(request)
         done = threading.Event()
@@ -97,6 +107,12 @@ def graph(params_file):
     for topic in topics.values():
         probe.latch(String, topic)
     probe.latch(Float64MultiArray, "/chi")
+    for srv_type, name in (
+        (SetParameters, "/target/simulator/set_parameters"),
+        (Trigger, "/mapper/learn"),
+        (Trigger, "/transfer/rebuild"),
+    ):
+        probe.client(srv_type, name)
     learned = ("fvi_learned", "fvi_node", "/target", "fvi_learned", LEARNED_OPTIONS)
     try:
         for name, module, ns, node, extra in (*GRAPH, learned):

@@ -273,8 +273,15 @@ def test_server_parameters_remote(server, client, ros_node):
 
     def set_param(name, value):
         req = SetParameters.Request(parameters=[Parameter(name, value=value).to_parameter_msg()])
-        future = cli.call_async(req)
-        executor.spin_until_future_complete(future, timeout_sec=5.0)
+        # a server drops its reply if it has not matched a brand-new client's reply reader
+        # within 100 ms (rmw_fastrtps); setting a value is idempotent, so a request whose
+        # reply was lost so is sent once more
+        for _ in range(2):
+            future = cli.call_async(req)
+            executor.spin_until_future_complete(future, timeout_sec=5.0)
+            if future.done():
+                break
+            cli.remove_pending_request(future)
         assert future.done()
         return future.result().results[0]
 
