@@ -19,7 +19,10 @@ def pytest_configure(config):
     except ImportError:  # plain `pytest` puts test/ on sys.path, not the repo
         sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
         from cst_ros.ros.supervisor import pick_domain_id
-    os.environ["ROS_DOMAIN_ID"] = str(pick_domain_id())
+    # held for the whole session: the worker's tests use it on and off, and a later pick in
+    # this process must not release it for another process to take (a fresh-clone run lost
+    # test_a_joiner_... so: "ROS_DOMAIN_ID 66 already has participants")
+    os.environ["ROS_DOMAIN_ID"] = str(pick_domain_id(hold=True))
     # started as a background job of a shell without job control, pytest inherits SIGINT
     # ignored, and so would every process a test starts: the SIGINT-first stops under test
     # would then wait for SIGTERM. A handled signal is reset to the default at exec.

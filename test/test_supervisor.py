@@ -162,3 +162,34 @@ def test_two_processes_picking_at_once_get_different_domains():
         for p in procs:
             p.communicate("\n", timeout=30)
     assert len(set(picked)) == len(picked), picked
+
+
+@pytest.mark.parametrize("hold", [True, False])
+def test_a_held_pick_stays_reserved_after_later_picks_of_its_process(hold):
+    # a test worker's own domain is used on and off all session; when a later pick of the
+    # worker released it, another worker took it between two uses (a fresh-clone run lost
+    # a test so: "ROS_DOMAIN_ID 66 already has participants")
+    import subprocess
+    import sys
+
+    from cst_ros.ros import supervisor
+
+    code = (
+        "import random, sys; from cst_ros.ros import supervisor as s; s.RESERVE_S = 0.0; "
+        f"a = s.pick_domain_id(random.Random(0), hold={hold}); "
+        "b = s.pick_domain_id(random.Random(1)); print(a, b, flush=True); sys.stdin.readline()"
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+    )
+    try:
+        a, b = (int(v) for v in proc.stdout.readline().split())
+        assert a != b
+        # the later pick's reservation is the process's in both cases
+        assert not supervisor._reserve(b, 0.0)
+        taken = supervisor._reserve(a, 0.0)  # True: the process let it go
+        if taken:
+            supervisor._release(a)
+        assert taken is not hold
+    finally:
+        proc.communicate("\n", timeout=30)

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import math
 import os
 import random
 import select
@@ -68,20 +69,23 @@ def _domain_in_use(domain_id: int, participants: int = 4) -> bool:
     return False
 
 
-def pick_domain_id(rng: random.Random | None = None) -> int:
+def pick_domain_id(rng: random.Random | None = None, hold: bool = False) -> int:
     """A random ROS_DOMAIN_ID in :data:`DOMAIN_ID_RANGE` with no local participant.
 
     The pick is reserved on this host for :data:`RESERVE_S` seconds (a lock file), so that
     two processes picking at the same moment (parallel test workers, two launches) do not
     both take a domain that neither has started a participant in yet: a pytest-xdist run
-    lost a test so ("ROS_DOMAIN_ID 47 already has participants").
+    lost a test so ("ROS_DOMAIN_ID 47 already has participants").  ``hold`` keeps the
+    reservation for the life of the process instead: for a domain used on and off all
+    along (a test worker's own), where a pick by another process between two uses would
+    find it empty.
     """
     rng = rng or random.SystemRandom()
     candidates = list(range(DOMAIN_ID_RANGE[0], DOMAIN_ID_RANGE[1] + 1))
     rng.shuffle(candidates)
     _release_old_reservations()
     for domain_id in candidates:
-        if not _reserve(domain_id):
+        if not _reserve(domain_id, math.inf if hold else time.monotonic()):
             continue
         if not _domain_in_use(domain_id):
             return domain_id
@@ -93,10 +97,10 @@ def pick_domain_id(rng: random.Random | None = None) -> int:
 # domain in use; short enough that a process picking many (a test worker) does not hold
 # the whole range
 RESERVE_S = 60.0
-_reserved: dict[int, tuple[int, float]] = {}  # domain -> (locked fd, when)
+_reserved: dict[int, tuple[int, float]] = {}  # domain -> (locked fd, when; inf: held)
 
 
-def _reserve(domain_id: int) -> bool:
+def _reserve(domain_id: int, when: float) -> bool:
     """Lock ``domain_id``'s reservation file; False if another pick holds it."""
     import fcntl
     import tempfile
@@ -112,7 +116,7 @@ def _reserve(domain_id: int) -> bool:
     except OSError:
         os.close(fd)
         return False
-    _reserved[domain_id] = (fd, time.monotonic())
+    _reserved[domain_id] = (fd, when)
     return True
 
 
