@@ -9,7 +9,10 @@ inside the same builds), and the same queries again with the tree's ``workers=2`
 queries are exact (k = 16 in the standardised, angle-embedded states) and their count is
 fixed by Algorithm 3: chi at the m states and at their successors under every target
 action.  Their seconds are therefore a floor of the build under scipy's cKDTree, which the
-ratio column compares against the build.
+ratio column compares against the build.  The last column is the build with the LWR's
+arithmetic removed (the queries kept, the nearest neighbour's output as the prediction)
+and Algorithm 3's dynamics, chi's fit and pi_tr's tree as they are: what the build cannot
+lose without fewer or cheaper queries (docs/results.md weighs it against C2 in seconds).
 """
 
 import argparse
@@ -18,6 +21,7 @@ import sys
 import time
 
 import numpy as np
+import scipy.spatial
 from scipy.spatial import cKDTree
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
@@ -40,6 +44,21 @@ class _TimedTree:
         return out
 
 
+def _queries_only(self, Q):
+    """LocallyWeightedRegression._predict_chunk without its arithmetic: the same queries."""
+    _, idx = self.tree_.query(Q / self.scale_, k=min(self.n_neighbors, self.X_.shape[0]))
+    return self.Y_[idx[:, 0]]
+
+
+def best_of(repeats, fn):
+    best = np.inf
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
 def build(setup, src_policy, n):
     chi = experiment.learn_chi(setup, n, 0)
     experiment.learn_pi_tr(setup, chi, src_policy, n, 0)
@@ -52,7 +71,8 @@ def main(argv=None):
     args = parser.parse_args(argv)
     print(f"chi + pi_tr at {args.points} points, best of {args.repeats}, seconds")
     print(
-        f"{'experiment':<18} | {'build':>6} | {'kNN':>6} | {'share':>5} | {'kNN w2':>6} | queries"
+        f"{'experiment':<18} | {'build':>6} | {'kNN':>6} | {'share':>5} | {'kNN w2':>6} | "
+        f"{'no LWR arithmetic':>17} | queries"
     )
     for name in ("mass_spring", "pendulum_cartpole"):
         setup = experiment.Setup.load(name)
@@ -61,24 +81,32 @@ def main(argv=None):
         best, best_log = np.inf, None
         for _ in range(args.repeats):
             _TimedTree.log = []
-            lwr.cKDTree = _TimedTree
+            # the LWR imports its tree class when it fits (lazily, for the nodes' start-up)
+            scipy.spatial.cKDTree = _TimedTree
             try:
                 t = time.perf_counter()
                 build(setup, src.policy_, args.points)
                 wall = time.perf_counter() - t
             finally:
-                lwr.cKDTree = cKDTree
+                scipy.spatial.cKDTree = cKDTree
             if wall < best:
-                best, best_log = wall, list(_TimedTree.log)
+                # the LWRs' queries (k > 1), not Algorithm 2's nearest-pattern match
+                best, best_log = wall, [e for e in _TimedTree.log if e[2] > 1]
         knn = sum(e[3] for e in best_log)
         t = time.perf_counter()
         for tree, x, k, _ in best_log:
             tree.query(x, k=k, workers=2)
         knn2 = time.perf_counter() - t
         count = sum(len(e[1]) for e in best_log)
+        full = lwr.LocallyWeightedRegression._predict_chunk
+        lwr.LocallyWeightedRegression._predict_chunk = _queries_only
+        try:
+            bare = best_of(args.repeats, lambda s=setup, p=src.policy_: build(s, p, args.points))
+        finally:
+            lwr.LocallyWeightedRegression._predict_chunk = full
         print(
             f"{name:<18} | {best:6.3f} | {knn:6.3f} | {knn / best:5.0%} | {knn2:6.3f} | "
-            f"{count} (k = {best_log[0][2]})"
+            f"{bare:6.3f} s ({bare / best:4.0%}) | {count} (k = {best_log[0][2]})"
         )
     return 0
 
