@@ -38,8 +38,10 @@ check: $(STAMP)
 		$(foreach t,$(SLOW_TESTS),--ignore=test/test_$(t).py) test
 
 bench: $(STAMP)
-	# by hand: the launch soak (~7 min), the kill -9 rotation (~2 min), bench_hosts.py (root)
-	for b in bench/bench_*.py; do case $$b in *bench_launch_*|*bench_hosts*) continue;; esac; \
+	# by hand: the launch soak (~7 min), the kill -9 rotation (~2 min), bench_hosts.py (root),
+	# the real ros2 launch's stops (~5 min, needs the ros2 CLI: docs/ros2.md)
+	for b in bench/bench_*.py; do \
+		case $$b in *bench_launch_*|*bench_hosts*|*bench_ros2_launch_stop*) continue;; esac; \
 		$(VENV)/bin/python $$b || exit 1; done
 
 clean:

@@ -17,7 +17,7 @@ Noted, not failed: the launch escalating, a node's shutdown watchdog or hard lim
 With --py-spy (and --native, --gdb), the thread states and stacks of a process still alive
 --dump-at seconds after the SIGINT are printed, before the launch escalates to SIGTERM.
 
-    CST_ROS2CLI_VENV=/work/main/.ros2cli .venv/bin/python bench/bench_ros2_launch_stop.py
+    CST_ROS2CLI_VENV=$PWD/.ros2cli .venv/bin/python bench/bench_ros2_launch_stop.py
     .venv/bin/python bench/bench_ros2_launch_stop.py --runs 5 --py-spy /path/to/py-spy --gdb
 """
 
@@ -347,8 +347,9 @@ def main(argv=None):
     p.add_argument("--samples", type=int, default=400, help="target samples (default 400)")
     p.add_argument(
         "--ros2cli",
-        default=os.environ.get("CST_ROS2CLI_VENV") or "/work/main/.ros2cli",
-        help="the ros2cli venv (default $CST_ROS2CLI_VENV, else /work/main/.ros2cli)",
+        default=os.environ.get("CST_ROS2CLI_VENV") or os.path.join(ROOT, ".ros2cli"),
+        help="the ros2cli venv (default $CST_ROS2CLI_VENV, else .ros2cli in the repository, "
+        "where .ci/run installs it)",
     )
     p.add_argument(
         "--timeout", type=float, default=180.0, help="s to wait for the results (default 180)"
