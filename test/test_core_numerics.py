@@ -46,6 +46,42 @@ def test_lwr_with_fewer_points_than_neighbours_and_duplicates():
     assert np.all(np.isfinite(out))
 
 
+@pytest.mark.parametrize("ridge, bandwidth", [(1e-6, None), (0.3, None), (1e-6, 0.7)])
+def test_lwr_equals_each_querys_own_weighted_least_squares(ridge, bandwidth):
+    # the reference: for every query its own (k, d + 1) design [1, x - q], weighted by
+    # sqrt(w), with ridge rows on the slope only, solved by lstsq, one query at a time
+    rng = np.random.default_rng(4)
+    X = rng.normal(size=(300, 3)) * [1.0, 10.0, 0.1]  # mixed units: standardised
+    Y = np.column_stack([np.sin(X[:, 0]) + X[:, 1] / 10, X[:, 2] ** 2])
+    model = LocallyWeightedRegression(n_neighbors=9, ridge=ridge, bandwidth=bandwidth).fit(X, Y)
+    Q = rng.normal(size=(40, 3)) * [1.5, 10.0, 0.1]  # some outside the data
+    want = np.empty((len(Q), 2))
+    for j, q in enumerate(Q / model.scale_):
+        dist, idx = model.tree_.query(q, k=9)
+        h = dist[-1] if bandwidth is None else bandwidth
+        sw = np.sqrt(np.exp(-0.5 * (dist / h) ** 2))
+        design = np.column_stack([np.ones(9), model.tree_.data[idx] - q]) * sw[:, None]
+        penalty = np.sqrt(ridge * sw @ sw) * np.eye(4)[1:]
+        coef = np.linalg.lstsq(
+            np.vstack([design, penalty]),
+            np.vstack([Y[idx] * sw[:, None], np.zeros((3, 2))]),
+            rcond=None,
+        )[0]
+        want[j] = coef[0]
+    np.testing.assert_allclose(model.predict(Q), want, rtol=0, atol=1e-12)
+
+
+def test_lwr_without_ridge_on_collinear_neighbours_falls_back_to_the_minimum_norm_slope():
+    # every training input on the line x2 = 2 x1: the slope system is singular.  On the
+    # line the prediction is exact; off it, the minimum-norm slope (along the line) gives
+    # the value at the query's projection onto the line: (0.3, 0.9) -> t = 0.42
+    t = np.linspace(-1.0, 1.0, 30)
+    X = np.column_stack([t, 2 * t])
+    model = LocallyWeightedRegression(n_neighbors=6, ridge=0.0, standardize=False)
+    out = model.fit(X, 3 * t + 1).predict([[0.05, 0.1], [-0.4, -0.8], [0.3, 0.9]])
+    np.testing.assert_allclose(out, [1.15, -0.2, 2.26], atol=1e-9)
+
+
 # -- dynamics ------------------------------------------------------------------------
 def _energy_drift(system, s0, steps):
     e0 = system.energy(s0)
