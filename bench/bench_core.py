@@ -8,6 +8,11 @@
 4. The full Table 1 grid: 2 experiments x 3 sample counts x 4 arms (transfer, no_transfer,
    uniform; guarded = the guard + a copy of one of the first two) x 10 seeds plus the
    source policies (target <= 60 s on 2 cores, goal 30 s), with the per-stage shares.
+5. The grid's numpy floor: one greedy roll-out from the evaluation's 1000 starts against
+   the same roll-out of 7 policies' worth of starts in one batch (what numpy's per-call
+   overhead costs at the grid's batch sizes), and the share of libm's sin and cos in the
+   cart-pole's dynamics.  Without any per-call overhead the grid would still take at
+   least the batched ratio of its time, with the same arithmetic.
 """
 
 import argparse
@@ -20,10 +25,12 @@ from scipy.spatial.distance import cdist
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from cst_ros.core.config import EXPERIMENTS  # noqa: E402
-from cst_ros.core.experiment import run_grid  # noqa: E402
+from cst_ros.core.experiment import Setup, run_grid  # noqa: E402
+from cst_ros.core.features import Features  # noqa: E402
 from cst_ros.core.inter_state_mapping import InterStateMapping, project_patterns  # noqa: E402
 from cst_ros.core.lwr import LocallyWeightedRegression  # noqa: E402
-from cst_ros.core.systems import DoubleMass, SingleMass  # noqa: E402
+from cst_ros.core.policies import GreedyPolicy, rollout  # noqa: E402
+from cst_ros.core.systems import CartPole, DoubleMass, SingleMass  # noqa: E402
 
 
 def timed(fn, *a, **k):
@@ -146,7 +153,61 @@ def bench_grid(seeds):
     for label, k in STAGES:
         print(f"  {label:<40} {totals[k]:7.1f} s  {100 * totals[k] / cpu:5.1f} %")
     print(f"  {'(sum of the stages, CPU seconds)':<40} {cpu:7.1f} s")
-    return wall <= 60
+    return wall, totals
+
+
+def bench_rollout_floor(grid_wall=None, shares=None, repeats=5):
+    """Seconds per 1000 starts of one greedy roll-out from the evaluation's starts at
+    0.2x (the monitor's 200 states), 1x (an evaluation), 2x and 7x the starts in one
+    batch, alternated in this process (so that the VM's speed hits all alike), best of
+    ``repeats``.  psi is random: a roll-out of these tasks costs the same for any psi (no
+    terminal states: every start is stepped every step).  With the grid's wall seconds
+    and stage shares it prints a lower bound of the grid: every stage at the best batch
+    size's cost per start (the monitor from its own 200 states)."""
+    factors = (0.2, 1, 2, 7)
+    worst_gain = {}
+    for name in EXPERIMENTS:
+        setup = Setup.load(name)
+        target = setup.target
+        feats = Features.for_system(setup.config.target.features, target)
+        psi = np.random.default_rng(0).standard_normal(feats.n_features)
+        policy = GreedyPolicy(target, feats, psi, gamma=setup.config.gamma)
+        starts, horizon = setup.evaluation_starts(0), setup.horizon(target)
+        per = {f: np.inf for f in factors}
+        for _ in range(repeats):
+            for f in factors:
+                batch = np.tile(starts, (int(np.ceil(f)), 1))[: int(len(starts) * f)]
+                _, t = timed(rollout, target, policy, batch, horizon)
+                per[f] = min(per[f], t / f)
+        best = min(per.values())
+        worst_gain[name] = (best / per[1], best / per[0.2])
+        print(
+            f"[roll-out floor] {name}, {horizon} steps, seconds per {len(starts)} starts: "
+            + ", ".join(f"{f}x {per[f]:.3f}" for f in factors)
+            + f" (relative to 1x: {', '.join(f'{per[f] / per[1]:.2f}' for f in factors)})"
+        )
+    cp = CartPole()
+    x = cp.sample_states(np.random.default_rng(0), 2000).T.copy()
+    u = np.full(2000, 10.0)
+    t_trig = min(timed(lambda: (np.sin(x[0]), np.cos(x[0])))[1] for _ in range(200))
+    t_f = min(timed(cp.derivatives, x, u)[1] for _ in range(200))
+    print(
+        f"[roll-out floor] cart-pole dynamics at 2000 states (one evaluation step's "
+        f"successors): libm's sin + cos {t_trig * 1e6:.0f} us of {t_f * 1e6:.0f} us "
+        f"({t_trig / t_f:.0%}), fixed by the arithmetic"
+    )
+    if grid_wall is not None and shares is not None:
+        # the most any experiment gains, for every stage: a lower bound, not an estimate
+        gain, gain_monitor = (min(g[i] for g in worst_gain.values()) for i in (0, 1))
+        cpu = sum(shares.values())
+        left = sum(
+            v * (gain_monitor if k == "alg4_monitor_seconds" else gain) for k, v in shares.items()
+        )
+        print(
+            f"[roll-out floor] the grid with every stage at the best batch's cost per start "
+            f"(x{gain:.2f}, the monitor x{gain_monitor:.2f}): >= {grid_wall * left / cpu:.1f} s "
+            f"of its {grid_wall:.1f} s (goal 30 s)"
+        )
 
 
 def main():
@@ -158,8 +219,9 @@ def main():
     ok = bench_matching(2000 if a.quick else 10000)
     ok &= bench_chi(10000 if a.quick else 100000)
     bench_lwr()
-    ok &= bench_grid(2 if a.quick else 10)
-    return 0 if ok else 1
+    wall, shares = bench_grid(2 if a.quick else 10)
+    bench_rollout_floor(wall, shares)
+    return 0 if ok and wall <= 60 else 1
 
 
 if __name__ == "__main__":

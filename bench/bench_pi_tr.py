@@ -9,10 +9,15 @@ inside the same builds), and the same queries again with the tree's ``workers=2`
 queries are exact (k = 16 in the standardised, angle-embedded states) and their count is
 fixed by Algorithm 3: chi at the m states and at their successors under every target
 action.  Their seconds are therefore a floor of the build under scipy's cKDTree, which the
-ratio column compares against the build.  The last column is the build with the LWR's
+ratio column compares against the build.  "no LWR arithmetic" is the build with the LWR's
 arithmetic removed (the queries kept, the nearest neighbour's output as the prediction)
 and Algorithm 3's dynamics, chi's fit and pi_tr's tree as they are: what the build cannot
-lose without fewer or cheaper queries (docs/results.md weighs it against C2 in seconds).
+lose without fewer or cheaper queries.  "+ gather, Gram" adds back the least numpy work
+any local linear fit of the k neighbours needs, short of its solve: their weights, one
+gather of their inputs and outputs, weighted and reduced over k by one batched product
+(the LWR does that, plus centring and a vectorised Cholesky solve).  It is a floor of
+the build in numpy (docs/results.md weighs both against C2 in seconds).  The
+builds alternate within each repeat, so that the VM's changing speed hits all alike.
 """
 
 import argparse
@@ -50,6 +55,19 @@ def _queries_only(self, Q):
     return self.Y_[idx[:, 0]]
 
 
+def _gram_only(self, Q):
+    """The same queries plus the least numpy work of any local linear fit of the k
+    neighbours, short of its solve: their weights, one gather of their inputs and
+    outputs, weighted, reduced over k by one batched product (the moments, unsolved)."""
+    Qs = Q / self.scale_
+    dist, idx = self.tree_.query(Qs, k=min(self.n_neighbors, self.X_.shape[0]))
+    w = np.exp(-0.5 * (dist / np.maximum(dist[:, -1:], 1e-12)) ** 2)
+    G = self.XY_[idx]  # (m, k, dx + dy)
+    Gw = G * w[:, :, None]
+    Gw[:, :, : Qs.shape[1]].transpose(0, 2, 1) @ G
+    return self.Y_[idx[:, 0]]
+
+
 def best_of(repeats, fn):
     best = np.inf
     for _ in range(repeats):
@@ -72,13 +90,15 @@ def main(argv=None):
     print(f"chi + pi_tr at {args.points} points, best of {args.repeats}, seconds")
     print(
         f"{'experiment':<18} | {'build':>6} | {'kNN':>6} | {'share':>5} | {'kNN w2':>6} | "
-        f"{'no LWR arithmetic':>17} | queries"
+        f"{'no LWR arithmetic':>17} | {'+ gather, Gram':>15} | queries"
     )
     for name in ("mass_spring", "pendulum_cartpole"):
         setup = experiment.Setup.load(name)
         src = experiment.learn_source_policy(setup, 0)
         build(setup, src.policy_, args.points)  # warm-up
-        best, best_log = np.inf, None
+        best, best_log, bare = np.inf, None, {}
+        full = lwr.LocallyWeightedRegression._predict_chunk
+        # the three builds alternate, so that a change of the VM's speed hits all alike
         for _ in range(args.repeats):
             _TimedTree.log = []
             # the LWR imports its tree class when it fits (lazily, for the nodes' start-up)
@@ -92,21 +112,23 @@ def main(argv=None):
             if wall < best:
                 # the LWRs' queries (k > 1), not Algorithm 2's nearest-pattern match
                 best, best_log = wall, [e for e in _TimedTree.log if e[2] > 1]
+            try:
+                for key, chunk in (("queries", _queries_only), ("gram", _gram_only)):
+                    lwr.LocallyWeightedRegression._predict_chunk = chunk
+                    sec = best_of(1, lambda s=setup, p=src.policy_: build(s, p, args.points))
+                    bare[key] = min(bare.get(key, np.inf), sec)
+            finally:
+                lwr.LocallyWeightedRegression._predict_chunk = full
         knn = sum(e[3] for e in best_log)
         t = time.perf_counter()
         for tree, x, k, _ in best_log:
             tree.query(x, k=k, workers=2)
         knn2 = time.perf_counter() - t
         count = sum(len(e[1]) for e in best_log)
-        full = lwr.LocallyWeightedRegression._predict_chunk
-        lwr.LocallyWeightedRegression._predict_chunk = _queries_only
-        try:
-            bare = best_of(args.repeats, lambda s=setup, p=src.policy_: build(s, p, args.points))
-        finally:
-            lwr.LocallyWeightedRegression._predict_chunk = full
         print(
             f"{name:<18} | {best:6.3f} | {knn:6.3f} | {knn / best:5.0%} | {knn2:6.3f} | "
-            f"{bare:6.3f} s ({bare / best:4.0%}) | {count} (k = {best_log[0][2]})"
+            f"{bare['queries']:6.3f} s ({bare['queries'] / best:4.0%}) | "
+            f"{bare['gram']:6.3f} s ({bare['gram'] / best:4.0%}) | {count} (k = {best_log[0][2]})"
         )
     return 0
 
