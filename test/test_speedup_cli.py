@@ -121,3 +121,21 @@ def test_speedup_rejects_bad_arguments(args, message):
     )
     assert proc.returncode != 0 and message in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_a_seeds_timed_stages_start_after_the_cores_lazy_imports():
+    # a fresh interpreter, as a grid worker: the first chi + pi_tr build there used to
+    # carry scipy.spatial's import (as long as the build), charged to one seed's transfer
+    code = (
+        "import sys\n"
+        "from cst_ros.core import experiment\n"
+        "def first_stage(setup, seed):\n"
+        "    lazy = ('scipy.spatial', 'scipy.linalg', 'scipy.special')\n"
+        "    print('imported before timing:', all(m in sys.modules for m in lazy))\n"
+        "    raise SystemExit(0)\n"
+        "experiment.learn_source_policy = first_stage\n"
+        "experiment.run_seed(experiment._as_config('mass_spring'), 0, [100])\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "imported before timing: True" in out.stdout

@@ -461,6 +461,7 @@ def run_seed(
     if unknown or not arms:
         raise ValueError(f"arms: expected a non-empty subset of {ARMS}, got {list(arms)}")
     setup = Setup.from_config(config)
+    _import_lazy_modules()
     t0 = time.perf_counter()
     src = learn_source_policy(setup, seed)
     src_eval = evaluate_source(setup, src, seed)
@@ -522,6 +523,16 @@ def run_seed(
             arm_rows.append(row)
         rows += add_near_optimal(arm_rows)
     return rows
+
+
+def _import_lazy_modules():
+    """Import what the core imports on first use (to keep the nodes' start-up short), so
+    that a seed's timings do not depend on whether it ran first in its process: the
+    first chi + pi_tr build of a grid worker otherwise carried scipy.spatial's import
+    (~0.2 s, as much as the build itself), charged to the transfer arm of one seed."""
+    import scipy.linalg  # noqa: F401
+    import scipy.spatial  # noqa: F401
+    import scipy.special  # noqa: F401
 
 
 _BLAS_THREADS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
