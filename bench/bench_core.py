@@ -9,10 +9,10 @@
    uniform; guarded = the guard + a copy of one of the first two) x 10 seeds plus the
    source policies (target <= 60 s on 2 cores, goal 30 s), with the per-stage shares.
 5. The grid's numpy floor: one greedy roll-out from the evaluation's 1000 starts against
-   the same roll-out of 7 policies' worth of starts in one batch (what numpy's per-call
-   overhead costs at the grid's batch sizes), and the share of libm's sin and cos in the
-   cart-pole's dynamics.  Without any per-call overhead the grid would still take at
-   least the batched ratio of its time, with the same arithmetic.
+   the same roll-out from 0.2x (the monitor's 200 states), 2x and 7x the starts in one
+   batch (what numpy's per-call overhead and the caches cost at the grid's batch sizes),
+   the share of libm's sin and cos in the cart-pole's dynamics, and the grid with every
+   stage at its best batch's cost per start: a lower bound with the same arithmetic.
 """
 
 import argparse
