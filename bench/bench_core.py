@@ -165,7 +165,7 @@ def bench_rollout_floor(grid_wall=None, shares=None, repeats=5):
     and stage shares it prints a lower bound of the grid: every stage at the best batch
     size's cost per start (the monitor from its own 200 states)."""
     factors = (0.2, 1, 2, 7)
-    worst_gain = {}
+    gains = {}
     for name in EXPERIMENTS:
         setup = Setup.load(name)
         target = setup.target
@@ -180,7 +180,7 @@ def bench_rollout_floor(grid_wall=None, shares=None, repeats=5):
                 _, t = timed(rollout, target, policy, batch, horizon)
                 per[f] = min(per[f], t / f)
         best = min(per.values())
-        worst_gain[name] = (best / per[1], best / per[0.2])
+        gains[name] = (best / per[1], best / per[0.2])
         print(
             f"[roll-out floor] {name}, {horizon} steps, seconds per {len(starts)} starts: "
             + ", ".join(f"{f}x {per[f]:.3f}" for f in factors)
@@ -198,7 +198,7 @@ def bench_rollout_floor(grid_wall=None, shares=None, repeats=5):
     )
     if grid_wall is not None and shares is not None:
         # the most any experiment gains, for every stage: a lower bound, not an estimate
-        gain, gain_monitor = (min(g[i] for g in worst_gain.values()) for i in (0, 1))
+        gain, gain_monitor = (min(g[i] for g in gains.values()) for i in (0, 1))
         cpu = sum(shares.values())
         left = sum(
             v * (gain_monitor if k == "alg4_monitor_seconds" else gain) for k, v in shares.items()

@@ -168,7 +168,7 @@ def _cholesky_solve(C: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarra
         z[i] = v * inv[i]
     B = [None] * p  # L^T B = z
     for i in reversed(range(p)):
-        v = z[i].copy()
+        v = z[i]  # z[i] is not needed after this: solved in place
         for r in range(i + 1, p):
             v -= L[r][i] * B[r]
         B[i] = v * inv[i]
