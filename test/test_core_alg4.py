@@ -172,3 +172,41 @@ def test_every_arm_reports_the_near_optimal_fields():
             assert r["alg4_seconds_to_near_optimal"] == pytest.approx(
                 r["alg4_round_seconds"][k - 1] + extra
             )
+
+
+class _RolledOutElsewhere:
+    """A system that rolls its greedy re-sampling out "elsewhere" (as the graph's
+    simulator does, ``RemoteSystem.rollout_greedy``): the core's delegated path, run on
+    a twin of the real system; everything else is the real system's."""
+
+    def __init__(self, system):
+        self._system, self.calls = system, 0
+
+    def __getattr__(self, name):
+        return getattr(self._system, name)
+
+    def rollout_greedy(self, policy, starts, steps, rewards=False, successors=False):
+        if not successors:
+            return None  # evaluations and the monitor: stepped here
+        from cst_ros.core.policies import GreedyPolicy, greedy_rollout_successors
+
+        self.calls += 1
+        twin = GreedyPolicy(self._system, policy.features, policy.psi, policy.gamma)
+        return greedy_rollout_successors(twin, starts, steps)
+
+
+@pytest.mark.parametrize("name", ["mass_spring", "pendulum_cartpole"])
+def test_re_sampling_rolled_out_elsewhere_gives_the_same_run_bit_for_bit(name):
+    from cst_ros.core.experiment import random_prior, run_arm
+
+    setup = Setup.load(name)
+    n, seed = 1000, 0
+    starts = setup.evaluation_starts(seed)
+    here = run_arm(setup, random_prior(setup, n, seed), n, seed, starts)
+    remote = _RolledOutElsewhere(setup.target)
+    there = run_arm(setup, random_prior(setup, n, seed), n, seed, starts, model=remote)
+    assert remote.calls == here["alg4_iterations"] - 1 > 0  # every round but the last
+    timed = {k for k in here if "seconds" in k}
+    assert {k: v for k, v in here.items() if k not in timed} == {
+        k: v for k, v in there.items() if k not in timed
+    }

@@ -268,7 +268,7 @@ BAD_ROLLOUTS = [
     (_rollout_head(steps=0), 4, "steps must be an integer"),
     (_rollout_head(steps=True), 4, "steps must be an integer"),
     (_rollout_head(gamma=1.5), 4, "gamma must be null or a number in [0, 1)"),
-    (_rollout_head(reply="everything"), 4, "reply must be 'states' or 'rewards'"),
+    (_rollout_head(reply="everything"), 4, "reply must be 'states', 'rewards' or 'samples'"),
     (("rollout:" + json.dumps({"steps": 3}),), 4, "must be an object with steps"),
     (_rollout_head(), 3, "expected start states of 4 columns, got 3"),
 ]
@@ -277,7 +277,7 @@ BAD_ROLLOUTS = [
 def test_the_rollout_rpc_equals_the_library_and_refuses_bad_requests(graph):
     from cst_ros.core.evaluation import rollout_rewards
     from cst_ros.core.features import Features
-    from cst_ros.core.policies import GreedyPolicy, rollout
+    from cst_ros.core.policies import GreedyPolicy, greedy_rollout_successors, rollout
     from cst_ros.core.tasks import make_system
 
     _, probe, _ = graph
@@ -293,11 +293,20 @@ def test_the_rollout_rpc_equals_the_library_and_refuses_bad_requests(graph):
         got = c.query(
             starts, 20, _rollout_head(steps=7, psi=psi.tolist(), reply="rewards"), reply_rows=None
         )
+        samples = c.query(
+            starts, 20, _rollout_head(steps=7, psi=psi.tolist(), reply="samples"), reply_rows=None
+        )
         # bit for bit: the simulator runs the same core roll-out on the same system
         assert rows.shape == (8 * 40, 6) and got.shape == (9, 40)
         x = rows.reshape(8, 40, 6)
         assert np.array_equal(x[:, :, :4], states) and np.array_equal(x[:7, :, 4], actions)
         assert np.array_equal(got[2:], rewards) and np.array_equal(got[0], first)
+        # Algorithm 4's re-sampling: the same rows, then the 5 actions' successors of each
+        _, _, succ = greedy_rollout_successors(policy, starts, 7)
+        assert samples.shape == (8 * 40, 6 + 5 * 4)
+        assert np.array_equal(samples[:, :6], rows)
+        y = samples[:, 6:].reshape(8, 40, 5, 4).transpose(0, 2, 1, 3)
+        assert np.array_equal(y, succ)
         for tags, width, reason in BAD_ROLLOUTS:
             with pytest.raises(RpcError) as err:
                 c.query(np.zeros((2, width)), 20, tags, reply_rows=None)

@@ -46,6 +46,7 @@ from .features import Features
 from .policies import (
     GreedyPolicy,
     NoiseReplay,
+    greedy_delegate,
     paper_form,
     rollout,
     sample_by_policy,
@@ -494,14 +495,29 @@ class FittedValueIterationTransfer(FittedValueIteration):
         Phi_next = np.empty((A, n, L, p))
         S[:, 0], Phi[:, 0] = starts, phi(starts)
         noise = self._noise()
-        for t in range(L):
-            actions, nxt, _ = pol.step(S[:, t], features_out=Phi_next[:, :, t])
-            if t + 1 < L and noise is not None:  # the visited state is a noisy sample
-                S[:, t + 1] = system.add_noise(nxt, noise)
-                Phi[:, t + 1] = phi(S[:, t + 1])
-            elif t + 1 < L:
-                S[:, t + 1] = nxt
-                Phi[:, t + 1] = Phi_next[np.searchsorted(system.actions, actions), np.arange(n), t]
+        delegate = greedy_delegate(system, pol, L - 1)  # None with noise
+        out = None if delegate is None else delegate(pol, starts, L - 1, successors=True)
+        if out is not None:
+            # rolled out where the model is (the graph's simulator: one request, not one
+            # per step); Phi of the same successors in the same per-step batches as the
+            # loop below: the same bits as stepping here
+            states, actions, succ = out
+            S[:] = states.transpose(1, 0, 2)
+            for t in range(L):
+                Phi_next[:, :, t] = phi(np.ascontiguousarray(succ[t]))
+                if t + 1 < L:
+                    chosen = np.searchsorted(system.actions, actions[t])
+                    Phi[:, t + 1] = Phi_next[chosen, np.arange(n), t]
+        else:
+            for t in range(L):
+                actions, nxt, _ = pol.step(S[:, t], features_out=Phi_next[:, :, t])
+                if t + 1 < L and noise is not None:  # the visited state is a noisy sample
+                    S[:, t + 1] = system.add_noise(nxt, noise)
+                    Phi[:, t + 1] = phi(S[:, t + 1])
+                elif t + 1 < L:
+                    S[:, t + 1] = nxt
+                    chosen = np.searchsorted(system.actions, actions)
+                    Phi[:, t + 1] = Phi_next[chosen, np.arange(n), t]
         return (
             S.reshape(-1, d)[:f],
             Phi_next.reshape(A, -1, p)[:, :f],

@@ -193,6 +193,35 @@ def rollout(
     return states, actions
 
 
+def greedy_rollout_successors(
+    policy: GreedyPolicy, starts: ArrayLike, steps: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A noise-free greedy roll-out that keeps the successors of every visited state.
+
+    What Algorithm 4's re-sampling steps (``FittedValueIterationTransfer``: the fit needs
+    Phi of every successor of every visited state, the last one's too), for a system that
+    holds its model elsewhere to run in one call where the model is (the graph's
+    simulator): every step is ``policy.step`` on the batch of starts, as there.
+
+    Returns
+    -------
+    states : (steps + 1, n, d) array, states[0] = starts.
+    actions : (steps, n) array.
+    successors : (steps + 1, A, n, d) array, P(states[t], a) for every action a.
+    """
+    s = as_batch("starts", starts, policy.system.state_dim)
+    steps = positive_int("steps", steps, minimum=0)
+    n, d, A = s.shape[0], s.shape[1], policy.system.n_actions
+    states, actions = np.empty((steps + 1, n, d)), np.empty((steps, n))
+    successors = np.empty((steps + 1, A, n, d))
+    states[0] = s
+    for t in range(steps + 1):
+        a, nxt, successors[t] = policy.step(states[t])
+        if t < steps:
+            actions[t], states[t + 1] = a, nxt
+    return states, actions, successors
+
+
 class NoiseReplay:
     """One process-noise realisation of ``system``, replayed: every call gives a fresh
     Generator on the same noise (common random numbers: runs compared on one noise).

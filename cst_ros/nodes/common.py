@@ -392,13 +392,20 @@ class RemoteSystem(System):
         return np.array(self._model(states, actions)[0])
 
     def rollout_greedy(
-        self, policy: Any, starts: np.ndarray, steps: int, rewards: bool = False
-    ) -> tuple[np.ndarray, np.ndarray] | None:
+        self,
+        policy: Any,
+        starts: np.ndarray,
+        steps: int,
+        rewards: bool = False,
+        successors: bool = False,
+    ) -> tuple[np.ndarray, ...] | None:
         """A greedy policy's roll-out on this system, run by the simulator (the core's
-        hook, ``policies.greedy_delegate``): ``policies.rollout``'s (states, actions), or
-        with ``rewards`` ``evaluation.rollout_rewards``' (rewards, first actions).  None
-        where it cannot be (no client, process noise — drawn here —, a feature map that
-        is not a named set, a reply too large): the core then steps it itself."""
+        hook, ``policies.greedy_delegate``): ``policies.rollout``'s (states, actions), with
+        ``rewards`` ``evaluation.rollout_rewards``' (rewards, first actions), with
+        ``successors`` ``policies.greedy_rollout_successors``' (states, actions,
+        successors).  None where it cannot be (no client, process noise — drawn here —, a
+        feature map that is not a named set, a reply too large): the core then steps it
+        itself."""
         n = starts.shape[0]
         if (
             self.rollout_client is None
@@ -406,15 +413,18 @@ class RemoteSystem(System):
             or not isinstance(policy.features, Features)
             or (steps + 2) * n > MAX_ROWS
             or (rewards and n > MAX_COLS)
+            or (successors and (self.n_actions + 1) * self.state_dim + 2 > MAX_COLS)
         ):
             return None
         rows, tags = messages.encode_rollout_request(
-            starts, steps, policy.features.kind, policy.psi, policy.gamma, rewards
+            starts, steps, policy.features.kind, policy.psi, policy.gamma, rewards, successors
         )
         if rewards:
             out = self.rollout_client.query(rows, self.timeout, tags, reply_rows=steps + 2)
             return messages.decode_rollout_rewards(out)
         out = self.rollout_client.query(rows, self.timeout, tags, reply_rows=(steps + 1) * n)
+        if successors:
+            return messages.decode_rollout_samples(out, n, steps, self.n_actions)
         return messages.decode_rollout_reply(out, n, steps)
 
     def reward(self, states: ArrayLike) -> np.ndarray:

@@ -27,7 +27,12 @@ import numpy as np
 from cst_ros.core import experiment
 from cst_ros.core.evaluation import rollout_rewards
 from cst_ros.core.features import Features
-from cst_ros.core.policies import GreedyPolicy, rollout
+from cst_ros.core.policies import (
+    GreedyPolicy,
+    greedy_rollout_successors,
+    paper_form,
+    rollout,
+)
 from cst_ros.core.tasks import make_system
 from cst_ros.nodes.common import TASK_CONFIGS, declare_experiment
 from cst_ros.nodes.options import SimulatorOptions
@@ -177,17 +182,24 @@ class SimulatorNode(CstNode):
                 "rollout: this task has process noise; its roll-outs are stepped through "
                 "model/request with the caller's noise stream"
             )
-        starts, steps, kind, psi, gamma, rewards = wire.decode_rollout_request(
+        starts, steps, kind, psi, gamma, reply = wire.decode_rollout_request(
             batch, tags, self.system.state_dim
         )
+        if reply == "samples" and not paper_form(self.system):
+            raise ValueError(
+                "rollout: reply 'samples' is Algorithm 4's re-sampling on a task of the "
+                "paper's form (R(s), no terminal states); ask for 'states'"
+            )
         phi = self._features.get(kind)
         if phi is None:
             phi = self._features[kind] = Features.for_system(kind, self.system)
         policy = GreedyPolicy(self.system, phi, psi, gamma)  # checks len(psi), gamma
-        if rewards:
+        if reply == "rewards":
             return wire.encode_rollout_rewards(
                 *rollout_rewards(self.system, policy, starts, steps)
             )
+        if reply == "samples":
+            return wire.encode_rollout_samples(*greedy_rollout_successors(policy, starts, steps))
         return wire.encode_rollout_reply(*rollout(self.system, policy, starts, steps))
 
     # -- live system (ros2_control conventions) ------------------------------------------

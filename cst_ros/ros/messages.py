@@ -826,6 +826,7 @@ def decode_model_reply(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 # -- greedy roll-outs on the simulator (ArrayRpc ROLLOUT) ---------------------------------------
 ROLLOUT_TAG = "rollout:"
 MAX_ROLLOUT_STEPS = 100_000
+ROLLOUT_REPLIES = ("states", "rewards", "samples")
 
 
 def encode_rollout_request(
@@ -835,27 +836,30 @@ def encode_rollout_request(
     psi: np.ndarray,
     gamma: float | None,
     rewards: bool = False,
+    successors: bool = False,
 ) -> tuple[np.ndarray, tuple[str, ...]]:
     """(rows, tags) of a roll-out of the greedy policy of ``psi`` on ``features`` (and
     ``gamma`` on a task with a transition reward or terminal states) from ``starts``;
-    ``rewards``: the reply is the per-step rewards and the first actions, not the states.
-    JSON's float text is the shortest that reads back to the same float: Psi arrives
-    bit for bit."""
+    ``rewards``: the reply is the per-step rewards and the first actions, not the states;
+    ``successors``: the states, actions and every visited state's successors (Algorithm
+    4's re-sampling, ``policies.greedy_rollout_successors``).  JSON's float text is the
+    shortest that reads back to the same float: Psi arrives bit for bit."""
     head = {
         "steps": int(steps),
         "features": features,
         "psi": [float(x) for x in np.asarray(psi, dtype=np.float64)],
         "gamma": None if gamma is None else float(gamma),
-        "reply": "rewards" if rewards else "states",
+        "reply": "rewards" if rewards else "samples" if successors else "states",
     }
     return np.asarray(starts, dtype=np.float64), (ROLLOUT_TAG + json.dumps(head),)
 
 
 def decode_rollout_request(
     batch: np.ndarray, tags: Sequence[str], state_dim: int
-) -> tuple[np.ndarray, int, str, np.ndarray, float | None, bool]:
-    """(starts, steps, features, psi, gamma, rewards) of a roll-out request, validated
-    (the length of psi is checked against the feature set by the caller, who builds it)."""
+) -> tuple[np.ndarray, int, str, np.ndarray, float | None, str]:
+    """(starts, steps, features, psi, gamma, reply) of a roll-out request, validated
+    (the length of psi is checked against the feature set by the caller, who builds it);
+    ``reply`` is one of ``ROLLOUT_REPLIES``."""
     if batch.shape[1] != state_dim:
         raise ValueError(
             f"rollout: expected start states of {state_dim} columns, got {batch.shape[1]}"
@@ -871,8 +875,10 @@ def decode_rollout_request(
         raise ValueError(
             "rollout: the tag must be an object with steps, features, psi, gamma, reply"
         )
-    if head["reply"] not in ("states", "rewards"):
-        raise ValueError(f"rollout: reply must be 'states' or 'rewards', got {head['reply']!r}")
+    if head["reply"] not in ROLLOUT_REPLIES:
+        raise ValueError(
+            f"rollout: reply must be 'states', 'rewards' or 'samples', got {head['reply']!r}"
+        )
     steps = head["steps"]
     if (
         isinstance(steps, bool)
@@ -903,11 +909,10 @@ def decode_rollout_request(
         isinstance(gamma, bool) or not isinstance(gamma, (int, float)) or not 0 <= gamma < 1
     ):
         raise ValueError("rollout: gamma must be null or a number in [0, 1)")
-    rewards = head["reply"] == "rewards"
-    if rewards and batch.shape[0] > MAX_COLS:
+    if head["reply"] == "rewards" and batch.shape[0] > MAX_COLS:
         raise ValueError(f"rollout: a rewards reply has one column per start, at most {MAX_COLS}")
     gamma = None if gamma is None else float(gamma)
-    return batch, steps, features, psi, gamma, rewards
+    return batch, steps, features, psi, gamma, head["reply"]
 
 
 def encode_rollout_reply(states: np.ndarray, actions: np.ndarray) -> np.ndarray:
@@ -930,6 +935,28 @@ def decode_rollout_reply(rows: np.ndarray, n: int, steps: int) -> tuple[np.ndarr
     x = rows.reshape(steps + 1, n, rows.shape[1])
     actions = np.where(x[:steps, :, -1] > 0, x[:steps, :, -2], np.nan)
     return np.ascontiguousarray(x[:, :, :-2]), actions
+
+
+def encode_rollout_samples(
+    states: np.ndarray, actions: np.ndarray, successors: np.ndarray
+) -> np.ndarray:
+    """Rows [s_t, a_t, taken, P(s_t, a_1), ..., P(s_t, a_A)] of a ``reply: samples``
+    roll-out: the ``reply: states`` rows with every visited state's successors (steps + 1,
+    A, n, d) appended (``policies.greedy_rollout_successors``)."""
+    H1, A, n, d = successors.shape
+    succ = successors.transpose(0, 2, 1, 3).reshape(H1 * n, A * d)
+    return np.concatenate([encode_rollout_reply(states, actions), succ], axis=1)
+
+
+def decode_rollout_samples(
+    rows: np.ndarray, n: int, steps: int, n_actions: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(states (steps + 1, n, d), actions (steps, n), successors (steps + 1, A, n, d)) of
+    a ``reply: samples`` roll-out."""
+    d = (rows.shape[1] - 2) // (n_actions + 1)
+    states, actions = decode_rollout_reply(rows[:, : d + 2], n, steps)
+    succ = rows[:, d + 2 :].reshape(steps + 1, n, n_actions, d).transpose(0, 2, 1, 3)
+    return states, actions, np.ascontiguousarray(succ)
 
 
 def encode_rollout_rewards(rewards: np.ndarray, first_actions: np.ndarray) -> np.ndarray:
