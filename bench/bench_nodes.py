@@ -7,7 +7,9 @@
 2. `cst-ros launch mass_spring` end to end with recording (target < 60 s; issue 16's goal
    <= 3x the library), its bag's size (goal <= 10 MB), and `cst-ros bag evaluate` of its
    bag (target < 10 s), against the core library computing the same seed and sample
-   count in this process.
+   count in this process; and the launch's phases (start-up, run, stop), timed by when
+   its progress lines arrived: the start-up alone, against the library's whole run, is a
+   floor of the graph's cost.
 """
 
 import argparse
@@ -113,10 +115,17 @@ def bench_launch():
     run_seed(params, params["seed"], [params["samples"]])
     t_core = time.perf_counter() - t0
     work = tempfile.mkdtemp(prefix="bench_nodes_")
+    stamps = []  # (seconds since the start, line) of the launch's progress lines
     t0 = time.perf_counter()
     with Supervisor(output=open(os.devnull, "w")) as sup:  # the one supervisor
-        cmd = [sys.executable, "-m", "cst_ros.cli", "launch", "mass_spring", "--quiet"]
-        rc, out = sup.run_to_end("launch", [*cmd, "--name", "bench"], timeout=300, cwd=work)
+        cmd = [sys.executable, "-m", "cst_ros.cli", "launch", "mass_spring"]
+        rc, out = sup.run_to_end(
+            "launch",
+            [*cmd, "--name", "bench"],
+            timeout=300,
+            cwd=work,
+            on_line=lambda line: stamps.append((time.perf_counter() - t0, line)),
+        )
     t = time.perf_counter() - t0
     ok = rc == 0
     print(
@@ -128,6 +137,16 @@ def bench_launch():
     if not ok:
         print(out[-4000:])
         return False
+    # the launch's phases, from when its progress lines arrived: the start-up alone is
+    # what the graph costs before any of the library's work can begin
+    up = next(s for s, line in stamps if line.startswith("every node is up and matched"))
+    done = max(s for s, line in stamps if line.strip().endswith(" done"))
+    print(
+        f"[its phases] start until every node is up and matched {up:.1f} s "
+        f"({up / t_core:.1f}x the library's whole run), the run until the last arm is "
+        f"done {done - up:.1f} s ({(done - up) / t_core:.1f}x), the table, the stop and "
+        f"the bag check {t - done:.1f} s"
+    )
     bag = os.path.join(work, "runs", "bench", "bench.mcap")
     mb = os.path.getsize(bag) / 1e6
     print(f"[bag of that run] {mb:.1f} MB (goal <= 10 MB: {'met' if mb <= 10 else 'missed'})")
