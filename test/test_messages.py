@@ -169,3 +169,22 @@ def test_launch_status_round_trip_and_refusals():
     ):
         with pytest.raises(ValueError, match="/cst_ros/launch_status"):
             wire.decode_launch_status(String(data=json.dumps(bad)))
+
+
+def test_rollout_samples_round_trip_and_column_check():
+    rng = np.random.default_rng(0)
+    H, A, n, d = 4, 3, 5, 2
+    states, successors = rng.normal(size=(H + 1, n, d)), rng.normal(size=(H + 1, A, n, d))
+    actions = rng.choice([-15.0, 0.0, 15.0], size=(H, n))
+    rows = wire.encode_rollout_samples(states, actions, successors)
+    assert rows.shape == ((H + 1) * n, (A + 1) * d + 2)
+    s, a, succ = wire.decode_rollout_samples(rows, n, H, A, d)
+    assert np.array_equal(s, states) and np.array_equal(a, actions)
+    assert np.array_equal(succ, successors) and succ.flags.c_contiguous
+    # a reply of another task's width is refused by name, not reshaped into nonsense
+    with pytest.raises(ValueError, match=r"'samples' reply has .* = 10 columns .* got 9"):
+        wire.decode_rollout_samples(rows[:, :-1], n, H, A, d)
+    rows_, tags = wire.encode_rollout_request(
+        states[0], H, "quadratic", [1.0] * 5, None, successors=True
+    )
+    assert wire.decode_rollout_request(rows_, tags, d)[-1] == "samples"

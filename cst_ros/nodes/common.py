@@ -424,7 +424,7 @@ class RemoteSystem(System):
             return messages.decode_rollout_rewards(out)
         out = self.rollout_client.query(rows, self.timeout, tags, reply_rows=(steps + 1) * n)
         if successors:
-            return messages.decode_rollout_samples(out, n, steps, self.n_actions)
+            return messages.decode_rollout_samples(out, n, steps, self.n_actions, self.state_dim)
         return messages.decode_rollout_reply(out, n, steps)
 
     def reward(self, states: ArrayLike) -> np.ndarray:

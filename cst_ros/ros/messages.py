@@ -949,11 +949,16 @@ def encode_rollout_samples(
 
 
 def decode_rollout_samples(
-    rows: np.ndarray, n: int, steps: int, n_actions: int
+    rows: np.ndarray, n: int, steps: int, n_actions: int, state_dim: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(states (steps + 1, n, d), actions (steps, n), successors (steps + 1, A, n, d)) of
     a ``reply: samples`` roll-out."""
-    d = (rows.shape[1] - 2) // (n_actions + 1)
+    d = state_dim
+    if rows.shape[1] != (n_actions + 1) * d + 2:
+        raise ValueError(
+            f"rollout: a 'samples' reply has (A + 1) d + 2 = {(n_actions + 1) * d + 2} "
+            f"columns for A = {n_actions}, d = {d}; got {rows.shape[1]}"
+        )
     states, actions = decode_rollout_reply(rows[:, : d + 2], n, steps)
     succ = rows[:, d + 2 :].reshape(steps + 1, n, n_actions, d).transpose(0, 2, 1, 3)
     return states, actions, np.ascontiguousarray(succ)
