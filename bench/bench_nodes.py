@@ -139,8 +139,11 @@ def bench_launch():
         return False
     # the launch's phases, from when its progress lines arrived: the start-up alone is
     # what the graph costs before any of the library's work can begin
-    up = next(s for s, line in stamps if line.startswith("every node is up and matched"))
-    done = max(s for s, line in stamps if line.strip().endswith(" done"))
+    up = next((s for s, line in stamps if line.startswith("every node is up and matched")), None)
+    done = max((s for s, line in stamps if line.strip().endswith(" done")), default=None)
+    if up is None or done is None:
+        print("[its phases] not found in the launch's output (its progress lines changed?)")
+        return False
     print(
         f"[its phases] start until every node is up and matched {up:.1f} s "
         f"({up / t_core:.1f}x the library's whole run), the run until the last arm is "
