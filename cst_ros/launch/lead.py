@@ -89,7 +89,7 @@ def start_graph(
         # the recorder discovers topics some time after they appear (DDS discovery, up to
         # seconds here): start the work only once it subscribed to all of them, so the
         # bag holds the run's volatile traffic (RPC requests/replies) too
-        missing = monitor.wait_recorded(timeout=30, abort=abort)
+        missing = monitor.wait_recorded(timeout=30, abort=abort, nodes=everyone)
         if missing:
             print(
                 f"cst-ros launch: the recorder is not subscribed to {missing} yet; "

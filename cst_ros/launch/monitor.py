@@ -114,16 +114,33 @@ class Monitor:
         self.experiment_pub.publish(wire.encode_json(data))
 
     def wait_recorded(
-        self, timeout: float, recorder: str = RECORDER, abort: Callable | None = None
+        self,
+        timeout: float,
+        recorder: str = RECORDER,
+        abort: Callable | None = None,
+        nodes: Iterable[str] = (),
     ) -> list[str]:
-        """Wait until the recorder subscribes to every published topic; the ones it misses."""
+        """Wait until the recorder subscribes to every published topic; the ones it misses.
+
+        The topics are the graph's as this process sees it and every topic the ``nodes``
+        report publishing on (/cst_ros/sent; their reports are waited for): a topic this
+        process has not discovered yet is waited for too (a soak run lost the first 11
+        model replies of a simulator whose reply topic the graph view still lacked)."""
+        nodes = list(nodes)
         deadline = time.monotonic() + timeout
         while True:
-            missing = [
+            topics = {
                 t
                 for t, _ in self.node.get_topic_names_and_types()
                 if self.node.count_publishers(t)
-                and recorder
+            }
+            missing = [f"{name}: no report yet" for name in nodes if name not in self.matched]
+            for name in nodes:
+                topics.update(self.matched.get(name, ()))
+            missing += [
+                t
+                for t in sorted(topics)
+                if recorder
                 not in {i.node_name for i in self.node.get_subscriptions_info_by_topic(t)}
             ]
             if not missing or time.monotonic() > deadline:

@@ -1,0 +1,50 @@
+"""The launch's start gate waits for the recorder on every topic of the run, also on one
+this process has not discovered yet (cst_ros.launch.monitor.Monitor.wait_recorded)."""
+
+import types
+
+import pytest
+
+pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy) is not installed")
+
+from cst_ros.launch.monitor import Monitor  # noqa: E402
+
+
+class _Graph:
+    """The graph as the launch's node sees it: topic -> (publishers, subscriber nodes)."""
+
+    def __init__(self, topics):
+        self.topics = topics
+
+    def get_topic_names_and_types(self):
+        return [(t, ["std_msgs/msg/Float64MultiArray"]) for t in self.topics]
+
+    def count_publishers(self, topic):
+        return self.topics.get(topic, (0, ()))[0]
+
+    def get_subscriptions_info_by_topic(self, topic):
+        return [types.SimpleNamespace(node_name=n) for n in self.topics.get(topic, (0, ()))[1]]
+
+
+def _monitor(topics, matched):
+    return types.SimpleNamespace(node=_Graph(topics), matched=matched)
+
+
+def test_a_reported_topic_the_graph_view_lacks_is_waited_for():
+    topics = {"/source/model/request": (1, ("bag_recorder", "simulator"))}
+    # the simulator reports its reply topic before this process discovered it
+    matched = {"/source/simulator": {"/source/model/reply": 1}, "/source/fvi": {}}
+    monitor = _monitor(topics, matched)
+    nodes = ["/source/simulator", "/source/fvi"]
+    missing = Monitor.wait_recorded(monitor, timeout=0.0, nodes=nodes)
+    assert missing == ["/source/model/reply"]
+    # without the reports it would have been let through
+    assert Monitor.wait_recorded(monitor, timeout=0.0) == []
+    topics["/source/model/reply"] = (1, ("_cst_rpc_client_1", "bag_recorder"))
+    assert Monitor.wait_recorded(monitor, timeout=0.0, nodes=nodes) == []
+
+
+def test_a_node_that_has_not_reported_is_waited_for():
+    monitor = _monitor({}, {"/source/simulator": {}})
+    missing = Monitor.wait_recorded(monitor, timeout=0.0, nodes=["/source/simulator", "/mapper"])
+    assert missing == ["/mapper: no report yet"]
