@@ -82,7 +82,7 @@ def scaled(rows, factors):
     (``factors[(experiment, seed)]``), everything that counts them shifted alike."""
     rows = copy.deepcopy(rows)
     for r in rows:
-        if r["arm"] not in ("transfer", "guarded"):
+        if not experiment.transfer_overhead_seconds(r):  # an arm that does not build them
             continue
         cut = (1.0 - factors[(r["experiment"], r["seed"])]) * r["pi_tr_seconds"]
         for key in ("alg4_seconds_to_reference", "alg4_seconds_to_near_optimal"):
