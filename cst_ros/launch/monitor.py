@@ -134,9 +134,12 @@ class Monitor:
                 for t, _ in self.node.get_topic_names_and_types()
                 if self.node.count_publishers(t)
             }
-            missing = [f"{name}: no report yet" for name in nodes if name not in self.matched]
+            missing = []
             for name in nodes:
-                topics.update(self.matched.get(name, ()))
+                if name in self.matched:
+                    topics.update(self.matched[name])
+                else:
+                    missing.append(f"{name}: no report yet")
             missing += [
                 t
                 for t in sorted(topics)
