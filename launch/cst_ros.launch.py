@@ -7,9 +7,10 @@ Unlike `cst-ros launch` it does not record, print the result table or stop by it
 echo /target/fvi_transfer/result, /target/fvi_no_transfer/result and
 /target/fvi_uniform/result, then Ctrl-C.  An experiment without a file ends the launch
 at once, and a node that exits with an error ends it with exit code 1 (one line each:
-"Caught exception in launch ...: <reason>").  ``drive:=SECONDS`` adds the controller
-(controller_node): after the target arms it drives the target's live system for SECONDS
-from a reset, with pi_tr and then the best policy, and latches the result on
+"Caught exception in launch ...: <reason>").  ``drive:=SECONDS`` (or ``drive_steps:=N``)
+adds the controller (controller_node): after the target arms it drives the target's live
+system for SECONDS per leg (an episodic task: one whole episode), pi_tr and then the best
+policy, both from the same reset state, and latches the result on
 /target/controller/drive.
 """
 
@@ -60,13 +61,23 @@ def _graph(context):
         "run_id": LaunchConfiguration("run_id"),
     }
     drive = LaunchConfiguration("drive").perform(context)
+    steps = LaunchConfiguration("drive_steps").perform(context)
     try:
         drive_seconds = float(drive)
     except ValueError:
         raise RuntimeError(f"drive:={drive}: expected seconds (a number >= 0)") from None
     if not 0 <= drive_seconds <= 3600:
         raise RuntimeError(f"drive:={drive}: expected seconds in [0, 3600]")
-    graph = [*GRAPH, CONTROLLER] if drive_seconds else GRAPH
+    try:
+        drive_steps = int(steps)
+    except ValueError:
+        raise RuntimeError(f"drive_steps:={steps}: expected a whole number >= 0") from None
+    if not 0 <= drive_steps <= 10**6:
+        raise RuntimeError(f"drive_steps:={steps}: expected steps in [0, 10^6]")
+    if drive_seconds and drive_steps:
+        raise RuntimeError("drive:= and drive_steps:=: give one of them")
+    graph = [*GRAPH, CONTROLLER] if drive_seconds or drive_steps else GRAPH
+    driving = {"drive_seconds": drive_seconds, "drive_steps": drive_steps}
     nodes = [
         Node(
             package="cst_ros",
@@ -75,8 +86,7 @@ def _graph(context):
             name=name,
             parameters=[
                 params_file,
-                {**extra, **overrides}
-                | ({"drive_seconds": drive_seconds} if module == "controller_node" else {}),
+                {**extra, **overrides} | (driving if module == "controller_node" else {}),
             ],
             output="screen",
             # a node's whole stop is bounded to fit in it (cst_ros.ros.shutdown)
@@ -106,8 +116,14 @@ def generate_launch_description():
                 "drive",
                 default_value="0",
                 description="seconds: after the target arms, the controller drives the "
-                "target's live system from a reset (pi_tr, then the best policy); 0: no "
-                "controller",
+                "target's live system this long per leg (pi_tr, then the best policy), "
+                "both from the same reset state; 0: no controller (unless drive_steps)",
+            ),
+            DeclareLaunchArgument(
+                "drive_steps",
+                default_value="0",
+                description="as drive, in control steps per leg (an episodic task: whole "
+                "episodes either way)",
             ),
             OpaqueFunction(function=_graph),
         ]

@@ -47,7 +47,7 @@ def test_a_fixed_mode_takes_only_its_policy():
     assert not sw.offer(Candidate("pi_tr", Const(0.0)))
     assert not sw.offer(Candidate("fvi:/b", Const(0.0), 9.0))
     assert sw.offer(Candidate("fvi:/a", Const(0.0), 1.0))
-    with pytest.raises(ValueError, match="expected 'best', 'pi_tr' or 'fvi:<node>'"):
+    with pytest.raises(ValueError, match="expected 'best', 'pi_tr', 'fvi:<FVI node"):
         PolicySwitch("fvi:")
 
 
@@ -67,7 +67,7 @@ def test_the_state_view_is_read_by_joint_name_and_checked():
     assert s.tolist() == [0.1, 0.2, 0.3, 0.4]
     with pytest.raises(ValueError, match=r"joint\(s\) \['mass2'\] missing"):
         state_from_joints(sys_, ["mass1"], [0.0], [0.0])
-    with pytest.raises(ValueError, match="non-finite"):
+    with pytest.raises(ValueError, match=r"not finite: x1 = nan"):
         state_from_joints(sys_, ["mass1", "mass2"], [np.nan, 0.0], [0.0, 0.0])
     check_box(sys_, np.array([3.0 + 3 * 4.0, 0.0, 0.0, 0.0]))  # exactly at the margin
     with pytest.raises(ValueError, match="x1 = .* beyond the task's box by more than 3 box"):

@@ -26,6 +26,8 @@ class Line(System):
 
     state_names = ("x", "v")
     state_units = ("m", "m/s")
+    joints = (("slider", "x", "v"),)
+    actuated_joint = "slider"
 
     def __init__(self, gain: float = 1.0, actions=(-1.0, 1.0), dt=0.5, substeps=1,
                  state_low=(0.0, -1.0), state_high=(10.0, 1.0), process_noise=(0.0, 0.0)):

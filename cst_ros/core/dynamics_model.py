@@ -212,6 +212,8 @@ class LearnedSystem:
             "reward_text",
             "joints",
             "actuated_joint",
+            "unobserved",
+            "derive_unobserved",
             "actions",
             "dt",
             "substeps",

@@ -70,11 +70,17 @@ class System:
     Optional: ``state_units``, ``angle_names`` (wrapped to [-pi, pi) after an RK4 step,
     seen as (cos, sin) by chi and the features), ``action_name``, ``action_unit``,
     ``reward_text``, ``terminal(states)`` (absorbing states: no reward and no value after
-    one), ``constrain(x)`` (hard limits after every RK4 sub-step), ``joints`` and
-    ``actuated_joint`` (the sensor_msgs/JointState view), ``score_metric`` (what
+    one), ``constrain(x)`` (hard limits after every RK4 sub-step), ``score_metric`` (what
     evaluation reports first), ``max_episode_steps`` (an episodic task's evaluation
     horizon) and ``sample_start_states(rng, n)`` (its evaluation start distribution;
     default: uniform in the box).
+
+    The sensor_msgs/JointState view (required, checked by ``core.tasks``): ``joints``, the
+    (joint name, position variable, velocity variable) triples a robot reports, and
+    ``actuated_joint``, the one ``commands`` drive.  Every state variable is in a joint,
+    or in ``unobserved``: (variable, how) pairs for the ones the robot does not report,
+    ``how`` a float (that constant value) or ``"derived"`` (``derive_unobserved`` computes
+    it from the reported ones and the applied command).
     """
 
     kind = "system"
@@ -87,6 +93,8 @@ class System:
     # sensor_msgs/JointState view: (joint name, position variable, velocity variable)
     joints = ()
     actuated_joint = ""
+    # the state variables the view does not report: (variable, constant value or "derived")
+    unobserved = ()
     score_metric = "final_reward"
     max_episode_steps = None
 
@@ -153,6 +161,19 @@ class System:
     def episodic(self) -> bool:
         """Whether the task has terminal states (``terminal`` is overridden)."""
         return type(self).terminal is not System.terminal
+
+    def derive_unobserved(self, states: np.ndarray, applied: np.ndarray) -> np.ndarray:
+        """The states (n, d) with their ``"derived"`` unobserved variables filled in.
+
+        ``states`` (n, d) holds the reported variables and the constants, NaN in the derived
+        ones; ``applied`` (n,) is the command the plant applied in the step into each state
+        (the JointState effort of ``actuated_joint``; NaN where unknown).  Required of a
+        task that marks a variable ``"derived"``.
+        """
+        raise NotImplementedError(
+            f"{type(self).__name__}: unobserved variables marked 'derived' need "
+            f"derive_unobserved(states, applied)"
+        )
 
     def space(self, subspace: Sequence[str] = ()) -> StateSpace:
         """The StateSpace of this system with the given common-subspace variables."""
@@ -349,6 +370,8 @@ class System:
             d["max_episode_steps"] = int(self.max_episode_steps)
         if type(self).sample_start_states is not System.sample_start_states:
             d["start_states"] = "own"
+        if self.unobserved:
+            d["unobserved"] = [[name, how] for name, how in self.unobserved]
         return d
 
 

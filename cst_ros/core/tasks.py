@@ -153,7 +153,8 @@ def check_task_class(cls: object, kind: str = "") -> None:
 
     Checked: a ``System`` subclass; state names; a dynamics hook and a reward; every
     constructor parameter with a default of a ROS parameter type; that the defaults build
-    an instance whose units, angles, joints, box and actions fit the state names, whose
+    an instance whose units, angles, JointState view (every state variable reported or
+    declared unobserved), box and actions fit the state names, whose
     ``params()`` rebuild it, and whose step, reward and terminal test give the right
     shapes on two states of its box.
     """
@@ -224,14 +225,7 @@ def _instance_problems(cls):
     bad = [a for a in system.angle_names if a not in system.state_names]
     if bad:
         out.append(f"angle_names: {bad} are not state variables {list(system.state_names)}")
-    for joint in system.joints:
-        if len(joint) != 3 or any(v not in system.state_names for v in joint[1:]):
-            out.append(
-                f"joints: {joint!r} must be (joint name, position variable, velocity "
-                f"variable) of {list(system.state_names)}"
-            )
-    if system.joints and system.actuated_joint not in [j[0] for j in system.joints]:
-        out.append(f"actuated_joint: {system.actuated_joint!r} is not one of the joints")
+    out += joint_view_problems(system)
     steps = system.max_episode_steps
     if steps is not None and (isinstance(steps, bool) or not isinstance(steps, int) or steps < 1):
         out.append(f"max_episode_steps: expected None or an integer >= 1, got {steps!r}")
@@ -258,4 +252,80 @@ def _instance_problems(cls):
                 out.append(f"terminal: expected a (2,) bool array for 2 states, got {t!r}")
     except Exception as exc:  # noqa: BLE001 - the plugin's own error, reported as a problem
         out.append(f"a step from its box failed: {type(exc).__name__}: {exc}")
+    if not out and any(how == "derived" for _, how in system.unobserved):
+        out += _derived_problems(system)
     return out
+
+
+def joint_view_problems(system: System) -> list[str]:
+    """Every way the JointState view of ``system`` breaks the contract (docs/tasks.md): a
+    joint that is no (name, position variable, velocity variable) triple of its state, an
+    ``unobserved`` entry that is no (variable, float or "derived") pair, a state variable
+    that the view leaves uncovered and undeclared or covers twice, and an actuated joint
+    that is not one of the joints.  [] when the view is sound."""
+    names = list(system.state_names)
+    out, covered = [], []
+    joints = system.joints if isinstance(system.joints, (tuple, list)) else [system.joints]
+    for joint in joints:
+        if (
+            not isinstance(joint, (tuple, list))
+            or len(joint) != 3
+            or not (isinstance(joint[0], str) and joint[0])
+            or any(v not in names for v in joint[1:])
+        ):
+            out.append(
+                f"joints: {joint!r} must be (joint name, position variable, velocity "
+                f"variable) of {names}"
+            )
+        else:
+            covered += joint[1:]
+    if len({j[0] for j in joints if isinstance(j, (tuple, list)) and j}) != len(joints):
+        out.append(f"joints: joint names must be distinct, got {list(joints)!r}")
+    unobserved = system.unobserved
+    for entry in unobserved if isinstance(unobserved, (tuple, list)) else [unobserved]:
+        how = entry[1] if isinstance(entry, (tuple, list)) and len(entry) == 2 else None
+        if how is None or entry[0] not in names or not _is_how(how):
+            out.append(
+                f"unobserved: {entry!r} must be (state variable, a constant value or "
+                f"'derived'), the variable one of {names}"
+            )
+        else:
+            covered.append(entry[0])
+    uncovered = [n for n in names if n not in covered]
+    if uncovered:
+        out.append(
+            f"joints: the JointState view leaves {', '.join(map(repr, uncovered))} uncovered "
+            f"and undeclared: report it in a joint, or declare it in unobserved with how it "
+            f"is obtained"
+        )
+    twice = sorted({n for n in covered if covered.count(n) > 1})
+    if twice:
+        out.append(f"joints: {', '.join(map(repr, twice))} covered more than once")
+    if system.actuated_joint not in [j[0] for j in joints if isinstance(j, (tuple, list))]:
+        out.append(f"actuated_joint: {system.actuated_joint!r} is not one of the joints")
+    return out
+
+
+def _is_how(how: object) -> bool:
+    if how == "derived":
+        return True
+    return type(how) in (int, float) and np.isfinite(how)
+
+
+def _derived_problems(system: System) -> list[str]:
+    # derive_unobserved on two states of the box, the derived variables blanked out: it
+    # must fill exactly those, finite, and keep the reported ones
+    s = system.sample_states(np.random.default_rng(0), 2)
+    derived = [system.state_names.index(n) for n, how in system.unobserved if how == "derived"]
+    blank = s.copy()
+    blank[:, derived] = np.nan
+    try:
+        got = np.asarray(system.derive_unobserved(blank.copy(), system.actions[:1].repeat(2)))
+    except Exception as exc:  # noqa: BLE001 - the plugin's own error, reported as a problem
+        return [f"derive_unobserved: failed: {type(exc).__name__}: {exc}"]
+    keep = np.setdiff1d(np.arange(s.shape[1]), derived)
+    if got.shape != s.shape or not np.all(np.isfinite(got)):
+        return [f"derive_unobserved: expected finite states of shape {s.shape}, got {got!r}"]
+    if not np.array_equal(got[:, keep], s[:, keep]):
+        return ["derive_unobserved: changed a reported variable (it fills only the derived)"]
+    return []

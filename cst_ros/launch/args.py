@@ -83,8 +83,17 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         type=float,
         default=0.0,
         metavar="SECONDS",
-        help="after the target arms end, drive the target's live system this long from a "
-        "reset with the best policy (controller_node; prints a 'closed loop:' line)",
+        help="after the target arms end, drive the target's live system this long per leg "
+        "(pi_tr, then the best policy), both legs from the same reset state drawn from the "
+        "seed; an episodic task drives one whole episode per leg (controller_node; prints a "
+        "'closed loop:' line)",
+    )
+    p.add_argument(
+        "--drive-steps",
+        type=int,
+        default=0,
+        metavar="N",
+        help="as --drive, N control steps per leg",
     )
     p.add_argument(
         "--plot",
@@ -148,12 +157,17 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         p.error("--samples must be >= 1")
     if not 0 <= a.drive <= 3600:
         p.error("--drive must be in [0, 3600] seconds")
+    if not 0 <= a.drive_steps <= 10**6:
+        p.error("--drive-steps must be in [0, 10^6]")
+    if a.drive and a.drive_steps:
+        p.error("--drive and --drive-steps: give one of them")
     if a.plot and a.no_record:
         p.error("--plot draws the bag: it needs recording (drop --no-record)")
-    if a.drive and a.distributed:
+    a.drives = bool(a.drive or a.drive_steps)
+    if a.drives and a.distributed:
         p.error("--drive runs on one host only (the controller would need the lead's graph)")
-    a.graph = [*GRAPH, CONTROLLER] if a.drive else list(GRAPH)
-    if a.drive:
+    a.graph = [*GRAPH, CONTROLLER] if a.drives else list(GRAPH)
+    if a.drives:
         a.nodes = [*a.nodes, CONTROLLER[0]]
     if a.seed is not None and not 0 <= a.seed < 2**31:
         p.error("--seed must be in [0, 2^31)")

@@ -103,7 +103,11 @@ def start_nodes(
         if proc not in args.nodes:
             continue
         if module == "controller_node":
-            extra = {**extra, "drive_seconds": float(args.drive)}
+            extra = {
+                **extra,
+                "drive_seconds": float(args.drive),
+                "drive_steps": int(args.drive_steps),
+            }
         if gated and proc in GATED:
             extra = {**extra, "autostart": False}
         if module == "fvi_node" and extra["mode"] != "source":

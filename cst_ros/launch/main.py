@@ -78,6 +78,16 @@ def _main(argv: list[str] | None) -> int:
         log.close()
 
 
+def drive_timeout(args, config) -> float:
+    """How long the lead waits for the drive [s]: its two legs at the target's rate (an
+    episodic task's whole episodes), and a minute for the resets and the report."""
+    from cst_ros.core.closed_loop import leg_steps
+    from cst_ros.core.tasks import make_system
+
+    target = make_system(**config.target.system)
+    return 2 * leg_steps(target, args.drive, args.drive_steps) * target.dt + 60.0
+
+
 def _run(args, config, log, record, name) -> int:
     n, seed = config.samples, config.seed
     sup = Supervisor(
@@ -134,8 +144,8 @@ def _run(args, config, log, record, name) -> int:
                 return 1
             started.set()
             code, reason = wait_for_results(sup, monitor, stop, args.timeout, remote_nodes(args))
-            if code == 0 and args.drive:
-                code, reason = wait_for_drive(sup, monitor, stop, args.drive + 60.0)
+            if code == 0 and args.drives:
+                code, reason = wait_for_drive(sup, monitor, stop, drive_timeout(args, config))
             if code == 130:
                 print("cst-ros launch: interrupted, stopping the nodes", file=sys.stderr)
             elif code:

@@ -97,22 +97,28 @@ def format_results(results: dict, diagnostics: dict, experiment: str, n: int, se
 
 
 def closed_loop_line(drive: dict) -> str:
-    """The launch's one line on the drive: the final policy's leg, then pi_tr's."""
+    """The launch's one line on the drive: the final policy's leg, then pi_tr's, then the
+    states and actions the controller refused, by reason."""
 
     def leg(d):
         late = d.get("applied_late", 0) + d.get("not_commanded", 0)
+        end = f", episode {d['episode_end']}" if d.get("episode_end") else ""
         return (
-            f"{d['steps']} steps ({d['seconds']:g} s) with {d['policy']} from "
+            f"{d['steps']} steps ({d['seconds']:g} s{end}) with {d['policy']} from "
             f"{[round(x, 3) for x in d['start']]}: return {d['return']:.4g}, final-state "
             f"reward {d['final_reward']:.4g}"
             + (f", {late} step(s) not under the policy's command" if late else "")
         )
 
     others = [d for d in drive.get("legs", [])[:-1]]
+    refused = drive.get("refused_total", {})
+    parts = [f"{r} {n}" for r, n in refused.items() if n]
     return (
         f"closed loop: {leg(drive)}; latency p50 {drive['latency_p50_ms']:.2f} ms, p99 "
         f"{drive['latency_p99_ms']:.2f} ms, {drive['misses']} missed period(s)"
         + "".join(f"; before it {leg(d)}" for d in others)
+        + f"; refused {sum(refused.values())}"
+        + (f" ({', '.join(parts)})" if parts else "")
     )
 
 

@@ -7,36 +7,52 @@ Subscribes (relative names: run it in the task's namespace, e.g. /target):
   <node>/psi, <node>/result   latched, for each FVI node of ``candidates``
 Publishes:
   commands           std_msgs/Float64MultiArray data = [u], u in the task's action set
-  ~/drive            std_msgs/String, latched: JSON of a finished drive (``drive_seconds``)
-  /diagnostics       the acting policy, swaps, commands, deadline misses, latency
+  ~/drive            std_msgs/String, latched: JSON of a finished drive (``drive_seconds``
+                     or ``drive_steps``)
+  /diagnostics       the phase, acting policy, swaps, refusals by reason, commands,
+                     deadline misses, latency
 Calls:
-  simulator/reset    std_srvs/Trigger (``reset_service``): a drive's start state
+  simulator/set_parameters  rcl_interfaces/SetParameters: the simulator's ``reset_seed``,
+                     so that every leg of a drive starts from the same state
+  simulator/reset    std_srvs/Trigger (``reset_service``): a drive leg's start state
 
-Policies (``policy``): ``pi_tr`` (Algorithm 3's LWR on the latched pairs, rebuilt here as
-the transfer node built it), ``fvi:<node>`` (the greedy policy of that node's latched Psi
-on the task's own model, as evaluation rolls it out), ``best``: pi_tr at once, then the FVI
-policy with the highest evaluation score so far (``cst_ros.core.closed_loop``).  New
-policies are built off the executor thread and swapped in between two states.
+Policies (``policy``, writable at run time): ``pi_tr`` (Algorithm 3's LWR on the latched
+pairs, rebuilt here as the transfer node built it), ``fvi:<node>`` (the greedy policy of
+that node's latched Psi on the task's own model, as evaluation rolls it out),
+``file:<path>`` (a policy file of ``cst-ros policy export``, refused if it was made for
+another task), ``best``: pi_tr at once, then the FVI policy with the highest evaluation
+score so far (``cst_ros.core.closed_loop``).  New policies are built on the node's one
+builder thread and swapped in on the executor thread, between two states.
+
+One explicit state machine (``closed_loop.Phase``): COMMANDING (no drive), or WAITING ->
+(STARTING -> DRIVING) per leg -> DONE.  Everything that publishes runs on the executor's
+thread, so nothing is published after the executor stops (the final sent counts are
+then exact); the builder thread only computes, and is joined when the node is destroyed.
 """
 
 import gc
 import json
 import sys
-import threading
 import time
 from collections import deque
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
-from rclpy.executors import ExternalShutdownException, ShutdownException, SingleThreadedExecutor
+from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue, SetParametersResult
+from rcl_interfaces.srv import SetParameters
 
 from cst_ros.core.closed_loop import (
     Candidate,
     Deadlines,
+    Drive,
+    Phase,
     PolicySwitch,
+    Refusals,
     act,
     check_box,
-    closed_loop_summary,
+    leg_steps,
+    policy_problem,
     state_from_joints,
 )
 from cst_ros.core.experiment import transferred_policy
@@ -61,7 +77,20 @@ from cst_ros.ros.params import declare_section, declare_system
 from cst_ros.ros.runner import run_node
 from cst_ros.ros.throttle import ThrottledLog
 
-_RECENT = 50  # states (with their commands) kept to find a drive's start among them
+_RECENT = 50  # states (with their commands) kept to find a leg's start among them
+_SERVICE_WAIT_S = 10.0  # how long a leg's start waits for the simulator's services
+
+
+def load_policy_file(path: str, system) -> Candidate:
+    """The policy of the policy file ``path`` as a candidate named ``file:<path>``;
+    ValueError (one line) if it cannot be read or was made for another task."""
+    try:
+        from cst_ros.core import policy_file
+    except ImportError:
+        raise ValueError("policy files: cst_ros.core.policy_file is not installed") from None
+    pf = policy_file.load_policy(path)
+    policy_file.check_task(pf, system)
+    return Candidate(f"file:{path}", policy_file.build_policy(pf, system), None)
 
 
 class ControllerNode(CstNode):
@@ -74,74 +103,94 @@ class ControllerNode(CstNode):
             self, ("transfer",), tasks={role: ("subspace", "features")}, systems={role: system}
         )
         self.system = make_system(**system)
-        self.switch = PolicySwitch(o.policy)  # validates the parameter
+        self.switch = PolicySwitch(o.policy)
         self.deadlines = Deadlines(self.system.dt)
+        self.refusals = Refusals()
         self.log = ThrottledLog(self.get_logger())
-        self._lock = threading.Lock()  # switch and trajectory: executor vs builder threads
+        # the one thread the node owns besides the executor's: policy builds (an LWR fit
+        # or a KD-tree takes tens of ms: not in a control period); joined in destroy_node
+        self._builder = ThreadPoolExecutor(max_workers=1, thread_name_prefix="controller-build")
+        self._built: dict[str, Candidate] = {}  # every policy built, by name, in order
         self._results: dict[str, dict] = {}  # FVI node -> its last result of this run
         self._psis: dict[str, tuple[str, np.ndarray]] = {}  # FVI node -> (features, psi)
+        self._sources: set[str] = set()  # the policy sources subscribed: pi_tr, FVI nodes
         self._last_state_at = None  # monotonic time of the last accepted state
         self._last_stamp = None
         self._stale = False
         self._said_no_policy = False
-        self.refused = 0
-        self._recent: deque = deque(maxlen=_RECENT)  # (state, action or None, effort, stamp)
-        self._drive = None  # the drive under way: dict, or "done"
-        self._pi_tr_candidate = None
-        self._control_stop = threading.Event()
+        self._recent: deque = deque(maxlen=_RECENT)  # what _on_state handled, for a leg
 
-        # The control loop (joint_states in, commands out) has a hidden node and executor
-        # of its own, on its own thread: a wait set of one subscription wakes faster than
-        # the node's ~20 entities (parameter services, policy topics, timers). Names are
-        # resolved here, remaps included; the hidden node takes no global arguments (a
-        # `-r __node:=...` would rename it too).
-        self._control = CstNode(
-            f"_{self.get_name()}_control",
-            namespace=self.get_namespace(),
-            context=self.context,
-            use_global_arguments=False,
-            start_parameter_services=False,
-        )
-        self.cmd_pub = self._control.publish_on(COMMANDS, self.resolve_topic_name(COMMANDS.name))
+        self.phase = Phase.WAITING if o.drives else Phase.COMMANDING
+        self.drive: Drive | None = None
+        self._start_requested = None  # monotonic time a leg's start was first asked for
+        self._call = None  # the service call in flight (set_parameters or reset)
+        self._seed_set = False
+        self._start_timer = None  # polls the simulator's services while a leg starts
+        self._pending_file = None  # a policy file read by the parameter check, to adopt
+
+        self.cmd_pub = self.publish_on(COMMANDS)
         self._command = COMMANDS.msg_type(data=[0.0])
         self.drive_pub = self.publish_on(DRIVE)
         self.diag = self.diagnostics_on(CONTROLLER_DIAGNOSTICS, self.get_fully_qualified_name())
         # not subscribe(): _on_state takes the message info too, and checks what it gets
-        self._control.create_subscription(
+        self.create_subscription(
             JOINT_STATES.msg_type,
-            self.resolve_topic_name(JOINT_STATES.name),
+            JOINT_STATES.name,
             self._on_state,
             JOINT_STATES.profile(subscriber=True),
         )
-        self._control_executor = SingleThreadedExecutor(context=self.context)
-        self._control_executor.add_node(self._control)
-        self._control_thread = threading.Thread(
-            target=self._spin_control, name="control", daemon=True
-        )
-        self._control_thread.start()
-        if self.switch.wants("pi_tr"):
-            self.subscribe(PI_TR, self._on_pi_tr, o.pi_tr_topic)
-        self.fvi_nodes = [n for n in o.candidates if self.switch.wants(f"fvi:{n}")]
-        if o.policy.startswith("fvi:") and o.policy[4:] not in self.fvi_nodes:
-            self.fvi_nodes.append(o.policy[4:])
-        for node in self.fvi_nodes:
-            psi_topic, result_topic = f"{node}/psi", f"{node}/result"
-            self.subscribe(PSI, lambda m, n=node: self._on_psi(n, m), psi_topic)
-            self.subscribe(RESULT, lambda m, n=node: self._on_result(n, m), result_topic)
+        self._subscribe_for(o.policy)
         self.reset_client = self.create_client(RESET.msg_type, o.reset_service)
+        simulator = o.reset_service.removesuffix("/reset")
+        self.param_client = self.create_client(SetParameters, f"{simulator}/set_parameters")
+        if o.policy.startswith("file:"):
+            self._adopt(load_policy_file(o.policy[5:], self.system))  # ValueError: no start
+        self.add_on_set_parameters_callback(self._check_policy_change)
+        self.add_post_set_parameters_callback(self._on_params_set)
         # twice per stale limit: enough to say it within half a limit, not a timer per period
         self.create_timer(o.stale_periods * self.system.dt / 2, self._watch)
         self.create_timer(1.0, self._publish_diagnostics)
         # what exists now lives as long as the node: out of the cyclic collector's way, so
         # that a full collection does not stall a control period (tens of ms otherwise)
         gc.freeze()
+        drive = ""
+        if o.drives:
+            steps = leg_steps(self.system, o.drive_seconds, o.drive_steps)
+            whole = self.system.episodic and self.system.max_episode_steps is not None
+            drive = (
+                f"; will drive whole episodes (up to {steps} steps)"
+                if whole
+                else f"; will drive {steps} steps ({steps * self.system.dt:g} s) per leg"
+            )
         self.get_logger().info(
             f"controller for the {role} task {system['kind']}: policy {o.policy}, "
-            f"{1 / self.system.dt:g} Hz, commands on {self.cmd_pub.topic_name}"
-            + (f"; will drive {o.drive_seconds:g} s" if o.drive_seconds else "")
+            f"{1 / self.system.dt:g} Hz, commands on {self.cmd_pub.topic_name}{drive}"
         )
 
-    # -- policies (built on a thread of their own, swapped under the lock) ----------------
+    # -- policies: built on the builder thread, adopted on the executor thread ----------
+    def _subscribe_for(self, mode: str) -> None:
+        """Subscribe to what the policies of ``mode`` are made from (once each)."""
+        if (mode in ("best", "pi_tr")) and "pi_tr" not in self._sources:
+            self._sources.add("pi_tr")
+            self.subscribe(PI_TR, self._on_pi_tr, self.options.pi_tr_topic)
+        nodes = list(self.options.candidates) if mode == "best" else []
+        if mode.startswith("fvi:"):
+            nodes.append(mode[4:])
+        for node in nodes:
+            if node in self._sources:
+                continue
+            self._sources.add(node)
+            self.subscribe(PSI, lambda m, n=node: self._on_psi(n, m), f"{node}/psi")
+            self.subscribe(RESULT, lambda m, n=node: self._on_result(n, m), f"{node}/result")
+
+    @property
+    def fvi_nodes(self) -> list[str]:
+        """The FVI nodes whose policies the acting mode weighs."""
+        mode = self.switch.mode
+        if mode.startswith("fvi:"):
+            return [mode[4:]]
+        return list(self.options.candidates) if mode == "best" else []
+
     def _on_pi_tr(self, msg):
         d = self.system.state_dim
         rows = wire.decode_pi_tr(
@@ -156,9 +205,7 @@ class ControllerNode(CstNode):
         )
 
     def _on_psi(self, node, msg):
-        features, psi = wire.decode_psi(msg)
-        with self._lock:
-            self._psis[node] = (features, psi)
+        self._psis[node] = wire.decode_psi(msg)
         self._offer_fvi(node)
 
     def _on_result(self, node, msg):
@@ -169,19 +216,17 @@ class ControllerNode(CstNode):
             raise ValueError(f"the run failed: {result['error']}; its policy is not used")
         if "psi_alg4" not in result:
             raise ValueError("not a target result (no psi_alg4)")
-        with self._lock:
-            self._results[node] = result
+        self._results[node] = result
         self._offer_fvi(node)
 
     def _offer_fvi(self, node):
-        with self._lock:
-            psi, result = self._psis.get(node), self._results.get(node)
+        psi, result = self._psis.get(node), self._results.get(node)
         score = None
         if result is not None and psi is not None:
             if not np.array_equal(np.asarray(result["psi_alg4"], dtype=float), psi[1]):
                 return  # psi and result of different runs of the node: wait for the other
             score = float(result[f"alg4_{self.system.score_metric}"])
-        if psi is None or (score is None and self.options.policy == "best"):
+        if psi is None or (score is None and self.switch.mode == "best"):
             return  # best weighs only scored policies
         features, weights = psi
         self._build(f"fvi:{node}", score, lambda: self._greedy(features, weights))
@@ -202,32 +247,89 @@ class ControllerNode(CstNode):
             except Exception as exc:  # noqa: BLE001 - a bad input is one line, not a crash
                 self.log.error(name, f"{name}: cannot build the policy: {exc}")
                 return
-            with self._lock:
-                before = self.switch.current
-                candidate = Candidate(name, policy, score)
-                if name == "pi_tr":
-                    self._pi_tr_candidate = candidate  # a drive's first leg in best mode
-                taken = self.switch.offer(candidate)
-            gc.freeze()  # the new policy's arrays too
-            if taken:
-                was = before.name if before is not None else "none"
-                scored = f" (score {score:.4g})" if score is not None else ""
-                self.get_logger().info(f"policy: {was} -> {name}{scored}")
-                self._publish_diagnostics(f"swapped to {name}")
-            self._maybe_drive()
+            executor = self.executor
+            if executor is not None:  # None: the node is being destroyed
+                executor.create_task(self._adopt, Candidate(name, policy, score))
 
-        threading.Thread(target=work, name=f"build-{name}", daemon=True).start()
+        self._builder.submit(work)
+
+    def _adopt(self, candidate: Candidate) -> None:
+        """Keep a built policy, and let it act if the mode takes it (executor thread)."""
+        self._built[candidate.name] = candidate
+        before = self.switch.current
+        taken = self.switch.offer(candidate)
+        gc.freeze()  # the new policy's arrays too
+        if taken:
+            self._said_swap(before, candidate)
+        self._maybe_drive()
+
+    def _said_swap(self, before, candidate):
+        was = before.name if before is not None else "none"
+        scored = f" (score {candidate.score:.4g})" if candidate.score is not None else ""
+        self.get_logger().info(f"policy: {was} -> {candidate.name}{scored}")
+        self._publish_diagnostics(f"swapped to {candidate.name}")
+
+    def _check_policy_change(self, parameters):
+        # a policy file is read here, so that a bad one is refused with its reason
+        for p in parameters:
+            if p.name != "policy":
+                continue
+            problem = policy_problem(p.value)
+            if problem is None and p.value.startswith("file:"):
+                try:
+                    self._pending_file = load_policy_file(p.value[5:], self.system)
+                except (OSError, ValueError) as exc:
+                    problem = f"policy: {p.value[5:]}: {exc}"
+            if problem:
+                return SetParametersResult(successful=False, reason=problem)
+        return SetParametersResult(successful=True)
+
+    def _on_params_set(self, parameters):
+        for p in parameters:
+            if p.name == "policy" and p.value != self.switch.mode:
+                self._set_policy(p.value)
+
+    def _set_policy(self, mode: str) -> None:
+        """Act with the policies of ``mode`` from the next state on (a drive's legs stay
+        the ones it started with)."""
+        before = self.switch.current
+        self.switch, old = PolicySwitch(mode), self.switch
+        self.switch.swaps = old.swaps
+        self._subscribe_for(mode)
+        if mode.startswith("file:"):
+            self._built[mode] = self._pending_file
+        for candidate in list(self._built.values()):
+            if self.switch.wants(candidate.name):
+                self.switch.offer(candidate)
+        for node in self.fvi_nodes:  # an unscored Psi acts in an fvi:<node> mode
+            if f"fvi:{node}" not in self._built:
+                self._offer_fvi(node)
+        self.get_logger().info(
+            f"policy parameter: {old.mode} -> {mode}; acting: "
+            f"{self.switch.current.name if self.switch.current else 'none yet'}"
+        )
+        if self.switch.current is not before and self.switch.current is not None:
+            self.switch.swaps += 1
+            self._publish_diagnostics(f"swapped to {self.switch.current.name}")
 
     def _final_policy(self) -> bool:
         """Whether the acting policy is the one to drive with."""
         cur = self.switch.current
         if cur is None:
             return False
-        if self.options.policy != "best":
+        if self.switch.mode != "best":
             return True
         return all(f"fvi:{n}" in self.switch.seen for n in self.fvi_nodes)
 
     # -- control --------------------------------------------------------------------------
+    def _acting(self) -> Candidate | None:
+        # a leg's policy from its start on: the start state's command is the leg's own
+        if self.phase in (Phase.STARTING, Phase.DRIVING):
+            return self.drive.candidates[len(self.drive.reports)]
+        if self.phase is Phase.DONE:
+            return None
+        return self.switch.current
+
     def _on_state(self, msg, info):
         # latency counts from the middleware's reception (the executor's wait included),
         # on the system clock as the middleware stamps it
@@ -238,7 +340,7 @@ class ControllerNode(CstNode):
             self.get_logger().info("joint_states are back: commanding again")
         stamp = (msg.header.stamp.sec, msg.header.stamp.nanosec)
         if self._last_stamp is not None and stamp <= self._last_stamp:
-            self.refused += 1
+            self.refusals.add("stamp")
             self.log.error(
                 "joint_states#stamp",
                 f"joint_states: rejected: stamp {stamp} not after the last one "
@@ -247,41 +349,42 @@ class ControllerNode(CstNode):
             return
         self._last_stamp = stamp
         try:
-            state = state_from_joints(self.system, msg.name, msg.position, msg.velocity)
+            state = state_from_joints(
+                self.system, msg.name, msg.position, msg.velocity, msg.effort
+            )
         except ValueError as exc:  # not a state of the task at all
-            self.refused += 1
+            self.refusals.add("view")
             self.log.error("joint_states", f"joint_states: rejected: {exc}; no command")
             return
         refused = None
         try:
             check_box(self.system, state, self.options.box_margin)
         except ValueError as exc:  # a real state, refused: a drive still records it
-            refused = str(exc)
-            self.refused += 1
+            refused = "box"
+            self.refusals.add(refused)
             self.log.error("joint_states", f"joint_states: rejected: {exc}; no command")
         effort = self._effort(msg)
-        with self._lock:
-            drive = self._drive
-            leg = drive.get("leg") if isinstance(drive, dict) else None
-            current = leg["policy"] if leg is not None else self.switch.current
+        current = self._acting()
         action = latency = None
-        if refused is None and drive != "done" and current is not None:
+        if refused is None and current is not None:
             try:
                 action = act(current.policy, self.system, state)
             except ValueError as exc:
+                refused = "action"
+                self.refusals.add(refused)
                 self.log.error("action", f"{current.name}: {exc}; no command")
             else:
                 self._command.data[0] = action  # one message, reused: less to allocate
                 self.cmd_pub.publish(self._command)
                 latency = (time.time_ns() - received_ns) * 1e-9
                 self.deadlines.add(latency)
-        elif current is None and not self._said_no_policy:
+        elif current is None and self.phase is not Phase.DONE and not self._said_no_policy:
             self._said_no_policy = True
             self.get_logger().info("no policy yet: not commanding")
-        with self._lock:
-            self._recent.append((state, action, effort, stamp, latency))
-            if leg is not None and leg["started"]:
-                self._drive_step(leg, state, action, effort, stamp, latency)
+        step = (state, action, effort, stamp, latency, refused)
+        self._recent.append(step)
+        if self.phase is Phase.DRIVING and self.drive.leg.add(*step):
+            self._leg_done()
 
     def _effort(self, msg):
         # the command the plant applied in the step that led to this state
@@ -300,54 +403,65 @@ class ControllerNode(CstNode):
                 f"({limit:g} s): not commanding until they come back"
             )
 
-    # -- a drive: per leg reset, command for drive_seconds; then report ------------------
+    # -- a drive: WAITING -> (STARTING -> DRIVING) per leg -> DONE ---------------------
     def _maybe_drive(self):
-        if not self.options.drive_seconds:
+        if self.phase is not Phase.WAITING or not self._final_policy():
             return
-        with self._lock:
-            if self._drive is not None or not self._final_policy():
-                return
-            final = self.switch.current
-            # best drives pi_tr first, then the final policy: what transfer gave at once
-            # next to what learning made of it
-            legs = (
-                [self._pi_tr_candidate]
-                if (
-                    self.options.policy == "best"
-                    and self._pi_tr_candidate is not None
-                    and final.name != "pi_tr"
-                )
-                else []
-            )
-            self._drive = {"legs": [*legs, final], "done": [], "leg": None}
-        self._next_leg()
+        final = self.switch.current
+        # best drives pi_tr first, then the final policy: what transfer gave at once
+        # next to what learning made of it
+        first = self._built.get("pi_tr")
+        legs = [first] if self.switch.mode == "best" and first and final.name != "pi_tr" else []
+        o = self.options
+        self.drive = Drive(
+            self.system, [*legs, final], leg_steps(self.system, o.drive_seconds, o.drive_steps)
+        )
+        self._begin_start()
 
-    def _next_leg(self):
-        with self._lock:
-            d = self._drive
-            if len(d["done"]) == len(d["legs"]):
-                finished = True
-            else:
-                finished = False
-                steps = max(1, int(round(self.options.drive_seconds / self.system.dt)))
-                d["leg"] = {
-                    "policy": d["legs"][len(d["done"])],
-                    "started": False,
-                    "steps": steps,
-                    "states": [],
-                    "actions": [],
-                    "efforts": [],
-                    "deadlines": Deadlines(self.system.dt),
-                }
-        if finished:
-            self._end_drive()
+    def _begin_start(self):
+        self.phase = Phase.STARTING
+        self._start_requested = time.monotonic()
+        if self._start_timer is None:
+            self._start_timer = self.create_timer(0.2, self._try_start)
+        self._try_start()
+
+    def _try_start(self):
+        """STARTING: set the simulator's reset_seed once, then ask ~/reset for the start."""
+        if self.phase is not Phase.STARTING or self._call is not None:
             return
-        if not self.reset_client.wait_for_service(timeout_sec=10.0):
-            self._end_drive(error=f"{self.reset_client.srv_name}: no such service")
+        client = self.reset_client if self._seed_set else self.param_client
+        if not client.service_is_ready():
+            if time.monotonic() - self._start_requested > _SERVICE_WAIT_S:
+                self._end_drive(error=f"{client.srv_name}: no such service")
             return
-        self.reset_client.call_async(RESET.msg_type.Request()).add_done_callback(self._on_reset)
+        if self._seed_set:
+            # the start comes after this request: a state before it is none of the leg's
+            # (every leg starts from the same state, so the last leg's start is in there)
+            self._recent.clear()
+            self._call = client.call_async(RESET.msg_type.Request())
+            self._call.add_done_callback(self._on_reset)
+            return
+        seed = self.options.drive_start_seed
+        value = ParameterValue(
+            type=ParameterType.PARAMETER_INTEGER,
+            integer_value=self.config.seed if seed < 0 else seed,
+        )
+        request = SetParameters.Request(parameters=[Parameter(name="reset_seed", value=value)])
+        self._call = client.call_async(request)
+        self._call.add_done_callback(self._on_seed_set)
+
+    def _on_seed_set(self, future):
+        self._call = None
+        results = getattr(future.result(), "results", None)
+        if not results or not results[0].successful:
+            reason = results[0].reason if results else "no reply"
+            self._end_drive(error=f"{self.param_client.srv_name}: reset_seed refused: {reason}")
+            return
+        self._seed_set = True
+        self._try_start()
 
     def _on_reset(self, future):
+        self._call = None
         resp = future.result()
         if resp is None or not resp.success:
             self._end_drive(error=f"reset failed: {getattr(resp, 'message', 'no reply')}")
@@ -356,110 +470,63 @@ class ControllerNode(CstNode):
             start = np.array(json.loads(resp.message.removeprefix("state reset to ")), float)
             if start.shape != (self.system.state_dim,):
                 raise ValueError(f"{self.system.state_dim} values expected")
+            leg = self.drive.begin_leg(start)
         except ValueError as exc:
             self._end_drive(error=f"reset reply {resp.message[:80]!r}: no start state ({exc})")
             return
-        with self._lock:
-            leg = self._drive["leg"]
-            leg["start"] = start.ravel()
-            leg["started"] = True
-            # the start state may have come before the reply: take it and what followed
-            for state, action, effort, stamp, latency in list(self._recent):
-                self._drive_step(leg, state, action, effort, stamp, latency)
+        self.phase = Phase.DRIVING
         self.get_logger().info(
-            f"drive: {leg['steps']} steps ({self.options.drive_seconds:g} s) from "
-            f"{start.ravel().tolist()} with {leg['policy'].name}"
+            f"drive: up to {leg.steps} steps ({leg.steps * self.system.dt:g} s) from "
+            f"{start.tolist()} with {leg.candidate.name}"
         )
-
-    def _drive_step(self, leg, state, action, effort, stamp, latency):
-        # under self._lock
-        if not leg["states"]:
-            if not np.array_equal(state, leg["start"]):
-                return  # a state from before the reset
-            leg["stamp"] = stamp
-        if len(leg["states"]) > leg["steps"]:
-            return  # the leg is complete; its end is on its way
-        leg["states"].append(state)
-        leg["efforts"].append(effort)
-        if len(leg["states"]) > leg["steps"]:
-            threading.Thread(target=self._leg_done, daemon=True).start()
-            return
-        leg["actions"].append(action)
-        if latency is not None:
-            leg["deadlines"].add(latency)
+        # the start state may have come before the reply: take it and what followed
+        for step in list(self._recent):
+            if leg.add(*step):
+                self._leg_done()
+                return
 
     def _leg_done(self):
-        with self._lock:
-            d = self._drive
-            leg, d["leg"] = d["leg"], None
-        actions = np.array([np.nan if a is None else a for a in leg["actions"]])
-        states = np.array(leg["states"])
-        summary = closed_loop_summary(self.system, states, actions)
-        out = {
-            **summary,
-            "policy": leg["policy"].name,
-            "score": leg["policy"].score,
-            "seconds": summary["steps"] * self.system.dt,
-            "start": leg["start"].tolist(),
-            "start_stamp": list(leg["stamp"]),
-            "not_commanded": int(np.isnan(actions).sum()),
-            # the plant applied a command other than the policy's for the state before (a
-            # command that came after the plant's step: it stepped with the previous one)
-            "applied_late": int(
-                np.sum((np.array(leg["efforts"][1:]) != actions) & ~np.isnan(actions))
-            ),
-            "states": states.tolist(),
-            "actions": actions.tolist(),
-            **leg["deadlines"].summary(),
-        }
+        report = self.drive.end_leg()
+        ended = f" ({report['episode_end']})" if report["episode_end"] else ""
         self.get_logger().info(
-            f"closed loop: {summary['steps']} steps with {out['policy']}: return "
-            f"{summary['return']:.4g}, final-state reward {summary['final_reward']:.4g}"
+            f"closed loop: {report['steps']} steps with {report['policy']}{ended}: return "
+            f"{report['return']:.4g}, final-state reward {report['final_reward']:.4g}"
         )
-        with self._lock:
-            d["done"].append(out)
-        self._next_leg()
+        if self.drive.finished:
+            self._end_drive()
+        else:
+            self._begin_start()
 
     def _end_drive(self, error=None):
-        with self._lock:
-            d, self._drive = self._drive, "done"
+        self.phase = Phase.DONE
+        if self._start_timer is not None:
+            self._start_timer.cancel()
         out = {"run_id": self.run_id, "controller": self.get_fully_qualified_name()}
         if error:
             out["error"] = error
             self.get_logger().error(f"drive failed: {error}")
         else:
-            # the final policy's leg on top; every leg (pi_tr first) under "legs"
-            out.update({k: v for k, v in d["done"][-1].items() if k not in ("states", "actions")})
-            out["legs"] = d["done"]
+            out = self.drive.report(**out, refused_run=dict(self.refusals.by_reason))
         self.drive_pub.publish(wire.encode_json(out))
         self._publish_diagnostics("drive done")
 
     # -- diagnostics ------------------------------------------------------------------------
     def _publish_diagnostics(self, message="running"):
-        with self._lock:
-            cur = self.switch.current
-            values = {
-                "policy": cur.name if cur is not None else "none",
-                "score": "" if cur is None or cur.score is None else f"{cur.score:.6g}",
-                "swaps": self.switch.swaps,
-                "refused_states": self.refused,
-                "stale": self._stale,
-                **self.deadlines.summary(),
-            }
+        cur = self._acting()
+        values = {
+            "phase": self.phase.value,
+            "policy": cur.name if cur is not None else "none",
+            "score": "" if cur is None or cur.score is None else f"{cur.score:.6g}",
+            "swaps": self.switch.swaps,
+            "refused_states": self.refusals.total,
+            **{f"refused_{r}": n for r, n in self.refusals.by_reason.items()},
+            "stale": self._stale,
+            **self.deadlines.summary(),
+        }
         self.diag.publish(message, values)
 
-    def _spin_control(self):
-        try:
-            while self.context.ok() and not self._control_stop.is_set():
-                self._control_executor.spin_once(timeout_sec=0.1)
-        except (ExternalShutdownException, ShutdownException):
-            pass  # the context went away: the node is stopping
-
     def destroy_node(self) -> None:
-        self._control_stop.set()
-        self._control_thread.join(timeout=1.0)
-        self._control_executor.shutdown(timeout_sec=0.5)
-        self._control.destroy_node()
+        self._builder.shutdown(wait=True, cancel_futures=True)
         return super().destroy_node()
 
 

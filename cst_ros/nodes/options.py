@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from cst_ros.core.closed_loop import policy_problem
 from cst_ros.core.config import Section, setting
 from cst_ros.core.task_description import ROLES
 from cst_ros.ros.messages import PI_TR
@@ -23,8 +24,10 @@ class ControllerOptions(Section):
     role: str = setting("target", "which task of the experiment it drives", choices=ROLES)
     policy: str = setting(
         "best",
-        "pi_tr | fvi:<FVI node, e.g. /target/fvi_transfer> | best (pi_tr at once, then each "
-        "FVI policy whose result scores higher than the acting one)",
+        "pi_tr | fvi:<FVI node, e.g. /target/fvi_transfer> | file:<policy file> | best (pi_tr "
+        "at once, then each FVI policy whose result scores higher than the acting one); "
+        "writable: a new value acts from the next state on",
+        read_only=False,
     )
     pi_tr_topic: str = setting("/pi_tr", "the latched pi_tr pairs (transfer node)")
     candidates: tuple[str, ...] = setting(
@@ -42,13 +45,43 @@ class ControllerOptions(Section):
     )
     drive_seconds: float = setting(
         0.0,
-        "0: command whenever a policy acts; > 0: once the final policy acts (best: every "
-        "candidate has a result), reset the system and drive it this long, then stop and "
-        "publish ~/drive",
+        "0 (and drive_steps 0): command whenever a policy acts; > 0: once the final policy "
+        "acts (best: every candidate has a result), drive each leg (best: pi_tr, then the "
+        "final policy) this long from the same reset state, then stop and publish ~/drive "
+        "(an episodic task: one whole episode per leg)",
         unit="s",
         range=(0.0, 86400.0),
     )
-    reset_service: str = setting("simulator/reset", "Trigger that gives a drive's start state")
+    drive_steps: int = setting(
+        0, "as drive_seconds, in control steps (instead of it)", range=(0, 10**7)
+    )
+    drive_start_seed: int = setting(
+        -1,
+        "the seed a drive's start state is drawn from (set as the simulator's reset_seed; "
+        "-1: the experiment's seed)",
+        range=(-1, 2**31 - 1),
+    )
+    reset_service: str = setting(
+        "simulator/reset",
+        "Trigger that gives a drive's start state; the simulator's parameters are at "
+        "<its node>/set_parameters",
+    )
+
+    def check(self) -> None:
+        problem = policy_problem(self.policy)
+        if problem:
+            raise ValueError(problem)
+        if self.drive_seconds and self.drive_steps:
+            raise ValueError("drive_seconds and drive_steps: set one of them, not both")
+        if not self.reset_service.endswith("/reset"):
+            raise ValueError(
+                f"reset_service: expected '<simulator node>/reset', got {self.reset_service!r}"
+            )
+
+    @property
+    def drives(self) -> bool:
+        """Whether this controller drives (``--drive``) rather than commands forever."""
+        return bool(self.drive_seconds or self.drive_steps)
 
 
 MODES = ("source", "transfer", "no_transfer", "uniform")
@@ -101,6 +134,14 @@ class SimulatorOptions(Section):
     autostart: bool = setting(
         True,
         "publish the transitions at start-up; if false, on the first ~/publish_transitions call",
+    )
+    reset_seed: int = setting(
+        -1,
+        "~/reset's start state: -1, the next draw of the live system's generator (seeded "
+        "with 'seed'); k >= 0, the one start the task's start distribution gives from seed "
+        "k, at every reset (a drive's legs start from the same state)",
+        range=(-1, 2**31 - 1),
+        read_only=False,
     )
 
 

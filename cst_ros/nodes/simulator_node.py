@@ -13,8 +13,9 @@ Serves:
   rollout/request -> rollout/reply  a greedy policy's roll-out from start states, run
                                  here where the model is (noise-free tasks; one request
                                  instead of one model query per step)
-  ~/reset                        std_srvs/Trigger: new random live state, published on
-                                 joint_states at once; the next step a period later
+  ~/reset                        std_srvs/Trigger: a new live start state (the next draw, or
+                                 the one of ``reset_seed``), published on joint_states at
+                                 once; the next step a period later
   ~/publish_transitions          std_srvs/Trigger: publish the transition set again
 """
 
@@ -25,6 +26,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from cst_ros.core import experiment
+from cst_ros.core.closed_loop import joint_view, reset_start
 from cst_ros.core.evaluation import rollout_rewards
 from cst_ros.core.features import Features
 from cst_ros.core.policies import (
@@ -101,6 +103,7 @@ class SimulatorNode(CstNode):
         self.trigger(PUBLISH_TRANSITIONS, self._republish)
 
         self.live_rng = np.random.default_rng(self.config.seed)  # resets are reproducible
+        self.reset_seed = o.reset_seed
         self.state = self.system.sample_start_states(self.live_rng, 1)
         self._ended = False  # the live system reached a terminal state (it stays there)
         self.command = 0.0
@@ -149,6 +152,8 @@ class SimulatorNode(CstNode):
                 self.options = dataclasses.replace(self.options, publish_rate=p.value)
                 self.trans_timer.timer_period_ns = int(1e9 / p.value)
                 self.get_logger().info(f"publish_rate set to {p.value} Hz")
+            elif p.name == "reset_seed":
+                self.reset_seed = p.value
 
     def _republish(self, _req, resp):
         if not self.options.publish_transitions:
@@ -219,16 +224,16 @@ class SimulatorNode(CstNode):
 
     def _publish_state(self):
         # effort: the command the step into this state applied (0 after a reset)
-        sysm = self.system
-        names = [j[0] for j in sysm.joints]
-        pos = [self.state[0, sysm.state_names.index(j[1])] for j in sysm.joints]
-        vel = [self.state[0, sysm.state_names.index(j[2])] for j in sysm.joints]
-        eff = [self.command if j[0] == sysm.actuated_joint else 0.0 for j in sysm.joints]
-        stamp = self.get_clock().now().to_msg()
-        self.js_pub.publish(joint_state_msg(names, pos, vel, eff, stamp))
+        view = joint_view(self.system, self.state[0], self.command)
+        self.js_pub.publish(joint_state_msg(*view, self.get_clock().now().to_msg()))
 
     def _reset(self, _req, resp):
-        self.state = self.system.sample_start_states(self.live_rng, 1)
+        # reset_seed >= 0: every reset starts from the one state that seed draws (a
+        # controller's legs compare policies from the same start); -1: the live generator's
+        # next draw
+        self.state = reset_start(
+            self.system, self.live_rng if self.reset_seed < 0 else self.reset_seed
+        )
         self.command = 0.0
         self._ended = False
         if self.live_timer is not None:

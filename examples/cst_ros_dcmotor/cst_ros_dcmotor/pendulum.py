@@ -8,6 +8,12 @@ The controller sets the armature voltage u [V]; the torque follows the current i
 lags the voltage by L/R and falls with speed (back-EMF).  Against the inverted pendulum
 of cst_ros (torque in, two states) it has another action, another unit and a third state
 variable: transfer goes through the common subspace (theta, omega).
+
+The robot's JointState view reports theta and omega (joint ``pendulum``), not the current:
+a controller derives it from omega and the voltage applied over the last step (the
+effort of ``pendulum``), as the current that voltage settles to, i = (u - k omega) / R.
+L/R = 25 ms is a quarter of a control period, so that is the current within a few per cent
+of the voltage step; the start states (at rest, 0 V) carry that same current.
 """
 
 import numpy as np
@@ -26,6 +32,8 @@ class DCMotorPendulum(System):
     action_unit = "V"
     joints = (("pendulum", "theta", "omega"),)
     actuated_joint = "pendulum"
+    # the motor driver's current is not in the JointState view: derive_unobserved gives it
+    unobserved = (("current", "derived"),)
 
     def __init__(
         self,
@@ -80,3 +88,19 @@ class DCMotorPendulum(System):
 
     def reward(self, states: np.ndarray) -> np.ndarray:
         return self.reward_scale * np.cos(np.asarray(states)[:, 0])
+
+    def settled_current(self, omega: np.ndarray, voltage: np.ndarray) -> np.ndarray:
+        """The current [A] that ``voltage`` [V] settles to at speed ``omega`` [rad/s]."""
+        return (voltage - self.motor_constant * omega) / self.resistance
+
+    def derive_unobserved(self, states: np.ndarray, applied: np.ndarray) -> np.ndarray:
+        # states (n, 3) with the current NaN; applied (n,): the voltage of the last step
+        states = np.array(states, dtype=float)
+        states[:, 2] = self.settled_current(states[:, 1], np.asarray(applied, dtype=float))
+        return states
+
+    def sample_start_states(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        # theta and omega uniform in the box, the motor at 0 V: a start the view can see
+        states = self.sample_states(rng, n)
+        states[:, 2] = self.settled_current(states[:, 1], np.zeros(states.shape[0]))
+        return states
