@@ -297,3 +297,136 @@ def test_the_step_checks_find_a_wrong_command_and_a_wrong_state(small_recorded_r
     moved = states.copy()
     moved[t + 1] += 1e-9
     assert step_checks(setup.target, policy, moved, applied)["replay_difference"] > 0
+
+
+# -- Ctrl-C in the middle of a drive: the bag is still proven complete ----------------
+def test_ctrl_c_during_a_drive_leaves_a_complete_bag(tmp_path):
+    # issue 28 F6: the controller's last command went out after its final sent counts,
+    # from a hidden node the bag check did not know: "recorded 49, more than the 48
+    # reported sent". Interrupted a second into the first leg (200 steps at 5 Hz)
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from cst_ros.ros.supervisor import pick_domain_id
+
+    params = small_params(0, 200, fvi_samples=300, n_starts=20, max_outer=2)
+    cfg = write_params(tmp_path / "p.yaml", params)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "cst_ros.cli", "launch", cfg, "--name", "int", "--verbose"]
+        + ["--domain-id", str(pick_domain_id()), "--drive-steps", "200"],
+        cwd=tmp_path,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    out = Lines()
+    reader = threading.Thread(target=lambda: [out.write(ln) for ln in proc.stdout], daemon=True)
+    reader.start()
+    try:
+        # the pi_tr leg under way: commands flow when Ctrl-C comes
+        assert out.wait_line("controller", "drive: up to 200 steps", timeout=120), out.text()
+        time.sleep(1.0)  # not a wait for readiness: 5 steps into a 40 s leg
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=30) == 130, out.text()[-3000:]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        reader.join(10)
+    text = out.text()
+    assert "NOT PROVEN COMPLETE" not in text, text[-3000:]
+    bag = tmp_path / "runs" / "int" / "int.mcap"
+    check = subprocess.run(
+        [sys.executable, "-m", "cst_ros.cli", "bag", "check", str(bag)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert check.returncode == 0, check.stdout + check.stderr
+    assert "complete: 0 lost" in check.stdout
+    from cst_ros.bag.counts import check as bag_check
+
+    commands = bag_check(bag)["topics"]["/target/commands"]
+    assert commands["sent"] == commands["recorded"] > 0, commands
+
+
+# -- the acting policy changed at run time with the real `ros2 param set` --------------
+def _ros2(domain, tmp_path, *args, timeout=20):
+    import os
+    import subprocess
+
+    from common_helpers import ros2cli_venv
+
+    venv = ros2cli_venv()
+    dump = subprocess.run(
+        ["bash", "-c", f". '{venv}/env.sh' && env -0"],
+        capture_output=True,
+        check=True,
+        env={"PATH": os.environ["PATH"], "HOME": str(tmp_path)},
+    )
+    env = dict(kv.split("=", 1) for kv in dump.stdout.decode().split("\0") if "=" in kv)
+    env.update(
+        ROS_DOMAIN_ID=str(domain),
+        ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+        ROS_HOME=str(tmp_path / "ros_home"),
+        ROS_LOG_DIR=str(tmp_path / "ros_home" / "log"),
+    )
+    return subprocess.run(
+        [str(venv / "bin" / "ros2"), *args],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+def test_the_policy_is_set_at_run_time_with_ros2_param_set(controller, tmp_path):
+    import time
+
+    from common_helpers import ros2cli_venv
+
+    ros2cli_venv()  # a skip with its reason before any node starts
+    start, plant, out, sup = controller
+    start(policy="pi_tr")
+    domain = sup.domain_id
+    msg = pi_tr_msg(actions=(10.0, -10.0, 0.0))
+    plant.pi_tr.publish(msg)
+    plant.fvi("/target/fvi_transfer", PSI, 5.0)  # latched: not used while pi_tr acts
+    assert out.wait_line("controller", "policy: none -> pi_tr")
+    plant.state(STATES[0])
+    assert plant.wait_commands(1) == [[float(_local_pi_tr(msg).predict(np.array([STATES[0]]))[0])]]
+    node = "/target/controller"
+
+    def param(*args):
+        deadline = time.monotonic() + 20
+        while True:  # the daemon may not list the node (or its services) yet
+            res = _ros2(domain, tmp_path, "param", *args)
+            if "Node not found" not in res.stdout + res.stderr or time.monotonic() > deadline:
+                return res
+
+    try:
+        res = param("set", node, "policy", "fvi:/target/fvi_transfer")
+        assert "Set parameter successful" in res.stdout, res.stdout + res.stderr
+        assert out.wait_line("controller", "policy parameter: pi_tr -> fvi:/target/fvi_transfer")
+        assert out.wait_line("controller", "policy: none -> fvi:/target/fvi_transfer (score 5)"), (
+            out.text()
+        )
+        # between two states: the next state's command is the new policy's
+        plant.state(STATES[1])
+        cmds = plant.wait_commands(2)
+        assert cmds[1] == [_greedy_action(PSI, STATES[1])], cmds
+        bad = param("set", node, "policy", "fastest")
+        said = bad.stdout + bad.stderr
+        assert "Setting parameter failed" in said and "policy: expected 'best'" in said, said
+        missing = tmp_path / "no_such_policy.json"
+        gone = param("set", node, "policy", f"file:{missing}")
+        said = gone.stdout + gone.stderr
+        assert "Setting parameter failed" in said and str(missing) in said, said
+        got = param("get", node, "policy").stdout
+        assert "fvi:/target/fvi_transfer" in got, got
+        plant.state(STATES[2])
+        assert plant.wait_commands(3)[2] == [_greedy_action(PSI, STATES[2])]
+        assert sup.processes["controller"].poll() is None
+    finally:
+        _ros2(domain, tmp_path, "daemon", "stop")

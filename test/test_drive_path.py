@@ -122,8 +122,9 @@ def test_every_shipped_task_drives_two_legs_from_the_same_start(kind):
 
 
 def test_the_old_example_view_is_refused_and_never_read_from_memory():
-    from cst_ros.core.tasks import check_task_class
     from cst_ros_dcmotor.pendulum import DCMotorPendulum
+
+    from cst_ros.core.tasks import check_task_class
 
     class Uncovered(DCMotorPendulum):  # the example before: the current not in the view
         unobserved = ()
