@@ -14,16 +14,22 @@ leaves the previous one applied for that step, and the trajectory then leaves th
 library's.  So each leg is also checked step by step: the plant's step from every recorded
 state with the command it applied gives the next recorded state, and every applied
 command is the policy's action at its state or, late, the command in force before.
+
+A task whose JointState view derives a variable (``System.unobserved``, the DC-motor
+example's current) is compared through that view: the recorded states are what the
+controller saw, the library's closed loop acts on the same view of its own true states
+(:func:`view_rollout`), and the plant is replayed from the leg's true start.
 """
 
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from cst_ros.core.closed_loop import state_from_joints
+from cst_ros.core.closed_loop import joint_view, state_from_joints
 from cst_ros.core.features import Features
 from cst_ros.core.policies import GreedyPolicy, rollout
 from cst_ros.launch.graph import DRIVE_TOPIC
@@ -70,7 +76,9 @@ def leg_trajectory(system: System, leg: dict, joint_states: list) -> tuple[np.nd
     msgs = [m for _, m in joint_states[i : i + leg["steps"] + 1]]
     if len(msgs) < leg["steps"] + 1:
         raise ValueError(f"{leg['policy']}: {len(msgs) - 1} of {leg['steps']} steps in the bag")
-    states = np.array([state_from_joints(system, m.name, m.position, m.velocity) for m in msgs])
+    states = np.array(
+        [state_from_joints(system, m.name, m.position, m.velocity, m.effort) for m in msgs]
+    )
     joint = system.actuated_joint
     applied = np.array([m.effort[list(m.name).index(joint)] for m in msgs[1:]])
     return states, applied
@@ -109,7 +117,11 @@ def check_drives(path: str | os.PathLike, setup: Setup) -> list[dict[str, Any]]:
     for leg in drive.get("legs", []):
         states, applied = leg_trajectory(setup.target, leg, joint_states)
         policy = leg_policy(setup, leg, latest)
-        lib_states, lib_actions = rollout(setup.target, policy, states[:1], leg["steps"])
+        if setup.target.unobserved:
+            start = np.asarray(leg["start"], dtype=float)
+            lib_states, lib_actions = view_rollout(setup.target, policy, start, leg["steps"])
+        else:
+            lib_states, lib_actions = rollout(setup.target, policy, states[:1], leg["steps"])
         out.append(
             {
                 "policy": leg["policy"],
@@ -117,7 +129,7 @@ def check_drives(path: str | os.PathLike, setup: Setup) -> list[dict[str, Any]]:
                 "start": states[0].tolist(),
                 "state_difference": float(np.max(np.abs(states - lib_states[:, 0]))),
                 "commands_differ": int(np.sum(applied != lib_actions[:, 0])),
-                **step_checks(setup.target, policy, states, applied),
+                **step_checks(setup.target, policy, states, applied, leg.get("start")),
                 "reported_late": leg.get("applied_late", 0),
                 "return": leg["return"],
                 "final_reward": leg["final_reward"],
@@ -129,13 +141,29 @@ def check_drives(path: str | os.PathLike, setup: Setup) -> list[dict[str, Any]]:
 
 
 def step_checks(
-    system: System, policy: Policy, states: np.ndarray, applied: np.ndarray
+    system: System,
+    policy: Policy,
+    states: np.ndarray,
+    applied: np.ndarray,
+    start: Sequence[float] | None = None,
 ) -> dict[str, float | int]:
     """A leg step by step: ``replay_difference``, max |states[t + 1] - the plant's step
     from states[t] with applied[t]|; ``late``, the steps whose command is the one in force
     before (0 after the reset) and not the policy's action at states[t]; ``unexplained``,
-    those whose command is neither.  ``states`` (T + 1, d), ``applied`` (T,)."""
-    replayed = system.step(states[:-1], applied)
+    those whose command is neither.  ``states`` (T + 1, d), ``applied`` (T,).
+
+    A task whose view leaves variables out (``system.unobserved``): the recorded states are
+    the controller's, so the plant is replayed from the leg's true ``start`` (d,) with the
+    applied commands, and compared on the reported variables as the view shows them."""
+    if system.unobserved and start is not None:
+        true = np.asarray(start, dtype=float)[None, :]
+        replayed = []
+        for a in applied:  # one leg, a few hundred steps: not a hot path
+            true = system.step(true, np.array([a]))
+            replayed.append(state_from_joints(system, *joint_view(system, true[0], a)))
+        replayed = np.array(replayed).reshape(states[1:].shape)
+    else:
+        replayed = system.step(states[:-1], applied)
     other = applied != policy.predict(states[:-1])
     before = np.r_[0.0, applied[:-1]]
     return {
@@ -145,4 +173,30 @@ def step_checks(
     }
 
 
-__all__ = ["check_drives", "leg_policy", "leg_trajectory", "read_drives", "step_checks"]
+def view_rollout(
+    system: System, policy: Policy, start: np.ndarray, steps: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The library's closed loop through the task's JointState view: from the true
+    ``start`` (d,), the policy acts on each state as the view shows it (derived variables
+    derived), the plant steps the true state.  (the seen states (T + 1, 1, d), the actions
+    (T, 1)), in :func:`core.policies.rollout`'s layout."""
+    true, a = np.asarray(start, dtype=float)[None, :], 0.0
+    seen, actions = [], []
+    for _ in range(steps + 1):  # one leg: not a hot path
+        seen.append(state_from_joints(system, *joint_view(system, true[0], a)))
+        if len(seen) > steps:
+            break
+        a = float(policy.predict(seen[-1][None, :])[0])
+        actions.append(a)
+        true = system.step(true, np.array([a]))
+    return np.array(seen)[:, None, :], np.array(actions)[:, None]
+
+
+__all__ = [
+    "check_drives",
+    "leg_policy",
+    "leg_trajectory",
+    "read_drives",
+    "step_checks",
+    "view_rollout",
+]

@@ -11,6 +11,7 @@ import sys
 import sysconfig
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 from common_helpers import pip_install_prefix
@@ -83,8 +84,9 @@ def test_without_the_install_the_entry_point_kind_is_unknown(tmp_path):
     assert "Traceback" not in proc.stderr
 
 
-def _launch_and_evaluate(cfg: Path, work: Path, env: dict) -> tuple[dict, dict]:
-    """A recorded `cst-ros launch` of ``cfg``, then `cst-ros bag evaluate` of its bag."""
+def _launch_and_evaluate(cfg: Path, work: Path, env: dict, *extra: str) -> tuple[dict, dict]:
+    """A recorded `cst-ros launch` of ``cfg`` (``extra`` arguments, e.g. a drive), then
+    `cst-ros bag evaluate` of its bag."""
     pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy) is not installed")
     from cst_ros.ros.supervisor import pick_domain_id
 
@@ -92,7 +94,7 @@ def _launch_and_evaluate(cfg: Path, work: Path, env: dict) -> tuple[dict, dict]:
     proc = subprocess.run(
         CLI
         + ["launch", str(cfg), "--name", "run", "--quiet", "--timeout", "240"]
-        + ["--domain-id", str(pick_domain_id()), "--json", str(result)],
+        + ["--domain-id", str(pick_domain_id()), "--json", str(result), *extra],
         env=env,
         cwd=work,
         capture_output=True,
@@ -115,10 +117,24 @@ def _launch_and_evaluate(cfg: Path, work: Path, env: dict) -> tuple[dict, dict]:
     return json.loads(result.read_text()), json.loads(report.read_text())
 
 
+def _both_legs(drive: dict) -> list[dict]:
+    """The drive's two legs (pi_tr, then the best policy), from one start, none refused."""
+    legs = drive["legs"]
+    assert [leg["policy"] for leg in legs][:1] == ["pi_tr"] and len(legs) == 2, drive
+    assert legs[0]["start"] == legs[1]["start"], drive
+    for leg in legs:
+        assert leg["refused"] == {"view": 0, "stamp": 0, "box": 0, "action": 0}, leg
+        assert leg["not_commanded"] == 0, leg
+    return legs
+
+
 def test_the_example_package_runs_through_the_node_graph(example_env, tmp_path):
     cfg = _small(EXAMPLE / "pendulum_dcmotor.yaml", tmp_path / "dcmotor.yaml")
-    result, report = _launch_and_evaluate(cfg, tmp_path, example_env["env"])
+    result, report = _launch_and_evaluate(cfg, tmp_path, example_env["env"], "--drive-steps", "10")
     assert {a["arm"] for a in result["arms"]} == {"transfer", "no_transfer", "uniform"}
+    # issue 28 F1: the drive commands from states whose current is derived, never made up
+    for leg in _both_legs(result["closed_loop"]):
+        assert leg["steps"] == 10 and all(np.all(np.isfinite(s)) for s in leg["states"]), leg
     assert report["experiment"] == "pendulum_dcmotor"
     # every recorded model rebuilt offline from the bag, the plugin's system included
     assert report["mismatches"] == []
@@ -131,8 +147,13 @@ def test_a_gymnasium_kind_runs_through_the_node_graph(tmp_path):
         REPO / "config" / "pendulum_gym_cartpole.yaml", tmp_path / "gym.yaml", max_outer=2
     )
     env = {k: v for k, v in os.environ.items() if k != "CST_ROS_NETWORK"}
-    result, report = _launch_and_evaluate(cfg, tmp_path, env)
+    # issue 28 F8: an episodic task drives whole episodes, whatever length is asked for
+    result, report = _launch_and_evaluate(cfg, tmp_path, env, "--drive-steps", "1")
     assert {a["arm"] for a in result["arms"]} == {"transfer", "no_transfer", "uniform"}
+    for leg in _both_legs(result["closed_loop"]):
+        assert leg["planned_steps"] == 500, leg  # CartPole-v1's own truncation
+        end = leg["episode_end"]
+        assert end == "terminal" or (end == "truncated" and leg["steps"] == 500), leg
     assert report["experiment"] == "pendulum_gym_cartpole"
     assert report["score_metric"] == "return"  # the env's episode return
     assert report["mismatches"] == []
