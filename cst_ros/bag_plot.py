@@ -1,8 +1,11 @@
 """``cst-ros bag plot BAG [--out DIR]``: pictures of a recorded run.
 
-* ``drive.png``: the closed-loop drive (``cst-ros launch --drive``), every state variable
-  and the command the plant applied against time, one column per leg (pi_tr, then the
-  final policy), as recorded on ``/target/joint_states``;
+* ``drive.png``: the closed-loop drive (``cst-ros launch --drive``), every state variable,
+  the per-step reward and the command the plant applied against time, one column per leg
+  (pi_tr, then the final policy, from the same start), as recorded on
+  ``/target/joint_states``; the goal region (where the reward is near its best) shaded on
+  the variables that bound it, the best reward level dashed, each leg's return and its
+  bounds in the title;
 * ``monitor.png``: every target arm's monitor reward per round of Algorithm 4 (from the
   recorded results);
 * ``transfer.png``: chi's matched fraction and pi_tr's accepted fraction.
@@ -22,6 +25,8 @@ import numpy as np
 
 from cst_ros import bag_evaluate
 from cst_ros.bag_drive import leg_trajectory, read_drives
+from cst_ros.core.closed_loop import goal_region
+from cst_ros.core.evaluation import step_rewards
 from cst_ros.launch.graph import DIAGNOSTICS, RESULTS
 from cst_ros.plotting import pyplot
 from cst_ros.ros import messages as wire
@@ -59,20 +64,30 @@ def _plot_drive(plt, setup, path, out_dir) -> str | None:
         return None
     T = setup.target
     legs = drive["legs"]
-    rows = T.state_dim + 1
+    rows = T.state_dim + 2
     fig, axes = plt.subplots(
-        rows, len(legs), figsize=(4.2 * len(legs), 1.45 * rows + 0.8), sharex=True,
-        squeeze=False,
+        rows, len(legs), figsize=(4.2 * len(legs), 1.45 * rows + 0.8), sharex="col",
+        sharey="row", squeeze=False,
     )  # fmt: skip
     units = list(getattr(T, "state_units", ())) or [""] * T.state_dim
+    best, worst, bands = goal_region(T, np.random.default_rng(0))
     for j, leg in enumerate(legs):
         states, applied = leg_trajectory(T, leg, joint_states)
         t = np.arange(states.shape[0]) * T.dt
         for i, name in enumerate(T.state_names):
             ax = axes[i, j]
+            if name in bands:  # the goal region's projection on this variable
+                ax.axhspan(*bands[name], color="tab:green", alpha=0.18, lw=0)
             ax.plot(t, states[:, i], color="tab:blue", lw=1.4)
             ax.set_ylabel(f"{name} [{units[i]}]" if units[i] else name)
             ax.grid(alpha=0.3)
+        ax = axes[-2, j]
+        rewards = step_rewards(T, states[:, None, :], applied[:, None])[:, 0]
+        ax.axhline(best, color="tab:green", ls="--", lw=1.0, label=f"best {best:.3g}")
+        ax.step(t[1:], rewards, where="pre", color="tab:purple", lw=1.2)
+        ax.set_ylabel("reward")
+        ax.legend(loc="lower right", fontsize=7)
+        ax.grid(alpha=0.3)
         ax = axes[-1, j]
         ax.step(t[1:], applied, where="pre", color="tab:red", lw=1.2)
         pad = 0.1 * (T.actions.max() - T.actions.min() or 1.0)
@@ -80,12 +95,19 @@ def _plot_drive(plt, setup, path, out_dir) -> str | None:
         ax.set_ylabel(f"{T.action_name} [{T.action_unit}]")
         ax.set_xlabel("time [s]")
         ax.grid(alpha=0.3)
+        bounds = f" of [{worst * leg['steps']:.3g}, {best * leg['steps']:.3g}]"
+        end = f", episode {leg['episode_end']}" if leg.get("episode_end") else ""
         axes[0, j].set_title(
-            f"{leg['policy'].removeprefix('fvi:/target/')}: return {leg['return']:.3g}, "
-            f"final reward {leg['final_reward']:.3g}",
+            f"{leg['policy'].removeprefix('fvi:/target/')}: return {leg['return']:.3g}"
+            f"{bounds if best > worst else ''}\n{leg['steps']} steps{end}, final reward "
+            f"{leg['final_reward']:.3g}",
             fontsize=9,
         )
-    fig.suptitle(f"{setup.name}: closed loop on the live target", fontsize=10)
+    fig.suptitle(
+        f"{setup.name}: closed loop on the live target, every leg from the same start\n"
+        f"green: where the reward is within 5 % of its best",
+        fontsize=10,
+    )
     return _save(plt, fig, out_dir, "drive")
 
 

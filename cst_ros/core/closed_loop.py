@@ -303,6 +303,36 @@ class Refusals:
         return f"{self.total} ({', '.join(parts)})" if parts else "0"
 
 
+def goal_region(
+    system: System, rng: np.random.Generator, n: int = 20_000, top: float = 0.05
+) -> tuple[float, float, dict[str, tuple[float, float]]]:
+    """Where the reward is near its best, estimated on ``n`` states of the box (a
+    transition reward: ``n // 20`` transitions with random actions).
+
+    Returns (best, worst, bands): the highest and lowest reward seen, and per state
+    variable the range [low, high] its value spans over the states whose reward is within
+    ``top`` of the reward range below the best -- the goal region's projection, given only
+    where it is narrower than half the box (an angle of cos(theta): theta's band; a goal
+    that no variable bounds: none)."""
+    if system.state_reward:
+        s = system.sample_states(rng, n)
+        r = system.reward(s)
+    else:
+        s = system.sample_states(rng, max(1, n // 20))
+        a = system.actions[rng.integers(system.n_actions, size=s.shape[0])]
+        r = system.transition_reward(s, a, system.step(s, a))
+    best, worst = float(r.max()), float(r.min())
+    bands: dict[str, tuple[float, float]] = {}
+    if best > worst:
+        near = s[r >= best - top * (best - worst)]
+        width = system.state_high - system.state_low
+        for i, name in enumerate(system.state_names):
+            low, high = float(near[:, i].min()), float(near[:, i].max())
+            if high - low < 0.5 * width[i]:
+                bands[name] = (low, high)
+    return best, worst, bands
+
+
 def reset_start(system: System, rng: np.random.Generator | int) -> np.ndarray:
     """The live system's start state (1, d) at a reset: from the task's start distribution,
     with ``rng`` (the live generator's next draw) or, an int, the one state that seed gives
@@ -461,6 +491,7 @@ __all__ = [
     "act",
     "check_box",
     "closed_loop_summary",
+    "goal_region",
     "joint_view",
     "state_from_joints",
 ]
