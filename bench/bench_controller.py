@@ -10,7 +10,10 @@ simulator steps its live system and the controller answers every joint_states me
 (a command later than one period after its state), latency p50/p99/max (state received ->
 command published); the controller's CPU share over the run (/proc); and the baseline,
 measured in this process: the same policy's one action (core.closed_loop.act) alone.
-Goal (issue 18): p99 < 2 ms with 0 misses at 100 Hz on this 2-core machine.
+Goal (issue 18): p99 < 2 ms with 0 misses at 100 Hz on this 2-core machine.  The control
+subscription had a hidden node, executor and thread of its own for this latency; run
+against main's, alternated, it measured no gain the spread shows (docs/benchmarks.md), so
+it is on the controller's own executor now.
 """
 
 import argparse

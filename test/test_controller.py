@@ -430,3 +430,56 @@ def test_the_policy_is_set_at_run_time_with_ros2_param_set(controller, tmp_path)
         assert sup.processes["controller"].poll() is None
     finally:
         _ros2(domain, tmp_path, "daemon", "stop")
+
+
+# -- a policy file: drives without the learning graph; another task's file is refused ---
+def _policy_file(path, experiment, psi):
+    from cst_ros.core import policy_file as pf
+
+    config = ExperimentConfig.from_yaml(config_path(experiment))
+    system = make_system(**config.target.system)
+    path.parent.mkdir(exist_ok=True)
+    desc = system.describe()
+    desc.update(role="target", subspace=list(config.target.subspace), features="quadratic")
+    pf.save_policy(path, pf.from_psi("/target/fvi_transfer", "quadratic", psi, 0.8, desc))
+    return path
+
+
+def test_a_policy_file_drives_and_one_of_another_task_is_refused(controller, tmp_path):
+    import shutil
+    import subprocess
+
+    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+
+    made = _policy_file(tmp_path / "made" / "arm.json", "mass_spring", PSI)
+    moved = tmp_path / "elsewhere" / "arm.json"  # as a user copies it to the robot
+    moved.parent.mkdir()
+    shutil.copy(made, moved)
+    other = _policy_file(tmp_path / "cartpole.json", "pendulum_cartpole", np.zeros(9))
+    start, plant, out, sup = controller
+    start(policy=f"file:{moved}")
+    assert out.wait_line("controller", f"policy: none -> file:{moved}")
+    plant.state(STATES[0])  # no /pi_tr, no FVI node: the file alone
+    assert plant.wait_commands(1) == [[_greedy_action(PSI, STATES[0])]]
+    # at run time: refused by the parameter callback with its reason, the file keeps acting
+    client = plant.bg.node.create_client(SetParameters, "/target/controller/set_parameters")
+    assert client.wait_for_service(timeout_sec=10)
+    value = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=f"file:{other}")
+    future = client.call_async(
+        SetParameters.Request(parameters=[Parameter(name="policy", value=value)])
+    )
+    wait_for(future.done, 10, "the set_parameters reply")
+    result = future.result().results[0]
+    assert not result.successful and "was made for task cartpole" in result.reason, result
+    plant.state(STATES[1])
+    assert plant.wait_commands(2)[1] == [_greedy_action(PSI, STATES[1])]
+    # at start: one line, exit code 1
+    params = tmp_path / "p.yaml"
+    cmd = node_command(
+        "controller_node", "/target", "controller2", str(params), {"policy": f"file:{other}"}
+    )
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60, env=sup.env)
+    said = proc.stdout + proc.stderr
+    assert proc.returncode == 1 and "was made for task cartpole" in said, said
+    assert "Traceback" not in said

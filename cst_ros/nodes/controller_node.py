@@ -42,6 +42,7 @@ import numpy as np
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue, SetParametersResult
 from rcl_interfaces.srv import SetParameters
 
+from cst_ros.core import policy_file
 from cst_ros.core.closed_loop import (
     Candidate,
     Deadlines,
@@ -83,14 +84,12 @@ _SERVICE_WAIT_S = 10.0  # how long a leg's start waits for the simulator's servi
 
 def load_policy_file(path: str, system) -> Candidate:
     """The policy of the policy file ``path`` as a candidate named ``file:<path>``;
-    ValueError (one line) if it cannot be read or was made for another task."""
-    try:
-        from cst_ros.core import policy_file
-    except ImportError:
-        raise ValueError("policy files: cst_ros.core.policy_file is not installed") from None
-    pf = policy_file.load_policy(path)
+    ValueError (one line) if it cannot be read or was made for another task than
+    ``system`` (its own ``package.module:Class`` kind is the one a file may name)."""
+    pf = policy_file.load_policy(path, allow_modules=(system.kind,))
     policy_file.check_task(pf, system)
-    return Candidate(f"file:{path}", policy_file.build_policy(pf, system), None)
+    score = pf.provenance.get("score")
+    return Candidate(f"file:{path}", policy_file.build_policy(pf, system), score)
 
 
 class ControllerNode(CstNode):
@@ -278,8 +277,8 @@ class ControllerNode(CstNode):
             if problem is None and p.value.startswith("file:"):
                 try:
                     self._pending_file = load_policy_file(p.value[5:], self.system)
-                except (OSError, ValueError) as exc:
-                    problem = f"policy: {p.value[5:]}: {exc}"
+                except ValueError as exc:
+                    problem = f"policy: {exc}"
             if problem:
                 return SetParametersResult(successful=False, reason=problem)
         return SetParametersResult(successful=True)
