@@ -4,11 +4,13 @@ the report (:mod:`cst_ros.launch.report`)."""
 
 from __future__ import annotations
 
+import argparse
 import os
 import sys
 import threading
 import time
 import uuid
+from typing import TYPE_CHECKING
 
 from cst_ros.launch import report
 from cst_ros.launch.args import parse_args
@@ -26,6 +28,9 @@ from cst_ros.launch.lead import (
 from cst_ros.ros.early_signals import stop_on_signals
 from cst_ros.ros.network import PROFILE_ENV, network_env
 from cst_ros.ros.supervisor import Supervisor
+
+if TYPE_CHECKING:
+    from cst_ros.core.config import ExperimentConfig
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -78,7 +83,7 @@ def _main(argv: list[str] | None) -> int:
         log.close()
 
 
-def drive_timeout(args, config) -> float:
+def drive_timeout(args: argparse.Namespace, config: ExperimentConfig) -> float:
     """How long the lead waits for the drive [s]: its two legs at the target's rate (an
     episodic task's whole episodes), and a minute for the resets and the report."""
     from cst_ros.core.closed_loop import leg_steps

@@ -59,6 +59,7 @@ from cst_ros.core.closed_loop import (
 from cst_ros.core.experiment import transferred_policy
 from cst_ros.core.features import Features
 from cst_ros.core.policies import GreedyPolicy
+from cst_ros.core.systems import System
 from cst_ros.core.tasks import make_system
 from cst_ros.nodes.common import TASK_CONFIGS, declare_experiment
 from cst_ros.nodes.options import ControllerOptions
@@ -82,7 +83,7 @@ _RECENT = 50  # states (with their commands) kept to find a leg's start among th
 _SERVICE_WAIT_S = 10.0  # how long a leg's start waits for the simulator's services
 
 
-def load_policy_file(path: str, system) -> Candidate:
+def load_policy_file(path: str, system: System) -> Candidate:
     """The policy of the policy file ``path`` as a candidate named ``file:<path>``;
     ValueError (one line) if it cannot be read or was made for another task than
     ``system`` (its own ``package.module:Class`` kind is the one a file may name)."""
