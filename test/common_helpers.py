@@ -146,6 +146,22 @@ def ros2cli_venv() -> Path:
     return venv
 
 
+def ros2cli_env(venv: Path, tmp: Path, domain_id: int | str) -> dict:
+    """The environment of the ros2cli venv's `. env.sh`, on ``domain_id``, with its ROS
+    home (and logs) under ``tmp``."""
+    dump = subprocess.run(
+        ["bash", "-c", f". '{venv}/env.sh' && env -0"],
+        capture_output=True,
+        check=True,
+        env={"PATH": os.environ["PATH"], "HOME": str(tmp)},
+    )
+    env = dict(kv.split("=", 1) for kv in dump.stdout.decode().split("\0") if "=" in kv)
+    env["ROS_DOMAIN_ID"] = str(domain_id)
+    env["ROS_HOME"] = str(tmp / "ros_home")
+    env["ROS_LOG_DIR"] = str(tmp / "ros_home" / "log")
+    return env
+
+
 _PID = re.compile(r"pid=(\d+),")
 
 

@@ -353,25 +353,12 @@ def test_ctrl_c_during_a_drive_leaves_a_complete_bag(tmp_path):
 
 # -- the acting policy changed at run time with the real `ros2 param set` --------------
 def _ros2(domain, tmp_path, *args, timeout=20):
-    import os
     import subprocess
 
-    from common_helpers import ros2cli_venv
+    from common_helpers import ros2cli_env, ros2cli_venv
 
     venv = ros2cli_venv()
-    dump = subprocess.run(
-        ["bash", "-c", f". '{venv}/env.sh' && env -0"],
-        capture_output=True,
-        check=True,
-        env={"PATH": os.environ["PATH"], "HOME": str(tmp_path)},
-    )
-    env = dict(kv.split("=", 1) for kv in dump.stdout.decode().split("\0") if "=" in kv)
-    env.update(
-        ROS_DOMAIN_ID=str(domain),
-        ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-        ROS_HOME=str(tmp_path / "ros_home"),
-        ROS_LOG_DIR=str(tmp_path / "ros_home" / "log"),
-    )
+    env = ros2cli_env(venv, tmp_path, domain) | {"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
     return subprocess.run(
         [str(venv / "bin" / "ros2"), *args],
         env=env,

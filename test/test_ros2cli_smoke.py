@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
-from common_helpers import pip_install_prefix, ros2cli_venv
+from common_helpers import pip_install_prefix, ros2cli_env, ros2cli_venv
 
 from cst_ros.ros.supervisor import LineBuffer, Supervisor
 
@@ -30,17 +30,9 @@ def _venv():
 
 def ros2_env(prefix, tmp):
     """The environment of `. env.sh`, with our prefix first and this run's domain."""
-    dump = subprocess.run(
-        ["bash", "-c", f". '{VENV}/env.sh' && env -0"],
-        capture_output=True,
-        check=True,
-        env={"PATH": os.environ["PATH"], "HOME": str(tmp)},
-    )
-    env = dict(kv.split("=", 1) for kv in dump.stdout.decode().split("\0") if "=" in kv)
+    # conftest: this run's own domain
+    env = ros2cli_env(VENV, tmp, os.environ["ROS_DOMAIN_ID"])
     env["AMENT_PREFIX_PATH"] = f"{prefix}:{env['AMENT_PREFIX_PATH']}"
-    env["ROS_DOMAIN_ID"] = os.environ["ROS_DOMAIN_ID"]  # conftest: this run's own domain
-    env["ROS_HOME"] = str(tmp / "ros_home")
-    env["ROS_LOG_DIR"] = str(tmp / "ros_home" / "log")
     env["PYTHONUNBUFFERED"] = "1"
     return env
 
