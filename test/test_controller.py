@@ -236,6 +236,7 @@ def test_the_recorded_closed_loop_equals_the_library_roll_out(run, request):
     # best: pi_tr first, then the best FVI policy, each from its own reset
     assert [leg["policy"] for leg in legs][:1] == ["pi_tr"] and len(legs) == 2, legs
     assert legs[1]["policy"].startswith("fvi:/target/fvi_")
+    assert legs[0]["start"] == legs[1]["start"]  # both legs from the one reset_seed start
     steps = round(2.0 / setup.target.dt)
     for leg in legs:
         # no process noise: every step of the plant from its recorded state with the command

@@ -135,15 +135,16 @@ def test_ros2_launch_says_when_it_failed_and_exits_non_zero(installed, arguments
         assert "process started with pid" not in out, out[-3000:]
 
 
-# the cart-pole run also drives: drive:= adds the controller, which drives after the arms
-@pytest.mark.parametrize("experiment, drive", [("mass_spring", 0), ("pendulum_cartpole", 1)])
+# the cart-pole run also drives: drive_steps:= adds the controller, which drives after the
+# arms, 10 steps per leg
+@pytest.mark.parametrize("experiment, drive", [("mass_spring", 0), ("pendulum_cartpole", 10)])
 def test_ros2_launch_runs_the_graph_and_stops_cleanly_on_sigint(installed, experiment, drive):
     domain = pick_domain_id()
     script, env = _ros2_launch(
         installed,
         experiment,
         domain,
-        f"experiment:={experiment} samples:=200 run_id:=test-{experiment} drive:={drive}",
+        f"experiment:={experiment} samples:=200 run_id:=test-{experiment} drive_steps:={drive}",
     )
     drive_topic = "/target/controller/drive"
     probe = _Results(domain, RESULTS + ((drive_topic,) if drive else ()))
@@ -166,6 +167,7 @@ def test_ros2_launch_runs_the_graph_and_stops_cleanly_on_sigint(installed, exper
         d = probe.results[drive_topic]
         assert "error" not in d and d["run_id"] == f"test-{experiment}", d
         assert [leg["policy"] for leg in d["legs"]][0] == "pi_tr" and d["steps"] == 10, d
+        assert d["legs"][0]["start"] == d["legs"][1]["start"], d  # one start for both legs
     for topic in RESULTS:
         r = probe.results[topic]
         assert "error" not in r and r["samples"] == 200 and r["run_id"] == f"test-{experiment}", r
