@@ -31,6 +31,7 @@ test: $(STAMP)
 # real ROS 2 CLI, those that wait out frozen clients, full servers or disks, and the Table 1
 # golden rows (13 s; run it after a change to core/)
 SLOW_TESTS := launch network bag_pipeline nodes node_inputs controller example_tasks ros2_launch \
+	policy_export \
 	ros2cli_smoke rpc_backpressure disk_full table1_golden
 
 check: $(STAMP)

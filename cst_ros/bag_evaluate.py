@@ -66,9 +66,11 @@ class MissingData(Exception):
     """The bag lacks a topic the evaluation needs."""
 
 
-def read_run(path: str | os.PathLike) -> tuple[dict[str, Any], dict[str, TransitionBuffer]]:
+def read_run(
+    path: str | os.PathLike, transitions: bool = True
+) -> tuple[dict[str, Any], dict[str, TransitionBuffer]]:
     """The messages of a run that the evaluation uses, decoded, and per role every
-    recorded transition batch (in a TransitionBuffer)."""
+    recorded transition batch (in a TransitionBuffer; none read if not ``transitions``)."""
     from rclpy.serialization import deserialize_message
 
     from cst_ros.bag.reader import iter_raw
@@ -78,7 +80,7 @@ def read_run(path: str | os.PathLike) -> tuple[dict[str, Any], dict[str, Transit
         CHI: wire.CHI,
         PI_TR: wire.PI_TR,
         **{t: wire.TASK_DESCRIPTION for t in DESCRIPTIONS.values()},
-        **{t: wire.TRANSITIONS for t in TRANSITIONS.values()},
+        **({t: wire.TRANSITIONS for t in TRANSITIONS.values()} if transitions else {}),
         **{t: wire.PSI for t in PSI.values()},
         **{t: wire.RESULT for t in RESULTS.values()},
     }
