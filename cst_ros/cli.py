@@ -19,6 +19,7 @@ COMMANDS = {
     "run": ("cst_ros.run", "run one node, like `ros2 run cst_ros <node> [--ros-args ...]`"),
     "bag": ("cst_ros.bag_cli", "info / play / record / recover / evaluate MCAP bags"),
     "policy": ("cst_ros.policy_cli", "export a learned policy of a recorded run / show a file"),
+    "task": ("cst_ros.task_cli", "check a task against the contract / write a new one"),
 }
 
 USAGE = (

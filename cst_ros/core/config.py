@@ -81,6 +81,13 @@ def load_parameters(name_or_path: str, node_name: str | None = None) -> dict:
         raise ValueError(
             f"{path}: no ros__parameters" + (f" for {node_name!r}" if node_name else "")
         )
+    for role in ("source", "target"):  # a task module beside the file: importable from it
+        system = params.get(role, {}).get("system") if isinstance(params.get(role), dict) else 0
+        kind = system.get("kind") if isinstance(system, dict) else None
+        if isinstance(kind, str) and ":" in kind and not kind.startswith("gymnasium:"):
+            from .tasks import import_from_folder  # only here: tasks loads the systems
+
+            import_from_folder(kind, os.path.dirname(os.path.abspath(path)))
     return params
 
 

@@ -19,8 +19,11 @@ The contract is ``cst_ros.core.systems.System``; docs/tasks.md explains it with 
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import inspect
+import os
 import re
+import sys
 from collections.abc import Collection, Mapping
 from importlib import metadata
 from typing import Any
@@ -93,14 +96,55 @@ def system_class(kind: str, allow_modules: bool | Collection[str] = True) -> typ
         # and launch would step one at start-up (and load scipy.linalg for a linear one)
         _checked[kind] = SYSTEMS[kind]
         return SYSTEMS[kind]
-    if kind.startswith(gym_tasks.PREFIX):
-        cls = gym_tasks.system_class(kind)
-    else:
-        target = entry_point_kinds().get(kind, kind)
-        cls = _load(kind, target)
+    cls = unchecked_class(kind, allow)
     check_task_class(cls, kind)
     _checked[kind] = cls
     return cls
+
+
+def unchecked_class(kind: str, allow_modules: bool | Collection[str] = True) -> object:
+    """What a kind names, imported (where allowed, as ``system_class``) but not checked
+    against the contract: ``cst-ros task check`` reports each part of the check itself."""
+    allow = (kind,) if allow_modules is True else tuple(allow_modules or ())
+    problem = kind_allowed(kind, allow)
+    if problem:
+        raise ValueError(problem)
+    if kind in SYSTEMS:
+        return SYSTEMS[kind]
+    if kind.startswith(gym_tasks.PREFIX):
+        return gym_tasks.system_class(kind)
+    return _load(kind, entry_point_kinds().get(kind, kind))
+
+
+def import_from_folder(kind: str, folder: str | os.PathLike) -> bool:
+    """Let a ``package.module:Class`` kind be imported from ``folder``, the folder of the
+    experiment file that names it, where its top-level package is not importable
+    otherwise but lies in that folder (``<folder>/<package>.py`` or a package there):
+    the folder goes first on ``sys.path`` and on ``PYTHONPATH`` (so the grid's workers and
+    the launch's nodes import it the same way).  True if the folder was added.
+
+    What ``cst-ros task new`` relies on: its experiment file names the task module next to
+    it, and runs from any directory without an install or a PYTHONPATH of the user's."""
+    if not is_module_kind(kind):
+        return False
+    top = kind.partition(":")[0].split(".")[0]
+    folder = os.path.abspath(folder)
+    here = os.path.isfile(os.path.join(folder, f"{top}.py")) or os.path.isfile(
+        os.path.join(folder, top, "__init__.py")
+    )
+    if not here or folder in sys.path:
+        return False
+    try:
+        spec = importlib.util.find_spec(top)
+    except (ImportError, ValueError):
+        spec = None
+    if spec is not None and spec.origin is not None:  # importable already: that one wins
+        return False
+    sys.path.insert(0, folder)
+    importlib.invalidate_caches()
+    old = os.environ.get("PYTHONPATH")
+    os.environ["PYTHONPATH"] = folder + (os.pathsep + old if old else "")
+    return True
 
 
 def _load(kind: str, target: str) -> Any:
@@ -159,18 +203,22 @@ def check_task_class(cls: object, kind: str = "") -> None:
     """
     label = f"system kind {kind!r}" if kind else repr(cls)
     if not (inspect.isclass(cls) and issubclass(cls, System)):
-        what = f"the class {cls.__name__}" if inspect.isclass(cls) else type(cls).__name__
-        raise ValueError(
-            f"{label}: is {what}, not a subclass of cst_ros.core.systems.System (docs/tasks.md)"
-        )
-    problems = _class_problems(cls)
-    if not problems:
-        problems = _instance_problems(cls)
+        raise ValueError(f"{label}: {contract_problems(cls)[0]}")
+    problems = contract_problems(cls)
     if problems:
         raise ValueError(
             f"{label} ({cls.__module__}.{cls.__qualname__}) does not meet the task contract "
             f"(docs/tasks.md): " + "; ".join(problems)
         )
+
+
+def contract_problems(cls: object) -> list[str]:
+    """Every way ``cls`` breaks the task contract, one ``"<part>: <problem>"`` each, the
+    class-level parts first (the instance's only if those pass); [] if it meets it."""
+    if not (inspect.isclass(cls) and issubclass(cls, System)):
+        what = f"the class {cls.__name__}" if inspect.isclass(cls) else type(cls).__name__
+        return [f"is {what}, not a subclass of cst_ros.core.systems.System (docs/tasks.md)"]
+    return _class_problems(cls) or _instance_problems(cls)
 
 
 def _class_problems(cls):
