@@ -43,7 +43,8 @@ def random_psi(config, system, seed=2):
     return np.random.default_rng(seed).normal(size=n)
 
 
-@pytest.fixture(params=["mass_spring", "pendulum_cartpole"])
+# the paper's two, and a gymnasium target (a transition reward and terminal states: gamma)
+@pytest.fixture(params=["mass_spring", "pendulum_cartpole", "pendulum_gym_cartpole"])
 def experiment(request):
     return task_of(request.param)
 

@@ -261,12 +261,9 @@ def load_policy(path: str | os.PathLike, allow_modules: Sequence[str] = ()) -> P
             f"{where}: version {shown(version)} is not supported: this cst_ros reads version "
             f"{VERSION}"
         )
-    missing = [k for k in _FIELDS if k not in data]
-    unknown = [k for k in data if k not in _FIELDS]
-    if missing or unknown:
-        parts = [f"missing fields {missing}"] if missing else []
-        parts += [f"unknown fields {unknown}"] if unknown else []
-        raise ValueError(f"{where}: {', '.join(parts)}")
+    keys = _keys_problem(data, _FIELDS, "fields")
+    if keys:
+        raise ValueError(f"{where}: {keys}")
     try:
         return PolicyFile(
             data["name"],
@@ -336,12 +333,9 @@ def _check_params(kind, params):
     if not isinstance(params, dict):
         raise ValueError(f"params must be a JSON object, got {shown(params)}")
     want = PI_TR_PARAMS if kind == "pi_tr" else ("features", "gamma")
-    missing = [k for k in want if k not in params]
-    unknown = [k for k in params if k not in want]
-    if missing or unknown:
-        parts = [f"missing {missing}"] if missing else []
-        parts += [f"unknown {unknown}"] if unknown else []
-        raise ValueError(f"params of a {kind} policy: {', '.join(parts)} (expected {list(want)})")
+    keys = _keys_problem(params, want)
+    if keys:
+        raise ValueError(f"params of a {kind} policy: {keys} (expected {list(want)})")
     if kind == "greedy":
         if not isinstance(params["features"], str) or not is_feature_set(params["features"]):
             raise ValueError(f"params.features: not a feature set: {shown(params['features'])}")
@@ -393,6 +387,16 @@ def _check_arrays(kind, arrays, pf):
             f"{task['actions']} (first: {a[bad][0]!r} at row {int(np.flatnonzero(bad)[0])})"
         )
     return out
+
+
+def _keys_problem(data, want, what=""):
+    """'missing [...], unknown [...]' of an object's keys against ``want``, or ''."""
+    missing = [k for k in want if k not in data]
+    unknown = [k for k in data if k not in want]
+    what = f" {what}" if what else ""
+    parts = [f"missing{what} {missing}"] if missing else []
+    parts += [f"unknown{what} {unknown}"] if unknown else []
+    return ", ".join(parts)
 
 
 def _array(name, value, ndim):
