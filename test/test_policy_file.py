@@ -156,6 +156,7 @@ def set_path(data, dotted, value):
         ("arrays.states.0.1", True, "arrays.states: every entry must be a number"),
         ("arrays.states.0", [1.0], r"arrays.states: expected a 2-D array of numbers, got 1-D"),
         ("arrays.states.0.1", 1e7, "arrays.states: exceeds the magnitude bound"),
+        ("arrays.states.0.1", 10**400, "arrays.states: exceeds the magnitude bound"),
         ("arrays.actions.3", 7.0, r"arrays.actions: 1 value\(s\) not in the task's action set"),
         ("arrays.actions", [0.0], "arrays.actions: expected 20 values, got 1"),
         ("arrays.psi", [1.0], "arrays of a pi_tr policy must be"),
@@ -199,12 +200,14 @@ def test_nan_truncation_and_other_files_are_one_line(tmp_path):
         "cut": text[: len(text) // 2],
         "list": "[1, 2]",
         "binary": "\udcff",
+        "deep": "[" * 100_000 + "]" * 100_000,
     }
     messages = {
         "nan": "NaN is not a JSON number",
         "cut": "not valid JSON at line .*the file ends early: truncated",
         "list": r"not a cst_ros policy file \(format 'list'",
         "binary": "not UTF-8 text",
+        "deep": "nested too deeply",
     }
     for name, body in cases.items():
         bad = tmp_path / f"{name}.json"

@@ -248,6 +248,8 @@ def load_policy(path: str | os.PathLike, allow_modules: Sequence[str] = ()) -> P
         raise ValueError(
             f"{where}: not valid JSON at line {exc.lineno} column {exc.colno}: {exc.msg}{cut}"
         ) from None
+    except RecursionError:
+        raise ValueError(f"{where}: not a policy file (nested too deeply)") from None
     except ValueError as exc:
         raise ValueError(f"{where}: {exc}") from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
@@ -413,7 +415,10 @@ def _array(name, value, ndim):
             raise ValueError(f"{name}: expected a {ndim}-D array of numbers, got {got}")
         if not {type(v) for v in obj.flat} <= {int, float}:
             raise ValueError(f"{name}: every entry must be a number (not a bool or a string)")
-        arr = obj.astype(np.float64)
+        try:
+            arr = obj.astype(np.float64)
+        except OverflowError:
+            raise ValueError(f"{name}: exceeds the magnitude bound |x| <= {MAX_ABS:g}") from None
     if arr.ndim != ndim:
         raise ValueError(f"{name}: expected {ndim} dimension(s), got shape {arr.shape}")
     if not np.isfinite(arr).all():
