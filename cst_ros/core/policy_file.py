@@ -248,6 +248,8 @@ def load_policy(path: str | os.PathLike, allow_modules: Sequence[str] = ()) -> P
         raise ValueError(
             f"{where}: not valid JSON at line {exc.lineno} column {exc.colno}: {exc.msg}{cut}"
         ) from None
+    except RecursionError:
+        raise ValueError(f"{where}: not a policy file (nested too deeply)") from None
     except ValueError as exc:
         raise ValueError(f"{where}: {exc}") from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
@@ -261,12 +263,9 @@ def load_policy(path: str | os.PathLike, allow_modules: Sequence[str] = ()) -> P
             f"{where}: version {shown(version)} is not supported: this cst_ros reads version "
             f"{VERSION}"
         )
-    missing = [k for k in _FIELDS if k not in data]
-    unknown = [k for k in data if k not in _FIELDS]
-    if missing or unknown:
-        parts = [f"missing fields {missing}"] if missing else []
-        parts += [f"unknown fields {unknown}"] if unknown else []
-        raise ValueError(f"{where}: {', '.join(parts)}")
+    keys = _keys_problem(data, _FIELDS, "fields")
+    if keys:
+        raise ValueError(f"{where}: {keys}")
     try:
         return PolicyFile(
             data["name"],
@@ -336,12 +335,9 @@ def _check_params(kind, params):
     if not isinstance(params, dict):
         raise ValueError(f"params must be a JSON object, got {shown(params)}")
     want = PI_TR_PARAMS if kind == "pi_tr" else ("features", "gamma")
-    missing = [k for k in want if k not in params]
-    unknown = [k for k in params if k not in want]
-    if missing or unknown:
-        parts = [f"missing {missing}"] if missing else []
-        parts += [f"unknown {unknown}"] if unknown else []
-        raise ValueError(f"params of a {kind} policy: {', '.join(parts)} (expected {list(want)})")
+    keys = _keys_problem(params, want)
+    if keys:
+        raise ValueError(f"params of a {kind} policy: {keys} (expected {list(want)})")
     if kind == "greedy":
         if not isinstance(params["features"], str) or not is_feature_set(params["features"]):
             raise ValueError(f"params.features: not a feature set: {shown(params['features'])}")
@@ -395,6 +391,16 @@ def _check_arrays(kind, arrays, pf):
     return out
 
 
+def _keys_problem(data, want, what=""):
+    """'missing [...], unknown [...]' of an object's keys against ``want``, or ''."""
+    missing = [k for k in want if k not in data]
+    unknown = [k for k in data if k not in want]
+    what = f" {what}" if what else ""
+    parts = [f"missing{what} {missing}"] if missing else []
+    parts += [f"unknown{what} {unknown}"] if unknown else []
+    return ", ".join(parts)
+
+
 def _array(name, value, ndim):
     """A JSON array (nested lists) or ndarray as float64 of ``ndim`` dimensions, finite,
     |x| <= MAX_ABS; a bool, a string or a ragged row is refused."""
@@ -409,7 +415,10 @@ def _array(name, value, ndim):
             raise ValueError(f"{name}: expected a {ndim}-D array of numbers, got {got}")
         if not {type(v) for v in obj.flat} <= {int, float}:
             raise ValueError(f"{name}: every entry must be a number (not a bool or a string)")
-        arr = obj.astype(np.float64)
+        try:
+            arr = obj.astype(np.float64)
+        except OverflowError:
+            raise ValueError(f"{name}: exceeds the magnitude bound |x| <= {MAX_ABS:g}") from None
     if arr.ndim != ndim:
         raise ValueError(f"{name}: expected {ndim} dimension(s), got shape {arr.shape}")
     if not np.isfinite(arr).all():
