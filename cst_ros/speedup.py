@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from .cli import command
 from .core.evaluation import METRIC_LABEL, NEAR_OPTIMAL_FRACTION
 from .core.experiment import ARMS, transfer_overhead_seconds
 from .core.time_to_event import RMST_ESTIMATOR, arm_time_to_event, rmst_speedups
@@ -30,6 +31,8 @@ from .plotting import pyplot
 from .table1 import (
     ARM_STYLES,
     check_grid_arguments,
+    end_early,
+    finish,
     format_references,
     format_speedups,
     grid_document,
@@ -269,14 +272,16 @@ def plot(
     save(figure(rows, time_to_event), path)
 
 
+@command("cst-ros speedup")
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     t0 = time.perf_counter()
     run = run_rows(args, "speedup", [args.points])
-    if run is None:
-        return 2
-    params, seeds, rows, wall, references = run
-    rows = [{k: r[k] for k in ROW_KEYS if k in r} for r in rows]
+    rows = [{k: r[k] for k in ROW_KEYS if k in r} for r in run.rows]
+    references, wall = run.references, run.wall
+    if run.grid.interrupted or not rows:
+        run.rows = rows  # as this command writes them
+        return end_early("speedup", SCHEMA_VERSION, args, run, points=args.points)
     result = speedup_entries(rows)
     tte = arm_time_to_event(rows)
     sensitivity = [s for f in BUDGET_FACTORS for s in rmst_speedups(rows, budget_factor=f)]
@@ -312,4 +317,4 @@ def main(argv: Sequence[str] | None = None) -> int:
         rows=rows,
     )
     write_outputs(args, doc, lambda path: plot(rows, path, tte))
-    return 0
+    return finish("speedup", args, run, doc)

@@ -7,11 +7,20 @@ import platform
 import sys
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
-from .core.config import EXPERIMENTS, ExperimentConfig, apply_overrides
+from .cli import EXIT_INTERRUPTED, CommandError, command, fail
+from .core.config import EXPERIMENTS, ExperimentConfig, apply_overrides, flatten
 from .core.evaluation import METRIC_LABEL
-from .core.experiment import ARMS, paired_differences, run_grid, speedups, summarize
+from .core.experiment import (
+    ARMS,
+    GridRun,
+    paired_differences,
+    run_grid_jobs,
+    speedups,
+    summarize,
+)
 from .core.reference import add_reference, reference_rewards
 from .core.time_to_event import arm_time_to_event, rmst_speedups
 from .plotting import pyplot
@@ -68,27 +77,46 @@ def grid_parser(
         "or fvi.sample_handling=replace (repeatable)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument(
+        "--resume",
+        metavar="PARTIAL.json",
+        help="take the seeds a partial JSON (a run stopped by Ctrl-C, or one where seeds "
+        "failed) finished, and run only the rest; the same command line otherwise",
+    )
     return p
 
 
 def grid_document(
-    command: str, schema: int, args: argparse.Namespace, run: tuple, **fields: Any
+    command: str, schema: int, args: argparse.Namespace, run: "Grid", **fields: Any
 ) -> dict:
     """The JSON document of ``table1`` or ``speedup`` for ``run`` (what :func:`run_rows`
     returns): what both record (the schema, the experiments and overrides, seeds,
-    timings, machine, references), then ``fields``."""
-    params, seeds, _rows, wall, references = run
+    timings, machine, references; ``partial`` and the failed seeds), then ``fields``."""
     return {
         "schema_version": schema,
         "command": command,
-        "experiments": {p.experiment: p.to_dict() for p in params},
+        "experiments": {p.experiment: p.to_dict() for p in run.params},
         "overrides": args.set,
-        "seeds": list(seeds),
-        "wall_seconds": wall,
-        "reference_seconds": sum(r["seconds"] for r in references.values()),
+        "seeds": list(run.seeds),
+        "wall_seconds": run.wall,
+        "reference_seconds": sum(r["seconds"] for r in (run.references or {}).values()),
         "machine": {"python": platform.python_version(), "cpus": os.cpu_count()},
-        "references": references,
+        "references": run.references,
+        **partial_fields(run.grid),
         **fields,
+    }
+
+
+def partial_fields(grid: GridRun) -> dict[str, Any]:
+    """``partial`` (some seed has no rows: it failed, or Ctrl-C came first), ``failed``
+    (experiment, seed, error line) and ``missing`` (the seeds without rows)."""
+    return {
+        "partial": bool(grid.missing),
+        "interrupted": grid.interrupted,
+        "failed": [
+            {"experiment": e, "seed": s, "error": x} for (e, s), x in grid.failures.items()
+        ],
+        "missing": [{"experiment": e, "seed": s} for e, s in grid.missing],
     }
 
 
@@ -98,47 +126,180 @@ def check_grid_arguments(p: argparse.ArgumentParser, args: argparse.Namespace) -
     args.experiments = list(EXPERIMENTS) if args.experiment == "all" else [args.experiment]
 
 
-def run_rows(args: argparse.Namespace, prog: str, sample_counts: Sequence[int]) -> tuple | None:
-    """Load the experiments (with ``--set``), run the grid and the reference controllers,
-    printing progress; the rows get the reference fields (``reference.add_reference``).
+@dataclass
+class Grid:
+    """What :func:`run_rows` ran: the experiments, the seeds, every finished row, the grid's
+    wall seconds, R_ref of each experiment (None when Ctrl-C came first) and the
+    ``GridRun`` (which seeds failed or were not run)."""
 
-    Returns (ExperimentConfig list, seeds, rows, grid wall seconds, references: the
-    ``reference.reference_rewards`` of each experiment by name), or None after printing
-    why the parameters could not be loaded (the command then exits 2).
-    """
+    params: list[ExperimentConfig]
+    seeds: range
+    rows: list[dict[str, Any]]
+    wall: float
+    references: dict[str, dict[str, Any]] | None
+    grid: GridRun
+
+
+def run_rows(args: argparse.Namespace, prog: str, sample_counts: Sequence[int]) -> Grid:
+    """Load the experiments (with ``--set``), run the grid (taking ``--resume``'s finished
+    seeds) and the reference controllers, printing progress; the rows get the reference
+    fields (``reference.add_reference``).  A seed that fails is one line on stderr and the
+    others go on; after a Ctrl-C the references are not computed (``references`` None).
+    Raises CommandError when the parameters or the partial file cannot be used."""
     try:
         params = [
             apply_overrides(ExperimentConfig.from_yaml(e), args.set) for e in args.experiments
         ]
     except (ValueError, OSError) as exc:
-        print(f"cst-ros {prog}: error: {exc}", file=sys.stderr)
-        return None
+        raise CommandError(str(exc)) from None
     seeds = range(args.first_seed, args.first_seed + args.seeds)
+    done = load_partial(args.resume, prog, params, seeds, sample_counts) if args.resume else {}
     t0 = time.perf_counter()
-
-    def progress(done, total, label):
-        if not args.quiet:
-            print(
-                f"[{done}/{total}] {label} done ({time.perf_counter() - t0:.1f} s)",
-                file=sys.stderr,
-                flush=True,
-            )
-
-    rows = run_grid(params, seeds, sample_counts, workers=args.workers or None, progress=progress)
-    wall = time.perf_counter() - t0
 
     def say(message):
         if not args.quiet:
             print(message, file=sys.stderr, flush=True)
 
-    references = {p.experiment: reference_rewards(p, seeds, progress=say) for p in params}
+    if done:
+        say(f"--resume {args.resume}: {len(done)} seed run(s) taken, the rest run")
+
+    def progress(count, total, label):
+        say(f"[{count}/{total}] {label} ({time.perf_counter() - t0:.1f} s)")
+
+    def failed(experiment, seed, line):
+        print(
+            f"cst-ros {prog}: {experiment} seed {seed} failed: {line}; the other seeds go on",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    grid = run_grid_jobs(
+        params,
+        seeds,
+        sample_counts,
+        workers=args.workers or None,
+        progress=progress,
+        failed=failed,
+        done=done,
+    )
+    wall = time.perf_counter() - t0
+    rows, references = grid.all_rows(), None
+    if grid.interrupted:
+        return Grid(params, seeds, rows, wall, None, grid)
+    try:
+        references = {}
+        for p in params:
+            finished = [s for s in seeds if (p.experiment, s) in grid.rows]
+            if finished:  # R_ref of the seeds that have rows
+                references[p.experiment] = reference_rewards(p, finished, progress=say)
+    except KeyboardInterrupt:  # the rows are whole; only R_ref is missing
+        grid.interrupted = True
+        return Grid(params, seeds, rows, wall, None, grid)
     for ref in references.values():
         say(
             f"{ref['experiment']}: R_ref ({ref['reference_kind']}) {ref['monitor_mean']:.3f} "
-            f"({ref['cached']} of {2 * len(seeds)} cached, {ref['seconds']:.1f} s)"
+            f"({ref['cached']} of {2 * len(ref['per_seed'])} cached, {ref['seconds']:.1f} s)"
         )
     add_reference(rows, references)
-    return params, seeds, rows, wall, references
+    return Grid(params, seeds, rows, wall, references, grid)
+
+
+def load_partial(
+    path: str,
+    prog: str,
+    params: Sequence[ExperimentConfig],
+    seeds: Sequence[int],
+    sample_counts: Sequence[int],
+) -> dict[tuple[str, int], list[dict[str, Any]]]:
+    """The finished seed runs of the JSON at ``path`` (a partial ``prog`` document, or a
+    whole one) that belong to this grid: {(experiment, seed): rows}.  Raises CommandError
+    if it is not such a file, or if an experiment of both has other parameters, or its
+    rows other sample counts."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            doc = json.load(f)
+        written = doc["command"], doc["experiments"], doc["rows"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise CommandError(f"--resume {path}: not a {prog} JSON ({exc})") from None
+    if written[0] != prog:
+        raise CommandError(f"--resume {path}: written by cst-ros {written[0]}, not {prog}")
+    mine = {p.experiment: p for p in params}
+    for name, theirs in written[1].items():
+        if name in mine:
+            now = flatten(json.loads(json.dumps(mine[name].to_dict())))
+            then = flatten(theirs)
+            differ = sorted(k for k in now.keys() | then.keys() if now.get(k) != then.get(k))
+            if differ:
+                shown = ", ".join(
+                    f"{k}: {then.get(k)!r} there, {now.get(k)!r} here" for k in differ[:3]
+                )
+                raise CommandError(
+                    f"--resume {path}: its {name} has other parameters ({shown}"
+                    f"{', ...' if len(differ) > 3 else ''}); resume with the same ones"
+                )
+    jobs = {}
+    for row in written[2]:
+        key = (row["experiment"], row["seed"])
+        if key[0] in mine and key[1] in seeds:
+            jobs.setdefault(key, []).append(row)
+    want = sorted((int(n), arm) for n in sample_counts for arm in ARMS)
+    for (name, seed), rows in jobs.items():
+        have = sorted((r["samples"], r["arm"]) for r in rows)
+        if have != want:
+            raise CommandError(
+                f"--resume {path}: {name} seed {seed} has rows for samples "
+                f"{sorted({n for n, _ in have})}, this run needs {sorted({n for n, _ in want})}"
+            )
+    return jobs
+
+
+def end_early(prog: str, schema: int, args: argparse.Namespace, run: Grid, **fields: Any) -> int:
+    """The end of a grid command with nothing to tabulate (Ctrl-C came first, or every seed
+    failed): the finished rows written as a partial document (``fields`` added), and
+    :func:`finish`'s exit code; raises CommandError when no seed run finished."""
+    doc = grid_document(prog, schema, args, run, **fields, rows=run.rows)
+    if run.grid.interrupted:
+        return finish(prog, args, run, doc)
+    if args.json:
+        write_partial(args, prog, doc)
+    raise CommandError("every seed run failed (each reason above)")
+
+
+def write_partial(args: argparse.Namespace, prog: str, doc: dict[str, Any]) -> str:
+    """Write ``doc`` (marked partial) to ``--json``, or to runs/<prog>_<time>.partial.json
+    without it; its path."""
+    path = args.json or os.path.join(
+        "runs", time.strftime(f"{prog}_%Y_%m_%d-%H_%M_%S.partial.json")
+    )
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, "w") as f:
+        json.dump(doc, f, indent=1)
+    return path
+
+
+def finish(prog: str, args: argparse.Namespace, run: Grid, doc: dict[str, Any]) -> int:
+    """The exit code of a grid command whose output is ``doc``: after a Ctrl-C, ``doc``
+    (the finished rows, marked partial) written and 130; with a failed seed, 1 after one
+    line naming them; else 0."""
+    grid, prog_name = run.grid, f"cst-ros {prog}"
+    if grid.interrupted:
+        path = write_partial(args, prog, doc)
+        print(
+            f"{prog_name}: interrupted: {len(grid.rows)} of {len(grid.jobs)} seed runs "
+            f"finished; wrote them to {path} (partial); add `--resume {path}` to the same "
+            "command to run only the rest",
+            file=sys.stderr,
+            flush=True,
+        )
+        return EXIT_INTERRUPTED
+    if grid.failures:
+        names = ", ".join(f"{e} seed {s}" for e, s in grid.failures)
+        return fail(
+            prog_name,
+            f"{len(grid.failures)} of {len(grid.jobs)} seed runs failed: {names} (each "
+            "reason above; the table and --json hold the others, marked partial)",
+        )
+    return 0
 
 
 def speedup_entries(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -405,19 +566,20 @@ def save(fig: Any, path: str | os.PathLike) -> None:
     fig.savefig(path, dpi=110)
 
 
+@command("cst-ros table1")
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     run = run_rows(args, "table1", args.samples)
-    if run is None:
-        return 2
-    params, seeds, rows, wall, references = run
+    if run.grid.interrupted or not run.rows:
+        return end_early("table1", SCHEMA_VERSION, args, run, samples=args.samples)
+    rows, references = run.rows, run.references
     summary, paired, speedup = summarize(rows), paired_differences(rows), speedup_entries(rows)
     add_time_to_event(summary, rows)
     # the guard's arm against both arms it chooses between
     paired += paired_differences(rows, arm="guarded", baselines=("no_transfer", "transfer"))
     names = [r["experiment"] for r in rows]
     print(format_table(summary, list(dict.fromkeys(names)), paired, speedup))
-    print(f"\ngrid wall time: {wall:.1f} s ({len(rows)} runs)")
+    print(f"\ngrid wall time: {run.wall:.1f} s ({len(rows)} runs)")
     print(format_references(references))
     doc = grid_document(
         "table1",
@@ -438,7 +600,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         rows=rows,
     )
     write_outputs(args, doc, lambda path: plot(summary, path))
-    return 0
+    return finish("table1", args, run, doc)
 
 
 def write_outputs(

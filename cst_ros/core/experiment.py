@@ -24,6 +24,7 @@ gives the same numbers in any process and in any order of runs.
 import os
 import time
 from collections.abc import Callable, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
@@ -538,8 +539,66 @@ def _import_lazy_modules():
 _BLAS_THREADS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
 
-def _run_job(job):
-    return run_seed(*job)
+def _run_job(job, catch=False):
+    """``run_seed(*job)`` as (rows, None); with ``catch`` a failure is (None, its line)."""
+    if not catch:
+        return run_seed(*job), None
+    try:
+        return run_seed(*job), None
+    except Exception as exc:  # noqa: BLE001 - one seed's failure is reported, not fatal
+        return None, job_failure(exc)
+
+
+# what run_seed was doing when it failed, by the function it had called
+_STAGES = {
+    "from_config": "setting up",
+    "learn_source_policy": "pi1* (source FVI)",
+    "evaluate_source": "pi1*'s evaluation",
+    "learn_chi": "chi (Algorithm 2)",
+    "learn_pi_tr": "pi_tr (Algorithm 3)",
+    "check_transfer": "the guard",
+    "run_arm": "Algorithm 4",
+}
+
+
+def job_failure(exc: BaseException) -> str:
+    """One line for an exception out of ``run_seed``: where it was (the sample count, the
+    stage, the arm) and what (its type and message), e.g. ``n=1000, pi_tr (Algorithm 3):
+    ValueError: beta2: no target state has a successor within ...``."""
+    text = " ".join(str(exc).split())
+    what = f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+    tb = exc.__traceback__
+    while tb is not None and tb.tb_frame.f_code is not run_seed.__code__:
+        tb = tb.tb_next
+    if tb is None or tb.tb_next is None:
+        return what
+    called, local = tb.tb_next.tb_frame.f_code.co_name, tb.tb_frame.f_locals
+    where = [f"n={local['n']}"] if "n" in local else []
+    where.append(_STAGES.get(called, called))
+    if called in ("run_arm", "check_transfer"):  # 'arm' is current only inside the arm loop
+        where.append(f"arm {local.get('arm')}")
+    return f"{', '.join(where)}: {what}"
+
+
+@dataclass
+class GridRun:
+    """What a grid ended with (``run_grid_jobs``): per (experiment, seed) job of ``jobs``
+    (in the grid's order) its rows if it finished, its one line if it failed; the jobs in
+    neither were not run (``interrupted``: Ctrl-C)."""
+
+    jobs: list[tuple[str, int]]
+    rows: dict[tuple[str, int], list[dict[str, Any]]]
+    failures: dict[tuple[str, int], str]
+    interrupted: bool = False
+
+    @property
+    def missing(self) -> list[tuple[str, int]]:
+        """The jobs without rows: failed or not run."""
+        return [job for job in self.jobs if job not in self.rows]
+
+    def all_rows(self) -> list[dict[str, Any]]:
+        """The finished jobs' rows, ordered by experiment, seed, samples, arm."""
+        return [row for job in self.jobs for row in self.rows.get(job, ())]
 
 
 def run_grid(
@@ -555,51 +614,168 @@ def run_grid(
         nested dicts.
     seeds : iterable of ints.
     progress : optional callable(done, total, label) called as jobs finish.
-    Returns the list of all rows, ordered by experiment, seed, samples, arm.
+    Returns the list of all rows, ordered by experiment, seed, samples, arm.  The first
+    seed that fails raises its exception (``run_grid_jobs`` goes on with the others); a
+    Ctrl-C stops the workers and raises KeyboardInterrupt.
     """
+    _, jobs = _grid_jobs(experiments, seeds, sample_counts)
+    results = {}
+
+    def finished(i, result, done):
+        results[i] = result[0]
+        if progress:
+            progress(done, len(jobs), f"{jobs[i][0].experiment} seed {jobs[i][1]}")
+
+    if _run_jobs(jobs, range(len(jobs)), workers, finished, catch=False):
+        raise KeyboardInterrupt
+    return [row for i in range(len(jobs)) for row in results[i]]
+
+
+def run_grid_jobs(
+    experiments: Sequence[ExperimentConfig | Mapping[str, Any] | str],
+    seeds: int | Sequence[int],
+    sample_counts: Sequence[int],
+    workers: int | None = None,
+    progress: Callable[[int, int, str], None] | None = None,
+    failed: Callable[[str, int, str], None] | None = None,
+    done: Mapping[tuple[str, int], list[dict[str, Any]]] | None = None,
+) -> GridRun:
+    """``run_grid`` that goes on when a seed fails and stops cleanly on Ctrl-C.
+
+    A job is one experiment and seed (all its sample counts and arms).  ``failed``:
+    optional callable(experiment, seed, line) called when a job fails (its exception as
+    one line, ``job_failure``); the others go on.  A KeyboardInterrupt stops the workers
+    (no process is left) and returns what finished, ``interrupted`` set.  ``done``:
+    {(experiment, seed): rows} of jobs finished before (a resumed grid); they are taken
+    as they are, not run.  The experiments' names must differ (they name the jobs).
+    """
+    params, jobs = _grid_jobs(experiments, seeds, sample_counts)
+    names = [p.experiment for p in params]
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise ValueError(f"experiments: more than one is named {twice}")
+    run = GridRun([(p.experiment, s) for p, s, _ in jobs], {}, {})
+    for key in run.jobs:
+        if done and key in done:
+            run.rows[key] = list(done[key])
+    todo = [i for i, key in enumerate(run.jobs) if key not in run.rows]
+
+    def finished(i, result, count):
+        rows, failure = result
+        key = run.jobs[i]
+        if failure is None:
+            run.rows[key] = rows
+        else:
+            run.failures[key] = failure
+            if failed:
+                failed(*key, failure)
+        if progress:
+            state = "done" if failure is None else "FAILED"
+            progress(count, len(todo), f"{key[0]} seed {key[1]} {state}")
+
+    run.interrupted = _run_jobs(jobs, todo, workers, finished, catch=True)
+    return run
+
+
+def _grid_jobs(experiments, seeds, sample_counts):
     sample_counts = [positive_int("samples", n) for n in sample_counts]
     params = [_as_config(e) for e in experiments]
     jobs = [(p, int(s), sample_counts) for p in params for s in seeds]
     if not jobs:
         raise ValueError("seeds: at least one seed and one experiment are needed")
-    workers = workers or min(len(jobs), os.cpu_count() or 1)
-    results = [None] * len(jobs)
+    return params, jobs
 
-    def finished(i, res, done):
-        results[i] = res
-        if progress:
-            progress(done, len(jobs), f"{jobs[i][0].experiment} seed {jobs[i][1]}")
 
+def _run_jobs(jobs, todo, workers, finished, catch):
+    """Run ``jobs[i]`` for i in ``todo``, calling finished(i, (rows, failure), count) as
+    each ends; True if a KeyboardInterrupt stopped it (then no worker is left running).
+    Without ``catch`` a job's exception is raised (after the workers are stopped)."""
+    todo = list(todo)
+    if not todo:
+        return False
+    workers = workers or min(len(todo), os.cpu_count() or 1)
+    count = 0
     if workers <= 1:
-        for i, job in enumerate(jobs):
-            finished(i, _run_job(job), i + 1)
-        return [row for res in results for row in res]
+        try:
+            for i in todo:
+                result = _run_job(jobs[i], catch)
+                count += 1
+                finished(i, result, count)
+        except KeyboardInterrupt:
+            return True
+        return False
     # imported here: a node process (every one imports this module) never runs a pool
     from concurrent.futures import ProcessPoolExecutor, as_completed
-    from multiprocessing import get_context
+    from multiprocessing import active_children, get_context
 
     # the costliest experiment's jobs first, so that the cheap ones fill the gaps at the end
-    order = sorted(range(len(jobs)), key=lambda i: -_job_cost(jobs[i][0]))
+    order = sorted(todo, key=lambda i: -_job_cost(jobs[i][0]))
+    before = set(active_children())
     # one BLAS thread per worker: with a process per core, OpenBLAS's own threads only
     # oversubscribe the cores (measured: the grid ran 2x slower).  The variables must be
-    # set before numpy loads, hence fresh (spawned) worker processes.
+    # set before numpy loads, hence fresh (spawned) worker processes.  SIGINT is ignored
+    # while they are spawned, so that they inherit it from the start (CPython then never
+    # installs its KeyboardInterrupt handler): a Ctrl-C to the process group is the
+    # parent's to handle, and a worker prints no traceback of its own.
     saved = {k: os.environ.get(k) for k in _BLAS_THREADS}
     os.environ.update({k: "1" for k in _BLAS_THREADS})
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"))
+    with _sigint_ignored():
+        pool = ProcessPoolExecutor(
+            max_workers=workers, mp_context=get_context("spawn"), initializer=_ignore_sigint
+        )
+        try:
+            futures = {pool.submit(_run_job, jobs[i], catch): i for i in order}
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
+    interrupted = False
     try:
-        futures = {pool.submit(_run_job, jobs[i]): i for i in order}
+        for fut in as_completed(futures):
+            i = futures[fut]
+            try:
+                result = fut.result()
+            except Exception as exc:
+                if not catch:
+                    raise
+                result = None, job_failure(exc)  # e.g. a worker killed: BrokenProcessPool
+            count += 1
+            finished(i, result, count)
+    except KeyboardInterrupt:
+        interrupted = True
     finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+        with _sigint_ignored():  # a second Ctrl-C must not cut the clean-up short
+            pool.shutdown(wait=False, cancel_futures=True)
+            # the running jobs cannot be cancelled: their workers are stopped instead
+            for proc in set(active_children()) - before:
+                proc.terminate()
+                proc.join()
+            pool.shutdown(wait=True)
+    return interrupted
+
+
+def _ignore_sigint():
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+@contextmanager
+def _sigint_ignored():
+    """SIGINT ignored inside (where the main thread can change it; else nothing)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
-        for done, fut in enumerate(as_completed(futures), 1):
-            finished(futures[fut], fut.result(), done)
+        yield
     finally:
-        pool.shutdown(cancel_futures=True)
-    return [row for res in results for row in res]
+        signal.signal(signal.SIGINT, old)
 
 
 def _as_config(e):
