@@ -9,21 +9,22 @@ Examples
     python -m cst_ros.bag_cli record -o runs/demo/demo.mcap --exclude '^/parameter_events$'
     python -m cst_ros.bag_cli recover runs/crashed/crashed.mcap runs/crashed/fixed.mcap
 
-Every failure about a file is reported as one ``error: ...`` line (exit code
-1), never as a traceback.
+Every failure (a file it cannot read, a bag that lacks what is needed) is one line
+``cst-ros bag <command>: error: ...`` on stderr and exit code 1, never a traceback; a wrong
+command line is exit code 2 (docs/cli.md).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from collections.abc import Callable, Sequence
 from datetime import datetime, timezone
 from typing import Any
 
 from cst_ros.bag.reader import SERVICE_EVENT_SUFFIX, BagError, bag_info, recover
+from cst_ros.cli import CommandError, run_command
 
 __all__ = ["SUBCOMMANDS", "format_check", "format_info", "main"]
 
@@ -222,7 +223,7 @@ def _record(args: argparse.Namespace, ros_args: list[str]) -> int:
         "flush_interval": args.flush_interval,
         "services": False if args.no_services else None,
     }
-    return record_main(["bag_recorder", *ros_args], params)
+    return record_main(["bag_recorder", *ros_args], params, prog="cst-ros bag record")
 
 
 def _recover_arguments(parser: argparse.ArgumentParser) -> None:
@@ -318,17 +319,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         cut = argv.index("--ros-args")
         argv, ros_args = argv[:cut], argv[cut:]
     args = _parser().parse_args(argv)
-    try:
-        return SUBCOMMANDS[args.command][2](args, ros_args)
-    except BagError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        return 130
-    except BrokenPipeError:
-        # `bag info x | head`: the reader left; not an error of ours.
-        sys.stdout = open(os.devnull, "w")
-        return 0
+
+    def body() -> int:
+        try:
+            return SUBCOMMANDS[args.command][2](args, ros_args)
+        except BagError as err:  # what is wrong with the file, in words
+            raise CommandError(str(err)) from None
+
+    return run_command(f"cst-ros bag {args.command}", body)
 
 
 if __name__ == "__main__":

@@ -6,9 +6,10 @@ with the models recorded in the bag (chi's training set, every Psi, pi_tr's pair
 evaluates the recorded policies on fresh roll-outs and prints the TL vs no-TL table.
 It also checks that the recording is complete (``cst-ros bag check``: the recorder's
 loss count, sent == recorded per topic). Exit code 0 if everything matches within
-``--tolerance`` and the recording is proven complete, 1 on a mismatch or an incomplete
-recording (unless ``--allow-loss``), 2 if the bag lacks what is needed (an input, or a
-recorded output to compare with).
+``--tolerance`` and the recording is proven complete; 1 on a mismatch, a recorded output
+missing or an incomplete recording (unless ``--allow-loss``), and after one line
+``cst-ros bag evaluate: error: ...`` when the bag lacks an input (docs/cli.md); 2 for a
+wrong command line.
 """
 
 import argparse
@@ -22,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from cst_ros.cli import CommandError, command, one_line, positive_count
 from cst_ros.core.config import ExperimentConfig
 from cst_ros.core.evaluation import METRIC_LABEL, evaluate_policy
 from cst_ros.core.experiment import (
@@ -454,7 +456,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--fresh-starts",
-        type=int,
+        type=positive_count,
         default=1000,
         help="start states of the fresh evaluation roll-outs (default 1000)",
     )
@@ -486,10 +488,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace, _ros_args: Sequence[str] = ()) -> int:
-    """Evaluate and print; BagError (unreadable file) is left to the bag CLI's handler."""
-    if args.fresh_starts < 1:
-        print("error: --fresh-starts must be >= 1", file=sys.stderr)
-        return 2
+    """Evaluate and print; the exit code (docs/bags.md).  A bag that lacks what is needed
+    raises CommandError (one line, exit code 1); BagError (unreadable file) is left to the
+    bag CLI's handler."""
     from cst_ros.bag.reader import BagError
 
     try:
@@ -501,12 +502,10 @@ def run(args: argparse.Namespace, _ros_args: Sequence[str] = ()) -> int:
             args.model,
             allow=getattr(args, "allow_kind", ()),
         )
-    except BagError as exc:  # unreadable, truncated, not a ROS 2 bag: 2 as for missing data
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    except BagError:
+        raise
     except (MissingData, ValueError, KeyError) as exc:
-        print(f"error: {args.bag}: cannot evaluate: {exc}", file=sys.stderr)
-        return 2
+        raise CommandError(f"{args.bag}: cannot evaluate: {one_line(exc)}") from None
     from cst_ros.bag.counts import check, summary_line
 
     completeness = check(args.bag)
@@ -526,11 +525,12 @@ def run(args: argparse.Namespace, _ros_args: Sequence[str] = ()) -> int:
             json.dump({**report, "mismatches": mismatches}, f, indent=1)
     if args.plot:
         plot(report, args.plot)
-    if any(d is None for d in report["checks"].values()):
-        return 2  # a recorded output is missing: nothing to compare, not a mismatch
-    return 1 if mismatches or (loss and not args.allow_loss) else 0
+    # a recorded output missing is a failed check too (its line reads 'missing')
+    missing = any(d is None for d in report["checks"].values())
+    return 1 if mismatches or missing or (loss and not args.allow_loss) else 0
 
 
+@command("cst-ros bag evaluate")
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="cst-ros bag evaluate",

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 from collections.abc import Sequence
 from typing import Any
 
@@ -22,6 +21,7 @@ import numpy as np
 
 from cst_ros import bag_evaluate
 from cst_ros.bag_drive import leg_trajectory, read_drives
+from cst_ros.cli import CommandError, one_line
 from cst_ros.launch.graph import DIAGNOSTICS, RESULTS
 from cst_ros.plotting import pyplot
 from cst_ros.ros import messages as wire
@@ -165,8 +165,7 @@ def run(args: argparse.Namespace, _ros_args: Sequence[str] = ()) -> int:
     try:
         files = plot_bag(args.bag, out, args.allow_kind)
     except (bag_evaluate.MissingData, ValueError, KeyError) as exc:
-        print(f"error: {args.bag}: cannot plot: {exc}", file=sys.stderr)
-        return 2
+        raise CommandError(f"{args.bag}: cannot plot: {one_line(exc)}") from None
     for name, file in files.items():
         print(f"{name}: {file}" if file else f"{name}: no data in the bag, skipped")
     return 0

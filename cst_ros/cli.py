@@ -9,6 +9,7 @@ traceback; ``--help`` prints and exits 0, starting nothing.  :func:`command` (a 
 
 from __future__ import annotations
 
+import argparse
 import functools
 import importlib
 import os
@@ -74,6 +75,17 @@ def usage_error(prog: str, usage: str, reason: str) -> int:
     then ``<prog>: error: <reason>``, on stderr; returns ``EXIT_USAGE``."""
     print(f"{usage}\n{prog}: error: {one_line(reason)}", file=sys.stderr, flush=True)
     return EXIT_USAGE
+
+
+def positive_count(text: str) -> int:
+    """argparse ``type``: an integer >= 1 (else a usage error, exit code 2)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
 
 
 def run_command(prog: str, body: Callable[[], int | None]) -> int:

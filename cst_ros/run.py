@@ -6,6 +6,7 @@ import importlib
 import os
 import sys
 
+from cst_ros.cli import EXIT_OK, usage_error
 from cst_ros.ros.network import NETWORKS, default_network, network_env
 
 # The one table of the package's executables: setup.py reads it (console scripts, so
@@ -22,42 +23,43 @@ NODES = {
 
 
 USAGE = (
-    "usage: cst-ros run [--network loopback|subnet] <node> [--ros-args -r __ns:=/target "
-    "--params-file FILE -p key:=value ...]\n\n"
-    "--network  loopback (default, or $CST_ROS_NETWORK): every DDS socket on 127.0.0.1;\n"
-    "           subnet: every interface (nodes on several hosts)\n\nnodes: "
+    "usage: cst-ros run [--network loopback|subnet] <node> [--help] [--ros-args -r "
+    "__ns:=/target --params-file FILE -p key:=value ...]"
 )
+HELP = (
+    f"{USAGE}\n\n"
+    "--network  loopback (default, or $CST_ROS_NETWORK): every DDS socket on 127.0.0.1;\n"
+    "           subnet: every interface (nodes on several hosts)\n"
+    "--help     after <node>: the node's usage and parameters (it does not start)\n\n"
+    f"nodes: {', '.join(NODES)}"
+)
+PROG = "cst-ros run"
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    if not argv or argv[0] in ("-h", "--help"):
-        print(USAGE + ", ".join(NODES))
-        return 0 if argv else 2
+    if argv[:1] in (["-h"], ["--help"]):
+        print(HELP)
+        return EXIT_OK
     try:
         network = default_network()
-        if argv[0] == "--network":
+        if argv[:1] == ["--network"]:
             network, argv = argv[1], argv[2:]
-        elif argv[0].startswith("--network="):
+        elif argv and argv[0].startswith("--network="):
             network, argv = argv[0].partition("=")[2], argv[1:]
         env = network_env(network)
     except IndexError:
-        print(f"cst-ros run: --network: expected one of {', '.join(NETWORKS)}", file=sys.stderr)
-        return 2
+        return usage_error(PROG, USAGE, f"--network: expected one of {', '.join(NETWORKS)}")
     except ValueError as exc:
-        print(f"cst-ros run: {exc}", file=sys.stderr)
-        return 2
+        return usage_error(PROG, USAGE, str(exc))
     if not argv:
-        print(USAGE + ", ".join(NODES), file=sys.stderr)
-        return 2
+        return usage_error(PROG, USAGE, f"which node? one of {', '.join(NODES)}")
     name, rest = argv[0], argv[1:]
     if name not in NODES:
-        print(
-            f"cst-ros run: unknown node {name!r}; expected one of {', '.join(NODES)}",
-            file=sys.stderr,
+        return usage_error(
+            PROG, USAGE, f"unknown node {name!r}; expected one of {', '.join(NODES)}"
         )
-        return 2
-    # read by the middleware when the node starts, below
+    # read by the middleware when the node starts, below (a node's --help starts nothing)
     for key in set(os.environ) - set(env):
         del os.environ[key]
     os.environ.update(env)

@@ -496,7 +496,7 @@ def test_truncated_file_reports_what_is_recoverable_and_recovers(tmp_path):
         assert f"{found.chunks} complete chunk(s) with {found.messages} message(s)" in str(
             caught.value
         )
-        assert "bag recover" in str(caught.value)
+        assert "`cst-ros bag recover " in str(caught.value)  # the command as typed
         assert found.messages <= 602
         out = tmp_path / f"fixed{cut}.mcap"
         report = reader.recover(path, out)
@@ -613,7 +613,7 @@ def test_cli_prints_errors_without_traceback(tmp_path, capsys):
     empty.write_bytes(b"")
     assert cli.main(["info", str(empty)]) == 1
     captured = capsys.readouterr()
-    assert captured.err.startswith("error: ") and "Traceback" not in captured.err
+    assert captured.err.startswith("cst-ros bag info: error: ") and "Traceback" not in captured.err
     sample = _write_sample_bag(tmp_path / "sample.mcap")
     assert cli.main(["info", str(sample), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["message_count"] == 602

@@ -1,4 +1,5 @@
-"""Exit codes of `cst-ros bag evaluate`: 0 match, 1 mismatch, 2 the bag lacks something."""
+"""Exit codes of `cst-ros bag evaluate`: 0 match; 1 a mismatch or a recorded output missing
+(docs/cli.md: a wrong command line alone is 2)."""
 
 import argparse
 
@@ -50,9 +51,10 @@ def _run(monkeypatch, checks, mismatches):
         (
             {"chi training set": None, "pi1* Psi": 0.0},
             ["chi training set: /chi not in the bag"],
-            2,
+            1,
         ),
-        ({"chi training set": None, "pi1* Psi": 1.0}, ["missing", "differ"], 2),
+        ({"chi training set": None, "pi1* Psi": 1.0}, ["missing", "differ"], 1),
+        ({"chi training set": None, "pi1* Psi": 0.0}, [], 1),  # missing, listed or not
     ],
 )
 def test_exit_codes(monkeypatch, capsys, checks, mismatches, code):

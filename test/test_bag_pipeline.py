@@ -281,7 +281,8 @@ def test_a_bag_without_the_run_parameters_needs_them(tmp_path):
     proc = subprocess.run(
         CLI + ["bag", "evaluate", str(path)], capture_output=True, text=True, timeout=60
     )
-    assert proc.returncode == 2 and "/cst_ros/experiment" in proc.stderr
+    assert proc.returncode == 1 and "/cst_ros/experiment" in proc.stderr
+    assert proc.stderr.startswith("cst-ros bag evaluate: error: ")
 
 
 class _Latest:

@@ -78,7 +78,7 @@ def test_without_the_install_the_entry_point_kind_is_unknown(tmp_path):
         text=True,
         timeout=120,
     )
-    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert proc.returncode == 1, proc.stdout + proc.stderr
     assert "unknown system kind 'dc_motor_pendulum'" in proc.stderr
     assert "Traceback" not in proc.stderr
 

@@ -19,7 +19,7 @@ def test_routine_lines_are_info_logs_and_normal_starts_and_ends():
         "exited with code 1",
         "exited with code -9",
         "Traceback (most recent call last):",
-        "bag_recorder: writing x failed: [Errno 28] No space left on device",
+        "bag_recorder: error: writing x failed: [Errno 28] No space left on device",
     ):
         assert not routine(shown), shown
 

@@ -300,7 +300,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return run(args, ros_args)
     except BagError as err:
-        print(f"bag_player: {err}", file=sys.stderr)
+        print(f"bag_player: error: {err}", file=sys.stderr)
         return 1
 
 

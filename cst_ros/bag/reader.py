@@ -232,13 +232,15 @@ def scan(
 def _truncated(path: Path) -> TruncatedBagError | BagError:
     result = scan(path)
     if result.complete:  # a footer exists, but bytes follow the closing magic
-        return BagError(f"{path} has data after its MCAP footer; rewrite it with `bag recover`")
+        return BagError(
+            f"{path} has data after its MCAP footer; rewrite it with `cst-ros bag recover`"
+        )
     return TruncatedBagError(
         f"{path} is truncated: {result.stop_reason} (the recorder was probably killed before "
         f"it could finish the file). {result.chunks} complete chunk(s) with {result.messages} "
         f"message(s) on {len(result.channel_counts)} topic(s) can be recovered; the last "
         f"{result.size - result.valid_until} byte(s) are lost. Repair it with "
-        f"`bag recover {path} <new.mcap>`.",
+        f"`cst-ros bag recover {path} <new.mcap>`.",
         result,
     )
 
@@ -262,7 +264,7 @@ def _open_complete(path: Path) -> tuple[int, SeekingReader, Any, Any]:
     except _DECODE_ERRORS as err:
         handle.close()
         raise BagError(
-            f"{path} has an unreadable MCAP summary ({err}); try `bag recover`"
+            f"{path} has an unreadable MCAP summary ({err}); try `cst-ros bag recover`"
         ) from None
 
 
@@ -393,7 +395,9 @@ def iter_raw(
             for schema, channel, m in reader.iter_messages(topics=selected, log_time_order=True):
                 yield _raw(schema, channel, m)
         except _DECODE_ERRORS as err:
-            raise BagError(f"{path}: a chunk is unreadable ({err}); try `bag recover`") from None
+            raise BagError(
+                f"{path}: a chunk is unreadable ({err}); try `cst-ros bag recover`"
+            ) from None
 
 
 def recover(src: PathLike, dst: PathLike, overwrite: bool = False) -> dict[str, Any]:

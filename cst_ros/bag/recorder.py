@@ -52,6 +52,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from cst_ros.ros.node import CstNode
 from cst_ros.ros.runner import limit_teardown, ros_session, spin_until_stopped
+from cst_ros.ros.usage import help_requested, node_help
 
 from .counts import RECORDER_METADATA
 from .reader import SERVICE_EVENT_SUFFIX
@@ -469,7 +470,11 @@ class BagRecorder(CstNode):
         )
 
 
-def main(argv: Sequence[str] | None = None, params: dict[str, Any] | None = None) -> int:
+def main(
+    argv: Sequence[str] | None = None,
+    params: dict[str, Any] | None = None,
+    prog: str = "bag_recorder",
+) -> int:
     """Run ``bag_recorder`` until SIGINT/SIGTERM; return the exit code.
 
     Parameters
@@ -478,8 +483,13 @@ def main(argv: Sequence[str] | None = None, params: dict[str, Any] | None = None
         Command line incl. ROS arguments (default ``sys.argv``).
     params : mapping, optional
         Parameter values for :class:`BagRecorder` (``output``, ``include``, ...).
+    prog : str
+        The name an error line starts with (``<prog>: error: ...``, docs/cli.md).
     """
     args = list(sys.argv if argv is None else argv)
+    if help_requested(args):  # the usage, and no recording started
+        print(node_help("bag_recorder", __doc__, experiment=False))
+        return 0
     # the one shutdown path (cst_ros.ros.runner): a signal ends the spin loop and the file
     # is finished below; rclpy's default handler would shut the context down under our feet
     with ros_session(args) as stop:
@@ -488,7 +498,7 @@ def main(argv: Sequence[str] | None = None, params: dict[str, Any] | None = None
             try:
                 node = BagRecorder(params)
             except BagError as err:
-                print(f"bag_recorder: {err}", file=sys.stderr)
+                print(f"{prog}: error: {err}", file=sys.stderr)
                 return 1
             executor = SingleThreadedExecutor()
             executor.add_node(node)
@@ -505,7 +515,7 @@ def main(argv: Sequence[str] | None = None, params: dict[str, Any] | None = None
                 node.destroy_node()
                 if node.write_failed.is_set():
                     print(
-                        f"bag_recorder: writing {node.path} failed: {node._write_error}",
+                        f"{prog}: error: writing {node.path} failed: {node._write_error}",
                         file=sys.stderr,
                         flush=True,
                     )

@@ -11,7 +11,7 @@ Ctrl-C).
 
 On several hosts (--network subnet, one --domain-id): `--nodes LIST` runs a part of the
 graph and leads the run (recorder, results); `--join --nodes LIST` on each other host
-runs its part in the lead's run. See README, "Several hosts".
+runs its part in the lead's run. See docs/networking.md, "Several hosts".
 """
 
 from __future__ import annotations
@@ -106,7 +106,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         "several hosts",
         "one `cst-ros launch` per host, all with the same experiment, --domain-id and "
         "--network subnet: the lead (without --join) runs its --nodes, the recorder and the "
-        "monitor; each other host runs `--join --nodes ...`. See README, 'Several hosts'.",
+        "monitor; each other host runs `--join --nodes ...`. See docs/networking.md, "
+        "'Several hosts'.",
     )
     hosts.add_argument(
         "--nodes",

@@ -10,6 +10,7 @@ import threading
 import time
 import uuid
 
+from cst_ros.cli import command, fail
 from cst_ros.launch import report
 from cst_ros.launch.args import parse_args
 from cst_ros.launch.console import RunLog
@@ -27,7 +28,10 @@ from cst_ros.ros.early_signals import stop_on_signals
 from cst_ros.ros.network import PROFILE_ENV, network_env
 from cst_ros.ros.supervisor import Supervisor
 
+PROG = "cst-ros launch"
 
+
+@command(PROG)
 def main(argv: list[str] | None = None) -> int:
     """`cst-ros launch ARGV`; the exit code (0, 1 on an error, 130 when interrupted)."""
     # the launch sets the run's ROS_* and DDS profile variables for its own monitor node;
@@ -48,21 +52,18 @@ def _main(argv: list[str] | None) -> int:
     try:
         config = check_inputs(args)
     except LaunchError as exc:
-        print(f"cst-ros launch: error: {exc}", file=sys.stderr)
-        return 1
+        return fail(PROG, exc)
     env_domain = os.environ.get("ROS_DOMAIN_ID")
     if args.distributed and args.domain_id is None and not env_domain:
-        print(
-            "cst-ros launch: error: a run on several hosts needs one domain: give the same "
-            "--domain-id (or ROS_DOMAIN_ID) on every host",
-            file=sys.stderr,
+        return fail(
+            PROG,
+            "a run on several hosts needs one domain: give the same --domain-id (or "
+            "ROS_DOMAIN_ID) on every host",
         )
-        return 1
     # a joiner shares the lead's domain by design
     problem = None if args.join else check_domain(args, int(env_domain) if env_domain else None)
     if problem:
-        print(f"cst-ros launch: error: {problem}", file=sys.stderr)
-        return 1
+        return fail(PROG, problem)
     record = not args.no_record
     name = args.name or time.strftime(
         f"{os.path.splitext(os.path.basename(args.experiment))[0]}_%Y_%m_%d-%H_%M_%S"
@@ -112,8 +113,7 @@ def _run(args, config, log, record, name) -> int:
     holder = []
     code, reason = 1, "did not start"
     if record and os.path.exists(bag):
-        print(f"cst-ros launch: error: {bag} exists; choose another --name", file=sys.stderr)
-        return 1
+        return fail(PROG, f"{bag} exists; choose another --name")
     started = threading.Event()
 
     def on_signal(_signum):
@@ -130,8 +130,7 @@ def _run(args, config, log, record, name) -> int:
                 raise
             except Exception as exc:  # noqa: BLE001 - a node died, a start failed: one line
                 reason = one_line(exc)
-                print(f"cst-ros launch: error: {reason}", file=sys.stderr)
-                return 1
+                return fail(PROG, reason)
             started.set()
             code, reason = wait_for_results(sup, monitor, stop, args.timeout, remote_nodes(args))
             if code == 0 and args.drive:
@@ -139,7 +138,7 @@ def _run(args, config, log, record, name) -> int:
             if code == 130:
                 print("cst-ros launch: interrupted, stopping the nodes", file=sys.stderr)
             elif code:
-                print(f"cst-ros launch: error: {reason}", file=sys.stderr)
+                fail(PROG, reason)
         except KeyboardInterrupt:
             print(
                 "cst-ros launch: interrupted while starting, stopping the nodes", file=sys.stderr
@@ -170,12 +169,7 @@ def _run(args, config, log, record, name) -> int:
         )
     if record and os.path.exists(bag):
         if not report.check_bag(bag, run_id, args.allow_loss) and code == 0:
-            print(
-                "cst-ros launch: error: the bag is not proven complete (--allow-loss to "
-                "accept that)",
-                file=sys.stderr,
-            )
-            code = 1
+            code = fail(PROG, "the bag is not proven complete (--allow-loss to accept that)")
         elif complete:
             print(f"bag: {bag}  (cst-ros bag info / evaluate {os.path.relpath(bag)})")
             if args.plot:

@@ -65,6 +65,8 @@ _RECENT = 50  # states (with their commands) kept to find a drive's start among 
 
 
 class ControllerNode(CstNode):
+    OPTIONS = (ControllerOptions,)  # its own parameters, for --help (cst_ros.ros.usage)
+
     def __init__(self):
         super().__init__("controller")
         self.options = o = declare_section(self, ControllerOptions)

@@ -60,6 +60,8 @@ from cst_ros.ros.runner import run_node
 
 
 class FviNode(CstNode):
+    OPTIONS = (FviOptions,)  # its own parameters, for --help (cst_ros.ros.usage)
+
     def __init__(self):
         super().__init__("fvi")
         self.options = declare_section(self, FviOptions)

@@ -51,6 +51,8 @@ def space_of(desc: dict) -> StateSpace:
 
 
 class MapperNode(CstNode):
+    OPTIONS = (MapperOptions,)  # its own parameters, for --help (cst_ros.ros.usage)
+
     def __init__(self):
         super().__init__("mapper")
         self.config, self.run_id = declare_experiment(self, ("mapping",))

@@ -57,6 +57,8 @@ _MAX_BATCHES = 1000  # transient-local history: every batch of a run reaches lat
 
 
 class SimulatorNode(CstNode):
+    OPTIONS = (SimulatorOptions,)  # its own parameters, for --help (cst_ros.ros.usage)
+
     def __init__(self):
         super().__init__("simulator")
         self.options = declare_section(self, SimulatorOptions)

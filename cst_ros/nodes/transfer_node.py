@@ -79,6 +79,8 @@ def consistency_problem(inputs: dict) -> str | None:
 
 
 class TransferNode(CstNode):
+    OPTIONS = (TransferOptions,)  # its own parameters, for --help (cst_ros.ros.usage)
+
     def __init__(self):
         super().__init__("transfer")
         # source.gamma: pi1*'s own discount, for its greedy actions

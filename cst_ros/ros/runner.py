@@ -43,6 +43,7 @@ from cst_ros.ros.shutdown import (
     SPIN_PERIOD_S,
     WATCHDOG_S,
 )
+from cst_ros.ros.usage import help_requested, node_help, node_options
 
 #: Set by :class:`cst_ros.ros.supervisor.Supervisor` in each process's environment.
 SUPERVISOR_PID_ENV = "CST_ROS_SUPERVISOR_PID"
@@ -125,6 +126,10 @@ def run_node(
     """
     argv = list(sys.argv if argv is None else argv)
     name = argv[0].rsplit("/", 1)[-1].removesuffix(".py") if argv else "node"
+    if help_requested(argv):  # the usage, and nothing started
+        module = sys.modules.get(getattr(node_factory, "__module__", ""))
+        print(node_help(name, module.__doc__ if module else None, node_options(node_factory)))
+        return 0
     _exit_with_supervisor()
     # The first signal only ends the spin loop; the shutdown below is ordered. The handlers
     # stay until the process leaves: a second signal (`ros2 launch` SIGINTs its nodes itself
