@@ -4,7 +4,9 @@
 * `cst-ros bag evaluate` rebuilds chi, pi1*, pi_tr and both Psi exactly, and says so;
   changed parameters are a mismatch (exit 1); bad files a clear error, no traceback;
 * the recorded transitions replayed into fresh nodes (simulators not publishing any)
-  reproduce the recorded chi and every Psi within 1e-9.
+  reproduce the recorded chi and every Psi within 1e-9;
+* every Python snippet of the docs that reads a bag (the stock mcap_ros2 and rosbags
+  readers of msg_docs/bags.md among them) runs as written on the recorded bag.
 """
 
 import json
@@ -12,7 +14,10 @@ import os
 import re
 import subprocess
 import sys
+import textwrap
 import threading
+from collections import Counter
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -115,6 +120,54 @@ def test_every_message_of_every_topic_decodes_with_mcap_ros2(run_dir):
     n = small_params()["samples"]
     rows = sum(m.layout.dim[0].size for _, m in decoded["/target/transitions"])
     assert rows == n
+
+
+ROOT = Path(__file__).resolve().parents[1]
+DEMO_BAG = "runs/demo/demo.mcap"  # the bag the docs' snippets read
+
+
+def _bag_snippets():
+    """(page:index, code) of every ```python block of the docs that reads DEMO_BAG."""
+    pages = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+    pages += sorted((ROOT / "msg_docs").glob("*.md"))
+    out = []
+    for page in pages:
+        blocks = re.findall(r"^( *)```python\n(.*?)^\1```", page.read_text(), re.M | re.S)
+        for i, (_, code) in enumerate(blocks):
+            if DEMO_BAG in code:
+                out.append((f"{page.relative_to(ROOT)}:{i}", textwrap.dedent(code)))
+    return out
+
+
+SNIPPETS = _bag_snippets()
+
+
+def test_the_docs_show_both_stock_readers():
+    code = "".join(c for _, c in SNIPPETS)
+    assert "rosbags.highlevel" in code and "mcap_ros2" in code, [n for n, _ in SNIPPETS]
+
+
+@pytest.mark.parametrize("code", [c for _, c in SNIPPETS], ids=[n for n, _ in SNIPPETS])
+def test_every_bag_snippet_of_the_docs_runs_on_a_recorded_bag(run_dir, tmp_path, code):
+    from cst_ros.bag.reader import bag_info
+
+    bag = bag_of(run_dir)
+    proc = subprocess.run(
+        [sys.executable, "-c", code.replace(DEMO_BAG, bag)],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    lines = proc.stdout.splitlines()
+    assert lines
+    if all(ln.startswith("/") for ln in lines):  # a reader: one line per decoded message
+        counts = Counter(ln.split()[0] for ln in lines)
+        assert counts == {t["name"]: t["count"] for t in bag_info(bag)["topics"] if t["count"]}
+        assert counts["/source/fvi/run/_service_event"] == 2  # the service events too
+    else:  # the run's samples, from each /cst_ros/experiment message (latched, then gated)
+        assert set(lines) == {str(small_params()["samples"])}
 
 
 def test_bag_evaluate_reproduces_every_recorded_model(run_dir, tmp_path):
