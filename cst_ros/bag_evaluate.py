@@ -68,6 +68,11 @@ class MissingData(Exception):
     """The bag lacks a topic the evaluation needs."""
 
 
+def why(exc: BaseException) -> str:
+    """Why a bag cannot be used, in one line (a MissingData says it in its own words)."""
+    return " ".join(str(exc).split()) if isinstance(exc, MissingData) else one_line(exc)
+
+
 def read_run(path: str | os.PathLike) -> tuple[dict[str, Any], dict[str, TransitionBuffer]]:
     """The messages of a run that the evaluation uses, decoded, and per role every
     recorded transition batch (in a TransitionBuffer)."""
@@ -505,7 +510,7 @@ def run(args: argparse.Namespace, _ros_args: Sequence[str] = ()) -> int:
     except BagError:
         raise
     except (MissingData, ValueError, KeyError) as exc:
-        raise CommandError(f"{args.bag}: cannot evaluate: {one_line(exc)}") from None
+        raise CommandError(f"{args.bag}: cannot evaluate: {why(exc)}") from None
     from cst_ros.bag.counts import check, summary_line
 
     completeness = check(args.bag)

@@ -21,7 +21,7 @@ import numpy as np
 
 from cst_ros import bag_evaluate
 from cst_ros.bag_drive import leg_trajectory, read_drives
-from cst_ros.cli import CommandError, one_line
+from cst_ros.cli import CommandError
 from cst_ros.launch.graph import DIAGNOSTICS, RESULTS
 from cst_ros.plotting import pyplot
 from cst_ros.ros import messages as wire
@@ -165,7 +165,7 @@ def run(args: argparse.Namespace, _ros_args: Sequence[str] = ()) -> int:
     try:
         files = plot_bag(args.bag, out, args.allow_kind)
     except (bag_evaluate.MissingData, ValueError, KeyError) as exc:
-        raise CommandError(f"{args.bag}: cannot plot: {one_line(exc)}") from None
+        raise CommandError(f"{args.bag}: cannot plot: {bag_evaluate.why(exc)}") from None
     for name, file in files.items():
         print(f"{name}: {file}" if file else f"{name}: no data in the bag, skipped")
     return 0

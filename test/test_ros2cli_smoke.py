@@ -70,6 +70,13 @@ def test_ros2_run_topic_echo_and_param_set(tmp_path):
     )
     env["PYTHONPATH"] = str(site)
     assert ros2(env, "pkg", "prefix", "cst_ros").stdout.strip() == str(prefix)
+    # a node's --help through the real `ros2 run`: its parameters, and no node started
+    helped = ros2(env, "run", "cst_ros", "controller_node", "--help")
+    assert helped.returncode == 0, helped.stderr
+    assert (
+        helped.stdout.startswith("usage: controller_node") and "  drive_seconds (" in helped.stdout
+    )
+    assert "[INFO]" not in helped.stdout + helped.stderr
     config = prefix / "share" / "cst_ros" / "config" / "mass_spring.yaml"
     # `ros2 run` does not forward signals: the supervisor stops the node through its process
     # group (SIGINT, after 10 s SIGTERM, then SIGKILL)
