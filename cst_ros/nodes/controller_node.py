@@ -94,6 +94,8 @@ def load_policy_file(path: str, system: System) -> Candidate:
 
 
 class ControllerNode(CstNode):
+    OPTIONS = (ControllerOptions,)  # its own parameters, for --help (cst_ros.ros.usage)
+
     def __init__(self):
         super().__init__("controller")
         self.options = o = declare_section(self, ControllerOptions)
