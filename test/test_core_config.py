@@ -23,6 +23,8 @@ from cst_ros.core.config import (
 from cst_ros.core.experiment import Setup
 from cst_ros.core.fitted_value_iteration import FittedValueIteration, FittedValueIterationTransfer
 from cst_ros.core.inter_state_mapping import InterStateMapping
+from cst_ros.core.state_space import StateSpace
+from cst_ros.core.tasks import system_class
 from cst_ros.core.transferred_policy import TransferredPolicy
 
 
@@ -136,3 +138,27 @@ def test_apply_overrides_reads_values_as_ros_does():
         apply_overrides(c, ["fvi.tol"])
     with pytest.raises(ValueError, match="--set: parameter 'fvi.max_outer': expected int"):
         apply_overrides(c, ["fvi.max_outer=2.5"])
+
+
+# -- a common subspace Algorithm 2 can embed (issue 28, F10) ------------------------------------
+def test_an_angle_paired_with_a_position_is_refused_naming_both_and_what_works():
+    config = ExperimentConfig.from_yaml("pendulum_cartpole")
+    with pytest.raises(ValueError) as info:
+        apply_overrides(config, ["target.subspace=[x, xdot]"])
+    text = str(info.value)
+    assert "parameter 'target.subspace'" in text
+    assert "'theta' (an angle, rad) with the target's 'x' (not an angle, m)" in text
+    assert "e.g. target.subspace: [theta, omega]" in text and "mapping.subspace: auto" in text
+    # the pairing found from the transitions is not the given one: not checked
+    apply_overrides(config, ["target.subspace=[x, xdot]", "mapping.subspace=auto"])
+    with pytest.raises(ValueError, match="the source has 2 .* and the target 1"):
+        apply_overrides(config, ["target.subspace=[theta]"])
+    src, tgt = system_class("inverted_pendulum"), system_class("cartpole")
+    spaces = [
+        StateSpace(c.state_names, c.angle_names, s)
+        for c, s in ((src, ("theta", "omega")), (tgt, ("x", "xdot")))
+    ]
+    with pytest.raises(
+        ValueError, match="target_space: Algorithm 2 cannot pair the source's 'theta'"
+    ):
+        InterStateMapping(*spaces)

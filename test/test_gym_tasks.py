@@ -64,7 +64,9 @@ def test_env_kwargs_are_system_parameters_checked_by_the_env_table():
             "source": {
                 "system": {"kind": "gymnasium:Pendulum-v1", "env_kwargs": {"g": 9.81}},
                 "subspace": ["theta", "theta_dot"],
-            }
+            },
+            # an angle pairs with an angle (Algorithm 2)
+            "target": {"system": {"kind": "cartpole"}, "subspace": ["theta", "omega"]},
         }
     )
     assert config.source.system["env_kwargs"] == {"g": 9.81}

@@ -40,6 +40,14 @@ def _rbf(p):
     p["target"]["features"] = "rbf5"  # 625 features: beyond any machine at n = 10^7
 
 
+def _unembeddable(p):
+    # an angle paired with a position (issue 28, F10): a KD-tree traceback in the mapper
+    p["source"]["system"] = {"kind": "inverted_pendulum"}
+    p["source"]["subspace"] = ["theta", "omega"]
+    p["target"]["system"] = {"kind": "cartpole"}
+    p["target"]["subspace"] = ["x", "xdot"]
+
+
 CASES = {
     "misspelt key": (
         dict(change=_typo),
@@ -75,6 +83,12 @@ CASES = {
         ["--samples", "10000000", "--no-record"],
         {},
         ["samples=10000000: the three target FVI nodes need at least", "GiB available here"],
+    ),
+    "unembeddable subspace": (
+        dict(change=_unembeddable),
+        [],
+        {},
+        ["parameter 'target.subspace'", "'theta' (an angle, rad)", "'x' (not an angle, m)"],
     ),
 }
 

@@ -131,11 +131,20 @@ def test_table1_is_deterministic_across_worker_counts(tiny_config, tmp_path):
         (["--experiment", "triple_mass"], "triple_mass"),
         (["--set", "fvi.nope=1"], "fvi.nope"),
         (["--set", "fvi.sample_handling"], "KEY=VALUE"),
+        # issue 28, F10: a cKDTree traceback inside Algorithm 2
+        (
+            ["--experiment", "pendulum_cartpole", "--seeds", "1", "--samples", "200"]
+            + ["--set", "target.subspace=[x, xdot]"],
+            "cannot pair the source's 'theta' (an angle, rad) with the target's 'x'",
+        ),
     ],
 )
 def test_table1_rejects_bad_arguments(args, message):
     proc = subprocess.run(
-        [sys.executable, "-m", "cst_ros.cli", "table1", *args], capture_output=True, text=True
+        [sys.executable, "-m", "cst_ros.cli", "table1", *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert proc.returncode != 0
     assert message in proc.stderr

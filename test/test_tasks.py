@@ -91,7 +91,10 @@ def test_a_module_class_is_a_kind_its_parameters_are_the_system_parameters(plugi
     assert system.kind == kind and system.gain == 2.0
     assert tasks.make_system(kind, **system.params()).params() == system.params()
     config = ExperimentConfig.from_dict(
-        {"target": {"system": {"kind": kind, "gain": 0.5}, "subspace": ["x"]}}
+        {
+            "source": {"subspace": ["x1"]},  # Algorithm 2 pairs the subspaces in order
+            "target": {"system": {"kind": kind, "gain": 0.5}, "subspace": ["x"]},
+        }
     )
     assert config.target.system["gain"] == 0.5 and config.target.system["dt"] == 0.5
     with pytest.raises(ValueError, match=r"has no parameter\(s\) \['colour'\]"):

@@ -64,7 +64,7 @@ from __future__ import annotations
 
 import itertools
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -151,6 +151,72 @@ def candidate_pairings(
                 if len(set(B)) == k:
                     out.append((A, tuple(int(j) for j in B)))
     return out
+
+
+def pairing_problem(
+    source: object, target: object, source_names: Sequence[str], target_names: Sequence[str]
+) -> str | None:
+    """Why Algorithm 2 cannot embed the given common subspace, or None.
+
+    ``source``, ``target``: what ``TaskVariables`` takes (a System, its class, a task
+    description, a ``StateSpace``); ``source_names[i]`` is paired with ``target_names[i]``.
+    An angle enters a pattern as (cos, sin), so it pairs only with an angle: a pair of an
+    angle and a linear variable gives patterns of different widths (the KD-tree's
+    ``x must consist of vectors of length ...``) or, where two such pairs cancel out,
+    columns that mean different things.  The answer names both variables and a pairing
+    that would work (the same rule as ``candidate_pairings``: angles with angles, units
+    agreeing where both tasks give them).
+    """
+    src, tgt = TaskVariables("source", source), TaskVariables("target", target)
+    if len(source_names) != len(target_names):
+        return (
+            f"Algorithm 2 pairs the subspace variables in order, but the source has "
+            f"{len(source_names)} ({list(source_names)}) and the target {len(target_names)} "
+            f"({list(target_names)})"
+        )
+    for a, b in zip(source_names, target_names):
+        i, j = src.names.index(a), tgt.names.index(b)
+        if src.is_angle(i) != tgt.is_angle(j):
+
+            def what(task, k):
+                unit = f", {task.units[k]}" if task.units[k] else ""
+                return f"({'an angle' if task.is_angle(k) else 'not an angle'}{unit})"
+
+            hint = _admissible_hint(src, tgt, source_names)
+            return (
+                f"Algorithm 2 cannot pair the source's {a!r} {what(src, i)} with the "
+                f"target's {b!r} {what(tgt, j)}: an angle enters a pattern as (cos, sin) "
+                f"and pairs only with an angle; {hint}"
+            )
+    return None
+
+
+def _admissible_hint(src: TaskVariables, tgt: TaskVariables, source_names) -> str:
+    # a target list for the source's names, each pair as candidate_pairings admits it:
+    # the same name first, then the same unit, then the first one left
+    chosen = []
+    for a in source_names:
+        i = src.names.index(a)
+        fits = [
+            j
+            for j in range(tgt.dim)
+            if j not in chosen
+            and src.is_angle(i) == tgt.is_angle(j)
+            and (not src.units[i] or not tgt.units[j] or src.units[i] == tgt.units[j])
+        ]
+        if not fits:
+            return (
+                f"no target variable is left to pair with {a!r} (angles pair with angles, "
+                f"and units agree where both tasks give them); choose other source "
+                f"variables, or mapping.subspace: auto to find a pairing from the transitions"
+            )
+        fits.sort(key=lambda j: (tgt.names[j] != a, tgt.units[j] != src.units[i]))
+        chosen.append(fits[0])
+    names = ", ".join(tgt.names[j] for j in chosen)
+    return (
+        f"e.g. target.subspace: [{names}] for source.subspace: [{', '.join(source_names)}], "
+        f"or mapping.subspace: auto to find a pairing from the transitions"
+    )
 
 
 def _pair_columns(

@@ -694,6 +694,24 @@ class ExperimentConfig(Section):
         path = config_path(name_or_path)
         return cls.from_dict(load_parameters(path), where=f"{path}: ")
 
+    def check(self) -> None:
+        # the given common subspace must be one Algorithm 2 can embed: refused here, before
+        # a run starts, not as a KD-tree traceback in the mapper (a node that learns its
+        # systems from task descriptions has None here; chi checks its spaces itself)
+        if self.mapping.subspace != "given" or None in (self.source.system, self.target.system):
+            return
+        from .common_subspace import pairing_problem
+        from .tasks import system_class
+
+        problem = pairing_problem(
+            system_class(self.source.system["kind"]),
+            system_class(self.target.system["kind"]),
+            self.source.subspace,
+            self.target.subspace,
+        )
+        if problem:
+            raise ValueError(f"parameter 'target.subspace': {problem}")
+
 
 def apply_overrides(config: Section, assignments: Sequence[str]) -> Section:
     """A copy of ``config`` with ``key.sub=value`` assignments applied (values read as

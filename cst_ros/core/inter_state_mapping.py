@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ._validation import as_batch, check_fitted, positive, positive_int
+from .common_subspace import pairing_problem
 from .config import MappingConfig
 from .lwr import LocallyWeightedRegression
 from .state_space import StateSpace
@@ -84,6 +85,11 @@ class InterStateMapping:
             )
         if len(source_space.subspace) > min(source_space.dim, target_space.dim):
             raise ValueError("source_space: d_c must not exceed min(d1, d2)")
+        problem = pairing_problem(
+            source_space, target_space, source_space.subspace, target_space.subspace
+        )
+        if problem:  # before fit: a KD-tree of patterns of two widths is a traceback
+            raise ValueError(f"target_space: {problem}")
         self.source_space, self.target_space = source_space, target_space
         self.beta1 = positive("beta1", beta1)
         self.scale_subspace = bool(scale_subspace)
