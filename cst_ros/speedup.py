@@ -30,6 +30,7 @@ from .plotting import pyplot
 from .table1 import (
     ARM_STYLES,
     check_grid_arguments,
+    check_sample_count,
     format_references,
     format_speedups,
     grid_document,
@@ -95,8 +96,7 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     )
     a = p.parse_args(argv)
     check_grid_arguments(p, a)
-    if a.points < 1:
-        p.error("--points must be >= 1")
+    check_sample_count(p, "--points", a.points)
     return a
 
 

@@ -9,7 +9,14 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from .core.config import EXPERIMENTS, ExperimentConfig, apply_overrides
+from .core.config import (
+    EXPERIMENTS,
+    MAX_SAMPLES,
+    SAMPLE_LIMIT_WHY,
+    ExperimentConfig,
+    apply_overrides,
+    samples_problem,
+)
 from .core.evaluation import METRIC_LABEL
 from .core.experiment import ARMS, paired_differences, run_grid, speedups, summarize
 from .core.reference import add_reference, reference_rewards
@@ -98,6 +105,32 @@ def check_grid_arguments(p: argparse.ArgumentParser, args: argparse.Namespace) -
     args.experiments = list(EXPERIMENTS) if args.experiment == "all" else [args.experiment]
 
 
+def check_sample_count(p: argparse.ArgumentParser, flag: str, n: int) -> None:
+    """A sample count in [1, MAX_SAMPLES], the sample limit of every command."""
+    if not 1 <= n <= MAX_SAMPLES:
+        p.error(f"{flag} {n}: out of range [1, {MAX_SAMPLES}] ({SAMPLE_LIMIT_WHY})")
+
+
+def grid_samples_problem(
+    params: Sequence[ExperimentConfig],
+    sample_counts: Sequence[int],
+    workers: int | None,
+    seeds: int,
+) -> str | None:
+    """The sample limit of each experiment at the grid's largest count (its target task's
+    and this machine's memory for the grid's worker processes), before any work starts."""
+    workers = workers or min(len(params) * seeds, os.cpu_count() or 1)
+    for config in params:
+        problem = samples_problem(
+            config.with_values({"samples": max(sample_counts)}),
+            workers,
+            f"the grid's {workers} worker process(es), one arm each at a time,",
+        )
+        if problem:
+            return f"{config.experiment}: {problem}"
+    return None
+
+
 def run_rows(args: argparse.Namespace, prog: str, sample_counts: Sequence[int]) -> tuple | None:
     """Load the experiments (with ``--set``), run the grid and the reference controllers,
     printing progress; the rows get the reference fields (``reference.add_reference``).
@@ -110,6 +143,9 @@ def run_rows(args: argparse.Namespace, prog: str, sample_counts: Sequence[int]) 
         params = [
             apply_overrides(ExperimentConfig.from_yaml(e), args.set) for e in args.experiments
         ]
+        problem = grid_samples_problem(params, sample_counts, args.workers, args.seeds)
+        if problem:
+            raise ValueError(problem)
     except (ValueError, OSError) as exc:
         print(f"cst-ros {prog}: error: {exc}", file=sys.stderr)
         return None
@@ -182,8 +218,10 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
         args.samples = [int(s) for s in args.samples.split(",") if s.strip()]
     except ValueError:
         p.error(f"--samples: expected comma-separated integers, got {args.samples!r}")
-    if not args.samples or min(args.samples) < 1:
-        p.error("--samples: every count must be >= 1")
+    if not args.samples:
+        p.error("--samples: at least one count")
+    for n in args.samples:
+        check_sample_count(p, "--samples", n)
     return args
 
 

@@ -8,8 +8,11 @@ import inspect
 import pytest
 import yaml
 
+from cst_ros.core._validation import MAX_ROWS
 from cst_ros.core.config import (
     EXPERIMENTS,
+    MAX_SAMPLES,
+    STATE_COUNTS,
     ExperimentConfig,
     FVIConfig,
     MappingConfig,
@@ -19,6 +22,9 @@ from cst_ros.core.config import (
     flatten,
     load_parameters,
     parameter_fields,
+    sample_limit,
+    samples_problem,
+    typed_parameters,
 )
 from cst_ros.core.experiment import Setup
 from cst_ros.core.fitted_value_iteration import FittedValueIteration, FittedValueIterationTransfer
@@ -138,6 +144,38 @@ def test_apply_overrides_reads_values_as_ros_does():
         apply_overrides(c, ["fvi.tol"])
     with pytest.raises(ValueError, match="--set: parameter 'fvi.max_outer': expected int"):
         apply_overrides(c, ["fvi.max_outer=2.5"])
+
+
+# -- the one sample limit (issue 28, F4) ----------------------------------------------------
+def test_every_sample_count_has_the_one_sample_limit():
+    counts = typed_parameters()
+    for name in STATE_COUNTS:
+        assert counts[name].metadata["range"][1] == MAX_SAMPLES, name
+    # where it comes from: one message's rows, at least two per sample
+    assert MAX_SAMPLES == MAX_ROWS // 2
+
+
+def test_a_sample_count_beyond_a_task_s_limit_says_the_limit_and_why():
+    config = ExperimentConfig.from_yaml("mass_spring")  # the double mass: 5 actions
+    assert sample_limit(5) == 200_000 and sample_limit(2) == 500_000
+    assert samples_problem(config.with_values({"samples": 200_000}), 3, "x", 2**60) is None
+    problem = samples_problem(config.with_values({"samples": 200_001}), 3, "x", 2**60)
+    assert problem.startswith("samples=200001: at most 200000 for this target task")
+    assert "each of its 5 actions" in problem and "at most 1000000 rows" in problem
+    # the source FVI's own samples, under the single mass's 3 actions
+    problem = samples_problem(config.with_values({"source.fvi_samples": 400_000}), 3, "x", 2**60)
+    assert problem.startswith("source.fvi_samples=400000: at most 333333 for this source task")
+
+
+def test_a_sample_count_beyond_the_memory_says_how_many_fit():
+    config = ExperimentConfig.from_yaml("mass_spring").with_values({"samples": 100_000})
+    # 2 rounds (accumulate) x 6 states x (9 features + 4 dims) x 8 bytes per sample and node
+    per_sample = 3 * 2 * 6 * 13 * 8
+    assert samples_problem(config, 3, "the three nodes", 100_000 * per_sample) is None
+    problem = samples_problem(config, 3, "the three nodes", 100_000 * per_sample - 1)
+    assert problem.startswith("samples=100000: at most 99999 on this machine: the three nodes")
+    one = samples_problem(config, 1, "one", 100_000 * per_sample - 1)
+    assert one is None  # a third of the memory for one process
 
 
 # -- a common subspace Algorithm 2 can embed (issue 28, F10) ------------------------------------

@@ -37,7 +37,9 @@ def _bad_value(p):
 
 
 def _rbf(p):
-    p["target"]["features"] = "rbf5"  # 625 features: beyond any machine at n = 10^7
+    # 2401 features: 138 GiB for the three target FVI nodes at the double mass's sample
+    # limit, n = 200000 (5 actions), beyond any machine this runs on
+    p["target"]["features"] = "rbf7"
 
 
 def _unembeddable(p):
@@ -78,11 +80,24 @@ CASES = {
     "domain -1": (dict(), [], {"ROS_DOMAIN_ID": "-1"}, ["ROS_DOMAIN_ID=-1", "domain 0, shared"]),
     "samples beyond memory": (
         dict(change=_rbf),
-        # --no-record: the bag's disk check (80 GB at this n) comes first and depends on
-        # the free space of the test machine's disk, not on its memory
-        ["--samples", "10000000", "--no-record"],
+        # --no-record: the bag's disk check comes first and depends on the free space of
+        # the test machine's disk, not on its memory
+        ["--samples", "200000", "--no-record"],
         {},
-        ["samples=10000000: the three target FVI nodes need at least", "GiB available here"],
+        ["samples=200000: at most", "the three target FVI nodes need at least", "available here"],
+    ),
+    # issue 28, F4: inside the old range [1, 10^7], a batch layout error after 13 s and 6.6 GB
+    "samples beyond the sample limit": (
+        dict(),
+        ["--samples", "5000000", "--no-record"],
+        {},
+        ["--samples 5000000", "out of range [1, 500000]", "holds at most 1000000 rows"],
+    ),
+    "samples beyond the task's limit": (
+        dict(),
+        ["--samples", "300000", "--no-record"],
+        {},
+        ["samples=300000: at most 200000 for this target task", "under each of its 5 actions"],
     ),
     "unembeddable subspace": (
         dict(change=_unembeddable),

@@ -353,3 +353,21 @@ def test_the_launch_graph_passes_only_declared_valid_node_parameters():
         cls(**extra)  # valid values (e.g. a mode among the choices)
         if "autostart" in cls.__dataclass_fields__:  # what the launch adds when it records
             cls(**extra, autostart=False)
+
+
+@needs_rclpy
+def test_the_nodes_descriptors_hold_the_one_sample_limit():
+    # issue 28, F4: the nodes' ranges were [0, 10^8] and [1, 10^7]
+    from cst_ros.core.config import MAX_SAMPLES, ExperimentConfig
+    from cst_ros.nodes.options import MapperOptions, SimulatorOptions
+    from cst_ros.ros.params import descriptor
+
+    chosen = [
+        (ExperimentConfig, "samples"),
+        (MapperOptions, "n_source"),
+        (MapperOptions, "n_target"),
+        (SimulatorOptions, "n_transitions"),
+    ]
+    for cls, name in chosen:
+        f = {f.name: f for f in fields(cls)}[name]
+        assert descriptor(name, f).integer_range[0].to_value == MAX_SAMPLES, name

@@ -112,12 +112,16 @@ def test_speedup_prints_and_writes_json_and_png(tiny_config, tmp_path, capsys):
     [
         (["--seeds", "0"], "--seeds"),
         (["--points", "0"], "--points"),
+        (["--points", "600000"], "--points 600000: out of range [1, 500000]"),  # issue 28, F4
         (["--experiment", "triple_mass"], "triple_mass"),
     ],
 )
 def test_speedup_rejects_bad_arguments(args, message):
     proc = subprocess.run(
-        [sys.executable, "-m", "cst_ros.cli", "speedup", *args], capture_output=True, text=True
+        [sys.executable, "-m", "cst_ros.cli", "speedup", *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert proc.returncode != 0 and message in proc.stderr
     assert "Traceback" not in proc.stderr

@@ -131,6 +131,12 @@ def test_table1_is_deterministic_across_worker_counts(tiny_config, tmp_path):
         (["--experiment", "triple_mass"], "triple_mass"),
         (["--set", "fvi.nope=1"], "fvi.nope"),
         (["--set", "fvi.sample_handling"], "KEY=VALUE"),
+        # issue 28, F4: 9.5 GB in 18 s and nothing printed; the one sample limit instead
+        (["--samples", "100000000"], "--samples 100000000: out of range [1, 500000]"),
+        (
+            ["--experiment", "mass_spring", "--seeds", "1", "--samples", "300000"],
+            "samples=300000: at most 200000 for this target task",
+        ),
         # issue 28, F10: a cKDTree traceback inside Algorithm 2
         (
             ["--experiment", "pendulum_cartpole", "--seeds", "1", "--samples", "200"]

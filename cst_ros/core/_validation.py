@@ -20,6 +20,12 @@ import numpy as np
 # keeps squared distances, RK4 stages and LWR kernels far from overflow, which at 1e308
 # turned into IndexErrors deep in the KD-tree instead of a reason the sender can act on.
 MAX_ABS = 1e6
+# The rows of one batch message a node accepts (msg_docs/README.md, "Limits"; the nodes'
+# decoders apply it, cst_ros/ros/arrays.py): 10^6 rows of 5 columns is a 40 MB message.
+# Here, in the core, because the sample limit of every command derives from it
+# (config.MAX_SAMPLES, config.sample_limit): the graph's largest request per sample is
+# Algorithm 1's, every sample's successors under each of the |A| actions.
+MAX_ROWS = 1_000_000
 
 
 def as_batch(

@@ -27,6 +27,7 @@ from typing import Any, ClassVar
 
 import yaml
 
+from ._validation import MAX_ROWS
 from .features import FEATURE_SETS, is_feature_set
 
 EXPERIMENTS = ("mass_spring", "pendulum_cartpole")
@@ -232,6 +233,18 @@ SAMPLE_HANDLING = ("replace", "accumulate")
 # stable monitor reward (see FittedValueIterationTransfer)
 STOP_TESTS = ("psi", "policy", "policy_or_reward")
 POSITIVE = (1e-12, 1e12)  # the range of a strictly positive float parameter
+# The sample limit, one for every command and node (a count of states the graph sends in
+# one request): a message holds at most MAX_ROWS rows, and each target sample takes at
+# least two of them (chi's training set holds it and its successor; Algorithm 1's model
+# request its successors under each of the |A2| >= 2 actions).  Per task the limit is
+# lower where |A| > 2 (``sample_limit``), and lower still where the memory is
+# (``samples_problem``).
+MAX_SAMPLES = MAX_ROWS // 2
+SAMPLE_RANGE = (1, MAX_SAMPLES)
+SAMPLE_LIMIT_WHY = (
+    f"the sample limit: one message of the node graph holds at most {MAX_ROWS} rows and "
+    f"each sample takes at least 2 (msg_docs/README.md, Limits)"
+)
 _SCALARS = (bool, int, float, str)
 
 
@@ -257,6 +270,7 @@ def setting(
     range: tuple[float, float] | None = None,
     choices: Sequence[str] | None = None,
     read_only: bool = True,
+    why: str = "",
 ) -> Any:
     """A dataclass field that is a parameter: its default and what ROS shows of it.
 
@@ -276,6 +290,8 @@ def setting(
         Settable only at start-up (command line, params file).  The experiment's
         parameters are all read-only: a run uses one value throughout, so a change would
         be accepted and silently ignored.
+    why : str, optional
+        Why the range is what it is, said when a value is out of it.
     """
     name = description or "?"
     kind = value_kind(name, default)
@@ -294,6 +310,7 @@ def setting(
         "range": range,
         "choices": tuple(choices) if choices is not None else None,
         "read_only": read_only,
+        "why": why,
     }
     problem = check_value(name, default, meta, default)
     if problem:
@@ -326,7 +343,8 @@ def check_value(name: str, value: Any, meta: Mapping, default: Any) -> str | Non
         if kind is float and not math.isfinite(item):
             return f"parameter '{name}': expected a finite value, got {item!r}"
         if low_high is not None and not low_high[0] <= item <= low_high[1]:
-            return f"parameter '{name}': {item!r} out of range [{low_high[0]}, {low_high[1]}]"
+            why = f" ({meta['why']})" if meta.get("why") else ""
+            return f"parameter '{name}': {item!r} out of range [{low_high[0]}, {low_high[1]}]{why}"
         if choices is not None and item not in choices:
             return f"parameter '{name}': {item!r} not one of {list(choices)}"
     return None
@@ -545,7 +563,9 @@ class SourceTaskConfig(TaskConfig):
 
     PREFIX: ClassVar[str] = "source."
     system: dict = system_field("single_mass")
-    fvi_samples: int = setting(5000, "f of the source-task FVI", range=(1, 10_000_000))
+    fvi_samples: int = setting(
+        5000, "f of the source-task FVI", range=SAMPLE_RANGE, why=SAMPLE_LIMIT_WHY
+    )
     sample_handling: str = setting(
         "replace", "pi1*'s Algorithm 4 sample handling", choices=SAMPLE_HANDLING
     )
@@ -605,7 +625,10 @@ class GuardConfig(Section):
         False, "node graph: the transfer arm's FVI node falls back to random if refused"
     )
     n_starts: int = setting(
-        200, "random target start states of the paired roll-outs", range=(2, 10_000_000)
+        200,
+        "random target start states of the paired roll-outs",
+        range=(2, MAX_SAMPLES),
+        why=SAMPLE_LIMIT_WHY,
     )
     horizon: int = setting(50, "roll-out length", unit="control steps", range=(1, 1_000_000))
     threshold: float = setting(
@@ -662,9 +685,11 @@ class EvaluationConfig(Section):
     """How policies are evaluated and watched."""
 
     PREFIX: ClassVar[str] = "evaluation."
-    n_starts: int = setting(1000, "evaluation start states", range=(1, 10_000_000))
+    n_starts: int = setting(
+        1000, "evaluation start states", range=SAMPLE_RANGE, why=SAMPLE_LIMIT_WHY
+    )
     monitor_starts: int = setting(
-        200, "fixed states watched after every round", range=(1, 10_000_000)
+        200, "fixed states watched after every round", range=SAMPLE_RANGE, why=SAMPLE_LIMIT_WHY
     )
     horizon: int = setting(50, "evaluation horizon", unit="control steps", range=(1, 1_000_000))
 
@@ -676,7 +701,10 @@ class ExperimentConfig(Section):
     experiment: str = setting("mass_spring", "experiment name (label only)")
     seed: int = setting(0, "seed of every random stream of the run", range=(0, 2**31 - 1))
     samples: int = setting(
-        1000, "n: target samples (n1 = n2 = m = f = n, Table 1)", range=(1, 10_000_000)
+        1000,
+        "n: target samples (n1 = n2 = m = f = n, Table 1)",
+        range=SAMPLE_RANGE,
+        why=SAMPLE_LIMIT_WHY,
     )
     gamma: float = setting(0.8, "discount of Algorithms 1 and 4", range=(0.0, 0.999999))
     source: SourceTaskConfig = section(SourceTaskConfig)
@@ -711,6 +739,129 @@ class ExperimentConfig(Section):
         )
         if problem:
             raise ValueError(f"parameter 'target.subspace': {problem}")
+
+
+ROLES = ("source", "target")
+
+
+def typed_parameters(cls: type = ExperimentConfig, prefix: str = "") -> dict[str, Any]:
+    """Every parameter of a config dataclass by its dotted name: ``{name: field}``
+    (the systems' own parameters are their kinds', ``system_parameters``)."""
+    out = {}
+    for f in fields(cls):
+        sub = f.metadata.get("section")
+        if sub is not None:
+            out.update(typed_parameters(sub, f"{prefix}{f.name}."))
+        elif "description" in f.metadata:
+            out[prefix + f.name] = f
+    return out
+
+
+# -- the sample limit of a task and of a machine ------------------------------------------
+def rows_per_sample(n_actions: int, use_successors: bool = True) -> int:
+    """Rows per target sample of the node graph's largest request: Algorithm 1's model
+    request (every sample's successors under each of the ``n_actions`` actions of A2) or
+    chi's training set (the sample and, with ``use_successors``, its successor)."""
+    return max(int(n_actions), 2 if use_successors else 1)
+
+
+def sample_limit(n_actions: int, use_successors: bool = True) -> int:
+    """The largest sample count of a target task with ``n_actions`` actions: what one
+    message holds (``MAX_ROWS``) over ``rows_per_sample``, at most ``MAX_SAMPLES``."""
+    return min(MAX_SAMPLES, MAX_ROWS // rows_per_sample(n_actions, use_successors))
+
+
+# The counts of states the graph sends in one model request: parameter -> (the tasks whose
+# model it asks, what it counts)
+STATE_COUNTS = {
+    "samples": (("target",), "samples"),
+    "source.fvi_samples": (("source",), "samples"),
+    "evaluation.n_starts": (ROLES, "start states"),
+    "evaluation.monitor_starts": (ROLES, "start states"),
+    "guard.n_starts": (("target",), "start states"),
+}
+
+
+def count_problem(
+    name: str, n: int, role: str, n_actions: int, use_successors: bool = True
+) -> str | None:
+    """Why ``n`` of the count ``name`` (a key of ``STATE_COUNTS``) exceeds what one
+    message of the graph holds for the ``role`` task with ``n_actions`` actions, or None
+    (one line: the limit and why).  The target's ``samples`` also fill chi's training
+    set (``rows_per_sample``)."""
+    what = STATE_COUNTS[name][1]
+    if name == "samples":
+        per = rows_per_sample(n_actions, use_successors)
+        limit = sample_limit(n_actions, use_successors)
+    else:
+        per, limit = n_actions, min(MAX_SAMPLES, MAX_ROWS // n_actions)
+    if n <= limit:
+        return None
+    why = (
+        f"one request asks the {role} task's model for the successors of all {what} under "
+        f"each of its {n_actions} actions"
+        if per == n_actions
+        else "chi's training set holds every matched sample and its successor"
+    )
+    return (
+        f"{name}={n}: at most {limit} for this {role} task: {why} ({per} rows per "
+        f"{what[:-1]}), and one message holds at most {MAX_ROWS} rows "
+        f"(msg_docs/README.md, Limits)"
+    )
+
+
+def available_memory() -> int | None:
+    """This machine's available memory in bytes (Linux' MemAvailable), or None."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as f:
+            info = dict(line.split(":", 1) for line in f)
+        return int(info["MemAvailable"].split()[0]) * 1024
+    except (OSError, KeyError, ValueError):
+        return None
+
+
+def samples_problem(
+    config: ExperimentConfig,
+    processes: int,
+    who: str,
+    available: int | None = None,
+) -> str | None:
+    """Why ``config.samples`` cannot run, one line with the limit and why, or None:
+    beyond the target task's ``sample_limit``, or more than ``processes`` target FVI
+    runs at once (``who`` names them, e.g. "the three target FVI nodes") can hold in
+    ``available`` bytes (default: ``available_memory()``; None: not checked).
+
+    The memory is a lower bound: each run's sample sets with their successors and
+    features (float64) in the rounds that must run (two when samples accumulate)."""
+    from .features import Features
+    from .tasks import make_system
+
+    systems = {r: make_system(**getattr(config, r).system) for r in ROLES}
+    for name, (roles, _) in STATE_COUNTS.items():
+        section, _, key = name.rpartition(".")
+        value = getattr(getattr(config, section) if section else config, key)
+        for r in roles:
+            problem = count_problem(
+                name, value, r, systems[r].n_actions, config.mapping.use_successors
+            )
+            if problem:
+                return problem
+    target = systems["target"]
+    A, d, n = target.n_actions, target.state_dim, config.samples
+    available = available_memory() if available is None else available
+    if available is None:
+        return None
+    p = Features.for_system(config.target.features, target).n_features
+    rounds = 2 if config.fvi.sample_handling == "accumulate" else 1
+    per_sample = processes * 8 * rounds * (A + 1) * (p + d)
+    if n * per_sample <= available:
+        return None
+    return (
+        f"samples={n}: at most {available // per_sample} on this machine: {who} need at "
+        f"least {n * per_sample / 2**30:.1f} GiB ({rounds} round(s) of n x (|A2| + 1) = "
+        f"{A + 1} states and their {p} features, float64, each), more than the "
+        f"{available / 2**30:.1f} GiB available here"
+    )
 
 
 def apply_overrides(config: Section, assignments: Sequence[str]) -> Section:

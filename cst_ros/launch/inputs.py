@@ -8,8 +8,15 @@ import argparse
 import os
 import re
 
-from cst_ros.core.config import ExperimentConfig, did_you_mean, flatten, load_parameters
+from cst_ros.core.config import (
+    ExperimentConfig,
+    did_you_mean,
+    flatten,
+    load_parameters,
+    samples_problem,
+)
 from cst_ros.launch.errors import LaunchError
+from cst_ros.launch.graph import GRAPH_ARMS
 
 MAX_DOMAIN_ID = 232  # Fast DDS's ports (7400 + 250 d + ...) must stay below 65536
 
@@ -30,33 +37,6 @@ def domain_problem(value: str | int, source: str) -> str | None:
             f"of a larger one do not exist; a negative one would be domain 0, shared)"
         )
     return None
-
-
-def memory_problem(config: ExperimentConfig) -> str | None:
-    """A sample count whose Algorithm 4 cannot fit in this machine's available memory:
-    a lower bound, the three target FVI nodes' sample sets with their successors and
-    features (float64) in the rounds that must run (two when samples accumulate)."""
-    from cst_ros.core.features import Features
-    from cst_ros.core.tasks import make_system
-
-    try:
-        with open("/proc/meminfo", encoding="ascii") as f:
-            info = dict(line.split(":", 1) for line in f)
-        available = int(info["MemAvailable"].split()[0]) * 1024
-    except (OSError, KeyError, ValueError):
-        return None  # not Linux: not checked
-    target = make_system(**config.target.system)
-    p = Features.for_system(config.target.features, target).n_features
-    A, d, n = target.n_actions, target.state_dim, config.samples
-    rounds = 2 if config.fvi.sample_handling == "accumulate" else 1
-    need = 3 * 8 * rounds * n * (A + 1) * (p + d)
-    if need <= available:
-        return None
-    return (
-        f"samples={n}: the three target FVI nodes need at least {need / 2**30:.1f} GiB "
-        f"({rounds} round(s) of n x (|A2| + 1) = {A + 1} states and their {p} features, "
-        f"float64, each), more than the {available / 2**30:.1f} GiB available here"
-    )
 
 
 # The bag's size, estimated from the default run (mass_spring, n = 1000: 7.6 MB) with a
@@ -106,27 +86,35 @@ def check_inputs(args: argparse.Namespace) -> ExperimentConfig:
             config = ExperimentConfig.from_parameters(
                 {k: v for k, v in flat.items() if k not in own}
             )
-        overrides = {"samples": args.samples} if args.samples else {}
-        if args.seed is not None:
-            overrides["seed"] = args.seed
-        config = config.with_values(overrides)
-        # memory first: a run that cannot fit fails wherever it records (and the disk's
-        # free space is what changes from machine to machine)
-        problem = memory_problem(config)
-        if problem is None and not args.no_record:
-            problem = disk_problem(config.samples)
-        if problem:
-            raise LaunchError(problem)
     except ValueError as exc:
-        text = str(exc)
-        if "unknown parameter" in text and "did you mean" not in text:
-            unknown = re.findall(r"'([\w.]+)'", text.split(";")[0])
-            known = list(ExperimentConfig().to_parameters()) + sorted(own)
-            text += did_you_mean(unknown, known)
-        raise LaunchError(
-            f"{args.params_file}: {text}" if args.params_file not in text else text
-        ) from None
+        raise LaunchError(_file_problem(args, str(exc), own)) from None
+    for flag, name, value in (
+        ("--samples", "samples", args.samples),
+        ("--seed", "seed", args.seed),
+    ):
+        if value is not None:
+            try:
+                config = config.with_values({name: value})
+            except ValueError as exc:
+                raise LaunchError(f"{flag} {value}: {exc}") from None
+    # the sample limit (the target task's and this machine's memory) first: a run that
+    # cannot fit fails wherever it records (and the disk's free space is what changes
+    # from machine to machine)
+    problem = samples_problem(config, len(GRAPH_ARMS), "the three target FVI nodes")
+    if problem is None and not args.no_record:
+        problem = disk_problem(config.samples)
+    if problem:
+        raise LaunchError(problem)
     return config
+
+
+def _file_problem(args: argparse.Namespace, text: str, own: set[str]) -> str:
+    """The experiment file's error as one line naming the file, with a did-you-mean."""
+    if "unknown parameter" in text and "did you mean" not in text:
+        unknown = re.findall(r"'([\w.]+)'", text.split(";")[0])
+        known = list(ExperimentConfig().to_parameters()) + sorted(own)
+        text += did_you_mean(unknown, known)
+    return f"{args.params_file}: {text}" if args.params_file not in text else text
 
 
 def check_domain(args: argparse.Namespace, env_domain: int | None) -> str | None:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from cst_ros.core.config import Section, setting
+from cst_ros.core.config import MAX_SAMPLES, SAMPLE_LIMIT_WHY, Section, setting
 from cst_ros.core.task_description import ROLES
 from cst_ros.ros.messages import PI_TR
 
@@ -74,8 +74,18 @@ class FviOptions(Section):
 class MapperOptions(Section):
     """The mapper's own parameters (the experiment's are in ``self.config``)."""
 
-    n_source: int = setting(0, "n1: source transitions to use (0: 'samples')", range=(0, 10**8))
-    n_target: int = setting(0, "n2: target transitions to use (0: 'samples')", range=(0, 10**8))
+    n_source: int = setting(
+        0,
+        "n1: source transitions to use (0: 'samples')",
+        range=(0, MAX_SAMPLES),
+        why=SAMPLE_LIMIT_WHY,
+    )
+    n_target: int = setting(
+        0,
+        "n2: target transitions to use (0: 'samples')",
+        range=(0, MAX_SAMPLES),
+        why=SAMPLE_LIMIT_WHY,
+    )
 
 
 @dataclass(frozen=True)
@@ -84,7 +94,10 @@ class SimulatorOptions(Section):
 
     role: str = setting("source", "which task of the experiment", choices=ROLES)
     n_transitions: int = setting(
-        0, "transitions to publish (0: the 'samples' parameter)", range=(0, 100_000_000)
+        0,
+        "transitions to publish (0: the 'samples' parameter)",
+        range=(0, MAX_SAMPLES),
+        why=SAMPLE_LIMIT_WHY,
     )
     batch_size: int = setting(500, "transition rows per message", range=(1, 1_000_000))
     publish_rate: float = setting(

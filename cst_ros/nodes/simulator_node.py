@@ -25,6 +25,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from cst_ros.core import experiment
+from cst_ros.core.config import count_problem
 from cst_ros.core.evaluation import rollout_rewards
 from cst_ros.core.features import Features
 from cst_ros.core.policies import (
@@ -68,6 +69,10 @@ class SimulatorNode(CstNode):
             self, tasks={role: ("subspace", "features")}, systems={role: system}
         )
         self.system = make_system(**system)
+        if role == "target":  # the graph's requests of this task (the sample limit)
+            problem = count_problem("samples", self.config.samples, role, self.system.n_actions)
+            if problem:
+                raise ValueError(problem)
         self.task = getattr(self.config, role)
         self.space = self.system.space(self.task.subspace)  # validates names
 

@@ -31,18 +31,15 @@ from numpy.typing import ArrayLike
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-from cst_ros.core._validation import as_batch
+from cst_ros.core._validation import MAX_ROWS, as_batch
 
 BATCH_LABEL = "batch"
 DIM_LABEL = "dim"
 
 # Limits every cst_ros node applies to the batches it receives (msg_docs/README.md,
-# "Limits"); the magnitude bound MAX_ABS is the core's (core/_validation.py), which
-# checks task descriptions against it too.
-# 10^6 rows of 5 columns is a 40 MB message: the largest batch the graph sends is
-# |A| * samples model rows (5 * 10^4 at n = 10^4), so this leaves 20x headroom
-# while refusing sizes that would only exhaust memory.
-MAX_ROWS = 1_000_000
+# "Limits"); the magnitude bound MAX_ABS and the row limit MAX_ROWS are the core's
+# (core/_validation.py), which checks task descriptions against the one and derives the
+# sample limit of every command from the other (core/config.py, MAX_SAMPLES).
 # Psi weights are no physical quantities and may legitimately be larger than states;
 # a Psi beyond 1e12 comes from a diverged fit or a wrong sender.
 MAX_ABS_PSI = 1e12
