@@ -155,3 +155,40 @@ def test_a_misspelt_p_override_stops_a_node_with_one_line(tmp_path, module):
     assert len(fatal) == 1 and "unknown parameter(s) ['mapping.beta']" in fatal[0], proc.stderr
     assert "did you mean 'mapping.beta1'" in fatal[0] and "batch_size" not in fatal[0]
     assert "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize(
+    "override, needles",
+    [
+        # issue 28, F2: a typo under <role>.system.* started the node normally
+        (
+            "target.system.mas1:=2.0",
+            ["['target.system.mas1']", "did you mean 'target.system.mass1'"],
+        ),
+        (
+            "target.system.stifness1:=2.0",
+            ["['target.system.stifness1']", "did you mean 'target.system.stiffness1'"],
+        ),
+        # beside a params file rcl kept the file's 1.0 and dropped the string
+        ("target.system.mass2:=heavy", ["parameter 'target.system.mass2': expected float"]),
+        # a float for an int: rcl kept the file's 1000
+        ("samples:=1500.0", ["parameter 'samples': expected int, got 1500.0"]),
+        # issue 28, F4: the nodes hold the same sample limit (5 actions: 200000)
+        ("samples:=300000", ["samples=300000: at most 200000 for this target task"]),
+    ],
+)
+def test_a_bad_p_of_a_node_beside_its_params_file_is_one_fatal_line(tmp_path, override, needles):
+    proc = subprocess.run(
+        [*CLI[:-1], "run", "simulator_node", "--ros-args", "-r", "__ns:=/target"]
+        + ["--params-file", str(Path(_file(tmp_path))), "-p", "role:=target", "-p", override],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 1, proc.stdout[-2000:] + proc.stderr[-2000:]
+    fatal = [ln for ln in proc.stderr.splitlines() if "cannot start" in ln]
+    assert len(fatal) == 1 and "[FATAL]" in fatal[0], proc.stderr
+    for needle in needles:
+        assert needle in fatal[0], fatal[0]
+    assert "Traceback" not in proc.stderr

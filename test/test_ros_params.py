@@ -355,6 +355,91 @@ def test_the_launch_graph_passes_only_declared_valid_node_parameters():
             cls(**extra, autostart=False)
 
 
+# -- what rcl makes of -p (issue 28, F2) ---------------------------------------------------
+RULE_TEXTS = [
+    "1.0", "heavy", "3", "-3", "+4", "0", "00", "010", "09", "0x10", "0X1F", "1_0", "1e3",
+    "1E5", "2.5e-3", "1.", "-.5", ".inf", "-.Inf", ".nan", "inf", "Infinity", "nan", "1e400",
+    "1e-400", "5e-324", "9223372036854775807", "9223372036854775808", "true", "y", "Yes",
+    "off", "'3'", '"true"', "1e", "0x", "abc def", "2026-12-24", "[3, 4]", "[1.0, 2.0]",
+    "[a, b]", "[true, false]", "['x']",
+]  # fmt: skip
+
+
+@needs_rclpy
+def test_a_p_value_is_typed_as_rcl_types_it():
+    # rclpy's own overrides are the oracle: the same text, the same type and value
+    from cst_ros.ros.params import plain, rcl_value
+
+    context = Context()
+    args = ["x", "--ros-args"]
+    for i, text in enumerate(RULE_TEXTS):
+        args += ["-p", f"p{i}:={text}"]
+    rclpy.init(args=args, context=context)
+    try:
+        node = rclpy.create_node("x", context=context)
+        for i, text in enumerate(RULE_TEXTS):
+            got, mine = plain(node._parameter_overrides[f"p{i}"].value), rcl_value(text)
+            assert type(got) is type(mine) and (got == mine or got != got), (text, got, mine)
+            if isinstance(got, list):
+                assert [type(v) for v in got] == [type(v) for v in mine], text
+        node.destroy_node()
+    finally:
+        context.try_shutdown()
+
+
+@needs_rclpy
+def test_a_p_of_another_type_than_the_params_file_s_is_found(tmp_path):
+    # rcl keeps the file's double and drops the string without a word: found here
+    from cst_ros.ros.params import plain, shadowed_rules
+
+    path = tmp_path / "p.yaml"
+    path.write_text("/**:\n  ros__parameters:\n    mass2: 1.0\n    gain: 2.0\n    n: 3\n")
+    argv = ["x", "--ros-args", "-r", "__ns:=/t", "--params-file", str(path)]
+    argv += ["-p", "mass2:=heavy", "-p", "gain:=3.0", "-p", "n:=4.5", "-p", "other:n:=7"]
+    context = Context()
+    rclpy.init(args=argv, context=context)
+    try:
+        node = rclpy.create_node("x", context=context)
+        given = {k: plain(p.value) for k, p in node._parameter_overrides.items()}
+        fqn = node.get_fully_qualified_name()
+        node.destroy_node()
+    finally:
+        context.try_shutdown()
+    assert given == {"mass2": 1.0, "gain": 3.0, "n": 3}  # what rcl made of it
+    assert shadowed_rules(argv, fqn, given) == {
+        "mass2": ("mass2:=heavy", "heavy"),
+        "n": ("n:=4.5", 4.5),
+    }
+
+
+@pytest.mark.parametrize(
+    "given, needle",
+    [
+        ({"target.system.mas1": 2.0}, "did you mean 'target.system.mass1'"),
+        ({"target.system.mass2": "heavy"}, "'target.system.mass2': expected float"),
+        ({"source.system.goal_reward": 1}, "'source.system.goal_reward': expected float"),
+        # the names are those of the kind the parameters name
+        (
+            {"target.system.kind": "cartpole", "target.system.mass1": 1.0},
+            "['target.system.mass1']",
+        ),
+        ({"target.system.kind": "no_such"}, "'target.system.kind': unknown system kind"),
+        ({"fvi.max_iter": 0}, "'fvi.max_iter': 0 out of range"),
+        ({"batch_size": 0}, "'batch_size': 0 out of range"),
+        ({"role": "middle"}, "'role': 'middle' not one of"),
+    ],
+)
+@needs_rclpy
+def test_parameters_a_node_is_given_are_checked_against_the_typed_config(given, needle):
+    from cst_ros.core.config import given_parameters_problem
+    from cst_ros.nodes.common import node_option_fields
+
+    problem = given_parameters_problem(given, node_option_fields())
+    assert problem is not None and needle in problem, problem
+    ok = {"target.system.kind": "cartpole", "target.system.pole_mass": 0.2, "autostart": False}
+    assert given_parameters_problem(ok, node_option_fields()) is None
+
+
 @needs_rclpy
 def test_the_nodes_descriptors_hold_the_one_sample_limit():
     # issue 28, F4: the nodes' ranges were [0, 10^8] and [1, 10^7]

@@ -131,7 +131,9 @@ _RosYamlLoader.add_implicit_resolver(
 )
 
 
-def _node_pattern(key: str) -> re.Pattern:
+def node_pattern(key: str) -> re.Pattern:
+    """A node name pattern of a params file's key or a ``-p node:`` prefix, as rcl
+    matches it against a fully qualified node name."""
     # rcl's wildcards: '**' matches any number of name tokens, '*' exactly one.
     tokens = [t for t in key.strip("/").split("/") if t]
     parts = []
@@ -210,7 +212,7 @@ def load_param_file(path: str | Path, node: str | None = None) -> dict[str, Any]
     if node is not None:
         fqn = node if node.startswith("/") else "/" + node
         for key, flat in entries:
-            if _node_pattern(key).match(fqn):
+            if node_pattern(key).match(fqn):
                 result.update(flat)
         return result
     origin: dict[str, str] = {}
@@ -755,6 +757,66 @@ def typed_parameters(cls: type = ExperimentConfig, prefix: str = "") -> dict[str
         elif "description" in f.metadata:
             out[prefix + f.name] = f
     return out
+
+
+def system_parameters(given: Mapping[str, Any]) -> dict[str, Any]:
+    """``{'<role>.system.<name>': default}`` of both tasks' systems, each of the kind that
+    ``given`` (flat parameters) names or of its role's default kind; ``kind`` included.
+    ValueError names a kind that is no kind."""
+    out = {}
+    for role in ROLES:
+        name = f"{role}.system.kind"
+        default = getattr(ExperimentConfig(), role).system["kind"]
+        kind = given.get(name, default)
+        problem = check_value(name, kind, {}, default)
+        if problem:
+            raise ValueError(problem)
+        try:
+            defaults = flatten(system_defaults(kind))
+        except ValueError as exc:
+            raise ValueError(f"parameter '{name}': {exc}") from None
+        out[name] = default
+        out.update({f"{role}.system.{k}": v for k, v in defaults.items()})
+    return out
+
+
+def given_parameters_problem(
+    given: Mapping[str, Any], options: Mapping[str, Sequence[Any]] | None = None
+) -> str | None:
+    """Why parameters given to a node (a params file's entries for it, ``-p``: flat
+    ``{name: value}``) do not fit the typed config, or None.
+
+    Every name must be an experiment parameter, a system parameter of its role's kind
+    (``system_parameters``) or in ``options`` (``{name: [fields of the nodes that have
+    it]}``), with a did-you-mean for a misspelt one; every value must be of its
+    parameter's type, in its range and choices (for an option: of one node's field that
+    has it), whether or not this node uses it: every node gets the whole file, and a
+    wrong value must not start a graph in which only some nodes would refuse it.
+    """
+    experiment, options = typed_parameters(), options or {}
+    try:
+        systems = system_parameters(given)
+    except ValueError as exc:
+        return str(exc)
+    known = set(experiment) | set(systems) | set(options)
+    unknown = sorted(n for n in given if n not in known)
+    if unknown:
+        return (
+            f"unknown parameter(s) {unknown} (params file or -p)"
+            f"{did_you_mean(unknown, sorted(known))}"
+        )
+    for name, value in given.items():
+        if name in experiment:
+            f = experiment[name]
+            problem = check_value(name, value, f.metadata, f.default)
+        elif name in systems:
+            problem = check_value(name, value, {}, systems[name])
+        else:
+            found = [check_value(name, value, f.metadata, f.default) for f in options[name]]
+            problem = None if None in found else found[0]
+        if problem:
+            return problem
+    return None
 
 
 # -- the sample limit of a task and of a machine ------------------------------------------

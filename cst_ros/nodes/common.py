@@ -8,7 +8,8 @@ for the same seed and parameters.
 """
 
 import dataclasses
-from collections.abc import Mapping
+import sys
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -96,14 +97,14 @@ def declare_experiment(
     return dataclasses.replace(top, **parts), run_id
 
 
-# prefixes whose names are checked elsewhere: a system's parameters against its kind
-# (declare_system), rclpy's own QoS overrides
-_CHECKED_ELSEWHERE = ("source.system.", "target.system.", "qos_overrides.")
+# rclpy's own parameters and QoS overrides: not the typed config's
 _ROS_OWN = ("use_sim_time", "start_type_description_service")
+_ROS_PREFIXES = ("qos_overrides.",)
 
 
-def node_option_names() -> set[str]:
-    """Every parameter name a cst_ros node has of its own (not the experiment's)."""
+def node_option_fields() -> dict[str, list]:
+    """Every parameter a cst_ros node has of its own (not the experiment's): ``{name:
+    [its field in each node's options that has it]}``."""
     from dataclasses import fields
 
     from cst_ros.nodes import options as o
@@ -116,22 +117,51 @@ def node_option_names() -> set[str]:
         o.TransferOptions,
         RunLabel,
     )
-    return {f.name for cls in sections for f in fields(cls)}
+    out: dict[str, list] = {}
+    for cls in sections:
+        for f in fields(cls):
+            out.setdefault(f.name, []).append(f)
+    return out
 
 
-def check_overrides(node: Node) -> None:
-    """Refuse a parameter the node was given (a params file's entry for it, ``-p``) that
-    no cst_ros node has: a misspelt key would otherwise be ignored and the default used.
-    Every node gets the whole experiment file, so the names of every node count."""
-    from cst_ros.core.config import did_you_mean
+def node_option_names() -> set[str]:
+    """Every parameter name a cst_ros node has of its own (not the experiment's)."""
+    return set(node_option_fields())
 
-    known = set(ExperimentConfig().to_parameters()) | set(_ROS_OWN) | node_option_names()
-    given = getattr(node, "_parameter_overrides", {})  # rclpy: file entries and -p
-    unknown = sorted(n for n in given if n not in known and not n.startswith(_CHECKED_ELSEWHERE))
-    if unknown:
-        raise ValueError(
-            f"unknown parameter(s) {unknown} (params file or -p){did_you_mean(unknown, known)}"
+
+def check_overrides(node: Node, argv: Sequence[str] | None = None) -> None:
+    """Refuse the parameters the node was given (a params file's entries for it, ``-p``)
+    that do not fit the typed config, with one line: a name no cst_ros node has (with a
+    did-you-mean; a ``<role>.system.*`` name is checked against the constructor
+    parameters of that role's kind), a value of the wrong type or out of its range, and a
+    ``-p`` of ``argv`` (default ``sys.argv``: the node's command line) that rcl did not
+    apply because a params file gave another type (``params.shadowed_rules``).  A
+    misspelt key would otherwise be ignored and the default used.  Every node gets the
+    whole experiment file, so the names and values of every node count."""
+    from cst_ros.core.config import given_parameters_problem
+    from cst_ros.ros.params import plain, shadowed_rules
+
+    given = {
+        name: plain(p.value)
+        for name, p in getattr(node, "_parameter_overrides", {}).items()  # rclpy's view
+        if name not in _ROS_OWN and not name.startswith(_ROS_PREFIXES)
+    }
+    lost = shadowed_rules(
+        sys.argv if argv is None else argv, node.get_fully_qualified_name(), given
+    )
+    # what the command line says counts: a -p that rcl dropped is checked as given
+    problem = given_parameters_problem(
+        {**given, **{name: value for name, (_, value) in lost.items()}}, node_option_fields()
+    )
+    if problem is None and lost:
+        name, (rule, _) = next(iter(lost.items()))
+        problem = (
+            f"parameter '{name}': -p {rule} is not applied: rcl keeps the "
+            f"{given[name]!r} a params file gave (a value of another type does not replace "
+            f"it); give both as the same type"
         )
+    if problem:
+        raise ValueError(problem)
 
 
 def declare_allowed_kinds(node: Node) -> tuple[str, ...]:

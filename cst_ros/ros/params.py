@@ -26,7 +26,10 @@ PyYAML, not rclpy, so non-ROS code reads the same config files.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Iterable
+import math
+import re
+import sys
+from collections.abc import Iterable, Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
 from cst_ros.core.config import (  # noqa: F401 - load_param_file: the one YAML reader
@@ -161,6 +164,138 @@ def declare_system(node: Node, prefix: str, default_kind: str) -> dict:
         if problem:
             raise ValueError(f"invalid start-up value: {problem}")
     return {"kind": kind, **unflatten(values)}
+
+
+# -- what rcl makes of -p: a value of another type does not replace an earlier one ---------
+# rcl keeps one slot per type in each parameter's variant (rcl_yaml_param_parser's
+# parse_value) and rclpy reads the first slot that is set, in this order: a -p value of a
+# later type than the params file's (``-p mass2:=heavy`` beside the file's ``1.0``) is
+# dropped without a word.  The -p rules are therefore read here as rcl reads them, and one
+# whose type is not the one the node got is refused (``shadowed_rules``).
+_RCL_ORDER = ("bool", "integer", "double", "string")
+_BOOL_WORDS = {
+    **dict.fromkeys(("Y", "y", "yes", "Yes", "YES", "true", "True", "TRUE", "on", "On", "ON"), 1),
+    **dict.fromkeys(
+        ("N", "n", "no", "No", "NO", "false", "False", "FALSE", "off", "Off", "OFF"), 0
+    ),
+}
+_INT = re.compile(r"[+-]?(?:0[xX][0-9a-fA-F]+|0[0-7]*|[1-9][0-9]*)\Z")  # strtol, base 0
+_FLOAT = re.compile(
+    r"[+-]?(?:(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?|inf(?:inity)?|nan)\Z", re.I
+)
+_SPECIAL = re.compile(r"[+-]?\.(?:inf|Inf|INF)\Z|\.(?:nan|NaN|NAN)\Z")
+
+
+def rcl_scalar(text: str, quoted: bool = False) -> Any:
+    """A YAML scalar as rcl types it (``get_value``): bool words, then a C integer
+    (``strtol``, base 0: 0x10, 010), then a double (``strtod``, ``.inf``, ``.nan``), else a
+    string; quoted: always a string."""
+    if quoted:
+        return text
+    if text in _BOOL_WORDS:
+        return bool(_BOOL_WORDS[text])
+    if _INT.match(text):
+        digits = text.lstrip("+-")
+        sign = -1 if text.startswith("-") else 1
+        if digits[:2] in ("0x", "0X"):
+            value = int(digits, 16)
+        elif len(digits) > 1 and digits[0] == "0":
+            value = int(digits, 8)
+        else:
+            value = int(digits)
+        if -(2**63) <= sign * value < 2**63:  # beyond: strtol's ERANGE, strtod's turn
+            return sign * value
+    if _SPECIAL.match(text):
+        return float(text.replace(".", "", 1))
+    if _FLOAT.match(text):
+        value = float(text)
+        # strtod's ERANGE (an overflow, or a non-zero result below the normal doubles)
+        # makes it a string
+        overflow = math.isinf(value) and "inf" not in text.lower()
+        underflow = abs(value) < sys.float_info.min and re.split("[eE]", text)[0].strip("+-0.")
+        if not (overflow or underflow):
+            return value
+    return text
+
+
+def rcl_value(text: str) -> Any:
+    """The value of a ``-p name:=text`` rule as rcl parses it: a YAML scalar or a flow
+    sequence of scalars, each typed by :func:`rcl_scalar`."""
+    import yaml
+
+    try:
+        node = yaml.compose(text, Loader=yaml.SafeLoader)
+    except yaml.YAMLError:
+        return text
+    if isinstance(node, yaml.ScalarNode):
+        return rcl_scalar(node.value, node.style in ("'", '"'))
+    if isinstance(node, yaml.SequenceNode) and all(
+        isinstance(v, yaml.ScalarNode) for v in node.value
+    ):
+        return [rcl_scalar(v.value, v.style in ("'", '"')) for v in node.value]
+    return text
+
+
+def rcl_type(value: Any) -> str:
+    """The slot of an rcl variant that ``value`` fills (``double``, ``string_array``...)."""
+    if isinstance(value, (list, tuple)):
+        return (rcl_type(value[0]) if value else "empty") + "_array"
+    for name, t in zip(_RCL_ORDER, (bool, int, float, str)):
+        if type(value) is t:
+            return name
+    return type(value).__name__
+
+
+def command_line_rules(argv: Sequence[str], node_fqn: str) -> dict[str, tuple[str, Any]]:
+    """The ``-p``/``--param`` rules of ``argv``'s ``--ros-args`` that apply to the node
+    ``node_fqn`` (no node prefix, or one naming it), the last one of each name:
+    ``{name: (rule text, value as rcl parses it)}``."""
+    from cst_ros.core.config import node_pattern
+
+    rules, inside, i = {}, False, 0
+    argv = list(argv)
+    while i < len(argv):
+        arg = argv[i]
+        if arg == "--ros-args":
+            inside = True
+        elif arg == "--":
+            inside = False
+        elif inside and arg in ("-p", "--param") and i + 1 < len(argv):
+            i += 1
+            rule = argv[i]
+            left, sep, text = rule.partition(":=")
+            node, _, name = left.rpartition(":")
+            if sep and (not node or node_pattern(node).match(node_fqn)):
+                rules[name] = (rule, rcl_value(text))
+        elif inside and arg in _ROS_FLAGS_WITH_VALUE:
+            i += 1
+        i += 1
+    return rules
+
+
+_ROS_FLAGS_WITH_VALUE = (
+    "-r",
+    "--remap",
+    "--params-file",
+    "-e",
+    "--enclave",
+    "--log-level",
+    "--log-config-file",
+)
+
+
+def shadowed_rules(
+    argv: Sequence[str], node_fqn: str, given: Mapping[str, Any]
+) -> dict[str, tuple[str, Any]]:
+    """The ``-p`` rules of ``argv`` for ``node_fqn`` whose value rcl did not apply: the
+    node got (``given``, rclpy's parameter overrides) a value of another type for that
+    name, an earlier one (a params file's) that a value of a later type does not replace.
+    ``{name: (rule text, the value the rule gives)}``."""
+    return {
+        name: (rule, value)
+        for name, (rule, value) in command_line_rules(argv, node_fqn).items()
+        if name in given and rcl_type(given[name]) != rcl_type(value)
+    }
 
 
 class ParameterGuard:
