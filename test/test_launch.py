@@ -147,6 +147,39 @@ def test_a_busy_domain_is_refused_and_a_result_of_another_run_is_not_taken(tmp_p
     assert "Traceback" not in shared.stdout + shared.stderr
 
 
+def test_a_stage_that_fails_for_good_ends_the_launch_with_its_line(tmp_path):
+    # issue 28, F10: the mapper logged "learning chi failed: ... call ~/learn to retry" and
+    # the launch waited for its timeout; no launch retries a stage that failed on its
+    # complete inputs with the run's read-only parameters
+    import yaml
+
+    from cst_ros.core.config import load_parameters
+
+    params = load_parameters("mass_spring")
+    params["mapping"]["beta1"] = 1e-9  # no target transition matches
+    cfg = tmp_path / "far.yaml"
+    cfg.write_text(yaml.safe_dump({"/**": {"ros__parameters": params}}))
+    t0 = time.monotonic()
+    proc = subprocess.run(
+        CLI
+        + ["launch", str(cfg), "--quiet", "--no-record", "--samples", "200"]
+        + ["--domain-id", str(pick_domain_id())],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    errors = [ln for ln in proc.stderr.splitlines() if ln.startswith("cst-ros launch: error:")]
+    assert len(errors) == 1 and errors[0].startswith(
+        "cst-ros launch: error: /chi/diagnostics: learning chi failed: beta1: no target "
+        "transition lies within beta1=1e-09"
+    ), proc.stderr
+    assert "call ~/learn" not in errors[0]
+    assert time.monotonic() - t0 < 60  # not the 300 s timeout
+    assert "Traceback" not in proc.stdout + proc.stderr
+
+
 def _busy_launch(tmp_path, domain, *extra, record=False):
     """A launch whose run lasts long (100000 samples), by default without recording."""
     return subprocess.Popen(

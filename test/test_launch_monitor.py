@@ -48,3 +48,29 @@ def test_a_node_that_has_not_reported_is_waited_for():
     monitor = _monitor({}, {"/source/simulator": {}})
     missing = Monitor.wait_recorded(monitor, timeout=0.0, nodes=["/source/simulator", "/mapper"])
     assert missing == ["/mapper: no report yet"]
+
+
+def _diag_monitor():
+    m = types.SimpleNamespace(
+        run_id="run-a", problems=[], diagnostics={}, lines=[], _changed=lambda: None
+    )
+    m.say = m.lines.append
+    return m
+
+
+def test_a_stage_that_failed_ends_the_launch_with_its_line():
+    # issue 28, F10: the mapper's "learning chi failed" was a log line only, and the launch
+    # waited for its timeout
+    from cst_ros.ros.messages import encode_diagnostics
+
+    m = _diag_monitor()
+    reason = "beta1: no target transition lies within beta1=1e-09"
+    line = f"learning chi failed: {reason}; call ~/learn to retry"
+    failed = encode_diagnostics("cst_ros/mapper/chi", line, {"run_id": "run-a"}, error=True)
+    Monitor._on_diag(m, "chi", "/chi/diagnostics", failed)
+    # the node's retry is its own (by hand); the launch ends with the reason
+    assert m.problems == [f"/chi/diagnostics: learning chi failed: {reason}"]
+    assert m.diagnostics == {} and m.lines == []
+    ok = encode_diagnostics("cst_ros/mapper/chi", "chi learned", {"run_id": "run-a", "a": 1})
+    Monitor._on_diag(m, "chi", "/chi/diagnostics", ok)
+    assert m.diagnostics == {"chi": {"run_id": "run-a", "a": "1"}} and len(m.problems) == 1

@@ -317,6 +317,14 @@ class Monitor:
                     f"not of this run {self.run_id!r}: another launch shares "
                     f"ROS_DOMAIN_ID {os.environ.get('ROS_DOMAIN_ID')}"
                 )
+            elif wire.diagnostics_error(msg) is not None:
+                # a stage that failed on its complete inputs (the mapper's transitions, the
+                # transfer node's chi, pi1* and tasks) with the run's read-only parameters
+                # fails again on a retry, and nothing in a launch changes them or calls the
+                # node's retry service: the run ends here, not at its timeout (the node
+                # itself stays retryable for whoever runs it by hand)
+                reason = wire.diagnostics_error(msg).split("; call ~/")[0]
+                self.problems.append(f"{topic}: {reason}")
             else:
                 first = key not in self.diagnostics
                 self.diagnostics[key] = values

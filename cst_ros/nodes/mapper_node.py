@@ -112,7 +112,12 @@ class MapperNode(CstNode):
                 self._learn()
             except Exception as exc:  # noqa: BLE001 - e.g. beta1 matches nothing: log, keep serving
                 self.last_error = str(exc)
-                self.get_logger().error(f"learning chi failed: {exc}; call ~/learn to retry")
+                line = f"learning chi failed: {exc}; call ~/learn to retry"
+                self.get_logger().error(line)
+                # latched: whoever runs the graph sees that the stage failed on its complete
+                # inputs (a launch ends with the line); ~/learn stays, and a success there
+                # replaces this status
+                self.diagnostics.publish(line, {"error": str(exc)}, error=True)
 
     def _learn(self):
         with self.lock:

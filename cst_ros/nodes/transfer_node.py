@@ -139,9 +139,13 @@ class TransferNode(CstNode):
             try:
                 self._build()
             except Exception as exc:  # noqa: BLE001 - e.g. beta2 keeps nothing, a model RPC timed out
-                self.get_logger().error(
+                line = (
                     f"building pi_tr failed (new {key} accepted): {exc}; call ~/rebuild to retry"
                 )
+                self.get_logger().error(line)
+                # latched, as the mapper's: the build failed on a complete set of inputs; a
+                # new input or ~/rebuild tries again, and a success replaces this status
+                self.diagnostics.publish(line, {"error": str(exc)}, error=True)
 
     # -- Algorithm 3 ----------------------------------------------------------------------
     def _build(self):

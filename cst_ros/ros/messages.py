@@ -707,14 +707,19 @@ def decode_psi(msg: Float64MultiArray, *, validate: bool = True) -> tuple[str | 
 
 # -- diagnostics ----------------------------------------------------------------------------
 def encode_diagnostics(
-    name: str, message: str, values: Mapping, stamp: Any = None, hardware_id: str = "cst_ros"
+    name: str,
+    message: str,
+    values: Mapping,
+    stamp: Any = None,
+    hardware_id: str = "cst_ros",
+    error: bool = False,
 ) -> Any:
-    """A ``DiagnosticArray`` with one OK status, ``values`` as key/value strings (lists
-    and dicts as JSON)."""
+    """A ``DiagnosticArray`` with one OK (``error``: ERROR) status, ``values`` as
+    key/value strings (lists and dicts as JSON)."""
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
     status = DiagnosticStatus(
-        level=DiagnosticStatus.OK,
+        level=DiagnosticStatus.ERROR if error else DiagnosticStatus.OK,
         name=name,
         message=message,
         hardware_id=hardware_id,
@@ -735,6 +740,15 @@ def _diagnostic_value(v: Any) -> str:
 def decode_diagnostics(msg: Any) -> dict[str, str] | None:
     """The key/value strings of the first status, or None for an empty array."""
     return {kv.key: kv.value for kv in msg.status[0].values} if msg.status else None
+
+
+def diagnostics_error(msg: Any) -> str | None:
+    """The message of the first status if it is an ERROR (a stage that failed), or None."""
+    from diagnostic_msgs.msg import DiagnosticStatus
+
+    if msg.status and msg.status[0].level == DiagnosticStatus.ERROR:
+        return msg.status[0].message
+    return None
 
 
 # -- experiment (published by `cst-ros launch`, read from bags) -------------------------------

@@ -39,12 +39,13 @@ class Diagnostics:
         self.latched = node.publish_on(topic)
         self.aggregate = node.publish_on(messages.DIAGNOSTICS)
 
-    def publish(self, message: str, values: Mapping[str, Any]) -> None:
-        """An OK status with ``values`` (dict) as key/value strings."""
+    def publish(self, message: str, values: Mapping[str, Any], error: bool = False) -> None:
+        """An OK status with ``values`` (dict) as key/value strings; ``error``: an ERROR
+        status, the stage failed (``message`` says why and how to retry)."""
         if self.node.has_parameter("run_id"):
             values = {**values, "run_id": self.node.get_parameter("run_id").value}
         arr = messages.encode_diagnostics(
-            self.name, message, values, stamp=self.node.get_clock().now().to_msg()
+            self.name, message, values, stamp=self.node.get_clock().now().to_msg(), error=error
         )
         self.latched.publish(arr)
         self.aggregate.publish(arr)
