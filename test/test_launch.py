@@ -104,24 +104,27 @@ def test_a_frozen_process_is_named_and_the_launch_ends_with_one_line(tmp_path):
     assert r["tracebacks"] == 0, r["output"][-3000:]
 
 
-def _publish_latched(domain_id, topic, data):
+def _publish_latched(domain_id, topic, data, with_publisher=False):
     from std_msgs.msg import String
 
     from cst_ros.ros.background import BackgroundNode
     from cst_ros.ros.messages import latched_qos
 
     probe = BackgroundNode("_test_foreign_run", domain_id=domain_id)
-    probe.node.create_publisher(String, topic, latched_qos()).publish(String(data=data))
-    return probe
+    pub = probe.node.create_publisher(String, topic, latched_qos())
+    pub.publish(String(data=data))
+    return (probe, pub) if with_publisher else probe
 
 
 def test_a_busy_domain_is_refused_and_a_result_of_another_run_is_not_taken(tmp_path):
     domain = pick_domain_id()
-    probe = _publish_latched(
+    probe, pub = _publish_latched(
         domain,
         "/target/fvi_no_transfer/result",
         json.dumps({"mode": "no_transfer", "run_id": "run-someone-else"}),
+        with_publisher=True,
     )
+    shared = None
     try:
         refused = subprocess.run(
             CLI + ["launch", "--no-record", "--domain-id", str(domain)],
@@ -132,19 +135,25 @@ def test_a_busy_domain_is_refused_and_a_result_of_another_run_is_not_taken(tmp_p
         )
         assert refused.returncode == 1, refused.stdout + refused.stderr
         assert refused.stderr.count("\n") == 1 and "already has participants" in refused.stderr
-        shared = subprocess.run(
-            CLI
-            + ["launch", "--no-record", "--quiet", "--share-domain", "--domain-id", str(domain)],
-            cwd=tmp_path,
-            capture_output=True,
-            text=True,
-            timeout=120,
-        )
+        # issue 28, F11: a run of ~5 s could end before the foreign latched result was
+        # discovered. Here the event is waited for: the launch's monitor matched the
+        # foreign result's writer (a reliable, latched sample is then delivered), in a run
+        # whose own results are tens of seconds away (100000 samples); the launch refuses
+        # a foreign result whenever it sees it, before its report
+        shared = _busy_launch(tmp_path, domain, "--share-domain")
+        deadline = time.monotonic() + 60
+        while pub.get_subscription_count() == 0:
+            assert shared.poll() is None, "the launch ended before it discovered the result"
+            assert time.monotonic() < deadline, "the launch's monitor never matched"
+            time.sleep(0.05)
+        out, err = shared.communicate(timeout=60)
     finally:
         probe.close()
-    assert shared.returncode == 1, shared.stdout + shared.stderr
-    assert "a result of run 'run-someone-else', not of this run" in shared.stderr
-    assert "Traceback" not in shared.stdout + shared.stderr
+        if shared is not None and shared.poll() is None:
+            shared.kill()
+    assert shared.returncode == 1, out + err
+    assert "a result of run 'run-someone-else', not of this run" in err
+    assert "Traceback" not in out + err
 
 
 def test_a_stage_that_fails_for_good_ends_the_launch_with_its_line(tmp_path):

@@ -52,9 +52,10 @@ def test_a_node_that_has_not_reported_is_waited_for():
 
 def _diag_monitor():
     m = types.SimpleNamespace(
-        run_id="run-a", problems=[], diagnostics={}, lines=[], _changed=lambda: None
+        run_id="run-a", problems=[], foreign=[], diagnostics={}, lines=[], _changed=lambda: None
     )
     m.say = m.lines.append
+    m._foreign = lambda line: Monitor._foreign(m, line)
     return m
 
 
@@ -70,7 +71,18 @@ def test_a_stage_that_failed_ends_the_launch_with_its_line():
     Monitor._on_diag(m, "chi", "/chi/diagnostics", failed)
     # the node's retry is its own (by hand); the launch ends with the reason
     assert m.problems == [f"/chi/diagnostics: learning chi failed: {reason}"]
-    assert m.diagnostics == {} and m.lines == []
+    assert m.diagnostics == {} and m.lines == [] and m.foreign == []
     ok = encode_diagnostics("cst_ros/mapper/chi", "chi learned", {"run_id": "run-a", "a": 1})
     Monitor._on_diag(m, "chi", "/chi/diagnostics", ok)
     assert m.diagnostics == {"chi": {"run_id": "run-a", "a": "1"}} and len(m.problems) == 1
+
+
+def test_another_run_s_message_is_kept_for_the_report():
+    # issue 28, F11: refused whenever it is seen, also after this run's last result
+    from cst_ros.ros.messages import encode_diagnostics
+
+    m = _diag_monitor()
+    other = encode_diagnostics("cst_ros/mapper/chi", "chi learned", {"run_id": "run-b"})
+    Monitor._on_diag(m, "chi", "/chi/diagnostics", other)
+    assert len(m.foreign) == 1 and "diagnostics of run 'run-b'" in m.foreign[0]
+    assert m.problems == m.foreign

@@ -149,6 +149,11 @@ def _run(args, config, log, record, name) -> int:
             started.set()  # a second Ctrl-C while stopping must not raise in the middle of it
             stop_lead(args, sup, holder, code, reason)
     monitor = holder[0] if holder else None
+    if code == 0 and monitor is not None and monitor.foreign:
+        # another run's message came after this run's last result (or during the stop):
+        # refused all the same, the verdict does not depend on which came first
+        print(f"cst-ros launch: error: {monitor.foreign[0]}", file=sys.stderr)
+        code = 1
     complete = monitor is not None and code == 0
     # the results first (the JSON is small): a bag that then fails its check, or a full
     # disk, does not take complete results with it

@@ -64,6 +64,11 @@ class Monitor:
         self.results, self.diagnostics = {}, {}
         self.drive = None  # the controller's ~/drive result (--drive)
         self.problems = []  # error results, results of other runs: the first one ends the run
+        # results and diagnostics of other runs: another run in the domain can mix its
+        # transitions and model replies into this one's, which no run id shows, so one seen
+        # at any time before the report refuses the run (main), not only one that came
+        # before this run's last result
+        self.foreign = []
         # set once the first gated node was told to start: from then on the run is under way
         # (a node may already be working while the other gates are still being opened)
         self.run_begun = False
@@ -271,7 +276,7 @@ class Monitor:
             self.problems.append(f"{topic}: unreadable result ({exc})")
         else:
             if result.get("run_id") != self.run_id:
-                self.problems.append(
+                self._foreign(
                     f"{topic}: a result of run {result.get('run_id')!r}, not of this run "
                     f"{self.run_id!r}: another launch shares ROS_DOMAIN_ID "
                     f"{os.environ.get('ROS_DOMAIN_ID')}"
@@ -282,6 +287,10 @@ class Monitor:
                 self.results[key] = result
                 self.say(f"  {key:<12} done")
         self._changed()
+
+    def _foreign(self, line: str) -> None:
+        self.foreign.append(line)
+        self.problems.append(line)
 
     def _on_progress(self, mode, msg):
         # one line per Algorithm 4 round of each arm; a malformed one is not the run's
@@ -299,7 +308,7 @@ class Monitor:
     def _on_drive(self, msg):
         result = wire.decode_json_object(msg, "drive")
         if result.get("run_id") != self.run_id:
-            self.problems.append(
+            self._foreign(
                 f"{DRIVE_TOPIC}: a drive of run {result.get('run_id')!r}, not of this run"
             )
         elif "error" in result:
@@ -312,7 +321,7 @@ class Monitor:
         values = wire.decode_diagnostics(msg)
         if values is not None:
             if values.get("run_id", self.run_id) != self.run_id:
-                self.problems.append(
+                self._foreign(
                     f"{topic}: diagnostics of run {values.get('run_id')!r}, "
                     f"not of this run {self.run_id!r}: another launch shares "
                     f"ROS_DOMAIN_ID {os.environ.get('ROS_DOMAIN_ID')}"
