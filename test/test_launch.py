@@ -189,6 +189,43 @@ def test_a_stage_that_fails_for_good_ends_the_launch_with_its_line(tmp_path):
     assert "Traceback" not in proc.stdout + proc.stderr
 
 
+def test_the_kind_the_user_s_own_experiment_names_is_drawn_without_allow_kind(tmp_path):
+    # issue 28, F3: `launch --plot` said "could not draw ...: pass --allow-kind" (rc 0), and
+    # launch has no --allow-kind: the kinds of its own experiment file are allowed
+    import yaml
+
+    from cst_ros.core.config import load_parameters
+
+    (tmp_path / "cst_own_tasks.py").write_text(
+        "from cst_ros.core.systems import DoubleMass\n\n\nclass Pair(DoubleMass):\n"
+        '    """The double mass under a name of the user\'s own."""\n'
+    )
+    params = load_parameters("mass_spring")
+    params["target"]["system"]["kind"] = "cst_own_tasks:Pair"
+    cfg = tmp_path / "mine.yaml"
+    cfg.write_text(yaml.safe_dump({"/**": {"ros__parameters": params}}))
+    proc = subprocess.run(
+        CLI
+        + ["launch", str(cfg), "--quiet", "--plot", "--samples", "200", "--name", "own"]
+        + ["--domain-id", str(pick_domain_id())],
+        cwd=tmp_path,
+        env={
+            **os.environ,
+            "PYTHONPATH": os.pathsep.join(
+                filter(None, [str(tmp_path), os.environ.get("PYTHONPATH")])
+            ),
+        },
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "could not draw" not in proc.stderr and "allow-kind" not in proc.stderr
+    assert "pictures: runs/own/monitor.png, runs/own/transfer.png" in proc.stdout
+    # and the evaluate the launch points to names the file, not the kind
+    assert "evaluate runs/own/own.mcap --params mine.yaml" in proc.stdout
+
+
 def _busy_launch(tmp_path, domain, *extra, record=False):
     """A launch whose run lasts long (100000 samples), by default without recording."""
     return subprocess.Popen(

@@ -182,7 +182,12 @@ def _run(args, config, log, record, name) -> int:
             )
             code = 1
         elif complete:
-            print(f"bag: {bag}  (cst-ros bag info / evaluate {os.path.relpath(bag)})")
+            # the package.module:Class kinds the user's own experiment names may be imported
+            # wherever this run's bag is read for them: --plot here, and evaluate with the
+            # same file (a bag from elsewhere still needs --allow-kind)
+            own = report.own_kinds(config)
+            also = f" --params {os.path.relpath(args.params_file)}" if own else ""
+            print(f"bag: {bag}  (cst-ros bag info / evaluate {os.path.relpath(bag)}{also})")
             if args.plot:
-                report.plot(bag)
+                report.plot(bag, allow=own)
     return code

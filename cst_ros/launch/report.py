@@ -7,12 +7,14 @@ from __future__ import annotations
 import json
 import os
 import sys
+from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
 from cst_ros.launch.errors import one_line
 from cst_ros.launch.graph import GRAPH_ARMS
 
 if TYPE_CHECKING:
+    from cst_ros.core.config import ExperimentConfig
     from cst_ros.launch.monitor import Monitor
 
 
@@ -194,12 +196,22 @@ def check_bag(bag: str, run_id: str, allow_loss: bool) -> bool:
     return not result["problems"] or allow_loss
 
 
-def plot(bag: str) -> None:
-    """The bag's pictures next to it, one line each; a failure is a line, not the run's."""
+def own_kinds(config: ExperimentConfig) -> tuple[str, ...]:
+    """The ``package.module:Class`` kinds of the run's own experiment: they may be imported
+    to read the run's bag (built-in, gymnasium and entry-point kinds always may)."""
+    from cst_ros.core.tasks import is_module_kind
+
+    kinds = (config.source.system["kind"], config.target.system["kind"])
+    return tuple(k for k in dict.fromkeys(kinds) if is_module_kind(k))
+
+
+def plot(bag: str, allow: Sequence[str] = ()) -> None:
+    """The bag's pictures next to it, one line each; a failure is a line, not the run's.
+    ``allow``: the ``package.module:Class`` kinds the bag may name (``own_kinds``)."""
     try:
         from cst_ros.bag_plot import plot_bag
 
-        files = plot_bag(bag, os.path.dirname(bag))
+        files = plot_bag(bag, os.path.dirname(bag), allow=allow)
     except (SystemExit, Exception) as exc:  # noqa: BLE001 - the run is done and recorded
         print(f"cst-ros launch: could not draw {bag}: {one_line(exc)}", file=sys.stderr)
         return
