@@ -156,18 +156,27 @@ def test_a_busy_domain_is_refused_and_a_result_of_another_run_is_not_taken(tmp_p
     assert "Traceback" not in out + err
 
 
-def test_a_stage_that_fails_for_good_ends_the_launch_with_its_line(tmp_path):
-    # issue 28, F10: the mapper logged "learning chi failed: ... call ~/learn to retry" and
-    # the launch waited for its timeout; no launch retries a stage that failed on its
-    # complete inputs with the run's read-only parameters
+def _experiment(tmp_path, name, change):
+    """A copy of mass_spring's experiment file with ``change(params)`` applied: its path."""
     import yaml
 
     from cst_ros.core.config import load_parameters
 
     params = load_parameters("mass_spring")
-    params["mapping"]["beta1"] = 1e-9  # no target transition matches
-    cfg = tmp_path / "far.yaml"
-    cfg.write_text(yaml.safe_dump({"/**": {"ros__parameters": params}}))
+    change(params)
+    path = tmp_path / name
+    path.write_text(yaml.safe_dump({"/**": {"ros__parameters": params}}))
+    return path
+
+
+def test_a_stage_that_fails_for_good_ends_the_launch_with_its_line(tmp_path):
+    # issue 28, F10: the mapper logged "learning chi failed: ... call ~/learn to retry" and
+    # the launch waited for its timeout; no launch retries a stage that failed on its
+    # complete inputs with the run's read-only parameters
+    def far(p):
+        p["mapping"]["beta1"] = 1e-9  # no target transition matches
+
+    cfg = _experiment(tmp_path, "far.yaml", far)
     t0 = time.monotonic()
     proc = subprocess.run(
         CLI
@@ -192,18 +201,13 @@ def test_a_stage_that_fails_for_good_ends_the_launch_with_its_line(tmp_path):
 def test_the_kind_the_user_s_own_experiment_names_is_drawn_without_allow_kind(tmp_path):
     # issue 28, F3: `launch --plot` said "could not draw ...: pass --allow-kind" (rc 0), and
     # launch has no --allow-kind: the kinds of its own experiment file are allowed
-    import yaml
-
-    from cst_ros.core.config import load_parameters
-
     (tmp_path / "cst_own_tasks.py").write_text(
         "from cst_ros.core.systems import DoubleMass\n\n\nclass Pair(DoubleMass):\n"
         '    """The double mass under a name of the user\'s own."""\n'
     )
-    params = load_parameters("mass_spring")
-    params["target"]["system"]["kind"] = "cst_own_tasks:Pair"
-    cfg = tmp_path / "mine.yaml"
-    cfg.write_text(yaml.safe_dump({"/**": {"ros__parameters": params}}))
+    cfg = _experiment(
+        tmp_path, "mine.yaml", lambda p: p["target"]["system"].update(kind="cst_own_tasks:Pair")
+    )
     proc = subprocess.run(
         CLI
         + ["launch", str(cfg), "--quiet", "--plot", "--samples", "200", "--name", "own"]
@@ -264,16 +268,9 @@ def test_the_first_error_result_ends_the_launch(tmp_path):
 
 
 def test_a_start_up_failure_is_one_line_and_rc_1(tmp_path):
-    import yaml
-
-    from cst_ros.core.config import load_parameters
-
-    params = load_parameters("mass_spring")
     # a node's own option out of range: the simulators refuse to start (a bad experiment
     # parameter is refused before any process starts: test_launch_inputs)
-    params["batch_size"] = 0
-    cfg = tmp_path / "bad.yaml"
-    cfg.write_text(yaml.safe_dump({"/**": {"ros__parameters": params}}))
+    cfg = _experiment(tmp_path, "bad.yaml", lambda p: p.update(batch_size=0))
     proc = subprocess.run(
         CLI + ["launch", str(cfg), "--quiet", "--domain-id", str(pick_domain_id())],
         cwd=tmp_path,

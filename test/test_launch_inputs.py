@@ -141,20 +141,23 @@ def test_a_node_option_in_the_file_is_not_an_unknown_key(tmp_path):
 @pytest.mark.parametrize("module", ["simulator_node", "mapper_node", "transfer_node", "fvi_node"])
 def test_a_misspelt_p_override_stops_a_node_with_one_line(tmp_path, module):
     # every node gets the whole experiment file, so a name counts if any node has it
-    proc = subprocess.run(
+    fatal = _refused_start(
+        tmp_path,
         [sys.executable, "-m", f"cst_ros.nodes.{module}", "--ros-args"]
         + ["--params-file", str(Path(_file(tmp_path)))]
         + ["-p", "mapping.beta:=0.5", "-p", "batch_size:=100"],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=60,
     )
+    assert "unknown parameter(s) ['mapping.beta']" in fatal
+    assert "did you mean 'mapping.beta1'" in fatal and "batch_size" not in fatal
+
+
+def _refused_start(tmp_path, cmd):
+    """The one 'cannot start' line of a node that must refuse to start (rc 1)."""
+    proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 1, proc.stdout[-2000:] + proc.stderr[-2000:]
     fatal = [ln for ln in proc.stderr.splitlines() if "cannot start" in ln]
-    assert len(fatal) == 1 and "unknown parameter(s) ['mapping.beta']" in fatal[0], proc.stderr
-    assert "did you mean 'mapping.beta1'" in fatal[0] and "batch_size" not in fatal[0]
-    assert "Traceback" not in proc.stderr
+    assert len(fatal) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    return fatal[0]
 
 
 @pytest.mark.parametrize(
@@ -178,17 +181,11 @@ def test_a_misspelt_p_override_stops_a_node_with_one_line(tmp_path, module):
     ],
 )
 def test_a_bad_p_of_a_node_beside_its_params_file_is_one_fatal_line(tmp_path, override, needles):
-    proc = subprocess.run(
+    fatal = _refused_start(
+        tmp_path,
         [*CLI[:-1], "run", "simulator_node", "--ros-args", "-r", "__ns:=/target"]
         + ["--params-file", str(Path(_file(tmp_path))), "-p", "role:=target", "-p", override],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=60,
     )
-    assert proc.returncode == 1, proc.stdout[-2000:] + proc.stderr[-2000:]
-    fatal = [ln for ln in proc.stderr.splitlines() if "cannot start" in ln]
-    assert len(fatal) == 1 and "[FATAL]" in fatal[0], proc.stderr
+    assert "[FATAL]" in fatal
     for needle in needles:
-        assert needle in fatal[0], fatal[0]
-    assert "Traceback" not in proc.stderr
+        assert needle in fatal, fatal
