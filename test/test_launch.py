@@ -104,24 +104,27 @@ def test_a_frozen_process_is_named_and_the_launch_ends_with_one_line(tmp_path):
     assert r["tracebacks"] == 0, r["output"][-3000:]
 
 
-def _publish_latched(domain_id, topic, data):
+def _publish_latched(domain_id, topic, data, with_publisher=False):
     from std_msgs.msg import String
 
     from cst_ros.ros.background import BackgroundNode
     from cst_ros.ros.messages import latched_qos
 
     probe = BackgroundNode("_test_foreign_run", domain_id=domain_id)
-    probe.node.create_publisher(String, topic, latched_qos()).publish(String(data=data))
-    return probe
+    pub = probe.node.create_publisher(String, topic, latched_qos())
+    pub.publish(String(data=data))
+    return (probe, pub) if with_publisher else probe
 
 
 def test_a_busy_domain_is_refused_and_a_result_of_another_run_is_not_taken(tmp_path):
     domain = pick_domain_id()
-    probe = _publish_latched(
+    probe, pub = _publish_latched(
         domain,
         "/target/fvi_no_transfer/result",
         json.dumps({"mode": "no_transfer", "run_id": "run-someone-else"}),
+        with_publisher=True,
     )
+    shared = None
     try:
         refused = subprocess.run(
             CLI + ["launch", "--no-record", "--domain-id", str(domain)],
@@ -132,19 +135,99 @@ def test_a_busy_domain_is_refused_and_a_result_of_another_run_is_not_taken(tmp_p
         )
         assert refused.returncode == 1, refused.stdout + refused.stderr
         assert refused.stderr.count("\n") == 1 and "already has participants" in refused.stderr
-        shared = subprocess.run(
-            CLI
-            + ["launch", "--no-record", "--quiet", "--share-domain", "--domain-id", str(domain)],
-            cwd=tmp_path,
-            capture_output=True,
-            text=True,
-            timeout=120,
-        )
+        # issue 28, F11: a run of ~5 s could end before the foreign latched result was
+        # discovered. Here the event is waited for: the launch's monitor matched the
+        # foreign result's writer (a reliable, latched sample is then delivered), in a run
+        # whose own results are tens of seconds away (100000 samples); the launch refuses
+        # a foreign result whenever it sees it, before its report
+        shared = _busy_launch(tmp_path, domain, "--share-domain")
+        deadline = time.monotonic() + 60
+        while pub.get_subscription_count() == 0:
+            assert shared.poll() is None, "the launch ended before it discovered the result"
+            assert time.monotonic() < deadline, "the launch's monitor never matched"
+            time.sleep(0.05)
+        out, err = shared.communicate(timeout=60)
     finally:
         probe.close()
-    assert shared.returncode == 1, shared.stdout + shared.stderr
-    assert "a result of run 'run-someone-else', not of this run" in shared.stderr
-    assert "Traceback" not in shared.stdout + shared.stderr
+        if shared is not None and shared.poll() is None:
+            shared.kill()
+    assert shared.returncode == 1, out + err
+    assert "a result of run 'run-someone-else', not of this run" in err
+    assert "Traceback" not in out + err
+
+
+def _experiment(tmp_path, name, change):
+    """A copy of mass_spring's experiment file with ``change(params)`` applied: its path."""
+    import yaml
+
+    from cst_ros.core.config import load_parameters
+
+    params = load_parameters("mass_spring")
+    change(params)
+    path = tmp_path / name
+    path.write_text(yaml.safe_dump({"/**": {"ros__parameters": params}}))
+    return path
+
+
+def test_a_stage_that_fails_for_good_ends_the_launch_with_its_line(tmp_path):
+    # issue 28, F10: the mapper logged "learning chi failed: ... call ~/learn to retry" and
+    # the launch waited for its timeout; no launch retries a stage that failed on its
+    # complete inputs with the run's read-only parameters
+    def far(p):
+        p["mapping"]["beta1"] = 1e-9  # no target transition matches
+
+    cfg = _experiment(tmp_path, "far.yaml", far)
+    t0 = time.monotonic()
+    proc = subprocess.run(
+        CLI
+        + ["launch", str(cfg), "--quiet", "--no-record", "--samples", "200"]
+        + ["--domain-id", str(pick_domain_id())],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    errors = [ln for ln in proc.stderr.splitlines() if ln.startswith("cst-ros launch: error:")]
+    assert len(errors) == 1 and errors[0].startswith(
+        "cst-ros launch: error: /chi/diagnostics: learning chi failed: beta1: no target "
+        "transition lies within beta1=1e-09"
+    ), proc.stderr
+    assert "call ~/learn" not in errors[0]
+    assert time.monotonic() - t0 < 60  # not the 300 s timeout
+    assert "Traceback" not in proc.stdout + proc.stderr
+
+
+def test_the_kind_the_user_s_own_experiment_names_is_drawn_without_allow_kind(tmp_path):
+    # issue 28, F3: `launch --plot` said "could not draw ...: pass --allow-kind" (rc 0), and
+    # launch has no --allow-kind: the kinds of its own experiment file are allowed
+    (tmp_path / "cst_own_tasks.py").write_text(
+        "from cst_ros.core.systems import DoubleMass\n\n\nclass Pair(DoubleMass):\n"
+        '    """The double mass under a name of the user\'s own."""\n'
+    )
+    cfg = _experiment(
+        tmp_path, "mine.yaml", lambda p: p["target"]["system"].update(kind="cst_own_tasks:Pair")
+    )
+    proc = subprocess.run(
+        CLI
+        + ["launch", str(cfg), "--quiet", "--plot", "--samples", "200", "--name", "own"]
+        + ["--domain-id", str(pick_domain_id())],
+        cwd=tmp_path,
+        env={
+            **os.environ,
+            "PYTHONPATH": os.pathsep.join(
+                filter(None, [str(tmp_path), os.environ.get("PYTHONPATH")])
+            ),
+        },
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "could not draw" not in proc.stderr and "allow-kind" not in proc.stderr
+    assert "pictures: runs/own/monitor.png, runs/own/transfer.png" in proc.stdout
+    # and the evaluate the launch points to names the file, not the kind
+    assert "evaluate runs/own/own.mcap --params mine.yaml" in proc.stdout
 
 
 def _busy_launch(tmp_path, domain, *extra, record=False):
@@ -185,16 +268,9 @@ def test_the_first_error_result_ends_the_launch(tmp_path):
 
 
 def test_a_start_up_failure_is_one_line_and_rc_1(tmp_path):
-    import yaml
-
-    from cst_ros.core.config import load_parameters
-
-    params = load_parameters("mass_spring")
     # a node's own option out of range: the simulators refuse to start (a bad experiment
     # parameter is refused before any process starts: test_launch_inputs)
-    params["batch_size"] = 0
-    cfg = tmp_path / "bad.yaml"
-    cfg.write_text(yaml.safe_dump({"/**": {"ros__parameters": params}}))
+    cfg = _experiment(tmp_path, "bad.yaml", lambda p: p.update(batch_size=0))
     proc = subprocess.run(
         CLI + ["launch", str(cfg), "--quiet", "--domain-id", str(pick_domain_id())],
         cwd=tmp_path,

@@ -163,6 +163,11 @@ def _run(args, config, log, record, name) -> int:
             started.set()  # a second Ctrl-C while stopping must not raise in the middle of it
             stop_lead(args, sup, holder, code, reason)
     monitor = holder[0] if holder else None
+    if code == 0 and monitor is not None and monitor.foreign:
+        # another run's message came after this run's last result (or during the stop):
+        # refused all the same, the verdict does not depend on which came first
+        print(f"cst-ros launch: error: {monitor.foreign[0]}", file=sys.stderr)
+        code = 1
     complete = monitor is not None and code == 0
     # the results first (the JSON is small): a bag that then fails its check, or a full
     # disk, does not take complete results with it
@@ -186,7 +191,12 @@ def _run(args, config, log, record, name) -> int:
         if not report.check_bag(bag, run_id, args.allow_loss) and code == 0:
             code = fail(PROG, "the bag is not proven complete (--allow-loss to accept that)")
         elif complete:
-            print(f"bag: {bag}  (cst-ros bag info / evaluate {os.path.relpath(bag)})")
+            # the package.module:Class kinds the user's own experiment names may be imported
+            # wherever this run's bag is read for them: --plot here, and evaluate with the
+            # same file (a bag from elsewhere still needs --allow-kind)
+            own = report.own_kinds(config)
+            also = f" --params {os.path.relpath(args.params_file)}" if own else ""
+            print(f"bag: {bag}  (cst-ros bag info / evaluate {os.path.relpath(bag)}{also})")
             if args.plot:
-                report.plot(bag)
+                report.plot(bag, allow=own)
     return code

@@ -64,6 +64,11 @@ class Monitor:
         self.results, self.diagnostics = {}, {}
         self.drive = None  # the controller's ~/drive result (--drive)
         self.problems = []  # error results, results of other runs: the first one ends the run
+        # results and diagnostics of other runs: another run in the domain can mix its
+        # transitions and model replies into this one's, which no run id shows, so one seen
+        # at any time before the report refuses the run (main), not only one that came
+        # before this run's last result
+        self.foreign = []
         # set once the first gated node was told to start: from then on the run is under way
         # (a node may already be working while the other gates are still being opened)
         self.run_begun = False
@@ -271,7 +276,7 @@ class Monitor:
             self.problems.append(f"{topic}: unreadable result ({exc})")
         else:
             if result.get("run_id") != self.run_id:
-                self.problems.append(
+                self._foreign(
                     f"{topic}: a result of run {result.get('run_id')!r}, not of this run "
                     f"{self.run_id!r}: another launch shares ROS_DOMAIN_ID "
                     f"{os.environ.get('ROS_DOMAIN_ID')}"
@@ -282,6 +287,10 @@ class Monitor:
                 self.results[key] = result
                 self.say(f"  {key:<12} done")
         self._changed()
+
+    def _foreign(self, line: str) -> None:
+        self.foreign.append(line)
+        self.problems.append(line)
 
     def _on_progress(self, mode, msg):
         # one line per Algorithm 4 round of each arm; a malformed one is not the run's
@@ -299,7 +308,7 @@ class Monitor:
     def _on_drive(self, msg):
         result = wire.decode_json_object(msg, "drive")
         if result.get("run_id") != self.run_id:
-            self.problems.append(
+            self._foreign(
                 f"{DRIVE_TOPIC}: a drive of run {result.get('run_id')!r}, not of this run"
             )
         elif "error" in result:
@@ -312,11 +321,19 @@ class Monitor:
         values = wire.decode_diagnostics(msg)
         if values is not None:
             if values.get("run_id", self.run_id) != self.run_id:
-                self.problems.append(
+                self._foreign(
                     f"{topic}: diagnostics of run {values.get('run_id')!r}, "
                     f"not of this run {self.run_id!r}: another launch shares "
                     f"ROS_DOMAIN_ID {os.environ.get('ROS_DOMAIN_ID')}"
                 )
+            elif wire.diagnostics_error(msg) is not None:
+                # a stage that failed on its complete inputs (the mapper's transitions, the
+                # transfer node's chi, pi1* and tasks) with the run's read-only parameters
+                # fails again on a retry, and nothing in a launch changes them or calls the
+                # node's retry service: the run ends here, not at its timeout (the node
+                # itself stays retryable for whoever runs it by hand)
+                reason = wire.diagnostics_error(msg).split("; call ~/")[0]
+                self.problems.append(f"{topic}: {reason}")
             else:
                 first = key not in self.diagnostics
                 self.diagnostics[key] = values

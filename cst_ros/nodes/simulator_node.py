@@ -27,6 +27,7 @@ import numpy as np
 
 from cst_ros.core import experiment
 from cst_ros.core.closed_loop import joint_view, reset_start
+from cst_ros.core.config import count_problem
 from cst_ros.core.evaluation import rollout_rewards
 from cst_ros.core.features import Features
 from cst_ros.core.policies import (
@@ -72,6 +73,10 @@ class SimulatorNode(CstNode):
             self, tasks={role: ("subspace", "features")}, systems={role: system}
         )
         self.system = make_system(**system)
+        if role == "target":  # the graph's requests of this task (the sample limit)
+            problem = count_problem("samples", self.config.samples, role, self.system.n_actions)
+            if problem:
+                raise ValueError(problem)
         self.task = getattr(self.config, role)
         self.space = self.system.space(self.task.subspace)  # validates names
 
