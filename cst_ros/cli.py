@@ -90,11 +90,15 @@ def positive_count(text: str) -> int:
     return value
 
 
-def run_command(prog: str, body: Callable[[], int | None]) -> int:
+def run_command(
+    prog: str, body: Callable[[], int | None], said: tuple[type[Exception], ...] = ()
+) -> int:
     """Run a verb's ``body()`` under the convention; its exit code.
 
     ``CommandError`` and any other RuntimeError or OSError: one line, 1; KeyboardInterrupt
     (Ctrl-C): ``<prog>: interrupted``, 130; a reader that left the pipe (``| head``): 0.
+    ``said``: further exception types whose text is the whole message for the user (a
+    verb whose library raises ValueError naming the bad input), one line as it is, 1.
     argparse's SystemExit (2 after a usage error, 0 after ``--help``) passes through; any
     other exception is a bug and keeps its traceback.
     """
@@ -105,6 +109,8 @@ def run_command(prog: str, body: Callable[[], int | None]) -> int:
         return EXIT_OK
     except (RuntimeError, OSError) as exc:
         return fail(prog, exc)
+    except said as exc:
+        return fail(prog, " ".join(str(exc).split()) or type(exc).__name__)
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr, flush=True)
         return EXIT_INTERRUPTED

@@ -20,10 +20,10 @@ import datetime
 import json
 import os
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from importlib import metadata
-from typing import Any
 
+from cst_ros.cli import run_command
 from cst_ros.core import policy_file as pf
 from cst_ros.core.evaluation import METRIC_LABEL
 from cst_ros.core.tasks import is_module_kind
@@ -87,11 +87,13 @@ def export_policy(
     """The policy ``policy`` of the run recorded in ``bag`` as a PolicyFile (ValueError,
     MissingData or BagError in one line where the bag cannot give it)."""
     from cst_ros.bag_evaluate import EXPERIMENT, PI_TR, build_setup, read_run
-    from cst_ros.core.closed_loop import Candidate, PolicySwitch
+    from cst_ros.core.closed_loop import Candidate, PolicySwitch, policy_problem
     from cst_ros.nodes.options import TARGET_ARMS
     from cst_ros.ros import messages as wire
 
-    PolicySwitch(policy)  # validates the name as the controller's parameter
+    # the controller's names, but for a file: a run holds learned policies, not files
+    if policy.startswith("file:") or policy_problem(policy):
+        raise ValueError(f"policy: expected 'best', 'pi_tr' or 'fvi:<node>', got {policy!r}")
     latest, _ = read_run(bag, transitions=False)
     setup, desc = build_setup(latest, None, allow)
     run_id = wire.decode_experiment(latest[EXPERIMENT]).get("run_id", "")
@@ -278,25 +280,6 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
-def run_verb(prog: str, body: Callable[[], Any]) -> int:
-    """The CLI convention (docs/cli.md): a failure is one line ``<prog>: error: <reason>``
-    on stderr and exit code 1; Ctrl-C exits 130 without a traceback."""
-    try:
-        return body() or 0
-    except BrokenPipeError:  # a reader that left early (`| head`): not an error
-        sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - the interpreter's exit flushes it
-        return 0
-    except (ValueError, OSError) as exc:
-        text = " ".join(str(exc).split()) or type(exc).__name__
-        if isinstance(exc, OSError):
-            text = f"{type(exc).__name__}: {text}"
-        print(f"{prog}: error: {text}", file=sys.stderr, flush=True)
-        return 1
-    except KeyboardInterrupt:
-        print(f"{prog}: interrupted", file=sys.stderr, flush=True)
-        return 130
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     args = parser().parse_args(sys.argv[1:] if argv is None else argv)
-    return run_verb(f"{PROG} {args.sub}", lambda: args.run(args))
+    return run_command(f"{PROG} {args.sub}", lambda: args.run(args), said=(ValueError,))

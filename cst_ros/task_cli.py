@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from cst_ros.policy_cli import run_verb
+from cst_ros.cli import run_command
 
 SUBCOMMANDS = ("check", "new")
 PROG = "cst-ros task"
@@ -382,4 +382,4 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = parser().parse_args(sys.argv[1:] if argv is None else argv)
-    return run_verb(f"{PROG} {args.sub}", lambda: args.run(args))
+    return run_command(f"{PROG} {args.sub}", lambda: args.run(args), said=(ValueError,))

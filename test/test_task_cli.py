@@ -170,7 +170,10 @@ def test_a_module_beside_an_experiment_file_is_found_only_where_nothing_else_is(
     from cst_ros.core.tasks import import_from_folder
 
     monkeypatch.setattr(sys, "path", list(sys.path))
-    monkeypatch.delenv("PYTHONPATH", raising=False)
+    # setenv first: delenv of an unset variable records nothing to undo, and the test's
+    # PYTHONPATH would leak into every later subprocess of this worker
+    monkeypatch.setenv("PYTHONPATH", "")
+    monkeypatch.delenv("PYTHONPATH")
     (tmp_path / "json.py").write_text("raise SystemExit('shadowed')\n")
     (tmp_path / "beside_task.py").write_text("")
     assert not import_from_folder("json:JSONDecoder", tmp_path)  # the importable one wins
