@@ -156,12 +156,16 @@ def _plot_transfer(plt, setup, path, out_dir) -> str | None:
 
 
 def plot_bag(
-    path: str | os.PathLike, out_dir: str | os.PathLike, allow: Sequence[str] = ()
+    path: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    allow: Sequence[str] = (),
+    params_file: str | None = None,
 ) -> dict[str, Any]:
-    """Write the pictures; {picture: file or None (no data)}."""
+    """Write the pictures; {picture: file or None (no data)}.  ``params_file``: the run's
+    experiment file, as for ``bag evaluate --params`` (its own kinds are allowed)."""
     plt = pyplot()
     latest, _ = bag_evaluate.read_run(path)
-    setup, _ = bag_evaluate.build_setup(latest, allow=allow)
+    setup, _ = bag_evaluate.build_setup(latest, params_file, allow)
     os.makedirs(out_dir, exist_ok=True)
     return {
         "drive": _plot_drive(plt, setup, path, out_dir),
@@ -180,12 +184,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="KIND",
         help="a package.module:Class system kind the bag may name (imported; a bag you trust)",
     )
+    p.add_argument(
+        "--params",
+        metavar="FILE",
+        help="the run's experiment file: the kinds it names are allowed (as bag evaluate's)",
+    )
 
 
 def run(args: argparse.Namespace, _ros_args: Sequence[str] = ()) -> int:
     out = args.out or os.path.dirname(os.path.abspath(args.bag))
     try:
-        files = plot_bag(args.bag, out, args.allow_kind)
+        files = plot_bag(args.bag, out, args.allow_kind, args.params)
     except (bag_evaluate.MissingData, ValueError, KeyError) as exc:
         raise CommandError(f"{args.bag}: cannot plot: {bag_evaluate.why(exc)}") from None
     for name, file in files.items():

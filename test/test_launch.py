@@ -228,6 +228,17 @@ def test_the_kind_the_user_s_own_experiment_names_is_drawn_without_allow_kind(tm
     assert "pictures: runs/own/monitor.png, runs/own/transfer.png" in proc.stdout
     # and the evaluate the launch points to names the file, not the kind
     assert "evaluate runs/own/own.mcap --params mine.yaml" in proc.stdout
+    # a plot by hand later takes the same file instead of --allow-kind; without either the
+    # bag alone may not import the module
+    env = {**os.environ, "PYTHONPATH": str(tmp_path)}
+    bag_plot = CLI + ["bag", "plot", "runs/own/own.mcap", "--out", "again"]
+    refused = subprocess.run(bag_plot, cwd=tmp_path, env=env, capture_output=True, text=True)
+    assert refused.returncode == 1 and "--allow-kind cst_own_tasks:Pair" in refused.stderr
+    drawn = subprocess.run(
+        bag_plot + ["--params", "mine.yaml"], cwd=tmp_path, env=env, capture_output=True, text=True
+    )
+    assert drawn.returncode == 0, drawn.stderr[-2000:]
+    assert (tmp_path / "again" / "monitor.png").is_file()
 
 
 def _busy_launch(tmp_path, domain, *extra, record=False):
